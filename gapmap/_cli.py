@@ -1,0 +1,69 @@
+"""The `gapmap` command line: a thin argparse front over `gapmap._commands.*`.
+
+Every user error (`GapmapError`) becomes one line on stderr and exit status 2; Ctrl-C exits 130.
+Each sub-command lives in its own module ``gapmap/_commands/<name>.py`` exposing
+``add_arguments(parser)`` and ``main(args) -> int``; modules are imported only when their command runs,
+so ``gapmap --help`` stays fast.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+
+from ._errors import GapmapError
+
+COMMANDS = {
+    "simulate": "write a synthetic survey with ground truth",
+    "run": "online mapping of a folder of images, a glob or a video",
+    "baseline": "the comparison methods: iti, aga, offline",
+    "eval": "errors of a run against ground truth (or on AGA correspondences)",
+    "sweep": "parameter sweeps over configs, surveys and seeds",
+    "tune": "gradient-based tuning of noise covariances",
+    "demo": "the whole pipeline on a built-in synthetic survey",
+}
+
+
+def _module(name: str):
+    return importlib.import_module(f"gapmap._commands.{name}")
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message):  # one clear line, exit 2 (argparse's own convention)
+        self.exit(2, f"gapmap: {message}\n")
+
+
+def build_parser(command: str | None = None) -> argparse.ArgumentParser:
+    parser = _Parser(prog="gapmap", description="Online underwater optical mapping through trajectory gaps.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
+    for name, help_ in COMMANDS.items():
+        p = sub.add_parser(name, help=help_, description=help_)
+        if name == command:  # only the chosen command's module is imported
+            _module(name).add_arguments(p)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    command = next((a for a in argv if not a.startswith("-")), None)
+    if command is not None and command not in COMMANDS:
+        print(f"gapmap: unknown command {command!r} (choose from {', '.join(COMMANDS)})", file=sys.stderr)
+        return 2
+    parser = build_parser(command)
+    args = parser.parse_args(argv)
+    if args.command is None:
+        parser.print_help()
+        return 2
+    try:
+        return int(_module(args.command).main(args) or 0)
+    except GapmapError as e:
+        print(f"gapmap: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("gapmap: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

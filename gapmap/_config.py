@@ -1,0 +1,113 @@
+"""Configuration: `configs/default.toml` is the single source of every tunable.
+
+A config is a nested ``dict`` (section -> key -> value). User files and ``--set key=value`` overrides may
+only change keys that exist in the defaults, with a value of a compatible type; anything else is a
+`ConfigError` with one clear line.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import tomllib
+from pathlib import Path
+from typing import Any
+
+from ._errors import ConfigError
+
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
+
+Config = dict[str, dict[str, Any]]
+
+
+def default_config() -> Config:
+    """The defaults from ``configs/default.toml`` (a fresh copy)."""
+    with open(DEFAULT_CONFIG_PATH, "rb") as f:
+        return tomllib.load(f)
+
+
+def _coerce(key: str, value: Any, like: Any) -> Any:
+    if isinstance(like, bool):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{key} must be true or false, got {value!r}")
+    if isinstance(like, (int, float)) and not isinstance(like, bool):
+        if isinstance(value, str):
+            try:
+                value = float(value) if (isinstance(like, float) or any(c in value for c in ".eE")) else int(value)
+            except ValueError:
+                raise ConfigError(f"{key} must be a number, got {value!r}") from None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key} must be a number, got {value!r}")
+        if isinstance(like, int) and isinstance(value, float):
+            if not value.is_integer():
+                raise ConfigError(f"{key} must be a whole number, got {value!r}")
+            value = int(value)
+        return float(value) if isinstance(like, float) else value
+    if isinstance(like, list):
+        if isinstance(value, str):
+            try:
+                value = json.loads(value)
+            except json.JSONDecodeError:
+                raise ConfigError(f"{key} must be a list like [1, 2], got {value!r}") from None
+        if not isinstance(value, list) or len(value) != len(like):
+            raise ConfigError(f"{key} must be a list of {len(like)} values, got {value!r}")
+        return [_coerce(key, v, l) for v, l in zip(value, like)]
+    if isinstance(like, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} must be text, got {value!r}")
+        return value
+    return value
+
+
+def merge(base: Config, updates: dict[str, Any], where: str = "config") -> Config:
+    """``base`` with ``updates`` applied; only known keys, type-checked."""
+    out = copy.deepcopy(base)
+    for section, values in updates.items():
+        if section not in out or not isinstance(values, dict):
+            raise ConfigError(f"unknown config section {section!r} in {where} (known: {', '.join(out)})")
+        for key, value in values.items():
+            if key not in out[section]:
+                raise ConfigError(f"unknown config key {section}.{key} in {where}")
+            out[section][key] = _coerce(f"{section}.{key}", value, out[section][key])
+    return out
+
+
+def parse_set(items: list[str]) -> dict[str, dict[str, Any]]:
+    """``["search.subset_size=3", ...]`` -> ``{"search": {"subset_size": "3"}}`` (coerced by `merge`)."""
+    out: dict[str, dict[str, Any]] = {}
+    for item in items:
+        if "=" not in item or "." not in item.split("=", 1)[0]:
+            raise ConfigError(f"--set expects section.key=value, got {item!r}")
+        key, value = item.split("=", 1)
+        section, name = key.strip().split(".", 1)
+        out.setdefault(section, {})[name] = value.strip()
+    return out
+
+
+def load_config(path: str | Path | None = None, sets: list[str] | None = None,
+                overrides: dict[str, Any] | None = None) -> Config:
+    """Defaults, then the TOML file at ``path``, then ``overrides``, then ``--set`` items."""
+    cfg = default_config()
+    if path is not None:
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"config file not found: {p}")
+        try:
+            with open(p, "rb") as f:
+                user = tomllib.load(f)
+        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+            raise ConfigError(f"config file {p} is not valid TOML: {e}") from None
+        cfg = merge(cfg, user, where=str(p))
+    if overrides:
+        cfg = merge(cfg, overrides, where="overrides")
+    if sets:
+        cfg = merge(cfg, parse_set(sets), where="--set")
+    return cfg
+
+
+def frontend_key(cfg: Config) -> str:
+    """A stable text key of everything that changes a matching result (for the match cache)."""
+    return json.dumps({"frontend": cfg["frontend"], "matching": cfg["matching"]}, sort_keys=True)

@@ -1,0 +1,20 @@
+"""Geometry of 4-DOF similarities and image frames (pure JAX)."""
+
+from ._frame import centre, corners, grid_points, overlap_fraction
+from ._similarity import (
+    compose,
+    difference,
+    from_matrix,
+    identity,
+    inverse,
+    relative,
+    relative_jacobians,
+    to_matrix,
+    transform_points,
+    wrap_angle,
+)
+
+__all__ = [
+    "centre", "corners", "grid_points", "overlap_fraction", "compose", "difference", "from_matrix",
+    "identity", "inverse", "relative", "relative_jacobians", "to_matrix", "transform_points", "wrap_angle",
+]

@@ -1,0 +1,41 @@
+"""Points of an image frame and the overlap of two frames (pure JAX).
+
+Pixel convention (INTERFACE.md): x right, y down, (0, 0) at the centre of the top-left pixel, so a
+``width x height`` frame spans ``[0, width-1] x [0, height-1]``.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+
+from ._similarity import transform_points
+
+
+def corners(width: float, height: float, dtype=jnp.float64) -> jax.Array:
+    """``(4, 2)`` corners, clockwise from the top-left pixel centre."""
+    w, h = width - 1.0, height - 1.0
+    return jnp.asarray([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]], dtype=dtype)
+
+
+def centre(width: float, height: float, dtype=jnp.float64) -> jax.Array:
+    """``(2,)`` the frame centre."""
+    return jnp.asarray([(width - 1.0) / 2.0, (height - 1.0) / 2.0], dtype=dtype)
+
+
+def grid_points(width: float, height: float, n: int = 10, dtype=jnp.float64) -> jax.Array:
+    """``(n*n, 2)`` a regular grid over the frame, including its border."""
+    xs = jnp.linspace(0.0, width - 1.0, n, dtype=dtype)
+    ys = jnp.linspace(0.0, height - 1.0, n, dtype=dtype)
+    gx, gy = jnp.meshgrid(xs, ys)
+    return jnp.stack([gx.ravel(), gy.ravel()], -1)
+
+
+def overlap_fraction(p_ij: jax.Array, width: float, height: float, n: int = 10) -> jax.Array:
+    """Fraction of a grid of frame j that ``iHj = H(p_ij)`` maps inside frame i (paper Sec. 4).
+
+    ``p_ij``: ``(..., 4)``; returns ``(...)`` in ``[0, 1]``. Both frames have the same size.
+    """
+    q = transform_points(p_ij, grid_points(width, height, n))
+    inside = (q[..., 0] >= 0) & (q[..., 0] <= width - 1.0) & (q[..., 1] >= 0) & (q[..., 1] <= height - 1.0)
+    return jnp.mean(inside.astype(q.dtype), axis=-1)
