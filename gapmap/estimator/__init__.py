@@ -1,0 +1,28 @@
+"""The estimator (pure JAX): square-root EKF with update equations only, the link graph, trajectory correction."""
+
+from ._ekf import (
+    FilterState,
+    augment,
+    centre_mahalanobis,
+    covariance,
+    ensure_capacity,
+    init_filter,
+    innovation_covs,
+    marginal_covs,
+    mutual_information,
+    psd_sqrt,
+    set_trajectory,
+    update,
+    virtual_update,
+)
+from ._graph import LinkGraph
+from ._correction import CorrectionResult, correct_trajectory, corrected_params
+from ._metrics import centre_error, mosaic_frame_error, overlapping_pairs, symmetric_transfer_error
+
+__all__ = [
+    "FilterState", "augment", "centre_mahalanobis", "covariance", "ensure_capacity", "init_filter",
+    "innovation_covs", "marginal_covs", "mutual_information", "psd_sqrt", "set_trajectory", "update",
+    "virtual_update", "LinkGraph",
+]
+__all__ += ["CorrectionResult", "correct_trajectory", "corrected_params"]
+__all__ += ["centre_error", "mosaic_frame_error", "overlapping_pairs", "symmetric_transfer_error"]

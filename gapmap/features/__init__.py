@@ -1,0 +1,16 @@
+"""Feature front-end (Python driver over OpenCV / torch, numpy out): extraction, matching, robust
+similarity with its covariance, and the descriptor bank for visual-similarity search."""
+
+from ._bank import DescriptorBank
+from ._covariance import similarity_covariance
+from ._extract import BACKENDS, Extractor, make_extractor, preprocess
+from ._matching import match_descriptors
+from ._msac import fit_similarity_lstsq, fit_similarity_msac
+from ._pair import match_pair, pair_overlap
+from ._types import Features, PairResult
+
+__all__ = [
+    "BACKENDS", "DescriptorBank", "Extractor", "Features", "PairResult", "fit_similarity_lstsq",
+    "fit_similarity_msac", "make_extractor", "match_descriptors", "match_pair", "pair_overlap", "preprocess",
+    "similarity_covariance",
+]

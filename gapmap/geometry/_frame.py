@@ -37,5 +37,7 @@ def overlap_fraction(p_ij: jax.Array, width: float, height: float, n: int = 10) 
     ``p_ij``: ``(..., 4)``; returns ``(...)`` in ``[0, 1]``. Both frames have the same size.
     """
     q = transform_points(p_ij, grid_points(width, height, n))
-    inside = (q[..., 0] >= 0) & (q[..., 0] <= width - 1.0) & (q[..., 1] >= 0) & (q[..., 1] <= height - 1.0)
+    eps = 1e-6  # px: the grid includes the border, so round-off must not push border points outside
+    inside = ((q[..., 0] >= -eps) & (q[..., 0] <= width - 1.0 + eps)
+              & (q[..., 1] >= -eps) & (q[..., 1] <= height - 1.0 + eps))
     return jnp.mean(inside.astype(q.dtype), axis=-1)

@@ -21,7 +21,8 @@ def identity(dtype=jnp.float64) -> jax.Array:
 
 def wrap_angle(theta: jax.Array) -> jax.Array:
     """Angle wrapped to ``(-pi, pi]``; differentiable (gradient 1 almost everywhere)."""
-    return theta - 2.0 * jnp.pi * jnp.floor((theta + jnp.pi) / (2.0 * jnp.pi))
+    # floor of (pi - theta) (not of theta + pi) so that pi maps to pi and -pi to pi: the interval is (-pi, pi].
+    return theta + 2.0 * jnp.pi * jnp.floor((jnp.pi - theta) / (2.0 * jnp.pi))
 
 
 def to_matrix(p: jax.Array) -> jax.Array:

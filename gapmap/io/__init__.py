@@ -1,0 +1,19 @@
+"""Input frames (folders, globs, videos) and the CSV/JSON tables of INTERFACE.md."""
+
+from ._loaders import Frame, FrameSource, natural_key, open_frames, read_image, to_uint8
+from ._tables import (
+    read_json,
+    read_pairs,
+    read_table,
+    read_trajectory,
+    write_json,
+    write_pairs,
+    write_table,
+    write_trajectory,
+)
+
+__all__ = [
+    "Frame", "FrameSource", "natural_key", "open_frames", "read_image", "to_uint8",
+    "read_json", "read_pairs", "read_table", "read_trajectory", "write_json", "write_pairs", "write_table",
+    "write_trajectory",
+]

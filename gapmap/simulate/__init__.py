@@ -1,0 +1,23 @@
+"""Synthetic surveys with exact ground truth: procedural seabed, lawnmower trajectories with gaps,
+underwater rendering, exact footprint overlaps (numpy, no jax)."""
+
+from ._overlap import (
+    clip_convex,
+    components,
+    consecutive_overlaps,
+    footprints,
+    intersection_area,
+    overlapping_pairs,
+    polygon_area,
+    similarity_matrix,
+    similarity_params,
+)
+from ._survey import simulate_survey
+from ._texture import procedural_seabed
+from ._trajectory import PRESETS, Preset, pose_matrices
+
+__all__ = [
+    "simulate_survey", "procedural_seabed", "PRESETS", "Preset", "pose_matrices", "clip_convex",
+    "components", "consecutive_overlaps", "footprints", "intersection_area", "overlapping_pairs",
+    "polygon_area", "similarity_matrix", "similarity_params",
+]

@@ -1,0 +1,125 @@
+"""Benchmark of the trajectory correction (symmetric transfer error on 4 corners): prints measured numbers.
+
+    .venv/bin/python benchmarks/bench_correction.py [--sizes 250:1100,1000:3300] [--optx-sizes 250:1100]
+
+For each size: a synthetic lawnmower survey (256x192 frames, heading reversed on alternate legs) with N frames
+and M pairs (all consecutive pairs + random overlapping loop pairs), noisy relative motions z, started from the
+chained trajectory with every 10th consecutive link replaced by an identity (virtual) link, those pairs dropped.
+Prints compile time (first call) and run time after compilation (median of repeats), steps, initial/final
+cost, gradient max-norm, RMS corner error vs truth, and the covariance propagation time. Timings on a shared
+2-core machine are noisy (+-30 % or more).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import gapmap  # noqa: E402,F401  (float64 + XLA flags before jax)
+import jax.numpy as jnp  # noqa: E402
+
+from gapmap.estimator._correction import correct_trajectory  # noqa: E402
+from gapmap.geometry import (  # noqa: E402
+    compose, corners, identity, inverse, overlap_fraction, relative, transform_points,
+)
+
+W, H = 256, 192
+
+
+def lawnmower(n: int, m: int, seed: int = 0, noise=(0.002, 0.002, 0.5, 0.5), virtual_every: int = 10):
+    """``(truth (N,4), pairs (M,2), z (M,4), init (N,4))``: see the module docstring."""
+    rng = np.random.default_rng(seed)
+    per_leg = max(10, int(round(np.sqrt(n * 10))))
+    k = np.arange(n)
+    leg, pos = k // per_leg, k % per_leg
+    x = np.where(leg % 2 == 0, pos, per_leg - 1 - pos) * 50.0
+    y = leg * 120.0
+    theta = np.where(leg % 2 == 0, 0.0, np.pi) + 0.05 * rng.standard_normal(n)
+    s = 1.0 + 0.05 * np.sin(k / 17.0)
+    # Place the frame centre at (x, y): t = c_mosaic - R s c_frame.
+    c = np.array([(W - 1) / 2, (H - 1) / 2])
+    cs, sn = s * np.cos(theta), s * np.sin(theta)
+    tx = x - (cs * c[0] - sn * c[1])
+    ty = y - (sn * c[0] + cs * c[1])
+    truth = np.stack([s, theta, tx, ty], -1)
+    # Gauge: frame 0 is the identity (INTERFACE.md).
+    truth = np.asarray(compose(inverse(jnp.asarray(truth[0]))[None], jnp.asarray(truth)))
+    # Candidate loop pairs: frames whose true overlap is at least 20 %.
+    ii, jj = np.triu_indices(n, 2)
+    near = np.hypot(x[ii] - x[jj], y[ii] - y[jj]) < 260.0
+    ii, jj = ii[near], jj[near]
+    ov = np.asarray(overlap_fraction(relative(jnp.asarray(truth[ii]), jnp.asarray(truth[jj])), W, H))
+    ii, jj = ii[ov >= 0.2], jj[ov >= 0.2]
+    cons = np.stack([k[:-1], k[1:]], -1)
+    broken = (k[:-1] % virtual_every) == virtual_every - 1  # consecutive links that "failed"
+    n_loops = max(0, m - int((~broken).sum()))
+    pick = rng.choice(len(ii), size=min(n_loops, len(ii)), replace=False)
+    pairs = np.concatenate([cons[~broken], np.stack([ii[pick], jj[pick]], -1)])
+    z = np.asarray(relative(jnp.asarray(truth[pairs[:, 0]]), jnp.asarray(truth[pairs[:, 1]])))
+    z = z + rng.standard_normal(z.shape) * np.asarray(noise)
+    # Chained start: observed consecutive links, identity where the link failed.
+    zc = np.asarray(relative(jnp.asarray(truth[:-1]), jnp.asarray(truth[1:])))
+    zc = zc + rng.standard_normal(zc.shape) * np.asarray(noise)
+    zc[broken] = np.asarray(identity())
+    init = np.zeros((n, 4))
+    init[0] = np.asarray(identity())
+    for a in range(1, n):
+        init[a] = np.asarray(compose(jnp.asarray(init[a - 1]), jnp.asarray(zc[a - 1])))
+    return truth, pairs, z, init
+
+
+def rms_corner_error(est, truth):
+    c = corners(W, H)
+    d = np.asarray(transform_points(jnp.asarray(est), c) - transform_points(jnp.asarray(truth), c))
+    return float(np.sqrt(np.mean(np.sum(d**2, -1))))
+
+
+def bench(n, m, solver, repeats):
+    truth, pairs, z, init = lawnmower(n, m)
+    t0 = time.perf_counter()
+    res = correct_trajectory(init, pairs, z, W, H, solver=solver, covariance=False)
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        res = correct_trajectory(init, pairs, z, W, H, solver=solver, covariance=False)
+        times.append(time.perf_counter() - t0)
+    run = float(np.median(times))
+    t0 = time.perf_counter()
+    res_cov = correct_trajectory(init, pairs, z, W, H, solver=solver, covariance=True)
+    cov_time = time.perf_counter() - t0 - run
+    print(
+        f"{solver:10s} N={n:5d} M={len(pairs):5d}  run {run:7.3f} s (median of {repeats})  compile+first "
+        f"{first:7.3f} s (compile ~{max(first - run, 0):.2f} s)  steps {res.steps:3d}  converged {res.converged}  "
+        f"cost {res.initial_cost:.3e} -> {res.cost:.4e}  |grad|max {res.grad_norm:.2e}  "
+        f"RMS corner err vs truth: init {rms_corner_error(init, truth):8.2f} px -> {rms_corner_error(res.params, truth):.3f} px  "
+        f"cov (4N x 4N) +{cov_time:.3f} s",
+        flush=True,
+    )
+    return res_cov
+
+
+def _sizes(text):
+    return [tuple(int(v) for v in item.split(":")) for item in text.split(",") if item]
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="250:1100,1000:3300")
+    ap.add_argument("--optx-sizes", default="250:1100")
+    ap.add_argument("--repeats", type=int, default=3)
+    a = ap.parse_args()
+    for n, m in _sizes(a.sizes):
+        bench(n, m, "sparse", a.repeats)
+    for n, m in _sizes(a.optx_sizes):
+        bench(n, m, "optimistix", 1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,583 @@
+"""The online mapper (Elibol et al. 2016, Sec. 4, Fig. 1 and its 13-step outline), one frame at a time.
+
+``OnlineMapper(cfg, cache=None)``; ``add_frame(image, name) -> FrameReport`` runs steps 2-12 of the outline for
+one new frame; ``finish()`` runs the final correction. At any moment: ``trajectory() (N, 4)`` (``H_i`` of every
+frame, INTERFACE.md, ORIGINAL px), ``std() (N, 4)``, ``covariance() (4N, 4N)``, ``components() (N,)``,
+``pairs`` (every attempt and link), ``report()`` (the paper's counts, timings), ``events`` (the replay log).
+
+One frame k >= 1 (the paper's variables Flag, Switch, Empty):
+
+1. Switch = 0, Empty = 1; augment the state with the generic values (``[filter] generic_mean/std``).
+2. Match (k-1, k). Success: the link joins this frame's list of observations; ``overlap`` = fraction of frame k
+   inside frame k-1. Failure: an immediate EKF virtual update (identity, ``virtual_std``), Flag += 1,
+   overlap = 0, Switch = 1, Empty = 0.
+3. If overlap < ``search.overlap_threshold``: candidates are the earlier frames whose visual similarity
+   (`DescriptorBank` ratio-test counts) reaches ``similarity_min_matches`` (the best
+   ``similarity_max_candidates``); when Flag == 0 they must also pass the spatial gate (Mahalanobis distance
+   between frame centres, `estimator.centre_mahalanobis`). More than ``subset_size`` are ranked by observation
+   mutual information with one shared R (``omi_R_std``) and the top ``subset_size`` are matched. Any success:
+   Empty = 1 and, if Switch == 1, Flag -= 1 (once for the frame).
+4. If Empty == 1: ONE stacked EKF update with every successful observation of the frame, each with its
+   first-order covariance (`PairResult.cov`). Then if Flag >= 1 and the real links connect every frame
+   (`LinkGraph.is_connected`): correct the trajectory (`correct_trajectory` over every real pair, frame 0
+   fixed), put it into the filter (`set_trajectory`), drop the virtual links, Flag = 0.
+
+``finish()``: a final correction over every real pair; frames of an unconnected survey keep one fixed frame
+per connected component (its first), so every part stays internally consistent, and the virtual links
+between components stay (they are the only thing placing one part relative to another).
+
+Why the search in step 3 uses frame k-1 when the consecutive match succeeded: the paper updates the filter
+once, after the search (step 11), so during the search frame k still has its generic values. Frame k is then
+``x_{k-1} (+) z`` with a small z noise, so the innovation covariance of a pair (c, k) is that of (c, k-1) plus a
+small term: the mutual-information ranking is computed for (c, k-1), and the spatial gate is the Mahalanobis
+gate around frame k-1's centre with the overlap radius widened by the centre displacement of z. This keeps
+one pass over the dense square-root factor per frame (the per-frame cost at 1000 frames,
+../shared/notes/measured-backend.md). After a failed consecutive match, frame k has been virtually updated
+already and is used itself (with Flag >= 1 only the similarity search runs anyway).
+
+No jit recompilation in the loop: the filter capacity doubles (`estimator.ensure_capacity`), every stacked
+update has K = ``max(filter.max_observations_per_frame, subset_size + 1)`` rows with a mask, the virtual update
+has K = 1, and the mutual information is always evaluated for ``similarity_max_candidates`` padded pairs.
+
+Event log (``mapper.events``, a list of dicts in order; what `gapmap tune` replays; arrays are numpy):
+
+- ``{"type": "init", "frame": 0, "capacity": C}``: frame 0 is the identity with zero covariance.
+- ``{"type": "augment", "frame": k, "mean": (4,), "std": (4,)}``: frame k appended with the generic values.
+- ``{"type": "update", "frame": k, "i": [..], "j": [..], "z": (K, 4), "cov": (K, 4, 4), "points_i": [(n, 2)..],
+  "points_j": [(n, 2)..], "virtual": [bool..], "kind": ["consecutive"|"loop"|"virtual", ..]}``: ONE update call
+  with K observations ``z[m] = params(iHj)`` (maps frame j into frame i) and noise covariances ``cov[m]``.
+  Real rows carry their inlier correspondences (``points_i ~ iHj points_j``, ORIGINAL px; ``cov`` is their
+  first-order propagation with ``matching.pixel_noise_std_proc_px / scale``, ``"pixel_std"`` in the event);
+  a virtual row has ``z`` the identity, ``cov = diag(virtual_std^2)``, empty points.
+- ``{"type": "correction", "frame": k, "pairs": (M, 2), "z": (M, 4), "fixed": [..], "final": bool,
+  "removed_virtual": [[i, j]..], "cost": float, "steps": int}``: the filter state was replaced by the corrected
+  trajectory and its first-order covariance (``correction.corner_noise_px``).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import monitoring
+
+from ._cache import CachedFrontEnd, FrameFeatures, MatchCache
+from ._config import Config
+from ._errors import ConfigError, InputError
+from . import estimator as est
+from .features import DescriptorBank
+
+try:
+    from .estimator import correct_trajectory
+except ImportError:  # not exported by the curated estimator __init__ yet
+    from .estimator._correction import correct_trajectory
+
+STAGES = ("extract", "match_consecutive", "similarity", "search", "match_loops", "update", "correction")
+
+# ------------------------------------------------------------------------------------ jit compilation count
+_COMPILES = [0]
+
+
+def _on_event(name: str, *_args, **_kw) -> None:
+    if name == "/jax/core/compile/backend_compile_duration":
+        _COMPILES[0] += 1
+
+
+monitoring.register_event_duration_secs_listener(_on_event)
+
+
+def compilations() -> int:
+    """XLA compilations in this process so far (jit programs and eager ops alike)."""
+    return _COMPILES[0]
+
+
+# ------------------------------------------------------------------------------------------------ records
+class PairRow(NamedTuple):
+    """One row of ``pairs.csv`` (INTERFACE.md): a matching attempt or a virtual link."""
+
+    i: int
+    j: int
+    kind: str      # "consecutive" | "loop" | "virtual"
+    status: str    # "matched" | "failed" (a virtual link is "failed": it stands in for a failed match)
+    inliers: int
+
+
+@dataclass
+class FrameReport:
+    """What `OnlineMapper.add_frame` did with one frame."""
+
+    index: int
+    name: str
+    consecutive: str            # "first" | "matched" | "failed"
+    overlap: float              # with the previous frame (0 when the match failed)
+    candidates: int             # after the similarity (+ spatial) search
+    attempted: int              # non-consecutive pairs matched (<= subset_size)
+    loops_matched: int
+    flag: int                   # the paper's Flag after this frame
+    corrected: bool
+    latency_s: float
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+@dataclass
+class MapResult:
+    """Everything the outputs are written from (the mapper's and the baselines' common result).
+
+    names ``[N]``; params ``(N, 4)`` ``H_i``; std ``(N, 4)`` or None; marginals ``(N, 4, 4)`` or None;
+    components ``(N,)`` int; pairs ``[PairRow]``; image_size ``(w, h)``; report dict (counts, timings).
+    """
+
+    names: list[str]
+    params: np.ndarray
+    std: np.ndarray | None
+    marginals: np.ndarray | None
+    components: np.ndarray
+    pairs: list[PairRow]
+    image_size: tuple[int, int]
+    report: dict
+
+
+def _vec(cfg: Config, section: str, key: str) -> np.ndarray:
+    v = np.asarray(cfg[section][key], np.float64)
+    if v.shape != (4,) or not np.all(np.isfinite(v)):
+        raise ConfigError(f"{section}.{key} must be 4 finite numbers, got {cfg[section][key]!r}")
+    return v
+
+
+def _centres(params: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """``(n, 2)`` mosaic position of the point ``c (2,)`` of every frame ``params (n, 4)`` (numpy)."""
+    s, t, tx, ty = params.T
+    return np.stack([s * (np.cos(t) * c[0] - np.sin(t) * c[1]) + tx,
+                     s * (np.sin(t) * c[0] + np.cos(t) * c[1]) + ty], -1)
+
+
+def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``H(a) @ H(b)`` for single ``(4,)`` parameter vectors (numpy; the geometry module is JAX)."""
+    sa, ta, xa, ya = a
+    sb, tb, xb, yb = b
+    c, s = np.cos(ta), np.sin(ta)
+    t = (ta + tb + np.pi) % (2 * np.pi) - np.pi
+    return np.array([sa * sb, t, xa + sa * (c * xb - s * yb), ya + sa * (s * xb + c * yb)])
+
+
+def percentiles_ms(latencies_s: list[float]) -> dict[str, float]:
+    if not latencies_s:
+        return {}
+    a = np.asarray(latencies_s) * 1e3
+    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
+            "p99": float(np.percentile(a, 99)), "max": float(a.max()), "mean": float(a.mean())}
+
+
+class OnlineMapper:
+    """The paper's online mapper. ``cache``: a `MatchCache` (or a directory) for front-end results.
+
+    ``seed`` seeds MSAC per pair (deterministic: reruns and resumes give the same result).
+    """
+
+    def __init__(self, cfg: Config, cache: MatchCache | str | None = None, seed: int = 0):
+        if cache is not None and not isinstance(cache, MatchCache):
+            cache = MatchCache(cache)
+        self.cfg = cfg
+        s, f = cfg["search"], cfg["filter"]
+        self._thr = float(s["overlap_threshold"])
+        self._n_subset = int(s["subset_size"])
+        self._min_sim = int(s["similarity_min_matches"])
+        self._sim_ratio = float(s["similarity_ratio"])
+        self._max_cand = int(s["similarity_max_candidates"])
+        self._chi2 = float(s["spatial_chi2"])
+        self._radius_frac = float(s["spatial_radius_frac"])
+        if self._n_subset < 0 or self._max_cand < 1 or self._chi2 <= 0 or self._radius_frac < 0:
+            raise ConfigError("search: subset_size >= 0, similarity_max_candidates >= 1, spatial_chi2 > 0 and "
+                              "spatial_radius_frac >= 0 are required")
+        self._R_omi = np.diag(_vec(cfg, "search", "omi_R_std") ** 2)
+        self._gen_mean = _vec(cfg, "filter", "generic_mean")
+        self._gen_std = _vec(cfg, "filter", "generic_std")
+        self._virtual_std = _vec(cfg, "filter", "virtual_std")
+        if np.any(self._gen_std <= 0) or np.any(self._virtual_std <= 0) or np.any(np.diag(self._R_omi) <= 0):
+            raise ConfigError("filter.generic_std, filter.virtual_std and search.omi_R_std must be positive")
+        self._K = max(int(f["max_observations_per_frame"]), self._n_subset + 1)
+        self.frontend = CachedFrontEnd(cfg, cache, seed=seed)
+        self.seed = int(seed)
+        self._capacity0 = max(int(f["initial_capacity"]), 2)
+        self._reset()
+
+    def _reset(self) -> None:
+        self.state = est.init_filter(self._capacity0)
+        self.graph = est.LinkGraph()
+        self.bank = DescriptorBank(self._capacity0)
+        self.frames: list[FrameFeatures] = []
+        self.names: list[str] = []
+        self.image_size: tuple[int, int] | None = None
+        self._links: list[tuple[int, int, np.ndarray]] = []   # real links (i, j, z = params(iHj))
+        self._degree: list[int] = []                           # real links per frame
+        self.pairs: list[PairRow] = []
+        self.events: list[dict] = [{"type": "init", "frame": 0, "capacity": self._capacity0}]
+        self.flag = 0
+        self.counts = dict(successfully_matched_pairs=0, unsuccessful_attempts=0, virtual_links_added=0,
+                           virtual_links_removed=0, corrections=0, consecutive_matched=0, consecutive_failed=0,
+                           loop_matched=0, loop_failed=0)
+        self.timings = {s: 0.0 for s in STAGES}
+        self.latencies: list[float] = []
+        self._compiles = 0
+        self.finished = False
+
+    # ---------------------------------------------------------------------------------------- the loop
+    @property
+    def n(self) -> int:
+        return len(self.frames)
+
+    def add_frame(self, image: np.ndarray, name: str | None = None) -> FrameReport:
+        """Map one new frame (any dtype, grey or BGR); raises `InputError` for an unusable frame, in which case
+        the mapper is left exactly as before."""
+        t_start = time.perf_counter()
+        c0 = compilations()
+        k = self.n
+        name = f"frame_{k:06d}" if name is None else str(name)
+        img = np.asarray(image)
+        if img.ndim < 2 or img.size == 0:
+            raise InputError(f"frame {name}: not an image (array of shape {img.shape})")
+        size = (int(img.shape[1]), int(img.shape[0]))
+        if self.image_size is not None and size != self.image_size:
+            raise InputError(f"frame {name}: size {size[0]}x{size[1]} differs from the survey's "
+                             f"{self.image_size[0]}x{self.image_size[1]}")
+        if self.finished:
+            raise InputError("the mapper was finished; start a new one to map more frames")
+        tm = {s: 0.0 for s in STAGES}
+        t = time.perf_counter()
+        ff = self.frontend.features(name, img)  # may raise InputError: nothing has changed yet
+        tm["extract"] = time.perf_counter() - t
+        self.image_size = size
+        if k == 0:
+            self._append(ff)
+            return self._finish_frame(FrameReport(0, name, "first", 1.0, 0, 0, 0, self.flag, False, 0.0, tm),
+                                      t_start, c0)
+
+        # steps 2-3: Switch, Empty; augmentation with generic values
+        switch, empty = 0, 1
+        t = time.perf_counter()
+        self.state = est.augment(self.state, self._gen_mean, self._gen_std)
+        self.events.append({"type": "augment", "frame": k, "mean": self._gen_mean.copy(),
+                            "std": self._gen_std.copy()})
+        tm["update"] += time.perf_counter() - t
+
+        # steps 4-8: match against the previous frame
+        t = time.perf_counter()
+        res = self.frontend.match(self.frames[k - 1], ff)
+        tm["match_consecutive"] = time.perf_counter() - t
+        obs: list[tuple[int, int, object, str]] = []
+        if res.success:
+            self._record_match(k - 1, k, "consecutive", res)
+            obs.append((k - 1, k, res, "consecutive"))
+            overlap = float(res.overlap)
+            consecutive = "matched"
+        else:
+            self._record_failure(k - 1, k, "consecutive")
+            t = time.perf_counter()
+            self.state = est.virtual_update(self.state, k - 1, k, self._virtual_std)
+            jax.block_until_ready(self.state.mean)
+            tm["update"] += time.perf_counter() - t
+            self.graph.add_link(k - 1, k, virtual=True)
+            self.pairs.append(PairRow(k - 1, k, "virtual", "failed", 0))
+            self.counts["virtual_links_added"] += 1
+            self.events.append({"type": "update", "frame": k, "i": [k - 1], "j": [k],
+                                "z": np.array([[1.0, 0.0, 0.0, 0.0]]),
+                                "cov": np.diag(self._virtual_std ** 2)[None], "points_i": [np.zeros((0, 2))],
+                                "points_j": [np.zeros((0, 2))], "virtual": [True], "kind": ["virtual"]})
+            self.flag += 1
+            overlap, switch, empty = 0.0, 1, 0
+            consecutive = "failed"
+
+        # step 9: non-consecutive overlapping pairs
+        n_cand = n_att = n_loop = 0
+        if overlap < self._thr and self._n_subset > 0 and k >= 2:
+            t = time.perf_counter()
+            sims = self.bank.similarity(ff.features, self._sim_ratio)
+            tm["similarity"] = time.perf_counter() - t
+            t = time.perf_counter()
+            chosen, n_cand = self._candidates(k, sims, res if res.success else None)
+            tm["search"] = time.perf_counter() - t
+            t = time.perf_counter()
+            for c in chosen:
+                r = self.frontend.match(self.frames[c], ff)
+                n_att += 1
+                if r.success:
+                    self._record_match(c, k, "loop", r)
+                    obs.append((c, k, r, "loop"))
+                    n_loop += 1
+                    empty = 1
+                    if switch == 1:  # a real link for the frame whose consecutive match failed
+                        self.flag -= 1
+                        switch = 0
+                else:
+                    self._record_failure(c, k, "loop")
+            tm["match_loops"] = time.perf_counter() - t
+
+        # step 11: one stacked update; correction when the real links connect everything
+        corrected = False
+        if empty == 1 and obs:
+            t = time.perf_counter()
+            self._stacked_update(k, obs)
+            tm["update"] += time.perf_counter() - t
+            if self.flag >= 1 and self._correctable(k + 1):
+                t = time.perf_counter()
+                self._correct(k, final=False)
+                tm["correction"] = time.perf_counter() - t
+                corrected = True
+        self._append(ff)
+        report = FrameReport(k, name, consecutive, overlap, n_cand, n_att, n_loop, self.flag, corrected, 0.0, tm)
+        return self._finish_frame(report, t_start, c0)
+
+    def _append(self, ff: FrameFeatures) -> None:
+        self.frames.append(ff)
+        self.names.append(ff.name)
+        self._degree += [0] * (len(self.frames) - len(self._degree))
+        self.bank.add(ff.features)
+
+    def _finish_frame(self, report: FrameReport, t_start: float, c0: int) -> FrameReport:
+        for s, v in report.timings.items():
+            self.timings[s] += v
+        report.latency_s = time.perf_counter() - t_start
+        self.latencies.append(report.latency_s)
+        self._compiles += compilations() - c0
+        return report
+
+    def _record_match(self, i: int, j: int, kind: str, r) -> None:
+        self.pairs.append(PairRow(i, j, kind, "matched", int(r.inliers)))
+        self.graph.add_link(i, j)
+        self._degree += [0] * (max(i, j) + 1 - len(self._degree))
+        self._degree[i] += 1
+        self._degree[j] += 1
+        self._links.append((i, j, np.asarray(r.params, np.float64)))
+        self.counts["successfully_matched_pairs"] += 1
+        self.counts[f"{'consecutive' if kind == 'consecutive' else 'loop'}_matched"] += 1
+
+    def _record_failure(self, i: int, j: int, kind: str) -> None:
+        self.pairs.append(PairRow(i, j, kind, "failed", 0))
+        self.counts["unsuccessful_attempts"] += 1
+        self.counts[f"{'consecutive' if kind == 'consecutive' else 'loop'}_failed"] += 1
+
+    def _candidates(self, k: int, sims: np.ndarray, consecutive) -> tuple[list[int], int]:
+        """Frames to attempt with frame k (best first) and how many candidates the search produced."""
+        sims = np.asarray(sims)[:k].copy()
+        sims[k - 1] = -1  # already attempted
+        order = np.argsort(-sims, kind="stable")
+        cand = [int(c) for c in order[: self._max_cand] if sims[c] >= self._min_sim]
+        if not cand:
+            return [], 0
+        # the reference frame for the gate and the ranking: k-1 while frame k still has its generic values
+        ref = k - 1 if consecutive is not None else k
+        if self.flag == 0 and consecutive is not None:
+            cand = self._spatial_gate(k, cand, np.asarray(consecutive.params, np.float64))
+        if len(cand) > self._n_subset:
+            others = np.zeros(self._max_cand, np.int32)
+            others[: len(cand)] = cand
+            mi = np.asarray(est.mutual_information(self.state, ref, others, self._R_omi))[: len(cand)]
+            order = np.argsort(-mi, kind="stable")
+            return [cand[o] for o in order[: self._n_subset]], len(cand)
+        return cand, len(cand)
+
+    def _spatial_gate(self, k: int, cand: list[int], z: np.ndarray) -> list[int]:
+        """Candidates whose centre may lie within one frame extent of frame k's (Mahalanobis gate)."""
+        w, h = self.image_size
+        d2 = np.asarray(est.centre_mahalanobis(self.state, k - 1, float(w), float(h)))
+        means = np.asarray(self.state.mean)
+        c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
+        idx = np.asarray(cand)
+        cen = _centres(means[idx], c)
+        prev = _centres(means[k - 1 : k], c)[0]
+        step = float(np.linalg.norm(_centres(_compose(means[k - 1], z)[None], c)[0] - prev))
+        diag = float(np.hypot(w, h))
+        radius = self._radius_frac * diag * 0.5 * (means[idx, 0] + means[k - 1, 0]) + step
+        d = np.linalg.norm(cen - prev, axis=1)
+        # Mahalanobis distance of the displacement shortened by the radius (it scales linearly along d)
+        excess = np.maximum(d - radius, 0.0)
+        m = np.sqrt(np.maximum(d2[idx], 0.0))
+        ok = (excess == 0.0) | (excess * m <= np.sqrt(self._chi2) * np.maximum(d, 1e-12))
+        return [int(c_) for c_, o in zip(cand, ok) if o]
+
+    def _stacked_update(self, k: int, obs: list) -> None:
+        K = self._K
+        if len(obs) > K:  # cannot happen (K >= 1 + subset_size); guard the static shape anyway
+            obs = obs[:K]
+        i = np.zeros(K, np.int32)
+        j = np.full(K, k, np.int32)
+        z = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (K, 1))
+        R = np.tile(np.eye(4), (K, 1, 1))
+        mask = np.zeros(K, bool)
+        for m, (a, b, r, _) in enumerate(obs):
+            i[m], j[m], z[m], mask[m] = a, b, r.params, True
+            R[m] = 0.5 * (r.cov + r.cov.T)
+        self.state = est.update(self.state, i, j, z, R, mask)
+        jax.block_until_ready(self.state.mean)
+        n = len(obs)
+        pixel_std = float(self.cfg["matching"]["pixel_noise_std_proc_px"]) / float(self.frames[0].features.scale)
+        self.events.append({"type": "update", "frame": k, "i": i[:n].tolist(), "j": j[:n].tolist(),
+                            "z": z[:n].copy(), "cov": R[:n].copy(), "points_i": [o[2].points_i for o in obs],
+                            "points_j": [o[2].points_j for o in obs], "virtual": [False] * n,
+                            "kind": [o[3] for o in obs], "pixel_std": pixel_std})
+
+    def _correctable(self, n: int) -> bool:
+        """Whether every frame that has a real link is reachable from frame 0 through real links alone.
+
+        The paper's "topology connected" test (`LinkGraph.is_connected`), except that frames no real link
+        reaches at all (a blurred or textureless frame that nothing could match) do not block it: such a
+        frame can never be placed by a correction, and would otherwise stop every correction of the run.
+        """
+        if self.graph.is_connected(n):
+            return True
+        comps = self.graph.components(n)
+        linked = np.asarray(self._degree[:n]) > 0
+        return bool(np.all(comps[linked] == 0))
+
+    def _correct(self, k: int, final: bool) -> None:
+        """Correct the trajectory over every real pair; fixed: the first frame of every component.
+
+        Frames outside frame 0's component keep their filter mean; their covariance block is the filter's
+        marginal of the component's first frame (held), plus, within a component (final correction of an
+        unconnected survey), the corrected covariance relative to that first frame. Virtual links inside a
+        component are dropped; those between components stay (they alone place one part against another).
+        """
+        n = self.n if final else k + 1
+        comps = self.graph.components(n)
+        fixed = [int(f) for f in np.unique(comps, return_index=True)[1]]
+        pairs = np.array([(a, b) for a, b, _ in self._links], np.int64).reshape(-1, 2)
+        z = np.array([zz for _, _, zz in self._links], np.float64).reshape(-1, 4)
+        init = np.asarray(self.state.mean)[:n]
+        c = self.cfg["correction"]
+        w, h = self.image_size
+        res = correct_trajectory(init, pairs, z, float(w), float(h), fixed=fixed, solver=c["solver"],
+                                 max_steps=int(c["max_steps"]), rtol=float(c["rtol"]), atol=float(c["atol"]),
+                                 corner_noise_px=float(c["corner_noise_px"]))
+        if not (np.all(np.isfinite(res.params)) and np.all(np.isfinite(res.cov))):
+            return  # keep the filter's estimate rather than a broken correction
+        cov = res.cov
+        held = fixed[1:]
+        if held:
+            marg = np.asarray(est.marginal_covs(self.state))
+            cov = cov.copy()
+            for f in held:
+                cov[4 * f : 4 * f + 4, 4 * f : 4 * f + 4] = marg[f]
+        self.state = est.set_trajectory(self.state, res.params, cov)
+        virtual = self.graph.virtual_links
+        self.graph.remove_virtual_links()
+        for a, b in virtual:
+            if comps[a] != comps[b]:
+                self.graph.add_link(a, b, virtual=True)
+        removed = [[a, b] for a, b in virtual if comps[a] == comps[b]]
+        self.counts["virtual_links_removed"] += len(removed)
+        self.counts["corrections"] += 1
+        self.flag = 0
+        self.events.append({"type": "correction", "frame": k, "pairs": pairs, "z": z, "fixed": fixed,
+                            "final": final, "removed_virtual": removed, "cost": float(res.cost),
+                            "steps": int(res.steps)})
+
+    def finish(self) -> None:
+        """The final correction (paper: once more when the acquisition is complete). Idempotent."""
+        if self.finished:
+            return
+        t = time.perf_counter()
+        c0 = compilations()
+        if self.n >= 2 and self._links:
+            self._correct(self.n - 1, final=True)
+        self.timings["correction"] += time.perf_counter() - t
+        self._finish_time = time.perf_counter() - t
+        self._compiles += compilations() - c0
+        self.finished = True
+
+    # ------------------------------------------------------------------------------------------ queries
+    def trajectory(self) -> np.ndarray:
+        """``(N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic frame = frame 0), ORIGINAL px."""
+        return np.array(self.state.mean)[: self.n].copy() if self.n else np.zeros((0, 4))
+
+    def marginals(self) -> np.ndarray:
+        """``(N, 4, 4)`` marginal covariance of every frame."""
+        if not self.n:
+            return np.zeros((0, 4, 4))
+        return np.asarray(est.marginal_covs(self.state))[: self.n].copy()
+
+    def std(self) -> np.ndarray:
+        """``(N, 4)`` standard deviations of ``[s, theta, tx, ty]``."""
+        return np.sqrt(np.maximum(np.diagonal(self.marginals(), axis1=1, axis2=2), 0.0))
+
+    def covariance(self) -> np.ndarray:
+        """``(4N, 4N)`` joint covariance, frame-major."""
+        return np.asarray(est.covariance(self.state)) if self.n else np.zeros((0, 0))
+
+    def components(self) -> np.ndarray:
+        """``(N,)`` connected-component id of every frame through real links (frame 0's is 0)."""
+        return self.graph.components(self.n) if self.n else np.zeros(0, np.int64)
+
+    def report(self) -> dict:
+        """The paper's counts plus timings (s), per-frame latency percentiles (ms) and compilations."""
+        comps = self.components()
+        sizes = np.bincount(comps).tolist() if len(comps) else []
+        fe = self.frontend.cache
+        return {
+            "frames": self.n,
+            **self.counts,
+            "virtual_links_open": self.graph.n_virtual,
+            "runtime_s": float(sum(self.latencies) + getattr(self, "_finish_time", 0.0)),
+            "stage_timings_s": {s: float(v) for s, v in self.timings.items()},
+            "latency_ms": percentiles_ms(self.latencies),
+            "jit_compilations": int(self._compiles),
+            "components": len(sizes),
+            "component_sizes": sizes,
+            "connected": len(sizes) <= 1,
+            "image_size": list(self.image_size) if self.image_size else None,
+            "cache": None if fe is None else {"hits": fe.hits, "misses": fe.misses, "dir": str(fe.directory)},
+        }
+
+    def result(self) -> MapResult:
+        marg = self.marginals()
+        std = np.sqrt(np.maximum(np.diagonal(marg, axis1=1, axis2=2), 0.0))
+        return MapResult(list(self.names), self.trajectory(), std, marg, self.components(), list(self.pairs),
+                         tuple(self.image_size or (0, 0)), self.report())
+
+    # ------------------------------------------------------------------------------------- checkpoints
+    def state_dict(self) -> dict:
+        """Everything needed to continue exactly where the mapper is (numpy / Python values, picklable)."""
+        n = self.n
+        st = self.state
+        return {
+            "version": 1, "n": n, "capacity": int(st.capacity), "count": int(st.count),
+            "mean": np.asarray(st.mean)[: max(n, 1)].copy(),
+            "sqrt_cov": np.asarray(st.sqrt_cov)[: 4 * max(n, 1), : 4 * max(n, 1)].copy(),
+            "frames": list(self.frames), "degree": list(self._degree), "image_size": self.image_size, "links": list(self._links),
+            "graph": self.graph, "pairs": list(self.pairs), "events": list(self.events), "flag": self.flag,
+            "counts": dict(self.counts), "timings": dict(self.timings), "latencies": list(self.latencies),
+            "compiles": self._compiles, "finished": self.finished,
+            "finish_time": getattr(self, "_finish_time", 0.0),
+        }
+
+    def load_state_dict(self, d: dict) -> None:
+        """Restore `state_dict` output (unused filter slots are zero by construction, so this is exact)."""
+        self._reset()
+        C, n = int(d["capacity"]), int(d["n"])
+        mean = np.zeros((C, 4))
+        S = np.zeros((4 * C, 4 * C))
+        m = d["mean"].shape[0]
+        mean[:m] = d["mean"]
+        S[: 4 * m, : 4 * m] = d["sqrt_cov"]
+        self.state = est.FilterState(jnp.asarray(mean), jnp.asarray(S), jnp.asarray(int(d["count"]), jnp.int32))
+        for ff in d["frames"]:
+            self.frames.append(ff)
+            self.names.append(ff.name)
+            self.bank.add(ff.features)
+        self._degree = list(d["degree"])
+        assert len(self.frames) == n
+        self.image_size = d["image_size"]
+        self._links = list(d["links"])
+        self.graph = d["graph"]
+        self.pairs = list(d["pairs"])
+        self.events = list(d["events"])
+        self.flag = int(d["flag"])
+        self.counts = dict(d["counts"])
+        self.timings = dict(d["timings"])
+        self.latencies = list(d["latencies"])
+        self._compiles = int(d["compiles"])
+        self.finished = bool(d["finished"])
+        self._finish_time = float(d.get("finish_time", 0.0))

@@ -1,0 +1,285 @@
+"""Square-root EKF with update equations only (Elibol et al. 2016, Sec. 3).
+
+State: the absolute similarity ``x_k = [s, theta, tx, ty]`` of every frame k to the mosaic frame (frame 0),
+stacked as ``mean (C, 4)``, with covariance ``P = S S^T`` held by a square-root factor ``sqrt_cov (4C, 4C)``.
+Frame 0 is the identity with zero covariance. Slots ``k >= count`` are unused: their mean is zero and their
+rows and columns of ``S`` are zero, so they never influence anything.
+
+Why the factor keeps zero columns: an update is ``S' = S (I - A F A^T)`` with ``A = S^T H^T``. A column of
+``S`` that is zero gives a zero row of ``A`` and stays zero, so frame k can be augmented by writing
+``diag(std)`` into the still-empty diagonal block ``(k, k)``; no triangular structure is needed.
+
+Measurement update (block Potter / Andrews form, derived and checked against a Joseph-form EKF in
+tests/test_ekf.py): with ``A = S^T H^T (4C, 4K)``, ``Sigma = A^T A + R = L L^T``, ``R = Lr Lr^T``,
+
+    x' = x + (S A) Sigma^-1 y,        S' = S - (S A) L^-T (L + Lr)^-1 A^T.
+
+``H`` has two non-zero 4x4 blocks per observation, so ``A^T = H S`` is gathered from 8 rows of ``S`` per
+observation; the only passes over the dense factor are ``S @ A`` and the rank-4K correction, which is
+written as a chain of outer products so XLA fuses it into one read-modify-write pass over the donated
+buffer (in place).
+
+Capacity ``C`` is static; `ensure_capacity` doubles it on the Python side, so a 1000-frame run compiles each
+kernel once per capacity (64, 128, ..., 1024: five times). The number of observations ``K`` of one stacked
+update is static too (masked rows have no effect): use few distinct ``K`` (e.g. 1 and
+``filter.max_observations_per_frame``).
+
+Every kernel that returns a new state donates the old one: do not reuse a state after passing it in.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from .. import geometry
+from .._errors import GapmapError
+
+
+class FilterState(eqx.Module):
+    """EKF state: ``mean (C, 4)``, ``sqrt_cov (4C, 4C)`` with ``P = S S^T``, ``count ()`` int frames in use."""
+
+    mean: jax.Array
+    sqrt_cov: jax.Array
+    count: jax.Array
+
+    @property
+    def capacity(self) -> int:
+        return self.mean.shape[0]
+
+
+def init_filter(capacity: int = 64) -> FilterState:
+    """A filter holding frame 0 only: the identity, with zero covariance."""
+    capacity = int(capacity)
+    if capacity < 1:
+        raise GapmapError(f"filter capacity must be at least 1, got {capacity}")
+    mean = jnp.zeros((capacity, 4), jnp.float64).at[0].set(geometry.identity())
+    return FilterState(mean, jnp.zeros((4 * capacity, 4 * capacity), jnp.float64), jnp.asarray(1, jnp.int32))
+
+
+def _is_concrete(x) -> bool:
+    return not isinstance(x, jax.core.Tracer)
+
+
+@partial(jax.jit, static_argnums=1)
+def _grow(state: FilterState, capacity: int) -> FilterState:
+    c0 = state.capacity
+    mean = jnp.zeros((capacity, 4), state.mean.dtype).at[:c0].set(state.mean)
+    S = jnp.zeros((4 * capacity, 4 * capacity), state.sqrt_cov.dtype).at[: 4 * c0, : 4 * c0].set(state.sqrt_cov)
+    return FilterState(mean, S, state.count)
+
+
+def ensure_capacity(state: FilterState, needed: int) -> FilterState:
+    """``state`` with a capacity of at least ``needed`` frames (doubling, so few distinct shapes)."""
+    capacity = state.capacity
+    if needed <= capacity:
+        return state
+    while capacity < needed:
+        capacity *= 2
+    return _grow(state, capacity)
+
+
+@partial(jax.jit, donate_argnums=0)
+def _augment(state: FilterState, generic_mean: jax.Array, generic_std: jax.Array) -> FilterState:
+    k = state.count
+    mean = state.mean.at[k].set(generic_mean)
+    block = jnp.diag(jnp.asarray(generic_std, state.sqrt_cov.dtype))
+    S = lax.dynamic_update_slice(state.sqrt_cov, block, (4 * k, 4 * k))
+    return FilterState(mean, S, k + 1)
+
+
+def augment(state: FilterState, generic_mean, generic_std) -> FilterState:
+    """Append frame ``count`` with mean ``generic_mean (4,)`` and independent std ``generic_std (4,)``.
+
+    Grows the capacity first when the state is full (only possible outside ``jit``, where ``count`` is known).
+    """
+    if _is_concrete(state.count):
+        state = ensure_capacity(state, int(state.count) + 1)
+    return _augment(state, jnp.asarray(generic_mean, jnp.float64), jnp.asarray(generic_std, jnp.float64))
+
+
+def _stacked_rows(S: jax.Array, i: jax.Array, j: jax.Array, Ji: jax.Array, Jj: jax.Array) -> jax.Array:
+    """``H S (4K, 4C)`` for K observations of pairs (i, j) with Jacobian blocks ``Ji, Jj (K, 4, 4)``."""
+    C4 = S.shape[0]
+    Sr = S.reshape(C4 // 4, 4, C4)
+    HS = jnp.einsum("kab,kbn->kan", Ji, Sr[i]) + jnp.einsum("kab,kbn->kan", Jj, Sr[j])
+    return HS.reshape(-1, C4)
+
+
+def _rank_update(S: jax.Array, U: jax.Array, V: jax.Array) -> jax.Array:
+    """``S - U V`` for thin ``U (n, r)``, ``V (r, n)`` as a chain of outer products: XLA fuses the chain into
+    one elementwise pass (in place when S is donated), about twice as fast here as a GEMM plus subtract."""
+    for q in range(U.shape[1]):
+        S = S - U[:, q : q + 1] * V[q : q + 1, :]
+    return S
+
+
+@partial(jax.jit, donate_argnums=0)
+def update(state: FilterState, i, j, z, R, mask) -> FilterState:
+    """One stacked update with K relative observations ``z_k = relative(x_i[k], x_j[k]) + v_k``.
+
+    ``i, j (K,)`` int frame indices (``< count``), ``z (K, 4)`` observed ``iHj`` parameters, ``R (K, 4, 4)``
+    their noise covariances (positive definite where ``mask``), ``mask (K,)`` bool: rows with ``False`` have no
+    effect. The angle innovation is wrapped (`geometry.difference`); the updated angles are wrapped.
+    """
+    S, x = state.sqrt_cov, state.mean
+    i, j = jnp.asarray(i, jnp.int32), jnp.asarray(j, jnp.int32)
+    z, R = jnp.asarray(z, x.dtype), jnp.asarray(R, x.dtype)
+    mask = jnp.asarray(mask, bool)
+    K = z.shape[0]
+    xi, xj = x[i], x[j]
+    Ji, Jj = geometry.relative_jacobians(xi, xj)
+    m = mask[:, None, None]
+    Ji, Jj = jnp.where(m, Ji, 0.0), jnp.where(m, Jj, 0.0)
+    R = jnp.where(m, R, jnp.eye(4, dtype=x.dtype))  # masked rows: a harmless unit noise, zero H and innovation
+    y = jnp.where(mask[:, None], geometry.difference(z, geometry.relative(xi, xj)), 0.0).reshape(-1)
+
+    At = _stacked_rows(S, i, j, Ji, Jj)  # (4K, 4C) = H S = A^T
+    Lr = (jnp.eye(K, dtype=x.dtype)[:, None, :, None] * jnp.linalg.cholesky(R)[:, :, None, :]).reshape(4 * K, 4 * K)
+    Sigma = At @ At.T + Lr @ Lr.T
+    L = jnp.linalg.cholesky(Sigma)
+    SA = S @ At.T  # (4C, 4K) = P H^T: the first pass over S
+    gain_y = jax.scipy.linalg.cho_solve((L, True), y)
+    mean = x + (SA @ gain_y).reshape(x.shape)
+    mean = mean.at[:, 1].set(geometry.wrap_angle(mean[:, 1]))
+    # F A^T = L^-T (L + Lr)^-1 A^T, by two triangular solves on the thin (4K, 4C) block.
+    FAt = jax.scipy.linalg.solve_triangular(L, jax.scipy.linalg.solve_triangular(L + Lr, At, lower=True),
+                                            lower=True, trans="T")
+    return FilterState(mean, _rank_update(S, SA, FAt), state.count)
+
+
+def virtual_update(state: FilterState, i, j, virtual_std) -> FilterState:
+    """A virtual link between frames ``i`` and ``j``: an identity observation with std ``virtual_std (4,)``."""
+    R = jnp.diag(jnp.asarray(virtual_std, jnp.float64) ** 2)[None]
+    z = geometry.identity()[None]
+    return update(state, jnp.asarray([i]), jnp.asarray([j]), z, R, jnp.asarray([True]))
+
+
+@jax.jit
+def marginal_covs(state: FilterState) -> jax.Array:
+    """``(C, 4, 4)`` the marginal covariance of every frame (zero for frame 0 and unused slots)."""
+    C = state.capacity
+    Sr = state.sqrt_cov.reshape(C, 4, 4 * C)
+    return jnp.einsum("cak,cbk->cab", Sr, Sr)
+
+
+def _blocks_with(state: FilterState, k) -> tuple[jax.Array, jax.Array]:
+    """Marginals ``P_mm (C, 4, 4)`` and cross blocks ``P_mk (C, 4, 4)`` with frame k: two passes over S."""
+    C = state.capacity
+    Sr = state.sqrt_cov.reshape(C, 4, 4 * C)
+    Sk = Sr[k]
+    return jnp.einsum("cak,cbk->cab", Sr, Sr), jnp.einsum("cak,bk->cab", Sr, Sk)
+
+
+def _innovation_covs(state: FilterState, k, others, R) -> jax.Array:
+    x = state.mean
+    marg, cross = _blocks_with(state, k)
+    Ji, Jk = geometry.relative_jacobians(x[others], jnp.broadcast_to(x[k], (others.shape[0], 4)))
+    Pii, Pik, Pkk = marg[others], cross[others], marg[k]
+    HPH = (Ji @ Pii @ jnp.swapaxes(Ji, -1, -2) + Jk @ Pkk @ jnp.swapaxes(Jk, -1, -2)
+           + Ji @ Pik @ jnp.swapaxes(Jk, -1, -2) + Jk @ jnp.swapaxes(Pik, -1, -2) @ jnp.swapaxes(Ji, -1, -2))
+    return HPH + R
+
+
+@jax.jit
+def innovation_covs(state: FilterState, k, others, R) -> jax.Array:
+    """``(M, 4, 4)`` innovation covariances ``S_m = H P H^T + R`` of the pairs ``(others[m], k)``.
+
+    ``k`` int, ``others (M,)`` int, ``R (4, 4)`` one shared observation noise.
+    """
+    return _innovation_covs(state, k, jnp.asarray(others, jnp.int32), jnp.asarray(R, state.mean.dtype))
+
+
+@jax.jit
+def mutual_information(state: FilterState, k, others, R) -> jax.Array:
+    """``(M,)`` observation mutual information ``0.5 ln(|S_m| |R^-1|)`` of the pairs ``(others[m], k)``."""
+    R = jnp.asarray(R, state.mean.dtype)
+    Sm = _innovation_covs(state, k, jnp.asarray(others, jnp.int32), R)
+    return 0.5 * (jnp.linalg.slogdet(Sm)[1] - jnp.linalg.slogdet(R)[1])
+
+
+@jax.jit
+def centre_mahalanobis(state: FilterState, k, width, height) -> jax.Array:
+    """``(C,)`` squared Mahalanobis distance between the mosaic position of frame k's centre and every frame's.
+
+    The joint covariance of the two centres (cross terms included) comes from first-order propagation. Entry
+    k is 0; unused slots (``>= count``) are ``inf``. A tiny jitter (1e-9 px^2) keeps pairs of exactly known
+    frames (frame 0 with itself) finite.
+    """
+    C = state.capacity
+    x = state.mean
+    c = geometry.centre(width, height)
+    marg, cross = _blocks_with(state, k)
+
+    def centre_of(p):
+        return geometry.transform_points(p, c[None])[0]
+
+    pos = jax.vmap(centre_of)(x)  # (C, 2)
+    J = jax.vmap(jax.jacfwd(centre_of))(x)  # (C, 2, 4)
+    Jk = J[k]
+    d = pos - pos[k]
+    JkT = Jk.T
+    cov = (J @ marg @ jnp.swapaxes(J, -1, -2) + (Jk @ marg[k] @ JkT)[None]
+           - J @ cross @ JkT - Jk @ jnp.swapaxes(cross, -1, -2) @ jnp.swapaxes(J, -1, -2))
+    cov = cov + 1e-9 * jnp.eye(2, dtype=x.dtype)
+    d2 = jnp.einsum("ca,ca->c", d, jnp.linalg.solve(cov, d[..., None])[..., 0])
+    idx = jnp.arange(C)
+    return jnp.where(idx == k, 0.0, jnp.where(idx < state.count, d2, jnp.inf))
+
+
+def covariance(state: FilterState) -> jax.Array:
+    """``(4n, 4n)`` the joint covariance of the ``n = count`` frames in use (outside ``jit``)."""
+    n = int(state.count)
+    Sn = state.sqrt_cov[: 4 * n]
+    return Sn @ Sn.T
+
+
+@partial(jax.jit, static_argnames="jitter")
+def psd_sqrt(P: jax.Array, jitter: float = 1e-12) -> jax.Array:
+    """A square root ``S (n, n)`` with ``S S^T ~= P`` of a symmetric positive SEMI-definite ``P (n, n)``.
+
+    Rows with a zero diagonal (fixed frames, unused slots) get zero rows. The rest is scaled to a
+    correlation matrix (the state mixes units: s ~ 1, t ~ 1e3 px), factored by Cholesky with a relative
+    ``jitter`` on the diagonal, and falls back to a clipped eigen-decomposition when Cholesky fails.
+    """
+    P = 0.5 * (P + P.T)
+    dg = jnp.diag(P)
+    active = dg > 0.0
+    d = jnp.where(active, jnp.sqrt(jnp.where(active, dg, 1.0)), 0.0)
+    dinv = jnp.where(active, 1.0 / jnp.where(active, d, 1.0), 0.0)
+    Pn = P * dinv[:, None] * dinv[None, :]
+    Pn = jnp.where(active[:, None] & active[None, :], Pn, 0.0) + jnp.diag(jnp.where(active, jitter, 1.0))
+    Lc = jnp.linalg.cholesky(Pn)
+
+    def by_eigh(_):
+        w, V = jnp.linalg.eigh(Pn)
+        return V * jnp.sqrt(jnp.clip(w, 0.0))[None, :]
+
+    Lc = lax.cond(jnp.all(jnp.isfinite(Lc)), lambda _: Lc, by_eigh, None)
+    return Lc * d[:, None]
+
+
+def set_trajectory(state: FilterState, mean, cov, jitter: float = 1e-12) -> FilterState:
+    """Replace the ``n`` frames' mean ``(n, 4)`` and joint covariance ``(4n, 4n)`` (after a correction).
+
+    ``n`` may be at most the capacity; slots ``>= n`` become unused and ``count = n``. The covariance may be
+    semi-definite (frame 0, held frames): see `psd_sqrt`.
+    """
+    mean = np.asarray(mean, np.float64)
+    cov = np.asarray(cov, np.float64)
+    n = mean.shape[0]
+    if mean.shape != (n, 4) or cov.shape != (4 * n, 4 * n):
+        raise GapmapError(f"set_trajectory expects mean (n, 4) and cov (4n, 4n), got {mean.shape} and {cov.shape}")
+    state = ensure_capacity(state, n)
+    C = state.capacity
+    m = np.zeros((C, 4))
+    m[:n] = mean
+    m[:n, 1] = np.asarray(geometry.wrap_angle(m[:n, 1]))
+    P = np.zeros((4 * C, 4 * C))
+    P[: 4 * n, : 4 * n] = cov
+    return FilterState(jnp.asarray(m), psd_sqrt(jnp.asarray(P), jitter=float(jitter)), jnp.asarray(n, jnp.int32))

@@ -1,0 +1,159 @@
+"""The paper's trajectory errors (Elibol et al. 2016, Sec. 5.2), each as ``{"mean", "std", "max"}`` in px.
+
+- `centre_error`: distance between the image centres of the estimate and the truth in the mosaic frame,
+  after aligning the estimate's first frame onto the truth's first frame (the paper aligns to AGA's frame 1).
+- `symmetric_transfer_error` (Eq. 4): over correspondences ``(x_i, x_j)`` of matched pairs, the transfer
+  distances ``|x_i - iHj x_j|`` and ``|x_j - jHi x_i|`` with ``iHj = inv(H_i) H_j`` of the estimate; both
+  directions are pooled (2 distances per correspondence). Invariant to the choice of global frame; no truth.
+- `mosaic_frame_error` (Eq. 5): for frames k, m that overlap (by the truth), grid points ``x_m`` of frame m
+  that fall inside frame k and their true correspondences ``x_k = (kHm)_true x_m``: ``|H_k x_k - H_m x_m|``
+  with the (aligned) estimate, in mosaic px (so it scales with the mosaic, as the paper notes). Both
+  directions of every pair are pooled.
+
+All inputs are ``(N, 4)`` ``[s, theta, tx, ty]`` trajectories (INTERFACE.md). Vectorised numpy over all
+points: evaluation code whose shapes change with every call, where eager JAX would compile at each new shape.
+``_matrix`` is the numpy twin of ``geometry.to_matrix`` (the tests check the metrics against ``geometry``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from .._errors import InputError
+
+Stats = dict[str, float]
+
+
+def _matrix(p: np.ndarray) -> np.ndarray:
+    """``(..., 4)`` -> ``(..., 3, 3)``: ``H = [[s c, -s si, tx], [s si, s c, ty], [0, 0, 1]]``."""
+    p = np.asarray(p, np.float64)
+    s, t, tx, ty = np.moveaxis(p, -1, 0)
+    c, si = s * np.cos(t), s * np.sin(t)
+    H = np.zeros(p.shape[:-1] + (3, 3))
+    H[..., 0, 0], H[..., 0, 1], H[..., 0, 2] = c, -si, tx
+    H[..., 1, 0], H[..., 1, 1], H[..., 1, 2] = si, c, ty
+    H[..., 2, 2] = 1.0
+    return H
+
+
+def _apply(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """``H (..., 3, 3)`` applied to ``pts (..., K, 2)`` (broadcasting) -> ``(..., K, 2)``."""
+    return np.einsum("...ij,...kj->...ki", H[..., :2, :2], pts) + H[..., None, :2, 2]
+
+
+def _centre(width, height):
+    return np.array([(width - 1.0) / 2.0, (height - 1.0) / 2.0])
+
+
+def _grid(width, height, n):
+    gx, gy = np.meshgrid(np.linspace(0.0, width - 1.0, n), np.linspace(0.0, height - 1.0, n))
+    return np.stack([gx.ravel(), gy.ravel()], -1)
+
+
+def _stats(d: np.ndarray) -> Stats:
+    d = np.asarray(d, np.float64).reshape(-1)
+    if d.size == 0:
+        raise InputError("metrics: nothing to measure (no points)")
+    return {"mean": float(d.mean()), "std": float(d.std()), "max": float(d.max())}
+
+
+def _trajectories(est, truth):
+    est, truth = np.asarray(est, np.float64), np.asarray(truth, np.float64)
+    if est.ndim != 2 or est.shape[1] != 4 or est.shape != truth.shape or len(est) == 0:
+        raise InputError(f"metrics: estimate {est.shape} and truth {truth.shape} must both be (N, 4), N >= 1")
+    return est, truth
+
+
+def align_first(est, truth) -> np.ndarray:
+    """``(N, 4)`` estimate re-expressed so that its frame 0 coincides with the truth's frame 0:
+    ``H_i' = H_0,truth inv(H_0,est) H_i``."""
+    est, truth = _trajectories(est, truth)
+    G = _matrix(truth[0]) @ np.linalg.inv(_matrix(est[0]))
+    H = G @ _matrix(est)
+    return np.stack([np.hypot(H[:, 0, 0], H[:, 1, 0]), np.arctan2(H[:, 1, 0], H[:, 0, 0]), H[:, 0, 2], H[:, 1, 2]], -1)
+
+
+def centre_error(est, truth, width: float, height: float, *, align: bool = True) -> Stats:
+    """Image-centre distance error (px, mosaic frame) over all N frames."""
+    est, truth = _trajectories(est, truth)
+    if align:
+        est = align_first(est, truth)
+    c = _centre(width, height)[None]
+    d = _apply(_matrix(est), c) - _apply(_matrix(truth), c)
+    return _stats(np.linalg.norm(d[:, 0], axis=-1))
+
+
+def symmetric_transfer_error(est, pairs, points_i: Sequence, points_j: Sequence) -> Stats:
+    """Eq. 4 over correspondences: ``pairs (M, 2)``; ``points_i[m] (K_m, 2)`` in frame i, ``points_j[m]``
+    the matching points in frame j (e.g. MSAC inliers of all-against-all matching)."""
+    est = np.asarray(est, np.float64)
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    if len(points_i) != len(pairs) or len(points_j) != len(pairs):
+        raise InputError(f"metrics: {len(pairs)} pairs but {len(points_i)} / {len(points_j)} point sets")
+    if len(pairs) and (pairs.min() < 0 or pairs.max() >= len(est)):
+        raise InputError(f"metrics: pair indices must be in [0, {len(est)})")
+    xi = [np.asarray(p, np.float64).reshape(-1, 2) for p in points_i]
+    xj = [np.asarray(p, np.float64).reshape(-1, 2) for p in points_j]
+    counts = np.array([len(a) for a in xi], np.int64)
+    if np.any(counts != np.array([len(b) for b in xj], np.int64)):
+        raise InputError("metrics: points_i[m] and points_j[m] must have the same number of points")
+    if counts.sum() == 0:
+        raise InputError("metrics: no correspondences")
+    owner = np.repeat(np.arange(len(pairs)), counts)
+    xi, xj = np.concatenate(xi), np.concatenate(xj)
+    Hm = _matrix(est)
+    H_ij = (np.linalg.inv(Hm[pairs[:, 0]]) @ Hm[pairs[:, 1]])[owner]  # (K, 3, 3) iHj per correspondence
+    e_i = _apply(H_ij, xj[:, None])[:, 0] - xi
+    e_j = _apply(np.linalg.inv(H_ij), xi[:, None])[:, 0] - xj
+    return _stats(np.concatenate([np.linalg.norm(e_i, axis=-1), np.linalg.norm(e_j, axis=-1)]))
+
+
+def overlapping_pairs(truth, width: float, height: float, grid: int = 10) -> np.ndarray:
+    """``(P, 2)`` pairs ``k < m`` whose frames overlap by the truth (some grid point of one lies in the other).
+
+    Candidates come from a k-d tree on the true frame centres (two frames can only overlap when their
+    centres are closer than the sum of their half-diagonals), so this is not O(N^2) for a long survey.
+    """
+    truth = np.asarray(truth, np.float64)
+    Hm = _matrix(truth)
+    c = _apply(Hm, _centre(width, height)[None])[:, 0]
+    radius = 2.0 * np.abs(truth[:, 0]).max() * 0.5 * np.hypot(width - 1.0, height - 1.0)
+    cand = np.array(sorted(cKDTree(c).query_pairs(radius * (1 + 1e-9))), np.int64).reshape(-1, 2)
+    if len(cand) == 0:
+        return cand
+    g = _grid(width, height, grid)
+    inside = _inside(np.linalg.inv(Hm[cand[:, 0]]) @ Hm[cand[:, 1]], g, width, height)
+    inside |= _inside(np.linalg.inv(Hm[cand[:, 1]]) @ Hm[cand[:, 0]], g, width, height)
+    return cand[inside.any(-1)]
+
+
+def _inside(H_km, g, width, height) -> np.ndarray:
+    """``(P, G)``: grid points of frame m that ``kHm`` maps inside frame k."""
+    q = _apply(H_km, g)
+    return (q[..., 0] >= 0) & (q[..., 0] <= width - 1.0) & (q[..., 1] >= 0) & (q[..., 1] <= height - 1.0)
+
+
+def mosaic_frame_error(est, truth, width: float, height: float, grid: int = 10, *, pairs=None,
+                       align: bool = True) -> Stats:
+    """Eq. 5 on a ``grid x grid`` lattice of every frame, over ``pairs (P, 2)`` (default: every pair that
+    overlaps by the truth, `overlapping_pairs`)."""
+    est, truth = _trajectories(est, truth)
+    if align:
+        est = align_first(est, truth)
+    pairs = overlapping_pairs(truth, width, height, grid) if pairs is None else np.asarray(pairs).reshape(-1, 2)
+    if len(pairs) == 0:
+        raise InputError("metrics: no overlapping frames to measure the mosaic-frame error on")
+    g = _grid(width, height, grid)
+    k, m = pairs[:, 0], pairs[:, 1]
+    Ht, He = _matrix(truth), _matrix(est)
+    errs = []
+    for a, b in ((k, m), (m, k)):  # grid of frame b, landing inside frame a
+        H_ab = np.linalg.inv(Ht[a]) @ Ht[b]
+        x_a = _apply(H_ab, g)  # (P, G, 2) true correspondences in frame a
+        ok = _inside(H_ab, g, width, height)
+        d = _apply(He[a], x_a) - _apply(He[b], g)
+        errs.append(np.linalg.norm(d, axis=-1)[ok])
+    return _stats(np.concatenate(errs))

@@ -1,0 +1,168 @@
+"""Feature extraction: preprocessing (grey, INTER_AREA downscale, CLAHE) and the detector backends.
+
+Every backend sees the same 8-bit grey processing frame that fits inside
+``process_width x process_height``; keypoints are mapped back to ORIGINAL pixels with
+``x_orig = (x_proc + 0.5) / f - 0.5`` (pixel centres, INTERFACE.md), ``f`` = processing px / original px
+per axis (the two differ only by the rounding of the processing size).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+
+from .._errors import ConfigError, InputError
+from ._types import Features
+
+BACKENDS = ("surf_ldb", "akaze", "orb", "sift")
+
+
+def _frontend_section(cfg: dict) -> dict:
+    return cfg["frontend"] if "frontend" in cfg else cfg
+
+
+def _cv2_factory(name: str) -> Callable:
+    """OpenCV 5 moved AKAZE/BRISK/KAZE to ``cv2.xfeatures2d``; 4.x has them in ``cv2``."""
+    xf = getattr(cv2, "xfeatures2d", None)
+    for mod in (xf, cv2):
+        fn = getattr(mod, name, None) if mod is not None else None
+        if fn is not None:
+            return fn
+    raise ConfigError(f"this OpenCV build ({cv2.__version__}) has no {name}")
+
+
+def to_grey_u8(image: np.ndarray) -> np.ndarray:
+    """Any ``(H, W)`` / ``(H, W, 1|3|4)`` BGR(A) image of uint8/uint16/float -> ``(H, W)`` uint8 grey.
+
+    uint16 is divided by 257 (full range); float images in ``[0, 1]`` are scaled by 255, others clipped.
+    """
+    img = np.asarray(image)
+    if img.ndim == 3 and img.shape[2] == 1:
+        img = img[:, :, 0]
+    if img.ndim not in (2, 3) or (img.ndim == 3 and img.shape[2] not in (3, 4)) or img.size == 0:
+        raise InputError(f"expected a grey or BGR image, got an array of shape {img.shape}")
+    if img.dtype == np.bool_ or not (np.issubdtype(img.dtype, np.integer) or np.issubdtype(img.dtype, np.floating)):
+        raise InputError(f"unsupported image dtype {img.dtype}")
+    if img.dtype not in (np.uint8, np.uint16, np.float32):
+        if np.issubdtype(img.dtype, np.floating):
+            img = img.astype(np.float32)
+        elif img.max(initial=0) <= 255 and img.min(initial=0) >= 0:
+            img = img.astype(np.uint8)
+        else:
+            img = np.clip(img, 0, 65535).astype(np.uint16)
+    if img.ndim == 3:  # grey before resizing: a third of the resize work
+        img = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY if img.shape[2] == 3 else cv2.COLOR_BGRA2GRAY)
+    if img.dtype == np.uint16:
+        img = ((img.astype(np.uint32) + 128) // 257).astype(np.uint8)
+    elif img.dtype == np.float32:
+        if not np.isfinite(img).all():
+            raise InputError("image contains NaN or infinite values")
+        top = 255.0 if img.max(initial=0.0) <= 1.0 else 1.0
+        img = np.clip(img * top + 0.5, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(img)
+
+
+def preprocess(image: np.ndarray, cfg: dict) -> tuple[np.ndarray, tuple[float, float], tuple[int, int]]:
+    """``image`` -> ``(grey (h, w) uint8 processing frame, (fx, fy), (W, H) original size)``.
+
+    Downscales with INTER_AREA to fit ``process_width x process_height`` (never upscales), then CLAHE.
+    """
+    fe = _frontend_section(cfg)
+    grey = to_grey_u8(image)
+    H, W = grey.shape
+    f = min(fe["process_width"] / W, fe["process_height"] / H, 1.0)
+    w, h = max(int(round(W * f)), 1), max(int(round(H * f)), 1)
+    if (w, h) != (W, H):
+        grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
+    if fe["clahe"]:
+        grey = _clahe(float(fe["clahe_clip"]), int(fe["clahe_tiles"])).apply(grey)
+    return grey, (w / W, h / H), (W, H)
+
+
+_CLAHE_CACHE: dict[tuple[float, int], Any] = {}
+
+
+def _clahe(clip: float, tiles: int):
+    key = (clip, tiles)
+    if key not in _CLAHE_CACHE:
+        _CLAHE_CACHE[key] = cv2.createCLAHE(clipLimit=clip, tileGridSize=(tiles, tiles))
+    return _CLAHE_CACHE[key]
+
+
+def _strongest(kps, n: int):
+    """The ``n`` keypoints with the largest response (stable order: ties keep detection order)."""
+    if len(kps) <= n:
+        return list(kps)
+    order = np.argsort(-np.array([k.response for k in kps]), kind="stable")[:n]
+    return [kps[i] for i in order]
+
+
+class _OpenCVBackend:
+    """detect -> keep the strongest ``max_features`` -> describe, with one OpenCV Feature2D."""
+
+    def __init__(self, detector, max_features: int, binary: bool):
+        self.detector, self.max_features, self.binary = detector, max_features, binary
+
+    def detect_and_describe(self, grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        kps = _strongest(self.detector.detect(grey, None), self.max_features)
+        if kps:
+            kps, desc = self.detector.compute(grey, kps)
+        if not kps or desc is None:
+            d = self.detector.descriptorSize()
+            return np.zeros((0, 2)), np.zeros((0, d), np.uint8 if self.binary else np.float32)
+        pts = np.array([k.pt for k in kps], dtype=np.float64).reshape(-1, 2)
+        return pts, desc
+
+
+def _make_backend(fe: dict):
+    name, n = fe["backend"], int(fe["max_features"])
+    if name == "orb":
+        det = cv2.ORB_create(nfeatures=n, scaleFactor=float(fe["orb_scale_factor"]), nlevels=int(fe["orb_levels"]),
+                             edgeThreshold=int(fe["orb_edge_threshold"]), patchSize=int(fe["orb_edge_threshold"]),
+                             fastThreshold=int(fe["orb_fast_threshold"]))
+        return _OpenCVBackend(det, n, True), True
+    if name == "akaze":
+        det = _cv2_factory("AKAZE_create")(threshold=float(fe["akaze_threshold"]))
+        return _OpenCVBackend(det, n, True), True
+    if name == "sift":
+        det = cv2.SIFT_create(nfeatures=n, contrastThreshold=float(fe["sift_contrast_threshold"]))
+        return _OpenCVBackend(det, n, False), False
+    if name == "surf_ldb":
+        try:
+            from ._surf_ldb import SurfLdbDetector  # lazy: torch/kornia only when this backend is used
+        except ImportError as e:
+            raise ConfigError(f"frontend.backend = 'surf_ldb' is not available: {e}") from None
+        return SurfLdbDetector(fe), True
+    raise ConfigError(f"unknown frontend.backend {name!r} (known: {', '.join(BACKENDS)})")
+
+
+class Extractor:
+    """``extract(image) -> Features`` for one configured backend (see `make_extractor`)."""
+
+    def __init__(self, cfg: dict):
+        self.cfg = _frontend_section(cfg)
+        for key in ("process_width", "process_height", "max_features"):
+            if int(self.cfg[key]) < 1:
+                raise ConfigError(f"frontend.{key} must be positive, got {self.cfg[key]!r}")
+        self.backend_name = self.cfg["backend"]
+        self._backend, self.binary = _make_backend(self.cfg)
+
+    def extract(self, image: np.ndarray) -> Features:
+        """``image (H, W[, C])`` any dtype -> `Features` with keypoints in ORIGINAL pixels."""
+        grey, (fx, fy), size = preprocess(image, self.cfg)
+        pts, desc = self._backend.detect_and_describe(grey)
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
+        desc = np.ascontiguousarray(desc, dtype=np.uint8 if self.binary else np.float32)
+        if len(desc) > self.cfg["max_features"]:  # a backend that ignores the cap
+            pts, desc = pts[: self.cfg["max_features"]], desc[: self.cfg["max_features"]]
+        kp = np.empty_like(pts)
+        kp[:, 0] = (pts[:, 0] + 0.5) / fx - 0.5
+        kp[:, 1] = (pts[:, 1] + 0.5) / fy - 0.5
+        return Features(kp, desc, self.binary, size, float(fx))
+
+
+def make_extractor(cfg: dict) -> Extractor:
+    """An `Extractor` for ``cfg`` (the whole config or its ``[frontend]`` section)."""
+    return Extractor(cfg)

@@ -1,0 +1,63 @@
+"""Descriptor matching: two nearest neighbours and Lowe's distance-ratio test (Hamming or L2)."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ._types import Features
+
+_MATCHERS: dict[int, cv2.BFMatcher] = {}
+
+
+def _matcher(norm: int) -> cv2.BFMatcher:
+    if norm not in _MATCHERS:
+        _MATCHERS[norm] = cv2.BFMatcher(norm, crossCheck=False)
+    return _MATCHERS[norm]
+
+
+def _descriptors(f) -> tuple[np.ndarray, bool]:
+    if isinstance(f, Features):
+        return f.descriptors, f.binary
+    d = np.asarray(f)
+    return d, d.dtype == np.uint8
+
+
+def ratio_test(d1: np.ndarray, d2: np.ndarray, ratio: float) -> np.ndarray:
+    """``d1 < ratio * d2`` (nearest clearly better than second), as a mask; the one rule used everywhere."""
+    return np.asarray(d1) < ratio * np.asarray(d2)
+
+
+def _lazy():  # the numba kernels live with the bank; import here to keep one copy and no import cycle
+    from ._bank import hamming_top2, to_words
+    return hamming_top2, to_words
+
+
+def match_descriptors(fa, fb, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """2-NN ratio-test matches from ``fa`` to ``fb`` (`Features` or ``(K, D)`` descriptor arrays).
+
+    Binary (uint8 packed bits) descriptors use Hamming distance, float descriptors L2.
+    Returns ``(idx_a (M,), idx_b (M,))`` int64: descriptor ``idx_a[m]`` of ``fa`` matches ``idx_b[m]`` of ``fb``.
+    Fewer than two descriptors in ``fb`` (no second neighbour): no matches.
+    """
+    da, binary = _descriptors(fa)
+    db, _ = _descriptors(fb)
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    if len(da) == 0 or len(db) < 2:
+        return empty
+    if da.shape[1] != db.shape[1]:
+        raise ValueError(f"descriptor widths differ: {da.shape[1]} vs {db.shape[1]}")
+    if binary:
+        hamming_top2, to_words = _lazy()
+        # Same exact 2-NN as BFMatcher NORM_HAMMING knnMatch(k=2) (a tie at d1 = d2 fails the ratio either way),
+        # fused XOR-popcount: measured 3-5x faster than knnMatch + DMatch unpacking at 250 x 250.
+        best, d1, d2 = hamming_top2(np.ascontiguousarray(to_words(da).T), to_words(db))
+        keep = np.flatnonzero(ratio_test(d1, d2, ratio))
+        return keep.astype(np.int64), best[keep].astype(np.int64)
+    norm = cv2.NORM_L2
+    da, db = np.asarray(da, np.float32), np.asarray(db, np.float32)
+    knn = _matcher(norm).knnMatch(da, db, k=2)
+    arr = np.array([(m[0].queryIdx, m[0].trainIdx, m[0].distance, m[1].distance) for m in knn if len(m) == 2],
+                   dtype=np.float64).reshape(-1, 4)
+    keep = ratio_test(arr[:, 2], arr[:, 3], ratio)
+    return arr[keep, 0].astype(np.int64), arr[keep, 1].astype(np.int64)

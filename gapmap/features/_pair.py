@@ -1,0 +1,72 @@
+"""Matching one pair of frames: ratio-test matches, MSAC similarity, sanity checks, covariance."""
+
+from __future__ import annotations
+
+from functools import lru_cache
+
+import jax
+import numpy as np
+
+from ..geometry import overlap_fraction
+from ._covariance import similarity_covariance
+from ._matching import match_descriptors
+from ._msac import fit_similarity_msac
+from ._types import Features, PairResult, failed_pair
+
+
+@lru_cache(maxsize=16)
+def _overlap_fn(width: int, height: int, n: int):
+    # One compilation per frame size: eager JAX dispatch of the grid transform costs ~ms per pair.
+    return jax.jit(lambda p: overlap_fraction(p, width, height, n))
+
+
+def pair_overlap(params: np.ndarray, image_size: tuple[int, int], n: int = 10) -> float:
+    """Fraction of frame j's ``n x n`` grid that ``iHj = H(params)`` maps inside frame i (same-size frames)."""
+    return float(_overlap_fn(int(image_size[0]), int(image_size[1]), int(n))(np.asarray(params, np.float64)))
+
+
+def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator | int | None = None) -> PairResult:
+    """Estimate ``iHj`` (maps frame j's pixels into frame i) from the features of frames i and j.
+
+    ``cfg``: the whole config (its ``[matching]`` section is used; ``[search].overlap_grid`` if present)
+    or the ``[matching]`` section alone. Thresholds given in processing px are converted to original px
+    with ``fi.scale``. ``rng``: generator or seed for MSAC (None = seed 0: deterministic).
+    Fails (``success=False``, identity, infinite covariance, a reason) on: too few ratio matches, too few
+    inliers, a low inlier ratio, inliers spread over too small an area in either frame, an implausible
+    scale, or a motion under which the frames do not overlap at all.
+    """
+    mc = cfg["matching"] if "matching" in cfg else cfg
+    grid = int(cfg.get("search", {}).get("overlap_grid", 10)) if "matching" in cfg else 10
+    min_inliers = max(int(mc["min_inliers"]), 3)
+    if fi.binary != fj.binary:
+        raise ValueError("cannot match binary descriptors against float descriptors")
+    ia, ib = match_descriptors(fi, fj, float(mc["ratio"]))
+    n_matches = int(ia.size)
+    if n_matches < min_inliers:
+        return failed_pair(f"too few matches ({n_matches} < {min_inliers})", n_matches)
+    scale = float(fi.scale)
+    pts_i, pts_j = fi.keypoints[ia], fj.keypoints[ib]
+    params, mask = fit_similarity_msac(pts_i, pts_j, float(mc["msac_threshold_proc_px"]) / scale,
+                                       int(mc["msac_iterations"]), rng)
+    n_in = int(mask.sum())
+    if not np.all(np.isfinite(params)) or n_in < min_inliers:
+        return failed_pair(f"too few inliers ({n_in} < {min_inliers})", n_matches, n_in)
+    if n_in < float(mc["min_inlier_ratio"]) * n_matches:
+        return failed_pair(f"low inlier ratio ({n_in}/{n_matches})", n_matches, n_in)
+    smax = float(mc["max_scale_change"])
+    if not (1.0 / smax <= params[0] <= smax):
+        return failed_pair(f"implausible scale change {params[0]:.3g}", n_matches, n_in)
+    in_i, in_j = pts_i[mask], pts_j[mask]
+    for pts, f, name in ((in_i, fi, "i"), (in_j, fj, "j")):
+        diag = float(np.hypot(*f.image_size))
+        extent = float(np.hypot(*(pts.max(0) - pts.min(0))))
+        if extent < float(mc["min_spread_frac"]) * diag:
+            return failed_pair(f"degenerate inlier spread in frame {name} ({extent:.0f} px)", n_matches, n_in)
+    overlap = pair_overlap(params, fj.image_size, grid) if tuple(fi.image_size) == tuple(fj.image_size) else 1.0
+    if overlap <= 0.0:
+        return failed_pair("estimated motion leaves no overlap", n_matches, n_in)
+    sigma = float(mc["pixel_noise_std_proc_px"]) / scale
+    cov = similarity_covariance(in_i, in_j, params, sigma)
+    if not np.all(np.isfinite(cov)):
+        return failed_pair("singular covariance", n_matches, n_in)
+    return PairResult(True, params, cov, n_in, "ok", in_i, in_j, n_matches, overlap)

@@ -1,0 +1,296 @@
+"""Input frames: a folder of images, a glob pattern, a video file (or a single image).
+
+`open_frames` checks the input at once (a missing path, an empty folder, a non-image raise `InputError`
+with one line) and returns a re-iterable `FrameSource` of `Frame(index, name, image)`:
+
+- ``image``: uint8, ``(H, W)`` grey or ``(H, W, 3)`` BGR as stored (alpha dropped). 16-bit frames are
+  scaled by one survey-wide factor, ``255 / (2**bits - 1)`` with ``bits`` the bit depth the FIRST frame
+  uses (12-bit data in 16-bit files stays bright; every frame gets the same factor, so brightness is
+  comparable across the survey). Float images are taken as 0..1 when their maximum is <= 1, else 0..255.
+- ``index``: 0-based position among the frames yielded; ``name``: the file name, or ``frame_000123``
+  (the frame number in the video) for a video.
+- Policy for bad frames mid-survey: a corrupt, truncated or unreadable frame, or one whose size differs
+  from the first frame's, is SKIPPED and listed in ``FrameSource.skipped`` as ``(name, reason)``; the
+  survey goes on. Only when no frame at all can be read is it an error.
+
+Decoding goes through ``cv2.imdecode`` on the file's bytes (no OpenCV warnings on stderr, any path).
+"""
+
+from __future__ import annotations
+
+import glob as _glob
+import os
+import re
+from pathlib import Path
+from typing import Iterator, NamedTuple
+
+import cv2
+import numpy as np
+
+from .._errors import InputError
+
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".pnm", ".webp",
+                    ".jp2", ".exr", ".hdr")
+VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".m4v", ".wmv", ".webm", ".mts",
+                    ".ts", ".flv", ".3gp", ".ogv")
+
+
+class Frame(NamedTuple):
+    """One input frame: ``index`` (0-based, in yield order), ``name``, ``image`` uint8 (H,W) or (H,W,3)."""
+
+    index: int
+    name: str
+    image: np.ndarray
+
+
+def natural_key(name: str) -> list:
+    """Sort key that orders ``frame2`` before ``frame10`` (digit runs compare as numbers)."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def _bits(img: np.ndarray) -> int:
+    m = int(img.max()) if img.size else 0
+    return int(min(16, max(8, m.bit_length())))
+
+
+def to_uint8(img: np.ndarray, bits: int | None = None) -> np.ndarray:
+    """Any decoded image -> uint8 with 1 or 3 channels (see the module docstring for the scaling)."""
+    if img.ndim == 3 and img.shape[2] == 4:
+        img = img[..., :3]
+    elif img.ndim == 3 and img.shape[2] == 1:
+        img = img[..., 0]
+    elif img.ndim == 3 and img.shape[2] == 2:  # grey + alpha
+        img = img[..., 0]
+    if img.dtype == np.uint8:
+        return np.ascontiguousarray(img)
+    if img.dtype in (np.uint16, np.int16, np.uint32, np.int32):
+        b = bits if bits is not None else _bits(img)
+        out = img.astype(np.float32) * (255.0 / (2 ** b - 1))
+        return np.clip(out + 0.5, 0, 255).astype(np.uint8)
+    if img.dtype.kind == "f":
+        f = np.nan_to_num(img.astype(np.float32))
+        top = 1.0 if f.size and f.max() <= 1.0 else 255.0
+        return np.clip(f * (255.0 / top) + 0.5, 0, 255).astype(np.uint8)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+def _decode(path: Path) -> tuple[np.ndarray | None, str]:
+    """``(raw decoded image or None, reason)``: never raises for a bad file."""
+    try:
+        data = np.fromfile(str(path), np.uint8)
+    except OSError as e:
+        return None, f"unreadable ({e.strerror or e})"
+    if data.size == 0:
+        return None, "empty file"
+    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if img is None or img.size == 0:
+        return None, "not a decodable image (corrupt or truncated)"
+    return img, ""
+
+
+def read_image(path: str | Path) -> np.ndarray:
+    """Read one image file as uint8 (grey or BGR); `InputError` if it is missing or not an image."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"image not found: {path}")
+    if path.is_dir():
+        raise InputError(f"expected an image file, got a folder: {path}")
+    img, reason = _decode(path)
+    if img is None:
+        raise InputError(f"{path} is not a readable image ({reason})")
+    return to_uint8(img)
+
+
+def _size(img: np.ndarray) -> tuple[int, int]:
+    return int(img.shape[1]), int(img.shape[0])
+
+
+class FrameSource:
+    """Re-iterable frames of a survey (see the module docstring).
+
+    ``image_size``: ``(w, h)`` of the first readable frame; ``kind``: ``"images"`` or ``"video"``;
+    ``len()``: the number of selected frames where known (frames skipped while reading still count);
+    ``skipped``: ``(name, reason)`` of the frames left out by the last iteration (and at opening).
+    """
+
+    def __init__(self, kind: str, description: str, files: list[Path] | None = None,
+                 video: Path | None = None, every: int = 1, start: int = 0, end: int | None = None,
+                 fps: float | None = None, frame_count: int | None = None):
+        self.kind, self.description = kind, description
+        self.files, self.video = files, video
+        self.every, self.start, self.end = every, start, end
+        self.fps, self.frame_count = fps, frame_count
+        self.skipped: list[tuple[str, str]] = []
+        self._bits: int | None = None
+        self.image_size = self._probe()
+
+    # -- opening -------------------------------------------------------------------------------------------
+    def _probe(self) -> tuple[int, int]:
+        """Find the first readable frame (its size and bit depth); nothing readable is an `InputError`."""
+        reasons = []
+        for frame_name, raw, reason in self._raw():
+            if raw is None:
+                reasons.append((frame_name, reason))
+                continue
+            self._bits = _bits(raw) if raw.dtype in (np.uint16, np.int16, np.uint32, np.int32) else None
+            return _size(raw)
+        if self.kind == "video":
+            raise InputError(f"no frame could be read from video {self.description} in the selected range")
+        first = f" (first: {reasons[0][0]}: {reasons[0][1]})" if reasons else ""
+        raise InputError(f"no readable image among {self.description}{first}")
+
+    def _raw(self) -> Iterator[tuple[str, np.ndarray | None, str]]:
+        if self.kind == "images":
+            for path in self.files:
+                img, reason = _decode(path)
+                yield path.name, img, reason
+            return
+        cap = cv2.VideoCapture(str(self.video))
+        try:
+            if not cap.isOpened():
+                yield f"frame_{0:06d}", None, "video cannot be opened"
+                return
+            k = 0
+            while k < self.start:  # grab (no decode) up to the start: exact, unlike seeking
+                if not cap.grab():
+                    return
+                k += 1
+            while self.end is None or k < self.end:
+                ok, img = cap.read()
+                if not ok or img is None:
+                    if self.frame_count and k < self.frame_count and (self.end is None or k < self.end):
+                        yield f"frame_{k:06d}", None, "video ended early (truncated or corrupt stream)"
+                    return
+                yield f"frame_{k:06d}", img, ""
+                k += 1
+                for _ in range(self.every - 1):
+                    if (self.end is not None and k >= self.end) or not cap.grab():
+                        return
+                    k += 1
+        finally:
+            cap.release()
+
+    # -- iteration -----------------------------------------------------------------------------------------
+    def __iter__(self) -> Iterator[Frame]:
+        self.skipped = []
+        index = 0
+        for name, raw, reason in self._raw():
+            if raw is None:
+                self.skipped.append((name, reason))
+                continue
+            if _size(raw) != self.image_size:
+                w, h = _size(raw)
+                self.skipped.append((name, f"size {w}x{h} differs from the survey's "
+                                           f"{self.image_size[0]}x{self.image_size[1]}"))
+                continue
+            yield Frame(index, name, to_uint8(raw, self._bits))
+            index += 1
+
+    def __len__(self) -> int:
+        if self.kind == "images":
+            return len(self.files)
+        if not self.frame_count:
+            raise TypeError("the number of frames of this video is unknown")
+        stop = self.frame_count if self.end is None else min(self.end, self.frame_count)
+        return max(0, -(-(stop - self.start) // self.every))
+
+    def __repr__(self) -> str:
+        return f"FrameSource({self.kind}: {self.description}, size={self.image_size})"
+
+
+def _position(value, fps: float | None, what: str, video: bool) -> int | None:
+    """A start/end: int (frame number) or float / ``"12.5s"`` (seconds, video only) -> frame number."""
+    if value is None:
+        return None
+    if isinstance(value, str):
+        text = value.strip().lower()
+        try:
+            value = float(text[:-1]) if text.endswith("s") else int(text)
+        except ValueError:
+            raise InputError(f"{what} must be a frame number or seconds like 12.5s, got {value!r}") from None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise InputError(f"{what} must be a frame number or seconds, got {value!r}")
+    if isinstance(value, (float, np.floating)):
+        if not video:
+            raise InputError(f"{what} in seconds ({value}) needs a video input; give a frame number")
+        if not fps or fps <= 0:
+            raise InputError(f"{what} in seconds needs the video's frame rate, which it does not report")
+        value = int(round(float(value) * fps))
+    if value < 0:
+        raise InputError(f"{what} must not be negative, got {value}")
+    return int(value)
+
+
+def open_frames(input, every: int = 1, start=None, end=None) -> FrameSource:
+    """Open a folder of images (natural sort), a glob pattern, a video file or one image.
+
+    ``every``: keep every k-th frame; ``start``/``end``: a frame range ``[start, end)`` (ints, counted in
+    the folder / video), or for a video a time range in seconds (floats, or text like ``"12.5s"``).
+    Raises `InputError` (one line) for a missing path, an empty folder, a folder without images, a file
+    that is neither image nor video, a video that cannot be opened, or nonsense ranges.
+    """
+    if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
+        raise InputError(f"every must be a whole number >= 1, got {every!r}")
+    every = int(every)
+    text = os.fspath(input)
+    path = Path(text)
+    if path.is_dir():
+        entries = [p for p in path.iterdir() if not p.name.startswith(".")]
+        if not entries:
+            raise InputError(f"input folder is empty: {path}")
+        files = [p for p in entries if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS]
+        if not files:
+            raise InputError(f"no image files in {path} (looked for {', '.join(IMAGE_EXTENSIONS[:6])}, ...)")
+        return _images(sorted(files, key=lambda p: natural_key(p.name)), f"folder {path}", every, start, end)
+    if path.is_file():
+        ext = path.suffix.lower()
+        if ext in VIDEO_EXTENSIONS:
+            return _video(path, every, start, end)
+        img, _ = _decode(path)
+        if img is not None:
+            return _images([path], f"image {path}", every, start, end)
+        if ext in IMAGE_EXTENSIONS:
+            raise InputError(f"{path} is not a readable image (corrupt, truncated or empty)")
+        cap = cv2.VideoCapture(str(path))
+        ok = cap.isOpened() and cap.read()[0]
+        cap.release()
+        if ok:
+            return _video(path, every, start, end)
+        raise InputError(f"{path} is neither an image nor a video OpenCV can read")
+    if any(c in text for c in "*?["):
+        matches = [Path(m) for m in _glob.glob(text, recursive=True)]
+        files = [m for m in matches if m.is_file() and m.suffix.lower() in IMAGE_EXTENSIONS]
+        if not files:
+            what = "no image files" if matches else "nothing"
+            raise InputError(f"pattern {text!r} matches {what}")
+        return _images(sorted(files, key=lambda p: natural_key(str(p))), f"pattern {text!r}", every, start, end)
+    raise InputError(f"input not found: {text}")
+
+
+def _images(files: list[Path], description: str, every: int, start, end) -> FrameSource:
+    a = _position(start, None, "start", video=False) or 0
+    b = _position(end, None, "end", video=False)
+    if b is not None and b <= a:
+        raise InputError(f"end ({b}) must be after start ({a})")
+    chosen = files[a:b:every]
+    if not chosen:
+        raise InputError(f"the range start={a}, end={b} selects no frame of the {len(files)} in {description}")
+    return FrameSource("images", description, files=chosen)
+
+
+def _video(path: Path, every: int, start, end) -> FrameSource:
+    cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        cap.release()
+        raise InputError(f"video cannot be opened: {path}")
+    fps = float(cap.get(cv2.CAP_PROP_FPS)) or None
+    count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+    cap.release()
+    a = _position(start, fps, "start", video=True) or 0
+    b = _position(end, fps, "end", video=True)
+    if b is not None and b <= a:
+        raise InputError(f"end (frame {b}) must be after start (frame {a})")
+    if count > 0 and a >= count:
+        raise InputError(f"start (frame {a}) is beyond the end of {path} ({count} frames)")
+    return FrameSource("video", str(path), video=path, every=every, start=a, end=b, fps=fps,
+                       frame_count=count if count > 0 else None)

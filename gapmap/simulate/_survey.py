@@ -1,0 +1,281 @@
+"""Render a synthetic survey with exact ground truth, and write it to a folder.
+
+Frame i is rendered by warping the texture with ``G_i`` (frame pixels -> texture pixels,
+``cv2.warpAffine(..., WARP_INVERSE_MAP)`` samples texture at ``G_i x`` for every frame pixel ``x``, pixel
+centres at integers as in INTERFACE.md). The ground truth is ``H_i = inv(G_0) G_i`` (frame i -> frame 0
+pixels), with frame 0 the first frame of the WRITTEN order (after ``shuffle``).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .._config import load_config
+from .._errors import ConfigError, InputError
+from ._overlap import components, consecutive_overlaps, footprints, overlapping_pairs, similarity_params
+from ._texture import procedural_seabed
+from ._trajectory import PRESETS, generate_poses, pick_frames, pose_matrices
+
+OUTPUT_FILES = ("groundtruth.csv", "true_pairs.csv", "meta.json", "overview.png")
+
+
+def _check_out_dir(out: Path, force: bool) -> None:
+    if out.exists() and not out.is_dir():
+        raise InputError(f"output path exists and is not a folder: {out}")
+    if out.is_dir() and any(out.iterdir()):
+        if not force:
+            raise InputError(f"output folder {out} is not empty (use --force to overwrite)")
+        # Only what a survey writes is removed: other files of the user stay.
+        for name in OUTPUT_FILES:
+            (out / name).unlink(missing_ok=True)
+        images = out / "images"
+        if images.is_dir():
+            for f in images.glob("frame_*.png"):
+                f.unlink()
+
+
+def _load_source(source: str | Path) -> np.ndarray:
+    from ..io._loaders import read_image  # the loaders own image decoding (16-bit, grey, alpha)
+
+    img = read_image(Path(source))
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    return img
+
+
+def _render(texture: np.ndarray, G: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Warp the texture into one ``height x width`` frame (float32 BGR, 0..255)."""
+    s = float(np.hypot(G[0, 0], G[1, 0]))
+    if s > 1.05:
+        # Sampling a finer texture: low-pass a crop first (anti-aliasing), then warp from the crop.
+        quad = (G @ np.array([[0, 0, 1], [width - 1, 0, 1], [width - 1, height - 1, 1], [0, height - 1, 1.0]]).T)
+        pad = 8
+        x0, y0 = np.floor(quad[:2].min(1)).astype(int) - pad
+        x1, y1 = np.ceil(quad[:2].max(1)).astype(int) + pad
+        x0, y0 = max(x0, 0), max(y0, 0)
+        crop = cv2.GaussianBlur(texture[y0:y1 + 1, x0:x1 + 1], (0, 0), 0.5 * np.sqrt(s * s - 1.0))
+        G = G.copy()
+        G[0, 2] -= x0
+        G[1, 2] -= y0
+        src = crop
+    else:
+        src = texture
+    out = cv2.warpAffine(src, G[:2], (width, height), flags=cv2.INTER_CUBIC | cv2.WARP_INVERSE_MAP,
+                         borderMode=cv2.BORDER_REFLECT101)
+    return out.astype(np.float32)
+
+
+def _motion_blur(img: np.ndarray, length: int, angle: float) -> np.ndarray:
+    k = np.zeros((length, length), np.float32)
+    c = (length - 1) / 2.0
+    d = np.array([np.cos(angle), np.sin(angle)]) * c
+    cv2.line(k, (int(round(c - d[0])), int(round(c - d[1]))), (int(round(c + d[0])), int(round(c + d[1]))),
+             1.0, 1, cv2.LINE_AA)
+    return cv2.filter2D(img, -1, k / k.sum(), borderType=cv2.BORDER_REFLECT101)
+
+
+def _low_texture(img: np.ndarray, sigma: float, contrast: float) -> np.ndarray:
+    smooth = cv2.GaussianBlur(img, (0, 0), sigma)
+    return smooth + contrast * (img - smooth)
+
+
+def _degrade(img: np.ndarray, rng: np.random.Generator, cfg: dict[str, Any], light: np.ndarray) -> np.ndarray:
+    """Underwater look: non-uniform light, attenuation + blue-green backscatter, mild blur, sensor noise."""
+    gain = np.asarray(cfg["colour_gain_bgr"], np.float32)
+    haze = np.asarray(cfg["haze_bgr"], np.float32) * 255.0
+    h = float(cfg["haze"])
+    flicker = float(rng.uniform(0.92, 1.05))  # strobe / sun flicker from frame to frame
+    img = img * (light[..., None] * flicker) * gain * (1.0 - h) + h * haze
+    if cfg["blur_sigma_px"] > 0:
+        img = cv2.GaussianBlur(img, (0, 0), float(cfg["blur_sigma_px"]))
+    if cfg["noise_std"] > 0:
+        img = img + rng.normal(0.0, float(cfg["noise_std"]), img.shape).astype(np.float32)
+    return img
+
+
+def _light_field(width: int, height: int, strength: float, rng: np.random.Generator) -> np.ndarray:
+    """``(H, W)`` vehicle light: radial fall-off about an off-centre spot plus a gentle gradient."""
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    cx, cy = (width - 1) * rng.uniform(0.4, 0.6), (height - 1) * rng.uniform(0.35, 0.55)
+    r2 = ((xx - cx) / (0.5 * width)) ** 2 + ((yy - cy) / (0.5 * width)) ** 2
+    grad = 1.0 + 0.1 * ((xx / width - 0.5) * rng.uniform(-1, 1) + (yy / height - 0.5) * rng.uniform(-1, 1))
+    return (np.clip(1.0 - strength * r2 / 1.6, 0.25, 1.0) * grad * 1.08).astype(np.float32)
+
+
+def _dashed_line(img, p, q, colour, thickness, dash=12):
+    p, q = np.asarray(p, float), np.asarray(q, float)
+    n = max(1, int(np.linalg.norm(q - p) / dash))
+    for k in range(0, n, 2):
+        a, b = p + (q - p) * k / n, p + (q - p) * min(k + 1, n) / n
+        cv2.line(img, tuple(int(v) for v in a), tuple(int(v) for v in b), colour, thickness, cv2.LINE_AA)
+
+
+def _overview(texture, G, width, height, jumps_nonoverlap, blurred, low, max_px) -> np.ndarray:
+    """Footprints and centres over the texture (the paper's Fig. 2): non-overlapping consecutive pairs
+    dashed red, blurred frames magenta, low-texture frames cyan, the first frame green."""
+    f = min(1.0, max_px / max(texture.shape[:2]))
+    img = cv2.resize(texture, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else texture.copy()
+    quads = footprints(similarity_params(G), width, height) * f
+    centres = (G[:, :2, :2] @ np.array([(width - 1) / 2.0, (height - 1) / 2.0]) + G[:, :2, 2]) * f
+    layer = img.copy()
+    for q in quads:
+        cv2.polylines(layer, [np.round(q).astype(np.int32)], True, (255, 255, 255), 1, cv2.LINE_AA)
+    img = cv2.addWeighted(layer, 0.35, img, 0.65, 0)
+    t = max(1, int(round(max(img.shape[:2]) / 800)))
+    bad = set(int(k) for k in jumps_nonoverlap)
+    for k in range(len(centres) - 1):
+        if k in bad:
+            _dashed_line(img, centres[k], centres[k + 1], (0, 0, 255), 2 * t)
+        else:
+            cv2.line(img, tuple(int(v) for v in centres[k]), tuple(int(v) for v in centres[k + 1]),
+                     (0, 220, 255), t, cv2.LINE_AA)
+    for k, c in enumerate(centres):
+        colour = (255, 0, 255) if k in blurred else (255, 255, 0) if k in low else (0, 140, 255)
+        cv2.circle(img, tuple(int(v) for v in c), 2 * t, colour, -1, cv2.LINE_AA)
+    cv2.polylines(img, [np.round(quads[0]).astype(np.int32)], True, (0, 255, 0), 2 * t, cv2.LINE_AA)
+    return img
+
+
+def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n_frames: int | None = None,
+                    source: str | Path | None = None, shuffle: bool = False, overview: bool = False,
+                    image_size: tuple[int, int] = (512, 384), force: bool = False, degrade: bool = True,
+                    config: dict | None = None) -> dict:
+    """Write a synthetic survey with ground truth to ``out_dir``; returns the meta (also ``meta.json``).
+
+    ``out_dir/images/frame_00000.png ...`` (``image_size = (w, h)`` original px), ``groundtruth.csv``
+    (INTERFACE.md columns, then ``survey_index``, ``blurred``, ``low_texture``), ``true_pairs.csv``
+    (every pair ``i < j`` whose footprints intersect: ``i, j, kind, overlap, intersection_px`` with
+    ``overlap`` the fraction of frame j's area inside frame i, by polygon clipping), ``meta.json`` and,
+    with ``overview``, ``overview.png``. ``degrade=False`` renders clean frames (no light fall-off,
+    colour cast, noise or blur; motion-blurred / low-texture frames stay). Deterministic for a seed.
+    """
+    cfg = (config or load_config())["simulate"]
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    p = PRESETS[preset]
+    n = p.frames if n_frames is None else int(n_frames)
+    if n < 2:
+        raise ConfigError(f"a survey needs at least 2 frames, got {n}")
+    try:
+        width, height = (int(v) for v in image_size)
+    except (TypeError, ValueError):
+        raise ConfigError(f"image size must be two whole numbers (width, height), got {image_size!r}") from None
+    if width < 32 or height < 32 or width > 8192 or height > 8192:
+        raise ConfigError(f"image size must be between 32 and 8192 pixels a side, got {width}x{height}")
+    if seed < 0:
+        raise ConfigError(f"seed must be non-negative, got {seed}")
+    out = Path(out_dir)
+    src_img = _load_source(source) if source is not None else None  # bad source fails before any writing
+    _check_out_dir(out, force)
+
+    seq = np.random.SeedSequence([int(seed), 3])
+    traj_seed, pick_seed, shuffle_seed, light_seed, frame_seed, tex_seed = seq.spawn(6)
+    rng = np.random.default_rng(traj_seed)
+    poses, jumps = generate_poses(rng, p, n, width, height, float(cfg["jump_diagonals"]))
+    scale = float(cfg["texture_scale"])
+    poses = poses * np.array([scale, 1.0, scale, scale])
+
+    # Texture extent: bounding box of all footprints plus a margin.
+    G = pose_matrices(poses, width, height)
+    quads = footprints(similarity_params(G), width, height)
+    margin = int(cfg["margin_px"])
+    lo, hi = quads.reshape(-1, 2).min(0), quads.reshape(-1, 2).max(0)
+    tex_w, tex_h = (int(np.ceil(v)) + 2 * margin + 1 for v in (hi - lo))
+    G[:, 0, 2] += margin - lo[0]
+    G[:, 1, 2] += margin - lo[1]
+    source_resize = None
+    if src_img is None:
+        texture = procedural_seabed(tex_w, tex_h, int(np.random.default_rng(tex_seed).integers(2**31)))
+    else:
+        # Fit the survey inside the user's image: resize the image, the poses stay (ground truth is
+        # relative to frame 0, so the texture's own scale never shows in it).
+        sh, sw = src_img.shape[:2]
+        source_resize = max(tex_w / sw, tex_h / sh)
+        interp = cv2.INTER_AREA if source_resize < 1 else cv2.INTER_CUBIC
+        texture = cv2.resize(src_img, (max(tex_w, int(np.ceil(sw * source_resize))),
+                                       max(tex_h, int(np.ceil(sh * source_resize)))), interpolation=interp)
+        off = ((texture.shape[1] - tex_w) / 2.0, (texture.shape[0] - tex_h) / 2.0)
+        G[:, 0, 2] += off[0]
+        G[:, 1, 2] += off[1]
+
+    prng = np.random.default_rng(pick_seed)
+    jump_set = set(jumps) | {k - 1 for k in jumps}
+    blurred = pick_frames(prng, n, p.blurred, jump_set)
+    low = pick_frames(prng, n, p.low_texture, jump_set | set(blurred) | {k + 1 for k in blurred}
+                      | {k - 1 for k in blurred})
+    blur_angle = prng.uniform(-0.3, 0.3, n) + np.pi / 2  # along the travel direction (frame's vertical)
+
+    order = np.arange(n)
+    if shuffle:
+        order = np.random.default_rng(shuffle_seed).permutation(n)
+    Gw = G[order]
+    truth = similarity_params(np.linalg.inv(Gw[0]) @ Gw)
+    truth[0] = (1.0, 0.0, 0.0, 0.0)  # exact identity, not 1e-17 noise
+    is_blur = np.isin(order, blurred)
+    is_low = np.isin(order, low)
+
+    light = _light_field(width, height, float(cfg["vignetting"]), np.random.default_rng(light_seed))
+    frame_rngs = [np.random.default_rng(s) for s in np.random.SeedSequence([int(seed), 4]).spawn(n)]
+    images = out / "images"
+    images.mkdir(parents=True, exist_ok=True)
+    names = [f"frame_{k:05d}.png" for k in range(n)]
+    png = [cv2.IMWRITE_PNG_COMPRESSION, int(cfg["png_compression"])]
+    for k in range(n):
+        idx = int(order[k])
+        img = _render(texture, Gw[k], width, height)
+        if is_blur[k]:
+            img = _motion_blur(img, int(cfg["motion_blur_px"]), float(blur_angle[idx]))
+        if is_low[k]:
+            img = _low_texture(img, float(cfg["low_texture_sigma_px"]), float(cfg["low_texture_contrast"]))
+        if degrade:
+            img = _degrade(img, frame_rngs[idx], cfg, light)
+        if not cv2.imwrite(str(images / names[k]), np.clip(img + 0.5, 0, 255).astype(np.uint8), png):
+            raise InputError(f"could not write {images / names[k]}")
+
+    from ..io._tables import write_json, write_table, write_trajectory
+
+    write_trajectory(out / "groundtruth.csv", names, truth,
+                     {"survey_index": order, "blurred": is_blur.astype(int), "low_texture": is_low.astype(int)})
+    tq = footprints(truth, width, height)
+    cons_area = consecutive_overlaps(tq)
+    non_overlap = [int(k) for k in np.nonzero(cons_area <= 0.0)[0]]  # pair (k, k+1)
+    pairs, areas = overlapping_pairs(tq)
+    frame_area = truth[:, 0] ** 2 * (width - 1) * (height - 1)
+    write_table(out / "true_pairs.csv", {
+        "i": pairs[:, 0], "j": pairs[:, 1],
+        "kind": np.where(pairs[:, 1] == pairs[:, 0] + 1, "consecutive", "loop"),
+        "overlap": areas / frame_area[pairs[:, 1]] if len(pairs) else np.zeros(0),
+        "intersection_px": areas,
+    })
+    comp = components(n, pairs)
+    inv = np.argsort(order)  # survey index -> written index
+    meta = {
+        "preset": preset, "description": p.description, "seed": int(seed), "shuffle": bool(shuffle),
+        "degrade": bool(degrade), "source": None if source is None else str(source),
+        "source_resize": source_resize, "image_size": [width, height],
+        "texture_size": [int(texture.shape[1]), int(texture.shape[0])],
+        "jump_diagonals": float(cfg["jump_diagonals"]),
+        "frames": n,
+        "jumps": len(jumps),
+        "blurred": len(blurred),
+        "low_texture": len(low),
+        "non_overlapping_consecutive_pairs": len(non_overlap),
+        "overlapping_pairs": int(len(pairs)),
+        "components": int(comp.max() + 1),
+        "jump_pairs": [[int(inv[k - 1]), int(inv[k])] for k in jumps],
+        "blurred_frames": sorted(int(inv[k]) for k in blurred),
+        "low_texture_frames": sorted(int(inv[k]) for k in low),
+        "non_overlapping_pairs": [[k, k + 1] for k in non_overlap],
+        "files": {"images": "images", "groundtruth": "groundtruth.csv", "true_pairs": "true_pairs.csv"},
+    }
+    if overview:
+        ov = _overview(texture, Gw, width, height, non_overlap, set(np.nonzero(is_blur)[0].tolist()),
+                       set(np.nonzero(is_low)[0].tolist()), int(cfg["overview_max_px"]))
+        cv2.imwrite(str(out / "overview.png"), ov)
+        meta["files"]["overview"] = "overview.png"
+    write_json(out / "meta.json", meta)
+    return meta

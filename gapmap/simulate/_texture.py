@@ -1,0 +1,139 @@
+"""A procedural seabed texture: sand with ripples, rocks, patches of weed/coral, pebbles and grain.
+
+Everything is built from seeded multi-scale noise and OpenCV drawing, so a 10-megapixel texture takes a
+second or two. The aim is a texture on which ORB/AKAZE/SIFT behave as on real seafloor (blob and corner
+structure at every scale, low contrast), not white noise. Colour order is BGR (OpenCV), uint8.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+
+def _smooth_noise(rng: np.random.Generator, width: int, height: int, cell: float) -> np.ndarray:
+    """``(height, width)`` float32 noise, roughly unit variance, correlated over ``cell`` pixels."""
+    gw, gh = max(2, int(np.ceil(width / cell)) + 2), max(2, int(np.ceil(height / cell)) + 2)
+    grid = rng.standard_normal((gh + 4, gw + 4)).astype(np.float32)
+    # Blurring the lattice first removes the axis-aligned artefacts of plain cubic upsampling.
+    grid = cv2.GaussianBlur(grid, (0, 0), 0.8)[2:-2, 2:-2]
+    grid /= grid.std() + 1e-6
+    big = cv2.resize(grid, (int(gw * cell), int(gh * cell)), interpolation=cv2.INTER_CUBIC)
+    return big[:height, :width]
+
+
+def _fractal(rng: np.random.Generator, width: int, height: int, cells=(256, 96, 32, 12, 4),
+             gain: float = 0.6) -> np.ndarray:
+    """Sum of octaves (coarse first, each ``gain`` times weaker), normalised to unit std."""
+    out = np.zeros((height, width), np.float32)
+    amp = 1.0
+    for cell in cells:
+        out += amp * _smooth_noise(rng, width, height, cell)
+        amp *= gain
+    out -= out.mean()
+    out /= out.std() + 1e-6
+    return out
+
+
+def _speckles(rng: np.random.Generator, width: int, height: int, density: float, sigma: float) -> np.ndarray:
+    """Sparse impulses blurred into small blobs (pebbles, shells, dark specks), peak about 1."""
+    n = int(density * width * height)
+    img = np.zeros((height, width), np.float32)
+    ys, xs = rng.integers(0, height, n), rng.integers(0, width, n)
+    img[ys, xs] = rng.uniform(0.4, 1.0, n).astype(np.float32)
+    img = cv2.GaussianBlur(img, (0, 0), sigma)
+    return img * (2.0 * np.pi * sigma * sigma)
+
+
+def _rocks(rng: np.random.Generator, width: int, height: int, count: int) -> np.ndarray:
+    """Height field ``(H, W)`` in [0, ~1] of irregular rocks (noisy ellipses, rounded tops)."""
+    mask = np.zeros((height, width), np.uint8)
+    for _ in range(count):
+        c = (int(rng.integers(0, width)), int(rng.integers(0, height)))
+        a = float(rng.lognormal(np.log(22.0), 0.6))
+        axes = (max(3, int(a)), max(3, int(a * rng.uniform(0.4, 1.0))))
+        cv2.ellipse(mask, c, axes, float(rng.uniform(0, 180)), 0, 360, 255, -1)
+    edge = _smooth_noise(rng, width, height, 10.0) * 0.35 + _smooth_noise(rng, width, height, 3.0) * 0.15
+    soft = cv2.GaussianBlur(mask.astype(np.float32) / 255.0, (0, 0), 4.0)
+    rock = (soft * (1.0 + edge) > 0.5).astype(np.uint8)
+    dist = cv2.distanceTransform(rock, cv2.DIST_L2, 3)
+    dome = dist / (dist + 10.0)  # rounded tops, no plateau
+    bumps = 1.0 + 0.5 * _smooth_noise(rng, width, height, 6.0)
+    return cv2.GaussianBlur((dome * bumps * rock).astype(np.float32), (0, 0), 1.0)
+
+
+def procedural_seabed(width: int, height: int, seed: int = 0) -> np.ndarray:
+    """A seeded synthetic seabed image ``(height, width, 3)`` uint8, BGR.
+
+    Same seed and size give the same bytes. About 1 texture pixel per original frame pixel is intended.
+    """
+    width, height = int(width), int(height)
+    if width < 8 or height < 8:
+        raise ValueError(f"texture size must be at least 8x8, got {width}x{height}")
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5EABED]))
+    area = width * height
+
+    # Sand: low-contrast multi-scale luminance, slowly varying hue.
+    lum = 0.55 + 0.05 * _fractal(rng, width, height, (400, 150, 50), 0.6)
+    lum += 0.035 * _fractal(rng, width, height, (16, 6, 2.5), 0.8)
+    hue = _smooth_noise(rng, width, height, 500.0)
+
+    # Ripples: a warped sinusoid with a sharp crest, present only in parts of the seabed.
+    ang = rng.uniform(0, np.pi)
+    wavelength = rng.uniform(35.0, 60.0)
+    k = 2 * np.pi / wavelength
+    phase = (np.arange(width, dtype=np.float32)[None, :] * np.float32(k * np.cos(ang))
+             + np.arange(height, dtype=np.float32)[:, None] * np.float32(k * np.sin(ang)))
+    phase += 2.5 * _smooth_noise(rng, width, height, 180.0) + 0.6 * _smooth_noise(rng, width, height, 40.0)
+    ripple = np.sin(phase) + 0.35 * np.sin(2 * phase + 1.0)
+    presence = np.clip(_smooth_noise(rng, width, height, 600.0) * 0.8 + 0.2, 0.0, 1.0)
+    lum += 0.07 * ripple * presence
+    del phase, ripple
+
+    # Pebbles and shells (bright), detritus (dark), at two sizes.
+    lum += 0.35 * _speckles(rng, width, height, 0.0015, 0.9)
+    lum -= 0.25 * _speckles(rng, width, height, 0.0012, 0.8)
+    lum += 0.20 * _speckles(rng, width, height, 0.00012, 2.0)
+
+    # Rocks: shaded height field (light from the top left) with a darker, grainier surface.
+    h = _rocks(rng, width, height, max(1, area // 20000))
+    gx = cv2.Sobel(h, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(h, cv2.CV_32F, 0, 1, ksize=3)
+    shade = (gx + gy) * 0.5  # light from the top left: slopes facing it are bright
+    shadow = cv2.GaussianBlur(np.roll(np.roll((h > 0).astype(np.float32), 5, 0), 5, 1), (0, 0), 3.0)
+    rock_in = (h > 0).astype(np.float32)
+    rock_grain = 0.10 * _fractal(rng, width, height, (24, 8, 3), 0.7)
+    lum = lum * (1 - 0.35 * shadow * (1 - rock_in)) + rock_in * (shade + rock_grain - 0.12 + 0.15 * h)
+    del gx, gy, shade, shadow, rock_grain
+
+    # Weed / coral patches: clumps of reddish-brown or green filaments inside low-frequency blobs.
+    patch = np.clip((_smooth_noise(rng, width, height, 300.0) - 0.9) * 2.5, 0.0, 1.0)
+    strokes = np.zeros((height, width), np.float32)
+    inside = np.flatnonzero(patch.ravel() > 0.1)
+    n_strokes = int(0.03 * inside.size)
+    if n_strokes:
+        at = rng.choice(inside, n_strokes)
+        ys, xs = at // width, at % width
+        lens = rng.uniform(3, 14, n_strokes)
+        angs = rng.uniform(0, 2 * np.pi, n_strokes)
+        vals = rng.uniform(0.3, 1.0, n_strokes)
+        for x, y, ln, a, v in zip(xs, ys, lens, angs, vals):
+            p2 = (int(x + ln * np.cos(a)), int(y + ln * np.sin(a)))
+            cv2.line(strokes, (int(x), int(y)), p2, float(v), 1, cv2.LINE_AA)
+    tuft = np.clip(0.55 + 0.35 * _fractal(rng, width, height, (14, 5, 2), 0.8), 0.0, 1.0)
+    weed = np.clip(patch * (0.3 * tuft + cv2.GaussianBlur(strokes, (0, 0), 0.6) * 0.9), 0.0, 1.0)
+    weed_kind = _smooth_noise(rng, width, height, 900.0) > 0  # red algae / coral vs green weed
+    del strokes
+
+    lum = np.clip(lum, 0.0, 1.2)
+    # Sand colour (BGR): grey-beige shifting a little with `hue`.
+    b = lum * (0.80 + 0.05 * hue)
+    g = lum * (0.92 + 0.03 * hue)
+    r = lum * (0.95 - 0.05 * hue)
+    w_red, w_green = weed * weed_kind, weed * (~weed_kind)
+    shade_w = 0.5 + 0.8 * lum * tuft
+    b = b * (1 - weed) + weed * shade_w * np.where(weed_kind, 0.22, 0.20)
+    g = g * (1 - weed) + shade_w * (w_red * 0.20 + w_green * 0.45)
+    r = r * (1 - weed) + shade_w * (w_red * 0.55 + w_green * 0.30)
+    img = np.stack([b, g, r], -1)
+    return np.clip(img * 255.0, 0, 255).astype(np.uint8)

@@ -1,0 +1,377 @@
+"""Replay of the online estimator from its event log, as a pure, jit-compiled JAX function of noise parameters.
+
+The online mapper records what it observed (``OnlineMapper.events``, ARCHITECTURE.md): augmentations, stacked
+updates with real correspondences or virtual links, and trajectory corrections. Everything DECIDED online
+(which pairs were attempted, which matched, when a correction ran) is frozen in the log; what the replay
+recomputes is everything that depends on the noise model: the means and square-root covariances of the EKF,
+the innovations and their likelihood, and the corrections' starting points and covariances.
+
+Shape discipline: the log is cut at every correction into segments. Each segment is one ``lax.scan`` over a
+fixed-shape event array (``K`` = most rows of any update, padded rows masked; augment and update events in
+one array, selected by ``lax.cond``). A correction between segments is `estimator.corrected_params`
+(optimistix LM with the implicit adjoint) with its static frame count and fixed frames, followed by the
+first-order covariance ``corner_noise^2 (J^T J)^-1``, exactly as the online mapper does.
+
+The EKF steps are the estimator's own pure functions (`estimator.augment`, `estimator.update`), so the replay
+is the online filter, not a re-implementation. The innovation likelihood is computed beside the update from
+the same pre-update state: for the stacked rows ``y (4K,)`` with ``Sigma = H P H^T + R = L L^T``,
+``-log p = 0.5 |L^-1 y|^2 + sum log diag L + 2K log 2 pi``. By the chain rule of the Cholesky factor, the
+rows' terms are the sequential conditionals ``p(y_r | y_<r)``; rows that initialise a frame (its first
+observation: the innovation is only the diffuse generic prior) are put first and left out of the sum.
+
+Noise model (`NoiseParams`, log-parameters, the config's meaning and units):
+
+- real observation ``R = (sigma_px / sigma_px0)^2 D C D``: ``C`` the recorded first-order covariance at the
+  recording's pixel noise ``sigma_px0`` (first-order propagation of i.i.d. pixel noise is exactly linear in
+  ``sigma^2``: ``features._covariance``), ``D = diag(obs_scale)`` a per-component std scale;
+- virtual link ``R = diag(virtual_std^2)``; augmentation with ``generic_mean``, ``diag(generic_std^2)``.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from .. import estimator, geometry
+from .._errors import InputError
+from ..estimator._correction import corrected_params, pair_residuals
+
+TUNABLE = ("pixel_noise", "obs_scale", "virtual_std", "generic_std", "generic_mean")
+
+
+
+class NoiseParams(eqx.Module):
+    """The noise model of the replay; every field but ``generic_mean`` is a natural log.
+
+    ``log_pixel_noise ()``: correspondence noise std, processing px (``matching.pixel_noise_std_proc_px``);
+    ``log_obs_scale (4,)``: per-component std scale of real-observation noise (1 = as propagated);
+    ``log_virtual_std (4,)``, ``log_generic_std (4,)``, ``generic_mean (4,)``: ``[s, theta, tx, ty]``.
+    """
+
+    log_pixel_noise: jax.Array
+    log_obs_scale: jax.Array
+    log_virtual_std: jax.Array
+    log_generic_std: jax.Array
+    generic_mean: jax.Array
+
+    @staticmethod
+    def from_config(cfg: dict) -> "NoiseParams":
+        f = lambda v: jnp.asarray(v, jnp.float64)  # noqa: E731
+        return NoiseParams(jnp.log(f(cfg["matching"]["pixel_noise_std_proc_px"])),
+                           f(np.log(cfg["tune"]["observation_scale"]) if "tune" in cfg else np.zeros(4)),
+                           jnp.log(f(cfg["filter"]["virtual_std"])), jnp.log(f(cfg["filter"]["generic_std"])),
+                           f(cfg["filter"]["generic_mean"]))
+
+    def values(self) -> dict[str, Any]:
+        """Natural-unit values, keyed by `TUNABLE` names (floats / lists)."""
+        ex = lambda a: np.exp(np.asarray(a)).tolist()  # noqa: E731
+        return {"pixel_noise": float(np.exp(np.asarray(self.log_pixel_noise))), "obs_scale": ex(self.log_obs_scale),
+                "virtual_std": ex(self.log_virtual_std), "generic_std": ex(self.log_generic_std),
+                "generic_mean": np.asarray(self.generic_mean).tolist()}
+
+    def config_overrides(self) -> dict[str, dict[str, Any]]:
+        """The tuned values as config overrides (``load_config(overrides=...)``)."""
+        v = self.values()
+        return {"matching": {"pixel_noise_std_proc_px": v["pixel_noise"]},
+                "filter": {"virtual_std": v["virtual_std"], "generic_std": v["generic_std"],
+                           "generic_mean": v["generic_mean"]},
+                "tune": {"observation_scale": v["obs_scale"]}}
+
+
+_FIELD = {"pixel_noise": "log_pixel_noise", "obs_scale": "log_obs_scale", "virtual_std": "log_virtual_std",
+          "generic_std": "log_generic_std", "generic_mean": "generic_mean"}
+
+
+def field_name(name: str) -> str:
+    """The `NoiseParams` field of a tunable name (``"virtual_std"`` -> ``"log_virtual_std"``)."""
+    return _FIELD[name]
+
+
+# ------------------------------------------------------------------------------------------- the log
+class Segment(eqx.Module):
+    """``E`` scan steps of at most ``K`` rows: ``augment (E,)`` bool (append a frame first), then one stacked
+    update over the rows ``i, j (E, K)`` int, ``z (E, K, 4)``, ``cov (E, K, 4, 4)`` (the recorded covariance
+    of real rows, zeros elsewhere), ``virtual, mask, in_nll (E, K)`` bool. An all-masked step is a no-op."""
+
+    augment: jax.Array
+    i: jax.Array
+    j: jax.Array
+    z: jax.Array
+    cov: jax.Array
+    virtual: jax.Array
+    mask: jax.Array
+    in_nll: jax.Array
+
+
+class Correction(eqx.Module):
+    """A correction of the first ``n`` frames over real ``pairs (M, 2)`` with observations ``z (M, 4)``."""
+
+    pairs: jax.Array
+    z: jax.Array
+    n: int = eqx.field(static=True)
+    fixed: tuple[int, ...] = eqx.field(static=True)
+
+
+class ReplayLog(eqx.Module):
+    """A recorded run in fixed shapes: ``segments[s]`` is followed by ``corrections[s]`` (None: none).
+
+    ``last_event (F,)``: for frame k, the global event index after which its ONLINE estimate is read (the
+    last event before frame k+1 is augmented). ``capacity`` >= frames; ``width, height`` original px;
+    ``pixel_noise0``: the recording's ``matching.pixel_noise_std_proc_px``; ``corner_noise``,
+    ``lm``: the correction's settings.
+    """
+
+    segments: tuple[Segment, ...]
+    corrections: tuple[Correction | None, ...]
+    last_event: jax.Array
+    n_frames: int = eqx.field(static=True)
+    capacity: int = eqx.field(static=True)
+    width: float = eqx.field(static=True)
+    height: float = eqx.field(static=True)
+    pixel_noise0: float = eqx.field(static=True)
+    corner_noise: float = eqx.field(static=True)
+    lm: tuple[int, float, float] = eqx.field(static=True)
+
+
+def _rows(ev: dict) -> list[dict]:
+    i, j = list(ev["i"]), list(ev["j"])
+    k = len(i)
+    z = np.asarray(ev.get("z", [[1.0, 0.0, 0.0, 0.0]] * k), np.float64).reshape(k, 4)
+    virtual = list(ev.get("virtual", [False] * k))
+    covs = ev.get("cov")
+    rows = []
+    for r in range(k):
+        if virtual[r]:
+            cov = np.zeros((4, 4))
+        elif covs is not None:
+            cov = np.asarray(covs[r], np.float64).reshape(4, 4)
+        elif "points_i" in ev:
+            from ..features._covariance import similarity_covariance  # the front-end's own propagation
+
+            # The recording's sigma in original px is not in the event: points come with it only via "cov".
+            sigma = float(ev.get("sigma_orig_px", 1.0))
+            cov = similarity_covariance(np.asarray(ev["points_i"][r]), np.asarray(ev["points_j"][r]), z[r], sigma)
+        else:
+            raise InputError("event log: a real observation has neither 'cov' nor 'points_i'/'points_j'")
+        if not virtual[r] and not np.all(np.isfinite(cov)):
+            raise InputError(f"event log: observation ({i[r]}, {j[r]}) has a non-finite covariance")
+        rows.append({"i": int(i[r]), "j": int(j[r]), "z": z[r], "cov": cov, "virtual": bool(virtual[r])})
+    return rows
+
+
+def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *, max_rows: int | None = None,
+              capacity: int | None = None) -> ReplayLog:
+    """Fixed-shape `ReplayLog` from an event log (a list of dicts, ARCHITECTURE.md's format).
+
+    ``cfg``: the config of the recorded run (pixel noise it used, correction settings). ``max_rows`` /
+    ``capacity`` pad further (to share shapes, e.g. for ``vmap`` over surveys).
+    """
+    events = list(events)
+    parsed: list[tuple[str, Any]] = []
+    n_frames, K = 1, 1
+    seen: set[int] = {0}  # frames with information (frame 0 is known exactly)
+    real_z: dict[tuple[int, int], np.ndarray] = {}
+    for ev in events:
+        t = ev.get("type")
+        if t == "init":
+            continue  # frame 0: the identity with zero covariance (every replay starts there)
+        if t == "augment":
+            parsed.append(("augment", int(ev["frame"])))
+            n_frames = max(n_frames, int(ev["frame"]) + 1)
+        elif t == "update":
+            rows = _rows(ev)
+            if not rows:
+                continue
+            for r in rows:  # a row whose frames are both known already is informative; the first of a frame is not
+                r["in_nll"] = r["i"] in seen and r["j"] in seen
+                seen.update((r["i"], r["j"]))
+                if not r["virtual"]:
+                    real_z[(r["i"], r["j"])] = r["z"]
+            rows.sort(key=lambda r: r["in_nll"])  # stable: initialising rows first (see module docstring)
+            parsed.append(("update", rows))
+            K = max(K, len(rows))
+        elif t == "correction":
+            pairs = np.asarray(ev["pairs"], np.int64).reshape(-1, 2)
+            zs = [] if ev.get("z") is None else list(np.asarray(ev["z"], np.float64).reshape(-1, 4))
+            for a, b in (pairs if not zs else []):
+                if (int(a), int(b)) in real_z:
+                    zs.append(real_z[(int(a), int(b))])
+                elif (int(b), int(a)) in real_z:
+                    zs.append(np.asarray(geometry.inverse(jnp.asarray(real_z[(int(b), int(a))]))))
+                else:
+                    raise InputError(f"event log: correction pair ({a}, {b}) was never observed")
+            # The frames in use when it ran: the mapper's event says at which frame; else all seen so far.
+            n = int(ev["frame"]) + 1 if "frame" in ev else max(n_frames, max(seen) + 1)
+            parsed.append(("correction", (pairs, np.asarray(zs).reshape(-1, 4), n, tuple(int(f) for f in ev["fixed"]))))
+        else:
+            raise InputError(f"event log: unknown event type {t!r}")
+    K = max(K, int(max_rows or 0))
+    C = max(n_frames, int(capacity or 0))
+
+    # One scan step = an optional augmentation followed by one stacked update (every augmentation is followed
+    # by the frame's virtual or stacked update, so this halves the steps and needs no branch in the scan).
+    segments, corrections, current = [], [], []
+    global_index, last_event = 0, np.zeros(n_frames, np.int64)
+    newest = 0
+
+    def flush(corr):
+        nonlocal current
+        E = max(len(current), 1)
+        aug = np.zeros(E, bool)
+        ii, jj = np.zeros((E, K), np.int32), np.zeros((E, K), np.int32)
+        z = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (E, K, 1))
+        cov = np.zeros((E, K, 4, 4))
+        virt, mask, nll = (np.zeros((E, K), bool) for _ in range(3))
+        for e, step in enumerate(current):
+            aug[e] = step["augment"]
+            for r, row in enumerate(step["rows"]):
+                ii[e, r], jj[e, r], z[e, r], cov[e, r] = row["i"], row["j"], row["z"], row["cov"]
+                virt[e, r], mask[e, r], nll[e, r] = row["virtual"], True, row["in_nll"]
+        segments.append(Segment(*(jnp.asarray(a) for a in (aug, ii, jj, z, cov, virt, mask, nll))))
+        corrections.append(corr)
+        current = []
+
+    for t, payload in parsed:
+        if t == "correction":
+            pairs, zs, n, fixed = payload
+            flush(Correction(jnp.asarray(pairs, jnp.int32), jnp.asarray(zs), n, fixed))
+            global_index = sum(sg.augment.shape[0] for sg in segments)
+            continue
+        if t == "augment":
+            if payload > 0:
+                last_event[payload - 1] = global_index - 1
+            newest = payload
+            current.append({"augment": True, "rows": []})
+            global_index += 1
+        elif current and current[-1]["augment"] and not current[-1]["rows"]:
+            current[-1]["rows"] = payload
+        else:
+            current.append({"augment": False, "rows": payload})
+            global_index += 1
+    last_event[newest:] = global_index - 1
+    flush(None)
+    cc = cfg["correction"]
+    return ReplayLog(tuple(segments), tuple(corrections), jnp.asarray(np.maximum(last_event, 0)), n_frames, C,
+                     float(width), float(height), float(cfg["matching"]["pixel_noise_std_proc_px"]),
+                     float(cc["corner_noise_px"]), (int(cc["max_steps"]), float(cc["rtol"]), float(cc["atol"])))
+
+
+# ------------------------------------------------------------------------------------------- the replay
+class ReplayResult(eqx.Module):
+    """``mean (C, 4)`` the filter's trajectory at the end; ``online (F, 4)`` every frame's online estimate
+    (before the next frame arrived); ``nll ()`` summed innovation negative log-likelihood over ``nll_dims ()``
+    innovation components; ``state`` the final `FilterState`."""
+
+    mean: jax.Array
+    online: jax.Array
+    nll: jax.Array
+    nll_dims: jax.Array
+    state: estimator.FilterState
+
+
+def _observation_noise(p: NoiseParams, seg_cov, virtual, pixel_noise0):
+    scale = jnp.exp(2.0 * (p.log_pixel_noise - jnp.log(pixel_noise0)))
+    d = jnp.exp(p.log_obs_scale)
+    R_real = scale * seg_cov * d[:, None] * d[None, :]
+    R_virt = jnp.diag(jnp.exp(2.0 * p.log_virtual_std))
+    return jnp.where(virtual[..., None, None], R_virt, R_real)
+
+
+def _innovation_nll(state: estimator.FilterState, i, j, z, R, mask, in_nll):
+    """Negative log-likelihood terms of the stacked innovation, rows in order (see module docstring)."""
+    S, x = state.sqrt_cov, state.mean
+    K = i.shape[0]
+    xi, xj = x[i], x[j]
+    Ji, Jj = geometry.relative_jacobians(xi, xj)
+    m = mask[:, None, None]
+    Ji, Jj = jnp.where(m, Ji, 0.0), jnp.where(m, Jj, 0.0)
+    R = jnp.where(m, R, jnp.eye(4))
+    Sr = S.reshape(S.shape[0] // 4, 4, S.shape[1])
+    At = (jnp.einsum("kab,kbn->kan", Ji, Sr[i]) + jnp.einsum("kab,kbn->kan", Jj, Sr[j])).reshape(4 * K, -1)
+    Rb = (jnp.eye(K)[:, None, :, None] * R[:, :, None, :]).reshape(4 * K, 4 * K)
+    L = jnp.linalg.cholesky(At @ At.T + Rb)
+    y = jnp.where(mask[:, None], geometry.difference(z, geometry.relative(xi, xj)), 0.0).reshape(-1)
+    w = jax.scipy.linalg.solve_triangular(L, y, lower=True).reshape(K, 4)
+    logdiag = jnp.log(jnp.diagonal(L)).reshape(K, 4)
+    per_row = 0.5 * jnp.sum(w**2, -1) + jnp.sum(logdiag, -1) + 2.0 * math.log(2.0 * math.pi)
+    use = mask & in_nll
+    return jnp.sum(jnp.where(use, per_row, 0.0)), 4 * jnp.sum(use).astype(jnp.int32)
+
+
+def _augment_where(state: estimator.FilterState, flag, mean, std) -> estimator.FilterState:
+    """`estimator.augment` when ``flag``, else ``state`` (cheap: one 4x4 block and one row)."""
+    new = estimator.augment(state, mean, std)
+    return jax.tree.map(lambda a, b: jnp.where(flag, a, b), new, state)
+
+
+def _scan_segment(p: NoiseParams, log: ReplayLog, state, seg: Segment):
+    gen_std = jnp.exp(p.log_generic_std)
+
+    def step(state, ev):
+        augment, i, j, z, cov, virtual, mask, in_nll = ev
+        state = _augment_where(state, augment, p.generic_mean, gen_std)
+        R = _observation_noise(p, cov, virtual, log.pixel_noise0)
+        nll, dims = _innovation_nll(state, i, j, z, R, mask, in_nll)
+        state = estimator.update(state, i, j, z, R, mask)
+        newest = state.mean[jnp.maximum(state.count - 1, 0)]
+        return state, (newest, nll, dims)
+
+    xs = (seg.augment, seg.i, seg.j, seg.z, seg.cov, seg.virtual, seg.mask, seg.in_nll)
+    return lax.scan(step, state, xs)
+
+
+def _correct(log: ReplayLog, state: estimator.FilterState, corr: Correction) -> estimator.FilterState:
+    """The online correction: LM on the corner transfer error, first-order covariance, the new filter state."""
+    n, C = corr.n, log.capacity
+    max_steps, rtol, atol = log.lm
+    # The online mapper starts LM from its current means; the optimum (and so the implicit gradient) does not
+    # depend on the start, only the number of steps does.
+    params = corrected_params(state.mean[:n], corr.pairs, corr.z, log.width, log.height, fixed=corr.fixed,
+                              max_steps=max_steps, rtol=rtol, atol=atol)
+    params = params.at[:, 1].set(geometry.wrap_angle(params[:, 1]))
+    pts = geometry.corners(log.width, log.height)
+    x8 = jnp.concatenate([params[corr.pairs[:, 0]], params[corr.pairs[:, 1]]], -1)
+    J = jax.vmap(jax.jacfwd(lambda x, zz: pair_residuals(x[:4], x[4:], zz, pts)))(x8, corr.z)  # (M, 16, 8)
+    blocks = jnp.einsum("mri,mrj->mij", J, J)
+    idx = (4 * jnp.repeat(corr.pairs, 4, axis=1) + jnp.tile(jnp.arange(4), 2))  # (M, 8) state indices
+    N = jnp.zeros((4 * n, 4 * n)).at[idx[:, :, None], idx[:, None, :]].add(blocks)
+    free_mask = np.ones(n, bool)
+    free_mask[list(corr.fixed)] = False
+    free = np.flatnonzero(np.repeat(free_mask, 4))
+    cov_free = jnp.linalg.inv(N[np.ix_(free, free)])
+    cov_free = 0.5 * (cov_free + cov_free.T) * log.corner_noise**2
+    P = jnp.zeros((4 * C, 4 * C)).at[np.ix_(free, free)].set(cov_free)
+    mean = jnp.zeros((C, 4)).at[:n].set(params)
+    return estimator.FilterState(mean, estimator.psd_sqrt(P), jnp.asarray(n, jnp.int32))
+
+
+def _replay(p: NoiseParams, log: ReplayLog) -> ReplayResult:
+    state = estimator.init_filter(log.capacity)
+    newest_all, nll, dims = [], jnp.zeros(()), jnp.zeros((), jnp.int32)
+    for seg, corr in zip(log.segments, log.corrections):
+        state, (newest, n_e, d_e) = _scan_segment(p, log, state, seg)
+        newest_all.append(newest)
+        nll, dims = nll + jnp.sum(n_e), dims + jnp.sum(d_e)
+        if corr is not None:
+            state = _correct(log, state, corr)
+    online = jnp.concatenate(newest_all, 0)[log.last_event]
+    return ReplayResult(state.mean, online, nll, dims, state)
+
+
+@eqx.filter_jit
+def replay(p: NoiseParams, log: ReplayLog) -> ReplayResult:
+    """`ReplayResult` of the recorded run under noise ``p`` (`NoiseParams`); jit-compiled per log shape.
+
+    Differentiable in ``p`` (reverse mode through the scans, the square-root updates and the corrections'
+    implicit adjoint). ``jax.vmap(replay_fn, in_axes=(0, None))`` of `replay_fn` replays a batch of
+    parameter sets."""
+    return _replay(p, log)
+
+
+replay_fn = _replay

@@ -1,0 +1,273 @@
+"""The square-root EKF against a plain covariance EKF (Joseph form) and brute-force definitions."""
+
+import gapmap  # noqa: F401  (float64 before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gapmap import estimator as E
+from gapmap import geometry as _G
+
+
+class G:
+    """The geometry functions used by the reference filter, jit-compiled (eager dispatch is slow)."""
+
+    relative_jacobians = staticmethod(jax.jit(_G.relative_jacobians))
+    relative = staticmethod(jax.jit(_G.relative))
+    difference = staticmethod(jax.jit(_G.difference))
+    wrap_angle = staticmethod(jax.jit(_G.wrap_angle))
+    transform_points = staticmethod(_G.transform_points)
+    identity = staticmethod(_G.identity)
+
+GENERIC_MEAN = np.array([1.0, 0.0, 0.0, 0.0])
+GENERIC_STD = np.array([0.5, 1.0, 200.0, 200.0])
+VIRTUAL_STD = np.array([0.3, 0.5, 300.0, 300.0])
+
+
+class ReferenceEKF:
+    """Plain covariance EKF, update equations only, Joseph form, dense H: the definition the filter must meet."""
+
+    def __init__(self):
+        self.x = np.array([1.0, 0.0, 0.0, 0.0])
+        self.P = np.zeros((4, 4))
+
+    def augment(self, mean, std):
+        self.x = np.concatenate([self.x, mean])
+        n = self.P.shape[0]
+        P = np.zeros((n + 4, n + 4))
+        P[:n, :n] = self.P
+        P[n:, n:] = np.diag(np.asarray(std) ** 2)
+        self.P = P
+
+    def update(self, i, j, z, R, mask):
+        rows = [k for k in range(len(i)) if mask[k]]
+        if not rows:
+            return
+        n = self.x.size
+        H = np.zeros((4 * len(rows), n))
+        y = np.zeros(4 * len(rows))
+        Rb = np.zeros((4 * len(rows), 4 * len(rows)))
+        X = self.x.reshape(-1, 4)
+        for r, k in enumerate(rows):
+            Ji, Jj = (np.asarray(a) for a in G.relative_jacobians(jnp.asarray(X[i[k]]), jnp.asarray(X[j[k]])))
+            H[4 * r:4 * r + 4, 4 * i[k]:4 * i[k] + 4] += Ji
+            H[4 * r:4 * r + 4, 4 * j[k]:4 * j[k] + 4] += Jj
+            y[4 * r:4 * r + 4] = np.asarray(G.difference(jnp.asarray(z[k]), G.relative(X[i[k]], X[j[k]])))
+            Rb[4 * r:4 * r + 4, 4 * r:4 * r + 4] = R[k]
+        Sg = H @ self.P @ H.T + Rb
+        Kg = self.P @ H.T @ np.linalg.inv(Sg)
+        self.x = self.x + Kg @ y
+        self.x[1::4] = np.asarray(G.wrap_angle(self.x[1::4]))
+        IKH = np.eye(n) - Kg @ H
+        self.P = IKH @ self.P @ IKH.T + Kg @ Rb @ Kg.T
+
+
+def _random_obs(rng, X_true, n, K):
+    i = rng.integers(0, n - 1, size=K)
+    j = np.full(K, n - 1)
+    j[1:] = rng.integers(0, n, size=K - 1)
+    i = np.where(i == j, (j + 1) % n, i)
+    z = np.stack([np.asarray(G.relative(X_true[a], X_true[b])) for a, b in zip(i, j)])
+    sd = np.array([0.01, 0.01, 2.0, 2.0])
+    z = z + rng.standard_normal((K, 4)) * sd
+    A = rng.standard_normal((K, 4, 4)) * 0.3
+    R = np.einsum("kab,kcb->kac", A, A) * sd[None, :, None] * sd[None, None, :] + np.eye(4) * sd ** 2
+    mask = rng.random(K) < 0.7
+    return i, j, z, R, mask
+
+
+def _true_trajectory(rng, n):
+    X = np.zeros((n, 4))
+    X[:, 0] = 1.0 + 0.05 * rng.standard_normal(n)
+    X[:, 1] = rng.uniform(-np.pi, np.pi, n)
+    X[:, 2:] = rng.uniform(-300, 300, (n, 2))
+    X[0] = [1, 0, 0, 0]
+    return X
+
+
+def _check(state, ref, rtol=1e-7):
+    n = int(state.count)
+    assert n == ref.x.size // 4
+    np.testing.assert_allclose(np.asarray(state.mean[:n]).reshape(-1), ref.x, rtol=0, atol=1e-7 * (1 + np.abs(ref.x)).max())
+    P = np.asarray(E.covariance(state))
+    scale = np.sqrt(np.outer(np.diag(ref.P), np.diag(ref.P))) + 1e-300
+    assert np.all(np.abs(P - ref.P) <= rtol * scale + 1e-12), np.max(np.abs(P - ref.P) / (scale + 1e-12))
+    # symmetric PSD by construction (S S^T), and the unused slots stay empty
+    assert np.all(np.linalg.eigvalsh(ref.P + 0.0) > -1e-8 * np.abs(ref.P).max())
+    assert np.all(np.asarray(state.sqrt_cov[4 * n:]) == 0) and np.all(np.asarray(state.sqrt_cov[:, 4 * n:]) == 0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_sqrt_filter_matches_joseph_reference(seed):
+    rng = np.random.default_rng(seed)
+    X_true = _true_trajectory(rng, 12)
+    state, ref = E.init_filter(4), ReferenceEKF()
+    for n in range(2, 13):
+        state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
+        ref.augment(GENERIC_MEAN, GENERIC_STD)
+        if rng.random() < 0.3:  # a failed consecutive match: a virtual link
+            state = E.virtual_update(state, n - 2, n - 1, VIRTUAL_STD)
+            ref.update([n - 2], [n - 1], [G.identity()], [np.diag(VIRTUAL_STD ** 2)], [True])
+        else:
+            i, j, z, R, mask = _random_obs(rng, X_true, n, 3)
+            mask[0] = True
+            state = E.update(state, i, j, z, R, mask)
+            ref.update(i, j, z, R, mask)
+        _check(state, ref)
+    assert state.capacity == 16
+
+
+def test_masked_rows_have_no_effect():
+    rng = np.random.default_rng(3)
+    X_true = _true_trajectory(rng, 5)
+    state = E.init_filter(8)
+    for _ in range(4):
+        state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
+    i, j, z, R, mask = _random_obs(rng, X_true, 5, 4)
+    mask[:] = [True, False, True, False]
+    garbage_z = np.where(mask[:, None], z, 1e6)
+    a = E.update(jax.tree_util.tree_map(jnp.copy, state), i, j, garbage_z, R, mask)
+    b = E.update(jax.tree_util.tree_map(jnp.copy, state), i[mask], j[mask], z[mask], R[mask], mask[mask])
+    np.testing.assert_allclose(np.asarray(a.mean), np.asarray(b.mean), atol=1e-9)
+    np.testing.assert_allclose(np.asarray(E.covariance(a)), np.asarray(E.covariance(b)), atol=1e-9)
+    none = E.update(jax.tree_util.tree_map(jnp.copy, state), i, j, z, R, np.zeros(4, bool))
+    np.testing.assert_array_equal(np.asarray(none.mean), np.asarray(state.mean))
+    np.testing.assert_allclose(np.asarray(none.sqrt_cov), np.asarray(state.sqrt_cov), atol=0)
+
+
+def test_angle_innovation_is_wrapped():
+    state = E.augment(E.init_filter(2), [1.0, np.pi - 0.01, 0.0, 0.0], [0.1, 0.1, 10.0, 10.0])
+    z = np.array([[1.0, -np.pi + 0.01, 0.0, 0.0]])  # 0.02 rad away across the cut
+    state = E.update(state, [0], [1], z, np.diag([1e-2, 1e-2, 1.0, 1.0])[None] ** 2, [True])
+    th = float(state.mean[1, 1])
+    assert abs(abs(th) - np.pi) < 0.011 and -np.pi < th <= np.pi
+
+
+def _filled_state(rng, n=7, capacity=8):
+    X_true = _true_trajectory(rng, n)
+    state = E.init_filter(capacity)
+    for m in range(2, n + 1):
+        state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
+        i, j, z, R, mask = _random_obs(rng, X_true, m, 2)
+        mask[0] = True
+        state = E.update(state, i, j, z, R, mask)
+    return state
+
+
+def test_mutual_information_and_innovation_covs_brute_force():
+    rng = np.random.default_rng(5)
+    state = _filled_state(rng)
+    n, k = int(state.count), 6
+    P = np.asarray(E.covariance(state))
+    X = np.asarray(state.mean)
+    R = np.diag([1e-4, 1e-4, 4.0, 4.0])
+    others = np.array([0, 1, 3, 5, 2])
+    Sm = np.asarray(E.innovation_covs(state, k, others, R))
+    mi = np.asarray(E.mutual_information(state, k, others, R))
+    for m, o in enumerate(others):
+        H = np.zeros((4, 4 * n))
+        Ji, Jk = G.relative_jacobians(jnp.asarray(X[o]), jnp.asarray(X[k]))
+        H[:, 4 * o:4 * o + 4] += np.asarray(Ji)
+        H[:, 4 * k:4 * k + 4] += np.asarray(Jk)
+        S_ref = H @ P @ H.T + R
+        np.testing.assert_allclose(Sm[m], S_ref, rtol=1e-9, atol=1e-12)
+        assert mi[m] == pytest.approx(0.5 * np.log(np.linalg.det(S_ref) * np.linalg.det(np.linalg.inv(R))), rel=1e-9)
+    assert np.all(mi > 0)
+
+
+def test_centre_mahalanobis_brute_force():
+    rng = np.random.default_rng(6)
+    state = _filled_state(rng)
+    n, k, w, h = int(state.count), 4, 320.0, 240.0
+    P = np.asarray(E.covariance(state))
+    X = np.asarray(state.mean)
+    d2 = np.asarray(E.centre_mahalanobis(state, k, w, h))
+    c = np.array([(w - 1) / 2, (h - 1) / 2])
+
+    def centre(p):
+        return G.transform_points(p, jnp.asarray(c)[None])[0]
+
+    for m in range(n):
+        if m == k:
+            assert d2[m] == 0.0
+            continue
+        # d = c_m - c_k as a function of the full state; its covariance J P J^T
+        J = np.zeros((2, 4 * n))
+        J[:, 4 * m:4 * m + 4] += np.asarray(jax.jacfwd(centre)(jnp.asarray(X[m])))
+        J[:, 4 * k:4 * k + 4] -= np.asarray(jax.jacfwd(centre)(jnp.asarray(X[k])))
+        d = np.asarray(centre(X[m])) - np.asarray(centre(X[k]))
+        ref = d @ np.linalg.solve(J @ P @ J.T, d)
+        assert d2[m] == pytest.approx(ref, rel=1e-6)
+    assert np.all(np.isinf(d2[n:]))
+
+
+def test_marginal_covs_are_diagonal_blocks():
+    state = _filled_state(np.random.default_rng(7))
+    n = int(state.count)
+    P = np.asarray(E.covariance(state))
+    M = np.asarray(E.marginal_covs(state))
+    for m in range(n):
+        np.testing.assert_allclose(M[m], P[4 * m:4 * m + 4, 4 * m:4 * m + 4], rtol=1e-12, atol=1e-14)
+    assert np.all(M[0] == 0) and np.all(M[n:] == 0)
+
+
+def test_set_trajectory_semidefinite_and_roundtrip():
+    rng = np.random.default_rng(8)
+    n = 5
+    B = rng.standard_normal((4 * n, 4 * n - 6)) * np.tile([0.01, 0.02, 3.0, 3.0], n)[:, None]
+    P = B @ B.T
+    P[:4, :] = 0.0
+    P[:, :4] = 0.0  # frame 0 fixed; the rest rank deficient
+    mean = _true_trajectory(rng, n)
+    mean[2, 1] = 4.0  # wraps
+    state = E.set_trajectory(E.init_filter(4), mean, P)
+    assert state.capacity == 8 and int(state.count) == n
+    np.testing.assert_allclose(np.asarray(E.covariance(state)), P, atol=1e-9 * np.abs(P).max())
+    assert float(state.mean[2, 1]) == pytest.approx(4.0 - 2 * np.pi)
+    # the filter goes on from there
+    state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
+    state = E.update(state, [n - 1], [n], [G.relative(mean[n - 1], mean[n - 1])], np.eye(4)[None] * 1e-2, [True])
+    assert int(state.count) == n + 1 and np.all(np.isfinite(np.asarray(state.sqrt_cov)))
+
+
+def test_psd_sqrt_falls_back_on_indefinite_noise():
+    rng = np.random.default_rng(9)
+    V = np.linalg.qr(rng.standard_normal((6, 6)))[0]
+    w = np.array([1.0, 0.5, 0.2, 1e-3, 0.0, -1e-14])  # semidefinite up to round-off
+    P = (V * w) @ V.T
+    S = np.asarray(E.psd_sqrt(jnp.asarray(P)))
+    assert np.all(np.isfinite(S))
+    np.testing.assert_allclose(S @ S.T, P, atol=1e-9)
+
+
+def test_no_recompilation_within_a_capacity():
+    rng = np.random.default_rng(10)
+    X_true = _true_trajectory(rng, 40)
+    n_update, n_aug = E.update._cache_size(), E._ekf._augment._cache_size()
+    shapes = set()
+    state = E.init_filter(4)
+    for n in range(2, 41):
+        state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
+        i, j, z, R, mask = _random_obs(rng, X_true, n, 2)
+        state = E.update(state, i, j, z, R, mask)
+        shapes.add(state.capacity)
+    assert shapes == {4, 8, 16, 32, 64}
+    # at most one compilation per capacity (fewer when another test compiled that capacity already)
+    assert E.update._cache_size() - n_update <= len(shapes)
+    assert E._ekf._augment._cache_size() - n_aug <= len(shapes)
+    assert E.update._cache_size() >= len(shapes)
+
+
+def test_update_is_differentiable_in_the_noise():
+    """Gradient-based tuning of noise covariances needs d(mean)/d(R) through the filter."""
+    state = E.augment(E.init_filter(2), GENERIC_MEAN, GENERIC_STD)
+    z = jnp.asarray([[1.1, 0.1, 20.0, -10.0]])
+
+    def loss(log_sd):
+        R = jnp.diag(jnp.exp(2 * log_sd))[None]
+        st = E.update(state, jnp.asarray([0]), jnp.asarray([1]), z, R, jnp.asarray([True]))
+        return jnp.sum(st.mean[1, 2:])
+
+    g = jax.grad(loss)(jnp.log(jnp.asarray([0.01, 0.01, 50.0, 50.0])))
+    assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)[2:]).max() > 0

@@ -1,0 +1,174 @@
+"""The 4-DOF similarity group by its axioms (jaxlie style), Jacobians vs finite differences, frame overlap."""
+
+import gapmap  # noqa: F401  (float64 before jax)
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from gapmap import geometry as _G
+
+
+class _Jitted:
+    """The geometry functions, jit-compiled once per shape (eager op-by-op dispatch made the suite slow)."""
+
+    def __getattr__(self, name):
+        f = getattr(_G, name)
+        if name in ("corners", "centre", "grid_points", "identity"):
+            return f
+        static = (1, 2, 3) if name == "overlap_fraction" else ()
+        g = jax.jit(f, static_argnums=static)
+        setattr(self, name, g)
+        return g
+
+
+G = _Jitted()
+
+SETTINGS = settings(max_examples=50, deadline=None)
+
+params = st.tuples(
+    st.floats(0.3, 3.0), st.floats(-np.pi + 1e-6, np.pi), st.floats(-500.0, 500.0), st.floats(-500.0, 500.0)
+).map(lambda t: np.asarray(t, np.float64))
+
+
+def close(a, b, atol=1e-9):
+    """Parameters equal as group elements: angles compared on the circle."""
+    a, b = np.asarray(a), np.asarray(b)
+    d = np.asarray(G.difference(jnp.asarray(a), jnp.asarray(b)))
+    scale = np.maximum(1.0, np.abs(b))
+    return np.all(np.abs(d) <= atol * scale)
+
+
+@SETTINGS
+@given(params, params, params)
+def test_compose_associative(a, b, c):
+    assert close(G.compose(G.compose(a, b), c), G.compose(a, G.compose(b, c)))
+
+
+@SETTINGS
+@given(params)
+def test_identity_and_inverse(a):
+    e = G.identity()
+    assert close(G.compose(e, a), a) and close(G.compose(a, e), a)
+    assert close(G.compose(a, G.inverse(a)), e) and close(G.compose(G.inverse(a), a), e)
+    assert close(G.inverse(G.inverse(a)), a)
+
+
+@SETTINGS
+@given(params)
+def test_matrix_round_trip(a):
+    H = np.asarray(G.to_matrix(a))
+    assert close(G.from_matrix(H), a)
+    assert close(G.from_matrix(3.0 * H), a)  # homogeneous scale does not matter
+    s, t = a[0], a[1]
+    np.testing.assert_allclose(H[:2, :2], s * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]), atol=1e-12)
+    np.testing.assert_allclose(H[:, 2], [a[2], a[3], 1.0])
+    np.testing.assert_allclose(H[2, :2], 0.0)
+
+
+@SETTINGS
+@given(params, params)
+def test_compose_is_matrix_product_and_relative(a, b):
+    Ha, Hb = np.asarray(G.to_matrix(a)), np.asarray(G.to_matrix(b))
+    np.testing.assert_allclose(np.asarray(G.to_matrix(G.compose(a, b))), Ha @ Hb, rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(G.to_matrix(G.inverse(a))), np.linalg.inv(Ha), rtol=1e-10, atol=1e-8)
+    rel = G.relative(a, b)
+    np.testing.assert_allclose(np.asarray(G.to_matrix(rel)), np.linalg.inv(Ha) @ Hb, rtol=1e-10, atol=1e-8)
+    assert close(G.compose(a, rel), b)  # H_i iHj = H_j
+
+
+@SETTINGS
+@given(params, params, st.lists(st.tuples(st.floats(-300, 300), st.floats(-300, 300)), min_size=1, max_size=6))
+def test_transform_points(a, b, pts):
+    pts = np.asarray(pts, np.float64)
+    H = np.asarray(G.to_matrix(a))
+    ref = (H @ np.c_[pts, np.ones(len(pts))].T).T[:, :2]
+    np.testing.assert_allclose(np.asarray(G.transform_points(a, pts)), ref, rtol=1e-12, atol=1e-9)
+    # acting by a composition is acting twice
+    np.testing.assert_allclose(np.asarray(G.transform_points(G.compose(a, b), pts)),
+                               np.asarray(G.transform_points(a, G.transform_points(b, pts))), rtol=1e-10, atol=1e-8)
+
+
+@SETTINGS
+@given(st.floats(-1e3, 1e3))
+def test_wrap_angle_range(t):
+    w = float(G.wrap_angle(jnp.asarray(t)))
+    assert -np.pi < w <= np.pi
+    assert np.cos(w) == pytest.approx(np.cos(t), abs=1e-9) and np.sin(w) == pytest.approx(np.sin(t), abs=1e-9)
+
+
+def test_wrap_angle_boundaries_and_difference():
+    assert float(G.wrap_angle(jnp.asarray(np.pi))) == pytest.approx(np.pi)
+    assert float(G.wrap_angle(jnp.asarray(-np.pi))) == pytest.approx(np.pi)
+    d = np.asarray(G.difference(jnp.asarray([1.0, np.pi - 0.1, 0, 0]), jnp.asarray([1.0, -np.pi + 0.1, 0, 0])))
+    assert d[1] == pytest.approx(-0.2)
+
+
+def _fd_jacobians(a, b, h=1e-6):
+    """Central differences of `relative`, all 4 directions of both arguments in one batched call."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    ea = np.diag(h * np.maximum(1.0, np.abs(a)))
+    eb = np.diag(h * np.maximum(1.0, np.abs(b)))
+    A = np.concatenate([a + ea, a - ea, np.tile(a, (8, 1))])
+    B = np.concatenate([np.tile(b, (8, 1)), b + eb, b - eb])
+    r = G.relative(jnp.asarray(A), jnp.asarray(B))
+    Ja = np.asarray(G.difference(r[0:4], r[4:8])).T / (2 * np.diag(ea))[None, :]
+    Jb = np.asarray(G.difference(r[8:12], r[12:16])).T / (2 * np.diag(eb))[None, :]
+    return Ja, Jb
+
+
+@SETTINGS
+@given(params, params)
+def test_relative_jacobians_vs_finite_differences(a, b):
+    Ja, Jb = (np.asarray(J) for J in G.relative_jacobians(jnp.asarray(a), jnp.asarray(b)))
+    Fa, Fb = _fd_jacobians(a, b)
+    scale = 1.0 + np.abs(Fa).max() + np.abs(Fb).max()
+    np.testing.assert_allclose(Ja, Fa, atol=1e-6 * scale)
+    np.testing.assert_allclose(Jb, Fb, atol=1e-6 * scale)
+
+
+def test_relative_jacobians_batched():
+    rng = np.random.default_rng(0)
+    a = np.c_[rng.uniform(0.5, 2, 6), rng.uniform(-3, 3, 6), rng.uniform(-200, 200, (6, 2))]
+    b = np.c_[rng.uniform(0.5, 2, 6), rng.uniform(-3, 3, 6), rng.uniform(-200, 200, (6, 2))]
+    Ja, Jb = G.relative_jacobians(jnp.asarray(a), jnp.asarray(b))
+    assert Ja.shape == (6, 4, 4) and Jb.shape == (6, 4, 4)
+    for k in range(6):
+        Fa, Fb = _fd_jacobians(a[k], b[k])
+        np.testing.assert_allclose(np.asarray(Ja[k]), Fa, atol=1e-5)
+        np.testing.assert_allclose(np.asarray(Jb[k]), Fb, atol=1e-5)
+    # a (2, 3) batch as well
+    Ja2, _ = G.relative_jacobians(jnp.asarray(a).reshape(2, 3, 4), jnp.asarray(b).reshape(2, 3, 4))
+    np.testing.assert_allclose(np.asarray(Ja2).reshape(6, 4, 4), np.asarray(Ja), atol=1e-12)
+
+
+def test_frame_points():
+    np.testing.assert_allclose(np.asarray(G.corners(256, 192)), [[0, 0], [255, 0], [255, 191], [0, 191]])
+    np.testing.assert_allclose(np.asarray(G.centre(256, 192)), [127.5, 95.5])
+    g = np.asarray(G.grid_points(256, 192, 5))
+    assert g.shape == (25, 2) and g.min(0).tolist() == [0, 0] and g.max(0).tolist() == [255, 191]
+
+
+def test_overlap_fraction_sanity():
+    w, h = 256.0, 192.0
+    assert float(G.overlap_fraction(G.identity(), w, h)) == 1.0
+    assert float(G.overlap_fraction(jnp.asarray([1.0, 0.0, 5000.0, 0.0]), w, h)) == 0.0
+    half = float(G.overlap_fraction(jnp.asarray([1.0, 0.0, (w - 1) / 2 + 1.0, 0.0]), w, h, n=40))
+    assert half == pytest.approx(0.5, abs=0.05)
+    # a shift to the other side overlaps as much; a batch gives a batch
+    both = np.asarray(G.overlap_fraction(jnp.asarray([[1.0, 0.0, 64.0, 0.0], [1.0, 0.0, -64.0, 0.0]]), w, h, n=40))
+    assert both.shape == (2,) and both[0] == pytest.approx(both[1]) and 0.6 < both[0] < 0.85
+    # rotating by pi about the frame centre keeps the frame in place
+    c = np.array([(w - 1) / 2, (h - 1) / 2])
+    p = np.asarray(G.compose(G.compose(jnp.asarray([1.0, 0.0, *c]), jnp.asarray([1.0, np.pi, 0.0, 0.0])),
+                             jnp.asarray([1.0, 0.0, *(-c)])))
+    assert float(G.overlap_fraction(jnp.asarray(p), w, h)) == pytest.approx(1.0)
+
+
+@SETTINGS
+@given(params)
+def test_overlap_fraction_in_unit_interval(a):
+    f = float(G.overlap_fraction(jnp.asarray(a), 256.0, 192.0))
+    assert 0.0 <= f <= 1.0

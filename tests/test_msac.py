@@ -1,0 +1,105 @@
+"""MSAC similarity, least-squares refit and first-order covariance (synthetic correspondences, seeded)."""
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+import gapmap  # noqa: F401
+from gapmap.features import fit_similarity_lstsq, fit_similarity_msac, similarity_covariance
+
+
+def _apply(p, pts):
+    s, t, tx, ty = p
+    R = s * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])
+    return pts @ R.T + np.array([tx, ty])
+
+
+def _err(est, true):
+    e = np.asarray(est) - np.asarray(true)
+    e[1] = (e[1] + np.pi) % (2 * np.pi) - np.pi
+    return e
+
+
+def _scene(rng, n=80, outlier_frac=0.0, sigma=0.0, p=None):
+    p = np.array([1.08, 0.3, 25.0, -14.0]) if p is None else p
+    pj = rng.uniform([0, 0], [256, 192], (n, 2))
+    pi = _apply(p, pj)
+    n_out = int(outlier_frac * n)
+    pi[:n_out] = rng.uniform([0, 0], [256, 192], (n_out, 2))
+    pi = pi + rng.normal(0, sigma, pi.shape)
+    pj = pj + rng.normal(0, sigma, pj.shape)
+    return p, pi, pj, np.arange(n) >= n_out
+
+
+def test_lstsq_exact_and_direction():
+    rng = np.random.default_rng(1)
+    p, pi, pj, _ = _scene(rng)
+    est = fit_similarity_lstsq(pi, pj)
+    np.testing.assert_allclose(est, p, atol=1e-9)
+    # x_i = H x_j: swapping the roles gives the inverse, not the same motion
+    inv = fit_similarity_lstsq(pj, pi)
+    np.testing.assert_allclose(_apply(inv, _apply(p, pj)), pj, atol=1e-8)
+    assert np.all(np.isnan(fit_similarity_lstsq(np.ones((3, 2)), np.ones((3, 2)))))
+
+
+def test_msac_rejects_outliers_and_finds_inliers():
+    rng = np.random.default_rng(2)
+    p, pi, pj, inl = _scene(rng, n=120, outlier_frac=0.5, sigma=0.3)
+    est, mask = fit_similarity_msac(pi, pj, threshold=2.0, iterations=500, rng=np.random.default_rng(0))
+    assert np.abs(_err(est, p)[2:]).max() < 0.5 and abs(est[0] - p[0]) < 0.01 and abs(_err(est, p)[1]) < 0.01
+    assert mask[inl].mean() > 0.95 and not mask[~inl].any()
+
+
+def test_msac_deterministic_for_seed_and_degenerate_inputs():
+    rng = np.random.default_rng(3)
+    _, pi, pj, _ = _scene(rng, n=60, outlier_frac=0.6, sigma=0.5)
+    a = fit_similarity_msac(pi, pj, 2.0, 200, 7)
+    b = fit_similarity_msac(pi, pj, 2.0, 200, np.random.default_rng(7))
+    np.testing.assert_array_equal(a[0], b[0])
+    np.testing.assert_array_equal(a[1], b[1])
+    p, m = fit_similarity_msac(pi[:1], pj[:1], 2.0, 100, 0)
+    assert np.all(np.isnan(p)) and m.shape == (1,) and not m.any()
+    p, m = fit_similarity_msac(np.ones((5, 2)), np.ones((5, 2)), 2.0, 100, 0)  # all samples degenerate
+    assert np.all(np.isnan(p)) and not m.any()
+
+
+def _lstsq_jacobian(pi, pj, eps=1e-6):
+    """Central finite differences of the LS fit w.r.t. all 4K point coordinates -> (4, 4K)."""
+    x = np.concatenate([pi.ravel(), pj.ravel()])
+    K = len(pi)
+    cols = []
+    for k in range(x.size):
+        d = np.zeros_like(x)
+        d[k] = eps
+        f = [fit_similarity_lstsq((x + s * d)[: 2 * K].reshape(K, 2), (x + s * d)[2 * K:].reshape(K, 2))
+             for s in (1, -1)]
+        cols.append(_err(f[0], f[1]) / (2 * eps))
+    return np.stack(cols, 1)
+
+
+def test_covariance_matches_finite_difference_propagation():
+    rng = np.random.default_rng(4)
+    p, pi, pj, _ = _scene(rng, n=25, sigma=0.0, p=np.array([0.9, -1.2, 40.0, 5.0]))
+    sigma = 0.7
+    J = _lstsq_jacobian(pi, pj)
+    np.testing.assert_allclose(similarity_covariance(pi, pj, p, sigma), sigma**2 * J @ J.T, rtol=1e-5, atol=1e-7)
+
+
+@pytest.mark.parametrize("robust", [False, True])
+def test_covariance_is_consistent_nees(robust):
+    """NEES over seeded trials: mean ~ 4 (4 dof) and ~95 % below the chi2_4 95 % quantile."""
+    rng = np.random.default_rng(5)
+    sigma, nees = 0.8, []
+    for trial in range(400):
+        p_true = np.array([rng.uniform(0.8, 1.25), rng.uniform(-np.pi, np.pi), *rng.uniform(-60, 60, 2)])
+        p, pi, pj, _ = _scene(rng, n=40, outlier_frac=0.3 if robust else 0.0, sigma=sigma, p=p_true)
+        if robust:
+            est, mask = fit_similarity_msac(pi, pj, 3.0 * sigma * 2.0, 300, trial)
+        else:
+            est, mask = fit_similarity_lstsq(pi, pj), np.ones(len(pi), bool)
+        P = similarity_covariance(pi[mask], pj[mask], est, sigma)
+        e = _err(est, p)
+        nees.append(e @ np.linalg.solve(P, e))
+    nees = np.array(nees)
+    assert 3.5 < nees.mean() < 4.5
+    assert 0.91 < np.mean(nees < chi2.ppf(0.95, 4)) < 0.985

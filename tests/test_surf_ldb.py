@@ -1,0 +1,277 @@
+"""SURF fast-Hessian + LDB (gapmap/features/_surf_ldb.py, _fast_hessian.py, _ldb.py)."""
+
+import cv2
+import numpy as np
+import pytest
+from conftest import SEABED_PAIR, SPARUS_VIDEO
+
+import gapmap
+from gapmap.features._fast_hessian import box_sums_at, fast_hessian, hessian_responses, integral_image
+from gapmap.features._ldb import bit_layout, cell_means, full_bit_count, ldb_describe, patch_channels
+from gapmap.features._surf_ldb import SurfLdbDetector
+
+FRONTEND = gapmap.default_config()["frontend"]
+CLAHE = cv2.createCLAHE(clipLimit=FRONTEND["clahe_clip"], tileGridSize=(FRONTEND["clahe_tiles"],) * 2)
+
+
+def _processing(gray, size):
+    """The extractor's processing frame: INTER_AREA downscale, then CLAHE."""
+    return CLAHE.apply(cv2.resize(gray, size, interpolation=cv2.INTER_AREA))
+
+
+@pytest.fixture(scope="module")
+def sparus_frames():
+    cap = cv2.VideoCapture(str(SPARUS_VIDEO))
+    frames = []
+    while len(frames) < 6:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(_processing(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY), (256, 192)))
+    cap.release()
+    assert len(frames) == 6, "could not read the sparus video"
+    return frames
+
+
+@pytest.fixture(scope="module")
+def seabed_pair():
+    return [_processing(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), (256, 144)) for p in SEABED_PAIR]
+
+
+@pytest.fixture(scope="module")
+def detector():
+    return SurfLdbDetector(FRONTEND)
+
+
+def _ratio_matches(da, db, ratio=0.8):
+    pairs = cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(da, db, k=2)
+    return [(m.queryIdx, m.trainIdx) for m, n in (p for p in pairs if len(p) == 2) if m.distance < ratio * n.distance]
+
+
+def _similarity_fit(ka, kb, matches):
+    """RANSAC similarity mapping a's keypoints to b's -> (2x3 matrix, inlier count)."""
+    pa = np.float32([ka[i] for i, _ in matches])
+    pb = np.float32([kb[j] for _, j in matches])
+    m, inl = cv2.estimateAffinePartial2D(pa, pb, method=cv2.RANSAC, ransacReprojThreshold=2.0, maxIters=2000,
+                                         confidence=0.999, refineIters=10)
+    return m, int(inl.sum()) if inl is not None else 0
+
+
+def _hamming(a, b):
+    return np.unpackbits(a ^ b, axis=-1).sum(-1)
+
+
+# ---------------------------------------------------------------- LDB
+
+
+def test_ldb_bits_are_deterministic_with_documented_count(sparus_frames, detector):
+    assert full_bit_count((2, 3, 4, 5)) == 18 + 108 + 360 + 900 == 1386
+    assert full_bit_count((2, 3, 4)) == 486
+    k1, d1 = detector.detect_and_describe(sparus_frames[0])
+    k2, d2 = SurfLdbDetector(FRONTEND).detect_and_describe(sparus_frames[0].copy())
+    assert d1.dtype == np.uint8 and d1.shape == (len(k1), FRONTEND["ldb_bits"] // 8) == (len(k1), 32)
+    np.testing.assert_array_equal(k1, k2)
+    np.testing.assert_array_equal(d1, d2)
+    # the bits are not degenerate: each is set for a fair share of keypoints
+    frac = np.unpackbits(d1, axis=1).mean(0)
+    assert 0.2 < frac.mean() < 0.8 and (frac > 0).mean() > 0.9
+    # all bits: 1386 -> 174 bytes; another seed picks another subset
+    full = SurfLdbDetector({**FRONTEND, "ldb_bits": 0})
+    assert full.detect_and_describe(sparus_frames[0])[1].shape == (len(k1), 174)
+    a, b = bit_layout((2, 3, 4, 5), 24, 256, 0), bit_layout((2, 3, 4, 5), 24, 256, 1)
+    assert len(a[1]) == 256 and not (np.array_equal(a[2], b[2]) and np.array_equal(a[3], b[3]))
+
+
+def test_cell_means_and_gradients_match_direct_computation():
+    rng = np.random.default_rng(1)
+    patches = rng.uniform(0, 255, size=(7, 26, 26)).astype(np.float32)
+    ch = patch_channels(patches)  # (P, P, K, 3)
+    p = patches.astype(np.float64)
+    direct_dx = (p[:, 1:-1, 2:] - p[:, 1:-1, :-2]) / 2
+    direct_dy = (p[:, 2:, 1:-1] - p[:, :-2, 1:-1]) / 2
+    np.testing.assert_allclose(ch[..., 0].transpose(2, 0, 1), p[:, 1:-1, 1:-1])
+    np.testing.assert_allclose(ch[..., 1].transpose(2, 0, 1), direct_dx)
+    np.testing.assert_allclose(ch[..., 2].transpose(2, 0, 1), direct_dy)
+    bounds = bit_layout((2, 3, 4, 5), 24, 256, 0)[0]
+    means = cell_means(ch, bounds)  # (K, 3, C)
+    assert means.shape == (7, 3, 4 + 9 + 16 + 25)
+    for c, (r0, r1, c0, c1) in enumerate(bounds):
+        for q, img in enumerate((p[:, 1:-1, 1:-1], direct_dx, direct_dy)):
+            np.testing.assert_allclose(means[:, q, c], img[:, r0:r1, c0:c1].mean(axis=(1, 2)), rtol=1e-10, atol=1e-9)
+    # the cells of each level tile the patch
+    for n, start in ((2, 0), (3, 4), (4, 13), (5, 29)):
+        cells = bounds[start: start + n * n]
+        assert ((cells[:, 1] - cells[:, 0]) * (cells[:, 3] - cells[:, 2])).sum() == 24 * 24
+
+
+def test_integral_box_sums_and_hessian_box_filters_match_direct():
+    rng = np.random.default_rng(2)
+    img = rng.uniform(0, 255, size=(60, 70)).astype(np.float32)
+    ii = integral_image(img)
+    x0, y0, x1, y1 = np.array([3, 0, 10]), np.array([5, 2, 0]), np.array([9, 70, 11]), np.array([40, 3, 60])
+    np.testing.assert_allclose(box_sums_at(ii, x0, y0, x1, y1),
+                               [img[a:b, c:d].astype(np.float64).sum() for c, a, d, b in zip(x0, y0, x1, y1)], rtol=1e-9)
+    for side in (9, 15, 21):
+        lobe, half = side // 3, side // 2
+        kyy = np.zeros((side, side))
+        kyy[:, half - (lobe - 1): half + lobe] = 1.0
+        kyy[lobe: 2 * lobe, half - (lobe - 1): half + lobe] = -2.0
+        kxy = np.zeros((side, side))
+        kxy[half - lobe: half, half - lobe: half] = 1
+        kxy[half + 1: half + 1 + lobe, half + 1: half + 1 + lobe] = 1
+        kxy[half - lobe: half, half + 1: half + 1 + lobe] = -1
+        kxy[half + 1: half + 1 + lobe, half - lobe: half] = -1
+        dxx, dyy, dxy = hessian_responses(img, side)
+        inner = (slice(half, -half), slice(half, -half))
+        for got, kern in ((dyy, kyy), (dxx, kyy.T), (dxy, kxy)):
+            want = cv2.filter2D(img.astype(np.float64), -1, kern, borderType=cv2.BORDER_CONSTANT) / side**2
+            np.testing.assert_allclose(got[inner], want[inner], rtol=1e-4, atol=1e-3)
+
+
+# ---------------------------------------------------------------- fast-Hessian
+
+
+def test_fast_hessian_finds_blob_centres_at_proportional_scales():
+    yy, xx = np.mgrid[0:192, 0:256].astype(np.float64)
+    blobs = [(60.3, 55.7, 2.5), (190.6, 60.2, 3.5), (62.1, 134.4, 5.0), (188.8, 128.9, 7.0)]
+    img = np.full((192, 256), 90.0)
+    for cx, cy, s in blobs:
+        img += 130 * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2) / (2 * s * s))
+    det = fast_hessian(img.astype(np.float32), threshold=50.0)
+    ratios = []
+    for cx, cy, s in blobs:
+        dist = np.hypot(det["xy"][:, 0] - cx, det["xy"][:, 1] - cy)
+        i = int(np.argmin(dist))
+        assert dist[i] < 0.5, (cx, cy, s, det["xy"][i])
+        assert det["laplacian"][i] == -1  # bright blob: negative trace
+        ratios.append(det["sigma"][i] / s)
+    # the box-filter scale (1.2 L / 9) lands at a fixed fraction of the blob's sigma: scale-covariant
+    assert 0.6 < min(ratios) and max(ratios) < 0.95 and max(ratios) / min(ratios) < 1.2, ratios
+    # the four blobs are the four strongest responses; a flat image gives nothing
+    assert np.all(np.min(np.hypot(*(det["xy"][:4, None, :] - np.array(blobs)[None, :, :2]).transpose(2, 0, 1)),
+                         axis=1) < 0.5)
+    assert len(fast_hessian(np.full((192, 256), 90.0, np.float32), threshold=1.0)["xy"]) == 0
+
+
+# ---------------------------------------------------------------- rotation
+
+
+def _rotated_pair(gray, angle_deg):
+    """A square crop of ``gray`` and its rotation about the centre -> (crop, rotated, 2x3 map crop -> rotated)."""
+    h, w = gray.shape
+    s = min(h, w)
+    crop = np.ascontiguousarray(gray[(h - s) // 2:(h - s) // 2 + s, (w - s) // 2:(w - s) // 2 + s])
+    if angle_deg == 90:
+        # np.rot90: out[i, j] = crop[j, s - 1 - i], i.e. (x, y) -> (y, s - 1 - x)
+        return crop, np.ascontiguousarray(np.rot90(crop)), np.array([[0.0, 1, 0], [-1, 0, s - 1]])
+    m = cv2.getRotationMatrix2D(((s - 1) / 2, (s - 1) / 2), angle_deg, 1.0)
+    return crop, cv2.warpAffine(crop, m, (s, s), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT), m
+
+
+@pytest.fixture(scope="module")
+def texture():
+    """A full-resolution sparus frame, CLAHE'd (rotating it needs no downscale)."""
+    cap = cv2.VideoCapture(str(SPARUS_VIDEO))
+    ok, frame = cap.read()
+    cap.release()
+    assert ok
+    return CLAHE.apply(cv2.cvtColor(frame, cv2.COLOR_BGR2GRAY))
+
+
+@pytest.mark.parametrize("angle_deg", [90, 37])
+def test_ldb_descriptor_follows_rotation(texture, detector, angle_deg):
+    crop, rot, m = _rotated_pair(texture, angle_deg)
+    out = detector.detect_and_describe_full(crop)
+    s = crop.shape[0]
+    keep = np.hypot(*(out["keypoints"] - (s - 1) / 2).T) < 0.3 * s   # away from the rotated-in corners
+    xy, sig, ang = out["keypoints"][keep], out["sigma"][keep], out["orientation"][keep]
+    assert len(xy) >= 30
+    alpha = np.arctan2(m[1, 0], m[0, 0])
+    xy_r = xy @ m[:, :2].T + m[:, 2]
+    kw = dict(levels=detector.levels, n_bits=detector.n_bits, seed=detector.seed,
+              patch_sigmas=detector.patch_sigmas, patch_samples=detector.patch_samples)
+    d0 = ldb_describe(crop, xy, sig, ang, **kw)
+    d1 = ldb_describe(rot, xy_r, sig, ang + alpha, **kw)
+    same = _hamming(d0, d1)
+    rng = np.random.default_rng(3)
+    random = _hamming(d0, d1[rng.permutation(len(d1))])
+    assert np.median(same) < 0.15 * np.median(random), (np.median(same), np.median(random))
+    # without turning the patch, the rotated descriptor is no better than chance
+    unturned = _hamming(d0, ldb_describe(rot, xy_r, sig, ang, **kw))
+    assert np.median(unturned) > 2 * np.median(same)
+
+
+@pytest.mark.parametrize("angle_deg", [90, 37])
+def test_detector_orientation_shifts_by_rotation_and_matches(texture, detector, angle_deg):
+    crop, rot, m = _rotated_pair(texture, angle_deg)
+    a, b = detector.detect_and_describe_full(crop), detector.detect_and_describe_full(rot)
+    alpha = np.arctan2(m[1, 0], m[0, 0])
+    xy_r = a["keypoints"] @ m[:, :2].T + m[:, 2]
+    dist = np.hypot(*(xy_r[:, None, :] - b["keypoints"][None, :, :]).transpose(2, 0, 1))
+    j = np.argmin(dist, axis=1)
+    ok = (dist[np.arange(len(j)), j] < 1.0) & (np.abs(np.log(b["sigma"][j] / a["sigma"])) < 0.15)
+    assert ok.sum() >= 40  # repeatable keypoints under rotation
+    err = np.angle(np.exp(1j * (b["orientation"][j[ok]] - a["orientation"][ok] - alpha)))
+    assert np.median(np.abs(err)) < np.radians(8) and np.mean(np.abs(err) < np.radians(20)) > 0.7
+    # the whole pipeline: ratio matches + similarity recover the rotation
+    matches = _ratio_matches(a["descriptors"], b["descriptors"])
+    fit, inliers = _similarity_fit(a["keypoints"], b["keypoints"], matches)
+    assert inliers >= 40
+    assert abs(np.angle(np.exp(1j * (np.arctan2(fit[1, 0], fit[0, 0]) - alpha)))) < np.radians(1)
+
+
+# ---------------------------------------------------------------- real frames
+
+
+def test_keypoint_counts_on_real_frames(sparus_frames, seabed_pair, detector):
+    for img in sparus_frames + seabed_pair:
+        out = detector.detect_and_describe_full(img)
+        k = len(out["keypoints"])
+        assert 120 <= k <= FRONTEND["max_features"], k
+        assert np.all(np.diff(out["response"]) <= 0)  # strongest first
+        h, w = img.shape
+        assert np.all((out["keypoints"] >= 0) & (out["keypoints"] <= [w - 1, h - 1]))
+
+
+def test_consecutive_sparus_frames_register(sparus_frames, detector):
+    feats = [detector.detect_and_describe(f) for f in sparus_frames]
+    for (ka, da), (kb, db) in zip(feats[:-1], feats[1:]):
+        matches = _ratio_matches(da, db)
+        fit, inliers = _similarity_fit(ka, kb, matches)
+        assert inliers >= 60 and inliers >= 0.6 * len(matches), (inliers, len(matches))
+        assert abs(np.hypot(fit[0, 0], fit[1, 0]) - 1) < 0.05  # AUV at constant altitude
+
+
+def test_seabed_pair_registers(seabed_pair, detector):
+    (ka, da), (kb, db) = (detector.detect_and_describe(img) for img in seabed_pair)
+    matches = _ratio_matches(da, db)
+    fit, inliers = _similarity_fit(ka, kb, matches)
+    assert inliers >= 60 and inliers >= 0.6 * len(matches), (inliers, len(matches))
+    assert abs(np.hypot(fit[0, 0], fit[1, 0]) - 1) < 0.1
+    # and a pair that does not overlap (frame vs. a shuffled-block version) finds no consistent motion
+    rng = np.random.default_rng(4)
+    blocks = seabed_pair[1][:144, :256].reshape(4, 36, 8, 32).transpose(0, 2, 1, 3).reshape(32, 36, 32)
+    shuffled = blocks[rng.permutation(32)].reshape(4, 8, 36, 32).transpose(0, 2, 1, 3).reshape(144, 256)
+    kc, dc = detector.detect_and_describe(np.ascontiguousarray(shuffled))
+    bad = _ratio_matches(da, dc)
+    assert len(bad) < 3 or _similarity_fit(ka, kc, bad)[1] < 20
+
+
+# ---------------------------------------------------------------- edges
+
+
+def test_empty_results_and_bad_input():
+    det = SurfLdbDetector(FRONTEND)
+    for img in (np.full((192, 256), 128, np.uint8), np.zeros((20, 20), np.uint8)):
+        k, d = det.detect_and_describe(img)
+        assert k.shape == (0, 2) and k.dtype == np.float64 and d.shape == (0, 32) and d.dtype == np.uint8
+    capped = SurfLdbDetector({**FRONTEND, "max_features": 10})
+    rng = np.random.default_rng(5)
+    noise = cv2.GaussianBlur(rng.uniform(0, 255, (192, 256)).astype(np.uint8), (0, 0), 2)
+    assert len(capped.detect_and_describe(noise)[0]) == 10
+    with pytest.raises(gapmap.InputError):
+        det.detect_and_describe(np.zeros((10, 10, 3), np.uint8))
+    for bad in ({"ldb_bits": 100}, {"ldb_bits": 2000}, {"ldb_levels": [1, 2]}, {"surf_octaves": 0},
+                {"surf_hessian_threshold": -1.0}):
+        with pytest.raises(gapmap.ConfigError):
+            SurfLdbDetector({**FRONTEND, **bad})
