@@ -26,7 +26,7 @@ import jax.numpy as jnp  # noqa: E402
 
 from gapmap.estimator._correction import correct_trajectory  # noqa: E402
 from gapmap.geometry import (  # noqa: E402
-    compose, corners, identity, inverse, overlap_fraction, relative, transform_points,
+    compose, corners, from_matrix, identity, inverse, overlap_fraction, relative, to_matrix, transform_points,
 )
 
 W, H = 256, 192
@@ -67,10 +67,13 @@ def lawnmower(n: int, m: int, seed: int = 0, noise=(0.002, 0.002, 0.5, 0.5), vir
     zc = np.asarray(relative(jnp.asarray(truth[:-1]), jnp.asarray(truth[1:])))
     zc = zc + rng.standard_normal(zc.shape) * np.asarray(noise)
     zc[broken] = np.asarray(identity())
-    init = np.zeros((n, 4))
-    init[0] = np.asarray(identity())
-    for a in range(1, n):
-        init[a] = np.asarray(compose(jnp.asarray(init[a - 1]), jnp.asarray(zc[a - 1])))
+    mats_zc = np.asarray(to_matrix(jnp.asarray(zc)))
+    # Chain in numpy (eager JAX per frame would dispatch/compile op by op).
+    Hs = [np.eye(3)]
+    for a in range(n - 1):
+        Hs.append(Hs[-1] @ mats_zc[a])
+    Hs = np.stack(Hs)
+    init = np.asarray(from_matrix(jnp.asarray(Hs)))
     return truth, pairs, z, init
 
 

@@ -85,7 +85,8 @@ def bench(name: str, frames: list[np.ndarray], det: SurfLdbDetector, repeats: in
     pairs = [pair_inliers(a, b) for a, b in zip(feats[:-1], feats[1:])]
     ms = 1e3 * np.asarray(totals)
     print(f"{name}: {len(frames)} frames {frames[0].shape[1]}x{frames[0].shape[0]}, load avg {os.getloadavg()[0]:.1f}")
-    print(f"  detect+describe ms/frame: median {np.median(ms):.1f}, p90 {np.percentile(ms, 90):.1f}, min {ms.min():.1f}")
+    print(f"  detect+describe ms/frame: median {np.median(ms):.1f}, p90 {np.percentile(ms, 90):.1f}, "
+          f"min {ms.min():.1f}")
     print("  stages (median ms): " + ", ".join(f"{k} {1e3 * np.median(v):.1f}" for k, v in stages.items()))
     print(f"  keypoints: min {min(counts)}, median {int(np.median(counts))}, max {max(counts)} "
           f"(max_features {det.max_features}, {det.descriptor_bits} bits)")

@@ -52,9 +52,10 @@ def _coerce(key: str, value: Any, like: Any) -> Any:
                 value = json.loads(value)
             except json.JSONDecodeError:
                 raise ConfigError(f"{key} must be a list like [1, 2], got {value!r}") from None
-        if not isinstance(value, list) or len(value) != len(like):
-            raise ConfigError(f"{key} must be a list of {len(like)} values, got {value!r}")
-        return [_coerce(key, v, l) for v, l in zip(value, like)]
+        if not isinstance(value, list) or not value:
+            raise ConfigError(f"{key} must be a non-empty list like {like!r}, got {value!r}")
+        # Element types follow the default's; the length is checked by the module that uses the key.
+        return [_coerce(key, v, like[min(k, len(like) - 1)]) for k, v in enumerate(value)]
     if isinstance(like, str):
         if not isinstance(value, str):
             raise ConfigError(f"{key} must be text, got {value!r}")

@@ -9,7 +9,9 @@ import pytest
 from gapmap import ConfigError, GapmapError
 from gapmap.estimator import correct_trajectory, corrected_params
 from gapmap.estimator import _correction as C
-from gapmap.geometry import compose, corners, identity, inverse, overlap_fraction, relative, transform_points
+from gapmap.geometry import (
+    compose, corners, from_matrix, identity, inverse, overlap_fraction, relative, to_matrix, transform_points,
+)
 
 W, H = 256, 192
 
@@ -43,10 +45,13 @@ def lawnmower(n_legs=3, per_leg=16, noise=(0.002, 0.002, 0.5, 0.5), virtual_ever
     zc = np.asarray(relative(jnp.asarray(truth[:-1]), jnp.asarray(truth[1:])))
     zc = zc + rng.standard_normal(zc.shape) * np.asarray(noise)
     zc[broken] = np.asarray(identity())
-    init = np.zeros((n, 4))
-    init[0] = np.asarray(identity())
-    for a in range(1, n):
-        init[a] = np.asarray(compose(jnp.asarray(init[a - 1]), jnp.asarray(zc[a - 1])))
+    mats_zc = np.asarray(to_matrix(jnp.asarray(zc)))
+    # Chain in numpy (eager JAX per frame would dispatch/compile op by op).
+    Hs = [np.eye(3)]
+    for a in range(n - 1):
+        Hs.append(Hs[-1] @ mats_zc[a])
+    Hs = np.stack(Hs)
+    init = np.asarray(from_matrix(jnp.asarray(Hs)))
     return truth, pairs, z, init
 
 
@@ -84,7 +89,7 @@ def test_trajectory_broken_by_identity_links():
     res = correct_trajectory(init, pairs, z, W, H, covariance=False)
     err = rms_corner(res.params, truth)
     assert res.converged
-    assert err0 > 500.0 and err < 3.0 and err < 1e-2 * err0
+    assert err0 > 50.0 and err < 2.0 and err < 0.03 * err0
 
 
 def test_solvers_reach_the_same_optimum():

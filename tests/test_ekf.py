@@ -23,6 +23,7 @@ class G:
 GENERIC_MEAN = np.array([1.0, 0.0, 0.0, 0.0])
 GENERIC_STD = np.array([0.5, 1.0, 200.0, 200.0])
 VIRTUAL_STD = np.array([0.3, 0.5, 300.0, 300.0])
+CAP, K = 16, 3  # one capacity and one stacked size for most tests: each new shape is a ~2 s compilation
 
 
 class ReferenceEKF:
@@ -102,7 +103,7 @@ def _check(state, ref, rtol=1e-7):
 def test_sqrt_filter_matches_joseph_reference(seed):
     rng = np.random.default_rng(seed)
     X_true = _true_trajectory(rng, 12)
-    state, ref = E.init_filter(4), ReferenceEKF()
+    state, ref = E.init_filter(CAP), ReferenceEKF()
     for n in range(2, 13):
         state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
         ref.augment(GENERIC_MEAN, GENERIC_STD)
@@ -110,46 +111,56 @@ def test_sqrt_filter_matches_joseph_reference(seed):
             state = E.virtual_update(state, n - 2, n - 1, VIRTUAL_STD)
             ref.update([n - 2], [n - 1], [G.identity()], [np.diag(VIRTUAL_STD ** 2)], [True])
         else:
-            i, j, z, R, mask = _random_obs(rng, X_true, n, 3)
+            i, j, z, R, mask = _random_obs(rng, X_true, n, K)
             mask[0] = True
             state = E.update(state, i, j, z, R, mask)
             ref.update(i, j, z, R, mask)
         _check(state, ref)
-    assert state.capacity == 16
+    assert state.capacity == CAP
+
+
+def _copy(state):
+    return jax.tree_util.tree_map(jnp.copy, state)  # update donates its input
 
 
 def test_masked_rows_have_no_effect():
     rng = np.random.default_rng(3)
     X_true = _true_trajectory(rng, 5)
-    state = E.init_filter(8)
+    state = E.init_filter(CAP)
     for _ in range(4):
         state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
-    i, j, z, R, mask = _random_obs(rng, X_true, 5, 4)
-    mask[:] = [True, False, True, False]
-    garbage_z = np.where(mask[:, None], z, 1e6)
-    a = E.update(jax.tree_util.tree_map(jnp.copy, state), i, j, garbage_z, R, mask)
-    b = E.update(jax.tree_util.tree_map(jnp.copy, state), i[mask], j[mask], z[mask], R[mask], mask[mask])
+    i, j, z, R, mask = _random_obs(rng, X_true, 5, K)
+    mask[:] = [True, False, True]
+    bad_z, bad_R = z.copy(), R.copy()
+    bad_z[~mask], bad_R[~mask] = 1e6, -1.0  # garbage (even an indefinite R) in masked rows
+    a = E.update(_copy(state), i, j, bad_z, bad_R, mask)
+    b = E.update(_copy(state), i, j, z, R, mask)
+    ref = ReferenceEKF()
+    for _ in range(4):
+        ref.augment(GENERIC_MEAN, GENERIC_STD)
+    ref.update(i, j, z, R, mask)
     np.testing.assert_allclose(np.asarray(a.mean), np.asarray(b.mean), atol=1e-9)
-    np.testing.assert_allclose(np.asarray(E.covariance(a)), np.asarray(E.covariance(b)), atol=1e-9)
-    none = E.update(jax.tree_util.tree_map(jnp.copy, state), i, j, z, R, np.zeros(4, bool))
+    np.testing.assert_allclose(E.covariance(a), E.covariance(b), atol=1e-9)
+    _check(a, ref)
+    none = E.update(_copy(state), i, j, z, R, np.zeros(K, bool))
     np.testing.assert_array_equal(np.asarray(none.mean), np.asarray(state.mean))
     np.testing.assert_allclose(np.asarray(none.sqrt_cov), np.asarray(state.sqrt_cov), atol=0)
 
 
 def test_angle_innovation_is_wrapped():
-    state = E.augment(E.init_filter(2), [1.0, np.pi - 0.01, 0.0, 0.0], [0.1, 0.1, 10.0, 10.0])
+    state = E.augment(E.init_filter(CAP), [1.0, np.pi - 0.01, 0.0, 0.0], [0.1, 0.1, 10.0, 10.0])
     z = np.array([[1.0, -np.pi + 0.01, 0.0, 0.0]])  # 0.02 rad away across the cut
     state = E.update(state, [0], [1], z, np.diag([1e-2, 1e-2, 1.0, 1.0])[None] ** 2, [True])
     th = float(state.mean[1, 1])
     assert abs(abs(th) - np.pi) < 0.011 and -np.pi < th <= np.pi
 
 
-def _filled_state(rng, n=7, capacity=8):
+def _filled_state(rng, n=7, capacity=CAP):
     X_true = _true_trajectory(rng, n)
     state = E.init_filter(capacity)
     for m in range(2, n + 1):
         state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
-        i, j, z, R, mask = _random_obs(rng, X_true, m, 2)
+        i, j, z, R, mask = _random_obs(rng, X_true, m, K)
         mask[0] = True
         state = E.update(state, i, j, z, R, mask)
     return state
@@ -221,8 +232,11 @@ def test_set_trajectory_semidefinite_and_roundtrip():
     P[:, :4] = 0.0  # frame 0 fixed; the rest rank deficient
     mean = _true_trajectory(rng, n)
     mean[2, 1] = 4.0  # wraps
-    state = E.set_trajectory(E.init_filter(4), mean, P)
-    assert state.capacity == 8 and int(state.count) == n
+    grown = E.set_trajectory(E.init_filter(2), mean, P)
+    assert grown.capacity == 8 and int(grown.count) == n
+    np.testing.assert_allclose(E.covariance(grown), P, atol=1e-9 * np.abs(P).max())
+    state = E.set_trajectory(E.init_filter(CAP), mean, P)
+    assert state.capacity == CAP and int(state.count) == n
     np.testing.assert_allclose(np.asarray(E.covariance(state)), P, atol=1e-9 * np.abs(P).max())
     assert float(state.mean[2, 1]) == pytest.approx(4.0 - 2 * np.pi)
     # the filter goes on from there
@@ -243,16 +257,16 @@ def test_psd_sqrt_falls_back_on_indefinite_noise():
 
 def test_no_recompilation_within_a_capacity():
     rng = np.random.default_rng(10)
-    X_true = _true_trajectory(rng, 40)
+    X_true = _true_trajectory(rng, CAP)
     n_update, n_aug = E.update._cache_size(), E._ekf._augment._cache_size()
     shapes = set()
-    state = E.init_filter(4)
-    for n in range(2, 41):
+    state = E.init_filter(2)
+    for n in range(2, CAP + 1):
         state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
-        i, j, z, R, mask = _random_obs(rng, X_true, n, 2)
+        i, j, z, R, mask = _random_obs(rng, X_true, n, K)
         state = E.update(state, i, j, z, R, mask)
         shapes.add(state.capacity)
-    assert shapes == {4, 8, 16, 32, 64}
+    assert shapes == {2, 4, 8, 16}
     # at most one compilation per capacity (fewer when another test compiled that capacity already)
     assert E.update._cache_size() - n_update <= len(shapes)
     assert E._ekf._augment._cache_size() - n_aug <= len(shapes)
@@ -261,7 +275,7 @@ def test_no_recompilation_within_a_capacity():
 
 def test_update_is_differentiable_in_the_noise():
     """Gradient-based tuning of noise covariances needs d(mean)/d(R) through the filter."""
-    state = E.augment(E.init_filter(2), GENERIC_MEAN, GENERIC_STD)
+    state = E.augment(E.init_filter(CAP), GENERIC_MEAN, GENERIC_STD)
     z = jnp.asarray([[1.1, 0.1, 20.0, -10.0]])
 
     def loss(log_sd):

@@ -45,22 +45,27 @@ def test_symmetric_transfer_error_hand_cases():
     assert e3 == pytest.approx(e2)
 
 
-def test_symmetric_transfer_error_many_pairs_matches_a_loop():
+def test_symmetric_transfer_error_many_pairs_matches_geometry():
     rng = np.random.default_rng(0)
     est = np.column_stack([1 + 0.1 * rng.standard_normal(6), rng.uniform(-3, 3, 6), rng.normal(0, 100, (6, 2))])
     pairs = np.array([[0, 1], [2, 5], [4, 3]])
-    pi = [rng.uniform(0, 255, (k, 2)) for k in (3, 1, 7)]
-    pj = [rng.uniform(0, 255, (k, 2)) for k in (3, 1, 7)]
-    d = []
-    for (i, j), a, b in zip(pairs, pi, pj):
-        p = relative(jnp.asarray(est[i]), jnp.asarray(est[j]))
-        q = relative(jnp.asarray(est[j]), jnp.asarray(est[i]))
-        d += list(np.linalg.norm(np.asarray(transform_points(p, jnp.asarray(b))) - a, axis=1))
-        d += list(np.linalg.norm(np.asarray(transform_points(q, jnp.asarray(a))) - b, axis=1))
-    e = symmetric_transfer_error(est, pairs, pi, pj)
+    pi, pj = rng.uniform(0, 255, (3, 5, 2)), rng.uniform(0, 255, (3, 5, 2))
+    # Reference through gapmap.geometry (batched: one call per function).
+    p = relative(jnp.asarray(est[pairs[:, 0]]), jnp.asarray(est[pairs[:, 1]]))
+    q = relative(jnp.asarray(est[pairs[:, 1]]), jnp.asarray(est[pairs[:, 0]]))
+    d = np.concatenate([
+        np.linalg.norm(np.asarray(transform_points(p, jnp.asarray(pj))) - pi, axis=-1).ravel(),
+        np.linalg.norm(np.asarray(transform_points(q, jnp.asarray(pi))) - pj, axis=-1).ravel(),
+    ])
+    e = symmetric_transfer_error(est, pairs, list(pi), list(pj))
     assert e == pytest.approx({"mean": np.mean(d), "std": np.std(d), "max": np.max(d)})
+    # Ragged correspondence counts are fine; mismatched ones are an input error.
+    e2 = symmetric_transfer_error(est, pairs, [pi[0][:2], pi[1], pi[2][:1]], [pj[0][:2], pj[1], pj[2][:1]])
+    assert e2["max"] <= e["max"]
     with pytest.raises(InputError):
-        symmetric_transfer_error(est, pairs, pi[:2], pj)
+        symmetric_transfer_error(est, pairs, list(pi[:2]), list(pj))
+    with pytest.raises(InputError):
+        symmetric_transfer_error(est, pairs, [pi[0][:2], pi[1], pi[2]], list(pj))
 
 
 def test_mosaic_frame_error_hand_case():

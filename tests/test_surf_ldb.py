@@ -6,7 +6,8 @@ import pytest
 from conftest import SEABED_PAIR, SPARUS_VIDEO
 
 import gapmap
-from gapmap.features._fast_hessian import box_sums_at, fast_hessian, hessian_responses, integral_image
+from gapmap.features._fast_hessian import (fast_hessian, haar_responses, hessian_responses, hessian_responses_strided,
+                                          integral_image)
 from gapmap.features._ldb import bit_layout, cell_means, full_bit_count, ldb_describe, patch_channels
 from gapmap.features._surf_ldb import SurfLdbDetector
 
@@ -108,9 +109,22 @@ def test_integral_box_sums_and_hessian_box_filters_match_direct():
     rng = np.random.default_rng(2)
     img = rng.uniform(0, 255, size=(60, 70)).astype(np.float32)
     ii = integral_image(img)
-    x0, y0, x1, y1 = np.array([3, 0, 10]), np.array([5, 2, 0]), np.array([9, 70, 11]), np.array([40, 3, 60])
-    np.testing.assert_allclose(box_sums_at(ii, x0, y0, x1, y1),
-                               [img[a:b, c:d].astype(np.float64).sum() for c, a, d, b in zip(x0, y0, x1, y1)], rtol=1e-9)
+    img64 = img.astype(np.float64)
+    for x0, y0, x1, y1 in ((3, 5, 9, 40), (0, 2, 70, 3), (10, 0, 11, 60)):
+        np.testing.assert_allclose(ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0], img64[y0:y1, x0:x1].sum())
+    # the orientation's Haar wavelets (8 shared corners) against direct half-square sums
+    xy, sigma = np.array([[30.0, 25.0], [35.4, 31.6], [2.0, 57.0]]), np.array([1.6, 2.4, 3.1])
+    dx, dy = haar_responses(ii, xy, sigma)
+    offsets = np.array([(i, j) for j in range(-6, 7) for i in range(-6, 7) if i * i + j * j <= 36])
+    for k in range(3):
+        h = max(int(np.rint(2 * sigma[k])), 1)
+        for m in (0, 20, 56, 90, 112):
+            px, py = np.rint(xy[k] + offsets[m] * sigma[k]).astype(int)
+            part = lambda ya, yb, xa, xb: img64[max(ya, 0):max(yb, 0), max(xa, 0):max(xb, 0)].sum()  # noqa: E731
+            np.testing.assert_allclose(dx[k, m], part(py - h, py + h, px, px + h) - part(py - h, py + h, px - h, px),
+                                       atol=1e-6)
+            np.testing.assert_allclose(dy[k, m], part(py, py + h, px - h, px + h) - part(py - h, py, px - h, px + h),
+                                       atol=1e-6)
     for side in (9, 15, 21):
         lobe, half = side // 3, side // 2
         kyy = np.zeros((side, side))
@@ -126,6 +140,13 @@ def test_integral_box_sums_and_hessian_box_filters_match_direct():
         for got, kern in ((dyy, kyy), (dxx, kyy.T), (dxy, kxy)):
             want = cv2.filter2D(img.astype(np.float64), -1, kern, borderType=cv2.BORDER_CONSTANT) / side**2
             np.testing.assert_allclose(got[inner], want[inner], rtol=1e-4, atol=1e-3)
+        # the coarse octaves' strided integral-image path gives the same responses on its grid
+        for step in (1, 2, 4):
+            for got, full in zip(hessian_responses_strided(ii, side, step), (dxx, dyy, dxy)):
+                sub = full[::step, ::step]
+                rows, cols = np.arange(sub.shape[0]) * step, np.arange(sub.shape[1]) * step
+                keep = np.ix_((rows >= half) & (rows < 60 - half), (cols >= half) & (cols < 70 - half))
+                np.testing.assert_allclose(got[keep], sub[keep], rtol=1e-4, atol=1e-3)
 
 
 # ---------------------------------------------------------------- fast-Hessian

@@ -232,11 +232,16 @@ def centre_mahalanobis(state: FilterState, k, width, height) -> jax.Array:
     return jnp.where(idx == k, 0.0, jnp.where(idx < state.count, d2, jnp.inf))
 
 
-def covariance(state: FilterState) -> jax.Array:
-    """``(4n, 4n)`` the joint covariance of the ``n = count`` frames in use (outside ``jit``)."""
+@jax.jit
+def _full_covariance(S: jax.Array) -> jax.Array:
+    return S @ S.T
+
+
+def covariance(state: FilterState) -> np.ndarray:
+    """``(4n, 4n)`` numpy: the joint covariance of the ``n = count`` frames in use (outside ``jit``; compiles
+    once per capacity, not once per ``n``)."""
     n = int(state.count)
-    Sn = state.sqrt_cov[: 4 * n]
-    return Sn @ Sn.T
+    return np.asarray(_full_covariance(state.sqrt_cov))[: 4 * n, : 4 * n]
 
 
 @partial(jax.jit, static_argnames="jitter")

@@ -7,10 +7,11 @@ from ._extract import BACKENDS, Extractor, make_extractor, preprocess
 from ._matching import match_descriptors
 from ._msac import fit_similarity_lstsq, fit_similarity_msac
 from ._pair import match_pair, pair_overlap
+from ._surf_ldb import SurfLdbDetector
 from ._types import Features, PairResult
 
 __all__ = [
     "BACKENDS", "DescriptorBank", "Extractor", "Features", "PairResult", "fit_similarity_lstsq",
     "fit_similarity_msac", "make_extractor", "match_descriptors", "match_pair", "pair_overlap", "preprocess",
-    "similarity_covariance",
+    "similarity_covariance", "SurfLdbDetector",
 ]

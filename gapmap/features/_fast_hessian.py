@@ -38,14 +38,6 @@ def filter_side(octave: int, layer: int) -> int:
     return 3 * ((layer + 1) * 2 ** (octave + 1) + 1)
 
 
-def box_sums_at(ii: np.ndarray, x0, y0, x1, y1) -> np.ndarray:
-    """Sums of ``gray[y0:y1, x0:x1]`` (half-open, integer corners, broadcast), corners clipped to the image."""
-    h, w = ii.shape[0] - 1, ii.shape[1] - 1
-    x0, x1 = np.clip(x0, 0, w), np.clip(x1, 0, w)
-    y0, y1 = np.clip(y0, 0, h), np.clip(y1, 0, h)
-    return ii[y1, x1] - ii[y0, x1] - ii[y1, x0] + ii[y0, x0]
-
-
 def _shift(img: np.ndarray, dy: int, dx: int) -> np.ndarray:
     """``out[y, x] = img[y + dy, x + dx]`` with edge replication (border samples are masked anyway)."""
     p = max(abs(dy), abs(dx))
@@ -141,7 +133,8 @@ def _refine(dets: np.ndarray, li: np.ndarray, r: np.ndarray, c: np.ndarray):
     n = dets[(li[:, None, None, None] + o[:, None, None]), (r[:, None, None, None] + o[:, None]),
              (c[:, None, None, None] + o)]                                    # (K, 3, 3, 3) [layer, row, col]
     v = n[:, 1, 1, 1]
-    g = 0.5 * np.stack([n[:, 1, 1, 2] - n[:, 1, 1, 0], n[:, 1, 2, 1] - n[:, 1, 0, 1], n[:, 2, 1, 1] - n[:, 0, 1, 1]], -1)
+    g = 0.5 * np.stack([n[:, 1, 1, 2] - n[:, 1, 1, 0], n[:, 1, 2, 1] - n[:, 1, 0, 1],
+                        n[:, 2, 1, 1] - n[:, 0, 1, 1]], -1)
     hess = np.empty((len(v), 3, 3))
     hess[:, 0, 0] = n[:, 1, 1, 2] + n[:, 1, 1, 0] - 2 * v
     hess[:, 1, 1] = n[:, 1, 2, 1] + n[:, 1, 0, 1] - 2 * v
@@ -209,16 +202,11 @@ _ORI_OFFSETS = np.array([(i, j) for j in range(-ORI_RADIUS, ORI_RADIUS + 1)
 _ORI_WEIGHTS = np.exp(-(_ORI_OFFSETS ** 2).sum(1) / (2 * ORI_GAUSS ** 2))
 
 
-def surf_orientation(ii: np.ndarray, xy: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-    """SURF dominant orientation ``(K,)`` radians in ``(-pi, pi]``, angle of the gradient from +x towards +y.
-
-    Haar responses of side ``4 sigma`` at samples ``sigma`` apart within ``6 sigma``, Gaussian-weighted; the
-    60-degree sector (72 positions) with the longest summed ``(dx, dy)`` gives the angle of that sum.
-    Rotating the image by ``a`` (points ``p -> R(a) p``) shifts the orientation by ``a``.
-    """
-    k = len(xy)
-    if k == 0:
-        return np.zeros(0)
+def haar_responses(ii: np.ndarray, xy: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unweighted Haar wavelet responses ``(dx, dy)``, each ``(K, M)``, at the ``M = 113`` orientation samples
+    ``round(xy_k + sigma_k * offset)`` of every keypoint: ``dx`` = sum of the right half minus the left half of
+    the square of side ``2 round(2 sigma)`` centred on the sample (pixels ``[p - h, p + h)``), ``dy`` lower minus
+    upper half; squares are clipped to the image."""
     s = sigma[:, None]
     hh, ww = ii.shape[0] - 1, ii.shape[1] - 1
     px = np.rint(xy[:, 0:1] + _ORI_OFFSETS[None, :, 0] * s).astype(np.int64)
@@ -232,6 +220,20 @@ def surf_orientation(ii: np.ndarray, xy: np.ndarray, sigma: np.ndarray) -> np.nd
     # dx = right half - left half; dy = lower half - upper half (each a box of side 2h)
     dx = (v[2, 2] - v[2, 0] + v[0, 2] - v[0, 0]) - 2.0 * (v[1, 2] - v[1, 0])
     dy = (v[2, 2] - v[0, 2] + v[2, 0] - v[0, 0]) - 2.0 * (v[2, 1] - v[0, 1])
+    return dx, dy
+
+
+def surf_orientation(ii: np.ndarray, xy: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """SURF dominant orientation ``(K,)`` radians in ``(-pi, pi]``, angle of the gradient from +x towards +y.
+
+    Haar responses of side ``4 sigma`` at samples ``sigma`` apart within ``6 sigma``, Gaussian-weighted; the
+    60-degree sector (72 positions) with the longest summed ``(dx, dy)`` gives the angle of that sum.
+    Rotating the image by ``a`` (points ``p -> R(a) p``) shifts the orientation by ``a``.
+    """
+    k = len(xy)
+    if k == 0:
+        return np.zeros(0)
+    dx, dy = haar_responses(ii, xy, sigma)
     dx, dy = dx * _ORI_WEIGHTS, dy * _ORI_WEIGHTS
     # Sectors from a 5-degree histogram of (dx, dy): each sector sums 12 whole bins (circularly), so a sample
     # counts in exactly the sectors whose bins it falls in; O(K M) instead of O(K M S).

@@ -50,7 +50,8 @@ class SurfLdbDetector:
         if not 1 <= self.octaves <= 6:
             raise ConfigError(f"frontend.surf_octaves must be in 1..6, got {self.octaves}")
         if not self.levels or min(self.levels) < 2 or max(self.levels) > self.patch_samples // 2:
-            raise ConfigError(f"frontend.ldb_levels must be grid sizes in 2..ldb_patch_samples/2, got {list(self.levels)}")
+            raise ConfigError("frontend.ldb_levels must be grid sizes in 2..ldb_patch_samples/2, "
+                              f"got {list(self.levels)}")
         full = full_bit_count(self.levels)
         if self.n_bits > 0 and (self.n_bits % 8 or self.n_bits > full):
             raise ConfigError(f"frontend.ldb_bits must be a multiple of 8 and at most {full} for levels "

@@ -17,3 +17,7 @@ __all__ = [
     "read_json", "read_pairs", "read_table", "read_trajectory", "write_json", "write_pairs", "write_table",
     "write_trajectory",
 ]
+
+from ._render import render_mosaic, render_trajectory  # noqa: E402  (pictures of a run: gapmap/_run.py)
+
+__all__ += ["render_mosaic", "render_trajectory"]

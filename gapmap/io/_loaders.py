@@ -13,11 +13,13 @@ with one line) and returns a re-iterable `FrameSource` of `Frame(index, name, im
   from the first frame's, is SKIPPED and listed in ``FrameSource.skipped`` as ``(name, reason)``; the
   survey goes on. Only when no frame at all can be read is it an error.
 
-Decoding goes through ``cv2.imdecode`` on the file's bytes (no OpenCV warnings on stderr, any path).
+Decoding goes through ``cv2.imdecode`` on the file's bytes (any path; the decoders' own complaints about
+corrupt files are silenced, the skip is reported once in ``skipped``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import glob as _glob
 import os
 import re
@@ -74,6 +76,23 @@ def to_uint8(img: np.ndarray, bits: int | None = None) -> np.ndarray:
     return np.clip(img, 0, 255).astype(np.uint8)
 
 
+@contextlib.contextmanager
+def _quiet_stderr():
+    """Silence C-level stderr (libpng / libjpeg print their own lines for corrupt files; we report once)."""
+    try:
+        fd = os.dup(2)
+    except OSError:
+        yield
+        return
+    try:
+        with open(os.devnull, "wb") as null:
+            os.dup2(null.fileno(), 2)
+            yield
+    finally:
+        os.dup2(fd, 2)
+        os.close(fd)
+
+
 def _decode(path: Path) -> tuple[np.ndarray | None, str]:
     """``(raw decoded image or None, reason)``: never raises for a bad file."""
     try:
@@ -82,7 +101,8 @@ def _decode(path: Path) -> tuple[np.ndarray | None, str]:
         return None, f"unreadable ({e.strerror or e})"
     if data.size == 0:
         return None, "empty file"
-    img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    with _quiet_stderr():
+        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if img is None or img.size == 0:
         return None, "not a decodable image (corrupt or truncated)"
     return img, ""

@@ -159,7 +159,8 @@ def _cut_lawnmower(rng: np.random.Generator, p: Preset, n_frames: int, width: in
     path, track = _lawnmower(rng, n_path, p, width, height, n_tracks=n_tracks)
     # Plan the cuts in path space, spread over the tracks the survey will use, each inside a straight
     # track with room to skip `need` frames (a cut through a turn would drop a whole track).
-    used = max(1, int((n_frames + need * p.jumps) // per_track))  # tracks surely reached
+    # Tracks whose first half the survey surely reaches (the cuts shorten it by about `need` each).
+    used = max(1, int((n_frames + 0.8 * need * p.jumps - p.track_frames) // per_track) + 1)
     starts = {}
     for k, t in enumerate(track):
         if t >= 0 and t not in starts:
@@ -171,7 +172,7 @@ def _cut_lawnmower(rng: np.random.Generator, p: Preset, n_frames: int, width: in
             continue
         hi = max(3, p.track_frames - need - 3)
         k = starts[t] + int(rng.integers(3, hi + 1))
-        while k in plan or k - 1 in plan or k + 1 in plan:  # two cuts in one track: keep them apart
+        while any(abs(k - q) < need + 3 for q in plan):  # two cuts in one track: keep them apart
             k += need + 3
         plan.add(k)
     out, jumps, k = [path[0]], [], 1

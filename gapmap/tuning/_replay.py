@@ -166,13 +166,15 @@ def _rows(ev: dict) -> list[dict]:
 
 
 def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *, max_rows: int | None = None,
-              capacity: int | None = None) -> ReplayLog:
+              capacity: int | None = None, final_correction: bool = True) -> ReplayLog:
     """Fixed-shape `ReplayLog` from an event log (a list of dicts, ARCHITECTURE.md's format).
 
     ``cfg``: the config of the recorded run (pixel noise it used, correction settings). ``max_rows`` /
-    ``capacity`` pad further (to share shapes, e.g. for ``vmap`` over surveys).
+    ``capacity`` pad further (to share shapes, e.g. for ``vmap`` over surveys). ``final_correction=False``
+    leaves out the end-of-run correction (it changes neither the online estimates nor the likelihood, and
+    costs a compilation).
     """
-    events = list(events)
+    events = [ev for ev in events if final_correction or not (ev.get("type") == "correction" and ev.get("final"))]
     parsed: list[tuple[str, Any]] = []
     n_frames, K = 1, 1
     seen: set[int] = {0}  # frames with information (frame 0 is known exactly)
@@ -360,7 +362,7 @@ def _replay(p: NoiseParams, log: ReplayLog) -> ReplayResult:
         nll, dims = nll + jnp.sum(n_e), dims + jnp.sum(d_e)
         if corr is not None:
             state = _correct(log, state, corr)
-    online = jnp.concatenate(newest_all, 0)[log.last_event]
+    online = jnp.concatenate(newest_all, 0)[log.last_event].at[0].set(geometry.identity())  # frame 0: exact
     return ReplayResult(state.mean, online, nll, dims, state)
 
 

@@ -1,0 +1,68 @@
+"""`gapmap run INPUT --out OUT_DIR`: online mapping of a folder of images, a glob or a video (gapmap._run)."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def add_input_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options `run` and `baseline` share: input selection, config, output folder, cache."""
+    parser.add_argument("input", metavar="INPUT", help="folder of images, glob pattern (quoted) or video file")
+    parser.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
+    parser.add_argument("--config", default=None, metavar="FILE", help="TOML config file (defaults: configs/default.toml)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config key, e.g. --set search.subset_size=3 (repeatable)")
+    parser.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th frame")
+    parser.add_argument("--start", default=None, help="first frame (number, or seconds like 12.5s for a video)")
+    parser.add_argument("--end", default=None, help="end frame, exclusive (number, or seconds for a video)")
+    parser.add_argument("--cache-dir", default=None, metavar="DIR",
+                        help="match cache folder (default OUT_DIR/cache; share it between runs and sweeps)")
+    parser.add_argument("--seed", type=int, default=0, help="MSAC seed (runs are deterministic for a seed)")
+    parser.add_argument("--force", action="store_true", help="overwrite the outputs in a non-empty OUT_DIR")
+    parser.add_argument("--quiet", action="store_true", help="no progress bar or summary (for scripts)")
+    parser.add_argument("--no-pictures", action="store_true", help="skip mosaic.png and trajectory.png")
+
+
+def _position(text):
+    if text is None:
+        return None
+    t = str(text).strip()
+    return int(t) if t.lstrip("+-").isdigit() else t
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_input_arguments(parser)
+    parser.add_argument("--resume", action="store_true", help="continue the interrupted run in OUT_DIR")
+
+
+def summary(rep: dict, out) -> str:
+    lat = rep.get("latency_ms") or {}
+    lines = [f"mapped {rep['frames']} frames into {out} in {rep.get('wall_s', rep['runtime_s']):.1f} s",
+             f"  matched pairs {rep['successfully_matched_pairs']}, unsuccessful attempts "
+             f"{rep['unsuccessful_attempts']}, virtual links {rep['virtual_links_added']} added / "
+             f"{rep['virtual_links_removed']} removed, corrections {rep['corrections']}"]
+    if lat:
+        lines.append(f"  per-frame latency: median {lat['median']:.0f} ms, p95 {lat['p95']:.0f} ms")
+    if rep.get("components", 1) > 1:
+        lines.append(f"  {rep['components']} connected components (sizes {rep.get('component_sizes')})")
+    if rep.get("skipped_frames"):
+        lines.append(f"  skipped {len(rep['skipped_frames'])} frame(s): "
+                     + "; ".join(f"{s['name']}: {s['reason']}" for s in rep["skipped_frames"][:3]))
+    return "\n".join(lines)
+
+
+def main(args: argparse.Namespace) -> int:
+    from .._config import load_config
+    from .._errors import ConfigError
+    from .._run import run_mapping
+
+    if args.resume and args.force:
+        raise ConfigError("--resume and --force exclude each other")
+    cfg = load_config(args.config, args.set)
+    rep = run_mapping(args.input, args.out, cfg, cache_dir=args.cache_dir, seed=args.seed, resume=args.resume,
+                      force=args.force, quiet=args.quiet, every=args.every, start=_position(args.start),
+                      end=_position(args.end), render=not args.no_pictures)
+    if not args.quiet:
+        print(summary(rep, args.out), file=sys.stderr)
+    return 0

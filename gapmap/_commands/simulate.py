@@ -1,0 +1,57 @@
+"""`gapmap simulate OUT_DIR`: write a synthetic survey with exact ground truth (see gapmap.simulate)."""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+from .._errors import ConfigError
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size must look like 512x384, got {text!r}") from None
+    return w, h
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from ..simulate._trajectory import PRESETS
+
+    parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write (must be empty unless --force)")
+    parser.add_argument("--preset", default="dense", choices=list(PRESETS),
+                        help="survey scenario (default: dense). " + "; ".join(
+                            f"{k}: {v.description}" for k, v in PRESETS.items()))
+    parser.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
+    parser.add_argument("--frames", type=int, default=None, help="number of frames (default: the preset's)")
+    parser.add_argument("--source", default=None, metavar="IMAGE",
+                        help="texture image (e.g. a large seafloor mosaic) instead of the procedural seabed")
+    parser.add_argument("--size", type=_size, default=(512, 384), metavar="WxH",
+                        help="original frame size (default 512x384; processed at half)")
+    parser.add_argument("--shuffle", action="store_true", help="random acquisition order")
+    parser.add_argument("--overview", action="store_true", help="also write overview.png (trajectory over texture)")
+    parser.add_argument("--clean", action="store_true",
+                        help="no underwater degradations (light fall-off, colour cast, noise, blur)")
+    parser.add_argument("--config", default=None, help="TOML config file (its [simulate] section is used)")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a config key, e.g. simulate.noise_std=5")
+    parser.add_argument("--force", action="store_true", help="overwrite a non-empty OUT_DIR")
+
+
+def main(args: argparse.Namespace) -> int:
+    from .._config import load_config
+    from ..simulate import simulate_survey
+
+    if args.frames is not None and args.frames < 2:
+        raise ConfigError(f"--frames must be at least 2, got {args.frames}")
+    cfg = load_config(args.config, args.set)
+    t0 = time.perf_counter()
+    meta = simulate_survey(args.out_dir, preset=args.preset, seed=args.seed, n_frames=args.frames,
+                           source=args.source, shuffle=args.shuffle, overview=args.overview,
+                           image_size=args.size, force=args.force, degrade=not args.clean, config=cfg)
+    print(f"wrote {meta['frames']} frames ({meta['image_size'][0]}x{meta['image_size'][1]}) to {args.out_dir} "
+          f"in {time.perf_counter() - t0:.1f} s: {meta['jumps']} jumps, {meta['blurred']} blurred, "
+          f"{meta['low_texture']} low-texture, {meta['non_overlapping_consecutive_pairs']} non-overlapping "
+          f"consecutive pairs, {meta['overlapping_pairs']} overlapping pairs, {meta['components']} component(s)")
+    return 0
