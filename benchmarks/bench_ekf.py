@@ -35,13 +35,14 @@ def _random_state(n: int, capacity: int, rng) -> E.FilterState:
     return E.FilterState(jnp.asarray(mean), jnp.asarray(S), jnp.asarray(n, jnp.int32))
 
 
-def _median_ms(fn, repeat: int) -> float:
+def _median_ms(fn, repeat: int) -> tuple[float, float]:
+    """(median, min) in ms; under load the min is the better estimate of the uncontended time."""
     ts = []
     for _ in range(repeat):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(ts))
+    return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
 
 
 def _obs(rng, n, K):
@@ -94,7 +95,7 @@ def bench_sequence(n_frames, rng, cfg):
     loop update of ``max_observations_per_frame`` rows (masked) every 10th frame. Counts compilations."""
     fc = cfg["filter"]
     Kmax = int(fc["max_observations_per_frame"])
-    before = {f: f._cache_size() for f in (E.update, _ekf._augment, _ekf._grow)}
+    before = {f: f._cache_size() for f in (_ekf._update, _ekf._augment, _ekf._grow)}
     state = E.init_filter(int(fc["initial_capacity"]))
     truth = np.c_[np.ones(n_frames), np.zeros(n_frames), np.arange(n_frames) * 30.0, np.zeros(n_frames)]
     R1 = jnp.asarray(np.diag([1e-4, 1e-4, 4.0, 4.0])[None])
@@ -120,7 +121,7 @@ def bench_sequence(n_frames, rng, cfg):
         t_update.append(time.perf_counter() - ta)
     total = time.perf_counter() - t0
     counts = {name: f._cache_size() - before[f] for name, f in
-              (("update", E.update), ("augment", _ekf._augment), ("grow", _ekf._grow))}
+              (("update", _ekf._update), ("augment", _ekf._augment), ("grow", _ekf._grow))}
     err = float(np.abs(np.asarray(state.mean[:n_frames, 2]) - truth[:, 2]).max())
     return counts, total, np.asarray(t_update), state.capacity, err
 
@@ -134,9 +135,9 @@ def main():
     rng = np.random.default_rng(0)
     cfg = default_config()
     print(f"jax {jax.__version__}, devices {jax.devices()}, float64")
-    print(f"{'operation':42s} {'frames':>6s} {'capacity':>8s} {'median ms':>10s}")
-    for name, n, cap, ms in bench_sizes(args.frames, args.repeat, rng, cfg):
-        print(f"{name:42s} {n:6d} {cap:8d} {ms:10.2f}")
+    print(f"{'operation':42s} {'frames':>6s} {'capacity':>8s} {'median ms':>10s} {'min ms':>8s}")
+    for name, n, cap, (med, mn) in bench_sizes(args.frames, args.repeat, rng, cfg):
+        print(f"{name:42s} {n:6d} {cap:8d} {med:10.2f} {mn:8.2f}")
     if args.sequence:
         counts, total, t_up, cap, err = bench_sequence(args.sequence, rng, cfg)
         print(f"\nsimulated run of {args.sequence} frames (augment + update each frame, stacked K="

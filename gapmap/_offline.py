@@ -516,3 +516,98 @@ def correspondences_for(traj_names: list[str], corr: dict) -> tuple[np.ndarray, 
     if not rows:
         raise InputError("no AGA correspondence joins two frames of this trajectory (different surveys?)")
     return np.asarray(rows, np.int64), pi, pj
+
+
+# ------------------------------------------------------------------------------------ command drivers
+def run_batch(method: str, input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, force: bool = False,
+              quiet: bool = True, every: int = 1, start=None, end=None, render: bool = True,
+              workers: int | None = None) -> dict:
+    """``gapmap baseline aga|offline``: run the method on ``input`` and write what ``gapmap run`` writes
+    (through `gapmap._run`'s writers) plus ``correspondences.npz`` and, for offline, ``similarity.png`` /
+    ``similarity.npy``. Returns the report (also ``report.json``)."""
+    from ._run import enable_jit_cache, prepare_out_dir, render_outputs, write_outputs
+    from .io import open_frames
+
+    t_wall = time.perf_counter()
+    source = open_frames(input, every=every, start=start, end=end)  # bad input fails before OUT is touched
+    _settings(cfg, workers)
+    out = prepare_out_dir(out_dir, force=force)
+    enable_jit_cache(cfg)
+    cache = MatchCache(cache_dir if cache_dir is not None else out / "cache") if cfg["run"]["cache"] else None
+    result, ps, extras = batch_map(method, source, cfg, cache=cache, workers=workers, seed=seed)
+    rep = dict(result.report)
+    rep.update(complete=True, method=method, input=str(input),
+               skipped_frames=[{"name": n, "reason": r} for n, r in rep.pop("skipped_frames", [])])
+    save_correspondences(out / CORRESPONDENCES, result.names, ps, result.image_size)
+    if "similarity" in extras:
+        np.save(out / "similarity.npy", extras["similarity"])
+        if render:
+            plot_similarity_matrix(extras["similarity"], out / "similarity.png")
+    if render:
+        t = time.perf_counter()
+        info = render_outputs(out, source, result, cfg, quiet=quiet, title=f"{method}: {len(result.names)} frames")
+        rep["render_s"] = time.perf_counter() - t
+        rep["mosaic"] = {"size": list(info["size"]), "scale": info["scale"], "warning": info["warning"]}
+    rep["wall_s"] = time.perf_counter() - t_wall
+    write_outputs(out, result, rep)
+    return rep
+
+
+def mosaic_error_on_correspondences(est, pairs, points_i, points_j) -> dict:
+    """Eq. 5 on measured correspondences: ``|H_i x_i - H_j x_j|`` (mosaic px) over every correspondence of
+    ``pairs (M, 2)`` (``points_i[m] ~ iHj points_j[m]``); ``{"mean", "std", "max"}``."""
+    from .estimator._metrics import _apply, _matrix, _stats
+
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    counts = np.array([len(p) for p in points_i], np.int64)
+    owner = np.repeat(np.arange(len(pairs)), counts)
+    H = _matrix(np.asarray(est, np.float64))
+    xi = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in points_i])
+    xj = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in points_j])
+    a = _apply(H[pairs[owner, 0]], xi[:, None])[:, 0]
+    b = _apply(H[pairs[owner, 1]], xj[:, None])[:, 0]
+    return _stats(np.linalg.norm(a - b, axis=-1))
+
+
+def evaluate_against_aga(run_dir, aga_dir) -> dict:
+    """Scores without ground truth (paper Table 1 on real data), against an AGA run in ``aga_dir``:
+
+    - ``aga_transfer_error``: the symmetric transfer error (Eq. 4) of the run's trajectory on every AGA
+      correspondence (frame-invariant: the paper's main real-data number);
+    - ``aga_mosaic_error``: Eq. 5 on the same correspondences, after aligning the run's first frame onto AGA's;
+    - ``aga_centre_error``: image-centre distance to the AGA trajectory (first frames aligned).
+    Frames are matched by file name; a run with several components is aligned part by part, like `gapmap eval`.
+    """
+    from .estimator import centre_error, symmetric_transfer_error
+    from .estimator._metrics import _matrix
+    from .io import read_trajectory
+
+    run_dir, aga_dir = Path(run_dir), Path(aga_dir)
+    for d in (run_dir, aga_dir):
+        if not (d / "trajectory.csv").is_file():
+            raise InputError(f"no trajectory.csv in {d} (is it an output folder of gapmap run / baseline?)")
+    names, est, extra = read_trajectory(run_dir / "trajectory.csv")
+    anames, aga, _ = read_trajectory(aga_dir / "trajectory.csv")
+    corr = load_correspondences(aga_dir)
+    w, h = corr["image_size"]
+    pairs, pi, pj = correspondences_for(names, corr)
+    where = {n: k for k, n in enumerate(anames)}
+    common = [k for k, n in enumerate(names) if n in where]
+    ref = aga[[where[names[k]] for k in common]]
+    sub = est[common]
+    comps = np.asarray(extra.get("component", np.zeros(len(names))), np.int64)[common]
+    He, Ha = _matrix(sub), _matrix(ref)
+    for c in np.unique(comps):  # each part onto AGA at its first frame (a no-op for a connected run)
+        idx = np.flatnonzero(comps == c)
+        He[idx] = Ha[idx[0]] @ np.linalg.inv(He[idx[0]]) @ He[idx]
+    aligned = np.stack([np.hypot(He[:, 0, 0], He[:, 1, 0]), np.arctan2(He[:, 1, 0], He[:, 0, 0]),
+                        He[:, 0, 2], He[:, 1, 2]], -1)
+    full = est.copy()
+    full[common] = aligned
+    return {
+        "aga_transfer_error": symmetric_transfer_error(est, pairs, pi, pj),
+        "aga_mosaic_error": mosaic_error_on_correspondences(full, pairs, pi, pj),
+        "aga_centre_error": centre_error(aligned, ref, w, h, align=False),
+        "aga_pairs": int(len(pairs)), "aga_correspondences": int(sum(len(p) for p in pi)),
+        "aga_dir": str(aga_dir),
+    }

@@ -37,6 +37,24 @@ CHECKPOINT = Path("checkpoint") / "mapper.pkl"
 _CHECKPOINT_VERSION = 1
 
 
+def enable_jit_cache(cfg: Config) -> Path | None:
+    """Point JAX's persistent compilation cache at ``run.jit_cache_dir`` (when ``run.jit_cache``)."""
+    if not cfg["run"]["jit_cache"]:
+        return None
+    d = cfg["run"]["jit_cache_dir"] or os.path.join(
+        os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache"), "gapmap", "jax")
+    try:
+        Path(d).mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return None  # an unwritable cache only costs compile time
+    import jax
+
+    jax.config.update("jax_compilation_cache_dir", str(d))
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    return Path(d)
+
+
 def _warn(msg: str) -> None:
     print(f"gapmap: warning: {msg}", file=sys.stderr)
 
@@ -106,7 +124,9 @@ def render_outputs(out: Path, source, result: MapResult, cfg: Config, quiet: boo
 
 def _settings(input, cfg: Config, seed: int, every: int, start, end) -> dict:
     return {"input": str(Path(os.fspath(input)).resolve()) if Path(os.fspath(input)).exists() else str(input),
-            "config": json.loads(json.dumps(cfg)), "seed": int(seed), "every": int(every),
+            # every section that changes the result (run.* and mosaic.* do not: a resume may change them)
+            "config": json.loads(json.dumps({k: v for k, v in cfg.items() if k not in ("run", "mosaic")})),
+            "seed": int(seed), "every": int(every),
             "start": None if start is None else str(start), "end": None if end is None else str(end)}
 
 
@@ -133,6 +153,7 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     source = open_frames(input, every=every, start=start, end=end)  # bad input fails before OUT is touched
     settings = _settings(input, cfg, seed, every, start, end)
     out = prepare_out_dir(out_dir, resume=resume, force=force)
+    enable_jit_cache(cfg)
     cache = None
     if cfg["run"]["cache"]:
         cache = MatchCache(cache_dir if cache_dir is not None else out / "cache")
@@ -240,6 +261,7 @@ def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, se
     t_wall = time.perf_counter()
     source = open_frames(input, every=every, start=start, end=end)
     out = prepare_out_dir(out_dir, force=force)
+    enable_jit_cache(cfg)
     cache = MatchCache(cache_dir if cache_dir is not None else out / "cache") if cfg["run"]["cache"] else None
     frontend = CachedFrontEnd(cfg, cache, seed=seed)
     try:

@@ -6,7 +6,7 @@ soon as it finishes, so a resumed sweep never recomputes a finished configuratio
 into ``OUT/results.csv`` (and ``results.parquet`` when pyarrow is installed): one row per task with every
 swept parameter (as its dotted key) and every metric.
 
-Execution: ``workers <= 1`` runs in this process (serial); otherwise on a ``dask.distributed`` cluster:
+Execution: ``workers == 1`` runs in this process (serial); otherwise on a ``dask.distributed`` cluster:
 the one at ``scheduler`` (an address) or a `LocalCluster` of worker processes on loopback. All tasks of
 one survey share the mapper's match cache (``OUT/cache``), so a sweep costs estimator time, not feature
 time: the first task of each survey x seed x front-end group runs first and fills the cache, the rest
@@ -159,6 +159,7 @@ def survey_identity(survey: str) -> str:
     identity includes the name and size of every file, so a changed input is a new task.
     """
     if survey.startswith(SIM_PREFIX):
+        parse_sim(survey)  # a malformed spec fails before any work
         return survey
     p = Path(survey).expanduser().resolve()
     if p.is_dir():
@@ -196,6 +197,23 @@ def make_tasks(base: Config, spec: SweepSpec) -> list[SweepTask]:
 Evaluate = Callable[[SweepTask, Path], dict[str, Any]]
 
 
+def parse_sim(survey: str) -> tuple[str, dict[str, Any]]:
+    """``"sim:PRESET[:FRAMES[:WxH]]"`` -> ``(preset, simulate_survey keyword arguments)``."""
+    parts = survey[len(SIM_PREFIX):].split(":")
+    kwargs: dict[str, Any] = {}
+    try:
+        if len(parts) > 1 and parts[1]:
+            kwargs["n_frames"] = int(parts[1])
+        if len(parts) > 2:
+            w, h = parts[2].lower().split("x")
+            kwargs["image_size"] = (int(w), int(h))
+    except ValueError:
+        raise InputError(f"simulated survey must be sim:PRESET[:FRAMES[:WxH]], got {survey!r}") from None
+    if len(parts) > 3 or not parts[0]:
+        raise InputError(f"simulated survey must be sim:PRESET[:FRAMES[:WxH]], got {survey!r}")
+    return parts[0], kwargs
+
+
 def _simulated_survey_dir(out_dir: Path, preset: str, seed: int) -> Path:
     return out_dir / "surveys" / f"{preset}_seed{seed}"
 
@@ -205,13 +223,13 @@ def prepare_survey(task: SweepTask, out_dir: Path) -> tuple[Path, Path | None]:
     if task.survey.startswith(SIM_PREFIX):
         from .simulate import simulate_survey
 
-        preset = task.survey[len(SIM_PREFIX):]
-        d = _simulated_survey_dir(out_dir, preset, task.seed)
+        preset, kwargs = parse_sim(task.survey)
+        d = _simulated_survey_dir(out_dir, task.survey[len(SIM_PREFIX):].replace(":", "_"), task.seed)
         done = d / "meta.json"
         if not done.is_file():
             d.parent.mkdir(parents=True, exist_ok=True)
             tmp = d.with_name(d.name + f".tmp{os.getpid()}")
-            simulate_survey(tmp, preset=preset, seed=task.seed)
+            simulate_survey(tmp, preset=preset, seed=task.seed, **kwargs)
             try:
                 os.replace(tmp, d)  # atomic: concurrent workers never see half a survey
             except OSError:
@@ -239,7 +257,9 @@ def evaluate_mapper(task: SweepTask, out_dir: Path) -> dict[str, Any]:
 
     images, truth = prepare_survey(task, out_dir)
     run_dir = out_dir / "runs" / task.key
-    report = run_mapping(images, run_dir, task.config, cache_dir=out_dir / "cache", seed=task.seed)
+    # No mosaic pictures: a sweep wants numbers; force: a half-written folder of a killed task is redone.
+    report = run_mapping(images, run_dir, task.config, cache_dir=out_dir / "cache", seed=task.seed, force=True,
+                         render=False)
     row: dict[str, Any] = {k: report.get(k) for k in COUNT_NAMES if k in report}
     if truth is not None:
         from ._commands.eval import evaluate_run
@@ -336,7 +356,7 @@ def run_sweep(tasks: list[SweepTask], out_dir: str | Path, *, workers: int | Non
               progress: Callable[[dict[str, Any]], None] | None = None, plots: bool = True) -> SweepOutcome:
     """Run every task not finished before, write the tidy table (and plots), return a `SweepOutcome`.
 
-    ``workers``: ``None`` = one worker process per core; ``0`` or ``1`` = serial, in this process (no
+    ``workers``: ``None`` or ``0`` = one worker process per core; ``1`` = serial, in this process (no
     cluster). ``scheduler``: address of a running ``dask.distributed`` scheduler (then ``workers`` is
     ignored). ``evaluate(task, out_dir) -> metrics dict``: defaults to `evaluate_mapper`; it must be
     importable by the workers (a module-level function).
@@ -362,7 +382,7 @@ def run_sweep(tasks: list[SweepTask], out_dir: str | Path, *, workers: int | Non
         if progress is not None:
             progress(row)
 
-    n_workers = (os.cpu_count() or 1) if workers is None else int(workers)
+    n_workers = (os.cpu_count() or 1) if not workers else int(workers)
     if todo and scheduler is None and n_workers <= 1:
         n_workers = 1
         for t in todo:

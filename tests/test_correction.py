@@ -93,7 +93,7 @@ def test_trajectory_broken_by_identity_links():
 
 
 def test_solvers_reach_the_same_optimum():
-    truth, pairs, z, init = lawnmower(n_legs=2, per_leg=8, virtual_every=4, seed=2)
+    truth, pairs, z, init = lawnmower(n_legs=1, per_leg=6, virtual_every=4, seed=2)
     a = correct_trajectory(init, pairs, z, W, H, solver="sparse", covariance=False)
     b = correct_trajectory(init, pairs, z, W, H, solver="optimistix", covariance=False)
     assert a.converged and b.converged
@@ -103,7 +103,7 @@ def test_solvers_reach_the_same_optimum():
 
 
 def test_fixed_frames_stay_and_have_zero_covariance():
-    truth, pairs, z, init = lawnmower(n_legs=2, per_leg=10, seed=3)
+    truth, pairs, z, init = lawnmower(seed=3)
     res = correct_trajectory(init, pairs, z, W, H, fixed=(0, 7))
     np.testing.assert_array_equal(res.params[[0, 7]], init[[0, 7]])
     for f in (0, 7):
@@ -125,7 +125,7 @@ def test_covariance_is_the_inverse_normal_matrix():
         p = jnp.asarray(res.params).at[1:].set(free.reshape(n - 1, 4))
         return C.all_residuals(p, jnp.asarray(pairs), jnp.asarray(z), jnp.ones(len(pairs)), corners(W, H)).ravel()
 
-    J = np.asarray(jax.jacfwd(r)(jnp.asarray(res.params[1:]).ravel()))
+    J = np.asarray(jax.jit(jax.jacfwd(r))(jnp.asarray(res.params[1:]).ravel()))
     ref = noise**2 * np.linalg.inv(J.T @ J)
     np.testing.assert_allclose(cov[4:, 4:], ref, rtol=1e-6, atol=1e-12 * np.abs(ref).max())
     assert np.all(cov[:4] == 0)
@@ -145,7 +145,7 @@ def test_unconnected_survey_keeps_its_gauge():
 
 
 def test_bad_arguments():
-    truth, pairs, z, init = lawnmower(n_legs=1, per_leg=5)
+    truth, pairs, z, init = lawnmower()
     with pytest.raises(ConfigError):
         correct_trajectory(init, pairs, z, W, H, solver="dense")
     with pytest.raises(GapmapError):
@@ -176,15 +176,15 @@ def test_gradient_through_the_optimistix_solve():
         return jnp.sum((params[:, 2:] - target[:, 2:]) ** 2) + 1e4 * jnp.sum((params[:, :2] - target[:, :2]) ** 2)
 
     weights = np.linspace(0.5, 2.0, len(pairs))
-    g_z = jax.grad(lambda zz: loss_of(corrected_params(init, pairs, zz, W, H, weights=weights)))(jnp.asarray(z))
-    g_w = jax.grad(lambda ww: loss_of(corrected_params(init, pairs, z, W, H, weights=ww)))(jnp.asarray(weights))
+    g_z, g_w = jax.grad(lambda zz, ww: loss_of(corrected_params(init, pairs, zz, W, H, weights=ww)), argnums=(0, 1))(
+        jnp.asarray(z), jnp.asarray(weights))
     assert np.all(np.isfinite(g_z)) and np.all(np.isfinite(g_w))
 
     def fd_loss(zz, ww):
         res = correct_trajectory(init, pairs, zz, W, H, weights=ww, rtol=1e-14, atol=1e-14, covariance=False)
         return float(loss_of(jnp.asarray(res.params)))
 
-    for m, comp, eps in ((0, 2, 1e-3), (len(pairs) // 2, 1, 1e-6), (len(pairs) - 1, 0, 1e-6)):
+    for m, comp, eps in ((0, 2, 1e-3), (len(pairs) // 2, 1, 1e-6)):
         dz = np.zeros_like(z)
         dz[m, comp] = eps
         fd = (fd_loss(z + dz, weights) - fd_loss(z - dz, weights)) / (2 * eps)

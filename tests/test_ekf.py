@@ -258,19 +258,24 @@ def test_psd_sqrt_falls_back_on_indefinite_noise():
 def test_no_recompilation_within_a_capacity():
     rng = np.random.default_rng(10)
     X_true = _true_trajectory(rng, CAP)
-    n_update, n_aug = E.update._cache_size(), E._ekf._augment._cache_size()
-    shapes = set()
+    kernels = (E._ekf._update, E._ekf._augment)
     state = E.init_filter(2)
+    seen = set()
     for n in range(2, CAP + 1):
+        before = [f._cache_size() for f in kernels]
+        cap = state.capacity
         state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
         i, j, z, R, mask = _random_obs(rng, X_true, n, K)
-        state = E.update(state, i, j, z, R, mask)
-        shapes.add(state.capacity)
-    assert shapes == {2, 4, 8, 16}
-    # at most one compilation per capacity (fewer when another test compiled that capacity already)
-    assert E.update._cache_size() - n_update <= len(shapes)
-    assert E._ekf._augment._cache_size() - n_aug <= len(shapes)
-    assert E.update._cache_size() >= len(shapes)
+        # mixed argument types (lists, numpy int64, jax int32) must not cause compilations either
+        args = (list(i), j.astype(np.int64), jnp.asarray(z), R.tolist(), list(mask)) if n % 2 else (i, j, z, R, mask)
+        state = E.update(state, *args)
+        grown = state.capacity != cap
+        new = [f._cache_size() - b for f, b in zip(kernels, before)]
+        if not grown and state.capacity in seen:
+            assert new == [0, 0], (n, state.capacity, new)
+        assert all(d <= 1 for d in new)
+        seen.add(state.capacity)
+    assert seen == {2, 4, 8, 16}
 
 
 def test_update_is_differentiable_in_the_noise():

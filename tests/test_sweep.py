@@ -86,12 +86,12 @@ def test_serial_sweep_resume_never_recomputes(tmp_path):
     spec = SweepSpec(points=expand_grid({"search.overlap_threshold": [0.8, 0.9], "search.subset_size": [1, 3]}),
                      surveys=["sim:tiny"], seeds=[0, 1])
     tasks = make_tasks(cfg, spec)
-    first = run_sweep(tasks[:5], tmp_path, workers=0, evaluate=counting_evaluate, plots=False)
+    first = run_sweep(tasks[:5], tmp_path, workers=1, evaluate=counting_evaluate, plots=False)
     assert first.computed == 5 and first.reused == 0 and len(_calls(tmp_path)) == 5
-    second = run_sweep(tasks, tmp_path, workers=0, evaluate=counting_evaluate)
+    second = run_sweep(tasks, tmp_path, workers=1, evaluate=counting_evaluate)
     assert second.computed == 3 and second.reused == 5
     assert sorted(_calls(tmp_path)) == sorted(t.key for t in tasks)  # each task evaluated exactly once
-    third = run_sweep(tasks, tmp_path, workers=0, evaluate=counting_evaluate)
+    third = run_sweep(tasks, tmp_path, workers=1, evaluate=counting_evaluate)
     assert third.computed == 0 and len(_calls(tmp_path)) == 8
     df = pd.read_csv(tmp_path / "results.csv")
     assert len(df) == 8 and set(df["status"]) == {"ok"}
@@ -107,11 +107,11 @@ def test_serial_sweep_resume_never_recomputes(tmp_path):
 def test_failures_are_rows_and_are_retried(tmp_path):
     tasks = make_tasks(gapmap.default_config(),
                        SweepSpec(points=expand_grid({"search.subset_size": [1, 3]}), surveys=["sim:tiny"]))
-    res = run_sweep(tasks, tmp_path, workers=0, evaluate=failing_evaluate, plots=False)
+    res = run_sweep(tasks, tmp_path, workers=1, evaluate=failing_evaluate, plots=False)
     assert res.failed == 1
     df = pd.read_csv(tmp_path / "results.csv")
     assert "boom" in df.loc[df["search.subset_size"] == 3, "error"].item()
-    res = run_sweep(tasks, tmp_path, workers=0, evaluate=counting_evaluate, plots=False)
+    res = run_sweep(tasks, tmp_path, workers=1, evaluate=counting_evaluate, plots=False)
     assert res.computed == 1 and res.reused == 1 and res.failed == 0
 
 
@@ -123,7 +123,7 @@ def test_dask_local_cluster_matches_serial(tmp_path):
                        SweepSpec(points=expand_grid({"search.overlap_threshold": [0.7, 0.9],
                                                      "search.subset_size": [1, 5]}), surveys=["sim:tiny"]))
     par = run_sweep(tasks, tmp_path / "par", workers=2, evaluate=counting_evaluate, plots=False)
-    ser = run_sweep(tasks, tmp_path / "ser", workers=0, evaluate=counting_evaluate, plots=False)
+    ser = run_sweep(tasks, tmp_path / "ser", workers=1, evaluate=counting_evaluate, plots=False)
     assert par.computed == 4 and par.workers == 2 and par.failed == 0
     a = pd.read_csv(tmp_path / "par" / "results.csv").drop(columns=["wall_s"])
     b = pd.read_csv(tmp_path / "ser" / "results.csv").drop(columns=["wall_s"])

@@ -141,17 +141,57 @@ def table(rows: dict[str, dict]) -> str:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out_dir", metavar="OUT_DIR", help="output folder of gapmap run / baseline")
     parser.add_argument("--truth", default=None, metavar="CSV", help="groundtruth.csv (INTERFACE.md columns)")
+    parser.add_argument("--aga", default=None, metavar="AGA_OUT_DIR",
+                        help="score without truth: errors on the correspondences of a `gapmap baseline aga` run")
 
 
 def main(args: argparse.Namespace) -> int:
     from .._errors import InputError
 
+    if args.truth is None and args.aga is None:
+        raise InputError("gapmap eval needs --truth groundtruth.csv or --aga AGA_OUT_DIR")
     if args.truth is None:
-        raise InputError("gapmap eval needs --truth groundtruth.csv")
+        return _main_aga(args)
     if not Path(args.truth).is_file():
         raise InputError(f"truth file not found: {args.truth}")
-    m = evaluate_run(args.out_dir, args.truth)
+    m = evaluate_run(args.out_dir, args.truth, write=args.aga is None)
+    if args.aga is not None:
+        from .._offline import evaluate_against_aga
+        from ..io import write_json
+
+        m.update(evaluate_against_aga(args.out_dir, args.aga))
+        write_json(Path(args.out_dir) / "metrics.json", m)
+        _print_aga(m)
     print(table({m.get("method", Path(args.out_dir).name): m}))
     print(f"(px; {m['frames']} frames, {m['overlapping_pairs']} truly overlapping pairs; "
           f"written to {Path(args.out_dir) / 'metrics.json'})")
+    return 0
+
+
+# --- scoring without ground truth, on the correspondences of an AGA run (issue 6, gapmap._offline) ---------
+AGA_ERRORS = (("aga_centre_error", "centre vs AGA"), ("aga_transfer_error", "symmetric transfer"),
+              ("aga_mosaic_error", "mosaic frame"))
+
+
+def _print_aga(m: dict) -> None:
+    print("on AGA correspondences (px):        " + " | ".join(f"{label:^26}" for _, label in AGA_ERRORS))
+    print("                                    " + " | ".join(
+        f"{m[k]['mean']:8.2f} {m[k]['std']:8.2f} {m[k]['max']:8.2f}" for k, _ in AGA_ERRORS))
+    print(f"({m['aga_pairs']} AGA pairs, {m['aga_correspondences']} correspondences from {m['aga_dir']})")
+
+
+def _main_aga(args: argparse.Namespace) -> int:
+    from .._offline import evaluate_against_aga
+    from ..io import read_json, write_json
+
+    m = evaluate_against_aga(args.out_dir, args.aga)
+    rep = Path(args.out_dir) / "report.json"
+    if rep.is_file():
+        r = read_json(rep)
+        for k in ("method", "frames", "successfully_matched_pairs", "unsuccessful_attempts", "runtime_s"):
+            if k in r:
+                m[k] = r[k]
+    write_json(Path(args.out_dir) / "metrics.json", m)
+    _print_aga(m)
+    print(f"(written to {Path(args.out_dir) / 'metrics.json'})")
     return 0

@@ -26,6 +26,7 @@ for the fixed ones.
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Sequence
 
 import jax
@@ -275,8 +276,12 @@ def _solve_sparse(init, pairs, z, sqrt_w, pts, fixed_mask, max_steps, rtol, atol
 # ----------------------------------------------------------------------------------------------- optimistix
 
 
+@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol", "cg_rtol", "cg_atol", "cg_max_steps"))
 def _optx_solution(init, pairs, z, sqrt_w, pts, free, max_steps, rtol, atol, cg_rtol, cg_atol, cg_max_steps):
-    """``optx.Solution`` for the free frames, on Jacobi-scaled variables ``y = p / scale`` (pure JAX)."""
+    """``(params (N,4), steps, ok)`` by optimistix LM on Jacobi-scaled free variables ``y = p / scale``.
+
+    Jitted as a whole: the residual closure is rebuilt on every trace, so without the outer jit optimistix
+    would recompile its solve at every call."""
     init = jnp.asarray(init)
     # Jacobi scaling: columns of unit norm, so CG on the normal equations sees s/theta (~1) and tx/ty (~1e3 px)
     # alike. A constant change of variables: stop_gradient keeps the implicit adjoint exact.
@@ -297,7 +302,8 @@ def _optx_solution(init, pairs, z, sqrt_w, pts, free, max_steps, rtol, atol, cg_
     y0 = jax.lax.stop_gradient(init[free] / scale)
     sol = optx.least_squares(fn, solver, y0, args=(z, sqrt_w, init), max_steps=max_steps, throw=False,
                              adjoint=optx.ImplicitAdjoint())
-    return sol, init.at[free].set(sol.value * scale)
+    ok = sol.result == optx.RESULTS.successful
+    return init.at[free].set(sol.value * scale), sol.stats["num_steps"], ok
 
 
 def corrected_params(
@@ -336,8 +342,9 @@ def corrected_params(
     z = jnp.asarray(z, jnp.float64)
     sqrt_w = jnp.ones(pairs.shape[0]) if weights is None else jnp.sqrt(jnp.asarray(weights, jnp.float64))
     pts = corners(width, height)
-    _, params = _optx_solution(init, pairs, z, sqrt_w, pts, free, max_steps, rtol, atol, cg_rtol, cg_atol,
-                               cg_max_steps)
+    params, _, _ = _optx_solution(jnp.asarray(init, jnp.float64), pairs, z, sqrt_w, pts, free, max_steps=int(max_steps),
+                               rtol=float(rtol), atol=float(atol), cg_rtol=float(cg_rtol), cg_atol=float(cg_atol),
+                               cg_max_steps=cg_max_steps)
     return params
 
 
@@ -395,11 +402,11 @@ def correct_trajectory(
         P, pr, Z, W = _padded(init, pairs, z, sqrt_w)
         args = (jnp.asarray(pr), jnp.asarray(Z), jnp.asarray(W), pts)
         initial_cost = float(_cost(jnp.asarray(P), *args))
-        sol, p = _optx_solution(init, jnp.asarray(pairs, jnp.int32), jnp.asarray(z), jnp.asarray(sqrt_w), pts,
-                                jnp.asarray(free), int(max_steps), float(rtol), float(atol), 1e-10, 1e-10, None)
+        p, steps, ok = _optx_solution(jnp.asarray(init), jnp.asarray(pairs, jnp.int32), jnp.asarray(z), jnp.asarray(sqrt_w),
+                                pts, jnp.asarray(free), max_steps=int(max_steps), rtol=float(rtol), atol=float(atol),
+                                cg_rtol=1e-10, cg_atol=1e-10, cg_max_steps=None)
         params = np.asarray(p)
-        steps = int(sol.stats["num_steps"])
-        converged = bool(sol.result == optx.RESULTS.successful)
+        steps, converged = int(steps), bool(ok)
         P[:n] = params
         pattern = _NormalPattern(pairs, _free_index(fixed_mask), len(free))
         cost_j, blocks, grads = jax.device_get(_linearise(jnp.asarray(P), *args))

@@ -111,26 +111,46 @@ def _stacked_rows(S: jax.Array, i: jax.Array, j: jax.Array, Ji: jax.Array, Jj: j
     return HS.reshape(-1, C4)
 
 
+def _row_block(n: int, target: int = 128) -> int:
+    """The largest divisor of ``n`` not above ``target`` (static block height of `_rank_update`)."""
+    return next(d for d in range(min(target, n), 0, -1) if n % d == 0)
+
+
 def _rank_update(S: jax.Array, U: jax.Array, V: jax.Array) -> jax.Array:
-    """``S - U V`` for thin ``U (n, r)``, ``V (r, n)`` as a chain of outer products: XLA fuses the chain into
-    one elementwise pass (in place when S is donated), about twice as fast here as a GEMM plus subtract."""
-    for q in range(U.shape[1]):
-        S = S - U[:, q : q + 1] * V[q : q + 1, :]
-    return S
+    """``S - U V`` for thin ``U (n, r)``, ``V (r, n)``, in place on a donated ``S``.
+
+    Why blocked: ``S - U @ V`` materialises the full product (an extra write and read of a 128 MB matrix at
+    1000 frames) and a chain of fused outer products vectorises badly; a loop over blocks of 128 rows, each
+    a small GEMM plus subtract that stays in cache, runs at about one read + one write of S here
+    (benchmarks/bench_ekf.py). The loop has static bounds, so it stays reverse-differentiable.
+    """
+    bs = _row_block(S.shape[0])
+
+    def body(b, S):
+        rows = lax.dynamic_slice_in_dim(S, b * bs, bs, 0)
+        u = lax.dynamic_slice_in_dim(U, b * bs, bs, 0)
+        return lax.dynamic_update_slice_in_dim(S, rows - u @ V, b * bs, 0)
+
+    return lax.fori_loop(0, S.shape[0] // bs, body, S)
 
 
-@partial(jax.jit, donate_argnums=0)
 def update(state: FilterState, i, j, z, R, mask) -> FilterState:
     """One stacked update with K relative observations ``z_k = relative(x_i[k], x_j[k]) + v_k``.
 
     ``i, j (K,)`` int frame indices (``< count``), ``z (K, 4)`` observed ``iHj`` parameters, ``R (K, 4, 4)``
     their noise covariances (positive definite where ``mask``), ``mask (K,)`` bool: rows with ``False`` have no
     effect. The angle innovation is wrapped (`geometry.difference`); the updated angles are wrapped.
+    Inputs are normalised (int32 / float64 / bool arrays) before the jit-compiled kernel, so lists, numpy
+    and jax arrays share one compilation per ``(capacity, K)``. Donates ``state``. Works under ``jit``/``grad``.
     """
+    return _update(state, jnp.asarray(i, jnp.int32).reshape(-1), jnp.asarray(j, jnp.int32).reshape(-1),
+                   jnp.asarray(z, jnp.float64).reshape(-1, 4), jnp.asarray(R, jnp.float64).reshape(-1, 4, 4),
+                   jnp.asarray(mask, bool).reshape(-1))
+
+
+@partial(jax.jit, donate_argnums=0)
+def _update(state: FilterState, i, j, z, R, mask) -> FilterState:
     S, x = state.sqrt_cov, state.mean
-    i, j = jnp.asarray(i, jnp.int32), jnp.asarray(j, jnp.int32)
-    z, R = jnp.asarray(z, x.dtype), jnp.asarray(R, x.dtype)
-    mask = jnp.asarray(mask, bool)
     K = z.shape[0]
     xi, xj = x[i], x[j]
     Ji, Jj = geometry.relative_jacobians(xi, xj)
@@ -160,20 +180,26 @@ def virtual_update(state: FilterState, i, j, virtual_std) -> FilterState:
     return update(state, jnp.asarray([i]), jnp.asarray([j]), z, R, jnp.asarray([True]))
 
 
+def _marginals(S: jax.Array) -> jax.Array:
+    C = S.shape[0] // 4
+    Sr = S.reshape(C, 4, 4 * C)
+    # broadcast-multiply-reduce: one fused pass over S; the batched-matmul einsum was 3x slower here
+    return (Sr[:, :, None, :] * Sr[:, None, :, :]).sum(-1)
+
+
 @jax.jit
 def marginal_covs(state: FilterState) -> jax.Array:
     """``(C, 4, 4)`` the marginal covariance of every frame (zero for frame 0 and unused slots)."""
-    C = state.capacity
-    Sr = state.sqrt_cov.reshape(C, 4, 4 * C)
-    return jnp.einsum("cak,cbk->cab", Sr, Sr)
+    return _marginals(state.sqrt_cov)
 
 
 def _blocks_with(state: FilterState, k) -> tuple[jax.Array, jax.Array]:
     """Marginals ``P_mm (C, 4, 4)`` and cross blocks ``P_mk (C, 4, 4)`` with frame k: two passes over S."""
+    S = state.sqrt_cov
     C = state.capacity
-    Sr = state.sqrt_cov.reshape(C, 4, 4 * C)
-    Sk = Sr[k]
-    return jnp.einsum("cak,cbk->cab", Sr, Sr), jnp.einsum("cak,bk->cab", Sr, Sk)
+    Sk = lax.dynamic_slice_in_dim(S, 4 * k, 4, 0)  # (4, 4C)
+    cross = (S @ Sk.T).reshape(C, 4, 4)
+    return _marginals(S), cross
 
 
 def _innovation_covs(state: FilterState, k, others, R) -> jax.Array:

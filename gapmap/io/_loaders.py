@@ -165,7 +165,8 @@ class FrameSource:
                 img, reason = _decode(path)
                 yield path.name, img, reason
             return
-        cap = cv2.VideoCapture(str(self.video))
+        with _quiet_stderr():
+            cap = cv2.VideoCapture(str(self.video))
         try:
             if not cap.isOpened():
                 yield f"frame_{0:06d}", None, "video cannot be opened"
@@ -176,7 +177,8 @@ class FrameSource:
                     return
                 k += 1
             while self.end is None or k < self.end:
-                ok, img = cap.read()
+                with _quiet_stderr():  # a damaged packet: FFmpeg complains, we skip and report
+                    ok, img = cap.read()
                 if not ok or img is None:
                     if self.frame_count and k < self.frame_count and (self.end is None or k < self.end):
                         yield f"frame_{k:06d}", None, "video ended early (truncated or corrupt stream)"
@@ -219,13 +221,14 @@ class FrameSource:
 
 
 def _position(value, fps: float | None, what: str, video: bool) -> int | None:
-    """A start/end: int (frame number) or float / ``"12.5s"`` (seconds, video only) -> frame number."""
+    """A start/end: int / ``"120"`` (frame number) or float / ``"12.5"`` / ``"12.5s"`` (seconds, video only)
+    -> frame number."""
     if value is None:
         return None
     if isinstance(value, str):
         text = value.strip().lower()
         try:
-            value = float(text[:-1]) if text.endswith("s") else int(text)
+            value = float(text[:-1]) if text.endswith("s") else float(text) if "." in text else int(text)
         except ValueError:
             raise InputError(f"{what} must be a frame number or seconds like 12.5s, got {value!r}") from None
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
@@ -252,7 +255,10 @@ def open_frames(input, every: int = 1, start=None, end=None) -> FrameSource:
     if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
         raise InputError(f"every must be a whole number >= 1, got {every!r}")
     every = int(every)
-    text = os.fspath(input)
+    try:
+        text = os.fspath(input)
+    except TypeError:
+        raise InputError(f"input must be a path to a folder, a glob pattern or a video, got {input!r}") from None
     path = Path(text)
     if path.is_dir():
         entries = [p for p in path.iterdir() if not p.name.startswith(".")]
@@ -271,9 +277,10 @@ def open_frames(input, every: int = 1, start=None, end=None) -> FrameSource:
             return _images([path], f"image {path}", every, start, end)
         if ext in IMAGE_EXTENSIONS:
             raise InputError(f"{path} is not a readable image (corrupt, truncated or empty)")
-        cap = cv2.VideoCapture(str(path))
-        ok = cap.isOpened() and cap.read()[0]
-        cap.release()
+        with _quiet_stderr():
+            cap = cv2.VideoCapture(str(path))
+            ok = cap.isOpened() and cap.read()[0]
+            cap.release()
         if ok:
             return _video(path, every, start, end)
         raise InputError(f"{path} is neither an image nor a video OpenCV can read")
@@ -299,7 +306,8 @@ def _images(files: list[Path], description: str, every: int, start, end) -> Fram
 
 
 def _video(path: Path, every: int, start, end) -> FrameSource:
-    cap = cv2.VideoCapture(str(path))
+    with _quiet_stderr():  # FFmpeg's own lines about a broken file; we raise one clear error
+        cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
         cap.release()
         raise InputError(f"video cannot be opened: {path}")

@@ -162,6 +162,7 @@ def render_trajectory(path: str | Path, params: np.ndarray, image_size: tuple[in
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.collections import EllipseCollection, LineCollection
+    from matplotlib.patches import Patch
 
     params = np.asarray(params, np.float64).reshape(-1, 4)
     n = len(params)
@@ -193,6 +194,7 @@ def render_trajectory(path: str | Path, params: np.ndarray, image_size: tuple[in
     for key in ("loop", "consecutive", "gap"):
         if groups[key]:
             ax.add_collection(LineCollection(groups[key], label=f"{labels[key]} ({len(groups[key])})", **style[key]))
+    handles = []
     if marginals is not None and n:
         cov = centre_covariances(params, np.asarray(marginals, np.float64).reshape(n, 4, 4), (w, h))
         vals, vecs = np.linalg.eigh(cov)
@@ -205,8 +207,8 @@ def render_trajectory(path: str | Path, params: np.ndarray, image_size: tuple[in
             angles = np.degrees(np.arctan2(vecs[ok, 1, 1], vecs[ok, 0, 1]))
             ax.add_collection(EllipseCollection(widths, heights, angles, units="xy", offsets=cen[ok],
                                                 offset_transform=ax.transData, facecolors="none",
-                                                edgecolors="tab:green", linewidths=0.5, alpha=0.7,
-                                                label="95 % centre uncertainty"))
+                                                edgecolors="tab:green", linewidths=0.5, alpha=0.7))
+            handles.append(Patch(facecolor="none", edgecolor="tab:green", label="95 % centre uncertainty"))
     comp = np.zeros(n, int) if components is None else np.asarray(components, int)
     ncomp = int(comp.max()) + 1 if n else 1
     sc = ax.scatter(cen[:, 0], cen[:, 1], c=comp, s=8, cmap="tab10" if ncomp <= 10 else "viridis",
@@ -219,11 +221,12 @@ def render_trajectory(path: str | Path, params: np.ndarray, image_size: tuple[in
         pad = 0.05 * max(span.max(), w)
         ax.set_xlim(cen[:, 0].min() - pad - w / 2, cen[:, 0].max() + pad + w / 2)
         ax.set_ylim(cen[:, 1].max() + pad + h / 2, cen[:, 1].min() - pad - h / 2)  # y down
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x (px, mosaic frame)")
     ax.set_ylabel("y (px, mosaic frame)")
     ax.set_title(title or f"trajectory: {n} frames")
-    ax.legend(loc="best", fontsize=7, framealpha=0.8)
+    lines, _ = ax.get_legend_handles_labels()
+    ax.legend(handles=lines + handles, loc="best", fontsize=7, framealpha=0.8)
     ax.grid(True, alpha=0.2)
     fig.tight_layout()
     path = Path(path)

@@ -152,6 +152,14 @@ def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n
     ``overlap`` the fraction of frame j's area inside frame i, by polygon clipping), ``meta.json`` and,
     with ``overview``, ``overview.png``. ``degrade=False`` renders clean frames (no light fall-off,
     colour cast, noise or blur; motion-blurred / low-texture frames stay). Deterministic for a seed.
+
+    Meta counts: ``frames``, ``jumps`` (cuts made >= ``jump_diagonals`` apart; for ``transects`` the
+    cut between transects), ``blurred``, ``low_texture``, ``non_overlapping_consecutive_pairs`` (exact, by
+    polygon clipping, in the written order: after ``shuffle`` nearly every pair), ``overlapping_pairs``,
+    ``components`` (of the true overlap graph); lists ``jump_pairs``, ``blurred_frames``,
+    ``low_texture_frames``, ``non_overlapping_pairs`` use written frame indices.
+    Errors: unknown preset / bad size / fewer than 2 frames -> `ConfigError`; a non-empty ``out_dir``
+    without ``force`` or an unreadable ``source`` -> `InputError` (nothing is written).
     """
     cfg = (config or load_config())["simulate"]
     if preset not in PRESETS:

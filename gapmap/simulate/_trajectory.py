@@ -138,7 +138,7 @@ def generate_poses(rng: np.random.Generator, p: Preset, n_frames: int, width: in
         return np.concatenate(groups), jumps
 
     # A cut can disconnect the survey (cuts in neighbouring tracks side by side): draw again, seeded.
-    for _ in range(50):
+    for _ in range(12):  # rarely needs more than two; a survey too short to reconnect keeps the last draw
         poses, jumps = _cut_lawnmower(rng, p, n_frames, width, height, jump_diagonals)
         quads = footprints(similarity_params(pose_matrices(poses, width, height)), width, height)
         if components(len(poses), overlapping_pairs(quads)[0]).max() == 0:

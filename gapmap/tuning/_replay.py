@@ -116,13 +116,14 @@ class Correction(eqx.Module):
     z: jax.Array
     n: int = eqx.field(static=True)
     fixed: tuple[int, ...] = eqx.field(static=True)
+    final: bool = eqx.field(static=True, default=False)
 
 
 class ReplayLog(eqx.Module):
     """A recorded run in fixed shapes: ``segments[s]`` is followed by ``corrections[s]`` (None: none).
 
-    ``last_event (F,)``: for frame k, the global event index after which its ONLINE estimate is read (the
-    last event before frame k+1 is augmented). ``capacity`` >= frames; ``width, height`` original px;
+    ``last_event (F,)``: for frame k, the global step index after which its ONLINE estimate is read (the
+    last step before frame k+1 is augmented; after the correction that may follow it, unless final). ``capacity`` >= frames; ``width, height`` original px;
     ``pixel_noise0``: the recording's ``matching.pixel_noise_std_proc_px``; ``corner_noise``,
     ``lm``: the correction's settings.
     """
@@ -210,7 +211,8 @@ def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *,
                     raise InputError(f"event log: correction pair ({a}, {b}) was never observed")
             # The frames in use when it ran: the mapper's event says at which frame; else all seen so far.
             n = int(ev["frame"]) + 1 if "frame" in ev else max(n_frames, max(seen) + 1)
-            parsed.append(("correction", (pairs, np.asarray(zs).reshape(-1, 4), n, tuple(int(f) for f in ev["fixed"]))))
+            parsed.append(("correction", (pairs, np.asarray(zs).reshape(-1, 4), n, tuple(int(f) for f in ev["fixed"]),
+                                          bool(ev.get("final", False)))))
         else:
             raise InputError(f"event log: unknown event type {t!r}")
     K = max(K, int(max_rows or 0))
@@ -241,8 +243,8 @@ def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *,
 
     for t, payload in parsed:
         if t == "correction":
-            pairs, zs, n, fixed = payload
-            flush(Correction(jnp.asarray(pairs, jnp.int32), jnp.asarray(zs), n, fixed))
+            pairs, zs, n, fixed, final = payload
+            flush(Correction(jnp.asarray(pairs, jnp.int32), jnp.asarray(zs), n, fixed, final))
             global_index = sum(sg.augment.shape[0] for sg in segments)
             continue
         if t == "augment":
@@ -362,6 +364,8 @@ def _replay(p: NoiseParams, log: ReplayLog) -> ReplayResult:
         nll, dims = nll + jnp.sum(n_e), dims + jnp.sum(d_e)
         if corr is not None:
             state = _correct(log, state, corr)
+            if not corr.final:  # the online map after frame n-1 showed the corrected estimate
+                newest_all[-1] = newest_all[-1].at[-1].set(state.mean[corr.n - 1])
     online = jnp.concatenate(newest_all, 0)[log.last_event].at[0].set(geometry.identity())  # frame 0: exact
     return ReplayResult(state.mean, online, nll, dims, state)
 

@@ -1,0 +1,135 @@
+"""A tuning session: record a run (the online mapper, through the match cache), load its truth, tune, write.
+
+What `gapmap tune` and experiments/tune_noise.py share. Python glue around the pure parts (`_replay`,
+`_objectives`, `_optimise`).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import pickle
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .._config import Config
+from .._errors import InputError
+from ._objectives import make_objective
+from ._optimise import TuneResult, parse_tunable, tune
+from ._replay import NoiseParams, ReplayLog, build_log
+
+
+@dataclass
+class RecordedRun:
+    """A mapped run: its event log, frame names, image size ``(w, h)``, report and output folder."""
+
+    events: list[dict]
+    names: list[str]
+    image_size: tuple[int, int]
+    report: dict
+    out_dir: Path
+    cfg: Config
+
+
+def record_run(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, every: int = 1, start=None,
+               end=None) -> RecordedRun:
+    """Map ``input`` with the online mapper into ``out_dir`` (no pictures; the match cache makes a rerun cost
+    estimator time only) and read back its event log."""
+    from .._run import run_mapping
+    from ..io import read_trajectory
+
+    report = run_mapping(input, out_dir, cfg, cache_dir=cache_dir, seed=seed, force=True, render=False,
+                         every=every, start=start, end=end)
+    out = Path(out_dir)
+    with open(out / "events.pkl", "rb") as f:
+        events = pickle.load(f)
+    names, _, _ = read_trajectory(out / "trajectory.csv")
+    w, h = report["image_size"]
+    return RecordedRun(events, list(names), (int(w), int(h)), report, out, cfg)
+
+
+def find_truth(input) -> Path | None:
+    """``groundtruth.csv`` beside a survey's images folder (the simulator's layout), if there is one."""
+    p = Path(str(input))
+    for cand in (p / "groundtruth.csv", p.parent / "groundtruth.csv"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def load_truth(path, names: list[str]) -> np.ndarray:
+    """``(F, 4)`` ground truth of the run's frames, by frame name (in the run's order)."""
+    from ..io import read_trajectory
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"ground truth not found: {p}")
+    tnames, truth, _ = read_trajectory(p)
+    where = {n: k for k, n in enumerate(tnames)}
+    missing = [n for n in names if n not in where]
+    if missing:
+        raise InputError(f"{len(missing)} frame(s) of the run are not in {p} (first: {missing[0]})")
+    return np.asarray(truth, np.float64)[[where[n] for n in names]]
+
+
+def choose_objective(objective: str, truth) -> str:
+    if objective == "auto":
+        return "truth" if truth is not None else "nll"
+    if objective not in ("truth", "nll"):
+        raise InputError(f"objective must be auto, truth or nll, got {objective!r}")
+    return objective
+
+
+def tune_recorded(run: RecordedRun, *, truth=None, objective: str = "auto", params: str | None = None,
+                  steps: int | None = None, learning_rate: float | None = None, target: str | None = None,
+                  callback=None) -> tuple[TuneResult, ReplayLog, str]:
+    """Tune the noise model of a recorded run; settings default to the run config's ``[tune]`` section."""
+    tc = run.cfg["tune"]
+    objective = choose_objective(objective if objective != "auto" else tc["objective"], truth)
+    target = target or tc["target"]
+    # The final correction matters only to the final-trajectory objective (see `_objectives`).
+    log = build_log(run.events, *run.image_size, run.cfg,
+                    final_correction=(objective == "truth" and target == "final"))
+    f = make_objective(log, objective, truth=truth, target=target)
+    res = tune(f, NoiseParams.from_config(run.cfg), parse_tunable(params or tc["params"]),
+               steps=int(tc["steps"] if steps is None else steps),
+               learning_rate=float(tc["learning_rate"] if learning_rate is None else learning_rate),
+               max_log_change=float(tc["max_log_change"]), callback=callback)
+    return res, log, objective
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, float):
+        return repr(float(v)) if math.isfinite(v) else ("inf" if v > 0 else "-inf") if not math.isnan(v) else "nan"
+    if isinstance(v, int):
+        return str(v)
+    return json.dumps(str(v))
+
+
+def overrides_toml(overrides: dict[str, dict[str, Any]], header: str = "") -> str:
+    """A TOML config file of ``overrides`` (usable as ``gapmap run --config``)."""
+    lines = [f"# {line}" for line in header.splitlines()] if header else []
+    for section, values in overrides.items():
+        lines.append(f"\n[{section}]")
+        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+    return "\n".join(lines).lstrip("\n") + "\n"
+
+
+def tuned_overrides(res: TuneResult) -> dict[str, dict[str, Any]]:
+    """Config overrides of the TUNED fields only (untouched keys keep the user's config)."""
+    full = res.params.config_overrides()
+    keys = {"pixel_noise": ("matching", "pixel_noise_std_proc_px"), "obs_scale": ("tune", "observation_scale"),
+            "virtual_std": ("filter", "virtual_std"), "generic_std": ("filter", "generic_std"),
+            "generic_mean": ("filter", "generic_mean")}
+    out: dict[str, dict[str, Any]] = {}
+    for name in res.trainable:
+        sec, key = keys[name]
+        out.setdefault(sec, {})[key] = full[sec][key]
+    return out

@@ -1,0 +1,123 @@
+"""The online mapper's Python API (live use), its checkpoint round trip, the match cache and the renderer."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import gapmap
+from gapmap import InputError
+from gapmap._cache import MatchCache
+from gapmap._mapper import OnlineMapper
+from gapmap.io import open_frames, read_trajectory, render_mosaic
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory):
+    from gapmap.simulate import simulate_survey
+
+    d = tmp_path_factory.mktemp("survey")
+    simulate_survey(d, preset="tiny", seed=0, n_frames=14, force=True)
+    frames = list(open_frames(d / "images"))
+    names, truth, _ = read_trajectory(d / "groundtruth.csv")
+    return frames, truth
+
+
+@pytest.fixture(scope="module")
+def mapped(survey, tmp_path_factory):
+    frames, _ = survey
+    cache = MatchCache(tmp_path_factory.mktemp("cache"))
+    m = OnlineMapper(gapmap.load_config(), cache=cache)
+    reports = [m.add_frame(f.image, f.name) for f in frames]
+    m.finish()
+    return m, reports, cache
+
+
+def test_live_api_answers_at_any_moment(survey, mapped):
+    frames, truth = survey
+    m, reports, _ = mapped
+    n = len(frames)
+    assert [r.index for r in reports] == list(range(n)) and reports[0].consecutive == "first"
+    assert m.trajectory().shape == (n, 4) and np.allclose(m.trajectory()[0], [1, 0, 0, 0])
+    assert m.std().shape == (n, 4) and np.all(m.std()[0] == 0) and np.all(np.isfinite(m.std()))
+    P = m.covariance()
+    assert P.shape == (4 * n, 4 * n) and np.allclose(P, P.T, atol=1e-6 * max(1.0, np.abs(P).max()))
+    assert m.components().shape == (n,)
+    rep = m.report()
+    assert rep["frames"] == n
+    attempts = [p for p in m.pairs if p.kind != "virtual"]
+    assert rep["successfully_matched_pairs"] == sum(p.status == "matched" for p in attempts)
+    assert rep["unsuccessful_attempts"] == sum(p.status == "failed" for p in attempts)
+    assert rep["virtual_links_added"] == sum(p.kind == "virtual" for p in m.pairs)
+    # frames with matched links sit where the truth says (both in frame 0's mosaic frame)
+    comp0 = m.components() == 0
+    c = np.array([255.5, 191.5])
+
+    def centres(p):
+        return np.stack([p[:, 0] * (np.cos(p[:, 1]) * c[0] - np.sin(p[:, 1]) * c[1]) + p[:, 2],
+                         p[:, 0] * (np.sin(p[:, 1]) * c[0] + np.cos(p[:, 1]) * c[1]) + p[:, 3]], -1)
+
+    err = np.linalg.norm(centres(m.trajectory()) - centres(truth), axis=1)[comp0]
+    assert comp0.sum() >= 8 and err.max() < 15.0
+
+
+def test_event_log_is_complete(mapped):
+    m, _, _ = mapped
+    ev = m.events
+    assert ev[0]["type"] == "init"
+    assert sum(e["type"] == "augment" for e in ev) == m.n - 1
+    ups = [e for e in ev if e["type"] == "update"]
+    real = sum(len(e["i"]) for e in ups if not any(e["virtual"]))
+    assert real == m.report()["successfully_matched_pairs"]
+    for e in ups:
+        k = len(e["i"])
+        assert e["z"].shape == (k, 4) and e["cov"].shape == (k, 4, 4) and len(e["points_i"]) == k
+        for pi, pj, v in zip(e["points_i"], e["points_j"], e["virtual"]):
+            assert pi.shape == pj.shape and (len(pi) == 0) == v
+    corr = [e for e in ev if e["type"] == "correction"]
+    assert len(corr) == m.report()["corrections"] and corr[-1]["final"]
+    assert 0 in corr[-1]["fixed"]
+
+
+def test_checkpoint_round_trip_continues_identically(survey, mapped):
+    frames, _ = survey
+    full, _, cache = mapped
+    cfg = gapmap.load_config()
+    a = OnlineMapper(cfg, cache=cache)
+    for f in frames[:8]:
+        a.add_frame(f.image, f.name)
+    b = OnlineMapper(cfg, cache=cache)
+    b.load_state_dict(a.state_dict())
+    for f in frames[8:]:
+        b.add_frame(f.image, f.name)
+    b.finish()
+    np.testing.assert_allclose(b.trajectory(), full.trajectory(), rtol=0, atol=1e-9)
+    assert b.pairs == full.pairs
+    assert cache.hits > 0  # every feature and pair came from the cache on the second pass
+
+
+def test_unusable_frame_leaves_the_mapper_unchanged(survey):
+    frames, _ = survey
+    m = OnlineMapper(gapmap.load_config())
+    m.add_frame(frames[0].image, frames[0].name)
+    before = (m.n, list(m.pairs), len(m.events))
+    with pytest.raises(InputError):
+        m.add_frame(frames[1].image[:100], "cropped")  # another size
+    with pytest.raises(InputError):
+        m.add_frame(np.zeros((0, 0), np.uint8), "empty")
+    assert (m.n, list(m.pairs), len(m.events)) == before
+
+
+def test_huge_mosaic_is_downscaled_not_out_of_memory(tmp_path):
+    rng = np.random.default_rng(0)
+    img = rng.integers(0, 255, (96, 128, 3), np.uint8)
+    params = np.array([[1.0, 0.0, 0.0, 0.0], [1.0, 0.3, 5e5, 3e5]])  # a diverged estimate, 1e11 px canvas
+    info = render_mosaic(tmp_path / "m.png", params, (128, 96), [(0, img), (1, img)], max_pixels=200_000)
+    W, H = info["size"]
+    assert W * H <= 200_000 * 1.01 and info["scale"] < 1e-2 and "downscaled" in info["warning"]
+    ok = render_mosaic(tmp_path / "n.png", params[:1], (128, 96), [(0, img)], max_pixels=200_000)
+    assert ok["warning"] is None and ok["size"] == (128, 96)
+    import cv2
+
+    back = cv2.imread(str(tmp_path / "n.png"))
+    np.testing.assert_array_equal(back, img)  # identity placement is pixel exact

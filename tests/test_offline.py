@@ -1,0 +1,161 @@
+"""The batch comparison methods (gapmap._offline): AGA, the similarity-matrix method, scoring without truth."""
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+import gapmap
+from gapmap import load_config
+from gapmap._cache import CachedFrontEnd
+from gapmap._offline import (PairSet, all_pairs, batch_map, chain_trajectory, evaluate_against_aga,
+                             load_correspondences, match_pairs, save_correspondences, similarity_matrix)
+from gapmap.estimator import centre_error
+from gapmap.io import open_frames, read_table, read_trajectory
+from gapmap.simulate import PRESETS, Preset, simulate_survey
+
+from conftest import REPO, SPARUS_VIDEO
+
+# Two straight tracks and a turn, no jumps, no ruined frames: every pair that overlaps well is matchable.
+CONNECTED = Preset(14, 0, 0, 0, 0.3, 0.5, 6, 2, description="test: connected, 2 tracks")
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory):
+    PRESETS["_test_connected"] = CONNECTED
+    try:
+        out = tmp_path_factory.mktemp("survey")
+        meta = simulate_survey(out, "_test_connected", seed=3, image_size=(320, 240))
+    finally:
+        del PRESETS["_test_connected"]
+    assert meta["components"] == 1
+    return out
+
+
+@pytest.fixture(scope="module")
+def aga(survey):
+    cfg = load_config()
+    return batch_map("aga", open_frames(survey / "images"), cfg, workers=1)
+
+
+def test_aga_finds_every_overlapping_pair_and_the_truth(survey, aga):
+    result, ps, _ = aga
+    n = len(result.names)
+    assert len(ps.pairs) == n * (n - 1) // 2  # every pair tried: no prefilter
+    tp = read_table(survey / "true_pairs.csv")
+    matchable = {(int(i), int(j)) for i, j, o in zip(tp["i"], tp["j"], tp["overlap"]) if o >= 0.4}
+    matched = {tuple(int(v) for v in p) for p in ps.matched}
+    assert len(matchable) >= n  # the survey has loops, not only a chain
+    assert matchable <= matched, f"missed {sorted(matchable - matched)}"
+    truly = {(int(i), int(j)) for i, j in zip(tp["i"], tp["j"])}
+    assert matched <= truly  # no false match
+    _, truth, _ = read_trajectory(survey / "groundtruth.csv")
+    err = centre_error(result.params, truth, 320, 240)
+    assert err["max"] < 1.0, err
+    assert result.report["connected"] and result.report["correction"]["converged"]
+    assert result.report["successfully_matched_pairs"] + result.report["unsuccessful_attempts"] == len(ps.pairs)
+
+
+def test_offline_agrees_with_aga_with_fewer_attempts(survey, aga):
+    cfg = load_config()
+    res_aga, ps_aga, _ = aga
+    res, ps, extras = batch_map("offline", open_frames(survey / "images"), cfg, workers=1)
+    S = extras["similarity"]
+    assert S.shape == (14, 14) and np.all(S == S.T) and np.all(np.diag(S) == 0)
+    assert len(ps.pairs) < len(ps_aga.pairs)
+    assert {tuple(p) for p in ps.matched.tolist()} <= {tuple(p) for p in ps_aga.matched.tolist()}
+    assert res.report["connected"]
+    assert centre_error(res.params, res_aga.params, 320, 240)["max"] < 0.5
+
+
+def test_chain_trajectory_exact_and_components(rng):
+    n = 9
+    truth = np.column_stack([np.exp(rng.normal(0, 0.1, n)), rng.uniform(-3, 3, n), rng.normal(0, 300, n),
+                             rng.normal(0, 300, n)])
+    truth[0] = (1, 0, 0, 0)
+    from gapmap.estimator._metrics import _matrix
+
+    H = _matrix(truth)
+    # component A: frames 0-5 with a loop; component B: frames 6-8 (never linked to A)
+    pairs = np.array([[0, 1], [1, 2], [0, 2], [2, 3], [4, 3], [4, 5], [6, 7], [8, 7]])
+    Z = np.linalg.inv(H[pairs[:, 0]]) @ H[pairs[:, 1]]
+    z = np.stack([np.hypot(Z[:, 0, 0], Z[:, 1, 0]), np.arctan2(Z[:, 1, 0], Z[:, 0, 0]), Z[:, 0, 2], Z[:, 1, 2]], 1)
+    init, comp, roots = chain_trajectory(n, pairs, z, weights=np.arange(len(pairs)) + 1.0)
+    assert roots == [0, 6] and comp.tolist() == [0] * 6 + [1] * 3
+    np.testing.assert_allclose(init[:6], truth[:6], atol=1e-9)
+    # the second part is placed on frame 5 (identity link to its time-predecessor) and internally exact
+    np.testing.assert_allclose(init[6], init[5], atol=1e-12)
+    Hi = _matrix(init)
+    np.testing.assert_allclose(np.linalg.inv(Hi[6]) @ Hi[8], np.linalg.inv(H[6]) @ H[8], atol=1e-9)
+
+
+def test_parallel_matching_equals_serial(survey):
+    cfg = load_config()
+    fe = CachedFrontEnd(cfg, None, seed=5)
+    frames = [fe.features(f.name, f.image) for f in open_frames(survey / "images")][:6]
+    pairs = all_pairs(6)
+    serial = match_pairs(fe, frames, pairs, workers=1)
+    par = match_pairs(fe, frames, pairs, workers=2, chunk=4)
+    assert [r.success for r in serial] == [r.success for r in par]
+    np.testing.assert_array_equal(np.array([r.params for r in serial]), np.array([r.params for r in par]))
+
+
+def test_similarity_matrix_ranks_overlapping_pairs_first(survey, aga):
+    result, ps, _ = aga
+    cfg = load_config()
+    fe = CachedFrontEnd(cfg, None)
+    frames = [fe.features(f.name, f.image) for f in open_frames(survey / "images")]
+    S = similarity_matrix(frames, float(cfg["matching"]["ratio"]))
+    ok = ps.success
+    s_match = S[ps.pairs[ok, 0], ps.pairs[ok, 1]]
+    s_fail = S[ps.pairs[~ok, 0], ps.pairs[~ok, 1]]
+    assert np.median(s_match) > 2 * np.median(s_fail)
+
+
+def test_correspondences_roundtrip_and_forbidden_pairs(tmp_path, aga):
+    result, ps, _ = aga
+    save_correspondences(tmp_path / "c.npz", result.names, ps, result.image_size)
+    c = load_correspondences(tmp_path / "c.npz")
+    assert c["names"] == result.names and c["image_size"] == (320, 240)
+    np.testing.assert_array_equal(c["pairs"], ps.matched)
+    m = int(np.flatnonzero(ps.success)[3])
+    np.testing.assert_array_equal(c["points_i"][3], ps.points_i[m])
+    cut = ps.without({(0, 1), (1, 2)})
+    assert cut.success.sum() == ps.success.sum() - 2 and not {(0, 1), (1, 2)} & {tuple(p) for p in cut.matched.tolist()}
+    assert isinstance(PairSet.empty().extend(np.zeros((0, 2)), []), PairSet)
+
+
+def _cli(*args):
+    return subprocess.run([sys.executable, "-m", "gapmap", *map(str, args)], capture_output=True, text=True,
+                          cwd=REPO, timeout=300)
+
+
+@pytest.mark.skipif(not SPARUS_VIDEO.is_file(), reason="real AUV video not available")
+def test_scoring_without_truth_on_real_video(tmp_path):
+    aga_dir, off_dir = tmp_path / "aga", tmp_path / "off"
+    r = _cli("baseline", "aga", SPARUS_VIDEO, "--out", aga_dir, "--end", 6, "--workers", 1, "--quiet",
+             "--no-pictures")
+    assert r.returncode == 0, r.stderr
+    rep = json.loads((aga_dir / "report.json").read_text())
+    assert rep["frames"] == 6 and rep["successfully_matched_pairs"] + rep["unsuccessful_attempts"] == 15
+    assert rep["successfully_matched_pairs"] >= 5
+    r = _cli("eval", aga_dir, "--aga", aga_dir)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((aga_dir / "metrics.json").read_text())
+    assert m["aga_centre_error"]["max"] < 1e-6  # AGA against itself
+    assert 0.0 < m["aga_transfer_error"]["mean"] < 3.0
+    # a worse trajectory scores worse: the score measures something
+    names, params, _ = read_trajectory(aga_dir / "trajectory.csv")
+    off_dir.mkdir()
+    bad = params.copy()
+    bad[3:, 2] += 8.0
+    from gapmap.io import write_trajectory
+
+    write_trajectory(off_dir / "trajectory.csv", names, bad)
+    worse = evaluate_against_aga(off_dir, aga_dir)
+    assert worse["aga_transfer_error"]["mean"] > m["aga_transfer_error"]["mean"] + 2.0
+    # bad input: one line, exit 2
+    r = _cli("eval", aga_dir, "--aga", tmp_path / "nowhere")
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "gapmap:" in r.stderr

@@ -1,0 +1,124 @@
+"""Noise tuning: the replay reproduces the online run, its gradients match finite differences, tuning lowers
+the objective, and the CLI works end to end. One small simulated survey (16 frames, 320x240) for all."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pandas as pd
+import pytest
+
+import gapmap
+from gapmap._cli import main as cli
+from gapmap._mapper import OnlineMapper
+from gapmap.io import open_frames
+from gapmap.simulate import simulate_survey
+from gapmap.tuning import (NoiseParams, align_truth, build_log, evaluate_many, make_objective, nll_loss,
+                           parse_tunable, replay, replay_fn, trajectory_loss, tune)
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory):
+    """A mapped survey with an intermediate correction: events, per-frame online estimates, truth."""
+    d = tmp_path_factory.mktemp("tune") / "survey"
+    simulate_survey(d, "tiny", seed=1, n_frames=16, image_size=(320, 240))
+    cfg = gapmap.load_config()
+    m = OnlineMapper(cfg)
+    online = []
+    for fr in open_frames(str(d / "images")):
+        m.add_frame(fr.image, fr.name)
+        online.append(m.trajectory()[-1])  # what the online map shows for the newest frame
+    before_final = m.trajectory()
+    m.finish()
+    truth = pd.read_csv(d / "groundtruth.csv")[["s", "theta", "tx", "ty"]].to_numpy()
+    return dict(dir=d, cfg=cfg, events=m.events, size=m.image_size, online=np.array(online),
+                before_final=before_final, final=m.trajectory(), truth=truth)
+
+
+def test_replay_reproduces_online_run(survey):
+    kinds = [(e["type"], e.get("final")) for e in survey["events"] if e["type"] == "correction"]
+    assert ("correction", False) in kinds and ("correction", True) in kinds  # both paths are exercised
+    log = build_log(survey["events"], *survey["size"], survey["cfg"])
+    p0 = NoiseParams.from_config(survey["cfg"])
+    r = replay(p0, log)
+    n = len(survey["final"])
+    scale = np.array([1e-7, 1e-7, 1e-4, 1e-4])  # s, theta; tx, ty px: two LM solvers agree to ~rtol * |t|
+    assert np.all(np.abs(np.asarray(r.mean)[:n] - survey["final"]) <= scale)
+    assert np.all(np.abs(np.asarray(r.online) - survey["online"]) <= scale)
+    assert np.isfinite(float(r.nll)) and int(r.nll_dims) > 0
+    # Another noise model gives another online trajectory (the replay is not a lookup of the log).
+    p1 = eqx_replace(p0, log_virtual_std=p0.log_virtual_std - 1.0)
+    r1 = replay(p1, log)
+    assert np.max(np.abs(np.asarray(r1.online) - survey["online"])) > 1e-3
+
+
+def eqx_replace(p, **kw):
+    import dataclasses
+
+    return dataclasses.replace(p, **kw)
+
+
+def test_gradients_match_finite_differences(survey):
+    log = build_log(survey["events"], *survey["size"], survey["cfg"])
+    truth = align_truth(survey["truth"])
+
+    def loss_from(r):  # the likelihood, the online error and the final error (through both corrections' LM)
+        return (nll_loss(r) + 1e-4 * trajectory_loss(r, log, truth, "online")
+                + 1e-2 * trajectory_loss(r, log, truth, "final"))
+
+    p0 = NoiseParams.from_config(survey["cfg"])
+    p0 = eqx_replace(p0, log_obs_scale=jnp.array([0.1, -0.2, 0.3, 0.0]))  # away from any symmetric point
+    g = jax.jit(jax.grad(lambda p: loss_from(replay_fn(p, log))))(p0)
+    h = 1e-4
+    checks = [("log_pixel_noise", None), ("log_virtual_std", 2), ("log_virtual_std", 1), ("log_obs_scale", 1)]
+    for name, idx in checks:
+        base = getattr(p0, name)
+        e = jnp.zeros_like(base) if idx is None else jnp.zeros_like(base).at[idx].set(1.0)
+        if idx is None:
+            e = jnp.ones_like(base)
+        fp = float(loss_from(replay(eqx_replace(p0, **{name: base + h * e}), log)))
+        fm = float(loss_from(replay(eqx_replace(p0, **{name: base - h * e}), log)))
+        fd = (fp - fm) / (2 * h)
+        ad = float(getattr(g, name) if idx is None else getattr(g, name)[idx])
+        assert abs(fd) > 1e-6, (name, idx, fd)  # the direction matters, so the check can fail
+        assert ad == pytest.approx(fd, rel=2e-4, abs=1e-7), (name, idx)
+
+
+def test_tuning_lowers_objective_and_vmap(survey):
+    log = build_log(survey["events"], *survey["size"], survey["cfg"], final_correction=False)
+    f = make_objective(log, "truth", truth=survey["truth"])
+    p0 = NoiseParams.from_config(survey["cfg"])
+    res = tune(f, p0, parse_tunable("pixel_noise,virtual_std"), steps=8, learning_rate=0.25, max_log_change=3.0)
+    assert res.best_loss < 0.9 * res.initial_loss
+    assert res.history[0] == pytest.approx(res.initial_loss)
+    moved = np.abs(np.asarray(res.params.log_virtual_std) - np.asarray(p0.log_virtual_std))
+    assert np.all(moved <= 3.0 + 1e-12) and moved.max() > 0.1
+    assert np.array_equal(np.asarray(res.params.log_generic_std), np.asarray(p0.log_generic_std))  # not tuned
+    batch = jax.tree.map(lambda a, b: jnp.stack([a, b]), p0, res.params)
+    both = np.asarray(evaluate_many(f, batch))
+    assert both == pytest.approx([res.initial_loss, res.best_loss], rel=1e-9)
+    with pytest.raises(gapmap.ConfigError):
+        parse_tunable("pixel_noise,bogus")
+    with pytest.raises(gapmap.InputError):
+        make_objective(log, "truth", truth=None)
+
+
+def test_tune_cli(survey, tmp_path, capsys):
+    out = tmp_path / "tuned"
+    rc = cli(["tune", str(survey["dir"] / "images"), "--out", str(out), "--objective", "nll", "--steps", "3",
+              "--quiet"])
+    assert rc == 0
+    summary = json.loads((out / "tune.json").read_text())
+    assert summary["objective"] == "nll" and len(summary["history"]) == 4
+    assert summary["best_loss"] <= summary["initial_loss"]
+    tuned = gapmap.load_config(out / "tuned.toml")  # a valid config file for gapmap run --config
+    assert tuned["filter"]["virtual_std"] == pytest.approx(summary["after"]["virtual_std"])
+    assert (out / "tune_history.png").is_file()
+    capsys.readouterr()
+    assert cli(["tune", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("gapmap:")
+    assert cli(["tune", str(survey["dir"] / "images"), "--out", str(out), "--params", "nope"]) == 2
