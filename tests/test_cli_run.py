@@ -104,9 +104,9 @@ def test_resume_after_kill_reproduces_the_result(work, tiny, tiny_run, jit_dir):
     cmd = [sys.executable, "-m", "gapmap", "run", str(tiny / "images"), "--out", str(out), "--quiet",
            "--set", "run.checkpoint_every=4", "--set", f"run.jit_cache_dir={jit_dir}"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    ckpt = out / "checkpoint" / "mapper.pkl"
+    partial_tables = out / "report.json"  # written right after each checkpoint
     t0 = time.time()
-    while not ckpt.is_file() and proc.poll() is None and time.time() - t0 < 240:
+    while not partial_tables.is_file() and proc.poll() is None and time.time() - t0 < 240:
         time.sleep(0.02)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -165,29 +165,42 @@ def test_shuffled_order_and_a_corrupt_frame(work, jit_dir):
     assert m["centre_error"]["mean"] < 10.0
 
 
-def test_bad_input_gets_one_clear_line(work, tiny, tiny_run):
+def test_bad_input_gets_one_clear_line(work, tiny, tiny_run, capsys):
+    from gapmap._cli import main
+
     empty = work / "empty"
     empty.mkdir()
     notimg = work / "notes.txt"
     notimg.write_text("not an image")
-    cases = [
+    in_subprocess = [
         ("run", work / "missing", "--out", work / "o1"),
+        ("run", tiny / "images", "--out", tiny_run),                       # non-empty output folder
+        ("run", tiny / "images", "--out", tiny_run, "--resume", "--set", "search.subset_size=2"),
+        ("eval", tiny_run, "--truth", work / "missing.csv"),
+    ]
+    in_process = [  # the same entry point, without paying a Python + JAX start-up per case
         ("run", empty, "--out", work / "o2"),
         ("run", notimg, "--out", work / "o3"),
-        ("run", tiny / "images", "--out", tiny_run),                       # non-empty output folder
         ("run", tiny / "images", "--out", work / "o4", "--set", "search.nope=1"),
         ("run", tiny / "images", "--out", work / "o5", "--set", "search.subset_size=abc"),
-        ("run", tiny / "images", "--out", tiny_run, "--resume", "--set", "search.subset_size=2"),
+        ("run", tiny / "images", "--out", work / "o5", "--resume", "--force"),
         ("eval", work / "o1", "--truth", tiny / "groundtruth.csv"),
-        ("eval", tiny_run, "--truth", work / "missing.csv"),
         ("baseline", "nope", tiny / "images", "--out", work / "o6"),
     ]
-    for args in cases:
-        p = gapmap(*args, check=False, timeout=120)
-        lines = [ln for ln in p.stderr.strip().splitlines() if ln.strip()]
-        assert p.returncode == 2, (args, p.returncode, p.stderr)
-        assert len(lines) == 1 and lines[0].startswith("gapmap: "), (args, p.stderr)
-        assert "Traceback" not in p.stderr
+    for args in in_subprocess + in_process:
+        if args in in_subprocess:
+            p = gapmap(*args, check=False, timeout=120)
+            rc, err = p.returncode, p.stderr
+        else:
+            try:
+                rc = main([str(a) for a in args])
+            except SystemExit as e:  # argparse errors exit from inside parse_args
+                rc = e.code
+            err = capsys.readouterr().err
+        lines = [ln for ln in err.strip().splitlines() if ln.strip()]
+        assert rc == 2, (args, rc, err)
+        assert len(lines) == 1 and lines[0].startswith("gapmap: "), (args, err)
+        assert "Traceback" not in err
     assert not (work / "o1").exists() and not (work / "o3").exists()  # nothing created for bad input
     assert _report(tiny_run)["complete"] is True  # the refused runs left the finished one alone
 

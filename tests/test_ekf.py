@@ -99,17 +99,23 @@ def _check(state, ref, rtol=1e-7):
     assert np.all(np.asarray(state.sqrt_cov[4 * n:]) == 0) and np.all(np.asarray(state.sqrt_cov[:, 4 * n:]) == 0)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_sqrt_filter_matches_joseph_reference(seed):
+@pytest.mark.parametrize("seed,values", [(0, "test"), (1, "config")])
+def test_sqrt_filter_matches_joseph_reference(seed, values):
+    """Random augmentations, stacked real updates with masks, virtual updates; "config" uses the shipped
+    generic/virtual std (1e4 px generic translation against ~2 px observations: badly conditioned)."""
     rng = np.random.default_rng(seed)
     X_true = _true_trajectory(rng, 12)
+    gen_std, virt_std = GENERIC_STD, VIRTUAL_STD
+    if values == "config":
+        f = gapmap.default_config()["filter"]
+        gen_std, virt_std = np.asarray(f["generic_std"]), np.asarray(f["virtual_std"])
     state, ref = E.init_filter(CAP), ReferenceEKF()
     for n in range(2, 13):
-        state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
-        ref.augment(GENERIC_MEAN, GENERIC_STD)
+        state = E.augment(state, GENERIC_MEAN, gen_std)
+        ref.augment(GENERIC_MEAN, gen_std)
         if rng.random() < 0.3:  # a failed consecutive match: a virtual link
-            state = E.virtual_update(state, n - 2, n - 1, VIRTUAL_STD)
-            ref.update([n - 2], [n - 1], [G.identity()], [np.diag(VIRTUAL_STD ** 2)], [True])
+            state = E.virtual_update(state, n - 2, n - 1, virt_std)
+            ref.update([n - 2], [n - 1], [G.identity()], [np.diag(virt_std ** 2)], [True])
         else:
             i, j, z, R, mask = _random_obs(rng, X_true, n, K)
             mask[0] = True

@@ -49,16 +49,22 @@ def test_live_api_answers_at_any_moment(survey, mapped):
     assert rep["successfully_matched_pairs"] == sum(p.status == "matched" for p in attempts)
     assert rep["unsuccessful_attempts"] == sum(p.status == "failed" for p in attempts)
     assert rep["virtual_links_added"] == sum(p.kind == "virtual" for p in m.pairs)
-    # frames with matched links sit where the truth says (both in frame 0's mosaic frame)
-    comp0 = m.components() == 0
-    c = np.array([255.5, 191.5])
+    # every connected part is internally right: aligned at its first frame, centres match the truth
+    from gapmap._commands.eval import _matrix
 
-    def centres(p):
-        return np.stack([p[:, 0] * (np.cos(p[:, 1]) * c[0] - np.sin(p[:, 1]) * c[1]) + p[:, 2],
-                         p[:, 0] * (np.sin(p[:, 1]) * c[0] + np.cos(p[:, 1]) * c[1]) + p[:, 3]], -1)
-
-    err = np.linalg.norm(centres(m.trajectory()) - centres(truth), axis=1)[comp0]
-    assert comp0.sum() >= 8 and err.max() < 15.0
+    comps = m.components()
+    He, Ht = _matrix(m.trajectory()), _matrix(truth)
+    c = np.array([255.5, 191.5, 1.0])
+    checked = 0
+    for k in np.unique(comps):
+        idx = np.flatnonzero(comps == k)
+        if len(idx) < 2:
+            continue
+        G = Ht[idx[0]] @ np.linalg.inv(He[idx[0]])
+        err = np.linalg.norm(((G @ He[idx]) @ c)[:, :2] - (Ht[idx] @ c)[:, :2], axis=1)
+        assert err.max() < 15.0, (k, err)
+        checked += len(idx)
+    assert checked >= n // 2
 
 
 def test_event_log_is_complete(mapped):

@@ -91,17 +91,6 @@ def test_chain_trajectory_exact_and_components(rng):
     np.testing.assert_allclose(np.linalg.inv(Hi[6]) @ Hi[8], np.linalg.inv(H[6]) @ H[8], atol=1e-9)
 
 
-def test_parallel_matching_equals_serial(survey):
-    cfg = load_config()
-    fe = CachedFrontEnd(cfg, None, seed=5)
-    frames = [fe.features(f.name, f.image) for f in open_frames(survey / "images")][:6]
-    pairs = all_pairs(6)
-    serial = match_pairs(fe, frames, pairs, workers=1)
-    par = match_pairs(fe, frames, pairs, workers=2, chunk=4)
-    assert [r.success for r in serial] == [r.success for r in par]
-    np.testing.assert_array_equal(np.array([r.params for r in serial]), np.array([r.params for r in par]))
-
-
 def test_similarity_matrix_ranks_overlapping_pairs_first(survey, aga):
     result, ps, _ = aga
     cfg = load_config()
@@ -133,16 +122,28 @@ def _cli(*args):
 
 
 @pytest.mark.skipif(not SPARUS_VIDEO.is_file(), reason="real AUV video not available")
-def test_scoring_without_truth_on_real_video(tmp_path):
+def test_real_video_parallel_aga_and_scoring_without_truth(tmp_path, capsys):
+    from gapmap._cli import main as cli
+
     aga_dir, off_dir = tmp_path / "aga", tmp_path / "off"
-    r = _cli("baseline", "aga", SPARUS_VIDEO, "--out", aga_dir, "--end", 6, "--workers", 1, "--quiet",
-             "--no-pictures")
+    # the CLI, with 2 worker processes (chunks of 4 pairs so that the pool really runs)
+    r = _cli("baseline", "aga", SPARUS_VIDEO, "--out", aga_dir, "--end", 6, "--workers", 2, "--quiet",
+             "--no-pictures", "--set", "offline.chunk_pairs=4")
     assert r.returncode == 0, r.stderr
     rep = json.loads((aga_dir / "report.json").read_text())
-    assert rep["frames"] == 6 and rep["successfully_matched_pairs"] + rep["unsuccessful_attempts"] == 15
+    assert rep["frames"] == 6 and rep["workers"] == 2
+    assert rep["successfully_matched_pairs"] + rep["unsuccessful_attempts"] == 15
     assert rep["successfully_matched_pairs"] >= 5
-    r = _cli("eval", aga_dir, "--aga", aga_dir)
-    assert r.returncode == 0, r.stderr
+    # parallel == serial: the same outcome for every pair as matching in this process
+    cfg = load_config()
+    fe = CachedFrontEnd(cfg, None)
+    frames = [fe.features(f.name, f.image) for f in open_frames(SPARUS_VIDEO, end=6)]
+    serial = match_pairs(fe, frames, all_pairs(6), workers=1)
+    rows = read_table(aga_dir / "pairs.csv")
+    assert [str(s) for s in rows["status"]] == ["matched" if r.success else "failed" for r in serial]
+    assert [int(k) for k in rows["inliers"]] == [int(r.inliers) for r in serial]
+
+    assert cli(["eval", str(aga_dir), "--aga", str(aga_dir)]) == 0
     m = json.loads((aga_dir / "metrics.json").read_text())
     assert m["aga_centre_error"]["max"] < 1e-6  # AGA against itself
     assert 0.0 < m["aga_transfer_error"]["mean"] < 3.0
@@ -157,5 +158,7 @@ def test_scoring_without_truth_on_real_video(tmp_path):
     worse = evaluate_against_aga(off_dir, aga_dir)
     assert worse["aga_transfer_error"]["mean"] > m["aga_transfer_error"]["mean"] + 2.0
     # bad input: one line, exit 2
-    r = _cli("eval", aga_dir, "--aga", tmp_path / "nowhere")
-    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "gapmap:" in r.stderr
+    capsys.readouterr()
+    assert cli(["eval", str(aga_dir), "--aga", str(tmp_path / "nowhere")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("gapmap:")

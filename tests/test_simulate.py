@@ -85,7 +85,7 @@ def test_clip_known_cases():
     assert intersection_area(sq, diamond) == pytest.approx(intersection_area(diamond, sq))
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(st.floats(0.6, 1.6), st.floats(-3.1, 3.1), st.floats(-500, 500), st.floats(-400, 400))
 def test_clip_matches_raster_and_is_symmetric(s, theta, tx, ty):
     a, b = footprints(np.array([[1.0, 0.0, 0.0, 0.0], [s, theta, tx / 8, ty / 8]]), 64, 48)

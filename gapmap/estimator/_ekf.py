@@ -181,10 +181,19 @@ def virtual_update(state: FilterState, i, j, virtual_std) -> FilterState:
 
 
 def _marginals(S: jax.Array) -> jax.Array:
+    """``(C, 4, 4)`` diagonal blocks of ``S S^T``: one pass over S, 16 frames (64 rows) at a time.
+
+    Why this form: a batched-matmul einsum was ~3x slower, and one broadcast-multiply-reduce over the whole
+    matrix ~2x slower than this loop whose blocks stay in cache (benchmarks/bench_ekf.py).
+    """
     C = S.shape[0] // 4
-    Sr = S.reshape(C, 4, 4 * C)
-    # broadcast-multiply-reduce: one fused pass over S; the batched-matmul einsum was 3x slower here
-    return (Sr[:, :, None, :] * Sr[:, None, :, :]).sum(-1)
+    bs = _row_block(C, 16)
+
+    def body(b, out):
+        rows = lax.dynamic_slice_in_dim(S, 4 * bs * b, 4 * bs, 0).reshape(bs, 4, 4 * C)
+        return lax.dynamic_update_slice_in_dim(out, (rows[:, :, None, :] * rows[:, None, :, :]).sum(-1), bs * b, 0)
+
+    return lax.fori_loop(0, C // bs, body, jnp.zeros((C, 4, 4), S.dtype))
 
 
 @jax.jit
@@ -226,7 +235,11 @@ def mutual_information(state: FilterState, k, others, R) -> jax.Array:
     """``(M,)`` observation mutual information ``0.5 ln(|S_m| |R^-1|)`` of the pairs ``(others[m], k)``."""
     R = jnp.asarray(R, state.mean.dtype)
     Sm = _innovation_covs(state, k, jnp.asarray(others, jnp.int32), R)
-    return 0.5 * (jnp.linalg.slogdet(Sm)[1] - jnp.linalg.slogdet(R)[1])
+
+    def logdet(M):  # SPD: twice the log-diagonal of the Cholesky factor
+        return 2.0 * jnp.sum(jnp.log(jnp.diagonal(jnp.linalg.cholesky(M), axis1=-2, axis2=-1)), -1)
+
+    return 0.5 * (logdet(Sm) - logdet(R))
 
 
 @jax.jit
@@ -252,8 +265,9 @@ def centre_mahalanobis(state: FilterState, k, width, height) -> jax.Array:
     JkT = Jk.T
     cov = (J @ marg @ jnp.swapaxes(J, -1, -2) + (Jk @ marg[k] @ JkT)[None]
            - J @ cross @ JkT - Jk @ jnp.swapaxes(cross, -1, -2) @ jnp.swapaxes(J, -1, -2))
-    cov = cov + 1e-9 * jnp.eye(2, dtype=x.dtype)
-    d2 = jnp.einsum("ca,ca->c", d, jnp.linalg.solve(cov, d[..., None])[..., 0])
+    a, b, c2 = cov[:, 0, 0] + 1e-9, cov[:, 0, 1], cov[:, 1, 1] + 1e-9
+    # closed-form 2x2 quadratic form d^T cov^-1 d (a batched LAPACK solve cost more than the pass over S)
+    d2 = (c2 * d[:, 0] ** 2 - 2.0 * b * d[:, 0] * d[:, 1] + a * d[:, 1] ** 2) / (a * c2 - b * b)
     idx = jnp.arange(C)
     return jnp.where(idx == k, 0.0, jnp.where(idx < state.count, d2, jnp.inf))
 

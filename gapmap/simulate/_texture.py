@@ -13,7 +13,7 @@ import numpy as np
 
 def _smooth_noise(rng: np.random.Generator, width: int, height: int, cell: float) -> np.ndarray:
     """``(height, width)`` float32 noise, roughly unit variance, correlated over ``cell`` pixels."""
-    gw, gh = max(2, int(np.ceil(width / cell)) + 2), max(2, int(np.ceil(height / cell)) + 2)
+    gw, gh = max(2, int(np.ceil(width / cell)) + 1), max(2, int(np.ceil(height / cell)) + 1)
     grid = rng.standard_normal((gh + 4, gw + 4)).astype(np.float32)
     # Blurring the lattice first removes the axis-aligned artefacts of plain cubic upsampling.
     grid = cv2.GaussianBlur(grid, (0, 0), 0.8)[2:-2, 2:-2]
@@ -103,8 +103,19 @@ def procedural_seabed(width: int, height: int, seed: int = 0) -> np.ndarray:
     shadow = cv2.GaussianBlur(np.roll(np.roll((h > 0).astype(np.float32), 5, 0), 5, 1), (0, 0), 3.0)
     rock_in = (h > 0).astype(np.float32)
     rock_grain = 0.10 * _fractal(rng, width, height, (24, 8, 3), 0.7)
-    lum = lum * (1 - 0.35 * shadow * (1 - rock_in)) + rock_in * (shade + rock_grain - 0.12 + 0.15 * h)
-    del gx, gy, shade, shadow, rock_grain
+    del gx, gy
+    shadow *= 1.0 - rock_in
+    shadow *= -0.35
+    shadow += 1.0
+    lum *= shadow  # cast shadows on the sand
+    del shadow
+    shade += rock_grain
+    del rock_grain
+    shade += 0.15 * h
+    shade -= 0.12
+    shade *= rock_in
+    lum += shade
+    del shade, rock_in, h
 
     # Weed / coral patches: clumps of reddish-brown or green filaments inside low-frequency blobs.
     patch = np.clip((_smooth_noise(rng, width, height, 300.0) - 0.9) * 2.5, 0.0, 1.0)
@@ -125,15 +136,34 @@ def procedural_seabed(width: int, height: int, seed: int = 0) -> np.ndarray:
     weed_kind = _smooth_noise(rng, width, height, 900.0) > 0  # red algae / coral vs green weed
     del strokes
 
-    lum = np.clip(lum, 0.0, 1.2)
-    # Sand colour (BGR): grey-beige shifting a little with `hue`.
-    b = lum * (0.80 + 0.05 * hue)
-    g = lum * (0.92 + 0.03 * hue)
-    r = lum * (0.95 - 0.05 * hue)
-    w_red, w_green = weed * weed_kind, weed * (~weed_kind)
-    shade_w = 0.5 + 0.8 * lum * tuft
-    b = b * (1 - weed) + weed * shade_w * np.where(weed_kind, 0.22, 0.20)
-    g = g * (1 - weed) + shade_w * (w_red * 0.20 + w_green * 0.45)
-    r = r * (1 - weed) + shade_w * (w_red * 0.55 + w_green * 0.30)
-    img = np.stack([b, g, r], -1)
-    return np.clip(img * 255.0, 0, 255).astype(np.uint8)
+    del patch
+    np.clip(lum, 0.0, 1.2, out=lum)
+    # Colour, one channel at a time and in place (a 45-megapixel texture must not need gigabytes).
+    # Sand (BGR) is grey-beige shifting a little with `hue`; weed is red-brown or green.
+    shade_w = lum * tuft
+    shade_w *= 0.8
+    shade_w += 0.5
+    shade_w *= weed
+    del tuft
+    keep = 1.0 - weed
+    del weed
+    kind = weed_kind.astype(np.float32)
+    del weed_kind
+    out = np.empty((height, width, 3), np.uint8)
+    #            sand base, hue gain, weed colour if red, if green
+    for c, (base, gain, red, green) in enumerate([(0.80, 0.05, 0.22, 0.20), (0.92, 0.03, 0.20, 0.45),
+                                                  (0.95, -0.05, 0.55, 0.30)]):
+        ch = hue * np.float32(gain)
+        ch += np.float32(base)
+        ch *= lum
+        ch *= keep
+        w = kind * np.float32(red - green)
+        w += np.float32(green)
+        w *= shade_w
+        ch += w
+        del w
+        ch *= 255.0
+        np.clip(ch, 0, 255, out=ch)
+        out[..., c] = ch
+        del ch
+    return out
