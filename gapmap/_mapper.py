@@ -19,8 +19,10 @@ One frame k >= 1 (the paper's variables Flag, Switch, Empty):
    Empty = 1 and, if Switch == 1, Flag -= 1 (once for the frame).
 4. If Empty == 1: ONE stacked EKF update with every successful observation of the frame, each with its
    first-order covariance (`PairResult.cov`). Then if Flag >= 1 and the real links connect every frame
-   (`LinkGraph.is_connected`): correct the trajectory (`correct_trajectory` over every real pair, frame 0
-   fixed), put it into the filter (`set_trajectory`), drop the virtual links, Flag = 0.
+   (`LinkGraph.is_connected`; frames that no real link reaches at all, e.g. a blurred frame nothing matched,
+   do not block it, see `_correctable`): correct the trajectory (`correct_trajectory` over every real pair,
+   frame 0 fixed, such isolated frames held), put it into the filter (`set_trajectory`), drop the virtual
+   links inside frame 0's component, Flag = 0.
 
 ``finish()``: a final correction over every real pair; frames of an unconnected survey keep one fixed frame
 per connected component (its first), so every part stays internally consistent, and the virtual links
@@ -49,6 +51,8 @@ Event log (``mapper.events``, a list of dicts in order; what `gapmap tune` repla
   Real rows carry their inlier correspondences (``points_i ~ iHj points_j``, ORIGINAL px; ``cov`` is their
   first-order propagation with ``matching.pixel_noise_std_proc_px / scale``, ``"pixel_std"`` in the event);
   a virtual row has ``z`` the identity, ``cov = diag(virtual_std^2)``, empty points.
+- ``{"type": "recentre", "frame": k, "mean": (4,), "from": c}``: before the update of a frame whose consecutive
+  match failed, its mean was set to ``x_c (+) z_ck`` of its best loop match (the linearisation point).
 - ``{"type": "correction", "frame": k, "pairs": (M, 2), "z": (M, 4), "fixed": [..], "final": bool,
   "removed_virtual": [[i, j]..], "cost": float, "steps": int}``: the filter state was replaced by the corrected
   trajectory and its first-order covariance (``correction.corner_noise_px``).
@@ -162,6 +166,20 @@ def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     c, s = np.cos(ta), np.sin(ta)
     t = (ta + tb + np.pi) % (2 * np.pi) - np.pi
     return np.array([sa * sb, t, xa + sa * (c * xb - s * yb), ya + sa * (s * xb + c * yb)])
+
+
+@jax.jit
+def _set_row(mean: jax.Array, k, row: jax.Array) -> jax.Array:
+    return mean.at[k].set(row)
+
+
+def canonical(params: np.ndarray) -> np.ndarray:
+    """``(N, 4)`` with ``s > 0``: ``(s, theta)`` and ``(-s, theta + pi)`` are the same similarity."""
+    p = np.array(params, np.float64, copy=True).reshape(-1, 4)
+    neg = p[:, 0] < 0
+    p[neg, 0] = -p[neg, 0]
+    p[neg, 1] = (p[neg, 1] + 2 * np.pi) % (2 * np.pi) - np.pi
+    return p
 
 
 def percentiles_ms(latencies_s: list[float]) -> dict[str, float]:
@@ -320,6 +338,16 @@ class OnlineMapper:
         corrected = False
         if empty == 1 and obs:
             t = time.perf_counter()
+            if consecutive == "failed":
+                # Frame k is placed only by its virtual link (x_{k-1}, rotation and translation far off in a
+                # jump or a shuffled survey): linearising the loop observations there gives a wrong update.
+                # Start it at the pose its best loop match predicts; the virtual link's huge covariance makes
+                # the prior mean immaterial, the linearisation point is what matters.
+                a, _, r, _ = max(obs, key=lambda o: o[2].inliers)
+                pred = _compose(np.asarray(self.state.mean[a]), np.asarray(r.params, np.float64))
+                self.state = est.FilterState(_set_row(self.state.mean, k, pred), self.state.sqrt_cov,
+                                             self.state.count)
+                self.events.append({"type": "recentre", "frame": k, "mean": pred, "from": int(a)})
             self._stacked_update(k, obs)
             tm["update"] += time.perf_counter() - t
             if self.flag >= 1 and self._correctable(k + 1):
@@ -491,13 +519,17 @@ class OnlineMapper:
     # ------------------------------------------------------------------------------------------ queries
     def trajectory(self) -> np.ndarray:
         """``(N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic frame = frame 0), ORIGINAL px."""
-        return np.array(self.state.mean)[: self.n].copy() if self.n else np.zeros((0, 4))
+        return canonical(np.asarray(self.state.mean)[: self.n]) if self.n else np.zeros((0, 4))
 
     def marginals(self) -> np.ndarray:
         """``(N, 4, 4)`` marginal covariance of every frame."""
         if not self.n:
             return np.zeros((0, 4, 4))
-        return np.asarray(est.marginal_covs(self.state))[: self.n].copy()
+        marg = np.asarray(est.marginal_covs(self.state))[: self.n].copy()
+        neg = np.asarray(self.state.mean)[: self.n, 0] < 0  # in the canonical s > 0 form, d s flips sign
+        marg[neg, 0, 1:] *= -1.0
+        marg[neg, 1:, 0] *= -1.0
+        return marg
 
     def std(self) -> np.ndarray:
         """``(N, 4)`` standard deviations of ``[s, theta, tx, ty]``."""

@@ -41,25 +41,32 @@ class ReferenceEKF:
         P[n:, n:] = np.diag(np.asarray(std) ** 2)
         self.P = P
 
-    def update(self, i, j, z, R, mask):
+    def update(self, i, j, z, R, mask, iterations=1):
+        """Stacked update; ``iterations > 1``: iterated EKF (relinearise at the new mean, same prior)."""
         rows = [k for k in range(len(i)) if mask[k]]
         if not rows:
             return
         n = self.x.size
-        H = np.zeros((4 * len(rows), n))
-        y = np.zeros(4 * len(rows))
-        Rb = np.zeros((4 * len(rows), 4 * len(rows)))
-        X = self.x.reshape(-1, 4)
-        for r, k in enumerate(rows):
-            Ji, Jj = (np.asarray(a) for a in G.relative_jacobians(jnp.asarray(X[i[k]]), jnp.asarray(X[j[k]])))
-            H[4 * r:4 * r + 4, 4 * i[k]:4 * i[k] + 4] += Ji
-            H[4 * r:4 * r + 4, 4 * j[k]:4 * j[k] + 4] += Jj
-            y[4 * r:4 * r + 4] = np.asarray(G.difference(jnp.asarray(z[k]), G.relative(X[i[k]], X[j[k]])))
-            Rb[4 * r:4 * r + 4, 4 * r:4 * r + 4] = R[k]
-        Sg = H @ self.P @ H.T + Rb
-        Kg = self.P @ H.T @ np.linalg.inv(Sg)
-        self.x = self.x + Kg @ y
-        self.x[1::4] = np.asarray(G.wrap_angle(self.x[1::4]))
+        x0 = self.x.copy()
+        xl = x0.copy()
+        for _ in range(iterations):
+            H = np.zeros((4 * len(rows), n))
+            y = np.zeros(4 * len(rows))
+            Rb = np.zeros((4 * len(rows), 4 * len(rows)))
+            X = xl.reshape(-1, 4)
+            for r, k in enumerate(rows):
+                Ji, Jj = (np.asarray(a) for a in G.relative_jacobians(jnp.asarray(X[i[k]]), jnp.asarray(X[j[k]])))
+                H[4 * r:4 * r + 4, 4 * i[k]:4 * i[k] + 4] += Ji
+                H[4 * r:4 * r + 4, 4 * j[k]:4 * j[k] + 4] += Jj
+                y[4 * r:4 * r + 4] = np.asarray(G.difference(jnp.asarray(z[k]), G.relative(X[i[k]], X[j[k]])))
+                Rb[4 * r:4 * r + 4, 4 * r:4 * r + 4] = R[k]
+            d0 = x0 - xl
+            d0[1::4] = np.asarray(G.wrap_angle(d0[1::4]))
+            Sg = H @ self.P @ H.T + Rb
+            Kg = self.P @ H.T @ np.linalg.inv(Sg)
+            xl = x0 + Kg @ (y - H @ d0)
+            xl[1::4] = np.asarray(G.wrap_angle(xl[1::4]))
+        self.x = xl
         IKH = np.eye(n) - Kg @ H
         self.P = IKH @ self.P @ IKH.T + Kg @ Rb @ Kg.T
 
@@ -99,8 +106,8 @@ def _check(state, ref, rtol=1e-7):
     assert np.all(np.asarray(state.sqrt_cov[4 * n:]) == 0) and np.all(np.asarray(state.sqrt_cov[:, 4 * n:]) == 0)
 
 
-@pytest.mark.parametrize("seed,values", [(0, "test"), (1, "config")])
-def test_sqrt_filter_matches_joseph_reference(seed, values):
+@pytest.mark.parametrize("seed,values,iterations", [(0, "test", 1), (1, "config", 1), (2, "config", 2)])
+def test_sqrt_filter_matches_joseph_reference(seed, values, iterations):
     """Random augmentations, stacked real updates with masks, virtual updates; "config" uses the shipped
     generic/virtual std (1e4 px generic translation against ~2 px observations: badly conditioned)."""
     rng = np.random.default_rng(seed)
@@ -114,14 +121,16 @@ def test_sqrt_filter_matches_joseph_reference(seed, values):
         state = E.augment(state, GENERIC_MEAN, gen_std)
         ref.augment(GENERIC_MEAN, gen_std)
         if rng.random() < 0.3:  # a failed consecutive match: a virtual link
-            state = E.virtual_update(state, n - 2, n - 1, virt_std)
-            ref.update([n - 2], [n - 1], [G.identity()], [np.diag(virt_std ** 2)], [True])
+            state = E.virtual_update(state, n - 2, n - 1, virt_std, iterations)
+            ref.update([n - 2], [n - 1], [G.identity()], [np.diag(virt_std ** 2)], [True], iterations)
         else:
             i, j, z, R, mask = _random_obs(rng, X_true, n, K)
             mask[0] = True
-            state = E.update(state, i, j, z, R, mask)
-            ref.update(i, j, z, R, mask)
-        _check(state, ref)
+            state = E.update(state, i, j, z, R, mask, iterations)
+            ref.update(i, j, z, R, mask, iterations)
+        # the shipped values condition Sigma to ~1e8 (1e4 px generic std against 2 px noise): the dense
+        # reference itself loses ~8 digits there, so compare to 1e-6 of the scale instead of 1e-7
+        _check(state, ref, rtol=1e-7 if values == "test" else 1e-6)
     assert state.capacity == CAP
 
 
@@ -144,7 +153,7 @@ def test_masked_rows_have_no_effect():
     ref = ReferenceEKF()
     for _ in range(4):
         ref.augment(GENERIC_MEAN, GENERIC_STD)
-    ref.update(i, j, z, R, mask)
+    ref.update(i, j, z, R, mask, 2)  # E.update iterates twice by default
     np.testing.assert_allclose(np.asarray(a.mean), np.asarray(b.mean), atol=1e-9)
     np.testing.assert_allclose(E.covariance(a), E.covariance(b), atol=1e-9)
     _check(a, ref)
@@ -159,6 +168,22 @@ def test_angle_innovation_is_wrapped():
     state = E.update(state, [0], [1], z, np.diag([1e-2, 1e-2, 1.0, 1.0])[None] ** 2, [True])
     th = float(state.mean[1, 1])
     assert abs(abs(th) - np.pi) < 0.011 and -np.pi < th <= np.pi
+
+
+def test_iterated_update_keeps_a_fresh_frame_from_corrupting_the_old_one():
+    """Frame 1 lies far from the origin with a well-known pose; frame 2 is augmented at the generic mean. A plain
+    EKF linearises at the generic translation (a 2000 px lever arm on frame 1's angle) and inflates frame 2's
+    covariance (and later, through the wrong cross terms, the old frames' poses)."""
+    out = {}
+    for iterations in (1, 2):
+        state = E.init_filter(CAP)
+        state = E.augment(state, [1.0, 0.2, 2000.0, 0.0], [0.01, 0.01, 5.0, 5.0])
+        state = E.augment(state, GENERIC_MEAN, [1.0, 3.14159, 1e4, 1e4])
+        z = np.array([[1.0, 0.0, 30.0, 0.0]])
+        out[iterations] = E.update(state, [1], [2], z, np.diag([1e-4, 1e-4, 4.0, 4.0])[None], [True], iterations)
+    std = {it: float(np.sqrt(np.asarray(E.marginal_covs(st))[2, 2, 2])) for it, st in out.items()}
+    # frame 2's x std: about sqrt(5^2 + 2^2) px plus 0.01 rad x 30 px, not 0.01 rad x 2000 px
+    assert std[2] < 6.0 and std[1] > 15.0, std
 
 
 def _filled_state(rng, n=7, capacity=CAP):
@@ -205,14 +230,15 @@ def test_centre_mahalanobis_brute_force():
     def centre(p):
         return G.transform_points(p, jnp.asarray(c)[None])[0]
 
+    jac = jax.jit(jax.jacfwd(centre))
     for m in range(n):
         if m == k:
             assert d2[m] == 0.0
             continue
         # d = c_m - c_k as a function of the full state; its covariance J P J^T
         J = np.zeros((2, 4 * n))
-        J[:, 4 * m:4 * m + 4] += np.asarray(jax.jacfwd(centre)(jnp.asarray(X[m])))
-        J[:, 4 * k:4 * k + 4] -= np.asarray(jax.jacfwd(centre)(jnp.asarray(X[k])))
+        J[:, 4 * m:4 * m + 4] += np.asarray(jac(jnp.asarray(X[m])))
+        J[:, 4 * k:4 * k + 4] -= np.asarray(jac(jnp.asarray(X[k])))
         d = np.asarray(centre(X[m])) - np.asarray(centre(X[k]))
         ref = d @ np.linalg.solve(J @ P @ J.T, d)
         assert d2[m] == pytest.approx(ref, rel=1e-6)
@@ -265,7 +291,7 @@ def test_no_recompilation_within_a_capacity():
     rng = np.random.default_rng(10)
     X_true = _true_trajectory(rng, CAP)
     kernels = (E._ekf._update, E._ekf._augment)
-    state = E.init_filter(2)
+    state = E.init_filter(4)
     seen = set()
     for n in range(2, CAP + 1):
         before = [f._cache_size() for f in kernels]
@@ -281,7 +307,7 @@ def test_no_recompilation_within_a_capacity():
             assert new == [0, 0], (n, state.capacity, new)
         assert all(d <= 1 for d in new)
         seen.add(state.capacity)
-    assert seen == {2, 4, 8, 16}
+    assert seen == {4, 8, 16}
 
 
 def test_update_is_differentiable_in_the_noise():

@@ -162,3 +162,19 @@ def test_real_video_parallel_aga_and_scoring_without_truth(tmp_path, capsys):
     assert cli(["eval", str(aga_dir), "--aga", str(tmp_path / "nowhere")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("gapmap:")
+
+
+def test_mosaic_error_on_correspondences_is_eq5(rng):
+    from gapmap._offline import mosaic_error_on_correspondences
+    from gapmap.estimator._metrics import _apply, _matrix
+
+    truth = np.array([[1, 0, 0, 0], [1.05, 0.1, 40, -10], [0.95, -0.2, 80, 30.0]])
+    H = _matrix(truth)
+    pairs = np.array([[0, 1], [1, 2]])
+    pj = [rng.uniform(0, 100, (20, 2)) for _ in pairs]
+    pi = [_apply(np.linalg.inv(H[a]) @ H[b], x) for (a, b), x in zip(pairs, pj)]
+    assert mosaic_error_on_correspondences(truth, pairs, pi, pj)["max"] < 1e-9
+    moved = truth.copy()
+    moved[2, 2] += 3.0  # frame 2 shifted 3 px in the mosaic: half the points of the pairs move by 3 px
+    e = mosaic_error_on_correspondences(moved, pairs, pi, pj)
+    assert abs(e["max"] - 3.0) < 1e-9 and abs(e["mean"] - 1.5) < 1e-9

@@ -15,12 +15,14 @@ tests/test_ekf.py): with ``A = S^T H^T (4C, 4K)``, ``Sigma = A^T A + R = L L^T``
     x' = x + (S A) Sigma^-1 y,        S' = S - (S A) L^-T (L + Lr)^-1 A^T.
 
 ``H`` has two non-zero 4x4 blocks per observation, so ``A^T = H S`` is gathered from 8 rows of ``S`` per
-observation; the only passes over the dense factor are ``S @ A`` and the rank-4K correction, which is
-written as a chain of outer products so XLA fuses it into one read-modify-write pass over the donated
-buffer (in place).
+observation; the only passes over the dense factor are ``S @ A`` (one read) and the rank-4K correction
+(one read + one write, in place in the donated buffer, by blocks of rows). Derivation of the factor update:
+with ``X = L + Lr`` and ``F = L^-T X^-1``, ``T = I - A F A^T`` gives ``T T^T = I - A Sigma^-1 A^T`` because
+``X X^T = L X^T + X L^T - A^T A`` (expand with ``A^T A = L L^T - Lr Lr^T``), so ``S' S'^T`` is the EKF
+covariance ``P - P H^T Sigma^-1 H P``.
 
 Capacity ``C`` is static; `ensure_capacity` doubles it on the Python side, so a 1000-frame run compiles each
-kernel once per capacity (64, 128, ..., 1024: five times). The number of observations ``K`` of one stacked
+kernel once per capacity (128, ..., 1024 with the default config: four times). The number ``K`` of one stacked
 update is static too (masked rows have no effect): use few distinct ``K`` (e.g. 1 and
 ``filter.max_observations_per_frame``).
 
@@ -134,50 +136,63 @@ def _rank_update(S: jax.Array, U: jax.Array, V: jax.Array) -> jax.Array:
     return lax.fori_loop(0, S.shape[0] // bs, body, S)
 
 
-def update(state: FilterState, i, j, z, R, mask) -> FilterState:
+def update(state: FilterState, i, j, z, R, mask, iterations: int = 2) -> FilterState:
     """One stacked update with K relative observations ``z_k = relative(x_i[k], x_j[k]) + v_k``.
 
     ``i, j (K,)`` int frame indices (``< count``), ``z (K, 4)`` observed ``iHj`` parameters, ``R (K, 4, 4)``
     their noise covariances (positive definite where ``mask``), ``mask (K,)`` bool: rows with ``False`` have no
     effect. The angle innovation is wrapped (`geometry.difference`); the updated angles are wrapped.
+
+    ``iterations`` (static, default 2): 1 is the plain EKF. More relinearise at the updated mean (iterated EKF,
+    Gauss-Newton on the same prior; each extra iteration costs one more read pass over S). Why it matters:
+    a frame just augmented with generic values has its translation at the generic mean, so the Jacobian with
+    respect to the OTHER frame's angle has a lever arm of that frame's distance from the origin, and a plain
+    EKF update then moves the old frame's angle and inflates the new frame's covariance: on a simulated
+    1000-frame run the plain EKF drifted by > 1000 px within 120 frames, 2 iterations stayed within ~15 px
+    (``filter.iterations`` in the config).
+
     Inputs are normalised (int32 / float64 / bool arrays) before the jit-compiled kernel, so lists, numpy
-    and jax arrays share one compilation per ``(capacity, K)``. Donates ``state``. Works under ``jit``/``grad``.
+    and jax arrays share one compilation per ``(capacity, K, iterations)``. Donates ``state``. Works under
+    ``jit``/``grad``.
     """
     return _update(state, jnp.asarray(i, jnp.int32).reshape(-1), jnp.asarray(j, jnp.int32).reshape(-1),
                    jnp.asarray(z, jnp.float64).reshape(-1, 4), jnp.asarray(R, jnp.float64).reshape(-1, 4, 4),
-                   jnp.asarray(mask, bool).reshape(-1))
+                   jnp.asarray(mask, bool).reshape(-1), int(iterations))
 
 
-@partial(jax.jit, donate_argnums=0)
-def _update(state: FilterState, i, j, z, R, mask) -> FilterState:
-    S, x = state.sqrt_cov, state.mean
+@partial(jax.jit, donate_argnums=0, static_argnums=6)
+def _update(state: FilterState, i, j, z, R, mask, iterations: int) -> FilterState:
+    S, x0 = state.sqrt_cov, state.mean
     K = z.shape[0]
-    xi, xj = x[i], x[j]
-    Ji, Jj = geometry.relative_jacobians(xi, xj)
     m = mask[:, None, None]
-    Ji, Jj = jnp.where(m, Ji, 0.0), jnp.where(m, Jj, 0.0)
-    R = jnp.where(m, R, jnp.eye(4, dtype=x.dtype))  # masked rows: a harmless unit noise, zero H and innovation
-    y = jnp.where(mask[:, None], geometry.difference(z, geometry.relative(xi, xj)), 0.0).reshape(-1)
-
-    At = _stacked_rows(S, i, j, Ji, Jj)  # (4K, 4C) = H S = A^T
-    Lr = (jnp.eye(K, dtype=x.dtype)[:, None, :, None] * jnp.linalg.cholesky(R)[:, :, None, :]).reshape(4 * K, 4 * K)
-    Sigma = At @ At.T + Lr @ Lr.T
-    L = jnp.linalg.cholesky(Sigma)
-    SA = S @ At.T  # (4C, 4K) = P H^T: the first pass over S
-    gain_y = jax.scipy.linalg.cho_solve((L, True), y)
-    mean = x + (SA @ gain_y).reshape(x.shape)
-    mean = mean.at[:, 1].set(geometry.wrap_angle(mean[:, 1]))
+    R = jnp.where(m, R, jnp.eye(4, dtype=x0.dtype))  # masked rows: a harmless unit noise, zero H and innovation
+    Lr = (jnp.eye(K, dtype=x0.dtype)[:, None, :, None] * jnp.linalg.cholesky(R)[:, :, None, :]).reshape(4 * K, 4 * K)
+    x = x0
+    for _ in range(max(int(iterations), 1)):
+        xi, xj = x[i], x[j]
+        Ji, Jj = geometry.relative_jacobians(xi, xj)
+        Ji, Jj = jnp.where(m, Ji, 0.0), jnp.where(m, Jj, 0.0)
+        # iterated-EKF innovation z - h(x) - H (x0 - x); the last term is zero on the first pass
+        dx = geometry.difference(x0, x)
+        y = (geometry.difference(z, geometry.relative(xi, xj))
+             - jnp.einsum("kab,kb->ka", Ji, dx[i]) - jnp.einsum("kab,kb->ka", Jj, dx[j]))
+        y = jnp.where(mask[:, None], y, 0.0).reshape(-1)
+        At = _stacked_rows(S, i, j, Ji, Jj)  # (4K, 4C) = H S = A^T
+        L = jnp.linalg.cholesky(At @ At.T + Lr @ Lr.T)  # Sigma = H P H^T + R
+        SA = S @ At.T  # (4C, 4K) = P H^T: a read pass over S
+        x = x0 + (SA @ jax.scipy.linalg.cho_solve((L, True), y)).reshape(x0.shape)
+        x = x.at[:, 1].set(geometry.wrap_angle(x[:, 1]))
     # F A^T = L^-T (L + Lr)^-1 A^T, by two triangular solves on the thin (4K, 4C) block.
     FAt = jax.scipy.linalg.solve_triangular(L, jax.scipy.linalg.solve_triangular(L + Lr, At, lower=True),
                                             lower=True, trans="T")
-    return FilterState(mean, _rank_update(S, SA, FAt), state.count)
+    return FilterState(x, _rank_update(S, SA, FAt), state.count)
 
 
-def virtual_update(state: FilterState, i, j, virtual_std) -> FilterState:
+def virtual_update(state: FilterState, i, j, virtual_std, iterations: int = 2) -> FilterState:
     """A virtual link between frames ``i`` and ``j``: an identity observation with std ``virtual_std (4,)``."""
     R = jnp.diag(jnp.asarray(virtual_std, jnp.float64) ** 2)[None]
     z = geometry.identity()[None]
-    return update(state, jnp.asarray([i]), jnp.asarray([j]), z, R, jnp.asarray([True]))
+    return update(state, jnp.asarray([i]), jnp.asarray([j]), z, R, jnp.asarray([True]), iterations)
 
 
 def _marginals(S: jax.Array) -> jax.Array:

@@ -82,7 +82,7 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
     for k in range(int(steps) + 1):
         v, g = value_and_grad(d)
         v = float(v)
-        gn = float(optax.global_norm(g))
+        gn = float(optax.tree.norm(g))
         history.append(v)
         gnorms.append(gn)
         if callback is not None:

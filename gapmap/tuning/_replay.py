@@ -97,9 +97,15 @@ def field_name(name: str) -> str:
 class Segment(eqx.Module):
     """``E`` scan steps of at most ``K`` rows: ``augment (E,)`` bool (append a frame first), then one stacked
     update over the rows ``i, j (E, K)`` int, ``z (E, K, 4)``, ``cov (E, K, 4, 4)`` (the recorded covariance
-    of real rows, zeros elsewhere), ``virtual, mask, in_nll (E, K)`` bool. An all-masked step is a no-op."""
+    of real rows, zeros elsewhere), ``virtual, mask, in_nll (E, K)`` bool. An all-masked step is a no-op.
+    ``recentre (E,)`` bool: before the update, the newest frame's mean is set to ``x[recentre_from] (+)
+    recentre_z`` (the mapper's re-linearisation after a failed consecutive match, event ``"recentre"``).
+    """
 
     augment: jax.Array
+    recentre: jax.Array
+    recentre_from: jax.Array
+    recentre_z: jax.Array
     i: jax.Array
     j: jax.Array
     z: jax.Array
@@ -184,6 +190,9 @@ def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *,
         t = ev.get("type")
         if t == "init":
             continue  # frame 0: the identity with zero covariance (every replay starts there)
+        if t == "recentre":
+            parsed.append(("recentre", (int(ev["frame"]), int(ev["from"]))))
+            continue
         if t == "augment":
             parsed.append(("augment", int(ev["frame"])))
             n_frames = max(n_frames, int(ev["frame"]) + 1)
@@ -228,20 +237,32 @@ def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *,
         nonlocal current
         E = max(len(current), 1)
         aug = np.zeros(E, bool)
+        rec, rec_from, rec_z = np.zeros(E, bool), np.zeros(E, np.int32), np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (E, 1))
         ii, jj = np.zeros((E, K), np.int32), np.zeros((E, K), np.int32)
         z = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (E, K, 1))
         cov = np.zeros((E, K, 4, 4))
         virt, mask, nll = (np.zeros((E, K), bool) for _ in range(3))
         for e, step in enumerate(current):
             aug[e] = step["augment"]
+            if step.get("recentre") is not None:
+                frame, src = step["recentre"]
+                match = [r for r in step["rows"] if r["i"] == src and r["j"] == frame and not r["virtual"]]
+                if not match:
+                    raise InputError(f"event log: frame {frame} was recentred on frame {src} without that observation")
+                rec[e], rec_from[e], rec_z[e] = True, src, match[0]["z"]
             for r, row in enumerate(step["rows"]):
                 ii[e, r], jj[e, r], z[e, r], cov[e, r] = row["i"], row["j"], row["z"], row["cov"]
                 virt[e, r], mask[e, r], nll[e, r] = row["virtual"], True, row["in_nll"]
-        segments.append(Segment(*(jnp.asarray(a) for a in (aug, ii, jj, z, cov, virt, mask, nll))))
+        segments.append(Segment(*(jnp.asarray(a) for a in (aug, rec, rec_from, rec_z, ii, jj, z, cov, virt, mask,
+                                                           nll))))
         corrections.append(corr)
         current = []
 
+    pending_recentre = None
     for t, payload in parsed:
+        if t == "recentre":
+            pending_recentre = payload  # applies to the next update, in the same step
+            continue
         if t == "correction":
             pairs, zs, n, fixed, final = payload
             flush(Correction(jnp.asarray(pairs, jnp.int32), jnp.asarray(zs), n, fixed, final))
@@ -253,11 +274,12 @@ def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *,
             newest = payload
             current.append({"augment": True, "rows": []})
             global_index += 1
-        elif current and current[-1]["augment"] and not current[-1]["rows"]:
+        elif current and current[-1]["augment"] and not current[-1]["rows"] and pending_recentre is None:
             current[-1]["rows"] = payload
         else:
-            current.append({"augment": False, "rows": payload})
+            current.append({"augment": False, "rows": payload, "recentre": pending_recentre})
             global_index += 1
+            pending_recentre = None
     last_event[newest:] = global_index - 1
     flush(None)
     cc = cfg["correction"]
@@ -318,15 +340,19 @@ def _scan_segment(p: NoiseParams, log: ReplayLog, state, seg: Segment):
     gen_std = jnp.exp(p.log_generic_std)
 
     def step(state, ev):
-        augment, i, j, z, cov, virtual, mask, in_nll = ev
+        augment, recentre, rec_from, rec_z, i, j, z, cov, virtual, mask, in_nll = ev
         state = _augment_where(state, augment, p.generic_mean, gen_std)
+        k = jnp.maximum(state.count - 1, 0)
+        moved = state.mean.at[k].set(geometry.compose(state.mean[rec_from], rec_z))
+        state = estimator.FilterState(jnp.where(recentre, moved, state.mean), state.sqrt_cov, state.count)
         R = _observation_noise(p, cov, virtual, log.pixel_noise0)
         nll, dims = _innovation_nll(state, i, j, z, R, mask, in_nll)
         state = estimator.update(state, i, j, z, R, mask)
         newest = state.mean[jnp.maximum(state.count - 1, 0)]
         return state, (newest, nll, dims)
 
-    xs = (seg.augment, seg.i, seg.j, seg.z, seg.cov, seg.virtual, seg.mask, seg.in_nll)
+    xs = (seg.augment, seg.recentre, seg.recentre_from, seg.recentre_z, seg.i, seg.j, seg.z, seg.cov, seg.virtual,
+          seg.mask, seg.in_nll)
     return lax.scan(step, state, xs)
 
 
