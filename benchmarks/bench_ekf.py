@@ -61,14 +61,15 @@ def bench_sizes(frames, repeat, rng, cfg):
         capacity = 1 << int(np.ceil(np.log2(n + 1)))
         holder = [_random_state(n, capacity, rng)]
         for K in (1, 6):
-            args = _obs(rng, n, K)
+            for iterations in (1, 2):
+                args = _obs(rng, n, K)
 
-            def step(args=args):
-                holder[0] = E.update(holder[0], *args)  # donated: in place
-                return holder[0].sqrt_cov
+                def step(args=args, iterations=iterations):
+                    holder[0] = E.update(holder[0], *args, iterations=iterations)  # donated: in place
+                    return holder[0].sqrt_cov
 
-            step()
-            rows.append((f"update, K={K} stacked observation(s)", n, capacity, _median_ms(step, repeat)))
+                step()
+                rows.append((f"update, K={K}, {iterations} iteration(s)", n, capacity, _median_ms(step, repeat)))
 
         def aug():
             st = E.FilterState(holder[0].mean, holder[0].sqrt_cov, jnp.asarray(n - 1, jnp.int32))
@@ -92,9 +93,10 @@ def bench_sizes(frames, repeat, rng, cfg):
 
 def bench_sequence(n_frames, rng, cfg):
     """A simulated run: augment + one consecutive update per frame (a virtual one now and then), and a stacked
-    loop update of ``max_observations_per_frame`` rows (masked) every 10th frame. Counts compilations."""
+    loop update of ``max_observations_per_frame`` rows (masked) every 10th frame. Counts compilations.
+    Truth: a straight line, 30 px per frame; observations are exact, so the error is the filter's own."""
     fc = cfg["filter"]
-    Kmax = int(fc["max_observations_per_frame"])
+    Kmax, it = int(fc["max_observations_per_frame"]), int(fc["iterations"])
     before = {f: f._cache_size() for f in (_ekf._update, _ekf._augment, _ekf._grow)}
     state = E.init_filter(int(fc["initial_capacity"]))
     truth = np.c_[np.ones(n_frames), np.zeros(n_frames), np.arange(n_frames) * 30.0, np.zeros(n_frames)]
@@ -105,18 +107,18 @@ def bench_sequence(n_frames, rng, cfg):
         state = E.augment(state, fc["generic_mean"], fc["generic_std"])
         ta = time.perf_counter()
         if n % 37 == 0:
-            state = E.virtual_update(state, n - 2, n - 1, fc["virtual_std"])
+            state = E.virtual_update(state, n - 2, n - 1, fc["virtual_std"], it)
         else:
             z = truth[n - 1] - truth[n - 2] + [0, 0, 0, 0]
             z[0] = 1.0
             state = E.update(state, jnp.asarray([n - 2]), jnp.asarray([n - 1]), jnp.asarray(z[None]), R1,
-                             jnp.asarray([True]))
+                             jnp.asarray([True]), it)
         if n % 10 == 0 and n > Kmax + 2:
             i = rng.choice(n - 2, Kmax, replace=False)
             z = np.stack([[1.0, 0.0, (n - 1 - a) * 30.0, 0.0] for a in i])
             mask = np.arange(Kmax) < 1 + (n // 10) % Kmax
             state = E.update(state, jnp.asarray(i), jnp.full(Kmax, n - 1), jnp.asarray(z),
-                             jnp.tile(R1, (Kmax, 1, 1)), jnp.asarray(mask))
+                             jnp.tile(R1, (Kmax, 1, 1)), jnp.asarray(mask), it)
         state.sqrt_cov.block_until_ready()
         t_update.append(time.perf_counter() - ta)
     total = time.perf_counter() - t0
@@ -135,19 +137,21 @@ def main():
     rng = np.random.default_rng(0)
     cfg = default_config()
     print(f"jax {jax.__version__}, devices {jax.devices()}, float64")
-    print(f"{'operation':42s} {'frames':>6s} {'capacity':>8s} {'median ms':>10s} {'min ms':>8s}")
-    for name, n, cap, (med, mn) in bench_sizes(args.frames, args.repeat, rng, cfg):
-        print(f"{name:42s} {n:6d} {cap:8d} {med:10.2f} {mn:8.2f}")
-    if args.sequence:
+    if args.sequence:  # first, so that its compilation counts start from nothing
         counts, total, t_up, cap, err = bench_sequence(args.sequence, rng, cfg)
-        print(f"\nsimulated run of {args.sequence} frames (augment + update each frame, stacked K="
-              f"{cfg['filter']['max_observations_per_frame']} loop update every 10th): {total:.1f} s in all, "
-              f"final capacity {cap}, max |tx error| {err:.3g} px")
+        print(f"simulated run of {args.sequence} frames (augment + update each frame, a virtual link every 37th, "
+              f"stacked K={cfg['filter']['max_observations_per_frame']} masked loop update every 10th, "
+              f"{cfg['filter']['iterations']} iteration(s)): {total:.1f} s in all, final capacity {cap}")
+        print(f"max |tx error| {err:.3g} px (no trajectory correction here: the EKF's own linearisation error "
+              "after virtual links; the mapper corrects it)")
         print("compilations: " + ", ".join(f"{k} {v}" for k, v in counts.items())
               + f" (total {sum(counts.values())})")
         last = t_up[-100:]
         print(f"update step time over the last 100 frames: median {1e3 * np.median(last):.1f} ms, "
-              f"max {1e3 * last.max():.1f} ms (includes the compilation-free stacked updates)")
+              f"max {1e3 * last.max():.1f} ms (includes the stacked loop updates)\n")
+    print(f"{'operation':42s} {'frames':>6s} {'capacity':>8s} {'median ms':>10s} {'min ms':>8s}")
+    for name, n, cap, (med, mn) in bench_sizes(args.frames, args.repeat, rng, cfg):
+        print(f"{name:42s} {n:6d} {cap:8d} {med:10.2f} {mn:8.2f}")
 
 
 if __name__ == "__main__":

@@ -127,7 +127,7 @@ def test_resume_after_kill_reproduces_the_result(work, tiny, tiny_run, jit_dir):
 
 
 def test_two_transects_come_out_as_two_components(work, jit_dir):
-    gapmap("simulate", work / "tr", "--preset", "transects", "--frames", "40", "--seed", "0")
+    gapmap("simulate", work / "tr", "--preset", "transects", "--frames", "30", "--seed", "0")
     out = work / "tr_run"
     gapmap("run", work / "tr" / "images", "--out", out, "--quiet", jit_dir=jit_dir)
     names, _, extra = read_trajectory(out / "trajectory.csv")

@@ -317,7 +317,7 @@ def test_update_is_differentiable_in_the_noise():
 
     def loss(log_sd):
         R = jnp.diag(jnp.exp(2 * log_sd))[None]
-        st = E.update(state, jnp.asarray([0]), jnp.asarray([1]), z, R, jnp.asarray([True]))
+        st = E.update(_copy(state), jnp.asarray([0]), jnp.asarray([1]), z, R, jnp.asarray([True]))  # donates
         return jnp.sum(st.mean[1, 2:])
 
     g = jax.grad(loss)(jnp.log(jnp.asarray([0.01, 0.01, 50.0, 50.0])))

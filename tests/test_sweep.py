@@ -131,3 +131,16 @@ def test_dask_local_cluster_matches_serial(tmp_path):
     # Resumed on the cluster path: nothing is submitted again.
     again = run_sweep(tasks, tmp_path / "par", workers=2, evaluate=counting_evaluate, plots=False)
     assert again.computed == 0 and len(_calls(tmp_path / "par")) == 4
+
+
+def test_sweep_cli_errors_are_one_line(tmp_path, capsys):
+    from gapmap._cli import main as cli
+
+    for argv in (["sweep", "sim:tiny", "--out", str(tmp_path), "--grid", "search.nope=1,2"],
+                 ["sweep", str(tmp_path / "missing"), "--out", str(tmp_path), "--grid", "search.subset_size=1"],
+                 ["sweep", "sim:tiny:x", "--out", str(tmp_path)],
+                 ["sweep", "--out", str(tmp_path)]):
+        capsys.readouterr()
+        assert cli(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("gapmap:"), (argv, err)

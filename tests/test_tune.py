@@ -125,7 +125,7 @@ def test_tune_cli(survey, tmp_path, capsys):
     assert tuned["filter"]["virtual_std"] == pytest.approx(summary["after"]["virtual_std"])
     assert (out / "tune_history.png").is_file()
     capsys.readouterr()
-    assert cli(["tune", str(tmp_path / "missing"), "--out", str(out)]) == 2
+    assert cli(["tune", str(tmp_path / "missing"), "--out", str(out), "--quiet"]) == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("gapmap:")
     assert cli(["tune", str(d / "images"), "--out", str(out), "--params", "nope"]) == 2

@@ -155,13 +155,16 @@ def update(state: FilterState, i, j, z, R, mask, iterations: int = 2) -> FilterS
     and jax arrays share one compilation per ``(capacity, K, iterations)``. Donates ``state``. Works under
     ``jit``/``grad``.
     """
-    return _update(state, jnp.asarray(i, jnp.int32).reshape(-1), jnp.asarray(j, jnp.int32).reshape(-1),
-                   jnp.asarray(z, jnp.float64).reshape(-1, 4), jnp.asarray(R, jnp.float64).reshape(-1, 4, 4),
-                   jnp.asarray(mask, bool).reshape(-1), int(iterations))
+    args = (state, jnp.asarray(i, jnp.int32).reshape(-1), jnp.asarray(j, jnp.int32).reshape(-1),
+            jnp.asarray(z, jnp.float64).reshape(-1, 4), jnp.asarray(R, jnp.float64).reshape(-1, 4, 4),
+            jnp.asarray(mask, bool).reshape(-1))
+    # Under a transformation (grad for noise tuning) the primal state is a residual of the backward pass,
+    # so it must not be donated.
+    traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(args))
+    return (_update_traced if traced else _update)(*args, int(iterations))
 
 
-@partial(jax.jit, donate_argnums=0, static_argnums=6)
-def _update(state: FilterState, i, j, z, R, mask, iterations: int) -> FilterState:
+def _update_kernel(state: FilterState, i, j, z, R, mask, iterations: int) -> FilterState:
     S, x0 = state.sqrt_cov, state.mean
     K = z.shape[0]
     m = mask[:, None, None]
@@ -186,6 +189,10 @@ def _update(state: FilterState, i, j, z, R, mask, iterations: int) -> FilterStat
     FAt = jax.scipy.linalg.solve_triangular(L, jax.scipy.linalg.solve_triangular(L + Lr, At, lower=True),
                                             lower=True, trans="T")
     return FilterState(x, _rank_update(S, SA, FAt), state.count)
+
+
+_update = jax.jit(_update_kernel, donate_argnums=0, static_argnums=6)
+_update_traced = jax.jit(_update_kernel, static_argnums=6)
 
 
 def virtual_update(state: FilterState, i, j, virtual_std, iterations: int = 2) -> FilterState:

@@ -115,7 +115,8 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
         size = (int(x1 - x0), int(y1 - y0))
         warped = cv2.warpAffine(img, T[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         ones = np.full(img.shape[:2], 255, np.uint8)
-        mask = cv2.warpAffine(ones, T[:2], size, flags=cv2.INTER_NEAREST, borderMode=cv2.BORDER_CONSTANT) > 0
+        # only pixels whose bilinear footprint lies wholly inside the frame: no dark seams at frame borders
+        mask = cv2.warpAffine(ones, T[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT) >= 255
         if blend:
             if feather is None or feather.shape != img.shape[:2]:
                 border = np.zeros((img.shape[0] + 2, img.shape[1] + 2), np.uint8)
