@@ -1,30 +1,44 @@
 """Benchmark of the whole online loop (issue 5): per-frame latency, compilations, peak memory. Prints, asserts nothing.
 
-    .venv/bin/python benchmarks/bench_mapper.py [--frames 250 1000] [--size 256x192] [--work DIR]
+    .venv/bin/python benchmarks/bench_mapper.py [--frames 250 1000] [--size 256x192] [--work /tmp/gapmap_bench]
+                                                [--passes 2] [--jit-cache DIR] [--no-match-cache]
 
-For each size, simulates a survey (``dense`` preset for <= 300 frames, ``large`` beyond; frames rendered at
-``--size`` so the front-end processes them at that resolution), then maps it frame by frame with the
-`OnlineMapper` in this process (no match cache: every feature and match is computed) and prints the latency
-median / p95 / max, the per-stage totals, the XLA compilations inside the loop and the peak resident memory.
+Surveys are simulated once and reused: ``WORK/<preset>-<frames>-<WxH>`` (``dense`` preset up to 300 frames,
+``large`` beyond; frames rendered at ``--size`` so the front-end processes them at that resolution; 1000
+``large`` frames at 256x192 simulate in ~30 s). Each survey is then mapped frame by frame with the
+`OnlineMapper` in this process, ``--passes`` times:
+
+- pass 1 is COLD: every kernel is compiled on first use (unless ``--jit-cache`` holds them from an earlier
+  invocation: then they are loaded, counted as "cache loads") and every feature / match is computed when
+  the survey's match cache (``WORK/.../cache``) is empty;
+- later passes are WARM: the compiled programs are in memory and the front-end results come from the
+  match cache, so they time the estimator and the search loop as a rerun or a sweep sees it.
+
+Per pass it prints the per-frame latency median / p95 / max (and the p95 of the last 100 frames), per-stage
+medians (over the frames where the stage ran), the XLA compilations inside the pass (by function), the peak
+resident memory, the corrections and the total time; then what a checkpoint costs (the snapshot taken in the
+loop, and the pickle written by `gapmap._run` in a background thread).
+
 Targets (issue 5, 2-core machine): p95 < 100 ms per frame at 256x192 up to 1000 frames, <= ~12 compilations,
-1000 frames < 2 GiB. On the shared machine timings are noisy (+-30 % or more under load): the load average
+1000 frames < 2 GiB. Timings on the shared machine are noisy (+-30 % or more under load): the load average
 is printed with the figures.
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import os
 import pickle
 import resource
-import tempfile
 import time
 from pathlib import Path
 
 import gapmap  # noqa: F401  (float64 + XLA flags before jax)
 import numpy as np
 
-from gapmap._mapper import STAGES, OnlineMapper, compilations
+from gapmap._cache import MatchCache
+from gapmap._mapper import STAGES, OnlineMapper, compilations, compile_cache_hits, compile_log
 from gapmap.io import open_frames
 from gapmap.simulate import simulate_survey
 
@@ -33,69 +47,109 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def bench(n: int, size: tuple[int, int], work: Path) -> dict:
+def survey(n: int, size: tuple[int, int], work: Path) -> Path:
+    """The simulated survey of ``n`` frames (created on first use, then reused)."""
     preset = "dense" if n <= 300 else "large"
-    d = work / f"{preset}_{n}_{size[0]}x{size[1]}"
+    d = work / f"{preset}-{n}-{size[0]}x{size[1]}"
     if not (d / "meta.json").is_file():
         t = time.perf_counter()
         simulate_survey(d, preset=preset, seed=0, n_frames=n, image_size=size, force=True)
-        print(f"  simulated {n} frames ({preset}) in {time.perf_counter() - t:.0f} s")
-    frames = list(open_frames(d / "images"))  # decoded up front: the loop times mapping, not PNG decoding
+        print(f"  simulated {n} frames ({preset}) into {d} in {time.perf_counter() - t:.0f} s")
+    return d
+
+
+def map_once(frames: list, cache: MatchCache | None) -> dict:
+    """Map ``frames`` with a fresh `OnlineMapper`; latencies, stage times, compilations, counts."""
     cfg = gapmap.load_config()
-    m = OnlineMapper(cfg, cache=None)
-    c0 = compilations()
-    warm_compiles = None
+    m = OnlineMapper(cfg, cache=cache)
+    c0, h0 = compilations(), compile_cache_hits()
+    stage_ms = collections.defaultdict(list)
     t0 = time.perf_counter()
-    for k, fr in enumerate(frames):
-        m.add_frame(fr.image, fr.name)
-        if k == 20:
-            warm_compiles = compilations() - c0
+    for fr in frames:
+        r = m.add_frame(fr.image, fr.name)
+        for s, v in r.timings.items():
+            if v > 0:
+                stage_ms[s].append(v * 1e3)
     t_loop = time.perf_counter() - t0
     t = time.perf_counter()
     m.finish()
     t_finish = time.perf_counter() - t
-    t = time.perf_counter()
-    blob = pickle.dumps(m.state_dict(), protocol=pickle.HIGHEST_PROTOCOL)  # what a checkpoint writes
-    t_ckpt, ckpt_mib = time.perf_counter() - t, len(blob) / 2**20
-    del blob
     lat = np.asarray(m.latencies) * 1e3
     rep = m.report()
+    by_fun = collections.Counter(f for f, _ in compile_log(c0))
+    compile_s = sum(s for _, s in compile_log(c0))
+    # what a checkpoint costs: the snapshot in the loop, the pickle in the background writer
+    t = time.perf_counter()
+    snap = m.state_dict()
+    t_snap = time.perf_counter() - t
+    t = time.perf_counter()
+    blob = pickle.dumps(snap, protocol=pickle.HIGHEST_PROTOCOL)
+    t_pickle, ckpt_mib = time.perf_counter() - t, len(blob) / 2**20
+    del blob, snap
     return {
-        "frames": n, "loop_s": t_loop, "finish_s": t_finish,
+        "frames": len(frames), "loop_s": t_loop, "finish_s": t_finish,
         "median_ms": float(np.median(lat)), "p95_ms": float(np.percentile(lat, 95)), "max_ms": float(lat.max()),
-        "p95_last100_ms": float(np.percentile(lat[-100:], 95)),
-        "compilations": compilations() - c0, "compilations_first_20": warm_compiles,
-        "peak_rss_mib": _peak_rss_mib(), "stages_s": rep["stage_timings_s"],
+        "p95_last100_ms": float(np.percentile(lat[-100:], 95)), "slow_frames": int((lat > 100).sum()),
+        "stage_ms": {s: (float(np.median(v)), float(np.percentile(v, 95)), len(v)) for s, v in stage_ms.items()},
+        "compilations": compilations() - c0, "cache_loads": compile_cache_hits() - h0, "compile_s": compile_s,
+        "by_function": by_fun, "peak_rss_mib": _peak_rss_mib(),
         "matched": rep["successfully_matched_pairs"], "failed": rep["unsuccessful_attempts"],
         "virtual": rep["virtual_links_added"], "removed": rep["virtual_links_removed"],
         "corrections": rep["corrections"], "components": rep["components"],
-        "checkpoint_s": t_ckpt, "checkpoint_mib": ckpt_mib,
+        "correction_s": rep["stage_timings_s"]["correction"],
+        "snapshot_s": t_snap, "pickle_s": t_pickle, "checkpoint_mib": ckpt_mib,
     }
+
+
+def show(n: int, p: int, r: dict) -> None:
+    kind = "cold" if p == 1 else "warm"
+    print(f"\n{n} frames, pass {p} ({kind}): total {r['loop_s'] + r['finish_s']:.1f} s (loop {r['loop_s']:.1f} s + "
+          f"final correction {r['finish_s']:.2f} s); latency median {r['median_ms']:.1f} ms, p95 "
+          f"{r['p95_ms']:.1f} ms (last 100 frames {r['p95_last100_ms']:.1f}), max {r['max_ms']:.0f} ms; "
+          f"{r['slow_frames']} frames > 100 ms")
+    print(f"  XLA compilations: {r['compilations']} ({r['cache_loads']} loaded from the persistent cache), "
+          f"{r['compile_s']:.1f} s; peak RSS {r['peak_rss_mib']:.0f} MiB")
+    if r["by_function"]:
+        print("    by function: " + ", ".join(f"{f} {c}" for f, c in r["by_function"].most_common()))
+    print("  stage median / p95 ms (frames): " + ", ".join(
+        f"{s} {r['stage_ms'][s][0]:.1f}/{r['stage_ms'][s][1]:.0f} ({r['stage_ms'][s][2]})"
+        for s in STAGES if s in r["stage_ms"]))
+    print(f"  pairs matched {r['matched']}, failed attempts {r['failed']}, virtual links {r['virtual']} "
+          f"(removed {r['removed']}), corrections {r['corrections']} ({r['correction_s']:.2f} s in all), "
+          f"components {r['components']}")
+    print(f"  a checkpoint at the end: snapshot in the loop {r['snapshot_s'] * 1e3:.0f} ms, then "
+          f"{r['checkpoint_mib']:.0f} MiB pickled in {r['pickle_s']:.2f} s (background thread in gapmap run)")
+    print(f"  load average now {os.getloadavg()[0]:.1f}")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, nargs="+", default=[250, 1000])
     ap.add_argument("--size", default="256x192")
-    ap.add_argument("--work", default=None, help="folder for the simulated surveys (kept; default a temp dir)")
+    ap.add_argument("--work", default="/tmp/gapmap_bench", help="folder for the simulated surveys (reused)")
+    ap.add_argument("--passes", type=int, default=2, help="mappings per survey (1: cold only)")
+    ap.add_argument("--jit-cache", default=None, help="JAX persistent compilation cache folder (default: none)")
+    ap.add_argument("--no-match-cache", action="store_true", help="compute every feature and match every pass")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.lower().split("x"))
-    work = Path(args.work) if args.work else Path(tempfile.mkdtemp(prefix="bench_mapper_"))
+    work = Path(args.work)
+    if args.jit_cache:
+        import jax
+
+        Path(args.jit_cache).mkdir(parents=True, exist_ok=True)
+        jax.config.update("jax_compilation_cache_dir", str(args.jit_cache))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+        jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
     print(f"bench_mapper: frames {args.frames} at {size[0]}x{size[1]}, load average {os.getloadavg()[0]:.1f} "
-          f"on {os.cpu_count()} cores (timings noisy under load)")
+          f"on {os.cpu_count()} cores (timings noisy under load); jit cache {args.jit_cache or 'off'}")
     for n in sorted(args.frames):
-        r = bench(n, size, work)
-        print(f"\n{n} frames: loop {r['loop_s']:.1f} s + final correction {r['finish_s']:.2f} s; latency median "
-              f"{r['median_ms']:.1f} ms, p95 {r['p95_ms']:.1f} ms (last 100 frames: {r['p95_last100_ms']:.1f}), "
-              f"max {r['max_ms']:.0f} ms")
-        print(f"  XLA compilations in the run: {r['compilations']} ({r['compilations_first_20']} in the first 20 "
-              f"frames); peak RSS {r['peak_rss_mib']:.0f} MiB")
-        print(f"  pairs matched {r['matched']}, failed attempts {r['failed']}, virtual links {r['virtual']} "
-              f"(removed {r['removed']}), corrections {r['corrections']}, components {r['components']}")
-        print(f"  one checkpoint at the end: {r['checkpoint_mib']:.0f} MiB pickled in {r['checkpoint_s']:.2f} s "
-              f"(run.checkpoint_every frames apart)")
-        print("  stage totals (s): " + ", ".join(f"{s} {r['stages_s'][s]:.2f}" for s in STAGES))
-        print(f"  load average now {os.getloadavg()[0]:.1f}")
+        d = survey(n, size, work)
+        frames = list(open_frames(d / "images"))  # decoded up front: the loop times mapping, not PNG decoding
+        cache = None if args.no_match_cache else MatchCache(d / "cache")
+        if cache is not None:
+            print(f"\n{n} frames: match cache {d / 'cache'} holds {len(cache)} records before pass 1")
+        for p in range(1, max(args.passes, 1) + 1):
+            show(n, p, map_once(frames, cache))
 
 
 if __name__ == "__main__":

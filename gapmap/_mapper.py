@@ -60,6 +60,7 @@ Event log (``mapper.events``, a list of dicts in order; what `gapmap tune` repla
 
 from __future__ import annotations
 
+import copy
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -83,20 +84,39 @@ except ImportError:  # not exported by the curated estimator __init__ yet
 STAGES = ("extract", "match_consecutive", "similarity", "search", "match_loops", "update", "correction")
 
 # ------------------------------------------------------------------------------------ jit compilation count
-_COMPILES = [0]
+# Every XLA program built in this process, in order: (function name, seconds). A persistent-cache load counts
+# too (it is a program the run had to obtain), but cheaply; ``_CACHE_HITS`` counts those loads.
+_COMPILE_LOG: list[tuple[str, float]] = []
+_CACHE_HITS = [0]
+
+
+def _on_duration(name: str, secs: float = 0.0, *_args, **kw) -> None:
+    if name == "/jax/core/compile/backend_compile_duration":
+        _COMPILE_LOG.append((str(kw.get("fun_name", "?")), float(secs)))
 
 
 def _on_event(name: str, *_args, **_kw) -> None:
-    if name == "/jax/core/compile/backend_compile_duration":
-        _COMPILES[0] += 1
+    if name == "/jax/compilation_cache/cache_hits":
+        _CACHE_HITS[0] += 1
 
 
-monitoring.register_event_duration_secs_listener(_on_event)
+monitoring.register_event_duration_secs_listener(_on_duration)
+monitoring.register_event_listener(_on_event)
 
 
 def compilations() -> int:
     """XLA compilations in this process so far (jit programs and eager ops alike)."""
-    return _COMPILES[0]
+    return len(_COMPILE_LOG)
+
+
+def compile_log(since: int = 0) -> list[tuple[str, float]]:
+    """``[(function name, seconds), ...]`` of the compilations after the first ``since`` (see `compilations`)."""
+    return list(_COMPILE_LOG[since:])
+
+
+def compile_cache_hits() -> int:
+    """Compilations answered by JAX's persistent cache so far (``run.jit_cache``)."""
+    return _CACHE_HITS[0]
 
 
 # ------------------------------------------------------------------------------------------------ records
@@ -168,9 +188,51 @@ def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.array([sa * sb, t, xa + sa * (c * xb - s * yb), ya + sa * (s * xb + c * yb)])
 
 
-@jax.jit
-def _set_row(mean: jax.Array, k, row: jax.Array) -> jax.Array:
-    return mean.at[k].set(row)
+_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
+try:
+    import inspect as _inspect
+
+    _HAS_SQRT_CORRECTION = "sqrt_covariance" in _inspect.signature(correct_trajectory).parameters
+except (TypeError, ValueError):
+    _HAS_SQRT_CORRECTION = False
+
+
+def _psd_chol(P: np.ndarray) -> np.ndarray:
+    """``(4, 4)`` a square root ``L L^T = P`` of a symmetric PSD ``P`` (Cholesky; eigen-root if singular)."""
+    P = 0.5 * (P + P.T)
+    try:
+        return np.linalg.cholesky(P)
+    except np.linalg.LinAlgError:
+        w, V = np.linalg.eigh(P)
+        return V * np.sqrt(np.clip(w, 0.0, None))[None, :]
+
+
+def _hold_cov(cov: np.ndarray, held: list[int], marg: np.ndarray | None) -> np.ndarray:
+    """The corrected ``cov (4n, 4n)`` with each held frame's diagonal block set to its filter marginal."""
+    if not held:
+        return cov
+    cov = np.array(cov, copy=True)
+    for f in held:
+        cov[4 * f : 4 * f + 4, 4 * f : 4 * f + 4] = marg[f]
+    return cov
+
+
+def _hold_sqrt(S: np.ndarray, held: list[int], marg: np.ndarray | None) -> np.ndarray | None:
+    """The corrected factor ``S (4n, 4n)`` with each held frame's diagonal block the Cholesky factor of its
+    filter marginal, or None when a held frame's columns are in use (then the block would add cross terms).
+
+    A held frame does not move in the correction, so its rows of ``S`` are zero; with its columns zero too,
+    the block adds exactly its marginal to ``S S^T`` and nothing else.
+    """
+    if not held:
+        return S
+    S = np.array(S, copy=True)
+    for f in held:
+        if np.any(S[:, 4 * f : 4 * f + 4]) or np.any(S[4 * f : 4 * f + 4]):
+            return None
+        S[4 * f : 4 * f + 4, 4 * f : 4 * f + 4] = _psd_chol(marg[f])
+    return S
 
 
 def canonical(params: np.ndarray) -> np.ndarray:
@@ -188,6 +250,48 @@ def percentiles_ms(latencies_s: list[float]) -> dict[str, float]:
     a = np.asarray(latencies_s) * 1e3
     return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
             "p99": float(np.percentile(a, 99)), "max": float(a.max()), "mean": float(a.mean())}
+
+
+class _LazyStats:
+    """The search quantities around frame ``ref``, from ONE pass over the dense factor per frame.
+
+    On first use, `_search_kernel` gives `estimator.search_stats` (marginals and cross blocks with ``ref``) and
+    the centre Mahalanobis distances from them; the spatial gate and the mutual-information ranking share
+    them. An estimator without `search_stats` falls back to its two-pass kernels.
+    """
+
+    def __init__(self, state: est.FilterState, ref: int, width: float, height: float):
+        self.state, self.ref, self.size, self._out = state, int(ref), (float(width), float(height)), None
+
+    def _get(self):
+        if self._out is None:
+            self._out = _search_kernel(self.state, self.ref, *self.size)
+        return self._out
+
+    def mutual_information(self, others: np.ndarray, R: np.ndarray) -> np.ndarray:
+        """``(M,)`` for the pairs ``(others[m], ref)``."""
+        if not _HAS_SEARCH_STATS:
+            return np.asarray(est.mutual_information(self.state, self.ref, others, R))
+        return np.asarray(est.mutual_information_from_stats(self._get()[0], self.ref, others, R))
+
+    def centre_mahalanobis(self) -> np.ndarray:
+        """``(C,)`` squared Mahalanobis distances between every frame's centre and ``ref``'s."""
+        if not _HAS_SEARCH_STATS:
+            return np.asarray(est.centre_mahalanobis(self.state, self.ref, *self.size))
+        return np.asarray(self._get()[1])
+
+
+_HAS_SEARCH_STATS = all(hasattr(est, f) for f in ("search_stats", "mutual_information_from_stats",
+                                                   "centre_mahalanobis_from_stats"))
+
+
+@jax.jit
+def _search_kernel(state: est.FilterState, ref, width, height):
+    """``(SearchStats, (C,) centre Mahalanobis d2)`` of frame ``ref``: one program (one compilation per
+    capacity) for the pass over S and the gate computed from it; the gate costs O(C), so it is computed even
+    when only the ranking needs the statistics."""
+    stats = est.search_stats(state, ref)
+    return stats, est.centre_mahalanobis_from_stats(state, stats, ref, width, height)
 
 
 class OnlineMapper:
@@ -218,6 +322,9 @@ class OnlineMapper:
         if np.any(self._gen_std <= 0) or np.any(self._virtual_std <= 0) or np.any(np.diag(self._R_omi) <= 0):
             raise ConfigError("filter.generic_std, filter.virtual_std and search.omi_R_std must be positive")
         self._K = max(int(f["max_observations_per_frame"]), self._n_subset + 1)
+        self._iterations = int(f["iterations"])
+        if self._iterations < 1:
+            raise ConfigError(f"filter.iterations must be at least 1, got {f['iterations']!r}")
         self.frontend = CachedFrontEnd(cfg, cache, seed=seed)
         self.seed = int(seed)
         self._capacity0 = max(int(f["initial_capacity"]), 2)
@@ -241,6 +348,7 @@ class OnlineMapper:
         self.timings = {s: 0.0 for s in STAGES}
         self.latencies: list[float] = []
         self._compiles = 0
+        self.compile_counts: dict[str, int] = {}  # XLA compilations inside this mapper, per function
         self.finished = False
 
     # ---------------------------------------------------------------------------------------- the loop
@@ -295,8 +403,8 @@ class OnlineMapper:
         else:
             self._record_failure(k - 1, k, "consecutive")
             t = time.perf_counter()
-            self.state = est.virtual_update(self.state, k - 1, k, self._virtual_std)
-            jax.block_until_ready(self.state.mean)
+            # the K-row stacked kernel with one live row: no second compilation per capacity for K = 1
+            self._filter_update([(k - 1, k, _IDENTITY, np.diag(self._virtual_std ** 2))])
             tm["update"] += time.perf_counter() - t
             self.graph.add_link(k - 1, k, virtual=True)
             self.pairs.append(PairRow(k - 1, k, "virtual", "failed", 0))
@@ -338,16 +446,7 @@ class OnlineMapper:
         corrected = False
         if empty == 1 and obs:
             t = time.perf_counter()
-            if consecutive == "failed":
-                # Frame k is placed only by its virtual link (x_{k-1}, rotation and translation far off in a
-                # jump or a shuffled survey): linearising the loop observations there gives a wrong update.
-                # Start it at the pose its best loop match predicts; the virtual link's huge covariance makes
-                # the prior mean immaterial, the linearisation point is what matters.
-                a, _, r, _ = max(obs, key=lambda o: o[2].inliers)
-                pred = _compose(np.asarray(self.state.mean[a]), np.asarray(r.params, np.float64))
-                self.state = est.FilterState(_set_row(self.state.mean, k, pred), self.state.sqrt_cov,
-                                             self.state.count)
-                self.events.append({"type": "recentre", "frame": k, "mean": pred, "from": int(a)})
+            self._recentre(k, obs, consecutive == "matched")
             self._stacked_update(k, obs)
             tm["update"] += time.perf_counter() - t
             if self.flag >= 1 and self._correctable(k + 1):
@@ -370,8 +469,15 @@ class OnlineMapper:
             self.timings[s] += v
         report.latency_s = time.perf_counter() - t_start
         self.latencies.append(report.latency_s)
-        self._compiles += compilations() - c0
+        self._count_compiles(c0)
         return report
+
+    def _count_compiles(self, c0: int) -> None:
+        """Attribute the compilations since ``c0`` (`compilations`) to this mapper, per function."""
+        new = compile_log(c0)
+        self._compiles += len(new)
+        for fun, _ in new:
+            self.compile_counts[fun] = self.compile_counts.get(fun, 0) + 1
 
     def _record_match(self, i: int, j: int, kind: str, r) -> None:
         self.pairs.append(PairRow(i, j, kind, "matched", int(r.inliers)))
@@ -398,20 +504,21 @@ class OnlineMapper:
             return [], 0
         # the reference frame for the gate and the ranking: k-1 while frame k still has its generic values
         ref = k - 1 if consecutive is not None else k
+        stats = _LazyStats(self.state, ref, *self.image_size)
         if self.flag == 0 and consecutive is not None:
-            cand = self._spatial_gate(k, cand, np.asarray(consecutive.params, np.float64))
+            cand = self._spatial_gate(k, cand, np.asarray(consecutive.params, np.float64), stats)
         if len(cand) > self._n_subset:
             others = np.zeros(self._max_cand, np.int32)
             others[: len(cand)] = cand
-            mi = np.asarray(est.mutual_information(self.state, ref, others, self._R_omi))[: len(cand)]
+            mi = stats.mutual_information(others, self._R_omi)[: len(cand)]
             order = np.argsort(-mi, kind="stable")
             return [cand[o] for o in order[: self._n_subset]], len(cand)
         return cand, len(cand)
 
-    def _spatial_gate(self, k: int, cand: list[int], z: np.ndarray) -> list[int]:
+    def _spatial_gate(self, k: int, cand: list[int], z: np.ndarray, stats: "_LazyStats") -> list[int]:
         """Candidates whose centre may lie within one frame extent of frame k's (Mahalanobis gate)."""
         w, h = self.image_size
-        d2 = np.asarray(est.centre_mahalanobis(self.state, k - 1, float(w), float(h)))
+        d2 = stats.centre_mahalanobis()  # around frame k-1 (stats.ref)
         means = np.asarray(self.state.mean)
         c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
         idx = np.asarray(cand)
@@ -427,21 +534,51 @@ class OnlineMapper:
         ok = (excess == 0.0) | (excess * m <= np.sqrt(self._chi2) * np.maximum(d, 1e-12))
         return [int(c_) for c_, o in zip(cand, ok) if o]
 
-    def _stacked_update(self, k: int, obs: list) -> None:
+    def _recentre(self, k: int, obs: list, consecutive: bool) -> None:
+        """Set frame k's mean to its linearisation point ``x_a (+) z_ak`` before its stacked update.
+
+        ``a`` is k-1 when the consecutive match succeeded, else the best loop match (frame k is then placed
+        only by its virtual link, far off after a jump or in a shuffled survey). The augmentation stays
+        generic (the paper); under the generic (or virtual) covariance the prior mean is immaterial, but the
+        point the observations are linearised at is not: from here one EKF iteration is as good as the
+        iterated update (``filter.iterations``) and costs one pass over the factor less.
+        """
+        a, _, r, _ = obs[0] if consecutive else max(obs, key=lambda o: o[2].inliers)
+        # numpy + device_put: an eager jax scatter (or jnp.asarray, which stages the array through a
+        # per-shape program in this jax) would compile once per capacity
+        mean = np.array(self.state.mean)
+        pred = _compose(mean[a], np.asarray(r.params, np.float64))
+        mean[k] = pred
+        self.state = est.FilterState(jax.device_put(mean), self.state.sqrt_cov, self.state.count)
+        self.events.append({"type": "recentre", "frame": k, "mean": pred, "from": int(a)})
+
+    def _filter_update(self, rows: list[tuple[int, int, np.ndarray, np.ndarray]]) -> None:
+        """One stacked EKF update with ``rows = [(i, j, z (4,), R (4, 4)), ...]`` padded to K masked rows.
+
+        Every update of the run (virtual, consecutive, loops) has the same static K, so the kernel compiles
+        once per capacity. Inputs are numpy (no eager jax op on the host side).
+        """
         K = self._K
-        if len(obs) > K:  # cannot happen (K >= 1 + subset_size); guard the static shape anyway
-            obs = obs[:K]
+        rows = rows[:K]  # cannot be longer (K >= 1 + subset_size); guard the static shape anyway
         i = np.zeros(K, np.int32)
-        j = np.full(K, k, np.int32)
-        z = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (K, 1))
+        j = np.zeros(K, np.int32)
+        z = np.tile(_IDENTITY, (K, 1))
         R = np.tile(np.eye(4), (K, 1, 1))
         mask = np.zeros(K, bool)
-        for m, (a, b, r, _) in enumerate(obs):
-            i[m], j[m], z[m], mask[m] = a, b, r.params, True
-            R[m] = 0.5 * (r.cov + r.cov.T)
-        self.state = est.update(self.state, i, j, z, R, mask)
+        for m, (a, b, zz, RR) in enumerate(rows):
+            i[m], j[m], z[m], R[m], mask[m] = a, b, zz, 0.5 * (RR + RR.T), True
+        self.state = est.update(self.state, i, j, z, R, mask, iterations=self._iterations)
         jax.block_until_ready(self.state.mean)
+
+    def _stacked_update(self, k: int, obs: list) -> None:
+        obs = obs[: self._K]
+        self._filter_update([(a, b, np.asarray(r.params, np.float64), np.asarray(r.cov, np.float64))
+                             for a, b, r, _ in obs])
         n = len(obs)
+        i = np.array([o[0] for o in obs], np.int32)
+        j = np.array([o[1] for o in obs], np.int32)
+        z = np.array([o[2].params for o in obs], np.float64).reshape(n, 4)
+        R = np.array([0.5 * (o[2].cov + o[2].cov.T) for o in obs], np.float64).reshape(n, 4, 4)
         pixel_std = float(self.cfg["matching"]["pixel_noise_std_proc_px"]) / float(self.frames[0].features.scale)
         self.events.append({"type": "update", "frame": k, "i": i[:n].tolist(), "j": j[:n].tolist(),
                             "z": z[:n].copy(), "cov": R[:n].copy(), "points_i": [o[2].points_i for o in obs],
@@ -477,19 +614,26 @@ class OnlineMapper:
         init = np.asarray(self.state.mean)[:n]
         c = self.cfg["correction"]
         w, h = self.image_size
-        res = correct_trajectory(init, pairs, z, float(w), float(h), fixed=fixed, solver=c["solver"],
-                                 max_steps=int(c["max_steps"]), rtol=float(c["rtol"]), atol=float(c["atol"]),
-                                 corner_noise_px=float(c["corner_noise_px"]))
-        if not (np.all(np.isfinite(res.params)) and np.all(np.isfinite(res.cov))):
-            return  # keep the filter's estimate rather than a broken correction
-        cov = res.cov
+        kw = dict(fixed=fixed, solver=c["solver"], max_steps=int(c["max_steps"]), rtol=float(c["rtol"]),
+                  atol=float(c["atol"]), corner_noise_px=float(c["corner_noise_px"]))
         held = fixed[1:]
-        if held:
-            marg = np.asarray(est.marginal_covs(self.state))
-            cov = cov.copy()
-            for f in held:
-                cov[4 * f : 4 * f + 4, 4 * f : 4 * f + 4] = marg[f]
-        self.state = est.set_trajectory(self.state, res.params, cov)
+        marg = np.asarray(est.marginal_covs(self.state)) if held else None
+        if _HAS_SQRT_CORRECTION:
+            # the factor straight from the solver: no re-factoring of a dense (semi-definite) 4n x 4n matrix
+            res = correct_trajectory(init, pairs, z, float(w), float(h), sqrt_covariance=True, **kw)
+            S = np.asarray(res.sqrt_cov, np.float64)
+            if not (np.all(np.isfinite(res.params)) and np.all(np.isfinite(S))):
+                return  # keep the filter's estimate rather than a broken correction
+            Sh = _hold_sqrt(S, held, marg)
+            if Sh is not None:
+                self.state = est.set_trajectory(self.state, res.params, sqrt_cov=Sh)
+            else:
+                self.state = est.set_trajectory(self.state, res.params, _hold_cov(S @ S.T, held, marg))
+        else:
+            res = correct_trajectory(init, pairs, z, float(w), float(h), **kw)
+            if not (np.all(np.isfinite(res.params)) and np.all(np.isfinite(res.cov))):
+                return  # keep the filter's estimate rather than a broken correction
+            self.state = est.set_trajectory(self.state, res.params, _hold_cov(res.cov, held, marg))
         virtual = self.graph.virtual_links
         self.graph.remove_virtual_links()
         for a, b in virtual:
@@ -513,7 +657,7 @@ class OnlineMapper:
             self._correct(self.n - 1, final=True)
         self.timings["correction"] += time.perf_counter() - t
         self._finish_time = time.perf_counter() - t
-        self._compiles += compilations() - c0
+        self._count_compiles(c0)
         self.finished = True
 
     # ------------------------------------------------------------------------------------------ queries
@@ -556,6 +700,7 @@ class OnlineMapper:
             "stage_timings_s": {s: float(v) for s, v in self.timings.items()},
             "latency_ms": percentiles_ms(self.latencies),
             "jit_compilations": int(self._compiles),
+            "jit_compilations_by_function": dict(sorted(self.compile_counts.items(), key=lambda kv: -kv[1])),
             "components": len(sizes),
             "component_sizes": sizes,
             "connected": len(sizes) <= 1,
@@ -571,7 +716,11 @@ class OnlineMapper:
 
     # ------------------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        """Everything needed to continue exactly where the mapper is (numpy / Python values, picklable)."""
+        """Everything needed to continue exactly where the mapper is (numpy / Python values, picklable).
+
+        A snapshot: nothing in it is shared with objects the mapper mutates later, so it may be pickled in
+        another thread while mapping goes on (`gapmap._run` writes checkpoints in the background).
+        """
         n = self.n
         st = self.state
         return {
@@ -579,9 +728,9 @@ class OnlineMapper:
             "mean": np.asarray(st.mean)[: max(n, 1)].copy(),
             "sqrt_cov": np.asarray(st.sqrt_cov)[: 4 * max(n, 1), : 4 * max(n, 1)].copy(),
             "frames": list(self.frames), "degree": list(self._degree), "image_size": self.image_size, "links": list(self._links),
-            "graph": self.graph, "pairs": list(self.pairs), "events": list(self.events), "flag": self.flag,
+            "graph": copy.deepcopy(self.graph), "pairs": list(self.pairs), "events": list(self.events), "flag": self.flag,
             "counts": dict(self.counts), "timings": dict(self.timings), "latencies": list(self.latencies),
-            "compiles": self._compiles, "finished": self.finished,
+            "compiles": self._compiles, "compile_counts": dict(self.compile_counts), "finished": self.finished,
             "finish_time": getattr(self, "_finish_time", 0.0),
         }
 
@@ -594,7 +743,8 @@ class OnlineMapper:
         m = d["mean"].shape[0]
         mean[:m] = d["mean"]
         S[: 4 * m, : 4 * m] = d["sqrt_cov"]
-        self.state = est.FilterState(jnp.asarray(mean), jnp.asarray(S), jnp.asarray(int(d["count"]), jnp.int32))
+        self.state = est.FilterState(jax.device_put(mean), jax.device_put(S),
+                                     jax.device_put(np.asarray(int(d["count"]), np.int32)))
         for ff in d["frames"]:
             self.frames.append(ff)
             self.names.append(ff.name)
@@ -611,5 +761,6 @@ class OnlineMapper:
         self.timings = dict(d["timings"])
         self.latencies = list(d["latencies"])
         self._compiles = int(d["compiles"])
+        self.compile_counts = dict(d.get("compile_counts", {}))
         self.finished = bool(d["finished"])
         self._finish_time = float(d.get("finish_time", 0.0))

@@ -19,6 +19,7 @@ import json
 import os
 import pickle
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -87,6 +88,39 @@ def _atomic_pickle(path: Path, obj) -> None:
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+class _BackgroundWriter:
+    """Runs write jobs one at a time in a thread, so a checkpoint is not a latency spike in the loop.
+
+    Why: at 1000 frames a checkpoint pickles the 4n x 4n square-root factor (128 MB) and the features of
+    every frame; the loop only takes the snapshot (`OnlineMapper.state_dict` copies). ``submit`` waits for
+    the previous job first (never two checkpoints in flight, so they land in order); ``wait`` re-raises a
+    job's exception in the caller.
+    """
+
+    def __init__(self) -> None:
+        self._thread: threading.Thread | None = None
+        self._error: BaseException | None = None
+
+    def _run(self, job) -> None:
+        try:
+            job()
+        except BaseException as e:  # noqa: BLE001 - handed to the main thread by wait()
+            self._error = e
+
+    def submit(self, job) -> None:
+        self.wait()
+        self._thread = threading.Thread(target=self._run, args=(job,), name="gapmap-checkpoint")
+        self._thread.start()
+
+    def wait(self) -> None:
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+        if self._error is not None:
+            e, self._error = self._error, None
+            raise e
 
 
 def write_outputs(out: Path, result: MapResult, report: dict) -> None:
@@ -193,10 +227,25 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
         return rep
 
     def checkpoint(complete: bool) -> None:
-        _atomic_pickle(ckpt_path, {"version": _CHECKPOINT_VERSION, "settings": settings, "consumed": len(seen),
-                                   "seen": list(seen), "rejected": rejected, "complete": complete,
-                                   "mapper": mapper.state_dict(),
-                                   "wall_s": prior_wall + time.perf_counter() - t_wall})
+        writer.wait()
+        _atomic_pickle(ckpt_path, _checkpoint_record(complete))
+
+    def _checkpoint_record(complete: bool) -> dict:
+        return {"version": _CHECKPOINT_VERSION, "settings": settings, "consumed": len(seen), "seen": list(seen),
+                "rejected": list(rejected), "complete": complete, "mapper": mapper.state_dict(),
+                "wall_s": prior_wall + time.perf_counter() - t_wall}
+
+    def checkpoint_in_background() -> None:
+        """Checkpoint, then the partial tables (in that order: tables never run ahead of the checkpoint)."""
+        record, result, rep = _checkpoint_record(False), mapper.result(), report(False)
+
+        def job():
+            _atomic_pickle(ckpt_path, record)
+            write_outputs(out, result, rep)
+
+        writer.submit(job)
+
+    writer = _BackgroundWriter()
 
     consumed = 0
     new = 0  # frames mapped in this session
@@ -226,16 +275,17 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
                 bar.close()
                 return report(False)
             if mapper.n % every_n == 0:
-                checkpoint(False)
-                write_outputs(out, mapper.result(), report(False))
+                checkpoint_in_background()
     except KeyboardInterrupt:
         bar.close()
+        writer.wait()
         if mapper.n:
             checkpoint(False)
             write_outputs(out, mapper.result(), report(False))
             print(f"gapmap: interrupted; progress saved in {out} (continue with --resume)", file=sys.stderr)
         raise
     bar.close()
+    writer.wait()
     if mapper.n == 0:
         first = (list(source.skipped) + rejected)[:1]
         raise InputError("no frame could be mapped" + (f" ({first[0][0]}: {first[0][1]})" if first else ""))

@@ -194,3 +194,37 @@ def test_gradient_through_the_optimistix_solve():
     dw[m] = eps
     fd = (fd_loss(z, weights + dw) - fd_loss(z, weights - dw)) / (2 * eps)
     assert g_w[m] == pytest.approx(fd, rel=2e-3, abs=1e-6 * max(1.0, abs(fd)))
+
+
+def test_sqrt_covariance_squares_to_the_covariance():
+    truth, pairs, z, init = lawnmower(n_legs=2, per_leg=8, seed=9)
+    fixed = (0, 5)
+    a = correct_trajectory(init, pairs, z, W, H, fixed=fixed, corner_noise_px=0.8)
+    b = correct_trajectory(init, pairs, z, W, H, fixed=fixed, corner_noise_px=0.8, sqrt_covariance=True)
+    assert b.cov is None and a.sqrt_cov is None
+    np.testing.assert_array_equal(a.params, b.params)
+    S = b.sqrt_cov
+    assert S.shape == a.cov.shape
+    np.testing.assert_allclose(S @ S.T, a.cov, rtol=1e-9, atol=1e-12 * np.abs(a.cov).max())
+    for f in fixed:
+        assert np.all(S[4 * f : 4 * f + 4] == 0) and np.all(S[:, 4 * f : 4 * f + 4] == 0)
+    assert correct_trajectory(init, pairs, z, W, H, covariance=False, sqrt_covariance=True).sqrt_cov is None
+
+
+def test_sqrt_covariance_into_the_filter_with_a_held_frame():
+    """The mapper's use: the correction's square root, a held frame's filter marginal put on the diagonal."""
+    from gapmap import estimator as E
+
+    truth, pairs, z, init = lawnmower(n_legs=1, per_leg=10, seed=10)
+    res = correct_trajectory(init, pairs, z, W, H, fixed=(0, 4), sqrt_covariance=True)
+    S = res.sqrt_cov.copy()
+    marg = np.diag([1e-4, 2e-4, 16.0, 9.0])
+    S[16:20, 16:20] = np.linalg.cholesky(marg)
+    state = E.set_trajectory(E.init_filter(16), res.params, sqrt_cov=S)
+    P = E.covariance(state)
+    np.testing.assert_allclose(P[16:20, 16:20], marg, rtol=1e-12)
+    assert np.all(P[16:20, :16] == 0) and np.all(P[16:20, 20:] == 0)
+    free = np.r_[4:16, 20:40]
+    ref = res.sqrt_cov @ res.sqrt_cov.T
+    np.testing.assert_allclose(P[np.ix_(free, free)], ref[np.ix_(free, free)], rtol=1e-10,
+                               atol=1e-12 * np.abs(ref).max())

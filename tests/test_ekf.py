@@ -322,3 +322,131 @@ def test_update_is_differentiable_in_the_noise():
 
     g = jax.grad(loss)(jnp.log(jnp.asarray([0.01, 0.01, 50.0, 50.0])))
     assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)[2:]).max() > 0
+
+
+def test_search_stats_one_pass_matches_dense_and_the_old_functions():
+    rng = np.random.default_rng(11)
+    state = _filled_state(rng)
+    n, ref, w, h = int(state.count), 5, 320.0, 240.0
+    P = np.asarray(E.covariance(state))
+    stats = E.search_stats(state, ref)
+    marg, cross = stats  # unpacks as (marginals, cross)
+    marg, cross = np.asarray(marg), np.asarray(cross)
+    assert marg.shape == cross.shape == (CAP, 4, 4)
+    for c in range(n):
+        np.testing.assert_allclose(marg[c], P[4 * c:4 * c + 4, 4 * c:4 * c + 4], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(cross[c], P[4 * c:4 * c + 4, 4 * ref:4 * ref + 4], rtol=1e-12, atol=1e-14)
+    assert np.all(marg[n:] == 0) and np.all(cross[n:] == 0)
+    R = np.diag([1e-4, 1e-4, 4.0, 4.0])
+    others = np.array([0, 1, 3, 6, 2])
+    np.testing.assert_allclose(np.asarray(E.mutual_information_from_stats(stats, ref, others, R)),
+                               np.asarray(E.mutual_information(state, ref, others, R)), rtol=1e-12)
+    np.testing.assert_allclose(np.asarray(E.innovation_covs_from_stats(stats, ref, others, R)),
+                               np.asarray(E.innovation_covs(state, ref, others, R)), rtol=1e-12)
+    a = np.asarray(E.centre_mahalanobis_from_stats(state, stats, ref, w, h))
+    b = np.asarray(E.centre_mahalanobis(state, ref, w, h))
+    np.testing.assert_allclose(a[:n], b[:n], rtol=1e-12)
+    assert np.all(np.isinf(a[n:])) and a[ref] == 0.0
+
+
+def _joseph_run(iterations, n=6, seed=12):
+    rng = np.random.default_rng(seed)
+    X_true = _true_trajectory(rng, n)
+    state, ref = E.init_filter(CAP), ReferenceEKF()
+    for m in range(2, n + 1):
+        state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
+        ref.augment(GENERIC_MEAN, GENERIC_STD)
+        i, j, z, R, mask = _random_obs(rng, X_true, m, K)
+        mask[0] = True
+        state = E.update(state, i, j, z, R, mask, iterations)
+        ref.update(i, j, z, R, mask, iterations)
+    return state, ref
+
+
+@pytest.mark.parametrize("iterations", [1, 3])
+def test_fused_update_matches_joseph_for_any_iterations(iterations):
+    """The one-pass update (linearisation points from the gathered rows) is the iterated EKF exactly."""
+    state, ref = _joseph_run(iterations)
+    _check(state, ref)
+
+
+def test_virtual_update_through_the_stacked_kernel():
+    """``rows=K`` pads a virtual link to the stacked size: same result, no compilation of its own."""
+    state = _filled_state(np.random.default_rng(13))
+    n = int(state.count)
+    a = E.virtual_update(_copy(state), n - 2, n - 1, VIRTUAL_STD)
+    E.update(_copy(state), np.zeros(K, int), np.ones(K, int), np.tile(G.identity(), (K, 1)),
+             np.tile(np.eye(4), (K, 1, 1)), np.zeros(K, bool))  # the stacked K kernel exists
+    before = E._ekf._update._cache_size()
+    b = E.virtual_update(_copy(state), n - 2, n - 1, VIRTUAL_STD, rows=K)
+    assert E._ekf._update._cache_size() == before
+    np.testing.assert_allclose(np.asarray(b.mean), np.asarray(a.mean), atol=1e-9)
+    np.testing.assert_allclose(E.covariance(b), E.covariance(a), rtol=1e-9, atol=1e-9)
+
+
+def _compile_counter():
+    count = [0]
+
+    def on_event(name, *_, **__):
+        if name == "/jax/core/compile/backend_compile_duration":
+            count[0] += 1
+
+    jax.monitoring.register_event_duration_secs_listener(on_event)
+    return count
+
+
+def test_online_sequence_compiles_only_per_capacity():
+    """augment + stacked update + virtual update (same K) + search stats + MI + centre distances: nothing
+    compiles within a capacity once warm, and growing the capacity (numpy padding) compiles nothing itself."""
+    rng = np.random.default_rng(14)
+    X_true = _true_trajectory(rng, 24)
+    R = np.diag([1e-4, 1e-4, 4.0, 4.0])
+    count = _compile_counter()
+    state = E.init_filter(8)
+    per_frame = []
+    for n in range(2, 25):
+        c0, cap = count[0], state.capacity
+        state = E.ensure_capacity(state, n, growth=4)
+        grown = state.capacity != cap
+        assert count[0] == c0  # the numpy padding compiles nothing
+        state = E.augment(state, GENERIC_MEAN, GENERIC_STD, growth=4)
+        stats = E.search_stats(state, n - 2)
+        others = np.arange(K) % (n - 1)
+        E.mutual_information_from_stats(stats, n - 2, others, R)
+        E.centre_mahalanobis_from_stats(state, stats, n - 2, 256.0, 192.0)
+        if n % 3 == 0:
+            state = E.virtual_update(state, n - 2, n - 1, VIRTUAL_STD, rows=K)
+        else:
+            i, j, z, Rk, mask = _random_obs(rng, X_true, n, K)
+            state = E.update(state, i, j, z, Rk, mask)
+        per_frame.append((state.capacity, grown, count[0] - c0))
+    assert {c for c, _, _ in per_frame} == {8, 32}
+    for c in (8, 32):  # warm after the first two frames of a capacity (update / virtual update order)
+        steady = [d for cc, g, d in per_frame if cc == c][3:]
+        assert steady and all(d == 0 for d in steady), per_frame
+
+
+def test_set_trajectory_from_a_square_root_with_held_frames():
+    """``sqrt_cov`` is taken as it is; a 4x4 block on the diagonal for a held frame (zero columns elsewhere)
+    gives exactly that marginal and zero cross terms."""
+    rng = np.random.default_rng(15)
+    n = 6
+    B = np.triu(rng.standard_normal((4 * n, 4 * n))) * np.tile([0.01, 0.02, 3.0, 3.0], n)[:, None]
+    B[:4], B[:, :4] = 0.0, 0.0  # frame 0 fixed
+    B[12:16], B[:, 12:16] = 0.0, 0.0  # frame 3 held by the correction
+    held = np.linalg.cholesky(np.diag([1e-4, 1e-4, 9.0, 4.0]) + 1e-5)
+    B[12:16, 12:16] = held
+    mean = _true_trajectory(rng, n)
+    mean[2, 1] = -4.0  # wraps
+    state = E.set_trajectory(E.init_filter(4), mean, sqrt_cov=B)
+    assert state.capacity == 8 and int(state.count) == n
+    np.testing.assert_array_equal(np.asarray(state.sqrt_cov)[: 4 * n, : 4 * n], B)
+    P = E.covariance(state)
+    np.testing.assert_allclose(P, B @ B.T, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(P[12:16, 12:16], held @ held.T, rtol=1e-13)
+    assert np.all(P[12:16, :12] == 0) and np.all(P[12:16, 16:] == 0)
+    assert float(state.mean[2, 1]) == pytest.approx(-4.0 + 2 * np.pi)
+    with pytest.raises(gapmap.GapmapError):
+        E.set_trajectory(E.init_filter(4), mean, B @ B.T, sqrt_cov=B)
+    with pytest.raises(gapmap.GapmapError):
+        E.set_trajectory(E.init_filter(4), mean, sqrt_cov=B[:-1])

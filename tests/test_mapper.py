@@ -127,3 +127,40 @@ def test_huge_mosaic_is_downscaled_not_out_of_memory(tmp_path):
 
     back = cv2.imread(str(tmp_path / "n.png"))
     np.testing.assert_array_equal(back, img)  # identity placement is pixel exact
+
+
+def test_each_filter_kernel_compiles_once_per_capacity(mapped):
+    m, _, _ = mapped
+    assert m.state.capacity == 128  # the 14-frame survey never grows the filter
+    counts = m.report()["jit_compilations_by_function"]
+    # virtual, consecutive and loop updates share one K-row kernel; the search is one program
+    for fun in ("jit(_update_kernel)", "jit(_augment)", "jit(_search_kernel)"):
+        assert counts.get(fun, 0) <= 1, (fun, counts)
+
+
+def test_every_stacked_update_is_recentred_first(mapped):
+    m, _, _ = mapped
+    ev = m.events
+    real = [k for k, e in enumerate(ev) if e["type"] == "update" and not any(e["virtual"])]
+    assert real
+    for k in real:
+        rec = ev[k - 1]
+        assert rec["type"] == "recentre" and rec["frame"] == ev[k]["frame"]
+        assert (rec["from"], rec["frame"]) in list(zip(ev[k]["i"], ev[k]["j"]))
+
+
+def test_held_frame_block_of_the_corrected_factor():
+    from gapmap._mapper import _hold_cov, _hold_sqrt
+
+    rng = np.random.default_rng(0)
+    n, held = 5, [3]
+    S = rng.normal(size=(4 * n, 4 * n))
+    for f in (0, *held):  # fixed frames: zero rows and columns, as correct_trajectory returns them
+        S[4 * f : 4 * f + 4] = 0.0
+        S[:, 4 * f : 4 * f + 4] = 0.0
+    A = rng.normal(size=(n, 4, 4))
+    marg = A @ np.swapaxes(A, 1, 2) + np.eye(4)
+    Sh = _hold_sqrt(S, held, marg)
+    np.testing.assert_allclose(Sh @ Sh.T, _hold_cov(S @ S.T, held, marg), atol=1e-12)
+    S[0, 12] = 1.0  # a held frame's column in use: refused (the block would add cross terms)
+    assert _hold_sqrt(S, held, marg) is None

@@ -2,15 +2,20 @@
 
 from ._ekf import (
     FilterState,
+    SearchStats,
     augment,
     centre_mahalanobis,
+    centre_mahalanobis_from_stats,
     covariance,
     ensure_capacity,
     init_filter,
     innovation_covs,
+    innovation_covs_from_stats,
     marginal_covs,
     mutual_information,
+    mutual_information_from_stats,
     psd_sqrt,
+    search_stats,
     set_trajectory,
     update,
     virtual_update,
@@ -24,5 +29,7 @@ __all__ = [
     "innovation_covs", "marginal_covs", "mutual_information", "psd_sqrt", "set_trajectory", "update",
     "virtual_update", "LinkGraph",
 ]
+__all__ += ["SearchStats", "search_stats", "innovation_covs_from_stats", "mutual_information_from_stats",
+            "centre_mahalanobis_from_stats"]
 __all__ += ["CorrectionResult", "correct_trajectory", "corrected_params"]
 __all__ += ["centre_error", "mosaic_frame_error", "overlapping_pairs", "symmetric_transfer_error"]

@@ -20,7 +20,9 @@ Two solvers:
   linear solve on Jacobi-scaled variables. Differentiable (``optx.ImplicitAdjoint``): see `corrected_params`.
 
 The covariance at the optimum is first-order: ``corner_noise_px^2 (J^T W J)^-1`` over the free frames, zeros
-for the fixed ones.
+for the fixed ones; or, cheaper (`correct_trajectory(sqrt_covariance=True)`), its square root
+``corner_noise_px L^-T`` from ``J^T W J = L L^T`` (Cholesky + triangular inverse, no dense inverse), which the
+filter takes as it is (`estimator.set_trajectory(sqrt_cov=...)`).
 """
 
 from __future__ import annotations
@@ -40,10 +42,13 @@ from scipy.linalg import lapack
 from scipy.sparse.csgraph import connected_components
 
 from .._errors import ConfigError, GapmapError
-from ..geometry import corners, inverse, relative, transform_points, wrap_angle
+from ..geometry import corners, inverse, relative, transform_points
 
 SOLVERS = ("sparse", "optimistix")
-_MIN_CAPACITY = 64
+# Padded jit shapes: 1024, 4096, ... (x4), so an online run of 1000 frames / ~3000 pairs compiles each kernel
+# about twice; padding costs little (the per-pair kernels are O(capacity), ~ms).
+_MIN_CAPACITY = 1024
+_GROWTH = 4
 
 
 @dataclasses.dataclass(frozen=True)
@@ -57,6 +62,9 @@ class CorrectionResult:
     - ``steps``: LM steps taken (accepted and rejected); ``converged``: tolerances met within ``max_steps``.
     - ``grad_norm``: max-norm of ``J^T W r`` over the free variables at the end (px^2 per unit of parameter).
     - ``history``: cost after every accepted step, starting with ``initial_cost`` (empty for "optimistix").
+    - ``sqrt_cov (4N, 4N)``: with ``sqrt_covariance=True``, a square root of the covariance,
+      ``cov = sqrt_cov @ sqrt_cov.T`` (``corner_noise_px L^-T`` over the free frames, frame-major; rows and
+      columns of fixed frames are zero); ``cov`` is then ``None``. Otherwise ``None``.
     """
 
     params: np.ndarray
@@ -67,6 +75,7 @@ class CorrectionResult:
     initial_cost: float = float("nan")
     grad_norm: float = float("nan")
     history: tuple[float, ...] = ()
+    sqrt_cov: np.ndarray | None = None
 
 
 # ----------------------------------------------------------------------------------------------- residuals
@@ -113,8 +122,11 @@ def _linearise(params, pairs, z, sqrt_w, pts):
 
 
 def _capacity(n: int) -> int:
-    """Smallest power of two >= max(n, 64): jit shapes grow geometrically, few compilations."""
-    return max(_MIN_CAPACITY, 1 << max(0, int(n) - 1).bit_length())
+    """Smallest ``1024 * 4^k >= n``: jit shapes grow geometrically, few compilations."""
+    cap = _MIN_CAPACITY
+    while cap < int(n):
+        cap *= _GROWTH
+    return cap
 
 
 def _padded(init: np.ndarray, pairs: np.ndarray, z: np.ndarray, sqrt_w: np.ndarray):
@@ -223,10 +235,11 @@ def _solve_sparse(init, pairs, z, sqrt_w, pts, fixed_mask, max_steps, rtol, atol
     pattern = _NormalPattern(pairs, _free_index(fixed_mask), len(free))
     P, pr, Z, W = _padded(init, pairs, z, sqrt_w)
     m = len(pairs)
-    args = (jnp.asarray(pr), jnp.asarray(Z), jnp.asarray(W), pts)
+    # device_put, not jnp.asarray: the latter compiles a "stage" program per shape (jax 0.10)
+    args = (jax.device_put(pr), jax.device_put(Z), jax.device_put(W), pts)
 
     def linearise(P):
-        cost, blocks, grads = jax.device_get(_linearise(jnp.asarray(P), *args))
+        cost, blocks, grads = jax.device_get(_linearise(jax.device_put(P), *args))
         data, g = pattern.assemble(blocks[:m], grads[:m])
         return float(cost), data, g
 
@@ -255,7 +268,7 @@ def _solve_sparse(init, pairs, z, sqrt_w, pts, fixed_mask, max_steps, rtol, atol
             cost, data, g = linearise(P)
             history.append(cost)
             break
-        cost_new = float(jax.device_get(_cost(jnp.asarray(P_new), *args)))
+        cost_new = float(jax.device_get(_cost(jax.device_put(P_new), *args)))
         rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
         if rho > 0:
             decrease = cost - cost_new
@@ -366,6 +379,7 @@ def correct_trajectory(
     corner_noise_px: float = 1.0,
     weights=None,
     covariance: bool = True,
+    sqrt_covariance: bool = False,
 ) -> CorrectionResult:
     """Minimise the 4-corner symmetric transfer error over all pairs; first-order covariance at the optimum.
 
@@ -381,10 +395,13 @@ def correct_trajectory(
             ``atol + rtol * cost`` and every variable by at most ``atol + rtol * |x|``.
         corner_noise_px: std of the corner correspondences, for ``cov = noise^2 (J^T W J)^-1``.
         weights: optional ``(M,)`` per-pair weights (> 0) of the squared residuals.
-        covariance: compute ``cov`` (a dense ``(4N, 4N)`` inverse); ``False`` skips it (``cov=None``).
+        covariance: compute the covariance; ``False`` skips it (``cov=None``, ``sqrt_cov=None``).
+        sqrt_covariance: with ``covariance``, return its square root ``sqrt_cov`` (Cholesky + triangular
+            inverse: about half the work of the dense inverse, and no refactorisation in the filter) instead
+            of ``cov`` (then ``None``).
 
     Returns:
-        `CorrectionResult` (numpy). Padded jit shapes: capacities are powers of two (>= 64) in N and M.
+        `CorrectionResult` (numpy). Padded jit shapes: capacities ``1024 * 4^k`` in N and M.
     """
     if solver not in SOLVERS:
         raise ConfigError(f"correction.solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
@@ -413,26 +430,47 @@ def correct_trajectory(
         data, g = pattern.assemble(blocks[: len(pairs)], grads[: len(pairs)])
         cost, gnorm, history = float(cost_j), float(np.max(np.abs(g), initial=0.0)), ()
     params = params.copy()
-    params[:, 1] = np.asarray(wrap_angle(jnp.asarray(params[:, 1])))
-    cov = None
+    # numpy, not geometry.wrap_angle: an eager jax op on an (N,) array compiles once per N
+    params[:, 1] = params[:, 1] + 2.0 * np.pi * np.floor((np.pi - params[:, 1]) / (2.0 * np.pi))
+    cov = sqrt_cov = None
     if covariance:
-        cov = np.zeros((4 * n, 4 * n))
+        out = np.zeros((4 * n, 4 * n))
         if len(free):
-            inv = _dense_spd_inverse(pattern.matrix(data).toarray()) * corner_noise_px**2
+            normal = pattern.matrix(data).toarray()
+            if sqrt_covariance:
+                block = corner_noise_px * _sqrt_spd_inverse(normal)
+            else:
+                block = corner_noise_px**2 * _dense_spd_inverse(normal)
             idx = (4 * free[:, None] + np.arange(4)).reshape(-1)
-            cov[np.ix_(idx, idx)] = inv
-    return CorrectionResult(params, cov, cost, steps, converged, initial_cost, gnorm, tuple(history))
+            out[np.ix_(idx, idx)] = block
+        cov, sqrt_cov = (None, out) if sqrt_covariance else (out, None)
+    return CorrectionResult(params, cov, cost, steps, converged, initial_cost, gnorm, tuple(history), sqrt_cov)
+
+
+def _cholesky(A: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factor of a symmetric positive definite ``A (n, n)`` (LAPACK dpotrf, in place on a copy;
+    the strict upper triangle of the result is garbage)."""
+    L, info = lapack.dpotrf(A, lower=1, clean=0)
+    if info != 0:
+        raise GapmapError("correction: the normal matrix is singular at the optimum (an unobservable frame)")
+    return L
 
 
 def _dense_spd_inverse(A: np.ndarray) -> np.ndarray:
     """Inverse of a symmetric positive definite matrix by LAPACK potrf/potri (4x cheaper than SuperLU with
     an identity right-hand side here); the output is dense, so O(n^3) is the floor of this form."""
-    L, info = lapack.dpotrf(A, lower=1)
-    if info != 0:
-        raise GapmapError("correction: the normal matrix is singular at the optimum (an unobservable frame)")
-    inv, info = lapack.dpotri(L, lower=1)
+    inv, info = lapack.dpotri(_cholesky(A), lower=1)
     inv = np.tril(inv) + np.tril(inv, -1).T
     return inv
+
+
+def _sqrt_spd_inverse(A: np.ndarray) -> np.ndarray:
+    """``L^-T (n, n)`` (upper triangular) with ``A = L L^T``, so ``L^-T L^-1 = A^-1``: potrf + trtri, n^3 / 3 flops
+    each, against n^3 for potrf + potri (and no refactorisation of the inverse afterwards)."""
+    Linv, info = lapack.dtrtri(_cholesky(A), lower=1, overwrite_c=1)
+    if info != 0:
+        raise GapmapError("correction: the normal matrix is singular at the optimum (an unobservable frame)")
+    return np.tril(Linv).T
 
 
 def _free_index(fixed_mask: np.ndarray) -> np.ndarray:

@@ -12,19 +12,22 @@ Why the factor keeps zero columns: an update is ``S' = S (I - A F A^T)`` with ``
 Measurement update (block Potter / Andrews form, derived and checked against a Joseph-form EKF in
 tests/test_ekf.py): with ``A = S^T H^T (4C, 4K)``, ``Sigma = A^T A + R = L L^T``, ``R = Lr Lr^T``,
 
-    x' = x + (S A) Sigma^-1 y,        S' = S - (S A) L^-T (L + Lr)^-1 A^T.
+    x' = x + S (A Sigma^-1 y),        S' = S - (S A) L^-T (L + Lr)^-1 A^T.
 
 ``H`` has two non-zero 4x4 blocks per observation, so ``A^T = H S`` is gathered from 8 rows of ``S`` per
-observation; the only passes over the dense factor are ``S @ A`` (one read) and the rank-4K correction
-(one read + one write, in place in the donated buffer, by blocks of rows). Derivation of the factor update:
-with ``X = L + Lr`` and ``F = L^-T X^-1``, ``T = I - A F A^T`` gives ``T T^T = I - A Sigma^-1 A^T`` because
+observation, and ``Sigma``, ``L`` and ``F A^T = L^-T (L + Lr)^-1 A^T`` need only that thin block. The one
+pass over the dense factor then does, per block of rows ``S_b``: ``[S_b A | S_b u] = S_b [A | u]`` and
+``S_b <- S_b - (S_b A) (F A^T)`` (one read + one write of S, in place in the donated buffer), with
+``u = A Sigma^-1 y`` giving the mean increment. Derivation of the factor update: with ``X = L + Lr`` and
+``F = L^-T X^-1``, ``T = I - A F A^T`` gives ``T T^T = I - A Sigma^-1 A^T`` because
 ``X X^T = L X^T + X L^T - A^T A`` (expand with ``A^T A = L L^T - Lr Lr^T``), so ``S' S'^T`` is the EKF
-covariance ``P - P H^T Sigma^-1 H P``.
+covariance ``P - P H^T Sigma^-1 H P``. Rows ``>= 4 count`` are zero and stay zero, so the pass stops there.
 
-Capacity ``C`` is static; `ensure_capacity` doubles it on the Python side, so a 1000-frame run compiles each
-kernel once per capacity (128, ..., 1024 with the default config: four times). The number ``K`` of one stacked
-update is static too (masked rows have no effect): use few distinct ``K`` (e.g. 1 and
-``filter.max_observations_per_frame``).
+Capacity ``C`` is static; `ensure_capacity` grows it geometrically on the Python side (numpy padding, no
+compilation), so a 1000-frame run compiles each kernel once per capacity (128, ..., 1024 with doubling: four
+times; ``growth=4`` from 256: twice). The number ``K`` of one stacked update is static too (masked rows have no
+effect): use one ``K`` (``filter.max_observations_per_frame``) for real and virtual links alike
+(`virtual_update` with ``rows=K``), so the update compiles once per capacity.
 
 Every kernel that returns a new state donates the old one: do not reuse a state after passing it in.
 """
@@ -56,33 +59,41 @@ class FilterState(eqx.Module):
 
 
 def init_filter(capacity: int = 64) -> FilterState:
-    """A filter holding frame 0 only: the identity, with zero covariance."""
+    """A filter holding frame 0 only: the identity, with zero covariance (built in numpy: no compilation)."""
     capacity = int(capacity)
     if capacity < 1:
         raise GapmapError(f"filter capacity must be at least 1, got {capacity}")
-    mean = jnp.zeros((capacity, 4), jnp.float64).at[0].set(geometry.identity())
-    return FilterState(mean, jnp.zeros((4 * capacity, 4 * capacity), jnp.float64), jnp.asarray(1, jnp.int32))
+    mean = np.zeros((capacity, 4))
+    mean[0] = np.asarray(geometry.identity())
+    return FilterState(jax.device_put(mean), jax.device_put(np.zeros((4 * capacity, 4 * capacity))),
+                       jax.device_put(np.int32(1)))
 
 
 def _is_concrete(x) -> bool:
     return not isinstance(x, jax.core.Tracer)
 
 
-@partial(jax.jit, static_argnums=1)
 def _grow(state: FilterState, capacity: int) -> FilterState:
+    """``state`` zero-padded to ``capacity`` frames, in numpy: a jitted pad would compile once per shape (and
+    so would ``jnp.asarray`` of a numpy array, a "stage" program per shape in jax 0.10: use device_put)."""
     c0 = state.capacity
-    mean = jnp.zeros((capacity, 4), state.mean.dtype).at[:c0].set(state.mean)
-    S = jnp.zeros((4 * capacity, 4 * capacity), state.sqrt_cov.dtype).at[: 4 * c0, : 4 * c0].set(state.sqrt_cov)
-    return FilterState(mean, S, state.count)
+    mean = np.zeros((capacity, 4))
+    mean[:c0] = np.asarray(state.mean)
+    S = np.zeros((4 * capacity, 4 * capacity))
+    S[: 4 * c0, : 4 * c0] = np.asarray(state.sqrt_cov)
+    return FilterState(jax.device_put(mean), jax.device_put(S), state.count)
 
 
-def ensure_capacity(state: FilterState, needed: int) -> FilterState:
-    """``state`` with a capacity of at least ``needed`` frames (doubling, so few distinct shapes)."""
-    capacity = state.capacity
+def ensure_capacity(state: FilterState, needed: int, growth: int = 2) -> FilterState:
+    """``state`` with a capacity of at least ``needed`` frames, multiplying it by ``growth`` (>= 2) until it
+    fits, so there are few distinct shapes (Python side, outside ``jit``)."""
+    capacity, growth = state.capacity, int(growth)
+    if growth < 2:
+        raise GapmapError(f"filter capacity growth must be at least 2, got {growth}")
     if needed <= capacity:
         return state
     while capacity < needed:
-        capacity *= 2
+        capacity *= growth
     return _grow(state, capacity)
 
 
@@ -95,45 +106,52 @@ def _augment(state: FilterState, generic_mean: jax.Array, generic_std: jax.Array
     return FilterState(mean, S, k + 1)
 
 
-def augment(state: FilterState, generic_mean, generic_std) -> FilterState:
+def augment(state: FilterState, generic_mean, generic_std, growth: int = 2) -> FilterState:
     """Append frame ``count`` with mean ``generic_mean (4,)`` and independent std ``generic_std (4,)``.
 
-    Grows the capacity first when the state is full (only possible outside ``jit``, where ``count`` is known).
+    Grows the capacity first (by ``growth``, see `ensure_capacity`) when the state is full (only possible
+    outside ``jit``, where ``count`` is known). Concrete inputs go in as float64 numpy (no eager jax op).
     """
     if _is_concrete(state.count):
-        state = ensure_capacity(state, int(state.count) + 1)
-    return _augment(state, jnp.asarray(generic_mean, jnp.float64), jnp.asarray(generic_std, jnp.float64))
+        state = ensure_capacity(state, int(state.count) + 1, growth)
+    xp = np if _is_concrete(generic_mean) and _is_concrete(generic_std) else jnp
+    return _augment(state, xp.asarray(generic_mean, xp.float64), xp.asarray(generic_std, xp.float64))
 
 
-def _stacked_rows(S: jax.Array, i: jax.Array, j: jax.Array, Ji: jax.Array, Jj: jax.Array) -> jax.Array:
-    """``H S (4K, 4C)`` for K observations of pairs (i, j) with Jacobian blocks ``Ji, Jj (K, 4, 4)``."""
-    C4 = S.shape[0]
-    Sr = S.reshape(C4 // 4, 4, C4)
-    HS = jnp.einsum("kab,kbn->kan", Ji, Sr[i]) + jnp.einsum("kab,kbn->kan", Jj, Sr[j])
-    return HS.reshape(-1, C4)
-
-
-def _row_block(n: int, target: int = 128) -> int:
-    """The largest divisor of ``n`` not above ``target`` (static block height of `_rank_update`)."""
+def _row_block(n: int, target: int = 32) -> int:
+    """The largest divisor of ``n`` not above ``target`` (static block height of the passes over S)."""
     return next(d for d in range(min(target, n), 0, -1) if n % d == 0)
 
 
-def _rank_update(S: jax.Array, U: jax.Array, V: jax.Array) -> jax.Array:
-    """``S - U V`` for thin ``U (n, r)``, ``V (r, n)``, in place on a donated ``S``.
+def _n_blocks(count: jax.Array, rows_per_frame_block: int, total_blocks: int, dynamic: bool):
+    """Blocks of rows a pass must visit: those holding frames ``< count`` (the rest of S is zero).
 
-    Why blocked: ``S - U @ V`` materialises the full product (an extra write and read of a 128 MB matrix at
-    1000 frames) and a chain of fused outer products vectorises badly; a loop over blocks of 128 rows, each
-    a small GEMM plus subtract that stays in cache, runs at about one read + one write of S here
-    (benchmarks/bench_ekf.py). The loop has static bounds, so it stays reverse-differentiable.
+    ``dynamic=False`` visits all (static trip count: a ``fori_loop`` that stays reverse-differentiable)."""
+    if not dynamic:
+        return total_blocks
+    return jnp.minimum((4 * count + rows_per_frame_block - 1) // rows_per_frame_block, total_blocks)
+
+
+def _fused_pass(S: jax.Array, A: jax.Array, u: jax.Array, FAt: jax.Array, count: jax.Array, dynamic: bool):
+    """``(S - (S A) FAt, S u)`` in one read + one write of S, by blocks of rows, in place on a donated S.
+
+    ``S (n, n)``, ``A (n, r)``, ``u (n,)``, ``FAt (r, n)``. Why blocked: ``S - (S @ A) @ FAt`` as written
+    materialises products and reads S twice; here each block of rows is read once, multiplied by the thin
+    ``[A | u]`` while in cache and written back corrected.
     """
-    bs = _row_block(S.shape[0])
+    n = S.shape[0]
+    r = A.shape[1]
+    bs = _row_block(n)
+    Au = jnp.concatenate([A, u[:, None]], 1)  # (n, r + 1)
 
-    def body(b, S):
+    def body(b, carry):
+        S, dx = carry
         rows = lax.dynamic_slice_in_dim(S, b * bs, bs, 0)
-        u = lax.dynamic_slice_in_dim(U, b * bs, bs, 0)
-        return lax.dynamic_update_slice_in_dim(S, rows - u @ V, b * bs, 0)
+        SAu = rows @ Au  # (bs, r + 1)
+        S = lax.dynamic_update_slice_in_dim(S, rows - SAu[:, :r] @ FAt, b * bs, 0)
+        return S, lax.dynamic_update_slice_in_dim(dx, SAu[:, r], b * bs, 0)
 
-    return lax.fori_loop(0, S.shape[0] // bs, body, S)
+    return lax.fori_loop(0, _n_blocks(count, bs, n // bs, dynamic), body, (S, jnp.zeros(n, S.dtype)))
 
 
 def update(state: FilterState, i, j, z, R, mask, iterations: int = 2) -> FilterState:
@@ -143,104 +161,192 @@ def update(state: FilterState, i, j, z, R, mask, iterations: int = 2) -> FilterS
     their noise covariances (positive definite where ``mask``), ``mask (K,)`` bool: rows with ``False`` have no
     effect. The angle innovation is wrapped (`geometry.difference`); the updated angles are wrapped.
 
-    ``iterations`` (static, default 2): 1 is the plain EKF. More relinearise at the updated mean (iterated EKF,
-    Gauss-Newton on the same prior; each extra iteration costs one more read pass over S). Why it matters:
-    a frame just augmented with generic values has its translation at the generic mean, so the Jacobian with
-    respect to the OTHER frame's angle has a lever arm of that frame's distance from the origin, and a plain
-    EKF update then moves the old frame's angle and inflates the new frame's covariance: on a simulated
-    1000-frame run the plain EKF drifted by > 1000 px within 120 frames, 2 iterations stayed within ~15 px
-    (``filter.iterations`` in the config).
+    ``iterations`` (static, default 2; the mapper passes ``filter.iterations``): 1 is the plain EKF. More
+    relinearise at the updated mean (iterated EKF, Gauss-Newton on the same prior). Why it matters: a frame
+    just augmented with generic values has its translation at the generic mean, so the Jacobian with respect
+    to the OTHER frame's angle has a lever arm of that frame's distance from the origin, and a plain EKF update
+    then moves the old frame's angle and inflates the new frame's covariance (recentring the new frame at
+    ``x_{k-1} (+) z`` before the update removes that, and then 1 iteration suffices). Extra iterations are
+    cheap: the relinearisation points (frames i, j only) come from the 8K gathered rows of S; there is one
+    pass over S whatever ``iterations`` is.
 
-    Inputs are normalised (int32 / float64 / bool arrays) before the jit-compiled kernel, so lists, numpy
-    and jax arrays share one compilation per ``(capacity, K, iterations)``. Donates ``state``. Works under
-    ``jit``/``grad``.
+    Inputs are normalised (int32 / float64 / bool arrays, in numpy when concrete: no eager jax op) before the
+    jit-compiled kernel, so lists, numpy and jax arrays share one compilation per ``(capacity, K, iterations)``.
+    Donates ``state``. Works under ``jit``/``grad``.
     """
-    args = (state, jnp.asarray(i, jnp.int32).reshape(-1), jnp.asarray(j, jnp.int32).reshape(-1),
-            jnp.asarray(z, jnp.float64).reshape(-1, 4), jnp.asarray(R, jnp.float64).reshape(-1, 4, 4),
-            jnp.asarray(mask, bool).reshape(-1))
+    leaves = jax.tree_util.tree_leaves((state, i, j, z, R, mask))
     # Under a transformation (grad for noise tuning) the primal state is a residual of the backward pass,
     # so it must not be donated.
-    traced = any(isinstance(leaf, jax.core.Tracer) for leaf in jax.tree_util.tree_leaves(args))
-    return (_update_traced if traced else _update)(*args, int(iterations))
+    traced = any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
+    xp = jnp if traced else np
+    args = (xp.asarray(i, xp.int32).reshape(-1), xp.asarray(j, xp.int32).reshape(-1),
+            xp.asarray(z, xp.float64).reshape(-1, 4), xp.asarray(R, xp.float64).reshape(-1, 4, 4),
+            xp.asarray(mask, bool).reshape(-1))
+    return (_update_traced if traced else _update)(state, *args, int(iterations))
 
 
-def _update_kernel(state: FilterState, i, j, z, R, mask, iterations: int) -> FilterState:
+def _update_kernel(state: FilterState, i, j, z, R, mask, iterations: int, dynamic: bool) -> FilterState:
     S, x0 = state.sqrt_cov, state.mean
+    C4 = S.shape[0]
     K = z.shape[0]
     m = mask[:, None, None]
     R = jnp.where(m, R, jnp.eye(4, dtype=x0.dtype))  # masked rows: a harmless unit noise, zero H and innovation
     Lr = (jnp.eye(K, dtype=x0.dtype)[:, None, :, None] * jnp.linalg.cholesky(R)[:, :, None, :]).reshape(4 * K, 4 * K)
-    x = x0
-    for _ in range(max(int(iterations), 1)):
-        xi, xj = x[i], x[j]
+    Sr = S.reshape(C4 // 4, 4, C4)
+    Si, Sj = Sr[i], Sr[j]  # (K, 4, 4C): the only rows of S the linearisation needs
+    x0i, x0j = x0[i], x0[j]
+    xi, xj = x0i, x0j
+    for it in range(max(int(iterations), 1)):
         Ji, Jj = geometry.relative_jacobians(xi, xj)
         Ji, Jj = jnp.where(m, Ji, 0.0), jnp.where(m, Jj, 0.0)
         # iterated-EKF innovation z - h(x) - H (x0 - x); the last term is zero on the first pass
-        dx = geometry.difference(x0, x)
         y = (geometry.difference(z, geometry.relative(xi, xj))
-             - jnp.einsum("kab,kb->ka", Ji, dx[i]) - jnp.einsum("kab,kb->ka", Jj, dx[j]))
+             - jnp.einsum("kab,kb->ka", Ji, geometry.difference(x0i, xi))
+             - jnp.einsum("kab,kb->ka", Jj, geometry.difference(x0j, xj)))
         y = jnp.where(mask[:, None], y, 0.0).reshape(-1)
-        At = _stacked_rows(S, i, j, Ji, Jj)  # (4K, 4C) = H S = A^T
+        At = (jnp.einsum("kab,kbn->kan", Ji, Si) + jnp.einsum("kab,kbn->kan", Jj, Sj)).reshape(-1, C4)  # H S
         L = jnp.linalg.cholesky(At @ At.T + Lr @ Lr.T)  # Sigma = H P H^T + R
-        SA = S @ At.T  # (4C, 4K) = P H^T: a read pass over S
-        x = x0 + (SA @ jax.scipy.linalg.cho_solve((L, True), y)).reshape(x0.shape)
-        x = x.at[:, 1].set(geometry.wrap_angle(x[:, 1]))
+        u = At.T @ jax.scipy.linalg.cho_solve((L, True), y)  # (4C,): x' = x0 + S u
+        if it + 1 < iterations:  # the new linearisation point at frames i, j: from their rows of S
+            xi, xj = x0i + jnp.einsum("kan,n->ka", Si, u), x0j + jnp.einsum("kan,n->ka", Sj, u)
+            xi, xj = xi.at[:, 1].set(geometry.wrap_angle(xi[:, 1])), xj.at[:, 1].set(geometry.wrap_angle(xj[:, 1]))
     # F A^T = L^-T (L + Lr)^-1 A^T, by two triangular solves on the thin (4K, 4C) block.
     FAt = jax.scipy.linalg.solve_triangular(L, jax.scipy.linalg.solve_triangular(L + Lr, At, lower=True),
                                             lower=True, trans="T")
-    return FilterState(x, _rank_update(S, SA, FAt), state.count)
+    S_new, dx = _fused_pass(S, At.T, u, FAt, state.count, dynamic)
+    x = x0 + dx.reshape(x0.shape)
+    return FilterState(x.at[:, 1].set(geometry.wrap_angle(x[:, 1])), S_new, state.count)
 
 
-_update = jax.jit(_update_kernel, donate_argnums=0, static_argnums=6)
-_update_traced = jax.jit(_update_kernel, static_argnums=6)
+# The online kernel visits only the rows in use (a dynamic trip count); the traced one (grad) all of them.
+_update = jax.jit(partial(_update_kernel, dynamic=True), donate_argnums=0, static_argnums=6)
+_update_traced = jax.jit(partial(_update_kernel, dynamic=False), static_argnums=6)
 
 
-def virtual_update(state: FilterState, i, j, virtual_std, iterations: int = 2) -> FilterState:
-    """A virtual link between frames ``i`` and ``j``: an identity observation with std ``virtual_std (4,)``."""
-    R = jnp.diag(jnp.asarray(virtual_std, jnp.float64) ** 2)[None]
-    z = geometry.identity()[None]
-    return update(state, jnp.asarray([i]), jnp.asarray([j]), z, R, jnp.asarray([True]), iterations)
+def virtual_update(state: FilterState, i, j, virtual_std, iterations: int = 2, rows: int = 1) -> FilterState:
+    """A virtual link between frames ``i`` and ``j``: an identity observation with std ``virtual_std (4,)``.
+
+    ``rows``: the static K of the stacked update to go through (padded with masked rows), so that virtual
+    and real links share one compilation (pass ``filter.max_observations_per_frame``).
+    """
+    rows = max(int(rows), 1)
+    xp = np if _is_concrete(virtual_std) else jnp  # a traced std when tuning the noise by gradient
+    R = xp.concatenate([xp.diag(xp.asarray(virtual_std, xp.float64) ** 2)[None], xp.tile(xp.eye(4), (rows - 1, 1, 1))])
+    z = np.tile(np.asarray(geometry.identity()), (rows, 1))
+    ii, jj = np.zeros(rows, np.int32), np.zeros(rows, np.int32)
+    ii[0], jj[0] = int(i), int(j)
+    return update(state, ii, jj, z, R, np.arange(rows) == 0, iterations)
 
 
-def _marginals(S: jax.Array) -> jax.Array:
-    """``(C, 4, 4)`` diagonal blocks of ``S S^T``: one pass over S, 16 frames (64 rows) at a time.
+def _marginals(S: jax.Array, count=None) -> jax.Array:
+    """``(C, 4, 4)`` diagonal blocks of ``S S^T``: one pass over S, 16 frames (64 rows) at a time (only the
+    rows of frames ``< count`` when ``count`` is given: the rest are zero).
 
     Why this form: a batched-matmul einsum was ~3x slower, and one broadcast-multiply-reduce over the whole
     matrix ~2x slower than this loop whose blocks stay in cache (benchmarks/bench_ekf.py).
     """
-    C = S.shape[0] // 4
+    return _search_pass(S, None, count)[0]
+
+
+def _search_pass(S: jax.Array, ref, count) -> tuple[jax.Array, jax.Array | None]:
+    """Marginals ``P_cc (C, 4, 4)`` and, when ``ref`` is given, cross blocks ``P_c,ref (C, 4, 4)``: ONE pass
+    over the rows of S (those of frames ``< count``; all when ``count`` is None)."""
+    C4 = S.shape[0]
+    C = C4 // 4
     bs = _row_block(C, 16)
+    Sk = None if ref is None else lax.dynamic_slice_in_dim(S, 4 * ref, 4, 0)  # (4, 4C)
 
-    def body(b, out):
-        rows = lax.dynamic_slice_in_dim(S, 4 * bs * b, 4 * bs, 0).reshape(bs, 4, 4 * C)
-        return lax.dynamic_update_slice_in_dim(out, (rows[:, :, None, :] * rows[:, None, :, :]).sum(-1), bs * b, 0)
+    def body(b, carry):
+        marg, cross = carry
+        rows = lax.dynamic_slice_in_dim(S, 4 * bs * b, 4 * bs, 0)
+        r3 = rows.reshape(bs, 4, C4)
+        marg = lax.dynamic_update_slice_in_dim(marg, (r3[:, :, None, :] * r3[:, None, :, :]).sum(-1), bs * b, 0)
+        if Sk is not None:
+            cross = lax.dynamic_update_slice_in_dim(cross, (rows @ Sk.T).reshape(bs, 4, 4), bs * b, 0)
+        return marg, cross
 
-    return lax.fori_loop(0, C // bs, body, jnp.zeros((C, 4, 4), S.dtype))
+    zeros = jnp.zeros((C, 4, 4), S.dtype)
+    n = _n_blocks(count, 4 * bs, C // bs, count is not None)
+    marg, cross = lax.fori_loop(0, n, body, (zeros, zeros if Sk is not None else None))
+    return marg, cross
 
 
 @jax.jit
 def marginal_covs(state: FilterState) -> jax.Array:
     """``(C, 4, 4)`` the marginal covariance of every frame (zero for frame 0 and unused slots)."""
-    return _marginals(state.sqrt_cov)
+    return _marginals(state.sqrt_cov, state.count)
 
 
-def _blocks_with(state: FilterState, k) -> tuple[jax.Array, jax.Array]:
-    """Marginals ``P_mm (C, 4, 4)`` and cross blocks ``P_mk (C, 4, 4)`` with frame k: two passes over S."""
-    S = state.sqrt_cov
-    C = state.capacity
-    Sk = lax.dynamic_slice_in_dim(S, 4 * k, 4, 0)  # (4, 4C)
-    cross = (S @ Sk.T).reshape(C, 4, 4)
-    return _marginals(S), cross
+class SearchStats(eqx.Module):
+    """What the candidate search needs from the filter, from one pass over ``S`` (`search_stats`).
+
+    ``marginals (C, 4, 4)``: ``P_cc``; ``cross (C, 4, 4)``: ``P_c,ref`` (``cross[c] = P[4c:4c+4, 4ref:4ref+4]``);
+    ``mean (C, 4)``: the state mean they belong to. Unpacks as ``marginals, cross = stats``.
+    """
+
+    marginals: jax.Array
+    cross: jax.Array
+    mean: jax.Array
+
+    def __iter__(self):
+        return iter((self.marginals, self.cross))
 
 
-def _innovation_covs(state: FilterState, k, others, R) -> jax.Array:
-    x = state.mean
-    marg, cross = _blocks_with(state, k)
-    Ji, Jk = geometry.relative_jacobians(x[others], jnp.broadcast_to(x[k], (others.shape[0], 4)))
-    Pii, Pik, Pkk = marg[others], cross[others], marg[k]
+def _search_stats(state: FilterState, ref) -> SearchStats:
+    marg, cross = _search_pass(state.sqrt_cov, ref, state.count)
+    return SearchStats(marg, cross, state.mean)
+
+
+@jax.jit
+def search_stats(state: FilterState, ref) -> SearchStats:
+    """`SearchStats` of frame ``ref`` (int): the marginal of every frame and its cross covariance with ``ref``,
+    in ONE pass over the rows of S in use (compiles once per capacity). Does not donate ``state``."""
+    return _search_stats(state, ref)
+
+
+def _innovation_covs_from_blocks(Pii, Pik, Pkk, xi, xk, R) -> jax.Array:
+    """``(M, 4, 4)`` ``H P H^T + R`` of pairs (i_m, k) from ``P_ii, P_ik (M, 4, 4)``, ``P_kk (4, 4)``,
+    means ``xi (M, 4)``, ``xk (4,)``, ``R (4, 4)``."""
+    Ji, Jk = geometry.relative_jacobians(xi, jnp.broadcast_to(xk, xi.shape))
     HPH = (Ji @ Pii @ jnp.swapaxes(Ji, -1, -2) + Jk @ Pkk @ jnp.swapaxes(Jk, -1, -2)
            + Ji @ Pik @ jnp.swapaxes(Jk, -1, -2) + Jk @ jnp.swapaxes(Pik, -1, -2) @ jnp.swapaxes(Ji, -1, -2))
     return HPH + R
+
+
+def _mi_from_blocks(Pii, Pik, Pkk, xi, xk, R) -> jax.Array:
+    Sm = _innovation_covs_from_blocks(Pii, Pik, Pkk, xi, xk, R)
+
+    def logdet(M):  # SPD: twice the log-diagonal of the Cholesky factor
+        return 2.0 * jnp.sum(jnp.log(jnp.diagonal(jnp.linalg.cholesky(M), axis1=-2, axis2=-1)), -1)
+
+    return 0.5 * (logdet(Sm) - logdet(R))
+
+
+_mi_from_blocks_jit = jax.jit(_mi_from_blocks)
+_innovation_covs_from_blocks_jit = jax.jit(_innovation_covs_from_blocks)
+
+
+def _gathered(stats: SearchStats, ref, others, R):
+    """The blocks of pairs ``(others[m], ref)``; gathered in numpy when concrete, so the small kernels after
+    it compile once per M, not once per capacity."""
+    leaves = jax.tree_util.tree_leaves((stats, ref, others, R))
+    xp = np if all(_is_concrete(v) for v in leaves) else jnp
+    marg, cross, mean = (xp.asarray(a) for a in (stats.marginals, stats.cross, stats.mean))
+    others = xp.asarray(others, xp.int32).reshape(-1)
+    ref = int(ref) if xp is np else ref
+    return marg[others], cross[others], marg[ref], mean[others], mean[ref], xp.asarray(R, xp.float64)
+
+
+def innovation_covs_from_stats(stats: SearchStats, ref, others, R) -> jax.Array:
+    """``(M, 4, 4)`` innovation covariances ``S_m = H P H^T + R`` of the pairs ``(others[m], ref)`` from
+    `search_stats` of ``ref``; ``others (M,)`` int, ``R (4, 4)`` one shared observation noise."""
+    return _innovation_covs_from_blocks_jit(*_gathered(stats, ref, others, R))
+
+
+def mutual_information_from_stats(stats: SearchStats, ref, others, R) -> jax.Array:
+    """``(M,)`` observation mutual information ``0.5 ln(|S_m| |R^-1|)`` of the pairs ``(others[m], ref)`` from
+    `search_stats` of ``ref`` (no pass over S; compiles once per M)."""
+    return _mi_from_blocks_jit(*_gathered(stats, ref, others, R))
 
 
 @jax.jit
@@ -249,33 +355,22 @@ def innovation_covs(state: FilterState, k, others, R) -> jax.Array:
 
     ``k`` int, ``others (M,)`` int, ``R (4, 4)`` one shared observation noise.
     """
-    return _innovation_covs(state, k, jnp.asarray(others, jnp.int32), jnp.asarray(R, state.mean.dtype))
+    R = jnp.asarray(R, state.mean.dtype)
+    return _innovation_covs_from_blocks(*_gathered(_search_stats(state, k), k, others, R))
 
 
 @jax.jit
 def mutual_information(state: FilterState, k, others, R) -> jax.Array:
     """``(M,)`` observation mutual information ``0.5 ln(|S_m| |R^-1|)`` of the pairs ``(others[m], k)``."""
     R = jnp.asarray(R, state.mean.dtype)
-    Sm = _innovation_covs(state, k, jnp.asarray(others, jnp.int32), R)
-
-    def logdet(M):  # SPD: twice the log-diagonal of the Cholesky factor
-        return 2.0 * jnp.sum(jnp.log(jnp.diagonal(jnp.linalg.cholesky(M), axis1=-2, axis2=-1)), -1)
-
-    return 0.5 * (logdet(Sm) - logdet(R))
+    return _mi_from_blocks(*_gathered(_search_stats(state, k), k, others, R))
 
 
-@jax.jit
-def centre_mahalanobis(state: FilterState, k, width, height) -> jax.Array:
-    """``(C,)`` squared Mahalanobis distance between the mosaic position of frame k's centre and every frame's.
-
-    The joint covariance of the two centres (cross terms included) comes from first-order propagation. Entry
-    k is 0; unused slots (``>= count``) are ``inf``. A tiny jitter (1e-9 px^2) keeps pairs of exactly known
-    frames (frame 0 with itself) finite.
-    """
+def _centre_mahalanobis(state: FilterState, stats: SearchStats, k, width, height) -> jax.Array:
     C = state.capacity
     x = state.mean
     c = geometry.centre(width, height)
-    marg, cross = _blocks_with(state, k)
+    marg, cross = stats.marginals, stats.cross
 
     def centre_of(p):
         return geometry.transform_points(p, c[None])[0]
@@ -292,6 +387,23 @@ def centre_mahalanobis(state: FilterState, k, width, height) -> jax.Array:
     d2 = (c2 * d[:, 0] ** 2 - 2.0 * b * d[:, 0] * d[:, 1] + a * d[:, 1] ** 2) / (a * c2 - b * b)
     idx = jnp.arange(C)
     return jnp.where(idx == k, 0.0, jnp.where(idx < state.count, d2, jnp.inf))
+
+
+@jax.jit
+def centre_mahalanobis_from_stats(state: FilterState, stats: SearchStats, ref, width, height) -> jax.Array:
+    """`centre_mahalanobis` of frame ``ref`` from its `search_stats` (no pass over S)."""
+    return _centre_mahalanobis(state, stats, ref, width, height)
+
+
+@jax.jit
+def centre_mahalanobis(state: FilterState, k, width, height) -> jax.Array:
+    """``(C,)`` squared Mahalanobis distance between the mosaic position of frame k's centre and every frame's.
+
+    The joint covariance of the two centres (cross terms included) comes from first-order propagation. Entry
+    k is 0; unused slots (``>= count``) are ``inf``. A tiny jitter (1e-9 px^2) keeps pairs of exactly known
+    frames (frame 0 with itself) finite.
+    """
+    return _centre_mahalanobis(state, _search_stats(state, k), k, width, height)
 
 
 @jax.jit
@@ -331,22 +443,36 @@ def psd_sqrt(P: jax.Array, jitter: float = 1e-12) -> jax.Array:
     return Lc * d[:, None]
 
 
-def set_trajectory(state: FilterState, mean, cov, jitter: float = 1e-12) -> FilterState:
-    """Replace the ``n`` frames' mean ``(n, 4)`` and joint covariance ``(4n, 4n)`` (after a correction).
+def set_trajectory(state: FilterState, mean, cov=None, jitter: float = 1e-12, *, sqrt_cov=None) -> FilterState:
+    """Replace the ``n`` frames' mean ``(n, 4)`` and joint covariance (after a correction).
 
-    ``n`` may be at most the capacity; slots ``>= n`` become unused and ``count = n``. The covariance may be
-    semi-definite (frame 0, held frames): see `psd_sqrt`.
+    Give either ``cov (4n, 4n)`` (refactored by `psd_sqrt`; it may be semi-definite: frame 0, held frames) or
+    ``sqrt_cov (4n, 4n)`` with ``cov = sqrt_cov sqrt_cov^T`` (any square root, e.g.
+    `CorrectionResult.sqrt_cov`; used as it is, no factorisation). ``n`` may exceed the capacity (it grows);
+    slots ``>= n`` become unused and ``count = n``. Built in numpy (no eager jax op: nothing compiles on
+    the ``sqrt_cov`` path).
     """
+    if (cov is None) == (sqrt_cov is None):
+        raise GapmapError("set_trajectory expects exactly one of cov and sqrt_cov")
     mean = np.asarray(mean, np.float64)
-    cov = np.asarray(cov, np.float64)
+    given = np.asarray(cov if sqrt_cov is None else sqrt_cov, np.float64)
     n = mean.shape[0]
-    if mean.shape != (n, 4) or cov.shape != (4 * n, 4 * n):
-        raise GapmapError(f"set_trajectory expects mean (n, 4) and cov (4n, 4n), got {mean.shape} and {cov.shape}")
-    state = ensure_capacity(state, n)
+    if mean.shape != (n, 4) or given.shape != (4 * n, 4 * n):
+        which = "cov" if sqrt_cov is None else "sqrt_cov"
+        raise GapmapError(f"set_trajectory expects mean (n, 4) and {which} (4n, 4n), got {mean.shape} and "
+                          f"{given.shape}")
     C = state.capacity
+    while C < n:
+        C *= 2
     m = np.zeros((C, 4))
     m[:n] = mean
-    m[:n, 1] = np.asarray(geometry.wrap_angle(m[:n, 1]))
-    P = np.zeros((4 * C, 4 * C))
-    P[: 4 * n, : 4 * n] = cov
-    return FilterState(jnp.asarray(m), psd_sqrt(jnp.asarray(P), jitter=float(jitter)), jnp.asarray(n, jnp.int32))
+    m[:n, 1] = _wrap_angle_np(m[:n, 1])
+    M = np.zeros((4 * C, 4 * C))
+    M[: 4 * n, : 4 * n] = given
+    S = jax.device_put(M) if sqrt_cov is not None else psd_sqrt(M, jitter=float(jitter))
+    return FilterState(jax.device_put(m), S, jax.device_put(np.int32(n)))
+
+
+def _wrap_angle_np(theta: np.ndarray) -> np.ndarray:
+    """`geometry.wrap_angle` in numpy (to (-pi, pi]), for host-side arrays of changing size."""
+    return theta + 2.0 * np.pi * np.floor((np.pi - theta) / (2.0 * np.pi))
