@@ -6,13 +6,17 @@ For each size: a synthetic lawnmower survey (256x192 frames, heading reversed on
 and M pairs (all consecutive pairs + random overlapping loop pairs), noisy relative motions z, started from the
 chained trajectory with every 10th consecutive link replaced by an identity (virtual) link, those pairs dropped.
 Prints compile time (first call) and run time after compilation (median of repeats), steps, initial/final
-cost, gradient max-norm, RMS corner error vs truth, and the covariance propagation time. Timings on a shared
-2-core machine are noisy (+-30 % or more).
+cost, gradient max-norm, RMS corner error vs truth, and the covariance hand-over to the filter, before
+(dense inverse ``cov``, then `set_trajectory(cov)` refactors it: potrf + potri + psd_sqrt's Cholesky) and after
+(``sqrt_covariance=True``: potrf + trtri, `set_trajectory(sqrt_cov=...)` takes it as it is). Then the XLA
+compilations of an online-like series of corrections (growing N and M, padded capacities 1024 x4). Timings
+on a shared 2-core machine are noisy (+-30 % or more): minima of repeats are printed with the load average.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
@@ -22,7 +26,10 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import gapmap  # noqa: E402,F401  (float64 + XLA flags before jax)
+import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+
+from gapmap import estimator as E  # noqa: E402
 
 from gapmap.estimator._correction import correct_trajectory  # noqa: E402
 from gapmap.geometry import (  # noqa: E402
@@ -93,19 +100,58 @@ def bench(n, m, solver, repeats):
         t0 = time.perf_counter()
         res = correct_trajectory(init, pairs, z, W, H, solver=solver, covariance=False)
         times.append(time.perf_counter() - t0)
-    run = float(np.median(times))
-    t0 = time.perf_counter()
-    res_cov = correct_trajectory(init, pairs, z, W, H, solver=solver, covariance=True)
-    cov_time = time.perf_counter() - t0 - run
+    run = float(np.min(times))
     print(
-        f"{solver:10s} N={n:5d} M={len(pairs):5d}  run {run:7.3f} s (median of {repeats})  compile+first "
-        f"{first:7.3f} s (compile ~{max(first - run, 0):.2f} s)  steps {res.steps:3d}  converged {res.converged}  "
+        f"{solver:10s} N={n:5d} M={len(pairs):5d}  run min {run:7.3f} s / median {np.median(times):.3f} s of {repeats}  "
+        f"compile+first {first:7.3f} s  steps {res.steps:3d}  converged {res.converged}  "
         f"cost {res.initial_cost:.3e} -> {res.cost:.4e}  |grad|max {res.grad_norm:.2e}  "
-        f"RMS corner err vs truth: init {rms_corner_error(init, truth):8.2f} px -> {rms_corner_error(res.params, truth):.3f} px  "
-        f"cov (4N x 4N) +{cov_time:.3f} s",
+        f"RMS corner err vs truth: init {rms_corner_error(init, truth):8.2f} px -> {rms_corner_error(res.params, truth):.3f} px",
         flush=True,
     )
-    return res_cov
+    if solver != "sparse":
+        return
+    state = E.init_filter(1 << int(np.ceil(np.log2(n + 1))))
+    for label, kw in (("before: cov + set_trajectory(cov)", dict(sqrt_covariance=False)),
+                      ("after:  sqrt_cov + set_trajectory(sqrt_cov=)", dict(sqrt_covariance=True))):
+        best = []
+        for _ in range(2 if n <= 250 else 1):
+            t0 = time.perf_counter()
+            r = correct_trajectory(init, pairs, z, W, H, covariance=True, **kw)
+            t1 = time.perf_counter()
+            st = (E.set_trajectory(state, r.params, sqrt_cov=r.sqrt_cov) if kw["sqrt_covariance"]
+                  else E.set_trajectory(state, r.params, r.cov))
+            jax.block_until_ready(st.sqrt_cov)
+            t2 = time.perf_counter()
+            best.append((t2 - t0, t1 - t0 - run, t2 - t1))
+        tot, cov_t, set_t = min(best)
+        print(f"    {label:46s} total {tot:7.2f} s (correction {tot - cov_t - set_t:.2f} + covariance {cov_t:.2f} "
+              f"+ filter hand-over {set_t:.2f})", flush=True)
+
+
+def compile_series(n_final, m_final, steps=6):
+    """XLA compilations over ``steps`` corrections of the first n frames (n growing to ``n_final``) with the
+    pairs among them: an online run corrects repeatedly with ever more frames and pairs."""
+    truth, pairs, z, init = lawnmower(n_final, m_final, seed=1)
+    c0, t0 = _COMPILES[0], time.perf_counter()
+    per = []
+    for n in np.linspace(n_final / steps, n_final, steps).astype(int):
+        sel = (pairs < n).all(1)
+        c1 = _COMPILES[0]
+        correct_trajectory(init[:n], pairs[sel], z[sel], W, H, covariance=True, sqrt_covariance=True)
+        per.append(f"N={n} M={int(sel.sum())}: {_COMPILES[0] - c1}")
+    print(f"compilations, {steps} corrections up to N={n_final} M={len(pairs)}: total {_COMPILES[0] - c0} "
+          f"({'; '.join(per)}) in {time.perf_counter() - t0:.1f} s", flush=True)
+
+
+_COMPILES = [0]
+
+
+def _on_event(name, *_, **__):
+    if name == "/jax/core/compile/backend_compile_duration":
+        _COMPILES[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_event)
 
 
 def _sizes(text):
@@ -117,7 +163,11 @@ def main():
     ap.add_argument("--sizes", default="250:1100,1000:3300")
     ap.add_argument("--optx-sizes", default="250:1100")
     ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--compile-sizes", default="250:1100,1000:3300")
     a = ap.parse_args()
+    print(f"load average {os.getloadavg()[0]:.1f}", flush=True)
+    for n, m in _sizes(a.compile_sizes):  # first: a fresh process, so counts start from nothing
+        compile_series(n, m)
     for n, m in _sizes(a.sizes):
         bench(n, m, "sparse", a.repeats)
     for n, m in _sizes(a.optx_sizes):

@@ -1,27 +1,100 @@
 """Benchmark of the square-root EKF (issue 2): prints a table of measured times, asserts nothing.
 
     .venv/bin/python benchmarks/bench_ekf.py [--frames 250 1000] [--repeat 7] [--sequence 1000]
+                                             [--initial 128] [--growth 2] [--no-before]
 
-Times are medians after compilation, on whatever the machine is doing: on the shared 2-core machine they
-are noisy (+-30 % or more under load). Targets (issue 2): one update under 20 ms at 1000 frames; at most
-~12 compilations over a 1000-frame run.
+"before" is the previous form of the same kernels, kept here for the comparison: the update with a pass over S
+for ``S A`` per iteration plus a blocked rank update (three passes at 2 iterations), and the search from two
+passes (marginals, then ``S S_ref^T``) per query. "after" is the estimator's: one fused pass per update whatever
+the iterations, one pass for the search statistics shared by the MI ranking and the Mahalanobis gate.
+
+Times are min / median of repeats after compilation, on whatever the machine is doing: on the shared 2-core
+machine they are noisy (+-30 % or more under load; the min is the better estimate of the uncontended time).
+Targets (issue 2): one update under 20 ms at 1000 frames; at most ~12 compilations over a 1000-frame run.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import time
+from functools import partial
 
 import gapmap  # noqa: F401  (float64 + XLA flags before jax)
 import jax
 import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 from gapmap import estimator as E
+from gapmap import geometry
 from gapmap._config import default_config
 from gapmap.estimator import _ekf
 
+_COMPILES = [0]
 
+
+def _on_event(name, *_, **__):
+    if name == "/jax/core/compile/backend_compile_duration":
+        _COMPILES[0] += 1
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_event)
+
+
+# --------------------------------------------------------------------------------- "before": the old kernels
+def _legacy_rank_update(S, U, V):
+    bs = _ekf._row_block(S.shape[0], 128)
+
+    def body(b, S):
+        rows = lax.dynamic_slice_in_dim(S, b * bs, bs, 0)
+        u = lax.dynamic_slice_in_dim(U, b * bs, bs, 0)
+        return lax.dynamic_update_slice_in_dim(S, rows - u @ V, b * bs, 0)
+
+    return lax.fori_loop(0, S.shape[0] // bs, body, S)
+
+
+@partial(jax.jit, donate_argnums=0, static_argnums=6)
+def _legacy_update(state, i, j, z, R, mask, iterations):
+    """The previous update: ``S @ A`` (a read of S) per iteration, then the blocked rank-4K correction."""
+    S, x0 = state.sqrt_cov, state.mean
+    K, C4 = z.shape[0], S.shape[0]
+    m = mask[:, None, None]
+    R = jnp.where(m, R, jnp.eye(4))
+    Lr = (jnp.eye(K)[:, None, :, None] * jnp.linalg.cholesky(R)[:, :, None, :]).reshape(4 * K, 4 * K)
+    x = x0
+    Sr = S.reshape(C4 // 4, 4, C4)
+    for _ in range(iterations):
+        xi, xj = x[i], x[j]
+        Ji, Jj = geometry.relative_jacobians(xi, xj)
+        Ji, Jj = jnp.where(m, Ji, 0.0), jnp.where(m, Jj, 0.0)
+        dx = geometry.difference(x0, x)
+        y = (geometry.difference(z, geometry.relative(xi, xj))
+             - jnp.einsum("kab,kb->ka", Ji, dx[i]) - jnp.einsum("kab,kb->ka", Jj, dx[j]))
+        y = jnp.where(mask[:, None], y, 0.0).reshape(-1)
+        At = (jnp.einsum("kab,kbn->kan", Ji, Sr[i]) + jnp.einsum("kab,kbn->kan", Jj, Sr[j])).reshape(-1, C4)
+        L = jnp.linalg.cholesky(At @ At.T + Lr @ Lr.T)
+        SA = S @ At.T
+        x = x0 + (SA @ jax.scipy.linalg.cho_solve((L, True), y)).reshape(x0.shape)
+        x = x.at[:, 1].set(geometry.wrap_angle(x[:, 1]))
+    FAt = jax.scipy.linalg.solve_triangular(L, jax.scipy.linalg.solve_triangular(L + Lr, At, lower=True),
+                                            lower=True, trans="T")
+    return E.FilterState(x, _legacy_rank_update(S, SA, FAt), state.count)
+
+
+@jax.jit
+def _legacy_search(state, k, others, R, width, height):
+    """The previous search: MI and the Mahalanobis gate each from two full passes (marginals, S S_k^T)."""
+    def blocks():
+        S = state.sqrt_cov
+        Sk = lax.dynamic_slice_in_dim(S, 4 * k, 4, 0)
+        return E.SearchStats(_ekf._marginals(S), (S @ Sk.T).reshape(-1, 4, 4), state.mean)
+
+    mi = _ekf._mi_from_blocks(*_ekf._gathered(blocks(), k, others, R))
+    return mi, _ekf._centre_mahalanobis(state, blocks(), k, width, height)
+
+
+# --------------------------------------------------------------------------------- helpers
 def _random_state(n: int, capacity: int, rng) -> E.FilterState:
     """A state with n frames and a dense factor (timings do not depend on the values, only on the shapes)."""
     mean = np.zeros((capacity, 4))
@@ -32,100 +105,119 @@ def _random_state(n: int, capacity: int, rng) -> E.FilterState:
     S[:4] = 0.0
     S[4 * n:] = 0.0
     S[:, 4 * n:] = 0.0
-    return E.FilterState(jnp.asarray(mean), jnp.asarray(S), jnp.asarray(n, jnp.int32))
+    return E.FilterState(jax.device_put(mean), jax.device_put(S), jax.device_put(np.int32(n)))
 
 
-def _median_ms(fn, repeat: int) -> tuple[float, float]:
-    """(median, min) in ms; under load the min is the better estimate of the uncontended time."""
+def _times_ms(fn, repeat: int) -> tuple[float, float]:
+    """(min, median) in ms after one warm-up call."""
+    jax.block_until_ready(fn())
     ts = []
     for _ in range(repeat):
         t0 = time.perf_counter()
         jax.block_until_ready(fn())
         ts.append(time.perf_counter() - t0)
-    return 1e3 * float(np.median(ts)), 1e3 * float(np.min(ts))
+    return 1e3 * float(np.min(ts)), 1e3 * float(np.median(ts))
 
 
 def _obs(rng, n, K):
-    i = np.r_[n - 2, rng.integers(0, n - 2, K - 1)][:K]
-    j = np.full(K, n - 1)
+    i = np.r_[n - 2, rng.integers(0, n - 2, K - 1)][:K].astype(np.int32)
+    j = np.full(K, n - 1, np.int32)
     z = np.tile([1.0, 0.01, 20.0, -10.0], (K, 1))
     R = np.tile(np.diag([1e-4, 1e-4, 4.0, 4.0]), (K, 1, 1))
-    return jnp.asarray(i), jnp.asarray(j), jnp.asarray(z), jnp.asarray(R), jnp.ones(K, bool)
+    return i, j, z, R, np.ones(K, bool)
 
 
-def bench_sizes(frames, repeat, rng, cfg):
+def bench_sizes(frames, repeat, rng, cfg, before: bool):
+    """Rows ``(operation, frames, capacity, (min, median) before or None, (min, median) after)``."""
     rows = []
-    gm, gs = jnp.asarray(cfg["filter"]["generic_mean"]), jnp.asarray(cfg["filter"]["generic_std"])
-    R = jnp.diag(jnp.asarray(cfg["search"]["omi_R_std"]) ** 2)
+    R = np.diag(np.asarray(cfg["search"]["omi_R_std"], np.float64) ** 2)
     for n in frames:
         capacity = 1 << int(np.ceil(np.log2(n + 1)))
         holder = [_random_state(n, capacity, rng)]
-        for K in (1, 6):
+        for K in (1, 8):
             for iterations in (1, 2):
                 args = _obs(rng, n, K)
 
-                def step(args=args, iterations=iterations):
+                def new(args=args, iterations=iterations):
                     holder[0] = E.update(holder[0], *args, iterations=iterations)  # donated: in place
                     return holder[0].sqrt_cov
 
-                step()
-                rows.append((f"update, K={K}, {iterations} iteration(s)", n, capacity, _median_ms(step, repeat)))
+                def old(args=args, iterations=iterations):
+                    holder[0] = _legacy_update(holder[0], *(jax.device_put(a) for a in args), iterations)
+                    return holder[0].sqrt_cov
 
-        def aug():
-            st = E.FilterState(holder[0].mean, holder[0].sqrt_cov, jnp.asarray(n - 1, jnp.int32))
-            holder[0] = _ekf._augment(st, gm, gs)
-            return holder[0].sqrt_cov
-
-        aug()
-        rows.append(("augment", n, capacity, _median_ms(aug, repeat)))
+                t_old = _times_ms(old, repeat) if before else None
+                rows.append((f"update, K={K}, {iterations} iteration(s)", n, capacity, t_old, _times_ms(new, repeat)))
         st = holder[0]
-        others = jnp.asarray(rng.integers(0, n - 1, 1000))
-        E.mutual_information(st, n - 1, others, R).block_until_ready()
-        rows.append(("mutual information, 1000 candidates", n, capacity,
-                     _median_ms(lambda: E.mutual_information(st, n - 1, others, R), repeat)))
-        E.centre_mahalanobis(st, n - 1, 256.0, 192.0).block_until_ready()
-        rows.append(("centre Mahalanobis, all frames", n, capacity,
-                     _median_ms(lambda: E.centre_mahalanobis(st, n - 1, 256.0, 192.0), repeat)))
-        E.marginal_covs(st).block_until_ready()
-        rows.append(("marginal covariances, all frames", n, capacity, _median_ms(lambda: E.marginal_covs(st), repeat)))
+        k = n - 1
+        others = rng.integers(0, n - 1, 16).astype(np.int32)  # the mapper ranks <= search.max_candidates
+
+        def search_new():
+            stats = E.search_stats(st, k)
+            return (E.mutual_information_from_stats(stats, k, others, R),
+                    E.centre_mahalanobis_from_stats(st, stats, k, 256.0, 192.0))
+
+        t_old = _times_ms(lambda: _legacy_search(st, k, others, R, 256.0, 192.0), repeat) if before else None
+        rows.append(("search: MI (16 cand.) + centre Mahalanobis", n, capacity, t_old, _times_ms(search_new, repeat)))
+        rows.append(("  of which search_stats (one pass)", n, capacity, None,
+                     _times_ms(lambda: E.search_stats(st, k), repeat)))
+        rows.append(("marginal covariances, all frames", n, capacity, None, _times_ms(lambda: E.marginal_covs(st), repeat)))
     return rows
 
 
-def bench_sequence(n_frames, rng, cfg):
-    """A simulated run: augment + one consecutive update per frame (a virtual one now and then), and a stacked
-    loop update of ``max_observations_per_frame`` rows (masked) every 10th frame. Counts compilations.
-    Truth: a straight line, 30 px per frame; observations are exact, so the error is the filter's own."""
+def _compose_np(a, b):
+    """`geometry.compose` of two (4,) similarities in numpy."""
+    c, s_ = np.cos(a[1]), np.sin(a[1])
+    return np.array([a[0] * b[0], a[1] + b[1], a[2] + a[0] * (c * b[2] - s_ * b[3]),
+                     a[3] + a[0] * (s_ * b[2] + c * b[3])])
+
+
+def bench_sequence(n_frames, rng, cfg, initial: int, growth: int):
+    """A simulated online run, the mapper's calls: per frame augment, the search (stats + MI ranking + gate),
+    and one stacked update of ``K = max_observations_per_frame`` masked rows (the consecutive link plus a loop
+    link every 10th frame; a virtual link every 37th, through the same K). Counts every compilation (jit
+    programs and eager ops). Truth: a straight line, 30 px per frame, exact observations."""
     fc = cfg["filter"]
-    Kmax, it = int(fc["max_observations_per_frame"]), int(fc["iterations"])
-    before = {f: f._cache_size() for f in (_ekf._update, _ekf._augment, _ekf._grow)}
-    state = E.init_filter(int(fc["initial_capacity"]))
+    K, it = int(fc["max_observations_per_frame"]), int(fc["iterations"])
+    R_omi = np.diag(np.asarray(cfg["search"]["omi_R_std"], np.float64) ** 2)
+    gm, gs, vs = (np.asarray(fc[k], np.float64) for k in ("generic_mean", "generic_std", "virtual_std"))
+    c0 = _COMPILES[0]
+    per_capacity: dict[int, int] = {}
+    state = E.init_filter(initial)
     truth = np.c_[np.ones(n_frames), np.zeros(n_frames), np.arange(n_frames) * 30.0, np.zeros(n_frames)]
-    R1 = jnp.asarray(np.diag([1e-4, 1e-4, 4.0, 4.0])[None])
-    t_update = []
+    R1 = np.diag([1e-4, 1e-4, 4.0, 4.0])
+    t_frame = []
     t0 = time.perf_counter()
     for n in range(2, n_frames + 1):
-        state = E.augment(state, fc["generic_mean"], fc["generic_std"])
+        c1 = _COMPILES[0]
         ta = time.perf_counter()
+        state = E.augment(state, gm, gs, growth=growth)
+        k = n - 1
+        # the mapper's recentring: the new frame starts at x_{k-1} (+) z (numpy: no eager jax op)
+        mean = np.asarray(state.mean).copy()
+        mean[k] = _compose_np(mean[k - 1], np.array([1.0, 0.0, 30.0, 0.0]))
+        state = E.FilterState(jax.device_put(mean), state.sqrt_cov, state.count)
+        stats = E.search_stats(state, k - 1)
+        others = (np.arange(16) % max(k - 1, 1)).astype(np.int32)
+        np.asarray(E.mutual_information_from_stats(stats, k - 1, others, R_omi))
+        np.asarray(E.centre_mahalanobis_from_stats(state, stats, k - 1, 256.0, 192.0))
         if n % 37 == 0:
-            state = E.virtual_update(state, n - 2, n - 1, fc["virtual_std"], it)
+            state = E.virtual_update(state, k - 1, k, vs, it, rows=K)
         else:
-            z = truth[n - 1] - truth[n - 2] + [0, 0, 0, 0]
-            z[0] = 1.0
-            state = E.update(state, jnp.asarray([n - 2]), jnp.asarray([n - 1]), jnp.asarray(z[None]), R1,
-                             jnp.asarray([True]), it)
-        if n % 10 == 0 and n > Kmax + 2:
-            i = rng.choice(n - 2, Kmax, replace=False)
-            z = np.stack([[1.0, 0.0, (n - 1 - a) * 30.0, 0.0] for a in i])
-            mask = np.arange(Kmax) < 1 + (n // 10) % Kmax
-            state = E.update(state, jnp.asarray(i), jnp.full(Kmax, n - 1), jnp.asarray(z),
-                             jnp.tile(R1, (Kmax, 1, 1)), jnp.asarray(mask), it)
+            i, j = np.zeros(K, np.int32), np.full(K, k, np.int32)
+            z = np.tile([1.0, 0.0, 0.0, 0.0], (K, 1))
+            R = np.tile(np.eye(4), (K, 1, 1))
+            mask = np.zeros(K, bool)
+            i[0], z[0], R[0], mask[0] = k - 1, [1.0, 0.0, 30.0, 0.0], R1, True
+            if n % 10 == 0 and n > 4:
+                i[1], z[1], R[1], mask[1] = k - 3, [1.0, 0.0, 90.0, 0.0], R1, True
+            state = E.update(state, i, j, z, R, mask, it)
         state.sqrt_cov.block_until_ready()
-        t_update.append(time.perf_counter() - ta)
+        t_frame.append(time.perf_counter() - ta)
+        per_capacity[state.capacity] = per_capacity.get(state.capacity, 0) + _COMPILES[0] - c1
     total = time.perf_counter() - t0
-    counts = {name: f._cache_size() - before[f] for name, f in
-              (("update", _ekf._update), ("augment", _ekf._augment), ("grow", _ekf._grow))}
     err = float(np.abs(np.asarray(state.mean[:n_frames, 2]) - truth[:, 2]).max())
-    return counts, total, np.asarray(t_update), state.capacity, err
+    return _COMPILES[0] - c0, per_capacity, total, np.asarray(t_frame), state.capacity, err
 
 
 def main():
@@ -133,25 +225,29 @@ def main():
     ap.add_argument("--frames", type=int, nargs="+", default=[250, 1000])
     ap.add_argument("--repeat", type=int, default=7)
     ap.add_argument("--sequence", type=int, default=1000, help="frames of the simulated run (0: skip)")
+    ap.add_argument("--initial", type=int, default=None, help="initial capacity (default: filter.initial_capacity)")
+    ap.add_argument("--growth", type=int, default=2, help="capacity growth factor")
+    ap.add_argument("--no-before", action="store_true", help="skip the old kernels")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
     cfg = default_config()
-    print(f"jax {jax.__version__}, devices {jax.devices()}, float64")
+    initial = int(args.initial or cfg["filter"]["initial_capacity"])
+    load = os.getloadavg()
+    print(f"jax {jax.__version__}, devices {jax.devices()}, float64, load average {load[0]:.1f} {load[1]:.1f}")
     if args.sequence:  # first, so that its compilation counts start from nothing
-        counts, total, t_up, cap, err = bench_sequence(args.sequence, rng, cfg)
-        print(f"simulated run of {args.sequence} frames (augment + update each frame, a virtual link every 37th, "
-              f"stacked K={cfg['filter']['max_observations_per_frame']} masked loop update every 10th, "
-              f"{cfg['filter']['iterations']} iteration(s)): {total:.1f} s in all, final capacity {cap}")
-        print(f"max |tx error| {err:.3g} px (no trajectory correction here: the EKF's own linearisation error "
-              "after virtual links; the mapper corrects it)")
-        print("compilations: " + ", ".join(f"{k} {v}" for k, v in counts.items())
-              + f" (total {sum(counts.values())})")
-        last = t_up[-100:]
-        print(f"update step time over the last 100 frames: median {1e3 * np.median(last):.1f} ms, "
-              f"max {1e3 * last.max():.1f} ms (includes the stacked loop updates)\n")
-    print(f"{'operation':42s} {'frames':>6s} {'capacity':>8s} {'median ms':>10s} {'min ms':>8s}")
-    for name, n, cap, (med, mn) in bench_sizes(args.frames, args.repeat, rng, cfg):
-        print(f"{name:42s} {n:6d} {cap:8d} {med:10.2f} {mn:8.2f}")
+        total_c, per_cap, total, t_f, cap, err = bench_sequence(args.sequence, rng, cfg, initial, args.growth)
+        print(f"simulated run of {args.sequence} frames, capacity {initial} x{args.growth} -> {cap} "
+              f"(per frame: augment, search stats + MI + centre gate, one stacked K="
+              f"{cfg['filter']['max_observations_per_frame']} update, virtual links through the same K; "
+              f"{cfg['filter']['iterations']} iteration(s)): {total:.1f} s in all")
+        print(f"compilations: total {total_c}; by capacity " + ", ".join(f"{c}: {v}" for c, v in per_cap.items()))
+        last = t_f[-100:]
+        print(f"estimator time per frame over the last 100 frames: median {1e3 * np.median(last):.1f} ms, "
+              f"max {1e3 * last.max():.1f} ms; max |tx error| {err:.3g} px\n")
+    print(f"{'operation':44s} {'frames':>6s} {'cap':>5s} {'before min/med ms':>18s} {'after min/med ms':>17s}")
+    for name, n, cap, old, new in bench_sizes(args.frames, args.repeat, rng, cfg, not args.no_before):
+        o = f"{old[0]:8.1f} {old[1]:8.1f}" if old else f"{'-':>8s} {'-':>8s}"
+        print(f"{name:44s} {n:6d} {cap:5d} {o:>18s} {new[0]:8.1f} {new[1]:8.1f}", flush=True)
 
 
 if __name__ == "__main__":

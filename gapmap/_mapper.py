@@ -17,8 +17,10 @@ One frame k >= 1 (the paper's variables Flag, Switch, Empty):
    between frame centres, `estimator.centre_mahalanobis`). More than ``subset_size`` are ranked by observation
    mutual information with one shared R (``omi_R_std``) and the top ``subset_size`` are matched. Any success:
    Empty = 1 and, if Switch == 1, Flag -= 1 (once for the frame).
-4. If Empty == 1: ONE stacked EKF update with every successful observation of the frame, each with its
-   first-order covariance (`PairResult.cov`). Then if Flag >= 1 and the real links connect every frame
+4. If Empty == 1: frame k's mean is set to its linearisation point ``x_a (+) z_ak`` (a = k-1 when the
+   consecutive match succeeded, else its best loop match; event ``"recentre"``), then ONE stacked EKF update
+   with every successful observation of the frame, each with its first-order covariance (`PairResult.cov`),
+   ``filter.iterations`` passes (1: from the recentred point the iterated update gains nothing). Then if Flag >= 1 and the real links connect every frame
    (`LinkGraph.is_connected`; frames that no real link reaches at all, e.g. a blurred frame nothing matched,
    do not block it, see `_correctable`): correct the trajectory (`correct_trajectory` over every real pair,
    frame 0 fixed, such isolated frames held), put it into the filter (`set_trajectory`), drop the virtual
@@ -37,9 +39,13 @@ one pass over the dense square-root factor per frame (the per-frame cost at 1000
 ../shared/notes/measured-backend.md). After a failed consecutive match, frame k has been virtually updated
 already and is used itself (with Flag >= 1 only the similarity search runs anyway).
 
-No jit recompilation in the loop: the filter capacity doubles (`estimator.ensure_capacity`), every stacked
-update has K = ``max(filter.max_observations_per_frame, subset_size + 1)`` rows with a mask, the virtual update
-has K = 1, and the mutual information is always evaluated for ``similarity_max_candidates`` padded pairs.
+No jit recompilation in the loop: the filter capacity doubles (`estimator.ensure_capacity`), every update
+(virtual ones included) has K = ``max(filter.max_observations_per_frame, subset_size + 1)`` rows with a mask,
+the search statistics and the spatial gate are one program (`_search_kernel`, one pass over the factor), the
+mutual information is always evaluated for ``similarity_max_candidates`` padded pairs, and host-side arrays
+go to the device by ``jax.device_put`` (``jnp.asarray`` of a numpy array compiles a program per shape in this
+jax). Per capacity that is 3 programs (augment, update, search) plus the capacity growth; `compile_log`
+names every compilation (``report()["jit_compilations_by_function"]``).
 
 Event log (``mapper.events``, a list of dicts in order; what `gapmap tune` replays; arrays are numpy):
 
@@ -51,8 +57,8 @@ Event log (``mapper.events``, a list of dicts in order; what `gapmap tune` repla
   Real rows carry their inlier correspondences (``points_i ~ iHj points_j``, ORIGINAL px; ``cov`` is their
   first-order propagation with ``matching.pixel_noise_std_proc_px / scale``, ``"pixel_std"`` in the event);
   a virtual row has ``z`` the identity, ``cov = diag(virtual_std^2)``, empty points.
-- ``{"type": "recentre", "frame": k, "mean": (4,), "from": c}``: before the update of a frame whose consecutive
-  match failed, its mean was set to ``x_c (+) z_ck`` of its best loop match (the linearisation point).
+- ``{"type": "recentre", "frame": k, "mean": (4,), "from": c}``: before the stacked update of frame k, its
+  mean was set to ``x_c (+) z_ck`` (c = k-1, or its best loop match when the consecutive match failed).
 - ``{"type": "correction", "frame": k, "pairs": (M, 2), "z": (M, 4), "fixed": [..], "final": bool,
   "removed_virtual": [[i, j]..], "cost": float, "steps": int}``: the filter state was replaced by the corrected
   trajectory and its first-order covariance (``correction.corner_noise_px``).

@@ -1,13 +1,15 @@
-"""End to end, as a user runs it: `gapmap simulate / run / baseline iti / eval` in subprocesses.
+"""End to end, as a user runs it: `gapmap run / baseline iti / eval` in real subprocesses (one of each, plus
+the run that is killed mid-way), the other scenarios through the same CLI entry point in-process
+(`gapmap._cli.main`: the same code without paying a Python + JAX start-up per case). `gapmap simulate` runs as
+a process in test_simulate.py; here the surveys come from the API.
 
-Small simulated surveys with gaps (512x384 frames, processed at 256x192); every run shares one JAX compilation
-cache (``--set run.jit_cache_dir``) so only the first subprocess pays the compile time.
+Small simulated surveys with gaps (512x384 frames, processed at 256x192); the subprocesses share the session's
+JAX compilation cache (``--set run.jit_cache_dir``) so only the first pays the compile time.
 """
 
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import signal
 import subprocess
@@ -20,17 +22,39 @@ import pytest
 
 from conftest import REPO, SPARUS_VIDEO
 
+from gapmap._cli import main as cli_main
 from gapmap.io import read_pairs, read_trajectory
+from gapmap.simulate import simulate_survey
+
+
+def _with_jit(args, jit_dir):
+    args = [str(a) for a in args]
+    if jit_dir is not None and args and args[0] in ("run", "baseline"):
+        args += ["--set", f"run.jit_cache_dir={jit_dir}"]
+    return args
 
 
 def gapmap(*args, check=True, timeout=300, jit_dir=None):
-    cmd = [sys.executable, "-m", "gapmap", *map(str, args)]
-    if jit_dir is not None and args and args[0] in ("run", "baseline"):
-        cmd += ["--set", f"run.jit_cache_dir={jit_dir}"]
+    """`python -m gapmap ARGS` in a subprocess, as a user runs it."""
+    cmd = [sys.executable, "-m", "gapmap", *_with_jit(args, jit_dir)]
     p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
     if check and p.returncode != 0:
         raise AssertionError(f"{' '.join(cmd)} -> {p.returncode}\n{p.stderr[-3000:]}")
     return p
+
+
+def gapmap_here(capsys, *args, check=True, jit_dir=None):
+    """The same command through the CLI entry point in this process: ``(exit status, stdout, stderr)``."""
+    argv = _with_jit(args, jit_dir)
+    capsys.readouterr()
+    try:
+        rc = cli_main(argv)
+    except SystemExit as e:  # argparse errors exit from inside parse_args
+        rc = e.code
+    out, err = capsys.readouterr()
+    if check and rc != 0:
+        raise AssertionError(f"gapmap {' '.join(argv)} -> {rc}\n{err[-3000:]}")
+    return rc, out, err
 
 
 @pytest.fixture(scope="module")
@@ -38,26 +62,20 @@ def work(tmp_path_factory):
     return tmp_path_factory.mktemp("cli")
 
 
-@pytest.fixture(scope="module")
-def jit_dir(work):
-    return work / "jax"
-
-
-N_FRAMES = 48
+N_FRAMES = 36
 
 
 @pytest.fixture(scope="module")
-def tiny(work):
-    """48 frames of the demo preset: 3 jumps (non-overlapping consecutive pairs), blurred and textureless
-    frames; for this seed every jump can be closed again by matching (checked from true_pairs.csv)."""
-    gapmap("simulate", work / "tiny", "--preset", "demo", "--frames", N_FRAMES, "--seed", "1")
-    return work / "tiny"
+def tiny(tiny_survey):
+    """The tiny preset (conftest): 2 jumps (non-overlapping consecutive pairs) that loops of >= 40 % overlap
+    close at once, a blurred and a textureless frame."""
+    return tiny_survey
 
 
 @pytest.fixture(scope="module")
-def tiny_run(work, tiny, jit_dir):
+def tiny_run(work, tiny, jit_cache_dir):
     out = work / "tiny_run"
-    gapmap("run", tiny / "images", "--out", out, "--quiet", jit_dir=jit_dir)
+    gapmap("run", tiny / "images", "--out", out, "--quiet", jit_dir=jit_cache_dir)
     return out
 
 
@@ -65,7 +83,7 @@ def _report(out: Path) -> dict:
     return json.loads((out / "report.json").read_text())
 
 
-def test_proposed_recovers_where_iti_drifts(work, tiny, tiny_run, jit_dir):
+def test_proposed_recovers_where_iti_drifts(work, tiny, tiny_run, jit_cache_dir, capsys):
     out = tiny_run
     for name in ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "trajectory.png"):
         assert (out / name).is_file(), name
@@ -87,11 +105,12 @@ def test_proposed_recovers_where_iti_drifts(work, tiny, tiny_run, jit_dir):
 
     iti = work / "tiny_iti"
     gapmap("baseline", "iti", tiny / "images", "--out", iti, "--quiet", "--cache-dir", out / "cache",
-           jit_dir=jit_dir)
+           jit_dir=jit_cache_dir)
     assert (iti / "mosaic.png").is_file() and _report(iti)["method"] == "iti"
     printed = gapmap("eval", out, "--truth", tiny / "groundtruth.csv").stdout
     assert "symmetric transfer" in printed
-    gapmap("eval", iti, "--truth", tiny / "groundtruth.csv")
+    _, printed_iti, _ = gapmap_here(capsys, "eval", iti, "--truth", tiny / "groundtruth.csv")
+    assert "symmetric transfer" in printed_iti
     m_prop = json.loads((out / "metrics.json").read_text())
     m_iti = json.loads((iti / "metrics.json").read_text())
     assert m_prop["centre_error"]["mean"] < 10.0
@@ -99,10 +118,10 @@ def test_proposed_recovers_where_iti_drifts(work, tiny, tiny_run, jit_dir):
     assert m_prop["transfer_error"]["mean"] < 3.0 and m_prop["mosaic_error"]["mean"] < 5.0
 
 
-def test_resume_after_kill_reproduces_the_result(work, tiny, tiny_run, jit_dir):
+def test_resume_after_kill_reproduces_the_result(work, tiny, tiny_run, jit_cache_dir, capsys):
     out = work / "tiny_killed"
     cmd = [sys.executable, "-m", "gapmap", "run", str(tiny / "images"), "--out", str(out), "--quiet",
-           "--set", "run.checkpoint_every=4", "--set", f"run.jit_cache_dir={jit_dir}"]
+           "--set", "run.checkpoint_every=4", "--set", f"run.jit_cache_dir={jit_cache_dir}"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     partial_tables = out / "report.json"  # written right after each checkpoint
     t0 = time.time()
@@ -114,10 +133,10 @@ def test_resume_after_kill_reproduces_the_result(work, tiny, tiny_run, jit_dir):
     partial = _report(out)
     assert partial["complete"] is False and 0 < partial["frames"] < N_FRAMES
     # a killed run's folder is never silently reused
-    again = gapmap("run", tiny / "images", "--out", out, "--quiet", check=False)
-    assert again.returncode == 2 and "--resume" in again.stderr
-    gapmap("run", tiny / "images", "--out", out, "--quiet", "--resume", "--set", "run.checkpoint_every=4",
-           jit_dir=jit_dir)
+    rc, _, err = gapmap_here(capsys, "run", tiny / "images", "--out", out, "--quiet", check=False)
+    assert rc == 2 and "--resume" in err
+    gapmap_here(capsys, "run", tiny / "images", "--out", out, "--quiet", "--resume", "--set",
+                "run.checkpoint_every=4", jit_dir=jit_cache_dir)
     assert _report(out)["complete"] is True
     a = read_trajectory(out / "trajectory.csv")
     b = read_trajectory(tiny_run / "trajectory.csv")
@@ -126,13 +145,12 @@ def test_resume_after_kill_reproduces_the_result(work, tiny, tiny_run, jit_dir):
     assert read_pairs(out / "pairs.csv") == read_pairs(tiny_run / "pairs.csv")
 
 
-def test_two_transects_come_out_as_two_components(work, jit_dir):
-    gapmap("simulate", work / "tr", "--preset", "transects", "--frames", "30", "--seed", "0")
+def test_two_transects_come_out_as_two_components(work, jit_cache_dir, capsys):
+    meta = simulate_survey(work / "tr", "transects", seed=0, n_frames=30)
     out = work / "tr_run"
-    gapmap("run", work / "tr" / "images", "--out", out, "--quiet", jit_dir=jit_dir)
+    gapmap_here(capsys, "run", work / "tr" / "images", "--out", out, "--quiet", jit_dir=jit_cache_dir)
     names, _, extra = read_trajectory(out / "trajectory.csv")
-    truth_names, _, truth_extra = read_trajectory(work / "tr" / "groundtruth.csv")
-    meta = json.loads((work / "tr" / "meta.json").read_text())
+    assert json.loads((work / "tr" / "meta.json").read_text()) == meta
     assert meta["components"] == 2
     comp = extra["component"].astype(int)
     sizes = np.bincount(comp)
@@ -140,24 +158,24 @@ def test_two_transects_come_out_as_two_components(work, jit_dir):
     assert len(big) == 2, f"component sizes {sizes}"
     rep = _report(out)
     assert rep["components"] >= 2 and rep["connected"] is False
-    gapmap("eval", out, "--truth", work / "tr" / "groundtruth.csv")
+    gapmap_here(capsys, "eval", out, "--truth", work / "tr" / "groundtruth.csv")
     m = json.loads((out / "metrics.json").read_text())
     assert m["components_aligned"] >= 2 and m["centre_error"]["mean"] < 10.0
 
 
-def test_shuffled_order_and_a_corrupt_frame(work, jit_dir):
+def test_shuffled_order_and_a_corrupt_frame(work, jit_cache_dir, capsys):
     # 30 frames in random order; by the truth 24 of them form one matchable group
-    gapmap("simulate", work / "sh", "--preset", "demo", "--frames", "30", "--shuffle", "--seed", "0")
+    simulate_survey(work / "sh", "demo", seed=0, n_frames=30, shuffle=True)
     images = work / "sh_images"
     shutil.copytree(work / "sh" / "images", images)
     victim = sorted(images.iterdir())[9]
     victim.write_bytes(victim.read_bytes()[:300])  # truncated PNG mid-survey
     out = work / "sh_run"
-    gapmap("run", images, "--out", out, "--quiet", jit_dir=jit_dir)
+    gapmap_here(capsys, "run", images, "--out", out, "--quiet", jit_dir=jit_cache_dir)
     rep = _report(out)
     assert [s["name"] for s in rep["skipped_frames"]] == [victim.name]
     assert rep["frames"] == 29
-    gapmap("eval", out, "--truth", work / "sh" / "groundtruth.csv")
+    gapmap_here(capsys, "eval", out, "--truth", work / "sh" / "groundtruth.csv")
     m = json.loads((out / "metrics.json").read_text())
     names, _, extra = read_trajectory(out / "trajectory.csv")
     largest = np.bincount(extra["component"].astype(int)).max()
@@ -166,19 +184,16 @@ def test_shuffled_order_and_a_corrupt_frame(work, jit_dir):
 
 
 def test_bad_input_gets_one_clear_line(work, tiny, tiny_run, capsys):
-    from gapmap._cli import main
-
     empty = work / "empty"
     empty.mkdir()
     notimg = work / "notes.txt"
     notimg.write_text("not an image")
-    in_subprocess = [
-        ("run", work / "missing", "--out", work / "o1"),
+    # A real process: exactly one line on stderr (no warning or traceback from the start-up either).
+    in_subprocess = [("run", work / "missing", "--out", work / "o1")]
+    in_process = [  # the same entry point, without paying a Python + JAX start-up per case
         ("run", tiny / "images", "--out", tiny_run),                       # non-empty output folder
         ("run", tiny / "images", "--out", tiny_run, "--resume", "--set", "search.subset_size=2"),
         ("eval", tiny_run, "--truth", work / "missing.csv"),
-    ]
-    in_process = [  # the same entry point, without paying a Python + JAX start-up per case
         ("run", empty, "--out", work / "o2"),
         ("run", notimg, "--out", work / "o3"),
         ("run", tiny / "images", "--out", work / "o4", "--set", "search.nope=1"),
@@ -192,11 +207,7 @@ def test_bad_input_gets_one_clear_line(work, tiny, tiny_run, capsys):
             p = gapmap(*args, check=False, timeout=120)
             rc, err = p.returncode, p.stderr
         else:
-            try:
-                rc = main([str(a) for a in args])
-            except SystemExit as e:  # argparse errors exit from inside parse_args
-                rc = e.code
-            err = capsys.readouterr().err
+            rc, _, err = gapmap_here(capsys, *args, check=False)
         lines = [ln for ln in err.strip().splitlines() if ln.strip()]
         assert rc == 2, (args, rc, err)
         assert len(lines) == 1 and lines[0].startswith("gapmap: "), (args, err)
@@ -206,9 +217,9 @@ def test_bad_input_gets_one_clear_line(work, tiny, tiny_run, capsys):
 
 
 @pytest.mark.skipif(not SPARUS_VIDEO.is_file(), reason="shared AUV video not present")
-def test_real_auv_video_maps_every_frame(work, jit_dir):
+def test_real_auv_video_maps_every_frame(work, jit_cache_dir, capsys):
     out = work / "sparus"
-    gapmap("run", SPARUS_VIDEO, "--out", out, "--quiet", jit_dir=jit_dir)
+    gapmap_here(capsys, "run", SPARUS_VIDEO, "--out", out, "--quiet", jit_dir=jit_cache_dir)
     rep = _report(out)
     names, params, extra = read_trajectory(out / "trajectory.csv")
     assert rep["frames"] == len(names) == 22 and rep["skipped_frames"] == []

@@ -128,6 +128,24 @@ def test_presets_have_their_jumps_and_stay_connected(name):
     assert poses[:, 0].max() / poses[:, 0].min() > 1.05
 
 
+def test_every_tiny_gap_closes_by_a_large_loop_overlap(tmp_path):
+    """For every seed the tiny survey's segments between jumps are joined by loops overlapping >= 40 %
+    (what the online method can close), and meta.json says one component; small frames: same geometry."""
+    for seed in range(6):
+        meta = simulate_survey(tmp_path / str(seed), "tiny", seed=seed, image_size=(128, 96), degrade=False)
+        assert meta["jumps"] == 2 and meta["components"] == 1, (seed, meta["jumps"], meta["components"])
+        t = read_table(tmp_path / str(seed) / "true_pairs.csv", ["i", "j", "kind", "overlap"])
+        strong = t["overlap"] >= 0.4
+        assert components(meta["frames"], np.stack([t["i"][strong], t["j"][strong]], 1)).max() == 0, seed
+        # Each jump is closable soon: a frame of the segment after it overlaps a frame before it by >= 40 %.
+        starts = [b for _, b in meta["jump_pairs"]] + [meta["frames"]]
+        for (a, b), end in zip(meta["jump_pairs"], starts[1:]):
+            back = strong & (t["j"] >= b) & (t["j"] < end) & (t["i"] <= a)
+            assert back.any(), (seed, a, b)
+        # Without the threshold a sliver would do: the 40 % links are not all the overlapping pairs.
+        assert strong.sum() < len(t["i"])
+
+
 def test_transects_never_overlap_each_other():
     p = PRESETS["transects"]
     poses, jumps = generate_poses(np.random.default_rng(0), p, p.frames, W, H)
@@ -165,6 +183,11 @@ def test_survey_files_and_counts(tiny_clean):
         geometry.relative(params[t["i"][k]], params[t["j"][k]]), W, H, 60)
     assert abs(float(frac) - t["overlap"][k]) < 0.05
     assert set(t["kind"].tolist()) <= {"consecutive", "loop"}
+    # meta's component count links only pairs that overlap enough to be matched, not slivers.
+    assert 0.2 <= meta["component_min_overlap"] <= 0.5
+    strong = t["overlap"] >= meta["component_min_overlap"]
+    links = np.stack([t["i"][strong], t["j"][strong]], 1).astype(int)
+    assert components(n, links).max() + 1 == meta["components"]
 
 
 def _warp_into(img_j, p_i, p_j):
@@ -250,19 +273,16 @@ def _cli(*args):
 
 
 def test_cli(tmp_path, capsys):
+    # One real process, as a user runs it; the error cases in-process through the same CLI front (a subprocess
+    # each would only re-import jax; test_cli_run.py checks a real process's stderr on bad input).
     r = _cli(tmp_path / "o", "--preset", "tiny", "--frames", "4", "--seed", "2")
     assert r.returncode == 0, r.stderr
     assert "wrote 4 frames" in r.stdout and (tmp_path / "o/groundtruth.csv").is_file()
     (tmp_path / "notimg.png").write_text("not an image")
-    for args, msg in [((tmp_path / "o", "--preset", "tiny", "--frames", "4"), "not empty"),
-                      ((tmp_path / "q", "--source", tmp_path / "notimg.png"), "not a readable image")]:
-        r = _cli(*args)
-        assert r.returncode == 2, (args, r.stderr)
-        lines = r.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("gapmap: ") and msg in lines[0], r.stderr
-    # The rest in-process through the same CLI front (a subprocess each would only re-import jax).
     from gapmap._cli import main
-    for args, msg in [((tmp_path / "p", "--source", tmp_path / "nope.png"), "not found"),
+    for args, msg in [((tmp_path / "o", "--preset", "tiny", "--frames", "4"), "not empty"),
+                      ((tmp_path / "q", "--source", tmp_path / "notimg.png"), "not a readable image"),
+                      ((tmp_path / "p", "--source", tmp_path / "nope.png"), "not found"),
                       ((tmp_path / "p", "--size", "big"), "512x384"),
                       ((tmp_path / "p", "--frames", "1"), "at least 2"),
                       ((tmp_path / "p", "--preset", "nope"), "invalid choice"),
@@ -271,9 +291,12 @@ def test_cli(tmp_path, capsys):
             rc = main(["simulate", *map(str, args)])
         except SystemExit as e:  # argparse errors exit through the parser
             rc = e.code
-        err = capsys.readouterr().err.strip().splitlines()
+        captured = capsys.readouterr()
+        err = captured.err.strip().splitlines()
         assert rc == 2 and len(err) == 1 and err[0].startswith("gapmap: ") and msg in err[0], (args, err)
-    assert not (tmp_path / "p").exists()
+        assert "Traceback" not in captured.err + captured.out
+    assert not (tmp_path / "p").exists() and not (tmp_path / "q").exists()
+    assert len(list((tmp_path / "o/images").iterdir())) == 4  # the refused run left the survey alone
 
 
 def _orb(path):

@@ -108,3 +108,14 @@ def test_generic_table_and_json(tmp_path):
         read_json(tmp_path / "bad.json")
     with pytest.raises(gapmap.InputError, match="not found"):
         read_json(tmp_path / "none.json")
+
+
+def test_negative_scale_is_written_as_the_same_matrix_with_positive_scale(tmp_path):
+    from gapmap.geometry import to_matrix
+    from gapmap.io import read_trajectory, write_trajectory
+
+    params = np.array([[1.0, 0.0, 0.0, 0.0], [-0.9, 0.3, 12.0, -4.0], [-1.1, -3.0, 1.0, 2.0]])
+    write_trajectory(tmp_path / "t.csv", ["a", "b", "c"], params)
+    _, back, _ = read_trajectory(tmp_path / "t.csv")
+    assert np.all(back[:, 0] > 0) and np.all(np.abs(back[:, 1]) <= np.pi)
+    np.testing.assert_allclose(np.asarray(to_matrix(back)), np.asarray(to_matrix(params)), atol=1e-12)

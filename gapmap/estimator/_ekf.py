@@ -118,7 +118,7 @@ def augment(state: FilterState, generic_mean, generic_std, growth: int = 2) -> F
     return _augment(state, xp.asarray(generic_mean, xp.float64), xp.asarray(generic_std, xp.float64))
 
 
-def _row_block(n: int, target: int = 32) -> int:
+def _row_block(n: int, target: int = 64) -> int:
     """The largest divisor of ``n`` not above ``target`` (static block height of the passes over S)."""
     return next(d for d in range(min(target, n), 0, -1) if n % d == 0)
 
@@ -136,8 +136,11 @@ def _fused_pass(S: jax.Array, A: jax.Array, u: jax.Array, FAt: jax.Array, count:
     """``(S - (S A) FAt, S u)`` in one read + one write of S, by blocks of rows, in place on a donated S.
 
     ``S (n, n)``, ``A (n, r)``, ``u (n,)``, ``FAt (r, n)``. Why blocked: ``S - (S @ A) @ FAt`` as written
-    materialises products and reads S twice; here each block of rows is read once, multiplied by the thin
-    ``[A | u]`` while in cache and written back corrected.
+    materialises products and reads S twice; here each block of rows (64: 2 MB at 1024 frames, the L2 size)
+    is read once, multiplied by the thin ``[A | u]`` while in cache and written back corrected. Measured
+    (benchmarks/bench_ekf.py, 2 loaded cores): about as fast as one big ``S @ A`` GEMM plus a blocked rank
+    update at full capacity (the small GEMMs are compute-bound, not memory-bound, here), and faster within a
+    capacity because only the rows in use are visited.
     """
     n = S.shape[0]
     r = A.shape[1]

@@ -121,6 +121,17 @@ def read_table(path: str | Path, required: Sequence[str] = ()) -> dict[str, np.n
     return {h: _column_array([r[k] for r in rows]) for k, h in enumerate(header)}
 
 
+def canonical_params(params: np.ndarray) -> np.ndarray:
+    """``(N, 4)`` with ``s > 0``: ``(s, theta)`` and ``(-s, theta + pi)`` are the same similarity matrix (an
+    unconstrained filter can land on either); INTERFACE.md files always carry the positive scale."""
+    p = np.array(params, np.float64).reshape(-1, 4)
+    neg = p[:, 0] < 0
+    p[neg, 0] = -p[neg, 0]
+    p[neg, 1] = p[neg, 1] + np.pi
+    p[:, 1] = p[:, 1] + 2.0 * np.pi * np.floor((np.pi - p[:, 1]) / (2.0 * np.pi))  # (-pi, pi]
+    return p
+
+
 def write_trajectory(path: str | Path, names: Sequence[str], params: np.ndarray,
                      extra: Mapping[str, Sequence[Any] | np.ndarray] | None = None) -> None:
     """Write ``trajectory.csv`` / ``groundtruth.csv`` (INTERFACE.md): ``frame, filename, s, theta, tx, ty``
@@ -128,7 +139,7 @@ def write_trajectory(path: str | Path, names: Sequence[str], params: np.ndarray,
 
     ``names (N,)`` frame file names; ``params (N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic).
     """
-    params = np.asarray(params, np.float64).reshape(-1, 4)
+    params = canonical_params(params)
     names = [str(n) for n in names]
     if len(names) != len(params):
         raise ValueError(f"{len(names)} names for {len(params)} parameter rows")

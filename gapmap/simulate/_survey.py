@@ -21,6 +21,10 @@ from ._texture import procedural_seabed
 from ._trajectory import PRESETS, generate_poses, pick_frames, pose_matrices
 
 OUTPUT_FILES = ("groundtruth.csv", "true_pairs.csv", "meta.json", "overview.png")
+# meta.json's ``components``: frames linked by pairs overlapping at least this fraction of frame j's area. A
+# sliver of overlap does not join a survey: a feature matcher needs a real shared area (at 30 % the
+# 256x192-processed frames still give dozens of MSAC inliers; below ~20 % registration is unreliable).
+COMPONENT_MIN_OVERLAP = 0.3
 
 
 def _check_out_dir(out: Path, force: bool) -> None:
@@ -156,7 +160,8 @@ def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n
     Meta counts: ``frames``, ``jumps`` (cuts made >= ``jump_diagonals`` apart; for ``transects`` the
     cut between transects), ``blurred``, ``low_texture``, ``non_overlapping_consecutive_pairs`` (exact, by
     polygon clipping, in the written order: after ``shuffle`` nearly every pair), ``overlapping_pairs``,
-    ``components`` (of the true overlap graph); lists ``jump_pairs``, ``blurred_frames``,
+    ``components`` (of the true overlap graph, pairs overlapping >= ``component_min_overlap`` = 0.3 of frame j's
+    area: what a matcher can link, not slivers); lists ``jump_pairs``, ``blurred_frames``,
     ``low_texture_frames``, ``non_overlapping_pairs`` use written frame indices.
     Errors: unknown preset / bad size / fewer than 2 frames -> `ConfigError`; a non-empty ``out_dir``
     without ``force`` or an unreadable ``source`` -> `InputError` (nothing is written).
@@ -259,7 +264,7 @@ def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n
         "overlap": areas / frame_area[pairs[:, 1]] if len(pairs) else np.zeros(0),
         "intersection_px": areas,
     })
-    comp = components(n, pairs)
+    comp = components(n, pairs[areas >= COMPONENT_MIN_OVERLAP * frame_area[pairs[:, 1]]] if len(pairs) else pairs)
     inv = np.argsort(order)  # survey index -> written index
     meta = {
         "preset": preset, "description": p.description, "seed": int(seed), "shuffle": bool(shuffle),
@@ -274,6 +279,7 @@ def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n
         "non_overlapping_consecutive_pairs": len(non_overlap),
         "overlapping_pairs": int(len(pairs)),
         "components": int(comp.max() + 1),
+        "component_min_overlap": COMPONENT_MIN_OVERLAP,
         "jump_pairs": [[int(inv[k - 1]), int(inv[k])] for k in jumps],
         "blurred_frames": sorted(int(inv[k]) for k in blurred),
         "low_texture_frames": sorted(int(inv[k]) for k in low),

@@ -12,7 +12,8 @@ import dataclasses
 
 import numpy as np
 
-from ._overlap import components, footprints, intersection_area, overlapping_pairs, similarity_params
+from ._overlap import (components, footprints, intersection_area, overlapping_pairs, polygon_area,
+                       similarity_params)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -33,10 +34,15 @@ class Preset:
     heading_noise_deg: float = 3.0
     altitude_std: float = 0.08     # log-scale spread of the altitude between tracks
     description: str = ""
+    cut_tracks: tuple[int, ...] = ()  # the track of each cut (one per jump); () = spread over the tracks used
+    min_loop_overlap: float = 0.0  # redraw until the footprint pairs overlapping >= this fraction connect all
 
 
 PRESETS: dict[str, Preset] = {
-    "tiny": Preset(36, 2, 1, 1, 0.3, 0.5, 20, description="fast test/demo survey: 3 tracks, 2 jumps"),
+    # Track 0 complete; one jump in track 1 (track 0 covers both sides: closable at once) and one in track 2
+    # (inside the part track 1 covers); rows overlap 50 %, so every gap closes by loops of >= 40 % overlap.
+    "tiny": Preset(36, 2, 1, 1, 0.3, 0.5, 16, cut_tracks=(1, 2), min_loop_overlap=0.4,
+                   description="fast test/demo survey: 3 tracks, 2 jumps, each closable by a loop at once"),
     "demo": Preset(100, 3, 2, 1, 0.3, 0.5, 24, description="~100 frames, gaps the online method can close"),
     "dense": Preset(245, 6, 3, 2, 0.18, 0.4, 40, 4, description="paper Dataset 1: dense, 6 large jumps"),
     "large": Preset(1011, 4, 8, 4, 0.3, 0.6, 70, 4, description="paper Dataset 2: 1011 frames, 4 jumps"),
@@ -141,9 +147,20 @@ def generate_poses(rng: np.random.Generator, p: Preset, n_frames: int, width: in
     for _ in range(12):  # rarely needs more than two; a survey too short to reconnect keeps the last draw
         poses, jumps = _cut_lawnmower(rng, p, n_frames, width, height, jump_diagonals)
         quads = footprints(similarity_params(pose_matrices(poses, width, height)), width, height)
-        if components(len(poses), overlapping_pairs(quads)[0]).max() == 0:
+        if overlap_components(quads, p.min_loop_overlap).max() == 0:
             break
     return poses, jumps
+
+
+def overlap_components(quads: np.ndarray, min_overlap: float = 0.0) -> np.ndarray:
+    """``(N,)`` component labels of the footprints ``quads (N, 4, 2)`` linked by pairs ``i < j`` whose
+    intersection covers more than 0 and at least ``min_overlap`` of frame j's area (true_pairs.csv's
+    ``overlap``)."""
+    pairs, areas = overlapping_pairs(quads)
+    if len(pairs) and min_overlap > 0:
+        frame_area = np.array([polygon_area(q) for q in quads])
+        pairs = pairs[areas >= min_overlap * frame_area[pairs[:, 1]]]
+    return components(len(quads), pairs)
 
 
 def _cut_lawnmower(rng: np.random.Generator, p: Preset, n_frames: int, width: int, height: int,
@@ -167,7 +184,7 @@ def _cut_lawnmower(rng: np.random.Generator, p: Preset, n_frames: int, width: in
             starts[int(t)] = k
     plan: set[int] = set()
     for m in range(p.jumps):
-        t = min(int((m + 0.5) * used / max(p.jumps, 1)), used - 1)
+        t = p.cut_tracks[m] if p.cut_tracks else min(int((m + 0.5) * used / max(p.jumps, 1)), used - 1)
         if t not in starts:
             continue
         hi = max(3, p.track_frames - need - 3)
