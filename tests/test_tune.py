@@ -1,5 +1,6 @@
 """Noise tuning: the replay reproduces the online run, its gradients match finite differences, tuning lowers
-the objective, and the CLI works end to end. One small simulated survey (16 frames, 320x240) for all."""
+the objective, and the CLI works end to end. One small simulated survey (24 frames, 320x240), mapped once, for
+all; the correction-free replay log and its compiled loss are shared too."""
 
 from __future__ import annotations
 
@@ -13,6 +14,7 @@ import pytest
 
 import gapmap
 from gapmap._cli import main as cli
+from gapmap._cache import MatchCache
 from gapmap._mapper import OnlineMapper
 from gapmap.io import open_frames
 from gapmap.simulate import simulate_survey
@@ -20,32 +22,42 @@ from gapmap.tuning import (NoiseParams, align_truth, build_log, evaluate_many, m
                            parse_tunable, replay, replay_fn, trajectory_loss, tune)
 
 
+# The tiny preset's first jump is at frame 22, inside a row the first row covers: the loop that closes it gives a
+# correction before the end; two frames after it are enough.
+N_FRAMES = 24
+
+
 @pytest.fixture(scope="module")
 def survey(tmp_path_factory):
     """A mapped survey with an intermediate correction: events, per-frame online estimates, truth."""
     cfg = gapmap.load_config()
-    for seed in (1, 2, 3, 4):  # the first seed whose run has a correction before the end (front-end dependent)
-        d = tmp_path_factory.mktemp("tune") / "survey"
-        simulate_survey(d, "tiny", seed=seed, n_frames=16, image_size=(320, 240))
-        m = OnlineMapper(cfg)
-        online = []
-        for fr in open_frames(str(d / "images")):
-            m.add_frame(fr.image, fr.name)
-            online.append(m.trajectory()[-1])  # what the online map shows for the newest frame
-        before_final = m.trajectory()
-        m.finish()
-        if any(e["type"] == "correction" and not e["final"] for e in m.events):
-            break
+    d = tmp_path_factory.mktemp("tune") / "survey"
+    simulate_survey(d, "tiny", seed=1, n_frames=N_FRAMES, image_size=(320, 240))
+    cache = d.parent / "cache"  # the CLI test maps the same frames again: features and pairs come from here
+    m = OnlineMapper(cfg, cache=MatchCache(cache))
+    online = []
+    for fr in open_frames(str(d / "images")):
+        m.add_frame(fr.image, fr.name)
+        online.append(m.trajectory()[-1])  # what the online map shows for the newest frame
+    before_final = m.trajectory()
+    m.finish()
     truth = pd.read_csv(d / "groundtruth.csv")[["s", "theta", "tx", "ty"]].to_numpy()
-    return dict(dir=d, cfg=cfg, events=m.events, size=m.image_size, online=np.array(online),
+    return dict(dir=d, cache=cache, cfg=cfg, events=m.events, size=m.image_size, online=np.array(online),
                 before_final=before_final, final=m.trajectory(), truth=truth)
+
+
+@pytest.fixture(scope="module")
+def no_corrections(survey):
+    """The replay log without the corrections (their forward path is checked by the replay test; compiling the
+    LM's implicit adjoint as well takes minutes on the shared test machine): the scans and the square-root
+    updates, which every gradient goes through."""
+    events = [e for e in survey["events"] if e["type"] != "correction"]
+    return build_log(events, *survey["size"], survey["cfg"])
 
 
 def test_replay_reproduces_online_run(survey):
     kinds = [(e["type"], e.get("final")) for e in survey["events"] if e["type"] == "correction"]
-    assert ("correction", True) in kinds
-    if ("correction", False) not in kinds:
-        pytest.skip("no seed gave a correction before the end with this front-end")
+    assert ("correction", True) in kinds and ("correction", False) in kinds  # the jump's loop closed online
     log = build_log(survey["events"], *survey["size"], survey["cfg"])
     p0 = NoiseParams.from_config(survey["cfg"])
     r = replay(p0, log)
@@ -66,20 +78,21 @@ def eqx_replace(p, **kw):
     return dataclasses.replace(p, **kw)
 
 
-def test_gradients_match_finite_differences(survey):
-    # Without the corrections (their forward path is checked above; compiling the LM's implicit adjoint as well
-    # takes minutes on the shared test machine): the scans and the square-root updates.
-    events = [e for e in survey["events"] if e["type"] != "correction"]
-    log = build_log(events, *survey["size"], survey["cfg"])
+def test_gradients_match_finite_differences(survey, no_corrections):
+    log = no_corrections
     truth = align_truth(survey["truth"])
 
-    def loss_from(r):  # the likelihood and the online trajectory error
+    def loss(p):  # the likelihood and the online trajectory error
+        r = replay_fn(p, log)
         return nll_loss(r) + 1e-4 * trajectory_loss(r, log, truth, "online")
 
     p0 = NoiseParams.from_config(survey["cfg"])
     p0 = eqx_replace(p0, log_obs_scale=jnp.array([0.1, -0.2, 0.3, 0.0]))  # away from any symmetric point
-    g = jax.jit(jax.grad(lambda p: loss_from(replay_fn(p, log))))(p0)
-    f = jax.jit(lambda p: loss_from(replay_fn(p, log)))
+    # One compiled program gives the gradient and, at the shifted points, the values for the differences.
+    value_and_grad = jax.jit(jax.value_and_grad(loss))
+    f = lambda p: float(value_and_grad(p)[0])  # noqa: E731
+    v0, g = value_and_grad(p0)
+    assert np.isfinite(float(v0))
     # h = 1e-3 (log units): the diffuse generic prior (std 1e4 px) costs the filter about 6 digits, so smaller
     # steps are round-off bound; central differences at 1e-3 are accurate to about 1e-6 times the 3rd derivative.
     h = 1e-3
@@ -87,15 +100,14 @@ def test_gradients_match_finite_differences(survey):
     for name, idx in checks:
         base = getattr(p0, name)
         e = jnp.ones_like(base) if idx is None else jnp.zeros_like(base).at[idx].set(1.0)
-        fd = (float(f(eqx_replace(p0, **{name: base + h * e})))
-              - float(f(eqx_replace(p0, **{name: base - h * e})))) / (2 * h)
+        fd = (f(eqx_replace(p0, **{name: base + h * e})) - f(eqx_replace(p0, **{name: base - h * e}))) / (2 * h)
         ad = float(getattr(g, name) if idx is None else getattr(g, name)[idx])
         assert abs(fd) > 1e-4, (name, idx, fd)  # the direction matters, so the check can fail
         assert ad == pytest.approx(fd, rel=3e-3, abs=1e-4), (name, idx)
 
 
-def test_tuning_lowers_objective_and_vmap(survey):
-    log = build_log(survey["events"], *survey["size"], survey["cfg"], final_correction=False)
+def test_tuning_lowers_objective_and_vmap(survey, no_corrections):
+    log = no_corrections
     f = make_objective(log, "truth", truth=survey["truth"])
     p0 = NoiseParams.from_config(survey["cfg"])
     res = tune(f, p0, parse_tunable("pixel_noise,virtual_std"), steps=8, learning_rate=0.25, max_log_change=3.0)
@@ -116,7 +128,10 @@ def test_tuning_lowers_objective_and_vmap(survey):
 def test_tune_cli(survey, tmp_path, capsys):
     d = survey["dir"]
     out = tmp_path / "tuned"
-    rc = cli(["tune", str(d / "images"), "--out", str(out), "--objective", "nll", "--steps", "3", "--quiet"])
+    # The first 16 frames (one straight track: loops to the frame before last, no gap): the likelihood objective
+    # without a correction to differentiate through; the fixture's match cache spares the front-end.
+    rc = cli(["tune", str(d / "images"), "--out", str(out), "--objective", "nll", "--steps", "3", "--quiet",
+              "--end", "16", "--cache-dir", str(survey["cache"])])
     assert rc == 0
     summary = json.loads((out / "tune.json").read_text())
     assert summary["objective"] == "nll" and len(summary["history"]) == 4

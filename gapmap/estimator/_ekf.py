@@ -46,6 +46,9 @@ from .. import geometry
 from .._errors import GapmapError
 
 
+_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])  # geometry.identity() in numpy (jnp.asarray compiles a "stage")
+
+
 class FilterState(eqx.Module):
     """EKF state: ``mean (C, 4)``, ``sqrt_cov (4C, 4C)`` with ``P = S S^T``, ``count ()`` int frames in use."""
 
@@ -64,7 +67,7 @@ def init_filter(capacity: int = 64) -> FilterState:
     if capacity < 1:
         raise GapmapError(f"filter capacity must be at least 1, got {capacity}")
     mean = np.zeros((capacity, 4))
-    mean[0] = np.asarray(geometry.identity())
+    mean[0] = _IDENTITY
     return FilterState(jax.device_put(mean), jax.device_put(np.zeros((4 * capacity, 4 * capacity))),
                        jax.device_put(np.int32(1)))
 
@@ -157,6 +160,11 @@ def _fused_pass(S: jax.Array, A: jax.Array, u: jax.Array, FAt: jax.Array, count:
     return lax.fori_loop(0, _n_blocks(count, bs, n // bs, dynamic), body, (S, jnp.zeros(n, S.dtype)))
 
 
+def _fused_branch(S, At, u, FAt, count, w: int):
+    """`_fused_pass` with the first ``w`` rows of ``A^T``/``F A^T`` (the rest, masked rows, are zero)."""
+    return _fused_pass(S, At[:w].T, u, FAt[:w], count, True)
+
+
 def update(state: FilterState, i, j, z, R, mask, iterations: int = 2) -> FilterState:
     """One stacked update with K relative observations ``z_k = relative(x_i[k], x_j[k]) + v_k``.
 
@@ -192,6 +200,9 @@ def _update_kernel(state: FilterState, i, j, z, R, mask, iterations: int, dynami
     S, x0 = state.sqrt_cov, state.mean
     C4 = S.shape[0]
     K = z.shape[0]
+    # Active rows first (the update does not depend on the order): the pass below then skips masked ones.
+    order = jnp.argsort(~mask, stable=True)
+    i, j, z, R, mask = i[order], j[order], z[order], R[order], mask[order]
     m = mask[:, None, None]
     R = jnp.where(m, R, jnp.eye(4, dtype=x0.dtype))  # masked rows: a harmless unit noise, zero H and innovation
     Lr = (jnp.eye(K, dtype=x0.dtype)[:, None, :, None] * jnp.linalg.cholesky(R)[:, :, None, :]).reshape(4 * K, 4 * K)
@@ -216,7 +227,13 @@ def _update_kernel(state: FilterState, i, j, z, R, mask, iterations: int, dynami
     # F A^T = L^-T (L + Lr)^-1 A^T, by two triangular solves on the thin (4K, 4C) block.
     FAt = jax.scipy.linalg.solve_triangular(L, jax.scipy.linalg.solve_triangular(L + Lr, At, lower=True),
                                             lower=True, trans="T")
-    S_new, dx = _fused_pass(S, At.T, u, FAt, state.count, dynamic)
+    if dynamic:  # one compiled program, a branch per width: masked rows cost no pass work (a rank-4 not 4K)
+        widths = sorted({min(1 << p, K) for p in range(K.bit_length() + 1)})
+        branch = jnp.searchsorted(jnp.asarray(widths), jnp.maximum(jnp.sum(mask), 1))
+        S_new, dx = lax.switch(branch, [partial(_fused_branch, w=4 * w) for w in widths],
+                               S, At, u, FAt, state.count)
+    else:
+        S_new, dx = _fused_pass(S, At.T, u, FAt, state.count, dynamic)
     x = x0 + dx.reshape(x0.shape)
     return FilterState(x.at[:, 1].set(geometry.wrap_angle(x[:, 1])), S_new, state.count)
 
@@ -235,7 +252,7 @@ def virtual_update(state: FilterState, i, j, virtual_std, iterations: int = 2, r
     rows = max(int(rows), 1)
     xp = np if _is_concrete(virtual_std) else jnp  # a traced std when tuning the noise by gradient
     R = xp.concatenate([xp.diag(xp.asarray(virtual_std, xp.float64) ** 2)[None], xp.tile(xp.eye(4), (rows - 1, 1, 1))])
-    z = np.tile(np.asarray(geometry.identity()), (rows, 1))
+    z = np.tile(_IDENTITY, (rows, 1))
     ii, jj = np.zeros(rows, np.int32), np.zeros(rows, np.int32)
     ii[0], jj[0] = int(i), int(j)
     return update(state, ii, jj, z, R, np.arange(rows) == 0, iterations)

@@ -144,6 +144,7 @@ class ReplayLog(eqx.Module):
     pixel_noise0: float = eqx.field(static=True)
     corner_noise: float = eqx.field(static=True)
     lm: tuple[int, float, float] = eqx.field(static=True)
+    iterations: int = eqx.field(static=True, default=1)  # the recording's filter.iterations
 
 
 def _rows(ev: dict) -> list[dict]:
@@ -285,7 +286,8 @@ def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *,
     cc = cfg["correction"]
     return ReplayLog(tuple(segments), tuple(corrections), jnp.asarray(np.maximum(last_event, 0)), n_frames, C,
                      float(width), float(height), float(cfg["matching"]["pixel_noise_std_proc_px"]),
-                     float(cc["corner_noise_px"]), (int(cc["max_steps"]), float(cc["rtol"]), float(cc["atol"])))
+                     float(cc["corner_noise_px"]), (int(cc["max_steps"]), float(cc["rtol"]), float(cc["atol"])),
+                     int(cfg["filter"].get("iterations", 1)))
 
 
 # ------------------------------------------------------------------------------------------- the replay
@@ -347,7 +349,7 @@ def _scan_segment(p: NoiseParams, log: ReplayLog, state, seg: Segment):
         state = estimator.FilterState(jnp.where(recentre, moved, state.mean), state.sqrt_cov, state.count)
         R = _observation_noise(p, cov, virtual, log.pixel_noise0)
         nll, dims = _innovation_nll(state, i, j, z, R, mask, in_nll)
-        state = estimator.update(state, i, j, z, R, mask)
+        state = estimator.update(state, i, j, z, R, mask, iterations=log.iterations)
         newest = state.mean[jnp.maximum(state.count - 1, 0)]
         return state, (newest, nll, dims)
 
