@@ -3,7 +3,7 @@ from cached matching, so a trial costs estimator time only.
 
 "Removing a consecutive link" (paper Sec. 5.3: "we removed the correspondences of ... overlapping
 time-consecutive image pairs") = the mapper's match of that pair fails (it adds a virtual link), and AGA loses
-that pair. The mapper has no option for it yet, so `ForbidPairs` wraps its front-end (`OnlineMapper.frontend`).
+that pair (`OnlineMapper(forbid_pairs=...)`; `PairSet.without` for AGA).
 """
 
 from __future__ import annotations
@@ -19,24 +19,7 @@ from _common import errors_vs_truth, log  # noqa: F401
 from gapmap._mapper import OnlineMapper
 from gapmap._offline import global_alignment, load_correspondences
 from gapmap.estimator import symmetric_transfer_error
-from gapmap.features._types import failed_pair
 from gapmap.io import open_frames, read_pairs, read_trajectory
-
-
-class ForbidPairs:
-    """A `CachedFrontEnd` whose matches of the frame-name pairs in ``forbid`` fail (both orders)."""
-
-    def __init__(self, inner, forbid: set[tuple[str, str]]):
-        self._inner = inner
-        self._forbid = forbid | {(b, a) for a, b in forbid}
-
-    def match(self, a, b):
-        if (a.name, b.name) in self._forbid:
-            return failed_pair("link removed by the experiment")
-        return self._inner.match(a, b)
-
-    def __getattr__(self, name):
-        return getattr(self._inner, name)
 
 
 class Survey:
@@ -82,8 +65,9 @@ class Survey:
         """The online mapper over the frames (in ``order``), with the ``forbid`` pairs failing:
         ``(params in survey order, components, report, runtime_s)``; the mosaic frame is the first frame fed."""
         order = np.arange(self.n) if order is None else np.asarray(order)
-        m = OnlineMapper(cfg, cache=cache)
-        m.frontend = ForbidPairs(m.frontend, {(self.names[a], self.names[b]) for a, b in forbid})
+        pos = np.empty(self.n, np.int64)  # survey index -> the mapper's frame index (feeding order)
+        pos[order] = np.arange(len(order))
+        m = OnlineMapper(cfg, cache=cache, forbid_pairs={(int(pos[a]), int(pos[b])) for a, b in forbid})
         t = time.perf_counter()
         for k in order:
             name, img = self.frames[int(k)]

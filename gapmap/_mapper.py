@@ -81,6 +81,7 @@ from ._config import Config
 from ._errors import ConfigError, InputError
 from . import estimator as est
 from .features import DescriptorBank
+from .features._types import failed_pair
 
 try:
     from .estimator import correct_trajectory
@@ -304,9 +305,13 @@ class OnlineMapper:
     """The paper's online mapper. ``cache``: a `MatchCache` (or a directory) for front-end results.
 
     ``seed`` seeds MSAC per pair (deterministic: reruns and resumes give the same result).
+    ``forbid_pairs``: frame-index pairs ``(i, j)`` (either order, indices in the order frames are fed) whose
+    match attempts fail without being tried, as if the images did not match (the paper's Table 2 removes
+    consecutive links this way); a forbidden consecutive pair gets a virtual link like any failure.
     """
 
-    def __init__(self, cfg: Config, cache: MatchCache | str | None = None, seed: int = 0):
+    def __init__(self, cfg: Config, cache: MatchCache | str | None = None, seed: int = 0,
+                 forbid_pairs=()):
         if cache is not None and not isinstance(cache, MatchCache):
             cache = MatchCache(cache)
         self.cfg = cfg
@@ -333,6 +338,8 @@ class OnlineMapper:
             raise ConfigError(f"filter.iterations must be at least 1, got {f['iterations']!r}")
         self.frontend = CachedFrontEnd(cfg, cache, seed=seed)
         self.seed = int(seed)
+        self.forbid_pairs: frozenset[tuple[int, int]] = frozenset(
+            (min(int(a), int(b)), max(int(a), int(b))) for a, b in forbid_pairs)
         self._capacity0 = max(int(f["initial_capacity"]), 2)
         self._reset()
 
@@ -398,7 +405,7 @@ class OnlineMapper:
 
         # steps 4-8: match against the previous frame
         t = time.perf_counter()
-        res = self.frontend.match(self.frames[k - 1], ff)
+        res = self._match(k - 1, k, ff)
         tm["match_consecutive"] = time.perf_counter() - t
         obs: list[tuple[int, int, object, str]] = []
         if res.success:
@@ -434,7 +441,7 @@ class OnlineMapper:
             tm["search"] = time.perf_counter() - t
             t = time.perf_counter()
             for c in chosen:
-                r = self.frontend.match(self.frames[c], ff)
+                r = self._match(c, k, ff)
                 n_att += 1
                 if r.success:
                     self._record_match(c, k, "loop", r)
@@ -463,6 +470,12 @@ class OnlineMapper:
         self._append(ff)
         report = FrameReport(k, name, consecutive, overlap, n_cand, n_att, n_loop, self.flag, corrected, 0.0, tm)
         return self._finish_frame(report, t_start, c0)
+
+    def _match(self, i: int, k: int, ff: FrameFeatures):
+        """The front-end's match of frame ``i`` (mapped) with the new frame ``k`` (``ff``): ``params = iHk``."""
+        if (min(i, k), max(i, k)) in self.forbid_pairs:
+            return failed_pair("pair forbidden (forbid_pairs)")
+        return self.frontend.match(self.frames[i], ff)
 
     def _append(self, ff: FrameFeatures) -> None:
         self.frames.append(ff)
@@ -689,6 +702,12 @@ class OnlineMapper:
         """``(4N, 4N)`` joint covariance, frame-major."""
         return np.asarray(est.covariance(self.state)) if self.n else np.zeros((0, 0))
 
+    def isolated_frames(self) -> np.ndarray:
+        """``(I,)`` frames without any real link (frame 0 too when nothing matched it), in increasing order."""
+        if self.n < 2:
+            return np.zeros(0, np.int64)
+        return np.flatnonzero(np.asarray(self._degree[: self.n]) == 0).astype(np.int64)
+
     def components(self) -> np.ndarray:
         """``(N,)`` connected-component id of every frame through real links (frame 0's is 0)."""
         return self.graph.components(self.n) if self.n else np.zeros(0, np.int64)
@@ -702,6 +721,9 @@ class OnlineMapper:
             "frames": self.n,
             **self.counts,
             "virtual_links_open": self.graph.n_virtual,
+            # frames no real link reaches (blurred, textureless): placed by their virtual links alone, they are
+            # components of their own; their virtual links stay open (never counted as removed)
+            "isolated_frames": self.isolated_frames().tolist(),
             "runtime_s": float(sum(self.latencies) + getattr(self, "_finish_time", 0.0)),
             "stage_timings_s": {s: float(v) for s, v in self.timings.items()},
             "latency_ms": percentiles_ms(self.latencies),

@@ -164,3 +164,58 @@ def test_held_frame_block_of_the_corrected_factor():
     np.testing.assert_allclose(Sh @ Sh.T, _hold_cov(S @ S.T, held, marg), atol=1e-12)
     S[0, 12] = 1.0  # a held frame's column in use: refused (the block would add cross terms)
     assert _hold_sqrt(S, held, marg) is None
+
+
+def test_forbidden_pairs_fail_without_being_tried(survey, mapped):
+    frames, _ = survey
+    full, _, cache = mapped
+    loop = next((p.i, p.j) for p in full.pairs if p.kind == "loop" and p.status == "matched")
+    forbid = {(5, 4), loop[::-1]}  # either order
+    m = OnlineMapper(gapmap.load_config(), cache=cache, forbid_pairs=forbid)
+    for f in frames:
+        m.add_frame(f.image, f.name)
+    m.finish()
+    rows = {(p.i, p.j, p.kind): p for p in m.pairs}
+    assert rows[(4, 5, "consecutive")].status == "failed" and (4, 5, "virtual") in rows
+    assert rows[(*loop, "loop")].status == "failed"
+    assert all(p.status == "failed" for p in m.pairs if {p.i, p.j} in ({4, 5}, set(loop)))
+    assert m.report()["virtual_links_added"] == full.report()["virtual_links_added"] + 1
+    assert (4, 5) not in {tuple(sorted(ij)) for ij in m.graph.real_links}
+
+
+def test_trajectory_scale_is_always_positive(mapped):
+    from gapmap._commands.eval import _matrix
+    from gapmap.estimator import FilterState
+
+    m0, _, _ = mapped
+    m = OnlineMapper(gapmap.load_config())
+    m.load_state_dict(m0.state_dict())
+    mean = np.array(m.state.mean)
+    mean[2] = [-mean[2, 0], mean[2, 1] - np.pi, mean[2, 2], mean[2, 3]]  # the same similarity, s < 0
+    m.state = FilterState(mean, m.state.sqrt_cov, m.state.count)
+    t = m.trajectory()
+    assert np.all(t[:, 0] > 0) and np.all(np.abs(t[:, 1]) <= np.pi)
+    np.testing.assert_allclose(_matrix(t), _matrix(m0.trajectory()), atol=1e-9)
+    np.testing.assert_allclose(m.std(), m0.std(), atol=1e-12)
+
+
+def test_isolated_frames_are_reported_and_keep_their_virtual_links(survey, mapped):
+    frames, _ = survey
+    full, _, cache = mapped
+    base = full.report()["isolated_frames"]  # frames the simulator ruined (blur, no texture)
+    k = next(f for f in range(2, len(frames) - 2) if not {f - 1, f, f + 1} & set(base))
+    forbid = {(k, j) for j in range(len(frames)) if j != k}  # nothing matches frame k
+    m = OnlineMapper(gapmap.load_config(), cache=cache, forbid_pairs=forbid)
+    for f in frames:
+        m.add_frame(f.image, f.name)
+    m.finish()
+    rep = m.report()
+    isolated = sorted([*base, k])
+    assert rep["isolated_frames"] == isolated
+    # the virtual links that touch an isolated frame stay (they alone place it); every other one was removed
+    open_ = sorted(m.graph.virtual_links)
+    assert (k - 1, k) in open_ and (k, k + 1) in open_
+    assert all(set(v) & set(isolated) for v in open_)
+    assert rep["virtual_links_removed"] == rep["virtual_links_added"] - len(open_)
+    comps = m.components()
+    assert comps[k] > 0 and np.sum(comps == comps[k]) == 1  # a component of its own

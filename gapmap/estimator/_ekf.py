@@ -18,7 +18,9 @@ tests/test_ekf.py): with ``A = S^T H^T (4C, 4K)``, ``Sigma = A^T A + R = L L^T``
 observation, and ``Sigma``, ``L`` and ``F A^T = L^-T (L + Lr)^-1 A^T`` need only that thin block. The one
 pass over the dense factor then does, per block of rows ``S_b``: ``[S_b A | S_b u] = S_b [A | u]`` and
 ``S_b <- S_b - (S_b A) (F A^T)`` (one read + one write of S, in place in the donated buffer), with
-``u = A Sigma^-1 y`` giving the mean increment. Derivation of the factor update: with ``X = L + Lr`` and
+``u = A Sigma^-1 y`` giving the mean increment (`_fused_pass`). On the shared 2-core machine the small
+per-block GEMMs are compute-bound, and ``S [A | u]`` as one big GEMM followed by the blocked correction
+(`_two_pass`, one more read) measured as fast or faster, so that is the default (``_PASS_KIND``). Derivation of the factor update: with ``X = L + Lr`` and
 ``F = L^-T X^-1``, ``T = I - A F A^T`` gives ``T T^T = I - A Sigma^-1 A^T`` because
 ``X X^T = L X^T + X L^T - A^T A`` (expand with ``A^T A = L L^T - Lr Lr^T``), so ``S' S'^T`` is the EKF
 covariance ``P - P H^T Sigma^-1 H P``. Rows ``>= 4 count`` are zero and stay zero, so the pass stops there.
@@ -160,9 +162,23 @@ def _fused_pass(S: jax.Array, A: jax.Array, u: jax.Array, FAt: jax.Array, count:
     return lax.fori_loop(0, _n_blocks(count, bs, n // bs, dynamic), body, (S, jnp.zeros(n, S.dtype)))
 
 
-def _fused_branch(S, At, u, FAt, count, w: int):
-    """`_fused_pass` with the first ``w`` rows of ``A^T``/``F A^T`` (the rest, masked rows, are zero)."""
-    return _fused_pass(S, At[:w].T, u, FAt[:w], count, True)
+def _two_pass(S: jax.Array, A: jax.Array, u: jax.Array, FAt: jax.Array, count: jax.Array, dynamic: bool):
+    """Same result as `_fused_pass`: ``S [A | u]`` as one big (multi-threaded) GEMM, then the blocked
+    in-place correction of the rows in use (one more read of S)."""
+    n, r = A.shape
+    SAu = S @ jnp.concatenate([A, u[:, None]], 1)
+    bs = _row_block(n, 128)
+
+    def body(b, S):
+        rows = lax.dynamic_slice_in_dim(S, b * bs, bs, 0)
+        return lax.dynamic_update_slice_in_dim(S, rows - lax.dynamic_slice_in_dim(SAu[:, :r], b * bs, bs, 0) @ FAt,
+                                               b * bs, 0)
+
+    return lax.fori_loop(0, _n_blocks(count, bs, n // bs, dynamic), body, S), SAu[:, r]
+
+
+_PASS = {"fused": _fused_pass, "two": _two_pass}
+_PASS_KIND = "two"  # measured (bench_ekf.py, 2 loaded cores): the big GEMM beat the fused small ones
 
 
 def update(state: FilterState, i, j, z, R, mask, iterations: int = 2) -> FilterState:
@@ -178,8 +194,8 @@ def update(state: FilterState, i, j, z, R, mask, iterations: int = 2) -> FilterS
     to the OTHER frame's angle has a lever arm of that frame's distance from the origin, and a plain EKF update
     then moves the old frame's angle and inflates the new frame's covariance (recentring the new frame at
     ``x_{k-1} (+) z`` before the update removes that, and then 1 iteration suffices). Extra iterations are
-    cheap: the relinearisation points (frames i, j only) come from the 8K gathered rows of S; there is one
-    pass over S whatever ``iterations`` is.
+    cheap: the relinearisation points (frames i, j only) come from the 8K gathered rows of S; the passes over
+    S are the same whatever ``iterations`` is.
 
     Inputs are normalised (int32 / float64 / bool arrays, in numpy when concrete: no eager jax op) before the
     jit-compiled kernel, so lists, numpy and jax arrays share one compilation per ``(capacity, K, iterations)``.
@@ -200,9 +216,6 @@ def _update_kernel(state: FilterState, i, j, z, R, mask, iterations: int, dynami
     S, x0 = state.sqrt_cov, state.mean
     C4 = S.shape[0]
     K = z.shape[0]
-    # Active rows first (the update does not depend on the order): the pass below then skips masked ones.
-    order = jnp.argsort(~mask, stable=True)
-    i, j, z, R, mask = i[order], j[order], z[order], R[order], mask[order]
     m = mask[:, None, None]
     R = jnp.where(m, R, jnp.eye(4, dtype=x0.dtype))  # masked rows: a harmless unit noise, zero H and innovation
     Lr = (jnp.eye(K, dtype=x0.dtype)[:, None, :, None] * jnp.linalg.cholesky(R)[:, :, None, :]).reshape(4 * K, 4 * K)
@@ -227,13 +240,7 @@ def _update_kernel(state: FilterState, i, j, z, R, mask, iterations: int, dynami
     # F A^T = L^-T (L + Lr)^-1 A^T, by two triangular solves on the thin (4K, 4C) block.
     FAt = jax.scipy.linalg.solve_triangular(L, jax.scipy.linalg.solve_triangular(L + Lr, At, lower=True),
                                             lower=True, trans="T")
-    if dynamic:  # one compiled program, a branch per width: masked rows cost no pass work (a rank-4 not 4K)
-        widths = sorted({min(1 << p, K) for p in range(K.bit_length() + 1)})
-        branch = jnp.searchsorted(jnp.asarray(widths), jnp.maximum(jnp.sum(mask), 1))
-        S_new, dx = lax.switch(branch, [partial(_fused_branch, w=4 * w) for w in widths],
-                               S, At, u, FAt, state.count)
-    else:
-        S_new, dx = _fused_pass(S, At.T, u, FAt, state.count, dynamic)
+    S_new, dx = _PASS[_PASS_KIND](S, At.T, u, FAt, state.count, dynamic)
     x = x0 + dx.reshape(x0.shape)
     return FilterState(x.at[:, 1].set(geometry.wrap_angle(x[:, 1])), S_new, state.count)
 
