@@ -1,11 +1,18 @@
 """Diagnose the proposed method against AGA on one Table 1 survey, offline (no mapper rerun).
 
-    .venv/bin/python experiments/diagnose_large.py [--run experiments/results/_work/table1/large_s0]
+    .venv/bin/python experiments/diagnose_large.py [--run experiments/results/_work/table1/large_s0] [--proposed NAME]
 
 Loads the proposed run's events.pkl (its real pairs, their z and inlier correspondences, the final correction's
 cost / steps) and the AGA run's correspondences, and prints: per-pair STE on AGA correspondences (worst
 pairs), the pairs AGA has that the proposed lacks, and the final LM over the SAME pairs from the filter's start
 and from a spanning-tree chain (`chain_trajectory`).
+
+Finding (Table 1 `large`, the run made with the code of commit 4f8b988, kept as ``proposed_stale_4f8b988``): the
+final LM is not stuck (same cost from the chain), no accepted pair is an outlier; the +85 % STE came from 274
+AGA pairs the mapper never attempted (frames ~30-82 against ~200-209, per-pair STE ~45-55 px): between the jump
+at 112/113 and the correction at 227 the filter of that version had drifted by thousands of px (it updated
+new frames from their generic values), so the spatial gate rejected those visually similar loop candidates.
+With the current code (recentring before every stacked update) the run matches them: STE 0.761 vs AGA 0.761.
 """
 from __future__ import annotations
 
@@ -46,9 +53,10 @@ def ste(params, pairs, pi, pj):
 def main(argv=None) -> int:
     p = argparse.ArgumentParser()
     p.add_argument("--run", type=Path, default=WORK / "table1" / "large_s0")
+    p.add_argument("--proposed", default="proposed", help="the proposed run's folder name under --run")
     args = p.parse_args(argv)
     cfg = load_config()
-    prop, aga = args.run / "proposed", args.run / "aga"
+    prop, aga = args.run / args.proposed, args.run / "aga"
     events = pickle.loads((prop / "events.pkl").read_bytes())
     names, est, extra = read_trajectory(prop / "trajectory.csv")
     _, agat, _ = read_trajectory(aga / "trajectory.csv")
@@ -112,7 +120,6 @@ def main(argv=None) -> int:
     o = np.argsort(-res)[:10]
     print("largest corner residuals of proposed pairs at its optimum:", [(int(pairs[m][0]), int(pairs[m][1]), round(float(res[m]), 1)) for m in o])
     print("median corner residual", float(np.median(res)))
-    np.save("/tmp/dg/chain_params.npy", np.asarray(r1.params))
     return 0
 
 

@@ -60,8 +60,10 @@ Event log (``mapper.events``, a list of dicts in order; what `gapmap tune` repla
 - ``{"type": "recentre", "frame": k, "mean": (4,), "from": c}``: before the stacked update of frame k, its
   mean was set to ``x_c (+) z_ck`` (c = k-1, or its best loop match when the consecutive match failed).
 - ``{"type": "correction", "frame": k, "pairs": (M, 2), "z": (M, 4), "fixed": [..], "final": bool,
-  "removed_virtual": [[i, j]..], "cost": float, "steps": int}``: the filter state was replaced by the corrected
-  trajectory and its first-order covariance (``correction.corner_noise_px``).
+  "removed_virtual": [[i, j]..], "cost": float, "initial_cost": float, "steps": int, "converged": bool}``: the
+  filter state was replaced by the corrected trajectory and its first-order covariance
+  (``correction.corner_noise_px``). ``removed_virtual`` lists the virtual links inside a component; those that
+  touch a frame no real link reaches (``report()["isolated_frames"]``) stay open, as they alone place it.
 """
 
 from __future__ import annotations
@@ -664,7 +666,8 @@ class OnlineMapper:
         self.flag = 0
         self.events.append({"type": "correction", "frame": k, "pairs": pairs, "z": z, "fixed": fixed,
                             "final": final, "removed_virtual": removed, "cost": float(res.cost),
-                            "steps": int(res.steps)})
+                            "initial_cost": float(res.initial_cost), "steps": int(res.steps),
+                            "converged": bool(res.converged)})
 
     def finish(self) -> None:
         """The final correction (paper: once more when the acquisition is complete). Idempotent."""

@@ -219,3 +219,27 @@ def test_isolated_frames_are_reported_and_keep_their_virtual_links(survey, mappe
     assert rep["virtual_links_removed"] == rep["virtual_links_added"] - len(open_)
     comps = m.components()
     assert comps[k] > 0 and np.sum(comps == comps[k]) == 1  # a component of its own
+
+
+def test_filter_agrees_with_its_links_after_every_frame(survey, mapped):
+    """The live estimate places every new frame where its links say, after a virtual link too (a filter that
+    drifts from its own observations gates true loop closures away)."""
+    from gapmap._commands.eval import _matrix
+
+    frames, _ = survey
+    _, _, cache = mapped
+    m = OnlineMapper(gapmap.load_config(), cache=cache, forbid_pairs={(5, 6)})
+    corners = np.array([[0, 0, 1], [511, 0, 1], [511, 383, 1], [0, 383, 1]], np.float64).T
+    checked = 0
+    for f in frames:
+        m.add_frame(f.image, f.name)
+        k = m.n - 1
+        H = _matrix(np.asarray(m.state.mean)[: m.n])
+        for a, b, z in m._links:
+            if b != k:
+                continue
+            pred = np.linalg.inv(H[a]) @ H[b] @ corners
+            obs = _matrix(z[None])[0] @ corners
+            assert np.abs(pred[:2] / pred[2] - obs[:2] / obs[2]).max() < 10.0, (a, b)
+            checked += 1
+    assert checked >= len(frames) // 2

@@ -110,6 +110,9 @@ def test_tuning_lowers_objective_and_vmap(survey, no_corrections):
     log = no_corrections
     f = make_objective(log, "truth", truth=survey["truth"])
     p0 = NoiseParams.from_config(survey["cfg"])
+    # A generic translation prior of 1e3 px instead of 1e4: the diffuse prior costs the filter digits, and the
+    # batched replay must reproduce the single ones to 1e-9 (at 1e4 px round-off alone reaches ~1e-8 here).
+    p0 = eqx_replace(p0, log_generic_std=p0.log_generic_std - jnp.log(jnp.array([1.0, 1.0, 10.0, 10.0])))
     res = tune(f, p0, parse_tunable("pixel_noise,virtual_std"), steps=8, learning_rate=0.25, max_log_change=3.0)
     assert res.best_loss < 0.97 * res.initial_loss and res.best_step > 0  # the error of jumps stays: no noise fixes it
     assert res.history[0] == pytest.approx(res.initial_loss)
@@ -128,10 +131,11 @@ def test_tuning_lowers_objective_and_vmap(survey, no_corrections):
 def test_tune_cli(survey, tmp_path, capsys):
     d = survey["dir"]
     out = tmp_path / "tuned"
-    # The first 16 frames (one straight track: loops to the frame before last, no gap): the likelihood objective
-    # without a correction to differentiate through; the fixture's match cache spares the front-end.
+    # Frames 10-21 (the end of a track, a turn, loops to the frames before last; no blurred or textureless frame,
+    # no jump): the likelihood objective has no correction to differentiate through (its implicit adjoint
+    # compiles for a minute); the fixture's match cache spares the front-end.
     rc = cli(["tune", str(d / "images"), "--out", str(out), "--objective", "nll", "--steps", "3", "--quiet",
-              "--end", "16", "--cache-dir", str(survey["cache"])])
+              "--start", "10", "--end", "22", "--cache-dir", str(survey["cache"])])
     assert rc == 0
     summary = json.loads((out / "tune.json").read_text())
     assert summary["objective"] == "nll" and len(summary["history"]) == 4
