@@ -131,7 +131,7 @@ def test_huge_mosaic_is_downscaled_not_out_of_memory(tmp_path):
 
 def test_each_filter_kernel_compiles_once_per_capacity(mapped):
     m, _, _ = mapped
-    assert m.state.capacity == 128  # the 14-frame survey never grows the filter
+    assert m.state.capacity == m.cfg["filter"]["initial_capacity"]  # the 14-frame survey never grows the filter
     counts = m.report()["jit_compilations_by_function"]
     # virtual, consecutive and loop updates share one K-row kernel; the search is one program
     for fun in ("jit(_update_kernel)", "jit(_augment)", "jit(_search_kernel)"):
