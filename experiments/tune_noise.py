@@ -8,7 +8,17 @@ on the real AUV video.
    mapper run with the tuned config vs the default run (`gapmap eval`'s `evaluate_run`).
 4. Real video (``--video``, first ``--video-frames`` frames): tune by the innovation NLL (no truth).
 
-    .venv/bin/python experiments/tune_noise.py --out /tmp/tune_exp
+Writes ``tune_noise.csv`` / ``tune_noise.md`` (held-out errors, default vs tuned), ``tune_noise.json`` (histories,
+values) into ``--out`` (default experiments/results/tune_noise); surveys, runs and the match cache go to ``--work``
+(default experiments/results/_work/tune_noise, git-ignored).
+
+Known limitation (gapmap.tuning): the correction's corner cost is unweighted (the paper's Eq. 4), so after a
+correction the trajectory does not depend on the noise model; the tuned objective and the headline numbers are
+the ONLINE errors (each frame's estimate when the next frame arrived). The final-trajectory errors of the fresh
+runs are reported beside them; they change only through decisions (which pairs are attempted) that the
+tuned noise alters online.
+
+    .venv/bin/python experiments/tune_noise.py [--frames 36] [--train tiny:1,tiny:2] [--test tiny:3,tiny:4]
 """
 
 from __future__ import annotations
@@ -18,6 +28,9 @@ import json
 import time
 from pathlib import Path
 
+import sys
+
+import jax
 import numpy as np
 
 import gapmap
@@ -27,23 +40,26 @@ from gapmap.simulate import simulate_survey
 from gapmap.tuning import NoiseParams, build_log, make_objective, parse_tunable, sum_objectives, tune
 from gapmap.tuning._session import load_truth, record_run, tuned_overrides
 
-REPO = Path(__file__).resolve().parents[1]
-VIDEO = REPO.parent / "shared" / "data" / "sparus" / "sparus_snippet.mp4"
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import RESULTS, SPARUS as VIDEO, WORK, machine_note, write_table  # noqa: E402
 
 
-def _survey(out: Path, seed: int, frames: int, size) -> Path:
-    d = out / "surveys" / f"tiny_{seed}"
+def _survey(out: Path, spec: str, frames: int, size) -> Path:
+    preset, _, seed = spec.rpartition(":")
+    preset = preset or "tiny"
+    d = out / "surveys" / f"{preset}_{seed}_{frames}"
     if not (d / "meta.json").is_file():
-        simulate_survey(d, "tiny", seed=seed, n_frames=frames, image_size=size, force=True)
+        simulate_survey(d, preset, seed=int(seed), n_frames=frames, image_size=size, force=True)
     return d
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True)
-    ap.add_argument("--train", default="1,2")
-    ap.add_argument("--test", default="3,4")
-    ap.add_argument("--frames", type=int, default=24)
+    ap.add_argument("--out", default=str(RESULTS / "tune_noise"))
+    ap.add_argument("--work", default=str(WORK / "tune_noise"))
+    ap.add_argument("--train", default="tiny:1,tiny:2", help="PRESET:SEED,... (a bare SEED means tiny)")
+    ap.add_argument("--test", default="tiny:3,tiny:4")
+    ap.add_argument("--frames", type=int, default=36)
     ap.add_argument("--size", default="320x240")
     ap.add_argument("--params", default="pixel_noise,virtual_std")
     ap.add_argument("--steps", type=int, default=20)
@@ -51,20 +67,21 @@ def main() -> None:
     ap.add_argument("--video", default=str(VIDEO))
     ap.add_argument("--video-frames", type=int, default=60)
     args = ap.parse_args()
-    out = Path(args.out)
+    out, work = Path(args.out), Path(args.work)
+    out.mkdir(parents=True, exist_ok=True)
     size = tuple(int(v) for v in args.size.split("x"))
     cfg = gapmap.load_config()
-    cache = out / "cache"
+    cache = work / "cache"
     trainable = parse_tunable(args.params)
     p0 = NoiseParams.from_config(cfg)
 
     def recorded(seed, config, tag):
-        d = _survey(out, seed, args.frames, size)
-        run = record_run(d / "images", out / "runs" / f"{tag}_{seed}", config, cache_dir=cache)
+        d = _survey(work, seed, args.frames, size)
+        run = record_run(d / "images", work / "runs" / f"{tag}_{d.name}", config, cache_dir=cache)
         return d, run, load_truth(d / "groundtruth.csv", run.names)
 
     t0 = time.perf_counter()
-    train = [recorded(int(s), cfg, "default") for s in args.train.split(",")]
+    train = [recorded(s, cfg, "default") for s in args.train.split(",")]
     objectives = [make_objective(build_log(r.events, *r.image_size, cfg, final_correction=False), "truth", truth=t)
                   for _, r, t in train]
     res = tune(sum_objectives(objectives), p0, trainable, steps=args.steps, learning_rate=args.lr,
@@ -78,12 +95,13 @@ def main() -> None:
 
     rows = []
     for s in args.test.split(","):
-        d, run, truth = recorded(int(s), cfg, "default")
-        f = make_objective(build_log(run.events, *run.image_size, cfg, final_correction=False), "truth", truth=truth)
+        d, run, truth = recorded(s, cfg, "default")
+        f = jax.jit(make_objective(build_log(run.events, *run.image_size, cfg, final_correction=False), "truth",
+                                   truth=truth))
         before, after = float(f(p0)), float(f(res.params))
-        tuned_run = record_run(d / "images", out / "runs" / f"tuned_{s}", tuned_cfg, cache_dir=cache)
+        tuned_run = record_run(d / "images", work / "runs" / f"tuned_{d.name}", tuned_cfg, cache_dir=cache)
         m0, m1 = evaluate_run(run.out_dir, d / "groundtruth.csv"), evaluate_run(tuned_run.out_dir, d / "groundtruth.csv")
-        rows.append({"seed": int(s), "online_rms_px_default": before ** 0.5, "online_rms_px_tuned": after ** 0.5,
+        rows.append({"survey": f"{s}:{args.frames}", "online_rms_px_default": before ** 0.5, "online_rms_px_tuned": after ** 0.5,
                      **{f"{e}_{w}": m[e]["mean"] for e in ("centre_error", "mosaic_error", "transfer_error")
                         for w, m in (("default", m0), ("tuned", m1))}})
         print(f"held-out seed {s}: online RMS corner error {before ** 0.5:.1f} -> {after ** 0.5:.1f} px; "
@@ -93,7 +111,7 @@ def main() -> None:
     video = {}
     if args.video and Path(args.video).is_file():
         t = time.perf_counter()
-        run = record_run(args.video, out / "runs" / "sparus", cfg, cache_dir=cache, end=args.video_frames)
+        run = record_run(args.video, work / "runs" / "sparus", cfg, cache_dir=cache, end=args.video_frames)
         log = build_log(run.events, *run.image_size, cfg, final_correction=False)
         try:
             f = make_objective(log, "nll")
@@ -110,6 +128,16 @@ def main() -> None:
     (out / "tune_noise.json").write_text(json.dumps(
         {"train": args.train, "test": rows, "history": res.history, "before": p0.values(),
          "after": res.params.values(), "video": video}, indent=1, default=float))
+    write_table(rows, out, "tune_noise",
+                title=f"Tuned vs default noise on held-out surveys ({args.frames} frames, {args.size}); "
+                      f"trained on {args.train}, tuned {args.params}",
+                notes="online_rms_px: RMS corner error of the ONLINE estimates (replayed, the tuned objective); "
+                      "*_error_*: the three paper errors (px, vs truth) of a fresh mapper run with the default / "
+                      "tuned config (final trajectory: after a correction it does not depend on the noise model). "
+                      + (f"Real video ({video.get('frames')} frames): innovation NLL per component "
+                         f"{video.get('nll_default', float('nan')):.3f} -> {video.get('nll_tuned', float('nan')):.3f}. "
+                         if "nll_default" in video else "") + machine_note())
+    print((out / "tune_noise.md").read_text())
     print(f"written {out / 'tune_noise.json'}")
 
 

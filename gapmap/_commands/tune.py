@@ -6,6 +6,11 @@ Adam: with ground truth (``--truth``, or a ``groundtruth.csv`` beside the images
 without it the innovations' negative log-likelihood (real footage). Writes ``DIR/tuned.toml`` (use it with
 ``gapmap run --config``), ``DIR/tune.json`` (history, values before/after) and ``DIR/tune_history.png``.
 ``--validate`` maps INPUT again with the tuned values and reports both runs' errors (with truth).
+
+Known limitation: the trajectory correction minimises the paper's UNWEIGHTED corner transfer error (Eq. 4), so
+after a correction the trajectory (and its covariance) does not depend on the noise values: tuning cannot move
+the final map. The default target is therefore the ONLINE trajectory (each frame's estimate when the next one
+arrived); ``--target final`` is flat in the noise after a final correction.
 """
 
 from __future__ import annotations
@@ -15,7 +20,13 @@ import sys
 from pathlib import Path
 
 
+EPILOG = ("Known limitation: the trajectory correction minimises the paper's unweighted corner transfer error, so "
+          "after a correction the trajectory does not depend on the noise values and tuning cannot move the "
+          "final map; the default target is the online trajectory (each frame's estimate when the next arrived).")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.epilog = EPILOG
     parser.add_argument("input", metavar="INPUT", help="folder of images, glob pattern (quoted) or video file")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
     parser.add_argument("--truth", default=None, metavar="CSV",
@@ -28,7 +39,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=int, default=None, help="gradient steps (default tune.steps)")
     parser.add_argument("--learning-rate", type=float, default=None, help="Adam step, log units (default tune.learning_rate)")
     parser.add_argument("--target", default=None, choices=("online", "final"),
-                        help="trajectory error of online estimates or of the final state (default tune.target)")
+                        help="trajectory error of the online estimates (default tune.target) or of the final state "
+                             "(flat in the noise after a correction: see below)")
     parser.add_argument("--validate", action="store_true", help="map again with the tuned values and compare")
     parser.add_argument("--config", default=None, metavar="FILE", help="TOML config file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")

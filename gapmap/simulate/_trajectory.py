@@ -46,7 +46,11 @@ PRESETS: dict[str, Preset] = {
     "demo": Preset(100, 3, 2, 1, 0.3, 0.5, 24, description="~100 frames, gaps the online method can close"),
     "dense": Preset(245, 6, 3, 2, 0.18, 0.4, 40, 4, description="paper Dataset 1: dense, 6 large jumps"),
     "large": Preset(1011, 4, 8, 4, 0.3, 0.6, 70, 4, description="paper Dataset 2: 1011 frames, 4 jumps"),
-    "sparse": Preset(493, 15, 4, 2, 0.5, 0.8, 40, description="paper Dataset 3: sparse, ~15 non-overlapping pairs"),
+    # Sparse along track (consecutive frames overlap ~50 %) but tracks half a frame width apart, so every jump
+    # and every lost consecutive link can be bridged by a side pair overlapping >= 40 % (at 0.8 the sides
+    # overlapped ~20 %: too little to match, and AGA left 25 parts).
+    "sparse": Preset(493, 15, 4, 2, 0.5, 0.5, 40, min_loop_overlap=0.4,
+                     description="paper Dataset 3: sparse, ~15 non-overlapping pairs"),
     "transects": Preset(92, 0, 1, 0, 0.3, 0.55, 22, transects=2, tracks_per_transect=2,
                         description="paper Dataset 4: two unconnected transects"),
 }
