@@ -148,3 +148,11 @@ def test_tune_cli(survey, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("gapmap:")
     assert cli(["tune", str(d / "images"), "--out", str(out), "--params", "nope"]) == 2
+
+
+def test_tune_help_states_the_correction_limitation(capsys):
+    with pytest.raises(SystemExit) as exc:
+        cli(["tune", "--help"])
+    assert exc.value.code == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert "does not depend on the noise values" in text and "the default target is the online trajectory" in text
