@@ -88,20 +88,24 @@ def parse_set(items: list[str]) -> dict[str, dict[str, Any]]:
     return out
 
 
+def read_toml(path: str | Path, what: str) -> dict[str, Any]:
+    """A user's TOML file, or a `ConfigError` naming ``what`` (e.g. "config file") when missing or invalid."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"{what} not found: {p}")
+    try:
+        with open(p, "rb") as f:
+            return tomllib.load(f)
+    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
+        raise ConfigError(f"{what} {p} is not valid TOML: {e}") from None
+
+
 def load_config(path: str | Path | None = None, sets: list[str] | None = None,
                 overrides: dict[str, Any] | None = None) -> Config:
     """Defaults, then the TOML file at ``path``, then ``overrides``, then ``--set`` items."""
     cfg = default_config()
     if path is not None:
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"config file not found: {p}")
-        try:
-            with open(p, "rb") as f:
-                user = tomllib.load(f)
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-            raise ConfigError(f"config file {p} is not valid TOML: {e}") from None
-        cfg = merge(cfg, user, where=str(p))
+        cfg = merge(cfg, read_toml(path, "config file"), where=str(path))
     if overrides:
         cfg = merge(cfg, overrides, where="overrides")
     if sets:

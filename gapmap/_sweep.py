@@ -20,13 +20,12 @@ import itertools
 import json
 import os
 import time
-import tomllib
 import traceback
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Iterable
 
-from ._config import Config, ConfigError, frontend_key, merge
+from ._config import Config, ConfigError, frontend_key, merge, read_toml
 from ._errors import GapmapError, InputError
 
 SIM_PREFIX = "sim:"
@@ -120,13 +119,7 @@ def load_sweep_file(path: str | Path) -> SweepSpec:
     grid's points come first).
     """
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"sweep file not found: {p}")
-    try:
-        with open(p, "rb") as f:
-            data = tomllib.load(f)
-    except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"sweep file {p} is not valid TOML: {e}") from None
+    data = read_toml(p, "sweep file")
     unknown = set(data) - {"sweep", "grid", "points"}
     if unknown:
         raise ConfigError(f"unknown table(s) {', '.join(sorted(unknown))} in sweep file {p}")

@@ -172,3 +172,12 @@ def test_overlap_fraction_sanity():
 def test_overlap_fraction_in_unit_interval(a):
     f = float(G.overlap_fraction(jnp.asarray(a), 256.0, 192.0))
     assert 0.0 <= f <= 1.0
+
+
+def test_numpy_twins_match_the_jax_group():
+    from gapmap.geometry._host import matrix_np, params_np
+
+    rng = np.random.default_rng(3)
+    p = np.column_stack([rng.uniform(0.5, 2, 20), rng.uniform(-3, 3, 20), rng.normal(0, 100, (20, 2))])
+    np.testing.assert_allclose(matrix_np(p), np.asarray(_G.to_matrix(jnp.asarray(p))), atol=1e-12)
+    np.testing.assert_allclose(params_np(matrix_np(p)), p, atol=1e-12)

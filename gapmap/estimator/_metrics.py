@@ -23,20 +23,12 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .._errors import InputError
+from ..geometry._host import matrix_np
 
 Stats = dict[str, float]
 
 
-def _matrix(p: np.ndarray) -> np.ndarray:
-    """``(..., 4)`` -> ``(..., 3, 3)``: ``H = [[s c, -s si, tx], [s si, s c, ty], [0, 0, 1]]``."""
-    p = np.asarray(p, np.float64)
-    s, t, tx, ty = np.moveaxis(p, -1, 0)
-    c, si = s * np.cos(t), s * np.sin(t)
-    H = np.zeros(p.shape[:-1] + (3, 3))
-    H[..., 0, 0], H[..., 0, 1], H[..., 0, 2] = c, -si, tx
-    H[..., 1, 0], H[..., 1, 1], H[..., 1, 2] = si, c, ty
-    H[..., 2, 2] = 1.0
-    return H
+_matrix = matrix_np  # numpy: the metrics run on host arrays of any size without compiling
 
 
 def _apply(H: np.ndarray, pts: np.ndarray) -> np.ndarray:

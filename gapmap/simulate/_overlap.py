@@ -9,24 +9,12 @@ from __future__ import annotations
 
 import numpy as np
 
-
-def similarity_matrix(p: np.ndarray) -> np.ndarray:
-    """``(..., 4)`` ``[s, theta, tx, ty]`` -> ``(..., 3, 3)`` (INTERFACE.md ``H``), numpy float64."""
-    p = np.asarray(p, np.float64)
-    s, t, tx, ty = np.moveaxis(p, -1, 0)
-    c, si = s * np.cos(t), s * np.sin(t)
-    H = np.zeros(p.shape[:-1] + (3, 3))
-    H[..., 0, 0], H[..., 0, 1], H[..., 0, 2] = c, -si, tx
-    H[..., 1, 0], H[..., 1, 1], H[..., 1, 2] = si, c, ty
-    H[..., 2, 2] = 1.0
-    return H
+from ..geometry._host import matrix_np, params_np
 
 
-def similarity_params(H: np.ndarray) -> np.ndarray:
-    """``(..., 3, 3)`` similarity matrices -> ``(..., 4)`` ``[s, theta, tx, ty]``, theta in ``(-pi, pi]``."""
-    H = np.asarray(H, np.float64)
-    a, b = H[..., 0, 0], H[..., 1, 0]
-    return np.stack([np.hypot(a, b), np.arctan2(b, a), H[..., 0, 2], H[..., 1, 2]], -1)
+# numpy twins of geometry.to_matrix / from_matrix, under the simulator's historical names
+similarity_matrix = matrix_np
+similarity_params = params_np
 
 
 def footprints(params: np.ndarray, width: int, height: int) -> np.ndarray:
