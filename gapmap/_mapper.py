@@ -39,12 +39,13 @@ one pass over the dense square-root factor per frame (the per-frame cost at 1000
 ../shared/notes/measured-backend.md). After a failed consecutive match, frame k has been virtually updated
 already and is used itself (with Flag >= 1 only the similarity search runs anyway).
 
-No jit recompilation in the loop: the filter capacity doubles (`estimator.ensure_capacity`), every update
-(virtual ones included) has K = ``max(filter.max_observations_per_frame, subset_size + 1)`` rows with a mask,
+No jit recompilation in the loop: the filter capacity doubles (`estimator.ensure_capacity`), an update with a
+single link (consecutive or virtual) has 1 row and every other update K = ``max(filter.max_observations_per_frame,
+subset_size + 1)`` rows with a mask (masked rows cost full flops, so the lone-link case gets its own size),
 the search statistics and the spatial gate are one program (`_search_kernel`, one pass over the factor), the
 mutual information is always evaluated for ``similarity_max_candidates`` padded pairs, and host-side arrays
 go to the device by ``jax.device_put`` (``jnp.asarray`` of a numpy array compiles a program per shape in this
-jax). Per capacity that is 3 programs (augment, update, search) plus the capacity growth; `compile_log`
+jax). Per capacity that is 4 programs (augment, two update sizes, search); `compile_log`
 names every compilation (``report()["jit_compilations_by_function"]``).
 
 Event log (``mapper.events``, a list of dicts in order; what `gapmap tune` replays; arrays are numpy):
@@ -579,7 +580,9 @@ class OnlineMapper:
         Every update of the run (virtual, consecutive, loops) has the same static K, so the kernel compiles
         once per capacity. Inputs are numpy (no eager jax op on the host side).
         """
-        K = self._K
+        # Two static sizes: a lone observation (a consecutive or virtual link) costs one memory-bound pass;
+        # K masked rows cost K times the flops, so K is used only when loop matches join the update.
+        K = 1 if len(rows) <= 1 else self._K
         rows = rows[:K]  # cannot be longer (K >= 1 + subset_size); guard the static shape anyway
         i = np.zeros(K, np.int32)
         j = np.zeros(K, np.int32)
@@ -638,7 +641,7 @@ class OnlineMapper:
         kw = dict(fixed=fixed, solver=c["solver"], max_steps=int(c["max_steps"]), rtol=float(c["rtol"]),
                   atol=float(c["atol"]), corner_noise_px=float(c["corner_noise_px"]))
         held = fixed[1:]
-        marg = np.asarray(est.marginal_covs(self.state)) if held else None
+        marg = self._filter_marginals() if held else None
         if _HAS_SQRT_CORRECTION:
             # the factor straight from the solver: no re-factoring of a dense (semi-definite) 4n x 4n matrix
             res = correct_trajectory(init, pairs, z, float(w), float(h), sqrt_covariance=True, **kw)
@@ -687,11 +690,18 @@ class OnlineMapper:
         """``(N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic frame = frame 0), ORIGINAL px."""
         return canonical(np.asarray(self.state.mean)[: self.n]) if self.n else np.zeros((0, 4))
 
+    def _filter_marginals(self) -> np.ndarray:
+        """``(C, 4, 4)`` the filter's marginal blocks, through the search program already compiled for this
+        capacity (it computes them in its pass over the factor) rather than a separate kernel."""
+        if _HAS_SEARCH_STATS and self.image_size is not None:
+            return np.asarray(_search_kernel(self.state, 0, *map(float, self.image_size))[0].marginals)
+        return np.asarray(est.marginal_covs(self.state))
+
     def marginals(self) -> np.ndarray:
         """``(N, 4, 4)`` marginal covariance of every frame."""
         if not self.n:
             return np.zeros((0, 4, 4))
-        marg = np.asarray(est.marginal_covs(self.state))[: self.n].copy()
+        marg = self._filter_marginals()[: self.n].copy()
         neg = np.asarray(self.state.mean)[: self.n, 0] < 0  # in the canonical s > 0 form, d s flips sign
         marg[neg, 0, 1:] *= -1.0
         marg[neg, 1:, 0] *= -1.0

@@ -133,8 +133,9 @@ def test_each_filter_kernel_compiles_once_per_capacity(mapped):
     m, _, _ = mapped
     assert m.state.capacity == m.cfg["filter"]["initial_capacity"]  # the 14-frame survey never grows the filter
     counts = m.report()["jit_compilations_by_function"]
-    # virtual, consecutive and loop updates share one K-row kernel; the search is one program
-    for fun in ("jit(_update_kernel)", "jit(_augment)", "jit(_search_kernel)"):
+    # updates have two static sizes (a lone link: 1 row; with loop matches: K masked rows); the search is one program
+    assert counts.get("jit(_update_kernel)", 0) <= 2, counts
+    for fun in ("jit(_augment)", "jit(_search_kernel)"):
         assert counts.get(fun, 0) <= 1, (fun, counts)
 
 
