@@ -15,7 +15,8 @@ import numpy as np
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
-from _common import errors_vs_truth, log  # noqa: F401
+from _common import WORK, cache, errors_vs_truth, log, run_method, survey  # noqa: F401
+from gapmap._cache import MatchCache
 from gapmap._mapper import OnlineMapper
 from gapmap._offline import global_alignment, load_correspondences
 from gapmap.estimator import symmetric_transfer_error
@@ -96,6 +97,18 @@ class Survey:
         e["aga_transfer_error"] = symmetric_transfer_error(params, self.corr["pairs"], self.corr["points_i"],
                                                            self.corr["points_j"])
         return e
+
+
+def reference_survey(preset: str, seed: int, cfg, workers: int, recover_px: float | None = None):
+    """The simulated survey with its AGA reference run (reused when done) -> ``(Survey, MatchCache, limit)``;
+    ``limit``: the centre-error bound (px) of a recovered trial, by default half the frame diagonal."""
+    d = survey(preset, seed)
+    cdir = cache(f"{preset}_s{seed}")
+    aga_dir = WORK / "table1" / f"{preset}_s{seed}" / "aga"
+    run_method("aga", d / "images", aga_dir, cfg, cdir, workers, render=False)
+    sv = Survey(d / "images", d / "groundtruth.csv", aga_dir)
+    limit = recover_px if recover_px is not None else 0.5 * float(np.hypot(*sv.size))
+    return sv, MatchCache(cdir), limit
 
 
 def summarise(trials: list[dict], prefix: str) -> dict:

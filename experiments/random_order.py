@@ -19,9 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 
-from _common import (RESULTS, WORK, MatchCache, cache, load_config, log, machine_note, run_method,  # noqa: E402
-                     survey, write_table)
-from _trials import Survey, summarise  # noqa: E402
+from _common import RESULTS, load_config, log, machine_note, write_table  # noqa: E402
+from _trials import reference_survey, summarise  # noqa: E402
 
 
 def main(argv=None) -> int:
@@ -34,13 +33,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=RESULTS / "random_order")
     args = p.parse_args(argv)
     cfg = load_config()
-    d = survey(args.preset, args.seed)
-    cdir = cache(f"{args.preset}_s{args.seed}")
-    aga_dir = WORK / "table1" / f"{args.preset}_s{args.seed}" / "aga"
-    run_method("aga", d / "images", aga_dir, cfg, cdir, args.workers, render=False)
-    sv = Survey(d / "images", d / "groundtruth.csv", aga_dir)
-    mc = MatchCache(cdir)
-    limit = args.recover_px if args.recover_px is not None else 0.5 * float(np.hypot(*sv.size))
+    sv, mc, limit = reference_survey(args.preset, args.seed, cfg, args.workers, args.recover_px)
     trials = []
     for t in range(args.trials):
         order = np.random.default_rng([args.seed, t]).permutation(sv.n)

@@ -26,9 +26,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import numpy as np  # noqa: E402
 
-from _common import (RESULTS, WORK, MatchCache, cache, load_config, log, machine_note, run_method,  # noqa: E402
-                     survey, write_table)
-from _trials import Survey, summarise  # noqa: E402
+from _common import RESULTS, load_config, log, machine_note, write_table  # noqa: E402
+from _trials import reference_survey, summarise  # noqa: E402
 
 PAPER = {25: (4.30, 5.86, 5.98), 50: (5.02, 5.93, 6.01), 100: (8.22, 6.13, 6.07), 200: (12.59, 6.49, 6.20)}
 
@@ -73,13 +72,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     out = args.out or RESULTS / args.name
     cfg = load_config(sets=args.set)
-    d = survey(args.preset, args.seed)
-    cdir = cache(f"{args.preset}_s{args.seed}")
-    aga_dir = WORK / "table1" / f"{args.preset}_s{args.seed}" / "aga"
-    run_method("aga", d / "images", aga_dir, cfg, cdir, args.workers, render=False)
-    sv = Survey(d / "images", d / "groundtruth.csv", aga_dir)
-    mc = MatchCache(cdir)
-    limit = args.recover_px if args.recover_px is not None else 0.5 * float(np.hypot(*sv.size))
+    sv, mc, limit = reference_survey(args.preset, args.seed, cfg, args.workers, args.recover_px)
     C = sv.consecutive_matched
     log(f"{args.preset}: {sv.n} frames, {len(C)} matched consecutive pairs, recovery limit {limit:.0f} px")
     rows, trial_rows = [], []

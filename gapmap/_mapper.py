@@ -75,7 +75,6 @@ from dataclasses import dataclass, field
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 from jax import monitoring
 
@@ -787,10 +786,8 @@ class OnlineMapper:
         self.state = est.FilterState(jax.device_put(mean), jax.device_put(S),
                                      jax.device_put(np.asarray(int(d["count"]), np.int32)))
         for ff in d["frames"]:
-            self.frames.append(ff)
-            self.names.append(ff.name)
-            self.bank.add(ff.features)
-        self._degree = list(d["degree"])
+            self._append(ff)
+        self._degree = list(d["degree"])  # _append's zeros replaced by the saved link counts
         assert len(self.frames) == n
         self.image_size = d["image_size"]
         self._links = list(d["links"])
