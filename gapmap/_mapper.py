@@ -7,7 +7,8 @@ frame, INTERFACE.md, ORIGINAL px), ``std() (N, 4)``, ``covariance() (4N, 4N)``, 
 
 One frame k >= 1 (the paper's variables Flag, Switch, Empty):
 
-1. Switch = 0, Empty = 1; augment the state with the generic values (``[filter] generic_mean/std``).
+1. Switch = 0, Empty = 1; augment the state with the generic values (``[filter] generic_mean/std``), inside
+   the program of the frame's first update (see below).
 2. Match (k-1, k). Success: the link joins this frame's list of observations; ``overlap`` = fraction of frame k
    inside frame k-1. Failure: an immediate EKF virtual update (identity, ``virtual_std``), Flag += 1,
    overlap = 0, Switch = 1, Empty = 0.
@@ -34,19 +35,23 @@ Why the search in step 3 uses frame k-1 when the consecutive match succeeded: th
 once, after the search (step 11), so during the search frame k still has its generic values. Frame k is then
 ``x_{k-1} (+) z`` with a small z noise, so the innovation covariance of a pair (c, k) is that of (c, k-1) plus a
 small term: the mutual-information ranking is computed for (c, k-1), and the spatial gate is the Mahalanobis
-gate around frame k-1's centre with the overlap radius widened by the centre displacement of z. This keeps
-one pass over the dense square-root factor per frame (the per-frame cost at 1000 frames,
-../shared/notes/measured-backend.md). After a failed consecutive match, frame k has been virtually updated
-already and is used itself (with Flag >= 1 only the similarity search runs anyway).
+gate around frame k-1's centre with the overlap radius widened by the centre displacement of z. After a failed
+consecutive match, frame k has been virtually updated already and is used itself (with Flag >= 1 only the
+similarity search runs anyway). The search scores only the visually similar candidates (at most
+``similarity_max_candidates``): their covariance blocks come from their rows of the square-root factor
+(`estimator.pair_blocks`, O(M C)), never from a pass over it.
 
-No jit recompilation in the loop: the filter capacity doubles (`estimator.ensure_capacity`), an update with a
-single link (consecutive or virtual) has 1 row and every other update K = ``max(filter.max_observations_per_frame,
-subset_size + 1)`` rows with a mask (masked rows cost full flops, so the lone-link case gets its own size),
-the search statistics and the spatial gate are one program (`_search_kernel`, one pass over the factor), the
-mutual information is always evaluated for ``similarity_max_candidates`` padded pairs, and host-side arrays
-go to the device by ``jax.device_put`` (``jnp.asarray`` of a numpy array compiles a program per shape in this
-jax). Per capacity that is 4 programs (augment, two update sizes, search); `compile_log`
-names every compilation (``report()["jit_compilations_by_function"]``).
+Per-frame cost and compilations (benchmarks/bench_mapper.py): each frame is ONE update program
+(`estimator.update` with ``append``: the augmentation runs inside the program of the frame's first update, so
+there is no augmentation program), two when a failed consecutive match is followed by loop matches. The
+filter capacity doubles (`estimator.ensure_capacity`); an update with a single link (consecutive or virtual)
+has 1 row and every other update K = ``max(filter.max_observations_per_frame, subset_size + 1)`` rows with a
+mask (masked rows cost full flops, so the lone-link case gets its own size); the search (blocks, mutual
+information and gate) is one program (`_search_kernel`) whose M is always ``similarity_max_candidates``;
+host-side arrays go to the device by ``jax.device_put`` (``jnp.asarray`` of a numpy array compiles a program
+per shape in this jax). Per filter capacity that is 3 programs (two update sizes, the search), plus the
+correction's per-pair kernel once per pair capacity; `compile_log` names every compilation
+(``report()["jit_compilations_by_function"]``).
 
 Event log (``mapper.events``, a list of dicts in order; what `gapmap tune` replays; arrays are numpy):
 
@@ -217,7 +222,7 @@ def _psd_chol(P: np.ndarray) -> np.ndarray:
         return V * np.sqrt(np.clip(w, 0.0, None))[None, :]
 
 
-def _hold_cov(cov: np.ndarray, held: list[int], marg: np.ndarray | None) -> np.ndarray:
+def _hold_cov(cov: np.ndarray, held: list[int], marg: dict | None) -> np.ndarray:
     """The corrected ``cov (4n, 4n)`` with each held frame's diagonal block set to its filter marginal."""
     if not held:
         return cov
@@ -227,7 +232,7 @@ def _hold_cov(cov: np.ndarray, held: list[int], marg: np.ndarray | None) -> np.n
     return cov
 
 
-def _hold_sqrt(S: np.ndarray, held: list[int], marg: np.ndarray | None) -> np.ndarray | None:
+def _hold_sqrt(S: np.ndarray, held: list[int], marg: dict | None) -> np.ndarray | None:
     """The corrected factor ``S (4n, 4n)`` with each held frame's diagonal block the Cholesky factor of its
     filter marginal, or None when a held frame's columns are in use (then the block would add cross terms).
 
@@ -261,46 +266,15 @@ def percentiles_ms(latencies_s: list[float]) -> dict[str, float]:
             "p99": float(np.percentile(a, 99)), "max": float(a.max()), "mean": float(a.mean())}
 
 
-class _LazyStats:
-    """The search quantities around frame ``ref``, from ONE pass over the dense factor per frame.
-
-    On first use, `_search_kernel` gives `estimator.search_stats` (marginals and cross blocks with ``ref``) and
-    the centre Mahalanobis distances from them; the spatial gate and the mutual-information ranking share
-    them. An estimator without `search_stats` falls back to its two-pass kernels.
-    """
-
-    def __init__(self, state: est.FilterState, ref: int, width: float, height: float):
-        self.state, self.ref, self.size, self._out = state, int(ref), (float(width), float(height)), None
-
-    def _get(self):
-        if self._out is None:
-            self._out = _search_kernel(self.state, self.ref, *self.size)
-        return self._out
-
-    def mutual_information(self, others: np.ndarray, R: np.ndarray) -> np.ndarray:
-        """``(M,)`` for the pairs ``(others[m], ref)``."""
-        if not _HAS_SEARCH_STATS:
-            return np.asarray(est.mutual_information(self.state, self.ref, others, R))
-        return np.asarray(est.mutual_information_from_stats(self._get()[0], self.ref, others, R))
-
-    def centre_mahalanobis(self) -> np.ndarray:
-        """``(C,)`` squared Mahalanobis distances between every frame's centre and ``ref``'s."""
-        if not _HAS_SEARCH_STATS:
-            return np.asarray(est.centre_mahalanobis(self.state, self.ref, *self.size))
-        return np.asarray(self._get()[1])
-
-
-_HAS_SEARCH_STATS = all(hasattr(est, f) for f in ("search_stats", "mutual_information_from_stats",
-                                                   "centre_mahalanobis_from_stats"))
-
-
 @jax.jit
-def _search_kernel(state: est.FilterState, ref, width, height):
-    """``(SearchStats, (C,) centre Mahalanobis d2)`` of frame ``ref``: one program (one compilation per
-    capacity) for the pass over S and the gate computed from it; the gate costs O(C), so it is computed even
-    when only the ranking needs the statistics."""
-    stats = est.search_stats(state, ref)
-    return stats, est.centre_mahalanobis_from_stats(state, stats, ref, width, height)
+def _search_kernel(state: est.FilterState, ref, others, R, width, height):
+    """``(PairBlocks, mi (M,), d2 (M,))`` of the pairs ``(others[m], ref)``: the covariance blocks gathered from
+    their rows of S (no pass over the factor), the observation mutual information with the shared ``R`` and
+    the squared Mahalanobis distance between the frame centres. One program per capacity (M is always
+    ``similarity_max_candidates``); it also serves the marginals of held frames and of the outputs."""
+    blocks = est.pair_blocks(state, ref, others)
+    return (blocks, est.mutual_information_from_blocks(blocks, R),
+            est.centre_mahalanobis_from_blocks(blocks, width, height))
 
 
 class OnlineMapper:
@@ -397,13 +371,12 @@ class OnlineMapper:
             return self._finish_frame(FrameReport(0, name, "first", 1.0, 0, 0, 0, self.flag, False, 0.0, tm),
                                       t_start, c0)
 
-        # steps 2-3: Switch, Empty; augmentation with generic values
+        # steps 2-3: Switch, Empty; augmentation with generic values. The filter appends frame k in the program
+        # of its first update (`_filter_update`): one kernel per frame, and no augmentation program per capacity.
+        # Until then frame k is not in the filter, which is what the search around frame k-1 sees anyway.
         switch, empty = 0, 1
-        t = time.perf_counter()
-        self.state = est.augment(self.state, self._gen_mean, self._gen_std)
         self.events.append({"type": "augment", "frame": k, "mean": self._gen_mean.copy(),
                             "std": self._gen_std.copy()})
-        tm["update"] += time.perf_counter() - t
 
         # steps 4-8: match against the previous frame
         t = time.perf_counter()
@@ -419,7 +392,7 @@ class OnlineMapper:
             self._record_failure(k - 1, k, "consecutive")
             t = time.perf_counter()
             # the K-row stacked kernel with one live row: no second compilation per capacity for K = 1
-            self._filter_update([(k - 1, k, _IDENTITY, np.diag(self._virtual_std ** 2))])
+            self._filter_update([(k - 1, k, _IDENTITY, np.diag(self._virtual_std ** 2))], append=self._gen_mean)
             tm["update"] += time.perf_counter() - t
             self.graph.add_link(k - 1, k, virtual=True)
             self.pairs.append(PairRow(k - 1, k, "virtual", "failed", 0))
@@ -461,8 +434,7 @@ class OnlineMapper:
         corrected = False
         if empty == 1 and obs:
             t = time.perf_counter()
-            self._recentre(k, obs, consecutive == "matched")
-            self._stacked_update(k, obs)
+            self._stacked_update(k, obs, self._recentre(k, obs, consecutive == "matched"))
             tm["update"] += time.perf_counter() - t
             if self.flag >= 1 and self._correctable(k + 1):
                 t = time.perf_counter()
@@ -523,23 +495,28 @@ class OnlineMapper:
         cand = [int(c) for c in order[: self._max_cand] if sims[c] >= self._min_sim]
         if not cand:
             return [], 0
-        # the reference frame for the gate and the ranking: k-1 while frame k still has its generic values
+        # the reference frame for the gate and the ranking: k-1 while frame k is not in the filter yet
         ref = k - 1 if consecutive is not None else k
-        stats = _LazyStats(self.state, ref, *self.image_size)
-        if self.flag == 0 and consecutive is not None:
-            cand = self._spatial_gate(k, cand, np.asarray(consecutive.params, np.float64), stats)
+        gate = self.flag == 0 and consecutive is not None
+        if not gate and len(cand) <= self._n_subset:
+            return cand, len(cand)
+        others = np.zeros(self._max_cand, np.int32)  # padded with frame 0 (static M: one program)
+        others[: len(cand)] = cand
+        w, h = self.image_size
+        _, mi, d2 = jax.device_get(_search_kernel(self.state, ref, others, self._R_omi, float(w), float(h)))
+        mi, d2 = mi[: len(cand)], d2[: len(cand)]
+        if gate:
+            ok = self._spatial_gate(k, cand, np.asarray(consecutive.params, np.float64), d2)
+            cand, mi = [c for c, o in zip(cand, ok) if o], mi[ok]
         if len(cand) > self._n_subset:
-            others = np.zeros(self._max_cand, np.int32)
-            others[: len(cand)] = cand
-            mi = stats.mutual_information(others, self._R_omi)[: len(cand)]
             order = np.argsort(-mi, kind="stable")
             return [cand[o] for o in order[: self._n_subset]], len(cand)
         return cand, len(cand)
 
-    def _spatial_gate(self, k: int, cand: list[int], z: np.ndarray, stats: "_LazyStats") -> list[int]:
-        """Candidates whose centre may lie within one frame extent of frame k's (Mahalanobis gate)."""
+    def _spatial_gate(self, k: int, cand: list[int], z: np.ndarray, d2: np.ndarray) -> np.ndarray:
+        """``(len(cand),)`` bool: candidates whose centre may lie within one frame extent of frame k's
+        (Mahalanobis gate; ``d2`` the squared distances of the candidates' centres to frame k-1's)."""
         w, h = self.image_size
-        d2 = stats.centre_mahalanobis()  # around frame k-1 (stats.ref)
         means = np.asarray(self.state.mean)
         c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
         idx = np.asarray(cand)
@@ -551,36 +528,43 @@ class OnlineMapper:
         d = np.linalg.norm(cen - prev, axis=1)
         # Mahalanobis distance of the displacement shortened by the radius (it scales linearly along d)
         excess = np.maximum(d - radius, 0.0)
-        m = np.sqrt(np.maximum(d2[idx], 0.0))
-        ok = (excess == 0.0) | (excess * m <= np.sqrt(self._chi2) * np.maximum(d, 1e-12))
-        return [int(c_) for c_, o in zip(cand, ok) if o]
+        m = np.sqrt(np.maximum(d2, 0.0))
+        return (excess == 0.0) | (excess * m <= np.sqrt(self._chi2) * np.maximum(d, 1e-12))
 
-    def _recentre(self, k: int, obs: list, consecutive: bool) -> None:
-        """Set frame k's mean to its linearisation point ``x_a (+) z_ak`` before its stacked update.
+    def _recentre(self, k: int, obs: list, consecutive: bool) -> np.ndarray | None:
+        """Frame k's linearisation point ``x_a (+) z_ak`` for its stacked update: its mean before the update.
 
         ``a`` is k-1 when the consecutive match succeeded, else the best loop match (frame k is then placed
         only by its virtual link, far off after a jump or in a shuffled survey). The augmentation stays
         generic (the paper); under the generic (or virtual) covariance the prior mean is immaterial, but the
         point the observations are linearised at is not: from here one EKF iteration is as good as the
         iterated update (``filter.iterations``) and costs one pass over the factor less.
+
+        Returns the point when frame k is not in the filter yet (it is appended there by the update), else
+        writes it into the filter's mean and returns None.
         """
         a, _, r, _ = obs[0] if consecutive else max(obs, key=lambda o: o[2].inliers)
-        # numpy + device_put: an eager jax scatter (or jnp.asarray, which stages the array through a
-        # per-shape program in this jax) would compile once per capacity
         mean = np.array(self.state.mean)
         pred = _compose(mean[a], np.asarray(r.params, np.float64))
+        self.events.append({"type": "recentre", "frame": k, "mean": pred, "from": int(a)})
+        if int(self.state.count) <= k:
+            return pred
+        # numpy + device_put: an eager jax scatter (or jnp.asarray, which stages the array through a
+        # per-shape program in this jax) would compile once per capacity
         mean[k] = pred
         self.state = est.FilterState(jax.device_put(mean), self.state.sqrt_cov, self.state.count)
-        self.events.append({"type": "recentre", "frame": k, "mean": pred, "from": int(a)})
+        return None
 
-    def _filter_update(self, rows: list[tuple[int, int, np.ndarray, np.ndarray]]) -> None:
-        """One stacked EKF update with ``rows = [(i, j, z (4,), R (4, 4)), ...]`` padded to K masked rows.
+    def _filter_update(self, rows: list[tuple[int, int, np.ndarray, np.ndarray]],
+                       append: np.ndarray | None = None) -> None:
+        """One stacked EKF update with ``rows = [(i, j, z (4,), R (4, 4)), ...]`` padded to K masked rows;
+        ``append`` (the new frame's prior mean, with ``filter.generic_std``) appends the frame first.
 
-        Every update of the run (virtual, consecutive, loops) has the same static K, so the kernel compiles
-        once per capacity. Inputs are numpy (no eager jax op on the host side).
+        Two static sizes: a lone observation (a consecutive or virtual link) costs one memory-bound pass;
+        K masked rows cost K times the flops, so K is used only when loop matches join the update. With or
+        without ``append`` it is the same program: two compilations per capacity. Inputs are numpy (no eager
+        jax op on the host side).
         """
-        # Two static sizes: a lone observation (a consecutive or virtual link) costs one memory-bound pass;
-        # K masked rows cost K times the flops, so K is used only when loop matches join the update.
         K = 1 if len(rows) <= 1 else self._K
         rows = rows[:K]  # cannot be longer (K >= 1 + subset_size); guard the static shape anyway
         i = np.zeros(K, np.int32)
@@ -590,13 +574,14 @@ class OnlineMapper:
         mask = np.zeros(K, bool)
         for m, (a, b, zz, RR) in enumerate(rows):
             i[m], j[m], z[m], R[m], mask[m] = a, b, zz, 0.5 * (RR + RR.T), True
-        self.state = est.update(self.state, i, j, z, R, mask, iterations=self._iterations)
+        add = None if append is None else (np.asarray(append, np.float64), self._gen_std)
+        self.state = est.update(self.state, i, j, z, R, mask, iterations=self._iterations, append=add)
         jax.block_until_ready(self.state.mean)
 
-    def _stacked_update(self, k: int, obs: list) -> None:
+    def _stacked_update(self, k: int, obs: list, append: np.ndarray | None) -> None:
         obs = obs[: self._K]
         self._filter_update([(a, b, np.asarray(r.params, np.float64), np.asarray(r.cov, np.float64))
-                             for a, b, r, _ in obs])
+                             for a, b, r, _ in obs], append)
         n = len(obs)
         i = np.array([o[0] for o in obs], np.int32)
         j = np.array([o[1] for o in obs], np.int32)
@@ -640,7 +625,7 @@ class OnlineMapper:
         kw = dict(fixed=fixed, solver=c["solver"], max_steps=int(c["max_steps"]), rtol=float(c["rtol"]),
                   atol=float(c["atol"]), corner_noise_px=float(c["corner_noise_px"]))
         held = fixed[1:]
-        marg = self._filter_marginals() if held else None
+        marg = dict(zip(held, self._filter_marginals(held))) if held else None
         if _HAS_SQRT_CORRECTION:
             # the factor straight from the solver: no re-factoring of a dense (semi-definite) 4n x 4n matrix
             res = correct_trajectory(init, pairs, z, float(w), float(h), sqrt_covariance=True, **kw)
@@ -689,18 +674,26 @@ class OnlineMapper:
         """``(N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic frame = frame 0), ORIGINAL px."""
         return canonical(np.asarray(self.state.mean)[: self.n]) if self.n else np.zeros((0, 4))
 
-    def _filter_marginals(self) -> np.ndarray:
-        """``(C, 4, 4)`` the filter's marginal blocks, through the search program already compiled for this
-        capacity (it computes them in its pass over the factor) rather than a separate kernel."""
-        if _HAS_SEARCH_STATS and self.image_size is not None:
-            return np.asarray(_search_kernel(self.state, 0, *map(float, self.image_size))[0].marginals)
-        return np.asarray(est.marginal_covs(self.state))
+    def _filter_marginals(self, frames) -> np.ndarray:
+        """``(len(frames), 4, 4)`` the filter's marginal blocks of ``frames``, through the search program already
+        compiled for this capacity (their rows of the factor, ``similarity_max_candidates`` at a time) rather
+        than a separate kernel."""
+        frames = np.asarray(frames, np.int32).reshape(-1)
+        M = self._max_cand
+        out = np.zeros((len(frames), 4, 4))
+        w, h = self.image_size or (1, 1)
+        for a in range(0, len(frames), M):
+            chunk = np.zeros(M, np.int32)
+            chunk[: len(frames[a : a + M])] = frames[a : a + M]
+            blocks = _search_kernel(self.state, 0, chunk, self._R_omi, float(w), float(h))[0]
+            out[a : a + M] = np.asarray(blocks.Pii)[: len(frames[a : a + M])]
+        return out
 
     def marginals(self) -> np.ndarray:
         """``(N, 4, 4)`` marginal covariance of every frame."""
         if not self.n:
             return np.zeros((0, 4, 4))
-        marg = self._filter_marginals()[: self.n].copy()
+        marg = self._filter_marginals(np.arange(self.n))
         neg = np.asarray(self.state.mean)[: self.n, 0] < 0  # in the canonical s > 0 form, d s flips sign
         marg[neg, 0, 1:] *= -1.0
         marg[neg, 1:, 0] *= -1.0

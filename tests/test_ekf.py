@@ -450,3 +450,52 @@ def test_set_trajectory_from_a_square_root_with_held_frames():
         E.set_trajectory(E.init_filter(4), mean, B @ B.T, sqrt_cov=B)
     with pytest.raises(gapmap.GapmapError):
         E.set_trajectory(E.init_filter(4), mean, sqrt_cov=B[:-1])
+
+
+def test_update_with_append_is_augment_then_update():
+    """``update(..., append=(mean, std))`` appends frame ``count`` inside the update program: the same state as
+    `augment` followed by `update`, including when the append grows a full filter."""
+    rng = np.random.default_rng(21)
+    X_true = _true_trajectory(rng, 6)
+    base = E.init_filter(4)
+    for m in range(2, 5):  # 4 frames: the filter is full, so the append below must grow it
+        base = E.augment(base, GENERIC_MEAN, GENERIC_STD)
+        i, j, z, R, mask = _random_obs(rng, X_true, m, K)
+        mask[0] = True
+        base = E.update(base, i, j, z, R, mask, iterations=1)
+    assert int(base.count) == base.capacity == 4
+    prior = np.array([1.02, 0.1, 40.0, -15.0])
+    i, j, z, R, mask = _random_obs(rng, X_true, 5, K)
+    i[0], j[0], mask[0] = 3, 4, True  # an observation of the appended frame
+    a = E.update(E.augment(_copy(base), prior, GENERIC_STD), i, j, z, R, mask, iterations=1)
+    b = E.update(_copy(base), i, j, z, R, mask, iterations=1, append=(prior, GENERIC_STD))
+    assert int(b.count) == 5 and b.capacity == a.capacity == 8
+    np.testing.assert_allclose(np.asarray(b.mean), np.asarray(a.mean), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(E.covariance(b), E.covariance(a), rtol=1e-10, atol=1e-10)
+    # without append the count stays and nothing is written past it
+    c = E.update(_copy(a), i, j, z, R, mask, iterations=1)
+    assert int(c.count) == 5 and np.all(np.asarray(c.mean)[5:] == 0) and np.all(np.asarray(c.sqrt_cov)[20:] == 0)
+
+
+def test_pair_blocks_gather_the_joint_covariance():
+    """`pair_blocks` (rows of S only) against the dense covariance, and the MI / centre distances from them
+    against the functions that take the whole state."""
+    rng = np.random.default_rng(22)
+    state = _filled_state(rng)
+    n, ref, w, h = int(state.count), 5, 320.0, 240.0
+    P = np.asarray(E.covariance(state))
+    others = np.array([0, 1, 3, 6, 2, 4])
+    b = E.pair_blocks(state, ref, others)
+    for m, o in enumerate(others):
+        np.testing.assert_allclose(b.Pii[m], P[4 * o:4 * o + 4, 4 * o:4 * o + 4], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(b.Pik[m], P[4 * o:4 * o + 4, 4 * ref:4 * ref + 4], rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(b.Pkk, P[4 * ref:4 * ref + 4, 4 * ref:4 * ref + 4], rtol=1e-12, atol=1e-14)
+    np.testing.assert_array_equal(b.xi, np.asarray(state.mean)[others])
+    R = np.diag([1e-4, 1e-4, 4.0, 4.0])
+    np.testing.assert_allclose(np.asarray(jax.jit(E.mutual_information_from_blocks)(b, R)),
+                               np.asarray(E.mutual_information(state, ref, others, R)), rtol=1e-12)
+    d2 = np.asarray(jax.jit(E.centre_mahalanobis_from_blocks)(b, w, h))
+    full = np.asarray(E.centre_mahalanobis(state, ref, w, h))
+    keep = others != ref
+    np.testing.assert_allclose(d2[keep], full[others[keep]], rtol=1e-10)
+    assert n == 7

@@ -129,14 +129,35 @@ def test_huge_mosaic_is_downscaled_not_out_of_memory(tmp_path):
     np.testing.assert_array_equal(back, img)  # identity placement is pixel exact
 
 
-def test_each_filter_kernel_compiles_once_per_capacity(mapped):
-    m, _, _ = mapped
+def test_each_filter_kernel_compiles_once_per_capacity(survey, mapped):
+    m, _, cache = mapped
     assert m.state.capacity == m.cfg["filter"]["initial_capacity"]  # the 14-frame survey never grows the filter
     counts = m.report()["jit_compilations_by_function"]
     # updates have two static sizes (a lone link: 1 row; with loop matches: K masked rows); the search is one program
     assert counts.get("jit(_update_kernel)", 0) <= 2, counts
-    for fun in ("jit(_augment)", "jit(_search_kernel)"):
-        assert counts.get(fun, 0) <= 1, (fun, counts)
+    assert counts.get("jit(_search_kernel)", 0) <= 1, counts
+    # a filter that grows twice (4 -> 8 -> 16 frames; capacities no other test uses, so these compile here):
+    # per capacity, the two update sizes and the search; no augmentation program, no eager op
+    frames, _ = survey
+    g = OnlineMapper(gapmap.load_config(sets=["filter.initial_capacity=4"]), cache=cache)
+    capacities = []
+    for f in frames:
+        c0 = g._compiles
+        g.add_frame(f.image, f.name)
+        capacities.append((g.state.capacity, g._compiles - c0))
+    assert sorted({c for c, _ in capacities}) == [4, 8, 16]
+    counts = g.report()["jit_compilations_by_function"]
+    assert set(counts) <= {"jit(_update_kernel)", "jit(_search_kernel)", "jit(_linearise)"}, counts
+    assert counts["jit(_update_kernel)"] <= 6 and counts.get("jit(_search_kernel)", 0) <= 3, counts
+    for cap in (4, 8, 16):  # compilations only on the first frames of a capacity (then only new sizes)
+        per = [d for c, d in capacities if c == cap]
+        assert sum(d > 0 for d in per) <= 3, capacities
+    # the capacity is storage only: the same frames give the same estimate at the default capacity
+    d = OnlineMapper(gapmap.load_config(), cache=cache)
+    for f in frames:
+        d.add_frame(f.image, f.name)
+    np.testing.assert_allclose(g.trajectory(), d.trajectory(), rtol=1e-9, atol=1e-6)
+    np.testing.assert_allclose(g.std(), d.std(), rtol=1e-6, atol=1e-9)
 
 
 def test_every_stacked_update_is_recentred_first(mapped):

@@ -2,9 +2,11 @@
 
 from ._ekf import (
     FilterState,
+    PairBlocks,
     SearchStats,
     augment,
     centre_mahalanobis,
+    centre_mahalanobis_from_blocks,
     centre_mahalanobis_from_stats,
     covariance,
     ensure_capacity,
@@ -12,7 +14,9 @@ from ._ekf import (
     innovation_covs,
     innovation_covs_from_stats,
     marginal_covs,
+    pair_blocks,
     mutual_information,
+    mutual_information_from_blocks,
     mutual_information_from_stats,
     psd_sqrt,
     search_stats,
@@ -31,5 +35,6 @@ __all__ = [
 ]
 __all__ += ["SearchStats", "search_stats", "innovation_covs_from_stats", "mutual_information_from_stats",
             "centre_mahalanobis_from_stats"]
+__all__ += ["PairBlocks", "pair_blocks", "mutual_information_from_blocks", "centre_mahalanobis_from_blocks"]
 __all__ += ["CorrectionResult", "correct_trajectory", "corrected_params"]
 __all__ += ["centre_error", "mosaic_frame_error", "overlapping_pairs", "symmetric_transfer_error"]

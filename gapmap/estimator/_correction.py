@@ -99,11 +99,6 @@ def all_residuals(params: jax.Array, pairs: jax.Array, z: jax.Array, sqrt_w: jax
 
 
 @jax.jit
-def _cost(params, pairs, z, sqrt_w, pts):
-    return jnp.sum(all_residuals(params, pairs, z, sqrt_w, pts) ** 2)
-
-
-@jax.jit
 def _linearise(params, pairs, z, sqrt_w, pts):
     """Cost, per-pair normal blocks ``J_m^T J_m (M, 8, 8)`` and gradients ``J_m^T r_m (M, 8)``."""
     x8 = jnp.concatenate([params[pairs[:, 0]], params[pairs[:, 1]]], -1)
@@ -268,12 +263,14 @@ def _solve_sparse(init, pairs, z, sqrt_w, pts, fixed_mask, max_steps, rtol, atol
             cost, data, g = linearise(P)
             history.append(cost)
             break
-        cost_new = float(jax.device_get(_cost(jax.device_put(P_new), *args)))
+        # the trial point is linearised at once (one program for cost and normal blocks, ~ms): an accepted
+        # step needs it next, and one kernel means one compilation per capacity
+        cost_new, data_new, g_new = linearise(P_new)
         rho = (cost - cost_new) / predicted if predicted > 0 else -1.0
         if rho > 0:
             decrease = cost - cost_new
             P, x = P_new, x + dx
-            cost, data, g = linearise(P)
+            cost, data, g = cost_new, data_new, g_new
             history.append(cost)
             mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
             nu = 2.0
@@ -417,8 +414,8 @@ def correct_trajectory(
         initial_cost = history[0]
     else:
         P, pr, Z, W = _padded(init, pairs, z, sqrt_w)
-        args = (jnp.asarray(pr), jnp.asarray(Z), jnp.asarray(W), pts)
-        initial_cost = float(_cost(jnp.asarray(P), *args))
+        args = (jax.device_put(pr), jax.device_put(Z), jax.device_put(W), pts)
+        initial_cost = float(_linearise(jax.device_put(P), *args)[0])
         p, steps, ok = _optx_solution(jnp.asarray(init), jnp.asarray(pairs, jnp.int32), jnp.asarray(z), jnp.asarray(sqrt_w),
                                 pts, jnp.asarray(free), max_steps=int(max_steps), rtol=float(rtol), atol=float(atol),
                                 cg_rtol=1e-10, cg_atol=1e-10, cg_max_steps=None)

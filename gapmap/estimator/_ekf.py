@@ -181,7 +181,8 @@ _PASS = {"fused": _fused_pass, "two": _two_pass}
 _PASS_KIND = "two"  # measured (bench_ekf.py, 2 loaded cores): the big GEMM beat the fused small ones
 
 
-def update(state: FilterState, i, j, z, R, mask, iterations: int = 2) -> FilterState:
+def update(state: FilterState, i, j, z, R, mask, iterations: int = 2, append=None,
+           growth: int = 2) -> FilterState:
     """One stacked update with K relative observations ``z_k = relative(x_i[k], x_j[k]) + v_k``.
 
     ``i, j (K,)`` int frame indices (``< count``), ``z (K, 4)`` observed ``iHj`` parameters, ``R (K, 4, 4)``
@@ -197,22 +198,43 @@ def update(state: FilterState, i, j, z, R, mask, iterations: int = 2) -> FilterS
     cheap: the relinearisation points (frames i, j only) come from the 8K gathered rows of S; the passes over
     S are the same whatever ``iterations`` is.
 
+    ``append``: ``None`` or ``(mean (4,), std (4,))``: first append frame ``count`` with that mean and
+    independent std (`augment`, growing the capacity by ``growth`` when full), in the same program as the
+    update (the online mapper: one kernel per frame, and no separate augmentation program per capacity).
+    The observations may then involve frame ``count``. With ``append=None`` nothing is appended.
+
     Inputs are normalised (int32 / float64 / bool arrays, in numpy when concrete: no eager jax op) before the
-    jit-compiled kernel, so lists, numpy and jax arrays share one compilation per ``(capacity, K, iterations)``.
-    Donates ``state``. Works under ``jit``/``grad``.
+    jit-compiled kernel, so lists, numpy and jax arrays share one compilation per ``(capacity, K, iterations)``
+    whether or not a frame is appended. Donates ``state``. Works under ``jit``/``grad``.
     """
-    leaves = jax.tree_util.tree_leaves((state, i, j, z, R, mask))
+    leaves = jax.tree_util.tree_leaves((state, i, j, z, R, mask, append))
     # Under a transformation (grad for noise tuning) the primal state is a residual of the backward pass,
     # so it must not be donated.
     traced = any(isinstance(leaf, jax.core.Tracer) for leaf in leaves)
     xp = jnp if traced else np
+    if append is not None and _is_concrete(state.count):
+        state = ensure_capacity(state, int(state.count) + 1, growth)
+    add = (xp.zeros(4), xp.ones(4)) if append is None else append
     args = (xp.asarray(i, xp.int32).reshape(-1), xp.asarray(j, xp.int32).reshape(-1),
             xp.asarray(z, xp.float64).reshape(-1, 4), xp.asarray(R, xp.float64).reshape(-1, 4, 4),
-            xp.asarray(mask, bool).reshape(-1))
+            xp.asarray(mask, bool).reshape(-1), xp.asarray(append is not None),
+            xp.asarray(add[0], xp.float64).reshape(4), xp.asarray(add[1], xp.float64).reshape(4))
     return (_update_traced if traced else _update)(state, *args, int(iterations))
 
 
-def _update_kernel(state: FilterState, i, j, z, R, mask, iterations: int, dynamic: bool) -> FilterState:
+def _append_frame(state: FilterState, do: jax.Array, mean: jax.Array, std: jax.Array) -> FilterState:
+    """`augment` when ``do`` (traced bool), else ``state`` unchanged: one program for both."""
+    k = state.count
+    block = jnp.where(do, jnp.diag(std.astype(state.sqrt_cov.dtype)),
+                      lax.dynamic_slice(state.sqrt_cov, (4 * k, 4 * k), (4, 4)))
+    S = lax.dynamic_update_slice(state.sqrt_cov, block, (4 * k, 4 * k))
+    x = state.mean.at[k].set(jnp.where(do, mean, state.mean[k]), mode="drop")
+    return FilterState(x, S, k + do.astype(k.dtype))
+
+
+def _update_kernel(state: FilterState, i, j, z, R, mask, do_append, append_mean, append_std, iterations: int,
+                   dynamic: bool) -> FilterState:
+    state = _append_frame(state, do_append, append_mean, append_std)
     S, x0 = state.sqrt_cov, state.mean
     C4 = S.shape[0]
     K = z.shape[0]
@@ -246,8 +268,8 @@ def _update_kernel(state: FilterState, i, j, z, R, mask, iterations: int, dynami
 
 
 # The online kernel visits only the rows in use (a dynamic trip count); the traced one (grad) all of them.
-_update = jax.jit(partial(_update_kernel, dynamic=True), donate_argnums=0, static_argnums=6)
-_update_traced = jax.jit(partial(_update_kernel, dynamic=False), static_argnums=6)
+_update = jax.jit(partial(_update_kernel, dynamic=True), donate_argnums=0, static_argnums=9)
+_update_traced = jax.jit(partial(_update_kernel, dynamic=False), static_argnums=9)
 
 
 def virtual_update(state: FilterState, i, j, virtual_std, iterations: int = 2, rows: int = 1) -> FilterState:
@@ -393,27 +415,75 @@ def mutual_information(state: FilterState, k, others, R) -> jax.Array:
     return _mi_from_blocks(*_gathered(_search_stats(state, k), k, others, R))
 
 
-def _centre_mahalanobis(state: FilterState, stats: SearchStats, k, width, height) -> jax.Array:
-    C = state.capacity
-    x = state.mean
+def _centre_d2(Pii, Pik, Pkk, xi, xk, width, height) -> jax.Array:
+    """``(M,)`` squared Mahalanobis distance between the centres of frames ``i_m`` and ``k`` in the mosaic,
+    from the blocks ``P_ii, P_ik (M, 4, 4)``, ``P_kk (4, 4)`` and means ``xi (M, 4)``, ``xk (4,)``."""
     c = geometry.centre(width, height)
-    marg, cross = stats.marginals, stats.cross
 
     def centre_of(p):
         return geometry.transform_points(p, c[None])[0]
 
-    pos = jax.vmap(centre_of)(x)  # (C, 2)
-    J = jax.vmap(jax.jacfwd(centre_of))(x)  # (C, 2, 4)
-    Jk = J[k]
-    d = pos - pos[k]
+    pos, pos_k = jax.vmap(centre_of)(xi), centre_of(xk)  # (M, 2), (2,)
+    J, Jk = jax.vmap(jax.jacfwd(centre_of))(xi), jax.jacfwd(centre_of)(xk)  # (M, 2, 4), (2, 4)
+    d = pos - pos_k
     JkT = Jk.T
-    cov = (J @ marg @ jnp.swapaxes(J, -1, -2) + (Jk @ marg[k] @ JkT)[None]
-           - J @ cross @ JkT - Jk @ jnp.swapaxes(cross, -1, -2) @ jnp.swapaxes(J, -1, -2))
+    cov = (J @ Pii @ jnp.swapaxes(J, -1, -2) + (Jk @ Pkk @ JkT)[None]
+           - J @ Pik @ JkT - Jk @ jnp.swapaxes(Pik, -1, -2) @ jnp.swapaxes(J, -1, -2))
     a, b, c2 = cov[:, 0, 0] + 1e-9, cov[:, 0, 1], cov[:, 1, 1] + 1e-9
     # closed-form 2x2 quadratic form d^T cov^-1 d (a batched LAPACK solve cost more than the pass over S)
-    d2 = (c2 * d[:, 0] ** 2 - 2.0 * b * d[:, 0] * d[:, 1] + a * d[:, 1] ** 2) / (a * c2 - b * b)
-    idx = jnp.arange(C)
+    return (c2 * d[:, 0] ** 2 - 2.0 * b * d[:, 0] * d[:, 1] + a * d[:, 1] ** 2) / (a * c2 - b * b)
+
+
+def _centre_mahalanobis(state: FilterState, stats: SearchStats, k, width, height) -> jax.Array:
+    x, marg = state.mean, stats.marginals
+    d2 = _centre_d2(marg, stats.cross, marg[k], x, x[k], width, height)
+    idx = jnp.arange(state.capacity)
     return jnp.where(idx == k, 0.0, jnp.where(idx < state.count, d2, jnp.inf))
+
+
+class PairBlocks(eqx.Module):
+    """Joint-covariance blocks of the pairs ``(others[m], ref)`` (`pair_blocks`).
+
+    ``Pii (M, 4, 4)``: ``P_{o_m o_m}``; ``Pik (M, 4, 4)``: ``P_{o_m, ref}``; ``Pkk (4, 4)``: ``P_{ref ref}``;
+    ``xi (M, 4)``, ``xk (4,)``: the means of ``others`` and ``ref``.
+    """
+
+    Pii: jax.Array
+    Pik: jax.Array
+    Pkk: jax.Array
+    xi: jax.Array
+    xk: jax.Array
+
+
+def _pair_blocks(state: FilterState, ref, others) -> PairBlocks:
+    C4 = state.sqrt_cov.shape[0]
+    Sr = state.sqrt_cov.reshape(C4 // 4, 4, C4)
+    So, Sk = Sr[others], Sr[ref]  # (M, 4, 4C), (4, 4C)
+    Pii = jnp.einsum("man,mbn->mab", So, So)
+    Pik = jnp.einsum("man,bn->mab", So, Sk)
+    return PairBlocks(Pii, Pik, Sk @ Sk.T, state.mean[others], state.mean[ref])
+
+
+@jax.jit
+def pair_blocks(state: FilterState, ref, others) -> PairBlocks:
+    """`PairBlocks` of the pairs ``(others[m], ref)`` (``ref`` int, ``others (M,)`` int ``< count``) from the
+    ``4 (M + 1)`` rows of S of those frames: O(M C), no pass over the factor (what the candidate search needs:
+    it scores a handful of visually similar frames, never all of them). Compiles once per (capacity, M)."""
+    return _pair_blocks(state, ref, jnp.asarray(others, jnp.int32).reshape(-1))
+
+
+def mutual_information_from_blocks(blocks: PairBlocks, R) -> jax.Array:
+    """``(M,)`` observation mutual information ``0.5 ln(|S_m| |R^-1|)`` of the pairs of `pair_blocks`, with one
+    shared ``R (4, 4)`` (traceable; jit it with its caller)."""
+    b = blocks
+    return _mi_from_blocks(b.Pii, b.Pik, b.Pkk, b.xi, b.xk, jnp.asarray(R, b.Pii.dtype))
+
+
+def centre_mahalanobis_from_blocks(blocks: PairBlocks, width, height) -> jax.Array:
+    """``(M,)`` squared Mahalanobis distance between the centres of each pair of `pair_blocks` (see
+    `centre_mahalanobis`; traceable; jit it with its caller)."""
+    b = blocks
+    return _centre_d2(b.Pii, b.Pik, b.Pkk, b.xi, b.xk, width, height)
 
 
 @jax.jit

@@ -8,19 +8,30 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ._similarity import transform_points
+
+
+def _points(rows, concrete: bool, dtype) -> jax.Array:
+    # concrete sizes go through numpy + device_put: jnp.asarray of Python numbers compiles an eager
+    # convert_element_type program (once per process, but inside the first correction of an online run)
+    return jax.device_put(np.asarray(rows, dtype)) if concrete else jnp.asarray(rows, dtype=dtype)
+
+
+def _concrete(*values) -> bool:
+    return all(isinstance(v, (int, float, np.number)) for v in values)
 
 
 def corners(width: float, height: float, dtype=jnp.float64) -> jax.Array:
     """``(4, 2)`` corners, clockwise from the top-left pixel centre."""
     w, h = width - 1.0, height - 1.0
-    return jnp.asarray([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]], dtype=dtype)
+    return _points([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]], _concrete(width, height), dtype)
 
 
 def centre(width: float, height: float, dtype=jnp.float64) -> jax.Array:
     """``(2,)`` the frame centre."""
-    return jnp.asarray([(width - 1.0) / 2.0, (height - 1.0) / 2.0], dtype=dtype)
+    return _points([(width - 1.0) / 2.0, (height - 1.0) / 2.0], _concrete(width, height), dtype)
 
 
 def grid_points(width: float, height: float, n: int = 10, dtype=jnp.float64) -> jax.Array:
