@@ -1,9 +1,10 @@
 """Front-end benchmark at 256x192: per backend, extraction / pair matching / similarity-search speed and
 match success on the real data (Sparus AUV video, seabed pair) plus accuracy on synthetic known motions.
 
-    .venv/bin/python benchmarks/bench_frontend.py [--repeats 5] [--backends orb,akaze,sift,surf_ldb]
+    .venv/bin/python benchmarks/bench_frontend.py [--repeats 5] [--backends orb,akaze,sift,surf_ldb,kornia_sift]
 
 Prints medians (ms); the machine is shared, so expect +-20-50 %. Paper: 30 ms per frame, 0.5 ms per pair.
+kornia_sift (torch; meant for a GPU) runs on CUDA when torch sees one, else on one CPU thread (~100 ms/frame).
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import cv2
 import numpy as np
 
 import gapmap
-from gapmap.features import DescriptorBank, Features, make_extractor, match_descriptors, match_pair
+from gapmap.features import DescriptorBank, make_extractor, match_descriptors, match_pair
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -69,7 +70,7 @@ def _synthetic_pairs(n, seed=0):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--backends", default="surf_ldb,akaze,orb,sift")
+    ap.add_argument("--backends", default="surf_ldb,akaze,orb,sift,kornia_sift")
     args = ap.parse_args()
     backends = [b for b in args.backends.split(",")
                 if b != "surf_ldb" or importlib.util.find_spec("gapmap.features._surf_ldb") is not None]

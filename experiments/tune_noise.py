@@ -31,7 +31,6 @@ from pathlib import Path
 import sys
 
 import jax
-import numpy as np
 
 import gapmap
 from gapmap._commands.eval import evaluate_run

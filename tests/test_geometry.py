@@ -181,3 +181,13 @@ def test_numpy_twins_match_the_jax_group():
     p = np.column_stack([rng.uniform(0.5, 2, 20), rng.uniform(-3, 3, 20), rng.normal(0, 100, (20, 2))])
     np.testing.assert_allclose(matrix_np(p), np.asarray(_G.to_matrix(jnp.asarray(p))), atol=1e-12)
     np.testing.assert_allclose(params_np(matrix_np(p)), p, atol=1e-12)
+
+
+@SETTINGS
+@given(params)
+def test_numpy_overlap_fraction_is_the_jax_one(a):
+    from gapmap.geometry._host import overlap_fraction_np
+
+    a = np.asarray(a, np.float64)
+    assert float(overlap_fraction_np(a, 256.0, 192.0, 10)) == pytest.approx(
+        float(G.overlap_fraction(jnp.asarray(a), 256.0, 192.0, 10)), abs=1e-12)

@@ -225,7 +225,7 @@ def test_ground_truth_reprojects_frames(tiny_clean):
 def test_seed_reproduces_bytes_and_shuffle_keeps_geometry(tmp_path):
     a = simulate_survey(tmp_path / "a", "tiny", seed=5, n_frames=6)
     b = simulate_survey(tmp_path / "b", "tiny", seed=5, n_frames=6)
-    c = simulate_survey(tmp_path / "c", "tiny", seed=6, n_frames=6)
+    simulate_survey(tmp_path / "c", "tiny", seed=6, n_frames=6)
     assert a == b
     for f in ["groundtruth.csv", "true_pairs.csv"] + [f"images/frame_{k:05d}.png" for k in range(6)]:
         assert (tmp_path / "a" / f).read_bytes() == (tmp_path / "b" / f).read_bytes()

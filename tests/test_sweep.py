@@ -2,16 +2,13 @@
 
 from __future__ import annotations
 
-import json
 import sys
 from pathlib import Path
 
-import numpy as np
 import pandas as pd
 import pytest
 
 import gapmap
-from gapmap import _sweep
 from gapmap._sweep import (SweepSpec, expand_grid, load_sweep_file, make_tasks, parse_grid_items, run_sweep,
                            task_key)
 
@@ -125,6 +122,7 @@ def test_dask_local_cluster_matches_serial(tmp_path):
     par = run_sweep(tasks, tmp_path / "par", workers=2, evaluate=counting_evaluate, plots=False)
     ser = run_sweep(tasks, tmp_path / "ser", workers=1, evaluate=counting_evaluate, plots=False)
     assert par.computed == 4 and par.workers == 2 and par.failed == 0
+    assert ser.computed == 4 and ser.failed == 0
     a = pd.read_csv(tmp_path / "par" / "results.csv").drop(columns=["wall_s"])
     b = pd.read_csv(tmp_path / "ser" / "results.csv").drop(columns=["wall_s"])
     pd.testing.assert_frame_equal(a, b)

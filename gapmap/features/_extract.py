@@ -16,7 +16,7 @@ import numpy as np
 from .._errors import ConfigError, InputError
 from ._types import Features
 
-BACKENDS = ("surf_ldb", "akaze", "orb", "sift")
+BACKENDS = ("surf_ldb", "akaze", "orb", "sift", "kornia_sift")
 
 
 def _frontend_section(cfg: dict) -> dict:
@@ -135,6 +135,12 @@ def _make_backend(fe: dict):
         except ImportError as e:
             raise ConfigError(f"frontend.backend = 'surf_ldb' is not available: {e}") from None
         return SurfLdbDetector(fe), True
+    if name == "kornia_sift":
+        try:  # lazy: the constructor imports torch/kornia, only when this backend is used
+            from ._kornia import KorniaSiftDetector
+            return KorniaSiftDetector(fe), False  # float RootSIFT: the L2 ratio test
+        except ImportError as e:
+            raise ConfigError(f"frontend.backend = 'kornia_sift' is not available: {e}") from None
     raise ConfigError(f"unknown frontend.backend {name!r} (known: {', '.join(BACKENDS)})")
 
 

@@ -2,27 +2,22 @@
 
 from __future__ import annotations
 
-from functools import lru_cache
-
-import jax
 import numpy as np
 
-from ..geometry import overlap_fraction
+from ..geometry._host import overlap_fraction_np
 from ._covariance import similarity_covariance
 from ._matching import match_descriptors
 from ._msac import fit_similarity_msac
 from ._types import Features, PairResult, failed_pair
 
 
-@lru_cache(maxsize=16)
-def _overlap_fn(width: int, height: int, n: int):
-    # One compilation per frame size: eager JAX dispatch of the grid transform costs ~ms per pair.
-    return jax.jit(lambda p: overlap_fraction(p, width, height, n))
-
-
 def pair_overlap(params: np.ndarray, image_size: tuple[int, int], n: int = 10) -> float:
-    """Fraction of frame j's ``n x n`` grid that ``iHj = H(params)`` maps inside frame i (same-size frames)."""
-    return float(_overlap_fn(int(image_size[0]), int(image_size[1]), int(n))(np.asarray(params, np.float64)))
+    """Fraction of frame j's ``n x n`` grid that ``iHj = H(params)`` maps inside frame i (same-size frames).
+
+    Numpy (`geometry._host`): a 100-point transform per pair; a JAX program would compile once per frame size
+    inside the online loop and cost more in dispatch than the arithmetic."""
+    return float(overlap_fraction_np(np.asarray(params, np.float64), float(image_size[0]), float(image_size[1]),
+                                     int(n)))
 
 
 def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator | int | None = None) -> PairResult:

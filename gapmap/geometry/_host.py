@@ -23,3 +23,15 @@ def params_np(H: np.ndarray) -> np.ndarray:
     H = np.asarray(H, np.float64)
     a, b = H[..., 0, 0], H[..., 1, 0]
     return np.stack([np.hypot(a, b), np.arctan2(b, a), H[..., 0, 2], H[..., 1, 2]], -1)
+
+
+def overlap_fraction_np(p_ij: np.ndarray, width: float, height: float, n: int = 10) -> np.ndarray:
+    """`overlap_fraction` in numpy: the fraction of an ``n x n`` grid of frame j (border included) that
+    ``iHj = H(p_ij)`` maps inside frame i; ``p_ij (..., 4)`` -> ``(...)`` in ``[0, 1]`` (same-size frames)."""
+    gx, gy = np.meshgrid(np.linspace(0.0, width - 1.0, n), np.linspace(0.0, height - 1.0, n))
+    g = np.stack([gx.ravel(), gy.ravel(), np.ones(n * n)])  # (3, n^2) homogeneous
+    q = matrix_np(p_ij)[..., :2, :] @ g  # (..., 2, n^2)
+    eps = 1e-6  # px: the grid includes the border, so round-off must not push border points outside
+    inside = ((q[..., 0, :] >= -eps) & (q[..., 0, :] <= width - 1.0 + eps)
+              & (q[..., 1, :] >= -eps) & (q[..., 1, :] <= height - 1.0 + eps))
+    return inside.mean(-1)
