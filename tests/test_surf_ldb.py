@@ -8,7 +8,8 @@ from conftest import SEABED_PAIR, SPARUS_VIDEO
 import gapmap
 from gapmap.features._fast_hessian import (fast_hessian, haar_responses, hessian_responses, hessian_responses_strided,
                                           integral_image)
-from gapmap.features._ldb import bit_layout, cell_means, full_bit_count, ldb_describe, patch_channels
+from gapmap.features._ldb import (_blur_levels, bit_layout, cell_means, full_bit_count, ldb_describe, patch_channels,
+                                 sample_patches)
 from gapmap.features._surf_ldb import SurfLdbDetector
 
 FRONTEND = gapmap.default_config()["frontend"]
@@ -296,3 +297,48 @@ def test_empty_results_and_bad_input():
                 {"surf_hessian_threshold": -1.0}):
         with pytest.raises(gapmap.ConfigError):
             SurfLdbDetector({**FRONTEND, **bad})
+
+
+# ---------------------------------------------------------------- exact uint8 paths
+
+
+@pytest.mark.parametrize("size", [(192, 256), (288, 384), (77, 101)])  # float32 / float64 table, odd sizes
+def test_uint8_fast_paths_give_the_float_paths_bits(sparus_frames, texture, size):
+    """uint8 images take exact integer box-sum paths (separable filters, separable look-ups, a float32 table
+    where exact); their float32 copy takes the box-filter / four-corner paths: the keypoints must be the same
+    bits, or the match cache (keyed on the config only) would go stale."""
+    h, w = size
+    img = np.ascontiguousarray(sparus_frames[0][:h, :w]) if h <= 192 else np.ascontiguousarray(texture[:h, :w])
+    for octaves in (1, 3, 4):
+        for refine in (True, False):
+            fast = fast_hessian(img, 15.0, octaves, refine)
+            ref = fast_hessian(img.astype(np.float32), 15.0, octaves, refine)
+            assert len(fast["xy"]) > 0 or min(size) < 100
+            for key in ref:
+                np.testing.assert_array_equal(fast[key], ref[key], err_msg=f"{size} {octaves} {refine} {key}")
+    for side in (9, 15, 21, 27):
+        half = side // 2
+        for got, want in zip(hessian_responses(img, side), hessian_responses(img.astype(np.float32), side)):
+            np.testing.assert_array_equal(got[half:-half, half:-half], want[half:-half, half:-half])
+
+
+def test_ldb_is_per_keypoint_whatever_the_order(sparus_frames, detector):
+    """ldb_describe works in blur-level order internally: each keypoint's bytes must not depend on which
+    other keypoints are described with it, and sample_patches returns the patches in input order."""
+    out = detector.detect_and_describe_full(sparus_frames[1])
+    xy, sig, ang = out["keypoints"], out["sigma"], out["orientation"]
+    kw = dict(levels=detector.levels, n_bits=detector.n_bits, seed=detector.seed,
+              patch_sigmas=detector.patch_sigmas, patch_samples=detector.patch_samples)
+    assert len(np.unique(_blur_levels(sig, detector.patch_sigmas, detector.patch_samples))) >= 2  # several runs
+    perm = np.random.default_rng(6).permutation(len(xy))
+    np.testing.assert_array_equal(ldb_describe(sparus_frames[1], xy[perm], sig[perm], ang[perm], **kw),
+                                  out["descriptors"][perm])
+    for i in (0, len(xy) // 2, len(xy) - 1):
+        np.testing.assert_array_equal(ldb_describe(sparus_frames[1], xy[i:i + 1], sig[i:i + 1], ang[i:i + 1], **kw),
+                                      out["descriptors"][i:i + 1])
+    patches = sample_patches(sparus_frames[1], xy[perm], sig[perm], ang[perm], detector.patch_sigmas,
+                             detector.patch_samples, margin=1)
+    for i in (0, 5, len(xy) - 1):
+        one = sample_patches(sparus_frames[1], xy[perm][i:i + 1], sig[perm][i:i + 1], ang[perm][i:i + 1],
+                             detector.patch_sigmas, detector.patch_samples, margin=1)
+        np.testing.assert_array_equal(patches[i], one[0])

@@ -56,17 +56,24 @@ def bit_layout(levels: tuple[int, ...], patch_samples: int, n_bits: int, seed: i
     return np.array(bounds, dtype=np.int64), chan, first, second
 
 
-def sample_patches(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle: np.ndarray,
-                   patch_sigmas: float, patch_samples: int, margin: int = 0) -> np.ndarray:
-    """Oriented, scaled patches ``(K, P + 2m, P + 2m)`` float32 of ``gray (H, W)`` (bilinear, border replicated).
+def _blur_levels(sigma: np.ndarray, patch_sigmas: float, patch_samples: int) -> np.ndarray:
+    """Index ``(K,)`` into `_BLUR_LEVELS` of the pre-blurred image each keypoint reads: the one closest to half
+    its sample spacing (anti-aliasing)."""
+    want = 0.5 * (patch_sigmas * sigma / patch_samples)
+    return np.argmin(np.abs(np.asarray(_BLUR_LEVELS)[None, :] - want[:, None]), axis=1)
 
-    Sample ``(u, v)`` of keypoint ``k`` (patch axes, spacing ``t = patch_sigmas * sigma_k / P``, centred on the
-    keypoint) is read at ``xy_k + R(angle_k) (u, v)``; ``m`` extra samples each side (for the gradients).
-    """
+
+def _sample_by_level(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle: np.ndarray,
+                     patch_sigmas: float, patch_samples: int, margin: int) -> tuple[np.ndarray, np.ndarray]:
+    """`sample_patches` in blur-level order: ``(patches (K, n, n), order (K,))`` where ``patches[i]`` is the
+    patch of keypoint ``order[i]``. Each level's keypoints are then one contiguous run, remapped straight
+    into the output (no gathers of the maps or scatter of the patches; remap is per sample, so the values do
+    not depend on the order)."""
     k, p = len(xy), patch_samples
     n = p + 2 * margin
-    if k == 0:
-        return np.zeros((0, n, n), np.float32)
+    level = _blur_levels(sigma, patch_sigmas, p)
+    order = np.argsort(level, kind="stable")
+    xy, sigma, angle, level = xy[order], sigma[order], angle[order], level[order]
     img = np.asarray(gray, np.float32)
     step = patch_sigmas * sigma / p                                       # (K,)
     grid = (np.arange(n, dtype=np.float32) - np.float32((n - 1) / 2.0))    # (n,)
@@ -74,49 +81,112 @@ def sample_patches(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle: n
     c = (np.cos(angle) * step).astype(np.float32)[:, None, None]
     s = (np.sin(angle) * step).astype(np.float32)[:, None, None]
     x0, y0 = (xy.astype(np.float32)[:, i, None, None] for i in (0, 1))
-    mx = x0 + (c * u - s * v)                                              # (K, n, n)
-    my = y0 + (s * u + c * v)
-    out = np.empty((k, n, n), np.float32)
-    # anti-aliasing: each keypoint reads the pre-blurred image closest to half its sample spacing
-    want = 0.5 * step
-    level = np.argmin(np.abs(np.asarray(_BLUR_LEVELS)[None, :] - want[:, None]), axis=1)
-    for li in np.unique(level):
-        sel = np.nonzero(level == li)[0]
-        src = img if _BLUR_LEVELS[li] == 0 else cv2.GaussianBlur(img, (0, 0), _BLUR_LEVELS[li])
-        for chunk in np.array_split(sel, -(-len(sel) * n // 30000)):  # remap maps must stay < 32767 rows
-            remapped = cv2.remap(src, mx[chunk].reshape(-1, n), my[chunk].reshape(-1, n), cv2.INTER_LINEAR,
-                                 borderMode=cv2.BORDER_REPLICATE)
-            out[chunk] = remapped.reshape(len(chunk), n, n)
+    mx = np.subtract(c * u, s * v)                                        # (K, n, n), then + x0 in place
+    mx += x0
+    my = np.add(s * u, c * v)
+    my += y0
+    mx, my = mx.reshape(-1, n), my.reshape(-1, n)                         # (K n, n): keypoint k's rows k n..
+    out = np.empty((k * n, n), np.float32)
+    starts = np.flatnonzero(np.diff(level, prepend=-1, append=len(_BLUR_LEVELS))).tolist()
+    for a, b in zip(starts[:-1], starts[1:]):
+        blur = _BLUR_LEVELS[level[a]]
+        src = img if blur == 0 else cv2.GaussianBlur(img, (0, 0), blur)
+        for lo in range(a * n, b * n, 30000 // n * n):  # remap maps must stay < 32767 rows
+            hi = min(lo + 30000 // n * n, b * n)
+            cv2.remap(src, mx[lo:hi], my[lo:hi], cv2.INTER_LINEAR, dst=out[lo:hi], borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(k, n, n), order
+
+
+def sample_patches(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle: np.ndarray,
+                   patch_sigmas: float, patch_samples: int, margin: int = 0) -> np.ndarray:
+    """Oriented, scaled patches ``(K, P + 2m, P + 2m)`` float32 of ``gray (H, W)`` (bilinear, border replicated).
+
+    Sample ``(u, v)`` of keypoint ``k`` (patch axes, spacing ``t = patch_sigmas * sigma_k / P``, centred on the
+    keypoint) is read at ``xy_k + R(angle_k) (u, v)``; ``m`` extra samples each side (for the gradients).
+    Each keypoint reads the pre-blurred image closest to half its sample spacing (anti-aliasing for coarse
+    scales).
+    """
+    n = patch_samples + 2 * margin
+    if len(xy) == 0:
+        return np.zeros((0, n, n), np.float32)
+    patches, order = _sample_by_level(gray, np.asarray(xy, np.float64), np.asarray(sigma, np.float64),
+                                      np.asarray(angle, np.float64), patch_sigmas, patch_samples, margin)
+    out = np.empty_like(patches)
+    out[order] = patches
+    return out
+
+
+def _raw_channels(patches: np.ndarray) -> np.ndarray:
+    """``(K, P + 2, P + 2)`` float32 patches -> ``(P, P, 3, K)`` float64: intensity and the central differences
+    ``2 d/du``, ``2 d/dv`` along the patch axes, twice the gradients: halving is exact (a power of two), so it
+    scales every cell sum and mean exactly and no comparison of them needs it. Keypoints last, so the running
+    sums of `_cell_sums` are vector adds over whole rows; channels before keypoints, so each channel is
+    written contiguously."""
+    k, n, _ = patches.shape
+    p = cv2.transpose(patches.reshape(k, n * n)).astype(np.float64).reshape(n, n, k)   # (P + 2, P + 2, K)
+    out = np.empty((n - 2, n - 2, 3, k))
+    out[:, :, 0] = p[1:-1, 1:-1]
+    np.subtract(p[1:-1, 2:], p[1:-1, :-2], out=out[:, :, 1])
+    np.subtract(p[2:, 1:-1], p[:-2, 1:-1], out=out[:, :, 2])
     return out
 
 
 def patch_channels(patches: np.ndarray) -> np.ndarray:
     """``(K, P + 2, P + 2)`` patches -> ``(P, P, K, 3)`` float64 channels: intensity, d/du, d/dv (central
-    differences along the patch axes). Keypoints and channels last: the cumulative sums and the cell look-ups
-    of `cell_means` then run over contiguous rows of ``3 K`` values."""
-    p = np.ascontiguousarray(np.moveaxis(patches, 0, -1), dtype=np.float64)   # (P + 2, P + 2, K)
-    out = np.empty((p.shape[0] - 2, p.shape[1] - 2, p.shape[2], 3))
-    out[..., 0] = p[1:-1, 1:-1]
-    out[..., 1] = 0.5 * (p[1:-1, 2:] - p[1:-1, :-2])
-    out[..., 2] = 0.5 * (p[2:, 1:-1] - p[:-2, 1:-1])
-    return out
+    differences along the patch axes)."""
+    out = _raw_channels(np.asarray(patches, np.float32))
+    out[:, :, 1:] *= 0.5
+    return np.moveaxis(out, 2, 3)
+
+
+@lru_cache(maxsize=32)
+def _corner_rows(bounds_key: bytes, n_cells: int):
+    """The summed-area-table rows and columns ``bounds`` uses (``edges (E,)`` sorted, 0 first) and each cell's
+    corners as indices into them ``(C, 4) [r0, r1, c0, c1]``."""
+    bounds = np.frombuffer(bounds_key, np.int64).reshape(n_cells, 4)
+    r_edges, c_edges = np.unique(np.concatenate([[0], bounds[:, :2].ravel()])), \
+        np.unique(np.concatenate([[0], bounds[:, 2:].ravel()]))
+    idx = np.stack([np.searchsorted(r_edges, bounds[:, 0]), np.searchsorted(r_edges, bounds[:, 1]),
+                    np.searchsorted(c_edges, bounds[:, 2]), np.searchsorted(c_edges, bounds[:, 3])], 1)
+    return r_edges, c_edges, idx
+
+
+def _cell_sums(x: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """Sums ``(C, N)`` of ``x (P, P, N)`` float64 over the cells ``bounds (C, 4)``, OVERWRITING ``x``.
+
+    The summed-area table ``ii[r, c] = x[:r, :c].sum()`` is accumulated down the rows first, then along them
+    (that order fixes the float rounding), but kept only at the rows and columns the cells' corners use: the
+    row pass runs in place in ``x``, the column pass on the corner rows only, column-major so that both passes
+    are adds of contiguous blocks."""
+    p = x.shape[0]
+    r_edges, c_edges, idx = _corner_rows(np.ascontiguousarray(bounds, np.int64).tobytes(), len(bounds))
+    # row-by-row running sums: numpy's cumsum over a leading axis is ~8x slower than P vector adds
+    for i in range(1, p):
+        x[i] += x[i - 1]
+    cols = np.empty((p, len(r_edges) - 1, x.shape[2]))         # ii rows r_edges[1:], column-major  (P, R, N)
+    for i, r in enumerate(r_edges[1:] - 1):                     # (a transposing copy per row: 15x faster here)
+        cols[:, i] = x[r]
+    for j in range(1, p):
+        cols[j] += cols[j - 1]
+    ii = np.zeros((len(r_edges), len(c_edges), x.shape[2]))
+    ii[1:, 1:] = cols[c_edges[1:] - 1].transpose(1, 0, 2)
+    r0, r1, c0, c1 = idx.T
+    return ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]
 
 
 def cell_means(channels: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     """Means ``(K, 3, C)`` of ``channels (P, P, K, 3)`` over the cells ``bounds (C, 4) [r0, r1, c0, c1]``
     (half-open, in samples), each from four look-ups in the channels' integral images."""
     p, _, k, ch = channels.shape
-    ii = np.zeros((p + 1, p + 1, k * ch))
-    ii[1:, 1:] = channels.reshape(p, p, k * ch)
-    # row-by-row running sums: numpy's cumsum over a leading axis is ~20x slower than P vector adds
-    for i in range(2, p + 1):
-        ii[i] += ii[i - 1]
-    for j in range(2, p + 1):
-        ii[:, j] += ii[:, j - 1]
-    r0, r1, c0, c1 = bounds.T
-    sums = ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]                   # (C, 3K)
-    means = sums / ((r1 - r0) * (c1 - c0)).astype(np.float64)[:, None]
+    sums = _cell_sums(np.array(channels, np.float64, order="C").reshape(p, p, k * ch), bounds)  # (C, 3K)
+    means = sums / _cell_areas(bounds)[:, None]
     return means.reshape(-1, k, ch).transpose(1, 2, 0)
+
+
+def _cell_areas(bounds: np.ndarray) -> np.ndarray:
+    """Sample counts ``(C,)`` float64 of the cells ``bounds (C, 4)``."""
+    r0, r1, c0, c1 = bounds.T
+    return ((r1 - r0) * (c1 - c0)).astype(np.float64)
 
 
 def ldb_describe(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle: np.ndarray, *,
@@ -130,10 +200,17 @@ def ldb_describe(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle: np.
     levels = tuple(int(n) for n in levels)
     bounds, chan, a, b = bit_layout(levels, int(patch_samples), int(n_bits), int(seed))
     n_out = len(chan)
-    if len(xy) == 0:
+    k = len(xy)
+    if k == 0:
         return np.zeros((0, (n_out + 7) // 8), np.uint8)
-    patches = sample_patches(gray, np.asarray(xy, np.float64), np.asarray(sigma, np.float64),
-                             np.asarray(angle, np.float64), patch_sigmas, patch_samples, margin=1)
-    means = cell_means(patch_channels(patches), bounds)                   # (K, 3, C)
-    bits = means[:, chan, a] > means[:, chan, b]                          # (K, B)
-    return np.packbits(bits, axis=1)
+    # every step is per keypoint, so work in the patch sampler's blur-level order and put the bytes back at the end
+    patches, order = _sample_by_level(gray, np.asarray(xy, np.float64), np.asarray(sigma, np.float64),
+                                      np.asarray(angle, np.float64), patch_sigmas, int(patch_samples), 1)
+    ch = _raw_channels(patches)                                            # (P, P, 3, K), gradients x 2
+    p = ch.shape[0]
+    means = _cell_sums(ch.reshape(p, p, 3 * k), bounds).reshape(-1, 3, k)  # (C, 3, K)
+    means /= _cell_areas(bounds)[:, None, None]
+    bits = means[a, chan] > means[b, chan]                                 # (B, K)
+    out = np.empty((k, (n_out + 7) // 8), np.uint8)
+    out[order] = np.packbits(bits, axis=0).T
+    return out
