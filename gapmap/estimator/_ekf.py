@@ -102,13 +102,19 @@ def ensure_capacity(state: FilterState, needed: int, growth: int = 2) -> FilterS
     return _grow(state, capacity)
 
 
+def _append_frame(state: FilterState, do: jax.Array, mean: jax.Array, std: jax.Array) -> FilterState:
+    """`augment` when ``do`` (traced bool), else ``state`` unchanged: one program for both."""
+    k = state.count
+    block = jnp.where(do, jnp.diag(std.astype(state.sqrt_cov.dtype)),
+                      lax.dynamic_slice(state.sqrt_cov, (4 * k, 4 * k), (4, 4)))
+    S = lax.dynamic_update_slice(state.sqrt_cov, block, (4 * k, 4 * k))
+    x = state.mean.at[k].set(jnp.where(do, mean, state.mean[k]), mode="drop")
+    return FilterState(x, S, k + do.astype(k.dtype))
+
+
 @partial(jax.jit, donate_argnums=0)
 def _augment(state: FilterState, generic_mean: jax.Array, generic_std: jax.Array) -> FilterState:
-    k = state.count
-    mean = state.mean.at[k].set(generic_mean)
-    block = jnp.diag(jnp.asarray(generic_std, state.sqrt_cov.dtype))
-    S = lax.dynamic_update_slice(state.sqrt_cov, block, (4 * k, 4 * k))
-    return FilterState(mean, S, k + 1)
+    return _append_frame(state, jnp.asarray(True), generic_mean, generic_std)
 
 
 def augment(state: FilterState, generic_mean, generic_std, growth: int = 2) -> FilterState:
@@ -220,16 +226,6 @@ def update(state: FilterState, i, j, z, R, mask, iterations: int = 2, append=Non
             xp.asarray(mask, bool).reshape(-1), xp.asarray(append is not None),
             xp.asarray(add[0], xp.float64).reshape(4), xp.asarray(add[1], xp.float64).reshape(4))
     return (_update_traced if traced else _update)(state, *args, int(iterations))
-
-
-def _append_frame(state: FilterState, do: jax.Array, mean: jax.Array, std: jax.Array) -> FilterState:
-    """`augment` when ``do`` (traced bool), else ``state`` unchanged: one program for both."""
-    k = state.count
-    block = jnp.where(do, jnp.diag(std.astype(state.sqrt_cov.dtype)),
-                      lax.dynamic_slice(state.sqrt_cov, (4 * k, 4 * k), (4, 4)))
-    S = lax.dynamic_update_slice(state.sqrt_cov, block, (4 * k, 4 * k))
-    x = state.mean.at[k].set(jnp.where(do, mean, state.mean[k]), mode="drop")
-    return FilterState(x, S, k + do.astype(k.dtype))
 
 
 def _update_kernel(state: FilterState, i, j, z, R, mask, do_append, append_mean, append_std, iterations: int,
