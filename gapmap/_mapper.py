@@ -90,10 +90,6 @@ from . import estimator as est
 from .features import DescriptorBank
 from .features._types import failed_pair
 
-try:
-    from .estimator import correct_trajectory
-except ImportError:  # not exported by the curated estimator __init__ yet
-    from .estimator._correction import correct_trajectory
 
 STAGES = ("extract", "match_consecutive", "similarity", "search", "match_loops", "update", "correction")
 
@@ -203,14 +199,6 @@ def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
-
-try:
-    import inspect as _inspect
-
-    _HAS_SQRT_CORRECTION = "sqrt_covariance" in _inspect.signature(correct_trajectory).parameters
-except (TypeError, ValueError):
-    _HAS_SQRT_CORRECTION = False
-
 
 def _psd_chol(P: np.ndarray) -> np.ndarray:
     """``(4, 4)`` a square root ``L L^T = P`` of a symmetric PSD ``P`` (Cholesky; eigen-root if singular)."""
@@ -626,22 +614,16 @@ class OnlineMapper:
                   atol=float(c["atol"]), corner_noise_px=float(c["corner_noise_px"]))
         held = fixed[1:]
         marg = dict(zip(held, self._filter_marginals(held))) if held else None
-        if _HAS_SQRT_CORRECTION:
-            # the factor straight from the solver: no re-factoring of a dense (semi-definite) 4n x 4n matrix
-            res = correct_trajectory(init, pairs, z, float(w), float(h), sqrt_covariance=True, **kw)
-            S = np.asarray(res.sqrt_cov, np.float64)
-            if not (np.all(np.isfinite(res.params)) and np.all(np.isfinite(S))):
-                return  # keep the filter's estimate rather than a broken correction
-            Sh = _hold_sqrt(S, held, marg)
-            if Sh is not None:
-                self.state = est.set_trajectory(self.state, res.params, sqrt_cov=Sh)
-            else:
-                self.state = est.set_trajectory(self.state, res.params, _hold_cov(S @ S.T, held, marg))
+        # the factor straight from the solver: no re-factoring of a dense (semi-definite) 4n x 4n matrix
+        res = est.correct_trajectory(init, pairs, z, float(w), float(h), sqrt_covariance=True, **kw)
+        S = np.asarray(res.sqrt_cov, np.float64)
+        if not (np.all(np.isfinite(res.params)) and np.all(np.isfinite(S))):
+            return  # keep the filter's estimate rather than a broken correction
+        Sh = _hold_sqrt(S, held, marg)
+        if Sh is not None:
+            self.state = est.set_trajectory(self.state, res.params, sqrt_cov=Sh)
         else:
-            res = correct_trajectory(init, pairs, z, float(w), float(h), **kw)
-            if not (np.all(np.isfinite(res.params)) and np.all(np.isfinite(res.cov))):
-                return  # keep the filter's estimate rather than a broken correction
-            self.state = est.set_trajectory(self.state, res.params, _hold_cov(res.cov, held, marg))
+            self.state = est.set_trajectory(self.state, res.params, _hold_cov(S @ S.T, held, marg))
         virtual = self.graph.virtual_links
         self.graph.remove_virtual_links()
         for a, b in virtual:
