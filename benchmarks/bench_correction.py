@@ -32,56 +32,20 @@ import jax.numpy as jnp  # noqa: E402
 from gapmap import estimator as E  # noqa: E402
 
 from gapmap.estimator._correction import correct_trajectory  # noqa: E402
-from gapmap.geometry import (  # noqa: E402
-    compose, corners, from_matrix, identity, inverse, overlap_fraction, relative, to_matrix, transform_points,
-)
+from gapmap.geometry import corners, transform_points  # noqa: E402
+from gapmap.simulate import lawnmower_problem  # noqa: E402
 
 W, H = 256, 192
 
 
-def lawnmower(n: int, m: int, seed: int = 0, noise=(0.002, 0.002, 0.5, 0.5), virtual_every: int = 10):
-    """``(truth (N,4), pairs (M,2), z (M,4), init (N,4))``: see the module docstring."""
-    rng = np.random.default_rng(seed)
+def lawnmower(n: int, m: int, seed: int = 0):
+    """``(truth (N,4), pairs (M,2), z (M,4), init (N,4))`` (`gapmap.simulate.lawnmower_problem`): N = n frames
+    on legs of ~sqrt(10 n), every working consecutive pair plus random loop pairs up to m, every 10th
+    consecutive link failed (identity in the chained start)."""
     per_leg = max(10, int(round(np.sqrt(n * 10))))
-    k = np.arange(n)
-    leg, pos = k // per_leg, k % per_leg
-    x = np.where(leg % 2 == 0, pos, per_leg - 1 - pos) * 50.0
-    y = leg * 120.0
-    theta = np.where(leg % 2 == 0, 0.0, np.pi) + 0.05 * rng.standard_normal(n)
-    s = 1.0 + 0.05 * np.sin(k / 17.0)
-    # Place the frame centre at (x, y): t = c_mosaic - R s c_frame.
-    c = np.array([(W - 1) / 2, (H - 1) / 2])
-    cs, sn = s * np.cos(theta), s * np.sin(theta)
-    tx = x - (cs * c[0] - sn * c[1])
-    ty = y - (sn * c[0] + cs * c[1])
-    truth = np.stack([s, theta, tx, ty], -1)
-    # Gauge: frame 0 is the identity (INTERFACE.md).
-    truth = np.asarray(compose(inverse(jnp.asarray(truth[0]))[None], jnp.asarray(truth)))
-    # Candidate loop pairs: frames whose true overlap is at least 20 %.
-    ii, jj = np.triu_indices(n, 2)
-    near = np.hypot(x[ii] - x[jj], y[ii] - y[jj]) < 260.0
-    ii, jj = ii[near], jj[near]
-    ov = np.asarray(overlap_fraction(relative(jnp.asarray(truth[ii]), jnp.asarray(truth[jj])), W, H))
-    ii, jj = ii[ov >= 0.2], jj[ov >= 0.2]
-    cons = np.stack([k[:-1], k[1:]], -1)
-    broken = (k[:-1] % virtual_every) == virtual_every - 1  # consecutive links that "failed"
-    n_loops = max(0, m - int((~broken).sum()))
-    pick = rng.choice(len(ii), size=min(n_loops, len(ii)), replace=False)
-    pairs = np.concatenate([cons[~broken], np.stack([ii[pick], jj[pick]], -1)])
-    z = np.asarray(relative(jnp.asarray(truth[pairs[:, 0]]), jnp.asarray(truth[pairs[:, 1]])))
-    z = z + rng.standard_normal(z.shape) * np.asarray(noise)
-    # Chained start: observed consecutive links, identity where the link failed.
-    zc = np.asarray(relative(jnp.asarray(truth[:-1]), jnp.asarray(truth[1:])))
-    zc = zc + rng.standard_normal(zc.shape) * np.asarray(noise)
-    zc[broken] = np.asarray(identity())
-    mats_zc = np.asarray(to_matrix(jnp.asarray(zc)))
-    # Chain in numpy (eager JAX per frame would dispatch/compile op by op).
-    Hs = [np.eye(3)]
-    for a in range(n - 1):
-        Hs.append(Hs[-1] @ mats_zc[a])
-    Hs = np.stack(Hs)
-    init = np.asarray(from_matrix(jnp.asarray(Hs)))
-    return truth, pairs, z, init
+    while n % per_leg:  # legs of equal length that make exactly n frames
+        per_leg += 1
+    return lawnmower_problem(n // per_leg, per_leg, virtual_every=10, max_pairs=m, width=W, height=H, seed=seed)
 
 
 def rms_corner_error(est, truth):

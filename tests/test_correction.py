@@ -9,50 +9,16 @@ import pytest
 from gapmap import ConfigError, GapmapError
 from gapmap.estimator import correct_trajectory, corrected_params
 from gapmap.estimator import _correction as C
-from gapmap.geometry import (
-    compose, corners, from_matrix, identity, inverse, overlap_fraction, relative, to_matrix, transform_points,
-)
+from gapmap.geometry import corners, transform_points
+from gapmap.simulate import lawnmower_problem
 
 W, H = 256, 192
 
 
-def lawnmower(n_legs=3, per_leg=16, noise=(0.002, 0.002, 0.5, 0.5), virtual_every=0, seed=0):
-    """Truth (N,4) of a lawnmower (heading flips by pi on return legs), all overlapping pairs (>= 20 %), noisy z,
-    and the chained start (every ``virtual_every``-th consecutive link an identity, that pair dropped)."""
-    rng = np.random.default_rng(seed)
-    n = n_legs * per_leg
-    k = np.arange(n)
-    leg, pos = k // per_leg, k % per_leg
-    x = np.where(leg % 2 == 0, pos, per_leg - 1 - pos) * 50.0
-    y = leg * 120.0
-    th = np.where(leg % 2 == 0, 0.0, np.pi) + 0.05 * rng.standard_normal(n)
-    s = 1.0 + 0.05 * np.sin(k / 7.0)
-    c = np.array([(W - 1) / 2, (H - 1) / 2])
-    tx = x - s * (np.cos(th) * c[0] - np.sin(th) * c[1])
-    ty = y - s * (np.sin(th) * c[0] + np.cos(th) * c[1])
-    truth = np.stack([s, th, tx, ty], -1)
-    truth = np.asarray(compose(inverse(jnp.asarray(truth[0]))[None], jnp.asarray(truth)))
-    ii, jj = np.triu_indices(n, 1)
-    ov = np.asarray(overlap_fraction(relative(jnp.asarray(truth[ii]), jnp.asarray(truth[jj])), W, H))
-    keep = ov >= 0.2
-    broken = np.zeros(n - 1, bool)
-    if virtual_every:
-        broken = (k[:-1] % virtual_every) == virtual_every - 1
-        keep &= ~((jj == ii + 1) & broken[np.minimum(ii, n - 2)])
-    pairs = np.stack([ii[keep], jj[keep]], -1)
-    z = np.asarray(relative(jnp.asarray(truth[pairs[:, 0]]), jnp.asarray(truth[pairs[:, 1]])))
-    z = z + rng.standard_normal(z.shape) * np.asarray(noise)
-    zc = np.asarray(relative(jnp.asarray(truth[:-1]), jnp.asarray(truth[1:])))
-    zc = zc + rng.standard_normal(zc.shape) * np.asarray(noise)
-    zc[broken] = np.asarray(identity())
-    mats_zc = np.asarray(to_matrix(jnp.asarray(zc)))
-    # Chain in numpy (eager JAX per frame would dispatch/compile op by op).
-    Hs = [np.eye(3)]
-    for a in range(n - 1):
-        Hs.append(Hs[-1] @ mats_zc[a])
-    Hs = np.stack(Hs)
-    init = np.asarray(from_matrix(jnp.asarray(Hs)))
-    return truth, pairs, z, init
+def lawnmower(**kw):
+    """`gapmap.simulate.lawnmower_problem` on 256x192 frames: truth, every pair overlapping >= 20 %, noisy z,
+    the chained start (every ``virtual_every``-th consecutive link an identity, that pair dropped)."""
+    return lawnmower_problem(width=W, height=H, **kw)
 
 
 def rms_corner(est, truth):
