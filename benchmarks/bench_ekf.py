@@ -6,7 +6,8 @@
 "before" is the previous form of the same kernels, kept here for the comparison: the update with a pass over S
 for ``S A`` per iteration plus a blocked rank update (three passes at 2 iterations), and the search from two
 passes (marginals, then ``S S_ref^T``) per query. "after" is the estimator's: one fused pass per update whatever
-the iterations, one pass for the search statistics shared by the MI ranking and the Mahalanobis gate.
+the iterations, one pass for the search statistics shared by the MI ranking and the Mahalanobis gate; and the
+mapper's search, which gathers the candidates' rows of S only (`pair_blocks`, no pass over the factor).
 
 Times are min / median of repeats after compilation, on whatever the machine is doing: on the shared 2-core
 machine they are noisy (+-30 % or more under load; the min is the better estimate of the uncontended time).
@@ -134,7 +135,8 @@ def bench_sizes(frames, repeat, rng, cfg, before: bool):
     for n in frames:
         capacity = 1 << int(np.ceil(np.log2(n + 1)))
         holder = [_random_state(n, capacity, rng)]
-        for K in (1, 8):
+        K_loop = max(int(cfg["filter"]["max_observations_per_frame"]), int(cfg["search"]["subset_size"]) + 1)
+        for K in (1, K_loop):  # the mapper's two update sizes
             for iterations in (1, 2):
                 args = _obs(rng, n, K)
 
@@ -161,6 +163,11 @@ def bench_sizes(frames, repeat, rng, cfg, before: bool):
         rows.append(("search: MI (16 cand.) + centre Mahalanobis", n, capacity, t_old, _times_ms(search_new, repeat)))
         rows.append(("  of which search_stats (one pass)", n, capacity, None,
                      _times_ms(lambda: E.search_stats(st, k), repeat)))
+        M = int(cfg["search"]["similarity_max_candidates"])
+        scores = jax.jit(lambda st, k, o: (E.mutual_information_from_blocks(E.pair_blocks(st, k, o), R),
+                                           E.centre_mahalanobis_from_blocks(E.pair_blocks(st, k, o), 256.0, 192.0)))
+        rows.append((f"search as the mapper does it: pair_blocks of {M} cand. + MI + gate", n, capacity, None,
+                     _times_ms(lambda: scores(st, k, others[:M]), repeat)))
         rows.append(("marginal covariances, all frames", n, capacity, None, _times_ms(lambda: E.marginal_covs(st), repeat)))
     return rows
 
@@ -173,12 +180,17 @@ def _compose_np(a, b):
 
 
 def bench_sequence(n_frames, rng, cfg, initial: int, growth: int):
-    """A simulated online run, the mapper's calls: per frame augment, the search (stats + MI ranking + gate),
-    and one stacked update of ``K = max_observations_per_frame`` masked rows (the consecutive link plus a loop
-    link every 10th frame; a virtual link every 37th, through the same K). Counts every compilation (jit
-    programs and eager ops). Truth: a straight line, 30 px per frame, exact observations."""
+    """A simulated online run, the mapper's calls: per frame the search (`pair_blocks` of the candidates, MI
+    ranking + gate, around frame k-1) and one update that appends frame k at its recentred mean: 1 row (the
+    consecutive link; a virtual link every 37th frame) or ``K = max(max_observations_per_frame, subset_size + 1)``
+    masked rows (plus a loop link every 10th frame). Counts every compilation (jit programs and eager ops).
+    Truth: a straight line, 30 px per frame, exact observations."""
     fc = cfg["filter"]
-    K, it = int(fc["max_observations_per_frame"]), int(fc["iterations"])
+    K = max(int(fc["max_observations_per_frame"]), int(cfg["search"]["subset_size"]) + 1)
+    it = int(fc["iterations"])
+    M = int(cfg["search"]["similarity_max_candidates"])
+    scores = jax.jit(lambda st, k, o: (E.mutual_information_from_blocks(E.pair_blocks(st, k, o), R_omi),
+                                       E.centre_mahalanobis_from_blocks(E.pair_blocks(st, k, o), 256.0, 192.0)))
     R_omi = np.diag(np.asarray(cfg["search"]["omi_R_std"], np.float64) ** 2)
     gm, gs, vs = (np.asarray(fc[k], np.float64) for k in ("generic_mean", "generic_std", "virtual_std"))
     c0 = _COMPILES[0]
@@ -191,27 +203,24 @@ def bench_sequence(n_frames, rng, cfg, initial: int, growth: int):
     for n in range(2, n_frames + 1):
         c1 = _COMPILES[0]
         ta = time.perf_counter()
-        state = E.augment(state, gm, gs, growth=growth)
         k = n - 1
-        # the mapper's recentring: the new frame starts at x_{k-1} (+) z (numpy: no eager jax op)
-        mean = np.asarray(state.mean).copy()
-        mean[k] = _compose_np(mean[k - 1], np.array([1.0, 0.0, 30.0, 0.0]))
-        state = E.FilterState(jax.device_put(mean), state.sqrt_cov, state.count)
-        stats = E.search_stats(state, k - 1)
-        others = (np.arange(16) % max(k - 1, 1)).astype(np.int32)
-        np.asarray(E.mutual_information_from_stats(stats, k - 1, others, R_omi))
-        np.asarray(E.centre_mahalanobis_from_stats(state, stats, k - 1, 256.0, 192.0))
+        others = (np.arange(M) % max(k - 1, 1)).astype(np.int32)
+        jax.device_get(scores(state, k - 1, others))
         if n % 37 == 0:
-            state = E.virtual_update(state, k - 1, k, vs, it, rows=K)
+            state = E.update(state, [k - 1], [k], [[1.0, 0.0, 0.0, 0.0]], np.diag(vs**2)[None], [True], it,
+                             append=(gm, gs), growth=growth)
         else:
-            i, j = np.zeros(K, np.int32), np.full(K, k, np.int32)
-            z = np.tile([1.0, 0.0, 0.0, 0.0], (K, 1))
-            R = np.tile(np.eye(4), (K, 1, 1))
-            mask = np.zeros(K, bool)
+            # the mapper's recentring: the new frame enters at x_{k-1} (+) z
+            prior = _compose_np(np.asarray(state.mean)[k - 1], np.array([1.0, 0.0, 30.0, 0.0]))
+            rows = K if n % 10 == 0 and n > 4 else 1
+            i, j = np.zeros(rows, np.int32), np.full(rows, k, np.int32)
+            z = np.tile([1.0, 0.0, 0.0, 0.0], (rows, 1))
+            R = np.tile(np.eye(4), (rows, 1, 1))
+            mask = np.zeros(rows, bool)
             i[0], z[0], R[0], mask[0] = k - 1, [1.0, 0.0, 30.0, 0.0], R1, True
-            if n % 10 == 0 and n > 4:
+            if rows > 1:
                 i[1], z[1], R[1], mask[1] = k - 3, [1.0, 0.0, 90.0, 0.0], R1, True
-            state = E.update(state, i, j, z, R, mask, it)
+            state = E.update(state, i, j, z, R, mask, it, append=(prior, gs), growth=growth)
         state.sqrt_cov.block_until_ready()
         t_frame.append(time.perf_counter() - ta)
         per_capacity[state.capacity] = per_capacity.get(state.capacity, 0) + _COMPILES[0] - c1
