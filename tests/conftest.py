@@ -4,8 +4,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import settings
 
 import gapmap  # noqa: F401  (float64 + XLA flags before jax is used anywhere)
+
+# Property tests draw the same examples on every run (the suite is deterministic); settings made in the test
+# modules (max_examples, deadline) inherit this profile.
+settings.register_profile("gapmap", derandomize=True, database=None)
+settings.load_profile("gapmap")
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED_DATA = REPO.parent / "shared" / "data"
