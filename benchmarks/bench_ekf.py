@@ -31,6 +31,7 @@ from gapmap import estimator as E
 from gapmap import geometry
 from gapmap._config import default_config
 from gapmap.estimator import _ekf
+from gapmap.geometry._host import compose_np
 
 _COMPILES = [0]
 
@@ -172,13 +173,6 @@ def bench_sizes(frames, repeat, rng, cfg, before: bool):
     return rows
 
 
-def _compose_np(a, b):
-    """`geometry.compose` of two (4,) similarities in numpy."""
-    c, s_ = np.cos(a[1]), np.sin(a[1])
-    return np.array([a[0] * b[0], a[1] + b[1], a[2] + a[0] * (c * b[2] - s_ * b[3]),
-                     a[3] + a[0] * (s_ * b[2] + c * b[3])])
-
-
 def bench_sequence(n_frames, rng, cfg, initial: int, growth: int):
     """A simulated online run, the mapper's calls: per frame the search (`pair_blocks` of the candidates, MI
     ranking + gate, around frame k-1) and one update that appends frame k at its recentred mean: 1 row (the
@@ -211,7 +205,7 @@ def bench_sequence(n_frames, rng, cfg, initial: int, growth: int):
                              append=(gm, gs), growth=growth)
         else:
             # the mapper's recentring: the new frame enters at x_{k-1} (+) z
-            prior = _compose_np(np.asarray(state.mean)[k - 1], np.array([1.0, 0.0, 30.0, 0.0]))
+            prior = compose_np(np.asarray(state.mean)[k - 1], np.array([1.0, 0.0, 30.0, 0.0]))
             rows = K if n % 10 == 0 and n > 4 else 1
             i, j = np.zeros(rows, np.int32), np.full(rows, k, np.int32)
             z = np.tile([1.0, 0.0, 0.0, 0.0], (rows, 1))

@@ -89,6 +89,7 @@ from ._errors import ConfigError, InputError
 from . import estimator as est
 from .features import DescriptorBank
 from .features._types import failed_pair
+from .geometry._host import canonical_np, compose_np
 
 
 STAGES = ("extract", "match_consecutive", "similarity", "search", "match_loops", "update", "correction")
@@ -189,16 +190,8 @@ def _centres(params: np.ndarray, c: np.ndarray) -> np.ndarray:
                      s * (np.sin(t) * c[0] + np.cos(t) * c[1]) + ty], -1)
 
 
-def _compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """``H(a) @ H(b)`` for single ``(4,)`` parameter vectors (numpy; the geometry module is JAX)."""
-    sa, ta, xa, ya = a
-    sb, tb, xb, yb = b
-    c, s = np.cos(ta), np.sin(ta)
-    t = (ta + tb + np.pi) % (2 * np.pi) - np.pi
-    return np.array([sa * sb, t, xa + sa * (c * xb - s * yb), ya + sa * (s * xb + c * yb)])
-
-
 _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
 
 def _psd_chol(P: np.ndarray) -> np.ndarray:
     """``(4, 4)`` a square root ``L L^T = P`` of a symmetric PSD ``P`` (Cholesky; eigen-root if singular)."""
@@ -235,15 +228,6 @@ def _hold_sqrt(S: np.ndarray, held: list[int], marg: dict | None) -> np.ndarray 
             return None
         S[4 * f : 4 * f + 4, 4 * f : 4 * f + 4] = _psd_chol(marg[f])
     return S
-
-
-def canonical(params: np.ndarray) -> np.ndarray:
-    """``(N, 4)`` with ``s > 0``: ``(s, theta)`` and ``(-s, theta + pi)`` are the same similarity."""
-    p = np.array(params, np.float64, copy=True).reshape(-1, 4)
-    neg = p[:, 0] < 0
-    p[neg, 0] = -p[neg, 0]
-    p[neg, 1] = (p[neg, 1] + 2 * np.pi) % (2 * np.pi) - np.pi
-    return p
 
 
 def percentiles_ms(latencies_s: list[float]) -> dict[str, float]:
@@ -379,7 +363,7 @@ class OnlineMapper:
         else:
             self._record_failure(k - 1, k, "consecutive")
             t = time.perf_counter()
-            # the K-row stacked kernel with one live row: no second compilation per capacity for K = 1
+            # frame k enters the filter here, at the generic values, placed by its virtual link
             self._filter_update([(k - 1, k, _IDENTITY, np.diag(self._virtual_std ** 2))], append=self._gen_mean)
             tm["update"] += time.perf_counter() - t
             self.graph.add_link(k - 1, k, virtual=True)
@@ -510,7 +494,7 @@ class OnlineMapper:
         idx = np.asarray(cand)
         cen = _centres(means[idx], c)
         prev = _centres(means[k - 1 : k], c)[0]
-        step = float(np.linalg.norm(_centres(_compose(means[k - 1], z)[None], c)[0] - prev))
+        step = float(np.linalg.norm(_centres(compose_np(means[k - 1], z)[None], c)[0] - prev))
         diag = float(np.hypot(w, h))
         radius = self._radius_frac * diag * 0.5 * (means[idx, 0] + means[k - 1, 0]) + step
         d = np.linalg.norm(cen - prev, axis=1)
@@ -533,7 +517,7 @@ class OnlineMapper:
         """
         a, _, r, _ = obs[0] if consecutive else max(obs, key=lambda o: o[2].inliers)
         mean = np.array(self.state.mean)
-        pred = _compose(mean[a], np.asarray(r.params, np.float64))
+        pred = compose_np(mean[a], r.params)
         self.events.append({"type": "recentre", "frame": k, "mean": pred, "from": int(a)})
         if int(self.state.count) <= k:
             return pred
@@ -545,7 +529,7 @@ class OnlineMapper:
 
     def _filter_update(self, rows: list[tuple[int, int, np.ndarray, np.ndarray]],
                        append: np.ndarray | None = None) -> None:
-        """One stacked EKF update with ``rows = [(i, j, z (4,), R (4, 4)), ...]`` padded to K masked rows;
+        """One stacked EKF update with ``rows = [(i, j, z (4,), R (4, 4) symmetric), ...]`` padded to K masked rows;
         ``append`` (the new frame's prior mean, with ``filter.generic_std``) appends the frame first.
 
         Two static sizes: a lone observation (a consecutive or virtual link) costs one memory-bound pass;
@@ -561,23 +545,23 @@ class OnlineMapper:
         R = np.tile(np.eye(4), (K, 1, 1))
         mask = np.zeros(K, bool)
         for m, (a, b, zz, RR) in enumerate(rows):
-            i[m], j[m], z[m], R[m], mask[m] = a, b, zz, 0.5 * (RR + RR.T), True
+            i[m], j[m], z[m], R[m], mask[m] = a, b, zz, RR, True
         add = None if append is None else (np.asarray(append, np.float64), self._gen_std)
         self.state = est.update(self.state, i, j, z, R, mask, iterations=self._iterations, append=add)
         jax.block_until_ready(self.state.mean)
 
     def _stacked_update(self, k: int, obs: list, append: np.ndarray | None) -> None:
         obs = obs[: self._K]
-        self._filter_update([(a, b, np.asarray(r.params, np.float64), np.asarray(r.cov, np.float64))
-                             for a, b, r, _ in obs], append)
         n = len(obs)
-        i = np.array([o[0] for o in obs], np.int32)
-        j = np.array([o[1] for o in obs], np.int32)
+        i = [int(o[0]) for o in obs]
+        j = [int(o[1]) for o in obs]
         z = np.array([o[2].params for o in obs], np.float64).reshape(n, 4)
-        R = np.array([0.5 * (o[2].cov + o[2].cov.T) for o in obs], np.float64).reshape(n, 4, 4)
+        R = np.array([o[2].cov for o in obs], np.float64).reshape(n, 4, 4)
+        R = 0.5 * (R + np.swapaxes(R, 1, 2))  # first-order covariances, symmetric up to round-off
+        self._filter_update(list(zip(i, j, z, R)), append)
         pixel_std = float(self.cfg["matching"]["pixel_noise_std_proc_px"]) / float(self.frames[0].features.scale)
-        self.events.append({"type": "update", "frame": k, "i": i[:n].tolist(), "j": j[:n].tolist(),
-                            "z": z[:n].copy(), "cov": R[:n].copy(), "points_i": [o[2].points_i for o in obs],
+        self.events.append({"type": "update", "frame": k, "i": i, "j": j, "z": z, "cov": R,
+                            "points_i": [o[2].points_i for o in obs],
                             "points_j": [o[2].points_j for o in obs], "virtual": [False] * n,
                             "kind": [o[3] for o in obs], "pixel_std": pixel_std})
 
@@ -654,7 +638,7 @@ class OnlineMapper:
     # ------------------------------------------------------------------------------------------ queries
     def trajectory(self) -> np.ndarray:
         """``(N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic frame = frame 0), ORIGINAL px."""
-        return canonical(np.asarray(self.state.mean)[: self.n]) if self.n else np.zeros((0, 4))
+        return canonical_np(np.asarray(self.state.mean)[: self.n]) if self.n else np.zeros((0, 4))
 
     def _filter_marginals(self, frames) -> np.ndarray:
         """``(len(frames), 4, 4)`` the filter's marginal blocks of ``frames``, through the search program already

@@ -181,6 +181,15 @@ def test_numpy_twins_match_the_jax_group():
     p = np.column_stack([rng.uniform(0.5, 2, 20), rng.uniform(-3, 3, 20), rng.normal(0, 100, (20, 2))])
     np.testing.assert_allclose(matrix_np(p), np.asarray(_G.to_matrix(jnp.asarray(p))), atol=1e-12)
     np.testing.assert_allclose(params_np(matrix_np(p)), p, atol=1e-12)
+    from gapmap.geometry._host import canonical_np, compose_np, wrap_angle_np
+
+    q = p[::-1]
+    np.testing.assert_allclose(compose_np(p, q), np.asarray(_G.compose(jnp.asarray(p), jnp.asarray(q))), atol=1e-9)
+    t = rng.uniform(-20, 20, 50)
+    np.testing.assert_allclose(wrap_angle_np(t), np.asarray(_G.wrap_angle(jnp.asarray(t))), atol=1e-12)
+    flipped = p * np.array([-1.0, 1.0, 1.0, 1.0]) + np.array([0.0, np.pi, 0.0, 0.0])  # (-s, theta + pi)
+    np.testing.assert_allclose(matrix_np(canonical_np(flipped)), matrix_np(flipped), atol=1e-9)
+    assert np.all(canonical_np(flipped)[:, 0] > 0)
 
 
 @SETTINGS

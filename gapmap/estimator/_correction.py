@@ -43,6 +43,7 @@ from scipy.sparse.csgraph import connected_components
 
 from .._errors import ConfigError, GapmapError
 from ..geometry import corners, inverse, relative, transform_points
+from ..geometry._host import wrap_angle_np
 
 SOLVERS = ("sparse", "optimistix")
 # Padded jit shapes: 1024, 4096, ... (x4), so an online run of 1000 frames / ~3000 pairs compiles each kernel
@@ -428,7 +429,7 @@ def correct_trajectory(
         cost, gnorm, history = float(cost_j), float(np.max(np.abs(g), initial=0.0)), ()
     params = params.copy()
     # numpy, not geometry.wrap_angle: an eager jax op on an (N,) array compiles once per N
-    params[:, 1] = params[:, 1] + 2.0 * np.pi * np.floor((np.pi - params[:, 1]) / (2.0 * np.pi))
+    params[:, 1] = wrap_angle_np(params[:, 1])
     cov = sqrt_cov = None
     if covariance:
         out = np.zeros((4 * n, 4 * n))

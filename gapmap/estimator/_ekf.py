@@ -15,21 +15,20 @@ tests/test_ekf.py): with ``A = S^T H^T (4C, 4K)``, ``Sigma = A^T A + R = L L^T``
     x' = x + S (A Sigma^-1 y),        S' = S - (S A) L^-T (L + Lr)^-1 A^T.
 
 ``H`` has two non-zero 4x4 blocks per observation, so ``A^T = H S`` is gathered from 8 rows of ``S`` per
-observation, and ``Sigma``, ``L`` and ``F A^T = L^-T (L + Lr)^-1 A^T`` need only that thin block. The one
-pass over the dense factor then does, per block of rows ``S_b``: ``[S_b A | S_b u] = S_b [A | u]`` and
-``S_b <- S_b - (S_b A) (F A^T)`` (one read + one write of S, in place in the donated buffer), with
-``u = A Sigma^-1 y`` giving the mean increment (`_fused_pass`). On the shared 2-core machine the small
-per-block GEMMs are compute-bound, and ``S [A | u]`` as one big GEMM followed by the blocked correction
-(`_two_pass`, one more read) measured as fast or faster, so that is the default (``_PASS_KIND``). Derivation of the factor update: with ``X = L + Lr`` and
-``F = L^-T X^-1``, ``T = I - A F A^T`` gives ``T T^T = I - A Sigma^-1 A^T`` because
+observation, and ``Sigma``, ``L`` and ``F A^T = L^-T (L + Lr)^-1 A^T`` need only that thin block. The dense
+factor is then visited twice (`_factor_passes`): ``S [A | u]`` as one big multi-threaded GEMM, with
+``u = A Sigma^-1 y`` giving the mean increment, and ``S_b <- S_b - (S_b A) (F A^T)`` by blocks of rows, in
+place in the donated buffer. A single fused pass (per block ``S_b [A | u]`` then the correction) measured
+slower at every block size on the 2-core machine: its small GEMMs are compute-bound. Derivation of the factor
+update: with ``X = L + Lr`` and ``F = L^-T X^-1``, ``T = I - A F A^T`` gives ``T T^T = I - A Sigma^-1 A^T`` because
 ``X X^T = L X^T + X L^T - A^T A`` (expand with ``A^T A = L L^T - Lr Lr^T``), so ``S' S'^T`` is the EKF
 covariance ``P - P H^T Sigma^-1 H P``. Rows ``>= 4 count`` are zero and stay zero, so the pass stops there.
 
 Capacity ``C`` is static; `ensure_capacity` grows it geometrically on the Python side (numpy padding, no
 compilation), so a 1000-frame run compiles each kernel once per capacity (128, ..., 1024 with doubling: four
 times; ``growth=4`` from 256: twice). The number ``K`` of one stacked update is static too (masked rows have no
-effect): use one ``K`` (``filter.max_observations_per_frame``) for real and virtual links alike
-(`virtual_update` with ``rows=K``), so the update compiles once per capacity.
+effect, but cost full flops): use few sizes (the mapper: 1 for a lone link, ``1 + subset_size`` otherwise), so
+the update compiles once per capacity and size.
 
 Every kernel that returns a new state donates the old one: do not reuse a state after passing it in.
 """
@@ -45,6 +44,7 @@ import numpy as np
 from jax import lax
 
 from .. import geometry
+from ..geometry._host import wrap_angle_np
 from .._errors import GapmapError
 
 
@@ -92,14 +92,18 @@ def _grow(state: FilterState, capacity: int) -> FilterState:
 def ensure_capacity(state: FilterState, needed: int, growth: int = 2) -> FilterState:
     """``state`` with a capacity of at least ``needed`` frames, multiplying it by ``growth`` (>= 2) until it
     fits, so there are few distinct shapes (Python side, outside ``jit``)."""
-    capacity, growth = state.capacity, int(growth)
+    capacity = _capacity_for(state.capacity, needed, growth)
+    return state if capacity == state.capacity else _grow(state, capacity)
+
+
+def _capacity_for(capacity: int, needed: int, growth: int = 2) -> int:
+    """``capacity`` multiplied by ``growth`` (>= 2) until it holds ``needed`` frames."""
+    growth = int(growth)
     if growth < 2:
         raise GapmapError(f"filter capacity growth must be at least 2, got {growth}")
-    if needed <= capacity:
-        return state
     while capacity < needed:
         capacity *= growth
-    return _grow(state, capacity)
+    return capacity
 
 
 def _append_frame(state: FilterState, do: jax.Array, mean: jax.Array, std: jax.Array) -> FilterState:
@@ -129,7 +133,7 @@ def augment(state: FilterState, generic_mean, generic_std, growth: int = 2) -> F
     return _augment(state, xp.asarray(generic_mean, xp.float64), xp.asarray(generic_std, xp.float64))
 
 
-def _row_block(n: int, target: int = 64) -> int:
+def _row_block(n: int, target: int) -> int:
     """The largest divisor of ``n`` not above ``target`` (static block height of the passes over S)."""
     return next(d for d in range(min(target, n), 0, -1) if n % d == 0)
 
@@ -143,34 +147,10 @@ def _n_blocks(count: jax.Array, rows_per_frame_block: int, total_blocks: int, dy
     return jnp.minimum((4 * count + rows_per_frame_block - 1) // rows_per_frame_block, total_blocks)
 
 
-def _fused_pass(S: jax.Array, A: jax.Array, u: jax.Array, FAt: jax.Array, count: jax.Array, dynamic: bool):
-    """``(S - (S A) FAt, S u)`` in one read + one write of S, by blocks of rows, in place on a donated S.
-
-    ``S (n, n)``, ``A (n, r)``, ``u (n,)``, ``FAt (r, n)``. Why blocked: ``S - (S @ A) @ FAt`` as written
-    materialises products and reads S twice; here each block of rows (64: 2 MB at 1024 frames, the L2 size)
-    is read once, multiplied by the thin ``[A | u]`` while in cache and written back corrected. Measured
-    (benchmarks/bench_ekf.py, 2 loaded cores): about as fast as one big ``S @ A`` GEMM plus a blocked rank
-    update at full capacity (the small GEMMs are compute-bound, not memory-bound, here), and faster within a
-    capacity because only the rows in use are visited.
-    """
-    n = S.shape[0]
-    r = A.shape[1]
-    bs = _row_block(n)
-    Au = jnp.concatenate([A, u[:, None]], 1)  # (n, r + 1)
-
-    def body(b, carry):
-        S, dx = carry
-        rows = lax.dynamic_slice_in_dim(S, b * bs, bs, 0)
-        SAu = rows @ Au  # (bs, r + 1)
-        S = lax.dynamic_update_slice_in_dim(S, rows - SAu[:, :r] @ FAt, b * bs, 0)
-        return S, lax.dynamic_update_slice_in_dim(dx, SAu[:, r], b * bs, 0)
-
-    return lax.fori_loop(0, _n_blocks(count, bs, n // bs, dynamic), body, (S, jnp.zeros(n, S.dtype)))
-
-
-def _two_pass(S: jax.Array, A: jax.Array, u: jax.Array, FAt: jax.Array, count: jax.Array, dynamic: bool):
-    """Same result as `_fused_pass`: ``S [A | u]`` as one big (multi-threaded) GEMM, then the blocked
-    in-place correction of the rows in use (one more read of S)."""
+def _factor_passes(S: jax.Array, A: jax.Array, u: jax.Array, FAt: jax.Array, count: jax.Array, dynamic: bool):
+    """``(S - (S A) FAt, S u)`` for ``S (n, n)``, ``A (n, r)``, ``u (n,)``, ``FAt (r, n)``: ``S [A | u]`` as one
+    big (multi-threaded) GEMM, then the blocked in-place correction of the rows in use (``S - (S A) FAt``
+    as written would materialise the product and read S once more)."""
     n, r = A.shape
     SAu = S @ jnp.concatenate([A, u[:, None]], 1)
     bs = _row_block(n, 128)
@@ -182,9 +162,6 @@ def _two_pass(S: jax.Array, A: jax.Array, u: jax.Array, FAt: jax.Array, count: j
 
     return lax.fori_loop(0, _n_blocks(count, bs, n // bs, dynamic), body, S), SAu[:, r]
 
-
-_PASS = {"fused": _fused_pass, "two": _two_pass}
-_PASS_KIND = "two"  # measured (bench_ekf.py, 2 loaded cores): the big GEMM beat the fused small ones
 
 
 def update(state: FilterState, i, j, z, R, mask, iterations: int = 2, append=None,
@@ -258,7 +235,7 @@ def _update_kernel(state: FilterState, i, j, z, R, mask, do_append, append_mean,
     # F A^T = L^-T (L + Lr)^-1 A^T, by two triangular solves on the thin (4K, 4C) block.
     FAt = jax.scipy.linalg.solve_triangular(L, jax.scipy.linalg.solve_triangular(L + Lr, At, lower=True),
                                             lower=True, trans="T")
-    S_new, dx = _PASS[_PASS_KIND](S, At.T, u, FAt, state.count, dynamic)
+    S_new, dx = _factor_passes(S, At.T, u, FAt, state.count, dynamic)
     x = x0 + dx.reshape(x0.shape)
     return FilterState(x.at[:, 1].set(geometry.wrap_angle(x[:, 1])), S_new, state.count)
 
@@ -400,15 +377,14 @@ def innovation_covs(state: FilterState, k, others, R) -> jax.Array:
 
     ``k`` int, ``others (M,)`` int, ``R (4, 4)`` one shared observation noise.
     """
-    R = jnp.asarray(R, state.mean.dtype)
-    return _innovation_covs_from_blocks(*_gathered(_search_stats(state, k), k, others, R))
+    b = _pair_blocks(state, k, jnp.asarray(others, jnp.int32).reshape(-1))
+    return _innovation_covs_from_blocks(b.Pii, b.Pik, b.Pkk, b.xi, b.xk, jnp.asarray(R, state.mean.dtype))
 
 
 @jax.jit
 def mutual_information(state: FilterState, k, others, R) -> jax.Array:
     """``(M,)`` observation mutual information ``0.5 ln(|S_m| |R^-1|)`` of the pairs ``(others[m], k)``."""
-    R = jnp.asarray(R, state.mean.dtype)
-    return _mi_from_blocks(*_gathered(_search_stats(state, k), k, others, R))
+    return mutual_information_from_blocks(_pair_blocks(state, k, jnp.asarray(others, jnp.int32).reshape(-1)), R)
 
 
 def _centre_d2(Pii, Pik, Pkk, xi, xk, width, height) -> jax.Array:
@@ -554,18 +530,12 @@ def set_trajectory(state: FilterState, mean, cov=None, jitter: float = 1e-12, *,
         which = "cov" if sqrt_cov is None else "sqrt_cov"
         raise GapmapError(f"set_trajectory expects mean (n, 4) and {which} (4n, 4n), got {mean.shape} and "
                           f"{given.shape}")
-    C = state.capacity
-    while C < n:
-        C *= 2
+    C = _capacity_for(state.capacity, n)
     m = np.zeros((C, 4))
     m[:n] = mean
-    m[:n, 1] = _wrap_angle_np(m[:n, 1])
+    m[:n, 1] = wrap_angle_np(m[:n, 1])
     M = np.zeros((4 * C, 4 * C))
     M[: 4 * n, : 4 * n] = given
     S = jax.device_put(M) if sqrt_cov is not None else psd_sqrt(M, jitter=float(jitter))
     return FilterState(jax.device_put(m), S, jax.device_put(np.int32(n)))
 
-
-def _wrap_angle_np(theta: np.ndarray) -> np.ndarray:
-    """`geometry.wrap_angle` in numpy (to (-pi, pi]), for host-side arrays of changing size."""
-    return theta + 2.0 * np.pi * np.floor((np.pi - theta) / (2.0 * np.pi))

@@ -18,6 +18,32 @@ def matrix_np(p: np.ndarray) -> np.ndarray:
     return H
 
 
+def wrap_angle_np(theta: np.ndarray) -> np.ndarray:
+    """`wrap_angle` in numpy: angles to ``(-pi, pi]``."""
+    theta = np.asarray(theta, np.float64)
+    return theta + 2.0 * np.pi * np.floor((np.pi - theta) / (2.0 * np.pi))
+
+
+def compose_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """`compose` in numpy: ``(..., 4)`` parameters of ``H(a) @ H(b)``, theta in ``(-pi, pi]``."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    c, s = np.cos(a[..., 1]), np.sin(a[..., 1])
+    return np.stack([a[..., 0] * b[..., 0], wrap_angle_np(a[..., 1] + b[..., 1]),
+                     a[..., 2] + a[..., 0] * (c * b[..., 2] - s * b[..., 3]),
+                     a[..., 3] + a[..., 0] * (s * b[..., 2] + c * b[..., 3])], -1)
+
+
+def canonical_np(params: np.ndarray) -> np.ndarray:
+    """``(N, 4)`` with ``s > 0``: ``(s, theta)`` and ``(-s, theta + pi)`` are the same similarity matrix (an
+    unconstrained filter can land on either); theta in ``(-pi, pi]``."""
+    p = np.array(params, np.float64).reshape(-1, 4)
+    neg = p[:, 0] < 0
+    p[neg, 0] = -p[neg, 0]
+    p[neg, 1] = p[neg, 1] + np.pi
+    p[:, 1] = wrap_angle_np(p[:, 1])
+    return p
+
+
 def params_np(H: np.ndarray) -> np.ndarray:
     """``(..., 3, 3)`` similarity matrices -> ``(..., 4)`` ``[s, theta, tx, ty]``, theta in ``(-pi, pi]``."""
     H = np.asarray(H, np.float64)

@@ -19,6 +19,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from .._errors import InputError
+from ..geometry._host import canonical_np
 
 TRAJECTORY_COLUMNS = ("frame", "filename", "s", "theta", "tx", "ty")
 PAIR_COLUMNS = ("i", "j", "kind", "status", "inliers")
@@ -122,14 +123,9 @@ def read_table(path: str | Path, required: Sequence[str] = ()) -> dict[str, np.n
 
 
 def canonical_params(params: np.ndarray) -> np.ndarray:
-    """``(N, 4)`` with ``s > 0``: ``(s, theta)`` and ``(-s, theta + pi)`` are the same similarity matrix (an
-    unconstrained filter can land on either); INTERFACE.md files always carry the positive scale."""
-    p = np.array(params, np.float64).reshape(-1, 4)
-    neg = p[:, 0] < 0
-    p[neg, 0] = -p[neg, 0]
-    p[neg, 1] = p[neg, 1] + np.pi
-    p[:, 1] = p[:, 1] + 2.0 * np.pi * np.floor((np.pi - p[:, 1]) / (2.0 * np.pi))  # (-pi, pi]
-    return p
+    """``(N, 4)`` with ``s > 0`` (`geometry._host.canonical_np`): INTERFACE.md files always carry the positive
+    scale."""
+    return canonical_np(params)
 
 
 def write_trajectory(path: str | Path, names: Sequence[str], params: np.ndarray,
