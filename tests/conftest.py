@@ -1,5 +1,7 @@
 """Shared test fixtures. Real data is read from ../shared/data beside the repository, never copied in."""
 
+import inspect
+import os
 from pathlib import Path
 
 import numpy as np
@@ -14,7 +16,9 @@ settings.register_profile("gapmap", derandomize=True, database=None)
 settings.load_profile("gapmap")
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED_DATA = REPO.parent / "shared" / "data"
+# ../shared/data beside the repository (the project's layout), or wherever GAPMAP_SHARED_DATA points (a clone
+# elsewhere); without it the tests that read real data are skipped, with that reason (pytest_collection_modifyitems)
+SHARED_DATA = Path(os.environ.get("GAPMAP_SHARED_DATA", REPO.parent / "shared" / "data"))
 SPARUS_VIDEO = SHARED_DATA / "sparus" / "sparus_snippet.mp4"
 SEABED_PAIR = (SHARED_DATA / "seabed_pair" / "scene1.png", SHARED_DATA / "seabed_pair" / "scene2.png")
 
@@ -40,3 +44,31 @@ def tiny_survey(tmp_path_factory):
     d = tmp_path_factory.mktemp("tiny_survey")
     simulate_survey(d, "tiny", seed=1)
     return d
+
+
+_DATA_NAMES = ("SHARED_DATA", "SPARUS_VIDEO", "SEABED_PAIR")
+
+
+def _reads_real_data(item) -> bool:
+    """Whether the test function or any fixture it uses (transitively) names the real-data paths."""
+    funcs = [getattr(item, "function", None)]
+    for name in getattr(item, "fixturenames", ()):
+        funcs += [d.func for d in item._fixtureinfo.name2fixturedefs.get(name, ())]
+    for f in funcs:
+        try:
+            src = inspect.getsource(f)
+        except (TypeError, OSError):
+            continue
+        if any(n in src for n in _DATA_NAMES):
+            return True
+    return False
+
+
+def pytest_collection_modifyitems(config, items):
+    if SHARED_DATA.is_dir():
+        return
+    skip = pytest.mark.skip(reason=f"real data not found at {SHARED_DATA} (clone beside ../shared, or set "
+                                   "GAPMAP_SHARED_DATA)")
+    for item in items:
+        if _reads_real_data(item):
+            item.add_marker(skip)
