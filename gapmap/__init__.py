@@ -6,7 +6,7 @@ The curated API (heavier modules load on first use, so ``import gapmap`` stays l
 - `run_mapping`: map a folder, glob or video into an output folder (what ``gapmap run`` does).
 - `simulate_survey`: a synthetic survey with exact ground truth (``gapmap simulate``).
 - `open_frames`: read a folder, glob or video as frames.
-- `load_config` / `default_config`: every tunable, from ``configs/default.toml``.
+- `load_config` / `default_config`: every tunable, from ``gapmap/data/default.toml``.
 - Sub-packages: `gapmap.geometry` (similarity group, frames), `gapmap.estimator` (square-root EKF, link graph,
   trajectory correction, metrics), `gapmap.features` (front-end), `gapmap.simulate`, `gapmap.io`,
   `gapmap.tuning`.

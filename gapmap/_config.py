@@ -1,4 +1,5 @@
-"""Configuration: `configs/default.toml` is the single source of every tunable.
+"""Configuration: `gapmap/data/default.toml` (package data, read through `importlib.resources`) is the single
+source of every tunable.
 
 A config is a nested ``dict`` (section -> key -> value). User files and ``--set key=value`` overrides may
 only change keys that exist in the defaults, with a value of a compatible type; anything else is a
@@ -10,20 +11,20 @@ from __future__ import annotations
 import copy
 import json
 import tomllib
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
 from ._errors import ConfigError
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent.parent / "configs" / "default.toml"
+DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent / "data" / "default.toml"  # in a checkout; see default_config
 
 Config = dict[str, dict[str, Any]]
 
 
 def default_config() -> Config:
-    """The defaults from ``configs/default.toml`` (a fresh copy)."""
-    with open(DEFAULT_CONFIG_PATH, "rb") as f:
-        return tomllib.load(f)
+    """The defaults from the package's ``data/default.toml`` (a fresh copy; works from a wheel or a zip too)."""
+    return tomllib.loads(resources.files("gapmap").joinpath("data", "default.toml").read_text(encoding="utf-8"))
 
 
 def _coerce(key: str, value: Any, like: Any) -> Any:

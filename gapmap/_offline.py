@@ -391,7 +391,7 @@ def extract_frames(source, frontend: CachedFrontEnd) -> tuple[list[FrameFeatures
 
 def _settings(cfg: Config, workers: int | None) -> tuple[int, int]:
     if "offline" not in cfg:
-        raise ConfigError("the config has no [offline] section (use configs/default.toml as a base)")
+        raise ConfigError("the config has no [offline] section (use gapmap/data/default.toml as a base)")
     o = cfg["offline"]
     w = int(o["workers"] if workers is None else workers)
     chunk = int(o["chunk_pairs"])

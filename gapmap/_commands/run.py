@@ -10,7 +10,7 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     """The options `run` and `baseline` share: input selection, config, output folder, cache."""
     parser.add_argument("input", metavar="INPUT", help="folder of images, glob pattern (quoted) or video file")
     parser.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
-    parser.add_argument("--config", default=None, metavar="FILE", help="TOML config file (defaults: configs/default.toml)")
+    parser.add_argument("--config", default=None, metavar="FILE", help="TOML config file (defaults: gapmap/data/default.toml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config key, e.g. --set search.subset_size=3 (repeatable)")
     parser.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th frame")
