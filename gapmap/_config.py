@@ -2,8 +2,9 @@
 source of every tunable.
 
 A config is a nested ``dict`` (section -> key -> value). User files and ``--set key=value`` overrides may
-only change keys that exist in the defaults, with a value of a compatible type; anything else is a
-`ConfigError` with one clear line.
+only change keys that exist in the defaults, with a value of a compatible type and inside the key's declared
+range (`gapmap._schema.SCHEMA`, checked by `gapmap._schema.validate`); anything else is a `ConfigError` with one
+clear line.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from ._errors import ConfigError
+from ._schema import validate
 
 DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent / "data" / "default.toml"  # in a checkout; see default_config
 
@@ -67,6 +69,7 @@ def _coerce(key: str, value: Any, like: Any) -> Any:
 def merge(base: Config, updates: dict[str, Any], where: str = "config") -> Config:
     """``base`` with ``updates`` applied; only known keys, type-checked."""
     out = copy.deepcopy(base)
+    touched = []
     for section, values in updates.items():
         if section not in out or not isinstance(values, dict):
             raise ConfigError(f"unknown config section {section!r} in {where} (known: {', '.join(out)})")
@@ -74,7 +77,8 @@ def merge(base: Config, updates: dict[str, Any], where: str = "config") -> Confi
             if key not in out[section]:
                 raise ConfigError(f"unknown config key {section}.{key} in {where}")
             out[section][key] = _coerce(f"{section}.{key}", value, out[section][key])
-    return out
+            touched.append(f"{section}.{key}")
+    return validate(out, touched)
 
 
 def parse_set(items: list[str]) -> dict[str, dict[str, Any]]:
@@ -111,7 +115,7 @@ def load_config(path: str | Path | None = None, sets: list[str] | None = None,
         cfg = merge(cfg, overrides, where="overrides")
     if sets:
         cfg = merge(cfg, parse_set(sets), where="--set")
-    return cfg
+    return validate(cfg)
 
 
 def frontend_key(cfg: Config) -> str:
