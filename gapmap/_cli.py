@@ -1,6 +1,7 @@
 """The `gapmap` command line: a thin argparse front over `gapmap._commands.*`.
 
-Every user error (`GapmapError`) becomes one line on stderr and exit status 2; Ctrl-C exits 130.
+Every user error (`GapmapError`) becomes one line on stderr and exit status 2; Ctrl-C exits 130, SIGTERM 143
+(`gapmap run` first saves its progress: `gapmap._interrupt`).
 Each sub-command lives in its own module ``gapmap/_commands/<name>.py`` exposing
 ``add_arguments(parser)`` and ``main(args) -> int``; modules are imported only when their command runs,
 so ``gapmap --help`` stays fast.
@@ -60,9 +61,10 @@ def main(argv: list[str] | None = None) -> int:
     except GapmapError as e:
         print(f"gapmap: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("gapmap: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # gapmap._interrupt.Interrupted: the driver already said what it saved
+        if not hasattr(e, "signum"):
+            print("gapmap: interrupted", file=sys.stderr)
+        return 128 + int(getattr(e, "signum", 2))
 
 
 if __name__ == "__main__":

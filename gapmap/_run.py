@@ -4,13 +4,20 @@ Output folder ``OUT``: ``trajectory.csv`` (``frame, filename, s, theta, tx, ty``
 std_tx, std_ty, component``), ``pairs.csv``, ``report.json``, ``mosaic.png``, ``trajectory.png``, ``events.pkl``
 (the mapper's replay log, pickled), ``cache/`` (the match cache, unless ``--cache-dir``) and ``checkpoint/``.
 
-Crash safety: every ``run.checkpoint_every`` mapped frames (and on Ctrl-C, and at the end) the mapper state is
-pickled to ``OUT/checkpoint/mapper.pkl`` and the partial tables are rewritten, each by a temporary file and an
-atomic rename, so a killed run leaves the last checkpoint and consistent tables (``report.json``: ``"complete":
-false``). ``resume=True`` reloads the checkpoint, checks that the input and settings are the same, skips the
-frames already mapped and continues: the mapper is deterministic, so the result equals an uninterrupted run's.
-An existing non-empty ``OUT`` is an error unless ``resume`` or ``force`` (which rewrites the outputs; the match
-cache in ``OUT/cache`` is kept, it is valid for any run with the same front-end settings).
+Crash safety: every ``run.checkpoint_every`` mapped frames (and on SIGINT / SIGTERM, and at the end) the mapper
+state is pickled to ``OUT/checkpoint/mapper.pkl`` and the partial tables are rewritten, each by a temporary file
+and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoint and consistent tables
+(``report.json``: ``"complete": false``). Signals are deferred to the next frame boundary (`gapmap._interrupt`):
+a checkpoint never holds a half-mapped frame. ``resume=True`` reloads the checkpoint, checks that the input and
+settings are the same, skips the frames already mapped and continues: the mapper is deterministic, so the result
+equals an uninterrupted run's. ``"complete": true`` only when every selected frame is in the map or listed in
+``skipped_frames`` with its reason.
+
+The output folder follows `gapmap._outdir` (manifest, lock; ``--resume`` only into a gapmap run of the same
+input and settings, ``--force`` only over files gapmap wrote; the match cache in ``OUT/cache`` is kept, it is
+valid for any run with the same front-end settings). Settings (`gapmap._schema.validate`), input and the output
+folder are checked before anything is written; a run that fails before its first checkpoint leaves the folder as
+it found it. Write failures are one line (``cannot write PATH: reason``) and keep the last checkpoint.
 """
 
 from __future__ import annotations
@@ -28,13 +35,17 @@ import numpy as np
 from ._baselines import BASELINES
 from ._cache import CachedFrontEnd, MatchCache
 from ._config import Config
-from ._errors import ConfigError, InputError
+from ._errors import ConfigError, GapmapError, InputError
+from ._interrupt import Interrupted, deferred_signals
 from ._mapper import MapResult, OnlineMapper, compilations
+from ._outdir import OutputFolder, note, writing
+from ._schema import validate
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
 
-OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "trajectory.png", "events.pkl",
-                "metrics.json")
+OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "trajectory.png",
+                "events.pkl", "metrics.json")
 CHECKPOINT = Path("checkpoint") / "mapper.pkl"
+RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix())  # what `--force` may remove (the match cache stays: still valid)
 _CHECKPOINT_VERSION = 1
 
 
@@ -57,26 +68,29 @@ def enable_jit_cache(cfg: Config) -> Path | None:
 
 
 def _warn(msg: str) -> None:
-    print(f"gapmap: warning: {msg}", file=sys.stderr)
+    note(msg)
 
 
-def prepare_out_dir(out_dir: str | Path, resume: bool = False, force: bool = False) -> Path:
-    """Create ``out_dir``; refuse a non-empty one unless ``resume`` / ``force`` (force removes old outputs)."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"output path exists and is not a folder: {out}")
-    if out.is_dir() and any(out.iterdir()) and not (resume or force):
-        raise InputError(f"output folder {out} is not empty: use --resume to continue the run in it or --force "
-                         "to overwrite it")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as e:
-        raise InputError(f"cannot create the output folder {out}: {e.strerror}") from None
-    if force and not resume:
-        for name in OUTPUT_FILES:
-            (out / name).unlink(missing_ok=True)
-        (out / CHECKPOINT).unlink(missing_ok=True)
-    return out
+def prepare_out_dir(out_dir: str | Path, resume: bool = False, force: bool = False, kind: str = "folder",
+                    settings: dict | None = None) -> Path:
+    """Check and create ``out_dir`` for a command that writes several runs into it (``demo``): the rules of
+    `gapmap._outdir.OutputFolder` (fresh, or ``force`` on a folder gapmap wrote), its lock released at once."""
+    folder = OutputFolder(out_dir, kind, settings or {}, OUTPUT_FILES, resume=resume, force=force)
+    folder.release()
+    return folder.path
+
+
+MIN_FRAME_PX = 16    # smaller frames hold no usable keypoint (the smallest detector filter is 9 px)
+SMALL_FRAME_PX = 64  # below this a frame holds few keypoints: mapped, with a warning
+
+
+def check_frame_size(source) -> None:
+    """Refuse frames too small to hold a keypoint (a 1x1 image), warn about very small ones."""
+    w, h = source.image_size
+    if min(w, h) < MIN_FRAME_PX:
+        raise InputError(f"frames of {w}x{h} px are too small to map (at least {MIN_FRAME_PX}x{MIN_FRAME_PX} px)")
+    if min(w, h) < SMALL_FRAME_PX:
+        note(f"frames of {w}x{h} px are very small: expect few keypoints and failed matches")
 
 
 def _atomic_pickle(path: Path, obj) -> None:
@@ -147,9 +161,8 @@ def render_outputs(out: Path, source, result: MapResult, cfg: Config, quiet: boo
                 yield k, fr.image
 
     m = cfg["mosaic"]
-    info = render_mosaic(out / "mosaic.png", result.params, result.image_size, frames(),
-                         max_pixels=int(m["max_pixels"]), blend=bool(m["blend"]))
-    if info["warning"] and not quiet:
+    info = render_mosaic(out / "mosaic.png", result.params, result.image_size, frames(), config=m)
+    if info["warning"]:  # a warning, not progress: --quiet does not hide it
         _warn(info["warning"])
     render_trajectory(out / "trajectory.png", result.params, result.image_size, result.pairs, result.marginals,
                       result.components, title=title)
@@ -179,14 +192,57 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     ``cache_dir``: the match cache (default ``out_dir/cache``; ``run.cache = false`` disables it).
     ``stop_after``: map at most this many new frames, checkpoint and return (``"complete": false``), for
     tests of ``resume`` and for mapping a long survey in sessions.
+
+    Order: settings, input and output folder are checked before anything is written (`gapmap._outdir`);
+    SIGINT / SIGTERM stop at the next frame boundary with a checkpoint (`gapmap._interrupt`), then raise
+    `Interrupted`; a write failure is one `GapmapError` line and keeps the last checkpoint.
     """
     t_wall = time.perf_counter()
+    validate(cfg)
     every_n = int(cfg["run"]["checkpoint_every"])
-    if every_n < 1:
-        raise ConfigError(f"run.checkpoint_every must be at least 1, got {every_n}")
     source = open_frames(input, every=every, start=start, end=end)  # bad input fails before OUT is touched
+    check_frame_size(source)
     settings = _settings(input, cfg, seed, every, start, end)
-    out = prepare_out_dir(out_dir, resume=resume, force=force)
+    folder = OutputFolder(out_dir, "run", settings, RUN_FILES, resume=resume, force=force)
+    out = folder.path
+    try:
+        with deferred_signals() as signals, writing(str(out)):
+            return _map(source, out, folder, cfg, settings, signals, cache_dir=cache_dir, seed=seed,
+                        resume=resume, quiet=quiet, render=render, stop_after=stop_after, every_n=every_n,
+                        t_wall=t_wall)
+    except GapmapError:
+        if not (out / CHECKPOINT).is_file():
+            folder.restore()  # nothing mapped: the folder goes back to how the user had it
+        raise
+    finally:
+        folder.release()
+
+
+def _load_checkpoint(out: Path, settings: dict) -> dict | None:
+    path = out / CHECKPOINT
+    if not path.is_file():
+        return None
+    try:
+        with open(path, "rb") as f:
+            ckpt = pickle.load(f)
+    except Exception as e:  # noqa: BLE001 - any unreadable checkpoint is one clear error
+        raise InputError(f"cannot read the checkpoint {path} ({type(e).__name__}); use --force to "
+                         "start over") from None
+    if not isinstance(ckpt, dict) or ckpt.get("version") != _CHECKPOINT_VERSION or ckpt.get("settings") != settings:
+        raise ConfigError(f"--resume: the run in {out} used another input or other settings; use --force to "
+                          "start over, or the same options")
+    return ckpt
+
+
+def _map(source, out: Path, folder: OutputFolder, cfg: Config, settings: dict, signals, *, cache_dir, seed,
+         resume, quiet, render, stop_after, every_n, t_wall) -> dict:
+    """The body of `run_mapping` once the folder is ours (locked, manifest written)."""
+    ckpt = _load_checkpoint(out, settings) if resume else None
+    if ckpt is not None and ckpt.get("complete") and _report_complete(out):
+        if not quiet:
+            print(f"gapmap: the run in {out} is already complete", file=sys.stderr)
+        with open(out / "report.json") as f:
+            return json.load(f)
     enable_jit_cache(cfg)
     cache = None
     if cfg["run"]["cache"]:
@@ -194,21 +250,7 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     mapper = OnlineMapper(cfg, cache=cache, seed=seed)
     ckpt_path = out / CHECKPOINT
     done, rejected, prior_wall, seen = 0, [], 0.0, []
-    if resume and ckpt_path.is_file():
-        try:
-            with open(ckpt_path, "rb") as f:
-                ckpt = pickle.load(f)
-        except Exception as e:  # noqa: BLE001 - any unreadable checkpoint is one clear error
-            raise InputError(f"cannot read the checkpoint {ckpt_path} ({type(e).__name__}); use --force to "
-                             "start over") from None
-        if ckpt.get("version") != _CHECKPOINT_VERSION or ckpt.get("settings") != settings:
-            raise ConfigError(f"--resume: the run in {out} used another input or other settings; use --force to "
-                              "start over, or the same options")
-        if ckpt.get("complete") and (out / "report.json").is_file():
-            if not quiet:
-                print(f"gapmap: the run in {out} is already complete", file=sys.stderr)
-            with open(out / "report.json") as f:
-                return json.load(f)
+    if ckpt is not None:
         mapper.load_state_dict(ckpt["mapper"])
         done, rejected, prior_wall = int(ckpt["consumed"]), list(ckpt["rejected"]), float(ckpt["wall_s"])
         seen = list(ckpt["seen"])
@@ -245,44 +287,63 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
 
         writer.submit(job)
 
+    def stop_here() -> dict:
+        """A consistent stop between frames: checkpoint and partial tables, synchronously."""
+        bar.close()
+        writer.wait()
+        if mapper.n:
+            checkpoint(False)
+            write_outputs(out, mapper.result(), report(False))
+        return report(False)
+
     writer = _BackgroundWriter()
+    warned = 0  # source.skipped entries already warned about
+
+    def warn_skipped() -> None:
+        nonlocal warned
+        for name, reason in source.skipped[warned:]:
+            _warn(f"skipped frame {name}: {reason}")
+        warned = len(source.skipped)
 
     consumed = 0
     new = 0  # frames mapped in this session
     try:
         for fr in source:
+            warn_skipped()
             consumed += 1
             if consumed <= done:  # mapped before the checkpoint
                 if fr.name != seen[consumed - 1]:
                     raise InputError(f"--resume: frame {fr.name} is not where the checkpoint expects it; the input "
                                      "changed (use --force to start over)")
                 continue
-            seen.append(fr.name)
             try:
                 r = mapper.add_frame(fr.image, fr.name)
             except InputError as e:
                 rejected.append((fr.name, str(e)))
-                bar.update(1)
-                continue
-            new += 1
+                _warn(f"skipped frame {fr.name}: {e}")
+                r = None
+            seen.append(fr.name)  # after the frame: a checkpoint never counts a frame it does not hold
             bar.update(1)
-            if not quiet:
-                bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
-                                ms=f"{r.latency_s * 1e3:.0f}", refresh=False)
+            if r is not None:
+                new += 1
+                if not quiet:
+                    bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
+                                    ms=f"{r.latency_s * 1e3:.0f}", refresh=False)
+            if signals.requested is not None:
+                stop_here()
+                if mapper.n:
+                    print(f"gapmap: interrupted; progress saved in {out} (continue with --resume)", file=sys.stderr)
+                raise Interrupted(signals.requested, saved=True)
             if stop_after is not None and new >= stop_after:
-                checkpoint(False)
-                write_outputs(out, mapper.result(), report(False))
-                bar.close()
-                return report(False)
-            if mapper.n % every_n == 0:
+                return stop_here()
+            if r is not None and mapper.n % every_n == 0:
                 checkpoint_in_background()
-    except KeyboardInterrupt:
-        bar.close()
-        writer.wait()
-        if mapper.n:
-            checkpoint(False)
-            write_outputs(out, mapper.result(), report(False))
-            print(f"gapmap: interrupted; progress saved in {out} (continue with --resume)", file=sys.stderr)
+        warn_skipped()
+    except Interrupted as e:
+        if not e.saved:  # a second signal mid-frame: the mapper may be half-updated, the last checkpoint is not
+            bar.close()
+            writer.wait()
+            print(f"gapmap: stopped; the last checkpoint in {out} is kept (continue with --resume)", file=sys.stderr)
         raise
     bar.close()
     writer.wait()
@@ -291,26 +352,55 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
         raise InputError("no frame could be mapped" + (f" ({first[0][0]}: {first[0][1]})" if first else ""))
     mapper.finish()
     result = mapper.result()
-    rep = report(True)
+    # complete = every selected frame is in the map or listed as skipped with its reason
+    accounted = len(result.names) + len(rejected) == len(seen) and (total is None or len(seen) + len(source.skipped) == total)
+    if not accounted:
+        _warn(f"{len(seen) + len(source.skipped)} frames read, {len(result.names)} mapped and "
+              f"{len(rejected) + len(source.skipped)} skipped: the run is not complete")
+    rep = report(accounted)
     if render:
         t = time.perf_counter()
         info = render_outputs(out, source, result, cfg, quiet=quiet)
         rep["render_s"] = time.perf_counter() - t
-        rep["mosaic"] = {"size": list(info["size"]), "scale": info["scale"], "warning": info["warning"]}
+        rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
     _atomic_pickle(out / "events.pkl", mapper.events)
-    write_outputs(out, result, rep)
-    checkpoint(True)
+    write_outputs(out, result, rep)  # report.json says complete only once every table is there
+    checkpoint(accounted)
     return rep
+
+
+def _report_complete(out: Path) -> bool:
+    try:
+        return bool(json.loads((out / "report.json").read_text()).get("complete"))
+    except (OSError, ValueError):
+        return False
 
 
 def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, force: bool = False,
                  quiet: bool = True, every: int = 1, start=None, end=None, render: bool = True) -> dict:
-    """Run a comparison method of `gapmap._baselines.BASELINES` and write the same outputs as `run_mapping`."""
+    """Run a comparison method of `gapmap._baselines.BASELINES` and write the same outputs as `run_mapping`
+    (the same checks first, the same output-folder rules)."""
     if method not in BASELINES:
         raise ConfigError(f"unknown baseline {method!r} (choose from {', '.join(BASELINES)})")
     t_wall = time.perf_counter()
+    validate(cfg)
     source = open_frames(input, every=every, start=start, end=end)
-    out = prepare_out_dir(out_dir, force=force)
+    check_frame_size(source)
+    settings = _settings(input, cfg, seed, every, start, end)
+    folder = OutputFolder(out_dir, f"baseline:{method}", settings, OUTPUT_FILES, force=force)
+    out = folder.path
+    try:
+        with writing(str(out)):
+            return _baseline(method, source, out, cfg, cache_dir=cache_dir, seed=seed, quiet=quiet, input=input,
+                             render=render, t_wall=t_wall)
+    except BaseException:
+        folder.restore()  # a baseline has no checkpoint: a failed one leaves a fresh folder as it was
+        raise
+    finally:
+        folder.release()
+
+
+def _baseline(method: str, source, out: Path, cfg: Config, *, cache_dir, seed, quiet, input, render, t_wall) -> dict:
     enable_jit_cache(cfg)
     cache = MatchCache(cache_dir if cache_dir is not None else out / "cache") if cfg["run"]["cache"] else None
     frontend = CachedFrontEnd(cfg, cache, seed=seed)
@@ -321,7 +411,11 @@ def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, se
     bar = _progress(total, 0, quiet)
 
     def frames():
+        warned = 0
         for fr in source:
+            for name, reason in source.skipped[warned:]:
+                _warn(f"skipped frame {name}: {reason}")
+            warned = len(source.skipped)
             bar.update(1)
             yield fr
 
@@ -334,7 +428,7 @@ def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, se
                skipped_frames=skipped + rep.pop("rejected_frames", []), jit_compilations=compilations() - c0)
     if render:
         info = render_outputs(out, source, result, cfg, quiet=quiet, title=f"{method}: {len(result.names)} frames")
-        rep["mosaic"] = {"size": list(info["size"]), "scale": info["scale"], "warning": info["warning"]}
+        rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
     rep["wall_s"] = time.perf_counter() - t_wall
     write_outputs(out, result, rep)
     return rep

@@ -75,6 +75,7 @@ SCHEMA: dict[str, Spec] = {
     "frontend.process_width": I(16, 8192),
     "frontend.process_height": I(16, 8192),
     "frontend.max_features": I(8, 100_000),
+    "frontend.illumination_sigma_proc_px": F(0, 1000),
     "frontend.clahe": B(),
     "frontend.clahe_clip": F(0, 100, lo_open=True),
     "frontend.clahe_tiles": I(1, 64),
@@ -131,6 +132,13 @@ SCHEMA: dict[str, Spec] = {
     # [mosaic]
     "mosaic.max_pixels": I(10_000, 10**12),
     "mosaic.blend": B(),
+    "mosaic.method": S("multiband", "nearest", "feather", "last_on_top"),
+    "mosaic.illumination": S("affine", "multiplicative", "none"),
+    "mosaic.frame_gain": B(),
+    "mosaic.bands": I(1, 10),
+    "mosaic.tile_px": I(16, 65536),
+    "mosaic.memory_mb": I(1, 10**7),
+    "mosaic.pictures": B(),
     # [run]
     "run.cache": B(),
     "run.checkpoint_every": I(1, 10**9),
