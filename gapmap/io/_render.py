@@ -1,11 +1,22 @@
 """Pictures of a mapping run: the mosaic and the trajectory (the paper's Fig. 3).
 
-`render_mosaic`: every frame warped into the mosaic frame by its ``H_i`` (INTERFACE.md, ORIGINAL px), in
-acquisition order, the last frame on top (the paper's mosaics), or feather-blended (``blend=True``). The canvas
-is the bounding box of all frame footprints; when it would exceed ``max_pixels`` it is downscaled to fit (a
-warning is returned and the caller prints it): memory stays bounded by ``max_pixels`` whatever the trajectory
-(a diverged estimate spanning 1e6 px still gives a small picture, never an out-of-memory). Each frame is warped
-only into its own footprint's bounding box.
+`render_mosaic`: every frame warped into the mosaic frame by its ``H_i`` (INTERFACE.md, ORIGINAL px), then
+composited by one of `METHODS`:
+
+- ``"multiband"`` (the config default): seams (each pixel from the frame whose centre is nearest,
+  `_mosaic._seams`) and multi-band blending across them (`_mosaic._tiles`), rendered tile by tile;
+- ``"nearest"``: the same seams, no blending;
+- ``"feather"``: overlapping frames averaged with distance-to-border weights (ghosts where frames disagree);
+- ``"last_on_top"``: in acquisition order, the last frame on top (the paper's mosaics).
+
+Before compositing, ``illumination`` (``"affine"`` | ``"multiplicative"`` | ``"none"``) removes the light fall-off
+estimated from the survey itself and ``frame_gain`` equalises the exposure of every frame
+(`_mosaic._illumination`). With ``illumination="none"``, ``frame_gain=False`` the last-on-top and feather
+renderings are exactly those of earlier versions. The canvas is the bounding box of all frame footprints; when
+it would exceed ``max_pixels`` it is downscaled to fit (a warning is returned and the caller prints it): memory
+stays bounded by ``max_pixels`` whatever the trajectory (a diverged estimate spanning 1e6 px still gives a small
+picture, never an out-of-memory). Beside ``mosaic.png``: ``mosaic.pgw`` (world file, INTERFACE.md) always, and
+on request the seam map (which frame each pixel came from) and the flat field.
 
 `render_trajectory`: frame centres (coloured by connected component), consecutive links (grey), non-consecutive
 links (dotted blue), failed consecutive pairs / gaps (dashed red), and the 95 % uncertainty ellipse of every
@@ -14,132 +25,229 @@ frame centre from its marginal covariance. Image axes: x right, y down.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import cv2
 import numpy as np
 
+from .._errors import ConfigError
+from ._mosaic import (
+    FrameStore,
+    annotate_labels,
+    canvas_matrix,
+    estimate_illumination,
+    footprints,
+    label_colours,
+    mosaic_layout,
+    render_tiles,
+    similarity_matrix,
+    store_factor,
+    store_to_frame,
+    to_bgr,
+    world_file,
+    write_world_file,
+)
+from ._mosaic._illumination import MODELS as ILLUMINATION_MODELS
+
 _CHI2_95_2DOF = 5.991
+METHODS = ("multiband", "nearest", "feather", "last_on_top")
+_matrix = similarity_matrix
+_footprints = footprints
+_to_bgr = to_bgr
 
 
-def _matrix(p: np.ndarray) -> np.ndarray:
-    s, t, tx, ty = p
-    return np.array([[s * np.cos(t), -s * np.sin(t), tx], [s * np.sin(t), s * np.cos(t), ty], [0.0, 0.0, 1.0]])
+def _write_png(path: Path, img: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.tmp.png")
+    if not cv2.imwrite(str(tmp), img):
+        raise OSError(f"cannot write {path}")
+    tmp.replace(path)
 
 
-def _footprints(params: np.ndarray, width: int, height: int) -> np.ndarray:
-    """``(N, 4, 2)`` mosaic coordinates of every frame's corners."""
-    c = np.array([[0.0, 0.0], [width - 1.0, 0.0], [width - 1.0, height - 1.0], [0.0, height - 1.0]])
-    s, t, tx, ty = (params[:, k][:, None] for k in range(4))
-    x = s * (np.cos(t) * c[:, 0] - np.sin(t) * c[:, 1]) + tx
-    y = s * (np.sin(t) * c[:, 0] + np.cos(t) * c[:, 1]) + ty
-    return np.stack([x, y], -1)
+def _shrunk(images: Iterable[tuple[int, np.ndarray]], pre: float) -> Iterator[tuple[int, np.ndarray]]:
+    """Frames as BGR at the store resolution (`_mosaic._store`), one at a time."""
+    for k, image in images:
+        img = to_bgr(image)
+        if pre != 1.0:
+            ih, iw = img.shape[:2]
+            img = cv2.resize(img, (max(int(round(iw * pre)), 1), max(int(round(ih * pre)), 1)),
+                             interpolation=cv2.INTER_AREA)
+        yield k, img
 
 
-def _to_bgr(img: np.ndarray) -> np.ndarray:
-    img = np.asarray(img)
-    if img.dtype != np.uint8:
-        if img.dtype == np.uint16:
-            img = (img // 257).astype(np.uint8)
-        else:
-            f = img.astype(np.float32)
-            f = f * 255.0 if f.max(initial=0) <= 1.0 else f
-            img = np.clip(f, 0, 255).astype(np.uint8)
-    if img.ndim == 2:
-        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    if img.shape[2] == 4:
-        return img[:, :, :3]
-    if img.shape[2] == 1:
-        return cv2.cvtColor(img[:, :, 0], cv2.COLOR_GRAY2BGR)
-    return img
-
-
-def mosaic_layout(params: np.ndarray, image_size: tuple[int, int], max_pixels: int) -> tuple[float, np.ndarray, tuple[int, int]]:
-    """``(scale, origin (2,), (W, H))`` of the canvas: canvas px = ``scale * (mosaic px - origin)``."""
+def _composite_classic(frames: Iterable[tuple[int, np.ndarray]], params: np.ndarray, image_size, pre: float,
+                       S: np.ndarray, origin: np.ndarray, scale: float, size: tuple[int, int], blend: bool,
+                       want_labels: bool):
+    """Last-on-top or feather canvas ``(H, W, 3) uint8``, labels ``(H, W) int32`` or None, frames drawn."""
     w, h = image_size
-    quads = _footprints(np.asarray(params, np.float64).reshape(-1, 4), w, h).reshape(-1, 2)
-    finite = np.all(np.isfinite(quads), axis=1)
-    quads = quads[finite] if finite.any() else np.zeros((1, 2))
-    lo, hi = np.floor(quads.min(0)), np.ceil(quads.max(0))
-    extent = np.maximum(hi - lo + 1.0, 1.0)
-    scale = min(1.0, float(np.sqrt(max(int(max_pixels), 1) / (extent[0] * extent[1]))))
-    size = (max(int(np.ceil(extent[0] * scale)), 1), max(int(np.ceil(extent[1] * scale)), 1))
-    return scale, lo, size
-
-
-def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, int],
-                  images: Iterable[tuple[int, np.ndarray]], max_pixels: int = 40_000_000,
-                  blend: bool = False) -> dict:
-    """Write the mosaic to ``path`` (PNG). ``images`` yields ``(frame index, image)`` in drawing order.
-
-    Returns ``{"size": (W, H), "scale": mosaic px -> canvas px, "frames": drawn, "warning": str | None}``.
-    """
-    params = np.asarray(params, np.float64).reshape(-1, 4)
-    w, h = (int(v) for v in image_size)
-    scale, origin, (W, H) = mosaic_layout(params, (w, h), max_pixels)
-    warning = None
-    if scale < 1.0:
-        warning = (f"the mosaic would be {int(round(W / scale))}x{int(round(H / scale))} px; "
-                   f"downscaled by {scale:.3g} to {W}x{H} (mosaic.max_pixels = {int(max_pixels)})")
+    W, H = size
     if blend:
         acc = np.zeros((H, W, 3), np.float32)
         wsum = np.zeros((H, W), np.float32)
+        wmax = np.zeros((H, W), np.float32) if want_labels else None
     else:
         canvas = np.zeros((H, W, 3), np.uint8)
+    labels = np.full((H, W), -1, np.int32) if want_labels else None
     # Feather weight: distance to the frame border (blending only), computed once per frame size.
     feather = None
-    S = np.array([[scale, 0.0, -scale * origin[0]], [0.0, scale, -scale * origin[1]], [0.0, 0.0, 1.0]])
+    P = store_to_frame(pre)  # pixel-centre convention: x_orig = (x_pre + 0.5) / pre - 0.5
     drawn = 0
-    for k, image in images:
+    for k, img in frames:
         p = params[k]
         if not np.all(np.isfinite(p)):
             continue
-        img = _to_bgr(image)
-        ih, iw = img.shape[:2]
-        pre = 1.0
-        if scale < 0.5:  # shrink first: warping a big frame to a few px with bilinear sampling aliases badly
-            pre = max(scale * 1.5, 1.0 / max(iw, ih))
-            img = cv2.resize(img, (max(int(round(iw * pre)), 1), max(int(round(ih * pre)), 1)),
-                             interpolation=cv2.INTER_AREA)
-        # pixel-centre convention: x_orig = (x_pre + 0.5) / pre - 0.5
-        P = np.array([[1.0 / pre, 0.0, 0.5 / pre - 0.5], [0.0, 1.0 / pre, 0.5 / pre - 0.5], [0.0, 0.0, 1.0]])
-        A = S @ _matrix(p) @ P
-        quad = _footprints(p[None], w, h)[0]
+        A = S @ similarity_matrix(p) @ P
+        quad = footprints(p[None], w, h)[0]
         cq = (quad - origin) * scale
         x0, y0 = np.maximum(np.floor(cq.min(0)).astype(int) - 1, 0)
         x1, y1 = np.minimum(np.ceil(cq.max(0)).astype(int) + 2, [W, H])
         if x1 <= x0 or y1 <= y0:
             continue
         T = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ A
-        size = (int(x1 - x0), int(y1 - y0))
-        warped = cv2.warpAffine(img, T[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+        bsize = (int(x1 - x0), int(y1 - y0))
+        warped = cv2.warpAffine(img, T[:2], bsize, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
         ones = np.full(img.shape[:2], 255, np.uint8)
         # only pixels whose bilinear footprint lies wholly inside the frame: no dark seams at frame borders
-        mask = cv2.warpAffine(ones, T[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT) >= 255
+        mask = cv2.warpAffine(ones, T[:2], bsize, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT) >= 255
         if blend:
             if feather is None or feather.shape != img.shape[:2]:
                 border = np.zeros((img.shape[0] + 2, img.shape[1] + 2), np.uint8)
                 border[1:-1, 1:-1] = 1
                 feather = cv2.distanceTransform(border, cv2.DIST_L2, 3)[1:-1, 1:-1].astype(np.float32)
-            wt = cv2.warpAffine(feather, T[:2], size, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+            wt = cv2.warpAffine(feather, T[:2], bsize, flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
             wt = np.where(mask, wt, 0.0).astype(np.float32)
             acc[y0:y1, x0:x1] += warped.astype(np.float32) * wt[..., None]
             wsum[y0:y1, x0:x1] += wt
+            if want_labels:
+                top = wt > wmax[y0:y1, x0:x1]
+                wmax[y0:y1, x0:x1][top] = wt[top]
+                labels[y0:y1, x0:x1][top] = k
         else:
             roi = canvas[y0:y1, x0:x1]
             roi[mask] = warped[mask]  # last on top
+            if want_labels:
+                labels[y0:y1, x0:x1][mask] = k
         drawn += 1
     if blend:
         canvas = np.where(wsum[..., None] > 0, acc / np.maximum(wsum, 1e-6)[..., None], 0).astype(np.uint8)
         del acc, wsum
+    return canvas, labels, drawn
+
+
+def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, int],
+                  images: Iterable[tuple[int, np.ndarray]], max_pixels: int = 40_000_000,
+                  blend: bool = False, *, method: str | None = None, illumination: str = "none",
+                  frame_gain: bool = False, bands: int = 5, tile_px: int = 1024, memory_mb: int = 512,
+                  seams_path: str | Path | None = None, flat_path: str | Path | None = None,
+                  config: dict | None = None) -> dict:
+    """Write the mosaic to ``path`` (PNG) and its world file beside it (``path`` with suffix ``.pgw``).
+
+    ``images`` yields ``(frame index, image)`` in drawing order, read once. ``method`` (one of `METHODS`; None:
+    ``"feather"`` if ``blend`` else ``"last_on_top"``, the earlier behaviour). ``illumination``/``frame_gain``:
+    module docstring. ``bands``: pyramid levels of ``"multiband"``; ``tile_px``: tile side of the seam methods;
+    ``memory_mb``: frames beyond this are kept in a memory-mapped temporary file. ``seams_path``,
+    ``flat_path``: optional PNGs of the seam map and of the flat field (grey, brightest = 255). ``config``: a
+    ``[mosaic]`` section (gapmap/data/default.toml): its keys replace the keyword arguments, and with
+    ``pictures = true`` the seam map and flat field go beside ``path`` as ``seams.png`` and ``flatfield.png``.
+
+    Returns ``{"size": (W, H), "scale": mosaic px -> canvas px, "frames": drawn, "warning": str | None,
+    "report": the dict for report.json (size, scale, origin, world_file, method, illumination, ...)}``.
+    """
+    if config is not None:
+        c = config
+        max_pixels, blend = int(c.get("max_pixels", max_pixels)), bool(c.get("blend", blend))
+        method = "feather" if blend else c.get("method", method)
+        illumination, frame_gain = c.get("illumination", illumination), bool(c.get("frame_gain", frame_gain))
+        bands, tile_px, memory_mb = c.get("bands", bands), c.get("tile_px", tile_px), c.get("memory_mb", memory_mb)
+        if c.get("pictures", False):
+            seams_path, flat_path = Path(path).with_name("seams.png"), Path(path).with_name("flatfield.png")
+    method = method or ("feather" if blend else "last_on_top")
+    if method not in METHODS:
+        raise ConfigError(f"mosaic.method must be one of {', '.join(METHODS)}, got {method!r}")
+    if illumination not in ILLUMINATION_MODELS:
+        raise ConfigError(f"mosaic.illumination must be one of {', '.join(ILLUMINATION_MODELS)}, "
+                          f"got {illumination!r}")
+    if not 1 <= int(bands) <= 10:
+        raise ConfigError(f"mosaic.bands must be between 1 and 10, got {bands!r}")
+    params = np.asarray(params, np.float64).reshape(-1, 4)
+    n = len(params)
+    w, h = (int(v) for v in image_size)
+    scale, origin, (W, H) = mosaic_layout(params, (w, h), max_pixels)
+    warning = None
+    if scale < 1.0:
+        warning = (f"the mosaic would be {int(round(W / scale))}x{int(round(H / scale))} px; "
+                   f"downscaled by {scale:.3g} to {W}x{H} (mosaic.max_pixels = {int(max_pixels)})")
+    S = canvas_matrix(scale, origin)
+    pre = store_factor(scale, (w, h))
+    want_labels = seams_path is not None
+    corrected = illumination != "none" or frame_gain
+    illum = None
+    if method in ("last_on_top", "feather") and not corrected:
+        canvas, labels, drawn = _composite_classic(_shrunk(images, pre), params, (w, h), pre, S, origin, scale,
+                                                   (W, H), method == "feather", want_labels)
+    else:
+        valid = np.all(np.isfinite(params), axis=1)
+        store = FrameStore.from_images(images, n, (w, h), pre, valid, budget_bytes=int(memory_mb) << 20)
+        try:
+            if corrected:
+                illum = estimate_illumination(store, params, illumination, bool(frame_gain))
+            idx = [k for k in range(n) if store.present[k]]
+            if method in ("last_on_top", "feather"):
+                frames = ((k, illum.apply(store.get(k), k)) for k in idx)
+                canvas, labels, drawn = _composite_classic(frames, params, (w, h), pre, S, origin, scale, (W, H),
+                                                           method == "feather", want_labels)
+            else:
+                canvas, labels, drawn = _composite_tiles(store, illum, params, idx, (w, h), pre, S, (W, H),
+                                                         method, int(bands), int(tile_px), want_labels)
+        finally:
+            store.close()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    if not cv2.imwrite(str(tmp), canvas):
-        raise OSError(f"cannot write {path}")
-    tmp.replace(path)
-    return {"size": (W, H), "scale": scale, "frames": drawn, "warning": warning}
+    _write_png(path, canvas)
+    del canvas
+    world = world_file(scale, origin)
+    write_world_file(path.with_suffix(".pgw"), world)
+    pictures = {"world_file": path.with_suffix(".pgw").name}
+    if want_labels:
+        seams = label_colours(labels)
+        annotate_labels(seams, labels)
+        _write_png(Path(seams_path), seams)
+        pictures["seams"] = Path(seams_path).name
+    if flat_path is not None and illum is not None and illum.flat is not None:
+        flat = illum.flat.mean(axis=2)
+        _write_png(Path(flat_path), np.clip(255.0 * flat / max(float(flat.max()), 1e-6), 0, 255).astype(np.uint8))
+        pictures["flat_field"] = Path(flat_path).name
+    report = {"size": [int(W), int(H)], "scale": float(scale), "warning": warning, "method": method,
+              "illumination": illumination, "frame_gain": bool(frame_gain),
+              "origin": [float(origin[0]), float(origin[1])], "world_file": world, "files": pictures}
+    if illum is not None and illum.gain is not None:
+        g = illum.gain[np.asarray([k for k in range(n) if np.all(np.isfinite(params[k]))], int)]
+        report["frame_gain_range"] = [float(g.min()), float(g.max())] if g.size else None
+    return {"size": (W, H), "scale": scale, "frames": drawn, "warning": warning, "report": report}
+
+
+def _composite_tiles(store, illum, params, idx, image_size, pre, S, size, method, bands, tile_px, want_labels):
+    """Canvas from `render_tiles`: the seam methods, one tile in flight."""
+    w, h = image_size
+    W, H = size
+    P = store_to_frame(pre)
+    affines, boxes = {}, np.zeros((len(params), 4), int)
+    for k in idx:
+        A = S @ similarity_matrix(params[k]) @ P
+        cq = (S[:2, :2] @ footprints(params[k][None], w, h)[0].T).T + S[:2, 2]
+        x0, y0 = np.maximum(np.floor(cq.min(0)).astype(int) - 1, 0)
+        x1, y1 = np.minimum(np.ceil(cq.max(0)).astype(int) + 2, [W, H])
+        if x1 > x0 and y1 > y0:
+            affines[k] = A
+            boxes[k] = (x0, y0, x1, y1)
+    canvas = np.zeros((H, W, 3), np.uint8)
+    labels = np.full((H, W), -1, np.int32) if want_labels else None
+    for x0, y0, img, lab in render_tiles(store, illum, affines, boxes, (W, H), method, bands, tile_px):
+        canvas[y0:y0 + img.shape[0], x0:x0 + img.shape[1]] = img
+        if want_labels:
+            labels[y0:y0 + lab.shape[0], x0:x0 + lab.shape[1]] = lab
+    drawn = len(affines)
+    return canvas, labels, drawn
 
 
 def centre_covariances(params: np.ndarray, marginals: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:

@@ -1,0 +1,281 @@
+"""Mosaic rendering: photometric error against the true texture, sharpness, time and peak memory.
+
+    .venv/bin/python benchmarks/bench_mosaic.py [--quick] [--pictures experiments/results/mosaic]
+
+Simulated surveys (256x192 frames, the simulator's degradations on: light fall-off, colour cast, backscatter,
+exposure flicker, noise) rendered with the GROUND-TRUTH trajectory, so only the photometry differs between
+methods. The true texture is the one the simulator sampled (captured by wrapping its frame renderer), warped to
+the mosaic canvas through frame 0's texture pose: canvas px -> mosaic px -> texture px.
+
+- photometric error: RMSE (grey levels) over the covered canvas (eroded 3 px) after ONE global gain and offset
+  per colour channel fitted by least squares (the colour cast of the water is global, not an artefact);
+- sharpness: median over the covered area of the local Laplacian energy (9x9 mean of the squared grey
+  Laplacian), divided by the same median over all input frames (1 = the frames' detail kept; the feather blend
+  of misregistered frames loses it; steps at seams add some);
+- on the real sparus ROV video: sharpness only (trajectory from `gapmap run`);
+- render time and peak resident memory (a fresh process per size) for 250 and 1000 frames (dense / large presets).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+SHARED = ROOT.parent / "shared" / "data"
+SIZE = (256, 192)
+METHODS = {  # name -> render_mosaic keyword arguments
+    "last_on_top (paper)": dict(method="last_on_top"),
+    "feather (old blend)": dict(method="feather"),
+    "last_on_top + illum": dict(method="last_on_top", illumination="affine", frame_gain=True),
+    "feather + illum": dict(method="feather", illumination="affine", frame_gain=True),
+    "nearest seams + illum": dict(method="nearest", illumination="affine", frame_gain=True),
+    "multiband, no illum": dict(method="multiband"),
+    "multiband + flat(mult)": dict(method="multiband", illumination="multiplicative", frame_gain=True),
+    "multiband + illum (default)": dict(method="multiband", illumination="affine", frame_gain=True),
+}
+
+
+def simulate_with_texture(out: Path, preset: str, source: str | None, seed: int = 0, n_frames=None):
+    """Simulate, returning ``(meta, texture (Ht, Wt, 3) float32, G0 (3, 3))`` (frame 0 px -> texture px)."""
+    from gapmap.simulate import _survey
+
+    captured = {}
+    real = _survey._render
+
+    def spy(texture, G, width, height):
+        captured.setdefault("texture", texture)
+        captured.setdefault("G0", np.array(G, np.float64))
+        return real(texture, G, width, height)
+
+    _survey._render = spy
+    try:
+        meta = _survey.simulate_survey(out, preset=preset, seed=seed, source=source, image_size=SIZE, force=True,
+                                       n_frames=n_frames)
+    finally:
+        _survey._render = real
+    return meta, captured["texture"].astype(np.float32), captured["G0"]
+
+
+def frames_of(folder: Path):
+    from gapmap.io import open_frames
+
+    for k, fr in enumerate(open_frames(folder)):
+        yield k, fr.image
+
+
+def laplacian_energy(img: np.ndarray) -> np.ndarray:
+    g = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32) if img.ndim == 3 else img.astype(np.float32)
+    lap = cv2.Laplacian(g, cv2.CV_32F, ksize=3)
+    return cv2.blur(lap * lap, (9, 9))
+
+
+def frames_sharpness(images) -> float:
+    vals = [laplacian_energy(np.asarray(im))[8:-8, 8:-8].ravel() for _, im in images]
+    return float(np.median(np.concatenate(vals)))
+
+
+def fit_rmse(render: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> float:
+    err = []
+    for c in range(3):
+        x, y = render[..., c][mask].astype(np.float64), truth[..., c][mask].astype(np.float64)
+        A = np.stack([x, np.ones_like(x)], 1)
+        coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+        err.append(y - A @ coef)
+    return float(np.sqrt(np.mean(np.concatenate(err) ** 2)))
+
+
+def render_all(folder: Path, params, out: Path, methods=METHODS) -> dict:
+    from gapmap.io import render_mosaic
+
+    res = {}
+    for name, kw in methods.items():
+        tag = name.split()[0] + ("_illum" if kw.get("illumination", "none") != "none" else "")
+        tag += "_mult" if kw.get("illumination") == "multiplicative" else ""
+        t = time.perf_counter()
+        info = render_mosaic(out / f"{tag}.png", params, SIZE,
+                             frames_of(folder), **kw)
+        res[name] = dict(info=info, path=out / f"{tag}.png", seconds=time.perf_counter() - t)
+    return res
+
+
+def bench_simulated(preset: str, source: str | None, work: Path, pictures: Path | None, label: str) -> dict:
+    from gapmap.io._mosaic import canvas_matrix
+
+    survey = work / f"survey_{label}"
+    meta, texture, G0 = simulate_with_texture(survey, preset, source)
+    truth_params = _truth(survey)
+    out = work / f"render_{label}"
+    out.mkdir(parents=True, exist_ok=True)
+    res = render_all(survey / "images", truth_params, out)
+    first = next(iter(res.values()))["info"]["report"]
+    W, H = first["size"]
+    S = canvas_matrix(first["scale"], np.array(first["origin"]))
+    M = G0 @ np.linalg.inv(S)  # canvas px -> texture px
+    truth = cv2.warpAffine(texture, M[:2], (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    imgs = {name: cv2.imread(str(r["path"])) for name, r in res.items()}
+    cover = np.ones((H, W), bool)
+    for im in imgs.values():
+        cover &= im.max(axis=2) > 0
+    cover = cv2.erode(cover.astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+    ref = frames_sharpness(frames_of(survey / "images"))
+    rows = {}
+    for name, im in imgs.items():
+        rows[name] = dict(rmse=fit_rmse(im, truth, cover),
+                          sharpness=float(np.median(laplacian_energy(im)[cover])) / ref,
+                          seconds=res[name]["seconds"])
+    rows["_truth_texture"] = dict(rmse=0.0, sharpness=float(np.median(laplacian_energy(
+        np.clip(truth, 0, 255).astype(np.uint8))[cover])) / ref, seconds=0.0)
+    if pictures is not None:
+        _side_by_side(pictures / f"{label}_old_vs_new.png",
+                      [imgs["last_on_top (paper)"], imgs["feather (old blend)"], imgs["multiband + illum (default)"]],
+                      ["last-on-top (paper)", "feather (old)", "multiband + illumination (new default)"])
+    return dict(preset=preset, source=source, frames=meta["frames"], canvas=[W, H], rows=rows)
+
+
+def _truth(survey: Path) -> np.ndarray:
+    from gapmap.io import read_trajectory
+
+    t = read_trajectory(survey / "groundtruth.csv")
+    return np.asarray(t[1], np.float64)
+
+
+def _side_by_side(path: Path, images, titles, width: int = 1800) -> None:
+    """Old vs new next to each other, downscaled so the JPEG stays small."""
+    h = max(im.shape[0] for im in images)
+    tiles = []
+    for im, title in zip(images, titles):
+        pad = np.zeros((h + 28, im.shape[1], 3), np.uint8)
+        pad[28:28 + im.shape[0]] = im
+        cv2.putText(pad, title, (6, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 1, cv2.LINE_AA)
+        tiles.append(pad)
+        tiles.append(np.zeros((h + 28, 6, 3), np.uint8))
+    pic = np.concatenate(tiles[:-1], axis=1)
+    f = min(1.0, width / pic.shape[1])
+    pic = cv2.resize(pic, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else pic
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cv2.imwrite(str(path), pic)
+
+
+def bench_sparus(work: Path, pictures: Path | None) -> dict | None:
+    video = SHARED / "sparus" / "sparus_snippet.mp4"
+    if not video.is_file():
+        return None
+    from gapmap import load_config
+    from gapmap._run import run_mapping
+    from gapmap.io import open_frames, read_trajectory, render_mosaic
+
+    out = work / "sparus_run"
+    run_mapping(video, out, load_config(sets=["mosaic.method=last_on_top"]), force=True, quiet=True, render=False)
+    t = read_trajectory(out / "trajectory.csv")
+    params = np.asarray(t[1], np.float64)
+    src = open_frames(video)
+    size = src.image_size
+
+    def frames():
+        for k, fr in enumerate(open_frames(video)):
+            yield k, fr.image
+
+    ref = frames_sharpness(frames())
+    rows, imgs = {}, {}
+    for name, kw in METHODS.items():
+        p = work / f"sparus_{len(rows)}.png"
+        tt = time.perf_counter()
+        render_mosaic(p, params, size, frames(), **kw)
+        im = cv2.imread(str(p))
+        cover = cv2.erode((im.max(axis=2) > 0).astype(np.uint8), np.ones((7, 7), np.uint8)) > 0
+        rows[name] = dict(sharpness=float(np.median(laplacian_energy(im)[cover])) / ref,
+                          seconds=time.perf_counter() - tt)
+        imgs[name] = im
+    if pictures is not None:
+        _side_by_side(pictures / "sparus_old_vs_new.png",
+                      [imgs["last_on_top (paper)"], imgs["feather (old blend)"], imgs["multiband + illum (default)"]],
+                      ["last-on-top (paper)", "feather (old)", "multiband + illumination (new)"], width=1500)
+        render_mosaic(pictures / "sparus_mosaic.png", params, size, frames(), method="multiband",
+                      illumination="affine", frame_gain=True, seams_path=pictures / "sparus_seams.png",
+                      flat_path=pictures / "sparus_flatfield.png")
+    return dict(frames=len(params), size=list(size), rows=rows)
+
+
+def _render_child(folder: str, method: str) -> None:
+    """One rendering in this (fresh) process; prints seconds and peak RSS growth (MiB) as JSON."""
+    import gapmap  # noqa: F401  (the package import, as a run has it)
+    from gapmap.io import render_mosaic
+
+    params = _truth(Path(folder).parent)
+    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t = time.perf_counter()
+    kw = dict(METHODS[method])
+    info = render_mosaic(Path(tempfile.mkdtemp()) / "m.png", params, SIZE, frames_of(Path(folder)), **kw)
+    dt = time.perf_counter() - t
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(json.dumps(dict(seconds=dt, peak_rss_mib=rss, rss_growth_mib=rss - rss0, canvas=info["size"])))
+
+
+def bench_scaling(work: Path, sizes=(("dense", 250), ("large", 1000))) -> dict:
+    out = {}
+    for preset, n in sizes:
+        survey = work / f"scale_{n}"
+        from gapmap.simulate import simulate_survey
+
+        simulate_survey(survey, preset=preset, seed=0, image_size=SIZE, force=True, n_frames=n)
+        for method in ("last_on_top (paper)", "feather (old blend)", "multiband + illum (default)"):
+            r = subprocess.run([sys.executable, __file__, "--_render", str(survey / "images"), method],
+                               capture_output=True, text=True, check=True)
+            out[f"{n} frames, {method}"] = json.loads(r.stdout.strip().splitlines()[-1])
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="built-in texture only, no scaling run")
+    ap.add_argument("--pictures", default=None, help="folder for the side-by-side pictures")
+    ap.add_argument("--json", default=None, help="also write the numbers here")
+    ap.add_argument("--_render", nargs=2, help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a._render:
+        _render_child(*a._render)
+        return
+    pictures = Path(a.pictures) if a.pictures else None
+    results = {}
+    with tempfile.TemporaryDirectory(prefix="bench-mosaic-") as tmp:
+        work = Path(tmp)
+        surveys = [("demo", None, "demo_builtin")]
+        scene = SHARED / "seabed_pair" / "scene1.png"
+        if not a.quick and scene.is_file():
+            surveys.append(("sidelap_scene", str(scene), "sidelap_scene1"))
+        for preset, source, label in surveys:
+            r = bench_simulated(preset, source, work, pictures, label)
+            results[label] = r
+            print(f"\n{label}: {r['frames']} frames, canvas {r['canvas'][0]}x{r['canvas'][1]} (ground-truth poses)")
+            print(f"  {'method':30s} {'RMSE (grey)':>11s} {'sharpness':>10s} {'render s':>9s}")
+            for name, row in r["rows"].items():
+                print(f"  {name:30s} {row['rmse']:11.2f} {row['sharpness']:10.2f} {row['seconds']:9.2f}")
+        if not a.quick:
+            s = bench_sparus(work, pictures)
+            if s is not None:
+                results["sparus"] = s
+                print(f"\nsparus ROV video: {s['frames']} frames {s['size'][0]}x{s['size'][1]} (trajectory: gapmap run)")
+                for name, row in s["rows"].items():
+                    print(f"  {name:30s} sharpness {row['sharpness']:5.2f}  render {row['seconds']:.2f} s")
+            sc = bench_scaling(work)
+            results["scaling"] = sc
+            print("\nrender time / peak memory (fresh process, 256x192 frames read from PNG):")
+            for name, row in sc.items():
+                print(f"  {name:45s} {row['seconds']:6.2f} s  peak RSS {row['peak_rss_mib']:6.0f} MiB "
+                      f"(+{row['rss_growth_mib']:.0f} MiB)  canvas {row['canvas'][0]}x{row['canvas'][1]}")
+    if a.json:
+        Path(a.json).write_text(json.dumps(results, indent=1, default=str))
+
+
+if __name__ == "__main__":
+    main()

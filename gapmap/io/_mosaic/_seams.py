@@ -1,0 +1,79 @@
+"""Seams: which frame every mosaic pixel comes from, and the seam-map picture.
+
+Each canvas pixel is given to the frame, among those that cover it, whose CENTRE is nearest in that frame's own
+pixels (normalised by the half diagonal): the least vignetted, least distorted part of every frame, and in
+canvas coordinates a Voronoi-like partition of the frame centres (exactly Voronoi when all scales are equal).
+A pixel covers only where the frame's bilinear footprint lies wholly inside the frame (no border bleeding).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+_OUTSIDE = 1e6
+
+
+def centre_distance_map(width: int, height: int) -> np.ndarray:
+    """``(h, w, 2)`` float32: squared distance to the frame centre / squared half diagonal, and 1 (coverage)."""
+    yy, xx = np.mgrid[0:height, 0:width].astype(np.float32)
+    cx, cy = (width - 1) / 2.0, (height - 1) / 2.0
+    d = ((xx - cx) ** 2 + (yy - cy) ** 2) / max(cx * cx + cy * cy, 1.0)
+    return np.stack([d, np.ones_like(d)], -1)
+
+
+def label_box(frames: list[int], affines: dict[int, np.ndarray], boxes: np.ndarray, dmap: np.ndarray,
+              box: tuple[int, int, int, int]) -> np.ndarray:
+    """``(y1 - y0, x1 - x0)`` int32 labels of canvas box ``(x0, y0, x1, y1)``: frame index, -1 uncovered.
+
+    ``affines[k] (3, 3)`` store px -> canvas px; ``boxes (N, 4)`` canvas bounding boxes ``x0, y0, x1, y1`` of
+    every frame (exclusive ends); ``dmap`` from `centre_distance_map` at the store resolution. Ties go to the
+    later frame (drawing order), as last-on-top."""
+    x0, y0, x1, y1 = box
+    labels = np.full((y1 - y0, x1 - x0), -1, np.int32)
+    best = np.full((y1 - y0, x1 - x0), np.inf, np.float32)
+    for k in frames:
+        bx0, by0 = max(int(boxes[k, 0]), x0), max(int(boxes[k, 1]), y0)
+        bx1, by1 = min(int(boxes[k, 2]), x1), min(int(boxes[k, 3]), y1)
+        if bx1 <= bx0 or by1 <= by0:
+            continue
+        T = np.array([[1.0, 0.0, -bx0], [0.0, 1.0, -by0], [0.0, 0.0, 1.0]]) @ affines[k]
+        wd = cv2.warpAffine(dmap, T[:2], (bx1 - bx0, by1 - by0), flags=cv2.INTER_LINEAR,
+                            borderMode=cv2.BORDER_CONSTANT, borderValue=(_OUTSIDE, 0.0, 0.0, 0.0))
+        d = np.where(wd[..., 1] >= 0.9999, wd[..., 0], np.inf)
+        sub_best = best[by0 - y0:by1 - y0, bx0 - x0:bx1 - x0]
+        win = d <= sub_best
+        win &= np.isfinite(d)
+        sub_best[win] = d[win]
+        labels[by0 - y0:by1 - y0, bx0 - x0:bx1 - x0][win] = k
+    return labels
+
+
+def label_colours(labels: np.ndarray) -> np.ndarray:
+    """``(h, w, 3)`` uint8 BGR seam map: one pseudo-random colour per frame (golden-ratio hues, stable for a
+    frame index), seams drawn dark, uncovered black."""
+    lab = labels.astype(np.int64)
+    hue = ((lab * 0.6180339887) % 1.0 * 180).astype(np.uint8)
+    sat = (160 + (lab * 37) % 96).astype(np.uint8)
+    val = (170 + (lab * 53) % 86).astype(np.uint8)
+    img = cv2.cvtColor(np.stack([hue, sat, val], -1), cv2.COLOR_HSV2BGR)
+    seam = np.zeros(labels.shape, bool)
+    seam[:, 1:] |= labels[:, 1:] != labels[:, :-1]
+    seam[1:, :] |= labels[1:, :] != labels[:-1, :]
+    img[seam] = (40, 40, 40)
+    img[labels < 0] = 0
+    return img
+
+
+def annotate_labels(img: np.ndarray, labels: np.ndarray, min_area: int = 900, step: int = 4) -> None:
+    """Write each frame's index at the centroid of its region (regions of at least ``min_area`` px), in place."""
+    sub = labels[::step, ::step]
+    ks, inv, cnt = np.unique(sub.ravel(), return_inverse=True, return_counts=True)
+    ys, xs = np.divmod(np.arange(sub.size), sub.shape[1])
+    sx = np.bincount(inv, xs)
+    sy = np.bincount(inv, ys)
+    for m, k in enumerate(ks):
+        if k < 0 or cnt[m] * step * step < min_area:
+            continue
+        x, y = int(sx[m] / cnt[m] * step), int(sy[m] / cnt[m] * step)
+        cv2.putText(img, str(int(k)), (x - 8, y + 4), cv2.FONT_HERSHEY_SIMPLEX, 0.35, (0, 0, 0), 1, cv2.LINE_AA)

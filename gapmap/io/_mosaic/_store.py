@@ -1,0 +1,107 @@
+"""Frames kept for a mosaic's several passes (statistics, then tiles), in bounded memory.
+
+The frame source is read once. Every frame is kept as uint8 BGR at the STORE resolution: the original size, or
+shrunk by ``pre`` when the canvas is drawn at ``k < 0.5`` (warping a big frame to a few px with bilinear sampling
+aliases badly). Pixel-centre convention: ``x_orig = (x_store + 0.5) / pre - 0.5`` (`store_to_frame`). Beyond
+``budget_bytes`` the frames live in a memory-mapped temporary file, so resident memory stays bounded for any
+survey length. A ``(N, th, tw, 3)`` uint8 thumbnail of every frame (about 64 px wide) is kept in memory for the
+illumination statistics.
+"""
+
+from __future__ import annotations
+
+import tempfile
+from collections.abc import Iterable
+
+import cv2
+import numpy as np
+
+THUMB_WIDTH = 64
+
+
+def to_bgr(img: np.ndarray) -> np.ndarray:
+    """Any image (grey, BGR, BGRA; uint8, uint16 or float 0..1 / 0..255) as ``(h, w, 3)`` uint8 BGR."""
+    img = np.asarray(img)
+    if img.dtype != np.uint8:
+        if img.dtype == np.uint16:
+            img = (img // 257).astype(np.uint8)
+        else:
+            f = img.astype(np.float32)
+            f = f * 255.0 if f.max(initial=0) <= 1.0 else f
+            img = np.clip(f, 0, 255).astype(np.uint8)
+    if img.ndim == 2:
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.shape[2] == 4:
+        return img[:, :, :3]
+    if img.shape[2] == 1:
+        return cv2.cvtColor(img[:, :, 0], cv2.COLOR_GRAY2BGR)
+    return img
+
+
+def store_factor(scale: float, image_size: tuple[int, int]) -> float:
+    """``pre`` (store px per original px) for a canvas drawn at ``scale``: 1 unless ``scale < 0.5``."""
+    if scale >= 0.5:
+        return 1.0
+    return max(scale * 1.5, 1.0 / max(image_size))
+
+
+def store_to_frame(pre: float) -> np.ndarray:
+    """``(3, 3)`` store px -> original frame px."""
+    return np.array([[1.0 / pre, 0.0, 0.5 / pre - 0.5], [0.0, 1.0 / pre, 0.5 / pre - 0.5], [0.0, 0.0, 1.0]])
+
+
+class FrameStore:
+    """Frames ``0..n-1`` (``present[k]`` false for those never given) at the store resolution.
+
+    ``get(k) -> (h, w, 3) uint8``; ``thumbs (n, th, tw, 3) uint8``; ``thumb_to_frame (3, 3)`` thumb px ->
+    original frame px."""
+
+    def __init__(self, n: int, image_size: tuple[int, int], pre: float, budget_bytes: int = 512 << 20):
+        w, h = (int(v) for v in image_size)
+        self.image_size = (w, h)
+        self.pre = float(pre)
+        self.size = (max(int(round(w * pre)), 1), max(int(round(h * pre)), 1)) if pre != 1.0 else (w, h)
+        sw, sh = self.size
+        tw = min(THUMB_WIDTH, w)
+        th = max(int(round(h * tw / w)), 1)
+        self.thumb_size = (tw, th)
+        self.thumb_to_frame = np.array([[w / tw, 0.0, 0.5 * w / tw - 0.5], [0.0, h / th, 0.5 * h / th - 0.5],
+                                        [0.0, 0.0, 1.0]])
+        self.present = np.zeros(n, bool)
+        self.thumbs = np.zeros((n, th, tw, 3), np.uint8)
+        self._tmp = None
+        if n * sh * sw * 3 > budget_bytes:
+            self._tmp = tempfile.TemporaryDirectory(prefix="gapmap-mosaic-")
+            self._frames = np.memmap(f"{self._tmp.name}/frames.u8", np.uint8, "w+", shape=(n, sh, sw, 3))
+        else:
+            self._frames = np.zeros((n, sh, sw, 3), np.uint8)
+
+    def put(self, k: int, image: np.ndarray) -> None:
+        img = to_bgr(image)
+        w, h = self.image_size
+        if img.shape[1] != w or img.shape[0] != h:  # a frame of another size: the trajectory is for image_size
+            img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
+        if self.size != (w, h):
+            img = cv2.resize(img, self.size, interpolation=cv2.INTER_AREA)
+        self._frames[k] = img
+        self.thumbs[k] = cv2.resize(img, self.thumb_size, interpolation=cv2.INTER_AREA)
+        self.present[k] = True
+
+    def get(self, k: int) -> np.ndarray:
+        return np.asarray(self._frames[k])
+
+    def close(self) -> None:
+        self._frames = None
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+    @classmethod
+    def from_images(cls, images: Iterable[tuple[int, np.ndarray]], n: int, image_size: tuple[int, int], pre: float,
+                    valid: np.ndarray, budget_bytes: int = 512 << 20) -> FrameStore:
+        """Read ``(index, image)`` pairs once; indices out of range or with ``valid[k]`` false are skipped."""
+        store = cls(n, image_size, pre, budget_bytes)
+        for k, image in images:
+            if 0 <= k < n and valid[k]:
+                store.put(int(k), image)
+        return store

@@ -1,0 +1,131 @@
+"""Seam-based mosaic rendering, tile by tile: memory bounded by one tile's pyramid, not by the survey.
+
+For every tile of ``tile_px x tile_px`` canvas pixels: the frames whose footprint reaches the tile (plus an
+apron), their seam labels (`_seams.label_box`), then
+
+- ``"multiband"``: Burt & Adelson Laplacian pyramids (``bands`` levels, float32, `_multiband`): each frame contributes through the Gaussian pyramid of its own label region, so low frequencies
+  (residual exposure, vignetting) are blended over a wide band across each seam and fine detail over a narrow
+  one: no step, no ghosting. Each frame is warped with replicated borders into its label box plus the pyramid's
+  reach, so nothing dark bleeds in from outside its footprint.
+- ``"nearest"``: each pixel from its label frame, no blending (the seams as they are).
+
+The apron (``3 * 2**bands`` px, about the reach of the coarsest level's 5-tap kernels) makes a tile's interior independent of where the tile
+boundaries fall, up to integer rounding in the pyramid: tiled and untiled renderings agree to 1-2 grey levels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+
+import cv2
+import numpy as np
+
+from ._seams import centre_distance_map, label_box
+
+
+def _apron(method: str, bands: int) -> int:
+    return 3 << int(bands) if method == "multiband" else 0
+
+
+def render_tiles(store, illum, affines: dict[int, np.ndarray], boxes: np.ndarray, canvas_size: tuple[int, int],
+                 method: str = "multiband", bands: int = 5, tile_px: int = 1024
+                 ) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
+    """Yield ``(x0, y0, image (h, w, 3) uint8, labels (h, w) int32)`` for every tile of the canvas, row-major.
+
+    ``store``: a `FrameStore`; ``illum``: an `Illumination` (or None); ``affines[k] (3, 3)``: store px -> canvas
+    px of every drawable frame; ``boxes (N, 4)`` int: their canvas bounding boxes ``x0, y0, x1, y1`` (exclusive
+    ends); uncovered pixels are black with label -1."""
+    W, H = canvas_size
+    tile_px = max(int(tile_px), 16)
+    apron = _apron(method, bands)
+    sw, sh = store.size
+    dmap = centre_distance_map(sw, sh)
+    order = np.array(sorted(affines), int)
+    for ty0 in range(0, H, tile_px):
+        for tx0 in range(0, W, tile_px):
+            tx1, ty1 = min(tx0 + tile_px, W), min(ty0 + tile_px, H)
+            px0, py0 = max(tx0 - apron, 0), max(ty0 - apron, 0)
+            px1, py1 = min(tx1 + apron, W), min(ty1 + apron, H)
+            b = boxes[order] if len(order) else np.zeros((0, 4), int)
+            near = order[(b[:, 0] < px1) & (b[:, 2] > px0) & (b[:, 1] < py1) & (b[:, 3] > py0)]
+            labels = label_box(list(near), affines, boxes, dmap, (px0, py0, px1, py1))
+            inner = (slice(ty0 - py0, ty1 - py0), slice(tx0 - px0, tx1 - px0))
+            present = [int(k) for k in np.unique(labels) if k >= 0]
+            if not present:
+                yield tx0, ty0, np.zeros((ty1 - ty0, tx1 - tx0, 3), np.uint8), labels[inner].copy()
+                continue
+            if method == "multiband":
+                img = _multiband(store, illum, affines, labels, present, (px0, py0), bands, apron)
+            else:
+                img = _nearest(store, illum, affines, labels, present, (px0, py0))
+            out = img[inner]
+            out[labels[inner] < 0] = 0
+            yield tx0, ty0, np.ascontiguousarray(out), labels[inner].copy()
+
+
+def _corrected(store, illum, k: int) -> np.ndarray:
+    img = store.get(k)
+    return illum.apply(img, k) if illum is not None else img
+
+
+def _label_bbox(labels: np.ndarray, k: int, grow: int) -> tuple[int, int, int, int]:
+    ys, xs = np.nonzero(labels == k)
+    h, w = labels.shape
+    return (max(int(xs.min()) - grow, 0), max(int(ys.min()) - grow, 0),
+            min(int(xs.max()) + 1 + grow, w), min(int(ys.max()) + 1 + grow, h))
+
+
+def _warp(img: np.ndarray, affine: np.ndarray, x0: int, y0: int, x1: int, y1: int, border: int) -> np.ndarray:
+    T = np.array([[1.0, 0.0, -x0], [0.0, 1.0, -y0], [0.0, 0.0, 1.0]]) @ affine
+    return cv2.warpAffine(img, T[:2], (x1 - x0, y1 - y0), flags=cv2.INTER_LINEAR, borderMode=border)
+
+
+def _nearest(store, illum, affines, labels, present, origin) -> np.ndarray:
+    px0, py0 = origin
+    out = np.zeros(labels.shape + (3,), np.uint8)
+    for k in present:
+        x0, y0, x1, y1 = _label_bbox(labels, k, 0)
+        warped = _warp(_corrected(store, illum, k), affines[k], px0 + x0, py0 + y0, px0 + x1, py0 + y1,
+                       cv2.BORDER_REPLICATE)
+        m = labels[y0:y1, x0:x1] == k
+        out[y0:y1, x0:x1][m] = warped[m]
+    return out
+
+
+def _multiband(store, illum, affines, labels, present, origin, bands: int, reach: int) -> np.ndarray:
+    """Laplacian-pyramid blend of the frames in one padded tile (float32 throughout: OpenCV's
+    ``detail.MultiBandBlender`` works in int16 and measurably loses fine detail, ~20 % of the Laplacian energy of
+    a single frame fed alone)."""
+    px0, py0 = origin
+    h, w = labels.shape
+    step = 1 << bands
+    hp, wp = -(-h // step) * step, -(-w // step) * step
+    num = [np.zeros((hp >> lv, wp >> lv, 3), np.float32) for lv in range(bands + 1)]
+    den = [np.zeros((hp >> lv, wp >> lv), np.float32) for lv in range(bands + 1)]
+    for k in present:
+        x0, y0, x1, y1 = _label_bbox(labels, k, reach)
+        # ROI on the coarsest grid, so every level of every frame lands on the same samples
+        x0, y0 = x0 // step * step, y0 // step * step
+        x1, y1 = min(-(-x1 // step) * step, wp), min(-(-y1 // step) * step, hp)
+        warped = _warp(_corrected(store, illum, k), affines[k], px0 + x0, py0 + y0, px0 + x1, py0 + y1,
+                       cv2.BORDER_REPLICATE).astype(np.float32)
+        mask = np.zeros((y1 - y0, x1 - x0), np.float32)
+        sub = labels[y0:min(y1, h), x0:min(x1, w)] == k
+        mask[:sub.shape[0], :sub.shape[1]] = sub
+        g, m = warped, mask
+        for lv in range(bands + 1):
+            if lv < bands:
+                g_next = cv2.pyrDown(g, dstsize=(g.shape[1] // 2, g.shape[0] // 2))
+                lap = g - cv2.pyrUp(g_next, dstsize=(g.shape[1], g.shape[0]))
+            else:
+                lap = g
+            ys, xs = slice(y0 >> lv, (y0 >> lv) + g.shape[0]), slice(x0 >> lv, (x0 >> lv) + g.shape[1])
+            num[lv][ys, xs] += lap * m[..., None]
+            den[lv][ys, xs] += m
+            if lv < bands:
+                g, m = g_next, cv2.pyrDown(m, dstsize=(m.shape[1] // 2, m.shape[0] // 2))
+    out = None
+    for lv in range(bands, -1, -1):
+        band = num[lv] / np.maximum(den[lv], 1e-8)[..., None]
+        out = band if out is None else cv2.pyrUp(out, dstsize=(band.shape[1], band.shape[0])) + band
+    return np.clip(out[:h, :w] + 0.5, 0, 255).astype(np.uint8)

@@ -1,0 +1,152 @@
+"""The mosaic renderer: world file, seams, illumination correction, tiling, the paper's last-on-top."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from gapmap import load_config
+from gapmap.io import render_mosaic
+from gapmap.io._mosaic import FrameStore, estimate_illumination
+
+W, H = 128, 96
+
+
+def _texture(seed: int, w: int = 640, h: int = 480) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    base = sum(cv2.resize(rng.uniform(0, 1, (h // f + 1, w // f + 1)).astype(np.float32), (w, h),
+                          interpolation=cv2.INTER_CUBIC) / f ** 0.5 for f in (2, 8, 32))
+    base = (base - base.min()) / np.ptp(base)
+    return np.stack([60 + 150 * base, 50 + 140 * base ** 1.2, 40 + 120 * base ** 1.5], -1).astype(np.float32)
+
+
+def _light(w: int = W, h: int = H) -> np.ndarray:
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    r2 = ((xx - 0.55 * w) ** 2 + (yy - 0.45 * h) ** 2) / (0.5 * w) ** 2
+    return 1.0 - 0.35 * r2 / 1.6
+
+
+def _survey(n: int = 60, seed: int = 0, light: bool = True):
+    """``(frames [(k, uint8 BGR)], params (n, 4), gains (n,))``: integer translations over a known texture,
+    every frame times the light fall-off and a random exposure gain."""
+    rng = np.random.default_rng(seed)
+    tex = _texture(seed)
+    off = np.stack([rng.integers(0, tex.shape[1] - W, n), rng.integers(0, tex.shape[0] - H, n)], 1)
+    gains = rng.uniform(0.9, 1.1, n) if light else np.ones(n)
+    L = _light() if light else np.ones((H, W), np.float32)
+    frames = [(k, np.clip(tex[y:y + H, x:x + W] * L[..., None] * gains[k] + 0.5, 0, 255).astype(np.uint8))
+              for k, (x, y) in enumerate(off)]
+    params = np.column_stack([np.ones(n), np.zeros(n), off[:, 0], off[:, 1]]).astype(np.float64)
+    return frames, params, gains
+
+
+def test_world_file_maps_pixel_centres_to_the_mosaic_frame_y_up(tmp_path):
+    rng = np.random.default_rng(1)
+    img = rng.integers(0, 200, (H, W, 3), np.uint8)
+    img[40, 70] = 255  # a marker at frame pixel (70, 40)
+    params = np.array([[1.0, 0.0, -13.0, 7.0], [1.0, 0.0, 30.0, 25.0]])
+    info = render_mosaic(tmp_path / "m.png", params, (W, H), [(0, img), (1, img)], method="last_on_top")
+    vals = [float(v) for v in (tmp_path / "m.pgw").read_text().split()]
+    assert vals == info["report"]["world_file"] and len(vals) == 6
+    A, D, B, E, C, F = vals
+    assert (A, D, B, E) == (1.0, 0.0, 0.0, -1.0) and (C, F) == (-13.0, -7.0)
+    mosaic = cv2.imread(str(tmp_path / "m.png"))
+    rows, cols = np.nonzero(np.all(mosaic == 255, axis=2))
+    # the marker of frame 1 (drawn last): mosaic-frame point (70 + 30, 40 + 25); world = (x, -y)
+    assert (A * cols[-1] + B * rows[-1] + C, D * cols[-1] + E * rows[-1] + F) == (100.0, -65.0)
+    # a downscaled canvas: 1/k px per canvas px, same origin
+    small = render_mosaic(tmp_path / "s.png", params, (W, H), [(0, img), (1, img)], max_pixels=4000)
+    k = small["scale"]
+    assert k < 1 and small["report"]["world_file"] == pytest.approx([1 / k, 0.0, 0.0, -1 / k, -13.0, -7.0])
+    assert [float(v) for v in (tmp_path / "s.pgw").read_text().split()] == small["report"]["world_file"]
+
+
+def test_seam_map_gives_each_pixel_to_the_nearest_frame_centre(tmp_path):
+    img = np.full((H, W, 3), 100, np.uint8)
+    params = np.array([[1.0, 0.0, 0.0, 0.0], [1.0, 0.0, 60.0, 0.0]])  # overlap x in [60, 127]
+    render_mosaic(tmp_path / "m.png", params, (W, H), [(0, img), (1, img)], method="nearest",
+                  seams_path=tmp_path / "seams.png")
+    from gapmap.io._mosaic import label_box
+    from gapmap.io._mosaic._seams import centre_distance_map
+
+    boxes = np.array([[0, 0, W, H], [60, 0, 60 + W, H]])
+    affines = {k: np.array([[1.0, 0, params[k, 2]], [0, 1.0, 0], [0, 0, 1.0]]) for k in (0, 1)}
+    lab = label_box([0, 1], affines, boxes, centre_distance_map(W, H), (0, 0, 60 + W, H))
+    assert lab.shape == (H, 60 + W) and (lab >= 0).all()
+    # frame centres at x = 63.5 and 123.5: the seam is the bisector x = 93.5
+    assert (lab[:, :94] == 0).all() and (lab[:, 94:] == 1).all()
+    seams = cv2.imread(str(tmp_path / "seams.png"))
+    assert seams.shape == (H, 60 + W, 3)
+    assert not np.array_equal(seams[H // 2, 20], seams[H // 2, 170])  # one colour per frame
+
+
+def test_flat_field_and_frame_gains_recovered_from_a_vignetted_survey():
+    frames, params, gains = _survey()
+    store = FrameStore.from_images(frames, len(params), (W, H), 1.0, np.ones(len(params), bool))
+    illum = estimate_illumination(store, params, "multiplicative", gain=True)
+    L = _light()
+    flat = illum.flat.mean(axis=2)
+    truth = L / L.mean()
+    assert np.abs(flat / flat.mean() - truth).max() < 0.05  # the fall-off is 35 % at the far corner
+    g = illum.gain.mean(axis=1)
+    rel = (1 / gains) / np.mean(1 / gains)
+    assert np.sqrt(np.mean((g / g.mean() - rel) ** 2)) < 0.01  # gains spread +-10 %
+    # the affine model sees the same fall-off
+    aff = estimate_illumination(store, params, "affine", gain=False).flat.mean(axis=2)
+    assert np.abs(aff / aff.mean() - truth).max() < 0.08
+
+
+def test_illumination_correction_reduces_the_photometric_error(tmp_path):
+    frames, params, _ = _survey()
+    tex = _texture(0)
+    err = {}
+    for name, kw in {"raw": dict(method="multiband"),
+                     "corrected": dict(method="multiband", illumination="multiplicative", frame_gain=True)}.items():
+        info = render_mosaic(tmp_path / f"{name}.png", params, (W, H), frames, **kw)
+        x0, y0 = (int(v) for v in info["report"]["origin"])
+        m = cv2.imread(str(tmp_path / f"{name}.png")).astype(np.float64)
+        t = tex[y0:y0 + m.shape[0], x0:x0 + m.shape[1]].astype(np.float64)
+        cover = m.max(axis=2) > 0
+        a, b = np.polyfit(m[cover].ravel(), t[cover].ravel(), 1)
+        err[name] = np.sqrt(np.mean((a * m[cover] + b - t[cover]) ** 2))
+    assert err["corrected"] < 0.5 * err["raw"]
+
+
+def test_tiled_rendering_equals_untiled(tmp_path):
+    frames, params, _ = _survey(n=30, seed=2)
+    out = {}
+    for tile in (64, 100_000):
+        render_mosaic(tmp_path / f"t{tile}.png", params, (W, H), frames, method="multiband",
+                      illumination="affine", frame_gain=True, tile_px=tile)
+        out[tile] = cv2.imread(str(tmp_path / f"t{tile}.png")).astype(int)
+    d = np.abs(out[64] - out[100_000])
+    assert d.max() <= 2 and d.mean() < 0.05
+
+
+def test_last_on_top_is_the_paper_rendering_unchanged(tmp_path):
+    frames, params, _ = _survey(n=8, seed=3, light=False)
+    render_mosaic(tmp_path / "m.png", params, (W, H), frames, method="last_on_top")
+    x0, y0 = params[:, 2].min(), params[:, 3].min()
+    ref = np.zeros((int(params[:, 3].max() - y0) + H, int(params[:, 2].max() - x0) + W, 3), np.uint8)
+    for k, img in frames:  # integer offsets: each frame pasted as it is, the last on top
+        x, y = int(params[k, 2] - x0), int(params[k, 3] - y0)
+        ref[y:y + H, x:x + W] = img
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "m.png")), ref)
+    # the default call (no method) is still last-on-top, and blend=True still the feather average
+    render_mosaic(tmp_path / "d.png", params, (W, H), frames)
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "d.png")), ref)
+
+
+def test_config_renders_the_seamless_mosaic_and_its_pictures(tmp_path):
+    frames, params, _ = _survey(n=20, seed=4)
+    m = load_config()["mosaic"]
+    assert m["method"] == "multiband" and m["illumination"] != "none"
+    info = render_mosaic(tmp_path / "mosaic.png", params, (W, H), frames, config=m)
+    for name in ("mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png"):
+        assert (tmp_path / name).is_file()
+    rep = info["report"]
+    assert rep["method"] == "multiband" and rep["files"]["seams"] == "seams.png"
+    assert cv2.imread(str(tmp_path / "seams.png")).shape == cv2.imread(str(tmp_path / "mosaic.png")).shape
+    with pytest.raises(Exception, match="mosaic.method"):
+        render_mosaic(tmp_path / "x.png", params, (W, H), frames, method="median")
