@@ -96,6 +96,8 @@ def parse_set(items: list[str]) -> dict[str, dict[str, Any]]:
 def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     """A user's TOML file, or a `ConfigError` naming ``what`` (e.g. "config file") when missing or invalid."""
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"{what} {p} is a folder, not a TOML file")
     if not p.is_file():
         raise ConfigError(f"{what} not found: {p}")
     try:

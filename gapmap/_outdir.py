@@ -131,11 +131,16 @@ class OutputFolder:
         self.manifest = manifest
         try:
             out.parent.mkdir(parents=True, exist_ok=True)
-            out.mkdir()
-        except FileExistsError:
-            self.created = False  # another run made it meanwhile: the lock decides
+            try:
+                out.mkdir()
+            except FileExistsError:
+                if not out.is_dir():
+                    raise
+                self.created = False  # another run made it meanwhile: the lock decides
         except OSError as e:
-            raise InputError(f"cannot create the output folder {out}: {e.strerror}") from None
+            blocker = next((q for q in out.parents if q.exists() and not q.is_dir()), None)
+            why = f"{blocker} is a file" if blocker is not None else e.strerror
+            raise InputError(f"cannot create the output folder {out}: {why}") from None
         try:
             self._lock()
         except BaseException:

@@ -204,6 +204,13 @@ def parse_sim(survey: str) -> tuple[str, dict[str, Any]]:
         raise InputError(f"simulated survey must be sim:PRESET[:FRAMES[:WxH]], got {survey!r}") from None
     if len(parts) > 3 or not parts[0]:
         raise InputError(f"simulated survey must be sim:PRESET[:FRAMES[:WxH]], got {survey!r}")
+    from .simulate import PRESETS
+
+    if parts[0] not in PRESETS:  # before any work: a bad name is not a failed run in results.csv
+        raise InputError(f"unknown simulated survey preset {parts[0]!r} in {survey!r} (choose from "
+                         f"{', '.join(PRESETS)})")
+    if kwargs.get("n_frames", 2) < 2 or any(v < 16 for v in kwargs.get("image_size", (16, 16))):
+        raise InputError(f"simulated survey {survey!r}: at least 2 frames of at least 16x16 px")
     return parts[0], kwargs
 
 

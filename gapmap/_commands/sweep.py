@@ -93,6 +93,10 @@ def main(args: argparse.Namespace) -> int:
     res = run_sweep(tasks, args.out, workers=workers, scheduler=args.scheduler, progress=progress,
                     plots=bool(cfg["sweep"]["plots"]) and not args.no_plots)
     keys = list(dict.fromkeys(k for t in tasks for k in t.params))
+    if res.failed and "error" in res.table:  # why, on stderr even with --quiet (not only inside results.csv)
+        errors = res.table.loc[res.table["status"] != "ok", "error"].astype(str)
+        print(f"gapmap: {res.failed} run(s) failed; first: {errors.iloc[0][:300]}" if len(errors) else
+              f"gapmap: {res.failed} run(s) failed", file=sys.stderr)
     print(summarise(res.table, keys))
     print(f"{res.computed} run(s) computed, {res.reused} reused, {res.failed} failed, on {res.workers} worker(s), "
           f"{res.wall_s:.1f} s; table {res.paths['csv']}" + (f", plots {res.paths['plots']}" if "plots" in res.paths
