@@ -36,12 +36,13 @@ SIZE = (256, 192)
 METHODS = {  # name -> render_mosaic keyword arguments
     "last_on_top (paper)": dict(method="last_on_top"),
     "feather (old blend)": dict(method="feather"),
-    "last_on_top + illum": dict(method="last_on_top", illumination="affine", frame_gain=True),
-    "feather + illum": dict(method="feather", illumination="affine", frame_gain=True),
-    "nearest seams + illum": dict(method="nearest", illumination="affine", frame_gain=True),
+    "last_on_top + illum": dict(method="last_on_top", illumination="overlaps", frame_gain=True),
+    "feather + illum": dict(method="feather", illumination="overlaps", frame_gain=True),
+    "nearest seams + illum": dict(method="nearest", illumination="overlaps", frame_gain=True),
     "multiband, no illum": dict(method="multiband"),
     "multiband + flat(mult)": dict(method="multiband", illumination="multiplicative", frame_gain=True),
-    "multiband + illum (default)": dict(method="multiband", illumination="affine", frame_gain=True),
+    "multiband + affine stats": dict(method="multiband", illumination="affine", frame_gain=True),
+    "multiband + illum (default)": dict(method="multiband", illumination="overlaps", frame_gain=True),
 }
 
 
@@ -63,7 +64,11 @@ def simulate_with_texture(out: Path, preset: str, source: str | None, seed: int 
                                        n_frames=n_frames)
     finally:
         _survey._render = real
-    return meta, captured["texture"].astype(np.float32), captured["G0"]
+    _TEXTURES[Path(out)] = (captured["texture"].astype(np.float32), captured["G0"])
+    return meta, *_TEXTURES[Path(out)]
+
+
+_TEXTURES: dict[Path, tuple[np.ndarray, np.ndarray]] = {}
 
 
 def frames_of(folder: Path):
@@ -84,7 +89,12 @@ def frames_sharpness(images) -> float:
     return float(np.median(np.concatenate(vals)))
 
 
-def fit_rmse(render: np.ndarray, truth: np.ndarray, mask: np.ndarray) -> float:
+def fit_rmse(render: np.ndarray, truth: np.ndarray, mask: np.ndarray, sigma: float = 0.0) -> float:
+    """RMSE after one least-squares gain and offset per channel; ``sigma > 0``: both low-passed first (the
+    illumination bands and seam steps, without the pixel noise that any single-frame rendering keeps)."""
+    if sigma > 0:
+        render = cv2.GaussianBlur(render.astype(np.float32), (0, 0), sigma)
+        truth = cv2.GaussianBlur(truth.astype(np.float32), (0, 0), sigma)
     err = []
     for c in range(3):
         x, y = render[..., c][mask].astype(np.float64), truth[..., c][mask].astype(np.float64)
@@ -99,8 +109,7 @@ def render_all(folder: Path, params, out: Path, methods=METHODS) -> dict:
 
     res = {}
     for name, kw in methods.items():
-        tag = name.split()[0] + ("_illum" if kw.get("illumination", "none") != "none" else "")
-        tag += "_mult" if kw.get("illumination") == "multiplicative" else ""
+        tag = f"{name.split()[0]}_{kw.get('illumination', 'none')}"
         t = time.perf_counter()
         info = render_mosaic(out / f"{tag}.png", params, SIZE,
                              frames_of(folder), **kw)
@@ -108,15 +117,26 @@ def render_all(folder: Path, params, out: Path, methods=METHODS) -> dict:
     return res
 
 
-def bench_simulated(preset: str, source: str | None, work: Path, pictures: Path | None, label: str) -> dict:
+def bench_simulated(preset: str, source: str | None, work: Path, pictures: Path | None, label: str,
+                    mapped: bool = False) -> dict:
+    """``mapped``: render with the trajectory `gapmap run` estimates (real misregistration) instead of the truth."""
     from gapmap.io._mosaic import canvas_matrix
 
-    survey = work / f"survey_{label}"
-    meta, texture, G0 = simulate_with_texture(survey, preset, source)
-    truth_params = _truth(survey)
+    survey = work / f"survey_{preset}_{source is None}"
+    if not (survey / "meta.json").is_file():
+        simulate_with_texture(survey, preset, source)
+    meta, texture, G0 = json.loads((survey / "meta.json").read_text()), *_TEXTURES[survey]
+    params = _truth(survey)
+    if mapped:
+        from gapmap import load_config
+        from gapmap._run import run_mapping
+        from gapmap.io import read_trajectory
+
+        run_mapping(survey / "images", work / f"run_{label}", load_config(), force=True, quiet=True, render=False)
+        params = np.asarray(read_trajectory(work / f"run_{label}" / "trajectory.csv")[1], np.float64)
     out = work / f"render_{label}"
     out.mkdir(parents=True, exist_ok=True)
-    res = render_all(survey / "images", truth_params, out)
+    res = render_all(survey / "images", params, out)
     first = next(iter(res.values()))["info"]["report"]
     W, H = first["size"]
     S = canvas_matrix(first["scale"], np.array(first["origin"]))
@@ -130,13 +150,13 @@ def bench_simulated(preset: str, source: str | None, work: Path, pictures: Path 
     ref = frames_sharpness(frames_of(survey / "images"))
     rows = {}
     for name, im in imgs.items():
-        rows[name] = dict(rmse=fit_rmse(im, truth, cover),
+        rows[name] = dict(rmse=fit_rmse(im, truth, cover), rmse_lowpass=fit_rmse(im, truth, cover, 2.0),
                           sharpness=float(np.median(laplacian_energy(im)[cover])) / ref,
                           seconds=res[name]["seconds"])
-    rows["_truth_texture"] = dict(rmse=0.0, sharpness=float(np.median(laplacian_energy(
+    rows["_truth_texture"] = dict(rmse=0.0, rmse_lowpass=0.0, sharpness=float(np.median(laplacian_energy(
         np.clip(truth, 0, 255).astype(np.uint8))[cover])) / ref, seconds=0.0)
     if pictures is not None:
-        _side_by_side(pictures / f"{label}_old_vs_new.png",
+        _side_by_side(pictures / f"{label}_old_vs_new.jpg",
                       [imgs["last_on_top (paper)"], imgs["feather (old blend)"], imgs["multiband + illum (default)"]],
                       ["last-on-top (paper)", "feather (old)", "multiband + illumination (new default)"])
     return dict(preset=preset, source=source, frames=meta["frames"], canvas=[W, H], rows=rows)
@@ -149,7 +169,7 @@ def _truth(survey: Path) -> np.ndarray:
     return np.asarray(t[1], np.float64)
 
 
-def _side_by_side(path: Path, images, titles, width: int = 1800) -> None:
+def _side_by_side(path: Path, images, titles, width: int = 1500) -> None:
     """Old vs new next to each other, downscaled so the JPEG stays small."""
     h = max(im.shape[0] for im in images)
     tiles = []
@@ -163,7 +183,7 @@ def _side_by_side(path: Path, images, titles, width: int = 1800) -> None:
     f = min(1.0, width / pic.shape[1])
     pic = cv2.resize(pic, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else pic
     path.parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(path), pic)
+    cv2.imwrite(str(path), pic, [cv2.IMWRITE_JPEG_QUALITY, 80])
 
 
 def bench_sparus(work: Path, pictures: Path | None) -> dict | None:
@@ -188,7 +208,7 @@ def bench_sparus(work: Path, pictures: Path | None) -> dict | None:
     ref = frames_sharpness(frames())
     rows, imgs = {}, {}
     for name, kw in METHODS.items():
-        p = work / f"sparus_{len(rows)}.png"
+        p = work / f"sparus_{len(rows)}.png"  # the same trajectory for every method
         tt = time.perf_counter()
         render_mosaic(p, params, size, frames(), **kw)
         im = cv2.imread(str(p))
@@ -197,11 +217,11 @@ def bench_sparus(work: Path, pictures: Path | None) -> dict | None:
                           seconds=time.perf_counter() - tt)
         imgs[name] = im
     if pictures is not None:
-        _side_by_side(pictures / "sparus_old_vs_new.png",
+        _side_by_side(pictures / "sparus_old_vs_new.jpg",
                       [imgs["last_on_top (paper)"], imgs["feather (old blend)"], imgs["multiband + illum (default)"]],
                       ["last-on-top (paper)", "feather (old)", "multiband + illumination (new)"], width=1500)
         render_mosaic(pictures / "sparus_mosaic.png", params, size, frames(), method="multiband",
-                      illumination="affine", frame_gain=True, seams_path=pictures / "sparus_seams.png",
+                      illumination="overlaps", frame_gain=True, seams_path=pictures / "sparus_seams.png",
                       flat_path=pictures / "sparus_flatfield.png")
     return dict(frames=len(params), size=list(size), rows=rows)
 
@@ -249,17 +269,21 @@ def main() -> None:
     results = {}
     with tempfile.TemporaryDirectory(prefix="bench-mosaic-") as tmp:
         work = Path(tmp)
-        surveys = [("demo", None, "demo_builtin")]
+        surveys = [("demo", None, "demo_builtin", False)]
         scene = SHARED / "seabed_pair" / "scene1.png"
-        if not a.quick and scene.is_file():
-            surveys.append(("sidelap_scene", str(scene), "sidelap_scene1"))
-        for preset, source, label in surveys:
-            r = bench_simulated(preset, source, work, pictures, label)
+        if not a.quick:
+            surveys.append(("demo", None, "demo_builtin_mapped", True))
+            if scene.is_file():
+                surveys.append(("sidelap_scene", str(scene), "sidelap_scene1", False))
+        for preset, source, label, mapped in surveys:
+            r = bench_simulated(preset, source, work, pictures, label, mapped)
             results[label] = r
-            print(f"\n{label}: {r['frames']} frames, canvas {r['canvas'][0]}x{r['canvas'][1]} (ground-truth poses)")
-            print(f"  {'method':30s} {'RMSE (grey)':>11s} {'sharpness':>10s} {'render s':>9s}")
+            poses = "trajectory estimated by gapmap run" if mapped else "ground-truth poses"
+            print(f"\n{label}: {r['frames']} frames, canvas {r['canvas'][0]}x{r['canvas'][1]} ({poses})")
+            print(f"  {'method':30s} {'RMSE (grey)':>11s} {'low-pass':>9s} {'sharpness':>10s} {'render s':>9s}")
             for name, row in r["rows"].items():
-                print(f"  {name:30s} {row['rmse']:11.2f} {row['sharpness']:10.2f} {row['seconds']:9.2f}")
+                print(f"  {name:30s} {row['rmse']:11.2f} {row['rmse_lowpass']:9.2f} {row['sharpness']:10.2f} "
+                      f"{row['seconds']:9.2f}")
         if not a.quick:
             s = bench_sparus(work, pictures)
             if s is not None:

@@ -146,7 +146,7 @@ SCHEMA: dict[str, Spec] = {
     "mosaic.max_pixels": I(10_000, 10**12),
     "mosaic.blend": B(),
     "mosaic.method": S("multiband", "nearest", "feather", "last_on_top"),
-    "mosaic.illumination": S("affine", "multiplicative", "none"),
+    "mosaic.illumination": S("overlaps", "affine", "multiplicative", "none"),
     "mosaic.frame_gain": B(),
     "mosaic.bands": I(1, 10),
     "mosaic.tile_px": I(16, 65536),

@@ -95,6 +95,34 @@ def test_flat_field_and_frame_gains_recovered_from_a_vignetted_survey():
     # the affine model sees the same fall-off
     aff = estimate_illumination(store, params, "affine", gain=False).flat.mean(axis=2)
     assert np.abs(aff / aff.mean() - truth).max() < 0.08
+    # from the registered overlaps (the default): no assumption on the scene, ten times closer
+    ov = estimate_illumination(store, params, "overlaps", gain=True)
+    f = ov.flat.mean(axis=2)
+    assert np.abs(f / f.mean() - truth).max() < 0.01
+    g = ov.gain.mean(axis=1)
+    assert np.sqrt(np.mean((g / g.mean() - rel) ** 2)) < 0.006
+
+
+def test_overlap_flat_field_needs_no_stationary_scene():
+    """A slow pass over one bright rock: per-pixel frame statistics see the rock, the overlaps see the light."""
+    rng = np.random.default_rng(5)
+    tex = _texture(5, 400, 200)
+    yy, xx = np.mgrid[0:200, 0:400]
+    tex *= (1.0 + 0.8 * np.exp(-((xx - 200) ** 2 + (yy - 100) ** 2) / (2 * 60.0 ** 2)))[..., None]
+    tex = np.clip(tex, 0, 230)
+    L = _light()
+    n = 20
+    off = np.stack([np.linspace(100, 170, n).round().astype(int), rng.integers(45, 60, n)], 1)
+    frames = [(k, np.clip(tex[y:y + H, x:x + W] * L[..., None] + 0.5, 0, 255).astype(np.uint8))
+              for k, (x, y) in enumerate(off)]
+    params = np.column_stack([np.ones(n), np.zeros(n), off[:, 0], off[:, 1]]).astype(np.float64)
+    store = FrameStore.from_images(frames, n, (W, H), 1.0, np.ones(n, bool))
+    truth = L / L.mean()
+    err = {}
+    for model in ("multiplicative", "overlaps"):
+        f = estimate_illumination(store, params, model, gain=False).flat.mean(axis=2)
+        err[model] = np.abs(f / f.mean() - truth).max()
+    assert err["overlaps"] < 0.02 and err["multiplicative"] > 3 * err["overlaps"]
 
 
 def test_illumination_correction_reduces_the_photometric_error(tmp_path):
@@ -102,7 +130,7 @@ def test_illumination_correction_reduces_the_photometric_error(tmp_path):
     tex = _texture(0)
     err = {}
     for name, kw in {"raw": dict(method="multiband"),
-                     "corrected": dict(method="multiband", illumination="multiplicative", frame_gain=True)}.items():
+                     "corrected": dict(method="multiband", illumination="overlaps", frame_gain=True)}.items():
         info = render_mosaic(tmp_path / f"{name}.png", params, (W, H), frames, **kw)
         x0, y0 = (int(v) for v in info["report"]["origin"])
         m = cv2.imread(str(tmp_path / f"{name}.png")).astype(np.float64)

@@ -192,13 +192,14 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
         try:
             if corrected:
                 illum = estimate_illumination(store, params, illumination, bool(frame_gain))
+                store.correct(illum)
             idx = [k for k in range(n) if store.present[k]]
             if method in ("last_on_top", "feather"):
-                frames = ((k, illum.apply(store.get(k), k)) for k in idx)
+                frames = ((k, store.get(k)) for k in idx)
                 canvas, labels, drawn = _composite_classic(frames, params, (w, h), pre, S, origin, scale, (W, H),
                                                            method == "feather", want_labels)
             else:
-                canvas, labels, drawn = _composite_tiles(store, illum, params, idx, (w, h), pre, S, (W, H),
+                canvas, labels, drawn = _composite_tiles(store, None, params, idx, (w, h), pre, S, (W, H),
                                                          method, int(bands), int(tile_px), want_labels)
         finally:
             store.close()

@@ -2,7 +2,7 @@
 correction (flat field, per-frame gain), seams, and tile-by-tile compositing. Public entry: `gapmap.io.render_mosaic`.
 """
 
-from ._illumination import Illumination, estimate_illumination, flat_field, frame_gains
+from ._illumination import Illumination, estimate_illumination, fit_light, flat_field, frame_gains
 from ._layout import canvas_matrix, footprints, mosaic_layout, similarity_matrix, world_file, write_world_file
 from ._seams import annotate_labels, centre_distance_map, label_box, label_colours
 from ._store import FrameStore, store_factor, store_to_frame, to_bgr
@@ -10,6 +10,6 @@ from ._tiles import render_tiles
 
 __all__ = [
     "FrameStore", "Illumination", "annotate_labels", "canvas_matrix", "centre_distance_map", "estimate_illumination",
-    "flat_field", "footprints", "frame_gains", "label_box", "label_colours", "mosaic_layout", "render_tiles",
+    "fit_light", "flat_field", "footprints", "frame_gains", "label_box", "label_colours", "mosaic_layout", "render_tiles",
     "similarity_matrix", "store_factor", "store_to_frame", "to_bgr", "world_file", "write_world_file",
 ]

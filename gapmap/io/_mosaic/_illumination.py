@@ -26,8 +26,9 @@ import numpy as np
 from ..._errors import ConfigError
 from ._layout import similarity_matrix
 
-MODELS = ("affine", "multiplicative", "none")
+MODELS = ("overlaps", "affine", "multiplicative", "none")
 _DEGREE = 4
+_NEIGHBOURS = 12          # overlap pairs per frame for the gains
 _MAX_STATS_FRAMES = 400   # a median over more frames changes nothing visible and costs memory
 _SIGMA_N = 10.0  # grey-level noise of an overlap mean (OpenCV's GainCompensator default)
 # gain prior: OpenCV's 0.1 shrinks the gains (simulated flicker 0.92-1.05: RMS error 0.026 vs 0.007 at 1.0)
@@ -72,33 +73,43 @@ def _grid(w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
     return np.meshgrid(xs, ys)
 
 
-def _fit(field: np.ndarray, size: tuple[int, int]) -> np.ndarray:
-    """Least-squares polynomial fit of ``field (th, tw, 3)``, evaluated on a ``size = (w, h)`` grid."""
+def _fit(field: np.ndarray) -> np.ndarray:
+    """``(P, C)`` least-squares polynomial coefficients of ``field (th, tw, C)`` (normalised coordinates)."""
     th, tw = field.shape[:2]
     B = _basis(*_grid(tw, th)).reshape(-1, (_DEGREE + 1) * (_DEGREE + 2) // 2)
     coef, *_ = np.linalg.lstsq(B, field.reshape(-1, field.shape[2]).astype(np.float64), rcond=None)
-    xg, yg = _grid(*size)
-    return (_basis(xg, yg) @ coef).astype(np.float32)
+    return coef
 
 
-def flat_field(thumbs: np.ndarray, store_size: tuple[int, int], model: str):
-    """``(scale, offset, flat)`` at ``store_size = (w, h)`` from ``thumbs (K, th, tw, 3)`` uint8 (see module)."""
+def _evaluate(coef: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``(h, w, C)`` float32 polynomial on a ``size = (w, h)`` grid."""
+    return (_basis(*_grid(*size)) @ coef).astype(np.float32)
+
+
+def fit_light(thumbs: np.ndarray, model: str):
+    """Polynomial coefficients ``(mu, sigma)`` (sigma None unless affine) of the robust per-pixel location and
+    scale of ``thumbs (K, th, tw, 3)`` uint8; None for ``model = "none"`` or fewer than 2 frames."""
     if model not in MODELS:
         raise ConfigError(f"mosaic.illumination must be one of {', '.join(MODELS)}, got {model!r}")
     if model == "none" or len(thumbs) < 2:
-        return None, None, None
+        return None
     if len(thumbs) > _MAX_STATS_FRAMES:
         thumbs = thumbs[np.linspace(0, len(thumbs) - 1, _MAX_STATS_FRAMES).astype(int)]
     stack = thumbs.astype(np.float32)
     mu = np.median(stack, axis=0)
-    mu_f = np.maximum(_fit(mu, store_size), 1.0)
+    sigma = 1.4826 * np.median(np.abs(stack - mu), axis=0) if model == "affine" else None
+    return _fit(mu), (None if sigma is None else _fit(sigma))
+
+
+def flat_field(fit, size: tuple[int, int], model: str):
+    """``(scale, offset, flat)`` (each ``(h, w, 3)`` float32) at ``size = (w, h)`` from `fit_light`'s fit."""
+    if fit is None:
+        return None, None, None
+    mu_f = np.maximum(_evaluate(fit[0], size), 1.0)
     if model == "multiplicative":
-        mean = mu_f.reshape(-1, 3).mean(0)
-        flat = mu_f / mean
-        return 1.0 / flat, np.zeros_like(flat), flat
-    sigma = 1.4826 * np.median(np.abs(stack - mu), axis=0)
-    del stack
-    sig_f = _fit(sigma, store_size)
+        flat = mu_f / mu_f.reshape(-1, 3).mean(0)
+        return (1.0 / flat).astype(np.float32), np.zeros_like(flat), flat.astype(np.float32)
+    sig_f = _evaluate(fit[1], size)
     sig_mean = sig_f.reshape(-1, 3).mean(0)
     sig_f = np.maximum(sig_f, 0.2 * sig_mean)  # a fit that dips near zero at a corner must not explode
     scale = sig_mean / sig_f
@@ -106,48 +117,117 @@ def flat_field(thumbs: np.ndarray, store_size: tuple[int, int], model: str):
     return scale.astype(np.float32), offset.astype(np.float32), (sig_f / sig_mean).astype(np.float32)
 
 
-def overlap_means(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, thumb_to_frame: np.ndarray,
-                  image_size: tuple[int, int], min_fraction: float = 0.05):
-    """Pairs ``(M, 2)``, counts ``n (M,)`` and means ``m_ij, m_ji (M, 3)`` of corrected thumbnails over overlaps.
+def overlap_pairs(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, thumb_to_frame: np.ndarray,
+                  image_size: tuple[int, int], min_fraction: float = 0.05, neighbours: int = _NEIGHBOURS):
+    """Yield ``(i, j, valid (th, tw) bool, warped_j (th, tw, 3) float32, M (2, 3))`` for overlapping frames
+    ``i < j``: frame j's thumbnail resampled on frame i's thumbnail grid (``M``: thumb i px -> thumb j px).
 
-    Candidate pairs: frame centres closer than the sum of their half diagonals (mosaic px)."""
+    ``thumbs (N, th, tw, 3)``. Candidates: each frame with its ``neighbours`` nearest frame centres closer than
+    the sum of their half diagonals (mosaic px): enough links to tie a survey together, a bounded cost per frame;
+    pairs sharing less than ``min_fraction`` of a thumbnail are dropped."""
+    from scipy.spatial import cKDTree
+
     w, h = image_size
-    n_frames, th, tw = thumbs.shape[:3]
+    th, tw = thumbs.shape[1:3]
     ok = present & np.all(np.isfinite(params), axis=1)
     idx = np.nonzero(ok)[0]
     if len(idx) < 2:
-        return np.zeros((0, 2), int), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
+        return
     c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
     p = params[idx]
     cen = np.stack([p[:, 0] * (np.cos(p[:, 1]) * c[0] - np.sin(p[:, 1]) * c[1]) + p[:, 2],
                     p[:, 0] * (np.sin(p[:, 1]) * c[0] + np.cos(p[:, 1]) * c[1]) + p[:, 3]], -1)
     radius = 0.5 * np.hypot(w, h) * np.abs(p[:, 0])
-    pairs, counts, mij, mji = [], [], [], []
     H = [similarity_matrix(q) @ thumb_to_frame for q in p]
     Hinv = [np.linalg.inv(m) for m in H]
-    ones = np.ones((th, tw), np.float32)
-    order = np.argsort(cen[:, 0])  # sweep along x: only neighbours within reach are tested
-    xs = cen[order, 0]
-    reach = 2.0 * radius.max()
-    for a_pos, a in enumerate(order):
-        hi = np.searchsorted(xs, xs[a_pos] + reach, side="right")
-        for b in order[a_pos + 1:hi]:
-            if np.hypot(*(cen[a] - cen[b])) >= radius[a] + radius[b]:
+    dist, near = cKDTree(cen).query(cen, k=min(neighbours + 1, len(idx)))
+    seen = set()
+    for a in range(len(idx)):
+        for d, b in zip(np.atleast_1d(dist[a]), np.atleast_1d(near[a])):
+            key = (min(a, b), max(a, b))
+            if b == a or d >= radius[a] + radius[b] or key in seen:
                 continue
+            seen.add(key)
             i, j = (a, b) if idx[a] < idx[b] else (b, a)
-            M = (Hinv[j] @ H[i])[:2]  # thumb i px -> thumb j px
-            wj = cv2.warpAffine(thumbs[idx[j]], M, (tw, th), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-            valid = cv2.warpAffine(ones, M, (tw, th), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP) > 0.999
-            cnt = int(valid.sum())
-            if cnt < min_fraction * tw * th:
+            M = (Hinv[j] @ H[i])[:2]
+            src = np.dstack([thumbs[idx[j]].astype(np.float32), np.ones((th, tw), np.float32)])  # + coverage
+            wj = cv2.warpAffine(src, M, (tw, th), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+            valid = wj[..., 3] > 0.999
+            if valid.sum() < min_fraction * tw * th:
                 continue
-            pairs.append((idx[i], idx[j]))
-            counts.append(cnt / (tw * th))
-            mij.append(thumbs[idx[i]][valid].mean(0))
-            mji.append(wj[valid].mean(0))
+            yield int(idx[i]), int(idx[j]), valid, wj[..., :3], M
+
+
+def overlap_means(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, thumb_to_frame: np.ndarray,
+                  image_size: tuple[int, int]):
+    """Pairs ``(M, 2)``, counts ``n (M,)`` (fraction of a thumbnail) and means ``m_ij, m_ji (M, 3)`` of the
+    (corrected) thumbnails ``(N, th, tw, 3)`` over their overlaps (`overlap_pairs`)."""
+    th, tw = thumbs.shape[1:3]
+    pairs, counts, mij, mji = [], [], [], []
+    for i, j, valid, wj, _ in overlap_pairs(thumbs, present, params, thumb_to_frame, image_size):
+        pairs.append((i, j))
+        counts.append(valid.sum() / (tw * th))
+        mij.append(thumbs[i][valid].mean(0))
+        mji.append(wj[valid].mean(0))
     if not pairs:
         return np.zeros((0, 2), int), np.zeros(0), np.zeros((0, 3)), np.zeros((0, 3))
     return np.array(pairs), np.array(counts), np.array(mij), np.array(mji)
+
+
+def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, thumb_to_frame: np.ndarray,
+                 image_size: tuple[int, int], samples: int = 160, seed: int = 0):
+    """Flat field and gains jointly from registered overlaps, whatever the scene (model ``"overlaps"``).
+
+    At corresponding points ``u`` (frame i) and ``v`` (frame j) the seabed is the same, so
+    ``log I_i(u) - log I_j(v) = l(u) - l(v) + gamma_i - gamma_j`` with ``l`` the log fall-off (the degree-4
+    polynomial without its constant, which the gains absorb) and ``gamma`` the log gain of each frame: one
+    linear least-squares problem per channel over ``samples`` points per pair, a weak ridge fixing what the
+    trajectory leaves unobserved, one pass of trimming (residuals beyond 3 robust sigmas: parallax, moving
+    things, misregistration). Returns ``(coef (P, 3) of l with coef[0] = 0, gamma (N, 3))``, or None."""
+    from scipy import sparse
+
+    th, tw = thumbs.shape[1:3]
+    n = len(thumbs)
+    rng = np.random.default_rng(seed)
+    gx, gy = _grid(tw, th)
+    rows_u, rows_v, ii, jj, da = [], [], [], [], []
+    for i, j, valid, wj, M in overlap_pairs(thumbs, present, params, thumb_to_frame, image_size):
+        ys, xs = np.nonzero(valid)
+        a = thumbs[i][ys, xs].astype(np.float32)
+        b = wj[ys, xs]
+        good = np.all((a > 6) & (a < 250) & (b > 6) & (b < 250), axis=1)  # logs of dark / clipped px are noise
+        ys, xs, a, b = ys[good], xs[good], a[good], b[good]
+        if len(ys) > samples:
+            pick = rng.choice(len(ys), samples, replace=False)
+            ys, xs, a, b = ys[pick], xs[pick], a[pick], b[pick]
+        if len(ys) == 0:
+            continue
+        vx = M[0, 0] * xs + M[0, 1] * ys + M[0, 2]  # the same points in thumb j px
+        vy = M[1, 0] * xs + M[1, 1] * ys + M[1, 2]
+        rows_u.append(_basis(gx[ys, xs], gy[ys, xs]))
+        rows_v.append(_basis((vx + 0.5) / tw * 2.0 - 1.0, (vy + 0.5) / th * 2.0 - 1.0))
+        ii.append(np.full(len(ys), i))
+        jj.append(np.full(len(ys), j))
+        da.append(np.log(a) - np.log(b))
+    if not da:
+        return None
+    Bu, Bv = np.concatenate(rows_u)[:, 1:], np.concatenate(rows_v)[:, 1:]  # drop the constant
+    ii, jj, d = np.concatenate(ii), np.concatenate(jj), np.concatenate(da)
+    m, P = len(d), Bu.shape[1]
+    r = np.arange(m)
+    G = sparse.csr_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[r, r], np.r_[ii, jj])), shape=(m, n))
+    A = sparse.hstack([sparse.csr_matrix(Bu - Bv), G]).tocsr()
+    ridge = np.r_[np.full(P, 1e-3), np.full(n, 1e-2)] * m / max(n, 1)
+    keep = np.ones(m, bool)
+    for _ in range(2):
+        Ak = A[keep]
+        N = (Ak.T @ Ak).toarray() + np.diag(ridge)
+        x = np.linalg.solve(N, Ak.T @ d[keep])
+        res = np.abs(A @ x - d).max(axis=1)
+        keep = res < 3.0 * 1.4826 * np.median(res[keep]) + 1e-3
+    coef = np.vstack([np.zeros((1, 3)), x[:P]])
+    gamma = x[P:]
+    return coef, gamma - gamma[present].mean(0) if present.any() else gamma
 
 
 def frame_gains(n: int, pairs: np.ndarray, counts: np.ndarray, mij: np.ndarray, mji: np.ndarray) -> np.ndarray:
@@ -176,12 +256,21 @@ def frame_gains(n: int, pairs: np.ndarray, counts: np.ndarray, mij: np.ndarray, 
 def estimate_illumination(store, params: np.ndarray, model: str = "affine", gain: bool = True) -> Illumination:
     """Flat field from the store's thumbnails, then per-frame gains on the flat-fielded thumbnails."""
     present = store.present
-    thumbs = store.thumbs[present]
-    scale, offset, flat = flat_field(thumbs, store.size, model)
+    if model == "overlaps":
+        fit = fit_overlaps(store.thumbs, present, np.asarray(params, np.float64), store.thumb_to_frame,
+                           store.image_size) if present.sum() >= 2 else None
+        if fit is None:
+            return Illumination(model, None, None, None, None)
+        flat = np.exp(_evaluate(fit[0], store.size))
+        flat /= flat.reshape(-1, 3).mean(0)
+        g = np.exp(-fit[1]).astype(np.float32) if gain else None
+        return Illumination(model, (1.0 / flat).astype(np.float32), np.zeros_like(flat), g, flat.astype(np.float32))
+    fit = fit_light(store.thumbs[present], model)
+    scale, offset, flat = flat_field(fit, store.size, model)
     g = None
     if gain and present.sum() >= 2:
         if scale is not None:  # the thumbnails, flat-fielded with the same fit at their own resolution
-            ts, to, _ = flat_field(thumbs, store.thumb_size, model)
+            ts, to, _ = flat_field(fit, store.thumb_size, model)
             corr = np.clip(store.thumbs.astype(np.float32) * ts + to, 0, 255)
         else:
             corr = store.thumbs.astype(np.float32)

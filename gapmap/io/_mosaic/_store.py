@@ -90,6 +90,12 @@ class FrameStore:
     def get(self, k: int) -> np.ndarray:
         return np.asarray(self._frames[k])
 
+    def correct(self, illum) -> None:
+        """Replace every frame by ``illum.apply(frame, k)`` (an `Illumination`), once before compositing: tiles
+        visit a frame several times."""
+        for k in np.nonzero(self.present)[0]:
+            self._frames[k] = illum.apply(np.asarray(self._frames[k]), int(k))
+
     def close(self) -> None:
         self._frames = None
         if self._tmp is not None:

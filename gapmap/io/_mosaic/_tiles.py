@@ -9,8 +9,10 @@ apron), their seam labels (`_seams.label_box`), then
   reach, so nothing dark bleeds in from outside its footprint.
 - ``"nearest"``: each pixel from its label frame, no blending (the seams as they are).
 
-The apron (``3 * 2**bands`` px, about the reach of the coarsest level's 5-tap kernels) makes a tile's interior independent of where the tile
-boundaries fall, up to integer rounding in the pyramid: tiled and untiled renderings agree to 1-2 grey levels.
+The apron (``3 * 2**bands`` px, about the reach of the coarsest level's 5-tap kernels) makes a tile's interior
+independent of where the tile boundaries fall: tiled and untiled renderings agree to 1-2 grey levels. Each frame
+enters the pyramids over its label box grown by ``2 * 2**bands`` px (`_REACH`), where its mask's coarse levels
+still weigh.
 """
 
 from __future__ import annotations
@@ -19,8 +21,12 @@ from collections.abc import Iterator
 
 import cv2
 import numpy as np
+from scipy import ndimage
 
 from ._seams import centre_distance_map, label_box
+
+
+_REACH = 2  # frame ROI margin in units of 2**bands (3 changes the demo mosaic by < 0.1 grey level, costs 1.5x)
 
 
 def _apron(method: str, bands: int) -> int:
@@ -50,12 +56,13 @@ def render_tiles(store, illum, affines: dict[int, np.ndarray], boxes: np.ndarray
             near = order[(b[:, 0] < px1) & (b[:, 2] > px0) & (b[:, 1] < py1) & (b[:, 3] > py0)]
             labels = label_box(list(near), affines, boxes, dmap, (px0, py0, px1, py1))
             inner = (slice(ty0 - py0, ty1 - py0), slice(tx0 - px0, tx1 - px0))
-            present = [int(k) for k in np.unique(labels) if k >= 0]
+            objects = ndimage.find_objects(labels + 1)  # bounding slices of every label, one pass
+            present = {k - 1: sl for k, sl in enumerate(objects, start=1) if sl is not None}
             if not present:
                 yield tx0, ty0, np.zeros((ty1 - ty0, tx1 - tx0, 3), np.uint8), labels[inner].copy()
                 continue
             if method == "multiband":
-                img = _multiband(store, illum, affines, labels, present, (px0, py0), bands, apron)
+                img = _multiband(store, illum, affines, labels, present, (px0, py0), bands, _REACH << bands)
             else:
                 img = _nearest(store, illum, affines, labels, present, (px0, py0))
             out = img[inner]
@@ -68,11 +75,11 @@ def _corrected(store, illum, k: int) -> np.ndarray:
     return illum.apply(img, k) if illum is not None else img
 
 
-def _label_bbox(labels: np.ndarray, k: int, grow: int) -> tuple[int, int, int, int]:
-    ys, xs = np.nonzero(labels == k)
+def _label_bbox(labels: np.ndarray, sl: tuple[slice, slice], grow: int) -> tuple[int, int, int, int]:
+    """``x0, y0, x1, y1`` of a label's bounding slices ``sl`` grown by ``grow`` px, inside ``labels``."""
     h, w = labels.shape
-    return (max(int(xs.min()) - grow, 0), max(int(ys.min()) - grow, 0),
-            min(int(xs.max()) + 1 + grow, w), min(int(ys.max()) + 1 + grow, h))
+    return (max(sl[1].start - grow, 0), max(sl[0].start - grow, 0), min(sl[1].stop + grow, w),
+            min(sl[0].stop + grow, h))
 
 
 def _warp(img: np.ndarray, affine: np.ndarray, x0: int, y0: int, x1: int, y1: int, border: int) -> np.ndarray:
@@ -83,8 +90,8 @@ def _warp(img: np.ndarray, affine: np.ndarray, x0: int, y0: int, x1: int, y1: in
 def _nearest(store, illum, affines, labels, present, origin) -> np.ndarray:
     px0, py0 = origin
     out = np.zeros(labels.shape + (3,), np.uint8)
-    for k in present:
-        x0, y0, x1, y1 = _label_bbox(labels, k, 0)
+    for k, sl in present.items():
+        x0, y0, x1, y1 = _label_bbox(labels, sl, 0)
         warped = _warp(_corrected(store, illum, k), affines[k], px0 + x0, py0 + y0, px0 + x1, py0 + y1,
                        cv2.BORDER_REPLICATE)
         m = labels[y0:y1, x0:x1] == k
@@ -102,8 +109,8 @@ def _multiband(store, illum, affines, labels, present, origin, bands: int, reach
     hp, wp = -(-h // step) * step, -(-w // step) * step
     num = [np.zeros((hp >> lv, wp >> lv, 3), np.float32) for lv in range(bands + 1)]
     den = [np.zeros((hp >> lv, wp >> lv), np.float32) for lv in range(bands + 1)]
-    for k in present:
-        x0, y0, x1, y1 = _label_bbox(labels, k, reach)
+    for k, sl in present.items():
+        x0, y0, x1, y1 = _label_bbox(labels, sl, reach)
         # ROI on the coarsest grid, so every level of every frame lands on the same samples
         x0, y0 = x0 // step * step, y0 // step * step
         x1, y1 = min(-(-x1 // step) * step, wp), min(-(-y1 // step) * step, hp)
@@ -120,7 +127,7 @@ def _multiband(store, illum, affines, labels, present, origin, bands: int, reach
             else:
                 lap = g
             ys, xs = slice(y0 >> lv, (y0 >> lv) + g.shape[0]), slice(x0 >> lv, (x0 >> lv) + g.shape[1])
-            num[lv][ys, xs] += lap * m[..., None]
+            num[lv][ys, xs] += np.multiply(lap, m[..., None], out=lap if lv < bands else None)
             den[lv][ys, xs] += m
             if lv < bands:
                 g, m = g_next, cv2.pyrDown(m, dstsize=(m.shape[1] // 2, m.shape[0] // 2))
