@@ -525,13 +525,34 @@ def run_batch(method: str, input, out_dir, cfg: Config, *, cache_dir=None, seed:
     """``gapmap baseline aga|offline``: run the method on ``input`` and write what ``gapmap run`` writes
     (through `gapmap._run`'s writers) plus ``correspondences.npz`` and, for offline, ``similarity.png`` /
     ``similarity.npy``. Returns the report (also ``report.json``)."""
-    from ._run import enable_jit_cache, prepare_out_dir, render_outputs, write_outputs
+    from ._outdir import OutputFolder, writing
+    from ._run import OUTPUT_FILES, _settings as run_settings, check_frame_size
+    from ._schema import validate
     from .io import open_frames
 
     t_wall = time.perf_counter()
+    validate(cfg)
     source = open_frames(input, every=every, start=start, end=end)  # bad input fails before OUT is touched
+    check_frame_size(source)
     _settings(cfg, workers)
-    out = prepare_out_dir(out_dir, force=force)
+    files = (*OUTPUT_FILES, CORRESPONDENCES, "similarity.npy", "similarity.png")
+    folder = OutputFolder(out_dir, f"baseline:{method}", run_settings(input, cfg, seed, every, start, end), files,
+                          force=force)
+    try:
+        with writing(str(folder.path)):
+            return _run_batch(method, source, folder.path, cfg, cache_dir=cache_dir, seed=seed, quiet=quiet,
+                              input=input, render=render, workers=workers, t_wall=t_wall)
+    except BaseException:
+        folder.restore()  # no checkpoint: a failed run leaves a fresh folder as it was
+        raise
+    finally:
+        folder.release()
+
+
+def _run_batch(method, source, out: Path, cfg: Config, *, cache_dir, seed, quiet, input, render, workers,
+               t_wall) -> dict:
+    from ._run import enable_jit_cache, render_outputs, write_outputs
+
     enable_jit_cache(cfg)
     cache = MatchCache(cache_dir if cache_dir is not None else out / "cache") if cfg["run"]["cache"] else None
     result, ps, extras = batch_map(method, source, cfg, cache=cache, workers=workers, seed=seed)

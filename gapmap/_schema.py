@@ -185,7 +185,7 @@ SCHEMA: dict[str, Spec] = {
     "tune.target": S("online", "final"),
     "tune.observation_scale": L(float, 0, 1e6, length=4, lo_open=True),
     # [offline]
-    "offline.workers": I(0, 4096),
+    "offline.workers": I(1, 4096),
     "offline.chunk_pairs": I(1, 10**7),
     "offline.similarity_min_matches": I(1, 100_000),
     "offline.min_predicted_overlap": F(0, 1),
