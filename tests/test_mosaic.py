@@ -178,3 +178,26 @@ def test_config_renders_the_seamless_mosaic_and_its_pictures(tmp_path):
     assert cv2.imread(str(tmp_path / "seams.png")).shape == cv2.imread(str(tmp_path / "mosaic.png")).shape
     with pytest.raises(Exception, match="mosaic.method"):
         render_mosaic(tmp_path / "x.png", params, (W, H), frames, method="median")
+
+
+def test_a_blurred_frame_gives_its_cell_to_sharper_neighbours():
+    from gapmap.io._mosaic import blur_penalty, label_box
+    from gapmap.io._mosaic._seams import centre_distance_map
+
+    frames, params, _ = _survey(n=40, seed=6, light=False)
+    n, k = len(params), 0
+    boxes = np.column_stack([params[:, 2], params[:, 3], params[:, 2] + W, params[:, 3] + H]).astype(int)
+    affines = {i: np.array([[1.0, 0, params[i, 2]], [0, 1.0, params[i, 3]], [0, 0, 1.0]]) for i in range(n)}
+    box = (0, 0, int(boxes[:, 2].max()), int(boxes[:, 3].max()))
+    area = {}
+    for name in ("sharp", "blurred"):
+        imgs = list(frames)
+        if name == "blurred":
+            imgs[k] = (k, cv2.blur(imgs[k][1], (25, 1)))  # motion blur
+        store = FrameStore.from_images(imgs, n, (W, H), 1.0, np.ones(n, bool))
+        pen = blur_penalty(store.sharpness, store.present)
+        lab = label_box(list(range(n)), affines, boxes, centre_distance_map(W, H), box, pen)
+        area[name] = int((lab == k).sum())
+    assert area["sharp"] > 1000 and area["blurred"] < 0.3 * area["sharp"]
+    pen = blur_penalty(np.array([1.0, 1.0, 0.25, 1.0]), np.ones(4, bool))
+    assert pen[2] == pytest.approx(1.0) and (pen[[0, 1, 3]] == 0).all()

@@ -9,8 +9,8 @@ composited by one of `METHODS`:
 - ``"feather"``: overlapping frames averaged with distance-to-border weights (ghosts where frames disagree);
 - ``"last_on_top"``: in acquisition order, the last frame on top (the paper's mosaics).
 
-Before compositing, ``illumination`` (``"affine"`` | ``"multiplicative"`` | ``"none"``) removes the light fall-off
-estimated from the survey itself and ``frame_gain`` equalises the exposure of every frame
+Before compositing, ``illumination`` (``"overlaps"`` | ``"affine"`` | ``"multiplicative"`` | ``"none"``) removes the
+light fall-off estimated from the survey itself and ``frame_gain`` equalises the exposure of every frame
 (`_mosaic._illumination`). With ``illumination="none"``, ``frame_gain=False`` the last-on-top and feather
 renderings are exactly those of earlier versions. The canvas is the bounding box of all frame footprints; when
 it would exceed ``max_pixels`` it is downscaled to fit (a warning is returned and the caller prints it): memory
@@ -35,6 +35,7 @@ from .._errors import ConfigError
 from ._mosaic import (
     FrameStore,
     annotate_labels,
+    blur_penalty,
     canvas_matrix,
     estimate_illumination,
     footprints,
@@ -243,7 +244,8 @@ def _composite_tiles(store, illum, params, idx, image_size, pre, S, size, method
             boxes[k] = (x0, y0, x1, y1)
     canvas = np.zeros((H, W, 3), np.uint8)
     labels = np.full((H, W), -1, np.int32) if want_labels else None
-    for x0, y0, img, lab in render_tiles(store, illum, affines, boxes, (W, H), method, bands, tile_px):
+    penalty = blur_penalty(store.sharpness, store.present)
+    for x0, y0, img, lab in render_tiles(store, illum, affines, boxes, (W, H), method, bands, tile_px, penalty):
         canvas[y0:y0 + img.shape[0], x0:x0 + img.shape[1]] = img
         if want_labels:
             labels[y0:y0 + lab.shape[0], x0:x0 + lab.shape[1]] = lab

@@ -1,6 +1,14 @@
-"""Illumination correction estimated from the survey itself: a flat field, then one gain per frame.
+"""Illumination correction estimated from the survey itself: a flat field (the light fall-off) and one gain per
+frame, removed before compositing. Four models (``mosaic.illumination``):
 
-Model (per colour channel, frame pixel ``x``, frame ``k``): ``I_k(x) = a(x) T + b(x)`` times an exposure gain,
+- ``"overlaps"`` (the default, `fit_overlaps`): fall-off and gains jointly from the REGISTERED overlaps, where
+  two frames see the same seabed at different frame pixels. No assumption on the scene: it works on 20 frames
+  over one rock as on 1000 over a flat seabed, as long as frames overlap at varied offsets.
+- ``"affine"``, ``"multiplicative"``: per-pixel statistics of all frames (below), which assume that every frame
+  pixel sees, over the survey, the same mix of seabed: true for long random surveys, false for a slow pass.
+- ``"none"``.
+
+Statistics model (per colour channel, frame pixel ``x``, frame ``k``): ``I_k(x) = a(x) T + b(x)`` times an exposure gain,
 where ``T`` is the seabed. With a moving camera the seabed seen at a fixed frame pixel is a random sample, so
 over many frames the per-pixel robust location ``mu(x)`` (median) and scale ``sigma(x)`` (1.4826 MAD) follow
 the light: ``mu = a mu_T + b``, ``sigma = a sigma_T``. Both fields are fitted by a degree-4 polynomial in
@@ -11,7 +19,7 @@ normalised frame coordinates (smooth, and well behaved at the corners where a Ga
 - ``model = "multiplicative"``: the classic flat field ``I' = I * mean(mu) / mu(x)``.
 - ``model = "none"``: no flat field.
 
-Then one gain per frame and channel (``frame_gain``), as OpenCV's ``GainCompensator``: minimise
+For the statistics models, then one gain per frame and channel (``frame_gain``), as OpenCV's ``GainCompensator``: minimise
 ``sum_ij n_ij (g_i m_ij - g_j m_ji)^2 / sigma_n^2 + n_ij (1 - g_i)^2 / sigma_g^2`` over the overlapping pairs (``sigma_n = 10``, ``sigma_g = 1``),
 ``m_ij`` the mean of corrected frame i over its overlap with frame j (measured on thumbnails, ~64 px wide).
 """

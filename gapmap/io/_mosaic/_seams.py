@@ -3,6 +3,7 @@
 Each canvas pixel is given to the frame, among those that cover it, whose CENTRE is nearest in that frame's own
 pixels (normalised by the half diagonal): the least vignetted, least distorted part of every frame, and in
 canvas coordinates a Voronoi-like partition of the frame centres (exactly Voronoi when all scales are equal).
+Blurred frames pay a penalty (`blur_penalty`): their cells shrink to what only they cover.
 A pixel covers only where the frame's bilinear footprint lies wholly inside the frame (no border bleeding).
 """
 
@@ -22,13 +23,23 @@ def centre_distance_map(width: int, height: int) -> np.ndarray:
     return np.stack([d, np.ones_like(d)], -1)
 
 
+def blur_penalty(sharpness: np.ndarray, present: np.ndarray, weight: float = 0.5) -> np.ndarray:
+    """``(N,)`` seam cost added to a frame's normalised squared centre distance (0 at the centre, 1 at a corner):
+    ``weight * log2(median / sharpness)`` for frames blurrier than the survey's median frame (0 otherwise,
+    at most 4 weights). A motion-blurred or textureless frame then keeps only what no sharper frame covers."""
+    s = np.asarray(sharpness, np.float64)
+    med = float(np.median(s[present])) if present.any() else 1.0
+    ratio = np.where(s > 0, med / np.maximum(s, 1e-12), 16.0)
+    return (weight * np.clip(np.log2(np.maximum(ratio, 1.0)), 0.0, 4.0)).astype(np.float32)
+
+
 def label_box(frames: list[int], affines: dict[int, np.ndarray], boxes: np.ndarray, dmap: np.ndarray,
-              box: tuple[int, int, int, int]) -> np.ndarray:
+              box: tuple[int, int, int, int], penalty: np.ndarray | None = None) -> np.ndarray:
     """``(y1 - y0, x1 - x0)`` int32 labels of canvas box ``(x0, y0, x1, y1)``: frame index, -1 uncovered.
 
     ``affines[k] (3, 3)`` store px -> canvas px; ``boxes (N, 4)`` canvas bounding boxes ``x0, y0, x1, y1`` of
-    every frame (exclusive ends); ``dmap`` from `centre_distance_map` at the store resolution. Ties go to the
-    later frame (drawing order), as last-on-top."""
+    every frame (exclusive ends); ``dmap`` from `centre_distance_map` at the store resolution; ``penalty (N,)``
+    (`blur_penalty`) added to every frame's distance. Ties go to the later frame (drawing order), as last-on-top."""
     x0, y0, x1, y1 = box
     labels = np.full((y1 - y0, x1 - x0), -1, np.int32)
     best = np.full((y1 - y0, x1 - x0), np.inf, np.float32)
@@ -40,7 +51,7 @@ def label_box(frames: list[int], affines: dict[int, np.ndarray], boxes: np.ndarr
         T = np.array([[1.0, 0.0, -bx0], [0.0, 1.0, -by0], [0.0, 0.0, 1.0]]) @ affines[k]
         wd = cv2.warpAffine(dmap, T[:2], (bx1 - bx0, by1 - by0), flags=cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_CONSTANT, borderValue=(_OUTSIDE, 0.0, 0.0, 0.0))
-        d = np.where(wd[..., 1] >= 0.9999, wd[..., 0], np.inf)
+        d = np.where(wd[..., 1] >= 0.9999, wd[..., 0] + (0.0 if penalty is None else penalty[k]), np.inf)
         sub_best = best[by0 - y0:by1 - y0, bx0 - x0:bx1 - x0]
         win = d <= sub_best
         win &= np.isfinite(d)

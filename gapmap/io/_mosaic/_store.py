@@ -38,6 +38,14 @@ def to_bgr(img: np.ndarray) -> np.ndarray:
     return img
 
 
+def frame_sharpness(img: np.ndarray) -> float:
+    """Mean squared gradient of the grey frame smoothed at sigma 2 px: detail at the scale of seabed texture,
+    insensitive to sensor noise (which dominates the plain Laplacian), low for motion-blurred or hazy frames."""
+    g = cv2.GaussianBlur(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32), (0, 0), 2.0)
+    gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)
+    return float(np.mean(gx * gx + gy * gy))
+
+
 def store_factor(scale: float, image_size: tuple[int, int]) -> float:
     """``pre`` (store px per original px) for a canvas drawn at ``scale``: 1 unless ``scale < 0.5``."""
     if scale >= 0.5:
@@ -54,7 +62,7 @@ class FrameStore:
     """Frames ``0..n-1`` (``present[k]`` false for those never given) at the store resolution.
 
     ``get(k) -> (h, w, 3) uint8``; ``thumbs (n, th, tw, 3) uint8``; ``thumb_to_frame (3, 3)`` thumb px ->
-    original frame px."""
+    original frame px; ``sharpness (n,)`` `frame_sharpness` of every frame (for the seams)."""
 
     def __init__(self, n: int, image_size: tuple[int, int], pre: float, budget_bytes: int = 512 << 20):
         w, h = (int(v) for v in image_size)
@@ -68,6 +76,7 @@ class FrameStore:
         self.thumb_to_frame = np.array([[w / tw, 0.0, 0.5 * w / tw - 0.5], [0.0, h / th, 0.5 * h / th - 0.5],
                                         [0.0, 0.0, 1.0]])
         self.present = np.zeros(n, bool)
+        self.sharpness = np.zeros(n, np.float32)
         self.thumbs = np.zeros((n, th, tw, 3), np.uint8)
         self._tmp = None
         if n * sh * sw * 3 > budget_bytes:
@@ -85,6 +94,7 @@ class FrameStore:
             img = cv2.resize(img, self.size, interpolation=cv2.INTER_AREA)
         self._frames[k] = img
         self.thumbs[k] = cv2.resize(img, self.thumb_size, interpolation=cv2.INTER_AREA)
+        self.sharpness[k] = frame_sharpness(img)
         self.present[k] = True
 
     def get(self, k: int) -> np.ndarray:

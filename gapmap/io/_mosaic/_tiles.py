@@ -34,13 +34,13 @@ def _apron(method: str, bands: int) -> int:
 
 
 def render_tiles(store, illum, affines: dict[int, np.ndarray], boxes: np.ndarray, canvas_size: tuple[int, int],
-                 method: str = "multiband", bands: int = 5, tile_px: int = 1024
+                 method: str = "multiband", bands: int = 5, tile_px: int = 1024, penalty: np.ndarray | None = None
                  ) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
     """Yield ``(x0, y0, image (h, w, 3) uint8, labels (h, w) int32)`` for every tile of the canvas, row-major.
 
     ``store``: a `FrameStore`; ``illum``: an `Illumination` (or None); ``affines[k] (3, 3)``: store px -> canvas
     px of every drawable frame; ``boxes (N, 4)`` int: their canvas bounding boxes ``x0, y0, x1, y1`` (exclusive
-    ends); uncovered pixels are black with label -1."""
+    ends); ``penalty (N,)``: seam cost per frame (`_seams.blur_penalty`); uncovered pixels are black, label -1."""
     W, H = canvas_size
     tile_px = max(int(tile_px), 16)
     apron = _apron(method, bands)
@@ -54,7 +54,7 @@ def render_tiles(store, illum, affines: dict[int, np.ndarray], boxes: np.ndarray
             px1, py1 = min(tx1 + apron, W), min(ty1 + apron, H)
             b = boxes[order] if len(order) else np.zeros((0, 4), int)
             near = order[(b[:, 0] < px1) & (b[:, 2] > px0) & (b[:, 1] < py1) & (b[:, 3] > py0)]
-            labels = label_box(list(near), affines, boxes, dmap, (px0, py0, px1, py1))
+            labels = label_box(list(near), affines, boxes, dmap, (px0, py0, px1, py1), penalty)
             inner = (slice(ty0 - py0, ty1 - py0), slice(tx0 - px0, tx1 - px0))
             objects = ndimage.find_objects(labels + 1)  # bounding slices of every label, one pass
             present = {k - 1: sl for k, sl in enumerate(objects, start=1) if sl is not None}
