@@ -536,7 +536,7 @@ def run_batch(method: str, input, out_dir, cfg: Config, *, cache_dir=None, seed:
     check_frame_size(source)
     _settings(cfg, workers)
     files = (*OUTPUT_FILES, CORRESPONDENCES, "similarity.npy", "similarity.png")
-    folder = OutputFolder(out_dir, f"baseline:{method}", run_settings(input, cfg, seed, every, start, end), files,
+    folder = OutputFolder(out_dir, f"baseline:{method}", run_settings(input, cfg, seed, every, start, end, source), files,
                           force=force)
     try:
         with writing(str(folder.path)):
@@ -555,6 +555,18 @@ def _run_batch(method, source, out: Path, cfg: Config, *, cache_dir, seed, quiet
 
     enable_jit_cache(cfg)
     cache = MatchCache(cache_dir if cache_dir is not None else out / "cache") if cfg["run"]["cache"] else None
+    try:
+        return _batch_outputs(method, source, out, cfg, cache, seed=seed, quiet=quiet, input=input, render=render,
+                              workers=workers, t_wall=t_wall)
+    finally:
+        if cache is not None:
+            cache.close()  # the write-ahead log merged: the folder does not change after gapmap exits
+
+
+def _batch_outputs(method, source, out: Path, cfg: Config, cache, *, seed, quiet, input, render, workers,
+                   t_wall) -> dict:
+    from ._run import render_outputs, write_outputs
+
     result, ps, extras = batch_map(method, source, cfg, cache=cache, workers=workers, seed=seed)
     rep = dict(result.report)
     rep.update(complete=True, method=method, input=str(input),

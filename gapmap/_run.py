@@ -28,6 +28,7 @@ import pickle
 import sys
 import threading
 import time
+from contextlib import ExitStack
 from pathlib import Path
 
 import numpy as np
@@ -169,8 +170,21 @@ def render_outputs(out: Path, source, result: MapResult, cfg: Config, quiet: boo
     return info
 
 
-def _settings(input, cfg: Config, seed: int, every: int, start, end) -> dict:
+def _input_digest(source) -> str | None:
+    """Names and sizes of the selected files (or the video's): a changed input is another run's input."""
+    import hashlib
+
+    paths = getattr(source, "files", None) or ([source.video] if getattr(source, "video", None) else [])
+    try:
+        listing = [(Path(p).name, Path(p).stat().st_size) for p in paths]
+    except OSError:
+        return None
+    return hashlib.sha256(json.dumps(listing).encode()).hexdigest()[:16] if listing else None
+
+
+def _settings(input, cfg: Config, seed: int, every: int, start, end, source=None) -> dict:
     return {"input": str(Path(os.fspath(input)).resolve()) if Path(os.fspath(input)).exists() else str(input),
+            "input_digest": None if source is None else _input_digest(source),
             # every section that changes the result (run.* and mosaic.* do not: a resume may change them)
             "config": json.loads(json.dumps({k: v for k, v in cfg.items() if k not in ("run", "mosaic")})),
             "seed": int(seed), "every": int(every),
@@ -202,12 +216,12 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     every_n = int(cfg["run"]["checkpoint_every"])
     source = open_frames(input, every=every, start=start, end=end)  # bad input fails before OUT is touched
     check_frame_size(source)
-    settings = _settings(input, cfg, seed, every, start, end)
+    settings = _settings(input, cfg, seed, every, start, end, source)
     folder = OutputFolder(out_dir, "run", settings, RUN_FILES, resume=resume, force=force)
     out = folder.path
     try:
-        with deferred_signals() as signals, writing(str(out)):
-            return _map(source, out, folder, cfg, settings, signals, cache_dir=cache_dir, seed=seed,
+        with deferred_signals() as signals, writing(str(out)), ExitStack() as closing:
+            return _map(source, out, closing, cfg, settings, signals, cache_dir=cache_dir, seed=seed,
                         resume=resume, quiet=quiet, render=render, stop_after=stop_after, every_n=every_n,
                         t_wall=t_wall)
     except GapmapError:
@@ -234,9 +248,10 @@ def _load_checkpoint(out: Path, settings: dict) -> dict | None:
     return ckpt
 
 
-def _map(source, out: Path, folder: OutputFolder, cfg: Config, settings: dict, signals, *, cache_dir, seed,
+def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, signals, *, cache_dir, seed,
          resume, quiet, render, stop_after, every_n, t_wall) -> dict:
-    """The body of `run_mapping` once the folder is ours (locked, manifest written)."""
+    """The body of `run_mapping` once the folder is ours (locked, manifest written); ``closing`` closes the match
+    cache when the run ends (its write-ahead log merged: the folder does not change after gapmap exits)."""
     ckpt = _load_checkpoint(out, settings) if resume else None
     if ckpt is not None and ckpt.get("complete") and _report_complete(out):
         if not quiet:
@@ -247,6 +262,7 @@ def _map(source, out: Path, folder: OutputFolder, cfg: Config, settings: dict, s
     cache = None
     if cfg["run"]["cache"]:
         cache = MatchCache(cache_dir if cache_dir is not None else out / "cache")
+        closing.callback(cache.close)
     mapper = OnlineMapper(cfg, cache=cache, seed=seed)
     ckpt_path = out / CHECKPOINT
     done, rejected, prior_wall, seen = 0, [], 0.0, []
@@ -386,13 +402,13 @@ def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, se
     validate(cfg)
     source = open_frames(input, every=every, start=start, end=end)
     check_frame_size(source)
-    settings = _settings(input, cfg, seed, every, start, end)
+    settings = _settings(input, cfg, seed, every, start, end, source)
     folder = OutputFolder(out_dir, f"baseline:{method}", settings, OUTPUT_FILES, force=force)
     out = folder.path
     try:
-        with writing(str(out)):
-            return _baseline(method, source, out, cfg, cache_dir=cache_dir, seed=seed, quiet=quiet, input=input,
-                             render=render, t_wall=t_wall)
+        with writing(str(out)), ExitStack() as closing:
+            return _baseline(method, source, out, closing, cfg, cache_dir=cache_dir, seed=seed, quiet=quiet,
+                             input=input, render=render, t_wall=t_wall)
     except BaseException:
         folder.restore()  # a baseline has no checkpoint: a failed one leaves a fresh folder as it was
         raise
@@ -400,9 +416,12 @@ def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, se
         folder.release()
 
 
-def _baseline(method: str, source, out: Path, cfg: Config, *, cache_dir, seed, quiet, input, render, t_wall) -> dict:
+def _baseline(method: str, source, out: Path, closing: ExitStack, cfg: Config, *, cache_dir, seed, quiet, input,
+              render, t_wall) -> dict:
     enable_jit_cache(cfg)
     cache = MatchCache(cache_dir if cache_dir is not None else out / "cache") if cfg["run"]["cache"] else None
+    if cache is not None:
+        closing.callback(cache.close)
     frontend = CachedFrontEnd(cfg, cache, seed=seed)
     try:
         total = len(source)

@@ -317,3 +317,17 @@ def test_small_frames_get_a_warning(tmp_path, capsys):
 
     check_frame_size(SimpleNamespace(image_size=(48, 40)))
     assert "48x40 px are very small" in capsys.readouterr().err
+
+
+def test_resume_refuses_an_input_whose_files_changed(world, tmp_path, capsys):
+    """Same folder, same names, one frame rewritten: the checkpoint's frames are not this input's."""
+    images = tmp_path / "imgs"
+    shutil.copytree(world.images, images)
+    out = tmp_path / "r"
+    run_mapping(images, out, load_config(sets=[f"run.jit_cache_dir={world.jit}"]), stop_after=2)
+    frame = sorted(images.iterdir())[1]
+    cv2.imwrite(str(frame), cv2.imread(str(frame)), [cv2.IMWRITE_PNG_COMPRESSION, 0])  # same pixels, new file
+    before = snapshot(out)
+    rc, _, err = gapmap_here(capsys, "run", images, "--out", out, "--resume", "--quiet")
+    assert rc == 2 and "another input or other settings" in err
+    assert snapshot(out) == before

@@ -3,8 +3,8 @@
 The interrupt points are hit deterministically: a wrapper around the stage (extraction, matching, correction,
 final writing) sends the signal to this process on its n-th call, or raises `_Crash` (a ``kill -9`` stand-in:
 a BaseException nothing in gapmap catches, so the folder holds what the last checkpoint wrote). One real
-process gets a real SIGINT from outside, as a user's Ctrl-C. A 16-frame survey of 256x192 frames (no
-downscaling) with 2 jumps: 4 virtual links, 3 corrections, ~4 s a run.
+process gets a real SIGINT from outside, as a user's Ctrl-C. A 10-frame survey of 256x192 frames (no
+downscaling) with 2 jumps: 4 virtual links, 3 corrections (frames 3 and 5, and the final one), ~2 s a run.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ class _Crash(BaseException):
 @pytest.fixture(scope="module")
 def survey(tmp_path_factory):
     d = tmp_path_factory.mktemp("int_survey")
-    simulate_survey(d, "tiny", seed=1, n_frames=16, image_size=(256, 192))
+    simulate_survey(d, "tiny", seed=1, n_frames=10, image_size=(256, 192))
     return d / "images"
 
 
@@ -55,7 +55,7 @@ def cfg(jit_cache_dir):
 def reference(survey, cfg, tmp_path_factory):
     out = tmp_path_factory.mktemp("int_ref") / "ref"
     rep = run_mapping(survey, out, cfg)
-    assert rep["complete"] and rep["frames"] == 16 and rep["corrections"] >= 2
+    assert rep["complete"] and rep["frames"] == 10 and rep["corrections"] == 3
     return out
 
 
@@ -94,19 +94,24 @@ def _hit(monkeypatch, owner, attr, nth, action, after=False):
 
 
 POINTS = {  # name: (owner, attribute, n-th call, fire after the call)
-    "extraction": (CachedFrontEnd, "features", 8, False),
-    "matching": (CachedFrontEnd, "match", 14, False),
+    "extraction": (CachedFrontEnd, "features", 7, False),
+    "matching": (CachedFrontEnd, "match", 10, False),
     "correction": (est, "correct_trajectory", 2, False),
+    "final_correction": (est, "correct_trajectory", 3, False),  # in finish(), after the last frame
     "final_writing": (run_module, "write_outputs", 1, True),  # main thread: only the final tables
 }
 
 
-@pytest.mark.parametrize("action", [signal.SIGINT, signal.SIGTERM, "crash"], ids=["sigint", "sigterm", "kill"])
-@pytest.mark.parametrize("point", list(POINTS))
+CASES = [  # every point with a signal and with a kill; SIGTERM takes SIGINT's path (once here, once by the CLI)
+    ("extraction", signal.SIGINT), ("matching", signal.SIGINT), ("correction", signal.SIGTERM),
+    ("final_writing", signal.SIGINT),
+    ("extraction", "crash"), ("matching", "crash"), ("final_correction", "crash"), ("final_writing", "crash"),
+]
+
+
+@pytest.mark.parametrize("point, action", CASES, ids=[f"{p}-{getattr(a, 'name', 'kill')}" for p, a in CASES])
 def test_interrupt_then_resume_equals_an_uninterrupted_run(point, action, survey, cfg, reference, tmp_path,
                                                            monkeypatch):
-    if action == signal.SIGTERM and point in ("extraction", "final_writing"):
-        pytest.skip("SIGTERM takes the same path as SIGINT; two points suffice")
     out = tmp_path / "run"
     owner, attr, nth, after = POINTS[point]
     with monkeypatch.context() as m:
@@ -119,7 +124,7 @@ def test_interrupt_then_resume_equals_an_uninterrupted_run(point, action, survey
         except _Crash:
             stopped, rep = "crash", None
     assert calls["n"] >= nth, f"the run never reached {point} call {nth}"
-    if point == "final_writing" and action != "crash":
+    if point.startswith("final") and action != "crash":
         # the signal came after the last frame: the run finishes its outputs first
         assert stopped is None and rep["complete"] is True
     else:
@@ -139,7 +144,7 @@ def test_a_second_signal_stops_mid_frame_and_the_last_checkpoint_resumes(survey,
                                                                         monkeypatch):
     out = tmp_path / "run"
     with monkeypatch.context() as m:
-        _hit(m, CachedFrontEnd, "match", 17, (signal.SIGINT, signal.SIGINT))
+        _hit(m, CachedFrontEnd, "match", 12, (signal.SIGINT, signal.SIGINT))
         with pytest.raises(Interrupted) as e:
             run_mapping(survey, out, cfg)
     assert not e.value.saved  # nothing written from a half-updated mapper
@@ -171,4 +176,20 @@ def test_ctrl_c_from_outside_then_resume(survey, reference, tmp_path, jit_cache_
     capsys.readouterr()
     assert cli_main(["run", str(survey), "--out", str(out), "--quiet", "--resume",
                      "--set", "run.checkpoint_every=3", "--set", f"run.jit_cache_dir={jit_cache_dir}"]) == 0
+    _same_outputs(out, reference)
+
+
+def test_sigterm_through_the_cli_exits_143_with_progress_saved(survey, cfg, reference, tmp_path, monkeypatch,
+                                                               capsys, jit_cache_dir):
+    out = tmp_path / "term"
+    args = ["run", str(survey), "--out", str(out), "--quiet", "--set", "run.checkpoint_every=3",
+            "--set", f"run.jit_cache_dir={jit_cache_dir}"]
+    capsys.readouterr()
+    with monkeypatch.context() as m:
+        _hit(m, CachedFrontEnd, "features", 6, signal.SIGTERM)
+        assert cli_main(args) == 128 + signal.SIGTERM
+    err = capsys.readouterr().err
+    assert err.strip().splitlines() == [f"gapmap: interrupted; progress saved in {out} (continue with --resume)"]
+    assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers are put back
+    assert cli_main([*args, "--resume"]) == 0
     _same_outputs(out, reference)
