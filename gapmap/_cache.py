@@ -23,13 +23,15 @@ import hashlib
 import pickle
 import sqlite3
 import threading
+from collections import OrderedDict
 from pathlib import Path
 
 import numpy as np
 
 from ._config import Config, frontend_key
 from ._errors import InputError
-from .features import Features, PairResult, make_extractor, match_pair
+from .features import Features, PairResult, loop_config, make_extractor, match_pair, preprocess
+from .features._types import failed_pair
 
 _SCHEMA = 1
 _DB_NAME = "matches.sqlite"
@@ -146,11 +148,18 @@ class MatchCache:
 
 @dataclasses.dataclass(frozen=True, eq=False)
 class FrameFeatures:
-    """A frame's features with the digest that keys its pair results."""
+    """A frame's features with the digest that keys its pair results.
+
+    ``grey``: ``(h, w) uint8`` the frame's processing image (`features.preprocess` output) when the loop path
+    is on (``loop.second_chance``), so its stronger features can be computed when a pair first needs them;
+    ``proc_scale``: the ``(fx, fy)`` of that image (processing px per original px).
+    """
 
     name: str
     features: Features
     digest: str
+    grey: np.ndarray | None = None
+    proc_scale: tuple[float, float] | None = None
 
 
 class CachedFrontEnd:
@@ -166,6 +175,13 @@ class CachedFrontEnd:
         self.seed = int(seed)
         self.settings = settings_key(cfg)
         self.extractor = make_extractor(cfg)
+        lp = cfg.get("loop", {})
+        self.loop_cfg = loop_config(cfg) if lp.get("second_chance", False) else None
+        if self.loop_cfg is not None:
+            self.loop_settings = settings_key(self.loop_cfg)
+            self.loop_extractor = make_extractor(self.loop_cfg)
+            self._strong: OrderedDict[str, Features] = OrderedDict()  # LRU: digest -> stronger features
+            self._strong_cap = max(int(lp.get("cache_frames", 256)), 1)
 
     def features(self, name: str, image: np.ndarray) -> FrameFeatures:
         """`FrameFeatures` of ``image`` (looked up by ``name`` and pixel digest, else extracted and stored)."""
@@ -173,21 +189,58 @@ class CachedFrontEnd:
         if self.cache is not None:
             digest = image_digest(image)
             f = self.cache.get_features(self.settings, name, digest)
+        pre = preprocess(image, self.cfg) if (f is None or self.loop_cfg is not None) else None
         if f is None:
-            f = self.extractor.extract(image)
+            f = self.extractor.describe(*pre)
             if self.cache is not None:
                 self.cache.put_features(self.settings, name, digest, f)
-        return FrameFeatures(name, f, features_digest(f))
+        if self.loop_cfg is None:
+            return FrameFeatures(name, f, features_digest(f))
+        # raw, not PNG: encoding costs 1.5-4 ms a frame, the raw image 49 KB at 256x192
+        return FrameFeatures(name, f, features_digest(f), np.ascontiguousarray(pre[0]), tuple(float(v) for v in pre[1]))
 
     def match(self, a: FrameFeatures, b: FrameFeatures) -> PairResult:
         """`PairResult` of the pair ``(a, b)``: ``params`` is ``aHb`` (maps frame b into frame a)."""
+        return self._match(a.features, b.features, a.digest, b.digest, self.settings, self.cfg)
+
+    def match_strong(self, a: FrameFeatures, b: FrameFeatures) -> PairResult:
+        """The loop path's `PairResult` of ``(a, b)``: the ``[loop]`` front-end's features and thresholds
+        (`features.loop_config`). Needs ``loop.second_chance``; a frame without its processing image fails."""
+        if self.loop_cfg is None:
+            raise ValueError("the loop path is off (loop.second_chance = false)")
+        fa, fb = self.strong_features(a), self.strong_features(b)
+        if fa is None or fb is None:
+            return failed_pair("no processing image for the loop path")
+        return self._match(fa, fb, a.digest, b.digest, self.loop_settings, self.loop_cfg)
+
+    def strong_features(self, ff: FrameFeatures) -> Features | None:
+        """The ``[loop]`` front-end's features of a frame, from its stored processing image (memory LRU, then the
+        match cache, then computed). Deterministic: a recomputed entry equals the evicted one."""
+        hit = self._strong.get(ff.digest)
+        if hit is not None:
+            self._strong.move_to_end(ff.digest)
+            return hit
+        f = None
         if self.cache is not None:
-            hit = self.cache.get_pair(self.settings, a.digest, b.digest, self.seed)
+            f = self.cache.get_features(self.loop_settings, ff.name, ff.digest)
+        if f is None:
+            if ff.grey is None or ff.proc_scale is None:
+                return None
+            f = self.loop_extractor.describe(ff.grey, ff.proc_scale, tuple(ff.features.image_size))
+            if self.cache is not None:
+                self.cache.put_features(self.loop_settings, ff.name, ff.digest, f)
+        self._strong[ff.digest] = f
+        if len(self._strong) > self._strong_cap:
+            self._strong.popitem(last=False)
+        return f
+
+    def _match(self, fa: Features, fb: Features, da: str, db: str, settings: str, cfg: Config) -> PairResult:
+        if self.cache is not None:
+            hit = self.cache.get_pair(settings, da, db, self.seed)
             if hit is not None:
                 return hit
-        seed = int.from_bytes(hashlib.blake2b(f"{self.seed}|{a.digest}|{b.digest}".encode(),
-                                              digest_size=8).digest(), "little")
-        result = match_pair(a.features, b.features, self.cfg, rng=np.random.default_rng(seed))
+        seed = int.from_bytes(hashlib.blake2b(f"{self.seed}|{da}|{db}".encode(), digest_size=8).digest(), "little")
+        result = match_pair(fa, fb, cfg, rng=np.random.default_rng(seed))
         if self.cache is not None:
-            self.cache.put_pair(self.settings, a.digest, b.digest, self.seed, result)
+            self.cache.put_pair(settings, da, db, self.seed, result)
         return result

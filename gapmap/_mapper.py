@@ -285,6 +285,8 @@ class OnlineMapper:
         if self._iterations < 1:
             raise ConfigError(f"filter.iterations must be at least 1, got {f['iterations']!r}")
         self.frontend = CachedFrontEnd(cfg, cache, seed=seed)
+        lp = cfg.get("loop", {})
+        self._max_second = int(lp.get("max_second_chances", 0)) if lp.get("second_chance", False) else 0
         self.seed = int(seed)
         self.forbid_pairs: frozenset[tuple[int, int]] = frozenset(
             (min(int(a), int(b)), max(int(a), int(b))) for a, b in forbid_pairs)
@@ -305,7 +307,7 @@ class OnlineMapper:
         self.flag = 0
         self.counts = dict(successfully_matched_pairs=0, unsuccessful_attempts=0, virtual_links_added=0,
                            virtual_links_removed=0, corrections=0, consecutive_matched=0, consecutive_failed=0,
-                           loop_matched=0, loop_failed=0)
+                           loop_matched=0, loop_failed=0, second_chance_attempts=0, second_chance_matched=0)
         self.timings = {s: 0.0 for s in STAGES}
         self.latencies: list[float] = []
         self._compiles = 0
@@ -387,8 +389,16 @@ class OnlineMapper:
             chosen, n_cand = self._candidates(k, sims, res if res.success else None)
             tm["search"] = time.perf_counter() - t
             t = time.perf_counter()
+            second = 0
             for c in chosen:
                 r = self._match(c, k, ff)
+                if not r.success and second < self._max_second and not self.graph.connected(c, k):
+                    # the loop path: a second chance, with stronger features, for a pair that would join
+                    # two pieces of the map (a bridge across a gap); within a piece the fast path suffices
+                    second += 1
+                    r = self._match(c, k, ff, strong=True)
+                    self.counts["second_chance_attempts"] += 1
+                    self.counts["second_chance_matched"] += int(r.success)
                 n_att += 1
                 if r.success:
                     self._record_match(c, k, "loop", r)
@@ -417,10 +427,13 @@ class OnlineMapper:
         report = FrameReport(k, name, consecutive, overlap, n_cand, n_att, n_loop, self.flag, corrected, 0.0, tm)
         return self._finish_frame(report, t_start, c0)
 
-    def _match(self, i: int, k: int, ff: FrameFeatures):
-        """The front-end's match of frame ``i`` (mapped) with the new frame ``k`` (``ff``): ``params = iHk``."""
+    def _match(self, i: int, k: int, ff: FrameFeatures, strong: bool = False):
+        """The front-end's match of frame ``i`` (mapped) with the new frame ``k`` (``ff``): ``params = iHk``;
+        ``strong``: through the loop path (`CachedFrontEnd.match_strong`)."""
         if (min(i, k), max(i, k)) in self.forbid_pairs:
             return failed_pair("pair forbidden (forbid_pairs)")
+        if strong:
+            return self.frontend.match_strong(self.frames[i], ff)
         return self.frontend.match(self.frames[i], ff)
 
     def _append(self, ff: FrameFeatures) -> None:
@@ -683,6 +696,35 @@ class OnlineMapper:
         """``(N,)`` connected-component id of every frame through real links (frame 0's is 0)."""
         return self.graph.components(self.n) if self.n else np.zeros(0, np.int64)
 
+    def unattached(self, comps: np.ndarray | None = None) -> list[dict]:
+        """Every piece of the map but frame 0's, with why it is apart: ``{"frames": [first, last], "size",
+        "attempts": match attempts between its frames and other pieces (all failed), "why"}``.
+
+        ``why``: ``"isolated frame: nothing matched it"`` (a single frame without real links: blurred,
+        textureless), ``"no frame of another piece was a candidate"`` (the visual-similarity search never
+        listed one), else ``"every attempt to join another piece failed"``.
+        """
+        comps = self.components() if comps is None else comps
+        if len(comps) == 0 or comps.max() == 0:
+            return []
+        tried = np.zeros(comps.max() + 1, np.int64)
+        for row in self.pairs:
+            if row.kind != "virtual" and comps[row.i] != comps[row.j]:
+                tried[comps[row.i]] += 1
+                tried[comps[row.j]] += 1
+        out = []
+        for c in range(1, comps.max() + 1):
+            members = np.flatnonzero(comps == c)
+            if len(members) == 1 and self._degree[int(members[0])] == 0:
+                why = "isolated frame: nothing matched it"
+            elif tried[c] == 0:
+                why = "no frame of another piece was a candidate"
+            else:
+                why = "every attempt to join another piece failed"
+            out.append({"frames": [int(members[0]), int(members[-1])], "size": int(len(members)),
+                        "attempts": int(tried[c]), "why": why})
+        return out
+
     def report(self) -> dict:
         """The paper's counts plus timings (s), per-frame latency percentiles (ms) and compilations."""
         comps = self.components()
@@ -703,6 +745,7 @@ class OnlineMapper:
             "components": len(sizes),
             "component_sizes": sizes,
             "connected": len(sizes) <= 1,
+            "unattached": self.unattached(comps),
             "image_size": list(self.image_size) if self.image_size else None,
             "cache": None if fe is None else {"hits": fe.hits, "misses": fe.misses, "dir": str(fe.directory)},
         }

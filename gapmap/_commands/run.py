@@ -45,7 +45,11 @@ def summary(rep: dict, out) -> str:
     if lat:
         lines.append(f"  per-frame latency: median {lat['median']:.0f} ms, p95 {lat['p95']:.0f} ms")
     if rep.get("components", 1) > 1:
-        lines.append(f"  {rep['components']} connected components (sizes {rep.get('component_sizes')})")
+        lines.append(f"  {rep['components']} pieces (sizes {rep.get('component_sizes')})")
+        for piece in rep.get("unattached", [])[:5]:
+            a, b = piece["frames"]
+            lines.append(f"    frames {a}-{b} ({piece['size']}) apart: {piece['why']}"
+                         + (f" ({piece['attempts']} attempts)" if piece["attempts"] else ""))
     if rep.get("skipped_frames"):
         lines.append(f"  skipped {len(rep['skipped_frames'])} frame(s): "
                      + "; ".join(f"{s['name']}: {s['reason']}" for s in rep["skipped_frames"][:3]))

@@ -29,6 +29,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="texture image (e.g. a large seafloor mosaic) instead of the procedural seabed")
     parser.add_argument("--size", type=_size, default=(512, 384), metavar="WxH",
                         help="original frame size (default 512x384; processed at half)")
+    parser.add_argument("--side-overlap", type=float, default=None, metavar="FRAC",
+                        help="overlap of neighbouring lawnmower tracks, fraction of the frame width (0.05-0.95; "
+                             "default: the preset's, e.g. sidelap 0.3)")
     parser.add_argument("--shuffle", action="store_true", help="random acquisition order")
     parser.add_argument("--overview", action="store_true", help="also write overview.png (trajectory over texture)")
     parser.add_argument("--clean", action="store_true",
@@ -49,7 +52,8 @@ def main(args: argparse.Namespace) -> int:
     t0 = time.perf_counter()
     meta = simulate_survey(args.out_dir, preset=args.preset, seed=args.seed, n_frames=args.frames,
                            source=args.source, shuffle=args.shuffle, overview=args.overview,
-                           image_size=args.size, force=args.force, degrade=not args.clean, config=cfg)
+                           image_size=args.size, force=args.force, degrade=not args.clean, config=cfg,
+                           side_overlap=args.side_overlap)
     print(f"wrote {meta['frames']} frames ({meta['image_size'][0]}x{meta['image_size'][1]}) to {args.out_dir} "
           f"in {time.perf_counter() - t0:.1f} s: {meta['jumps']} jumps, {meta['blurred']} blurred, "
           f"{meta['low_texture']} low-texture, {meta['non_overlapping_consecutive_pairs']} non-overlapping "

@@ -88,6 +88,15 @@ class LinkGraph:
         """The paper's Flag: the number of open virtual links."""
         return len(self._virtual)
 
+    def connected(self, a: int, b: int) -> bool:
+        """Whether frames ``a`` and ``b`` are joined through real links (a frame no link names yet: only to itself)."""
+        a, b = int(a), int(b)
+        if a == b:
+            return True
+        if max(a, b) >= len(self._parent):
+            return False
+        return self._find(a) == self._find(b)
+
     def is_connected(self, n: int) -> bool:
         """Whether every frame ``0 .. n-1`` is reachable from frame 0 through real links alone."""
         if n <= 1:

@@ -32,3 +32,21 @@ def similarity_covariance(pts_i: np.ndarray, pts_j: np.ndarray, params: np.ndarr
     J[1, :2] = [-b / s**2, a / s**2]
     cov = J @ cov_q @ J.T
     return 0.5 * (cov + cov.T)
+
+
+def corner_std(params: np.ndarray, cov: np.ndarray, image_size: tuple[int, int]) -> float:
+    """The largest first-order standard deviation (px, along its worst direction) of where ``iHj`` (``params``
+    with covariance ``cov (4, 4)``) puts a corner of frame j (``image_size = (w, h)``) in frame i.
+
+    A link fitted to inliers in a narrow strip (a small overlap) is well placed there and poorly at the far
+    corners: this is the extrapolation error the link's own covariance predicts.
+    """
+    s, t = float(params[0]), float(params[1])
+    w, h = image_size
+    c, sn = np.cos(t), np.sin(t)
+    worst = 0.0
+    for px, py in ((0.0, 0.0), (w - 1.0, 0.0), (w - 1.0, h - 1.0), (0.0, h - 1.0)):
+        J = np.array([[c * px - sn * py, s * (-sn * px - c * py), 1.0, 0.0],
+                      [sn * px + c * py, s * (c * px - sn * py), 0.0, 1.0]])
+        worst = max(worst, float(np.linalg.eigvalsh(J @ cov @ J.T).max()))
+    return float(np.sqrt(max(worst, 0.0)))

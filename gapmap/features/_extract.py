@@ -67,7 +67,8 @@ def to_grey_u8(image: np.ndarray) -> np.ndarray:
 def preprocess(image: np.ndarray, cfg: dict) -> tuple[np.ndarray, tuple[float, float], tuple[int, int]]:
     """``image`` -> ``(grey (h, w) uint8 processing frame, (fx, fy), (W, H) original size)``.
 
-    Downscales with INTER_AREA to fit ``process_width x process_height`` (never upscales), then CLAHE.
+    Downscales with INTER_AREA to fit ``process_width x process_height`` (never upscales), removes the
+    uneven illumination (`flatten_illumination`, when ``illumination_sigma_proc_px > 0``), then CLAHE.
     """
     fe = _frontend_section(cfg)
     grey = to_grey_u8(image)
@@ -76,9 +77,36 @@ def preprocess(image: np.ndarray, cfg: dict) -> tuple[np.ndarray, tuple[float, f
     w, h = max(int(round(W * f)), 1), max(int(round(H * f)), 1)
     if (w, h) != (W, H):
         grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
+    sigma = float(fe.get("illumination_sigma_proc_px", 0.0))
+    if sigma > 0:
+        grey = flatten_illumination(grey, sigma)
     if fe["clahe"]:
         grey = _clahe(float(fe["clahe_clip"]), int(fe["clahe_tiles"])).apply(grey)
     return grey, (w / W, h / H), (W, H)
+
+
+def flatten_illumination(grey: np.ndarray, sigma: float) -> np.ndarray:
+    """``(h, w)`` uint8 -> ``(h, w)`` uint8: the frame divided by its own Gaussian blur (``sigma`` px), median
+    at mid-grey.
+
+    Artificial light and vignetting put a smooth gain over the frame that differs between the two frames of a
+    side-overlap pair (their overlap lies at opposite edges); divided out, a descriptor sees the same patch in
+    both. Measured on sidelap surveys of real seabed texture, pairs overlapping 20-30 %: correct nearest
+    neighbours among repeatable SIFT keypoints 4 of 39 without, 28 of 43 with sigma 8 (16: 21, 32: 12).
+    Per frame and stateless (no flat field to learn), so every frame's features are final when extracted.
+    """
+    g = grey.astype(np.float32)
+    h, w = g.shape
+    # the background is smooth: blur at a quarter of the resolution and interpolate back (0.2 ms, where a
+    # 49-tap blur at full resolution costs 1.5-5 ms a frame)
+    d = 4 if min(h, w) >= 16 * 4 and sigma >= 4 else 1
+    small = cv2.resize(g, (max(w // d, 1), max(h // d, 1)), interpolation=cv2.INTER_AREA) if d > 1 else g
+    bg = cv2.GaussianBlur(small, (0, 0), sigma / d, borderType=cv2.BORDER_REFLECT)
+    if d > 1:
+        bg = cv2.resize(bg, (w, h), interpolation=cv2.INTER_LINEAR)
+    ratio = g / (bg + 1.0)
+    med = float(np.median(ratio))
+    return np.clip(ratio * (128.0 / max(med, 1e-3)) + 0.5, 0, 255).astype(np.uint8)
 
 
 _CLAHE_CACHE: dict[tuple[float, int], Any] = {}
@@ -157,7 +185,13 @@ class Extractor:
 
     def extract(self, image: np.ndarray) -> Features:
         """``image (H, W[, C])`` any dtype -> `Features` with keypoints in ORIGINAL pixels."""
-        grey, (fx, fy), size = preprocess(image, self.cfg)
+        return self.describe(*preprocess(image, self.cfg))
+
+    def describe(self, grey: np.ndarray, f: tuple[float, float], size: tuple[int, int]) -> Features:
+        """`Features` of an already preprocessed frame (`preprocess` output: processing frame, ``(fx, fy)``,
+        original ``(W, H)``). What `extract` does after preprocessing; a second extractor (the loop path's
+        stronger features) describes the same processing frame this way."""
+        fx, fy = f
         pts, desc = self._backend.detect_and_describe(grey)
         pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
         desc = np.ascontiguousarray(desc, dtype=np.uint8 if self.binary else np.float32)

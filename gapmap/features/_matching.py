@@ -33,13 +33,29 @@ def _lazy():  # the numba kernels live with the bank; import here to keep one co
     return hamming_top2, to_words
 
 
-def match_descriptors(fa, fb, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+def match_descriptors(fa, fb, ratio: float, mutual: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """2-NN ratio-test matches from ``fa`` to ``fb`` (`Features` or ``(K, D)`` descriptor arrays).
+
+    ``mutual``: keep only matches whose ``fb`` descriptor has the ``fa`` one as its own nearest neighbour
+    (mutual nearest neighbours; with a looser ratio this keeps the matches of a small overlap that the ratio
+    test alone loses to look-alikes elsewhere in the frame).
 
     Binary (uint8 packed bits) descriptors use Hamming distance, float descriptors L2.
     Returns ``(idx_a (M,), idx_b (M,))`` int64: descriptor ``idx_a[m]`` of ``fa`` matches ``idx_b[m]`` of ``fb``.
     Fewer than two descriptors in ``fb`` (no second neighbour): no matches.
     """
+    ia, ib = _ratio_matches(fa, fb, ratio)
+    if mutual and ia.size:
+        back_a, back_b = _ratio_matches(fb, fa, np.inf)  # nearest neighbours of fb in fa, no ratio test
+        nn_of_b = np.full(len(_descriptors(fb)[0]), -1, np.int64)
+        nn_of_b[back_a] = back_b
+        keep = nn_of_b[ib] == ia
+        ia, ib = ia[keep], ib[keep]
+    return ia, ib
+
+
+def _ratio_matches(fa, fb, ratio: float) -> tuple[np.ndarray, np.ndarray]:
+    """`match_descriptors` without the mutual check (``ratio = inf``: every nearest neighbour)."""
     da, binary = _descriptors(fa)
     db, _ = _descriptors(fb)
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))

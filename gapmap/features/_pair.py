@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry._host import overlap_fraction_np
-from ._covariance import similarity_covariance
+from ._covariance import corner_std, similarity_covariance
 from ._matching import match_descriptors
 from ._msac import fit_similarity_msac
 from ._types import Features, PairResult, failed_pair
@@ -35,7 +35,7 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
     min_inliers = max(int(mc["min_inliers"]), 3)
     if fi.binary != fj.binary:
         raise ValueError("cannot match binary descriptors against float descriptors")
-    ia, ib = match_descriptors(fi, fj, float(mc["ratio"]))
+    ia, ib = match_descriptors(fi, fj, float(mc["ratio"]), bool(mc.get("mutual", False)))
     n_matches = int(ia.size)
     if n_matches < min_inliers:
         return failed_pair(f"too few matches ({n_matches} < {min_inliers})", n_matches)
@@ -64,4 +64,9 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
     cov = similarity_covariance(in_i, in_j, params, sigma)
     if not np.all(np.isfinite(cov)):
         return failed_pair("singular covariance", n_matches, n_in)
+    max_std = float(mc.get("max_corner_std_proc_px", 0.0))
+    if max_std > 0:
+        std = corner_std(params, cov, fj.image_size) * scale
+        if std > max_std:
+            return failed_pair(f"poorly constrained: corner std {std:.1f} px", n_matches, n_in)
     return PairResult(True, params, cov, n_in, "ok", in_i, in_j, n_matches, overlap)

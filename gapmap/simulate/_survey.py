@@ -8,6 +8,8 @@ pixels), with frame 0 the first frame of the WRITTEN order (after ``shuffle``).
 
 from __future__ import annotations
 
+import dataclasses
+
 from pathlib import Path
 from typing import Any
 
@@ -147,7 +149,7 @@ def _overview(texture, G, width, height, jumps_nonoverlap, blurred, low, max_px)
 def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n_frames: int | None = None,
                     source: str | Path | None = None, shuffle: bool = False, overview: bool = False,
                     image_size: tuple[int, int] = (512, 384), force: bool = False, degrade: bool = True,
-                    config: dict | None = None) -> dict:
+                    config: dict | None = None, side_overlap: float | None = None) -> dict:
     """Write a synthetic survey with ground truth to ``out_dir``; returns the meta (also ``meta.json``).
 
     ``out_dir/images/frame_00000.png ...`` (``image_size = (w, h)`` original px), ``groundtruth.csv``
@@ -156,6 +158,8 @@ def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n
     ``overlap`` the fraction of frame j's area inside frame i, by polygon clipping), ``meta.json`` and,
     with ``overview``, ``overview.png``. ``degrade=False`` renders clean frames (no light fall-off,
     colour cast, noise or blur; motion-blurred / low-texture frames stay). Deterministic for a seed.
+    ``side_overlap`` (0.05-0.95): the nominal overlap of neighbouring lawnmower tracks, as a fraction of the
+    frame width (track spacing ``1 - side_overlap``), instead of the preset's.
 
     Meta counts: ``frames``, ``jumps`` (cuts made >= ``jump_diagonals`` apart; for ``transects`` the
     cut between transects), ``blurred``, ``low_texture``, ``non_overlapping_consecutive_pairs`` (exact, by
@@ -170,6 +174,11 @@ def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n
     if preset not in PRESETS:
         raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
     p = PRESETS[preset]
+    if side_overlap is not None:
+        so = float(side_overlap)
+        if not 0.05 <= so <= 0.95:  # also refuses NaN
+            raise ConfigError(f"side overlap must be between 0.05 and 0.95 of the frame width, got {side_overlap!r}")
+        p = dataclasses.replace(p, spacing=1.0 - so, min_loop_overlap=min(p.min_loop_overlap, 0.6 * so))
     n = p.frames if n_frames is None else int(n_frames)
     if n < 2:
         raise ConfigError(f"a survey needs at least 2 frames, got {n}")
@@ -267,7 +276,7 @@ def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n
     comp = components(n, pairs[areas >= COMPONENT_MIN_OVERLAP * frame_area[pairs[:, 1]]] if len(pairs) else pairs)
     inv = np.argsort(order)  # survey index -> written index
     meta = {
-        "preset": preset, "description": p.description, "seed": int(seed), "shuffle": bool(shuffle),
+        "preset": preset, "description": p.description, "side_overlap": round(1.0 - p.spacing, 6), "seed": int(seed), "shuffle": bool(shuffle),
         "degrade": bool(degrade), "source": None if source is None else str(source),
         "source_resize": source_resize, "image_size": [width, height],
         "texture_size": [int(texture.shape[1]), int(texture.shape[0])],

@@ -51,6 +51,16 @@ PRESETS: dict[str, Preset] = {
     # overlapped ~20 %: too little to match, and AGA left 25 parts).
     "sparse": Preset(493, 15, 4, 2, 0.5, 0.5, 40, min_loop_overlap=0.4,
                      description="paper Dataset 3: sparse, ~15 non-overlapping pairs"),
+    # Lawnmower tracks at ~30 % side overlap (spacing 0.7 of the frame width) with 6 jumps inside tracks: the
+    # segment after a jump can only be re-attached through side pairs overlapping 20-35 %, the case real
+    # surveys have and the generous presets above hide (issue 11). Redrawn until the pairs overlapping
+    # >= 20 % connect every frame.
+    "sidelap": Preset(200, 6, 3, 1, 0.3, 0.7, 30, altitude_std=0.04, min_loop_overlap=0.2,
+                      description="~30 % side overlap, 6 jumps bridged only by 20-35 % side pairs"),
+    # The same at a size that fits a 1920x1080 seabed photograph (--source) at 256x192 frames without
+    # upsampling it (an upsampled photograph has no texture left at frame scale): 5 tracks, 3 jumps.
+    "sidelap_scene": Preset(100, 3, 2, 1, 0.3, 0.7, 20, altitude_std=0.04, min_loop_overlap=0.2,
+                            description="sidelap sized for a 1920x1080 --source texture at 256x192: 3 jumps"),
     "transects": Preset(92, 0, 1, 0, 0.3, 0.55, 22, transects=2, tracks_per_transect=2,
                         description="paper Dataset 4: two unconnected transects"),
 }

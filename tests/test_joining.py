@@ -1,0 +1,268 @@
+"""Joining a map across its gaps at low side overlap (issue 11): illumination flattening, mutual matching, the
+loop path's second chance, side-overlap surveys and the pieces of the online map against the truth graph."""
+
+import copy
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+import gapmap
+from gapmap._cache import CachedFrontEnd
+from gapmap._errors import ConfigError
+from gapmap.estimator import LinkGraph
+from gapmap.features import match_descriptors
+from gapmap.features._extract import flatten_illumination
+from gapmap.features._types import Features
+from gapmap.io import read_trajectory
+from gapmap.simulate import simulate_survey
+from gapmap.simulate._overlap import components
+
+from conftest import SEABED_PAIR
+
+
+def _cfg(**sets):
+    cfg = gapmap.load_config()
+    for key, v in sets.items():
+        sec, k = key.split("__")
+        cfg[sec][k] = v
+    return cfg
+
+
+def _seabed_grey(size=(640, 360)):
+    img = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_GRAYSCALE)
+    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+
+
+# --------------------------------------------------------------------------------- illumination flattening
+def test_flattening_removes_a_smooth_gain_and_keeps_the_texture():
+    tex = _seabed_grey((256, 192)).astype(np.float64)
+    yy, xx = np.mgrid[0:192, 0:256]
+    r2 = ((xx - 127.5) / 128) ** 2 + ((yy - 95.5) / 96) ** 2
+    gain = 1.0 - 0.45 * r2 / r2.max()            # the simulator's vignetting shape, 45 % at the corners
+    ramp = 0.6 + 0.4 * xx / 255.0                # and a light from one side
+    lit = np.clip(tex * gain * ramp, 0, 255).astype(np.uint8)
+    a = flatten_illumination(tex.astype(np.uint8), 8.0).astype(np.float64)
+    b = flatten_illumination(lit, 8.0).astype(np.float64)
+    # the same picture whatever the light: local contrast left, the gain gone
+    assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.95
+    assert np.corrcoef(lit.ravel().astype(float), tex.ravel())[0, 1] < np.corrcoef(a.ravel(), b.ravel())[0, 1]
+    left, right = b[:, :64].mean(), b[:, -64:].mean()
+    assert abs(left - right) < 0.1 * 128 < abs(lit[:, :64].mean() - lit[:, -64:].mean())
+    assert a.std() > 10  # the texture is still there
+    assert flatten_illumination(lit, 8.0).dtype == np.uint8
+
+
+def test_flattening_is_on_by_default_and_can_be_switched_off():
+    from gapmap.features import preprocess
+
+    img = (np.random.default_rng(0).random((192, 256)) * 200).astype(np.uint8)
+    on, _, _ = preprocess(img, _cfg())
+    off, _, _ = preprocess(img, _cfg(frontend__illumination_sigma_proc_px=0.0))
+    assert on.shape == off.shape == (192, 256) and not np.array_equal(on, off)
+
+
+# ------------------------------------------------------------------------------------ mutual matching
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.booleans(), st.floats(0.5, 1.0))
+def test_mutual_matches_are_the_ratio_matches_that_are_mutual_nearest_neighbours(seed, binary, ratio):
+    rng = np.random.default_rng(seed)
+    if binary:
+        da, db = (rng.integers(0, 256, (n, 32), dtype=np.uint8) for n in (40, 50))
+        dist = np.unpackbits(da[:, None] ^ db[None], axis=2).sum(2).astype(float)
+    else:
+        da, db = (rng.normal(size=(n, 16)).astype(np.float32) for n in (40, 50))
+        dist = np.linalg.norm(da[:, None].astype(float) - db[None].astype(float), axis=2)
+    ia, ib = match_descriptors(da, db, ratio)
+    ma, mb = match_descriptors(da, db, ratio, mutual=True)
+    assert set(zip(ma.tolist(), mb.tolist())) <= set(zip(ia.tolist(), ib.tolist()))
+    nn_of_b = np.argmin(dist, axis=0)
+    ties = (dist == dist.min(axis=0, keepdims=True)).sum(axis=0) > 1
+    for a, b in zip(ia.tolist(), ib.tolist()):
+        if ties[b]:
+            continue  # nearest neighbour not unique: either answer is right
+        assert ((a, b) in set(zip(ma.tolist(), mb.tolist()))) == (nn_of_b[b] == a)
+
+
+# ---------------------------------------------------------------------------------------------- graph
+def test_link_graph_connected_through_real_links_only():
+    g = LinkGraph()
+    g.add_link(0, 1)
+    g.add_link(1, 2, virtual=True)
+    g.add_link(2, 3)
+    assert g.connected(0, 1) and g.connected(3, 2) and g.connected(7, 7)
+    assert not g.connected(1, 2) and not g.connected(0, 3) and not g.connected(0, 9)
+    g.add_link(3, 0)
+    assert g.connected(1, 2)
+
+
+# -------------------------------------------------------------------------------------------- loop path
+def _views(overlap: float, vignetting: float = 0.45):
+    """Two 256x192 views of the real seabed, side by side with ``overlap`` of the width shared, each with the
+    simulator's vignetting; returns (image_i, image_j, true iHj params)."""
+    tex = _seabed_grey((960, 540))
+    w, h = 256, 192
+    dx = int(round((1 - overlap) * w))
+    x0, y0 = 200, 150
+    yy, xx = np.mgrid[0:h, 0:w]
+    r2 = ((xx - 127.5) / 128) ** 2 + ((yy - 95.5) / 96) ** 2
+    gain = 1.0 - vignetting * r2 / r2.max()
+    a = (tex[y0 : y0 + h, x0 : x0 + w] * gain).astype(np.uint8)
+    b = (tex[y0 + 6 : y0 + 6 + h, x0 + dx : x0 + dx + w] * gain).astype(np.uint8)
+    return a, b, np.array([1.0, 0.0, float(dx), 6.0])
+
+
+@pytest.mark.parametrize("overlap", [0.25, 0.35])
+def test_loop_path_recovers_a_low_overlap_pair_of_real_seabed(overlap):
+    a, b, true = _views(overlap)
+    fe = CachedFrontEnd(_cfg())
+    fa, fb = fe.features("a", a), fe.features("b", b)
+    r = fe.match_strong(fa, fb)
+    assert r.success, r.reason
+    assert r.inliers >= 15
+    assert np.allclose(r.params[2:], true[2:], atol=1.0) and abs(r.params[1]) < 0.01 and abs(r.params[0] - 1) < 0.01
+
+
+def test_loop_path_features_are_computed_lazily_and_deterministically():
+    a, b, _ = _views(0.3)
+    cfg = _cfg(loop__cache_frames=1)
+    fe = CachedFrontEnd(cfg)
+    fa, fb = fe.features("a", a), fe.features("b", b)
+    assert fa.grey is not None and fa.grey.shape == (192, 256) and not fe._strong
+    first = fe.strong_features(fa)
+    fe.strong_features(fb)  # evicts a (capacity 1)
+    again = fe.strong_features(fa)
+    assert again is not first and np.array_equal(again.keypoints, first.keypoints)
+    assert np.array_equal(again.descriptors, first.descriptors) and not again.binary
+    off = CachedFrontEnd(_cfg(loop__second_chance=False))
+    assert off.features("a", a).grey is None
+    with pytest.raises(ValueError):
+        off.match_strong(off.features("a", a), off.features("b", b))
+
+
+def test_loop_path_rejects_frames_that_do_not_overlap():
+    tex = _seabed_grey((960, 540))
+    fe = CachedFrontEnd(_cfg())
+    fa = fe.features("a", tex[0:192, 0:256].copy())
+    fb = fe.features("b", tex[300:492, 600:856].copy())
+    assert not fe.match_strong(fa, fb).success
+
+
+# ---------------------------------------------------------------------------------------------- surveys
+def test_side_overlap_option_sets_the_track_spacing(tmp_path):
+    metas = {}
+    for so in (0.3, 0.5):
+        metas[so] = simulate_survey(tmp_path / f"s{so}", "sidelap", seed=0, n_frames=70, image_size=(128, 96),
+                                    side_overlap=so, degrade=False)
+        assert metas[so]["side_overlap"] == pytest.approx(so)
+    # more side overlap: more overlapping pairs in the same number of frames
+    assert metas[0.5]["overlapping_pairs"] > metas[0.3]["overlapping_pairs"]
+    for bad in (float("nan"), 1.2, 0.0):
+        with pytest.raises(ConfigError, match="side overlap"):
+            simulate_survey(tmp_path / "bad", "sidelap", seed=0, n_frames=20, side_overlap=bad)
+    assert not (tmp_path / "bad").exists()
+
+
+def test_side_overlap_cli_refuses_nonsense(tmp_path):
+    p = subprocess.run([sys.executable, "-m", "gapmap", "simulate", str(tmp_path / "x"), "--preset", "sidelap",
+                        "--side-overlap", "nan"], capture_output=True, text=True)
+    assert p.returncode == 2 and p.stderr.startswith("gapmap:") and "Traceback" not in p.stderr
+    assert "side overlap" in p.stderr
+
+
+@pytest.fixture(scope="module")
+def scene_survey(tmp_path_factory):
+    """`sidelap_scene` on the real seabed photograph scene2: 100 frames, 256x192, 3 jumps that only side pairs
+    overlapping 20-35 % can bridge, 3 ruined frames, every degradation on."""
+    d = tmp_path_factory.mktemp("sidelap_scene")
+    meta = simulate_survey(d, "sidelap_scene", seed=2, source=SEABED_PAIR[1], image_size=(256, 192))
+    names, truth, _ = read_trajectory(d / "groundtruth.csv")
+    images = [cv2.imread(str(d / "images" / n)) for n in names]
+    return d, meta, names, truth, images
+
+
+def _truth_pieces(survey_dir, truth, w, h, min_overlap, drop):
+    tp = np.genfromtxt(survey_dir / "true_pairs.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    area = truth[:, 0] ** 2 * (w - 1) * (h - 1)
+    keep = [k for k in range(len(truth)) if k not in drop]
+    index = {k: m for m, k in enumerate(keep)}
+    pairs = [(index[int(a)], index[int(b)]) for a, b, x in zip(tp["i"], tp["j"], tp["intersection_px"])
+             if int(a) in index and int(b) in index and x >= min_overlap * min(area[int(a)], area[int(b)])]
+    return int(components(len(keep), np.array(pairs, np.int64).reshape(-1, 2)).max() + 1)
+
+
+def _map(cfg, names, images):
+    m = gapmap.OnlineMapper(cfg)
+    for n, im in zip(names, images):
+        m.add_frame(im, n)
+    m.finish()
+    return m
+
+
+@pytest.mark.slow
+def test_online_map_is_joined_as_far_as_the_truth_graph_allows(scene_survey):
+    d, meta, names, truth, images = scene_survey
+    ruined = set(meta["blurred_frames"]) | set(meta["low_texture_frames"])
+    assert meta["jumps"] == 3 and meta["side_overlap"] == pytest.approx(0.3)
+    truth_pieces = _truth_pieces(d, truth, 256, 192, 0.25, ruined)
+    assert truth_pieces == 1
+    m = _map(_cfg(), names, images)
+    comps = m.components()
+    kept = [k for k in range(len(names)) if k not in ruined]
+    assert len(set(comps[kept].tolist())) <= truth_pieces
+    rep = m.report()
+    # only the ruined frames stand apart, and the report says so
+    assert {p["frames"][0] for p in rep["unattached"]} <= ruined
+    assert all(p["why"].startswith("isolated") for p in rep["unattached"])
+    # the joined map is right: every frame of frame 0's piece within a few pixels of the truth
+    est = m.trajectory()
+    w, h = 256, 192
+    c = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float)
+
+    def corners(p):
+        s, t, x, y = p
+        return c @ (s * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])).T + [x, y]
+
+    err = [np.abs(corners(est[k]) - corners(truth[k])).max() for k in kept if comps[k] == 0]
+    assert np.max(err) < 25.0 and np.median(err) < 8.0
+    # and every real link agrees with the truth (no false link): corners within 3 px on frame i
+    for i, j, z in m._links:
+        true_ij = np.linalg.inv(_mat(truth[i])) @ _mat(truth[j])
+        pts = np.c_[c, np.ones(4)].T
+        assert np.abs((true_ij @ pts)[:2] - (_mat(z) @ pts)[:2]).max() < 3.0, (i, j)
+
+
+def _mat(p):
+    s, t, x, y = p
+    return np.array([[s * np.cos(t), -s * np.sin(t), x], [s * np.sin(t), s * np.cos(t), y], [0, 0, 1]])
+
+
+@pytest.mark.slow
+def test_the_previous_front_end_leaves_the_same_survey_in_pieces(scene_survey):
+    """What the first round shipped (no flattening, no loop path, similarity threshold 8) on the same survey:
+    the test above is one that the old method fails."""
+    d, meta, names, truth, images = scene_survey
+    old = _cfg(frontend__illumination_sigma_proc_px=0.0, loop__second_chance=False, search__similarity_min_matches=8)
+    m = _map(old, names, images)
+    ruined = set(meta["blurred_frames"]) | set(meta["low_texture_frames"])
+    kept = [k for k in range(len(names)) if k not in ruined]
+    assert len(set(m.components()[kept].tolist())) >= 5
+    assert any(p["why"] != "isolated frame: nothing matched it" for p in m.report()["unattached"])
+
+
+def test_second_chances_only_go_to_pairs_between_pieces(tiny_survey):
+    """On a survey whose gaps the fast path closes, every second chance was for a pair of different pieces at
+    the time: none within a piece; with the loop path off there are none at all."""
+    names, _, _ = read_trajectory(tiny_survey / "groundtruth.csv")
+    images = [cv2.imread(str(tiny_survey / "images" / n)) for n in names]
+    on = _map(_cfg(), names, images).report()
+    off = _map(_cfg(loop__second_chance=False), names, images).report()
+    assert off["second_chance_attempts"] == 0
+    assert on["second_chance_attempts"] <= 3 * on["frames"]
+    assert on["second_chance_matched"] <= on["second_chance_attempts"]
+    assert on["components"] <= off["components"]
