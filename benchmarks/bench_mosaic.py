@@ -13,7 +13,9 @@ the mosaic canvas through frame 0's texture pose: canvas px -> mosaic px -> text
   Laplacian), divided by the same median over all input frames (1 = the frames' detail kept; the feather blend
   of misregistered frames loses it; steps at seams add some);
 - on the real sparus ROV video: sharpness only (trajectory from `gapmap run`);
-- render time and peak resident memory (a fresh process per size) for 250 and 1000 frames (dense / large presets).
+- render time and peak resident memory growth during the rendering (a fresh process per run) for 250 and 1000
+  frames (dense / large presets), frames read from PNG files as `gapmap run` does. The machine is shared: times
+  vary with its load; compare rows of one run.
 """
 
 from __future__ import annotations
@@ -226,19 +228,37 @@ def bench_sparus(work: Path, pictures: Path | None) -> dict | None:
     return dict(frames=len(params), size=list(size), rows=rows)
 
 
+def _rss_mib() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * resource.getpagesize() / 2**20
+
+
 def _render_child(folder: str, method: str) -> None:
-    """One rendering in this (fresh) process; prints seconds and peak RSS growth (MiB) as JSON."""
+    """One rendering in this (fresh) process; prints seconds, peak RSS and its growth during the rendering
+    (MiB, RSS sampled every 5 ms: ru_maxrss is dominated by the imports) as JSON."""
+    import threading
+
     import gapmap  # noqa: F401  (the package import, as a run has it)
     from gapmap.io import render_mosaic
 
     params = _truth(Path(folder).parent)
-    rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    rss0 = _rss_mib()
+    peak = [rss0]
+    done = threading.Event()
+
+    def sample():
+        while not done.wait(0.005):
+            peak[0] = max(peak[0], _rss_mib())
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
     t = time.perf_counter()
     kw = dict(METHODS[method])
     info = render_mosaic(Path(tempfile.mkdtemp()) / "m.png", params, SIZE, frames_of(Path(folder)), **kw)
     dt = time.perf_counter() - t
-    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-    print(json.dumps(dict(seconds=dt, peak_rss_mib=rss, rss_growth_mib=rss - rss0, canvas=info["size"])))
+    done.set()
+    th.join()
+    print(json.dumps(dict(seconds=dt, peak_rss_mib=peak[0], rss_growth_mib=peak[0] - rss0, canvas=info["size"])))
 
 
 def bench_scaling(work: Path, sizes=(("dense", 250), ("large", 1000))) -> dict:
@@ -248,7 +268,8 @@ def bench_scaling(work: Path, sizes=(("dense", 250), ("large", 1000))) -> dict:
         from gapmap.simulate import simulate_survey
 
         simulate_survey(survey, preset=preset, seed=0, image_size=SIZE, force=True, n_frames=n)
-        for method in ("last_on_top (paper)", "feather (old blend)", "multiband + illum (default)"):
+        for method in ("last_on_top (paper)", "feather (old blend)", "multiband, no illum",
+                       "multiband + illum (default)"):
             r = subprocess.run([sys.executable, __file__, "--_render", str(survey / "images"), method],
                                capture_output=True, text=True, check=True)
             out[f"{n} frames, {method}"] = json.loads(r.stdout.strip().splitlines()[-1])

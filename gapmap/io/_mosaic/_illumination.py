@@ -36,7 +36,7 @@ from ._layout import similarity_matrix
 
 MODELS = ("overlaps", "affine", "multiplicative", "none")
 _DEGREE = 4
-_NEIGHBOURS = 12          # overlap pairs per frame for the gains
+_NEIGHBOURS = 8           # overlap pairs per frame (flat field and gains)
 _MAX_STATS_FRAMES = 400   # a median over more frames changes nothing visible and costs memory
 _SIGMA_N = 10.0  # grey-level noise of an overlap mean (OpenCV's GainCompensator default)
 # gain prior: OpenCV's 0.1 shrinks the gains (simulated flicker 0.92-1.05: RMS error 0.026 vs 0.007 at 1.0)
@@ -183,22 +183,23 @@ def overlap_means(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, t
 
 
 def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, thumb_to_frame: np.ndarray,
-                 image_size: tuple[int, int], samples: int = 160, seed: int = 0):
+                 image_size: tuple[int, int], samples: int | None = None, seed: int = 0):
     """Flat field and gains jointly from registered overlaps, whatever the scene (model ``"overlaps"``).
 
     At corresponding points ``u`` (frame i) and ``v`` (frame j) the seabed is the same, so
     ``log I_i(u) - log I_j(v) = l(u) - l(v) + gamma_i - gamma_j`` with ``l`` the log fall-off (the degree-4
     polynomial without its constant, which the gains absorb) and ``gamma`` the log gain of each frame: one
-    linear least-squares problem per channel over ``samples`` points per pair, a weak ridge fixing what the
+    linear least-squares problem per channel over ``samples`` points per pair (None: ~300k points in all, 48 to
+    400 a pair: a bounded cost for any survey), a weak ridge fixing what the
     trajectory leaves unobserved, one pass of trimming (residuals beyond 3 robust sigmas: parallax, moving
     things, misregistration). Returns ``(coef (P, 3) of l with coef[0] = 0, gamma (N, 3))``, or None."""
-    from scipy import sparse
-
     th, tw = thumbs.shape[1:3]
     n = len(thumbs)
     rng = np.random.default_rng(seed)
+    if samples is None:
+        samples = int(np.clip(3e5 / max(present.sum() * _NEIGHBOURS / 2, 1), 48, 400))
     gx, gy = _grid(tw, th)
-    rows_u, rows_v, ii, jj, da = [], [], [], [], []
+    rows = []  # per pair: (i, j, D = basis(u) - basis(v) without the constant (m, P) float32, d (m, 3))
     for i, j, valid, wj, M in overlap_pairs(thumbs, present, params, thumb_to_frame, image_size):
         ys, xs = np.nonzero(valid)
         a = thumbs[i][ys, xs].astype(np.float32)
@@ -212,27 +213,41 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
             continue
         vx = M[0, 0] * xs + M[0, 1] * ys + M[0, 2]  # the same points in thumb j px
         vy = M[1, 0] * xs + M[1, 1] * ys + M[1, 2]
-        rows_u.append(_basis(gx[ys, xs], gy[ys, xs]))
-        rows_v.append(_basis((vx + 0.5) / tw * 2.0 - 1.0, (vy + 0.5) / th * 2.0 - 1.0))
-        ii.append(np.full(len(ys), i))
-        jj.append(np.full(len(ys), j))
-        da.append(np.log(a) - np.log(b))
-    if not da:
+        D = _basis(gx[ys, xs], gy[ys, xs]) - _basis((vx + 0.5) / tw * 2.0 - 1.0, (vy + 0.5) / th * 2.0 - 1.0)
+        rows.append((i, j, D[:, 1:].astype(np.float32), (np.log(a) - np.log(b)).astype(np.float64)))
+    if not rows:
         return None
-    Bu, Bv = np.concatenate(rows_u)[:, 1:], np.concatenate(rows_v)[:, 1:]  # drop the constant
-    ii, jj, d = np.concatenate(ii), np.concatenate(jj), np.concatenate(da)
-    m, P = len(d), Bu.shape[1]
-    r = np.arange(m)
-    G = sparse.csr_matrix((np.r_[np.ones(m), -np.ones(m)], (np.r_[r, r], np.r_[ii, jj])), shape=(m, n))
-    A = sparse.hstack([sparse.csr_matrix(Bu - Bv), G]).tocsr()
-    ridge = np.r_[np.full(P, 1e-3), np.full(n, 1e-2)] * m / max(n, 1)
-    keep = np.ones(m, bool)
-    for _ in range(2):
-        Ak = A[keep]
-        N = (Ak.T @ Ak).toarray() + np.diag(ridge)
-        x = np.linalg.solve(N, Ak.T @ d[keep])
-        res = np.abs(A @ x - d).max(axis=1)
-        keep = res < 3.0 * 1.4826 * np.median(res[keep]) + 1e-3
+    P = rows[0][2].shape[1]
+    m_total = sum(len(r[3]) for r in rows)
+    ridge = np.r_[np.full(P, 1e-3), np.full(n, 1e-2)] * m_total / max(n, 1)
+    keep = [np.ones(len(r[3]), bool) for r in rows]
+    for it in range(2):
+        # normal equations pair by pair: unknowns [l coefficients (P), gamma (n)], 3 right-hand sides
+        N = np.diag(ridge)
+        rhs = np.zeros((P + n, 3))
+        for (i, j, D, d), k in zip(rows, keep):
+            D, d = D[k].astype(np.float64), d[k]
+            m, sd, s1 = len(d), d.sum(0), D.sum(0)
+            N[:P, :P] += D.T @ D
+            N[:P, P + i] += s1
+            N[:P, P + j] -= s1
+            N[P + i, P + i] += m
+            N[P + j, P + j] += m
+            N[P + i, P + j] -= m
+            rhs[:P] += D.T @ d
+            rhs[P + i] += sd
+            rhs[P + j] -= sd
+        N[P:, :P] = N[:P, P:].T
+        lower = np.tril_indices(n, -1)
+        G = N[P:, P:]
+        G[lower] = G.T[lower]  # the (i, j) entries were added above the diagonal only (i < j)
+        x = np.linalg.solve(N, rhs)
+        if it == 1:
+            break
+        res = [np.abs(D @ x[:P] + x[P + i] - x[P + j] - d).max(axis=1) for i, j, D, d in rows]
+        allres = np.concatenate(res)
+        cut = 3.0 * 1.4826 * np.median(allres) + 1e-3
+        keep = [r < cut for r in res]
     coef = np.vstack([np.zeros((1, 3)), x[:P]])
     gamma = x[P:]
     return coef, gamma - gamma[present].mean(0) if present.any() else gamma
