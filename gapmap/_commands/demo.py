@@ -2,8 +2,9 @@
 
 Simulates the ``demo`` preset (procedural seabed, lawnmower with jumps, blurred and textureless frames),
 maps it online (``DIR/proposed``), runs the image-to-image baseline (``DIR/iti``), evaluates both against
-the ground truth and prints a table like the paper's Table 1. Pictures: ``DIR/*/mosaic.png`` and
-``DIR/*/trajectory.png``.
+the ground truth and prints a table like the paper's Table 1. Pictures: ``DIR/*/mosaic.png`` (the simulator's
+light fall-off, colour cast and exposure flicker are on, and removed by the mosaic's illumination correction),
+its ``seams.png`` and ``flatfield.png``, and ``DIR/*/trajectory.png``.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ def main(args: argparse.Namespace) -> int:
     p = rows["proposed"]
     print(f"\nproposed: {p['virtual_links_added']} virtual links added, {p['virtual_links_removed']} removed, "
           f"{p['corrections']} corrections")
-    print(f"pictures: {out / 'proposed' / 'mosaic.png'}, {out / 'proposed' / 'trajectory.png'} "
+    print(f"pictures: {out / 'proposed' / 'mosaic.png'} (seams.png, flatfield.png beside it), "
+          f"{out / 'proposed' / 'trajectory.png'} "
           f"(and {out / 'iti'}/); {time.perf_counter() - t0:.0f} s in all")
     return 0
