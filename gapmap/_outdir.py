@@ -50,6 +50,15 @@ def read_manifest(out: Path) -> dict | None:
     return m if isinstance(m, dict) and m.get("gapmap") == _MANIFEST_VERSION else None
 
 
+def _kind_words(kind) -> str:
+    """``"run"`` -> "an online-mapping run", ``"baseline:iti"`` -> "a baseline iti run"."""
+    if kind == "run":
+        return "an online-mapping run"
+    if isinstance(kind, str) and kind.startswith("baseline:"):
+        return f"a baseline {kind.split(':', 1)[1]} run"
+    return f"gapmap output ({kind})"
+
+
 def _legacy_manifest(out: Path, files: list[str]) -> dict | None:
     """A folder a gapmap from before manifests wrote: a run's checkpoint, or a report.json with gapmap's keys."""
     if (out / "checkpoint" / "mapper.pkl").is_file():
@@ -118,7 +127,10 @@ class OutputFolder:
                     if not (out / "checkpoint" / "mapper.pkl").is_file():
                         raise InputError(f"--resume: {out} holds no checkpoint of a gapmap run; nothing in it "
                                          "was changed")
-                elif manifest.get("kind") != kind or manifest.get("settings") != settings:
+                elif manifest.get("kind") != kind:
+                    raise InputError(f"--resume: {out} holds {_kind_words(manifest.get('kind'))}, not "
+                                     f"{_kind_words(kind)}; nothing in it was changed")
+                elif manifest.get("settings") != settings:
                     raise InputError(f"--resume: the run in {out} used another input or other settings; use "
                                      "--force to start over, or the same options")
             elif force:

@@ -1,0 +1,111 @@
+"""Output-folder rules (gapmap/_outdir.py) on their own, without a mapping run: refusals change nothing, one
+run per folder, stale locks, ``--force`` limited to what the manifest names, legacy folders, restore."""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+
+import pytest
+
+from gapmap import InputError
+from gapmap._outdir import LOCK, MANIFEST, OutputFolder
+
+FILES = ["trajectory.csv", "report.json", "checkpoint/mapper.pkl"]
+
+
+def _open(path, **kw):
+    return OutputFolder(path, "run", {"input": "x"}, FILES, **kw)
+
+
+def test_a_second_run_into_a_held_folder_is_refused(tmp_path):
+    first = _open(tmp_path / "o")
+    with pytest.raises(InputError, match=f"in use by gapmap run pid {os.getpid()}"):
+        _open(tmp_path / "o", force=True)
+    first.release()
+    assert not (tmp_path / "o" / LOCK).exists()
+    _open(tmp_path / "o", resume=True).release()  # released: the folder can be continued
+
+
+def test_a_lock_left_by_this_process_but_not_held_is_stale(tmp_path, capsys):
+    out = tmp_path / "o"
+    _open(out).release()
+    (out / LOCK).write_text(json.dumps({"pid": os.getpid(), "host": socket.gethostname(), "token": "gone"}))
+    _open(out, resume=True).release()
+    assert "took over the stale lock" in capsys.readouterr().err
+
+
+def test_a_lock_from_another_host_is_not_guessed_at(tmp_path):
+    out = tmp_path / "o"
+    _open(out).release()
+    (out / LOCK).write_text(json.dumps({"pid": 1, "host": "elsewhere.example", "token": "t"}))
+    with pytest.raises(InputError, match="locked by gapmap pid 1 on elsewhere.example"):
+        _open(out, resume=True)
+    assert (out / LOCK).exists()
+
+
+def test_force_removes_only_the_manifests_files(tmp_path):
+    out = tmp_path / "o"
+    _open(out).release()
+    (out / "checkpoint").mkdir()
+    for name in (*FILES, "mine.txt"):
+        (out / name).write_text("x")
+    manifest = json.loads((out / MANIFEST).read_text())
+    manifest["files"] = [*FILES, "../outside.txt"]  # a doctored manifest is not followed out of the folder
+    (out / MANIFEST).write_text(json.dumps(manifest))
+    (tmp_path / "outside.txt").write_text("keep")
+    _open(out, force=True).release()
+    assert sorted(p.name for p in out.iterdir()) == ["checkpoint", "gapmap-run.json", "mine.txt"]
+    assert (tmp_path / "outside.txt").read_text() == "keep"
+
+
+def test_a_folder_from_before_manifests_is_still_gapmaps(tmp_path):
+    out = tmp_path / "old"
+    (out / "checkpoint").mkdir(parents=True)
+    (out / "checkpoint" / "mapper.pkl").write_bytes(b"x")
+    _open(out, force=True).release()  # a gapmap checkpoint: gapmap wrote this folder
+    old_baseline = tmp_path / "old_iti"
+    old_baseline.mkdir()
+    (old_baseline / "report.json").write_text(json.dumps({"method": "iti", "skipped_frames": [],
+                                                          "successfully_matched_pairs": 3}))
+    with pytest.raises(InputError, match="holds no checkpoint"):  # a legacy baseline has nothing to continue
+        OutputFolder(old_baseline, "run", {}, FILES, resume=True)
+    OutputFolder(old_baseline, "baseline:iti", {}, FILES, force=True).release()
+
+
+def test_resume_into_another_kind_of_run_is_refused(tmp_path):
+    OutputFolder(tmp_path / "b", "baseline:iti", {}, FILES).release()
+    before = sorted(os.listdir(tmp_path / "b"))
+    with pytest.raises(InputError, match="holds a baseline iti run, not an online-mapping run"):
+        _open(tmp_path / "b", resume=True)
+    assert sorted(os.listdir(tmp_path / "b")) == before
+
+
+def test_restore_puts_a_fresh_folder_back(tmp_path):
+    f = _open(tmp_path / "new")
+    (tmp_path / "new" / "cache").mkdir()
+    f.restore()
+    assert not (tmp_path / "new").exists()
+    (tmp_path / "empty").mkdir()
+    f = _open(tmp_path / "empty")
+    (tmp_path / "empty" / "x").write_text("x")
+    f.restore()
+    assert (tmp_path / "empty").is_dir() and not any((tmp_path / "empty").iterdir())
+
+
+def test_a_refused_lock_never_removes_the_folder_of_the_run_that_holds_it(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        out = tmp_path / "o"
+        _open(out).release()
+        (out / "data.csv").write_text("theirs")
+        (out / LOCK).write_text(json.dumps({"pid": proc.pid, "host": socket.gethostname(), "token": "t"}))
+        with pytest.raises(InputError, match="in use"):
+            _open(out, force=True)
+        assert (out / "data.csv").read_text() == "theirs" and (out / LOCK).exists()
+    finally:
+        proc.kill()
+        proc.wait()
