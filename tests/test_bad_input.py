@@ -209,6 +209,11 @@ CASES = {
     "eval missing truth": lambda w: ["eval", w.run, "--truth", w.root / "missing.csv"],
     "simulate unknown preset": lambda w: ["simulate", w.root / "out", "--preset", "nosuch"],
     "simulate nan setting": lambda w: ["simulate", w.root / "out", "--set", "simulate.haze=nan"],
+    "tune nan learning rate": lambda w: ["tune", w.images, "--out", w.root / "out", "--learning-rate", "nan"],
+    "tune negative steps": lambda w: ["tune", w.images, "--out", w.root / "out", "--steps", "-3"],
+    "tune missing input": lambda w: ["tune", w.root / "nowhere", "--out", w.root / "out"],
+    "tune into a file": lambda w: ["tune", w.images, "--out", w.root / "afile"],
+    "demo --force over the user's folder": lambda w: ["demo", "--out", w.root / "mine", "--force"],
     "unknown command": lambda w: ["mosaic", w.images],
 }
 
