@@ -39,7 +39,7 @@ from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
 from ._interrupt import Interrupted, deferred_signals
 from ._mapper import MapResult, OnlineMapper, compilations
-from ._outdir import OutputFolder, note, writing
+from ._outdir import OutputFolder, note, read_manifest, writing
 from ._schema import validate
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
 
@@ -217,6 +217,8 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     source = open_frames(input, every=every, start=start, end=end)  # bad input fails before OUT is touched
     check_frame_size(source)
     settings = _settings(input, cfg, seed, every, start, end, source)
+    if resume and read_manifest(Path(out_dir)) is None and (Path(out_dir) / CHECKPOINT).is_file():
+        _load_checkpoint(Path(out_dir), settings)  # a run from before manifests: its checkpoint decides, untouched
     folder = OutputFolder(out_dir, "run", settings, RUN_FILES, resume=resume, force=force)
     out = folder.path
     try:

@@ -336,3 +336,13 @@ def test_resume_refuses_an_input_whose_files_changed(world, tmp_path, capsys):
     rc, _, err = gapmap_here(capsys, "run", images, "--out", out, "--resume", "--quiet")
     assert rc == 2 and "another input or other settings" in err
     assert snapshot(out) == before
+
+
+def test_resume_of_a_run_from_before_manifests_checks_its_checkpoint_first(world, tmp_path, capsys):
+    out = tmp_path / "legacy"
+    shutil.copytree(world.run, out)
+    (out / MANIFEST).unlink()  # as a gapmap from before manifests left it
+    before = snapshot(out)
+    rc, _, err = gapmap_here(capsys, "run", world.images, "--out", out, "--resume", "--set", "search.subset_size=2")
+    assert rc == 2 and "another input or other settings" in err
+    assert snapshot(out) == before
