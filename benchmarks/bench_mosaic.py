@@ -142,7 +142,7 @@ def bench_simulated(preset: str, source: str | None, work: Path, pictures: Path 
     first = next(iter(res.values()))["info"]["report"]
     W, H = first["size"]
     S = canvas_matrix(first["scale"], np.array(first["origin"]))
-    M = G0 @ np.linalg.inv(S)  # canvas px -> texture px
+    M = G0 @ _drift(params, _truth(survey)) @ np.linalg.inv(S)  # canvas px -> (estimated) mosaic -> texture px
     truth = cv2.warpAffine(texture, M[:2], (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
     imgs = {name: cv2.imread(str(r["path"])) for name, r in res.items()}
     cover = np.ones((H, W), bool)
@@ -157,11 +157,36 @@ def bench_simulated(preset: str, source: str | None, work: Path, pictures: Path 
                           seconds=res[name]["seconds"])
     rows["_truth_texture"] = dict(rmse=0.0, rmse_lowpass=0.0, sharpness=float(np.median(laplacian_energy(
         np.clip(truth, 0, 255).astype(np.uint8))[cover])) / ref, seconds=0.0)
+    if pictures is not None and mapped:  # what `gapmap demo` shows: the default mosaic, its seams, its flat field
+        from gapmap import load_config
+        from gapmap.io import render_mosaic
+
+        render_mosaic(out / "mosaic.png", params, SIZE, frames_of(survey / "images"), config=load_config()["mosaic"])
+        pictures.mkdir(parents=True, exist_ok=True)
+        cv2.imwrite(str(pictures / f"{label}_mosaic.jpg"), cv2.imread(str(out / "mosaic.png")),
+                    [cv2.IMWRITE_JPEG_QUALITY, 85])
+        for name in ("seams", "flatfield"):
+            (pictures / f"{label}_{name}.png").write_bytes((out / f"{name}.png").read_bytes())
     if pictures is not None:
         _side_by_side(pictures / f"{label}_old_vs_new.jpg",
                       [imgs["last_on_top (paper)"], imgs["feather (old blend)"], imgs["multiband + illum (default)"]],
                       ["last-on-top (paper)", "feather (old)", "multiband + illumination (new default)"])
     return dict(preset=preset, source=source, frames=meta["frames"], canvas=[W, H], rows=rows)
+
+
+def _drift(params: np.ndarray, truth: np.ndarray) -> np.ndarray:
+    """``(3, 3)`` similarity, estimated mosaic frame -> true mosaic frame, least squares over all frame corners:
+    an estimated trajectory's global drift is removed, its local misregistration stays (identity for the truth)."""
+    from gapmap.io._mosaic import footprints
+
+    a = footprints(params, *SIZE).reshape(-1, 2)
+    b = footprints(truth, *SIZE).reshape(-1, 2)
+    ok = np.all(np.isfinite(a), axis=1)
+    za, zb = a[ok] @ [1.0, 1j], b[ok] @ [1.0, 1j]  # b = z a + t in complex numbers (closed form)
+    ca, cb = za - za.mean(), zb - zb.mean()
+    z = np.vdot(ca, cb) / np.vdot(ca, ca).real
+    t = zb.mean() - z * za.mean()
+    return np.array([[z.real, -z.imag, t.real], [z.imag, z.real, t.imag], [0.0, 0.0, 1.0]])
 
 
 def _truth(survey: Path) -> np.ndarray:
@@ -222,9 +247,11 @@ def bench_sparus(work: Path, pictures: Path | None) -> dict | None:
         _side_by_side(pictures / "sparus_old_vs_new.jpg",
                       [imgs["last_on_top (paper)"], imgs["feather (old blend)"], imgs["multiband + illum (default)"]],
                       ["last-on-top (paper)", "feather (old)", "multiband + illumination (new)"], width=1500)
-        render_mosaic(pictures / "sparus_mosaic.png", params, size, frames(), method="multiband",
+        render_mosaic(work / "sparus_mosaic.png", params, size, frames(), method="multiband",
                       illumination="overlaps", frame_gain=True, seams_path=pictures / "sparus_seams.png",
                       flat_path=pictures / "sparus_flatfield.png")
+        cv2.imwrite(str(pictures / "sparus_mosaic.jpg"), cv2.imread(str(work / "sparus_mosaic.png")),
+                    [cv2.IMWRITE_JPEG_QUALITY, 85])
     return dict(frames=len(params), size=list(size), rows=rows)
 
 

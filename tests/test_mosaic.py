@@ -122,7 +122,7 @@ def test_overlap_flat_field_needs_no_stationary_scene():
     for model in ("multiplicative", "overlaps"):
         f = estimate_illumination(store, params, model, gain=False).flat.mean(axis=2)
         err[model] = np.abs(f / f.mean() - truth).max()
-    assert err["overlaps"] < 0.02 and err["multiplicative"] > 3 * err["overlaps"]
+    assert err["overlaps"] < 0.03 and err["multiplicative"] > 5 * err["overlaps"]
 
 
 def test_illumination_correction_reduces_the_photometric_error(tmp_path):

@@ -190,8 +190,8 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
     ``log I_i(u) - log I_j(v) = l(u) - l(v) + gamma_i - gamma_j`` with ``l`` the log fall-off (the degree-4
     polynomial without its constant, which the gains absorb) and ``gamma`` the log gain of each frame: one
     linear least-squares problem per channel over ``samples`` points per pair (None: ~300k points in all, 48 to
-    400 a pair: a bounded cost for any survey), a weak ridge fixing what the
-    trajectory leaves unobserved, one pass of trimming (residuals beyond 3 robust sigmas: parallax, moving
+    400 a pair: a bounded cost for any survey), weak priors fixing what the trajectory leaves unobserved
+    (the fall-off towards the frames' per-pixel median, the gains towards 1), one pass of trimming (residuals beyond 3 robust sigmas: parallax, moving
     things, misregistration). Returns ``(coef (P, 3) of l with coef[0] = 0, gamma (N, 3))``, or None."""
     th, tw = thumbs.shape[1:3]
     n = len(thumbs)
@@ -219,12 +219,20 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
         return None
     P = rows[0][2].shape[1]
     m_total = sum(len(r[3]) for r in rows)
-    ridge = np.r_[np.full(P, 1e-3), np.full(n, 1e-2)] * m_total / max(n, 1)
+    # Priors. What overlaps cannot tell apart (along a straight transect a linear fall-off equals a gain ramp
+    # along the track) goes to the per-pixel statistics of the frames (log of their median, `fit_light`),
+    # not to zero: their linear term is unbiased for a moving camera. The gains: weakly to 0.
+    prior = np.zeros((P, 3))
+    med = np.median(thumbs[present].astype(np.float32), axis=0) if present.sum() >= 2 else None
+    if med is not None:
+        prior = _fit(np.log(np.maximum(med, 1.0)))[1:]
+    ridge = np.r_[np.full(P, 1e-4 * m_total), np.full(n, 1e-2 * m_total / max(n, 1))]
     keep = [np.ones(len(r[3]), bool) for r in rows]
     for it in range(2):
         # normal equations pair by pair: unknowns [l coefficients (P), gamma (n)], 3 right-hand sides
         N = np.diag(ridge)
         rhs = np.zeros((P + n, 3))
+        rhs[:P] = ridge[:P, None] * prior
         for (i, j, D, d), k in zip(rows, keep):
             D, d = D[k].astype(np.float64), d[k]
             m, sd, s1 = len(d), d.sum(0), D.sum(0)
