@@ -43,8 +43,8 @@ from ._outdir import OutputFolder, note, read_manifest, writing
 from ._schema import validate
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
 
-OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "trajectory.png",
-                "events.pkl", "metrics.json")
+OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png",
+                "trajectory.png", "events.pkl", "metrics.json")
 CHECKPOINT = Path("checkpoint") / "mapper.pkl"
 RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix())  # what `--force` may remove (the match cache stays: still valid)
 _CHECKPOINT_VERSION = 1
