@@ -336,7 +336,8 @@ def main() -> None:
             s = bench_sparus(work, pictures)
             if s is not None:
                 results["sparus"] = s
-                print(f"\nsparus ROV video: {s['frames']} frames {s['size'][0]}x{s['size'][1]} (trajectory: gapmap run)")
+                print(f"\nsparus ROV video: {s['frames']} frames {s['size'][0]}x{s['size'][1]} "
+                      "(trajectory: gapmap run)")
                 for name, row in s["rows"].items():
                     print(f"  {name:30s} sharpness {row['sharpness']:5.2f}  render {row['seconds']:.2f} s")
             sc = bench_scaling(work)

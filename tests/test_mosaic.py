@@ -201,3 +201,24 @@ def test_a_blurred_frame_gives_its_cell_to_sharper_neighbours():
     assert area["sharp"] > 1000 and area["blurred"] < 0.3 * area["sharp"]
     pen = blur_penalty(np.array([1.0, 1.0, 0.25, 1.0]), np.ones(4, bool))
     assert pen[2] == pytest.approx(1.0) and (pen[[0, 1, 3]] == 0).all()
+
+
+def test_a_downscaled_seamless_mosaic_matches_the_full_one(tmp_path):
+    from gapmap.io._mosaic import canvas_matrix
+
+    frames, params, _ = _survey(n=30, seed=7)
+    kw = dict(method="multiband", illumination="overlaps", frame_gain=True)
+    full = render_mosaic(tmp_path / "f.png", params, (W, H), frames, **kw)
+    small = render_mosaic(tmp_path / "s.png", params, (W, H), frames, **kw,
+                          max_pixels=full["size"][0] * full["size"][1] // 9)
+    assert small["scale"] < 0.4 and small["warning"]
+    a = cv2.imread(str(tmp_path / "f.png")).astype(np.float32)
+    b = cv2.imread(str(tmp_path / "s.png")).astype(np.float32)
+    # the full mosaic, low-passed and resampled on the small canvas through both world transforms
+    M = canvas_matrix(full["scale"], np.array(full["report"]["origin"])) @ np.linalg.inv(
+        canvas_matrix(small["scale"], np.array(small["report"]["origin"])))
+    a = cv2.warpAffine(cv2.GaussianBlur(a, (0, 0), 1.2), M[:2], (b.shape[1], b.shape[0]),
+                       flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    inner = cv2.erode((b.max(axis=2) > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    diff = np.abs(cv2.GaussianBlur(a, (0, 0), 1.0) - cv2.GaussianBlur(b, (0, 0), 1.0))[inner]
+    assert inner.mean() > 0.5 and diff.mean() < 1.5  # the same picture, blended over the same mosaic width

@@ -53,9 +53,6 @@ from ._mosaic._illumination import MODELS as ILLUMINATION_MODELS
 
 _CHI2_95_2DOF = 5.991
 METHODS = ("multiband", "nearest", "feather", "last_on_top")
-_matrix = similarity_matrix
-_footprints = footprints
-_to_bgr = to_bgr
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
@@ -200,8 +197,10 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
                 canvas, labels, drawn = _composite_classic(frames, params, (w, h), pre, S, origin, scale, (W, H),
                                                            method == "feather", want_labels)
             else:
+                # a downscaled canvas blends over as many MOSAIC px as a full one: fewer bands
+                eff_bands = max(1, int(round(int(bands) + np.log2(scale))))
                 canvas, labels, drawn = _composite_tiles(store, None, params, idx, (w, h), pre, S, (W, H),
-                                                         method, int(bands), int(tile_px), want_labels)
+                                                         method, eff_bands, int(tile_px), want_labels)
         finally:
             store.close()
     path = Path(path)

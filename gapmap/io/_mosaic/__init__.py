@@ -9,7 +9,8 @@ from ._store import FrameStore, store_factor, store_to_frame, to_bgr
 from ._tiles import render_tiles
 
 __all__ = [
-    "FrameStore", "Illumination", "annotate_labels", "blur_penalty", "canvas_matrix", "centre_distance_map", "estimate_illumination",
-    "fit_light", "flat_field", "footprints", "frame_gains", "label_box", "label_colours", "mosaic_layout", "render_tiles",
+    "FrameStore", "Illumination", "annotate_labels", "blur_penalty", "canvas_matrix", "centre_distance_map",
+    "estimate_illumination", "fit_light", "flat_field", "footprints", "frame_gains", "label_box", "label_colours",
+    "mosaic_layout", "render_tiles",
     "similarity_matrix", "store_factor", "store_to_frame", "to_bgr", "world_file", "write_world_file",
 ]

@@ -8,9 +8,9 @@ frame, removed before compositing. Four models (``mosaic.illumination``):
   pixel sees, over the survey, the same mix of seabed: true for long random surveys, false for a slow pass.
 - ``"none"``.
 
-Statistics model (per colour channel, frame pixel ``x``, frame ``k``): ``I_k(x) = a(x) T + b(x)`` times an exposure gain,
-where ``T`` is the seabed. With a moving camera the seabed seen at a fixed frame pixel is a random sample, so
-over many frames the per-pixel robust location ``mu(x)`` (median) and scale ``sigma(x)`` (1.4826 MAD) follow
+Statistics model (per colour channel, frame pixel ``x``, frame ``k``): ``I_k(x) = a(x) T + b(x)`` times an
+exposure gain, where ``T`` is the seabed. With a moving camera the seabed seen at a fixed frame pixel is a random
+sample, so over many frames the per-pixel robust location ``mu(x)`` (median) and scale ``sigma(x)`` (1.4826 MAD) follow
 the light: ``mu = a mu_T + b``, ``sigma = a sigma_T``. Both fields are fitted by a degree-4 polynomial in
 normalised frame coordinates (smooth, and well behaved at the corners where a Gaussian blur is biased).
 
@@ -19,9 +19,10 @@ normalised frame coordinates (smooth, and well behaved at the corners where a Ga
 - ``model = "multiplicative"``: the classic flat field ``I' = I * mean(mu) / mu(x)``.
 - ``model = "none"``: no flat field.
 
-For the statistics models, then one gain per frame and channel (``frame_gain``), as OpenCV's ``GainCompensator``: minimise
-``sum_ij n_ij (g_i m_ij - g_j m_ji)^2 / sigma_n^2 + n_ij (1 - g_i)^2 / sigma_g^2`` over the overlapping pairs (``sigma_n = 10``, ``sigma_g = 1``),
-``m_ij`` the mean of corrected frame i over its overlap with frame j (measured on thumbnails, ~64 px wide).
+For the statistics models, then one gain per frame and channel (``frame_gain``), as OpenCV's
+``GainCompensator``: minimise ``sum_ij n_ij (g_i m_ij - g_j m_ji)^2 / sigma_n^2 + n_ij (1 - g_i)^2 / sigma_g^2``
+over the overlapping pairs (``sigma_n = 10``, ``sigma_g = 1``), ``m_ij`` the mean of corrected frame i over its
+overlap with frame j (measured on thumbnails, ~64 px wide).
 """
 
 from __future__ import annotations
@@ -191,8 +192,10 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
     polynomial without its constant, which the gains absorb) and ``gamma`` the log gain of each frame: one
     linear least-squares problem per channel over ``samples`` points per pair (None: ~300k points in all, 48 to
     400 a pair: a bounded cost for any survey), weak priors fixing what the trajectory leaves unobserved
-    (the fall-off towards the frames' per-pixel median, the gains towards 1), one pass of trimming (residuals beyond 3 robust sigmas: parallax, moving
-    things, misregistration). Returns ``(coef (P, 3) of l with coef[0] = 0, gamma (N, 3))``, or None."""
+    (the fall-off towards the frames' per-pixel median, the gains towards 1), one pass of trimming (residuals
+    beyond 3 robust sigmas: parallax, moving things, misregistration).
+
+    Returns ``(coef (P, 3) of l with coef[0] = 0, gamma (N, 3))``, or None without usable overlaps."""
     th, tw = thumbs.shape[1:3]
     n = len(thumbs)
     rng = np.random.default_rng(seed)

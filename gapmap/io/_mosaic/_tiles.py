@@ -3,7 +3,8 @@
 For every tile of ``tile_px x tile_px`` canvas pixels: the frames whose footprint reaches the tile (plus an
 apron), their seam labels (`_seams.label_box`), then
 
-- ``"multiband"``: Burt & Adelson Laplacian pyramids (``bands`` levels, float32, `_multiband`): each frame contributes through the Gaussian pyramid of its own label region, so low frequencies
+- ``"multiband"``: Burt & Adelson Laplacian pyramids (``bands`` levels, float32, `_multiband`): each frame
+  contributes through the Gaussian pyramid of its own label region, so low frequencies
   (residual exposure, vignetting) are blended over a wide band across each seam and fine detail over a narrow
   one: no step, no ghosting. Each frame is warped with replicated borders into its label box plus the pyramid's
   reach, so nothing dark bleeds in from outside its footprint.
