@@ -13,8 +13,9 @@ real Sparus AUV video (no truth: matched pairs by frame distance).
 Pair recall: all-against-all on a seeded sample of up to ``--per-bin`` non-consecutive pairs per bin of true
 overlap (intersection / the smaller footprint), for each front-end option with its defaults (the fast path
 alone) and for the default loop path (fast path, then the ``[loop]`` second chance where it failed). A matched
-pair is FALSE when a corner of frame j lands > 3 px from where the truth puts it (``gross``: > 20 px); 300
-pairs that do not overlap at all are tried too (any match there is gross). Candidate recall: for each truly
+pair counts as false when a corner of frame j lands > 3 px from where the truth puts it, as WRONG when that error
+is also beyond 3 sigma of the link's own first-order covariance (an imprecise link says so, a wrong one does
+not) and as GROSS beyond 20 px; 300 pairs that do not overlap at all are tried too (any match there is gross). Candidate recall: for each truly
 overlapping non-consecutive pair ``(i, j)``, whether the visual-similarity search of frame j (against frames
 < j, `DescriptorBank`, the mapper's settings) lists i among its candidates. Online: `gapmap.OnlineMapper` with
 the defaults, front-end computed for every frame (no match cache), pieces against the truth graph at >= 25 %
@@ -38,6 +39,7 @@ import numpy as np
 import gapmap
 from gapmap._cache import CachedFrontEnd
 from gapmap.features import DescriptorBank
+from gapmap.features._covariance import corner_std
 from gapmap.io import read_trajectory
 from gapmap.simulate import simulate_survey
 from gapmap.simulate._overlap import components
@@ -122,7 +124,7 @@ def pair_recall(sv: Survey, images, cfg: dict, loop_path: bool, per_bin: int) ->
     stats, t_fast, t_strong, n_fast, n_strong = {}, 0.0, 0.0, 0, 0
     t_strong_feat = 0.0
     for key, ps in list(bins.items()) + [("none", non)]:
-        ok = false = gross = 0
+        ok = false = wrong = gross = 0
         for i, j in ps:
             t = time.perf_counter()
             r = fe.match(frames[i], frames[j])
@@ -142,10 +144,12 @@ def pair_recall(sv: Survey, images, cfg: dict, loop_path: bool, per_bin: int) ->
                 gross += 1
                 continue
             err = sv.corner_error(i, j, r.params)
+            std = corner_std(r.params, r.cov, (sv.w, sv.h))
             ok += err <= 3.0
             false += err > 3.0
+            wrong += err > max(3.0, 3.0 * std)
             gross += err > 20.0
-        stats[key] = dict(n=len(ps), recall=ok / max(len(ps), 1), false=false, gross=gross)
+        stats[key] = dict(n=len(ps), recall=ok / max(len(ps), 1), false=false, wrong=wrong, gross=gross)
     n_strong_frames = len(getattr(fe, "_strong", {}))
     return dict(bins=stats, extract_ms=1e3 * t_extract, fast_pair_ms=1e3 * t_fast / max(n_fast, 1),
                 strong_pair_ms=1e3 * t_strong / max(n_strong, 1), strong_pairs=n_strong,
@@ -229,7 +233,7 @@ def _fmt_bins(stats: dict) -> str:
     cells = []
     for lo, hi in BINS:
         s = stats[(lo, hi)]
-        cells.append("-" if s["n"] == 0 else f"{100 * s['recall']:.0f}% ({s['false']}/{s['gross']})")
+        cells.append("-" if s["n"] == 0 else f"{100 * s['recall']:.0f}% ({s['false']}/{s['wrong']}/{s['gross']})")
     return " | ".join(cells)
 
 
@@ -253,7 +257,8 @@ def main() -> int:
            " | non-overlapping: matched | extract ms/frame | ms/pair |"
     with tempfile.TemporaryDirectory() as tmp:
         surveys = [Survey(Path(tmp), n, SURVEYS[n]) for n in args.surveys.split(",")]
-        emit("## Pair recall by true overlap (cell: recall (false > 3 px / gross > 20 px))")
+        emit("## Pair recall by true overlap (cell: recall within 3 px (corner error > 3 px / > 3 px and > 3 sigma of "
+             "the link's own covariance / > 20 px))")
         emit()
         emit(head)
         emit("|" + "---|" * (head.count("|") - 1))

@@ -392,9 +392,11 @@ class OnlineMapper:
             second = 0
             for c in chosen:
                 r = self._match(c, k, ff)
-                if not r.success and second < self._max_second and not self.graph.connected(c, k):
+                if (not r.success and second < self._max_second and self._degree[c] > 0
+                        and not self.graph.connected(c, k)):
                     # the loop path: a second chance, with stronger features, for a pair that would join
-                    # two pieces of the map (a bridge across a gap); within a piece the fast path suffices
+                    # two pieces of the map (a bridge across a gap); within a piece the fast path suffices.
+                    # Not to a frame nothing has matched (blurred, textureless): it is no bridge.
                     second += 1
                     r = self._match(c, k, ff, strong=True)
                     self.counts["second_chance_attempts"] += 1

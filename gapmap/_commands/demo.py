@@ -10,6 +10,7 @@ its ``seams.png`` and ``flatfield.png``, and ``DIR/*/trajectory.png``.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 
@@ -55,6 +56,12 @@ def main(args: argparse.Namespace) -> int:
     p = rows["proposed"]
     print(f"\nproposed: {p['virtual_links_added']} virtual links added, {p['virtual_links_removed']} removed, "
           f"{p['corrections']} corrections")
+    rep = json.loads((out / "proposed" / "report.json").read_text())
+    apart = "; ".join(f"frames {a['frames'][0]}-{a['frames'][1]}: {a['why']}" for a in rep.get("unattached", []))
+    print(f"map: {rep['components']} piece(s), largest {max(rep['component_sizes'])} of {rep['frames']} frames "
+          f"({meta['jumps']} gaps at ~{100 * meta.get('side_overlap', 0):.0f} % side overlap; loop path: "
+          f"{rep.get('second_chance_matched', 0)} of {rep.get('second_chance_attempts', 0)} second chances joined "
+          f"pieces)" + (f"; apart: {apart}" if apart else ""))
     print(f"pictures: {out / 'proposed' / 'mosaic.png'} (seams.png, flatfield.png beside it), "
           f"{out / 'proposed' / 'trajectory.png'} "
           f"(and {out / 'iti'}/); {time.perf_counter() - t0:.0f} s in all")

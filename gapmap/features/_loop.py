@@ -17,7 +17,10 @@ import copy
 LOOP_FRONTEND_KEYS = {"backend": "backend", "max_features": "max_features",
                       "sift_contrast_threshold": "sift_contrast_threshold"}
 LOOP_MATCHING_KEYS = {"ratio": "ratio", "mutual": "mutual", "msac_iterations": "msac_iterations",
-                      "min_inliers": "min_inliers", "min_inlier_ratio": "min_inlier_ratio"}
+                      "min_inliers": "min_inliers", "min_inlier_ratio": "min_inlier_ratio",
+                      "guided_radius_proc_px": "guided_radius_proc_px",
+                      "guided_min_seed_inliers": "guided_min_seed_inliers",
+                      "max_corner_std_proc_px": "max_corner_std_proc_px"}
 
 
 def loop_config(cfg: dict) -> dict:

@@ -7,7 +7,8 @@ import numpy as np
 from ..geometry._host import overlap_fraction_np
 from ._covariance import corner_std, similarity_covariance
 from ._matching import match_descriptors
-from ._msac import fit_similarity_msac
+from ._guided import descriptor_distances, guided_matches, project
+from ._msac import fit_similarity_lstsq, fit_similarity_msac
 from ._types import Features, PairResult, failed_pair
 
 
@@ -18,6 +19,28 @@ def pair_overlap(params: np.ndarray, image_size: tuple[int, int], n: int = 10) -
     inside the online loop and cost more in dispatch than the arithmetic."""
     return float(overlap_fraction_np(np.asarray(params, np.float64), float(image_size[0]), float(image_size[1]),
                                      int(n)))
+
+
+def _guided(fi: Features, fj: Features, params: np.ndarray, seed_i: np.ndarray, seed_j: np.ndarray,
+            radius: float, threshold: float, rounds: int = 2):
+    """Guided matching around ``params`` (`guided_matches`), refit by least squares on the correspondences within
+    ``threshold``, ``rounds`` times; returns ``(params, pts_i, pts_j, inlier mask)`` over the guided matches."""
+    max_d = float(descriptor_distances(fi.descriptors[seed_i], fj.descriptors[seed_j], fi.binary).max())
+    pts_i, pts_j, mask = fi.keypoints[seed_i], fj.keypoints[seed_j], np.ones(len(seed_i), bool)
+    for _ in range(rounds):
+        gi, gj = guided_matches(fi, fj, params, radius, max_d)
+        if len(gi) < len(seed_i):
+            break
+        pi, pj = fi.keypoints[gi], fj.keypoints[gj]
+        m = np.linalg.norm(project(params, pj) - pi, axis=1) < threshold
+        if m.sum() < 2:
+            break
+        refit = fit_similarity_lstsq(pi[m], pj[m])
+        if not np.all(np.isfinite(refit)):
+            break
+        params, pts_i, pts_j = refit, pi, pj
+        mask = np.linalg.norm(project(refit, pj) - pi, axis=1) < threshold
+    return params, pts_i, pts_j, mask
 
 
 def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator | int | None = None) -> PairResult:
@@ -44,6 +67,14 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
     params, mask = fit_similarity_msac(pts_i, pts_j, float(mc["msac_threshold_proc_px"]) / scale,
                                        int(mc["msac_iterations"]), rng)
     n_in = int(mask.sum())
+    seed_min = max(min(int(mc.get("guided_min_seed_inliers", min_inliers)), min_inliers), 3)
+    radius = float(mc.get("guided_radius_proc_px", 0.0)) / scale
+    if radius > 0 and np.all(np.isfinite(params)) and n_in >= seed_min:
+        # guided matching from the MSAC hypothesis: a small consensus is enough to look for the rest
+        params, pts_i, pts_j, mask = _guided(fi, fj, params, ia[mask], ib[mask], radius,
+                                             float(mc["msac_threshold_proc_px"]) / scale)
+        n_matches = max(n_matches, len(mask))
+        n_in = int(mask.sum())
     if not np.all(np.isfinite(params)) or n_in < min_inliers:
         return failed_pair(f"too few inliers ({n_in} < {min_inliers})", n_matches, n_in)
     if n_in < float(mc["min_inlier_ratio"]) * n_matches:

@@ -43,7 +43,10 @@ PRESETS: dict[str, Preset] = {
     # (inside the part track 1 covers); rows overlap 50 %, so every gap closes by loops of >= 40 % overlap.
     "tiny": Preset(36, 2, 1, 1, 0.3, 0.5, 16, cut_tracks=(1, 2), min_loop_overlap=0.4,
                    description="fast test/demo survey: 3 tracks, 2 jumps, each closable by a loop at once"),
-    "demo": Preset(100, 3, 2, 1, 0.3, 0.5, 24, description="~100 frames, gaps the online method can close"),
+    # Tracks at ~30 % side overlap, as real lawnmower surveys have: the segments after the jumps can only be
+    # re-attached through side pairs overlapping 20-35 % (the case of issue 11, shown by `gapmap demo`).
+    "demo": Preset(100, 3, 2, 1, 0.3, 0.7, 24, altitude_std=0.04, min_loop_overlap=0.2,
+                   description="~100 frames, ~30 % side overlap, 3 gaps only side pairs can bridge"),
     "dense": Preset(245, 6, 3, 2, 0.18, 0.4, 40, 4, description="paper Dataset 1: dense, 6 large jumps"),
     "large": Preset(1011, 4, 8, 4, 0.3, 0.6, 70, 4, description="paper Dataset 2: 1011 frames, 4 jumps"),
     # Sparse along track (consecutive frames overlap ~50 %) but tracks half a frame width apart, so every jump
