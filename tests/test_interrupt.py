@@ -102,10 +102,11 @@ POINTS = {  # name: (owner, attribute, n-th call, fire after the call)
 }
 
 
-CASES = [  # every point with a signal and with a kill; SIGTERM takes SIGINT's path (once here, once by the CLI)
+CASES = [  # every point with a signal or a kill (a kill mid-match: the second-signal test below); SIGTERM takes
+    # SIGINT's path (once here, once through the CLI)
     ("extraction", signal.SIGINT), ("matching", signal.SIGINT), ("correction", signal.SIGTERM),
     ("final_writing", signal.SIGINT),
-    ("extraction", "crash"), ("matching", "crash"), ("final_correction", "crash"), ("final_writing", "crash"),
+    ("extraction", "crash"), ("final_correction", "crash"), ("final_writing", "crash"),
 ]
 
 
