@@ -136,7 +136,7 @@ def _composite_classic(frames: Iterable[tuple[int, np.ndarray]], params: np.ndar
 def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, int],
                   images: Iterable[tuple[int, np.ndarray]], max_pixels: int = 40_000_000,
                   blend: bool = False, *, method: str | None = None, illumination: str = "none",
-                  frame_gain: bool = False, bands: int = 5, tile_px: int = 1024, memory_mb: int = 512,
+                  frame_gain: bool = False, bands: int = 4, tile_px: int = 1024, memory_mb: int = 512,
                   seams_path: str | Path | None = None, flat_path: str | Path | None = None,
                   config: dict | None = None) -> dict:
     """Write the mosaic to ``path`` (PNG) and its world file beside it (``path`` with suffix ``.pgw``).

@@ -35,7 +35,7 @@ def _apron(method: str, bands: int) -> int:
 
 
 def render_tiles(store, illum, affines: dict[int, np.ndarray], boxes: np.ndarray, canvas_size: tuple[int, int],
-                 method: str = "multiband", bands: int = 5, tile_px: int = 1024, penalty: np.ndarray | None = None
+                 method: str = "multiband", bands: int = 4, tile_px: int = 1024, penalty: np.ndarray | None = None
                  ) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
     """Yield ``(x0, y0, image (h, w, 3) uint8, labels (h, w) int32)`` for every tile of the canvas, row-major.
 
