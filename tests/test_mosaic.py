@@ -60,6 +60,11 @@ def test_world_file_maps_pixel_centres_to_the_mosaic_frame_y_up(tmp_path):
     k = small["scale"]
     assert k < 1 and small["report"]["world_file"] == pytest.approx([1 / k, 0.0, 0.0, -1 / k, -13.0, -7.0])
     assert [float(v) for v in (tmp_path / "s.pgw").read_text().split()] == small["report"]["world_file"]
+    # a tile starting at canvas pixel (50, 20): its first pixel is the mosaic's pixel (50, 20)
+    from gapmap.io._mosaic import tile_world_file
+
+    t = tile_world_file(vals, 50, 20)
+    assert t == [1.0, 0.0, 0.0, -1.0, -13.0 + 50, -7.0 - 20]
 
 
 def test_seam_map_gives_each_pixel_to_the_nearest_frame_centre(tmp_path):

@@ -3,7 +3,15 @@ correction (flat field, per-frame gain), seams, and tile-by-tile compositing. Pu
 """
 
 from ._illumination import Illumination, estimate_illumination, fit_light, flat_field, frame_gains
-from ._layout import canvas_matrix, footprints, mosaic_layout, similarity_matrix, world_file, write_world_file
+from ._layout import (
+    canvas_matrix,
+    footprints,
+    mosaic_layout,
+    similarity_matrix,
+    tile_world_file,
+    world_file,
+    write_world_file,
+)
 from ._seams import annotate_labels, blur_penalty, centre_distance_map, label_box, label_colours
 from ._store import FrameStore, store_factor, store_to_frame, to_bgr
 from ._tiles import render_tiles
@@ -11,6 +19,6 @@ from ._tiles import render_tiles
 __all__ = [
     "FrameStore", "Illumination", "annotate_labels", "blur_penalty", "canvas_matrix", "centre_distance_map",
     "estimate_illumination", "fit_light", "flat_field", "footprints", "frame_gains", "label_box", "label_colours",
-    "mosaic_layout", "render_tiles",
+    "mosaic_layout", "render_tiles", "tile_world_file",
     "similarity_matrix", "store_factor", "store_to_frame", "to_bgr", "world_file", "write_world_file",
 ]

@@ -57,6 +57,13 @@ def world_file(scale: float, origin: np.ndarray) -> list[float]:
     return [1.0 / k, 0.0, 0.0, -1.0 / k, float(origin[0]) + 0.0, -float(origin[1]) + 0.0]  # + 0.0: no "-0.0" lines
 
 
+def tile_world_file(values: list[float], col0: int, row0: int) -> list[float]:
+    """The world file of a tile whose top-left pixel is canvas pixel ``(col0, row0)`` of the mosaic ``values``
+    describe (a tile of `render_tiles`): the same axes, the origin moved to the tile's first pixel centre."""
+    A, D, B, E, C, F = (float(v) for v in values)
+    return [A, D, B, E, C + A * col0 + B * row0 + 0.0, F + D * col0 + E * row0 + 0.0]
+
+
 def write_world_file(path: str | Path, values: list[float]) -> None:
     """Write the six lines (``repr`` precision: a GIS reads them back exactly); atomic rename."""
     path = Path(path)
