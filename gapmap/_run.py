@@ -129,6 +129,12 @@ class _BackgroundWriter:
         self._thread = threading.Thread(target=self._run, args=(job,), name="gapmap-checkpoint")
         self._thread.start()
 
+    def join(self) -> None:
+        """Wait for the job in flight without raising (an error is already on its way up)."""
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
     def wait(self) -> None:
         if self._thread is not None:
             self._thread.join()
@@ -362,6 +368,9 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
             bar.close()
             writer.wait()
             print(f"gapmap: stopped; the last checkpoint in {out} is kept (continue with --resume)", file=sys.stderr)
+        raise
+    except BaseException:
+        writer.join()  # no write lands after the error (the folder may be restored next)
         raise
     bar.close()
     writer.wait()
