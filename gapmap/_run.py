@@ -40,7 +40,7 @@ from ._errors import ConfigError, GapmapError, InputError
 from ._interrupt import Interrupted, deferred_signals
 from ._mapper import MapResult, OnlineMapper, compilations
 from ._outdir import OutputFolder, note, read_manifest, writing
-from ._schema import validate
+from ._schema import physical_memory, validate
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
 
 OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png",
@@ -83,6 +83,25 @@ def prepare_out_dir(out_dir: str | Path, resume: bool = False, force: bool = Fal
 
 MIN_FRAME_PX = 16    # smaller frames hold no usable keypoint (the smallest detector filter is 9 px)
 SMALL_FRAME_PX = 64  # below this a frame holds few keypoints: mapped, with a warning
+
+
+def check_survey_memory(n_frames: int | None, cfg: Config, memory: int | None = None) -> None:
+    """Refuse a survey whose filter cannot fit in memory before mapping it (a MemoryError hours into a run).
+
+    The square-root factor is ``4C x 4C`` float64 with ``C`` the capacity (``filter.initial_capacity`` doubled
+    until it holds every frame), with a working copy in the update: ``2 (4C)^2 8`` bytes.
+    """
+    if not n_frames:
+        return
+    memory = physical_memory() if memory is None else memory
+    cap = max(int(cfg["filter"]["initial_capacity"]), 2)
+    while cap < n_frames:
+        cap *= 2
+    need = 2 * (4 * cap) ** 2 * 8
+    if need > 0.8 * memory:
+        gib = 1 << 30
+        raise InputError(f"{n_frames} frames need about {need / gib:.0f} GiB for the filter, more than this machine's "
+                         f"{memory / gib:.1f} GiB allows: map the survey in parts (--start/--end) or use --every")
 
 
 def check_frame_size(source) -> None:
@@ -222,6 +241,10 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     every_n = int(cfg["run"]["checkpoint_every"])
     source = open_frames(input, every=every, start=start, end=end)  # bad input fails before OUT is touched
     check_frame_size(source)
+    try:
+        check_survey_memory(len(source), cfg)
+    except TypeError:  # a video that does not say how many frames it has
+        pass
     settings = _settings(input, cfg, seed, every, start, end, source)
     if resume and read_manifest(Path(out_dir)) is None and (Path(out_dir) / CHECKPOINT).is_file():
         _load_checkpoint(Path(out_dir), settings)  # a run from before manifests: its checkpoint decides, untouched

@@ -346,3 +346,22 @@ def test_resume_of_a_run_from_before_manifests_checks_its_checkpoint_first(world
     rc, _, err = gapmap_here(capsys, "run", world.images, "--out", out, "--resume", "--set", "search.subset_size=2")
     assert rc == 2 and "another input or other settings" in err
     assert snapshot(out) == before
+
+
+def test_a_survey_too_long_for_memory_is_refused_before_mapping(world, tmp_path, capsys, monkeypatch):
+    """2049 frames need a 4096-frame filter: 2 x 16384^2 x 8 B = 4 GiB, refused on a (pretended) 4 GiB machine."""
+    import os
+
+    import gapmap._run as run_module
+    from gapmap._run import check_survey_memory
+
+    frame = sorted(world.images.iterdir())[0]
+    images = tmp_path / "long"
+    images.mkdir()
+    for k in range(2049):
+        os.link(frame, images / f"f{k:05d}.png")
+    monkeypatch.setattr(run_module, "physical_memory", lambda: 4 << 30)
+    rc, _, err = gapmap_here(capsys, "run", images, "--out", tmp_path / "o")
+    assert rc == 2 and err.startswith("gapmap: 2049 frames need about 4 GiB for the filter")
+    assert not (tmp_path / "o").exists()
+    check_survey_memory(2048, load_config(), memory=4 << 30)  # 2048 fit: 1 GiB
