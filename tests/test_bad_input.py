@@ -153,6 +153,8 @@ CASES = {
     "--force over the user's folder": lambda w: ["run", w.images, "--out", w.root / "mine", "--force"],
     "--resume into a folder of non-images": lambda w: ["run", w.images, "--out", w.root / "docs", "--resume"],
     "--resume and --force": lambda w: _run(w, "--resume", "--force"),
+    "cache dir is a file": lambda w: _run(w, "--cache-dir", w.root / "afile"),  # fails after OUT is made: restored
+    "out is the input folder": lambda w: ["run", w.images, "--out", w.images, "--force"],
     "--resume with other settings": lambda w: ["run", w.images, "--out", w.run, "--resume",
                                                "--set", "search.subset_size=2"],
     "--resume with another input": lambda w: ["run", w.other_input, "--out", w.run, "--resume"],
