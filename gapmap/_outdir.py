@@ -23,6 +23,7 @@ import os
 import shutil
 import socket
 import sys
+import time
 import uuid
 from contextlib import contextmanager, suppress
 from pathlib import Path
@@ -73,6 +74,8 @@ def _legacy_manifest(out: Path, files: list[str]) -> dict | None:
 
 
 def _pid_alive(pid: int) -> bool:
+    if pid <= 0:  # an empty lock (a run killed between creating and writing it)
+        return False
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -115,6 +118,9 @@ class OutputFolder:
             entries = list(out.iterdir()) if existed else []
         except OSError as e:
             raise InputError(f"cannot read the output folder {out}: {e.strerror}") from None
+        if any(p.name == LOCK for p in entries):
+            self._refuse_if_held(out / LOCK)  # a live run owns the folder: say that, whatever else is in it
+            entries = [p for p in entries if p.name != LOCK]  # a stale lock alone leaves the folder empty
         self.fresh = not entries
         self.created = not existed
         manifest = (read_manifest(out) or _legacy_manifest(out, self.files)) if entries else None
@@ -191,11 +197,20 @@ class OutputFolder:
 
     def _take_over_if_stale(self, lock: Path) -> None:
         """Remove ``lock`` when its process is dead; otherwise refuse (a live run owns the folder)."""
+        if self._refuse_if_held(lock):
+            note(f"took over the stale lock of gapmap pid {self._stale_pid} in {self.path} (that run is gone)")
+            lock.unlink(missing_ok=True)
+
+    def _refuse_if_held(self, lock: Path) -> bool:
+        """Refuse when ``lock`` is held by a live run; True when it is stale (False: gone meanwhile)."""
         try:
-            held = json.loads(lock.read_text(encoding="utf-8"))
-            pid, host, token = int(held["pid"]), str(held["host"]), str(held.get("token", ""))
+            text = lock.read_text(encoding="utf-8")
+            if not text and time.time() - lock.stat().st_mtime < 60:  # created, not yet written: a run starting
+                raise InputError(f"output folder {self.path} is in use by another gapmap run (lock {lock})")
+            held = json.loads(text or '{"pid": 0, "host": "", "token": ""}')
+            pid, host, token = int(held["pid"]), str(held["host"] or socket.gethostname()), str(held.get("token", ""))
         except FileNotFoundError:
-            return  # released meanwhile: try again
+            return False  # released meanwhile
         except (OSError, ValueError, KeyError, TypeError):
             raise InputError(f"output folder {self.path} has an unreadable lock {lock}; if no gapmap run uses "
                              "the folder, delete that file") from None
@@ -205,8 +220,8 @@ class OutputFolder:
         ours_but_dropped = pid == os.getpid() and token not in _HELD
         if _pid_alive(pid) and not ours_but_dropped:
             raise InputError(f"output folder {self.path} is in use by gapmap run pid {pid} (lock {lock})")
-        note(f"took over the stale lock of gapmap pid {pid} in {self.path} (that run is gone)")
-        lock.unlink(missing_ok=True)
+        self._stale_pid = pid
+        return True
 
     def release(self) -> None:
         """Drop the lock (only ours: a lock taken over by another run stays)."""

@@ -367,3 +367,26 @@ def test_a_survey_too_long_for_memory_is_refused_before_mapping(world, tmp_path,
     assert rc == 2 and err.startswith("gapmap: 2049 frames need about 4 GiB for the filter")
     assert not (tmp_path / "o").exists()
     check_survey_memory(2048, load_config(), memory=4 << 30)  # 2048 fit: 1 GiB
+
+
+def test_two_runs_into_one_folder_at_once_one_is_refused(world, tmp_path, capsys):
+    """Issue 12, defect 5: two ``--force`` runs into the same ``--out`` both exited 0 (last writer won)."""
+    import time
+
+    from conftest import REPO
+
+    out = tmp_path / "shared"
+    cmd = [sys.executable, "-m", "gapmap", "run", str(world.images), "--out", str(out), "--quiet", "--force",
+           "--no-pictures", "--set", f"run.jit_cache_dir={world.jit}"]
+    first = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        t0 = time.time()
+        while not (out / LOCK).is_file() and first.poll() is None and time.time() - t0 < 120:
+            time.sleep(0.01)
+        assert (out / LOCK).is_file(), "the first run never took the lock"
+        rc, _, err = gapmap_here(capsys, "run", world.images, "--out", out, "--quiet", "--force")
+        assert rc == 2 and f"in use by gapmap run pid {first.pid}" in err
+    finally:
+        err_first = first.communicate(timeout=240)[1]
+    assert first.returncode == 0, err_first
+    assert json.loads((out / "report.json").read_text())["complete"] is True and not (out / LOCK).exists()

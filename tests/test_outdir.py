@@ -109,3 +109,38 @@ def test_a_refused_lock_never_removes_the_folder_of_the_run_that_holds_it(tmp_pa
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_a_lock_being_written_means_in_use_an_old_empty_one_is_stale(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / LOCK).write_text("")  # another run between creating its lock and writing it
+    with pytest.raises(InputError, match="in use by another gapmap run"):
+        _open(out)
+    old = 1_000_000_000
+    os.utime(out / LOCK, (old, old))  # ...or a run killed right there, long ago
+    _open(out).release()
+    assert "took over the stale lock" in capsys.readouterr().err
+
+
+def test_a_folder_holding_only_a_stale_lock_is_empty(tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / LOCK).write_text(json.dumps({"pid": 0, "host": socket.gethostname(), "token": "t"}))
+    f = _open(out)  # not "not empty": a run killed as it started left only its lock
+    assert f.fresh
+    f.release()
+
+
+def test_a_live_lock_is_named_before_anything_else(tmp_path):
+    proc = subprocess.Popen([sys.executable, "-c", "import time; time.sleep(60)"])
+    try:
+        out = tmp_path / "o"
+        out.mkdir()  # a run that has just taken its lock: no manifest yet
+        (out / LOCK).write_text(json.dumps({"pid": proc.pid, "host": socket.gethostname(), "token": "t"}))
+        for kw in ({}, {"force": True}, {"resume": True}):
+            with pytest.raises(InputError, match=f"in use by gapmap run pid {proc.pid}"):
+                _open(out, **kw)
+    finally:
+        proc.kill()
+        proc.wait()
