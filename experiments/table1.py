@@ -25,7 +25,8 @@ from _common import (PAPER_TABLE1_STE, RESULTS, SPARUS, WORK, cache, evaluate, l
 
 METHODS = ("aga", "proposed", "iti", "offline")  # AGA first: the others are scored on its correspondences
 DATASETS = {"dense": "Dataset 1 analogue: 245 frames, 6 jumps", "large": "Dataset 2 analogue: 1011 frames, 4 jumps",
-            "sparse": "Dataset 3 analogue: 493 frames, 15 non-overlapping pairs", "sparus": "real AUV video (Sparus)"}
+            "sparse": "Dataset 3 analogue: 493 frames, 15 non-overlapping pairs", "sparus": "real AUV video (Sparus)",
+            "sidelap": "200 frames, ~30 % side overlap, 6 jumps only side pairs bridge (issue 11)"}
 
 
 def plot_trajectories(runs: dict[str, Path], truth_csv: Path | None, path: Path, title: str) -> None:

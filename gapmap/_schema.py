@@ -106,6 +106,9 @@ SCHEMA: dict[str, Spec] = {
     "matching.max_scale_change": F(1, 1000),
     "matching.pixel_noise_std_proc_px": F(0, 1000, lo_open=True),
     "matching.mutual": B(),
+    "matching.max_corner_std_proc_px": F(0, 1000),
+    "matching.guided_radius_proc_px": F(0, 100),
+    "matching.guided_min_seed_inliers": I(3, 100_000),
     # [loop]: the second-chance path (features/_loop.py)
     "loop.second_chance": B(),
     "loop.max_second_chances": I(0, 100),
@@ -118,6 +121,9 @@ SCHEMA: dict[str, Spec] = {
     "loop.min_inliers": I(2, 100_000),
     "loop.min_inlier_ratio": F(0, 1),
     "loop.cache_frames": I(1, 1_000_000),
+    "loop.guided_radius_proc_px": F(0, 100),
+    "loop.guided_min_seed_inliers": I(3, 100_000),
+    "loop.max_corner_std_proc_px": F(0, 1000),
     # [search]
     "search.overlap_threshold": F(0, 1),
     "search.subset_size": I(0, 100),

@@ -266,3 +266,45 @@ def test_second_chances_only_go_to_pairs_between_pieces(tiny_survey):
     assert on["second_chance_attempts"] <= 3 * on["frames"]
     assert on["second_chance_matched"] <= on["second_chance_attempts"]
     assert on["components"] <= off["components"]
+
+
+# ------------------------------------------------------------------------------------------ guided matching
+def _random_features(rng, pts, binary=True):
+    d = rng.integers(0, 256, (len(pts), 32), dtype=np.uint8) if binary else rng.normal(size=(len(pts), 64)).astype(np.float32)
+    return Features(np.asarray(pts, np.float64), d, binary, (256, 192), 1.0)
+
+
+@settings(max_examples=20, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.floats(-0.5, 0.5), st.floats(0.8, 1.25))
+def test_guided_matches_find_the_correspondences_a_hypothesis_predicts(seed, theta, s):
+    from gapmap.features._guided import guided_matches, project
+
+    rng = np.random.default_rng(seed)
+    params = np.array([s, theta, rng.uniform(-40, 40), rng.uniform(-30, 30)])
+    pj = rng.uniform([0, 0], [256, 192], (120, 2))
+    fj = _random_features(rng, pj)
+    # frame i: the 60 first keypoints of j where the hypothesis puts them (+ 0.3 px noise), same descriptors with
+    # 2 flipped bits, plus 100 clutter keypoints with random descriptors
+    true_i = project(params, pj[:60]) + rng.normal(0, 0.3, (60, 2))
+    desc = fj.descriptors[:60].copy()
+    desc[:, 0] ^= 0b00010001
+    clutter = rng.uniform([0, 0], [256, 192], (100, 2))
+    fi = Features(np.vstack([true_i, clutter]),
+                  np.vstack([desc, rng.integers(0, 256, (100, 32), dtype=np.uint8)]), True, (256, 192), 1.0)
+    ii, jj = guided_matches(fi, fj, params, radius=2.0, max_distance=10)
+    found = set(zip(ii.tolist(), jj.tolist()))
+    assert len(found) >= 55 and all(a == b for a, b in found)  # the planted ones, nothing else
+    assert len(set(ii.tolist())) == len(ii)  # one-to-one
+    # a wrong hypothesis finds (next to) nothing
+    wrong = params + np.array([0.0, 0.0, 37.0, -23.0])
+    assert len(guided_matches(fi, fj, wrong, radius=2.0, max_distance=10)[0]) <= 2
+
+
+def test_guided_matching_raises_the_inliers_of_a_low_overlap_pair():
+    a, b, true = _views(0.25)
+    base = _cfg(loop__guided_radius_proc_px=0.0)
+    fe0, fe1 = CachedFrontEnd(base), CachedFrontEnd(_cfg())
+    r0 = fe0.match_strong(fe0.features("a", a), fe0.features("b", b))
+    r1 = fe1.match_strong(fe1.features("a", a), fe1.features("b", b))
+    assert r1.success and np.allclose(r1.params[2:], true[2:], atol=1.0)
+    assert r1.inliers >= (r0.inliers if r0.success else 0)

@@ -53,6 +53,8 @@ def guided_matches(fi: Features, fj: Features, params: np.ndarray, radius: float
     d2 = np.where(has_second, d[np.minimum(first + 1, jj.size - 1)], np.inf)
     keep = first[(d[first] <= max_distance) & (d[first] < ratio * d2)]
     ii, jj, d = ii[keep], jj[keep], d[keep]
+    if ii.size == 0:
+        return empty
     # one-to-one: a keypoint of i claimed twice goes to its nearest descriptor
     o = np.lexsort((d, ii))
     uniq = o[np.r_[True, ii[o][1:] != ii[o][:-1]]]
