@@ -71,7 +71,11 @@ def merge(base: Config, updates: dict[str, Any], where: str = "config") -> Confi
     out = copy.deepcopy(base)
     touched = []
     for section, values in updates.items():
-        if section not in out or not isinstance(values, dict):
+        if section in out and not isinstance(values, dict):
+            raise ConfigError(f"{section} in {where} must be a [{section}] table of keys, got {type(values).__name__}")
+        if section not in out:
+            if not isinstance(values, dict):  # a top-level key: TOML puts it before any [section]
+                raise ConfigError(f"{section} = ... in {where} is outside any [section] (known: {', '.join(out)})")
             raise ConfigError(f"unknown config section {section!r} in {where} (known: {', '.join(out)})")
         for key, value in values.items():
             if key not in out[section]:

@@ -104,6 +104,10 @@ def world(tmp_path_factory, jit_cache_dir, live_pid):
     (cfgs / "section.toml").write_text("[nosuch]\nx = 1\n")
     (cfgs / "type.toml").write_text("[search]\nsubset_size = \"five\"\n")
     (cfgs / "binary.toml").write_bytes(b"\xff\xfe\x00\x01garbage")
+    (cfgs / "array_of_tables.toml").write_text("[[search]]\nsubset_size = 2\n")
+    (cfgs / "top_level.toml").write_text("subset_size = 2\n")
+    (cfgs / "date.toml").write_text("[search]\nsubset_size = 1979-05-27\n")
+    (cfgs / "mixed_list.toml").write_text('[search]\nomi_R_std = [1, "a", 2, 3]\n')
     # a gapmap run of the default settings, stopped after 3 frames (what --resume continues)
     w.run = root / "gm"
     run_mapping(w.images, w.run, load_config(), stop_after=3)
@@ -201,6 +205,10 @@ CASES = {
     "config wrong type": lambda w: _run(w, "--config", w.root / "cfg" / "type.toml"),
     "config binary": lambda w: _run(w, "--config", w.root / "cfg" / "binary.toml"),
     "config is a folder": lambda w: _run(w, "--config", w.root / "cfg"),
+    "config array of tables": lambda w: _run(w, "--config", w.root / "cfg" / "array_of_tables.toml"),
+    "config key outside a section": lambda w: _run(w, "--config", w.root / "cfg" / "top_level.toml"),
+    "config date for a count": lambda w: _run(w, "--config", w.root / "cfg" / "date.toml"),
+    "config text in a vector": lambda w: _run(w, "--config", w.root / "cfg" / "mixed_list.toml"),
     # ---- other commands
     "sweep unknown preset": lambda w: ["sweep", "sim:nosuch", "--out", w.root / "out", "--quiet"],
     "sweep one-frame survey": lambda w: ["sweep", "sim:tiny:1", "--out", w.root / "out", "--quiet"],
