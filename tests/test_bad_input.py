@@ -96,6 +96,7 @@ def world(tmp_path_factory, jit_cache_dir, live_pid):
     mine.mkdir()
     (mine / "trajectory.csv").write_text("frame,filename,s,theta,tx,ty\n0,a.png,1,0,0,0\n")
     (mine / "report.json").write_text('{"frames": 1, "note": "my own"}')
+    (mine / "metrics.json").write_text('{"rmse": 1.5}')  # the user's own evaluation
     cfgs = root / "cfg"
     cfgs.mkdir()
     (cfgs / "bad.toml").write_text("[search\nsubset_size = 2\n")
@@ -217,6 +218,8 @@ CASES = {
     "baseline unknown method": lambda w: ["baseline", "nope", w.images, "--out", w.root / "out"],
     "eval without a run": lambda w: ["eval", w.root / "empty", "--truth", w.truth],
     "eval missing truth": lambda w: ["eval", w.run, "--truth", w.root / "missing.csv"],
+    "eval over the user's metrics.json": lambda w: ["eval", w.root / "mine", "--truth", w.truth],
+    "eval --aga over the user's metrics.json": lambda w: ["eval", w.root / "mine", "--aga", w.run],
     "simulate unknown preset": lambda w: ["simulate", w.root / "out", "--preset", "nosuch"],
     "simulate nan setting": lambda w: ["simulate", w.root / "out", "--set", "simulate.haze=nan"],
     "tune nan learning rate": lambda w: ["tune", w.images, "--out", w.root / "out", "--learning-rate", "nan"],

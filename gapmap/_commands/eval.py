@@ -74,12 +74,32 @@ def _truth_correspondences(truth: np.ndarray, pairs: np.ndarray, w: int, h: int,
     return pi, pj
 
 
+def guard_metrics(run_dir) -> None:
+    """Refuse to replace a ``metrics.json`` gapmap did not write (gapmap never overwrites a user's file)."""
+    import json
+
+    from .._errors import InputError
+
+    path = Path(run_dir) / "metrics.json"
+    if not path.exists():
+        return
+    try:
+        m = json.loads(path.read_text(encoding="utf-8"))
+        ours = isinstance(m, dict) and bool({"centre_error", "aga_centre_error"} & set(m))
+    except (OSError, ValueError):
+        ours = False
+    if not ours:
+        raise InputError(f"{path} was not written by gapmap eval: not overwritten (move it away first)")
+
+
 def evaluate_run(run_dir, truth_path, write: bool = True) -> dict:
     """The three errors of the run in ``run_dir`` against ``truth_path``; writes ``metrics.json``."""
     from .._errors import InputError
     from ..io import read_json, read_trajectory, write_json
 
     run_dir = Path(run_dir)
+    if write:
+        guard_metrics(run_dir)
     traj = run_dir / "trajectory.csv"
     if not traj.is_file():
         raise InputError(f"no trajectory.csv in {run_dir} (is it the output folder of gapmap run?)")
@@ -154,6 +174,7 @@ def main(args: argparse.Namespace) -> int:
         return _main_aga(args)
     if not Path(args.truth).is_file():
         raise InputError(f"truth file not found: {args.truth}")
+    guard_metrics(args.out_dir)
     m = evaluate_run(args.out_dir, args.truth, write=args.aga is None)
     if args.aga is not None:
         from .._offline import evaluate_against_aga
@@ -184,6 +205,7 @@ def _main_aga(args: argparse.Namespace) -> int:
     from .._offline import evaluate_against_aga
     from ..io import read_json, write_json
 
+    guard_metrics(args.out_dir)
     m = evaluate_against_aga(args.out_dir, args.aga)
     rep = Path(args.out_dir) / "report.json"
     if rep.is_file():
