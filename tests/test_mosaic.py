@@ -227,3 +227,24 @@ def test_a_downscaled_seamless_mosaic_matches_the_full_one(tmp_path):
     inner = cv2.erode((b.max(axis=2) > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
     diff = np.abs(cv2.GaussianBlur(a, (0, 0), 1.0) - cv2.GaussianBlur(b, (0, 0), 1.0))[inner]
     assert inner.mean() > 0.5 and diff.mean() < 1.5  # the same picture, blended over the same mosaic width
+
+
+def test_run_outputs_carry_the_world_file_in_the_report(tmp_path):
+    """`gapmap._run.render_outputs` (what `gapmap run` and the baselines call) with the default config."""
+    from types import SimpleNamespace
+
+    from gapmap._mapper import MapResult
+    from gapmap._run import render_outputs
+
+    frames, params, _ = _survey(n=12, seed=8)
+    names = [f"f{k}.png" for k in range(len(params))]
+    result = MapResult(names=names, params=params, std=None, marginals=None, components=np.zeros(len(names), int),
+                       pairs=[], image_size=(W, H), report={})
+    source = [SimpleNamespace(name=names[k], image=img) for k, img in frames]
+    info = render_outputs(tmp_path, source, result, load_config(), quiet=True)
+    rep = info["report"]
+    for name in ("mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png", "trajectory.png"):
+        assert (tmp_path / name).is_file()
+    assert [float(v) for v in (tmp_path / "mosaic.pgw").read_text().split()] == rep["world_file"]
+    assert rep["world_file"][4:] == [params[:, 2].min(), -params[:, 3].min()] and rep["method"] == "multiband"
+    assert {"size", "scale", "warning"} <= set(rep)  # what report.json's "mosaic" held before
