@@ -64,6 +64,8 @@ def _legacy_manifest(out: Path, files: list[str]) -> dict | None:
     """A folder a gapmap from before manifests wrote: a run's checkpoint, or a report.json with gapmap's keys."""
     if (out / "checkpoint" / "mapper.pkl").is_file():
         return {"gapmap": _MANIFEST_VERSION, "kind": None, "settings": None, "files": files, "legacy": True}
+    if (out / "results.csv").is_file() and (out / "runs").is_dir():  # a sweep folder
+        return {"gapmap": _MANIFEST_VERSION, "kind": "sweep", "settings": {}, "files": files, "legacy": True}
     try:
         rep = json.loads((out / "report.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -129,7 +131,7 @@ class OutputFolder:
                 if manifest is None:
                     raise InputError(f"--resume: {out} holds no gapmap run (no {MANIFEST}); nothing in it was "
                                      "changed")
-                if manifest.get("legacy"):  # written before manifests: its checkpoint's settings decide
+                if manifest.get("legacy") and manifest.get("kind") != "sweep":  # its checkpoint decides
                     if not (out / "checkpoint" / "mapper.pkl").is_file():
                         raise InputError(f"--resume: {out} holds no checkpoint of a gapmap run; nothing in it "
                                          "was changed")

@@ -213,6 +213,8 @@ CASES = {
     # ---- other commands
     "sweep unknown preset": lambda w: ["sweep", "sim:nosuch", "--out", w.root / "out", "--quiet"],
     "sweep one-frame survey": lambda w: ["sweep", "sim:tiny:1", "--out", w.root / "out", "--quiet"],
+    "sweep into the user's folder": lambda w: ["sweep", "sim:tiny", "--out", w.root / "mine", "--quiet"],
+    "sweep into a run folder": lambda w: ["sweep", "sim:tiny", "--out", w.run, "--quiet"],
     "sweep bad grid": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--grid",
                                  "search.overlap_threshold=nan"],
     "baseline unknown method": lambda w: ["baseline", "nope", w.images, "--out", w.root / "out"],
