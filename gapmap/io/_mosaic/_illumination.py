@@ -202,7 +202,7 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
     if samples is None:
         samples = int(np.clip(3e5 / max(present.sum() * _NEIGHBOURS / 2, 1), 48, 400))
     gx, gy = _grid(tw, th)
-    rows = []  # per pair: (i, j, D = basis(u) - basis(v) without the constant (m, P) float32, d (m, 3))
+    cols = {"pi": [], "pj": [], "u": [], "v": [], "d": []}  # per sample: its pair's frames, u, v, log ratio
     for i, j, valid, wj, M in overlap_pairs(thumbs, present, params, thumb_to_frame, image_size):
         ys, xs = np.nonzero(valid)
         a = thumbs[i][ys, xs].astype(np.float32)
@@ -216,12 +216,19 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
             continue
         vx = M[0, 0] * xs + M[0, 1] * ys + M[0, 2]  # the same points in thumb j px
         vy = M[1, 0] * xs + M[1, 1] * ys + M[1, 2]
-        D = _basis(gx[ys, xs], gy[ys, xs]) - _basis((vx + 0.5) / tw * 2.0 - 1.0, (vy + 0.5) / th * 2.0 - 1.0)
-        rows.append((i, j, D[:, 1:].astype(np.float32), (np.log(a) - np.log(b)).astype(np.float64)))
-    if not rows:
+        cols["pi"].append(np.full(len(ys), i))
+        cols["pj"].append(np.full(len(ys), j))
+        cols["u"].append(np.stack([gx[ys, xs], gy[ys, xs]], 1))
+        cols["v"].append(np.stack([(vx + 0.5) / tw * 2.0 - 1.0, (vy + 0.5) / th * 2.0 - 1.0], 1))
+        cols["d"].append(np.log(a) - np.log(b))
+    if not cols["d"]:
         return None
-    P = rows[0][2].shape[1]
-    m_total = sum(len(r[3]) for r in rows)
+    pi, pj = np.concatenate(cols["pi"]), np.concatenate(cols["pj"])
+    u, v = np.concatenate(cols["u"]), np.concatenate(cols["v"])
+    d = np.concatenate(cols["d"]).astype(np.float64)
+    D = (_basis(u[:, 0], u[:, 1]) - _basis(v[:, 0], v[:, 1]))[:, 1:]  # (m, P): l(u) - l(v) per coefficient
+    del u, v
+    m_total, P = D.shape
     # Priors. What overlaps cannot tell apart (along a straight transect a linear fall-off equals a gain ramp
     # along the track) goes to the per-pixel statistics of the frames (log of their median, `fit_light`),
     # not to zero: their linear term is unbiased for a moving camera. The gains: weakly to 0.
@@ -230,35 +237,36 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
     if med is not None:
         prior = _fit(np.log(np.maximum(med, 1.0)))[1:]
     ridge = np.r_[np.full(P, 1e-4 * m_total), np.full(n, 1e-2 * m_total / max(n, 1))]
-    keep = [np.ones(len(r[3]), bool) for r in rows]
+    w = np.ones(m_total)
+    starts = np.r_[0, np.nonzero((np.diff(pi) != 0) | (np.diff(pj) != 0))[0] + 1]  # rows come pair by pair
+    qi, qj = pi[starts], pj[starts]
     for it in range(2):
-        # normal equations pair by pair: unknowns [l coefficients (P), gamma (n)], 3 right-hand sides
+        # normal equations of the unknowns [l coefficients (P), gamma (n)], 3 right-hand sides; row r has
+        # D[r] in the l columns, +1 at gamma_pi[r], -1 at gamma_pj[r]; w: 0 for trimmed rows
+        Dw = D * w[:, None]
         N = np.diag(ridge)
-        rhs = np.zeros((P + n, 3))
-        rhs[:P] = ridge[:P, None] * prior
-        for (i, j, D, d), k in zip(rows, keep):
-            D, d = D[k].astype(np.float64), d[k]
-            m, sd, s1 = len(d), d.sum(0), D.sum(0)
-            N[:P, :P] += D.T @ D
-            N[:P, P + i] += s1
-            N[:P, P + j] -= s1
-            N[P + i, P + i] += m
-            N[P + j, P + j] += m
-            N[P + i, P + j] -= m
-            rhs[:P] += D.T @ d
-            rhs[P + i] += sd
-            rhs[P + j] -= sd
+        N[:P, :P] += Dw.T @ D
+        s_D, s_w, s_d = (np.add.reduceat(z, starts, axis=0) for z in (Dw, w, d * w[:, None]))  # per pair
+        cross = np.zeros((n, P))
+        np.add.at(cross, qi, s_D)
+        np.add.at(cross, qj, -s_D)
+        N[:P, P:] += cross.T
         N[P:, :P] = N[:P, P:].T
-        lower = np.tril_indices(n, -1)
-        G = N[P:, P:]
-        G[lower] = G.T[lower]  # the (i, j) entries were added above the diagonal only (i < j)
+        G = np.zeros((n, n))
+        np.add.at(G, (qi, qi), s_w)
+        np.add.at(G, (qj, qj), s_w)
+        np.add.at(G, (qi, qj), -s_w)
+        np.add.at(G, (qj, qi), -s_w)
+        N[P:, P:] += G
+        rhs = np.zeros((P + n, 3))
+        rhs[:P] = ridge[:P, None] * prior + Dw.T @ d
+        np.add.at(rhs, P + qi, s_d)
+        np.add.at(rhs, P + qj, -s_d)
         x = np.linalg.solve(N, rhs)
         if it == 1:
             break
-        res = [np.abs(D @ x[:P] + x[P + i] - x[P + j] - d).max(axis=1) for i, j, D, d in rows]
-        allres = np.concatenate(res)
-        cut = 3.0 * 1.4826 * np.median(allres) + 1e-3
-        keep = [r < cut for r in res]
+        res = np.abs(D @ x[:P] + x[P + pi] - x[P + pj] - d).max(axis=1)
+        w = (res < 3.0 * 1.4826 * np.median(res) + 1e-3).astype(np.float64)
     coef = np.vstack([np.zeros((1, 3)), x[:P]])
     gamma = x[P:]
     return coef, gamma - gamma[present].mean(0) if present.any() else gamma
