@@ -551,7 +551,7 @@ def run_batch(method: str, input, out_dir, cfg: Config, *, cache_dir=None, seed:
 
 def _run_batch(method, source, out: Path, cfg: Config, *, cache_dir, seed, quiet, input, render, workers,
                t_wall) -> dict:
-    from ._run import enable_jit_cache, render_outputs, write_outputs
+    from ._run import enable_jit_cache
 
     enable_jit_cache(cfg)
     cache = MatchCache(cache_dir if cache_dir is not None else out / "cache") if cfg["run"]["cache"] else None

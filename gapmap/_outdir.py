@@ -13,7 +13,8 @@ gapmap's:
 Every refusal happens before anything in the folder changes. A live run holds ``.gapmap.lock`` (pid, host, a
 token); a second run into the folder is refused; a lock whose process is dead (``kill -9``, a power cut) is
 taken over with a note on stderr. A run that fails before its first checkpoint (no frame could be mapped, a
-write error) puts the folder back as it found it (`OutputFolder.restore`).
+write error) puts the folder back as it found it (`OutputFolder.restore`). Commands that add to their folder on
+every run (``sweep``, ``tune``) open it with `command_folder`: absent, empty or their own kind, locked.
 """
 
 from __future__ import annotations
@@ -64,8 +65,6 @@ def _legacy_manifest(out: Path, files: list[str]) -> dict | None:
     """A folder a gapmap from before manifests wrote: a run's checkpoint, or a report.json with gapmap's keys."""
     if (out / "checkpoint" / "mapper.pkl").is_file():
         return {"gapmap": _MANIFEST_VERSION, "kind": None, "settings": None, "files": files, "legacy": True}
-    if (out / "results.csv").is_file() and (out / "runs").is_dir():  # a sweep folder
-        return {"gapmap": _MANIFEST_VERSION, "kind": "sweep", "settings": {}, "files": files, "legacy": True}
     try:
         rep = json.loads((out / "report.json").read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -104,12 +103,13 @@ def writing(what: str = "") -> Iterator[None]:
 class OutputFolder:
     """An output folder opened for one run: checked, locked, its manifest written (see the module docstring).
 
-    ``files``: the names (relative paths) this kind of run writes, what ``force`` may remove.
+    ``files``: the names (relative paths) this kind of run writes, what ``force`` may remove. ``checked``: the
+    caller has vetted the folder's contents (`command_folder`); only the lock and the manifest remain.
     ``fresh``: the folder was absent or empty, so `restore` may empty it again.
     """
 
     def __init__(self, path: str | os.PathLike, kind: str, settings: dict, files: Iterable[str], *,
-                 resume: bool = False, force: bool = False) -> None:
+                 resume: bool = False, force: bool = False, checked: bool = False) -> None:
         self.path = out = Path(path)
         self.kind, self.settings, self.files = kind, settings, list(files)
         self._token: str | None = None
@@ -126,12 +126,12 @@ class OutputFolder:
         self.fresh = not entries
         self.created = not existed
         manifest = (read_manifest(out) or _legacy_manifest(out, self.files)) if entries else None
-        if entries:
+        if entries and not checked:  # checked: the caller vouched for the contents (`command_folder`)
             if resume:
                 if manifest is None:
                     raise InputError(f"--resume: {out} holds no gapmap run (no {MANIFEST}); nothing in it was "
                                      "changed")
-                if manifest.get("legacy") and manifest.get("kind") != "sweep":  # its checkpoint decides
+                if manifest.get("legacy"):  # written before manifests: its checkpoint's settings decide
                     if not (out / "checkpoint" / "mapper.pkl").is_file():
                         raise InputError(f"--resume: {out} holds no checkpoint of a gapmap run; nothing in it "
                                          "was changed")
@@ -270,3 +270,17 @@ class OutputFolder:
 
     def __exit__(self, *exc) -> None:
         self.release()
+
+
+def command_folder(path, kind: str, legacy: tuple[str, ...] = ()) -> OutputFolder:
+    """The locked folder of a command that adds to it on every run (``sweep``, ``tune``): absent, empty, or
+    holding a manifest of ``kind`` (or every file of ``legacy``, what that command wrote before manifests);
+    a folder of the user's is refused, so gapmap never writes over files it did not write."""
+    out = Path(path)
+    if out.is_dir() and any(p.name != LOCK for p in out.iterdir()):
+        m = read_manifest(out)
+        old = bool(legacy) and all((out / name).exists() for name in legacy)
+        if not old and (m is None or m.get("kind") != kind):
+            raise InputError(f"{out} is not empty and holds no gapmap {kind}: choose another --out (gapmap never "
+                             "writes over files it did not write)")
+    return OutputFolder(out, kind, {}, [], checked=True)

@@ -215,6 +215,7 @@ CASES = {
     "sweep one-frame survey": lambda w: ["sweep", "sim:tiny:1", "--out", w.root / "out", "--quiet"],
     "sweep into the user's folder": lambda w: ["sweep", "sim:tiny", "--out", w.root / "mine", "--quiet"],
     "sweep into a run folder": lambda w: ["sweep", "sim:tiny", "--out", w.run, "--quiet"],
+    "tune into the user's folder": lambda w: ["tune", w.images, "--out", w.root / "mine"],
     "sweep bad grid": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--grid",
                                  "search.overlap_threshold=nan"],
     "baseline unknown method": lambda w: ["baseline", "nope", w.images, "--out", w.root / "out"],

@@ -144,3 +144,22 @@ def test_a_live_lock_is_named_before_anything_else(tmp_path):
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_command_folders_take_only_their_own_kind(tmp_path):
+    from gapmap._outdir import command_folder
+
+    command_folder(tmp_path / "sw", "sweep").release()  # absent: made, with a manifest
+    command_folder(tmp_path / "sw", "sweep").release()  # re-running the same command: its own folder
+    with pytest.raises(InputError, match="holds no gapmap tune"):
+        command_folder(tmp_path / "sw", "tune")
+    old = tmp_path / "old_sweep"
+    (old / "runs").mkdir(parents=True)
+    (old / "results.csv").write_text("status\n")
+    command_folder(old, "sweep", legacy=("results.csv", "runs")).release()  # from before manifests
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "results.csv").write_text("my table")
+    with pytest.raises(InputError, match="holds no gapmap sweep"):
+        command_folder(mine, "sweep", legacy=("results.csv", "runs"))
+    assert sorted(os.listdir(mine)) == ["results.csv"]

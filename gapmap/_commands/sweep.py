@@ -58,23 +58,6 @@ def summarise(table, param_keys: list[str]) -> str:
     return ok.groupby(by, dropna=False)[cols].mean(numeric_only=True).round(3).to_string()
 
 
-def _sweep_folder(out):
-    """The sweep folder, locked: absent, empty or a gapmap sweep (re-running resumes), never a user's folder."""
-    from pathlib import Path
-
-    from .._errors import InputError
-    from .._outdir import OutputFolder, read_manifest
-
-    out = Path(out)
-    if out.is_dir() and any(out.iterdir()):
-        m = read_manifest(out)
-        legacy = (out / "results.csv").is_file() and (out / "runs").is_dir()
-        if not legacy and (m is None or m.get("kind") != "sweep"):
-            raise InputError(f"{out} is not empty and holds no gapmap sweep: choose another --out (gapmap never "
-                             "writes over files it did not write)")
-    return OutputFolder(out, "sweep", {}, [], resume=True)
-
-
 def main(args: argparse.Namespace) -> int:
     from .._config import load_config
     from .._errors import InputError
@@ -107,7 +90,9 @@ def main(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(f"gapmap sweep: {len(tasks)} runs ({len(spec.points)} points x {len(spec.surveys)} surveys x "
               f"{len(spec.seeds)} seeds) into {args.out}", file=sys.stderr)
-    folder = _sweep_folder(args.out)
+    from .._outdir import command_folder
+
+    folder = command_folder(args.out, "sweep", legacy=("results.csv", "runs"))
     try:
         res = run_sweep(tasks, args.out, workers=workers, scheduler=args.scheduler, progress=progress,
                         plots=bool(cfg["sweep"]["plots"]) and not args.no_plots)

@@ -76,29 +76,37 @@ def _plot(history: list[float], path: Path, label: str) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
-    from .._config import load_config, merge
-    from .._errors import ConfigError, InputError
-    from ..io import write_json
+    from .._config import load_config
+    from .._errors import ConfigError
+    from .._outdir import command_folder
+    from .._schema import SCHEMA, check_value
+    from ..io import open_frames
     from ..tuning import parse_tunable
-    from ..tuning._session import (find_truth, load_truth, overrides_toml, record_run, tune_recorded,
-                                   tuned_overrides)
 
     cfg = load_config(args.config, args.set)
     parse_tunable(args.params or cfg["tune"]["params"])  # nonsense options fail before any mapping
     if cfg["tune"]["target"] not in ("online", "final") or cfg["tune"]["objective"] not in ("auto", "truth", "nll"):
         raise ConfigError("tune.target must be online or final, tune.objective auto, truth or nll")
-    from .._schema import SCHEMA, check_value
-    from ..io import open_frames
-
     # the flags that stand for [tune] keys get the keys' declared ranges (NaN / negative steps refused)
     for flag, key in (("steps", "tune.steps"), ("learning_rate", "tune.learning_rate")):
         if getattr(args, flag) is not None:
             check_value(f"--{flag.replace('_', '-')} ({key})", getattr(args, flag), SCHEMA[key])
     open_frames(args.input, every=args.every, start=_position(args.start), end=_position(args.end))  # before OUT
-    out = Path(args.out)
-    if out.exists() and not out.is_dir():
-        raise InputError(f"output path exists and is not a folder: {out}")
-    out.mkdir(parents=True, exist_ok=True)
+    folder = command_folder(args.out, "tune", legacy=("tune.json",))  # locked; re-running reuses its runs
+    try:
+        return _tune(args, cfg, folder.path)
+    finally:
+        folder.release()
+
+
+def _tune(args, cfg, out: Path) -> int:
+    """The tuning itself, in the locked folder ``out``."""
+    from .._config import merge
+    from .._errors import InputError
+    from ..io import write_json
+    from ..tuning._session import (find_truth, load_truth, overrides_toml, record_run, tune_recorded,
+                                   tuned_overrides)
+
     cache_dir = args.cache_dir if args.cache_dir is not None else out / "cache"
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     say(f"gapmap tune: mapping {args.input} (recording the event log)")
