@@ -404,3 +404,30 @@ def test_two_runs_into_one_folder_at_once_one_is_refused(world, tmp_path, capsys
         err_first = first.communicate(timeout=240)[1]
     assert first.returncode == 0, err_first
     assert json.loads((out / "report.json").read_text())["complete"] is True and not (out / LOCK).exists()
+
+
+def test_a_permission_error_in_a_background_checkpoint_is_one_line_and_keeps_the_last_one(world, tmp_path, capsys,
+                                                                                        monkeypatch):
+    import gapmap._run as run_module
+
+    out = tmp_path / "perm"
+    original = run_module._atomic_pickle
+    calls = {"n": 0}
+
+    def second_fails(path, obj):
+        calls["n"] += 1
+        if calls["n"] == 2:  # the second checkpoint, written by the background thread
+            raise PermissionError(errno.EACCES, "Permission denied", str(path))
+        return original(path, obj)
+
+    args = ("run", world.images, "--out", out, "--quiet", "--no-pictures", "--set", "run.checkpoint_every=2",
+            "--set", f"run.jit_cache_dir={world.jit}")
+    with monkeypatch.context() as m:
+        m.setattr(run_module, "_atomic_pickle", second_fails)
+        rc, _, err = gapmap_here(capsys, *args)
+    assert rc == 2 and err.strip().splitlines() == [
+        f"gapmap: cannot write {out / 'checkpoint' / 'mapper.pkl'}: Permission denied"]
+    assert (out / "checkpoint" / "mapper.pkl").is_file()  # the first checkpoint is kept
+    rc, _, err = gapmap_here(capsys, *args, "--resume")
+    assert rc == 0, err
+    assert json.loads((out / "report.json").read_text())["frames"] == 8
