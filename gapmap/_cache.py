@@ -30,7 +30,8 @@ import numpy as np
 
 from ._config import Config, frontend_key
 from ._errors import InputError
-from .features import Features, PairResult, loop_config, make_extractor, match_pair, preprocess
+from .features import (Features, PairResult, loop_config, make_extractor, match_pair, match_pair_prior,
+                       preprocess)
 from .features._types import failed_pair
 
 _SCHEMA = 1
@@ -212,6 +213,14 @@ class CachedFrontEnd:
         if fa is None or fb is None:
             return failed_pair("no processing image for the loop path")
         return self._match(fa, fb, a.digest, b.digest, self.loop_settings, self.loop_cfg)
+
+    def match_prior(self, a: FrameFeatures, b: FrameFeatures, z_pred: np.ndarray, P_pred: np.ndarray) -> PairResult:
+        """`features.match_pair_prior` of ``(a, b)`` (fast-path features) under the filter's prediction
+        ``aHb ~ N(z_pred, P_pred)``. Not cached: the result depends on the prediction (deterministic all the same:
+        same MSAC seed per pair, and the filter is deterministic)."""
+        seed = int.from_bytes(hashlib.blake2b(f"{self.seed}|{a.digest}|{b.digest}|prior".encode(),
+                                              digest_size=8).digest(), "little")
+        return match_pair_prior(a.features, b.features, self.cfg, z_pred, P_pred, rng=np.random.default_rng(seed))
 
     def strong_features(self, ff: FrameFeatures) -> Features | None:
         """The ``[loop]`` front-end's features of a frame, from its stored processing image (memory LRU, then the

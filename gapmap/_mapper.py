@@ -88,6 +88,7 @@ from ._config import Config
 from ._errors import ConfigError, InputError
 from . import estimator as est
 from .features import DescriptorBank
+from .features import predict_pair
 from .features._types import failed_pair
 from .geometry._host import canonical_np, compose_np
 
@@ -287,6 +288,8 @@ class OnlineMapper:
         self.frontend = CachedFrontEnd(cfg, cache, seed=seed)
         lp = cfg.get("loop", {})
         self._max_second = int(lp.get("max_second_chances", 0)) if lp.get("second_chance", False) else 0
+        self._prior_guided = bool(lp.get("prior_guided", False))
+        self._priors: dict = {}
         self.seed = int(seed)
         self.forbid_pairs: frozenset[tuple[int, int]] = frozenset(
             (min(int(a), int(b)), max(int(a), int(b))) for a, b in forbid_pairs)
@@ -307,7 +310,8 @@ class OnlineMapper:
         self.flag = 0
         self.counts = dict(successfully_matched_pairs=0, unsuccessful_attempts=0, virtual_links_added=0,
                            virtual_links_removed=0, corrections=0, consecutive_matched=0, consecutive_failed=0,
-                           loop_matched=0, loop_failed=0, second_chance_attempts=0, second_chance_matched=0)
+                           loop_matched=0, loop_failed=0, second_chance_attempts=0, second_chance_matched=0,
+                           prior_guided_attempts=0, prior_guided_matched=0)
         self.timings = {s: 0.0 for s in STAGES}
         self.latencies: list[float] = []
         self._compiles = 0
@@ -381,6 +385,7 @@ class OnlineMapper:
 
         # step 9: non-consecutive overlapping pairs
         n_cand = n_att = n_loop = 0
+        self._priors = {}
         if overlap < self._thr and self._n_subset > 0 and k >= 2:
             t = time.perf_counter()
             sims = self.bank.similarity(ff.features, self._sim_ratio)
@@ -392,6 +397,11 @@ class OnlineMapper:
             second = 0
             for c in chosen:
                 r = self._match(c, k, ff)
+                if not r.success and c in self._priors and self.graph.connected(c, k):
+                    # within a piece: the filter predicts the pair; match inside the prediction's gates
+                    r = self._match(c, k, ff, prior=predict_pair(*self._priors[c]))
+                    self.counts["prior_guided_attempts"] += 1
+                    self.counts["prior_guided_matched"] += int(r.success)
                 if (not r.success and second < self._max_second and self._degree[c] > 0
                         and not self.graph.connected(c, k)):
                     # the loop path: a second chance, with stronger features, for a pair that would join
@@ -429,11 +439,14 @@ class OnlineMapper:
         report = FrameReport(k, name, consecutive, overlap, n_cand, n_att, n_loop, self.flag, corrected, 0.0, tm)
         return self._finish_frame(report, t_start, c0)
 
-    def _match(self, i: int, k: int, ff: FrameFeatures, strong: bool = False):
+    def _match(self, i: int, k: int, ff: FrameFeatures, strong: bool = False, prior=None):
         """The front-end's match of frame ``i`` (mapped) with the new frame ``k`` (``ff``): ``params = iHk``;
-        ``strong``: through the loop path (`CachedFrontEnd.match_strong`)."""
+        ``strong``: through the loop path (`CachedFrontEnd.match_strong`); ``prior = (z, P)``: inside the gates of
+        that prediction (`CachedFrontEnd.match_prior`)."""
         if (min(i, k), max(i, k)) in self.forbid_pairs:
             return failed_pair("pair forbidden (forbid_pairs)")
+        if prior is not None:
+            return self.frontend.match_prior(self.frames[i], ff, *prior)
         if strong:
             return self.frontend.match_strong(self.frames[i], ff)
         return self.frontend.match(self.frames[i], ff)
@@ -490,8 +503,13 @@ class OnlineMapper:
         others = np.zeros(self._max_cand, np.int32)  # padded with frame 0 (static M: one program)
         others[: len(cand)] = cand
         w, h = self.image_size
-        _, mi, d2 = jax.device_get(_search_kernel(self.state, ref, others, self._R_omi, float(w), float(h)))
+        blocks, mi, d2 = jax.device_get(_search_kernel(self.state, ref, others, self._R_omi, float(w), float(h)))
         mi, d2 = mi[: len(cand)], d2[: len(cand)]
+        if gate and self._prior_guided:
+            # the filter's prediction of each pair (c, k) through frame k-1 and the consecutive link
+            z, R = np.asarray(consecutive.params, np.float64), 0.5 * (consecutive.cov + consecutive.cov.T)
+            self._priors = {c: (blocks.xi[m], blocks.xk, blocks.Pii[m], blocks.Pik[m], blocks.Pkk, z, R)
+                            for m, c in enumerate(cand)}
         if gate:
             ok = self._spatial_gate(k, cand, np.asarray(consecutive.params, np.float64), d2)
             cand, mi = [c for c, o in zip(cand, ok) if o], mi[ok]
@@ -799,7 +817,7 @@ class OnlineMapper:
         self.pairs = list(d["pairs"])
         self.events = list(d["events"])
         self.flag = int(d["flag"])
-        self.counts = dict(d["counts"])
+        self.counts = {**self.counts, **d["counts"]}  # a checkpoint from before a counter existed: it starts at 0
         self.timings = dict(d["timings"])
         self.latencies = list(d["latencies"])
         self._compiles = int(d["compiles"])

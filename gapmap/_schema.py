@@ -109,6 +109,9 @@ SCHEMA: dict[str, Spec] = {
     "matching.max_corner_std_proc_px": F(0, 1000),
     "matching.guided_radius_proc_px": F(0, 100),
     "matching.guided_min_seed_inliers": I(3, 100_000),
+    "matching.prior_max_radius_proc_px": F(0, 1000),
+    "matching.prior_min_inliers": I(3, 100_000),
+    "loop.prior_guided": B(),
     # [loop]: the second-chance path (features/_loop.py)
     "loop.second_chance": B(),
     "loop.max_second_chances": I(0, 100),

@@ -308,3 +308,57 @@ def test_guided_matching_raises_the_inliers_of_a_low_overlap_pair():
     r1 = fe1.match_strong(fe1.features("a", a), fe1.features("b", b))
     assert r1.success and np.allclose(r1.params[2:], true[2:], atol=1.0)
     assert r1.inliers >= (r0.inliers if r0.success else 0)
+
+
+# ------------------------------------------------------------------------------------ prior-guided matching
+def test_predicted_pair_covariance_matches_monte_carlo():
+    from gapmap.features import predict_pair
+    from gapmap.features._prior import _relative_np
+    from gapmap.geometry._host import compose_np, wrap_angle_np
+
+    rng = np.random.default_rng(3)
+    x_c, x_r = np.array([1.05, 0.3, 120.0, -40.0]), np.array([0.97, -0.2, 310.0, 85.0])
+    A = np.diag([0.01, 0.01, 2.0, 2.0] * 2) @ rng.normal(size=(8, 8)) / np.sqrt(8)
+    P = A @ A.T  # joint covariance of (c, r), correlated
+    z_rk, R = np.array([1.01, 0.05, 60.0, 5.0]), np.diag([1e-4, 1e-4, 0.5, 0.5])
+    z, Pz = predict_pair(x_c, x_r, P[:4, :4], P[:4, 4:], P[4:, 4:], z_rk, R)
+    n = 20000
+    xs = rng.multivariate_normal(np.r_[x_c, x_r], P, n)
+    zs = rng.multivariate_normal(z_rk, R, n)
+    samples = np.array([compose_np(_relative_np(a[:4], a[4:]), b) for a, b in zip(xs, zs)])
+    d = samples - z
+    d[:, 1] = wrap_angle_np(d[:, 1])
+    assert np.allclose(d.mean(0), 0, atol=3 * np.sqrt(np.diag(Pz) / n) + 1e-3)
+    emp = np.cov(d.T)
+    assert np.allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(Pz)), rtol=0.05)
+
+
+def _prior_case():
+    a, b, true = _views(0.25)
+    fe = CachedFrontEnd(_cfg())
+    return fe, fe.features("a", a), fe.features("b", b), true
+
+
+def test_prior_guided_match_agrees_with_a_right_prediction_and_refuses_a_wrong_one():
+    fe, fa, fb, true = _prior_case()
+    P = np.diag([1e-4, 1e-4, 4.0, 4.0])
+    r = fe.match_prior(fa, fb, true + np.array([0.0, 0.0, 1.5, -1.0]), P)
+    assert r.success, r.reason
+    assert np.allclose(r.params[2:], true[2:], atol=1.0)
+    # a confident prediction 25 px off: the gated matches are not the true ones, or the test refuses them
+    wrong = fe.match_prior(fa, fb, true + np.array([0.0, 0.0, 25.0, 0.0]), P)
+    assert not wrong.success
+    # a prediction too vague to gate anything is no prior
+    vague = fe.match_prior(fa, fb, true, np.diag([0.01, 0.01, 1e4, 1e4]))
+    assert not vague.success and vague.reason == "prior too vague"
+
+
+def test_mapper_uses_the_prior_only_within_a_piece(tiny_survey):
+    names, _, _ = read_trajectory(tiny_survey / "groundtruth.csv")
+    images = [cv2.imread(str(tiny_survey / "images" / n)) for n in names]
+    on = _map(_cfg(), names, images)
+    off = _map(_cfg(loop__prior_guided=False), names, images)
+    assert off.report()["prior_guided_attempts"] == 0
+    rep = on.report()
+    assert rep["prior_guided_matched"] <= rep["prior_guided_attempts"]
+    assert rep["successfully_matched_pairs"] >= off.report()["successfully_matched_pairs"]

@@ -9,6 +9,7 @@ from ._covariance import corner_std, similarity_covariance
 from ._matching import match_descriptors
 from ._guided import descriptor_distances, guided_matches, project
 from ._msac import fit_similarity_lstsq, fit_similarity_msac
+from ._prior import match_pair_with_prior
 from ._types import Features, PairResult, failed_pair
 
 
@@ -54,7 +55,6 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
     scale, or a motion under which the frames do not overlap at all.
     """
     mc = cfg["matching"] if "matching" in cfg else cfg
-    grid = int(cfg.get("search", {}).get("overlap_grid", 10)) if "matching" in cfg else 10
     min_inliers = max(int(mc["min_inliers"]), 3)
     if fi.binary != fj.binary:
         raise ValueError("cannot match binary descriptors against float descriptors")
@@ -79,10 +79,21 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
         return failed_pair(f"too few inliers ({n_in} < {min_inliers})", n_matches, n_in)
     if n_in < float(mc["min_inlier_ratio"]) * n_matches:
         return failed_pair(f"low inlier ratio ({n_in}/{n_matches})", n_matches, n_in)
+    return finish_pair(fi, fj, cfg, params, pts_i[mask], pts_j[mask], n_matches)
+
+
+def finish_pair(fi: Features, fj: Features, cfg: dict, params: np.ndarray, in_i: np.ndarray, in_j: np.ndarray,
+                n_matches: int) -> PairResult:
+    """The checks and the covariance every accepted consensus goes through (`match_pair`, and the prior-guided
+    path): a plausible scale, inliers spread over both frames, some overlap, a finite covariance that does not
+    put frame j's corners too far (``max_corner_std_proc_px``)."""
+    mc = cfg["matching"] if "matching" in cfg else cfg
+    grid = int(cfg.get("search", {}).get("overlap_grid", 10)) if "matching" in cfg else 10
+    scale = float(fi.scale)
+    n_in = len(in_i)
     smax = float(mc["max_scale_change"])
     if not (1.0 / smax <= params[0] <= smax):
         return failed_pair(f"implausible scale change {params[0]:.3g}", n_matches, n_in)
-    in_i, in_j = pts_i[mask], pts_j[mask]
     for pts, f, name in ((in_i, fi, "i"), (in_j, fj, "j")):
         diag = float(np.hypot(*f.image_size))
         extent = float(np.hypot(*(pts.max(0) - pts.min(0))))
@@ -101,3 +112,11 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
         if std > max_std:
             return failed_pair(f"poorly constrained: corner std {std:.1f} px", n_matches, n_in)
     return PairResult(True, params, cov, n_in, "ok", in_i, in_j, n_matches, overlap)
+
+
+def match_pair_prior(fi: Features, fj: Features, cfg: dict, z_pred: np.ndarray, P_pred: np.ndarray,
+                     rng: np.random.Generator | int | None = None) -> PairResult:
+    """`match_pair` guided by the filter's prediction ``iHj ~ N(z_pred, P_pred)`` (`_prior.py`)."""
+    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(0 if rng is None else rng)
+    return match_pair_with_prior(fi, fj, cfg, z_pred, P_pred, rng,
+                                 fit=lambda p, a, b, n: finish_pair(fi, fj, cfg, p, a, b, n))

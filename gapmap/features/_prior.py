@@ -1,0 +1,110 @@
+"""Prior-guided matching: a pair whose relative similarity the filter already predicts, matched where the
+prediction puts each keypoint, and accepted on a smaller consensus when it agrees with the prediction.
+
+Within one piece of the map (no open virtual link) the filter knows ``iHj`` of a loop candidate to within its
+covariance. The keypoints of frame j then only compete with frame i's keypoints inside the gate of their
+predicted position (`guided_matches`), and an MSAC consensus smaller than the fast path needs is kept when the
+estimate passes a chi-square test against the prediction: a wrong consensus that the prediction does not
+support is refused, which is what lets the consensus be smaller.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..geometry._host import compose_np, matrix_np, params_np, wrap_angle_np
+from ._guided import guided_matches
+from ._msac import fit_similarity_msac
+from ._types import Features, PairResult, failed_pair
+
+CHI2_4DOF_99 = 13.277  # 99 % quantile of the chi-square distribution with 4 degrees of freedom
+
+
+def _relative_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return params_np(np.linalg.inv(matrix_np(a)) @ matrix_np(b))
+
+
+def _difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
+    d[..., 1] = wrap_angle_np(d[..., 1])
+    return d
+
+
+def _jacobian(fn, x: np.ndarray, eps: np.ndarray) -> np.ndarray:
+    """``(4, 4)`` central-difference Jacobian of ``fn: (4,) -> (4,)`` (angles wrapped)."""
+    J = np.zeros((4, 4))
+    for c in range(4):
+        e = np.zeros(4)
+        e[c] = eps[c]
+        J[:, c] = _difference(fn(x + e), fn(x - e)) / (2 * eps[c])
+    return J
+
+
+_EPS = np.array([1e-6, 1e-6, 1e-4, 1e-4])
+
+
+def predict_pair(x_c: np.ndarray, x_r: np.ndarray, P_cc: np.ndarray, P_cr: np.ndarray, P_rr: np.ndarray,
+                 z_rk: np.ndarray, R_rk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The predicted ``z_ck = cHk`` and its ``(4, 4)`` covariance for a new frame k placed by ``z_rk`` (with
+    noise ``R_rk``) on a frame r of the filter, and a frame c of the filter; ``P_cc, P_cr, P_rr``: the joint
+    covariance blocks of c and r (cross terms included: within one piece they are large and correlated)."""
+    z_cr = _relative_np(x_c, x_r)
+    Jc = _jacobian(lambda v: _relative_np(v, x_r), x_c, _EPS)
+    Jr = _jacobian(lambda v: _relative_np(x_c, v), x_r, _EPS)
+    P_cr_rel = Jc @ P_cc @ Jc.T + Jr @ P_rr @ Jr.T + Jc @ P_cr @ Jr.T + Jr @ P_cr.T @ Jc.T
+    A = _jacobian(lambda v: compose_np(v, z_rk), z_cr, _EPS)
+    B = _jacobian(lambda v: compose_np(z_cr, v), z_rk, _EPS)
+    P = A @ P_cr_rel @ A.T + B @ R_rk @ B.T
+    return compose_np(z_cr, z_rk), 0.5 * (P + P.T)
+
+
+def gate_radius(z: np.ndarray, P: np.ndarray, image_size: tuple[int, int], chi2: float = 9.21) -> float:
+    """The radius (px) of the ``chi2`` gate (2 dof, 99 %) of the worst-placed point of frame j under ``z ~ N(z, P)``
+    (its corners: a similarity's uncertainty is largest there)."""
+    s, t = float(z[0]), float(z[1])
+    w, h = image_size
+    c, sn = np.cos(t), np.sin(t)
+    worst = 0.0
+    for px, py in ((0.0, 0.0), (w - 1.0, 0.0), (w - 1.0, h - 1.0), (0.0, h - 1.0)):
+        J = np.array([[c * px - sn * py, s * (-sn * px - c * py), 1.0, 0.0],
+                      [sn * px + c * py, s * (c * px - sn * py), 0.0, 1.0]])
+        worst = max(worst, float(np.linalg.eigvalsh(J @ P @ J.T).max()))
+    return float(np.sqrt(chi2 * max(worst, 0.0)))
+
+
+def match_pair_with_prior(fi: Features, fj: Features, cfg: dict, z_pred: np.ndarray, P_pred: np.ndarray,
+                          rng: np.random.Generator | int | None = None, fit=None) -> PairResult:
+    """Match ``(i, j)`` inside the gates of the prediction ``iHj ~ N(z_pred, P_pred)``.
+
+    ``cfg``: the whole config (``[matching]`` thresholds, ``prior_*`` keys). The gate radius (in processing px,
+    plus ``msac_threshold_proc_px``) must not exceed ``prior_max_radius_proc_px``: a prediction that vague is no
+    prior. Gated matches (ratio test within the gate) -> MSAC -> at least ``prior_min_inliers`` inliers -> the
+    chi-square test of the estimate against the prediction (4 dof, 99 %, covariances added) -> ``fit``: the
+    fast path's checks and covariance (`match_pair`'s final stage, given as ``fit(params, in_i, in_j, matches)``).
+    """
+    mc = cfg["matching"]
+    scale = float(fi.scale)
+    thr = float(mc["msac_threshold_proc_px"]) / scale
+    radius = gate_radius(z_pred, P_pred, fj.image_size) + thr
+    if not np.isfinite(radius) or radius * scale > float(mc["prior_max_radius_proc_px"]):
+        return failed_pair("prior too vague")
+    ii, jj = guided_matches(fi, fj, z_pred, radius, np.inf, ratio=float(mc["ratio"]))
+    need = max(int(mc["prior_min_inliers"]), 3)
+    if len(ii) < need:
+        return failed_pair(f"too few gated matches ({len(ii)} < {need})", len(ii))
+    pts_i, pts_j = fi.keypoints[ii], fj.keypoints[jj]
+    params, mask = fit_similarity_msac(pts_i, pts_j, thr, int(mc["msac_iterations"]), rng)
+    n_in = int(mask.sum())
+    if not np.all(np.isfinite(params)) or n_in < need:
+        return failed_pair(f"too few inliers ({n_in} < {need})", len(ii), n_in)
+    result = fit(params, pts_i[mask], pts_j[mask], len(ii))
+    if not result.success:
+        return result
+    d = _difference(result.params, z_pred)
+    try:
+        m2 = float(d @ np.linalg.solve(P_pred + result.cov, d))
+    except np.linalg.LinAlgError:
+        return failed_pair("singular prior", len(ii), n_in)
+    if not m2 <= CHI2_4DOF_99:
+        return failed_pair(f"disagrees with the prediction (chi2 {m2:.1f})", len(ii), n_in)
+    return result
