@@ -48,8 +48,9 @@ _SIGMA_G = 1.0
 class Illumination:
     """Per-pixel affine map at the STORE resolution and per-frame gains.
 
-    ``scale (h, w, 3)``, ``offset (h, w, 3)`` float32: ``I' = (I * scale + offset) * gain[k]``;
-    ``gain (N, 3)`` float32; ``flat (h, w, 3)`` float32: the estimated light fall-off ``a(x)`` (mean 1).
+    ``scale (h, w, 3)``, ``offset (h, w, 3)`` float32: ``I' = (I * scale + offset) * gain[k] + veil``;
+    ``gain (N, 3)`` float32; ``flat (h, w, 3)`` float32: the estimated light fall-off ``a(x)`` (mean 1);
+    ``veil (3,)``: the additive backscatter the overlaps model found (0 for the other models).
     """
 
     model: str
@@ -57,6 +58,7 @@ class Illumination:
     offset: np.ndarray | None
     gain: np.ndarray | None
     flat: np.ndarray | None
+    veil: np.ndarray | None = None
 
     def apply(self, img: np.ndarray, k: int) -> np.ndarray:
         """Corrected ``(h, w, 3)`` uint8 copy of store image ``img`` of frame ``k``."""
@@ -67,6 +69,8 @@ class Illumination:
             f = f * self.scale + self.offset
         if self.gain is not None:
             f *= self.gain[k]
+        if self.veil is not None:
+            f += self.veil
         return np.clip(f + 0.5, 0, 255).astype(np.uint8)
 
 
@@ -184,7 +188,7 @@ def overlap_means(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, t
 
 
 def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, thumb_to_frame: np.ndarray,
-                 image_size: tuple[int, int], samples: int | None = None, seed: int = 0):
+                 image_size: tuple[int, int], samples: int | None = None, seed: int = 0, with_veil: bool = True):
     """Flat field and gains jointly from registered overlaps, whatever the scene (model ``"overlaps"``).
 
     At corresponding points ``u`` (frame i) and ``v`` (frame j) the seabed is the same, so
@@ -195,14 +199,16 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
     (the fall-off towards the frames' per-pixel median, the gains towards 1), one pass of trimming (residuals
     beyond 3 robust sigmas: parallax, moving things, misregistration).
 
-    Returns ``(coef (P, 3) of l with coef[0] = 0, gamma (N, 3))``, or None without usable overlaps."""
+    ``with_veil``: also an additive veil per channel ``c`` (``log(I - c)``, searched over 0-57 grey levels).
+
+    Returns ``(coef (P, 3) of l with coef[0] = 0, gamma (N, 3), veil (3,))``, or None without usable overlaps."""
     th, tw = thumbs.shape[1:3]
     n = len(thumbs)
     rng = np.random.default_rng(seed)
     if samples is None:
         samples = int(np.clip(3e5 / max(present.sum() * _NEIGHBOURS / 2, 1), 48, 400))
     gx, gy = _grid(tw, th)
-    cols = {"pi": [], "pj": [], "u": [], "v": [], "d": []}  # per sample: its pair's frames, u, v, log ratio
+    cols = {"pi": [], "pj": [], "u": [], "v": [], "a": [], "b": []}  # per sample: pair, u, v, both values
     for i, j, valid, wj, M in overlap_pairs(thumbs, present, params, thumb_to_frame, image_size):
         ys, xs = np.nonzero(valid)
         a = thumbs[i][ys, xs].astype(np.float32)
@@ -220,12 +226,14 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
         cols["pj"].append(np.full(len(ys), j))
         cols["u"].append(np.stack([gx[ys, xs], gy[ys, xs]], 1))
         cols["v"].append(np.stack([(vx + 0.5) / tw * 2.0 - 1.0, (vy + 0.5) / th * 2.0 - 1.0], 1))
-        cols["d"].append(np.log(a) - np.log(b))
-    if not cols["d"]:
+        cols["a"].append(a)
+        cols["b"].append(b)
+    if not cols["a"]:
         return None
     pi, pj = np.concatenate(cols["pi"]), np.concatenate(cols["pj"])
     u, v = np.concatenate(cols["u"]), np.concatenate(cols["v"])
-    d = np.concatenate(cols["d"]).astype(np.float64)
+    va, vb = np.concatenate(cols["a"]).astype(np.float64), np.concatenate(cols["b"]).astype(np.float64)
+    d = np.log(va) - np.log(vb)
     D = (_basis(u[:, 0], u[:, 1]) - _basis(v[:, 0], v[:, 1]))[:, 1:]  # (m, P): l(u) - l(v) per coefficient
     del u, v
     m_total, P = D.shape
@@ -267,9 +275,38 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
             break
         res = np.abs(D @ x[:P] + x[P + pi] - x[P + pj] - d).max(axis=1)
         w = (res < 3.0 * 1.4826 * np.median(res) + 1e-3).astype(np.float64)
+    veil = np.zeros(3)
+    if with_veil:
+        # An additive veil c (backscatter: not attenuated by the fall-off) bends log I; the overlaps tell it:
+        # log(I_i - c) - log(I_j - c) fits the same model best at the true c. N does not depend on c: one
+        # factorisation, one right-hand side per candidate, per channel the candidate of least robust residual.
+        lo = np.minimum(va, vb).min(axis=0)
+        chol = np.linalg.cholesky(N)
+        best = np.full(3, np.inf)
+        base = None
+        for c in np.arange(0.0, 60.0, 3.0):
+            ok = lo > c + 3.0
+            if not ok.any():
+                break
+            dc = np.log(np.maximum(va - c, 1.0)) - np.log(np.maximum(vb - c, 1.0))
+            r = rhs.copy()
+            r[:P] = ridge[:P, None] * prior + Dw.T @ dc
+            dw = dc * w[:, None]
+            s_c = np.add.reduceat(dw, starts, axis=0)
+            r[P:] = 0.0
+            np.add.at(r, P + qi, s_c)
+            np.add.at(r, P + qj, -s_c)
+            xc = np.linalg.solve(chol.T, np.linalg.solve(chol, r))
+            # scored in grey levels (a log residual times the level): log(I - c) inflates the noise of dark px
+            res = (np.abs(D @ xc[:P] + xc[P + pi] - xc[P + pj] - dc) * np.maximum(va - c, 1.0))[w > 0]
+            score = np.median(res, axis=0)
+            if base is None:
+                base = score  # c = 0: a veil is kept only where it fits clearly (1 %) better than none
+            for ch in np.nonzero(ok & (score < best) & (score < 0.99 * base))[0]:
+                best[ch], veil[ch], x[:, ch] = score[ch], c, xc[:, ch]
     coef = np.vstack([np.zeros((1, 3)), x[:P]])
     gamma = x[P:]
-    return coef, gamma - gamma[present].mean(0) if present.any() else gamma
+    return coef, (gamma - gamma[present].mean(0) if present.any() else gamma), veil
 
 
 def frame_gains(n: int, pairs: np.ndarray, counts: np.ndarray, mij: np.ndarray, mji: np.ndarray) -> np.ndarray:
@@ -306,7 +343,10 @@ def estimate_illumination(store, params: np.ndarray, model: str = "affine", gain
         flat = np.exp(_evaluate(fit[0], store.size))
         flat /= flat.reshape(-1, 3).mean(0)
         g = np.exp(-fit[1]).astype(np.float32) if gain else None
-        return Illumination(model, (1.0 / flat).astype(np.float32), np.zeros_like(flat), g, flat.astype(np.float32))
+        veil = fit[2].astype(np.float32)
+        # I' = (I - c) / flat * g + c: the veil is taken off before the fall-off and put back after
+        return Illumination(model, (1.0 / flat).astype(np.float32), (-veil / flat).astype(np.float32), g,
+                            flat.astype(np.float32), veil)
     fit = fit_light(store.thumbs[present], model)
     scale, offset, flat = flat_field(fit, store.size, model)
     g = None
