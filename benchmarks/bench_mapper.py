@@ -47,9 +47,9 @@ def _peak_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def survey(n: int, size: tuple[int, int], work: Path) -> Path:
+def survey(n: int, size: tuple[int, int], work: Path, preset: str = "auto") -> Path:
     """The simulated survey of ``n`` frames (created on first use, then reused)."""
-    preset = "dense" if n <= 300 else "large"
+    preset = ("dense" if n <= 300 else "large") if preset == "auto" else preset
     d = work / f"{preset}-{n}-{size[0]}x{size[1]}"
     if not (d / "meta.json").is_file():
         t = time.perf_counter()
@@ -58,9 +58,10 @@ def survey(n: int, size: tuple[int, int], work: Path) -> Path:
     return d
 
 
-def map_once(frames: list, cache: MatchCache | None) -> dict:
-    """Map ``frames`` with a fresh `OnlineMapper`; latencies, stage times, compilations, counts."""
-    cfg = gapmap.load_config()
+def map_once(frames: list, cache: MatchCache | None, sets: list[str] = ()) -> dict:
+    """Map ``frames`` with a fresh `OnlineMapper` (defaults + ``sets`` overrides); latencies, stage times,
+    compilations, counts."""
+    cfg = gapmap.load_config(None, list(sets))
     m = OnlineMapper(cfg, cache=cache)
     c0, h0 = compilations(), compile_cache_hits()
     stage_ms = collections.defaultdict(list)
@@ -96,6 +97,8 @@ def map_once(frames: list, cache: MatchCache | None) -> dict:
         "matched": rep["successfully_matched_pairs"], "failed": rep["unsuccessful_attempts"],
         "virtual": rep["virtual_links_added"], "removed": rep["virtual_links_removed"],
         "corrections": rep["corrections"], "components": rep["components"],
+        "second": (rep.get("second_chance_attempts", 0), rep.get("second_chance_matched", 0)),
+        "prior": (rep.get("prior_guided_attempts", 0), rep.get("prior_guided_matched", 0)),
         "correction_s": rep["stage_timings_s"]["correction"],
         "snapshot_s": t_snap, "pickle_s": t_pickle, "checkpoint_mib": ckpt_mib,
     }
@@ -116,7 +119,8 @@ def show(n: int, p: int, r: dict) -> None:
         for s in STAGES if s in r["stage_ms"]))
     print(f"  pairs matched {r['matched']}, failed attempts {r['failed']}, virtual links {r['virtual']} "
           f"(removed {r['removed']}), corrections {r['corrections']} ({r['correction_s']:.2f} s in all), "
-          f"components {r['components']}")
+          f"components {r['components']}; loop path second chances {r['second'][0]} ({r['second'][1]} matched), "
+          f"prior-guided {r['prior'][0]} ({r['prior'][1]} matched)")
     print(f"  a checkpoint at the end: snapshot in the loop {r['snapshot_s'] * 1e3:.0f} ms, then "
           f"{r['checkpoint_mib']:.0f} MiB pickled in {r['pickle_s']:.2f} s (background thread in gapmap run)")
     print(f"  load average now {os.getloadavg()[0]:.1f}")
@@ -130,6 +134,9 @@ def main() -> None:
     ap.add_argument("--passes", type=int, default=2, help="mappings per survey (1: cold only)")
     ap.add_argument("--jit-cache", default=None, help="JAX persistent compilation cache folder (default: none)")
     ap.add_argument("--no-match-cache", action="store_true", help="compute every feature and match every pass")
+    ap.add_argument("--preset", default="auto", help="survey preset (auto: dense up to 300 frames, large beyond)")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                    help="config override for the mapper, e.g. loop.second_chance=false (repeatable)")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.lower().split("x"))
     work = Path(args.work)
@@ -140,16 +147,16 @@ def main() -> None:
         jax.config.update("jax_compilation_cache_dir", str(args.jit_cache))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
         jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    print(f"bench_mapper: frames {args.frames} at {size[0]}x{size[1]}, load average {os.getloadavg()[0]:.1f} "
+    print(f"bench_mapper: frames {args.frames} ({args.preset}) at {size[0]}x{size[1]}, settings {args.set or 'defaults'}, load average {os.getloadavg()[0]:.1f} "
           f"on {os.cpu_count()} cores (timings noisy under load); jit cache {args.jit_cache or 'off'}")
     for n in sorted(args.frames):
-        d = survey(n, size, work)
+        d = survey(n, size, work, args.preset)
         frames = list(open_frames(d / "images"))  # decoded up front: the loop times mapping, not PNG decoding
         cache = None if args.no_match_cache else MatchCache(d / "cache")
         if cache is not None:
             print(f"\n{n} frames: match cache {d / 'cache'} holds {len(cache)} records before pass 1")
         for p in range(1, max(args.passes, 1) + 1):
-            show(n, p, map_once(frames, cache))
+            show(n, p, map_once(frames, cache, args.set))
 
 
 if __name__ == "__main__":

@@ -297,10 +297,60 @@ def _predicted_overlap(params: np.ndarray, pairs: np.ndarray, width: float, heig
     return out
 
 
-def aga_pairs(frontend: CachedFrontEnd, frames: list[FrameFeatures], workers: int, chunk: int) -> PairSet:
-    """All-against-all: every pair ``i < j`` matched."""
+def aga_pairs(frontend: CachedFrontEnd, frames: list[FrameFeatures], workers: int, chunk: int,
+              cfg: Config | None = None) -> PairSet:
+    """All-against-all: every pair ``i < j`` matched; then, with the loop path on (``loop.second_chance``), the
+    failed pairs between pieces get its second chance (`bridge_pieces`), as the online mapper gives them."""
     pairs = all_pairs(len(frames))
-    return PairSet.empty().extend(pairs, match_pairs(frontend, frames, pairs, workers, chunk))
+    ps = PairSet.empty().extend(pairs, match_pairs(frontend, frames, pairs, workers, chunk))
+    if frontend.loop_cfg is not None and cfg is not None:
+        ps = bridge_pieces(frontend, frames, ps, cfg)
+    return ps
+
+
+def bridge_pieces(frontend: CachedFrontEnd, frames: list[FrameFeatures], ps: PairSet, cfg: Config) -> PairSet:
+    """The loop path's second chance for the failed pairs of ``ps`` that join two pieces of its matched pairs,
+    most visually similar first (`similarity_matrix`, ``search.similarity_ratio``; pairs below
+    ``search.similarity_min_matches`` are not tried), never with a frame nothing matched; a pair whose frames a
+    bridge found meanwhile has joined is skipped. Successes replace the failures in place."""
+    n = len(frames)
+    parent = list(range(n))
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = parent[a]
+        return a
+
+    degree = np.zeros(n, np.int64)
+    for a, b in ps.matched:
+        parent[find(int(a))] = find(int(b))
+        degree[a] += 1
+        degree[b] += 1
+    failed = np.flatnonzero(~ps.success)
+    cross = [m for m in failed if find(int(ps.pairs[m, 0])) != find(int(ps.pairs[m, 1]))
+             and degree[ps.pairs[m, 0]] > 0 and degree[ps.pairs[m, 1]] > 0]
+    if not cross:
+        return ps
+    S = similarity_matrix(frames, float(cfg["search"]["similarity_ratio"]))
+    sims = np.array([S[ps.pairs[m, 0], ps.pairs[m, 1]] for m in cross])
+    order = np.argsort(-sims, kind="stable")
+    out = PairSet(ps.pairs, ps.success.copy(), ps.params.copy(), ps.inliers.copy(), list(ps.points_i),
+                  list(ps.points_j))
+    for o in order:
+        if sims[o] < int(cfg["search"]["similarity_min_matches"]):
+            break
+        m = cross[o]
+        a, b = int(ps.pairs[m, 0]), int(ps.pairs[m, 1])
+        if find(a) == find(b):
+            continue
+        r = frontend.match_strong(frames[a], frames[b])
+        if r.success:
+            parent[find(a)] = find(b)
+            out.success[m], out.params[m], out.inliers[m] = True, r.params, r.inliers
+            out.points_i[m] = np.asarray(r.points_i, np.float64).reshape(-1, 2)
+            out.points_j[m] = np.asarray(r.points_j, np.float64).reshape(-1, 2)
+    return out
 
 
 def offline_pairs(frontend: CachedFrontEnd, frames: list[FrameFeatures], S: np.ndarray, cfg: Config,
@@ -338,6 +388,8 @@ def offline_pairs(frontend: CachedFrontEnd, frames: list[FrameFeatures], S: np.n
         if ra == rb:
             continue
         r = frontend.match(frames[a], frames[b])
+        if not r.success and frontend.loop_cfg is not None:
+            r = frontend.match_strong(frames[a], frames[b])  # a pair between two parts: the loop path's chance
         tree_attempts += 1
         done.add((a, b))
         ps = ps.extend(np.array([[a, b]]), [r])
@@ -444,7 +496,7 @@ def batch_map(method: str, source, cfg: Config, cache: MatchCache | str | None =
     stats: dict = {}
     t_sim = 0.0
     if method == "aga":
-        ps = aga_pairs(fe, frames, workers, chunk)
+        ps = aga_pairs(fe, frames, workers, chunk, cfg)
     else:
         S = similarity_matrix(frames, float(cfg["matching"]["ratio"])) if similarity is None else similarity
         t_sim = time.perf_counter() - t

@@ -362,3 +362,24 @@ def test_mapper_uses_the_prior_only_within_a_piece(tiny_survey):
     rep = on.report()
     assert rep["prior_guided_matched"] <= rep["prior_guided_attempts"]
     assert rep["successfully_matched_pairs"] >= off.report()["successfully_matched_pairs"]
+
+
+@pytest.mark.slow
+def test_all_against_all_bridges_its_pieces_with_the_loop_path(scene_survey):
+    from gapmap._offline import batch_map
+    from gapmap.io import open_frames
+
+    d, meta, names, truth, images = scene_survey
+    cfg = _cfg(offline__workers=1)
+    res, ps, _ = batch_map("aga", open_frames(d / "images"), cfg, workers=1)
+    off, ps_off, _ = batch_map("aga", open_frames(d / "images"), _cfg(offline__workers=1, loop__second_chance=False),
+                               workers=1)
+    assert res.report["components"] <= off.report["components"]
+    # the loop path only turns failures into matches, and only between pieces of the fast path's matches
+    assert np.all(ps.success >= ps_off.success)
+    new = np.flatnonzero(ps.success & ~ps_off.success)
+    comps = components(len(names), ps_off.matched)
+    assert all(comps[ps.pairs[m, 0]] != comps[ps.pairs[m, 1]] for m in new)
+    ruined = set(meta["blurred_frames"]) | set(meta["low_texture_frames"])
+    kept = [k for k in range(len(names)) if k not in ruined]
+    assert len(set(res.components[kept].tolist())) == 1
