@@ -88,14 +88,17 @@ def _pid_alive(pid: int) -> bool:
 
 @contextmanager
 def writing(what: str = "") -> Iterator[None]:
-    """Turn a write failure (disk full, permission, read-only) into one line: ``cannot write PATH: reason``."""
+    """Turn a write failure (disk full, permission, read-only) into one line: ``cannot write PATH: reason``
+    (``what``: the output folder; a failing file outside it reads ``cannot read or write PATH``)."""
     import sqlite3
 
     try:
         yield
     except OSError as e:
         where = e.filename or what or "the output"
-        raise GapmapError(f"cannot write {where}: {e.strerror or e}") from None
+        outside = bool(e.filename and what) and Path(what).resolve() not in Path(str(e.filename)).resolve().parents
+        verb = "cannot read or write" if outside else "cannot write"  # an input file on a failing drive
+        raise GapmapError(f"{verb} {where}: {e.strerror or e}") from None
     except sqlite3.Error as e:  # the match cache (a full disk shows up here first)
         raise GapmapError(f"cannot write the match cache{' in ' + what if what else ''}: {e}") from None
 

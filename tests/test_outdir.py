@@ -163,3 +163,17 @@ def test_command_folders_take_only_their_own_kind(tmp_path):
     with pytest.raises(InputError, match="holds no gapmap sweep"):
         command_folder(mine, "sweep", legacy=("results.csv", "runs"))
     assert sorted(os.listdir(mine)) == ["results.csv"]
+
+
+def test_write_errors_are_one_line_naming_the_file(tmp_path):
+    import errno
+
+    from gapmap import GapmapError
+    from gapmap._outdir import writing
+
+    with pytest.raises(GapmapError, match=r"^cannot write .*/o/mosaic\.png: No space left on device$"):
+        with writing(str(tmp_path / "o")):
+            raise OSError(errno.ENOSPC, "No space left on device", str(tmp_path / "o" / "mosaic.png"))
+    with pytest.raises(GapmapError, match=r"^cannot read or write /media/x\.mp4: Input/output error$"):
+        with writing(str(tmp_path / "o")):
+            raise OSError(errno.EIO, "Input/output error", "/media/x.mp4")
