@@ -248,3 +248,11 @@ def test_run_outputs_carry_the_world_file_in_the_report(tmp_path):
     assert [float(v) for v in (tmp_path / "mosaic.pgw").read_text().split()] == rep["world_file"]
     assert rep["world_file"][4:] == [params[:, 2].min(), -params[:, 3].min()] and rep["method"] == "multiband"
     assert {"size", "scale", "warning"} <= set(rep)  # what report.json's "mosaic" held before
+
+
+def test_overlaps_see_no_veil_where_there_is_none():
+    """The veil search (``I = L T g + c``) is conservative: a veil-free survey gets c = 0 in every channel (a wrong
+    veil would bend the whole correction; it is weakly observable: ~1 % of the overlap residual)."""
+    frames, params, _ = _survey(n=60, seed=9)
+    store = FrameStore.from_images(frames, len(params), (W, H), 1.0, np.ones(len(params), bool))
+    assert np.all(estimate_illumination(store, params, "overlaps", gain=True).veil == 0)
