@@ -384,26 +384,25 @@ def test_a_survey_too_long_for_memory_is_refused_before_mapping(world, tmp_path,
 
 
 def test_two_runs_into_one_folder_at_once_one_is_refused(world, tmp_path, capsys):
-    """Issue 12, defect 5: two ``--force`` runs into the same ``--out`` both exited 0 (last writer won)."""
-    import time
-
+    """Issue 12, defect 5: two ``--force`` runs into the same ``--out`` both exited 0 (last writer won). Another
+    process opens the folder as ``gapmap run`` does (`OutputFolder`) and holds it; this run is refused."""
     from conftest import REPO
 
     out = tmp_path / "shared"
-    cmd = [sys.executable, "-m", "gapmap", "run", str(world.images), "--out", str(out), "--quiet", "--force",
-           "--no-pictures", "--set", f"run.jit_cache_dir={world.jit}"]
-    first = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    holder = subprocess.Popen(
+        [sys.executable, "-c", "import sys; from gapmap._outdir import OutputFolder; "
+         f"f = OutputFolder({str(out)!r}, 'run', {{}}, []); print('held', flush=True); sys.stdin.read(); f.release()"],
+        cwd=REPO, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
     try:
-        t0 = time.time()
-        while not (out / LOCK).is_file() and first.poll() is None and time.time() - t0 < 120:
-            time.sleep(0.01)
-        assert (out / LOCK).is_file(), "the first run never took the lock"
+        assert holder.stdout.readline().strip() == "held"
         rc, _, err = gapmap_here(capsys, "run", world.images, "--out", out, "--quiet", "--force")
-        assert rc == 2 and f"in use by gapmap run pid {first.pid}" in err
+        assert rc == 2 and f"in use by gapmap run pid {holder.pid}" in err
     finally:
-        err_first = first.communicate(timeout=240)[1]
-    assert first.returncode == 0, err_first
-    assert json.loads((out / "report.json").read_text())["complete"] is True and not (out / LOCK).exists()
+        holder.communicate(input="", timeout=60)
+    assert holder.returncode == 0 and not (out / LOCK).exists()
+    rc, _, err = gapmap_here(capsys, "run", world.images, "--out", out, "--quiet", "--force", "--no-pictures",
+                             "--set", f"run.jit_cache_dir={world.jit}")
+    assert rc == 0, err  # released: the folder is free again
 
 
 def test_a_permission_error_in_a_background_checkpoint_is_one_line_and_keeps_the_last_one(world, tmp_path, capsys,
