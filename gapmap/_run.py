@@ -68,8 +68,7 @@ def enable_jit_cache(cfg: Config) -> Path | None:
     return Path(d)
 
 
-def _warn(msg: str) -> None:
-    note(msg)
+_warn = note  # a warning reaches stderr under --quiet too (it is not progress)
 
 
 def prepare_out_dir(out_dir: str | Path, resume: bool = False, force: bool = False, kind: str = "folder",
