@@ -256,3 +256,14 @@ def test_overlaps_see_no_veil_where_there_is_none():
     frames, params, _ = _survey(n=60, seed=9)
     store = FrameStore.from_images(frames, len(params), (W, H), 1.0, np.ones(len(params), bool))
     assert np.all(estimate_illumination(store, params, "overlaps", gain=True).veil == 0)
+
+
+def test_frames_beyond_the_memory_budget_go_to_a_temporary_file(tmp_path):
+    frames, params, _ = _survey(n=20, seed=10)
+    kw = dict(method="multiband", illumination="overlaps", frame_gain=True)
+    render_mosaic(tmp_path / "ram.png", params, (W, H), frames, **kw)
+    render_mosaic(tmp_path / "disk.png", params, (W, H), frames, memory_mb=0, **kw)  # every frame memory-mapped
+    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "ram.png")), cv2.imread(str(tmp_path / "disk.png")))
+    store = FrameStore(3, (W, H), 1.0, budget_bytes=0)
+    assert isinstance(store._frames, np.memmap)
+    store.close()
