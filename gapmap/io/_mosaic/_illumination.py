@@ -3,7 +3,8 @@ frame, removed before compositing. Four models (``mosaic.illumination``):
 
 - ``"overlaps"`` (the default, `fit_overlaps`): fall-off and gains jointly from the REGISTERED overlaps, where
   two frames see the same seabed at different frame pixels. No assumption on the scene: it works on 20 frames
-  over one rock as on 1000 over a flat seabed, as long as frames overlap at varied offsets.
+  over one rock as on 1000 over a flat seabed, as long as frames overlap at varied offsets. An additive veil
+  per channel (backscatter) is searched too, and kept only where the overlaps clearly ask for it.
 - ``"affine"``, ``"multiplicative"``: per-pixel statistics of all frames (below), which assume that every frame
   pixel sees, over the survey, the same mix of seabed: true for long random surveys, false for a slow pass.
 - ``"none"``.
