@@ -383,3 +383,14 @@ def test_all_against_all_bridges_its_pieces_with_the_loop_path(scene_survey):
     ruined = set(meta["blurred_frames"]) | set(meta["low_texture_frames"])
     kept = [k for k in range(len(names)) if k not in ruined]
     assert len(set(res.components[kept].tolist())) == 1
+
+
+@settings(max_examples=30, deadline=None)
+@given(st.floats(0.5, 2.0), st.floats(-3.1, 3.1), st.floats(-500, 500), st.floats(-500, 500),
+       st.floats(0.5, 2.0), st.floats(-3.1, 3.1), st.floats(-500, 500), st.floats(-500, 500))
+def test_host_relative_is_the_matrix_relative(s1, t1, x1, y1, s2, t2, x2, y2):
+    from gapmap.features._prior import _relative_np
+    from gapmap.geometry._host import matrix_np
+
+    a, b = np.array([s1, t1, x1, y1]), np.array([s2, t2, x2, y2])
+    assert np.allclose(matrix_np(_relative_np(a, b)), np.linalg.inv(matrix_np(a)) @ matrix_np(b), atol=1e-9)

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry._host import compose_np, matrix_np, params_np, wrap_angle_np
+from ..geometry._host import compose_np, wrap_angle_np
 from ._guided import guided_matches
 from ._msac import fit_similarity_msac
 from ._types import Features, PairResult, failed_pair
@@ -20,8 +20,16 @@ from ._types import Features, PairResult, failed_pair
 CHI2_4DOF_99 = 13.277  # 99 % quantile of the chi-square distribution with 4 degrees of freedom
 
 
+def _inverse_np(a: np.ndarray) -> np.ndarray:
+    """Parameters of ``inv(H(a))``: ``[1/s, -theta, -R(-theta) t / s]`` (closed form: this runs 32 times a pair)."""
+    s, t, x, y = a
+    c, sn = np.cos(t), np.sin(t)
+    return np.array([1.0 / s, -t, -(c * x + sn * y) / s, -(-sn * x + c * y) / s])
+
+
 def _relative_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    return params_np(np.linalg.inv(matrix_np(a)) @ matrix_np(b))
+    """Parameters of ``inv(H(a)) @ H(b)`` (`geometry.relative`)."""
+    return compose_np(_inverse_np(np.asarray(a, np.float64)), b)
 
 
 def _difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
