@@ -394,3 +394,10 @@ def test_host_relative_is_the_matrix_relative(s1, t1, x1, y1, s2, t2, x2, y2):
 
     a, b = np.array([s1, t1, x1, y1]), np.array([s2, t2, x2, y2])
     assert np.allclose(matrix_np(_relative_np(a, b)), np.linalg.inv(matrix_np(a)) @ matrix_np(b), atol=1e-9)
+
+
+def test_every_command_prints_its_help():
+    """A '%' in a preset's description once broke `gapmap simulate --help` (argparse formats help with %)."""
+    for cmd in ("simulate", "run", "baseline", "eval", "sweep", "tune", "demo"):
+        p = subprocess.run([sys.executable, "-m", "gapmap", cmd, "--help"], capture_output=True, text=True)
+        assert p.returncode == 0 and "usage" in p.stdout and "Traceback" not in p.stderr, (cmd, p.stderr[-500:])

@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("out_dir", metavar="OUT_DIR", help="folder to write (must be empty unless --force)")
     parser.add_argument("--preset", default="dense", choices=list(PRESETS),
                         help="survey scenario (default: dense). " + "; ".join(
-                            f"{k}: {v.description}" for k, v in PRESETS.items()))
+                            f"{k}: {v.description}" for k, v in PRESETS.items()).replace("%", "%%"))  # argparse formats help with %
     parser.add_argument("--seed", type=int, default=0, help="random seed (same seed, same bytes)")
     parser.add_argument("--frames", type=int, default=None, help="number of frames (default: the preset's)")
     parser.add_argument("--source", default=None, metavar="IMAGE",
