@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import dataclasses
 import json
 import os
 import sys
@@ -163,8 +164,11 @@ def candidate_recall(sv: Survey, images, cfg: dict) -> dict:
     fe = CachedFrontEnd(copy.deepcopy(cfg) | {"loop": dict(cfg["loop"], second_chance=False)})
     bank = DescriptorBank(len(images))
     listed = {}
+    m = int(s.get("similarity_max_descriptors", 0))
     for j, (n, im) in enumerate(zip(sv.names, images)):
         f = fe.features(n, im).features
+        if 0 < m < len(f):  # what the mapper's bank holds (`OnlineMapper._bank_view`)
+            f = dataclasses.replace(f, keypoints=f.keypoints[:m], descriptors=f.descriptors[:m])
         if j >= 2:
             sims = np.asarray(bank.similarity(f, float(s["similarity_ratio"])))[:j].copy()
             sims[j - 1] = -1

@@ -75,6 +75,7 @@ Event log (``mapper.events``, a list of dicts in order; what `gapmap tune` repla
 from __future__ import annotations
 
 import copy
+import dataclasses
 import time
 from dataclasses import dataclass, field
 from typing import NamedTuple
@@ -270,6 +271,7 @@ class OnlineMapper:
         self._min_sim = int(s["similarity_min_matches"])
         self._sim_ratio = float(s["similarity_ratio"])
         self._max_cand = int(s["similarity_max_candidates"])
+        self._sim_desc = int(s.get("similarity_max_descriptors", 0))
         self._chi2 = float(s["spatial_chi2"])
         self._radius_frac = float(s["spatial_radius_frac"])
         if self._n_subset < 0 or self._max_cand < 1 or self._chi2 <= 0 or self._radius_frac < 0:
@@ -388,7 +390,7 @@ class OnlineMapper:
         self._priors = {}
         if overlap < self._thr and self._n_subset > 0 and k >= 2:
             t = time.perf_counter()
-            sims = self.bank.similarity(ff.features, self._sim_ratio)
+            sims = self.bank.similarity(self._bank_view(ff.features), self._sim_ratio)
             tm["similarity"] = time.perf_counter() - t
             t = time.perf_counter()
             chosen, n_cand = self._candidates(k, sims, res if res.success else None)
@@ -455,7 +457,15 @@ class OnlineMapper:
         self.frames.append(ff)
         self.names.append(ff.name)
         self._degree += [0] * (len(self.frames) - len(self._degree))
-        self.bank.add(ff.features)
+        self.bank.add(self._bank_view(ff.features))
+
+    def _bank_view(self, f):
+        """The frame's strongest ``search.similarity_max_descriptors`` descriptors (all when 0), for the visual
+        similarity: its cost is the product of the query's and each bank frame's descriptor counts."""
+        m = self._sim_desc
+        if m <= 0 or len(f) <= m:
+            return f
+        return dataclasses.replace(f, keypoints=f.keypoints[:m], descriptors=f.descriptors[:m])
 
     def _finish_frame(self, report: FrameReport, t_start: float, c0: int) -> FrameReport:
         for s, v in report.timings.items():

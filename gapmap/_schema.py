@@ -112,6 +112,7 @@ SCHEMA: dict[str, Spec] = {
     "matching.prior_max_radius_proc_px": F(0, 1000),
     "matching.prior_min_inliers": I(3, 100_000),
     "loop.prior_guided": B(),
+    "search.similarity_max_descriptors": I(0, 100_000),
     # [loop]: the second-chance path (features/_loop.py)
     "loop.second_chance": B(),
     "loop.max_second_chances": I(0, 100),
