@@ -21,10 +21,10 @@ CHI2_4DOF_99 = 13.277  # 99 % quantile of the chi-square distribution with 4 deg
 
 
 def _inverse_np(a: np.ndarray) -> np.ndarray:
-    """Parameters of ``inv(H(a))``: ``[1/s, -theta, -R(-theta) t / s]`` (closed form: this runs 32 times a pair)."""
-    s, t, x, y = a
+    """``(..., 4)`` parameters of ``inv(H(a))``: ``[1/s, -theta, -R(-theta) t / s]`` (closed form, batched)."""
+    s, t, x, y = np.moveaxis(np.asarray(a, np.float64), -1, 0)
     c, sn = np.cos(t), np.sin(t)
-    return np.array([1.0 / s, -t, -(c * x + sn * y) / s, -(-sn * x + c * y) / s])
+    return np.stack([1.0 / s, -t, -(c * x + sn * y) / s, -(-sn * x + c * y) / s], -1)
 
 
 def _relative_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -39,13 +39,11 @@ def _difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _jacobian(fn, x: np.ndarray, eps: np.ndarray) -> np.ndarray:
-    """``(4, 4)`` central-difference Jacobian of ``fn: (4,) -> (4,)`` (angles wrapped)."""
-    J = np.zeros((4, 4))
-    for c in range(4):
-        e = np.zeros(4)
-        e[c] = eps[c]
-        J[:, c] = _difference(fn(x + e), fn(x - e)) / (2 * eps[c])
-    return J
+    """``(4, 4)`` central-difference Jacobian of ``fn: (..., 4) -> (..., 4)`` (batched; angles wrapped): the 8
+    perturbed points in one call."""
+    E = np.diag(eps)
+    F = fn(np.concatenate([x + E, x - E]))           # (8, 4)
+    return (_difference(F[:4], F[4:]) / (2 * eps[:, None])).T
 
 
 _EPS = np.array([1e-6, 1e-6, 1e-4, 1e-4])
