@@ -10,7 +10,7 @@ more, blurred and low-texture frames): ``sim`` the `sidelap` preset on the built
 (100 frames); tracks overlap ~30 % at their sides and every jump can only be bridged by such side pairs. Plus the
 real Sparus AUV video (no truth: matched pairs by frame distance).
 
-Pair recall: all-against-all on a seeded sample of up to ``--per-bin`` non-consecutive pairs per bin of true
+Pair recall: all-against-all on a seeded sample of up to ``--per-bin`` pairs per bin of true
 overlap (intersection / the smaller footprint), for each front-end option with its defaults (the fast path
 alone) and for the default loop path (fast path, then the ``[loop]`` second chance where it failed). A matched
 pair counts as false when a corner of frame j lands > 3 px from where the truth puts it, as WRONG when that error
@@ -106,7 +106,7 @@ def sample_pairs(sv: Survey, per_bin: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     out = {}
     for lo, hi in BINS:
-        ps = sorted(p for p, o in sv.overlap.items() if lo <= o < hi and p[1] - p[0] > 1)
+        ps = sorted(p for p, o in sv.overlap.items() if lo <= o < hi)  # consecutive pairs too: the high bins
         rng.shuffle(ps)
         out[(lo, hi)] = ps[:per_bin]
     n = len(sv.names)

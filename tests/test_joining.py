@@ -401,3 +401,20 @@ def test_every_command_prints_its_help():
     for cmd in ("simulate", "run", "baseline", "eval", "sweep", "tune", "demo"):
         p = subprocess.run([sys.executable, "-m", "gapmap", cmd, "--help"], capture_output=True, text=True)
         assert p.returncode == 0 and "usage" in p.stdout and "Traceback" not in p.stderr, (cmd, p.stderr[-500:])
+
+
+def test_simulate_force_never_overwrites_a_users_files(tmp_path):
+    user = tmp_path / "mine"
+    (user / "images").mkdir(parents=True)
+    (user / "groundtruth.csv").write_text("my own truth\n")
+    (user / "images" / "frame_00000.png").write_bytes(b"my photo")
+    with pytest.raises(gapmap.GapmapError, match="refusing"):
+        simulate_survey(user, "tiny", seed=0, n_frames=4, image_size=(64, 48), force=True)
+    assert (user / "groundtruth.csv").read_text() == "my own truth\n"
+    assert (user / "images" / "frame_00000.png").read_bytes() == b"my photo"
+    # a survey gapmap wrote is replaced with --force, a user's unrelated file beside it stays
+    sim = tmp_path / "sim"
+    simulate_survey(sim, "tiny", seed=0, n_frames=4, image_size=(64, 48))
+    (sim / "notes.txt").write_text("keep me")
+    simulate_survey(sim, "tiny", seed=1, n_frames=4, image_size=(64, 48), force=True)
+    assert (sim / "notes.txt").read_text() == "keep me" and json.loads((sim / "meta.json").read_text())["seed"] == 1

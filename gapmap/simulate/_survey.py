@@ -9,6 +9,7 @@ pixels), with frame 0 the first frame of the WRITTEN order (after ``shuffle``).
 from __future__ import annotations
 
 import dataclasses
+import json
 
 from pathlib import Path
 from typing import Any
@@ -29,13 +30,26 @@ OUTPUT_FILES = ("groundtruth.csv", "true_pairs.csv", "meta.json", "overview.png"
 COMPONENT_MIN_OVERLAP = 0.3
 
 
+def _is_simulated_survey(out: Path) -> bool:
+    try:
+        meta = json.loads((out / "meta.json").read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(meta, dict) and "preset" in meta and "files" in meta
+
+
 def _check_out_dir(out: Path, force: bool) -> None:
     if out.exists() and not out.is_dir():
         raise InputError(f"output path exists and is not a folder: {out}")
     if out.is_dir() and any(out.iterdir()):
         if not force:
             raise InputError(f"output folder {out} is not empty (use --force to overwrite)")
-        # Only what a survey writes is removed: other files of the user stay.
+        # Only what a survey writes is removed, and only from a folder that holds a survey: other files of the
+        # user stay, and a user's own groundtruth.csv in a folder gapmap did not write is never touched.
+        ours = any((out / name).exists() for name in OUTPUT_FILES) or (out / "images").is_dir()
+        if ours and not _is_simulated_survey(out):
+            raise InputError(f"{out} holds files named like a survey's but no survey written by gapmap simulate "
+                             "(no meta.json of one): refusing to overwrite them, --force or not")
         for name in OUTPUT_FILES:
             (out / name).unlink(missing_ok=True)
         images = out / "images"
