@@ -16,8 +16,11 @@ One frame k >= 1 (the paper's variables Flag, Switch, Empty):
    (`DescriptorBank` ratio-test counts) reaches ``similarity_min_matches`` (the best
    ``similarity_max_candidates``); when Flag == 0 they must also pass the spatial gate (Mahalanobis distance
    between frame centres, `estimator.centre_mahalanobis`). More than ``subset_size`` are ranked by observation
-   mutual information with one shared R (``omi_R_std``) and the top ``subset_size`` are matched. Any success:
-   Empty = 1 and, if Switch == 1, Flag -= 1 (once for the frame).
+   mutual information with one shared R (``omi_R_std``) and the top ``subset_size`` are matched. A candidate
+   the fast front-end fails on is tried again (issue 11): within frame k's piece, inside the gates of the
+   filter's prediction of the pair (``loop.prior_guided``, `features.match_pair_prior`); across pieces, with the
+   loop path's stronger features (``loop.second_chance``, at most ``loop.max_second_chances`` a frame). Any
+   success: Empty = 1 and, if Switch == 1, Flag -= 1 (once for the frame).
 4. If Empty == 1: frame k's mean is set to its linearisation point ``x_a (+) z_ak`` (a = k-1 when the
    consecutive match succeeded, else its best loop match; event ``"recentre"``), then ONE stacked EKF update
    with every successful observation of the frame, each with its first-order covariance (`PairResult.cov`),
@@ -407,7 +410,7 @@ class OnlineMapper:
                 if (not r.success and second < self._max_second and self._degree[c] > 0
                         and not self.graph.connected(c, k)):
                     # the loop path: a second chance, with stronger features, for a pair that would join
-                    # two pieces of the map (a bridge across a gap); within a piece the fast path suffices.
+                    # two pieces of the map (a bridge across a gap; within a piece the prior above serves).
                     # Not to a frame nothing has matched (blurred, textureless): it is no bridge.
                     second += 1
                     r = self._match(c, k, ff, strong=True)
