@@ -418,3 +418,22 @@ def test_simulate_force_never_overwrites_a_users_files(tmp_path):
     (sim / "notes.txt").write_text("keep me")
     simulate_survey(sim, "tiny", seed=1, n_frames=4, image_size=(64, 48), force=True)
     assert (sim / "notes.txt").read_text() == "keep me" and json.loads((sim / "meta.json").read_text())["seed"] == 1
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.floats(0.5, 2.0), st.floats(-3.1, 3.1), st.floats(-100, 100), st.floats(-100, 100))
+def test_corner_jacobians_match_finite_differences(s, t, x, y):
+    from gapmap.features._covariance import corner_jacobians
+
+    p = np.array([s, t, x, y])
+    c = np.array([[0, 0], [255, 0], [255, 191], [0, 191]], float)
+
+    def corners(q):
+        return c @ (q[0] * np.array([[np.cos(q[1]), -np.sin(q[1])], [np.sin(q[1]), np.cos(q[1])]])).T + q[2:]
+
+    J = corner_jacobians(p, (256, 192))
+    for k in range(4):
+        e = np.zeros(4)
+        e[k] = 1e-6
+        num = (corners(p + e) - corners(p - e)) / 2e-6
+        assert np.allclose(J[:, :, k], num, atol=1e-4)

@@ -34,6 +34,26 @@ def similarity_covariance(pts_i: np.ndarray, pts_j: np.ndarray, params: np.ndarr
     return 0.5 * (cov + cov.T)
 
 
+def corner_jacobians(params: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
+    """``(4, 2, 4)``: d(where ``iHj = params`` puts each corner of frame j, ``image_size = (w, h)``) / d params."""
+    s, t = float(params[0]), float(params[1])
+    w, h = image_size
+    c, sn = np.cos(t), np.sin(t)
+    px = np.array([0.0, w - 1.0, w - 1.0, 0.0])
+    py = np.array([0.0, 0.0, h - 1.0, h - 1.0])
+    J = np.zeros((4, 2, 4))
+    J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = c * px - sn * py, s * (-sn * px - c * py), 1.0
+    J[:, 1, 0], J[:, 1, 1], J[:, 1, 3] = sn * px + c * py, s * (c * px - sn * py), 1.0
+    return J
+
+
+def corner_variance(params: np.ndarray, cov: np.ndarray, image_size: tuple[int, int]) -> float:
+    """The largest first-order variance (px^2, along its worst direction) of where ``iHj`` (``params`` with
+    covariance ``cov (4, 4)``) puts a corner of frame j in frame i."""
+    J = corner_jacobians(params, image_size)
+    return float(max(np.linalg.eigvalsh(J @ cov @ np.swapaxes(J, 1, 2)).max(), 0.0))
+
+
 def corner_std(params: np.ndarray, cov: np.ndarray, image_size: tuple[int, int]) -> float:
     """The largest first-order standard deviation (px, along its worst direction) of where ``iHj`` (``params``
     with covariance ``cov (4, 4)``) puts a corner of frame j (``image_size = (w, h)``) in frame i.
@@ -41,12 +61,4 @@ def corner_std(params: np.ndarray, cov: np.ndarray, image_size: tuple[int, int])
     A link fitted to inliers in a narrow strip (a small overlap) is well placed there and poorly at the far
     corners: this is the extrapolation error the link's own covariance predicts.
     """
-    s, t = float(params[0]), float(params[1])
-    w, h = image_size
-    c, sn = np.cos(t), np.sin(t)
-    worst = 0.0
-    for px, py in ((0.0, 0.0), (w - 1.0, 0.0), (w - 1.0, h - 1.0), (0.0, h - 1.0)):
-        J = np.array([[c * px - sn * py, s * (-sn * px - c * py), 1.0, 0.0],
-                      [sn * px + c * py, s * (c * px - sn * py), 0.0, 1.0]])
-        worst = max(worst, float(np.linalg.eigvalsh(J @ cov @ J.T).max()))
-    return float(np.sqrt(max(worst, 0.0)))
+    return float(np.sqrt(corner_variance(params, cov, image_size)))

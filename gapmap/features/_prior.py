@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..geometry._host import compose_np, wrap_angle_np
+from ._covariance import corner_variance
 from ._guided import guided_matches
 from ._msac import fit_similarity_msac
 from ._types import Features, PairResult, failed_pair
@@ -67,15 +68,7 @@ def predict_pair(x_c: np.ndarray, x_r: np.ndarray, P_cc: np.ndarray, P_cr: np.nd
 def gate_radius(z: np.ndarray, P: np.ndarray, image_size: tuple[int, int], chi2: float = 9.21) -> float:
     """The radius (px) of the ``chi2`` gate (2 dof, 99 %) of the worst-placed point of frame j under ``z ~ N(z, P)``
     (its corners: a similarity's uncertainty is largest there)."""
-    s, t = float(z[0]), float(z[1])
-    w, h = image_size
-    c, sn = np.cos(t), np.sin(t)
-    worst = 0.0
-    for px, py in ((0.0, 0.0), (w - 1.0, 0.0), (w - 1.0, h - 1.0), (0.0, h - 1.0)):
-        J = np.array([[c * px - sn * py, s * (-sn * px - c * py), 1.0, 0.0],
-                      [sn * px + c * py, s * (c * px - sn * py), 0.0, 1.0]])
-        worst = max(worst, float(np.linalg.eigvalsh(J @ P @ J.T).max()))
-    return float(np.sqrt(chi2 * max(worst, 0.0)))
+    return float(np.sqrt(chi2 * corner_variance(z, P, image_size)))
 
 
 def match_pair_with_prior(fi: Features, fj: Features, cfg: dict, z_pred: np.ndarray, P_pred: np.ndarray,
