@@ -26,6 +26,7 @@ a trajectory on) and, for the offline method, ``similarity.png`` / ``similarity.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import functools
 import multiprocessing as mp
 import os
 import time
@@ -308,6 +309,14 @@ def aga_pairs(frontend: CachedFrontEnd, frames: list[FrameFeatures], workers: in
     return ps
 
 
+def _find(parent: list[int], a: int) -> int:
+    """The root of ``a`` in the union-find forest ``parent`` (path halving, in place)."""
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
 def bridge_pieces(frontend: CachedFrontEnd, frames: list[FrameFeatures], ps: PairSet, cfg: Config) -> PairSet:
     """The loop path's second chance for the failed pairs of ``ps`` that join two pieces of its matched pairs,
     most visually similar first (`similarity_matrix`, ``search.similarity_ratio``; pairs below
@@ -315,12 +324,7 @@ def bridge_pieces(frontend: CachedFrontEnd, frames: list[FrameFeatures], ps: Pai
     bridge found meanwhile has joined is skipped. Successes replace the failures in place."""
     n = len(frames)
     parent = list(range(n))
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
+    find = functools.partial(_find, parent)
 
     degree = np.zeros(n, np.int64)
     for a, b in ps.matched:
@@ -371,12 +375,7 @@ def offline_pairs(frontend: CachedFrontEnd, frames: list[FrameFeatures], S: np.n
     cand, sims = cand[keep], sims[keep]
     order = np.argsort(-sims, kind="stable")
     parent = list(range(n))
-
-    def find(a: int) -> int:
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        return a
+    find = functools.partial(_find, parent)
 
     joined = 1
     tree_attempts = 0
