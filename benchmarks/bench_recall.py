@@ -41,6 +41,8 @@ import gapmap
 from gapmap._cache import CachedFrontEnd
 from gapmap.features import DescriptorBank
 from gapmap.features._covariance import corner_std
+from gapmap.geometry import corners
+from gapmap.geometry._host import relative_np, transform_points_np
 from gapmap.io import read_trajectory
 from gapmap.simulate import simulate_survey
 from gapmap.simulate._overlap import components
@@ -85,12 +87,9 @@ class Survey:
 
     def corner_error(self, i: int, j: int, params: np.ndarray) -> float:
         """Largest distance (px) between where ``params`` (iHj) and the truth put frame j's corners in frame i."""
-        def m(p):
-            s, t, x, y = p
-            return np.array([[s * np.cos(t), -s * np.sin(t), x], [s * np.sin(t), s * np.cos(t), y], [0, 0, 1]])
-        c = np.array([[0, 0, 1], [self.w - 1, 0, 1], [self.w - 1, self.h - 1, 1], [0, self.h - 1, 1]], float).T
-        true = np.linalg.inv(m(self.truth[i])) @ m(self.truth[j])
-        return float(np.linalg.norm((true @ c)[:2] - (m(params) @ c)[:2], axis=0).max())
+        c = np.asarray(corners(self.w, self.h))
+        true = relative_np(self.truth[i], self.truth[j])
+        return float(np.linalg.norm(transform_points_np(true, c) - transform_points_np(params, c), axis=1).max())
 
 
 def _config(**sets) -> dict:

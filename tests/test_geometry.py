@@ -187,6 +187,15 @@ def test_numpy_twins_match_the_jax_group():
     np.testing.assert_allclose(compose_np(p, q), np.asarray(_G.compose(jnp.asarray(p), jnp.asarray(q))), atol=1e-9)
     t = rng.uniform(-20, 20, 50)
     np.testing.assert_allclose(wrap_angle_np(t), np.asarray(_G.wrap_angle(jnp.asarray(t))), atol=1e-12)
+    from gapmap.geometry._host import difference_np, inverse_np, relative_np, transform_points_np
+
+    jp, jq = jnp.asarray(p), jnp.asarray(q)
+    np.testing.assert_allclose(inverse_np(p), np.asarray(_G.inverse(jp)), atol=1e-9)
+    np.testing.assert_allclose(relative_np(p, q), np.asarray(_G.relative(jp, jq)), atol=1e-9)
+    np.testing.assert_allclose(difference_np(p, q), np.asarray(_G.difference(jp, jq)), atol=1e-12)
+    pts = rng.normal(0, 100, (7, 2))
+    np.testing.assert_allclose(transform_points_np(p[0], pts), np.asarray(_G.transform_points(jp[0], jnp.asarray(pts))),
+                               atol=1e-9)
     flipped = p * np.array([-1.0, 1.0, 1.0, 1.0]) + np.array([0.0, np.pi, 0.0, 0.0])  # (-s, theta + pi)
     np.testing.assert_allclose(matrix_np(canonical_np(flipped)), matrix_np(flipped), atol=1e-9)
     assert np.all(canonical_np(flipped)[:, 0] > 0)

@@ -19,6 +19,7 @@ from gapmap.estimator import LinkGraph
 from gapmap.features import match_descriptors
 from gapmap.features._extract import flatten_illumination
 from gapmap.features._types import Features
+from gapmap.geometry._host import relative_np, transform_points_np
 from gapmap.io import read_trajectory
 from gapmap.simulate import simulate_survey
 from gapmap.simulate._overlap import components
@@ -224,22 +225,13 @@ def test_online_map_is_joined_as_far_as_the_truth_graph_allows(scene_survey):
     w, h = 256, 192
     c = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float)
 
-    def corners(p):
-        s, t, x, y = p
-        return c @ (s * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])).T + [x, y]
-
-    err = [np.abs(corners(est[k]) - corners(truth[k])).max() for k in kept if comps[k] == 0]
+    err = [np.abs(transform_points_np(est[k], c) - transform_points_np(truth[k], c)).max()
+           for k in kept if comps[k] == 0]
     assert np.max(err) < 25.0 and np.median(err) < 8.0
     # and every real link agrees with the truth (no false link): corners within 3 px on frame i
     for i, j, z in m._links:
-        true_ij = np.linalg.inv(_mat(truth[i])) @ _mat(truth[j])
-        pts = np.c_[c, np.ones(4)].T
-        assert np.abs((true_ij @ pts)[:2] - (_mat(z) @ pts)[:2]).max() < 3.0, (i, j)
-
-
-def _mat(p):
-    s, t, x, y = p
-    return np.array([[s * np.cos(t), -s * np.sin(t), x], [s * np.sin(t), s * np.cos(t), y], [0, 0, 1]])
+        true_ij = relative_np(truth[i], truth[j])
+        assert np.abs(transform_points_np(true_ij, c) - transform_points_np(z, c)).max() < 3.0, (i, j)
 
 
 @pytest.mark.slow
@@ -277,7 +269,7 @@ def _random_features(rng, pts, binary=True):
 @settings(max_examples=20, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.floats(-0.5, 0.5), st.floats(0.8, 1.25))
 def test_guided_matches_find_the_correspondences_a_hypothesis_predicts(seed, theta, s):
-    from gapmap.features._guided import guided_matches, project
+    from gapmap.features._guided import guided_matches
 
     rng = np.random.default_rng(seed)
     params = np.array([s, theta, rng.uniform(-40, 40), rng.uniform(-30, 30)])
@@ -285,7 +277,7 @@ def test_guided_matches_find_the_correspondences_a_hypothesis_predicts(seed, the
     fj = _random_features(rng, pj)
     # frame i: the 60 first keypoints of j where the hypothesis puts them (+ 0.3 px noise), same descriptors with
     # 2 flipped bits, plus 100 clutter keypoints with random descriptors
-    true_i = project(params, pj[:60]) + rng.normal(0, 0.3, (60, 2))
+    true_i = transform_points_np(params, pj[:60]) + rng.normal(0, 0.3, (60, 2))
     desc = fj.descriptors[:60].copy()
     desc[:, 0] ^= 0b00010001
     clutter = rng.uniform([0, 0], [256, 192], (100, 2))
@@ -313,8 +305,7 @@ def test_guided_matching_raises_the_inliers_of_a_low_overlap_pair():
 # ------------------------------------------------------------------------------------ prior-guided matching
 def test_predicted_pair_covariance_matches_monte_carlo():
     from gapmap.features import predict_pair
-    from gapmap.features._prior import _relative_np
-    from gapmap.geometry._host import compose_np, wrap_angle_np
+    from gapmap.geometry._host import compose_np, difference_np
 
     rng = np.random.default_rng(3)
     x_c, x_r = np.array([1.05, 0.3, 120.0, -40.0]), np.array([0.97, -0.2, 310.0, 85.0])
@@ -325,9 +316,8 @@ def test_predicted_pair_covariance_matches_monte_carlo():
     n = 20000
     xs = rng.multivariate_normal(np.r_[x_c, x_r], P, n)
     zs = rng.multivariate_normal(z_rk, R, n)
-    samples = np.array([compose_np(_relative_np(a[:4], a[4:]), b) for a, b in zip(xs, zs)])
-    d = samples - z
-    d[:, 1] = wrap_angle_np(d[:, 1])
+    samples = np.array([compose_np(relative_np(a[:4], a[4:]), b) for a, b in zip(xs, zs)])
+    d = difference_np(samples, z)
     assert np.allclose(d.mean(0), 0, atol=3 * np.sqrt(np.diag(Pz) / n) + 1e-3)
     emp = np.cov(d.T)
     assert np.allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(Pz)), rtol=0.05)
@@ -385,15 +375,6 @@ def test_all_against_all_bridges_its_pieces_with_the_loop_path(scene_survey):
     assert len(set(res.components[kept].tolist())) == 1
 
 
-@settings(max_examples=30, deadline=None)
-@given(st.floats(0.5, 2.0), st.floats(-3.1, 3.1), st.floats(-500, 500), st.floats(-500, 500),
-       st.floats(0.5, 2.0), st.floats(-3.1, 3.1), st.floats(-500, 500), st.floats(-500, 500))
-def test_host_relative_is_the_matrix_relative(s1, t1, x1, y1, s2, t2, x2, y2):
-    from gapmap.features._prior import _relative_np
-    from gapmap.geometry._host import matrix_np
-
-    a, b = np.array([s1, t1, x1, y1]), np.array([s2, t2, x2, y2])
-    assert np.allclose(matrix_np(_relative_np(a, b)), np.linalg.inv(matrix_np(a)) @ matrix_np(b), atol=1e-9)
 
 
 def test_every_command_prints_its_help():

@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..geometry._host import transform_points_np
 from ._types import Features
 
 _POPCOUNT = np.array([bin(v).count("1") for v in range(256)], np.uint8)
@@ -25,13 +26,6 @@ def descriptor_distances(da: np.ndarray, db: np.ndarray, binary: bool) -> np.nda
     return np.linalg.norm(da.astype(np.float64) - db.astype(np.float64), axis=1)
 
 
-def project(params: np.ndarray, pts: np.ndarray) -> np.ndarray:
-    """``(K, 2)`` points of frame j mapped into frame i by ``iHj = params`` ``[s, theta, tx, ty]``."""
-    s, t, tx, ty = (float(v) for v in params)
-    c, sn = s * np.cos(t), s * np.sin(t)
-    return np.stack([c * pts[:, 0] - sn * pts[:, 1] + tx, sn * pts[:, 0] + c * pts[:, 1] + ty], axis=1)
-
-
 def guided_matches(fi: Features, fj: Features, params: np.ndarray, radius: float, max_distance: float,
                    ratio: float = 0.9) -> tuple[np.ndarray, np.ndarray]:
     """One-to-one matches ``(idx_i (M,), idx_j (M,))`` of frame j's keypoints to frame i's within ``radius``
@@ -40,7 +34,7 @@ def guided_matches(fi: Features, fj: Features, params: np.ndarray, radius: float
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if len(fi) == 0 or len(fj) == 0:
         return empty
-    gates = cKDTree(fi.keypoints).query_ball_point(project(params, fj.keypoints), r=float(radius))
+    gates = cKDTree(fi.keypoints).query_ball_point(transform_points_np(params, fj.keypoints), r=float(radius))
     jj = np.repeat(np.arange(len(fj)), [len(g) for g in gates])
     if jj.size == 0:
         return empty

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry._host import overlap_fraction_np
+from ..geometry._host import overlap_fraction_np, transform_points_np
 from ._covariance import corner_std, similarity_covariance
 from ._matching import match_descriptors
-from ._guided import descriptor_distances, guided_matches, project
+from ._guided import descriptor_distances, guided_matches
 from ._msac import fit_similarity_lstsq, fit_similarity_msac
 from ._prior import match_pair_with_prior
 from ._types import Features, PairResult, failed_pair
@@ -33,14 +33,14 @@ def _guided(fi: Features, fj: Features, params: np.ndarray, seed_i: np.ndarray, 
         if len(gi) < len(seed_i):
             break
         pi, pj = fi.keypoints[gi], fj.keypoints[gj]
-        m = np.linalg.norm(project(params, pj) - pi, axis=1) < threshold
+        m = np.linalg.norm(transform_points_np(params, pj) - pi, axis=1) < threshold
         if m.sum() < 2:
             break
         refit = fit_similarity_lstsq(pi[m], pj[m])
         if not np.all(np.isfinite(refit)):
             break
         params, pts_i, pts_j = refit, pi, pj
-        mask = np.linalg.norm(project(refit, pj) - pi, axis=1) < threshold
+        mask = np.linalg.norm(transform_points_np(refit, pj) - pi, axis=1) < threshold
     return params, pts_i, pts_j, mask
 
 

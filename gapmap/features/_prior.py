@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry._host import compose_np, wrap_angle_np
+from ..geometry._host import compose_np, difference_np, relative_np
 from ._covariance import corner_variance
 from ._guided import guided_matches
 from ._msac import fit_similarity_msac
@@ -21,30 +21,12 @@ from ._types import Features, PairResult, failed_pair
 CHI2_4DOF_99 = 13.277  # 99 % quantile of the chi-square distribution with 4 degrees of freedom
 
 
-def _inverse_np(a: np.ndarray) -> np.ndarray:
-    """``(..., 4)`` parameters of ``inv(H(a))``: ``[1/s, -theta, -R(-theta) t / s]`` (closed form, batched)."""
-    s, t, x, y = np.moveaxis(np.asarray(a, np.float64), -1, 0)
-    c, sn = np.cos(t), np.sin(t)
-    return np.stack([1.0 / s, -t, -(c * x + sn * y) / s, -(-sn * x + c * y) / s], -1)
-
-
-def _relative_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Parameters of ``inv(H(a)) @ H(b)`` (`geometry.relative`)."""
-    return compose_np(_inverse_np(np.asarray(a, np.float64)), b)
-
-
-def _difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    d = np.asarray(a, np.float64) - np.asarray(b, np.float64)
-    d[..., 1] = wrap_angle_np(d[..., 1])
-    return d
-
-
 def _jacobian(fn, x: np.ndarray, eps: np.ndarray) -> np.ndarray:
     """``(4, 4)`` central-difference Jacobian of ``fn: (..., 4) -> (..., 4)`` (batched; angles wrapped): the 8
     perturbed points in one call."""
     E = np.diag(eps)
     F = fn(np.concatenate([x + E, x - E]))           # (8, 4)
-    return (_difference(F[:4], F[4:]) / (2 * eps[:, None])).T
+    return (difference_np(F[:4], F[4:]) / (2 * eps[:, None])).T
 
 
 _EPS = np.array([1e-6, 1e-6, 1e-4, 1e-4])
@@ -55,9 +37,9 @@ def predict_pair(x_c: np.ndarray, x_r: np.ndarray, P_cc: np.ndarray, P_cr: np.nd
     """The predicted ``z_ck = cHk`` and its ``(4, 4)`` covariance for a new frame k placed by ``z_rk`` (with
     noise ``R_rk``) on a frame r of the filter, and a frame c of the filter; ``P_cc, P_cr, P_rr``: the joint
     covariance blocks of c and r (cross terms included: within one piece they are large and correlated)."""
-    z_cr = _relative_np(x_c, x_r)
-    Jc = _jacobian(lambda v: _relative_np(v, x_r), x_c, _EPS)
-    Jr = _jacobian(lambda v: _relative_np(x_c, v), x_r, _EPS)
+    z_cr = relative_np(x_c, x_r)
+    Jc = _jacobian(lambda v: relative_np(v, x_r), x_c, _EPS)
+    Jr = _jacobian(lambda v: relative_np(x_c, v), x_r, _EPS)
     P_cr_rel = Jc @ P_cc @ Jc.T + Jr @ P_rr @ Jr.T + Jc @ P_cr @ Jr.T + Jr @ P_cr.T @ Jc.T
     A = _jacobian(lambda v: compose_np(v, z_rk), z_cr, _EPS)
     B = _jacobian(lambda v: compose_np(z_cr, v), z_rk, _EPS)
@@ -99,7 +81,7 @@ def match_pair_with_prior(fi: Features, fj: Features, cfg: dict, z_pred: np.ndar
     result = fit(params, pts_i[mask], pts_j[mask], len(ii))
     if not result.success:
         return result
-    d = _difference(result.params, z_pred)
+    d = difference_np(result.params, z_pred)
     try:
         m2 = float(d @ np.linalg.solve(P_pred + result.cov, d))
     except np.linalg.LinAlgError:

@@ -33,6 +33,33 @@ def compose_np(a: np.ndarray, b: np.ndarray) -> np.ndarray:
                      a[..., 3] + a[..., 0] * (s * b[..., 2] + c * b[..., 3])], -1)
 
 
+def inverse_np(p: np.ndarray) -> np.ndarray:
+    """`inverse` in numpy: ``(..., 4)`` parameters of ``inv(H(p))``, theta in ``(-pi, pi]``."""
+    s, t, x, y = np.moveaxis(np.asarray(p, np.float64), -1, 0)
+    c, si = np.cos(t), np.sin(t)
+    return np.stack([1.0 / s, wrap_angle_np(-t), -(c * x + si * y) / s, -(-si * x + c * y) / s], -1)
+
+
+def relative_np(p_i: np.ndarray, p_j: np.ndarray) -> np.ndarray:
+    """`relative` in numpy: ``(..., 4)`` parameters of ``iHj = inv(H_i) @ H_j``."""
+    return compose_np(inverse_np(p_i), p_j)
+
+
+def difference_np(z: np.ndarray, z_pred: np.ndarray) -> np.ndarray:
+    """`difference` in numpy: ``z - z_pred`` with the angle component wrapped to ``(-pi, pi]``."""
+    d = np.asarray(z, np.float64) - np.asarray(z_pred, np.float64)
+    d[..., 1] = wrap_angle_np(d[..., 1])
+    return d
+
+
+def transform_points_np(p: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """`transform_points` in numpy: ``H(p)`` (``(4,)``) applied to points ``(K, 2)`` -> ``(K, 2)``."""
+    s, t, tx, ty = (float(v) for v in p)
+    c, si = s * np.cos(t), s * np.sin(t)
+    pts = np.asarray(pts, np.float64)
+    return np.stack([c * pts[:, 0] - si * pts[:, 1] + tx, si * pts[:, 0] + c * pts[:, 1] + ty], axis=1)
+
+
 def canonical_np(params: np.ndarray) -> np.ndarray:
     """``(N, 4)`` with ``s > 0``: ``(s, theta)`` and ``(-s, theta + pi)`` are the same similarity matrix (an
     unconstrained filter can land on either); theta in ``(-pi, pi]``."""
