@@ -7,8 +7,8 @@ from ._extract import BACKENDS, Extractor, make_extractor, preprocess
 from ._loop import loop_config
 from ._matching import match_descriptors
 from ._msac import fit_similarity_lstsq, fit_similarity_msac
-from ._pair import match_pair, match_pair_prior, pair_overlap
-from ._prior import predict_pair
+from ._pair import match_pair, pair_overlap
+from ._prior import match_pair_prior, predict_pair
 from ._surf_ldb import SurfLdbDetector
 from ._types import Features, PairResult
 

@@ -9,7 +9,6 @@ from ._covariance import corner_std, similarity_covariance
 from ._matching import match_descriptors
 from ._guided import descriptor_distances, guided_matches
 from ._msac import fit_similarity_lstsq, fit_similarity_msac
-from ._prior import match_pair_with_prior
 from ._types import Features, PairResult, failed_pair
 
 
@@ -85,7 +84,7 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
 def finish_pair(fi: Features, fj: Features, cfg: dict, params: np.ndarray, in_i: np.ndarray, in_j: np.ndarray,
                 n_matches: int) -> PairResult:
     """The checks and the covariance every accepted consensus goes through (`match_pair`, and the prior-guided
-    path): a plausible scale, inliers spread over both frames, some overlap, a finite covariance that does not
+    path `match_pair_prior`): a plausible scale, inliers spread over both frames, some overlap, a finite covariance that does not
     put frame j's corners too far (``max_corner_std_proc_px``)."""
     mc = cfg["matching"] if "matching" in cfg else cfg
     grid = int(cfg.get("search", {}).get("overlap_grid", 10)) if "matching" in cfg else 10
@@ -113,10 +112,3 @@ def finish_pair(fi: Features, fj: Features, cfg: dict, params: np.ndarray, in_i:
             return failed_pair(f"poorly constrained: corner std {std:.1f} px", n_matches, n_in)
     return PairResult(True, params, cov, n_in, "ok", in_i, in_j, n_matches, overlap)
 
-
-def match_pair_prior(fi: Features, fj: Features, cfg: dict, z_pred: np.ndarray, P_pred: np.ndarray,
-                     rng: np.random.Generator | int | None = None) -> PairResult:
-    """`match_pair` guided by the filter's prediction ``iHj ~ N(z_pred, P_pred)`` (`_prior.py`)."""
-    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(0 if rng is None else rng)
-    return match_pair_with_prior(fi, fj, cfg, z_pred, P_pred, rng,
-                                 fit=lambda p, a, b, n: finish_pair(fi, fj, cfg, p, a, b, n))

@@ -16,6 +16,7 @@ from ..geometry._host import compose_np, difference_np, relative_np
 from ._covariance import corner_variance
 from ._guided import guided_matches
 from ._msac import fit_similarity_msac
+from ._pair import finish_pair
 from ._types import Features, PairResult, failed_pair
 
 CHI2_4DOF_99 = 13.277  # 99 % quantile of the chi-square distribution with 4 degrees of freedom
@@ -53,16 +54,17 @@ def gate_radius(z: np.ndarray, P: np.ndarray, image_size: tuple[int, int], chi2:
     return float(np.sqrt(chi2 * corner_variance(z, P, image_size)))
 
 
-def match_pair_with_prior(fi: Features, fj: Features, cfg: dict, z_pred: np.ndarray, P_pred: np.ndarray,
-                          rng: np.random.Generator | int | None = None, fit=None) -> PairResult:
+def match_pair_prior(fi: Features, fj: Features, cfg: dict, z_pred: np.ndarray, P_pred: np.ndarray,
+                     rng: np.random.Generator | int | None = None) -> PairResult:
     """Match ``(i, j)`` inside the gates of the prediction ``iHj ~ N(z_pred, P_pred)``.
 
     ``cfg``: the whole config (``[matching]`` thresholds, ``prior_*`` keys). The gate radius (in processing px,
     plus ``msac_threshold_proc_px``) must not exceed ``prior_max_radius_proc_px``: a prediction that vague is no
-    prior. Gated matches (ratio test within the gate) -> MSAC -> at least ``prior_min_inliers`` inliers -> the
-    chi-square test of the estimate against the prediction (4 dof, 99 %, covariances added) -> ``fit``: the
-    fast path's checks and covariance (`match_pair`'s final stage, given as ``fit(params, in_i, in_j, matches)``).
+    prior. Gated matches (ratio test within the gate) -> MSAC -> at least ``prior_min_inliers`` inliers ->
+    `finish_pair` (the fast path's checks and covariance) -> the chi-square test of the estimate against the
+    prediction (4 dof, 99 %, covariances added). ``rng``: generator or seed for MSAC (None = seed 0).
     """
+    rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(0 if rng is None else rng)
     mc = cfg["matching"]
     scale = float(fi.scale)
     thr = float(mc["msac_threshold_proc_px"]) / scale
@@ -78,7 +80,7 @@ def match_pair_with_prior(fi: Features, fj: Features, cfg: dict, z_pred: np.ndar
     n_in = int(mask.sum())
     if not np.all(np.isfinite(params)) or n_in < need:
         return failed_pair(f"too few inliers ({n_in} < {need})", len(ii), n_in)
-    result = fit(params, pts_i[mask], pts_j[mask], len(ii))
+    result = finish_pair(fi, fj, cfg, params, pts_i[mask], pts_j[mask], len(ii))
     if not result.success:
         return result
     d = difference_np(result.params, z_pred)
