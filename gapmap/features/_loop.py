@@ -13,23 +13,16 @@ from __future__ import annotations
 
 import copy
 
-# [loop] key -> the [frontend] / [matching] key it overrides in the loop path's config
-LOOP_FRONTEND_KEYS = {"backend": "backend", "max_features": "max_features",
-                      "sift_contrast_threshold": "sift_contrast_threshold"}
-LOOP_MATCHING_KEYS = {"ratio": "ratio", "mutual": "mutual", "msac_iterations": "msac_iterations",
-                      "min_inliers": "min_inliers", "min_inlier_ratio": "min_inlier_ratio",
-                      "guided_radius_proc_px": "guided_radius_proc_px",
-                      "guided_min_seed_inliers": "guided_min_seed_inliers",
-                      "max_corner_std_proc_px": "max_corner_std_proc_px"}
-
+# the [loop] keys that override the [frontend] / [matching] keys of the same name in the loop path's config
+LOOP_FRONTEND_KEYS = ("backend", "max_features", "sift_contrast_threshold")
+LOOP_MATCHING_KEYS = ("ratio", "mutual", "msac_iterations", "min_inliers", "min_inlier_ratio",
+                      "guided_radius_proc_px", "guided_min_seed_inliers", "max_corner_std_proc_px")
 
 def loop_config(cfg: dict) -> dict:
     """A whole config for the loop path: ``cfg`` with the ``[loop]`` overrides of ``[frontend]`` and
     ``[matching]`` applied (preprocessing keys untouched, so both paths see one processing frame)."""
     out = copy.deepcopy(cfg)
     lp = cfg["loop"]
-    for src, dst in LOOP_FRONTEND_KEYS.items():
-        out["frontend"][dst] = lp[src]
-    for src, dst in LOOP_MATCHING_KEYS.items():
-        out["matching"][dst] = lp[src]
+    out["frontend"].update({k: lp[k] for k in LOOP_FRONTEND_KEYS})
+    out["matching"].update({k: lp[k] for k in LOOP_MATCHING_KEYS})
     return out
