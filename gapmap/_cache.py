@@ -218,9 +218,8 @@ class CachedFrontEnd:
         """`features.match_pair_prior` of ``(a, b)`` (fast-path features) under the filter's prediction
         ``aHb ~ N(z_pred, P_pred)``. Not cached: the result depends on the prediction (deterministic all the same:
         same MSAC seed per pair, and the filter is deterministic)."""
-        seed = int.from_bytes(hashlib.blake2b(f"{self.seed}|{a.digest}|{b.digest}|prior".encode(),
-                                              digest_size=8).digest(), "little")
-        return match_pair_prior(a.features, b.features, self.cfg, z_pred, P_pred, rng=np.random.default_rng(seed))
+        return match_pair_prior(a.features, b.features, self.cfg, z_pred, P_pred,
+                                rng=self._pair_rng(a.digest, b.digest, "|prior"))
 
     def strong_features(self, ff: FrameFeatures) -> Features | None:
         """The ``[loop]`` front-end's features of a frame, from its stored processing image (memory LRU, then the
@@ -243,13 +242,17 @@ class CachedFrontEnd:
             self._strong.popitem(last=False)
         return f
 
+    def _pair_rng(self, da: str, db: str, tag: str = "") -> np.random.Generator:
+        """The MSAC generator of the pair (its own seed: a result never depends on the order pairs are matched)."""
+        seed = int.from_bytes(hashlib.blake2b(f"{self.seed}|{da}|{db}{tag}".encode(), digest_size=8).digest(), "little")
+        return np.random.default_rng(seed)
+
     def _match(self, fa: Features, fb: Features, da: str, db: str, settings: str, cfg: Config) -> PairResult:
         if self.cache is not None:
             hit = self.cache.get_pair(settings, da, db, self.seed)
             if hit is not None:
                 return hit
-        seed = int.from_bytes(hashlib.blake2b(f"{self.seed}|{da}|{db}".encode(), digest_size=8).digest(), "little")
-        result = match_pair(fa, fb, cfg, rng=np.random.default_rng(seed))
+        result = match_pair(fa, fb, cfg, rng=self._pair_rng(da, db))
         if self.cache is not None:
             self.cache.put_pair(settings, da, db, self.seed, result)
         return result
