@@ -294,7 +294,6 @@ class OnlineMapper:
         lp = cfg.get("loop", {})
         self._max_second = int(lp.get("max_second_chances", 0)) if lp.get("second_chance", False) else 0
         self._prior_guided = bool(lp.get("prior_guided", False))
-        self._priors: dict = {}
         self.seed = int(seed)
         self.forbid_pairs: frozenset[tuple[int, int]] = frozenset(
             (min(int(a), int(b)), max(int(a), int(b))) for a, b in forbid_pairs)
@@ -390,21 +389,20 @@ class OnlineMapper:
 
         # step 9: non-consecutive overlapping pairs
         n_cand = n_att = n_loop = 0
-        self._priors = {}
         if overlap < self._thr and self._n_subset > 0 and k >= 2:
             t = time.perf_counter()
             sims = self.bank.similarity(self._bank_view(ff.features), self._sim_ratio)
             tm["similarity"] = time.perf_counter() - t
             t = time.perf_counter()
-            chosen, n_cand = self._candidates(k, sims, res if res.success else None)
+            chosen, n_cand, priors = self._candidates(k, sims, res if res.success else None)
             tm["search"] = time.perf_counter() - t
             t = time.perf_counter()
             second = 0
             for c in chosen:
                 r = self._match(c, k, ff)
-                if not r.success and c in self._priors and self.graph.connected(c, k):
+                if not r.success and c in priors and self.graph.connected(c, k):
                     # within a piece: the filter predicts the pair; match inside the prediction's gates
-                    r = self._match(c, k, ff, prior=predict_pair(*self._priors[c]))
+                    r = self._match(c, k, ff, prior=predict_pair(*priors[c]))
                     self.counts["prior_guided_attempts"] += 1
                     self.counts["prior_guided_matched"] += int(r.success)
                 if (not r.success and second < self._max_second and self._degree[c] > 0
@@ -500,36 +498,38 @@ class OnlineMapper:
         self.counts["unsuccessful_attempts"] += 1
         self.counts[f"{'consecutive' if kind == 'consecutive' else 'loop'}_failed"] += 1
 
-    def _candidates(self, k: int, sims: np.ndarray, consecutive) -> tuple[list[int], int]:
-        """Frames to attempt with frame k (best first) and how many candidates the search produced."""
+    def _candidates(self, k: int, sims: np.ndarray, consecutive) -> tuple[list[int], int, dict]:
+        """Frames to attempt with frame k (best first), how many candidates the search produced, and (when the
+        spatial gate ran and ``loop.prior_guided``) the arguments of `predict_pair` per candidate."""
         sims = np.asarray(sims)[:k].copy()
         sims[k - 1] = -1  # already attempted
         order = np.argsort(-sims, kind="stable")
         cand = [int(c) for c in order[: self._max_cand] if sims[c] >= self._min_sim]
         if not cand:
-            return [], 0
+            return [], 0, {}
         # the reference frame for the gate and the ranking: k-1 while frame k is not in the filter yet
         ref = k - 1 if consecutive is not None else k
         gate = self.flag == 0 and consecutive is not None
         if not gate and len(cand) <= self._n_subset:
-            return cand, len(cand)
+            return cand, len(cand), {}
         others = np.zeros(self._max_cand, np.int32)  # padded with frame 0 (static M: one program)
         others[: len(cand)] = cand
         w, h = self.image_size
         blocks, mi, d2 = jax.device_get(_search_kernel(self.state, ref, others, self._R_omi, float(w), float(h)))
         mi, d2 = mi[: len(cand)], d2[: len(cand)]
+        priors = {}
         if gate and self._prior_guided:
             # the filter's prediction of each pair (c, k) through frame k-1 and the consecutive link
             z, R = np.asarray(consecutive.params, np.float64), 0.5 * (consecutive.cov + consecutive.cov.T)
-            self._priors = {c: (blocks.xi[m], blocks.xk, blocks.Pii[m], blocks.Pik[m], blocks.Pkk, z, R)
-                            for m, c in enumerate(cand)}
+            priors = {c: (blocks.xi[m], blocks.xk, blocks.Pii[m], blocks.Pik[m], blocks.Pkk, z, R)
+                      for m, c in enumerate(cand)}
         if gate:
             ok = self._spatial_gate(k, cand, np.asarray(consecutive.params, np.float64), d2)
             cand, mi = [c for c, o in zip(cand, ok) if o], mi[ok]
         if len(cand) > self._n_subset:
             order = np.argsort(-mi, kind="stable")
-            return [cand[o] for o in order[: self._n_subset]], len(cand)
-        return cand, len(cand)
+            return [cand[o] for o in order[: self._n_subset]], len(cand), priors
+        return cand, len(cand), priors
 
     def _spatial_gate(self, k: int, cand: list[int], z: np.ndarray, d2: np.ndarray) -> np.ndarray:
         """``(len(cand),)`` bool: candidates whose centre may lie within one frame extent of frame k's
