@@ -26,7 +26,6 @@ a trajectory on) and, for the offline method, ``similarity.png`` / ``similarity.
 from __future__ import annotations
 
 import concurrent.futures as cf
-import functools
 import multiprocessing as mp
 import os
 import time
@@ -42,6 +41,7 @@ from scipy.sparse.csgraph import breadth_first_order, connected_components, mini
 from ._cache import CachedFrontEnd, FrameFeatures, MatchCache
 from ._config import Config
 from ._errors import ConfigError, InputError
+from .estimator import LinkGraph
 from .features import DescriptorBank, PairResult
 from .geometry import compose, inverse, overlap_fraction, relative
 
@@ -309,30 +309,20 @@ def aga_pairs(frontend: CachedFrontEnd, frames: list[FrameFeatures], workers: in
     return ps
 
 
-def _find(parent: list[int], a: int) -> int:
-    """The root of ``a`` in the union-find forest ``parent`` (path halving, in place)."""
-    while parent[a] != a:
-        parent[a] = parent[parent[a]]
-        a = parent[a]
-    return a
-
-
 def bridge_pieces(frontend: CachedFrontEnd, frames: list[FrameFeatures], ps: PairSet, cfg: Config) -> PairSet:
     """The loop path's second chance for the failed pairs of ``ps`` that join two pieces of its matched pairs,
     most visually similar first (`similarity_matrix`, ``search.similarity_ratio``; pairs below
     ``search.similarity_min_matches`` are not tried), never with a frame nothing matched; a pair whose frames a
     bridge found meanwhile has joined is skipped. Successes replace the failures in place."""
     n = len(frames)
-    parent = list(range(n))
-    find = functools.partial(_find, parent)
-
+    graph = LinkGraph()
     degree = np.zeros(n, np.int64)
     for a, b in ps.matched:
-        parent[find(int(a))] = find(int(b))
+        graph.add_link(int(a), int(b))
         degree[a] += 1
         degree[b] += 1
     failed = np.flatnonzero(~ps.success)
-    cross = [m for m in failed if find(int(ps.pairs[m, 0])) != find(int(ps.pairs[m, 1]))
+    cross = [m for m in failed if not graph.connected(ps.pairs[m, 0], ps.pairs[m, 1])
              and degree[ps.pairs[m, 0]] > 0 and degree[ps.pairs[m, 1]] > 0]
     if not cross:
         return ps
@@ -346,11 +336,11 @@ def bridge_pieces(frontend: CachedFrontEnd, frames: list[FrameFeatures], ps: Pai
             break
         m = cross[o]
         a, b = int(ps.pairs[m, 0]), int(ps.pairs[m, 1])
-        if find(a) == find(b):
+        if graph.connected(a, b):
             continue
         r = frontend.match_strong(frames[a], frames[b])
         if r.success:
-            parent[find(a)] = find(b)
+            graph.add_link(a, b)
             out.success[m], out.params[m], out.inliers[m] = True, r.params, r.inliers
             out.points_i[m] = np.asarray(r.points_i, np.float64).reshape(-1, 2)
             out.points_j[m] = np.asarray(r.points_j, np.float64).reshape(-1, 2)
@@ -374,8 +364,7 @@ def offline_pairs(frontend: CachedFrontEnd, frames: list[FrameFeatures], S: np.n
     keep = sims >= min_sim
     cand, sims = cand[keep], sims[keep]
     order = np.argsort(-sims, kind="stable")
-    parent = list(range(n))
-    find = functools.partial(_find, parent)
+    graph = LinkGraph()
 
     joined = 1
     tree_attempts = 0
@@ -383,8 +372,7 @@ def offline_pairs(frontend: CachedFrontEnd, frames: list[FrameFeatures], S: np.n
         if joined == n:
             break
         a, b = int(cand[m, 0]), int(cand[m, 1])
-        ra, rb = find(a), find(b)
-        if ra == rb:
+        if graph.connected(a, b):
             continue
         r = frontend.match(frames[a], frames[b])
         if not r.success and frontend.loop_cfg is not None:
@@ -393,7 +381,7 @@ def offline_pairs(frontend: CachedFrontEnd, frames: list[FrameFeatures], S: np.n
         done.add((a, b))
         ps = ps.extend(np.array([[a, b]]), [r])
         if r.success:
-            parent[rb] = ra
+            graph.add_link(a, b)
             joined += 1
 
     # (2)-(3) align, then every pair the trajectory predicts to overlap, best similarity first
