@@ -43,7 +43,7 @@ from gapmap.features import DescriptorBank
 from gapmap.features._covariance import corner_std
 from gapmap.geometry import corners
 from gapmap.geometry._host import relative_np, transform_points_np
-from gapmap.io import read_trajectory
+from gapmap.io import open_frames, read_trajectory
 from gapmap.simulate import simulate_survey
 from gapmap.simulate._overlap import components
 
@@ -209,15 +209,8 @@ def online(sv: Survey, images, cfg: dict) -> dict:
 
 # ------------------------------------------------------------------------------------------------ sparus
 def sparus_pairs(cfg: dict, loop_path: bool) -> dict:
-    cap = cv2.VideoCapture(str(DATA / "sparus" / "sparus_snippet.mp4"))
-    imgs = []
-    while True:
-        ok, f = cap.read()
-        if not ok:
-            break
-        imgs.append(f)
     fe = CachedFrontEnd(cfg)
-    frames = [fe.features(f"f{k}", im) for k, im in enumerate(imgs)]
+    frames = [fe.features(fr.name, fr.image) for fr in open_frames(DATA / "sparus" / "sparus_snippet.mp4")]
     by_gap: dict[str, list[int]] = {"1": [0, 0], "2-4": [0, 0], "5-9": [0, 0], ">=10": [0, 0]}
     for i in range(len(frames)):
         for j in range(i + 1, len(frames)):
