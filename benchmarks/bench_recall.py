@@ -15,7 +15,8 @@ overlap (intersection / the smaller footprint), for each front-end option with i
 alone) and for the default loop path (fast path, then the ``[loop]`` second chance where it failed). A matched
 pair counts as false when a corner of frame j lands > 3 px from where the truth puts it, as WRONG when that error
 is also beyond 3 sigma of the link's own first-order covariance (an imprecise link says so, a wrong one does
-not) and as GROSS beyond 20 px; 300 pairs that do not overlap at all are tried too (any match there is gross). Candidate recall: for each truly
+not) and as GROSS beyond 20 px; 300 pairs that do not overlap at all are tried too (any match there is
+gross). Candidate recall: for each truly
 overlapping non-consecutive pair ``(i, j)``, whether the visual-similarity search of frame j (against frames
 < j, `DescriptorBank`, the mapper's settings) lists i among its candidates. Online: `gapmap.OnlineMapper` with
 the defaults, front-end computed for every frame (no match cache), pieces against the truth graph at >= 25 %
@@ -26,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import copy
-import dataclasses
 import json
 import os
 import sys
@@ -39,6 +39,7 @@ import numpy as np
 
 import gapmap
 from gapmap._cache import CachedFrontEnd
+from gapmap._mapper import bank_view, similar_frames
 from gapmap.features import DescriptorBank
 from gapmap.features._covariance import corner_std
 from gapmap.geometry import corners
@@ -163,16 +164,12 @@ def candidate_recall(sv: Survey, images, cfg: dict) -> dict:
     fe = CachedFrontEnd(copy.deepcopy(cfg) | {"loop": dict(cfg["loop"], second_chance=False)})
     bank = DescriptorBank(len(images))
     listed = {}
-    m = int(s.get("similarity_max_descriptors", 0))
     for j, (n, im) in enumerate(zip(sv.names, images)):
-        f = fe.features(n, im).features
-        if 0 < m < len(f):  # what the mapper's bank holds (`OnlineMapper._bank_view`)
-            f = dataclasses.replace(f, keypoints=f.keypoints[:m], descriptors=f.descriptors[:m])
+        f = bank_view(fe.features(n, im).features, int(s["similarity_max_descriptors"]))  # what the mapper's bank holds
         if j >= 2:
-            sims = np.asarray(bank.similarity(f, float(s["similarity_ratio"])))[:j].copy()
-            sims[j - 1] = -1
-            order = np.argsort(-sims, kind="stable")[: int(s["similarity_max_candidates"])]
-            listed[j] = {int(c) for c in order if sims[c] >= int(s["similarity_min_matches"])}
+            sims = bank.similarity(f, float(s["similarity_ratio"]))
+            listed[j] = set(similar_frames(sims, j, int(s["similarity_max_candidates"]),
+                                           int(s["similarity_min_matches"])))
         bank.add(f)
     out = {}
     for lo, hi in BINS:
@@ -262,7 +259,8 @@ def main() -> int:
             images = sv.images()
             variants = [(f"{b} (fast path)", _config(frontend__backend=b), False) for b in args.backends.split(",")]
             variants.append(("default: surf_ldb + loop path", _config(), True))
-            variants.insert(0, ("surf_ldb, no illumination flattening", _config(frontend__illumination_sigma_proc_px=0.0), False))
+            variants.insert(0, ("surf_ldb, no illumination flattening",
+                                _config(frontend__illumination_sigma_proc_px=0.0), False))
             for tag, cfg, lp in variants:
                 r = pair_recall(sv, images, cfg, lp, args.per_bin)
                 raw.setdefault(sv.name, {})[tag] = {**r, "bins": {f"{k[0]}-{k[1]}" if isinstance(k, tuple) else k: v

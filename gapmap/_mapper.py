@@ -243,6 +243,26 @@ def percentiles_ms(latencies_s: list[float]) -> dict[str, float]:
             "p99": float(np.percentile(a, 99)), "max": float(a.max()), "mean": float(a.mean())}
 
 
+def bank_view(f, max_descriptors: int):
+    """The frame's strongest ``max_descriptors`` descriptors (all when 0; features are strongest first), what the
+    visual similarity sees (``search.similarity_max_descriptors``): its cost is the product of the query's and
+    each bank frame's descriptor counts."""
+    if max_descriptors <= 0 or len(f) <= max_descriptors:
+        return f
+    m = max_descriptors
+    return dataclasses.replace(f, keypoints=f.keypoints[:m], descriptors=f.descriptors[:m])
+
+
+def similar_frames(sims: np.ndarray, k: int, max_candidates: int, min_matches: int) -> list[int]:
+    """The visually similar earlier frames of frame k, best first: of ``sims (>= k,)`` (`DescriptorBank` counts),
+    the best ``max_candidates`` among frames ``0 .. k-2`` (k-1 is the consecutive pair, attempted already) with at
+    least ``min_matches`` matches."""
+    sims = np.asarray(sims)[:k].copy()
+    sims[k - 1] = -1
+    order = np.argsort(-sims, kind="stable")
+    return [int(c) for c in order[:max_candidates] if sims[c] >= min_matches]
+
+
 @jax.jit
 def _search_kernel(state: est.FilterState, ref, others, R, width, height):
     """``(PairBlocks, mi (M,), d2 (M,))`` of the pairs ``(others[m], ref)``: the covariance blocks gathered from
@@ -461,12 +481,7 @@ class OnlineMapper:
         self.bank.add(self._bank_view(ff.features))
 
     def _bank_view(self, f):
-        """The frame's strongest ``search.similarity_max_descriptors`` descriptors (all when 0), for the visual
-        similarity: its cost is the product of the query's and each bank frame's descriptor counts."""
-        m = self._sim_desc
-        if m <= 0 or len(f) <= m:
-            return f
-        return dataclasses.replace(f, keypoints=f.keypoints[:m], descriptors=f.descriptors[:m])
+        return bank_view(f, self._sim_desc)
 
     def _finish_frame(self, report: FrameReport, t_start: float, c0: int) -> FrameReport:
         for s, v in report.timings.items():
@@ -501,10 +516,7 @@ class OnlineMapper:
     def _candidates(self, k: int, sims: np.ndarray, consecutive) -> tuple[list[int], int, dict]:
         """Frames to attempt with frame k (best first), how many candidates the search produced, and (when the
         spatial gate ran and ``loop.prior_guided``) the arguments of `predict_pair` per candidate."""
-        sims = np.asarray(sims)[:k].copy()
-        sims[k - 1] = -1  # already attempted
-        order = np.argsort(-sims, kind="stable")
-        cand = [int(c) for c in order[: self._max_cand] if sims[c] >= self._min_sim]
+        cand = similar_frames(sims, k, self._max_cand, self._min_sim)
         if not cand:
             return [], 0, {}
         # the reference frame for the gate and the ranking: k-1 while frame k is not in the filter yet
