@@ -262,7 +262,8 @@ def test_second_chances_only_go_to_pairs_between_pieces(tiny_survey):
 
 # ------------------------------------------------------------------------------------------ guided matching
 def _random_features(rng, pts, binary=True):
-    d = rng.integers(0, 256, (len(pts), 32), dtype=np.uint8) if binary else rng.normal(size=(len(pts), 64)).astype(np.float32)
+    n = len(pts)
+    d = rng.integers(0, 256, (n, 32), dtype=np.uint8) if binary else rng.normal(size=(n, 64)).astype(np.float32)
     return Features(np.asarray(pts, np.float64), d, binary, (256, 192), 1.0)
 
 

@@ -14,6 +14,7 @@ from ._types import Features, PairResult
 
 __all__ = [
     "BACKENDS", "DescriptorBank", "Extractor", "Features", "PairResult", "fit_similarity_lstsq",
-    "fit_similarity_msac", "loop_config", "make_extractor", "match_descriptors", "match_pair", "match_pair_prior", "predict_pair", "pair_overlap", "preprocess",
+    "fit_similarity_msac", "loop_config", "make_extractor", "match_descriptors", "match_pair", "match_pair_prior",
+    "predict_pair", "pair_overlap", "preprocess",
     "similarity_covariance", "SurfLdbDetector",
 ]

@@ -83,9 +83,9 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
 
 def finish_pair(fi: Features, fj: Features, cfg: dict, params: np.ndarray, in_i: np.ndarray, in_j: np.ndarray,
                 n_matches: int) -> PairResult:
-    """The checks and the covariance every accepted consensus goes through (`match_pair`, and the prior-guided
-    path `match_pair_prior`): a plausible scale, inliers spread over both frames, some overlap, a finite covariance that does not
-    put frame j's corners too far (``max_corner_std_proc_px``)."""
+    """The checks and the covariance every accepted consensus goes through (`match_pair`, and
+    `match_pair_prior`): a plausible scale, inliers spread over both frames, some overlap, a finite covariance
+    that does not put frame j's corners too far (``max_corner_std_proc_px``)."""
     mc = cfg["matching"] if "matching" in cfg else cfg
     grid = int(cfg.get("search", {}).get("overlap_grid", 10)) if "matching" in cfg else 10
     scale = float(fi.scale)
