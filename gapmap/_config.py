@@ -19,7 +19,6 @@ from typing import Any
 from ._errors import ConfigError
 from ._schema import validate
 
-DEFAULT_CONFIG_PATH = Path(__file__).resolve().parent / "data" / "default.toml"  # in a checkout; see default_config
 
 Config = dict[str, dict[str, Any]]
 
