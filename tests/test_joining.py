@@ -35,14 +35,19 @@ def _cfg(**sets):
     return cfg
 
 
-def _seabed_grey(size=(640, 360)):
-    img = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_GRAYSCALE)
-    return cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+@pytest.fixture(scope="module")
+def seabed():
+    """The real seabed photograph scene1 in grey (a fixture: the conftest hook skips its users without the data)."""
+    return cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_GRAYSCALE)
+
+
+def _seabed_grey(seabed, size=(640, 360)):
+    return cv2.resize(seabed, size, interpolation=cv2.INTER_AREA)
 
 
 # --------------------------------------------------------------------------------- illumination flattening
-def test_flattening_removes_a_smooth_gain_and_keeps_the_texture():
-    tex = _seabed_grey((256, 192)).astype(np.float64)
+def test_flattening_removes_a_smooth_gain_and_keeps_the_texture(seabed):
+    tex = _seabed_grey(seabed, (256, 192)).astype(np.float64)
     yy, xx = np.mgrid[0:192, 0:256]
     r2 = ((xx - 127.5) / 128) ** 2 + ((yy - 95.5) / 96) ** 2
     gain = 1.0 - 0.45 * r2 / r2.max()            # the simulator's vignetting shape, 45 % at the corners
@@ -103,10 +108,10 @@ def test_link_graph_connected_through_real_links_only():
 
 
 # -------------------------------------------------------------------------------------------- loop path
-def _views(overlap: float, vignetting: float = 0.45):
+def _views(seabed, overlap: float, vignetting: float = 0.45):
     """Two 256x192 views of the real seabed, side by side with ``overlap`` of the width shared, each with the
     simulator's vignetting; returns (image_i, image_j, true iHj params)."""
-    tex = _seabed_grey((960, 540))
+    tex = _seabed_grey(seabed, (960, 540))
     w, h = 256, 192
     dx = int(round((1 - overlap) * w))
     x0, y0 = 200, 150
@@ -119,8 +124,8 @@ def _views(overlap: float, vignetting: float = 0.45):
 
 
 @pytest.mark.parametrize("overlap", [0.25, 0.35])
-def test_loop_path_recovers_a_low_overlap_pair_of_real_seabed(overlap):
-    a, b, true = _views(overlap)
+def test_loop_path_recovers_a_low_overlap_pair_of_real_seabed(seabed, overlap):
+    a, b, true = _views(seabed, overlap)
     fe = CachedFrontEnd(_cfg())
     fa, fb = fe.features("a", a), fe.features("b", b)
     r = fe.match_strong(fa, fb)
@@ -129,8 +134,8 @@ def test_loop_path_recovers_a_low_overlap_pair_of_real_seabed(overlap):
     assert np.allclose(r.params[2:], true[2:], atol=1.0) and abs(r.params[1]) < 0.01 and abs(r.params[0] - 1) < 0.01
 
 
-def test_loop_path_features_are_computed_lazily_and_deterministically():
-    a, b, _ = _views(0.3)
+def test_loop_path_features_are_computed_lazily_and_deterministically(seabed):
+    a, b, _ = _views(seabed, 0.3)
     cfg = _cfg(loop__cache_frames=1)
     fe = CachedFrontEnd(cfg)
     fa, fb = fe.features("a", a), fe.features("b", b)
@@ -146,8 +151,8 @@ def test_loop_path_features_are_computed_lazily_and_deterministically():
         off.match_strong(off.features("a", a), off.features("b", b))
 
 
-def test_loop_path_rejects_frames_that_do_not_overlap():
-    tex = _seabed_grey((960, 540))
+def test_loop_path_rejects_frames_that_do_not_overlap(seabed):
+    tex = _seabed_grey(seabed, (960, 540))
     fe = CachedFrontEnd(_cfg())
     fa = fe.features("a", tex[0:192, 0:256].copy())
     fb = fe.features("b", tex[300:492, 600:856].copy())
@@ -293,8 +298,8 @@ def test_guided_matches_find_the_correspondences_a_hypothesis_predicts(seed, the
     assert len(guided_matches(fi, fj, wrong, radius=2.0, max_distance=10)[0]) <= 2
 
 
-def test_guided_matching_raises_the_inliers_of_a_low_overlap_pair():
-    a, b, true = _views(0.25)
+def test_guided_matching_raises_the_inliers_of_a_low_overlap_pair(seabed):
+    a, b, true = _views(seabed, 0.25)
     base = _cfg(loop__guided_radius_proc_px=0.0)
     fe0, fe1 = CachedFrontEnd(base), CachedFrontEnd(_cfg())
     r0 = fe0.match_strong(fe0.features("a", a), fe0.features("b", b))
@@ -324,14 +329,14 @@ def test_predicted_pair_covariance_matches_monte_carlo():
     assert np.allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(Pz)), rtol=0.05)
 
 
-def _prior_case():
-    a, b, true = _views(0.25)
+def _prior_case(seabed):
+    a, b, true = _views(seabed, 0.25)
     fe = CachedFrontEnd(_cfg())
     return fe, fe.features("a", a), fe.features("b", b), true
 
 
-def test_prior_guided_match_agrees_with_a_right_prediction_and_refuses_a_wrong_one():
-    fe, fa, fb, true = _prior_case()
+def test_prior_guided_match_agrees_with_a_right_prediction_and_refuses_a_wrong_one(seabed):
+    fe, fa, fb, true = _prior_case(seabed)
     P = np.diag([1e-4, 1e-4, 4.0, 4.0])
     r = fe.match_prior(fa, fb, true + np.array([0.0, 0.0, 1.5, -1.0]), P)
     assert r.success, r.reason
