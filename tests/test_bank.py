@@ -76,3 +76,19 @@ def test_variable_sizes_growth_and_edge_cases():
     np.testing.assert_array_equal(bank.similarity(empty, 0.8), np.zeros(len(frames)))
     with pytest.raises(ValueError):
         bank.add(feat(3, d=61))
+
+
+def test_hamming_kernels_are_a_leaf_module():
+    """The numba kernels import nothing from gapmap (no _bank <-> _matching cycle); both use the same ones."""
+    import ast
+    import inspect
+
+    from gapmap.features import _bank, _hamming, _matching
+
+    tree = ast.parse(inspect.getsource(_hamming))
+    imported = [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    imported += [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    assert not [m for m in imported if m == "" or m.startswith(("gapmap", "."))], imported
+    assert _bank.to_words is _hamming.to_words and _matching.hamming_top2 is _hamming.hamming_top2
+    src = inspect.getsource(_matching)
+    assert "from ._bank" not in src and "import _bank" not in src

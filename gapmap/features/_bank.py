@@ -14,93 +14,11 @@ chunked float32 matmuls for squared L2 distances.
 
 from __future__ import annotations
 
-import numba
 import numpy as np
-from numba import types
-from numba.extending import intrinsic
 
+from ._hamming import _hamming_ratio_counts, to_words
 from ._matching import ratio_test
 from ._types import Features
-
-
-@intrinsic
-def _popcount(typingctx, x):
-    """LLVM ctpop on a uint64 (vectorises to VPOPCNTQ where the CPU has it)."""
-    sig = types.uint64(types.uint64)
-
-    def codegen(context, builder, signature, args):
-        return builder.ctpop(args[0])
-
-    return sig, codegen
-
-
-@numba.njit(parallel=True, cache=True, nogil=True)
-def _hamming_ratio_counts(query_t, bank, counts, n_frames, ratio):  # pragma: no cover - compiled
-    """query_t ``(W, Q)`` uint64 (transposed: queries contiguous), bank ``(C, K, W)`` uint64 -> ``(n_frames,)``."""
-    W, Q = query_t.shape
-    out = np.zeros(n_frames, np.int64)
-    for f in numba.prange(n_frames):
-        n = counts[f]
-        if n < 2:
-            continue
-        d1 = np.full(Q, 1 << 30, np.int32)  # int32 lanes: twice the SIMD width of int64 (measured 40 -> 32 ms)
-        d2 = np.full(Q, 1 << 30, np.int32)
-        dist = np.empty(Q, np.int32)
-        for k in range(n):
-            for a in range(Q):
-                dist[a] = 0
-            for w in range(W):
-                b = bank[f, k, w]
-                for a in range(Q):
-                    dist[a] += np.int32(_popcount(query_t[w, a] ^ b))
-            for a in range(Q):  # branchless running top-2
-                d, m1 = dist[a], d1[a]
-                d2[a] = min(d2[a], max(d, m1))
-                d1[a] = min(m1, d)
-        c = 0
-        for a in range(Q):
-            if d1[a] < ratio * d2[a]:
-                c += 1
-        out[f] = c
-    return out
-
-
-@numba.njit(cache=True, nogil=True)
-def hamming_top2(query_t, train):  # pragma: no cover - compiled
-    """Exact 2-NN by Hamming distance: query_t ``(W, Q)`` uint64, train ``(N, W)`` uint64 ->
-    ``(best index (Q,), d1 (Q,), d2 (Q,))`` int32 (nearest, second-nearest distance; ties keep the lowest index).
-    """
-    W, Q = query_t.shape
-    d1 = np.full(Q, 1 << 30, np.int32)
-    d2 = np.full(Q, 1 << 30, np.int32)
-    best = np.zeros(Q, np.int32)
-    dist = np.empty(Q, np.int32)
-    for k in range(train.shape[0]):
-        for a in range(Q):
-            dist[a] = 0
-        for w in range(W):
-            b = train[k, w]
-            for a in range(Q):
-                dist[a] += np.int32(_popcount(query_t[w, a] ^ b))
-        for a in range(Q):
-            d, m1 = dist[a], d1[a]
-            d2[a] = min(d2[a], max(d, m1))
-            if d < m1:
-                best[a] = k
-            d1[a] = min(m1, d)
-    return best, d1, d2
-
-
-def to_words(desc: np.ndarray) -> np.ndarray:
-    """``(K, D)`` uint8 packed bits -> ``(K, ceil(D/8))`` uint64, zero-padded (padding XORs to zero)."""
-    desc = np.asarray(desc, np.uint8)
-    K, D = desc.shape
-    W = -(-D // 8)
-    if D == 8 * W and desc.flags.c_contiguous:
-        return desc.view(np.uint64)
-    buf = np.zeros((K, W * 8), np.uint8)
-    buf[:, :D] = desc
-    return buf.view(np.uint64)
 
 
 class DescriptorBank:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from ._hamming import hamming_top2, to_words
 from ._types import Features
 
 _MATCHERS: dict[int, cv2.BFMatcher] = {}
@@ -26,11 +27,6 @@ def _descriptors(f) -> tuple[np.ndarray, bool]:
 def ratio_test(d1: np.ndarray, d2: np.ndarray, ratio: float) -> np.ndarray:
     """``d1 < ratio * d2`` (nearest clearly better than second), as a mask; the one rule used everywhere."""
     return np.asarray(d1) < ratio * np.asarray(d2)
-
-
-def _lazy():  # the numba kernels live with the bank; import here to keep one copy and no import cycle
-    from ._bank import hamming_top2, to_words
-    return hamming_top2, to_words
 
 
 def match_descriptors(fa, fb, ratio: float, mutual: bool = False) -> tuple[np.ndarray, np.ndarray]:
@@ -64,7 +60,6 @@ def _ratio_matches(fa, fb, ratio: float) -> tuple[np.ndarray, np.ndarray]:
     if da.shape[1] != db.shape[1]:
         raise ValueError(f"descriptor widths differ: {da.shape[1]} vs {db.shape[1]}")
     if binary:
-        hamming_top2, to_words = _lazy()
         # Same exact 2-NN as BFMatcher NORM_HAMMING knnMatch(k=2) (a tie at d1 = d2 fails the ratio either way),
         # fused XOR-popcount: measured 3-5x faster than knnMatch + DMatch unpacking at 250 x 250.
         best, d1, d2 = hamming_top2(np.ascontiguousarray(to_words(da).T), to_words(db))
