@@ -29,6 +29,7 @@ import gapmap  # noqa: E402,F401  (float64 + XLA flags before jax)
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 
+from gapmap._compile_log import compilations
 from gapmap import estimator as E  # noqa: E402
 
 from gapmap.estimator._correction import correct_trajectory  # noqa: E402
@@ -96,26 +97,17 @@ def compile_series(n_final, m_final, steps=6):
     """XLA compilations over ``steps`` corrections of the first n frames (n growing to ``n_final``) with the
     pairs among them: an online run corrects repeatedly with ever more frames and pairs."""
     truth, pairs, z, init = lawnmower(n_final, m_final, seed=1)
-    c0, t0 = _COMPILES[0], time.perf_counter()
+    c0, t0 = compilations(), time.perf_counter()
     per = []
     for n in np.linspace(n_final / steps, n_final, steps).astype(int):
         sel = (pairs < n).all(1)
-        c1 = _COMPILES[0]
+        c1 = compilations()
         correct_trajectory(init[:n], pairs[sel], z[sel], W, H, covariance=True, sqrt_covariance=True)
-        per.append(f"N={n} M={int(sel.sum())}: {_COMPILES[0] - c1}")
-    print(f"compilations, {steps} corrections up to N={n_final} M={len(pairs)}: total {_COMPILES[0] - c0} "
+        per.append(f"N={n} M={int(sel.sum())}: {compilations() - c1}")
+    print(f"compilations, {steps} corrections up to N={n_final} M={len(pairs)}: total {compilations() - c0} "
           f"({'; '.join(per)}) in {time.perf_counter() - t0:.1f} s", flush=True)
 
 
-_COMPILES = [0]
-
-
-def _on_event(name, *_, **__):
-    if name == "/jax/core/compile/backend_compile_duration":
-        _COMPILES[0] += 1
-
-
-jax.monitoring.register_event_duration_secs_listener(_on_event)
 
 
 def _sizes(text):

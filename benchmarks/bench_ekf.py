@@ -27,21 +27,13 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
+from gapmap._compile_log import compilations
 from gapmap import estimator as E
 from gapmap import geometry
 from gapmap._config import default_config
 from gapmap.estimator import _ekf
 from gapmap.geometry._host import compose_np
 
-_COMPILES = [0]
-
-
-def _on_event(name, *_, **__):
-    if name == "/jax/core/compile/backend_compile_duration":
-        _COMPILES[0] += 1
-
-
-jax.monitoring.register_event_duration_secs_listener(_on_event)
 
 
 # --------------------------------------------------------------------------------- "before": the old kernels
@@ -187,7 +179,7 @@ def bench_sequence(n_frames, rng, cfg, initial: int, growth: int):
                                        E.centre_mahalanobis_from_blocks(E.pair_blocks(st, k, o), 256.0, 192.0)))
     R_omi = np.diag(np.asarray(cfg["search"]["omi_R_std"], np.float64) ** 2)
     gm, gs, vs = (np.asarray(fc[k], np.float64) for k in ("generic_mean", "generic_std", "virtual_std"))
-    c0 = _COMPILES[0]
+    c0 = compilations()
     per_capacity: dict[int, int] = {}
     state = E.init_filter(initial)
     truth = np.c_[np.ones(n_frames), np.zeros(n_frames), np.arange(n_frames) * 30.0, np.zeros(n_frames)]
@@ -195,7 +187,7 @@ def bench_sequence(n_frames, rng, cfg, initial: int, growth: int):
     t_frame = []
     t0 = time.perf_counter()
     for n in range(2, n_frames + 1):
-        c1 = _COMPILES[0]
+        c1 = compilations()
         ta = time.perf_counter()
         k = n - 1
         others = (np.arange(M) % max(k - 1, 1)).astype(np.int32)
@@ -217,10 +209,10 @@ def bench_sequence(n_frames, rng, cfg, initial: int, growth: int):
             state = E.update(state, i, j, z, R, mask, it, append=(prior, gs), growth=growth)
         state.sqrt_cov.block_until_ready()
         t_frame.append(time.perf_counter() - ta)
-        per_capacity[state.capacity] = per_capacity.get(state.capacity, 0) + _COMPILES[0] - c1
+        per_capacity[state.capacity] = per_capacity.get(state.capacity, 0) + compilations() - c1
     total = time.perf_counter() - t0
     err = float(np.abs(np.asarray(state.mean[:n_frames, 2]) - truth[:, 2]).max())
-    return _COMPILES[0] - c0, per_capacity, total, np.asarray(t_frame), state.capacity, err
+    return compilations() - c0, per_capacity, total, np.asarray(t_frame), state.capacity, err
 
 
 def main():

@@ -38,7 +38,8 @@ import gapmap  # noqa: F401  (float64 + XLA flags before jax)
 import numpy as np
 
 from gapmap._cache import MatchCache
-from gapmap._mapper import STAGES, OnlineMapper, compilations, compile_cache_hits, compile_log
+from gapmap._compile_log import compilations, compile_cache_hits, compile_log
+from gapmap._mapper import STAGES, OnlineMapper
 from gapmap.io import open_frames
 from gapmap.simulate import simulate_survey
 

@@ -24,7 +24,7 @@ import numpy as np
 from ._cache import CachedFrontEnd
 from ._config import Config
 from ._errors import InputError
-from ._mapper import MapResult, PairRow, percentiles_ms
+from ._records import MapResult, PairRow, percentiles_ms
 from .geometry import compose
 
 

@@ -85,9 +85,9 @@ from typing import NamedTuple
 
 import jax
 import numpy as np
-from jax import monitoring
 
 from ._cache import CachedFrontEnd, FrameFeatures, MatchCache
+from ._compile_log import compilations, compile_log
 from ._config import Config
 from ._errors import ConfigError, InputError
 from . import estimator as est
@@ -95,91 +95,10 @@ from .features import DescriptorBank
 from .features import predict_pair
 from .features._types import failed_pair
 from .geometry._host import canonical_np, compose_np
+from ._records import FrameReport, MapResult, PairRow, percentiles_ms
 
 
 STAGES = ("extract", "match_consecutive", "similarity", "search", "match_loops", "update", "correction")
-
-# ------------------------------------------------------------------------------------ jit compilation count
-# Every XLA program built in this process, in order: (function name, seconds). A persistent-cache load counts
-# too (it is a program the run had to obtain), but cheaply; ``_CACHE_HITS`` counts those loads.
-_COMPILE_LOG: list[tuple[str, float]] = []
-_CACHE_HITS = [0]
-
-
-def _on_duration(name: str, secs: float = 0.0, *_args, **kw) -> None:
-    if name == "/jax/core/compile/backend_compile_duration":
-        _COMPILE_LOG.append((str(kw.get("fun_name", "?")), float(secs)))
-
-
-def _on_event(name: str, *_args, **_kw) -> None:
-    if name == "/jax/compilation_cache/cache_hits":
-        _CACHE_HITS[0] += 1
-
-
-monitoring.register_event_duration_secs_listener(_on_duration)
-monitoring.register_event_listener(_on_event)
-
-
-def compilations() -> int:
-    """XLA compilations in this process so far (jit programs and eager ops alike)."""
-    return len(_COMPILE_LOG)
-
-
-def compile_log(since: int = 0) -> list[tuple[str, float]]:
-    """``[(function name, seconds), ...]`` of the compilations after the first ``since`` (see `compilations`)."""
-    return list(_COMPILE_LOG[since:])
-
-
-def compile_cache_hits() -> int:
-    """Compilations answered by JAX's persistent cache so far (``run.jit_cache``)."""
-    return _CACHE_HITS[0]
-
-
-# ------------------------------------------------------------------------------------------------ records
-class PairRow(NamedTuple):
-    """One row of ``pairs.csv`` (INTERFACE.md): a matching attempt or a virtual link."""
-
-    i: int
-    j: int
-    kind: str      # "consecutive" | "loop" | "virtual"
-    status: str    # "matched" | "failed" (a virtual link is "failed": it stands in for a failed match)
-    inliers: int
-
-
-@dataclass
-class FrameReport:
-    """What `OnlineMapper.add_frame` did with one frame."""
-
-    index: int
-    name: str
-    consecutive: str            # "first" | "matched" | "failed"
-    overlap: float              # with the previous frame (0 when the match failed)
-    candidates: int             # after the similarity (+ spatial) search
-    attempted: int              # non-consecutive pairs matched (<= subset_size)
-    loops_matched: int
-    flag: int                   # the paper's Flag after this frame
-    corrected: bool
-    latency_s: float
-    timings: dict[str, float] = field(default_factory=dict)
-
-
-@dataclass
-class MapResult:
-    """Everything the outputs are written from (the mapper's and the baselines' common result).
-
-    names ``[N]``; params ``(N, 4)`` ``H_i``; std ``(N, 4)`` or None; marginals ``(N, 4, 4)`` or None;
-    components ``(N,)`` int; pairs ``[PairRow]``; image_size ``(w, h)``; report dict (counts, timings).
-    """
-
-    names: list[str]
-    params: np.ndarray
-    std: np.ndarray | None
-    marginals: np.ndarray | None
-    components: np.ndarray
-    pairs: list[PairRow]
-    image_size: tuple[int, int]
-    report: dict
-
 
 def _vec(cfg: Config, section: str, key: str) -> np.ndarray:
     v = np.asarray(cfg[section][key], np.float64)
@@ -233,14 +152,6 @@ def _hold_sqrt(S: np.ndarray, held: list[int], marg: dict | None) -> np.ndarray 
             return None
         S[4 * f : 4 * f + 4, 4 * f : 4 * f + 4] = _psd_chol(marg[f])
     return S
-
-
-def percentiles_ms(latencies_s: list[float]) -> dict[str, float]:
-    if not latencies_s:
-        return {}
-    a = np.asarray(latencies_s) * 1e3
-    return {"median": float(np.median(a)), "p95": float(np.percentile(a, 95)),
-            "p99": float(np.percentile(a, 99)), "max": float(a.max()), "mean": float(a.mean())}
 
 
 def bank_view(f, max_descriptors: int):

@@ -442,7 +442,7 @@ def _settings(cfg: Config, workers: int | None) -> tuple[int, int]:
 def map_result(method: str, frames: list[FrameFeatures], size: tuple[int, int], ps: PairSet, al: Alignment,
                report: dict):
     """The `MapResult` of a batch method (what ``gapmap run``'s writers take)."""
-    from ._mapper import MapResult, PairRow
+    from ._records import MapResult, PairRow
 
     n = len(frames)
     rows = [PairRow(int(a), int(b), "consecutive" if b == a + 1 else "loop", "matched" if ok else "failed",

@@ -38,7 +38,9 @@ from ._cache import CachedFrontEnd, MatchCache
 from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
 from ._interrupt import Interrupted, deferred_signals
-from ._mapper import MapResult, OnlineMapper, compilations
+from ._compile_log import compilations
+from ._mapper import OnlineMapper
+from ._records import MapResult
 from ._outdir import OutputFolder, note, read_manifest, writing
 from ._schema import physical_memory, validate
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory

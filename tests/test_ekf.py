@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from gapmap._compile_log import compilations
 from gapmap import estimator as E
 from gapmap import geometry as _G
 
@@ -384,31 +385,19 @@ def test_virtual_update_through_the_stacked_kernel():
     np.testing.assert_allclose(E.covariance(b), E.covariance(a), rtol=1e-9, atol=1e-9)
 
 
-def _compile_counter():
-    count = [0]
-
-    def on_event(name, *_, **__):
-        if name == "/jax/core/compile/backend_compile_duration":
-            count[0] += 1
-
-    jax.monitoring.register_event_duration_secs_listener(on_event)
-    return count
-
-
 def test_online_sequence_compiles_only_per_capacity():
     """augment + stacked update + virtual update (same K) + search stats + MI + centre distances: nothing
     compiles within a capacity once warm, and growing the capacity (numpy padding) compiles nothing itself."""
     rng = np.random.default_rng(14)
     X_true = _true_trajectory(rng, 24)
     R = np.diag([1e-4, 1e-4, 4.0, 4.0])
-    count = _compile_counter()
     state = E.init_filter(8)
     per_frame = []
     for n in range(2, 25):
-        c0, cap = count[0], state.capacity
+        c0, cap = compilations(), state.capacity
         state = E.ensure_capacity(state, n, growth=4)
         grown = state.capacity != cap
-        assert count[0] == c0  # the numpy padding compiles nothing
+        assert compilations() == c0  # the numpy padding compiles nothing
         state = E.augment(state, GENERIC_MEAN, GENERIC_STD, growth=4)
         stats = E.search_stats(state, n - 2)
         others = np.arange(K) % (n - 1)
@@ -419,7 +408,7 @@ def test_online_sequence_compiles_only_per_capacity():
         else:
             i, j, z, Rk, mask = _random_obs(rng, X_true, n, K)
             state = E.update(state, i, j, z, Rk, mask)
-        per_frame.append((state.capacity, grown, count[0] - c0))
+        per_frame.append((state.capacity, grown, compilations() - c0))
     assert {c for c, _, _ in per_frame} == {8, 32}
     for c in (8, 32):  # warm after the first two frames of a capacity (update / virtual update order)
         steady = [d for cc, g, d in per_frame if cc == c][3:]

@@ -233,7 +233,7 @@ def test_run_outputs_carry_the_world_file_in_the_report(tmp_path):
     """`gapmap._run.render_outputs` (what `gapmap run` and the baselines call) with the default config."""
     from types import SimpleNamespace
 
-    from gapmap._mapper import MapResult
+    from gapmap._records import MapResult
     from gapmap._run import render_outputs
 
     frames, params, _ = _survey(n=12, seed=8)
