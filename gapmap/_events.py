@@ -8,9 +8,10 @@ on the noise model (means, covariances, innovations) is what a replay recomputes
 - `Augment`: frame k appended with the generic values ``mean``, ``std`` (``[s, theta, tx, ty]``).
 - `Recentre`: before frame k's stacked update its mean was set to ``x_source (+) z_source,k``.
 - `Update`: ONE update with the rows ``obs`` (`estimator.Observations`, unpadded): ``obs.z[m] = params(iHj)``
-  with noise ``obs.R[m]``. Real rows carry their inlier correspondences (``points_i ~ iHj points_j``) and
-  ``obs.R`` is their first-order propagation at the pixel noise ``pixel_std`` (ORIGINAL px) times the observation
-  scale; a virtual row has ``z`` the identity, ``R = diag(virtual_std^2)`` and no points.
+  with noise ``obs.R[m]``, exactly what the estimator used. Real rows carry their inlier correspondences
+  (``points_i ~ iHj points_j``) and ``obs.R = D C D``: ``C`` the first-order propagation of the correspondences at
+  the pixel noise ``pixel_std`` (ORIGINAL px), ``D = diag(obs_scale)`` (``tune.observation_scale``); a virtual row
+  has ``z`` the identity, ``R = diag(virtual_std^2)`` and no points.
 - `Correction`: the trajectory was corrected over the real ``pairs (M, 2)`` with observations ``z (M, 4)`` and
   their covariances ``pair_cov (M, 4, 4)``, frames ``fixed`` held; ``removed_virtual``: the virtual links dropped
   (inside a component). ``final``: the correction after the last frame.
@@ -60,6 +61,7 @@ class Update:
     points_i: list[np.ndarray]          # per row (n, 2), empty for a virtual row
     points_j: list[np.ndarray]
     pixel_std: float | None = None      # ORIGINAL px, the correspondences' noise behind ``obs.R``
+    obs_scale: np.ndarray | None = None  # (4,) the std scale D applied to the real rows (None: ones)
 
     @property
     def virtual(self) -> list[bool]:
