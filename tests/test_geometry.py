@@ -1,4 +1,5 @@
-"""The 4-DOF similarity group by its axioms (jaxlie style), Jacobians vs finite differences, frame overlap."""
+"""The 4-DOF similarity group by its axioms (jaxlie style), for the JAX functions and their numpy twins
+(`geometry.host`) alike, the twins against the JAX functions, Jacobians vs finite differences, frame overlap."""
 
 import gapmap  # noqa: F401  (float64 before jax)
 import jax
@@ -9,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from gapmap import geometry as _G
+from gapmap.geometry import host
 
 
 class _Jitted:
@@ -25,6 +27,7 @@ class _Jitted:
 
 
 G = _Jitted()
+IMPLS = pytest.mark.parametrize("impl", [G, host], ids=["jax", "host"])  # every axiom holds for both
 
 SETTINGS = settings(max_examples=50, deadline=None)
 
@@ -41,60 +44,69 @@ def close(a, b, atol=1e-9):
     return np.all(np.abs(d) <= atol * scale)
 
 
+@IMPLS
 @SETTINGS
 @given(params, params, params)
-def test_compose_associative(a, b, c):
-    assert close(G.compose(G.compose(a, b), c), G.compose(a, G.compose(b, c)))
+def test_compose_associative(impl, a, b, c):
+    assert close(impl.compose(impl.compose(a, b), c), impl.compose(a, impl.compose(b, c)))
 
 
+@IMPLS
 @SETTINGS
 @given(params)
-def test_identity_and_inverse(a):
-    e = G.identity()
-    assert close(G.compose(e, a), a) and close(G.compose(a, e), a)
-    assert close(G.compose(a, G.inverse(a)), e) and close(G.compose(G.inverse(a), a), e)
-    assert close(G.inverse(G.inverse(a)), a)
+def test_identity_and_inverse(impl, a):
+    e = impl.identity()
+    assert close(impl.compose(e, a), a) and close(impl.compose(a, e), a)
+    assert close(impl.compose(a, impl.inverse(a)), e) and close(impl.compose(impl.inverse(a), a), e)
+    assert close(impl.inverse(impl.inverse(a)), a)
 
 
+@IMPLS
 @SETTINGS
 @given(params)
-def test_matrix_round_trip(a):
-    H = np.asarray(G.to_matrix(a))
-    assert close(G.from_matrix(H), a)
-    assert close(G.from_matrix(3.0 * H), a)  # homogeneous scale does not matter
+def test_matrix_round_trip(impl, a):
+    H = np.asarray(impl.to_matrix(a))
+    assert close(impl.from_matrix(H), a)
+    if impl is G:
+        assert close(G.from_matrix(3.0 * H), a)  # homogeneous scale does not matter (host: rows taken as they are)
     s, t = a[0], a[1]
     np.testing.assert_allclose(H[:2, :2], s * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]]), atol=1e-12)
     np.testing.assert_allclose(H[:, 2], [a[2], a[3], 1.0])
     np.testing.assert_allclose(H[2, :2], 0.0)
 
 
+@IMPLS
 @SETTINGS
 @given(params, params)
-def test_compose_is_matrix_product_and_relative(a, b):
-    Ha, Hb = np.asarray(G.to_matrix(a)), np.asarray(G.to_matrix(b))
-    np.testing.assert_allclose(np.asarray(G.to_matrix(G.compose(a, b))), Ha @ Hb, rtol=1e-10, atol=1e-8)
-    np.testing.assert_allclose(np.asarray(G.to_matrix(G.inverse(a))), np.linalg.inv(Ha), rtol=1e-10, atol=1e-8)
-    rel = G.relative(a, b)
-    np.testing.assert_allclose(np.asarray(G.to_matrix(rel)), np.linalg.inv(Ha) @ Hb, rtol=1e-10, atol=1e-8)
-    assert close(G.compose(a, rel), b)  # H_i iHj = H_j
+def test_compose_is_matrix_product_and_relative(impl, a, b):
+    Ha, Hb = np.asarray(impl.to_matrix(a)), np.asarray(impl.to_matrix(b))
+    np.testing.assert_allclose(np.asarray(impl.to_matrix(impl.compose(a, b))), Ha @ Hb, rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(impl.to_matrix(impl.inverse(a))), np.linalg.inv(Ha), rtol=1e-10,
+                               atol=1e-8)
+    rel = impl.relative(a, b)
+    np.testing.assert_allclose(np.asarray(impl.to_matrix(rel)), np.linalg.inv(Ha) @ Hb, rtol=1e-10, atol=1e-8)
+    assert close(impl.compose(a, rel), b)  # H_i iHj = H_j
 
 
+@IMPLS
 @SETTINGS
 @given(params, params, st.lists(st.tuples(st.floats(-300, 300), st.floats(-300, 300)), min_size=1, max_size=6))
-def test_transform_points(a, b, pts):
+def test_transform_points(impl, a, b, pts):
     pts = np.asarray(pts, np.float64)
-    H = np.asarray(G.to_matrix(a))
+    H = np.asarray(impl.to_matrix(a))
     ref = (H @ np.c_[pts, np.ones(len(pts))].T).T[:, :2]
-    np.testing.assert_allclose(np.asarray(G.transform_points(a, pts)), ref, rtol=1e-12, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(impl.transform_points(a, pts)), ref, rtol=1e-12, atol=1e-9)
     # acting by a composition is acting twice
-    np.testing.assert_allclose(np.asarray(G.transform_points(G.compose(a, b), pts)),
-                               np.asarray(G.transform_points(a, G.transform_points(b, pts))), rtol=1e-10, atol=1e-8)
+    np.testing.assert_allclose(np.asarray(impl.transform_points(impl.compose(a, b), pts)),
+                               np.asarray(impl.transform_points(a, impl.transform_points(b, pts))), rtol=1e-10,
+                               atol=1e-8)
 
 
+@IMPLS
 @SETTINGS
 @given(st.floats(-1e3, 1e3))
-def test_wrap_angle_range(t):
-    w = float(G.wrap_angle(jnp.asarray(t)))
+def test_wrap_angle_range(impl, t):
+    w = float(impl.wrap_angle(np.asarray(t)))
     assert -np.pi < w <= np.pi
     assert np.cos(w) == pytest.approx(np.cos(t), abs=1e-9) and np.sin(w) == pytest.approx(np.sin(t), abs=1e-9)
 
@@ -168,44 +180,68 @@ def test_overlap_fraction_sanity():
 
 
 @SETTINGS
+@given(st.floats(-300.0, 300.0), st.floats(-250.0, 250.0))
+def test_overlap_fraction_of_a_translation_counts_grid_rows_and_columns(dx, dy):
+    # a translation moves the grid's columns by dx and its rows by dy: the fraction is exactly the share of
+    # columns times the share of rows that land inside (computed here without the library)
+    w, h, n = 256.0, 192.0, 12
+    xs, ys = np.linspace(0.0, w - 1.0, n), np.linspace(0.0, h - 1.0, n)
+    cols = np.sum((xs + dx >= -1e-6) & (xs + dx <= w - 1.0 + 1e-6))
+    rows = np.sum((ys + dy >= -1e-6) & (ys + dy <= h - 1.0 + 1e-6))
+    p = np.array([1.0, 0.0, dx, dy])
+    exact = cols * rows / n ** 2
+    assert float(G.overlap_fraction(jnp.asarray(p), w, h, n)) == pytest.approx(exact, abs=1e-12)
+    assert float(host.overlap_fraction(p, w, h, n)) == pytest.approx(exact, abs=1e-12)
+
+
+@SETTINGS
 @given(params)
-def test_overlap_fraction_in_unit_interval(a):
-    f = float(G.overlap_fraction(jnp.asarray(a), 256.0, 192.0))
-    assert 0.0 <= f <= 1.0
+def test_overlap_fraction_is_the_shared_area(a):
+    # the grid share approximates the exact area of frame j's footprint inside frame i (polygon clipping)
+    from gapmap.simulate._overlap import footprints, intersection_area
+
+    w, h = 256, 192
+    quads = footprints(np.stack([host.identity(), a]), w, h)
+    area = intersection_area(quads[0], quads[1]) / (a[0] ** 2 * (w - 1.0) * (h - 1.0))
+    assert float(G.overlap_fraction(jnp.asarray(a), float(w), float(h), 60)) == pytest.approx(area, abs=0.05)
 
 
-def test_numpy_twins_match_the_jax_group():
-    from gapmap.geometry._host import matrix_np, params_np
+_TWINS = ("to_matrix", "compose", "inverse", "relative", "difference", "transform_points", "wrap_angle")
 
-    rng = np.random.default_rng(3)
-    p = np.column_stack([rng.uniform(0.5, 2, 20), rng.uniform(-3, 3, 20), rng.normal(0, 100, (20, 2))])
-    np.testing.assert_allclose(matrix_np(p), np.asarray(_G.to_matrix(jnp.asarray(p))), atol=1e-12)
-    np.testing.assert_allclose(params_np(matrix_np(p)), p, atol=1e-12)
-    from gapmap.geometry._host import canonical_np, compose_np, wrap_angle_np
 
-    q = p[::-1]
-    np.testing.assert_allclose(compose_np(p, q), np.asarray(_G.compose(jnp.asarray(p), jnp.asarray(q))), atol=1e-9)
-    t = rng.uniform(-20, 20, 50)
-    np.testing.assert_allclose(wrap_angle_np(t), np.asarray(_G.wrap_angle(jnp.asarray(t))), atol=1e-12)
-    from gapmap.geometry._host import difference_np, inverse_np, relative_np, transform_points_np
+@SETTINGS
+@given(params, params, st.lists(st.tuples(st.floats(-300, 300), st.floats(-300, 300)), min_size=1, max_size=6))
+def test_numpy_twins_are_the_jax_functions(a, b, pts):
+    pts = np.asarray(pts, np.float64)
+    ja, jb = jnp.asarray(a), jnp.asarray(b)
+    args = {"to_matrix": (a,), "compose": (a, b), "inverse": (a,), "relative": (a, b), "difference": (a, b),
+            "transform_points": (a, pts), "wrap_angle": (np.asarray(7.0 * a[1]),)}
+    for name in _TWINS:
+        got = getattr(host, name)(*args[name])
+        want = np.asarray(getattr(G, name)(*(jnp.asarray(x) for x in args[name])))
+        np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9, err_msg=name)
+    H = host.to_matrix(np.stack([a, b]))
+    np.testing.assert_allclose(host.from_matrix(H), np.asarray(G.from_matrix(jnp.asarray(H))), atol=1e-12)
+    np.testing.assert_array_equal(host.identity(), np.asarray(G.identity()))
+    # batched like the JAX ones: a (2, 4) batch of parameters and a (2, K, 2) batch of points
+    np.testing.assert_allclose(host.transform_points(np.stack([a, b]), np.stack([pts, pts])),
+                               np.asarray(G.transform_points(jnp.stack([ja, jb]), jnp.asarray(np.stack([pts, pts])))),
+                               rtol=1e-12, atol=1e-9)
+    flipped = a * np.array([-1.0, 1.0, 1.0, 1.0]) + np.array([0.0, np.pi, 0.0, 0.0])  # (-s, theta + pi)
+    np.testing.assert_allclose(host.to_matrix(host.canonical(flipped)), host.to_matrix(flipped[None]), atol=1e-9)
+    assert host.canonical(flipped)[0, 0] > 0
 
-    jp, jq = jnp.asarray(p), jnp.asarray(q)
-    np.testing.assert_allclose(inverse_np(p), np.asarray(_G.inverse(jp)), atol=1e-9)
-    np.testing.assert_allclose(relative_np(p, q), np.asarray(_G.relative(jp, jq)), atol=1e-9)
-    np.testing.assert_allclose(difference_np(p, q), np.asarray(_G.difference(jp, jq)), atol=1e-12)
-    pts = rng.normal(0, 100, (7, 2))
-    np.testing.assert_allclose(transform_points_np(p[0], pts), np.asarray(_G.transform_points(jp[0], jnp.asarray(pts))),
-                               atol=1e-9)
-    flipped = p * np.array([-1.0, 1.0, 1.0, 1.0]) + np.array([0.0, np.pi, 0.0, 0.0])  # (-s, theta + pi)
-    np.testing.assert_allclose(matrix_np(canonical_np(flipped)), matrix_np(flipped), atol=1e-9)
-    assert np.all(canonical_np(flipped)[:, 0] > 0)
+
+def test_old_twin_names_are_the_host_functions():
+    from gapmap.geometry import _host
+
+    assert _host.matrix_np is host.to_matrix and _host.params_np is host.from_matrix
+    assert _host.compose_np is host.compose and _host.canonical_np is host.canonical
 
 
 @SETTINGS
 @given(params)
 def test_numpy_overlap_fraction_is_the_jax_one(a):
-    from gapmap.geometry._host import overlap_fraction_np
-
     a = np.asarray(a, np.float64)
-    assert float(overlap_fraction_np(a, 256.0, 192.0, 10)) == pytest.approx(
+    assert float(host.overlap_fraction(a, 256.0, 192.0, 10)) == pytest.approx(
         float(G.overlap_fraction(jnp.asarray(a), 256.0, 192.0, 10)), abs=1e-12)

@@ -1,5 +1,6 @@
-"""Geometry of 4-DOF similarities and image frames (pure JAX)."""
+"""Geometry of 4-DOF similarities and image frames (pure JAX), and `host`: their numpy twins, same names."""
 
+from . import host
 from ._frame import centre, corners, grid_points, overlap_fraction
 from ._similarity import (
     compose,
@@ -17,4 +18,5 @@ from ._similarity import (
 __all__ = [
     "centre", "corners", "grid_points", "overlap_fraction", "compose", "difference", "from_matrix",
     "identity", "inverse", "relative", "relative_jacobians", "to_matrix", "transform_points", "wrap_angle",
+    "host",
 ]

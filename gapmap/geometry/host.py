@@ -1,0 +1,112 @@
+"""Numpy twins of the similarity group (`gapmap.geometry`'s JAX functions, the SAME names), for host-side code
+(simulator, evaluation, baselines, I/O, the front-end's checks) that must not compile a JAX program per array
+shape. Same conventions as `_similarity.py` and `_frame.py`; ``tests/test_geometry.py`` checks them against the
+JAX functions by the group axioms. Use as ``from gapmap.geometry import host`` then ``host.compose(a, b)``.
+
+All take ``(..., 4)`` ``[s, theta, tx, ty]`` parameters (leading batch dimensions broadcast) and return numpy
+float64; angles wrap to ``(-pi, pi]``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+
+def identity() -> np.ndarray:
+    """``(4,)`` parameters of the identity."""
+    return np.array(IDENTITY, np.float64)
+
+
+def wrap_angle(theta: np.ndarray) -> np.ndarray:
+    """Angles wrapped to ``(-pi, pi]`` (``pi`` and ``-pi`` both map to ``pi``)."""
+    theta = np.asarray(theta, np.float64)
+    return theta + 2.0 * np.pi * np.floor((np.pi - theta) / (2.0 * np.pi))
+
+
+def to_matrix(p: np.ndarray) -> np.ndarray:
+    """``(..., 4)`` parameters -> ``(..., 3, 3)`` homogeneous matrices (INTERFACE.md ``H``)."""
+    p = np.asarray(p, np.float64)
+    s, t, tx, ty = np.moveaxis(p, -1, 0)
+    c, si = s * np.cos(t), s * np.sin(t)
+    H = np.zeros(p.shape[:-1] + (3, 3))
+    H[..., 0, 0], H[..., 0, 1], H[..., 0, 2] = c, -si, tx
+    H[..., 1, 0], H[..., 1, 1], H[..., 1, 2] = si, c, ty
+    H[..., 2, 2] = 1.0
+    return H
+
+
+def from_matrix(H: np.ndarray) -> np.ndarray:
+    """``(..., 3, 3)`` similarity matrices -> ``(..., 4)`` parameters (the first column and the translation).
+
+    Unlike the JAX `from_matrix` the homogeneous scale is not divided out: the rows are taken as they are, which
+    is exact for products of similarity matrices (last row ``0 0 1``, what every caller holds) and keeps the
+    evaluation's numbers bit for bit what they were."""
+    H = np.asarray(H, np.float64)
+    a, b = H[..., 0, 0], H[..., 1, 0]
+    return np.stack([np.hypot(a, b), np.arctan2(b, a), H[..., 0, 2], H[..., 1, 2]], -1)
+
+
+def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Parameters of ``H(a) @ H(b)`` (apply b first), in closed form."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    c, s = np.cos(a[..., 1]), np.sin(a[..., 1])
+    return np.stack([a[..., 0] * b[..., 0], wrap_angle(a[..., 1] + b[..., 1]),
+                     a[..., 2] + a[..., 0] * (c * b[..., 2] - s * b[..., 3]),
+                     a[..., 3] + a[..., 0] * (s * b[..., 2] + c * b[..., 3])], -1)
+
+
+def inverse(p: np.ndarray) -> np.ndarray:
+    """Parameters of ``inv(H(p))``."""
+    s, t, x, y = np.moveaxis(np.asarray(p, np.float64), -1, 0)
+    c, si = np.cos(t), np.sin(t)
+    return np.stack([1.0 / s, wrap_angle(-t), -(c * x + si * y) / s, -(-si * x + c * y) / s], -1)
+
+
+def relative(p_i: np.ndarray, p_j: np.ndarray) -> np.ndarray:
+    """Parameters of ``iHj = inv(H_i) @ H_j``: maps frame j's pixels into frame i (the observation model)."""
+    return compose(inverse(p_i), p_j)
+
+
+def difference(z: np.ndarray, z_pred: np.ndarray) -> np.ndarray:
+    """Innovation ``z - z_pred`` with the angle component wrapped to ``(-pi, pi]``."""
+    d = np.asarray(z, np.float64) - np.asarray(z_pred, np.float64)
+    d[..., 1] = wrap_angle(d[..., 1])
+    return d
+
+
+def transform_points(p: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """Apply ``H(p)`` ``(..., 4)`` to points ``(..., K, 2)`` -> ``(..., K, 2)``."""
+    s, t, tx, ty = (q[..., None] for q in np.moveaxis(np.asarray(p, np.float64), -1, 0))
+    c, si = s * np.cos(t), s * np.sin(t)
+    pts = np.asarray(pts, np.float64)
+    x, y = pts[..., 0], pts[..., 1]
+    return np.stack([c * x - si * y + tx, si * x + c * y + ty], -1)
+
+
+def canonical(params: np.ndarray) -> np.ndarray:
+    """``(N, 4)`` with ``s > 0``: ``(s, theta)`` and ``(-s, theta + pi)`` are the same similarity matrix (an
+    unconstrained filter can land on either); theta in ``(-pi, pi]``."""
+    p = np.array(params, np.float64).reshape(-1, 4)
+    neg = p[:, 0] < 0
+    p[neg, 0] = -p[neg, 0]
+    p[neg, 1] = p[neg, 1] + np.pi
+    p[:, 1] = wrap_angle(p[:, 1])
+    return p
+
+
+def overlap_fraction(p_ij: np.ndarray, width: float, height: float, n: int = 10) -> np.ndarray:
+    """Fraction of an ``n x n`` grid of frame j (border included) that ``iHj = H(p_ij)`` maps inside frame i;
+    ``p_ij (..., 4)`` -> ``(...)`` in ``[0, 1]`` (same-size frames)."""
+    gx, gy = np.meshgrid(np.linspace(0.0, width - 1.0, n), np.linspace(0.0, height - 1.0, n))
+    g = np.stack([gx.ravel(), gy.ravel(), np.ones(n * n)])  # (3, n^2) homogeneous
+    q = to_matrix(p_ij)[..., :2, :] @ g  # (..., 2, n^2)
+    eps = 1e-6  # px: the grid includes the border, so round-off must not push border points outside
+    inside = ((q[..., 0, :] >= -eps) & (q[..., 0, :] <= width - 1.0 + eps)
+              & (q[..., 1, :] >= -eps) & (q[..., 1, :] <= height - 1.0 + eps))
+    return inside.mean(-1)
+
+
+__all__ = ["canonical", "compose", "difference", "from_matrix", "identity", "inverse", "overlap_fraction",
+           "relative", "to_matrix", "transform_points", "wrap_angle"]
