@@ -46,7 +46,9 @@ from ._schema import physical_memory, validate
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
 
 OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png",
-                "trajectory.png", "events.pkl", "metrics.json")
+                "trajectory.png", "events.pkl", "metrics.json",
+                # the tiled full-resolution mosaic (mosaic.tiled): pyramidal TIFF + world file, Deep Zoom + viewer
+                "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
 CHECKPOINT = Path("checkpoint") / "mapper.pkl"
 RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix())  # what `--force` may remove (the match cache stays: still valid)
 _CHECKPOINT_VERSION = 1

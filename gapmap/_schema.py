@@ -162,6 +162,9 @@ SCHEMA: dict[str, Spec] = {
     "mosaic.tile_px": I(16, 65536),
     "mosaic.memory_mb": I(1, 10**7),
     "mosaic.pictures": B(),
+    "mosaic.tiled": S("auto", "off", "tiff", "dzi", "both"),
+    "mosaic.tiled_compression": S("jpeg", "deflate"),
+    "mosaic.tiled_max_pixels": I(10_000, 10**13),
     # [run]
     "run.cache": B(),
     "run.checkpoint_every": I(1, 10**9),

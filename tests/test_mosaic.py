@@ -267,3 +267,110 @@ def test_frames_beyond_the_memory_budget_go_to_a_temporary_file(tmp_path):
     store = FrameStore(3, (W, H), 1.0, budget_bytes=0)
     assert isinstance(store._frames, np.memmap)
     store.close()
+
+
+# ------------------------------------------------------------------ the tiled full-resolution mosaic (a whole dive)
+def _pages(path):
+    """Every level of a pyramidal TIFF as ``(h, w, 3)`` uint8 BGR, full resolution first."""
+    pyvips = pytest.importorskip("pyvips")
+    n = pyvips.Image.new_from_file(str(path)).get("n-pages")
+    return [pyvips.Image.new_from_file(str(path), page=p).numpy()[..., ::-1] for p in range(n)]
+
+
+def _world(path):
+    return [float(v) for v in path.read_text().split()]
+
+
+def test_tiled_output_is_the_png_at_full_resolution_with_a_consistent_pyramid(tmp_path):
+    pytest.importorskip("pyvips")
+    frames, params, _ = _survey(n=24, seed=11)
+    kw = dict(method="multiband", illumination="affine", frame_gain=True, tile_px=128)
+    png = render_mosaic(tmp_path / "png" / "mosaic.png", params, (W, H), frames, **kw)
+    info = render_mosaic(tmp_path / "t" / "mosaic.png", params, (W, H), frames, tiled="both",
+                         tiled_compression="deflate", **kw)
+    t = tmp_path / "t"
+    rep = info["report"]["tiled"]
+    assert rep["files"] == {"tiff": "mosaic.tif", "tiff_world_file": "mosaic.tfw", "dzi": "mosaic.dzi",
+                            "dzi_tiles": "mosaic_files", "viewer": "mosaic.html"}
+    ref = cv2.imread(str(tmp_path / "png" / "mosaic.png"))
+    levels = _pages(t / "mosaic.tif")
+    np.testing.assert_array_equal(levels[0], ref)  # lossless tiles: the one-PNG rendering, pixel for pixel
+    # the canvas fits max_pixels: mosaic.png is the full resolution too, and both world files are mosaic.pgw's
+    np.testing.assert_array_equal(cv2.imread(str(t / "mosaic.png")), ref)
+    assert _world(t / "mosaic.tfw") == _world(t / "mosaic.pgw") == _world(tmp_path / "png" / "mosaic.pgw")
+    assert len(levels) == rep["levels"] >= 2 and rep["size"] == png["report"]["size"]
+    for a, b in zip(levels, levels[1:]):  # level L+1 = level L, 2x2 means (floor sizes)
+        h, w = b.shape[:2]
+        assert (h, w) == (a.shape[0] // 2, a.shape[1] // 2)
+        mean = a[:2 * h, :2 * w].astype(np.float32).reshape(h, 2, w, 2, 3).mean(axis=(1, 3))
+        assert np.abs(mean - b).max() <= 1.0
+    # Deep Zoom: the full level is the mosaic again, in 256 px tiles; the viewer page knows its size
+    maxlevel = int(np.ceil(np.log2(max(ref.shape[:2]))))
+    tile = cv2.imread(str(t / "mosaic_files" / str(maxlevel) / "1_0.png"))
+    np.testing.assert_array_equal(tile, ref[:256, 256:512])
+    assert f'"width": {ref.shape[1]}, "height": {ref.shape[0]}' in (t / "mosaic.html").read_text()
+
+
+def test_tiled_overview_is_the_reduced_full_level_and_shares_its_georeferencing(tmp_path):
+    pytest.importorskip("pyvips")
+    frames, params, _ = _survey(n=24, seed=12)
+    kw = dict(method="multiband", illumination="none", tile_px=96)
+    full = render_mosaic(tmp_path / "f.png", params, (W, H), frames, **kw)
+    Wf, Hf = full["size"]
+    info = render_mosaic(tmp_path / "mosaic.png", params, (W, H), frames, tiled="tiff", tiled_compression="deflate",
+                         max_pixels=Wf * Hf // 10, seams_path=tmp_path / "seams.png", **kw)
+    f = info["report"]["tiled"]["overview_factor"]
+    assert f == 4 and info["warning"] is None and info["scale"] == 0.25
+    level0 = _pages(tmp_path / "mosaic.tif")[0]
+    np.testing.assert_array_equal(level0, cv2.imread(str(tmp_path / "f.png")))
+    ov = cv2.imread(str(tmp_path / "mosaic.png"))
+    assert ov.shape == (-(-Hf // f), -(-Wf // f), 3) == cv2.imread(str(tmp_path / "seams.png")).shape
+    h, w = Hf // f, Wf // f  # whole blocks: the overview is the f x f mean of the full level
+    mean = level0[:h * f, :w * f].astype(np.float32).reshape(h, f, w, f, 3).mean(axis=(1, 3))
+    assert np.abs(mean - ov[:h, :w]).max() <= 1.0
+    # the same world point under both world files: overview pixel (c, r) is the centre of full pixels
+    # [c f, (c + 1) f) x [r f, (r + 1) f)
+    A, D, B, E, C, F = _world(tmp_path / "mosaic.pgw")
+    a, d, b, e, c0, f0 = _world(tmp_path / "mosaic.tfw")
+    assert _world(tmp_path / "mosaic.tfw") == full["report"]["world_file"]
+    for col, row in ((0, 0), (17, 5), (w - 1, h - 1)):
+        fc, fr = (col + 0.5) * f - 0.5, (row + 0.5) * f - 0.5
+        assert (A * col + B * row + C, D * col + E * row + F) == pytest.approx((a * fc + b * fr + c0,
+                                                                                d * fc + e * fr + f0))
+    assert info["report"]["world_file"] == [A, D, B, E, C, F]
+
+
+def test_auto_writes_the_tiled_output_only_when_the_canvas_exceeds_max_pixels(tmp_path):
+    pytest.importorskip("pyvips")
+    frames, params, _ = _survey(n=12, seed=13)
+    m = load_config()["mosaic"]
+    assert m["tiled"] == "auto"
+    small = render_mosaic(tmp_path / "a" / "mosaic.png", params, (W, H), frames, config=m)
+    assert "tiled" not in small["report"] and not (tmp_path / "a" / "mosaic.tif").exists()
+    Wf, Hf = small["size"]
+    big = render_mosaic(tmp_path / "b" / "mosaic.png", params, (W, H), frames, config={**m, "max_pixels": Wf * Hf // 2})
+    assert big["report"]["tiled"]["format"] == "tiff" and big["report"]["tiled"]["size"] == [Wf, Hf]
+    assert big["report"]["files"]["tiff"] == "mosaic.tif" and big["report"]["tiled"]["bytes"] > 0
+    assert (tmp_path / "b" / "mosaic.tif").is_file() and big["size"] == (-(-Wf // 2), -(-Hf // 2))
+    # a classic method draws one canvas: "auto" keeps the downscaled PNG and says why
+    old = render_mosaic(tmp_path / "c" / "mosaic.png", params, (W, H), frames,
+                        config={**m, "method": "last_on_top", "max_pixels": Wf * Hf // 2})
+    assert "tiled" not in old["report"] and "no tiled" in old["warning"]
+
+
+def test_tiled_output_errors_are_one_line(tmp_path, monkeypatch):
+    from gapmap import ConfigError
+    from gapmap._run import OUTPUT_FILES
+
+    frames, params, _ = _survey(n=4, seed=14)
+    with pytest.raises(ConfigError, match="mosaic.method"):
+        render_mosaic(tmp_path / "m.png", params, (W, H), frames, method="feather", tiled="tiff")
+    with pytest.raises(ConfigError, match="mosaic.tiled must be"):
+        render_mosaic(tmp_path / "m.png", params, (W, H), frames, method="nearest", tiled="png")
+    monkeypatch.setitem(__import__("sys").modules, "pyvips", None)  # as if not installed
+    with pytest.raises(ConfigError, match="pip install pyvips pyvips-binary") as e:
+        render_mosaic(tmp_path / "m.png", params, (W, H), frames, method="nearest", tiled="dzi")
+    assert "\n" not in str(e.value)
+    info = render_mosaic(tmp_path / "m.png", params, (W, H), frames, method="nearest", tiled="auto", max_pixels=10_000)
+    assert "pip install pyvips" in info["warning"] and "tiled" not in info["report"]  # "auto" falls back
+    assert {"mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic.html"} <= set(OUTPUT_FILES)

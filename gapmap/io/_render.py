@@ -18,6 +18,15 @@ stays bounded by ``max_pixels`` whatever the trajectory (a diverged estimate spa
 picture, never an out-of-memory). Beside ``mosaic.png``: ``mosaic.pgw`` (world file, INTERFACE.md) always, and
 on request the seam map (which frame each pixel came from) and the flat field.
 
+The mosaic of a whole dive (``tiled``, `_mosaic._tiled`): ``"tiff"`` / ``"dzi"`` / ``"both"`` also write the
+FULL-resolution canvas as a tiled multi-resolution output (``mosaic.tif`` + ``mosaic.tfw``: pyramidal BigTIFF for
+QGIS; ``mosaic.dzi`` + ``mosaic_files/`` + ``mosaic.html``: Deep Zoom and a browser viewer), streamed tile row by
+tile row from `render_tiles` (seam methods only), memory independent of the canvas size; ``mosaic.png`` is then the
+same tiles box-reduced by the smallest power of two that fits ``max_pixels`` (its ``.pgw`` describes it), one
+rendering pass. ``"auto"``: ``"tiff"`` when the full-resolution canvas exceeds ``max_pixels`` (a small survey keeps
+the one PNG, exactly as before), ``"off"``: never. The tiled canvas is itself capped by ``tiled_max_pixels``
+(a diverged trajectory must not fill the disk).
+
 `render_trajectory`: frame centres (coloured by connected component), consecutive links (grey), non-consecutive
 links (dotted blue), failed consecutive pairs / gaps (dashed red), and the 95 % uncertainty ellipse of every
 frame centre from its marginal covariance. Image axes: x right, y down.
@@ -50,6 +59,8 @@ from ._mosaic import (
     write_world_file,
 )
 from ._mosaic._illumination import MODELS as ILLUMINATION_MODELS
+from ._mosaic._tiled import FORMATS as TILED_FORMATS
+from ._mosaic._tiled import Overview, require_pyvips, write_tiled
 
 _CHI2_95_2DOF = 5.991
 METHODS = ("multiband", "nearest", "feather", "last_on_top")
@@ -138,6 +149,7 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
                   blend: bool = False, *, method: str | None = None, illumination: str = "none",
                   frame_gain: bool = False, bands: int = 4, tile_px: int = 1024, memory_mb: int = 512,
                   seams_path: str | Path | None = None, flat_path: str | Path | None = None,
+                  tiled: str = "off", tiled_compression: str = "jpeg", tiled_max_pixels: int = 4_000_000_000,
                   config: dict | None = None) -> dict:
     """Write the mosaic to ``path`` (PNG) and its world file beside it (``path`` with suffix ``.pgw``).
 
@@ -145,12 +157,15 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
     ``"feather"`` if ``blend`` else ``"last_on_top"``, the earlier behaviour). ``illumination``/``frame_gain``:
     module docstring. ``bands``: pyramid levels of ``"multiband"``; ``tile_px``: tile side of the seam methods;
     ``memory_mb``: frames beyond this are kept in a memory-mapped temporary file. ``seams_path``,
-    ``flat_path``: optional PNGs of the seam map and of the flat field (grey, brightest = 255). ``config``: a
+    ``flat_path``: optional PNGs of the seam map and of the flat field (grey, brightest = 255). ``tiled``,
+    ``tiled_compression``, ``tiled_max_pixels``: the tiled full-resolution output (module docstring). ``config``: a
     ``[mosaic]`` section (gapmap/data/default.toml): its keys replace the keyword arguments, and with
     ``pictures = true`` the seam map and flat field go beside ``path`` as ``seams.png`` and ``flatfield.png``.
 
     Returns ``{"size": (W, H), "scale": mosaic px -> canvas px, "frames": drawn, "warning": str | None,
-    "report": the dict for report.json (size, scale, origin, world_file, method, illumination, ...)}``.
+    "report": the dict for report.json (size, scale, origin, world_file, method, illumination, ...; with a tiled
+    output also ``"tiled"``: format, size, scale, origin, world_file, levels, files, bytes of the full level)}``;
+    size, scale, origin and world_file always describe the PNG.
     """
     if config is not None:
         c = config
@@ -158,6 +173,8 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
         method = "feather" if blend else c.get("method", method)
         illumination, frame_gain = c.get("illumination", illumination), bool(c.get("frame_gain", frame_gain))
         bands, tile_px, memory_mb = c.get("bands", bands), c.get("tile_px", tile_px), c.get("memory_mb", memory_mb)
+        tiled, tiled_compression = c.get("tiled", tiled), c.get("tiled_compression", tiled_compression)
+        tiled_max_pixels = int(c.get("tiled_max_pixels", tiled_max_pixels))
         if c.get("pictures", False):
             seams_path, flat_path = Path(path).with_name("seams.png"), Path(path).with_name("flatfield.png")
     method = method or ("feather" if blend else "last_on_top")
@@ -171,11 +188,18 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
     params = np.asarray(params, np.float64).reshape(-1, 4)
     n = len(params)
     w, h = (int(v) for v in image_size)
+    _, _, (FW, FH) = mosaic_layout(params, (w, h), tiled_max_pixels)
+    fmt, note = _tiled_format(str(tiled), method, FW * FH, int(max_pixels))
+    if fmt is not None:
+        return _render_tiled(Path(path), params, (w, h), images, int(max_pixels), method, illumination,
+                             bool(frame_gain), int(bands), int(tile_px), int(memory_mb), seams_path, flat_path,
+                             fmt, str(tiled_compression), int(tiled_max_pixels))
     scale, origin, (W, H) = mosaic_layout(params, (w, h), max_pixels)
     warning = None
     if scale < 1.0:
         warning = (f"the mosaic would be {int(round(W / scale))}x{int(round(H / scale))} px; "
                    f"downscaled by {scale:.3g} to {W}x{H} (mosaic.max_pixels = {int(max_pixels)})")
+        warning += f"; {note}" if note else ""
     S = canvas_matrix(scale, origin)
     pre = store_factor(scale, (w, h))
     want_labels = seams_path is not None
@@ -203,13 +227,20 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
                                                          method, eff_bands, int(tile_px), want_labels)
         finally:
             store.close()
-    path = Path(path)
+    return _finish(Path(path), canvas, labels, illum, params, scale, origin, drawn, warning, method, illumination,
+                   frame_gain, seams_path, flat_path)
+
+
+def _finish(path: Path, canvas, labels, illum, params, scale, origin, drawn, warning, method, illumination,
+            frame_gain, seams_path, flat_path, tiled: dict | None = None) -> dict:
+    """Write the PNG, its world file and the pictures; the returned info of `render_mosaic`."""
+    H, W = canvas.shape[:2]
     _write_png(path, canvas)
     del canvas
     world = world_file(scale, origin)
     write_world_file(path.with_suffix(".pgw"), world)
     pictures = {"world_file": path.with_suffix(".pgw").name}
-    if want_labels:
+    if labels is not None:
         seams = label_colours(labels)
         annotate_labels(seams, labels)
         _write_png(Path(seams_path), seams)
@@ -218,17 +249,64 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
         flat = illum.flat.mean(axis=2)
         _write_png(Path(flat_path), np.clip(255.0 * flat / max(float(flat.max()), 1e-6), 0, 255).astype(np.uint8))
         pictures["flat_field"] = Path(flat_path).name
+    if tiled is not None:
+        pictures.update(tiled["files"])
     report = {"size": [int(W), int(H)], "scale": float(scale), "warning": warning, "method": method,
               "illumination": illumination, "frame_gain": bool(frame_gain),
               "origin": [float(origin[0]), float(origin[1])], "world_file": world, "files": pictures}
+    if tiled is not None:
+        report["tiled"] = tiled
     if illum is not None and illum.gain is not None:
+        n = len(params)
         g = illum.gain[np.asarray([k for k in range(n) if np.all(np.isfinite(params[k]))], int)]
         report["frame_gain_range"] = [float(g.min()), float(g.max())] if g.size else None
     return {"size": (W, H), "scale": scale, "frames": drawn, "warning": warning, "report": report}
 
 
-def _composite_tiles(store, illum, params, idx, image_size, pre, S, size, method, bands, tile_px, want_labels):
-    """Canvas from `render_tiles`: the seam methods, one tile in flight."""
+def _render_tiled(path: Path, params, image_size, images, max_pixels, method, illumination, frame_gain, bands,
+                  tile_px, memory_mb, seams_path, flat_path, fmt, compression, tiled_max_pixels) -> dict:
+    """The tiled full-resolution output (`_mosaic._tiled`) and ``mosaic.png`` as its overview, one pass over the
+    tiles: the overview is every tile box-reduced by the smallest power of two that fits ``max_pixels``."""
+    n = len(params)
+    w, h = image_size
+    scale, origin, (W, H) = mosaic_layout(params, (w, h), tiled_max_pixels)
+    warning = None
+    if scale < 1.0:
+        warning = (f"the tiled mosaic would be {int(round(W / scale))}x{int(round(H / scale))} px; downscaled by "
+                   f"{scale:.3g} to {W}x{H} (mosaic.tiled_max_pixels = {int(tiled_max_pixels)})")
+    factor = 1
+    while -(-W // factor) * -(-H // factor) > max_pixels:
+        factor *= 2
+    # a tile row is the one strip in memory: at most ~256 MB however wide the canvas; tiles start at multiples of
+    # the overview factor
+    tile = min(int(tile_px), max(64, (256 << 20) // (3 * W)))
+    tile = max(-(-tile // factor) * factor, factor)
+    S = canvas_matrix(scale, origin)
+    pre = store_factor(scale, (w, h))
+    valid = np.all(np.isfinite(params), axis=1)
+    overview = Overview((W, H), factor, seams_path is not None)
+    store = FrameStore.from_images(images, n, (w, h), pre, valid, budget_bytes=memory_mb << 20)
+    illum = None
+    try:
+        if illumination != "none" or frame_gain:
+            illum = estimate_illumination(store, params, illumination, frame_gain)
+            store.correct(illum)
+        idx = [k for k in range(n) if store.present[k]]
+        eff_bands = max(1, int(round(bands + np.log2(scale))))
+        strips, drawn = _tiled_strips(store, params, idx, (w, h), pre, S, (W, H), method, eff_bands, tile, overview)
+        world = world_file(scale, origin)
+        tiled = write_tiled(path, strips, (W, H), fmt, world, compression)
+    finally:
+        store.close()
+    tiled.update(scale=float(scale), origin=[float(origin[0]), float(origin[1])], world_file=world,
+                 overview_factor=factor, render_tile_px=tile)
+    oscale, oorigin = overview.geometry(scale, origin)
+    return _finish(path, overview.image, overview.labels, illum, params, oscale, oorigin, drawn, warning, method,
+                   illumination, frame_gain, seams_path, flat_path, tiled)
+
+
+def _tile_geometry(params, idx, image_size, pre, S, size):
+    """``(affines {k: (3, 3) store px -> canvas px}, boxes (N, 4) int)`` of the frames `render_tiles` draws."""
     w, h = image_size
     W, H = size
     P = store_to_frame(pre)
@@ -241,6 +319,13 @@ def _composite_tiles(store, illum, params, idx, image_size, pre, S, size, method
         if x1 > x0 and y1 > y0:
             affines[k] = A
             boxes[k] = (x0, y0, x1, y1)
+    return affines, boxes
+
+
+def _composite_tiles(store, illum, params, idx, image_size, pre, S, size, method, bands, tile_px, want_labels):
+    """Canvas from `render_tiles`: the seam methods, one tile in flight."""
+    W, H = size
+    affines, boxes = _tile_geometry(params, idx, image_size, pre, S, size)
     canvas = np.zeros((H, W, 3), np.uint8)
     labels = np.full((H, W), -1, np.int32) if want_labels else None
     penalty = blur_penalty(store.sharpness, store.present)
@@ -250,6 +335,48 @@ def _composite_tiles(store, illum, params, idx, image_size, pre, S, size, method
             labels[y0:y0 + lab.shape[0], x0:x0 + lab.shape[1]] = lab
     drawn = len(affines)
     return canvas, labels, drawn
+
+
+def _tiled_strips(store, params, idx, image_size, pre, S, size, method, bands, tile_px, overview):
+    """The full canvas as row strips ``(tile, W, 3)`` uint8 for `write_tiled`, each tile also reduced into
+    ``overview`` (an `Overview`); one strip buffer, reused (the PNG stream has consumed a strip before asking for
+    the next). Returns ``(strip iterator, drawn)``."""
+    W, H = size
+    affines, boxes = _tile_geometry(params, idx, image_size, pre, S, size)
+    penalty = blur_penalty(store.sharpness, store.present)
+
+    def strips():
+        row = None
+        for x0, y0, img, lab in render_tiles(store, None, affines, boxes, (W, H), method, bands, tile_px, penalty):
+            if row is None:
+                row = np.zeros((img.shape[0], W, 3), np.uint8)
+            row[:img.shape[0], x0:x0 + img.shape[1]] = img
+            overview.add(x0, y0, img, lab)
+            if x0 + img.shape[1] >= W:
+                yield row[:img.shape[0]]
+
+    return strips(), len(affines)
+
+
+def _tiled_format(tiled: str, method: str, full_pixels: int, max_pixels: int) -> tuple[str | None, str | None]:
+    """``(format or None, note)``: what ``mosaic.tiled`` asks for (module docstring), and why "auto" said no."""
+    if tiled not in TILED_FORMATS:
+        raise ConfigError(f"mosaic.tiled must be one of {', '.join(TILED_FORMATS)}, got {tiled!r}")
+    if tiled == "off" or (tiled == "auto" and full_pixels <= max_pixels):
+        return None, None
+    if method not in ("multiband", "nearest"):
+        if tiled == "auto":
+            return None, f"no tiled full-resolution mosaic: mosaic.method = {method!r} draws one canvas"
+        raise ConfigError(f"mosaic.tiled = {tiled!r} needs mosaic.method \"multiband\" or \"nearest\" "
+                          f"(tile by tile), got {method!r}")
+    if tiled == "auto":
+        try:
+            require_pyvips()
+        except ConfigError as e:
+            return None, f"no tiled full-resolution mosaic: {e}"
+        return "tiff", None
+    require_pyvips()  # asked for explicitly: fail before reading any frame
+    return tiled, None
 
 
 def centre_covariances(params: np.ndarray, marginals: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
