@@ -51,28 +51,17 @@ filter capacity doubles (`estimator.ensure_capacity`); an update with a single l
 has 1 row and every other update K = ``max(filter.max_observations_per_frame, subset_size + 1)`` rows with a
 mask (masked rows cost full flops, so the lone-link case gets its own size); the search (blocks, mutual
 information and gate) is one program (`_search_kernel`) whose M is always ``similarity_max_candidates``;
-host-side arrays go to the device by ``jax.device_put`` (``jnp.asarray`` of a numpy array compiles a program
-per shape in this jax). Per filter capacity that is 3 programs (two update sizes, the search), plus the
+host-side arrays go to the device by ``jax.device_put`` (`estimator.DenseEKF`). Per filter capacity that is 3 programs (two update sizes, the search), plus the
 correction's per-pair kernel once per pair capacity; `compile_log` names every compilation
 (``report()["jit_compilations_by_function"]``).
 
-Event log (``mapper.events``, a list of dicts in order; what `gapmap tune` replays; arrays are numpy):
+Event log (``mapper.events``, what `gapmap tune` replays): typed events in order, `gapmap._events` (``Init``,
+``Augment``, ``Recentre``, ``Update`` with its `estimator.Observations` and correspondences, ``Correction``).
+``Correction.removed_virtual`` lists the virtual links inside a component; those that touch a frame no real link
+reaches (``report()["isolated_frames"]``) stay open, as they alone place it.
 
-- ``{"type": "init", "frame": 0, "capacity": C}``: frame 0 is the identity with zero covariance.
-- ``{"type": "augment", "frame": k, "mean": (4,), "std": (4,)}``: frame k appended with the generic values.
-- ``{"type": "update", "frame": k, "i": [..], "j": [..], "z": (K, 4), "cov": (K, 4, 4), "points_i": [(n, 2)..],
-  "points_j": [(n, 2)..], "virtual": [bool..], "kind": ["consecutive"|"loop"|"virtual", ..]}``: ONE update call
-  with K observations ``z[m] = params(iHj)`` (maps frame j into frame i) and noise covariances ``cov[m]``.
-  Real rows carry their inlier correspondences (``points_i ~ iHj points_j``, ORIGINAL px; ``cov`` is their
-  first-order propagation with ``matching.pixel_noise_std_proc_px / scale``, ``"pixel_std"`` in the event);
-  a virtual row has ``z`` the identity, ``cov = diag(virtual_std^2)``, empty points.
-- ``{"type": "recentre", "frame": k, "mean": (4,), "from": c}``: before the stacked update of frame k, its
-  mean was set to ``x_c (+) z_ck`` (c = k-1, or its best loop match when the consecutive match failed).
-- ``{"type": "correction", "frame": k, "pairs": (M, 2), "z": (M, 4), "fixed": [..], "final": bool,
-  "removed_virtual": [[i, j]..], "cost": float, "initial_cost": float, "steps": int, "converged": bool}``: the
-  filter state was replaced by the corrected trajectory and its first-order covariance
-  (``correction.corner_noise_px``). ``removed_virtual`` lists the virtual links inside a component; those that
-  touch a frame no real link reaches (``report()["isolated_frames"]``) stay open, as they alone place it.
+The estimator is a back-end (`estimator.Backend`, ``filter.backend``): the mapper only appends, updates, asks
+for the covariance blocks of candidate pairs and for corrections; `estimator.DenseEKF` is the paper's.
 """
 
 from __future__ import annotations
@@ -80,25 +69,25 @@ from __future__ import annotations
 import copy
 import dataclasses
 import time
-from dataclasses import dataclass, field
 from typing import NamedTuple
 
-import jax
 import numpy as np
 
+from . import estimator as est
 from ._cache import CachedFrontEnd, FrameFeatures, MatchCache
 from ._compile_log import compilations, compile_log
 from ._config import Config
 from ._errors import ConfigError, InputError
-from . import estimator as est
-from .features import DescriptorBank
-from .features import predict_pair
+from ._events import Augment, Correction, Init, Recentre, Update
+from ._records import FrameReport, MapResult, PairRow, percentiles_ms
+from .estimator import Observations
+from .features import DescriptorBank, predict_pair
 from .features._types import failed_pair
 from .geometry._host import canonical_np, compose_np
-from ._records import FrameReport, MapResult, PairRow, percentiles_ms
-
 
 STAGES = ("extract", "match_consecutive", "similarity", "search", "match_loops", "update", "correction")
+_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
+
 
 def _vec(cfg: Config, section: str, key: str) -> np.ndarray:
     v = np.asarray(cfg[section][key], np.float64)
@@ -112,46 +101,6 @@ def _centres(params: np.ndarray, c: np.ndarray) -> np.ndarray:
     s, t, tx, ty = params.T
     return np.stack([s * (np.cos(t) * c[0] - np.sin(t) * c[1]) + tx,
                      s * (np.sin(t) * c[0] + np.cos(t) * c[1]) + ty], -1)
-
-
-_IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
-
-
-def _psd_chol(P: np.ndarray) -> np.ndarray:
-    """``(4, 4)`` a square root ``L L^T = P`` of a symmetric PSD ``P`` (Cholesky; eigen-root if singular)."""
-    P = 0.5 * (P + P.T)
-    try:
-        return np.linalg.cholesky(P)
-    except np.linalg.LinAlgError:
-        w, V = np.linalg.eigh(P)
-        return V * np.sqrt(np.clip(w, 0.0, None))[None, :]
-
-
-def _hold_cov(cov: np.ndarray, held: list[int], marg: dict | None) -> np.ndarray:
-    """The corrected ``cov (4n, 4n)`` with each held frame's diagonal block set to its filter marginal."""
-    if not held:
-        return cov
-    cov = np.array(cov, copy=True)
-    for f in held:
-        cov[4 * f : 4 * f + 4, 4 * f : 4 * f + 4] = marg[f]
-    return cov
-
-
-def _hold_sqrt(S: np.ndarray, held: list[int], marg: dict | None) -> np.ndarray | None:
-    """The corrected factor ``S (4n, 4n)`` with each held frame's diagonal block the Cholesky factor of its
-    filter marginal, or None when a held frame's columns are in use (then the block would add cross terms).
-
-    A held frame does not move in the correction, so its rows of ``S`` are zero; with its columns zero too,
-    the block adds exactly its marginal to ``S S^T`` and nothing else.
-    """
-    if not held:
-        return S
-    S = np.array(S, copy=True)
-    for f in held:
-        if np.any(S[:, 4 * f : 4 * f + 4]) or np.any(S[4 * f : 4 * f + 4]):
-            return None
-        S[4 * f : 4 * f + 4, 4 * f : 4 * f + 4] = _psd_chol(marg[f])
-    return S
 
 
 def bank_view(f, max_descriptors: int):
@@ -174,15 +123,29 @@ def similar_frames(sims: np.ndarray, k: int, max_candidates: int, min_matches: i
     return [int(c) for c in order[:max_candidates] if sims[c] >= min_matches]
 
 
-@jax.jit
-def _search_kernel(state: est.FilterState, ref, others, R, width, height):
-    """``(PairBlocks, mi (M,), d2 (M,))`` of the pairs ``(others[m], ref)``: the covariance blocks gathered from
-    their rows of S (no pass over the factor), the observation mutual information with the shared ``R`` and
-    the squared Mahalanobis distance between the frame centres. One program per capacity (M is always
-    ``similarity_max_candidates``); it also serves the marginals of held frames and of the outputs."""
-    blocks = est.pair_blocks(state, ref, others)
-    return (blocks, est.mutual_information_from_blocks(blocks, R),
-            est.centre_mahalanobis_from_blocks(blocks, width, height))
+def _correction_options(cfg: Config) -> dict:
+    """The correction solver's keyword arguments from ``[correction]``."""
+    c = cfg["correction"]
+    return dict(solver=c["solver"], max_steps=int(c["max_steps"]), rtol=float(c["rtol"]), atol=float(c["atol"]),
+                corner_noise_px=float(c["corner_noise_px"]))
+
+
+class _Link(NamedTuple):
+    """A real link: ``z = params(iHj)`` and its noise covariance ``R`` as the estimator used it."""
+
+    i: int
+    j: int
+    z: np.ndarray
+    R: np.ndarray
+
+
+class _Observed(NamedTuple):
+    """A successful match of frame k this frame: the pair, the front-end's result, its kind."""
+
+    i: int
+    j: int
+    pair: object      # features.PairResult
+    kind: str         # "consecutive" | "loop"
 
 
 class OnlineMapper:
@@ -192,10 +155,11 @@ class OnlineMapper:
     ``forbid_pairs``: frame-index pairs ``(i, j)`` (either order, indices in the order frames are fed) whose
     match attempts fail without being tried, as if the images did not match (the paper's Table 2 removes
     consecutive links this way); a forbidden consecutive pair gets a virtual link like any failure.
+    ``expected_frames``: the survey's length when known, for ``filter.backend = "auto"``.
     """
 
     def __init__(self, cfg: Config, cache: MatchCache | str | None = None, seed: int = 0,
-                 forbid_pairs=()):
+                 forbid_pairs=(), expected_frames: int | None = None):
         if cache is not None and not isinstance(cache, MatchCache):
             cache = MatchCache(cache)
         self.cfg = cfg
@@ -217,10 +181,15 @@ class OnlineMapper:
         self._virtual_std = _vec(cfg, "filter", "virtual_std")
         if np.any(self._gen_std <= 0) or np.any(self._virtual_std <= 0) or np.any(np.diag(self._R_omi) <= 0):
             raise ConfigError("filter.generic_std, filter.virtual_std and search.omi_R_std must be positive")
+        # the real observations' noise R = D C D (C: the front-end's first-order covariance): what the replay tunes
+        self._obs_scale = _vec(cfg, "tune", "observation_scale") if "tune" in cfg else np.ones(4)
+        if np.any(self._obs_scale <= 0):
+            raise ConfigError("tune.observation_scale must be positive")
         self._K = max(int(f["max_observations_per_frame"]), self._n_subset + 1)
         self._iterations = int(f["iterations"])
         if self._iterations < 1:
             raise ConfigError(f"filter.iterations must be at least 1, got {f['iterations']!r}")
+        self.backend_name = est.choose_backend(f, expected_frames)
         self.frontend = CachedFrontEnd(cfg, cache, seed=seed)
         lp = cfg.get("loop", {})
         self._max_second = int(lp.get("max_second_chances", 0)) if lp.get("second_chance", False) else 0
@@ -232,16 +201,18 @@ class OnlineMapper:
         self._reset()
 
     def _reset(self) -> None:
-        self.state = est.init_filter(self._capacity0)
+        self.estimator: est.Backend = est.make_backend(
+            self.backend_name, self.cfg["filter"], capacity=self._capacity0, generic_std=self._gen_std,
+            iterations=self._iterations, max_rows=self._K, search_rows=self._max_cand)
         self.graph = est.LinkGraph()
         self.bank = DescriptorBank(self._capacity0)
         self.frames: list[FrameFeatures] = []
         self.names: list[str] = []
         self.image_size: tuple[int, int] | None = None
-        self._links: list[tuple[int, int, np.ndarray]] = []   # real links (i, j, z = params(iHj))
+        self._links: list[_Link] = []                          # real links, in the order they were made
         self._degree: list[int] = []                           # real links per frame
         self.pairs: list[PairRow] = []
-        self.events: list[dict] = [{"type": "init", "frame": 0, "capacity": self._capacity0}]
+        self.events: list = [Init(0, self._capacity0)]
         self.flag = 0
         self.counts = dict(successfully_matched_pairs=0, unsuccessful_attempts=0, virtual_links_added=0,
                            virtual_links_removed=0, corrections=0, consecutive_matched=0, consecutive_failed=0,
@@ -252,6 +223,7 @@ class OnlineMapper:
         self._compiles = 0
         self.compile_counts: dict[str, int] = {}  # XLA compilations inside this mapper, per function
         self.finished = False
+        self._finish_time = 0.0
 
     # ---------------------------------------------------------------------------------------- the loop
     @property
@@ -283,95 +255,93 @@ class OnlineMapper:
             self._append(ff)
             return self._finish_frame(FrameReport(0, name, "first", 1.0, 0, 0, 0, self.flag, False, 0.0, tm),
                                       t_start, c0)
+        # the augmentation with generic values: the estimator appends frame k with its first update (one
+        # program per frame); until then frame k is not in it, which is what the search around k-1 sees anyway
+        self.events.append(Augment(k, self._gen_mean.copy(), self._gen_std.copy()))
+        consecutive, overlap = self._consecutive_step(k, ff, tm)
+        loops, n_cand, n_att = [], 0, 0
+        if overlap < self._thr and self._n_subset > 0 and k >= 2:
+            loops, n_cand, n_att = self._loop_step(k, ff, consecutive, tm)
+        if consecutive is None and loops:
+            self.flag -= 1  # the frame whose consecutive match failed has a real link after all (Switch)
+        obs = ([_Observed(k - 1, k, consecutive, "consecutive")] if consecutive is not None else []) + loops
+        corrected = self._integrate_step(k, obs, consecutive is not None, tm)
+        self._append(ff)
+        report = FrameReport(k, name, "matched" if consecutive is not None else "failed", overlap, n_cand,
+                             n_att, len(loops), self.flag, corrected, 0.0, tm)
+        return self._finish_frame(report, t_start, c0)
 
-        # steps 2-3: Switch, Empty; augmentation with generic values. The filter appends frame k in the program
-        # of its first update (`_filter_update`): one kernel per frame, and no augmentation program per capacity.
-        # Until then frame k is not in the filter, which is what the search around frame k-1 sees anyway.
-        switch, empty = 0, 1
-        self.events.append({"type": "augment", "frame": k, "mean": self._gen_mean.copy(),
-                            "std": self._gen_std.copy()})
-
-        # steps 4-8: match against the previous frame
+    def _consecutive_step(self, k: int, ff: FrameFeatures, tm: dict):
+        """Steps 4-8: match (k-1, k). Returns ``(PairResult or None, overlap)``; a failure places frame k by a
+        virtual link at once (it enters the estimator there, at the generic values) and raises Flag."""
         t = time.perf_counter()
         res = self._match(k - 1, k, ff)
         tm["match_consecutive"] = time.perf_counter() - t
-        obs: list[tuple[int, int, object, str]] = []
         if res.success:
             self._record_match(k - 1, k, "consecutive", res)
-            obs.append((k - 1, k, res, "consecutive"))
-            overlap = float(res.overlap)
-            consecutive = "matched"
-        else:
-            self._record_failure(k - 1, k, "consecutive")
-            t = time.perf_counter()
-            # frame k enters the filter here, at the generic values, placed by its virtual link
-            self._filter_update([(k - 1, k, _IDENTITY, np.diag(self._virtual_std ** 2))], append=self._gen_mean)
-            tm["update"] += time.perf_counter() - t
-            self.graph.add_link(k - 1, k, virtual=True)
-            self.pairs.append(PairRow(k - 1, k, "virtual", "failed", 0))
-            self.counts["virtual_links_added"] += 1
-            self.events.append({"type": "update", "frame": k, "i": [k - 1], "j": [k],
-                                "z": np.array([[1.0, 0.0, 0.0, 0.0]]),
-                                "cov": np.diag(self._virtual_std ** 2)[None], "points_i": [np.zeros((0, 2))],
-                                "points_j": [np.zeros((0, 2))], "virtual": [True], "kind": ["virtual"]})
-            self.flag += 1
-            overlap, switch, empty = 0.0, 1, 0
-            consecutive = "failed"
+            return res, float(res.overlap)
+        self._record_failure(k - 1, k, "consecutive")
+        t = time.perf_counter()
+        virtual = Observations.of([k - 1], [k], _IDENTITY[None], np.diag(self._virtual_std ** 2)[None])
+        self.estimator.update(virtual, append=self._gen_mean)
+        tm["update"] += time.perf_counter() - t
+        self.graph.add_link(k - 1, k, virtual=True)
+        self.pairs.append(PairRow(k - 1, k, "virtual", "failed", 0))
+        self.counts["virtual_links_added"] += 1
+        self.events.append(Update(k, virtual, ["virtual"], [np.zeros((0, 2))], [np.zeros((0, 2))]))
+        self.flag += 1
+        return None, 0.0
 
-        # step 9: non-consecutive overlapping pairs
-        n_cand = n_att = n_loop = 0
-        if overlap < self._thr and self._n_subset > 0 and k >= 2:
-            t = time.perf_counter()
-            sims = self.bank.similarity(self._bank_view(ff.features), self._sim_ratio)
-            tm["similarity"] = time.perf_counter() - t
-            t = time.perf_counter()
-            chosen, n_cand, priors = self._candidates(k, sims, res if res.success else None)
-            tm["search"] = time.perf_counter() - t
-            t = time.perf_counter()
-            second = 0
-            for c in chosen:
-                r = self._match(c, k, ff)
-                if not r.success and c in priors and self.graph.connected(c, k):
-                    # within a piece: the filter predicts the pair; match inside the prediction's gates
-                    r = self._match(c, k, ff, prior=predict_pair(*priors[c]))
-                    self.counts["prior_guided_attempts"] += 1
-                    self.counts["prior_guided_matched"] += int(r.success)
-                if (not r.success and second < self._max_second and self._degree[c] > 0
-                        and not self.graph.connected(c, k)):
-                    # the loop path: a second chance, with stronger features, for a pair that would join
-                    # two pieces of the map (a bridge across a gap; within a piece the prior above serves).
-                    # Not to a frame nothing has matched (blurred, textureless): it is no bridge.
-                    second += 1
-                    r = self._match(c, k, ff, strong=True)
-                    self.counts["second_chance_attempts"] += 1
-                    self.counts["second_chance_matched"] += int(r.success)
-                n_att += 1
-                if r.success:
-                    self._record_match(c, k, "loop", r)
-                    obs.append((c, k, r, "loop"))
-                    n_loop += 1
-                    empty = 1
-                    if switch == 1:  # a real link for the frame whose consecutive match failed
-                        self.flag -= 1
-                        switch = 0
-                else:
-                    self._record_failure(c, k, "loop")
-            tm["match_loops"] = time.perf_counter() - t
+    def _loop_step(self, k: int, ff: FrameFeatures, consecutive, tm: dict) -> tuple[list[_Observed], int, int]:
+        """Step 9: the non-consecutive overlapping pairs. Returns the successful matches, how many candidates
+        the search produced and how many were attempted (<= subset_size)."""
+        t = time.perf_counter()
+        sims = self.bank.similarity(self._bank_view(ff.features), self._sim_ratio)
+        tm["similarity"] = time.perf_counter() - t
+        t = time.perf_counter()
+        chosen, n_cand, priors = self._candidates(k, sims, consecutive)
+        tm["search"] = time.perf_counter() - t
+        t = time.perf_counter()
+        loops, second = [], 0
+        for c in chosen:
+            r = self._match(c, k, ff)
+            if not r.success and c in priors and self.graph.connected(c, k):
+                # within a piece: the filter predicts the pair; match inside the prediction's gates
+                r = self._match(c, k, ff, prior=predict_pair(*priors[c]))
+                self.counts["prior_guided_attempts"] += 1
+                self.counts["prior_guided_matched"] += int(r.success)
+            if (not r.success and second < self._max_second and self._degree[c] > 0
+                    and not self.graph.connected(c, k)):
+                # the loop path: a second chance, with stronger features, for a pair that would join two
+                # pieces of the map (a bridge across a gap; within a piece the prior above serves).
+                # Not to a frame nothing has matched (blurred, textureless): it is no bridge.
+                second += 1
+                r = self._match(c, k, ff, strong=True)
+                self.counts["second_chance_attempts"] += 1
+                self.counts["second_chance_matched"] += int(r.success)
+            if r.success:
+                self._record_match(c, k, "loop", r)
+                loops.append(_Observed(c, k, r, "loop"))
+            else:
+                self._record_failure(c, k, "loop")
+        tm["match_loops"] = time.perf_counter() - t
+        return loops, n_cand, len(chosen)
 
-        # step 11: one stacked update; correction when the real links connect everything
-        corrected = False
-        if empty == 1 and obs:
+    def _integrate_step(self, k: int, obs: list[_Observed], consecutive: bool, tm: dict) -> bool:
+        """Step 11: one stacked update with every successful observation of frame k (recentred first), then the
+        correction when virtual links are open and the real links connect everything. Returns whether it
+        corrected."""
+        if not obs:
+            return False
+        t = time.perf_counter()
+        self._stacked_update(k, obs, self._recentre(k, obs, consecutive))
+        tm["update"] += time.perf_counter() - t
+        if self.flag >= 1 and self._correctable(k + 1):
             t = time.perf_counter()
-            self._stacked_update(k, obs, self._recentre(k, obs, consecutive == "matched"))
-            tm["update"] += time.perf_counter() - t
-            if self.flag >= 1 and self._correctable(k + 1):
-                t = time.perf_counter()
-                self._correct(k, final=False)
-                tm["correction"] = time.perf_counter() - t
-                corrected = True
-        self._append(ff)
-        report = FrameReport(k, name, consecutive, overlap, n_cand, n_att, n_loop, self.flag, corrected, 0.0, tm)
-        return self._finish_frame(report, t_start, c0)
+            self._correct(k, final=False)
+            tm["correction"] = time.perf_counter() - t
+            return True
+        return False
 
     def _match(self, i: int, k: int, ff: FrameFeatures, strong: bool = False, prior=None):
         """The front-end's match of frame ``i`` (mapped) with the new frame ``k`` (``ff``): ``params = iHk``;
@@ -409,13 +379,20 @@ class OnlineMapper:
         for fun, _ in new:
             self.compile_counts[fun] = self.compile_counts.get(fun, 0) + 1
 
+    def _noise(self, r) -> np.ndarray:
+        """``(4, 4)`` the noise of a real observation as the estimator uses it: ``D C D`` of the front-end's
+        first-order covariance ``C`` (symmetric up to round-off, symmetrised), ``D = diag(observation_scale)``."""
+        C = np.asarray(r.cov, np.float64)
+        d = self._obs_scale
+        return 0.5 * (C + C.T) * d[:, None] * d[None, :]
+
     def _record_match(self, i: int, j: int, kind: str, r) -> None:
         self.pairs.append(PairRow(i, j, kind, "matched", int(r.inliers)))
         self.graph.add_link(i, j)
         self._degree += [0] * (max(i, j) + 1 - len(self._degree))
         self._degree[i] += 1
         self._degree[j] += 1
-        self._links.append((i, j, np.asarray(r.params, np.float64)))
+        self._links.append(_Link(i, j, np.asarray(r.params, np.float64), self._noise(r)))
         self.counts["successfully_matched_pairs"] += 1
         self.counts[f"{'consecutive' if kind == 'consecutive' else 'loop'}_matched"] += 1
 
@@ -424,55 +401,54 @@ class OnlineMapper:
         self.counts["unsuccessful_attempts"] += 1
         self.counts[f"{'consecutive' if kind == 'consecutive' else 'loop'}_failed"] += 1
 
+    # ------------------------------------------------------------------------------------ the search
     def _candidates(self, k: int, sims: np.ndarray, consecutive) -> tuple[list[int], int, dict]:
         """Frames to attempt with frame k (best first), how many candidates the search produced, and (when the
         spatial gate ran and ``loop.prior_guided``) the arguments of `predict_pair` per candidate."""
         cand = similar_frames(sims, k, self._max_cand, self._min_sim)
         if not cand:
             return [], 0, {}
-        # the reference frame for the gate and the ranking: k-1 while frame k is not in the filter yet
+        # the reference frame for the gate and the ranking: k-1 while frame k is not in the estimator yet
         ref = k - 1 if consecutive is not None else k
         gate = self.flag == 0 and consecutive is not None
         if not gate and len(cand) <= self._n_subset:
             return cand, len(cand), {}
-        others = np.zeros(self._max_cand, np.int32)  # padded with frame 0 (static M: one program)
-        others[: len(cand)] = cand
         w, h = self.image_size
-        blocks, mi, d2 = jax.device_get(_search_kernel(self.state, ref, others, self._R_omi, float(w), float(h)))
-        mi, d2 = mi[: len(cand)], d2[: len(cand)]
+        sr = self.estimator.search(ref, cand, self._R_omi, float(w), float(h))
+        mi = sr.mi
         priors = {}
         if gate and self._prior_guided:
             # the filter's prediction of each pair (c, k) through frame k-1 and the consecutive link
             z, R = np.asarray(consecutive.params, np.float64), 0.5 * (consecutive.cov + consecutive.cov.T)
-            priors = {c: (blocks.xi[m], blocks.xk, blocks.Pii[m], blocks.Pik[m], blocks.Pkk, z, R)
-                      for m, c in enumerate(cand)}
+            priors = {c: (sr.xi[m], sr.xk, sr.Pii[m], sr.Pik[m], sr.Pkk, z, R) for m, c in enumerate(cand)}
         if gate:
-            ok = self._spatial_gate(k, cand, np.asarray(consecutive.params, np.float64), d2)
+            ok = self._spatial_gate(k, cand, sr.xi, sr.xk, np.asarray(consecutive.params, np.float64), sr.d2)
             cand, mi = [c for c, o in zip(cand, ok) if o], mi[ok]
         if len(cand) > self._n_subset:
             order = np.argsort(-mi, kind="stable")
             return [cand[o] for o in order[: self._n_subset]], len(cand), priors
         return cand, len(cand), priors
 
-    def _spatial_gate(self, k: int, cand: list[int], z: np.ndarray, d2: np.ndarray) -> np.ndarray:
+    def _spatial_gate(self, k: int, cand: list[int], x_cand: np.ndarray, x_prev: np.ndarray, z: np.ndarray,
+                      d2: np.ndarray) -> np.ndarray:
         """``(len(cand),)`` bool: candidates whose centre may lie within one frame extent of frame k's
-        (Mahalanobis gate; ``d2`` the squared distances of the candidates' centres to frame k-1's)."""
+        (Mahalanobis gate; ``x_cand (M, 4)`` the candidates' means, ``x_prev (4,)`` frame k-1's, ``d2`` the
+        squared distances of the candidates' centres to frame k-1's)."""
         w, h = self.image_size
-        means = np.asarray(self.state.mean)
         c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-        idx = np.asarray(cand)
-        cen = _centres(means[idx], c)
-        prev = _centres(means[k - 1 : k], c)[0]
-        step = float(np.linalg.norm(_centres(compose_np(means[k - 1], z)[None], c)[0] - prev))
+        cen = _centres(x_cand, c)
+        prev = _centres(x_prev[None], c)[0]
+        step = float(np.linalg.norm(_centres(compose_np(x_prev, z)[None], c)[0] - prev))
         diag = float(np.hypot(w, h))
-        radius = self._radius_frac * diag * 0.5 * (means[idx, 0] + means[k - 1, 0]) + step
+        radius = self._radius_frac * diag * 0.5 * (x_cand[:, 0] + x_prev[0]) + step
         d = np.linalg.norm(cen - prev, axis=1)
         # Mahalanobis distance of the displacement shortened by the radius (it scales linearly along d)
         excess = np.maximum(d - radius, 0.0)
         m = np.sqrt(np.maximum(d2, 0.0))
         return (excess == 0.0) | (excess * m <= np.sqrt(self._chi2) * np.maximum(d, 1e-12))
 
-    def _recentre(self, k: int, obs: list, consecutive: bool) -> np.ndarray | None:
+    # -------------------------------------------------------------------------------------- integrate
+    def _recentre(self, k: int, obs: list[_Observed], consecutive: bool) -> np.ndarray | None:
         """Frame k's linearisation point ``x_a (+) z_ak`` for its stacked update: its mean before the update.
 
         ``a`` is k-1 when the consecutive match succeeded, else the best loop match (frame k is then placed
@@ -481,58 +457,26 @@ class OnlineMapper:
         point the observations are linearised at is not: from here one EKF iteration is as good as the
         iterated update (``filter.iterations``) and costs one pass over the factor less.
 
-        Returns the point when frame k is not in the filter yet (it is appended there by the update), else
-        writes it into the filter's mean and returns None.
+        Returns the point when frame k is not in the estimator yet (it is appended by the update), else moves
+        frame k there and returns None.
         """
-        a, _, r, _ = obs[0] if consecutive else max(obs, key=lambda o: o[2].inliers)
-        mean = np.array(self.state.mean)
-        pred = compose_np(mean[a], r.params)
-        self.events.append({"type": "recentre", "frame": k, "mean": pred, "from": int(a)})
-        if int(self.state.count) <= k:
+        o = obs[0] if consecutive else max(obs, key=lambda o: o.pair.inliers)
+        means = self.estimator.means()
+        pred = compose_np(means[o.i], o.pair.params)
+        self.events.append(Recentre(k, pred, int(o.i)))
+        if self.estimator.count <= k:
             return pred
-        # numpy + device_put: an eager jax scatter (or jnp.asarray, which stages the array through a
-        # per-shape program in this jax) would compile once per capacity
-        mean[k] = pred
-        self.state = est.FilterState(jax.device_put(mean), self.state.sqrt_cov, self.state.count)
+        self.estimator.set_mean(k, pred)
         return None
 
-    def _filter_update(self, rows: list[tuple[int, int, np.ndarray, np.ndarray]],
-                       append: np.ndarray | None = None) -> None:
-        """One stacked EKF update with ``rows = [(i, j, z (4,), R (4, 4) symmetric), ...]`` padded to K masked rows;
-        ``append`` (the new frame's prior mean, with ``filter.generic_std``) appends the frame first.
-
-        Two static sizes: a lone observation (a consecutive or virtual link) costs one memory-bound pass;
-        K masked rows cost K times the flops, so K is used only when loop matches join the update. With or
-        without ``append`` it is the same program: two compilations per capacity. Inputs are numpy (no eager
-        jax op on the host side).
-        """
-        K = 1 if len(rows) <= 1 else self._K
-        rows = rows[:K]  # cannot be longer (K >= 1 + subset_size); guard the static shape anyway
-        i = np.zeros(K, np.int32)
-        j = np.zeros(K, np.int32)
-        z = np.tile(_IDENTITY, (K, 1))
-        R = np.tile(np.eye(4), (K, 1, 1))
-        mask = np.zeros(K, bool)
-        for m, (a, b, zz, RR) in enumerate(rows):
-            i[m], j[m], z[m], R[m], mask[m] = a, b, zz, RR, True
-        add = None if append is None else (np.asarray(append, np.float64), self._gen_std)
-        self.state = est.update(self.state, i, j, z, R, mask, iterations=self._iterations, append=add)
-        jax.block_until_ready(self.state.mean)
-
-    def _stacked_update(self, k: int, obs: list, append: np.ndarray | None) -> None:
-        obs = obs[: self._K]
-        n = len(obs)
-        i = [int(o[0]) for o in obs]
-        j = [int(o[1]) for o in obs]
-        z = np.array([o[2].params for o in obs], np.float64).reshape(n, 4)
-        R = np.array([o[2].cov for o in obs], np.float64).reshape(n, 4, 4)
-        R = 0.5 * (R + np.swapaxes(R, 1, 2))  # first-order covariances, symmetric up to round-off
-        self._filter_update(list(zip(i, j, z, R)), append)
+    def _stacked_update(self, k: int, obs: list[_Observed], append: np.ndarray | None) -> None:
+        obs = obs[: self._K]  # cannot be longer (K >= 1 + subset_size); guard the static shape anyway
+        batch = Observations.of([o.i for o in obs], [o.j for o in obs], [o.pair.params for o in obs],
+                                [self._noise(o.pair) for o in obs])
+        self.estimator.update(batch, append=append)
         pixel_std = float(self.cfg["matching"]["pixel_noise_std_proc_px"]) / float(self.frames[0].features.scale)
-        self.events.append({"type": "update", "frame": k, "i": i, "j": j, "z": z, "cov": R,
-                            "points_i": [o[2].points_i for o in obs],
-                            "points_j": [o[2].points_j for o in obs], "virtual": [False] * n,
-                            "kind": [o[3] for o in obs], "pixel_std": pixel_std})
+        self.events.append(Update(k, batch, [o.kind for o in obs], [o.pair.points_i for o in obs],
+                                  [o.pair.points_j for o in obs], pixel_std, self._obs_scale.copy()))
 
     def _correctable(self, n: int) -> bool:
         """Whether every frame that has a real link is reachable from frame 0 through real links alone.
@@ -550,46 +494,33 @@ class OnlineMapper:
     def _correct(self, k: int, final: bool) -> None:
         """Correct the trajectory over every real pair; fixed: the first frame of every component.
 
-        Frames outside frame 0's component keep their filter mean; their covariance block is the filter's
-        marginal of the component's first frame (held), plus, within a component (final correction of an
-        unconnected survey), the corrected covariance relative to that first frame. Virtual links inside a
-        component are dropped; those between components stay (they alone place one part against another).
+        Frames outside frame 0's component keep their estimate relative to their component's first frame, which
+        keeps its place and uncertainty (`estimator.DenseEKF.correct`). Virtual links inside a component are
+        dropped; those between components stay (they alone place one part against another).
         """
         n = self.n if final else k + 1
         comps = self.graph.components(n)
         fixed = [int(f) for f in np.unique(comps, return_index=True)[1]]
-        pairs = np.array([(a, b) for a, b, _ in self._links], np.int64).reshape(-1, 2)
-        z = np.array([zz for _, _, zz in self._links], np.float64).reshape(-1, 4)
-        init = np.asarray(self.state.mean)[:n]
-        c = self.cfg["correction"]
-        w, h = self.image_size
-        kw = dict(fixed=fixed, solver=c["solver"], max_steps=int(c["max_steps"]), rtol=float(c["rtol"]),
-                  atol=float(c["atol"]), corner_noise_px=float(c["corner_noise_px"]))
-        held = fixed[1:]
-        marg = dict(zip(held, self._filter_marginals(held))) if held else None
-        # the factor straight from the solver: no re-factoring of a dense (semi-definite) 4n x 4n matrix
-        res = est.correct_trajectory(init, pairs, z, float(w), float(h), sqrt_covariance=True, **kw)
-        S = np.asarray(res.sqrt_cov, np.float64)
-        if not (np.all(np.isfinite(res.params)) and np.all(np.isfinite(S))):
-            return  # keep the filter's estimate rather than a broken correction
-        Sh = _hold_sqrt(S, held, marg)
-        if Sh is not None:
-            self.state = est.set_trajectory(self.state, res.params, sqrt_cov=Sh)
-        else:
-            self.state = est.set_trajectory(self.state, res.params, _hold_cov(S @ S.T, held, marg))
+        pairs = np.array([(ln.i, ln.j) for ln in self._links], np.int64).reshape(-1, 2)
+        z = np.array([ln.z for ln in self._links], np.float64).reshape(-1, 4)
+        pair_cov = np.array([ln.R for ln in self._links], np.float64).reshape(-1, 4, 4)
         virtual = self.graph.virtual_links
+        removed = [[a, b] for a, b in virtual if comps[a] == comps[b]]
+        w, h = self.image_size
+        problem = est.CorrectionProblem(n, pairs, z, pair_cov, fixed, removed, float(w), float(h),
+                                        _correction_options(self.cfg))
+        out = self.estimator.correct(problem)
+        if out is None:
+            return  # the estimator kept its estimate rather than a broken correction
         self.graph.remove_virtual_links()
         for a, b in virtual:
             if comps[a] != comps[b]:
                 self.graph.add_link(a, b, virtual=True)
-        removed = [[a, b] for a, b in virtual if comps[a] == comps[b]]
         self.counts["virtual_links_removed"] += len(removed)
         self.counts["corrections"] += 1
         self.flag = 0
-        self.events.append({"type": "correction", "frame": k, "pairs": pairs, "z": z, "fixed": fixed,
-                            "final": final, "removed_virtual": removed, "cost": float(res.cost),
-                            "initial_cost": float(res.initial_cost), "steps": int(res.steps),
-                            "converged": bool(res.converged)})
+        self.events.append(Correction(k, pairs, z, pair_cov, fixed, final, removed, out.cost, out.initial_cost,
+                                      out.steps, out.converged))
 
     def finish(self) -> None:
         """The final correction (paper: once more when the acquisition is complete). Idempotent."""
@@ -607,29 +538,14 @@ class OnlineMapper:
     # ------------------------------------------------------------------------------------------ queries
     def trajectory(self) -> np.ndarray:
         """``(N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic frame = frame 0), ORIGINAL px."""
-        return canonical_np(np.asarray(self.state.mean)[: self.n]) if self.n else np.zeros((0, 4))
-
-    def _filter_marginals(self, frames) -> np.ndarray:
-        """``(len(frames), 4, 4)`` the filter's marginal blocks of ``frames``, through the search program already
-        compiled for this capacity (their rows of the factor, ``similarity_max_candidates`` at a time) rather
-        than a separate kernel."""
-        frames = np.asarray(frames, np.int32).reshape(-1)
-        M = self._max_cand
-        out = np.zeros((len(frames), 4, 4))
-        w, h = self.image_size or (1, 1)
-        for a in range(0, len(frames), M):
-            chunk = np.zeros(M, np.int32)
-            chunk[: len(frames[a : a + M])] = frames[a : a + M]
-            blocks = _search_kernel(self.state, 0, chunk, self._R_omi, float(w), float(h))[0]
-            out[a : a + M] = np.asarray(blocks.Pii)[: len(frames[a : a + M])]
-        return out
+        return canonical_np(self.estimator.means()[: self.n]) if self.n else np.zeros((0, 4))
 
     def marginals(self) -> np.ndarray:
-        """``(N, 4, 4)`` marginal covariance of every frame."""
+        """``(N, 4, 4)`` marginal covariance of every frame (of the canonical ``s > 0`` form)."""
         if not self.n:
             return np.zeros((0, 4, 4))
-        marg = self._filter_marginals(np.arange(self.n))
-        neg = np.asarray(self.state.mean)[: self.n, 0] < 0  # in the canonical s > 0 form, d s flips sign
+        marg = self.estimator.marginals(np.arange(self.n))
+        neg = self.estimator.means()[: self.n, 0] < 0  # in the canonical s > 0 form, d s flips sign
         marg[neg, 0, 1:] *= -1.0
         marg[neg, 1:, 0] *= -1.0
         return marg
@@ -640,7 +556,7 @@ class OnlineMapper:
 
     def covariance(self) -> np.ndarray:
         """``(4N, 4N)`` joint covariance, frame-major."""
-        return np.asarray(est.covariance(self.state)) if self.n else np.zeros((0, 0))
+        return self.estimator.covariance()[: 4 * self.n, : 4 * self.n] if self.n else np.zeros((0, 0))
 
     def isolated_frames(self) -> np.ndarray:
         """``(I,)`` frames without any real link (frame 0 too when nothing matched it), in increasing order."""
@@ -688,12 +604,13 @@ class OnlineMapper:
         fe = self.frontend.cache
         return {
             "frames": self.n,
+            "backend": self.backend_name,
             **self.counts,
             "virtual_links_open": self.graph.n_virtual,
             # frames no real link reaches (blurred, textureless): placed by their virtual links alone, they are
             # components of their own; their virtual links stay open (never counted as removed)
             "isolated_frames": self.isolated_frames().tolist(),
-            "runtime_s": float(sum(self.latencies) + getattr(self, "_finish_time", 0.0)),
+            "runtime_s": float(sum(self.latencies) + self._finish_time),
             "stage_timings_s": {s: float(v) for s, v in self.timings.items()},
             "latency_ms": percentiles_ms(self.latencies),
             "jit_compilations": int(self._compiles),
@@ -719,36 +636,30 @@ class OnlineMapper:
         A snapshot: nothing in it is shared with objects the mapper mutates later, so it may be pickled in
         another thread while mapping goes on (`gapmap._run` writes checkpoints in the background).
         """
-        n = self.n
-        st = self.state
         return {
-            "version": 1, "n": n, "capacity": int(st.capacity), "count": int(st.count),
-            "mean": np.asarray(st.mean)[: max(n, 1)].copy(),
-            "sqrt_cov": np.asarray(st.sqrt_cov)[: 4 * max(n, 1), : 4 * max(n, 1)].copy(),
-            "frames": list(self.frames), "degree": list(self._degree), "image_size": self.image_size, "links": list(self._links),
-            "graph": copy.deepcopy(self.graph), "pairs": list(self.pairs), "events": list(self.events), "flag": self.flag,
-            "counts": dict(self.counts), "timings": dict(self.timings), "latencies": list(self.latencies),
-            "compiles": self._compiles, "compile_counts": dict(self.compile_counts), "finished": self.finished,
-            "finish_time": getattr(self, "_finish_time", 0.0),
+            "version": 2, "n": self.n, "backend": self.backend_name, "estimator": self.estimator.state_dict(),
+            "frames": list(self.frames), "degree": list(self._degree), "image_size": self.image_size,
+            "links": list(self._links), "graph": copy.deepcopy(self.graph), "pairs": list(self.pairs),
+            "events": list(self.events), "flag": self.flag, "counts": dict(self.counts),
+            "timings": dict(self.timings), "latencies": list(self.latencies), "compiles": self._compiles,
+            "compile_counts": dict(self.compile_counts), "finished": self.finished,
+            "finish_time": self._finish_time,
         }
 
     def load_state_dict(self, d: dict) -> None:
-        """Restore `state_dict` output (unused filter slots are zero by construction, so this is exact)."""
+        """Restore `state_dict` output (also version 1, written before the estimator back-ends)."""
+        if d.get("backend", "dense_ekf") != self.backend_name:
+            raise InputError(f"the checkpoint was mapped with filter.backend = {d.get('backend')!r}, this run "
+                             f"uses {self.backend_name!r}")
         self._reset()
-        C, n = int(d["capacity"]), int(d["n"])
-        mean = np.zeros((C, 4))
-        S = np.zeros((4 * C, 4 * C))
-        m = d["mean"].shape[0]
-        mean[:m] = d["mean"]
-        S[: 4 * m, : 4 * m] = d["sqrt_cov"]
-        self.state = est.FilterState(jax.device_put(mean), jax.device_put(S),
-                                     jax.device_put(np.asarray(int(d["count"]), np.int32)))
+        self.estimator.load_state_dict(d["estimator"] if "estimator" in d else d)
         for ff in d["frames"]:
             self._append(ff)
         self._degree = list(d["degree"])  # _append's zeros replaced by the saved link counts
-        assert len(self.frames) == n
+        assert len(self.frames) == int(d["n"])
         self.image_size = d["image_size"]
-        self._links = list(d["links"])
+        # version 1 kept (i, j, z) and its events as dicts: links get the noise of their update event
+        self._links = [ln if isinstance(ln, _Link) else _Link(*ln, np.eye(4)) for ln in d["links"]]
         self.graph = d["graph"]
         self.pairs = list(d["pairs"])
         self.events = list(d["events"])

@@ -282,6 +282,67 @@ def _load_checkpoint(out: Path, settings: dict) -> dict | None:
     return ckpt
 
 
+class _Progress:
+    """A run's progress on disk: the checkpoint (``OUT/checkpoint/mapper.pkl``), the partial tables and the report.
+
+    ``seen``: names of the frames consumed (mapped or rejected), in order; ``rejected``: ``(name, reason)`` of the
+    frames the mapper refused. A checkpoint never counts a frame it does not hold (``seen`` grows after the frame).
+    """
+
+    def __init__(self, out: Path, settings: dict, mapper: OnlineMapper, source, t_wall: float):
+        self.out, self.path = out, out / CHECKPOINT
+        self.settings, self.mapper, self.source = settings, mapper, source
+        self.t_wall, self.prior_wall = t_wall, 0.0
+        self.seen: list[str] = []
+        self.rejected: list[tuple[str, str]] = []
+        self.consumed = 0  # frames consumed before this session (from the checkpoint)
+        self.writer = _BackgroundWriter()
+        self._c0 = compilations()
+
+    def restore(self, ckpt: dict) -> None:
+        self.mapper.load_state_dict(ckpt["mapper"])
+        self.consumed, self.prior_wall = int(ckpt["consumed"]), float(ckpt["wall_s"])
+        self.rejected[:] = list(ckpt["rejected"])
+        self.seen[:] = list(ckpt["seen"])
+        self._c0 = compilations()
+
+    def report(self, complete: bool) -> dict:
+        rep = self.mapper.report()
+        skipped = [{"name": n, "reason": r} for n, r in list(self.source.skipped) + self.rejected]
+        rep.update(complete=complete, method="proposed", input=self.settings["input"], skipped_frames=skipped,
+                   wall_s=self.prior_wall + time.perf_counter() - self.t_wall,
+                   jit_compilations_process=compilations() - self._c0)
+        return rep
+
+    def _record(self, complete: bool) -> dict:
+        return {"version": _CHECKPOINT_VERSION, "settings": self.settings, "consumed": len(self.seen),
+                "seen": list(self.seen), "rejected": list(self.rejected), "complete": complete,
+                "mapper": self.mapper.state_dict(), "wall_s": self.prior_wall + time.perf_counter() - self.t_wall}
+
+    def checkpoint(self, complete: bool) -> None:
+        self.writer.wait()
+        _atomic_pickle(self.path, self._record(complete))
+
+    def in_background(self) -> None:
+        """Checkpoint, then the partial tables (in that order: tables never run ahead of the checkpoint)."""
+        record, result, rep = self._record(False), self.mapper.result(), self.report(False)
+        out = self.out
+
+        def job():
+            _atomic_pickle(self.path, record)
+            write_outputs(out, result, rep)
+
+        self.writer.submit(job)
+
+    def stop_here(self) -> dict:
+        """A consistent stop between frames: checkpoint and partial tables, synchronously."""
+        self.writer.wait()
+        if self.mapper.n:
+            self.checkpoint(False)
+            write_outputs(self.out, self.mapper.result(), self.report(False))
+        return self.report(False)
+
+
 def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, signals, *, cache_dir, seed,
          resume, quiet, render, stop_after, every_n, t_wall) -> dict:
     """The body of `run_mapping` once the folder is ours (locked, manifest written); ``closing`` closes the match
@@ -297,56 +358,21 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
     if cfg["run"]["cache"]:
         cache = MatchCache(cache_dir if cache_dir is not None else out / "cache")
         closing.callback(cache.close)
-    mapper = OnlineMapper(cfg, cache=cache, seed=seed)
-    ckpt_path = out / CHECKPOINT
-    done, rejected, prior_wall, seen = 0, [], 0.0, []
-    if ckpt is not None:
-        mapper.load_state_dict(ckpt["mapper"])
-        done, rejected, prior_wall = int(ckpt["consumed"]), list(ckpt["rejected"]), float(ckpt["wall_s"])
-        seen = list(ckpt["seen"])
-    c0 = compilations()
     try:
         total = len(source)
     except TypeError:
         total = None
+    mapper = OnlineMapper(cfg, cache=cache, seed=seed, expected_frames=total)
+    progress = _Progress(out, settings, mapper, source, t_wall)
+    if ckpt is not None:
+        progress.restore(ckpt)
+    done, seen, rejected = progress.consumed, progress.seen, progress.rejected
     bar = _progress(total, done, quiet)
 
-    def report(complete: bool) -> dict:
-        rep = mapper.report()
-        skipped = [{"name": n, "reason": r} for n, r in list(source.skipped) + rejected]
-        rep.update(complete=complete, method="proposed", input=settings["input"], skipped_frames=skipped,
-                   wall_s=prior_wall + time.perf_counter() - t_wall, jit_compilations_process=compilations() - c0)
-        return rep
-
-    def checkpoint(complete: bool) -> None:
-        writer.wait()
-        _atomic_pickle(ckpt_path, _checkpoint_record(complete))
-
-    def _checkpoint_record(complete: bool) -> dict:
-        return {"version": _CHECKPOINT_VERSION, "settings": settings, "consumed": len(seen), "seen": list(seen),
-                "rejected": list(rejected), "complete": complete, "mapper": mapper.state_dict(),
-                "wall_s": prior_wall + time.perf_counter() - t_wall}
-
-    def checkpoint_in_background() -> None:
-        """Checkpoint, then the partial tables (in that order: tables never run ahead of the checkpoint)."""
-        record, result, rep = _checkpoint_record(False), mapper.result(), report(False)
-
-        def job():
-            _atomic_pickle(ckpt_path, record)
-            write_outputs(out, result, rep)
-
-        writer.submit(job)
-
     def stop_here() -> dict:
-        """A consistent stop between frames: checkpoint and partial tables, synchronously."""
         bar.close()
-        writer.wait()
-        if mapper.n:
-            checkpoint(False)
-            write_outputs(out, mapper.result(), report(False))
-        return report(False)
+        return progress.stop_here()
 
-    writer = _BackgroundWriter()
     warned = 0  # source.skipped entries already warned about
 
     def warn_skipped() -> None:
@@ -387,19 +413,19 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
             if stop_after is not None and new >= stop_after:
                 return stop_here()
             if r is not None and mapper.n % every_n == 0:
-                checkpoint_in_background()
+                progress.in_background()
         warn_skipped()
     except Interrupted as e:
         if not e.saved:  # a second signal mid-frame: the mapper may be half-updated, the last checkpoint is not
             bar.close()
-            writer.wait()
+            progress.writer.wait()
             print(f"gapmap: stopped; the last checkpoint in {out} is kept (continue with --resume)", file=sys.stderr)
         raise
     except BaseException:
-        writer.join()  # no write lands after the error (the folder may be restored next)
+        progress.writer.join()  # no write lands after the error (the folder may be restored next)
         raise
     bar.close()
-    writer.wait()
+    progress.writer.wait()
     if mapper.n == 0:
         first = (list(source.skipped) + rejected)[:1]
         raise InputError("no frame could be mapped" + (f" ({first[0][0]}: {first[0][1]})" if first else ""))
@@ -410,7 +436,7 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
     if not accounted:
         _warn(f"{len(seen) + len(source.skipped)} frames read, {len(result.names)} mapped and "
               f"{len(rejected) + len(source.skipped)} skipped: the run is not complete")
-    rep = report(accounted)
+    rep = progress.report(accounted)
     if render:
         t = time.perf_counter()
         info = render_outputs(out, source, result, cfg, quiet=quiet)
@@ -418,7 +444,7 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
     _atomic_pickle(out / "events.pkl", mapper.events)
     write_outputs(out, result, rep)  # report.json says complete only once every table is there
-    checkpoint(accounted)
+    progress.checkpoint(accounted)
     return rep
 
 

@@ -139,6 +139,8 @@ SCHEMA: dict[str, Spec] = {
     "search.overlap_grid": I(2, 200),
     "search.omi_R_std": L(float, 0, 1e9, length=4, lo_open=True),
     # [filter]
+    "filter.backend": S("auto", "dense_ekf"),
+    "filter.sparse_above_frames": I(2, 10_000_000),
     "filter.initial_capacity": I(2, 65_536),
     "filter.generic_mean": L(float, -1e9, 1e9, length=4),
     "filter.generic_std": L(float, 0, 1e9, length=4, lo_open=True),
@@ -185,6 +187,8 @@ SCHEMA: dict[str, Spec] = {
     "simulate.blur_sigma_px": F(0, 100),
     "simulate.png_compression": I(0, 9),
     "simulate.overview_max_px": I(16, 100_000),
+    "simulate.tile_texture_above_mpx": F(0, 1e6),
+    "simulate.texture_tile_px": I(256, 16384),
     # [sweep]
     "sweep.workers": I(0, 4096),
     "sweep.plots": B(),

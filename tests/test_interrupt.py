@@ -96,8 +96,8 @@ def _hit(monkeypatch, owner, attr, nth, action, after=False):
 POINTS = {  # name: (owner, attribute, n-th call, fire after the call)
     "extraction": (CachedFrontEnd, "features", 7, False),
     "matching": (CachedFrontEnd, "match", 10, False),
-    "correction": (est, "correct_trajectory", 2, False),
-    "final_correction": (est, "correct_trajectory", 3, False),  # in finish(), after the last frame
+    "correction": (est.DenseEKF, "correct", 2, False),
+    "final_correction": (est.DenseEKF, "correct", 3, False),  # in finish(), after the last frame
     "final_writing": (run_module, "write_outputs", 1, True),  # main thread: only the final tables
 }
 

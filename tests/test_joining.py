@@ -234,7 +234,7 @@ def test_online_map_is_joined_as_far_as_the_truth_graph_allows(scene_survey):
            for k in kept if comps[k] == 0]
     assert np.max(err) < 25.0 and np.median(err) < 8.0
     # and every real link agrees with the truth (no false link): corners within 3 px on frame i
-    for i, j, z in m._links:
+    for i, j, z, _ in m._links:
         true_ij = relative_np(truth[i], truth[j])
         assert np.abs(transform_points_np(true_ij, c) - transform_points_np(z, c)).max() < 3.0, (i, j)
 

@@ -50,7 +50,7 @@ def test_live_api_answers_at_any_moment(survey, mapped):
     assert rep["unsuccessful_attempts"] == sum(p.status == "failed" for p in attempts)
     assert rep["virtual_links_added"] == sum(p.kind == "virtual" for p in m.pairs)
     # every connected part is internally right: aligned at its first frame, centres match the truth
-    from gapmap._commands.eval import _matrix
+    from gapmap.geometry.host import to_matrix as _matrix
 
     comps = m.components()
     He, Ht = _matrix(m.trajectory()), _matrix(truth)
@@ -70,19 +70,20 @@ def test_live_api_answers_at_any_moment(survey, mapped):
 def test_event_log_is_complete(mapped):
     m, _, _ = mapped
     ev = m.events
-    assert ev[0]["type"] == "init"
-    assert sum(e["type"] == "augment" for e in ev) == m.n - 1
-    ups = [e for e in ev if e["type"] == "update"]
-    real = sum(len(e["i"]) for e in ups if not any(e["virtual"]))
+    assert ev[0].type == "init"
+    assert sum(e.type == "augment" for e in ev) == m.n - 1
+    ups = [e for e in ev if e.type == "update"]
+    real = sum(len(e.obs) for e in ups if not any(e.virtual))
     assert real == m.report()["successfully_matched_pairs"]
     for e in ups:
-        k = len(e["i"])
-        assert e["z"].shape == (k, 4) and e["cov"].shape == (k, 4, 4) and len(e["points_i"]) == k
-        for pi, pj, v in zip(e["points_i"], e["points_j"], e["virtual"]):
+        k = len(e.obs)
+        assert e.obs.z.shape == (k, 4) and e.obs.R.shape == (k, 4, 4) and len(e.points_i) == k == len(e.kind)
+        for pi, pj, v in zip(e.points_i, e.points_j, e.virtual):
             assert pi.shape == pj.shape and (len(pi) == 0) == v
-    corr = [e for e in ev if e["type"] == "correction"]
-    assert len(corr) == m.report()["corrections"] and corr[-1]["final"]
-    assert 0 in corr[-1]["fixed"]
+    corr = [e for e in ev if e.type == "correction"]
+    assert len(corr) == m.report()["corrections"] and corr[-1].final
+    assert 0 in corr[-1].fixed
+    assert corr[-1].pair_cov.shape == (len(corr[-1].pairs), 4, 4)
 
 
 def test_checkpoint_round_trip_continues_identically(survey, mapped):
@@ -131,7 +132,7 @@ def test_huge_mosaic_is_downscaled_not_out_of_memory(tmp_path):
 
 def test_each_filter_kernel_compiles_once_per_capacity(survey, mapped):
     m, _, cache = mapped
-    assert m.state.capacity == m.cfg["filter"]["initial_capacity"]  # the 14-frame survey never grows the filter
+    assert m.estimator.capacity == m.cfg["filter"]["initial_capacity"]  # the 14-frame survey never grows the filter
     counts = m.report()["jit_compilations_by_function"]
     # updates have two static sizes (a lone link: 1 row; with loop matches: K masked rows); the search is one program
     assert counts.get("jit(_update_kernel)", 0) <= 2, counts
@@ -144,7 +145,7 @@ def test_each_filter_kernel_compiles_once_per_capacity(survey, mapped):
     for f in frames:
         c0 = g._compiles
         g.add_frame(f.image, f.name)
-        capacities.append((g.state.capacity, g._compiles - c0))
+        capacities.append((g.estimator.capacity, g._compiles - c0))
     assert sorted({c for c, _ in capacities}) == [4, 8, 16]
     counts = g.report()["jit_compilations_by_function"]
     assert set(counts) <= {"jit(_update_kernel)", "jit(_search_kernel)", "jit(_linearise)"}, counts
@@ -163,16 +164,16 @@ def test_each_filter_kernel_compiles_once_per_capacity(survey, mapped):
 def test_every_stacked_update_is_recentred_first(mapped):
     m, _, _ = mapped
     ev = m.events
-    real = [k for k, e in enumerate(ev) if e["type"] == "update" and not any(e["virtual"])]
+    real = [k for k, e in enumerate(ev) if e.type == "update" and not any(e.virtual)]
     assert real
     for k in real:
         rec = ev[k - 1]
-        assert rec["type"] == "recentre" and rec["frame"] == ev[k]["frame"]
-        assert (rec["from"], rec["frame"]) in list(zip(ev[k]["i"], ev[k]["j"]))
+        assert rec.type == "recentre" and rec.frame == ev[k].frame
+        assert (rec.source, rec.frame) in list(zip(ev[k].obs.i, ev[k].obs.j))
 
 
 def test_held_frame_block_of_the_corrected_factor():
-    from gapmap._mapper import _hold_cov, _hold_sqrt
+    from gapmap.estimator._dense import held_covariance as _hold_cov, held_sqrt as _hold_sqrt
 
     rng = np.random.default_rng(0)
     n, held = 5, [3]
@@ -206,15 +207,13 @@ def test_forbidden_pairs_fail_without_being_tried(survey, mapped):
 
 
 def test_trajectory_scale_is_always_positive(mapped):
-    from gapmap._commands.eval import _matrix
-    from gapmap.estimator import FilterState
+    from gapmap.geometry.host import to_matrix as _matrix
 
     m0, _, _ = mapped
     m = OnlineMapper(gapmap.load_config())
     m.load_state_dict(m0.state_dict())
-    mean = np.array(m.state.mean)
-    mean[2] = [-mean[2, 0], mean[2, 1] - np.pi, mean[2, 2], mean[2, 3]]  # the same similarity, s < 0
-    m.state = FilterState(mean, m.state.sqrt_cov, m.state.count)
+    mean = m.estimator.means()
+    m.estimator.set_mean(2, [-mean[2, 0], mean[2, 1] - np.pi, mean[2, 2], mean[2, 3]])  # the same similarity, s < 0
     t = m.trajectory()
     assert np.all(t[:, 0] > 0) and np.all(np.abs(t[:, 1]) <= np.pi)
     np.testing.assert_allclose(_matrix(t), _matrix(m0.trajectory()), atol=1e-9)
@@ -246,7 +245,7 @@ def test_isolated_frames_are_reported_and_keep_their_virtual_links(survey, mappe
 def test_filter_agrees_with_its_links_after_every_frame(survey, mapped):
     """The live estimate places every new frame where its links say, after a virtual link too (a filter that
     drifts from its own observations gates true loop closures away)."""
-    from gapmap._commands.eval import _matrix
+    from gapmap.geometry.host import to_matrix as _matrix
 
     frames, _ = survey
     _, _, cache = mapped
@@ -256,8 +255,8 @@ def test_filter_agrees_with_its_links_after_every_frame(survey, mapped):
     for f in frames:
         m.add_frame(f.image, f.name)
         k = m.n - 1
-        H = _matrix(np.asarray(m.state.mean)[: m.n])
-        for a, b, z in m._links:
+        H = _matrix(m.estimator.means()[: m.n])
+        for a, b, z, _ in m._links:
             if b != k:
                 continue
             pred = np.linalg.inv(H[a]) @ H[b] @ corners

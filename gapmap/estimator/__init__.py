@@ -25,8 +25,11 @@ from ._ekf import (
     virtual_update,
 )
 from ._graph import LinkGraph
-from ._correction import CorrectionResult, correct_trajectory, corrected_params
-from ._metrics import centre_error, mosaic_frame_error, overlapping_pairs, symmetric_transfer_error
+from ._observations import Observations
+from ._backend import Backend, CorrectionOutcome, CorrectionProblem, SearchResult
+from ._dense import DenseEKF
+from ._registry import BACKENDS, choose_backend, make_backend
+from .correction import CorrectionResult, correct_trajectory, corrected_params, correction_options
 
 __all__ = [
     "FilterState", "augment", "centre_mahalanobis", "covariance", "ensure_capacity", "init_filter",
@@ -36,5 +39,6 @@ __all__ = [
 __all__ += ["SearchStats", "search_stats", "innovation_covs_from_stats", "mutual_information_from_stats",
             "centre_mahalanobis_from_stats"]
 __all__ += ["PairBlocks", "pair_blocks", "mutual_information_from_blocks", "centre_mahalanobis_from_blocks"]
-__all__ += ["CorrectionResult", "correct_trajectory", "corrected_params"]
-__all__ += ["centre_error", "mosaic_frame_error", "overlapping_pairs", "symmetric_transfer_error"]
+__all__ += ["CorrectionResult", "correct_trajectory", "corrected_params", "correction_options"]
+__all__ += ["Observations", "Backend", "CorrectionOutcome", "CorrectionProblem", "SearchResult", "DenseEKF", "BACKENDS",
+            "choose_backend", "make_backend"]

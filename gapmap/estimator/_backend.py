@@ -79,6 +79,11 @@ class Backend(abc.ABC):
 
     name: ClassVar[str]
 
+    @classmethod
+    def config_options(cls, filter_cfg: dict) -> dict:
+        """The constructor's own keyword options from the ``[filter]`` settings (none by default)."""
+        return {}
+
     @property
     @abc.abstractmethod
     def count(self) -> int:

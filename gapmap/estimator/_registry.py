@@ -1,0 +1,29 @@
+"""The estimator back-ends by name (``filter.backend``), as optimistix lists its solvers."""
+
+from __future__ import annotations
+
+from .._errors import ConfigError
+from ._backend import Backend
+from ._dense import DenseEKF
+
+BACKENDS: dict[str, type[Backend]] = {DenseEKF.name: DenseEKF}
+
+
+def choose_backend(filter_cfg: dict, expected_frames: int | None = None) -> str:
+    """The back-end name ``filter.backend`` asks for; ``"auto"``: the dense EKF (the paper's) unless the survey is
+    known to be longer than ``filter.sparse_above_frames`` and a sparse back-end is available."""
+    name = str(filter_cfg.get("backend", "auto"))
+    if name == "auto":
+        sparse = [b for b in BACKENDS if b != DenseEKF.name]
+        big = expected_frames is not None and expected_frames > int(filter_cfg.get("sparse_above_frames", 1500))
+        return sparse[0] if big and sparse else DenseEKF.name
+    if name not in BACKENDS:
+        raise ConfigError(f"filter.backend must be one of auto, {', '.join(BACKENDS)}; got {name!r}")
+    return name
+
+
+def make_backend(name: str, filter_cfg: dict, **kw) -> Backend:
+    """A new back-end ``name`` with the mapper's shapes ``kw`` (capacity, generic_std, iterations, max_rows,
+    search_rows) and its own options from ``filter_cfg`` (`Backend.config_options`)."""
+    cls = BACKENDS[choose_backend({"backend": name})]
+    return cls(**kw, **cls.config_options(filter_cfg))
