@@ -17,9 +17,8 @@ import numpy as np
 import gapmap  # noqa: F401  (float64 + XLA flags before jax)
 from gapmap import load_config
 from gapmap._cache import MatchCache
-from gapmap._offline import evaluate_against_aga, load_correspondences, correspondences_for
-from gapmap.estimator import centre_error, mosaic_frame_error, symmetric_transfer_error
-from gapmap.estimator._metrics import _matrix, overlapping_pairs
+from gapmap.evaluation import correspondences_for, errors_against_truth, evaluate_against_aga, load_correspondences
+from gapmap.evaluation import truth_for
 from gapmap.io import read_json, read_trajectory
 
 HERE = Path(__file__).resolve().parent
@@ -94,22 +93,11 @@ def canonicalise_scale(path: Path) -> int:
 
 
 def errors_vs_truth(params: np.ndarray, truth: np.ndarray, w: int, h: int, comps=None) -> dict:
-    """The three errors against the truth (`gapmap eval`'s definitions; parts aligned one by one)."""
-    est = np.asarray(params, np.float64)
-    if comps is not None and len(np.unique(comps)) > 1:
-        He, Ht = _matrix(est), _matrix(truth)
-        for c in np.unique(comps):
-            idx = np.flatnonzero(comps == c)
-            He[idx] = Ht[idx[0]] @ np.linalg.inv(He[idx[0]]) @ He[idx]
-        est = np.stack([np.hypot(He[:, 0, 0], He[:, 1, 0]), np.arctan2(He[:, 1, 0], He[:, 0, 0]),
-                        He[:, 0, 2], He[:, 1, 2]], -1)
-    pairs = overlapping_pairs(truth, w, h)
-    from gapmap._commands.eval import _truth_correspondences
-
-    pi, pj = _truth_correspondences(truth, pairs, w, h)
-    return {"centre_error": centre_error(est, truth, w, h),
-            "transfer_error_truth": symmetric_transfer_error(est, pairs, pi, pj),
-            "mosaic_error": mosaic_frame_error(est, truth, w, h, pairs=pairs)}
+    """The three errors against the truth (`gapmap eval`'s definitions, `gapmap.evaluation.errors_against_truth`;
+    parts aligned one by one)."""
+    e = errors_against_truth(params, truth, w, h, comps)
+    return {"centre_error": e["centre_error"], "transfer_error_truth": e["transfer_error"],
+            "mosaic_error": e["mosaic_error"]}
 
 
 def evaluate(run_dir: Path, aga_dir: Path, truth_csv: Path | None) -> dict:
@@ -121,18 +109,10 @@ def evaluate(run_dir: Path, aga_dir: Path, truth_csv: Path | None) -> dict:
     row.update(evaluate_against_aga(run_dir, aga_dir))
     if truth_csv is not None:
         names, est, extra = read_trajectory(run_dir / "trajectory.csv")
-        tnames, truth, _ = read_trajectory(truth_csv)
-        where = {n: k for k, n in enumerate(tnames)}
-        truth = truth[[where[n] for n in names]]
-        truth = _params(np.linalg.inv(_matrix(truth[0])) @ _matrix(truth))  # in the run's mosaic frame
+        truth = truth_for(names, truth_csv)  # in the run's mosaic frame
         w, h = rep["image_size"]
         row.update(errors_vs_truth(est, truth, w, h, extra.get("component")))
     return row
-
-
-def _params(H):
-    return np.stack([np.hypot(H[..., 0, 0], H[..., 1, 0]), np.arctan2(H[..., 1, 0], H[..., 0, 0]),
-                     H[..., 0, 2], H[..., 1, 2]], -1)
 
 
 def flatten(row: dict) -> dict:

@@ -18,8 +18,8 @@ from scipy.sparse.csgraph import connected_components
 from _common import WORK, cache, errors_vs_truth, log, run_method, survey  # noqa: F401
 from gapmap._cache import MatchCache
 from gapmap._mapper import OnlineMapper
-from gapmap._offline import global_alignment, load_correspondences
-from gapmap.estimator import symmetric_transfer_error
+from gapmap._offline import global_alignment
+from gapmap.evaluation import load_correspondences, rebase, symmetric_transfer_error
 from gapmap.io import open_frames, read_pairs, read_trajectory
 
 
@@ -83,17 +83,7 @@ class Survey:
 
     def errors(self, params, comps=None, first: int = 0) -> dict:
         """Errors vs truth (re-based on frame ``first``) and the STE on every AGA correspondence."""
-        from gapmap.estimator._metrics import _matrix
-
-        T = _matrix(self.truth)
-        T = np.linalg.inv(T[first]) @ T
-        truth = np.stack([np.hypot(T[:, 0, 0], T[:, 1, 0]), np.arctan2(T[:, 1, 0], T[:, 0, 0]), T[:, 0, 2],
-                          T[:, 1, 2]], -1)
-        P = _matrix(params)
-        P = np.linalg.inv(P[first]) @ P
-        est = np.stack([np.hypot(P[:, 0, 0], P[:, 1, 0]), np.arctan2(P[:, 1, 0], P[:, 0, 0]), P[:, 0, 2],
-                        P[:, 1, 2]], -1)
-        e = errors_vs_truth(est, truth, *self.size, comps)
+        e = errors_vs_truth(rebase(params, first), rebase(self.truth, first), *self.size, comps)
         e["aga_transfer_error"] = symmetric_transfer_error(params, self.corr["pairs"], self.corr["points_i"],
                                                            self.corr["points_j"])
         return e

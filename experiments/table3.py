@@ -20,19 +20,11 @@ import numpy as np  # noqa: E402
 
 from _common import (RESULTS, WORK, cache, errors_vs_truth, load_config, log, machine_note,  # noqa: E402
                      run_method, survey, write_table)
-from gapmap._offline import load_correspondences  # noqa: E402
-from gapmap.estimator import symmetric_transfer_error  # noqa: E402
-from gapmap.estimator._metrics import _matrix  # noqa: E402
+from gapmap.evaluation import load_correspondences, rebase, symmetric_transfer_error  # noqa: E402
 from gapmap.io import read_json, read_pairs, read_trajectory  # noqa: E402
 
 PAPER = {(1, "proposed"): (152, 72, 28.00, 6.86, 5.38), (1, "aga"): (293, 742, None, 7.84, 4.30),
          (2, "proposed"): (207, 59, 4.13, 7.39, 6.00), (2, "aga"): (366, 669, None, 7.20, 3.65)}
-
-
-def _rebase(p: np.ndarray) -> np.ndarray:
-    H = _matrix(p)
-    H = np.linalg.inv(H[0]) @ H
-    return np.stack([np.hypot(H[:, 0, 0], H[:, 1, 0]), np.arctan2(H[:, 1, 0], H[:, 0, 0]), H[:, 0, 2], H[:, 1, 2]], -1)
 
 
 def main(argv=None) -> int:
@@ -62,7 +54,7 @@ def main(argv=None) -> int:
         between = sum(1 for r in pr if r["kind"] != "virtual" and (r["i"] < cut) != (r["j"] < cut))
         for t, idx in ((1, np.arange(0, cut)), (2, np.arange(cut, len(names)))):
             inside = [r for r in pr if r["kind"] != "virtual" and r["i"] in set(idx) and r["j"] in set(idx)]
-            e = errors_vs_truth(_rebase(est[idx]), _rebase(truth[idx]), w, h)
+            e = errors_vs_truth(rebase(est[idx]), rebase(truth[idx]), w, h)
             sel = [k for k, (a, b) in enumerate(corr["pairs"]) if idx[0] <= a <= idx[-1] and idx[0] <= b <= idx[-1]]
             ste = symmetric_transfer_error(est, corr["pairs"][sel], [corr["points_i"][k] for k in sel],
                                            [corr["points_j"][k] for k in sel])

@@ -33,7 +33,7 @@ import sys
 import jax
 
 import gapmap
-from gapmap._commands.eval import evaluate_run
+from gapmap.evaluation import evaluate_run
 from gapmap._config import merge
 from gapmap.simulate import simulate_survey
 from gapmap.tuning import NoiseParams, build_log, make_objective, parse_tunable, sum_objectives, tune

@@ -43,6 +43,7 @@ from ._config import Config
 from ._errors import ConfigError, InputError
 from .estimator import LinkGraph
 from .features import DescriptorBank, PairResult
+from .evaluation import CORRESPONDENCES, save_correspondences
 from .geometry import compose, inverse, overlap_fraction, relative
 
 try:
@@ -500,63 +501,6 @@ def batch_map(method: str, source, cfg: Config, cache: MatchCache | str | None =
     return map_result(method, frames, size, ps, al, report), ps, extras
 
 
-# -------------------------------------------------------------------------------- correspondences file
-CORRESPONDENCES = "correspondences.npz"
-
-
-def save_correspondences(path: str | Path, names: list[str], ps: PairSet, image_size: tuple[int, int]) -> None:
-    """Write the matched pairs' inlier correspondences: ``names (N,)``, ``pairs (M, 2)``, ``offsets (M+1,)``,
-    ``points_i`` / ``points_j`` ``(sum K, 2)`` (rows ``offsets[m]:offsets[m+1]`` belong to pair m),
-    ``params (M, 4)``, ``image_size (2,)``."""
-    ok = np.flatnonzero(ps.success)
-    counts = np.array([len(ps.points_i[m]) for m in ok], np.int64)
-    offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-    cat = lambda xs: np.concatenate([xs[m] for m in ok]) if len(ok) else np.zeros((0, 2))  # noqa: E731
-    tmp = Path(str(path) + ".tmp.npz")
-    np.savez_compressed(tmp, names=np.asarray(names, dtype=str), pairs=ps.pairs[ok], offsets=offsets,
-                        points_i=cat(ps.points_i), points_j=cat(ps.points_j), params=ps.params[ok],
-                        image_size=np.asarray(image_size, np.int64))
-    os.replace(tmp, path)
-
-
-def load_correspondences(path: str | Path) -> dict:
-    """Read `save_correspondences` output: ``names`` list, ``pairs (M, 2)``, ``points_i`` / ``points_j`` lists
-    of ``(K_m, 2)``, ``params (M, 4)``, ``image_size (w, h)``. A missing or broken file is an `InputError`."""
-    p = Path(path)
-    if p.is_dir():
-        p = p / CORRESPONDENCES
-    if not p.is_file():
-        raise InputError(f"no AGA correspondences at {p} (run `gapmap baseline aga` first)")
-    try:
-        with np.load(p) as d:
-            off = d["offsets"]
-            pi, pj = d["points_i"], d["points_j"]
-            return {"names": [str(s) for s in d["names"]], "pairs": d["pairs"].astype(np.int64),
-                    "points_i": [pi[off[m]:off[m + 1]] for m in range(len(off) - 1)],
-                    "points_j": [pj[off[m]:off[m + 1]] for m in range(len(off) - 1)],
-                    "params": d["params"], "image_size": tuple(int(v) for v in d["image_size"])}
-    except (OSError, KeyError, ValueError) as e:
-        raise InputError(f"cannot read the correspondences in {p}: {e}") from None
-
-
-def correspondences_for(traj_names: list[str], corr: dict) -> tuple[np.ndarray, list, list]:
-    """Re-index the AGA correspondences to a trajectory's frames (by file name): ``(pairs (M', 2), points_i,
-    points_j)`` over the pairs whose two frames both appear in ``traj_names``."""
-    where = {n: k for k, n in enumerate(traj_names)}
-    names = corr["names"]
-    rows, pi, pj = [], [], []
-    for m, (a, b) in enumerate(corr["pairs"]):
-        ka, kb = where.get(names[a]), where.get(names[b])
-        if ka is None or kb is None:
-            continue
-        rows.append((ka, kb))
-        pi.append(corr["points_i"][m])
-        pj.append(corr["points_j"][m])
-    if not rows:
-        raise InputError("no AGA correspondence joins two frames of this trajectory (different surveys?)")
-    return np.asarray(rows, np.int64), pi, pj
-
-
 # ------------------------------------------------------------------------------------ command drivers
 def run_batch(method: str, input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, force: bool = False,
               quiet: bool = True, every: int = 1, start=None, end=None, render: bool = True,
@@ -623,63 +567,3 @@ def _batch_outputs(method, source, out: Path, cfg: Config, cache, *, seed, quiet
     rep["wall_s"] = time.perf_counter() - t_wall
     write_outputs(out, result, rep)
     return rep
-
-
-def mosaic_error_on_correspondences(est, pairs, points_i, points_j) -> dict:
-    """Eq. 5 on measured correspondences: ``|H_i x_i - H_j x_j|`` (mosaic px) over every correspondence of
-    ``pairs (M, 2)`` (``points_i[m] ~ iHj points_j[m]``); ``{"mean", "std", "max"}``."""
-    from .estimator._metrics import _apply, _matrix, _stats
-
-    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
-    counts = np.array([len(p) for p in points_i], np.int64)
-    owner = np.repeat(np.arange(len(pairs)), counts)
-    H = _matrix(np.asarray(est, np.float64))
-    xi = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in points_i])
-    xj = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in points_j])
-    a = _apply(H[pairs[owner, 0]], xi[:, None])[:, 0]
-    b = _apply(H[pairs[owner, 1]], xj[:, None])[:, 0]
-    return _stats(np.linalg.norm(a - b, axis=-1))
-
-
-def evaluate_against_aga(run_dir, aga_dir) -> dict:
-    """Scores without ground truth (paper Table 1 on real data), against an AGA run in ``aga_dir``:
-
-    - ``aga_transfer_error``: the symmetric transfer error (Eq. 4) of the run's trajectory on every AGA
-      correspondence (frame-invariant: the paper's main real-data number);
-    - ``aga_mosaic_error``: Eq. 5 on the same correspondences, after aligning the run's first frame onto AGA's;
-    - ``aga_centre_error``: image-centre distance to the AGA trajectory (first frames aligned).
-    Frames are matched by file name; a run with several components is aligned part by part, like `gapmap eval`.
-    """
-    from .estimator import centre_error, symmetric_transfer_error
-    from .estimator._metrics import _matrix
-    from .io import read_trajectory
-
-    run_dir, aga_dir = Path(run_dir), Path(aga_dir)
-    for d in (run_dir, aga_dir):
-        if not (d / "trajectory.csv").is_file():
-            raise InputError(f"no trajectory.csv in {d} (is it an output folder of gapmap run / baseline?)")
-    names, est, extra = read_trajectory(run_dir / "trajectory.csv")
-    anames, aga, _ = read_trajectory(aga_dir / "trajectory.csv")
-    corr = load_correspondences(aga_dir)
-    w, h = corr["image_size"]
-    pairs, pi, pj = correspondences_for(names, corr)
-    where = {n: k for k, n in enumerate(anames)}
-    common = [k for k, n in enumerate(names) if n in where]
-    ref = aga[[where[names[k]] for k in common]]
-    sub = est[common]
-    comps = np.asarray(extra.get("component", np.zeros(len(names))), np.int64)[common]
-    He, Ha = _matrix(sub), _matrix(ref)
-    for c in np.unique(comps):  # each part onto AGA at its first frame (a no-op for a connected run)
-        idx = np.flatnonzero(comps == c)
-        He[idx] = Ha[idx[0]] @ np.linalg.inv(He[idx[0]]) @ He[idx]
-    aligned = np.stack([np.hypot(He[:, 0, 0], He[:, 1, 0]), np.arctan2(He[:, 1, 0], He[:, 0, 0]),
-                        He[:, 0, 2], He[:, 1, 2]], -1)
-    full = est.copy()
-    full[common] = aligned
-    return {
-        "aga_transfer_error": symmetric_transfer_error(est, pairs, pi, pj),
-        "aga_mosaic_error": mosaic_error_on_correspondences(full, pairs, pi, pj),
-        "aga_centre_error": centre_error(aligned, ref, w, h, align=False),
-        "aga_pairs": int(len(pairs)), "aga_correspondences": int(sum(len(p) for p in pi)),
-        "aga_dir": str(aga_dir),
-    }

@@ -1,10 +1,10 @@
 """Batch parameter sweeps: a grid over config keys x surveys x seeds, run on a Dask cluster, one tidy table.
 
 A sweep is a list of `SweepTask`s (one full config, one survey, one seed). Each task is keyed by a hash of
-its config, its survey's identity and its seed; its result row is written to ``OUT/runs/<key>.json`` as
-soon as it finishes, so a resumed sweep never recomputes a finished configuration. The rows are gathered
-into ``OUT/results.csv`` (and ``results.parquet`` when pyarrow is installed): one row per task with every
-swept parameter (as its dotted key) and every metric.
+its config, its survey's identity and its seed; its result row is written to ``OUT/results/<key>.json`` (its
+run folder is ``OUT/runs/<key>``) as soon as it finishes, so a resumed sweep never recomputes a finished
+configuration. The rows are gathered into ``OUT/results.csv`` (and ``results.parquet`` when pyarrow is
+installed): one row per task with every swept parameter (as its dotted key) and every metric.
 
 Execution: ``workers == 1`` runs in this process (serial); otherwise on a ``dask.distributed`` cluster:
 the one at ``scheduler`` (an address) or a `LocalCluster` of worker processes on loopback. All tasks of
@@ -262,7 +262,7 @@ def evaluate_mapper(task: SweepTask, out_dir: Path) -> dict[str, Any]:
                          render=False)
     row: dict[str, Any] = {k: report.get(k) for k in COUNT_NAMES if k in report}
     if truth is not None:
-        from ._commands.eval import evaluate_run
+        from .evaluation import evaluate_run
 
         metrics = evaluate_run(run_dir, truth)
         for name in ERROR_NAMES:

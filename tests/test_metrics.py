@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from gapmap import InputError
-from gapmap.estimator import centre_error, mosaic_frame_error, overlapping_pairs, symmetric_transfer_error
+from gapmap.evaluation import centre_error, mosaic_frame_error, overlapping_pairs, symmetric_transfer_error
 from gapmap.geometry import compose, grid_points, relative, transform_points
 
 W, H = 256, 192

@@ -10,9 +10,10 @@ import pytest
 import gapmap
 from gapmap import load_config
 from gapmap._cache import CachedFrontEnd
-from gapmap._offline import (PairSet, all_pairs, batch_map, chain_trajectory, evaluate_against_aga,
-                             load_correspondences, match_pairs, save_correspondences, similarity_matrix)
-from gapmap.estimator import centre_error
+from gapmap._offline import PairSet, all_pairs, batch_map, chain_trajectory, match_pairs, similarity_matrix
+from gapmap.evaluation import (apply_matrices, centre_error, evaluate_against_aga, load_correspondences,
+                               mosaic_error_on_correspondences, save_correspondences)
+from gapmap.geometry import host
 from gapmap.io import open_frames, read_table, read_trajectory
 from gapmap.simulate import PRESETS, Preset, simulate_survey
 
@@ -75,19 +76,17 @@ def test_chain_trajectory_exact_and_components(rng):
     truth = np.column_stack([np.exp(rng.normal(0, 0.1, n)), rng.uniform(-3, 3, n), rng.normal(0, 300, n),
                              rng.normal(0, 300, n)])
     truth[0] = (1, 0, 0, 0)
-    from gapmap.estimator._metrics import _matrix
-
-    H = _matrix(truth)
+    H = host.to_matrix(truth)
     # component A: frames 0-5 with a loop; component B: frames 6-8 (never linked to A)
     pairs = np.array([[0, 1], [1, 2], [0, 2], [2, 3], [4, 3], [4, 5], [6, 7], [8, 7]])
     Z = np.linalg.inv(H[pairs[:, 0]]) @ H[pairs[:, 1]]
-    z = np.stack([np.hypot(Z[:, 0, 0], Z[:, 1, 0]), np.arctan2(Z[:, 1, 0], Z[:, 0, 0]), Z[:, 0, 2], Z[:, 1, 2]], 1)
+    z = host.from_matrix(Z)
     init, comp, roots = chain_trajectory(n, pairs, z, weights=np.arange(len(pairs)) + 1.0)
     assert roots == [0, 6] and comp.tolist() == [0] * 6 + [1] * 3
     np.testing.assert_allclose(init[:6], truth[:6], atol=1e-9)
     # the second part is placed on frame 5 (identity link to its time-predecessor) and internally exact
     np.testing.assert_allclose(init[6], init[5], atol=1e-12)
-    Hi = _matrix(init)
+    Hi = host.to_matrix(init)
     np.testing.assert_allclose(np.linalg.inv(Hi[6]) @ Hi[8], np.linalg.inv(H[6]) @ H[8], atol=1e-9)
 
 
@@ -165,14 +164,11 @@ def test_real_video_parallel_aga_and_scoring_without_truth(tmp_path, capsys):
 
 
 def test_mosaic_error_on_correspondences_is_eq5(rng):
-    from gapmap._offline import mosaic_error_on_correspondences
-    from gapmap.estimator._metrics import _apply, _matrix
-
     truth = np.array([[1, 0, 0, 0], [1.05, 0.1, 40, -10], [0.95, -0.2, 80, 30.0]])
-    H = _matrix(truth)
+    H = host.to_matrix(truth)
     pairs = np.array([[0, 1], [1, 2]])
     pj = [rng.uniform(0, 100, (20, 2)) for _ in pairs]
-    pi = [_apply(np.linalg.inv(H[a]) @ H[b], x) for (a, b), x in zip(pairs, pj)]
+    pi = [apply_matrices(np.linalg.inv(H[a]) @ H[b], x) for (a, b), x in zip(pairs, pj)]
     assert mosaic_error_on_correspondences(truth, pairs, pi, pj)["max"] < 1e-9
     moved = truth.copy()
     moved[2, 2] += 3.0  # frame 2 shifted 3 px in the mosaic: half the points of the pairs move by 3 px

@@ -31,7 +31,8 @@ def main(args: argparse.Namespace) -> int:
     from .._config import load_config
     from .._run import prepare_out_dir, run_baseline, run_mapping
     from ..simulate import simulate_survey
-    from .eval import evaluate_run, table
+    from ..evaluation import evaluate_run
+    from .eval import table
 
     cfg = load_config(args.config, args.set)
     out = prepare_out_dir(args.out, force=args.force)

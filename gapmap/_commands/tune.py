@@ -158,7 +158,7 @@ def _tune(args, cfg, out: Path) -> int:
 def _validate(args, run, cfg, tuned_cfg, truth_path, out: Path, cache_dir) -> dict:
     """Errors (with truth) and counts of the recorded (default) run and of a run with the tuned config."""
     from ..tuning._session import record_run
-    from .eval import evaluate_run
+    from ..evaluation import evaluate_run
 
     tuned = record_run(args.input, out / "tuned_run", tuned_cfg, cache_dir=cache_dir, seed=args.seed,
                        every=args.every, start=_position(args.start), end=_position(args.end))

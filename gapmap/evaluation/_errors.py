@@ -8,11 +8,11 @@
 - `mosaic_frame_error` (Eq. 5): for frames k, m that overlap (by the truth), grid points ``x_m`` of frame m
   that fall inside frame k and their true correspondences ``x_k = (kHm)_true x_m``: ``|H_k x_k - H_m x_m|``
   with the (aligned) estimate, in mosaic px (so it scales with the mosaic, as the paper notes). Both
-  directions of every pair are pooled.
+  directions of every pair are pooled. `mosaic_error_on_correspondences`: the same on measured correspondences.
 
 All inputs are ``(N, 4)`` ``[s, theta, tx, ty]`` trajectories (INTERFACE.md). Vectorised numpy over all
-points: evaluation code whose shapes change with every call, where eager JAX would compile at each new shape.
-``_matrix`` is the numpy twin of ``geometry.to_matrix`` (the tests check the metrics against ``geometry``).
+points (`gapmap.geometry.host`): evaluation code whose shapes change with every call, where eager JAX would
+compile at each new shape.
 """
 
 from __future__ import annotations
@@ -23,15 +23,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .._errors import InputError
-from ..geometry._host import matrix_np
+from ..geometry import host
+from ._align import align_first, check_trajectories
 
 Stats = dict[str, float]
 
 
-_matrix = matrix_np  # numpy: the metrics run on host arrays of any size without compiling
-
-
-def _apply(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
+def apply_matrices(H: np.ndarray, pts: np.ndarray) -> np.ndarray:
     """``H (..., 3, 3)`` applied to ``pts (..., K, 2)`` (broadcasting) -> ``(..., K, 2)``."""
     return np.einsum("...ij,...kj->...ki", H[..., :2, :2], pts) + H[..., None, :2, 2]
 
@@ -40,42 +38,28 @@ def _centre(width, height):
     return np.array([(width - 1.0) / 2.0, (height - 1.0) / 2.0])
 
 
-def _grid(width, height, n):
+def frame_grid(width, height, n) -> np.ndarray:
+    """``(n*n, 2)`` a regular grid over a frame, border included (numpy `geometry.grid_points`)."""
     gx, gy = np.meshgrid(np.linspace(0.0, width - 1.0, n), np.linspace(0.0, height - 1.0, n))
     return np.stack([gx.ravel(), gy.ravel()], -1)
 
 
-def _stats(d: np.ndarray) -> Stats:
+def stats(d: np.ndarray) -> Stats:
+    """``{"mean", "std", "max"}`` of the distances ``d``; nothing to measure is an `InputError`."""
     d = np.asarray(d, np.float64).reshape(-1)
     if d.size == 0:
         raise InputError("metrics: nothing to measure (no points)")
     return {"mean": float(d.mean()), "std": float(d.std()), "max": float(d.max())}
 
 
-def _trajectories(est, truth):
-    est, truth = np.asarray(est, np.float64), np.asarray(truth, np.float64)
-    if est.ndim != 2 or est.shape[1] != 4 or est.shape != truth.shape or len(est) == 0:
-        raise InputError(f"metrics: estimate {est.shape} and truth {truth.shape} must both be (N, 4), N >= 1")
-    return est, truth
-
-
-def align_first(est, truth) -> np.ndarray:
-    """``(N, 4)`` estimate re-expressed so that its frame 0 coincides with the truth's frame 0:
-    ``H_i' = H_0,truth inv(H_0,est) H_i``."""
-    est, truth = _trajectories(est, truth)
-    G = _matrix(truth[0]) @ np.linalg.inv(_matrix(est[0]))
-    H = G @ _matrix(est)
-    return np.stack([np.hypot(H[:, 0, 0], H[:, 1, 0]), np.arctan2(H[:, 1, 0], H[:, 0, 0]), H[:, 0, 2], H[:, 1, 2]], -1)
-
-
 def centre_error(est, truth, width: float, height: float, *, align: bool = True) -> Stats:
     """Image-centre distance error (px, mosaic frame) over all N frames."""
-    est, truth = _trajectories(est, truth)
+    est, truth = check_trajectories(est, truth)
     if align:
         est = align_first(est, truth)
     c = _centre(width, height)[None]
-    d = _apply(_matrix(est), c) - _apply(_matrix(truth), c)
-    return _stats(np.linalg.norm(d[:, 0], axis=-1))
+    d = apply_matrices(host.to_matrix(est), c) - apply_matrices(host.to_matrix(truth), c)
+    return stats(np.linalg.norm(d[:, 0], axis=-1))
 
 
 def symmetric_transfer_error(est, pairs, points_i: Sequence, points_j: Sequence) -> Stats:
@@ -96,11 +80,11 @@ def symmetric_transfer_error(est, pairs, points_i: Sequence, points_j: Sequence)
         raise InputError("metrics: no correspondences")
     owner = np.repeat(np.arange(len(pairs)), counts)
     xi, xj = np.concatenate(xi), np.concatenate(xj)
-    Hm = _matrix(est)
+    Hm = host.to_matrix(est)
     H_ij = (np.linalg.inv(Hm[pairs[:, 0]]) @ Hm[pairs[:, 1]])[owner]  # (K, 3, 3) iHj per correspondence
-    e_i = _apply(H_ij, xj[:, None])[:, 0] - xi
-    e_j = _apply(np.linalg.inv(H_ij), xi[:, None])[:, 0] - xj
-    return _stats(np.concatenate([np.linalg.norm(e_i, axis=-1), np.linalg.norm(e_j, axis=-1)]))
+    e_i = apply_matrices(H_ij, xj[:, None])[:, 0] - xi
+    e_j = apply_matrices(np.linalg.inv(H_ij), xi[:, None])[:, 0] - xj
+    return stats(np.concatenate([np.linalg.norm(e_i, axis=-1), np.linalg.norm(e_j, axis=-1)]))
 
 
 def overlapping_pairs(truth, width: float, height: float, grid: int = 10) -> np.ndarray:
@@ -110,21 +94,21 @@ def overlapping_pairs(truth, width: float, height: float, grid: int = 10) -> np.
     centres are closer than the sum of their half-diagonals), so this is not O(N^2) for a long survey.
     """
     truth = np.asarray(truth, np.float64)
-    Hm = _matrix(truth)
-    c = _apply(Hm, _centre(width, height)[None])[:, 0]
+    Hm = host.to_matrix(truth)
+    c = apply_matrices(Hm, _centre(width, height)[None])[:, 0]
     radius = 2.0 * np.abs(truth[:, 0]).max() * 0.5 * np.hypot(width - 1.0, height - 1.0)
     cand = np.array(sorted(cKDTree(c).query_pairs(radius * (1 + 1e-9))), np.int64).reshape(-1, 2)
     if len(cand) == 0:
         return cand
-    g = _grid(width, height, grid)
-    inside = _inside(np.linalg.inv(Hm[cand[:, 0]]) @ Hm[cand[:, 1]], g, width, height)
-    inside |= _inside(np.linalg.inv(Hm[cand[:, 1]]) @ Hm[cand[:, 0]], g, width, height)
+    g = frame_grid(width, height, grid)
+    inside = inside_frame(np.linalg.inv(Hm[cand[:, 0]]) @ Hm[cand[:, 1]], g, width, height)
+    inside |= inside_frame(np.linalg.inv(Hm[cand[:, 1]]) @ Hm[cand[:, 0]], g, width, height)
     return cand[inside.any(-1)]
 
 
-def _inside(H_km, g, width, height) -> np.ndarray:
-    """``(P, G)``: grid points of frame m that ``kHm`` maps inside frame k."""
-    q = _apply(H_km, g)
+def inside_frame(H_km, g, width, height) -> np.ndarray:
+    """``(P, G)``: points ``g (G, 2)`` of frame m that ``kHm (P, 3, 3)`` maps inside frame k."""
+    q = apply_matrices(H_km, g)
     return (q[..., 0] >= 0) & (q[..., 0] <= width - 1.0) & (q[..., 1] >= 0) & (q[..., 1] <= height - 1.0)
 
 
@@ -132,20 +116,34 @@ def mosaic_frame_error(est, truth, width: float, height: float, grid: int = 10, 
                        align: bool = True) -> Stats:
     """Eq. 5 on a ``grid x grid`` lattice of every frame, over ``pairs (P, 2)`` (default: every pair that
     overlaps by the truth, `overlapping_pairs`)."""
-    est, truth = _trajectories(est, truth)
+    est, truth = check_trajectories(est, truth)
     if align:
         est = align_first(est, truth)
     pairs = overlapping_pairs(truth, width, height, grid) if pairs is None else np.asarray(pairs).reshape(-1, 2)
     if len(pairs) == 0:
         raise InputError("metrics: no overlapping frames to measure the mosaic-frame error on")
-    g = _grid(width, height, grid)
+    g = frame_grid(width, height, grid)
     k, m = pairs[:, 0], pairs[:, 1]
-    Ht, He = _matrix(truth), _matrix(est)
+    Ht, He = host.to_matrix(truth), host.to_matrix(est)
     errs = []
     for a, b in ((k, m), (m, k)):  # grid of frame b, landing inside frame a
         H_ab = np.linalg.inv(Ht[a]) @ Ht[b]
-        x_a = _apply(H_ab, g)  # (P, G, 2) true correspondences in frame a
-        ok = _inside(H_ab, g, width, height)
-        d = _apply(He[a], x_a) - _apply(He[b], g)
+        x_a = apply_matrices(H_ab, g)  # (P, G, 2) true correspondences in frame a
+        ok = inside_frame(H_ab, g, width, height)
+        d = apply_matrices(He[a], x_a) - apply_matrices(He[b], g)
         errs.append(np.linalg.norm(d, axis=-1)[ok])
-    return _stats(np.concatenate(errs))
+    return stats(np.concatenate(errs))
+
+
+def mosaic_error_on_correspondences(est, pairs, points_i, points_j) -> Stats:
+    """Eq. 5 on measured correspondences: ``|H_i x_i - H_j x_j|`` (mosaic px) over every correspondence of
+    ``pairs (M, 2)`` (``points_i[m] ~ iHj points_j[m]``); ``{"mean", "std", "max"}``."""
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    counts = np.array([len(p) for p in points_i], np.int64)
+    owner = np.repeat(np.arange(len(pairs)), counts)
+    H = host.to_matrix(np.asarray(est, np.float64))
+    xi = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in points_i])
+    xj = np.concatenate([np.asarray(p, np.float64).reshape(-1, 2) for p in points_j])
+    a = apply_matrices(H[pairs[owner, 0]], xi[:, None])[:, 0]
+    b = apply_matrices(H[pairs[owner, 1]], xj[:, None])[:, 0]
+    return stats(np.linalg.norm(a - b, axis=-1))
