@@ -32,7 +32,7 @@ import jax.numpy as jnp  # noqa: E402
 from gapmap._compile_log import compilations
 from gapmap import estimator as E  # noqa: E402
 
-from gapmap.estimator._correction import correct_trajectory  # noqa: E402
+from gapmap.estimator.correction import correct_trajectory  # noqa: E402
 from gapmap.geometry import corners, transform_points  # noqa: E402
 from gapmap.simulate import lawnmower_problem  # noqa: E402
 

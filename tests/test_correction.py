@@ -8,7 +8,7 @@ import pytest
 
 from gapmap import ConfigError, GapmapError
 from gapmap.estimator import correct_trajectory, corrected_params
-from gapmap.estimator import _correction as C
+from gapmap.estimator import correction as C
 from gapmap.geometry import corners, transform_points
 from gapmap.simulate import lawnmower_problem
 
@@ -123,13 +123,13 @@ def test_bad_arguments():
 def test_no_recompilation_within_a_capacity():
     truth, pairs, z, init = lawnmower(n_legs=2, per_leg=12, seed=7)
     correct_trajectory(init[:20], pairs[(pairs < 20).all(1)], z[(pairs < 20).all(1)], W, H, covariance=False)
-    before = C._linearise._cache_size()
+    before = C.linearise._cache_size()
     for n in (21, 22, 24):  # same capacities (64 frames, 64/128 pairs): no new compilation
         sel = (pairs < n).all(1)
-        if C._capacity(sel.sum()) != C._capacity(((pairs < 20).all(1)).sum()):
+        if C.capacity(sel.sum()) != C.capacity(((pairs < 20).all(1)).sum()):
             continue
         correct_trajectory(init[:n], pairs[sel], z[sel], W, H, covariance=False)
-    assert C._linearise._cache_size() == before
+    assert C.linearise._cache_size() == before
 
 
 def test_gradient_through_the_optimistix_solve():

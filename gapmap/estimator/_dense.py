@@ -22,7 +22,7 @@ import numpy as np
 
 from . import _ekf
 from ._backend import Backend, CorrectionOutcome, CorrectionProblem, SearchResult
-from ._correction import correct_trajectory
+from .correction import correct_trajectory
 from ._observations import Observations
 
 

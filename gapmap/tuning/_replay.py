@@ -40,7 +40,7 @@ from jax import lax
 
 from .. import estimator, geometry
 from .._errors import InputError
-from ..estimator._correction import corrected_params, pair_residuals
+from ..estimator.correction import corrected_params, pair_residuals
 
 TUNABLE = ("pixel_noise", "obs_scale", "virtual_std", "generic_std", "generic_mean")
 

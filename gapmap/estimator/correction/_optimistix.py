@@ -1,0 +1,148 @@
+"""`OptimistixLM`: ``optx.LevenbergMarquardt`` with a matrix-free normal CG on Jacobi-scaled variables, and
+`corrected_params`, the differentiable correction (``optx.ImplicitAdjoint``).
+
+The dense Jacobian of this problem (16M x 4N) is never formed: ``lx.Normal(lx.CG)`` needs only its products.
+optimistix passes no preconditioner to the linear solve, so the variables are scaled to unit-norm columns
+(``y = p / scale``, the diagonal of the normal matrix at the start; a constant change of variables under
+``stop_gradient``, so the implicit adjoint stays exact).
+
+The weighted cost goes to optimistix as a plain least-squares problem: per pair the 4 whitened residuals
+``W r`` times ``sqrt(rho(s) / s)`` (`robust_ratio`), whose squared norm is ``rho(s)`` exactly; same optimum as the
+sparse solver's IRLS, and the implicit adjoint linearises the exact gradient of that cost (the robust loss's
+curvature included).
+"""
+
+from __future__ import annotations
+
+import functools
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import lineax as lx
+import numpy as np
+import optimistix as optx
+
+from ...geometry import corners
+from ._normal import linearise, linearise_weighted
+from ._residuals import all_residuals, robust_ratio, whitening
+
+
+class OptxSolution(NamedTuple):
+    """``params (N, 4)`` (angles not wrapped), ``steps`` taken, ``converged`` (``optx.RESULTS.successful``)."""
+
+    params: jax.Array
+    steps: jax.Array
+    converged: jax.Array
+
+
+def _weighted_residuals(params, pairs, z, sqrt_w, pts, white, loss: str, scale):
+    """``(M, 4)`` residuals whose squared norms are the pairs' ``w_m rho(s_m)`` (module docstring)."""
+    r = all_residuals(params, pairs, z, jnp.ones_like(sqrt_w), pts)
+    rw = jnp.einsum("mab,mb->ma", white, r) * sqrt_w[:, None]
+    s = jnp.sum(rw**2, -1)
+    return rw * jnp.sqrt(robust_ratio(s, loss, scale))[:, None]
+
+
+@functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol", "cg_rtol", "cg_atol", "cg_max_steps",
+                                             "loss"))
+def _optx_solution(init, pairs, z, sqrt_w, pts, free, max_steps, rtol, atol, cg_rtol, cg_atol, cg_max_steps,
+                   white=None, loss="none", scale=1.0):
+    """`OptxSolution` by optimistix LM on Jacobi-scaled free variables ``y = p / scale``; ``white`` None: the
+    paper's cost, else the weighted cost with that whitening, ``loss`` and ``scale``.
+
+    Jitted as a whole: the residual closure is rebuilt on every trace, so without the outer jit optimistix
+    would recompile its solve at every call."""
+    init = jnp.asarray(init)
+    # Jacobi scaling: columns of unit norm, so CG on the normal equations sees s/theta (~1) and tx/ty (~1e3 px)
+    # alike. A constant change of variables: stop_gradient keeps the implicit adjoint exact.
+    if white is None:
+        _, blocks, _ = linearise(init, pairs, z, jnp.ones(len(pairs)), pts)
+    else:
+        _, blocks, _, _ = linearise_weighted(init, pairs, z, jnp.ones(len(pairs)), pts, white, "none", 1.0)
+    diag = jnp.zeros((init.shape[0], 4))
+    diag = diag.at[pairs[:, 0]].add(jnp.diagonal(blocks[:, :4, :4], axis1=1, axis2=2))
+    diag = diag.at[pairs[:, 1]].add(jnp.diagonal(blocks[:, 4:, 4:], axis1=1, axis2=2))
+    col = jax.lax.stop_gradient(1.0 / jnp.sqrt(jnp.maximum(diag[free], 1e-12)))
+
+    def fn(y, a):
+        z_, w_, base, white_, scale_ = a
+        p = base.at[free].set(y * col)
+        if white_ is None:
+            return all_residuals(p, pairs, z_, w_, pts)
+        return _weighted_residuals(p, pairs, z_, w_, pts, white_, loss, scale_)
+
+    solver = optx.LevenbergMarquardt(
+        rtol=rtol, atol=atol, linear_solver=lx.Normal(lx.CG(rtol=cg_rtol, atol=cg_atol, max_steps=cg_max_steps))
+    )
+    y0 = jax.lax.stop_gradient(init[free] / col)
+    sol = optx.least_squares(fn, solver, y0, args=(z, sqrt_w, init, white, scale), max_steps=max_steps, throw=False,
+                             adjoint=optx.ImplicitAdjoint())
+    ok = sol.result == optx.RESULTS.successful
+    return OptxSolution(init.at[free].set(sol.value * col), sol.stats["num_steps"], ok)
+
+
+class OptimistixLM:
+    """``optx.LevenbergMarquardt(rtol, atol)`` with ``lx.Normal(lx.CG(cg_rtol, cg_atol, cg_max_steps))``."""
+
+    def __init__(self, max_steps: int, rtol: float, atol: float, cg_rtol: float = 1e-10, cg_atol: float = 1e-10,
+                 cg_max_steps: int | None = None):
+        self.kw = dict(max_steps=int(max_steps), rtol=float(rtol), atol=float(atol), cg_rtol=float(cg_rtol),
+                       cg_atol=float(cg_atol), cg_max_steps=cg_max_steps)
+
+    def solve(self, init, pairs, z, sqrt_w, pts, free, white=None, loss: str = "none", scale=1.0) -> OptxSolution:
+        """JAX arrays in and out (differentiable in ``z``, ``sqrt_w``, ``init``, ``white`` and ``scale``)."""
+        return _optx_solution(init, pairs, z, sqrt_w, pts, free, white=white, loss=loss, scale=scale, **self.kw)
+
+
+def corrected_params(
+    init,
+    pairs,
+    z,
+    width: float,
+    height: float,
+    *,
+    fixed: Sequence[int] = (0,),
+    weights=None,
+    cost: str = "paper",
+    pair_cov=None,
+    robust_loss: str = "none",
+    robust_scale=3.0,
+    max_steps: int = 100,
+    rtol: float = 1e-8,
+    atol: float = 1e-8,
+    cg_rtol: float = 1e-10,
+    cg_atol: float = 1e-10,
+    cg_max_steps: int | None = None,
+) -> jax.Array:
+    """The corrected ``(N, 4)`` trajectory by optimistix LM, as a differentiable JAX function.
+
+    ``init (N,4)``, ``pairs (M,2)`` int, ``z (M,4)`` observed ``iHj``, ``weights (M,)`` (> 0, default 1).
+    ``cost="paper"``: ``sum w ||r||^2`` (Eq. 4); ``cost="weighted"``: ``sum w rho(|W r|^2)`` with ``W`` the
+    whitening by ``pair_cov (M, 4, 4)`` and the robust loss ``robust_loss`` (static) of scale ``robust_scale``
+    (`correct_trajectory`). ``fixed`` is static (a Python sequence). Differentiable with respect to ``z``,
+    ``weights``, ``init``, ``pair_cov`` and ``robust_scale`` through ``optx.ImplicitAdjoint`` (the implicit
+    function theorem at the optimum, a dense ``4F x 4F`` solve: meant for problems of up to a few hundred
+    frames), e.g.::
+
+        g = jax.grad(lambda z: loss(corrected_params(init, pairs, z, w, h)))(z)
+
+    Unlike `correct_trajectory` it neither validates its inputs nor pads shapes (jit it yourself if you call
+    it repeatedly). The adjoint is exact only at a converged optimum: keep the tolerances tight.
+    """
+    n = np.shape(init)[0]
+    fixed_mask = np.zeros(n, bool)
+    fixed_mask[np.asarray(list(fixed), np.int64)] = True
+    free = jnp.asarray(np.flatnonzero(~fixed_mask))
+    pairs = jnp.asarray(pairs, jnp.int32)
+    z = jnp.asarray(z, jnp.float64)
+    sqrt_w = jnp.ones(pairs.shape[0]) if weights is None else jnp.sqrt(jnp.asarray(weights, jnp.float64))
+    pts = corners(width, height)
+    white = None
+    if cost == "weighted":
+        white = whitening(z, jnp.asarray(pair_cov, jnp.float64), pts)
+    solver = OptimistixLM(max_steps, rtol, atol, cg_rtol, cg_atol, cg_max_steps)
+    return solver.solve(jnp.asarray(init, jnp.float64), pairs, z, sqrt_w, pts, free, white=white,
+                        loss=robust_loss if cost == "weighted" else "none",
+                        scale=jnp.asarray(robust_scale, jnp.float64)).params
