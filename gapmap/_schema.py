@@ -154,6 +154,9 @@ SCHEMA: dict[str, Spec] = {
     "correction.atol": F(0, 1e6),
     "correction.solver": S("sparse", "optimistix"),
     "correction.corner_noise_px": F(0, 1e6, lo_open=True),
+    "correction.cost": S("paper", "weighted"),
+    "correction.robust_loss": S("none", "huber", "cauchy"),
+    "correction.robust_scale": F(0, 1e6, lo_open=True),
     # [mosaic]
     "mosaic.max_pixels": I(10_000, 10**12),
     "mosaic.blend": B(),

@@ -150,7 +150,7 @@ class DenseEKF(Backend):
         marg = dict(zip(held, self.marginals(held))) if held else None
         # the factor straight from the solver: no re-factoring of a dense (semi-definite) 4n x 4n matrix
         res = correct_trajectory(self.means()[: p.n], p.pairs, p.z, float(p.width), float(p.height),
-                                 fixed=p.fixed, sqrt_covariance=True, **p.options)
+                                 fixed=p.fixed, pair_cov=p.pair_cov, sqrt_covariance=True, **p.options)
         S = np.asarray(res.sqrt_cov, np.float64)
         if not (np.all(np.isfinite(res.params)) and np.all(np.isfinite(S))):
             return None  # keep the filter's estimate rather than a broken correction
