@@ -1,6 +1,7 @@
 """Mosaic rendering: photometric error against the true texture, sharpness, time and peak memory.
 
     .venv/bin/python benchmarks/bench_mosaic.py [--quick] [--pictures experiments/results/mosaic]
+    .venv/bin/python benchmarks/bench_mosaic.py --dive 2000,10000   # the mosaic of a whole dive only
 
 Simulated surveys (256x192 frames, the simulator's degradations on: light fall-off, colour cast, backscatter,
 exposure flicker, noise) rendered with the GROUND-TRUTH trajectory, so only the photometry differs between
@@ -16,6 +17,11 @@ the mosaic canvas through frame 0's texture pose: canvas px -> mosaic px -> text
 - render time and peak resident memory growth during the rendering (a fresh process per run) for 250 and 1000
   frames (dense / large presets), frames read from PNG files as `gapmap run` does. The machine is shared: times
   vary with its load; compare rows of one run.
+- ``--dive N,...``: the mosaic of a whole dive (issue 14): a `large`-preset lawnmower of N frames (30 % side
+  overlap), ground-truth poses, the default mosaic settings, rendered (fresh process each) as today's one
+  downscaled PNG (``tiled = "off"``) and as the tiled full-resolution outputs (``"tiff"``, ``"dzi"``): wall time,
+  peak RSS (total and anonymous: the frame store beyond ``memory_mb`` is a memory-mapped file whose pages count
+  as resident until evicted), full canvas, tiles written, bytes on disk.
 """
 
 from __future__ import annotations
@@ -288,6 +294,95 @@ def _render_child(folder: str, method: str) -> None:
     print(json.dumps(dict(seconds=dt, peak_rss_mib=peak[0], rss_growth_mib=peak[0] - rss0, canvas=info["size"])))
 
 
+def _rss_status() -> tuple[float, float]:
+    """``(VmRSS, RssAnon)`` MiB of this process."""
+    vals = {}
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(("VmRSS:", "RssAnon:")):
+                vals[line.split(":")[0]] = int(line.split()[1]) / 1024
+    return vals.get("VmRSS", 0.0), vals.get("RssAnon", 0.0)
+
+
+def _dive_child(folder: str, tiled: str) -> None:
+    """One rendering of a dive with the default [mosaic] settings and ``tiled``; prints its figures as JSON."""
+    import threading
+
+    from gapmap import load_config
+    from gapmap.io import render_mosaic
+
+    params = _truth(Path(folder).parent)
+    peak = [*_rss_status()]
+    done = threading.Event()
+
+    def sample():
+        while not done.wait(0.01):
+            r = _rss_status()
+            peak[0], peak[1] = max(peak[0], r[0]), max(peak[1], r[1])
+
+    th = threading.Thread(target=sample, daemon=True)
+    th.start()
+    out = Path(tempfile.mkdtemp(prefix="bench-dive-"))
+    cfg = load_config(sets=[f"mosaic.tiled={tiled}"])["mosaic"]
+    t = time.perf_counter()
+    info = render_mosaic(out / "mosaic.png", params, SIZE, frames_of(Path(folder)), config=cfg)
+    dt = time.perf_counter() - t
+    done.set()
+    th.join()
+    rep = info["report"]
+    tiled_rep = rep.get("tiled")
+    row = dict(seconds=dt, peak_rss_mib=peak[0], peak_anon_mib=peak[1], png=rep["size"],
+               png_bytes=(out / "mosaic.png").stat().st_size, frames=info["frames"])
+    if tiled_rep is None:
+        row.update(canvas=rep["size"], tiles=0, tiled_bytes=0)
+    else:
+        tiles = 0
+        if "dzi_tiles" in tiled_rep["files"]:
+            tiles = sum(1 for q in (out / tiled_rep["files"]["dzi_tiles"]).rglob("*.*") if q.suffix != ".xml")
+        else:  # TIFF tiles over all levels (halved, floor sizes)
+            w, h = tiled_rep["size"]
+            for _ in range(tiled_rep["levels"]):
+                tiles += -(-w // tiled_rep["tile"]) * -(-h // tiled_rep["tile"])
+                w, h = max(w // 2, 1), max(h // 2, 1)
+        row.update(canvas=tiled_rep["size"], tiles=tiles, tiled_bytes=tiled_rep["bytes"], levels=tiled_rep["levels"])
+    import shutil
+
+    shutil.rmtree(out, ignore_errors=True)
+    print(json.dumps(row))
+
+
+def bench_dive(work: Path, sizes=(2000,), modes=("off", "tiff", "dzi")) -> dict:
+    """The mosaic of a whole dive at each size in ``sizes`` (frames), each of ``modes`` (``mosaic.tiled``)."""
+    from gapmap.simulate import simulate_survey
+
+    out = {}
+    for n in sizes:
+        survey = work / f"dive_{n}"
+        if not (survey / "meta.json").is_file():
+            t = time.perf_counter()
+            simulate_survey(survey, preset="large", seed=0, image_size=SIZE, force=True, n_frames=n,
+                            side_overlap=0.3)
+            print(f"  (simulated {n} frames in {time.perf_counter() - t:.0f} s)", flush=True)
+        for mode in modes:
+            r = subprocess.run([sys.executable, __file__, "--_dive", str(survey / "images"), mode],
+                               capture_output=True, text=True)
+            if r.returncode != 0:
+                raise RuntimeError(f"dive {n} {mode}: {r.stderr.strip().splitlines()[-1:]}")
+            row = json.loads(r.stdout.strip().splitlines()[-1])
+            out[f"{n} frames, tiled={mode}"] = row
+            _print_dive(f"{n} frames, tiled={mode}", row)
+    return out
+
+
+def _print_dive(name: str, row: dict) -> None:
+    W, H = row["canvas"]
+    tiled = (f"{row['tiles']:6d} tiles {row['tiled_bytes'] / 2**20:7.1f} MiB" if row["tiles"]
+             else f"{'-':>6s} tiles {'-':>7s}    ")
+    print(f"  {name:28s} {row['seconds']:7.1f} s  peak RSS {row['peak_rss_mib']:6.0f} MiB (anon "
+          f"{row['peak_anon_mib']:5.0f})  full canvas {W}x{H} ({W * H / 1e6:.0f} MP)  {tiled}  "
+          f"mosaic.png {row['png'][0]}x{row['png'][1]} {row['png_bytes'] / 2**20:.1f} MiB", flush=True)
+
+
 def bench_scaling(work: Path, sizes=(("dense", 250), ("large", 1000))) -> dict:
     out = {}
     for preset, n in sizes:
@@ -308,10 +403,25 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="built-in texture only, no scaling run")
     ap.add_argument("--pictures", default=None, help="folder for the side-by-side pictures")
     ap.add_argument("--json", default=None, help="also write the numbers here")
+    ap.add_argument("--dive", default=None, help="frames of whole-dive surveys, comma-separated (only these run)")
+    ap.add_argument("--dive-modes", default="off,tiff,dzi", help="mosaic.tiled values of --dive")
+    ap.add_argument("--work", default=None, help="keep the simulated surveys here (default: a temporary folder)")
     ap.add_argument("--_render", nargs=2, help=argparse.SUPPRESS)
+    ap.add_argument("--_dive", nargs=2, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a._render:
         _render_child(*a._render)
+        return
+    if a._dive:
+        _dive_child(*a._dive)
+        return
+    if a.dive:
+        print("the mosaic of a whole dive (fresh process each, 256x192 frames read from PNG, default [mosaic]):")
+        with tempfile.TemporaryDirectory(prefix="bench-dive-") as tmp:
+            work = Path(a.work) if a.work else Path(tmp)
+            res = bench_dive(work, tuple(int(v) for v in a.dive.split(",")), tuple(a.dive_modes.split(",")))
+        if a.json:
+            Path(a.json).write_text(json.dumps(res, indent=1))
         return
     pictures = Path(a.pictures) if a.pictures else None
     results = {}

@@ -374,3 +374,17 @@ def test_tiled_output_errors_are_one_line(tmp_path, monkeypatch):
     info = render_mosaic(tmp_path / "m.png", params, (W, H), frames, method="nearest", tiled="auto", max_pixels=10_000)
     assert "pip install pyvips" in info["warning"] and "tiled" not in info["report"]  # "auto" falls back
     assert {"mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic.html"} <= set(OUTPUT_FILES)
+
+
+def test_a_failing_tile_renderer_leaves_no_partial_tiled_file(tmp_path):
+    pytest.importorskip("pyvips")
+    from gapmap.io._mosaic import write_tiled
+
+    def strips():
+        yield np.zeros((64, 300, 3), np.uint8)
+        raise KeyboardInterrupt  # e.g. Ctrl-C while a tile renders: re-raised as it is, not as a libvips error
+
+    for fmt in ("tiff", "dzi"):
+        with pytest.raises(KeyboardInterrupt):
+            write_tiled(tmp_path / "mosaic.png", strips(), (300, 200), fmt, [1.0, 0.0, 0.0, -1.0, 0.0, 0.0])
+        assert list(tmp_path.iterdir()) == []

@@ -106,16 +106,27 @@ def _save_tiff(pyvips, image, path: Path, compression: str) -> None:
 
 
 def _save_dzi(pyvips, image, folder: Path, stem: str, compression: str) -> None:
-    """Deep Zoom into a temporary name, then renamed over any earlier ``stem.dzi`` / ``stem_files`` (a re-run
-    never leaves tiles of another mosaic mixed in)."""
+    """Deep Zoom under the temporary name ``.stem.tmp`` (`_publish_dzi` renames it)."""
     tmp = f".{stem}.tmp"
     shutil.rmtree(folder / f"{tmp}_files", ignore_errors=True)
     suffix = f".jpg[Q={JPEG_Q}]" if compression == "jpeg" else ".png"
     image.dzsave(str(folder / tmp), tile_size=TILE, overlap=0, suffix=suffix, depth="onepixel")
+
+
+def _publish_dzi(folder: Path, stem: str) -> None:
+    """The finished Deep Zoom renamed over any earlier ``stem.dzi`` / ``stem_files`` (a re-run never leaves tiles
+    of another mosaic mixed in)."""
+    tmp = f".{stem}.tmp"
     if (folder / f"{stem}_files").is_dir():
         shutil.rmtree(folder / f"{stem}_files")
     (folder / f"{tmp}_files").rename(folder / f"{stem}_files")
     (folder / f"{tmp}.dzi").replace(folder / f"{stem}.dzi")
+
+
+def _discard(folder: Path, stem: str) -> None:
+    (folder / f".{stem}.tmp.tif").unlink(missing_ok=True)
+    shutil.rmtree(folder / f".{stem}.tmp_files", ignore_errors=True)
+    (folder / f".{stem}.tmp.dzi").unlink(missing_ok=True)
 
 
 def write_tiled(path: str | Path, strips: Iterator[np.ndarray], size: tuple[int, int], fmt: str,
@@ -138,26 +149,34 @@ def write_tiled(path: str | Path, strips: Iterator[np.ndarray], size: tuple[int,
     source = pyvips.SourceCustom()
     source.on_read(stream.on_read)
     files: dict[str, str] = {}
-    tif = folder / f"{stem}.tif"
+    tif, tmp = folder / f"{stem}.tif", folder / f".{stem}.tmp.tif"
     try:
-        image = pyvips.Image.new_from_source(source, "", access="sequential")
-        if fmt in ("tiff", "both"):
-            tmp = folder / f".{stem}.tmp.tif"
-            _save_tiff(pyvips, image, tmp, compression)
-            tmp.replace(tif)
-        else:
-            _save_dzi(pyvips, image, folder, stem, compression)
-    except pyvips.Error as e:
-        if stream.error is not None:
-            raise stream.error from None
-        raise OSError(f"cannot write the tiled mosaic beside {path}: {str(e).strip().splitlines()[0]}") from None
-    if stream.error is not None:
-        raise stream.error
+        try:
+            # fail_on: a stream cut short is an error, not a mosaic padded with black
+            image = pyvips.Image.new_from_source(source, "", access="sequential", fail_on="truncated")
+            if fmt in ("tiff", "both"):
+                _save_tiff(pyvips, image, tmp, compression)
+            else:
+                _save_dzi(pyvips, image, folder, stem, compression)
+            if stream.error is not None:
+                raise stream.error
+            if fmt == "both":  # the Deep Zoom tiles read back from the finished TIFF: one rendering pass
+                _save_dzi(pyvips, pyvips.Image.new_from_file(str(tmp), access="sequential"), folder, stem,
+                          compression)
+        except pyvips.Error as e:
+            if stream.error is not None:
+                raise stream.error from None
+            raise OSError(f"cannot write the tiled mosaic beside {path}: {str(e).strip().splitlines()[0]}") from None
+    except BaseException:  # an interrupted or failed write leaves no partial file behind
+        _discard(folder, stem)
+        raise
+    if fmt in ("tiff", "both"):
+        tmp.replace(tif)
+    if fmt in ("dzi", "both"):
+        _publish_dzi(folder, stem)
     if fmt in ("tiff", "both"):
         write_world_file(folder / f"{stem}.tfw", world)
         files["tiff"], files["tiff_world_file"] = tif.name, f"{stem}.tfw"
-    if fmt == "both":
-        _save_dzi(pyvips, pyvips.Image.new_from_file(str(tif), access="sequential"), folder, stem, compression)
     if fmt in ("dzi", "both"):
         from ._viewer import write_viewer
 
