@@ -539,3 +539,74 @@ def set_trajectory(state: FilterState, mean, cov=None, jitter: float = 1e-12, *,
     S = jax.device_put(M) if sqrt_cov is not None else psd_sqrt(M, jitter=float(jitter))
     return FilterState(jax.device_put(m), S, jax.device_put(np.int32(n)))
 
+
+# the search moved to `_search.py`; these names stay importable from here
+from ._search import (  # noqa: E402
+    PairBlocks,
+    centre_mahalanobis_from_blocks,
+    innovation_covs_from_blocks,
+    mutual_information_from_blocks,
+    pair_blocks,
+)
+
+
+# ---------------------------------------------------------------------- update with its innovation (tuning replay)
+class Innovation(eqx.Module):
+    """The prior-predictive innovation of one stacked update (first linearisation, before the update):
+    ``white (K, 4)`` the rows of ``L^-1 y`` with ``Sigma = H P H^T + R = L L^T`` (``y`` the stacked innovation,
+    rows in order), ``log_diag (K, 4)`` the rows of ``log diag L``. Masked rows are zero. The negative
+    log-likelihood of row r given the rows before it is ``0.5 |white[r]|^2 + sum log_diag[r] + 2 log 2 pi`` (the
+    chain rule of the Cholesky factor)."""
+
+    white: jax.Array
+    log_diag: jax.Array
+
+
+def _update_innovation_kernel(state: FilterState, i, j, z, R, mask, iterations: int):
+    """`_update_kernel` (no append, every row of S visited) that also returns the first pass's `Innovation`:
+    the update's own ``L`` and ``y``, no second factorisation."""
+    S, x0 = state.sqrt_cov, state.mean
+    C4 = S.shape[0]
+    K = z.shape[0]
+    m = mask[:, None, None]
+    R = jnp.where(m, R, jnp.eye(4, dtype=x0.dtype))
+    Lr = (jnp.eye(K, dtype=x0.dtype)[:, None, :, None] * jnp.linalg.cholesky(R)[:, :, None, :]).reshape(4 * K, 4 * K)
+    Sr = S.reshape(C4 // 4, 4, C4)
+    Si, Sj = Sr[i], Sr[j]
+    x0i, x0j = x0[i], x0[j]
+    xi, xj = x0i, x0j
+    innovation = None
+    for it in range(max(int(iterations), 1)):
+        Ji, Jj = geometry.relative_jacobians(xi, xj)
+        Ji, Jj = jnp.where(m, Ji, 0.0), jnp.where(m, Jj, 0.0)
+        y = (geometry.difference(z, geometry.relative(xi, xj))
+             - jnp.einsum("kab,kb->ka", Ji, geometry.difference(x0i, xi))
+             - jnp.einsum("kab,kb->ka", Jj, geometry.difference(x0j, xj)))
+        y = jnp.where(mask[:, None], y, 0.0).reshape(-1)
+        At = (jnp.einsum("kab,kbn->kan", Ji, Si) + jnp.einsum("kab,kbn->kan", Jj, Sj)).reshape(-1, C4)
+        L = jnp.linalg.cholesky(At @ At.T + Lr @ Lr.T)
+        if it == 0:
+            w = jax.scipy.linalg.solve_triangular(L, y, lower=True)
+            innovation = Innovation(w.reshape(K, 4), jnp.where(mask[:, None], jnp.log(jnp.diagonal(L)).reshape(K, 4),
+                                                               0.0))
+        u = At.T @ jax.scipy.linalg.cho_solve((L, True), y)  # as `update` computes it
+        if it + 1 < iterations:
+            xi, xj = x0i + jnp.einsum("kan,n->ka", Si, u), x0j + jnp.einsum("kan,n->ka", Sj, u)
+            xi, xj = xi.at[:, 1].set(geometry.wrap_angle(xi[:, 1])), xj.at[:, 1].set(geometry.wrap_angle(xj[:, 1]))
+    FAt = jax.scipy.linalg.solve_triangular(L, jax.scipy.linalg.solve_triangular(L + Lr, At, lower=True),
+                                            lower=True, trans="T")
+    S_new, dx = _factor_passes(S, At.T, u, FAt, state.count, False)
+    x = x0 + dx.reshape(x0.shape)
+    return FilterState(x.at[:, 1].set(geometry.wrap_angle(x[:, 1])), S_new, state.count), innovation
+
+
+_update_innovation = jax.jit(_update_innovation_kernel, static_argnums=6)
+
+
+def update_with_innovation(state: FilterState, i, j, z, R, mask, iterations: int = 1):
+    """`update` (no append, no donation: for use under ``jit`` / ``grad``, e.g. the tuning replay) returning
+    ``(new state, Innovation)``: the whitened innovation and log-determinant terms the update computed anyway, so a
+    likelihood costs no second factorisation. Same shapes and conventions as `update`."""
+    return _update_innovation(state, jnp.asarray(i, jnp.int32).reshape(-1), jnp.asarray(j, jnp.int32).reshape(-1),
+                              jnp.asarray(z, jnp.float64).reshape(-1, 4), jnp.asarray(R, jnp.float64).reshape(-1, 4, 4),
+                              jnp.asarray(mask, bool).reshape(-1), int(iterations))
