@@ -51,8 +51,8 @@ def survey(preset: str, seed: int = 0, **kw) -> Path:
 def run_method(method: str, input, out: Path, cfg, cache_dir: Path, workers: int, render: bool = True,
                reuse: bool = True, **kw) -> dict:
     """Run ``method`` (proposed | iti | offline | aga) into ``out``; an already complete run is reused."""
-    from gapmap._offline import METHODS, run_batch
-    from gapmap._run import run_baseline, run_mapping
+    from gapmap._run import run_mapping
+    from gapmap.baselines import run_baseline
 
     rep_path = out / "report.json"
     if reuse and rep_path.is_file():
@@ -63,11 +63,9 @@ def run_method(method: str, input, out: Path, cfg, cache_dir: Path, workers: int
     t = time.perf_counter()
     if method == "proposed":
         rep = run_mapping(input, out, cfg, cache_dir=cache_dir, force=True, render=render, **kw)
-    elif method in METHODS:
-        rep = run_batch(method, input, out, cfg, cache_dir=cache_dir, force=True, render=render, workers=workers,
-                        **kw)
     else:
-        rep = run_baseline(method, input, out, cfg, cache_dir=cache_dir, force=True, render=render, **kw)
+        rep = run_baseline(method, input, out, cfg, cache_dir=cache_dir, force=True, render=render, workers=workers,
+                           **kw)
     log(f"{method}: done in {time.perf_counter() - t:.1f} s")
     fixed = canonicalise_scale(out / "trajectory.csv")
     if fixed:

@@ -18,7 +18,7 @@ from scipy.sparse.csgraph import connected_components
 from _common import WORK, cache, errors_vs_truth, log, run_method, survey  # noqa: F401
 from gapmap._cache import MatchCache
 from gapmap._mapper import OnlineMapper
-from gapmap._offline import global_alignment
+from gapmap.baselines import global_alignment
 from gapmap.evaluation import load_correspondences, rebase, symmetric_transfer_error
 from gapmap.io import open_frames, read_pairs, read_trajectory
 

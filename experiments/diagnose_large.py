@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 from _common import WORK, load_config, load_correspondences  # noqa: E402
-from gapmap._offline import chain_trajectory  # noqa: E402
+from gapmap.baselines import chain_trajectory  # noqa: E402
 from gapmap.estimator.correction import correct_trajectory  # noqa: E402
 from gapmap.evaluation import apply_matrices as _apply, correspondences_for  # noqa: E402
 from gapmap.geometry.host import to_matrix as _matrix  # noqa: E402

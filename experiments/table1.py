@@ -95,7 +95,7 @@ def run_dataset(name: str, args, cfg) -> list[dict]:
         rows.append(row)
     args.out.mkdir(parents=True, exist_ok=True)
     if "offline" in dirs and (dirs["offline"] / "similarity.npy").is_file():  # the paper's Fig. 6
-        from gapmap._offline import plot_similarity_matrix
+        from gapmap.baselines import plot_similarity_matrix
 
         S = np.load(dirs["offline"] / "similarity.npy")
         plot_similarity_matrix(S, args.out / f"similarity_{name}.png",

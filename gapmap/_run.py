@@ -33,8 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._baselines import BASELINES
-from ._cache import CachedFrontEnd, MatchCache
+from ._cache import MatchCache
 from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
 from ._interrupt import Interrupted, deferred_signals
@@ -453,64 +452,3 @@ def _report_complete(out: Path) -> bool:
         return bool(json.loads((out / "report.json").read_text()).get("complete"))
     except (OSError, ValueError):
         return False
-
-
-def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, force: bool = False,
-                 quiet: bool = True, every: int = 1, start=None, end=None, render: bool = True) -> dict:
-    """Run a comparison method of `gapmap._baselines.BASELINES` and write the same outputs as `run_mapping`
-    (the same checks first, the same output-folder rules)."""
-    if method not in BASELINES:
-        raise ConfigError(f"unknown baseline {method!r} (choose from {', '.join(BASELINES)})")
-    t_wall = time.perf_counter()
-    validate(cfg)
-    source = open_frames(input, every=every, start=start, end=end)
-    check_frame_size(source)
-    settings = _settings(input, cfg, seed, every, start, end, source)
-    folder = OutputFolder(out_dir, f"baseline:{method}", settings, OUTPUT_FILES, force=force)
-    out = folder.path
-    try:
-        with writing(str(out)), ExitStack() as closing:
-            return _baseline(method, source, out, closing, cfg, cache_dir=cache_dir, seed=seed, quiet=quiet,
-                             input=input, render=render, t_wall=t_wall)
-    except BaseException:
-        folder.restore()  # a baseline has no checkpoint: a failed one leaves a fresh folder as it was
-        raise
-    finally:
-        folder.release()
-
-
-def _baseline(method: str, source, out: Path, closing: ExitStack, cfg: Config, *, cache_dir, seed, quiet, input,
-              render, t_wall) -> dict:
-    enable_jit_cache(cfg)
-    cache = MatchCache(cache_dir if cache_dir is not None else out / "cache") if cfg["run"]["cache"] else None
-    if cache is not None:
-        closing.callback(cache.close)
-    frontend = CachedFrontEnd(cfg, cache, seed=seed)
-    try:
-        total = len(source)
-    except TypeError:
-        total = None
-    bar = _progress(total, 0, quiet)
-
-    def frames():
-        warned = 0
-        for fr in source:
-            for name, reason in source.skipped[warned:]:
-                _warn(f"skipped frame {name}: {reason}")
-            warned = len(source.skipped)
-            bar.update(1)
-            yield fr
-
-    c0 = compilations()
-    result = BASELINES[method](frames(), cfg, frontend)
-    bar.close()
-    rep = dict(result.report)
-    skipped = [{"name": n, "reason": r} for n, r in source.skipped]
-    rep.update(complete=True, method=method, input=str(input),
-               skipped_frames=skipped + rep.pop("rejected_frames", []), jit_compilations=compilations() - c0)
-    if render:
-        info = render_outputs(out, source, result, cfg, quiet=quiet, title=f"{method}: {len(result.names)} frames")
-        rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
-    rep["wall_s"] = time.perf_counter() - t_wall
-    write_outputs(out, result, rep)
-    return rep

@@ -362,14 +362,15 @@ def test_mapper_uses_the_prior_only_within_a_piece(tiny_survey):
 
 @pytest.mark.slow
 def test_all_against_all_bridges_its_pieces_with_the_loop_path(scene_survey):
-    from gapmap._offline import batch_map
+    from gapmap.baselines import run_method
     from gapmap.io import open_frames
 
     d, meta, names, truth, images = scene_survey
     cfg = _cfg(offline__workers=1)
-    res, ps, _ = batch_map("aga", open_frames(d / "images"), cfg, workers=1)
-    off, ps_off, _ = batch_map("aga", open_frames(d / "images"), _cfg(offline__workers=1, loop__second_chance=False),
-                               workers=1)
+    with_loop = run_method("aga", open_frames(d / "images"), cfg, workers=1)
+    without = run_method("aga", open_frames(d / "images"), _cfg(offline__workers=1, loop__second_chance=False),
+                         workers=1)
+    res, ps, off, ps_off = with_loop.result, with_loop.pairs, without.result, without.pairs
     assert res.report["components"] <= off.report["components"]
     # the loop path only turns failures into matches, and only between pieces of the fast path's matches
     assert np.all(ps.success >= ps_off.success)

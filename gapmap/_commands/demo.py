@@ -29,7 +29,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from .._config import load_config
-    from .._run import prepare_out_dir, run_baseline, run_mapping
+    from .._run import prepare_out_dir, run_mapping
+    from ..baselines import run_baseline
     from ..simulate import simulate_survey
     from ..evaluation import evaluate_run
     from .eval import table

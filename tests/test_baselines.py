@@ -1,4 +1,5 @@
-"""The batch comparison methods (gapmap._offline): AGA, the similarity-matrix method, scoring without truth."""
+"""The comparison methods (gapmap.baselines): the registry, AGA, the similarity-matrix method, scoring without
+truth."""
 
 import json
 import subprocess
@@ -10,7 +11,7 @@ import pytest
 import gapmap
 from gapmap import load_config
 from gapmap._cache import CachedFrontEnd
-from gapmap._offline import PairSet, all_pairs, batch_map, chain_trajectory, match_pairs, similarity_matrix
+from gapmap.baselines import METHODS, PairSet, all_pairs, chain_trajectory, match_pairs, run_method, similarity_matrix
 from gapmap.evaluation import (apply_matrices, centre_error, evaluate_against_aga, load_correspondences,
                                mosaic_error_on_correspondences, save_correspondences)
 from gapmap.geometry import host
@@ -38,7 +39,8 @@ def survey(tmp_path_factory):
 @pytest.fixture(scope="module")
 def aga(survey):
     cfg = load_config()
-    return batch_map("aga", open_frames(survey / "images"), cfg, workers=1)
+    out = run_method("aga", open_frames(survey / "images"), cfg, workers=1)
+    return out.result, out.pairs, out.similarity
 
 
 def test_aga_finds_every_overlapping_pair_and_the_truth(survey, aga):
@@ -62,13 +64,21 @@ def test_aga_finds_every_overlapping_pair_and_the_truth(survey, aga):
 def test_offline_agrees_with_aga_with_fewer_attempts(survey, aga):
     cfg = load_config()
     res_aga, ps_aga, _ = aga
-    res, ps, extras = batch_map("offline", open_frames(survey / "images"), cfg, workers=1)
-    S = extras["similarity"]
+    out = run_method("offline", open_frames(survey / "images"), cfg, workers=1)
+    res, ps, S = out.result, out.pairs, out.similarity
     assert S.shape == (14, 14) and np.all(S == S.T) and np.all(np.diag(S) == 0)
     assert len(ps.pairs) < len(ps_aga.pairs)
     assert {tuple(p) for p in ps.matched.tolist()} <= {tuple(p) for p in ps_aga.matched.tolist()}
     assert res.report["connected"]
     assert centre_error(res.params, res_aga.params, 320, 240)["max"] < 0.5
+
+
+def test_one_registry_lists_every_method():
+    assert list(METHODS) == ["iti", "aga", "offline"]
+    assert all(m.name == k and m.summary and "\n" not in m.summary for k, m in METHODS.items())
+    assert "correspondences.npz" in METHODS["aga"].files and "similarity.npy" in METHODS["offline"].files
+    with pytest.raises(gapmap.ConfigError, match="unknown baseline 'nope'"):
+        run_method("nope", [], load_config())
 
 
 def test_chain_trajectory_exact_and_components(rng):

@@ -1,37 +1,23 @@
-"""The comparison methods of the paper's tables, on the same front-end (and match cache) as the mapper.
-
-A baseline is a function ``(frames, cfg, frontend) -> MapResult`` registered in `BASELINES` under its command
-name (``gapmap baseline NAME``): ``frames`` yields `gapmap.io.Frame` (index, name, image) in acquisition order,
-``frontend`` is a `CachedFrontEnd` (``features(name, image)``, ``match(a, b)`` -> ``aHb``), and the `MapResult`
-is written by the same code as the mapper's (`gapmap._run.write_outputs`). Report keys: at least the
-INTERFACE.md counts (`empty_report` gives them all, zeroed).
-
-- ``iti``: image-to-image. Consecutive pairs only; ``H_k = H_{k-1} @ (k-1)H_k``; a failed pair is bridged by the
-  identity (the trajectory jumps back onto the previous frame: the drift the paper's Table 1 shows). The
-  covariance is chained to first order (each link's `PairResult.cov`, ``filter.virtual_std`` for a gap).
-- ``aga`` / ``offline`` are added here by issue 6 (all-against-all; similarity-matrix method).
-"""
+"""``iti``: image-to-image. Consecutive pairs only; ``H_k = H_{k-1} @ (k-1)H_k``; a failed pair is bridged by the
+identity (the trajectory jumps back onto the previous frame: the drift the paper's Table 1 shows). The covariance
+is chained to first order (each link's `PairResult.cov`, ``filter.virtual_std`` for a gap)."""
 
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ._cache import CachedFrontEnd
-from ._config import Config
-from ._errors import InputError
-from ._records import MapResult, PairRow, percentiles_ms
-from .geometry import compose
-
-
-def empty_report(frames: int = 0) -> dict:
-    """The INTERFACE.md report counts, zeroed."""
-    return {"frames": frames, "successfully_matched_pairs": 0, "unsuccessful_attempts": 0,
-            "virtual_links_added": 0, "virtual_links_removed": 0, "corrections": 0, "runtime_s": 0.0}
+from .._cache import CachedFrontEnd
+from .._config import Config
+from .._errors import InputError
+from .._records import MapResult, PairRow, percentiles_ms
+from ..geometry import compose
+from ._method import Baseline, Outcome
+from ._report import empty_report
 
 
 @jax.jit
@@ -97,6 +83,5 @@ def run_iti(frames: Iterable, cfg: Config, frontend: CachedFrontEnd) -> MapResul
     return MapResult(names, np.stack(params), std, marg, np.zeros(len(names), np.int64), rows, size, report)
 
 
-Baseline = Callable[[Iterable, Config, CachedFrontEnd], MapResult]
-
-BASELINES: dict[str, Baseline] = {"iti": run_iti}
+ITI = Baseline("iti", "image-to-image: consecutive pairs only, the identity across gaps",
+               lambda frames, cfg, frontend, workers: Outcome(run_iti(frames, cfg, frontend)))
