@@ -76,18 +76,6 @@ def _legacy_update(state, i, j, z, R, mask, iterations):
     return E.FilterState(x, _legacy_rank_update(S, SA, FAt), state.count)
 
 
-@jax.jit
-def _legacy_search(state, k, others, R, width, height):
-    """The previous search: MI and the Mahalanobis gate each from two full passes (marginals, S S_k^T)."""
-    def blocks():
-        S = state.sqrt_cov
-        Sk = lax.dynamic_slice_in_dim(S, 4 * k, 4, 0)
-        return E.SearchStats(_ekf._marginals(S), (S @ Sk.T).reshape(-1, 4, 4), state.mean)
-
-    mi = _ekf._mi_from_blocks(*_ekf._gathered(blocks(), k, others, R))
-    return mi, _ekf._centre_mahalanobis(state, blocks(), k, width, height)
-
-
 # --------------------------------------------------------------------------------- helpers
 def _random_state(n: int, capacity: int, rng) -> E.FilterState:
     """A state with n frames and a dense factor (timings do not depend on the values, only on the shapes)."""
@@ -147,21 +135,11 @@ def bench_sizes(frames, repeat, rng, cfg, before: bool):
         k = n - 1
         others = rng.integers(0, n - 1, 16).astype(np.int32)  # the mapper ranks <= search.max_candidates
 
-        def search_new():
-            stats = E.search_stats(st, k)
-            return (E.mutual_information_from_stats(stats, k, others, R),
-                    E.centre_mahalanobis_from_stats(st, stats, k, 256.0, 192.0))
-
-        t_old = _times_ms(lambda: _legacy_search(st, k, others, R, 256.0, 192.0), repeat) if before else None
-        rows.append(("search: MI (16 cand.) + centre Mahalanobis", n, capacity, t_old, _times_ms(search_new, repeat)))
-        rows.append(("  of which search_stats (one pass)", n, capacity, None,
-                     _times_ms(lambda: E.search_stats(st, k), repeat)))
         M = int(cfg["search"]["similarity_max_candidates"])
         scores = jax.jit(lambda st, k, o: (E.mutual_information_from_blocks(E.pair_blocks(st, k, o), R),
                                            E.centre_mahalanobis_from_blocks(E.pair_blocks(st, k, o), 256.0, 192.0)))
         rows.append((f"search as the mapper does it: pair_blocks of {M} cand. + MI + gate", n, capacity, None,
                      _times_ms(lambda: scores(st, k, others[:M]), repeat)))
-        rows.append(("marginal covariances, all frames", n, capacity, None, _times_ms(lambda: E.marginal_covs(st), repeat)))
     return rows
 
 

@@ -83,7 +83,7 @@ from ._records import FrameReport, MapResult, PairRow, percentiles_ms
 from .estimator import Observations
 from .features import DescriptorBank, predict_pair
 from .features._types import failed_pair
-from .geometry._host import canonical_np, compose_np
+from .geometry import host
 
 STAGES = ("extract", "match_consecutive", "similarity", "search", "match_loops", "update", "correction")
 _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
@@ -94,13 +94,6 @@ def _vec(cfg: Config, section: str, key: str) -> np.ndarray:
     if v.shape != (4,) or not np.all(np.isfinite(v)):
         raise ConfigError(f"{section}.{key} must be 4 finite numbers, got {cfg[section][key]!r}")
     return v
-
-
-def _centres(params: np.ndarray, c: np.ndarray) -> np.ndarray:
-    """``(n, 2)`` mosaic position of the point ``c (2,)`` of every frame ``params (n, 4)`` (numpy)."""
-    s, t, tx, ty = params.T
-    return np.stack([s * (np.cos(t) * c[0] - np.sin(t) * c[1]) + tx,
-                     s * (np.sin(t) * c[0] + np.cos(t) * c[1]) + ty], -1)
 
 
 def bank_view(f, max_descriptors: int):
@@ -121,13 +114,6 @@ def similar_frames(sims: np.ndarray, k: int, max_candidates: int, min_matches: i
     sims[k - 1] = -1
     order = np.argsort(-sims, kind="stable")
     return [int(c) for c in order[:max_candidates] if sims[c] >= min_matches]
-
-
-def _correction_options(cfg: Config) -> dict:
-    """The correction solver's keyword arguments from ``[correction]``."""
-    c = cfg["correction"]
-    return dict(solver=c["solver"], max_steps=int(c["max_steps"]), rtol=float(c["rtol"]), atol=float(c["atol"]),
-                corner_noise_px=float(c["corner_noise_px"]))
 
 
 class _Link(NamedTuple):
@@ -422,30 +408,13 @@ class OnlineMapper:
             z, R = np.asarray(consecutive.params, np.float64), 0.5 * (consecutive.cov + consecutive.cov.T)
             priors = {c: (sr.xi[m], sr.xk, sr.Pii[m], sr.Pik[m], sr.Pkk, z, R) for m, c in enumerate(cand)}
         if gate:
-            ok = self._spatial_gate(k, cand, sr.xi, sr.xk, np.asarray(consecutive.params, np.float64), sr.d2)
+            ok = est.spatial_gate(sr.xi, sr.xk, np.asarray(consecutive.params, np.float64), sr.d2, float(w),
+                                  float(h), self._radius_frac, self._chi2)
             cand, mi = [c for c, o in zip(cand, ok) if o], mi[ok]
         if len(cand) > self._n_subset:
             order = np.argsort(-mi, kind="stable")
             return [cand[o] for o in order[: self._n_subset]], len(cand), priors
         return cand, len(cand), priors
-
-    def _spatial_gate(self, k: int, cand: list[int], x_cand: np.ndarray, x_prev: np.ndarray, z: np.ndarray,
-                      d2: np.ndarray) -> np.ndarray:
-        """``(len(cand),)`` bool: candidates whose centre may lie within one frame extent of frame k's
-        (Mahalanobis gate; ``x_cand (M, 4)`` the candidates' means, ``x_prev (4,)`` frame k-1's, ``d2`` the
-        squared distances of the candidates' centres to frame k-1's)."""
-        w, h = self.image_size
-        c = np.array([(w - 1) / 2.0, (h - 1) / 2.0])
-        cen = _centres(x_cand, c)
-        prev = _centres(x_prev[None], c)[0]
-        step = float(np.linalg.norm(_centres(compose_np(x_prev, z)[None], c)[0] - prev))
-        diag = float(np.hypot(w, h))
-        radius = self._radius_frac * diag * 0.5 * (x_cand[:, 0] + x_prev[0]) + step
-        d = np.linalg.norm(cen - prev, axis=1)
-        # Mahalanobis distance of the displacement shortened by the radius (it scales linearly along d)
-        excess = np.maximum(d - radius, 0.0)
-        m = np.sqrt(np.maximum(d2, 0.0))
-        return (excess == 0.0) | (excess * m <= np.sqrt(self._chi2) * np.maximum(d, 1e-12))
 
     # -------------------------------------------------------------------------------------- integrate
     def _recentre(self, k: int, obs: list[_Observed], consecutive: bool) -> np.ndarray | None:
@@ -462,7 +431,7 @@ class OnlineMapper:
         """
         o = obs[0] if consecutive else max(obs, key=lambda o: o.pair.inliers)
         means = self.estimator.means()
-        pred = compose_np(means[o.i], o.pair.params)
+        pred = host.compose(means[o.i], o.pair.params)
         self.events.append(Recentre(k, pred, int(o.i)))
         if self.estimator.count <= k:
             return pred
@@ -508,7 +477,7 @@ class OnlineMapper:
         removed = [[a, b] for a, b in virtual if comps[a] == comps[b]]
         w, h = self.image_size
         problem = est.CorrectionProblem(n, pairs, z, pair_cov, fixed, removed, float(w), float(h),
-                                        _correction_options(self.cfg))
+                                        est.correction_options(self.cfg))
         out = self.estimator.correct(problem)
         if out is None:
             return  # the estimator kept its estimate rather than a broken correction
@@ -538,7 +507,7 @@ class OnlineMapper:
     # ------------------------------------------------------------------------------------------ queries
     def trajectory(self) -> np.ndarray:
         """``(N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic frame = frame 0), ORIGINAL px."""
-        return canonical_np(self.estimator.means()[: self.n]) if self.n else np.zeros((0, 4))
+        return host.canonical(self.estimator.means()[: self.n]) if self.n else np.zeros((0, 4))
 
     def marginals(self) -> np.ndarray:
         """``(N, 4, 4)`` marginal covariance of every frame (of the canonical ``s > 0`` form)."""

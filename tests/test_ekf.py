@@ -182,7 +182,7 @@ def test_iterated_update_keeps_a_fresh_frame_from_corrupting_the_old_one():
         state = E.augment(state, GENERIC_MEAN, [1.0, 3.14159, 1e4, 1e4])
         z = np.array([[1.0, 0.0, 30.0, 0.0]])
         out[iterations] = E.update(state, [1], [2], z, np.diag([1e-4, 1e-4, 4.0, 4.0])[None], [True], iterations)
-    std = {it: float(np.sqrt(np.asarray(E.marginal_covs(st))[2, 2, 2])) for it, st in out.items()}
+    std = {it: float(np.sqrt(E.covariance(st)[10, 10])) for it, st in out.items()}
     # frame 2's x std: about sqrt(5^2 + 2^2) px plus 0.01 rad x 30 px, not 0.01 rad x 2000 px
     assert std[2] < 6.0 and std[1] > 15.0, std
 
@@ -206,8 +206,9 @@ def test_mutual_information_and_innovation_covs_brute_force():
     X = np.asarray(state.mean)
     R = np.diag([1e-4, 1e-4, 4.0, 4.0])
     others = np.array([0, 1, 3, 5, 2])
-    Sm = np.asarray(E.innovation_covs(state, k, others, R))
-    mi = np.asarray(E.mutual_information(state, k, others, R))
+    blocks = E.pair_blocks(state, k, others)
+    Sm = np.asarray(E.innovation_covs_from_blocks(blocks, R))
+    mi = np.asarray(E.mutual_information_from_blocks(blocks, R))
     for m, o in enumerate(others):
         H = np.zeros((4, 4 * n))
         Ji, Jk = G.relative_jacobians(jnp.asarray(X[o]), jnp.asarray(X[k]))
@@ -225,7 +226,9 @@ def test_centre_mahalanobis_brute_force():
     n, k, w, h = int(state.count), 4, 320.0, 240.0
     P = np.asarray(E.covariance(state))
     X = np.asarray(state.mean)
-    d2 = np.asarray(E.centre_mahalanobis(state, k, w, h))
+    others = np.array([m for m in range(n) if m != k])
+    d2 = np.full(n, 0.0)
+    d2[others] = np.asarray(E.centre_mahalanobis_from_blocks(E.pair_blocks(state, k, others), w, h))
     c = np.array([(w - 1) / 2, (h - 1) / 2])
 
     def centre(p):
@@ -243,17 +246,6 @@ def test_centre_mahalanobis_brute_force():
         d = np.asarray(centre(X[m])) - np.asarray(centre(X[k]))
         ref = d @ np.linalg.solve(J @ P @ J.T, d)
         assert d2[m] == pytest.approx(ref, rel=1e-6)
-    assert np.all(np.isinf(d2[n:]))
-
-
-def test_marginal_covs_are_diagonal_blocks():
-    state = _filled_state(np.random.default_rng(7))
-    n = int(state.count)
-    P = np.asarray(E.covariance(state))
-    M = np.asarray(E.marginal_covs(state))
-    for m in range(n):
-        np.testing.assert_allclose(M[m], P[4 * m:4 * m + 4, 4 * m:4 * m + 4], rtol=1e-12, atol=1e-14)
-    assert np.all(M[0] == 0) and np.all(M[n:] == 0)
 
 
 def test_set_trajectory_semidefinite_and_roundtrip():
@@ -325,31 +317,6 @@ def test_update_is_differentiable_in_the_noise():
     assert np.all(np.isfinite(np.asarray(g))) and np.abs(np.asarray(g)[2:]).max() > 0
 
 
-def test_search_stats_one_pass_matches_dense_and_the_old_functions():
-    rng = np.random.default_rng(11)
-    state = _filled_state(rng)
-    n, ref, w, h = int(state.count), 5, 320.0, 240.0
-    P = np.asarray(E.covariance(state))
-    stats = E.search_stats(state, ref)
-    marg, cross = stats  # unpacks as (marginals, cross)
-    marg, cross = np.asarray(marg), np.asarray(cross)
-    assert marg.shape == cross.shape == (CAP, 4, 4)
-    for c in range(n):
-        np.testing.assert_allclose(marg[c], P[4 * c:4 * c + 4, 4 * c:4 * c + 4], rtol=1e-12, atol=1e-14)
-        np.testing.assert_allclose(cross[c], P[4 * c:4 * c + 4, 4 * ref:4 * ref + 4], rtol=1e-12, atol=1e-14)
-    assert np.all(marg[n:] == 0) and np.all(cross[n:] == 0)
-    R = np.diag([1e-4, 1e-4, 4.0, 4.0])
-    others = np.array([0, 1, 3, 6, 2])
-    np.testing.assert_allclose(np.asarray(E.mutual_information_from_stats(stats, ref, others, R)),
-                               np.asarray(E.mutual_information(state, ref, others, R)), rtol=1e-12)
-    np.testing.assert_allclose(np.asarray(E.innovation_covs_from_stats(stats, ref, others, R)),
-                               np.asarray(E.innovation_covs(state, ref, others, R)), rtol=1e-12)
-    a = np.asarray(E.centre_mahalanobis_from_stats(state, stats, ref, w, h))
-    b = np.asarray(E.centre_mahalanobis(state, ref, w, h))
-    np.testing.assert_allclose(a[:n], b[:n], rtol=1e-12)
-    assert np.all(np.isinf(a[n:])) and a[ref] == 0.0
-
-
 def _joseph_run(iterations, n=6, seed=12):
     rng = np.random.default_rng(seed)
     X_true = _true_trajectory(rng, n)
@@ -399,10 +366,9 @@ def test_online_sequence_compiles_only_per_capacity():
         grown = state.capacity != cap
         assert compilations() == c0  # the numpy padding compiles nothing
         state = E.augment(state, GENERIC_MEAN, GENERIC_STD, growth=4)
-        stats = E.search_stats(state, n - 2)
-        others = np.arange(K) % (n - 1)
-        E.mutual_information_from_stats(stats, n - 2, others, R)
-        E.centre_mahalanobis_from_stats(state, stats, n - 2, 256.0, 192.0)
+        blocks = E.pair_blocks(state, n - 2, np.arange(K) % (n - 1))
+        E.mutual_information_from_blocks(blocks, R)
+        E.centre_mahalanobis_from_blocks(blocks, 256.0, 192.0)
         if n % 3 == 0:
             state = E.virtual_update(state, n - 2, n - 1, VIRTUAL_STD, rows=K)
         else:
@@ -467,8 +433,8 @@ def test_update_with_append_is_augment_then_update():
 
 
 def test_pair_blocks_gather_the_joint_covariance():
-    """`pair_blocks` (rows of S only) against the dense covariance, and the MI / centre distances from them
-    against the functions that take the whole state."""
+    """`pair_blocks` (rows of S only) against the dense covariance; the MI and centre distances from them are
+    checked against brute force above."""
     rng = np.random.default_rng(22)
     state = _filled_state(rng)
     n, ref, w, h = int(state.count), 5, 320.0, 240.0
@@ -480,11 +446,5 @@ def test_pair_blocks_gather_the_joint_covariance():
         np.testing.assert_allclose(b.Pik[m], P[4 * o:4 * o + 4, 4 * ref:4 * ref + 4], rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(b.Pkk, P[4 * ref:4 * ref + 4, 4 * ref:4 * ref + 4], rtol=1e-12, atol=1e-14)
     np.testing.assert_array_equal(b.xi, np.asarray(state.mean)[others])
-    R = np.diag([1e-4, 1e-4, 4.0, 4.0])
-    np.testing.assert_allclose(np.asarray(jax.jit(E.mutual_information_from_blocks)(b, R)),
-                               np.asarray(E.mutual_information(state, ref, others, R)), rtol=1e-12)
-    d2 = np.asarray(jax.jit(E.centre_mahalanobis_from_blocks)(b, w, h))
-    full = np.asarray(E.centre_mahalanobis(state, ref, w, h))
-    keep = others != ref
-    np.testing.assert_allclose(d2[keep], full[others[keep]], rtol=1e-10)
+    assert np.all(np.asarray(b.Pii[0]) == 0)  # frame 0 is exact
     assert n == 7
