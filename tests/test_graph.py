@@ -103,3 +103,15 @@ def test_against_bfs(case):
     assert len(tree) == n - (ref.max() + 1)
     np.testing.assert_array_equal(_bfs_components(n, tree), ref)
     assert g.n_virtual == sum(1 for a, b, v in links if v and a != b)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 14).flatmap(lambda n: st.tuples(
+    st.just(n), st.lists(st.tuples(st.integers(0, n - 1), st.integers(0, n - 1)), max_size=20))))
+def test_components_of_a_list_of_links(case):
+    from gapmap.estimator import components_of
+
+    n, links = case
+    ref = _bfs_components(n, [(a, b) for a, b in links if a != b])
+    np.testing.assert_array_equal(components_of(n, links), ref)  # self-links and repeats ignored
+    np.testing.assert_array_equal(components_of(n, np.zeros((0, 2))), np.arange(n))

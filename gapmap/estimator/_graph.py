@@ -134,3 +134,14 @@ class LinkGraph:
                         edges.append((a, b))
                         queue.append(b)
         return edges
+
+
+def components_of(n: int, edges) -> np.ndarray:
+    """``(n,)`` connected-component id of every frame ``0 .. n-1`` in the graph of ``edges (M, 2)`` (ids ``0, 1,
+    ...`` in order of each component's lowest frame; self-links and repeats are ignored): `LinkGraph.components`
+    for a list of links, the one union-find of the package."""
+    graph = LinkGraph()
+    for i, j in np.asarray(edges, np.int64).reshape(-1, 2):
+        if i != j:
+            graph.add_link(int(i), int(j))
+    return graph.components(n)
