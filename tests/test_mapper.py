@@ -264,3 +264,24 @@ def test_filter_agrees_with_its_links_after_every_frame(survey, mapped):
             assert np.abs(pred[:2] / pred[2] - obs[:2] / obs[2]).max() < 10.0, (a, b)
             checked += 1
     assert checked >= len(frames) // 2
+
+
+def test_observation_scale_reaches_the_online_filter(survey, mapped):
+    """``tune.observation_scale`` (what `gapmap tune` tunes) scales every real observation's std online:
+    R = D C D, recorded in the events, and it moves the estimate."""
+    frames, _ = survey
+    full, _, cache = mapped
+    cfg = gapmap.load_config()
+    d = np.array([1.0, 2.0, 3.0, 0.5])
+    cfg["tune"]["observation_scale"] = d.tolist()
+    m, m0 = OnlineMapper(cfg, cache=cache), OnlineMapper(gapmap.load_config(), cache=cache)
+    for f in frames[:6]:
+        m.add_frame(f.image, f.name)
+        m0.add_frame(f.image, f.name)
+    ref = [e for e in m0.events if e.type == "update" and not any(e.virtual)]
+    got = [e for e in m.events if e.type == "update" and not any(e.virtual)]
+    assert got and len(got[0].obs) == len(ref[0].obs)
+    np.testing.assert_allclose(got[0].obs.R, ref[0].obs.R * np.outer(d, d)[None], rtol=1e-12)
+    np.testing.assert_array_equal(got[0].obs_scale, d)
+    std, std0 = m.std(), m0.std()
+    assert std[5, 1] == pytest.approx(2.0 * std0[5, 1], rel=0.2) and std[5, 3] < std0[5, 3]
