@@ -35,15 +35,20 @@ def survey(tmp_path_factory):
     simulate_survey(d, "tiny", seed=1, n_frames=N_FRAMES, image_size=(320, 240))
     cache = d.parent / "cache"  # the CLI test maps the same frames again: features and pairs come from here
     m = OnlineMapper(cfg, cache=MatchCache(cache))
-    online = []
+    online, after_correction = [], []
     for fr in open_frames(str(d / "images")):
+        n_corr = sum(e.type == "correction" for e in m.events)
         m.add_frame(fr.image, fr.name)
         online.append(m.trajectory()[-1])  # what the online map shows for the newest frame
+        if sum(e.type == "correction" for e in m.events) > n_corr:  # the filter right after a mid-run correction
+            after_correction.append((m.estimator.means(), m.covariance()))
     before_final = m.trajectory()
     m.finish()
+    after_correction.append((m.estimator.means(), m.covariance()))
     truth = pd.read_csv(d / "groundtruth.csv")[["s", "theta", "tx", "ty"]].to_numpy()
     return dict(dir=d, cache=cache, cfg=cfg, events=m.events, size=m.image_size, online=np.array(online),
-                before_final=before_final, final=m.trajectory(), truth=truth)
+                before_final=before_final, final=m.trajectory(), truth=truth, after_correction=after_correction,
+                marginals=m.marginals())
 
 
 @pytest.fixture(scope="module")
@@ -51,13 +56,17 @@ def no_corrections(survey):
     """The replay log without the corrections (their forward path is checked by the replay test; compiling the
     LM's implicit adjoint as well takes minutes on the shared test machine): the scans and the square-root
     updates, which every gradient goes through."""
-    events = [e for e in survey["events"] if e["type"] != "correction"]
+    events = [e for e in survey["events"] if e.type != "correction"]
     return build_log(events, *survey["size"], survey["cfg"])
 
 
 def test_replay_reproduces_online_run(survey):
-    kinds = [(e["type"], e.get("final")) for e in survey["events"] if e["type"] == "correction"]
+    """Means AND covariances, after every correction (mid-run ones and the final one, whose fixed frames 6 and 8
+    start components apart from frame 0's: held at their filter marginal), and the online estimates."""
+    kinds = [(e.type, e.final) for e in survey["events"] if e.type == "correction"]
     assert ("correction", True) in kinds and ("correction", False) in kinds  # the jump's loop closed online
+    final_fixed = [e.fixed for e in survey["events"] if e.type == "correction"][-1]
+    assert len(final_fixed) > 1  # an unconnected survey: held frames in the final correction
     log = build_log(survey["events"], *survey["size"], survey["cfg"])
     p0 = NoiseParams.from_config(survey["cfg"])
     r = replay(p0, log)
@@ -65,11 +74,52 @@ def test_replay_reproduces_online_run(survey):
     scale = np.array([1e-7, 1e-7, 1e-4, 1e-4])  # s, theta; tx, ty px: two LM solvers agree to ~rtol * |t|
     assert np.all(np.abs(np.asarray(r.mean)[:n] - survey["final"]) <= scale)
     assert np.all(np.abs(np.asarray(r.online) - survey["online"]) <= scale)
+    assert len(r.corrected) == len(kinds) == len(survey["after_correction"])
+    for st, (mean, cov) in zip(r.corrected, survey["after_correction"]):
+        k = len(mean)
+        assert np.all(np.abs(np.asarray(st.mean)[:k] - mean) <= scale)
+        S = np.asarray(st.sqrt_cov)[: 4 * k]
+        P = S @ S.T
+        P = P[:, : 4 * k]
+        np.testing.assert_allclose(P, cov, rtol=1e-6, atol=1e-9 * np.abs(cov).max())
+    for f in final_fixed[1:]:  # a held frame keeps its filter marginal, not zero (the replay's old drift)
+        blk = survey["after_correction"][-1][1][4 * f : 4 * f + 4, 4 * f : 4 * f + 4]
+        assert np.all(np.diag(blk) > 0)
+    S = np.asarray(r.state.sqrt_cov)[: 4 * n]
+    marg = np.einsum("fan,fbn->fab", S.reshape(n, 4, -1), S.reshape(n, 4, -1))
+    sign = np.where(np.asarray(r.mean)[:n, 0] < 0, -1.0, 1.0)  # marginals() gives the canonical s > 0 form
+    marg[:, 0, 1:] *= sign[:, None]
+    marg[:, 1:, 0] *= sign[:, None]
+    np.testing.assert_allclose(marg, survey["marginals"], rtol=1e-6, atol=1e-9 * np.abs(survey["marginals"]).max())
     assert np.isfinite(float(r.nll)) and int(r.nll_dims) > 0
     # Another noise model gives another online trajectory (the replay is not a lookup of the log).
     p1 = eqx_replace(p0, log_virtual_std=p0.log_virtual_std - 1.0)
     r1 = replay(p1, log)
     assert np.max(np.abs(np.asarray(r1.online) - survey["online"])) > 1e-3
+
+
+def test_replay_reads_legacy_dict_events(survey, no_corrections):
+    """A log of dicts (before typed events) replays the same; an update with correspondences but no noise is
+    refused instead of guessed (the old fallback read "sigma_orig_px" and defaulted to 1.0)."""
+    from gapmap._events import to_dict
+    from gapmap.tuning._replay import _legacy_cov
+
+    def legacy(e):  # the dict format the mapper wrote before typed events (ARCHITECTURE.md)
+        d = to_dict(e)
+        if d["type"] == "recentre":
+            d["from"] = d.pop("source")
+        return d
+
+    events = [legacy(e) for e in survey["events"] if e.type != "correction"]
+    log = build_log(events, *survey["size"], survey["cfg"])
+    a, b = jax.tree.leaves(log), jax.tree.leaves(no_corrections)
+    assert len(a) == len(b) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(a, b))
+    upd = next(e for e in events if e["type"] == "update" and not e["virtual"][0])
+    bare = {k: v for k, v in upd.items() if k not in ("cov", "pixel_std")}
+    with pytest.raises(gapmap.InputError, match="pixel_std"):
+        _legacy_cov(bare)
+    again = _legacy_cov({**bare, "pixel_std": upd["pixel_std"]})
+    np.testing.assert_allclose(again["cov"], upd["cov"], rtol=1e-9)
 
 
 def eqx_replace(p, **kw):
@@ -139,8 +189,18 @@ def test_tune_cli(survey, tmp_path, capsys):
     assert rc == 0
     summary = json.loads((out / "tune.json").read_text())
     assert summary["objective"] == "nll" and len(summary["history"]) == 4
-    assert summary["best_loss"] <= summary["initial_loss"]
     tuned = gapmap.load_config(out / "tuned.toml")  # a valid config file for gapmap run --config
+    # The reported best loss is the objective at the values written (re-evaluated from the run's own log), and
+    # it is below the start: both can fail (a best-of-history that is never re-read could not).
+    import pickle
+
+    with open(out / "run" / "events.pkl", "rb") as fh:
+        events = pickle.load(fh)
+    log = build_log(events, *survey["size"], survey["cfg"], final_correction=False)
+    f = make_objective(log, "nll")
+    assert float(f(NoiseParams.from_config(tuned))) == pytest.approx(summary["best_loss"], rel=1e-9)
+    assert float(f(NoiseParams.from_config(survey["cfg"]))) == pytest.approx(summary["initial_loss"], rel=1e-9)
+    assert summary["best_loss"] < summary["initial_loss"] - 1e-6
     assert tuned["filter"]["virtual_std"] == pytest.approx(summary["after"]["virtual_std"])
     assert (out / "tune_history.png").is_file()
     capsys.readouterr()

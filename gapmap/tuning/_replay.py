@@ -1,30 +1,36 @@
 """Replay of the online estimator from its event log, as a pure, jit-compiled JAX function of noise parameters.
 
-The online mapper records what it observed (``OnlineMapper.events``, ARCHITECTURE.md): augmentations, stacked
-updates with real correspondences or virtual links, and trajectory corrections. Everything DECIDED online
-(which pairs were attempted, which matched, when a correction ran) is frozen in the log; what the replay
-recomputes is everything that depends on the noise model: the means and square-root covariances of the EKF,
-the innovations and their likelihood, and the corrections' starting points and covariances.
+The online mapper records what it observed (``OnlineMapper.events``, typed events of `gapmap._events`; legacy
+dict logs are read through `as_event`): augmentations, stacked updates with real correspondences or virtual
+links, and trajectory corrections. Everything DECIDED online (which pairs were attempted, which matched, when a
+correction ran) is frozen in the log; what the replay recomputes is everything that depends on the noise model:
+the means and square-root covariances of the EKF, the innovations and their likelihood, and the corrections'
+optima (the weighted cost) and covariances.
 
 Shape discipline: the log is cut at every correction into segments. Each segment is one ``lax.scan`` over a
-fixed-shape event array (``K`` = most rows of any update, padded rows masked; augment and update events in
-one array, selected by ``lax.cond``). A correction between segments is `estimator.corrected_params`
-(optimistix LM with the implicit adjoint) with its static frame count and fixed frames, followed by the
-first-order covariance ``corner_noise^2 (J^T J)^-1``, exactly as the online mapper does.
+fixed-shape event array (``K`` = most rows of any update, padded rows masked; an optional augmentation and one
+stacked update per step). A correction between segments is `estimator.corrected_params` (optimistix LM with the
+implicit adjoint) with its static frame count and fixed frames, then the correction's first-order covariance from
+the SAME normal blocks and covariance functions as the online correction (`estimator.correction`: `linearise`,
+`dense_normal`, `sqrt_covariance_jax`, `place_sqrt`), each held frame (``fixed[1:]``) given its filter marginal
+before the correction exactly as `DenseEKF.correct` does.
 
-The EKF steps are the estimator's own pure functions (`estimator.augment`, `estimator.update`), so the replay
-is the online filter, not a re-implementation. The innovation likelihood is computed beside the update from
-the same pre-update state: for the stacked rows ``y (4K,)`` with ``Sigma = H P H^T + R = L L^T``,
-``-log p = 0.5 |L^-1 y|^2 + sum log diag L + 2K log 2 pi``. By the chain rule of the Cholesky factor, the
-rows' terms are the sequential conditionals ``p(y_r | y_<r)``; rows that initialise a frame (its first
-observation: the innovation is only the diffuse generic prior) are put first and left out of the sum.
+The EKF steps are the estimator's own functions (`estimator.augment`, `_ekf.update_with_innovation`), so the
+replay is the online filter, not a re-implementation, and the innovation likelihood reuses the update's own
+factor: for the stacked rows ``y (4K,)`` with ``Sigma = H P H^T + R = L L^T``, ``-log p = 0.5 |L^-1 y|^2 +
+sum log diag L + 2K log 2 pi``. By the chain rule of the Cholesky factor, the rows' terms are the sequential
+conditionals ``p(y_r | y_<r)``; rows that initialise a frame (its first observation: the innovation is only the
+diffuse generic prior) are put first and left out of the sum.
 
 Noise model (`NoiseParams`, log-parameters, the config's meaning and units):
 
 - real observation ``R = (sigma_px / sigma_px0)^2 D C D``: ``C`` the recorded first-order covariance at the
-  recording's pixel noise ``sigma_px0`` (first-order propagation of i.i.d. pixel noise is exactly linear in
-  ``sigma^2``: ``features._covariance``), ``D = diag(obs_scale)`` a per-component std scale;
-- virtual link ``R = diag(virtual_std^2)``; augmentation with ``generic_mean``, ``diag(generic_std^2)``.
+  recording's pixel noise ``sigma_px0`` without its observation scale (the log's ``R = D0 C D0`` divided by the
+  recording's ``tune.observation_scale`` ``D0``; first-order propagation of i.i.d. pixel noise is exactly linear
+  in ``sigma^2``: ``features._covariance``), ``D = diag(obs_scale)`` a per-component std scale; the same
+  ``R`` is each link's ``pair_cov`` in the weighted correction;
+- virtual link ``R = diag(virtual_std^2)``; augmentation with ``generic_mean``, ``diag(generic_std^2)``;
+- ``robust_scale``: the weighted correction's robust-loss scale (``correction.robust_scale``).
 """
 
 from __future__ import annotations
@@ -40,18 +46,21 @@ from jax import lax
 
 from .. import estimator, geometry
 from .._errors import InputError
-from ..estimator.correction import corrected_params, pair_residuals
+from .._events import Augment, Correction as CorrectionEvent, Init, Recentre, Update, as_event
+from ..estimator import _ekf
+from ..estimator.correction import (corrected_params, dense_normal, linearise, linearise_weighted, place_sqrt,
+                                    sqrt_covariance_jax, whitening)
 
-TUNABLE = ("pixel_noise", "obs_scale", "virtual_std", "generic_std", "generic_mean")
-
+TUNABLE = ("pixel_noise", "obs_scale", "virtual_std", "generic_std", "generic_mean", "robust_scale")
 
 
 class NoiseParams(eqx.Module):
     """The noise model of the replay; every field but ``generic_mean`` is a natural log.
 
     ``log_pixel_noise ()``: correspondence noise std, processing px (``matching.pixel_noise_std_proc_px``);
-    ``log_obs_scale (4,)``: per-component std scale of real-observation noise (1 = as propagated);
-    ``log_virtual_std (4,)``, ``log_generic_std (4,)``, ``generic_mean (4,)``: ``[s, theta, tx, ty]``.
+    ``log_obs_scale (4,)``: per-component std scale of real-observation noise (``tune.observation_scale``);
+    ``log_virtual_std (4,)``, ``log_generic_std (4,)``, ``generic_mean (4,)``: ``[s, theta, tx, ty]``;
+    ``log_robust_scale ()``: the weighted correction's robust scale (``correction.robust_scale``).
     """
 
     log_pixel_noise: jax.Array
@@ -59,6 +68,7 @@ class NoiseParams(eqx.Module):
     log_virtual_std: jax.Array
     log_generic_std: jax.Array
     generic_mean: jax.Array
+    log_robust_scale: jax.Array
 
     @staticmethod
     def from_config(cfg: dict) -> "NoiseParams":
@@ -66,14 +76,15 @@ class NoiseParams(eqx.Module):
         return NoiseParams(jnp.log(f(cfg["matching"]["pixel_noise_std_proc_px"])),
                            f(np.log(cfg["tune"]["observation_scale"]) if "tune" in cfg else np.zeros(4)),
                            jnp.log(f(cfg["filter"]["virtual_std"])), jnp.log(f(cfg["filter"]["generic_std"])),
-                           f(cfg["filter"]["generic_mean"]))
+                           f(cfg["filter"]["generic_mean"]), jnp.log(f(cfg["correction"].get("robust_scale", 3.0))))
 
     def values(self) -> dict[str, Any]:
         """Natural-unit values, keyed by `TUNABLE` names (floats / lists)."""
         ex = lambda a: np.exp(np.asarray(a)).tolist()  # noqa: E731
         return {"pixel_noise": float(np.exp(np.asarray(self.log_pixel_noise))), "obs_scale": ex(self.log_obs_scale),
                 "virtual_std": ex(self.log_virtual_std), "generic_std": ex(self.log_generic_std),
-                "generic_mean": np.asarray(self.generic_mean).tolist()}
+                "generic_mean": np.asarray(self.generic_mean).tolist(),
+                "robust_scale": float(np.exp(np.asarray(self.log_robust_scale)))}
 
     def config_overrides(self) -> dict[str, dict[str, Any]]:
         """The tuned values as config overrides (``load_config(overrides=...)``)."""
@@ -81,11 +92,16 @@ class NoiseParams(eqx.Module):
         return {"matching": {"pixel_noise_std_proc_px": v["pixel_noise"]},
                 "filter": {"virtual_std": v["virtual_std"], "generic_std": v["generic_std"],
                            "generic_mean": v["generic_mean"]},
-                "tune": {"observation_scale": v["obs_scale"]}}
+                "tune": {"observation_scale": v["obs_scale"]},
+                "correction": {"robust_scale": v["robust_scale"]}}
 
 
 _FIELD = {"pixel_noise": "log_pixel_noise", "obs_scale": "log_obs_scale", "virtual_std": "log_virtual_std",
-          "generic_std": "log_generic_std", "generic_mean": "generic_mean"}
+          "generic_std": "log_generic_std", "generic_mean": "generic_mean", "robust_scale": "log_robust_scale"}
+# where the mapper reads each tunable (what `gapmap tune` writes back)
+CONFIG_KEYS = {"pixel_noise": ("matching", "pixel_noise_std_proc_px"), "obs_scale": ("tune", "observation_scale"),
+               "virtual_std": ("filter", "virtual_std"), "generic_std": ("filter", "generic_std"),
+               "generic_mean": ("filter", "generic_mean"), "robust_scale": ("correction", "robust_scale")}
 
 
 def field_name(name: str) -> str:
@@ -97,9 +113,9 @@ def field_name(name: str) -> str:
 class Segment(eqx.Module):
     """``E`` scan steps of at most ``K`` rows: ``augment (E,)`` bool (append a frame first), then one stacked
     update over the rows ``i, j (E, K)`` int, ``z (E, K, 4)``, ``cov (E, K, 4, 4)`` (the recorded covariance
-    of real rows, zeros elsewhere), ``virtual, mask, in_nll (E, K)`` bool. An all-masked step is a no-op.
-    ``recentre (E,)`` bool: before the update, the newest frame's mean is set to ``x[recentre_from] (+)
-    recentre_z`` (the mapper's re-linearisation after a failed consecutive match, event ``"recentre"``).
+    of real rows without the observation scale, zeros elsewhere), ``virtual, mask, in_nll (E, K)`` bool. An
+    all-masked step is a no-op. ``recentre (E,)`` bool: before the update, the newest frame's mean is set to
+    ``x[recentre_from] (+) recentre_z`` (the mapper's re-linearisation after a failed consecutive match).
     """
 
     augment: jax.Array
@@ -116,10 +132,12 @@ class Segment(eqx.Module):
 
 
 class Correction(eqx.Module):
-    """A correction of the first ``n`` frames over real ``pairs (M, 2)`` with observations ``z (M, 4)``."""
+    """A correction of the first ``n`` frames over real ``pairs (M, 2)`` with observations ``z (M, 4)`` and their
+    recorded covariances ``cov (M, 4, 4)`` (without the observation scale, like `Segment.cov`)."""
 
     pairs: jax.Array
     z: jax.Array
+    cov: jax.Array
     n: int = eqx.field(static=True)
     fixed: tuple[int, ...] = eqx.field(static=True)
     final: bool = eqx.field(static=True, default=False)
@@ -129,9 +147,10 @@ class ReplayLog(eqx.Module):
     """A recorded run in fixed shapes: ``segments[s]`` is followed by ``corrections[s]`` (None: none).
 
     ``last_event (F,)``: for frame k, the global step index after which its ONLINE estimate is read (the
-    last step before frame k+1 is augmented; after the correction that may follow it, unless final). ``capacity`` >= frames; ``width, height`` original px;
-    ``pixel_noise0``: the recording's ``matching.pixel_noise_std_proc_px``; ``corner_noise``,
-    ``lm``: the correction's settings.
+    last step before frame k+1 is augmented; after the correction that may follow it, unless final).
+    ``capacity`` >= frames; ``width, height`` original px; ``pixel_noise0``: the recording's
+    ``matching.pixel_noise_std_proc_px``; ``corner_noise``, ``lm``, ``cost``, ``robust_loss``: the correction's
+    settings.
     """
 
     segments: tuple[Segment, ...]
@@ -145,86 +164,106 @@ class ReplayLog(eqx.Module):
     corner_noise: float = eqx.field(static=True)
     lm: tuple[int, float, float] = eqx.field(static=True)
     iterations: int = eqx.field(static=True, default=1)  # the recording's filter.iterations
+    cost: str = eqx.field(static=True, default="paper")
+    robust_loss: str = eqx.field(static=True, default="none")
 
 
-def _rows(ev: dict) -> list[dict]:
-    i, j = list(ev["i"]), list(ev["j"])
-    k = len(i)
+def _legacy_cov(ev: dict) -> dict:
+    """A legacy dict update without ``"cov"``: its real rows' covariance from the correspondences at the
+    recorded ``"pixel_std"`` (ORIGINAL px; refused when absent rather than guessed)."""
+    if "cov" in ev or "points_i" not in ev:
+        return ev
+    from ..features._covariance import similarity_covariance  # the front-end's own propagation
+
+    sigma = ev.get("pixel_std")
+    if sigma is None:
+        raise InputError("event log: an update has correspondences but neither 'cov' nor 'pixel_std'")
+    k = len(ev["i"])
     z = np.asarray(ev.get("z", [[1.0, 0.0, 0.0, 0.0]] * k), np.float64).reshape(k, 4)
     virtual = list(ev.get("virtual", [False] * k))
-    covs = ev.get("cov")
-    rows = []
-    for r in range(k):
-        if virtual[r]:
-            cov = np.zeros((4, 4))
-        elif covs is not None:
-            cov = np.asarray(covs[r], np.float64).reshape(4, 4)
-        elif "points_i" in ev:
-            from ..features._covariance import similarity_covariance  # the front-end's own propagation
+    vstd = np.asarray(ev.get("virtual_std", [1.0] * 4), np.float64)
+    cov = [np.diag(vstd**2) if virtual[r] else
+           similarity_covariance(np.asarray(ev["points_i"][r]), np.asarray(ev["points_j"][r]), z[r], float(sigma))
+           for r in range(k)]
+    return {**ev, "z": z, "cov": np.asarray(cov)}
 
-            # The recording's sigma in original px is not in the event: points come with it only via "cov".
-            sigma = float(ev.get("sigma_orig_px", 1.0))
-            cov = similarity_covariance(np.asarray(ev["points_i"][r]), np.asarray(ev["points_j"][r]), z[r], sigma)
-        else:
-            raise InputError("event log: a real observation has neither 'cov' nor 'points_i'/'points_j'")
+
+def _rows(ev: Update, d0: np.ndarray) -> list[dict]:
+    """The rows of an update; real rows' ``cov`` with the recording's observation scale ``d0 (4,)`` removed."""
+    obs, virtual = ev.obs.valid(), ev.virtual
+    rows = []
+    for r in range(len(obs)):
+        cov = np.zeros((4, 4)) if virtual[r] else np.asarray(obs.R[r], np.float64) / (d0[:, None] * d0[None, :])
         if not virtual[r] and not np.all(np.isfinite(cov)):
-            raise InputError(f"event log: observation ({i[r]}, {j[r]}) has a non-finite covariance")
-        rows.append({"i": int(i[r]), "j": int(j[r]), "z": z[r], "cov": cov, "virtual": bool(virtual[r])})
+            raise InputError(f"event log: observation ({obs.i[r]}, {obs.j[r]}) has a non-finite covariance")
+        rows.append({"i": int(obs.i[r]), "j": int(obs.j[r]), "z": np.asarray(obs.z[r], np.float64), "cov": cov,
+                     "virtual": bool(virtual[r])})
     return rows
 
 
-def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *, max_rows: int | None = None,
-              capacity: int | None = None, final_correction: bool = True) -> ReplayLog:
-    """Fixed-shape `ReplayLog` from an event log (a list of dicts, ARCHITECTURE.md's format).
+def _inverse_cov(z: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """Covariance of ``inverse(z)`` from that of ``z`` (first order)."""
+    J = np.asarray(jax.jacfwd(geometry.inverse)(jnp.asarray(z)))
+    return J @ C @ J.T
 
-    ``cfg``: the config of the recorded run (pixel noise it used, correction settings). ``max_rows`` /
-    ``capacity`` pad further (to share shapes, e.g. for ``vmap`` over surveys). ``final_correction=False``
-    leaves out the end-of-run correction (it changes neither the online estimates nor the likelihood, and
-    costs a compilation).
+
+def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_rows: int | None = None,
+              capacity: int | None = None, final_correction: bool = True) -> ReplayLog:
+    """Fixed-shape `ReplayLog` from an event log (typed events of `gapmap._events`, or legacy dicts).
+
+    ``cfg``: the config of the recorded run (pixel noise and observation scale it used, correction settings).
+    ``max_rows`` / ``capacity`` pad further (to share shapes, e.g. for ``vmap`` over surveys).
+    ``final_correction=False`` leaves out the end-of-run correction (it changes neither the online estimates nor
+    the likelihood, and costs a compilation).
     """
-    events = [ev for ev in events if final_correction or not (ev.get("type") == "correction" and ev.get("final"))]
+    events = [as_event(_legacy_cov(ev) if isinstance(ev, dict) else ev) for ev in events]
+    events = [ev for ev in events if final_correction or not (isinstance(ev, CorrectionEvent) and ev.final)]
+    d0 = np.asarray(cfg["tune"]["observation_scale"], np.float64) if "tune" in cfg else np.ones(4)
     parsed: list[tuple[str, Any]] = []
     n_frames, K = 1, 1
     seen: set[int] = {0}  # frames with information (frame 0 is known exactly)
-    real_z: dict[tuple[int, int], np.ndarray] = {}
+    real: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
     for ev in events:
-        t = ev.get("type")
-        if t == "init":
+        if isinstance(ev, Init):
             continue  # frame 0: the identity with zero covariance (every replay starts there)
-        if t == "recentre":
-            parsed.append(("recentre", (int(ev["frame"]), int(ev["from"]))))
-            continue
-        if t == "augment":
-            parsed.append(("augment", int(ev["frame"])))
-            n_frames = max(n_frames, int(ev["frame"]) + 1)
-        elif t == "update":
-            rows = _rows(ev)
+        if isinstance(ev, Recentre):
+            parsed.append(("recentre", (int(ev.frame), int(ev.source))))
+        elif isinstance(ev, Augment):
+            parsed.append(("augment", int(ev.frame)))
+            n_frames = max(n_frames, int(ev.frame) + 1)
+        elif isinstance(ev, Update):
+            rows = _rows(ev, d0)
             if not rows:
                 continue
             for r in rows:  # a row whose frames are both known already is informative; the first of a frame is not
                 r["in_nll"] = r["i"] in seen and r["j"] in seen
                 seen.update((r["i"], r["j"]))
                 if not r["virtual"]:
-                    real_z[(r["i"], r["j"])] = r["z"]
+                    real[(r["i"], r["j"])] = (r["z"], r["cov"])
             rows.sort(key=lambda r: r["in_nll"])  # stable: initialising rows first (see module docstring)
             parsed.append(("update", rows))
             K = max(K, len(rows))
-        elif t == "correction":
-            pairs = np.asarray(ev["pairs"], np.int64).reshape(-1, 2)
-            zs = [] if ev.get("z") is None else list(np.asarray(ev["z"], np.float64).reshape(-1, 4))
-            for a, b in (pairs if not zs else []):
-                if (int(a), int(b)) in real_z:
-                    zs.append(real_z[(int(a), int(b))])
-                elif (int(b), int(a)) in real_z:
-                    zs.append(np.asarray(geometry.inverse(jnp.asarray(real_z[(int(b), int(a))]))))
+        elif isinstance(ev, CorrectionEvent):
+            pairs = np.asarray(ev.pairs, np.int64).reshape(-1, 2)
+            zs, covs = [], []
+            for a, b in pairs:  # the links as the updates saw them (z and the noise without its scale)
+                if (int(a), int(b)) in real:
+                    zz, cc = real[(int(a), int(b))]
+                elif (int(b), int(a)) in real:
+                    zb, cb = real[(int(b), int(a))]
+                    zz = np.asarray(geometry.inverse(jnp.asarray(zb)))
+                    cc = _inverse_cov(zb, cb)
                 else:
                     raise InputError(f"event log: correction pair ({a}, {b}) was never observed")
-            # The frames in use when it ran: the mapper's event says at which frame; else all seen so far.
-            n = int(ev["frame"]) + 1 if "frame" in ev else max(n_frames, max(seen) + 1)
-            parsed.append(("correction", (pairs, np.asarray(zs).reshape(-1, 4), n, tuple(int(f) for f in ev["fixed"]),
-                                          bool(ev.get("final", False)))))
+                zs.append(zz)
+                covs.append(cc)
+            if len(ev.z) == len(pairs):
+                zs = list(np.asarray(ev.z, np.float64).reshape(-1, 4))  # what the correction used
+            n = int(ev.frame) + 1
+            parsed.append(("correction", (pairs, np.asarray(zs).reshape(-1, 4), np.asarray(covs).reshape(-1, 4, 4), n,
+                                          tuple(int(f) for f in ev.fixed), bool(ev.final))))
         else:
-            raise InputError(f"event log: unknown event type {t!r}")
+            raise InputError(f"event log: unknown event {ev!r}")
     K = max(K, int(max_rows or 0))
     C = max(n_frames, int(capacity or 0))
 
@@ -265,8 +304,8 @@ def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *,
             pending_recentre = payload  # applies to the next update, in the same step
             continue
         if t == "correction":
-            pairs, zs, n, fixed, final = payload
-            flush(Correction(jnp.asarray(pairs, jnp.int32), jnp.asarray(zs), n, fixed, final))
+            pairs, zs, covs, n, fixed, final = payload
+            flush(Correction(jnp.asarray(pairs, jnp.int32), jnp.asarray(zs), jnp.asarray(covs), n, fixed, final))
             global_index = sum(sg.augment.shape[0] for sg in segments)
             continue
         if t == "augment":
@@ -284,50 +323,44 @@ def build_log(events: Sequence[dict], width: float, height: float, cfg: dict, *,
     last_event[newest:] = global_index - 1
     flush(None)
     cc = cfg["correction"]
+    cost = str(cc.get("cost", "paper"))
     return ReplayLog(tuple(segments), tuple(corrections), jnp.asarray(np.maximum(last_event, 0)), n_frames, C,
                      float(width), float(height), float(cfg["matching"]["pixel_noise_std_proc_px"]),
                      float(cc["corner_noise_px"]), (int(cc["max_steps"]), float(cc["rtol"]), float(cc["atol"])),
-                     int(cfg["filter"].get("iterations", 1)))
+                     int(cfg["filter"].get("iterations", 1)), cost,
+                     str(cc.get("robust_loss", "none")) if cost == "weighted" else "none")
 
 
 # ------------------------------------------------------------------------------------------- the replay
 class ReplayResult(eqx.Module):
     """``mean (C, 4)`` the filter's trajectory at the end; ``online (F, 4)`` every frame's online estimate
     (before the next frame arrived); ``nll ()`` summed innovation negative log-likelihood over ``nll_dims ()``
-    innovation components; ``state`` the final `FilterState`."""
+    innovation components; ``state`` the final `FilterState`; ``corrected``: the state right after each
+    correction, in order (what the online filter held then)."""
 
     mean: jax.Array
     online: jax.Array
     nll: jax.Array
     nll_dims: jax.Array
     state: estimator.FilterState
+    corrected: tuple[estimator.FilterState, ...] = ()
+
+
+def _real_noise(p: NoiseParams, cov, pixel_noise0):
+    """``(..., 4, 4)`` ``(sigma / sigma0)^2 D C D`` of recorded covariances ``cov`` (module docstring)."""
+    scale = jnp.exp(2.0 * (p.log_pixel_noise - jnp.log(pixel_noise0)))
+    d = jnp.exp(p.log_obs_scale)
+    return scale * cov * d[:, None] * d[None, :]
 
 
 def _observation_noise(p: NoiseParams, seg_cov, virtual, pixel_noise0):
-    scale = jnp.exp(2.0 * (p.log_pixel_noise - jnp.log(pixel_noise0)))
-    d = jnp.exp(p.log_obs_scale)
-    R_real = scale * seg_cov * d[:, None] * d[None, :]
     R_virt = jnp.diag(jnp.exp(2.0 * p.log_virtual_std))
-    return jnp.where(virtual[..., None, None], R_virt, R_real)
+    return jnp.where(virtual[..., None, None], R_virt, _real_noise(p, seg_cov, pixel_noise0))
 
 
-def _innovation_nll(state: estimator.FilterState, i, j, z, R, mask, in_nll):
-    """Negative log-likelihood terms of the stacked innovation, rows in order (see module docstring)."""
-    S, x = state.sqrt_cov, state.mean
-    K = i.shape[0]
-    xi, xj = x[i], x[j]
-    Ji, Jj = geometry.relative_jacobians(xi, xj)
-    m = mask[:, None, None]
-    Ji, Jj = jnp.where(m, Ji, 0.0), jnp.where(m, Jj, 0.0)
-    R = jnp.where(m, R, jnp.eye(4))
-    Sr = S.reshape(S.shape[0] // 4, 4, S.shape[1])
-    At = (jnp.einsum("kab,kbn->kan", Ji, Sr[i]) + jnp.einsum("kab,kbn->kan", Jj, Sr[j])).reshape(4 * K, -1)
-    Rb = (jnp.eye(K)[:, None, :, None] * R[:, :, None, :]).reshape(4 * K, 4 * K)
-    L = jnp.linalg.cholesky(At @ At.T + Rb)
-    y = jnp.where(mask[:, None], geometry.difference(z, geometry.relative(xi, xj)), 0.0).reshape(-1)
-    w = jax.scipy.linalg.solve_triangular(L, y, lower=True).reshape(K, 4)
-    logdiag = jnp.log(jnp.diagonal(L)).reshape(K, 4)
-    per_row = 0.5 * jnp.sum(w**2, -1) + jnp.sum(logdiag, -1) + 2.0 * math.log(2.0 * math.pi)
+def _innovation_nll(inn: _ekf.Innovation, mask, in_nll):
+    """The update's own whitened innovation -> NLL terms of the informative rows, and their dimension."""
+    per_row = 0.5 * jnp.sum(inn.white**2, -1) + jnp.sum(inn.log_diag, -1) + 2.0 * math.log(2.0 * math.pi)
     use = mask & in_nll
     return jnp.sum(jnp.where(use, per_row, 0.0)), 4 * jnp.sum(use).astype(jnp.int32)
 
@@ -348,8 +381,8 @@ def _scan_segment(p: NoiseParams, log: ReplayLog, state, seg: Segment):
         moved = state.mean.at[k].set(geometry.compose(state.mean[rec_from], rec_z))
         state = estimator.FilterState(jnp.where(recentre, moved, state.mean), state.sqrt_cov, state.count)
         R = _observation_noise(p, cov, virtual, log.pixel_noise0)
-        nll, dims = _innovation_nll(state, i, j, z, R, mask, in_nll)
-        state = estimator.update(state, i, j, z, R, mask, iterations=log.iterations)
+        state, inn = _ekf.update_with_innovation(state, i, j, z, R, mask, iterations=log.iterations)
+        nll, dims = _innovation_nll(inn, mask, in_nll)
         newest = state.mean[jnp.maximum(state.count - 1, 0)]
         return state, (newest, nll, dims)
 
@@ -358,44 +391,56 @@ def _scan_segment(p: NoiseParams, log: ReplayLog, state, seg: Segment):
     return lax.scan(step, state, xs)
 
 
-def _correct(log: ReplayLog, state: estimator.FilterState, corr: Correction) -> estimator.FilterState:
-    """The online correction: LM on the corner transfer error, first-order covariance, the new filter state."""
+def _correct(p: NoiseParams, log: ReplayLog, state: estimator.FilterState, corr: Correction) -> estimator.FilterState:
+    """The online correction (`DenseEKF.correct`): LM on the correction's cost, its first-order square-root
+    covariance over the free frames, each held frame's block the Cholesky factor of its filter marginal."""
     n, C = corr.n, log.capacity
     max_steps, rtol, atol = log.lm
+    pts = geometry.corners(log.width, log.height)
+    weighted = log.cost == "weighted"
+    pair_cov = _real_noise(p, corr.cov, log.pixel_noise0) if weighted else None
+    scale = jnp.exp(p.log_robust_scale)
     # The online mapper starts LM from its current means; the optimum (and so the implicit gradient) does not
-    # depend on the start, only the number of steps does.
+    # depend on the start (for a convex loss), only the number of steps does.
     params = corrected_params(state.mean[:n], corr.pairs, corr.z, log.width, log.height, fixed=corr.fixed,
+                              cost=log.cost, pair_cov=pair_cov, robust_loss=log.robust_loss, robust_scale=scale,
                               max_steps=max_steps, rtol=rtol, atol=atol)
     params = params.at[:, 1].set(geometry.wrap_angle(params[:, 1]))
-    pts = geometry.corners(log.width, log.height)
-    x8 = jnp.concatenate([params[corr.pairs[:, 0]], params[corr.pairs[:, 1]]], -1)
-    J = jax.vmap(jax.jacfwd(lambda x, zz: pair_residuals(x[:4], x[4:], zz, pts)))(x8, corr.z)  # (M, 16, 8)
-    blocks = jnp.einsum("mri,mrj->mij", J, J)
-    idx = (4 * jnp.repeat(corr.pairs, 4, axis=1) + jnp.tile(jnp.arange(4), 2))  # (M, 8) state indices
-    N = jnp.zeros((4 * n, 4 * n)).at[idx[:, :, None], idx[:, None, :]].add(blocks)
+    ones = jnp.ones(corr.pairs.shape[0])
+    if weighted:
+        white = whitening(corr.z, pair_cov, pts)
+        _, blocks, _, _ = linearise_weighted(params, corr.pairs, corr.z, ones, pts, white, log.robust_loss, scale)
+        noise = 1.0
+    else:
+        _, blocks, _ = linearise(params, corr.pairs, corr.z, ones, pts)
+        noise = log.corner_noise
     free_mask = np.ones(n, bool)
     free_mask[list(corr.fixed)] = False
-    free = np.flatnonzero(np.repeat(free_mask, 4))
-    cov_free = jnp.linalg.inv(N[np.ix_(free, free)])
-    cov_free = 0.5 * (cov_free + cov_free.T) * log.corner_noise**2
-    P = jnp.zeros((4 * C, 4 * C)).at[np.ix_(free, free)].set(cov_free)
+    free = np.flatnonzero(free_mask)
+    idx = (4 * free[:, None] + np.arange(4)).reshape(-1)
+    normal = dense_normal(blocks, corr.pairs, n)[np.ix_(idx, idx)]
+    held = tuple(corr.fixed[1:])
+    Sr = state.sqrt_cov.reshape(C, 4, 4 * C)
+    marg = jnp.stack([Sr[f] @ Sr[f].T for f in held]) if held else None  # the filter's marginals before
+    S = place_sqrt(sqrt_covariance_jax(normal, noise), free, held, marg, 4 * C)
     mean = jnp.zeros((C, 4)).at[:n].set(params)
-    return estimator.FilterState(mean, estimator.psd_sqrt(P), jnp.asarray(n, jnp.int32))
+    return estimator.FilterState(mean, S, jnp.asarray(n, jnp.int32))
 
 
 def _replay(p: NoiseParams, log: ReplayLog) -> ReplayResult:
     state = estimator.init_filter(log.capacity)
-    newest_all, nll, dims = [], jnp.zeros(()), jnp.zeros((), jnp.int32)
+    newest_all, nll, dims, corrected = [], jnp.zeros(()), jnp.zeros((), jnp.int32), []
     for seg, corr in zip(log.segments, log.corrections):
         state, (newest, n_e, d_e) = _scan_segment(p, log, state, seg)
         newest_all.append(newest)
         nll, dims = nll + jnp.sum(n_e), dims + jnp.sum(d_e)
         if corr is not None:
-            state = _correct(log, state, corr)
+            state = _correct(p, log, state, corr)
+            corrected.append(state)
             if not corr.final:  # the online map after frame n-1 showed the corrected estimate
                 newest_all[-1] = newest_all[-1].at[-1].set(state.mean[corr.n - 1])
     online = jnp.concatenate(newest_all, 0)[log.last_event].at[0].set(geometry.identity())  # frame 0: exact
-    return ReplayResult(state.mean, online, nll, dims, state)
+    return ReplayResult(state.mean, online, nll, dims, state, tuple(corrected))
 
 
 @eqx.filter_jit

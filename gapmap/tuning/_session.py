@@ -19,7 +19,7 @@ from .._config import Config
 from .._errors import InputError
 from ._objectives import make_objective
 from ._optimise import TuneResult, parse_tunable, tune
-from ._replay import NoiseParams, ReplayLog, build_log
+from ._replay import CONFIG_KEYS, NoiseParams, ReplayLog, build_log
 
 
 @dataclass
@@ -125,9 +125,7 @@ def overrides_toml(overrides: dict[str, dict[str, Any]], header: str = "") -> st
 def tuned_overrides(res: TuneResult) -> dict[str, dict[str, Any]]:
     """Config overrides of the TUNED fields only (untouched keys keep the user's config)."""
     full = res.params.config_overrides()
-    keys = {"pixel_noise": ("matching", "pixel_noise_std_proc_px"), "obs_scale": ("tune", "observation_scale"),
-            "virtual_std": ("filter", "virtual_std"), "generic_std": ("filter", "generic_std"),
-            "generic_mean": ("filter", "generic_mean")}
+    keys = CONFIG_KEYS
     out: dict[str, dict[str, Any]] = {}
     for name in res.trainable:
         sec, key = keys[name]
