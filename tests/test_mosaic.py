@@ -367,6 +367,9 @@ def test_tiled_output_errors_are_one_line(tmp_path, monkeypatch):
         render_mosaic(tmp_path / "m.png", params, (W, H), frames, method="feather", tiled="tiff")
     with pytest.raises(ConfigError, match="mosaic.tiled must be"):
         render_mosaic(tmp_path / "m.png", params, (W, H), frames, method="nearest", tiled="png")
+    with pytest.raises(ConfigError, match="mosaic.tiled_compression"):
+        render_mosaic(tmp_path / "m.png", params, (W, H), frames, method="nearest", tiled="off",
+                      tiled_compression="lzw")
     monkeypatch.setitem(__import__("sys").modules, "pyvips", None)  # as if not installed
     with pytest.raises(ConfigError, match="pip install pyvips pyvips-binary") as e:
         render_mosaic(tmp_path / "m.png", params, (W, H), frames, method="nearest", tiled="dzi")

@@ -59,6 +59,7 @@ from ._mosaic import (
     write_world_file,
 )
 from ._mosaic._illumination import MODELS as ILLUMINATION_MODELS
+from ._mosaic._tiled import COMPRESSIONS as TILED_COMPRESSIONS
 from ._mosaic._tiled import FORMATS as TILED_FORMATS
 from ._mosaic._tiled import Overview, require_pyvips, write_tiled
 
@@ -164,7 +165,7 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
 
     Returns ``{"size": (W, H), "scale": mosaic px -> canvas px, "frames": drawn, "warning": str | None,
     "report": the dict for report.json (size, scale, origin, world_file, method, illumination, ...; with a tiled
-    output also ``"tiled"``: format, size, scale, origin, world_file, levels, files, bytes of the full level)}``;
+    output also ``"tiled"``: format, size, scale, origin, world_file of the full level, levels, files, bytes)}``;
     size, scale, origin and world_file always describe the PNG.
     """
     if config is not None:
@@ -189,7 +190,7 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
     n = len(params)
     w, h = (int(v) for v in image_size)
     _, _, (FW, FH) = mosaic_layout(params, (w, h), tiled_max_pixels)
-    fmt, note = _tiled_format(str(tiled), method, FW * FH, int(max_pixels))
+    fmt, note = _tiled_format(str(tiled), str(tiled_compression), method, FW * FH, int(max_pixels))
     if fmt is not None:
         return _render_tiled(Path(path), params, (w, h), images, int(max_pixels), method, illumination,
                              bool(frame_gain), int(bands), int(tile_px), int(memory_mb), seams_path, flat_path,
@@ -358,10 +359,15 @@ def _tiled_strips(store, params, idx, image_size, pre, S, size, method, bands, t
     return strips(), len(affines)
 
 
-def _tiled_format(tiled: str, method: str, full_pixels: int, max_pixels: int) -> tuple[str | None, str | None]:
-    """``(format or None, note)``: what ``mosaic.tiled`` asks for (module docstring), and why "auto" said no."""
+def _tiled_format(tiled: str, compression: str, method: str, full_pixels: int,
+                  max_pixels: int) -> tuple[str | None, str | None]:
+    """``(format or None, note)``: what ``mosaic.tiled`` asks for (module docstring), and why "auto" said no;
+    bad settings fail here, before any frame is read."""
     if tiled not in TILED_FORMATS:
         raise ConfigError(f"mosaic.tiled must be one of {', '.join(TILED_FORMATS)}, got {tiled!r}")
+    if compression not in TILED_COMPRESSIONS:
+        raise ConfigError(f"mosaic.tiled_compression must be one of {', '.join(TILED_COMPRESSIONS)}, "
+                          f"got {compression!r}")
     if tiled == "off" or (tiled == "auto" and full_pixels <= max_pixels):
         return None, None
     if method not in ("multiband", "nearest"):
