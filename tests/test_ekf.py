@@ -283,22 +283,21 @@ def test_psd_sqrt_falls_back_on_indefinite_noise():
 def test_no_recompilation_within_a_capacity():
     rng = np.random.default_rng(10)
     X_true = _true_trajectory(rng, CAP)
-    kernels = (E._ekf._update, E._ekf._augment)
     state = E.init_filter(4)
     seen = set()
     for n in range(2, CAP + 1):
-        before = [f._cache_size() for f in kernels]
-        cap = state.capacity
-        state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
         i, j, z, R, mask = _random_obs(rng, X_true, n, K)
         # mixed argument types (lists, numpy int64, jax int32) must not cause compilations either
-        args = (list(i), j.astype(np.int64), jnp.asarray(z), R.tolist(), list(mask)) if n % 2 else (i, j, z, R, mask)
+        args = (list(i), j.astype(np.int64), jax.device_put(z), R.tolist(), list(mask)) if n % 2 else (i, j, z, R, mask)
+        before = compilations()
+        cap = state.capacity
+        state = E.augment(state, GENERIC_MEAN, GENERIC_STD)
         state = E.update(state, *args)
         grown = state.capacity != cap
-        new = [f._cache_size() - b for f, b in zip(kernels, before)]
+        new = compilations() - before  # the augment and update programs (and no eager op in between)
         if not grown and state.capacity in seen:
-            assert new == [0, 0], (n, state.capacity, new)
-        assert all(d <= 1 for d in new)
+            assert new == 0, (n, state.capacity, new)
+        assert new <= 2
         seen.add(state.capacity)
     assert seen == {4, 8, 16}
 
@@ -345,9 +344,10 @@ def test_virtual_update_through_the_stacked_kernel():
     a = E.virtual_update(_copy(state), n - 2, n - 1, VIRTUAL_STD)
     E.update(_copy(state), np.zeros(K, int), np.ones(K, int), np.tile(G.identity(), (K, 1)),
              np.tile(np.eye(4), (K, 1, 1)), np.zeros(K, bool))  # the stacked K kernel exists
-    before = E._ekf._update._cache_size()
-    b = E.virtual_update(_copy(state), n - 2, n - 1, VIRTUAL_STD, rows=K)
-    assert E._ekf._update._cache_size() == before
+    c = _copy(state)
+    before = compilations()
+    b = E.virtual_update(c, n - 2, n - 1, VIRTUAL_STD, rows=K)
+    assert compilations() == before
     np.testing.assert_allclose(np.asarray(b.mean), np.asarray(a.mean), atol=1e-9)
     np.testing.assert_allclose(E.covariance(b), E.covariance(a), rtol=1e-9, atol=1e-9)
 
