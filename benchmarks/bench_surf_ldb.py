@@ -20,7 +20,9 @@ import cv2
 import numpy as np
 
 from gapmap.features._extract import preprocess
-from gapmap.features._fast_hessian import fast_hessian, integral_image, surf_orientation
+from gapmap.features._box_responses import integral_image
+from gapmap.features._fast_hessian import fast_hessian
+from gapmap.features._orientation import surf_orientation
 from gapmap.features._ldb import ldb_describe
 from gapmap.features._surf_ldb import SurfLdbDetector
 

@@ -11,7 +11,9 @@ from __future__ import annotations
 import numpy as np
 
 from .._errors import ConfigError, InputError
-from ._fast_hessian import fast_hessian, integral_image, surf_orientation
+from ._box_responses import integral_image
+from ._fast_hessian import fast_hessian
+from ._orientation import surf_orientation
 from ._ldb import full_bit_count, ldb_describe
 
 DEFAULTS = {
