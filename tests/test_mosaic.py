@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import cv2
 import numpy as np
 import pytest
@@ -248,6 +250,15 @@ def test_run_outputs_carry_the_world_file_in_the_report(tmp_path):
     assert [float(v) for v in (tmp_path / "mosaic.pgw").read_text().split()] == rep["world_file"]
     assert rep["world_file"][4:] == [params[:, 2].min(), -params[:, 3].min()] and rep["method"] == "multiband"
     assert {"size", "scale", "warning"} <= set(rep)  # what report.json's "mosaic" held before
+    if importlib.util.find_spec("pyvips") is None:
+        return
+    # the mosaic of a dive: every file it writes is one the run's manifest names (what --force may remove)
+    from gapmap._run import OUTPUT_FILES
+
+    cfg = load_config(sets=["mosaic.tiled=both", "mosaic.pictures=false"])
+    rep = render_outputs(tmp_path / "dive", source, result, cfg, quiet=True)["report"]
+    assert set(rep["tiled"]["files"].values()) <= set(OUTPUT_FILES)
+    assert {p.name for p in (tmp_path / "dive").iterdir()} <= set(OUTPUT_FILES)
 
 
 def test_overlaps_see_no_veil_where_there_is_none():
