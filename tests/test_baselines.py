@@ -16,7 +16,7 @@ from gapmap.evaluation import (apply_matrices, centre_error, evaluate_against_ag
                                mosaic_error_on_correspondences, save_correspondences)
 from gapmap.geometry import host
 from gapmap.io import open_frames, read_table, read_trajectory
-from gapmap.simulate import PRESETS, Preset, simulate_survey
+from gapmap.simulate import Preset, simulate_survey
 
 from conftest import REPO, SPARUS_VIDEO
 
@@ -26,12 +26,8 @@ CONNECTED = Preset(14, 0, 0, 0, 0.3, 0.5, 6, 2, description="test: connected, 2 
 
 @pytest.fixture(scope="module")
 def survey(tmp_path_factory):
-    PRESETS["_test_connected"] = CONNECTED
-    try:
-        out = tmp_path_factory.mktemp("survey")
-        meta = simulate_survey(out, "_test_connected", seed=3, image_size=(320, 240))
-    finally:
-        del PRESETS["_test_connected"]
+    out = tmp_path_factory.mktemp("survey")
+    meta = simulate_survey(out, CONNECTED, seed=3, image_size=(320, 240))
     assert meta["components"] == 1
     return out
 
@@ -130,7 +126,7 @@ def _cli(*args):
                           cwd=REPO, timeout=300)
 
 
-@pytest.mark.skipif(not SPARUS_VIDEO.is_file(), reason="real AUV video not available")
+@pytest.mark.real_data(SPARUS_VIDEO)
 def test_real_video_parallel_aga_and_scoring_without_truth(tmp_path, capsys):
     from gapmap._cli import main as cli
 

@@ -244,6 +244,7 @@ def test_seed_reproduces_bytes_and_shuffle_keeps_geometry(tmp_path):
     assert s["non_overlapping_consecutive_pairs"] >= 0
 
 
+@pytest.mark.real_data(SEABED_PAIR[0])
 def test_source_texture(tmp_path):
     meta = simulate_survey(tmp_path / "src", "tiny", seed=0, n_frames=5, source=SEABED_PAIR[0])
     assert meta["source"] == str(SEABED_PAIR[0]) and meta["source_resize"] > 0
@@ -331,3 +332,63 @@ def test_gaps_defeat_matching_and_the_rest_matches(tiny_clean):
         assert _inliers(feats[k], feats[k + 1]) < 10, k
     normal = [_inliers(feats[k], feats[k + 1]) for k in range(meta["frames"] - 1) if k not in bad]
     assert np.median(normal) >= 25
+
+
+# -- presets given directly, the dive preset, the tiled texture -----------------------------------------------
+
+def test_preset_object_or_dict_gives_the_named_presets_bytes(tmp_path):
+    from gapmap.simulate import Preset  # noqa: F401 (the public type of a preset)
+
+    named = simulate_survey(tmp_path / "n", "tiny", seed=2, n_frames=5, image_size=(128, 96))
+    obj = simulate_survey(tmp_path / "o", PRESETS["tiny"], seed=2, n_frames=5, image_size=(128, 96))
+    fields = {f: getattr(PRESETS["tiny"], f) for f in PRESETS["tiny"].__dataclass_fields__}
+    dct = simulate_survey(tmp_path / "d", fields, seed=2, n_frames=5, image_size=(128, 96))
+    assert obj["preset"] == dct["preset"] == "custom" and named["preset"] == "tiny"
+    for f in ["groundtruth.csv", "true_pairs.csv", "images/frame_00004.png"]:
+        assert (tmp_path / "n" / f).read_bytes() == (tmp_path / "o" / f).read_bytes() == (tmp_path / "d" / f).read_bytes()
+    with pytest.raises(gapmap.ConfigError, match="bad preset fields"):
+        simulate_survey(tmp_path / "x", {"frames": 5, "loud": True})
+
+
+def test_dive_preset_small_override(tmp_path):
+    """`--preset dive` is issue 14's 10,000-frame survey at 256x192; a few frames here (never 10,000 in a test)."""
+    p = PRESETS["dive"]
+    assert p.frames == 10_000 and p.image_size == (256, 192) and abs(p.spacing - 0.7) < 1e-9
+    assert p.jumps > 0 and p.blurred > 0 and p.low_texture > 0
+    meta = simulate_survey(tmp_path / "dive", "dive", seed=0, n_frames=12, degrade=False)
+    assert meta["image_size"] == [256, 192] and meta["frames"] == 12 and meta["preset"] == "dive"
+    assert cv2.imread(str(tmp_path / "dive/images/frame_00011.png")).shape == (192, 256, 3)
+
+
+def test_tiled_texture_is_one_seeded_function_of_position():
+    from gapmap.simulate._texture import TiledSeabed
+
+    t = TiledSeabed(700, 500, seed=4, tile=256, overlap=32)
+    whole = t.region(0, 0, 700, 500)
+    assert whole.shape == (500, 700, 3) and whole.dtype == np.uint8 and whole.std() > 5
+    fresh = TiledSeabed(700, 500, seed=4, tile=256, overlap=32, cache=1)  # other cache, other order
+    assert np.array_equal(fresh.region(240, 250, 530, 420), whole[250:420, 240:530])
+    assert np.array_equal(t.region(-5, -5, 10, 10), whole[:10, :10])  # clipped like a slice
+    assert not np.array_equal(TiledSeabed(700, 500, seed=5, tile=256, overlap=32).region(0, 0, 50, 50), whole[:50, :50])
+    # The cross-fade leaves no seam: across a tile border the texture is as smooth as inside a tile.
+    g = whole.astype(float).mean(2)
+    step = np.abs(np.diff(g, axis=1)).mean(0)
+    assert step[250:262].max() < 3 * np.median(step)
+
+
+def test_large_texture_is_tiled_and_frames_stay_consistent(tmp_path):
+    """Above ``simulate.tile_texture_above_mpx`` the texture is made in tiles; the ground truth still reprojects."""
+    cfg = gapmap.load_config(sets=["simulate.tile_texture_above_mpx=0.01", "simulate.texture_tile_px=256"])
+    out = tmp_path / "tiled"
+    meta = simulate_survey(out, "tiny", seed=1, n_frames=8, image_size=(256, 192), degrade=False, config=cfg,
+                           overview=True)
+    assert meta["texture_tiles"] == 256 and (out / "overview.png").is_file()
+    names, params, _ = read_trajectory(out / "groundtruth.csv")
+    gi = cv2.imread(str(out / "images" / names[0]), cv2.IMREAD_GRAYSCALE).astype(float)
+    gj = cv2.imread(str(out / "images" / names[1]), cv2.IMREAD_GRAYSCALE)
+    iHj = np.linalg.inv(similarity_matrix(params[0])) @ similarity_matrix(params[1])
+    warped = cv2.warpAffine(gj, np.linalg.inv(iHj)[:2], (256, 192), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
+    mask = cv2.warpAffine(np.ones((192, 256), np.uint8), np.linalg.inv(iHj)[:2], (256, 192),
+                          flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
+    mask = cv2.erode(mask, np.ones((7, 7), np.uint8)) > 0
+    assert mask.sum() > 5000 and np.median(np.abs(warped - gi)[mask]) < 2.0

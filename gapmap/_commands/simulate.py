@@ -27,8 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=None, help="number of frames (default: the preset's)")
     parser.add_argument("--source", default=None, metavar="IMAGE",
                         help="texture image (e.g. a large seafloor mosaic) instead of the procedural seabed")
-    parser.add_argument("--size", type=_size, default=(512, 384), metavar="WxH",
-                        help="original frame size (default 512x384; processed at half)")
+    parser.add_argument("--size", type=_size, default=None, metavar="WxH",
+                        help="original frame size (default: the preset's, 512x384 for most, 256x192 for dive)")
     parser.add_argument("--side-overlap", type=float, default=None, metavar="FRAC",
                         help="overlap of neighbouring lawnmower tracks, fraction of the frame width (0.05-0.95; "
                              "default: the preset's, e.g. sidelap 0.3)")

@@ -20,9 +20,10 @@ import numpy as np
 from .._config import load_config
 from .._errors import ConfigError, InputError
 from ._overlap import components, consecutive_overlaps, footprints, overlapping_pairs, similarity_params
-from ._texture import procedural_seabed
-from ._trajectory import PRESETS, generate_poses, pick_frames, pose_matrices
+from ._texture import TiledSeabed, procedural_seabed
+from ._trajectory import PRESETS, Preset, generate_poses, pick_frames, pose_matrices
 
+DEFAULT_IMAGE_SIZE = (512, 384)  # (w, h) original px of a preset without its own image_size
 OUTPUT_FILES = ("groundtruth.csv", "true_pairs.csv", "meta.json", "overview.png")
 # meta.json's ``components``: frames linked by pairs overlapping at least this fraction of frame j's area. A
 # sliver of overlap does not join a survey: a feature matcher needs a real shared area (at 30 % the
@@ -70,14 +71,18 @@ def _load_source(source: str | Path) -> np.ndarray:
 def _render(texture: np.ndarray, G: np.ndarray, width: int, height: int) -> np.ndarray:
     """Warp the texture into one ``height x width`` frame (float32 BGR, 0..255)."""
     s = float(np.hypot(G[0, 0], G[1, 0]))
-    if s > 1.05:
-        # Sampling a finer texture: low-pass a crop first (anti-aliasing), then warp from the crop.
+    tiled = isinstance(texture, TiledSeabed)
+    if s > 1.05 or tiled:
+        # Sampling a finer texture: low-pass a crop first (anti-aliasing), then warp from the crop. A tiled
+        # texture is only ever read through a crop.
         quad = (G @ np.array([[0, 0, 1], [width - 1, 0, 1], [width - 1, height - 1, 1], [0, height - 1, 1.0]]).T)
         pad = 8
         x0, y0 = np.floor(quad[:2].min(1)).astype(int) - pad
         x1, y1 = np.ceil(quad[:2].max(1)).astype(int) + pad
         x0, y0 = max(x0, 0), max(y0, 0)
-        crop = cv2.GaussianBlur(texture[y0:y1 + 1, x0:x1 + 1], (0, 0), 0.5 * np.sqrt(s * s - 1.0))
+        crop = texture.region(x0, y0, x1 + 1, y1 + 1) if tiled else texture[y0:y1 + 1, x0:x1 + 1]
+        if s > 1.05:
+            crop = cv2.GaussianBlur(crop, (0, 0), 0.5 * np.sqrt(s * s - 1.0))
         G = G.copy()
         G[0, 2] -= x0
         G[1, 2] -= y0
@@ -134,11 +139,29 @@ def _dashed_line(img, p, q, colour, thickness, dash=12):
         cv2.line(img, tuple(int(v) for v in a), tuple(int(v) for v in b), colour, thickness, cv2.LINE_AA)
 
 
+def _tiled_thumbnail(texture: TiledSeabed, f: float) -> np.ndarray:
+    """The whole tiled texture at scale ``f``, one tile-sized block at a time (never the full texture)."""
+    H, W = texture.shape[:2]
+    out = np.zeros((max(1, int(round(H * f))), max(1, int(round(W * f))), 3), np.uint8)
+    t = texture.tile
+    for y in range(0, H, t):
+        for x in range(0, W, t):
+            oy0, ox0 = int(round(y * f)), int(round(x * f))
+            oy1, ox1 = min(int(round(min(y + t, H) * f)), out.shape[0]), min(int(round(min(x + t, W) * f)), out.shape[1])
+            if oy1 > oy0 and ox1 > ox0:
+                out[oy0:oy1, ox0:ox1] = cv2.resize(texture.region(x, y, x + t, y + t), (ox1 - ox0, oy1 - oy0),
+                                                   interpolation=cv2.INTER_AREA)
+    return out
+
+
 def _overview(texture, G, width, height, jumps_nonoverlap, blurred, low, max_px) -> np.ndarray:
     """Footprints and centres over the texture (the paper's Fig. 2): non-overlapping consecutive pairs
     dashed red, blurred frames magenta, low-texture frames cyan, the first frame green."""
     f = min(1.0, max_px / max(texture.shape[:2]))
-    img = cv2.resize(texture, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else texture.copy()
+    if isinstance(texture, TiledSeabed):
+        img = _tiled_thumbnail(texture, f)
+    else:
+        img = cv2.resize(texture, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else texture.copy()
     quads = footprints(similarity_params(G), width, height) * f
     centres = (G[:, :2, :2] @ np.array([(width - 1) / 2.0, (height - 1) / 2.0]) + G[:, :2, 2]) * f
     layer = img.copy()
@@ -160,13 +183,148 @@ def _overview(texture, G, width, height, jumps_nonoverlap, blurred, low, max_px)
     return img
 
 
-def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n_frames: int | None = None,
-                    source: str | Path | None = None, shuffle: bool = False, overview: bool = False,
-                    image_size: tuple[int, int] = (512, 384), force: bool = False, degrade: bool = True,
-                    config: dict | None = None, side_overlap: float | None = None) -> dict:
+def _resolve_preset(preset: str | Preset | dict, side_overlap: float | None) -> tuple[str, Preset]:
+    """``(name, Preset)`` from a preset name, a `Preset` or a dict of `Preset` fields (name ``"custom"``);
+    ``side_overlap`` replaces the track spacing."""
+    if isinstance(preset, Preset):
+        name, p = "custom", preset
+    elif isinstance(preset, dict):
+        try:
+            name, p = "custom", Preset(**preset)
+        except TypeError as e:
+            raise ConfigError(f"bad preset fields: {e}") from None
+    elif isinstance(preset, str) and preset in PRESETS:
+        name, p = preset, PRESETS[preset]
+    else:
+        raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
+    if side_overlap is not None:
+        so = float(side_overlap)
+        if not 0.05 <= so <= 0.95:  # also refuses NaN
+            raise ConfigError(f"side overlap must be between 0.05 and 0.95 of the frame width, got {side_overlap!r}")
+        p = dataclasses.replace(p, spacing=1.0 - so, min_loop_overlap=min(p.min_loop_overlap, 0.6 * so))
+    return name, p
+
+
+def _check_sizes(p: Preset, n_frames: int | None, image_size, seed: int) -> tuple[int, int, int]:
+    """``(n, width, height)``, refusing what cannot be simulated (`ConfigError`)."""
+    n = p.frames if n_frames is None else int(n_frames)
+    if n < 2:
+        raise ConfigError(f"a survey needs at least 2 frames, got {n}")
+    if image_size is None:
+        image_size = p.image_size or DEFAULT_IMAGE_SIZE
+    try:
+        width, height = (int(v) for v in image_size)
+    except (TypeError, ValueError):
+        raise ConfigError(f"image size must be two whole numbers (width, height), got {image_size!r}") from None
+    if width < 32 or height < 32 or width > 8192 or height > 8192:
+        raise ConfigError(f"image size must be between 32 and 8192 pixels a side, got {width}x{height}")
+    if seed < 0:
+        raise ConfigError(f"seed must be non-negative, got {seed}")
+    return n, width, height
+
+
+def _layout(rng: np.random.Generator, p: Preset, n: int, width: int, height: int,
+            cfg: dict) -> tuple[np.ndarray, list[int], int, int]:
+    """Poses -> ``G (n, 3, 3)`` frame -> texture pixels (texture origin at the footprints' bounding box minus
+    the margin), the jump indices and the texture size ``(tex_w, tex_h)``."""
+    poses, jumps = generate_poses(rng, p, n, width, height, float(cfg["jump_diagonals"]))
+    scale = float(cfg["texture_scale"])
+    poses = poses * np.array([scale, 1.0, scale, scale])
+    G = pose_matrices(poses, width, height)
+    quads = footprints(similarity_params(G), width, height)
+    margin = int(cfg["margin_px"])
+    lo, hi = quads.reshape(-1, 2).min(0), quads.reshape(-1, 2).max(0)
+    tex_w, tex_h = (int(np.ceil(v)) + 2 * margin + 1 for v in (hi - lo))
+    G[:, 0, 2] += margin - lo[0]
+    G[:, 1, 2] += margin - lo[1]
+    return G, jumps, tex_w, tex_h
+
+
+def _make_texture(src_img: np.ndarray | None, tex_w: int, tex_h: int, tex_seed, G: np.ndarray,
+                  cfg: dict) -> tuple[np.ndarray | TiledSeabed, float | None]:
+    """The texture (an array, or a `TiledSeabed` above ``simulate.tile_texture_above_mpx``) and the resize of
+    the user's ``source`` (None for the procedural seabed). Shifts ``G`` in place to a centred source."""
+    if src_img is None:
+        seed = int(np.random.default_rng(tex_seed).integers(2**31))
+        if tex_w * tex_h > float(cfg["tile_texture_above_mpx"]) * 1e6:
+            return TiledSeabed(tex_w, tex_h, seed, tile=int(cfg["texture_tile_px"])), None
+        return procedural_seabed(tex_w, tex_h, seed), None
+    # Fit the survey inside the user's image: resize the image, the poses stay (ground truth is
+    # relative to frame 0, so the texture's own scale never shows in it).
+    sh, sw = src_img.shape[:2]
+    source_resize = max(tex_w / sw, tex_h / sh)
+    interp = cv2.INTER_AREA if source_resize < 1 else cv2.INTER_CUBIC
+    texture = cv2.resize(src_img, (max(tex_w, int(np.ceil(sw * source_resize))),
+                                   max(tex_h, int(np.ceil(sh * source_resize)))), interpolation=interp)
+    G[:, 0, 2] += (texture.shape[1] - tex_w) / 2.0
+    G[:, 1, 2] += (texture.shape[0] - tex_h) / 2.0
+    return texture, source_resize
+
+
+def _ruined_frames(prng: np.random.Generator, p: Preset, n: int, jumps: list[int]):
+    """Survey indices of the motion-blurred and low-texture frames (never beside a jump or each other) and
+    the ``(n,)`` blur direction of every frame."""
+    jump_set = set(jumps) | {k - 1 for k in jumps}
+    blurred = pick_frames(prng, n, p.blurred, jump_set)
+    low = pick_frames(prng, n, p.low_texture, jump_set | set(blurred) | {k + 1 for k in blurred}
+                      | {k - 1 for k in blurred})
+    blur_angle = prng.uniform(-0.3, 0.3, n) + np.pi / 2  # along the travel direction (frame's vertical)
+    return blurred, low, blur_angle
+
+
+def _render_frames(images: Path, texture, Gw, order, is_blur, is_low, blur_angle, light, frame_rngs,
+                   width: int, height: int, degrade: bool, cfg: dict) -> list[str]:
+    """Render and write ``images/frame_%05d.png`` in written order; returns the file names."""
+    images.mkdir(parents=True, exist_ok=True)
+    names = [f"frame_{k:05d}.png" for k in range(len(order))]
+    png = [cv2.IMWRITE_PNG_COMPRESSION, int(cfg["png_compression"])]
+    for k in range(len(order)):
+        idx = int(order[k])
+        img = _render(texture, Gw[k], width, height)
+        if is_blur[k]:
+            img = _motion_blur(img, int(cfg["motion_blur_px"]), float(blur_angle[idx]))
+        if is_low[k]:
+            img = _low_texture(img, float(cfg["low_texture_sigma_px"]), float(cfg["low_texture_contrast"]))
+        if degrade:
+            img = _degrade(img, frame_rngs[idx], cfg, light)
+        if not cv2.imwrite(str(images / names[k]), np.clip(img + 0.5, 0, 255).astype(np.uint8), png):
+            raise InputError(f"could not write {images / names[k]}")
+    return names
+
+
+def _write_truth(out: Path, names: list[str], truth: np.ndarray, order, is_blur, is_low,
+                 width: int, height: int) -> tuple[list[int], np.ndarray, np.ndarray]:
+    """``groundtruth.csv`` and ``true_pairs.csv``; returns the non-overlapping consecutive pairs ``k`` (pair
+    ``(k, k+1)``), the overlapping pairs and the component labels of the strong ones."""
+    from ..io._tables import write_table, write_trajectory
+
+    n = len(names)
+    write_trajectory(out / "groundtruth.csv", names, truth,
+                     {"survey_index": order, "blurred": is_blur.astype(int), "low_texture": is_low.astype(int)})
+    tq = footprints(truth, width, height)
+    cons_area = consecutive_overlaps(tq)
+    non_overlap = [int(k) for k in np.nonzero(cons_area <= 0.0)[0]]  # pair (k, k+1)
+    pairs, areas = overlapping_pairs(tq)
+    frame_area = truth[:, 0] ** 2 * (width - 1) * (height - 1)
+    write_table(out / "true_pairs.csv", {
+        "i": pairs[:, 0], "j": pairs[:, 1],
+        "kind": np.where(pairs[:, 1] == pairs[:, 0] + 1, "consecutive", "loop"),
+        "overlap": areas / frame_area[pairs[:, 1]] if len(pairs) else np.zeros(0),
+        "intersection_px": areas,
+    })
+    comp = components(n, pairs[areas >= COMPONENT_MIN_OVERLAP * frame_area[pairs[:, 1]]] if len(pairs) else pairs)
+    return non_overlap, pairs, comp
+
+
+def simulate_survey(out_dir: str | Path, preset: str | Preset | dict = "dense", seed: int = 0,
+                    n_frames: int | None = None, source: str | Path | None = None, shuffle: bool = False,
+                    overview: bool = False, image_size: tuple[int, int] | None = None, force: bool = False,
+                    degrade: bool = True, config: dict | None = None, side_overlap: float | None = None) -> dict:
     """Write a synthetic survey with ground truth to ``out_dir``; returns the meta (also ``meta.json``).
 
-    ``out_dir/images/frame_00000.png ...`` (``image_size = (w, h)`` original px), ``groundtruth.csv``
+    ``preset``: a name in `PRESETS`, a `Preset`, or a dict of `Preset` fields (meta ``preset`` is then
+    ``"custom"``). ``out_dir/images/frame_00000.png ...`` (``image_size = (w, h)`` original px; None: the
+    preset's, else 512x384), ``groundtruth.csv``
     (INTERFACE.md columns, then ``survey_index``, ``blurred``, ``low_texture``), ``true_pairs.csv``
     (every pair ``i < j`` whose footprints intersect: ``i, j, kind, overlap, intersection_px`` with
     ``overlap`` the fraction of frame j's area inside frame i, by polygon clipping), ``meta.json`` and,
@@ -185,65 +343,17 @@ def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n
     without ``force`` or an unreadable ``source`` -> `InputError` (nothing is written).
     """
     cfg = (config or load_config())["simulate"]
-    if preset not in PRESETS:
-        raise ConfigError(f"unknown preset {preset!r} (choose from {', '.join(PRESETS)})")
-    p = PRESETS[preset]
-    if side_overlap is not None:
-        so = float(side_overlap)
-        if not 0.05 <= so <= 0.95:  # also refuses NaN
-            raise ConfigError(f"side overlap must be between 0.05 and 0.95 of the frame width, got {side_overlap!r}")
-        p = dataclasses.replace(p, spacing=1.0 - so, min_loop_overlap=min(p.min_loop_overlap, 0.6 * so))
-    n = p.frames if n_frames is None else int(n_frames)
-    if n < 2:
-        raise ConfigError(f"a survey needs at least 2 frames, got {n}")
-    try:
-        width, height = (int(v) for v in image_size)
-    except (TypeError, ValueError):
-        raise ConfigError(f"image size must be two whole numbers (width, height), got {image_size!r}") from None
-    if width < 32 or height < 32 or width > 8192 or height > 8192:
-        raise ConfigError(f"image size must be between 32 and 8192 pixels a side, got {width}x{height}")
-    if seed < 0:
-        raise ConfigError(f"seed must be non-negative, got {seed}")
+    name, p = _resolve_preset(preset, side_overlap)
+    n, width, height = _check_sizes(p, n_frames, image_size, seed)
     out = Path(out_dir)
     src_img = _load_source(source) if source is not None else None  # bad source fails before any writing
     _check_out_dir(out, force)
 
     seq = np.random.SeedSequence([int(seed), 3])
     traj_seed, pick_seed, shuffle_seed, light_seed, frame_seed, tex_seed = seq.spawn(6)
-    rng = np.random.default_rng(traj_seed)
-    poses, jumps = generate_poses(rng, p, n, width, height, float(cfg["jump_diagonals"]))
-    scale = float(cfg["texture_scale"])
-    poses = poses * np.array([scale, 1.0, scale, scale])
-
-    # Texture extent: bounding box of all footprints plus a margin.
-    G = pose_matrices(poses, width, height)
-    quads = footprints(similarity_params(G), width, height)
-    margin = int(cfg["margin_px"])
-    lo, hi = quads.reshape(-1, 2).min(0), quads.reshape(-1, 2).max(0)
-    tex_w, tex_h = (int(np.ceil(v)) + 2 * margin + 1 for v in (hi - lo))
-    G[:, 0, 2] += margin - lo[0]
-    G[:, 1, 2] += margin - lo[1]
-    source_resize = None
-    if src_img is None:
-        texture = procedural_seabed(tex_w, tex_h, int(np.random.default_rng(tex_seed).integers(2**31)))
-    else:
-        # Fit the survey inside the user's image: resize the image, the poses stay (ground truth is
-        # relative to frame 0, so the texture's own scale never shows in it).
-        sh, sw = src_img.shape[:2]
-        source_resize = max(tex_w / sw, tex_h / sh)
-        interp = cv2.INTER_AREA if source_resize < 1 else cv2.INTER_CUBIC
-        texture = cv2.resize(src_img, (max(tex_w, int(np.ceil(sw * source_resize))),
-                                       max(tex_h, int(np.ceil(sh * source_resize)))), interpolation=interp)
-        off = ((texture.shape[1] - tex_w) / 2.0, (texture.shape[0] - tex_h) / 2.0)
-        G[:, 0, 2] += off[0]
-        G[:, 1, 2] += off[1]
-
-    prng = np.random.default_rng(pick_seed)
-    jump_set = set(jumps) | {k - 1 for k in jumps}
-    blurred = pick_frames(prng, n, p.blurred, jump_set)
-    low = pick_frames(prng, n, p.low_texture, jump_set | set(blurred) | {k + 1 for k in blurred}
-                      | {k - 1 for k in blurred})
-    blur_angle = prng.uniform(-0.3, 0.3, n) + np.pi / 2  # along the travel direction (frame's vertical)
+    G, jumps, tex_w, tex_h = _layout(np.random.default_rng(traj_seed), p, n, width, height, cfg)
+    texture, source_resize = _make_texture(src_img, tex_w, tex_h, tex_seed, G, cfg)
+    blurred, low, blur_angle = _ruined_frames(np.random.default_rng(pick_seed), p, n, jumps)
 
     order = np.arange(n)
     if shuffle:
@@ -256,42 +366,16 @@ def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n
 
     light = _light_field(width, height, float(cfg["vignetting"]), np.random.default_rng(light_seed))
     frame_rngs = [np.random.default_rng(s) for s in np.random.SeedSequence([int(seed), 4]).spawn(n)]
-    images = out / "images"
-    images.mkdir(parents=True, exist_ok=True)
-    names = [f"frame_{k:05d}.png" for k in range(n)]
-    png = [cv2.IMWRITE_PNG_COMPRESSION, int(cfg["png_compression"])]
-    for k in range(n):
-        idx = int(order[k])
-        img = _render(texture, Gw[k], width, height)
-        if is_blur[k]:
-            img = _motion_blur(img, int(cfg["motion_blur_px"]), float(blur_angle[idx]))
-        if is_low[k]:
-            img = _low_texture(img, float(cfg["low_texture_sigma_px"]), float(cfg["low_texture_contrast"]))
-        if degrade:
-            img = _degrade(img, frame_rngs[idx], cfg, light)
-        if not cv2.imwrite(str(images / names[k]), np.clip(img + 0.5, 0, 255).astype(np.uint8), png):
-            raise InputError(f"could not write {images / names[k]}")
+    names = _render_frames(out / "images", texture, Gw, order, is_blur, is_low, blur_angle, light, frame_rngs,
+                           width, height, degrade, cfg)
+    non_overlap, pairs, comp = _write_truth(out, names, truth, order, is_blur, is_low, width, height)
 
-    from ..io._tables import write_json, write_table, write_trajectory
+    from ..io._tables import write_json
 
-    write_trajectory(out / "groundtruth.csv", names, truth,
-                     {"survey_index": order, "blurred": is_blur.astype(int), "low_texture": is_low.astype(int)})
-    tq = footprints(truth, width, height)
-    cons_area = consecutive_overlaps(tq)
-    non_overlap = [int(k) for k in np.nonzero(cons_area <= 0.0)[0]]  # pair (k, k+1)
-    pairs, areas = overlapping_pairs(tq)
-    frame_area = truth[:, 0] ** 2 * (width - 1) * (height - 1)
-    write_table(out / "true_pairs.csv", {
-        "i": pairs[:, 0], "j": pairs[:, 1],
-        "kind": np.where(pairs[:, 1] == pairs[:, 0] + 1, "consecutive", "loop"),
-        "overlap": areas / frame_area[pairs[:, 1]] if len(pairs) else np.zeros(0),
-        "intersection_px": areas,
-    })
-    comp = components(n, pairs[areas >= COMPONENT_MIN_OVERLAP * frame_area[pairs[:, 1]]] if len(pairs) else pairs)
     inv = np.argsort(order)  # survey index -> written index
     meta = {
-        "preset": preset, "description": p.description, "side_overlap": round(1.0 - p.spacing, 6), "seed": int(seed), "shuffle": bool(shuffle),
-        "degrade": bool(degrade), "source": None if source is None else str(source),
+        "preset": name, "description": p.description, "side_overlap": round(1.0 - p.spacing, 6), "seed": int(seed),
+        "shuffle": bool(shuffle), "degrade": bool(degrade), "source": None if source is None else str(source),
         "source_resize": source_resize, "image_size": [width, height],
         "texture_size": [int(texture.shape[1]), int(texture.shape[0])],
         "jump_diagonals": float(cfg["jump_diagonals"]),
@@ -309,6 +393,8 @@ def simulate_survey(out_dir: str | Path, preset: str = "dense", seed: int = 0, n
         "non_overlapping_pairs": [[k, k + 1] for k in non_overlap],
         "files": {"images": "images", "groundtruth": "groundtruth.csv", "true_pairs": "true_pairs.csv"},
     }
+    if isinstance(texture, TiledSeabed):
+        meta["texture_tiles"] = texture.tile
     if overview:
         ov = _overview(texture, Gw, width, height, non_overlap, set(np.nonzero(is_blur)[0].tolist()),
                        set(np.nonzero(is_low)[0].tolist()), int(cfg["overview_max_px"]))

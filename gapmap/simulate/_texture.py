@@ -167,3 +167,65 @@ def procedural_seabed(width: int, height: int, seed: int = 0) -> np.ndarray:
         out[..., c] = ch
         del ch
     return out
+
+
+class TiledSeabed:
+    """A procedural seabed too large to hold at once (a 10,000-frame dive is ~100 megapixels, and
+    `procedural_seabed` peaks at ~50 bytes a pixel): seeded tiles made on demand and kept in a small LRU.
+
+    Tile ``(r, c)`` covers texture pixels ``[c*tile - overlap/2, (c+1)*tile + overlap/2)`` (likewise rows), drawn
+    by `procedural_seabed` with a seed of its own; neighbouring tiles cross-fade linearly over ``overlap`` pixels
+    (weights sum to 1), so every texture pixel is one fixed function of its coordinates and the seed: frames
+    that see the same place see the same texture, whatever order they are rendered in. ``shape`` is
+    ``(height, width, 3)``; `region` returns uint8 BGR like an array slice (clipped to the texture).
+    """
+
+    def __init__(self, width: int, height: int, seed: int, tile: int = 2048, overlap: int = 64, cache: int = 16):
+        self.shape = (int(height), int(width), 3)
+        self.seed, self.tile, self.overlap, self._cache_size = int(seed), int(tile), int(overlap), int(cache)
+        self._cache: dict[tuple[int, int], np.ndarray] = {}
+        ramp = (np.arange(self.overlap, dtype=np.float32) + 0.5) / self.overlap
+        self._ramp = ramp                                      # rising edge; the falling edge is 1 - ramp
+
+    def _tile(self, r: int, c: int) -> np.ndarray:
+        """``(tile + overlap, tile + overlap, 3)`` float32, already multiplied by its cross-fade weights."""
+        key = (r, c)
+        if key in self._cache:
+            self._cache[key] = self._cache.pop(key)            # most recently used last
+            return self._cache[key]
+        n = self.tile + self.overlap
+        tile_seed = int(np.random.SeedSequence([self.seed, 0x711E, r, c]).generate_state(1)[0] >> 1)
+        img = procedural_seabed(n, n, tile_seed).astype(np.float32)
+        w = np.ones(n, np.float32)
+        w[: self.overlap] = self._ramp
+        w[-self.overlap:] = 1.0 - self._ramp
+        # The outermost tiles need no fade at the texture's own border (nothing else covers it).
+        wr, wc = w.copy(), w.copy()
+        if r == 0:
+            wr[: self.overlap] = 1.0
+        if c == 0:
+            wc[: self.overlap] = 1.0
+        if (r + 1) * self.tile >= self.shape[0]:
+            wr[-self.overlap:] = 1.0
+        if (c + 1) * self.tile >= self.shape[1]:
+            wc[-self.overlap:] = 1.0
+        img *= (wr[:, None] * wc[None, :])[..., None]
+        self._cache[key] = img
+        while len(self._cache) > self._cache_size:
+            self._cache.pop(next(iter(self._cache)))
+        return img
+
+    def region(self, x0: int, y0: int, x1: int, y1: int) -> np.ndarray:
+        """Texture pixels ``[y0:y1, x0:x1]`` (clipped to the texture), ``(h, w, 3)`` uint8 BGR."""
+        H, W = self.shape[:2]
+        x0, y0, x1, y1 = max(int(x0), 0), max(int(y0), 0), min(int(x1), W), min(int(y1), H)
+        out = np.zeros((max(y1 - y0, 0), max(x1 - x0, 0), 3), np.float32)
+        half, t = self.overlap // 2, self.tile
+        for r in range(max((y0 - half) // t, 0), min((y1 - 1 + half) // t, (H - 1) // t) + 1):
+            for c in range(max((x0 - half) // t, 0), min((x1 - 1 + half) // t, (W - 1) // t) + 1):
+                ty, tx = r * t - half, c * t - half                # tile origin in texture pixels
+                ay, by = max(y0, ty), min(y1, ty + t + self.overlap)
+                ax, bx = max(x0, tx), min(x1, tx + t + self.overlap)
+                if ay < by and ax < bx:
+                    out[ay - y0:by - y0, ax - x0:bx - x0] += self._tile(r, c)[ay - ty:by - ty, ax - tx:bx - tx]
+        return np.clip(out + 0.5, 0, 255).astype(np.uint8)

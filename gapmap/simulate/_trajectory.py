@@ -36,6 +36,7 @@ class Preset:
     description: str = ""
     cut_tracks: tuple[int, ...] = ()  # the track of each cut (one per jump); () = spread over the tracks used
     min_loop_overlap: float = 0.0  # redraw until the footprint pairs overlapping >= this fraction connect all
+    image_size: tuple[int, int] | None = None  # (w, h) original px when the caller gives none (None: 512x384)
 
 
 PRESETS: dict[str, Preset] = {
@@ -66,6 +67,11 @@ PRESETS: dict[str, Preset] = {
                             description="sidelap sized for a 1920x1080 --source texture at 256x192: 3 jumps"),
     "transects": Preset(92, 0, 1, 0, 0.3, 0.55, 22, transects=2, tracks_per_transect=2,
                         description="paper Dataset 4: two unconnected transects"),
+    # Issue 14's benchmark survey, a whole dive: 10,000 frames of 256x192 on a ~30 % side-overlap lawnmower, 58
+    # tracks of 170 frames (a roughly square area, ~10,000 x 11,000 texture px: made lazily in tiles), gaps at the
+    # rate of `sidelap` (a jump every ~500 frames, 1 % blurred, 0.5 % textureless).
+    "dive": Preset(10_000, 20, 100, 50, 0.3, 0.7, 170, altitude_std=0.04, min_loop_overlap=0.2, image_size=(256, 192),
+                   description="issue 14's whole dive: 10,000 frames of 256x192, ~30 % side overlap, 20 jumps"),
 }
 
 
