@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import os
 import pickle
 import resource
@@ -40,7 +41,9 @@ import numpy as np
 from gapmap._cache import MatchCache
 from gapmap._compile_log import compilations, compile_cache_hits, compile_log
 from gapmap._mapper import STAGES, OnlineMapper
-from gapmap.io import open_frames
+from gapmap.estimator import components_of
+from gapmap.evaluation import align_components, centre_error
+from gapmap.io import open_frames, read_trajectory
 from gapmap.simulate import simulate_survey
 
 
@@ -59,15 +62,34 @@ def survey(n: int, size: tuple[int, int], work: Path, preset: str = "auto") -> P
     return d
 
 
-def map_once(frames: list, cache: MatchCache | None, sets: list[str] = ()) -> dict:
-    """Map ``frames`` with a fresh `OnlineMapper` (defaults + ``sets`` overrides); latencies, stage times,
-    compilations, counts."""
+def truth_pieces(d: Path, min_overlap: float = 0.2) -> tuple[int, set]:
+    """How many pieces the truth allows: components of the frames the simulator did not ruin (blur, no texture)
+    through the true pairs overlapping at least ``min_overlap`` (of the smaller footprint); and the ruined set."""
+    meta = json.loads((d / "meta.json").read_text())
+    n, (w, h) = int(meta["frames"]), meta["image_size"]
+    ruined = set(meta["blurred_frames"]) | set(meta["low_texture_frames"])
+    _, truth, _ = read_trajectory(d / "groundtruth.csv")
+    tp = np.genfromtxt(d / "true_pairs.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    area = truth[:, 0] ** 2 * (w - 1) * (h - 1)
+    i, j = tp["i"].astype(int), tp["j"].astype(int)
+    ok = tp["intersection_px"] / np.minimum(area[i], area[j]) >= min_overlap
+    keep = np.array([k not in ruined for k in range(n)])
+    ok &= keep[i] & keep[j]
+    comps = components_of(n, np.c_[i[ok], j[ok]])
+    return len(set(comps[keep].tolist())), ruined
+
+
+def map_once(frames, cache: MatchCache | None, sets: list[str] = (), n: int | None = None,
+             survey_dir: Path | None = None) -> dict:
+    """Map ``frames`` (an iterable: decoded up front or read as they come) with a fresh `OnlineMapper` (defaults +
+    ``sets`` overrides, ``filter.backend = auto`` chooses by ``n``); latencies, stage times, compilations, counts,
+    pieces against the truth and the final centre error."""
     cfg = gapmap.load_config(None, list(sets))
-    m = OnlineMapper(cfg, cache=cache)
+    m = OnlineMapper(cfg, cache=cache, expected_frames=n)
     c0, h0 = compilations(), compile_cache_hits()
     stage_ms = collections.defaultdict(list)
     t0 = time.perf_counter()
-    for fr in frames:
+    for fr in frames:  # a streamed source decodes the next PNG here, outside add_frame's latency
         r = m.add_frame(fr.image, fr.name)
         for s, v in r.timings.items():
             if v > 0:
@@ -88,8 +110,17 @@ def map_once(frames: list, cache: MatchCache | None, sets: list[str] = ()) -> di
     blob = pickle.dumps(snap, protocol=pickle.HIGHEST_PROTOCOL)
     t_pickle, ckpt_mib = time.perf_counter() - t, len(blob) / 2**20
     del blob, snap
+    pieces = truth = err = None
+    if survey_dir is not None:
+        truth, ruined = truth_pieces(survey_dir)
+        comps = m.components()
+        pieces = len({int(comps[k]) for k in range(m.n) if k not in ruined})
+        _, gt, _ = read_trajectory(survey_dir / "groundtruth.csv")
+        w, h = m.image_size
+        err = centre_error(align_components(m.trajectory(), gt, comps), gt, w, h, align=False)
     return {
-        "frames": len(frames), "loop_s": t_loop, "finish_s": t_finish,
+        "frames": m.n, "backend": rep["backend"], "pieces": pieces, "truth_pieces": truth,
+        "centre_error": err, "p99_ms": float(np.percentile(lat, 99)), "loop_s": t_loop, "finish_s": t_finish,
         "median_ms": float(np.median(lat)), "p95_ms": float(np.percentile(lat, 95)), "max_ms": float(lat.max()),
         "p95_last100_ms": float(np.percentile(lat[-100:], 95)), "slow_frames": int((lat > 100).sum()),
         "stage_ms": {s: (float(np.median(v)), float(np.percentile(v, 95)), len(v)) for s, v in stage_ms.items()},
@@ -109,8 +140,14 @@ def show(n: int, p: int, r: dict) -> None:
     kind = "cold" if p == 1 else "warm"
     print(f"\n{n} frames, pass {p} ({kind}): total {r['loop_s'] + r['finish_s']:.1f} s (loop {r['loop_s']:.1f} s + "
           f"final correction {r['finish_s']:.2f} s); latency median {r['median_ms']:.1f} ms, p95 "
-          f"{r['p95_ms']:.1f} ms (last 100 frames {r['p95_last100_ms']:.1f}), max {r['max_ms']:.0f} ms; "
+          f"{r['p95_ms']:.1f} ms (last 100 frames {r['p95_last100_ms']:.1f}), p99 {r['p99_ms']:.1f} ms, max "
+          f"{r['max_ms']:.0f} ms; "
           f"{r['slow_frames']} frames > 100 ms")
+    if r["pieces"] is not None:
+        ce = r["centre_error"]
+        print(f"  estimator {r['backend']}; pieces (ruined frames apart) {r['pieces']}, the truth allows "
+              f"{r['truth_pieces']}; final centre error mean {ce['mean']:.1f} px, max {ce['max']:.1f} px "
+              "(each piece aligned to the truth at its first frame)")
     print(f"  XLA compilations: {r['compilations']} ({r['cache_loads']} loaded from the persistent cache), "
           f"{r['compile_s']:.1f} s; peak RSS {r['peak_rss_mib']:.0f} MiB")
     if r["by_function"]:
@@ -135,7 +172,8 @@ def main() -> None:
     ap.add_argument("--passes", type=int, default=2, help="mappings per survey (1: cold only)")
     ap.add_argument("--jit-cache", default=None, help="JAX persistent compilation cache folder (default: none)")
     ap.add_argument("--no-match-cache", action="store_true", help="compute every feature and match every pass")
-    ap.add_argument("--preset", default="auto", help="survey preset (auto: dense up to 300 frames, large beyond)")
+    ap.add_argument("--preset", default="auto", help="survey preset (auto: dense up to 300 frames, large beyond; dive: the 10,000-frame lawnmower of issue 14)")
+    ap.add_argument("--stream-above", type=int, default=2000, help="read frames from disk as they come above this")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override for the mapper, e.g. loop.second_chance=false (repeatable)")
     args = ap.parse_args()
@@ -152,12 +190,16 @@ def main() -> None:
           f"on {os.cpu_count()} cores (timings noisy under load); jit cache {args.jit_cache or 'off'}")
     for n in sorted(args.frames):
         d = survey(n, size, work, args.preset)
-        frames = list(open_frames(d / "images"))  # decoded up front: the loop times mapping, not PNG decoding
+        # decoded up front below --stream-above frames (the loop times mapping, not PNG decoding); a dive's frames
+        # are read as they come (10,000 decoded frames would add 1.4 GB to the peak memory)
+        stream = n > args.stream_above
+        frames = open_frames(d / "images") if stream else list(open_frames(d / "images"))
         cache = None if args.no_match_cache else MatchCache(d / "cache")
         if cache is not None:
             print(f"\n{n} frames: match cache {d / 'cache'} holds {len(cache)} records before pass 1")
         for p in range(1, max(args.passes, 1) + 1):
-            show(n, p, map_once(frames, cache, args.set))
+            src = open_frames(d / "images") if stream and p > 1 else frames
+            show(n, p, map_once(src, cache, args.set, n=n, survey_dir=d))
 
 
 if __name__ == "__main__":
