@@ -481,6 +481,15 @@ class OnlineMapper:
         out = self.estimator.correct(problem)
         if out is None:
             return  # the estimator kept its estimate rather than a broken correction
+        if final and not self.estimator.exact_correction:
+            # a bounded correction online; the paper's over every pair once the survey is complete (its means;
+            # the marginals stay the estimator's: a dense 4n x 4n covariance is what long surveys cannot hold)
+            full = est.correct_trajectory(self.estimator.means()[:n], pairs, z, float(w), float(h), fixed=fixed,
+                                          pair_cov=pair_cov, covariance=False, **problem.options)
+            if np.all(np.isfinite(full.params)):
+                self.estimator.set_trajectory(full.params)
+                out = est.CorrectionOutcome(float(full.cost), out.initial_cost, out.steps + int(full.steps),
+                                            bool(full.converged))
         self.graph.remove_virtual_links()
         for a, b in virtual:
             if comps[a] != comps[b]:

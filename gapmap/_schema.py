@@ -139,7 +139,7 @@ SCHEMA: dict[str, Spec] = {
     "search.overlap_grid": I(2, 200),
     "search.omi_R_std": L(float, 0, 1e9, length=4, lo_open=True),
     # [filter]
-    "filter.backend": S("auto", "dense_ekf"),
+    "filter.backend": S("auto", "dense_ekf", "active_set"),
     "filter.sparse_above_frames": I(2, 10_000_000),
     "filter.initial_capacity": I(2, 65_536),
     "filter.generic_mean": L(float, -1e9, 1e9, length=4),

@@ -285,3 +285,25 @@ def test_observation_scale_reaches_the_online_filter(survey, mapped):
     np.testing.assert_array_equal(got[0].obs_scale, d)
     std, std0 = m.std(), m0.std()
     assert std[5, 1] == pytest.approx(2.0 * std0[5, 1], rel=0.2) and std[5, 3] < std0[5, 3]
+
+
+def test_active_set_backend_maps_the_survey_as_the_dense_ekf(survey, mapped):
+    """``filter.backend = "active_set"`` (long surveys): the same decisions on a survey its active set holds,
+    and after the paper's final correction the same map; a checkpoint continues it exactly."""
+    frames, _ = survey
+    full, _, cache = mapped
+    cfg = gapmap.load_config(None, ["filter.backend=active_set"])
+    m = OnlineMapper(cfg, cache=cache)
+    for f in frames[:7]:
+        m.add_frame(f.image, f.name)
+    b = OnlineMapper(cfg, cache=cache)
+    b.load_state_dict(m.state_dict())
+    for f in frames[7:]:
+        b.add_frame(f.image, f.name)
+    b.finish()
+    rep = b.report()
+    assert rep["backend"] == "active_set" and full.report()["backend"] == "dense_ekf"
+    assert list(b.pairs) == list(full.pairs)
+    np.testing.assert_array_equal(b.components(), full.components())
+    np.testing.assert_allclose(b.trajectory(), full.trajectory(), rtol=1e-6, atol=1e-3)
+    np.testing.assert_allclose(b.std(), full.std(), rtol=0.5, atol=1e-6)

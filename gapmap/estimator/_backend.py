@@ -78,6 +78,10 @@ class Backend(abc.ABC):
     """The estimator interface of the online mapper (see the module docstring)."""
 
     name: ClassVar[str]
+    # whether `correct` is the paper's correction over every pair; when not (a bounded correction for long
+    # surveys) the mapper runs the paper's symmetric-transfer correction after the last frame itself and puts its
+    # means in by `set_trajectory`
+    exact_correction: ClassVar[bool] = False
 
     @classmethod
     def config_options(cls, filter_cfg: dict) -> dict:
@@ -116,6 +120,11 @@ class Backend(abc.ABC):
     @abc.abstractmethod
     def correct(self, problem: CorrectionProblem) -> CorrectionOutcome | None:
         """Correct the trajectory (see `CorrectionProblem`); None when the estimate was kept."""
+
+    def set_trajectory(self, params: np.ndarray, marginals: np.ndarray | None = None) -> None:
+        """Replace every frame's mean ``params (count, 4)`` (and marginal ``(count, 4, 4)`` when given): the
+        result of a correction made outside the back-end. Needed when not `exact_correction`."""
+        raise NotImplementedError(f"{type(self).__name__} takes no outside trajectory")
 
     @abc.abstractmethod
     def state_dict(self) -> dict:

@@ -79,6 +79,7 @@ class DenseEKF(Backend):
     count of a multi-row update; ``search_rows``: the static pair count of one search program."""
 
     name: ClassVar[str] = "dense_ekf"
+    exact_correction: ClassVar[bool] = True
 
     def __init__(self, capacity: int, generic_std, iterations: int = 1, max_rows: int = 6, search_rows: int = 10):
         self._capacity0 = max(int(capacity), 2)

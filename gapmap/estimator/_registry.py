@@ -3,20 +3,20 @@
 from __future__ import annotations
 
 from .._errors import ConfigError
+from ._active import ActiveSetEKF
 from ._backend import Backend
 from ._dense import DenseEKF
 
-BACKENDS: dict[str, type[Backend]] = {DenseEKF.name: DenseEKF}
+BACKENDS: dict[str, type[Backend]] = {DenseEKF.name: DenseEKF, ActiveSetEKF.name: ActiveSetEKF}
 
 
 def choose_backend(filter_cfg: dict, expected_frames: int | None = None) -> str:
     """The back-end name ``filter.backend`` asks for; ``"auto"``: the dense EKF (the paper's) unless the survey is
-    known to be longer than ``filter.sparse_above_frames`` and a sparse back-end is available."""
+    known to be longer than ``filter.sparse_above_frames``: then the active-set EKF (`ActiveSetEKF`)."""
     name = str(filter_cfg.get("backend", "auto"))
     if name == "auto":
-        sparse = [b for b in BACKENDS if b != DenseEKF.name]
         big = expected_frames is not None and expected_frames > int(filter_cfg.get("sparse_above_frames", 1500))
-        return sparse[0] if big and sparse else DenseEKF.name
+        return ActiveSetEKF.name if big else DenseEKF.name
     if name not in BACKENDS:
         raise ConfigError(f"filter.backend must be one of auto, {', '.join(BACKENDS)}; got {name!r}")
     return name
