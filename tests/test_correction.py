@@ -194,3 +194,120 @@ def test_sqrt_covariance_into_the_filter_with_a_held_frame():
     ref = res.sqrt_cov @ res.sqrt_cov.T
     np.testing.assert_allclose(P[np.ix_(free, free)], ref[np.ix_(free, free)], rtol=1e-10,
                                atol=1e-12 * np.abs(ref).max())
+
+
+# ------------------------------------------------------------------------------ the weighted, robust cost (issue 15)
+def heterogeneous(n_legs=2, per_leg=8, seed=11, wrong=()):
+    """A lawnmower problem whose pairs have different noise (``C_m = f_m diag(base^2)``, ``f_m`` log-uniform in
+    [0.05, 20]: few or many inliers), ``z`` drawn from it; ``wrong``: pair indices given a grossly wrong ``z``
+    (a wrong link that claims its usual precision)."""
+    truth, pairs, z, init = lawnmower(n_legs=n_legs, per_leg=per_leg, noise=(0, 0, 0, 0), virtual_every=5, seed=seed)
+    rng = np.random.default_rng(seed)
+    base = np.array([0.002, 0.002, 0.5, 0.5])
+    f = np.exp(rng.uniform(np.log(0.05), np.log(20.0), len(pairs)))
+    cov = f[:, None, None] * np.diag(base**2)[None]
+    z = z + np.sqrt(f)[:, None] * base * rng.standard_normal(z.shape)
+    for m in wrong:
+        z[m] = z[m] + np.array([0.02, 0.1, 40.0, -30.0])
+    return truth, pairs, z, init, cov
+
+
+def test_weighted_cost_solvers_agree_and_paper_ignores_pair_cov():
+    truth, pairs, z, init, cov = heterogeneous(n_legs=1, per_leg=8)
+    kw = dict(cost="weighted", pair_cov=cov, robust_loss="cauchy", robust_scale=3.0, covariance=False)
+    a = correct_trajectory(init, pairs, z, W, H, solver="sparse", **kw)
+    b = correct_trajectory(init, pairs, z, W, H, solver="optimistix", **kw)
+    assert a.converged and b.converged
+    assert b.cost == pytest.approx(a.cost, rel=1e-6)
+    np.testing.assert_allclose(b.params[:, [0, 1]], a.params[:, [0, 1]], atol=1e-7)
+    np.testing.assert_allclose(b.params[:, 2:], a.params[:, 2:], atol=1e-4)
+    assert a.pair_weights.shape == (len(pairs),) and np.all((a.pair_weights > 0) & (a.pair_weights <= 1))
+    p = correct_trajectory(init, pairs, z, W, H, covariance=False)
+    q = correct_trajectory(init, pairs, z, W, H, pair_cov=cov * 7.0, covariance=False)  # paper: pair_cov unused
+    np.testing.assert_array_equal(p.params, q.params)
+    assert p.pair_weights is None
+    with pytest.raises(ConfigError):
+        correct_trajectory(init, pairs, z, W, H, cost="weighted", pair_cov=cov, robust_loss="tukey")
+    with pytest.raises(GapmapError):
+        correct_trajectory(init, pairs, z, W, H, cost="weighted")  # no pair_cov
+
+
+def test_weighted_robust_cost_beats_the_paper_cost_where_match_quality_varies():
+    """Noise that differs by pair and two wrong links: the weighted Cauchy cost is more accurate, and it
+    down-weights exactly the wrong links."""
+    truth, pairs, z, init, cov = heterogeneous(seed=12)
+    loops = np.flatnonzero(pairs[:, 1] - pairs[:, 0] > 1)
+    wrong = loops[[1, len(loops) // 2]]
+    truth, pairs, z, init, cov = heterogeneous(seed=12, wrong=wrong)
+    paper = correct_trajectory(init, pairs, z, W, H, covariance=False)
+    white = correct_trajectory(init, pairs, z, W, H, cost="weighted", pair_cov=cov, robust_loss="none",
+                               covariance=False)
+    robust = correct_trajectory(init, pairs, z, W, H, cost="weighted", pair_cov=cov, robust_loss="cauchy",
+                                robust_scale=3.0, covariance=False)
+    e_paper, e_white, e_robust = (rms_corner(r.params, truth) for r in (paper, white, robust))
+    assert e_robust < 0.3 * e_paper and e_robust < 0.3 * e_white, (e_paper, e_white, e_robust)
+    assert np.all(robust.pair_weights[wrong] < 0.01)
+    others = np.setdiff1d(np.arange(len(pairs)), wrong)
+    assert np.median(robust.pair_weights[others]) > 0.5
+
+
+def test_weighted_covariance_is_the_inverse_irls_normal_matrix():
+    """First-order at the optimum with the IRLS weights: ``(sum w_m (W_m J_m)^T (W_m J_m))^-1`` (dense reference)."""
+    _, pairs, _, _, _ = heterogeneous(n_legs=1, per_leg=7, seed=13)
+    bad = int(np.flatnonzero(pairs[:, 1] - pairs[:, 0] > 1)[0])  # a loop link: the others can outvote it
+    truth, pairs, z, init, cov = heterogeneous(n_legs=1, per_leg=7, seed=13, wrong=(bad,))
+    res = correct_trajectory(init, pairs, z, W, H, cost="weighted", pair_cov=cov, robust_loss="huber",
+                             robust_scale=2.0)
+    n = len(init)
+    Wm = np.asarray(C.whitening(jnp.asarray(z), jnp.asarray(cov), corners(W, H)))
+
+    def r(free):
+        p = jnp.asarray(res.params).at[1:].set(free.reshape(n - 1, 4))
+        res16 = C.all_residuals(p, jnp.asarray(pairs), jnp.asarray(z), jnp.ones(len(pairs)), corners(W, H))
+        return jnp.einsum("mab,mb->ma", Wm, res16)
+
+    y = jnp.asarray(res.params[1:]).ravel()
+    J = np.asarray(jax.jacfwd(r)(y))  # (M, 4, 4(n-1))
+    s = np.sum(np.asarray(r(y)) ** 2, -1)
+    w = np.asarray(C.robust_weight(jnp.asarray(s), "huber", 2.0))
+    np.testing.assert_allclose(w, res.pair_weights, rtol=1e-6)
+    assert w[bad] < 0.5  # the wrong link is down-weighted, and its information with it
+    ref = np.linalg.inv(np.einsum("m,mai,maj->ij", w, J, J))
+    np.testing.assert_allclose(res.cov[4:, 4:], ref, rtol=1e-6, atol=1e-12 * np.abs(ref).max())
+
+
+def test_gradient_through_the_weighted_robust_correction():
+    """d/d(log sigma) and d/d(log robust scale) of a loss of the corrected trajectory (implicit adjoint of the
+    weighted Cauchy cost) against central differences of the independent sparse solver."""
+    _, pairs, _, _, _ = heterogeneous(n_legs=1, per_leg=6, seed=14)
+    bad = int(np.flatnonzero(pairs[:, 1] - pairs[:, 0] > 1)[0])
+    truth, pairs, z, init, cov = heterogeneous(n_legs=1, per_leg=6, seed=14, wrong=(bad,))
+    target = jnp.asarray(truth)
+
+    def loss_of(params):
+        return jnp.sum((params[:, 2:] - target[:, 2:]) ** 2) + 1e4 * jnp.sum((params[:, :2] - target[:, :2]) ** 2)
+
+    # scale 3 with the wrong link's s ~ 1e3-1e5: in Cauchy's tail, where the scale matters
+    def f(log_sigma, log_scale):
+        return loss_of(corrected_params(init, pairs, z, W, H, cost="weighted", pair_cov=jnp.exp(2 * log_sigma) * cov,
+                                        robust_loss="cauchy", robust_scale=jnp.exp(log_scale), rtol=1e-12, atol=1e-12))
+
+    x0 = (0.3, np.log(3.0))
+    g = jax.grad(f, argnums=(0, 1))(*x0)
+    assert np.all(np.isfinite(g))
+
+    def fd_loss(log_sigma, log_scale):
+        res = correct_trajectory(init, pairs, z, W, H, cost="weighted", pair_cov=np.exp(2 * log_sigma) * cov,
+                                 robust_loss="cauchy", robust_scale=float(np.exp(log_scale)), rtol=1e-14, atol=1e-14,
+                                 covariance=False)
+        return float(loss_of(jnp.asarray(res.params)))
+
+    h = 1e-3
+    fd = [(fd_loss(x0[0] + h, x0[1]) - fd_loss(x0[0] - h, x0[1])) / (2 * h),
+          (fd_loss(x0[0], x0[1] + h) - fd_loss(x0[0], x0[1] - h)) / (2 * h)]
+    print(f"gradient check: AD {float(g[0]):.9g}, {float(g[1]):.9g}; FD {fd[0]:.9g}, {fd[1]:.9g}")
+    for ad, d in zip(g, fd):
+        assert abs(d) > 1e-6  # the noise model moves the corrected map: the check can fail
+        assert float(ad) == pytest.approx(d, rel=1e-3, abs=1e-8)
+    # sigma and the robust scale enter only through their product (the threshold in px): opposite gradients
+    assert float(g[0]) == pytest.approx(-float(g[1]), rel=1e-5)
