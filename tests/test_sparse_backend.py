@@ -145,22 +145,21 @@ def test_matches_dense_ekf_when_everything_is_active(steps):
     assert np.all(act.means()[0] == [1, 0, 0, 0]) and np.all(act.marginals([0]) == 0)
 
 
-def test_correction_reaches_the_batch_map(steps):
+def test_correction_equals_dense_when_everything_is_active(steps):
+    """Nothing evicted: the bounded correction is the same `correct_trajectory` over every pair (frame 0 held)."""
+    dense = DenseEKF(64, GEN_STD)
     act = ActiveSetEKF(8, GEN_STD, active_frames=128)
     first_corr = next(m for m, s in enumerate(steps) if s[6])
-    pairs, zs, covs = _run([act], steps[: first_corr + 1])
-    x = act.means()
-    # the MAP over the real links: gradient zero at the corrected means (a Gauss-Newton fixed point)
-    pairs = np.array(pairs)
-    Ji, Jj = relative_jacobians_np(x[pairs[:, 0]], x[pairs[:, 1]])
-    r = np.array(zs) - relative_np(x[pairs[:, 0]], x[pairs[:, 1]])
-    r[:, 1] = (r[:, 1] + np.pi) % (2 * np.pi) - np.pi
-    Wr = np.einsum("mab,mb->ma", np.linalg.inv(np.array(covs)), r)
-    g = np.zeros_like(x)
-    np.add.at(g, pairs[:, 0], np.einsum("mba,mb->ma", Ji, Wr))
-    np.add.at(g, pairs[:, 1], np.einsum("mba,mb->ma", Jj, Wr))
-    g[0] = 0.0
-    assert np.max(np.abs(g[:, 2:])) < 1e-3 and np.max(np.abs(g[:, :2])) < 1.0, np.abs(g).max(0)
+    _run([dense, act], steps[: first_corr + 1])
+    assert act.corrections == 1
+    n = act.count
+    _close(act.means(), dense.means(), 1e3, rtol=1e-9)
+    Md, Ma = dense.marginals(np.arange(n)), act.marginals(np.arange(n))
+    _close(Ma, Md, np.abs(Md).max(), rtol=1e-8)
+    # and the search after it
+    res = [b.search(n - 1, np.arange(1, n - 2), np.diag([0.01, 0.01, 2.0, 2.0]) ** 2, W, H) for b in (dense, act)]
+    _close(res[1].mi, res[0].mi, 1.0, rtol=1e-7)
+    _close(res[1].Pik, res[0].Pik, np.abs(res[0].Pik).max(), rtol=1e-8)
 
 
 def test_small_active_set_is_conservative(steps):

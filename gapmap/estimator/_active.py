@@ -18,15 +18,16 @@ frame a little at each loop closure); the final correction (`set_trajectory` aft
 every frame back.
 
 State: ``x (N, 4)`` every frame's mean (angles wrapped), ``marg (N, 4, 4)`` kept marginals, ``P (4S, 4S)`` the
-joint covariance of the S slots of A (frame-major 4x4 blocks; a free slot's rows are zero), ``slot_frame (S,)``
+joint covariance of the S slots of A (frame-major 4x4 blocks, lower triangle kept; a free slot's rows are zero), ``slot_frame (S,)``
 (-1: free), ``stamp (S,)`` last use. Frame 0 is the identity with zero covariance and never takes a slot. Cost
 per update with K rows: O((4S)^2 4K) (one in-place GEMM), independent of the survey length; memory O(S^2 + N).
 
-Correction (bounded): Gauss-Newton over the real links (`CorrectionProblem.pairs` with their front-end
-covariances: the factor-graph MAP once the virtual links are dropped) of the frames in A; frames outside A are
-held at their means, a link to one has its kept marginal propagated into its noise; the new joint covariance of
-those frames is the inverse of the normal matrix. The paper's full symmetric-transfer correction over every pair
-(`correct_trajectory`, sparse LM) is the caller's, at the end: `set_trajectory(params, marginals)`.
+Correction (bounded): the paper's symmetric-transfer correction (`correct_trajectory`, the problem's options, as
+`DenseEKF`) over the real links with an end in A, the frames at their other end held (the virtual links are
+simply not in it: dropped); the solved frames' joint covariance is the solver's, plus the held boundary's mean
+marginal as a common-mode term (the solve is relative to the boundary; the dense EKF's is relative to frame 0).
+Cost and memory are bounded by A, not by the survey. The full correction over every pair is the caller's, at the
+end: `set_trajectory(params, marginals)`.
 """
 
 from __future__ import annotations
@@ -40,6 +41,7 @@ from .._errors import GapmapError
 from ..geometry._host import difference_np, relative_np, wrap_angle_np
 from ._backend import Backend, CorrectionOutcome, CorrectionProblem, SearchResult
 from ._blocks_np import centre_d2_np, mi_from_blocks_np, relative_jacobians_np
+from .correction import correct_trajectory
 from ._observations import Observations
 
 _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
@@ -56,26 +58,22 @@ class ActiveSetEKF(Backend):
     ``capacity``: initial slots (doubles up to ``active_frames``); ``generic_std (4,)``: std of an appended frame;
     ``iterations``: iterated-EKF passes per update (as `DenseEKF`); ``max_rows``, ``search_rows``: accepted for
     the `DenseEKF` signature (no static shapes here); ``active_frames``: the most frames held jointly (memory
-    ``(4 active_frames)^2`` float64: 19 MB at 384); ``correction_steps``: Gauss-Newton steps of a correction;
-    ``covariance_frames``: `covariance` refuses surveys above it (a dense 4n x 4n output).
+    ``(4 active_frames)^2`` float64: 19 MB at 384); ``covariance_frames``: `covariance` refuses surveys above it (a dense 4n x 4n output).
     """
 
     name: ClassVar[str] = "active_set"
 
     @classmethod
     def config_options(cls, filter_cfg: dict) -> dict:
-        """``filter.active_frames`` and ``filter.active_correction_steps`` (defaults when absent)."""
-        f = filter_cfg
-        return {"active_frames": int(f.get("active_frames", 384)),
-                "correction_steps": int(f.get("active_correction_steps", 5))}
+        """``filter.active_frames`` (the default when absent)."""
+        return {"active_frames": int(filter_cfg.get("active_frames", 384))}
 
     def __init__(self, capacity: int, generic_std, iterations: int = 1, max_rows: int = 6, search_rows: int = 10,
-                 active_frames: int = 384, correction_steps: int = 5, covariance_frames: int = 2048):
+                 active_frames: int = 384, covariance_frames: int = 2048):
         self.generic_std = np.asarray(generic_std, np.float64).reshape(4)
         self.iterations = max(int(iterations), 1)
         self.max_rows, self.search_rows = int(max_rows), int(search_rows)
         self.active_frames = max(int(active_frames), 2)
-        self.correction_steps = max(int(correction_steps), 1)
         self.covariance_frames = int(covariance_frames)
         S = min(max(int(capacity), 2), self.active_frames)
         self._n = 1
@@ -86,8 +84,9 @@ class ActiveSetEKF(Backend):
         self._slot_frame = np.full(S, -1, np.int64)
         self._stamp = np.zeros(S, np.int64)
         self._clock = 0
-        self.evictions = 0
-        self.readmissions = 0
+        self.evictions = 0  # frames dropped from the active set (a report's figures)
+        self.readmissions = 0  # evicted frames an update used again (approximate: uncorrelated with A)
+        self.corrections = 0
 
     # ------------------------------------------------------------------------------------- bookkeeping
     @property
@@ -130,7 +129,7 @@ class ActiveSetEKF(Backend):
         """Marginalise the slot's frame out (covariance form: delete it), keeping its marginal."""
         f = int(self._slot_frame[slot])
         b = _blk([slot])
-        self._marg[f] = self._P[np.ix_(b, b)]
+        self._marg[f] = self._sub(b, b)
         self._P[b, :] = 0.0
         self._P[:, b] = 0.0
         self._slot[f] = -1
@@ -157,13 +156,18 @@ class ActiveSetEKF(Backend):
         self._clock += 1
         self._stamp[slot] = self._clock
 
+    def _sub(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        """``P[rows][:, cols]`` (scalar indices) of the symmetric P, whose LOWER triangle alone is kept (`dsyrk`)."""
+        rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
+        return np.where(rows[:, None] >= cols[None, :], self._P[np.ix_(rows, cols)], self._P[np.ix_(cols, rows)].T)
+
     def _block(self, f: int) -> np.ndarray:
         """``(4, 4)`` frame f's marginal: its active block, its kept marginal, or zero (frame 0)."""
         s = self._slot[f]
         if s < 0:
             return self._marg[f].copy()
         b = _blk([s])
-        return self._P[np.ix_(b, b)].copy()
+        return self._sub(b, b)
 
     # ------------------------------------------------------------------------------------------ filter
     def means(self) -> np.ndarray:
@@ -208,8 +212,11 @@ class ActiveSetEKF(Backend):
         # columns of P of the involved slots: P H^T is built from them only
         cols_i = np.where(si[:, None] >= 0, 4 * np.maximum(si, 0)[:, None] + np.arange(4), -1)
         cols_j = np.where(sj[:, None] >= 0, 4 * np.maximum(sj, 0)[:, None] + np.arange(4), -1)
-        Pc_i = np.where(cols_i.reshape(-1)[None] >= 0, P[:, np.maximum(cols_i, 0).reshape(-1)], 0.0).reshape(n4, K, 4)
-        Pc_j = np.where(cols_j.reshape(-1)[None] >= 0, P[:, np.maximum(cols_j, 0).reshape(-1)], 0.0).reshape(n4, K, 4)
+        every = np.arange(n4)
+        Pc_i = np.where(cols_i.reshape(-1)[None] >= 0, self._sub(every, np.maximum(cols_i, 0).reshape(-1)),
+                        0.0).reshape(n4, K, 4)
+        Pc_j = np.where(cols_j.reshape(-1)[None] >= 0, self._sub(every, np.maximum(cols_j, 0).reshape(-1)),
+                        0.0).reshape(n4, K, 4)
         rows_i, rows_j = np.maximum(cols_i, 0), np.maximum(cols_j, 0)
         Rbig = np.zeros((4 * K, 4 * K))
         for m in range(K):
@@ -237,10 +244,10 @@ class ActiveSetEKF(Backend):
         fr = self._slot_frame[used]
         self._x[fr] += dx[used]
         self._x[fr, 1] = wrap_angle_np(self._x[fr, 1])
-        # P <- P - G Sig^-1 G^T = P - W W^T, W = G L^-T: one in-place GEMM on the Fortran-ordered P
-        W = lapack.dtrtrs(cf[0], G.T, lower=1)[0].T  # (n4, 4K): solves L W^T = G^T
-        W = np.asfortranarray(W)
-        self._P = blas.dgemm(-1.0, W, W, beta=1.0, c=self._P, trans_b=True, overwrite_c=True)
+        # P <- P - G Sig^-1 G^T = P - W W^T, W = G L^-T: one in-place SYRK on the lower triangle of the
+        # Fortran-ordered P (memory-bound: half the traffic of a full GEMM)
+        W = np.asfortranarray(lapack.dtrtrs(cf[0], G.T, lower=1)[0].T)  # (n4, 4K): solves L W^T = G^T
+        self._P = blas.dsyrk(-1.0, W, beta=1.0, c=self._P, lower=1, overwrite_c=1)
 
     # ------------------------------------------------------------------------------------------ search
     def _pair_blocks(self, ref: int, others: np.ndarray):
@@ -250,10 +257,10 @@ class ActiveSetEKF(Backend):
         so, sk = self._slot[others], self._slot[ref]
         act = so >= 0
         if np.any(act):
-            rows = _blk(so[act]).reshape(-1, 4)
-            Pii[act] = self._P[rows[:, :, None], rows[:, None, :]]
+            rows = _blk(so[act])
+            Pii[act] = np.stack([self._sub(r, r) for r in rows.reshape(-1, 4)])
             if sk >= 0:
-                Pik[act] = self._P[np.ix_(rows.reshape(-1), _blk([sk]))].reshape(-1, 4, 4)
+                Pik[act] = self._sub(rows, _blk([sk])).reshape(-1, 4, 4)
         if np.any(~act):
             Pii[~act] = self._marg[others[~act]]
         Pii[others == 0] = 0.0
@@ -298,18 +305,18 @@ class ActiveSetEKF(Backend):
         used = np.flatnonzero((self._slot_frame >= 0) & (self._slot_frame < n))
         if len(used):
             bs, bf = _blk(used), _blk(self._slot_frame[used])
-            C[np.ix_(bf, bf)] = self._P[np.ix_(bs, bs)]
+            C[np.ix_(bf, bf)] = self._sub(bs, bs)
         return C
 
     # -------------------------------------------------------------------------------------- correction
     def correct(self, problem: CorrectionProblem) -> CorrectionOutcome | None:
-        """Gauss-Newton over the real links of the active frames (see the module docstring); None if it fails."""
+        """The paper's correction (`correct_trajectory` with ``problem.options``) bounded to the active frames:
+        every real link with an end in A; the frames at the other end, and ``problem.fixed``, held. None if the
+        solve fails (the estimate is kept)."""
         p = problem
         pairs = np.asarray(p.pairs, np.int64).reshape(-1, 2)
         if not len(pairs):
             return None
-        z = np.asarray(p.z, np.float64).reshape(-1, 4)
-        Rp = np.asarray(p.pair_cov, np.float64).reshape(-1, 4, 4)
         fixed = set(int(f) for f in p.fixed) | {0}
         linked = np.zeros(self._n, bool)
         linked[pairs.reshape(-1)] = True
@@ -317,85 +324,48 @@ class ActiveSetEKF(Backend):
         F = np.sort(np.array([f for f in act if f < p.n and linked[f] and f not in fixed], np.int64))
         if not len(F):
             return None
-        idx = np.full(self._n, -1, np.int64)
-        idx[F] = np.arange(len(F))
-        use = (idx[pairs[:, 0]] >= 0) | (idx[pairs[:, 1]] >= 0)
-        pr, zz, RR = pairs[use], z[use], Rp[use].copy()
-        fi, fj = idx[pr[:, 0]], idx[pr[:, 1]]
-        # a link to a frame held outside the solve: that frame's uncertainty goes into the link's noise
-        x = self._x.copy()
-        Ji, Jj = relative_jacobians_np(x[pr[:, 0]], x[pr[:, 1]])
-        for col, fo, J in ((0, fi, Ji), (1, fj, Jj)):
-            out = np.flatnonzero(fo < 0)
-            for m in out:
-                f = int(pr[m, col])
-                if f not in fixed:
-                    RR[m] += J[m] @ self._block(f) @ J[m].T
-        Winv = np.linalg.inv(0.5 * (RR + np.swapaxes(RR, 1, 2)))
-        nF = 4 * len(F)
-
-        def cost_of(xx):
-            r = difference_np(zz, relative_np(xx[pr[:, 0]], xx[pr[:, 1]]))
-            return float(np.einsum("ma,mab,mb->", r, Winv, r)), r
-
-        def normal(xx):
-            Ji, Jj = relative_jacobians_np(xx[pr[:, 0]], xx[pr[:, 1]])
-            c, r = cost_of(xx)
-            N, g = np.zeros((nF, nF)), np.zeros(nF)
-            for a, Ja in ((fi, Ji), (fj, Jj)):
-                ok = a >= 0
-                WJ = Winv[ok] @ Ja[ok]
-                np.add.at(g.reshape(-1, 4), a[ok], np.einsum("mba,mb->ma", WJ, r[ok]))
-                for b_, Jb in ((fi, Ji), (fj, Jj)):
-                    okb = ok & (b_ >= 0)
-                    blocks = np.swapaxes(Ja[okb], 1, 2) @ Winv[okb] @ Jb[okb]
-                    rr, cc = _blk(a[okb]).reshape(-1, 4), _blk(b_[okb]).reshape(-1, 4)
-                    np.add.at(N, (rr[:, :, None], cc[:, None, :]), blocks)
-            return c, N, g
-
-        c0, N, g = normal(x)
-        cost, steps, converged = c0, 0, False
-        for steps in range(1, self.correction_steps + 1):
-            try:
-                cf = cho_factor(N, lower=True)
-            except np.linalg.LinAlgError:
-                return None
-            dx = cho_solve(cf, g).reshape(-1, 4)
-            for _ in range(4):  # step halving when Gauss-Newton overshoots
-                xn = x.copy()
-                xn[F] += dx
-                xn[F, 1] = wrap_angle_np(xn[F, 1])
-                cn, _ = cost_of(xn)
-                if cn <= cost * (1 + 1e-12):
-                    break
-                dx = 0.5 * dx
-            else:
-                break
-            x = xn
-            small = np.max(np.abs(dx) / (1e-8 + 1e-8 * np.abs(x[F]))) <= 1.0 or cost - cn <= 1e-10 * max(cost, 1.0)
-            cost = cn
-            cost_, N, g = normal(x)
-            if small:
-                converged = True
-                break
-        if not np.all(np.isfinite(x[F])):
-            return None
+        inF = np.zeros(self._n, bool)
+        inF[F] = True
+        use = inF[pairs[:, 0]] | inF[pairs[:, 1]]
+        sub = np.unique(pairs[use])  # F and its boundary
+        loc = np.full(self._n, -1, np.int64)
+        loc[sub] = np.arange(len(sub))
+        held = [int(loc[f]) for f in sub if not inF[f]]
+        opts = {k: v for k, v in dict(p.options).items() if k not in ("fixed", "covariance", "sqrt_covariance")}
+        if opts.get("cost") == "weighted":
+            opts["pair_cov"] = np.asarray(p.pair_cov, np.float64).reshape(-1, 4, 4)[use]
+        else:
+            opts.pop("pair_cov", None)
         try:
-            cf = cho_factor(N, lower=True)
-        except np.linalg.LinAlgError:
+            res = correct_trajectory(self._x[sub], loc[pairs[use]], np.asarray(p.z, np.float64).reshape(-1, 4)[use],
+                                     float(p.width), float(p.height), fixed=held, covariance=True, **opts)
+        except GapmapError:
             return None
-        cov = cho_solve(cf, np.eye(nF))
-        self._x[F] = x[F]
+        lf = loc[F]
+        params, cov = np.asarray(res.params), np.asarray(res.cov)
+        if not (np.all(np.isfinite(params[lf])) and np.all(np.isfinite(cov))):
+            return None
+        bF = _blk(lf)
+        covF = cov[np.ix_(bF, bF)]
+        # The held boundary frames are uncertain too: their mean kept marginal as a common-mode term (the piece
+        # moves with them). It cancels in the relative quantities the search uses.
+        bound = [int(f) for f in sub if not inF[f] and f not in fixed]
+        if bound:
+            B = np.mean([self._block(f) for f in bound], axis=0)
+            covF = covF + np.kron(np.ones((len(F), len(F))), B)
+        self._x[F] = params[lf]
+        self._x[F, 1] = wrap_angle_np(self._x[F, 1])
         # the solved frames' joint covariance; every other active frame keeps its marginal, uncorrelated
         used = np.flatnonzero(self._slot_frame >= 0)
-        diag = {int(s): self._P[np.ix_(_blk([s]), _blk([s]))].copy() for s in used}
+        diag = {int(s): self._sub(_blk([s]), _blk([s])) for s in used}
         self._P[:] = 0.0
         for s, blk in diag.items():
             b = _blk([s])
             self._P[np.ix_(b, b)] = blk
         bs = _blk(self._slot[F])
-        self._P[np.ix_(bs, bs)] = 0.5 * (cov + cov.T)
-        return CorrectionOutcome(float(cost), float(c0), int(steps), bool(converged))
+        self._P[np.ix_(bs, bs)] = 0.5 * (covF + covF.T)
+        self.corrections += 1
+        return CorrectionOutcome(float(res.cost), float(res.initial_cost), int(res.steps), bool(res.converged))
 
     def set_trajectory(self, params, marginals=None) -> None:
         """Replace every frame's mean ``params (n, 4)`` (a correction over all pairs, e.g. `correct_trajectory`)
@@ -425,7 +395,7 @@ class ActiveSetEKF(Backend):
         return {"backend": self.name, "count": n, "x": self._x[:n].copy(), "marg": self._marg[:n].copy(),
                 "slot": self._slot[:n].copy(), "P": np.array(self._P, copy=True), "slot_frame": self._slot_frame.copy(),
                 "stamp": self._stamp.copy(), "clock": self._clock, "evictions": self.evictions,
-                "readmissions": self.readmissions}
+                "readmissions": self.readmissions, "corrections": self.corrections}
 
     def load_state_dict(self, d: dict) -> None:
         n = int(d["count"])
@@ -437,3 +407,4 @@ class ActiveSetEKF(Backend):
         self._P = np.asfortranarray(np.array(d["P"], np.float64, copy=True))
         self._slot_frame, self._stamp = d["slot_frame"].copy(), d["stamp"].copy()
         self._clock, self.evictions, self.readmissions = int(d["clock"]), int(d["evictions"]), int(d["readmissions"])
+        self.corrections = int(d.get("corrections", 0))
