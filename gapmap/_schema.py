@@ -141,6 +141,7 @@ SCHEMA: dict[str, Spec] = {
     # [filter]
     "filter.backend": S("auto", "dense_ekf", "active_set"),
     "filter.sparse_above_frames": I(2, 10_000_000),
+    "filter.active_frames": I(2, 8192),  # (4 n)^2 float64 held: 2 GiB at 8192
     "filter.initial_capacity": I(2, 65_536),
     "filter.generic_mean": L(float, -1e9, 1e9, length=4),
     "filter.generic_std": L(float, 0, 1e9, length=4, lo_open=True),
