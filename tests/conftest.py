@@ -1,6 +1,5 @@
 """Shared test fixtures. Real data is read from ../shared/data beside the repository, never copied in."""
 
-import inspect
 import os
 from pathlib import Path
 
@@ -17,7 +16,8 @@ settings.load_profile("gapmap")
 
 REPO = Path(__file__).resolve().parents[1]
 # ../shared/data beside the repository (the project's layout), or wherever GAPMAP_SHARED_DATA points (a clone
-# elsewhere); without it the tests that read real data are skipped, with that reason (pytest_collection_modifyitems)
+# elsewhere). A test that reads it carries ``@pytest.mark.real_data(PATH, ...)`` (no path: the whole folder), or
+# uses a fixture made with `real_data_fixture`; without those paths it is skipped, with one reason (below).
 SHARED_DATA = Path(os.environ.get("GAPMAP_SHARED_DATA", REPO.parent / "shared" / "data"))
 SPARUS_VIDEO = SHARED_DATA / "sparus" / "sparus_snippet.mp4"
 SEABED_PAIR = (SHARED_DATA / "seabed_pair" / "scene1.png", SHARED_DATA / "seabed_pair" / "scene2.png")
@@ -46,29 +46,33 @@ def tiny_survey(tmp_path_factory):
     return d
 
 
-_DATA_NAMES = ("SHARED_DATA", "SPARUS_VIDEO", "SEABED_PAIR")
+REAL_DATA_REASON = "real data not found at {} (clone beside ../shared, or set GAPMAP_SHARED_DATA)"
 
 
-def _reads_real_data(item) -> bool:
-    """Whether the test function or any fixture it uses (transitively) names the real-data paths."""
-    funcs = [getattr(item, "function", None)]
+def real_data_fixture(*paths, **fixture_kwargs):
+    """``@pytest.fixture(**fixture_kwargs)`` for a fixture that reads ``paths`` of the real data (none: the whole
+    folder): every test using it, directly or through other fixtures, gets ``pytest.mark.real_data(*paths)``."""
+    def decorate(func):
+        func.real_data = paths or (SHARED_DATA,)
+        return pytest.fixture(**fixture_kwargs)(func)
+    return decorate
+
+
+def _real_data_paths(item) -> list[Path]:
+    """The real-data paths ``item`` needs: its ``real_data`` marks' and those of the fixtures it uses."""
+    paths = [p for m in item.iter_markers("real_data") for p in (m.args or (SHARED_DATA,))]
     for name in getattr(item, "fixturenames", ()):
-        funcs += [d.func for d in item._fixtureinfo.name2fixturedefs.get(name, ())]
-    for f in funcs:
-        try:
-            src = inspect.getsource(f)
-        except (TypeError, OSError):
-            continue
-        if any(n in src for n in _DATA_NAMES):
-            return True
-    return False
+        for fixturedef in item._fixtureinfo.name2fixturedefs.get(name, ()):
+            paths += getattr(fixturedef.func, "real_data", ())
+    return [Path(p) for p in paths]
 
 
+@pytest.hookimpl(tryfirst=True)  # before ``-m`` selects: ``-m "not real_data"`` leaves the fixtures' users out too
 def pytest_collection_modifyitems(config, items):
-    if SHARED_DATA.is_dir():
-        return
-    skip = pytest.mark.skip(reason=f"real data not found at {SHARED_DATA} (clone beside ../shared, or set "
-                                   "GAPMAP_SHARED_DATA)")
     for item in items:
-        if _reads_real_data(item):
-            item.add_marker(skip)
+        paths = _real_data_paths(item)
+        if paths and not any(True for _ in item.iter_markers("real_data")):
+            item.add_marker(pytest.mark.real_data(*paths))
+        missing = [p for p in paths if not p.exists()]
+        if missing:
+            item.add_marker(pytest.mark.skip(reason=REAL_DATA_REASON.format(missing[0])))

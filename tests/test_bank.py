@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 import pytest
-from conftest import SPARUS_VIDEO
+from conftest import SPARUS_VIDEO, real_data_fixture
 
 import gapmap
 from gapmap.features import DescriptorBank, Features, make_extractor
@@ -22,7 +22,7 @@ def _reference(q: Features, frames, ratio):
     return np.array(out)
 
 
-@pytest.fixture(scope="module")
+@real_data_fixture(SPARUS_VIDEO, scope="module")
 def sparus_grey():
     cap = cv2.VideoCapture(str(SPARUS_VIDEO))
     frames = []

@@ -216,7 +216,7 @@ def test_bad_input_gets_one_clear_line(work, tiny, tiny_run, capsys):
     assert _report(tiny_run)["complete"] is True  # the refused runs left the finished one alone
 
 
-@pytest.mark.skipif(not SPARUS_VIDEO.is_file(), reason="shared AUV video not present")
+@pytest.mark.real_data(SPARUS_VIDEO)
 def test_real_auv_video_maps_every_frame(work, jit_cache_dir, capsys):
     out = work / "sparus"
     gapmap_here(capsys, "run", SPARUS_VIDEO, "--out", out, "--quiet", jit_dir=jit_cache_dir)

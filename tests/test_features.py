@@ -5,7 +5,7 @@ import importlib.util
 import cv2
 import numpy as np
 import pytest
-from conftest import SEABED_PAIR, SPARUS_VIDEO
+from conftest import SEABED_PAIR, SPARUS_VIDEO, real_data_fixture
 
 import gapmap
 from gapmap import ConfigError, InputError
@@ -32,7 +32,7 @@ def _corners_mapped(p, w, h):
     return c @ R.T + [tx, ty]
 
 
-@pytest.fixture(scope="module")
+@real_data_fixture(SPARUS_VIDEO, scope="module")
 def sparus_frames():
     cap = cv2.VideoCapture(str(SPARUS_VIDEO))
     frames = []
@@ -45,7 +45,7 @@ def sparus_frames():
     return frames
 
 
-@pytest.fixture(scope="module")
+@real_data_fixture(*SEABED_PAIR, scope="module")
 def seabed_images():
     return [cv2.imread(str(p), cv2.IMREAD_COLOR) for p in SEABED_PAIR]
 
@@ -63,7 +63,7 @@ def real_results(sparus_frames, seabed_images):
     return out
 
 
-@pytest.fixture(scope="module")
+@real_data_fixture(SEABED_PAIR[0], scope="module")
 def texture():
     grey = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_GRAYSCALE)
     return cv2.resize(grey, (960, 540), interpolation=cv2.INTER_AREA)

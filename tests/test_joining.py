@@ -24,7 +24,7 @@ from gapmap.io import read_trajectory
 from gapmap.simulate import simulate_survey
 from gapmap.simulate._overlap import components
 
-from conftest import SEABED_PAIR
+from conftest import SEABED_PAIR, real_data_fixture
 
 
 def _cfg(**sets):
@@ -35,9 +35,9 @@ def _cfg(**sets):
     return cfg
 
 
-@pytest.fixture(scope="module")
+@real_data_fixture(SEABED_PAIR[0], scope="module")
 def seabed():
-    """The real seabed photograph scene1 in grey (a fixture: the conftest hook skips its users without the data)."""
+    """The real seabed photograph scene1 in grey (its users are skipped without the data)."""
     return cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_GRAYSCALE)
 
 
@@ -181,7 +181,7 @@ def test_side_overlap_cli_refuses_nonsense(tmp_path):
     assert "side overlap" in p.stderr
 
 
-@pytest.fixture(scope="module")
+@real_data_fixture(SEABED_PAIR[1], scope="module")
 def scene_survey(tmp_path_factory):
     """`sidelap_scene` on the real seabed photograph scene2: 100 frames, 256x192, 3 jumps that only side pairs
     overlapping 20-35 % can bridge, 3 ruined frames, every degradation on."""

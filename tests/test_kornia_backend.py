@@ -4,7 +4,7 @@ pair, device choice, feature cap. Real data is read from ../shared/data, never c
 import cv2
 import numpy as np
 import pytest
-from conftest import SEABED_PAIR
+from conftest import SEABED_PAIR, real_data_fixture
 
 import gapmap
 from gapmap import ConfigError
@@ -39,10 +39,8 @@ def extractor(cfg):
     return make_extractor(cfg)
 
 
-@pytest.fixture(scope="module")
+@real_data_fixture(SEABED_PAIR[0], scope="module")
 def scene1():
-    if not SEABED_PAIR[0].exists():
-        pytest.skip(f"real seabed image missing: {SEABED_PAIR[0]}")
     return cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_GRAYSCALE)
 
 
@@ -104,9 +102,8 @@ def test_known_similarity_of_the_real_seabed(cfg, extractor, texture, motion):
     assert err.mean() < 0.5 and err.max() < 1.0, err  # original px (measured mean 0.06-0.08, max 0.11)
 
 
+@pytest.mark.real_data(SEABED_PAIR[1])
 def test_real_seabed_pair_matches(cfg, extractor, scene1):
-    if not SEABED_PAIR[1].exists():
-        pytest.skip(f"real seabed image missing: {SEABED_PAIR[1]}")
     s1, s2 = (extractor.extract(cv2.imread(str(p), cv2.IMREAD_COLOR)) for p in SEABED_PAIR)
     assert s1.image_size == (1920, 1080) and 100 <= len(s1) <= 250
     r = match_pair(s1, s2, cfg)

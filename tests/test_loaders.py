@@ -24,6 +24,7 @@ def folder(tmp_path, rng):
     return d
 
 
+@pytest.mark.real_data(SPARUS_VIDEO)
 def test_real_video_every_and_ranges():
     src = open_frames(SPARUS_VIDEO)
     assert src.kind == "video" and src.image_size == (384, 288) and len(src) == 22
@@ -42,6 +43,7 @@ def test_real_video_every_and_ranges():
     assert list(src)[3].name == "frame_000003"  # re-iterable
 
 
+@pytest.mark.real_data(*SEABED_PAIR)
 def test_real_seabed_pair_by_glob_and_file():
     pattern = str(SEABED_PAIR[0].parent / "scene*.png")
     src = open_frames(pattern)
@@ -139,7 +141,11 @@ def test_bad_options(folder):
                           ({"start": 10}, "selects no frame"), ({"start": -1}, "negative")]:
         with pytest.raises(gapmap.InputError, match=match):
             open_frames(folder, **kwargs)
-    with pytest.raises(gapmap.InputError, match="beyond the end"):
-        open_frames(SPARUS_VIDEO, start=100)
     with pytest.raises(gapmap.InputError, match="not found"):
         read_image(folder / "nope.png")
+
+
+@pytest.mark.real_data(SPARUS_VIDEO)
+def test_start_beyond_the_end_of_a_video():
+    with pytest.raises(gapmap.InputError, match="beyond the end"):
+        open_frames(SPARUS_VIDEO, start=100)

@@ -3,7 +3,7 @@
 import cv2
 import numpy as np
 import pytest
-from conftest import SEABED_PAIR, SPARUS_VIDEO
+from conftest import SEABED_PAIR, SPARUS_VIDEO, real_data_fixture
 
 import gapmap
 from gapmap.features._fast_hessian import (fast_hessian, haar_responses, hessian_responses, hessian_responses_strided,
@@ -21,7 +21,7 @@ def _processing(gray, size):
     return CLAHE.apply(cv2.resize(gray, size, interpolation=cv2.INTER_AREA))
 
 
-@pytest.fixture(scope="module")
+@real_data_fixture(SPARUS_VIDEO, scope="module")
 def sparus_frames():
     cap = cv2.VideoCapture(str(SPARUS_VIDEO))
     frames = []
@@ -35,7 +35,7 @@ def sparus_frames():
     return frames
 
 
-@pytest.fixture(scope="module")
+@real_data_fixture(*SEABED_PAIR, scope="module")
 def seabed_pair():
     return [_processing(cv2.imread(str(p), cv2.IMREAD_GRAYSCALE), (256, 144)) for p in SEABED_PAIR]
 
@@ -190,7 +190,7 @@ def _rotated_pair(gray, angle_deg):
     return crop, cv2.warpAffine(crop, m, (s, s), flags=cv2.INTER_CUBIC, borderMode=cv2.BORDER_REFLECT), m
 
 
-@pytest.fixture(scope="module")
+@real_data_fixture(SPARUS_VIDEO, scope="module")
 def texture():
     """A full-resolution sparus frame, CLAHE'd (rotating it needs no downscale)."""
     cap = cv2.VideoCapture(str(SPARUS_VIDEO))
