@@ -198,7 +198,7 @@ def test_overlap_fraction_of_a_translation_counts_grid_rows_and_columns(dx, dy):
 @given(params)
 def test_overlap_fraction_is_the_shared_area(a):
     # the grid share approximates the exact area of frame j's footprint inside frame i (polygon clipping)
-    from gapmap.simulate._overlap import footprints, intersection_area
+    from gapmap.simulate import footprints, intersection_area
 
     w, h = 256, 192
     quads = footprints(np.stack([host.identity(), a]), w, h)

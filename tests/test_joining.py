@@ -15,14 +15,13 @@ from hypothesis import strategies as st
 import gapmap
 from gapmap._cache import CachedFrontEnd
 from gapmap._errors import ConfigError
-from gapmap.estimator import LinkGraph
+from gapmap.estimator import LinkGraph, components_of as components
 from gapmap.features import match_descriptors
 from gapmap.features._extract import flatten_illumination
 from gapmap.features._types import Features
-from gapmap.geometry._host import relative_np, transform_points_np
+from gapmap.geometry import host
 from gapmap.io import read_trajectory
 from gapmap.simulate import simulate_survey
-from gapmap.simulate._overlap import components
 
 from conftest import SEABED_PAIR, real_data_fixture
 
@@ -230,13 +229,13 @@ def test_online_map_is_joined_as_far_as_the_truth_graph_allows(scene_survey):
     w, h = 256, 192
     c = np.array([[0, 0], [w - 1, 0], [w - 1, h - 1], [0, h - 1]], float)
 
-    err = [np.abs(transform_points_np(est[k], c) - transform_points_np(truth[k], c)).max()
+    err = [np.abs(host.transform_points(est[k], c) - host.transform_points(truth[k], c)).max()
            for k in kept if comps[k] == 0]
     assert np.max(err) < 25.0 and np.median(err) < 8.0
     # and every real link agrees with the truth (no false link): corners within 3 px on frame i
     for i, j, z, _ in m._links:
-        true_ij = relative_np(truth[i], truth[j])
-        assert np.abs(transform_points_np(true_ij, c) - transform_points_np(z, c)).max() < 3.0, (i, j)
+        true_ij = host.relative(truth[i], truth[j])
+        assert np.abs(host.transform_points(true_ij, c) - host.transform_points(z, c)).max() < 3.0, (i, j)
 
 
 @pytest.mark.slow
@@ -283,7 +282,7 @@ def test_guided_matches_find_the_correspondences_a_hypothesis_predicts(seed, the
     fj = _random_features(rng, pj)
     # frame i: the 60 first keypoints of j where the hypothesis puts them (+ 0.3 px noise), same descriptors with
     # 2 flipped bits, plus 100 clutter keypoints with random descriptors
-    true_i = transform_points_np(params, pj[:60]) + rng.normal(0, 0.3, (60, 2))
+    true_i = host.transform_points(params, pj[:60]) + rng.normal(0, 0.3, (60, 2))
     desc = fj.descriptors[:60].copy()
     desc[:, 0] ^= 0b00010001
     clutter = rng.uniform([0, 0], [256, 192], (100, 2))
@@ -311,7 +310,6 @@ def test_guided_matching_raises_the_inliers_of_a_low_overlap_pair(seabed):
 # ------------------------------------------------------------------------------------ prior-guided matching
 def test_predicted_pair_covariance_matches_monte_carlo():
     from gapmap.features import predict_pair
-    from gapmap.geometry._host import compose_np, difference_np
 
     rng = np.random.default_rng(3)
     x_c, x_r = np.array([1.05, 0.3, 120.0, -40.0]), np.array([0.97, -0.2, 310.0, 85.0])
@@ -322,8 +320,8 @@ def test_predicted_pair_covariance_matches_monte_carlo():
     n = 20000
     xs = rng.multivariate_normal(np.r_[x_c, x_r], P, n)
     zs = rng.multivariate_normal(z_rk, R, n)
-    samples = np.array([compose_np(relative_np(a[:4], a[4:]), b) for a, b in zip(xs, zs)])
-    d = difference_np(samples, z)
+    samples = np.array([host.compose(host.relative(a[:4], a[4:]), b) for a, b in zip(xs, zs)])
+    d = host.difference(samples, z)
     assert np.allclose(d.mean(0), 0, atol=3 * np.sqrt(np.diag(Pz) / n) + 1e-3)
     emp = np.cov(d.T)
     assert np.allclose(np.sqrt(np.diag(emp)), np.sqrt(np.diag(Pz)), rtol=0.05)
