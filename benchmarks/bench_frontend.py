@@ -19,6 +19,7 @@ import numpy as np
 
 import gapmap
 from gapmap.features import DescriptorBank, make_extractor, match_descriptors, match_pair
+from gapmap.geometry import host
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -48,10 +49,6 @@ def _corners(p, w, h):
     return c @ (s * np.array([[np.cos(t), -np.sin(t)], [np.sin(t), np.cos(t)]])).T + [tx, ty]
 
 
-def _sim(s, t, tx, ty):
-    return np.array([[s * np.cos(t), -s * np.sin(t), tx], [s * np.sin(t), s * np.cos(t), ty], [0, 0, 1]])
-
-
 def _synthetic_pairs(n, seed=0):
     """(image_i, image_j, true iHj) views of the real seabed texture with random similarity motions."""
     tex = cv2.resize(cv2.imread(str(DATA / "seabed_pair" / "scene1.png"), cv2.IMREAD_GRAYSCALE), (960, 540),
@@ -60,8 +57,8 @@ def _synthetic_pairs(n, seed=0):
     out = []
     for _ in range(n):
         m = (rng.uniform(0.9, 1.1), rng.uniform(-0.6, 0.6), *rng.uniform(-40, 40, 2))
-        Gj = _sim(1, 0, rng.uniform(250, 450), rng.uniform(150, 200))
-        Gi = Gj @ np.linalg.inv(_sim(*m))
+        Gj = host.to_matrix([1, 0, rng.uniform(250, 450), rng.uniform(150, 200)])
+        Gi = Gj @ np.linalg.inv(host.to_matrix(m))
         view = lambda G: cv2.warpAffine(tex, G[:2], (256, 192), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
         out.append((view(Gi), view(Gj), np.array(m)))
     return out

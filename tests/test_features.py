@@ -10,6 +10,7 @@ from conftest import SEABED_PAIR, SPARUS_VIDEO, real_data_fixture
 import gapmap
 from gapmap import ConfigError, InputError
 from gapmap.features import Features, make_extractor, match_descriptors, match_pair, preprocess
+from gapmap.geometry import host
 
 HAVE_SURF_LDB = importlib.util.find_spec("gapmap.features._surf_ldb") is not None
 BACKENDS = [
@@ -72,10 +73,6 @@ def texture():
 def _view(tex, G, w=256, h=192):
     """Frame whose pixel x shows texture point G x (G: 3x3 similarity, pixel centres)."""
     return cv2.warpAffine(tex, G[:2], (w, h), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-
-
-def _sim(s, t, tx, ty):
-    return np.array([[s * np.cos(t), -s * np.sin(t), tx], [s * np.sin(t), s * np.cos(t), ty], [0, 0, 1]])
 
 
 # ---- extraction -----------------------------------------------------------------------------------
@@ -197,8 +194,8 @@ def test_non_overlapping_pairs_fail_cleanly(backend, real_results, texture):
     cfg = _cfg(backend)
     F, seabed = real_results[backend][2], real_results[backend][3]
     ex = make_extractor(cfg)
-    a = ex.extract(_view(texture, _sim(1, 0, 10, 10)))
-    b = ex.extract(_view(texture, _sim(1, 0, 650, 330)))  # disjoint crops of the same seabed
+    a = ex.extract(_view(texture, host.to_matrix([1, 0, 10, 10])))
+    b = ex.extract(_view(texture, host.to_matrix([1, 0, 650, 330])))  # disjoint crops of the same seabed
     for fi, fj in ((a, b), (seabed, F[0]), (F[5], seabed)):
         r = match_pair(fi, fj, cfg)
         assert not r.success and r.reason != "ok"
@@ -210,8 +207,8 @@ def test_non_overlapping_pairs_fail_cleanly(backend, real_results, texture):
 @pytest.mark.parametrize("backend", BACKENDS)
 @pytest.mark.parametrize("motion", [(1.0, 0.0, 23.0, -11.0), (1.1, 0.35, 12.0, -30.0), (0.92, -0.6, 60.0, 40.0)])
 def test_synthetic_known_motion(backend, motion, texture):
-    Gj = _sim(1, 0, 300, 150)
-    Gi = Gj @ np.linalg.inv(_sim(*motion))  # iHj = inv(Gi) Gj = H(motion)
+    Gj = host.to_matrix([1, 0, 300, 150])
+    Gi = Gj @ np.linalg.inv(host.to_matrix(motion))  # iHj = inv(Gi) Gj = H(motion)
     cfg = _cfg(backend)
     ex = make_extractor(cfg)
     fi, fj = ex.extract(_view(texture, Gi)), ex.extract(_view(texture, Gj))

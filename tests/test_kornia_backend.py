@@ -9,6 +9,7 @@ from conftest import SEABED_PAIR, real_data_fixture
 import gapmap
 from gapmap import ConfigError
 from gapmap.features import BACKENDS, make_extractor, match_pair, preprocess
+from gapmap.geometry import host
 
 pytest.importorskip("torch")
 pytest.importorskip("kornia")
@@ -17,10 +18,6 @@ from gapmap.features._kornia import KorniaSiftDetector  # noqa: E402
 
 def _cfg(*sets):
     return gapmap.load_config(sets=["frontend.backend=kornia_sift", *sets])
-
-
-def _sim(s, t, tx, ty):
-    return np.array([[s * np.cos(t), -s * np.sin(t), tx], [s * np.sin(t), s * np.cos(t), ty], [0, 0, 1]])
 
 
 def _corners_mapped(p, w, h):
@@ -90,8 +87,8 @@ def test_keypoints_map_back_to_original_pixels(extractor, texture):
 @pytest.mark.parametrize("motion", [(1.0, 0.0, 23.0, -11.0), (1.1, 0.35, 12.0, -30.0), (0.92, -0.6, 60.0, 40.0)])
 def test_known_similarity_of_the_real_seabed(cfg, extractor, texture, motion):
     """512x384 views (processing scale 0.5) of the real seabed related by a known iHj in ORIGINAL pixels."""
-    Gj = _sim(1, 0, 200, 80)
-    Gi = Gj @ np.linalg.inv(_sim(*motion))  # iHj = inv(Gi) Gj = H(motion)
+    Gj = host.to_matrix([1, 0, 200, 80])
+    Gi = Gj @ np.linalg.inv(host.to_matrix(motion))  # iHj = inv(Gi) Gj = H(motion)
     view = lambda G: cv2.warpAffine(texture, G[:2], (512, 384), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
     fi, fj = extractor.extract(view(Gi)), extractor.extract(view(Gj))
     assert fi.scale == 0.5 and fj.image_size == (512, 384)
