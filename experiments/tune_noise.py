@@ -1,55 +1,95 @@
-"""Tuned vs default noise: tune on training simulated surveys, score on held-out ones; the likelihood objective
-on the real AUV video.
+"""Tuning that moves the final map (issue 15): tune on training surveys, score the FINAL map on held-out ones;
+the likelihood objective on the real AUV video, scored by the STE on AGA correspondences.
 
-1. Map training surveys (sim:tiny, seeds --train) and held-out surveys (--test) with the default config.
-2. Tune ``--params`` by the online trajectory-error objective, summed over the training surveys (one compiled
-   replay per survey).
-3. Held-out: the replayed online error with default vs tuned noise, and the three paper errors of a fresh
-   mapper run with the tuned config vs the default run (`gapmap eval`'s `evaluate_run`).
-4. Real video (``--video``, first ``--video-frames`` frames): tune by the innovation NLL (no truth).
+1. Map every survey (sim:tiny, ``--train`` and ``--test`` seeds) once with the weighted robust correction
+   (``correction.cost = "weighted"``); inject ``--wrong`` wrong loop links into each event log
+   (`gapmap.tuning._inject.inject_wrong_links`: ``z`` moved by ``--offset``, the link keeps its claimed noise).
+   The decisions stay as recorded: every map below is the replay of that log under a noise model, i.e. what
+   the estimator computes from those decisions (the replay reproduces the mapper to ~1e-9, tests/test_tune.py).
+2. From each start (``--starts``): ``default`` (the shipped values), ``misset`` (pixel noise 10x too small,
+   robust scale 10x too large), ``loose`` (robust scale 10x too large only), tune ``--params`` by the FINAL
+   trajectory error summed over the training surveys (gradients through the corrections' implicit adjoint).
+3. Report the final-map centre error (px, mean over frames, ``gapmap.evaluation.centre_error``) on training and
+   held-out surveys before and after, and for reference the paper's unweighted cost on the same final links.
+4. Real video (``--video``, ``--video-frames``): tune by the innovation NLL (no truth); map again with the tuned
+   values and score both maps by the symmetric transfer error on all-pairs (AGA) correspondences.
 
-Writes ``tune_noise.csv`` / ``tune_noise.md`` (held-out errors, default vs tuned), ``tune_noise.json`` (histories,
-values) into ``--out`` (default experiments/results/tune_noise); surveys, runs and the match cache go to ``--work``
-(default experiments/results/_work/tune_noise, git-ignored).
+Writes ``tune_noise.csv`` / ``.md`` / ``.json`` and ``tune_noise.png`` (training histories) into ``--out``
+(default experiments/results/tune_noise); surveys, runs and the match cache go to ``--work`` (git-ignored).
 
-Known limitation (gapmap.tuning): the correction's corner cost is unweighted (the paper's Eq. 4), so after a
-correction the trajectory does not depend on the noise model; the tuned objective and the headline numbers are
-the ONLINE errors (each frame's estimate when the next frame arrived). The final-trajectory errors of the fresh
-runs are reported beside them; they change only through decisions (which pairs are attempted) that the
-tuned noise alters online.
-
-    .venv/bin/python experiments/tune_noise.py [--frames 36] [--train tiny:1,tiny:2] [--test tiny:3,tiny:4]
+    .venv/bin/python experiments/tune_noise.py [--frames 24] [--train tiny:1,tiny:2] [--test tiny:3,tiny:4]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from pathlib import Path
 
-import sys
-
 import jax
+import jax.numpy as jnp
+import numpy as np
 
 import gapmap
-from gapmap.evaluation import evaluate_run
 from gapmap._config import merge
+from gapmap.estimator import correct_trajectory
+from gapmap.evaluation import centre_error
 from gapmap.simulate import simulate_survey
-from gapmap.tuning import NoiseParams, build_log, make_objective, parse_tunable, sum_objectives, tune
+from gapmap.tuning import NoiseParams, build_log, make_objective, parse_tunable, replay_fn, sum_objectives, tune
+from gapmap.tuning._inject import inject_wrong_links
 from gapmap.tuning._session import load_truth, record_run, tuned_overrides
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import RESULTS, SPARUS as VIDEO, WORK, machine_note, write_table  # noqa: E402
 
+LN10 = float(np.log(10.0))
+
 
 def _survey(out: Path, spec: str, frames: int, size) -> Path:
     preset, _, seed = spec.rpartition(":")
     preset = preset or "tiny"
-    d = out / "surveys" / f"{preset}_{seed}_{frames}"
+    d = out / "surveys" / f"{preset}_{seed}_{frames}_{size[0]}x{size[1]}"
     if not (d / "meta.json").is_file():
         simulate_survey(d, preset, seed=int(seed), n_frames=frames, image_size=size, force=True)
     return d
+
+
+def _start(p0: NoiseParams, name: str) -> NoiseParams:
+    import dataclasses
+
+    if name == "default":
+        return p0
+    if name == "misset":
+        return dataclasses.replace(p0, log_pixel_noise=p0.log_pixel_noise - LN10,
+                                   log_robust_scale=p0.log_robust_scale + LN10)
+    if name == "loose":
+        return dataclasses.replace(p0, log_robust_scale=p0.log_robust_scale + LN10)
+    raise SystemExit(f"unknown start {name!r}")
+
+
+class Survey:
+    """One recorded survey with injected wrong links: its replay log, truth and a compiled final-map function."""
+
+    def __init__(self, spec, d, run, truth, cfg, wrong, offset, seed):
+        self.spec, self.d, self.run, self.truth = spec, d, run, truth
+        self.events, self.wrong = inject_wrong_links(run.events, wrong, seed=seed, offset=offset)
+        self.log = build_log(self.events, *run.image_size, cfg)
+        self.objective = make_objective(self.log, "truth", truth=truth, target="final")
+        n = self.log.n_frames
+        self.final = jax.jit(lambda p: replay_fn(p, self.log).mean[:n])
+        self.size = run.image_size
+
+    def centre(self, p: NoiseParams) -> float:
+        return float(centre_error(np.asarray(self.final(p)), self.truth, *self.size)["mean"])
+
+    def paper_centre(self, p: NoiseParams) -> float:
+        """The paper's unweighted cost on the same final links (held frames where the weighted replay put them)."""
+        corr = [e for e in self.events if e.type == "correction" and e.final][-1]
+        init = np.asarray(self.final(p))
+        res = correct_trajectory(init, corr.pairs, corr.z, *self.size, fixed=corr.fixed, covariance=False)
+        return float(centre_error(res.params, self.truth, *self.size)["mean"])
 
 
 def main() -> None:
@@ -58,86 +98,136 @@ def main() -> None:
     ap.add_argument("--work", default=str(WORK / "tune_noise"))
     ap.add_argument("--train", default="tiny:1,tiny:2", help="PRESET:SEED,... (a bare SEED means tiny)")
     ap.add_argument("--test", default="tiny:3,tiny:4")
-    ap.add_argument("--frames", type=int, default=36)
+    ap.add_argument("--frames", type=int, default=24)
     ap.add_argument("--size", default="320x240")
-    ap.add_argument("--params", default="pixel_noise,virtual_std")
-    ap.add_argument("--steps", type=int, default=20)
+    ap.add_argument("--wrong", type=int, default=2, help="wrong loop links injected per survey")
+    ap.add_argument("--offset", default="0,0.03,15,-12", help="what a wrong link adds to z: s,theta,tx,ty")
+    ap.add_argument("--params", default="pixel_noise,robust_scale,obs_scale,virtual_std")
+    ap.add_argument("--starts", default="misset,default,loose")
+    ap.add_argument("--steps", type=int, default=15)
     ap.add_argument("--lr", type=float, default=0.2)
     ap.add_argument("--video", default=str(VIDEO))
-    ap.add_argument("--video-frames", type=int, default=60)
+    ap.add_argument("--video-frames", type=int, default=22)
+    ap.add_argument("--video-steps", type=int, default=10)
     args = ap.parse_args()
     out, work = Path(args.out), Path(args.work)
     out.mkdir(parents=True, exist_ok=True)
     size = tuple(int(v) for v in args.size.split("x"))
-    cfg = gapmap.load_config()
+    offset = [float(v) for v in args.offset.split(",")]
+    cfg = gapmap.load_config(overrides={"correction": {"cost": "weighted"}})
     cache = work / "cache"
     trainable = parse_tunable(args.params)
     p0 = NoiseParams.from_config(cfg)
-
-    def recorded(seed, config, tag):
-        d = _survey(work, seed, args.frames, size)
-        run = record_run(d / "images", work / "runs" / f"{tag}_{d.name}", config, cache_dir=cache)
-        return d, run, load_truth(d / "groundtruth.csv", run.names)
-
     t0 = time.perf_counter()
-    train = [recorded(s, cfg, "default") for s in args.train.split(",")]
-    objectives = [make_objective(build_log(r.events, *r.image_size, cfg, final_correction=False), "truth", truth=t)
-                  for _, r, t in train]
-    res = tune(sum_objectives(objectives), p0, trainable, steps=args.steps, learning_rate=args.lr,
-               callback=lambda k, v: print(f"  train step {k:3d}: mean sq. corner error {v:.1f} px^2", flush=True)
-               if k % 5 == 0 else None)
-    print(f"tuning on {len(train)} surveys: {res.initial_loss:.1f} -> {res.best_loss:.1f} px^2 "
-          f"({time.perf_counter() - t0:.0f} s incl. mapping and compilation)")
-    for name in trainable:
-        print(f"  {name}: {p0.values()[name]} -> {res.params.values()[name]}")
-    tuned_cfg = merge(cfg, {k: v for k, v in tuned_overrides(res).items() if k != "tune"}, where="tuned")
 
-    rows = []
-    for s in args.test.split(","):
-        d, run, truth = recorded(s, cfg, "default")
-        f = jax.jit(make_objective(build_log(run.events, *run.image_size, cfg, final_correction=False), "truth",
-                                   truth=truth))
-        before, after = float(f(p0)), float(f(res.params))
-        tuned_run = record_run(d / "images", work / "runs" / f"tuned_{d.name}", tuned_cfg, cache_dir=cache)
-        m0, m1 = evaluate_run(run.out_dir, d / "groundtruth.csv"), evaluate_run(tuned_run.out_dir, d / "groundtruth.csv")
-        rows.append({"survey": f"{s}:{args.frames}", "online_rms_px_default": before ** 0.5, "online_rms_px_tuned": after ** 0.5,
-                     **{f"{e}_{w}": m[e]["mean"] for e in ("centre_error", "mosaic_error", "transfer_error")
-                        for w, m in (("default", m0), ("tuned", m1))}})
-        print(f"held-out seed {s}: online RMS corner error {before ** 0.5:.1f} -> {after ** 0.5:.1f} px; "
-              f"final mosaic error {m0['mosaic_error']['mean']:.3f} -> {m1['mosaic_error']['mean']:.3f} px, "
-              f"centre error {m0['centre_error']['mean']:.3f} -> {m1['centre_error']['mean']:.3f} px", flush=True)
+    def recorded(spec, k):
+        d = _survey(work, spec, args.frames, size)
+        run = record_run(d / "images", work / "runs" / f"weighted_{d.name}", cfg, cache_dir=cache)
+        truth = load_truth(d / "groundtruth.csv", run.names)
+        s = Survey(spec, d, run, truth, cfg, args.wrong, offset, seed=100 + k)
+        print(f"[{time.perf_counter() - t0:5.0f} s] {spec}: {len(run.names)} frames, "
+              f"{run.report['successfully_matched_pairs']} pairs, {run.report['corrections']} corrections, "
+              f"wrong links {s.wrong}", flush=True)
+        return s
 
-    video = {}
-    if args.video and Path(args.video).is_file():
-        t = time.perf_counter()
-        run = record_run(args.video, work / "runs" / "sparus", cfg, cache_dir=cache, end=args.video_frames)
-        log = build_log(run.events, *run.image_size, cfg, final_correction=False)
-        try:
-            f = make_objective(log, "nll")
-            r = tune(f, p0, trainable, steps=args.steps, learning_rate=args.lr)
-            video = {"frames": len(run.names), "nll_default": r.initial_loss, "nll_tuned": r.best_loss,
-                     "tuned": {n: r.params.values()[n] for n in trainable}, "report": {
-                         k: run.report.get(k) for k in ("successfully_matched_pairs", "unsuccessful_attempts",
-                                                        "virtual_links_added", "corrections")}}
-            print(f"sparus video ({len(run.names)} frames): innovation NLL per component {r.initial_loss:.3f} -> "
-                  f"{r.best_loss:.3f} ({time.perf_counter() - t:.0f} s); tuned {video['tuned']}")
-        except gapmap.GapmapError as e:
-            video = {"error": str(e)}
-            print(f"sparus video: {e}")
+    train = [recorded(s, k) for k, s in enumerate(args.train.split(","))]
+    test = [recorded(s, 10 + k) for k, s in enumerate(args.test.split(","))]
+    objective = sum_objectives([s.objective for s in train])
+
+    rows, histories, values = [], {}, {}
+    for start in args.starts.split(","):
+        ps = _start(p0, start)
+        res = tune(objective, ps, trainable, steps=args.steps, learning_rate=args.lr,
+                   callback=lambda k, v: print(f"  {start} step {k:3d}: final mean sq. corner error {v:.2f} px^2",
+                                               flush=True) if k % 5 == 0 else None)
+        histories[start] = res.history
+        values[start] = {"before": ps.values(), "after": res.params.values()}
+        print(f"[{time.perf_counter() - t0:5.0f} s] {start}: training objective {res.initial_loss:.2f} -> "
+              f"{res.best_loss:.2f} px^2 (best step {res.best_step})", flush=True)
+        for name in trainable:
+            print(f"    {name}: {ps.values()[name]} -> {res.params.values()[name]}")
+        for role, group in (("train", train), ("held-out", test)):
+            for s in group:
+                b, a = s.centre(ps), s.centre(res.params)
+                rows.append({"start": start, "role": role, "survey": s.spec, "centre_before_px": b,
+                             "centre_after_px": a, "change_pct": 100.0 * (a - b) / b,
+                             "paper_cost_px": s.paper_centre(ps)})
+                print(f"    {role} {s.spec}: final centre error {b:.3f} -> {a:.3f} px ({rows[-1]['change_pct']:+.1f} %)"
+                      f"; paper cost {rows[-1]['paper_cost_px']:.3f} px", flush=True)
+        for role in ("train", "held-out"):
+            sel = [r for r in rows if r["start"] == start and r["role"] == role]
+            b, a = np.mean([r["centre_before_px"] for r in sel]), np.mean([r["centre_after_px"] for r in sel])
+            rows.append({"start": start, "role": f"{role} mean", "survey": "", "centre_before_px": b,
+                         "centre_after_px": a, "change_pct": 100.0 * (a - b) / b,
+                         "paper_cost_px": np.mean([r["paper_cost_px"] for r in sel])})
+
+    video = _video(args, cfg, p0, trainable, work, cache) if args.video and Path(args.video).is_file() else {}
+    _plot(histories, out / "tune_noise.png")
     (out / "tune_noise.json").write_text(json.dumps(
-        {"train": args.train, "test": rows, "history": res.history, "before": p0.values(),
-         "after": res.params.values(), "video": video}, indent=1, default=float))
-    write_table(rows, out, "tune_noise",
-                title=f"Tuned vs default noise on held-out surveys ({args.frames} frames, {args.size}); "
-                      f"trained on {args.train}, tuned {args.params}",
-                notes="online_rms_px: RMS corner error of the ONLINE estimates (replayed, the tuned objective); "
-                      "*_error_*: the three paper errors (px, vs truth) of a fresh mapper run with the default / "
-                      "tuned config (final trajectory: after a correction it does not depend on the noise model). "
-                      + (f"Real video ({video.get('frames')} frames): innovation NLL per component "
-                         f"{video.get('nll_default', float('nan')):.3f} -> {video.get('nll_tuned', float('nan')):.3f}. "
-                         if "nll_default" in video else "") + machine_note())
+        {"train": args.train, "test": args.test, "frames": args.frames, "size": args.size, "wrong": args.wrong,
+         "offset": offset, "params": list(trainable), "rows": rows, "histories": histories, "values": values,
+         "video": video, "wall_s": time.perf_counter() - t0}, indent=1, default=float))
+    note = ("Final-map centre error (px, mean over frames, first frames aligned) of the replayed weighted robust "
+            "correction, before / after tuning on the training surveys (final-trajectory objective); "
+            "paper_cost_px: the paper's unweighted cost on the same final links at the start values. "
+            f"{args.wrong} wrong loop links per survey (z + {offset}). ")
+    if "ste_default" in video:
+        note += (f"Sparus video ({video['frames']} frames): innovation NLL per component {video['nll_default']:.3f} -> "
+                 f"{video['nll_tuned']:.3f}; STE on AGA correspondences {video['ste_default']:.3f} -> "
+                 f"{video['ste_tuned']:.3f} px (default -> tuned map). ")
+    write_table(rows, out, "tune_noise", title=f"Tuning the noise model moves the final map ({args.frames} frames, "
+                f"{args.size}); trained on {args.train}, tuned {args.params}", notes=note + machine_note())
     print((out / "tune_noise.md").read_text())
-    print(f"written {out / 'tune_noise.json'}")
+
+
+def _video(args, cfg, p0, trainable, work, cache) -> dict:
+    """Tune by the innovation likelihood on the real video; STE on AGA correspondences of the default / tuned maps."""
+    from gapmap.evaluation import evaluate_against_aga
+    from gapmap.baselines import run_baseline
+
+    t = time.perf_counter()
+    run = record_run(args.video, work / "runs" / "sparus_default", cfg, cache_dir=cache, end=args.video_frames)
+    aga_dir = work / "runs" / "sparus_aga"
+    if not (aga_dir / "correspondences.npz").is_file():
+        run_baseline("aga", args.video, aga_dir, cfg, cache_dir=cache, end=args.video_frames, force=True)
+    log = build_log(run.events, *run.image_size, cfg, final_correction=False)
+    try:
+        r = tune(make_objective(log, "nll"), p0, trainable, steps=args.video_steps, learning_rate=args.lr)
+    except gapmap.GapmapError as e:
+        print(f"sparus video: {e}")
+        return {"error": str(e)}
+    tuned_cfg = merge(cfg, tuned_overrides(r), where="tuned")
+    tuned = record_run(args.video, work / "runs" / "sparus_tuned", tuned_cfg, cache_dir=cache, end=args.video_frames)
+    s0 = evaluate_against_aga(run.out_dir, aga_dir)["aga_transfer_error"]["mean"]
+    s1 = evaluate_against_aga(tuned.out_dir, aga_dir)["aga_transfer_error"]["mean"]
+    video = {"frames": len(run.names), "nll_default": r.initial_loss, "nll_tuned": r.best_loss,
+             "ste_default": float(s0), "ste_tuned": float(s1),
+             "tuned": {n: r.params.values()[n] for n in trainable}, "history": r.history,
+             "report": {k: run.report.get(k) for k in ("successfully_matched_pairs", "unsuccessful_attempts",
+                                                       "virtual_links_added", "corrections")},
+             "wall_s": time.perf_counter() - t}
+    print(f"sparus video ({len(run.names)} frames): NLL {r.initial_loss:.3f} -> {r.best_loss:.3f}; STE on AGA "
+          f"correspondences {s0:.3f} -> {s1:.3f} px; tuned {video['tuned']}", flush=True)
+    return video
+
+
+def _plot(histories: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.4))
+    for name, h in histories.items():
+        ax.plot(range(len(h)), h, marker=".", label=name)
+    ax.set_xlabel("Adam step")
+    ax.set_ylabel("training final-map mean sq. corner error (px^2)")
+    ax.set_yscale("log")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
 
 
 if __name__ == "__main__":

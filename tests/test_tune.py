@@ -184,11 +184,18 @@ def test_tune_cli(survey, tmp_path, capsys):
     # Frames 10-21 (the end of a track, a turn, loops to the frames before last; no blurred or textureless frame,
     # no jump): the likelihood objective has no correction to differentiate through (its implicit adjoint
     # compiles for a minute); the fixture's match cache spares the front-end.
-    rc = cli(["tune", str(d / "images"), "--out", str(out), "--objective", "nll", "--steps", "3", "--quiet",
-              "--start", "10", "--end", "22", "--cache-dir", str(survey["cache"])])
+    # The same frames twice, the second held out: the validation run is the training run again (through the
+    # match cache), so its losses before/after must equal the training ones: the plumbing can fail this.
+    rc = cli(["tune", str(d / "images"), str(d / "images"), "--holdout", "1", "--out", str(out), "--objective", "nll",
+              "--steps", "3", "--quiet", "--start", "10", "--end", "22", "--cache-dir", str(survey["cache"])])
     assert rc == 0
     summary = json.loads((out / "tune.json").read_text())
     assert summary["objective"] == "nll" and len(summary["history"]) == 4
+    assert len(summary["inputs"]) == 1 and len(summary["validate"]) == 1
+    tr, va = summary["training"], summary["validation"]
+    assert tr["before"] == pytest.approx(summary["initial_loss"], rel=1e-9)
+    assert tr["after"] == pytest.approx(summary["best_loss"], rel=1e-9)
+    assert va["before"] == pytest.approx(tr["before"], rel=1e-9) and va["after"] == pytest.approx(tr["after"], rel=1e-9)
     tuned = gapmap.load_config(out / "tuned.toml")  # a valid config file for gapmap run --config
     # The reported best loss is the objective at the values written (re-evaluated from the run's own log), and
     # it is below the start: both can fail (a best-of-history that is never re-read could not).
@@ -210,9 +217,10 @@ def test_tune_cli(survey, tmp_path, capsys):
     assert cli(["tune", str(d / "images"), "--out", str(out), "--params", "nope"]) == 2
 
 
-def test_tune_help_states_the_correction_limitation(capsys):
+def test_tune_help_states_when_the_final_map_moves(capsys):
     with pytest.raises(SystemExit) as exc:
         cli(["tune", "--help"])
     assert exc.value.code == 0
     text = " ".join(capsys.readouterr().out.split())
-    assert "does not depend on the noise values" in text and "the default target is the online trajectory" in text
+    assert "correction.cost = weighted" in text and "does not depend on the noise values" in text
+    assert "--validate" in text and "--holdout" in text

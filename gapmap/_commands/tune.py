@@ -1,16 +1,26 @@
-"""`gapmap tune INPUT --out DIR`: gradient-based tuning of the noise covariances on a recorded run.
+"""`gapmap tune INPUT [INPUT ...] --out DIR`: gradient-based tuning of the noise model on recorded runs.
 
-Maps INPUT once with the online mapper (``DIR/run``, through the match cache), replays the estimator from the
-run's event log as a differentiable JAX function of the noise parameters and optimises their logarithms by
-Adam: with ground truth (``--truth``, or a ``groundtruth.csv`` beside the images) the online trajectory error,
-without it the innovations' negative log-likelihood (real footage). Writes ``DIR/tuned.toml`` (use it with
-``gapmap run --config``), ``DIR/tune.json`` (history, values before/after) and ``DIR/tune_history.png``.
-``--validate`` maps INPUT again with the tuned values and reports both runs' errors (with truth).
+Maps every INPUT once with the online mapper (``DIR/run``, ``DIR/run_1``, ...; through the match cache),
+replays the estimator from each run's event log as a differentiable JAX function of the noise parameters and
+optimises their logarithms by Adam on the mean of the runs' objectives: with ground truth (``--truth`` for a single
+INPUT, or a ``groundtruth.csv`` beside each survey's images) the trajectory error of the online estimates
+(``--target online``) or of the final map (``--target final``), without it the innovations' negative
+log-likelihood (real footage). ``--validate C D`` (or ``--holdout K``: the last K inputs) maps further surveys
+that are NOT tuned on and reports their objective before and after: whether the tuning generalises.
+``--remap`` maps the validation inputs (else the training ones) again with the tuned values and reports the
+paper's errors of both maps (with truth) or, with ``--aga AGA_DIR ...`` (one `gapmap baseline aga` folder per
+remapped input), the symmetric transfer error on all-pairs correspondences (footage without truth).
 
-Known limitation: the trajectory correction minimises the paper's UNWEIGHTED corner transfer error (Eq. 4), so
-after a correction the trajectory (and its covariance) does not depend on the noise values: tuning cannot move
-the final map. The default target is therefore the ONLINE trajectory (each frame's estimate when the next one
-arrived); ``--target final`` is flat in the noise after a final correction.
+Writes ``DIR/tuned.toml`` (use it with ``gapmap run --config``), ``DIR/tune.json`` (histories, training and
+validation losses before/after, values before/after) and ``DIR/tune_history.png``. Every tuned value is one the
+mapper reads: ``matching.pixel_noise_std_proc_px``, ``tune.observation_scale``, ``filter.virtual_std``,
+``filter.generic_std`` / ``generic_mean`` and ``correction.robust_scale``.
+
+The final map and the noise model: with ``correction.cost = "weighted"`` the correction whitens each link by the
+covariance its correspondences give and applies the robust loss, so the final map depends on the pixel noise,
+the observation scale and the robust scale, and ``--target final`` has a real gradient (through the corrections'
+implicit adjoint). With the paper's unweighted cost (``"paper"``) the corrected trajectory does not depend on the
+noise values: tune the online target then.
 """
 
 from __future__ import annotations
@@ -20,28 +30,37 @@ import sys
 from pathlib import Path
 
 
-EPILOG = ("Known limitation: the trajectory correction minimises the paper's unweighted corner transfer error, so "
-          "after a correction the trajectory does not depend on the noise values and tuning cannot move the "
-          "final map; the default target is the online trajectory (each frame's estimate when the next arrived).")
+EPILOG = ("The final map depends on the noise model only with correction.cost = weighted (each link whitened by its "
+          "own covariance, under the robust loss): then --target final has a real gradient. With the paper's "
+          "unweighted cost the corrected trajectory does not depend on the noise values; tune the online target "
+          "(each frame's estimate when the next arrived) instead.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.epilog = EPILOG
-    parser.add_argument("input", metavar="INPUT", help="folder of images, glob pattern (quoted) or video file")
+    parser.add_argument("inputs", metavar="INPUT", nargs="+",
+                        help="folder of images, glob pattern (quoted) or video file; several: tuned on together")
     parser.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    parser.add_argument("--validate", nargs="+", default=[], metavar="INPUT",
+                        help="surveys to validate on (mapped, not tuned on): objective before and after")
+    parser.add_argument("--holdout", type=int, default=0, metavar="K",
+                        help="validate on the last K of the INPUTs instead of tuning on them")
     parser.add_argument("--truth", default=None, metavar="CSV",
-                        help="ground truth (groundtruth.csv); default: one beside the images, if any")
+                        help="ground truth of a single INPUT (groundtruth.csv); default: one beside each survey's images")
     parser.add_argument("--objective", default="auto", choices=("auto", "truth", "nll"),
-                        help="truth: online trajectory error; nll: innovation likelihood (default: truth if known)")
+                        help="truth: trajectory error; nll: innovation likelihood (default: truth if every input has it)")
     parser.add_argument("--params", default=None, metavar="A,B",
-                        help="what to tune: pixel_noise, obs_scale, virtual_std, generic_std, generic_mean "
-                             "(default tune.params)")
+                        help="what to tune: pixel_noise, obs_scale, virtual_std, generic_std, generic_mean, "
+                             "robust_scale (default tune.params)")
     parser.add_argument("--steps", type=int, default=None, help="gradient steps (default tune.steps)")
     parser.add_argument("--learning-rate", type=float, default=None, help="Adam step, log units (default tune.learning_rate)")
     parser.add_argument("--target", default=None, choices=("online", "final"),
-                        help="trajectory error of the online estimates (default tune.target) or of the final state "
-                             "(flat in the noise after a correction: see below)")
-    parser.add_argument("--validate", action="store_true", help="map again with the tuned values and compare")
+                        help="trajectory error of the online estimates or of the final map (default tune.target; "
+                             "final moves with the noise only under correction.cost = weighted)")
+    parser.add_argument("--remap", action="store_true",
+                        help="map the validation inputs (else the training ones) again with the tuned values and compare")
+    parser.add_argument("--aga", nargs="+", default=[], metavar="AGA_DIR",
+                        help="with --remap: score each remapped input on these AGA correspondences (in order)")
     parser.add_argument("--config", default=None, metavar="FILE", help="TOML config file")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     parser.add_argument("--cache-dir", default=None, metavar="DIR", help="match cache (default DIR/cache)")
@@ -77,7 +96,7 @@ def _plot(history: list[float], path: Path, label: str) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from .._config import load_config
-    from .._errors import ConfigError
+    from .._errors import ConfigError, InputError
     from .._outdir import command_folder
     from .._schema import SCHEMA, check_value
     from ..io import open_frames
@@ -91,7 +110,14 @@ def main(args: argparse.Namespace) -> int:
     for flag, key in (("steps", "tune.steps"), ("learning_rate", "tune.learning_rate")):
         if getattr(args, flag) is not None:
             check_value(f"--{flag.replace('_', '-')} ({key})", getattr(args, flag), SCHEMA[key])
-    open_frames(args.input, every=args.every, start=_position(args.start), end=_position(args.end))  # before OUT
+    if args.holdout < 0 or args.holdout >= len(args.inputs):
+        raise InputError(f"--holdout must leave at least one INPUT to tune on (0 <= K < {len(args.inputs)})")
+    if args.truth is not None and len(args.inputs) + len(args.validate) > 1:
+        raise InputError("--truth names the truth of a single INPUT; with several, put groundtruth.csv beside each")
+    if args.aga and not args.remap:
+        raise InputError("--aga scores the maps of --remap: give --remap too")
+    for inp in list(args.inputs) + list(args.validate):  # before OUT
+        open_frames(inp, every=args.every, start=_position(args.start), end=_position(args.end))
     folder = command_folder(args.out, "tune", legacy=("tune.json",))  # locked; re-running reuses its runs
     try:
         return _tune(args, cfg, folder.path)
@@ -101,73 +127,122 @@ def main(args: argparse.Namespace) -> int:
 
 def _tune(args, cfg, out: Path) -> int:
     """The tuning itself, in the locked folder ``out``."""
+    import jax
+
     from .._config import merge
     from .._errors import InputError
     from ..io import write_json
-    from ..tuning._session import (find_truth, load_truth, overrides_toml, record_run, tune_recorded,
-                                   tuned_overrides)
+    from ..tuning import NoiseParams, build_log, make_objective, parse_tunable, sum_objectives, tune
+    from ..tuning._session import choose_objective, find_truth, load_truth, overrides_toml, record_run, tuned_overrides
 
     cache_dir = args.cache_dir if args.cache_dir is not None else out / "cache"
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
-    say(f"gapmap tune: mapping {args.input} (recording the event log)")
-    run = record_run(args.input, out / "run", cfg, cache_dir=cache_dir, seed=args.seed, every=args.every,
-                     start=_position(args.start), end=_position(args.end))
-    truth_path = Path(args.truth) if args.truth else find_truth(args.input)
-    if args.objective == "truth" and truth_path is None:
-        raise InputError("--objective truth needs ground truth: give --truth groundtruth.csv")
-    truth = load_truth(truth_path, run.names) if truth_path is not None and args.objective != "nll" else None
+    k = len(args.inputs) - args.holdout
+    train_in, valid_in = list(args.inputs[:k]), list(args.inputs[k:]) + list(args.validate)
+    span = dict(seed=args.seed, every=args.every, start=_position(args.start), end=_position(args.end))
 
-    def cb(k, v):
-        if k % 5 == 0:
-            say(f"  step {k:3d}: objective {v:.6g}")
+    def recorded(inp, folder):
+        say(f"gapmap tune: mapping {inp} (recording the event log)")
+        run = record_run(inp, out / folder, cfg, cache_dir=cache_dir, **span)
+        tp = Path(args.truth) if args.truth else find_truth(inp)
+        return run, tp
 
-    res, log, objective = tune_recorded(run, truth=truth, objective=args.objective, params=args.params,
-                                        steps=args.steps, learning_rate=args.learning_rate, target=args.target,
-                                        callback=cb)
+    train = [recorded(inp, "run" if n == 0 else f"run_{n}") for n, inp in enumerate(train_in)]
+    valid = [recorded(inp, f"validate_{n}") for n, inp in enumerate(valid_in)]
+    wanted = args.objective if args.objective != "auto" else cfg["tune"]["objective"]
+    have_truth = all(tp is not None for _, tp in train + valid)
+    if wanted == "truth" and not have_truth:
+        raise InputError("--objective truth needs ground truth for every input: give --truth groundtruth.csv "
+                         "(single input) or put groundtruth.csv beside each survey's images")
+    objective = choose_objective(wanted, True if have_truth else None)
+    target = args.target or cfg["tune"]["target"]
+    final = objective == "truth" and target == "final"
+
+    def objective_of(run, tp):
+        log = build_log(run.events, *run.image_size, cfg, final_correction=final)
+        truth = load_truth(tp, run.names) if objective == "truth" else None
+        return make_objective(log, objective, truth=truth, target=target)
+
+    f_train = [objective_of(r, tp) for r, tp in train]
+    f_valid = [objective_of(r, tp) for r, tp in valid]
+
+    def cb(step, v):
+        if step % 5 == 0:
+            say(f"  step {step:3d}: objective {v:.6g}")
+
+    tc = cfg["tune"]
+    p0 = NoiseParams.from_config(cfg)
+    res = tune(sum_objectives(f_train), p0, parse_tunable(args.params or tc["params"]),
+               steps=int(tc["steps"] if args.steps is None else args.steps),
+               learning_rate=float(tc["learning_rate"] if args.learning_rate is None else args.learning_rate),
+               max_log_change=float(tc["max_log_change"]), callback=cb)
+    def per_input(fs, ins):
+        rows = []
+        for f, i in zip(fs, ins):
+            jf = jax.jit(f)  # one compilation for both values
+            rows.append({"input": str(i), "before": float(jf(p0)), "after": float(jf(res.params))})
+        return rows
+
+    training = per_input(f_train, train_in)
+    validation = per_input(f_valid, valid_in)
     overrides = tuned_overrides(res)
     label = "mean squared corner error (px^2)" if objective == "truth" else "innovation NLL per component"
     (out / "tuned.toml").write_text(overrides_toml(
-        overrides, f"gapmap tune: {objective} objective on {args.input}, {res.steps} steps\n"
+        overrides, f"gapmap tune: {objective} objective ({target if objective == 'truth' else 'likelihood'}) on "
+                   f"{', '.join(map(str, train_in))}, {res.steps} steps\n"
                    f"objective {res.initial_loss:.6g} -> {res.best_loss:.6g}\n"
                    "use with: gapmap run INPUT --out OUT --config tuned.toml"))
-    summary = {"input": str(args.input), "objective": objective, "label": label,
-               "truth": None if truth is None else str(truth_path), "tuned": list(res.trainable),
+    mean = lambda rows, key: float(sum(r[key] for r in rows) / len(rows)) if rows else None  # noqa: E731
+    summary = {"inputs": [str(i) for i in train_in], "validate": [str(i) for i in valid_in], "objective": objective,
+               "target": target if objective == "truth" else None, "label": label,
+               "truth": [None if tp is None else str(tp) for _, tp in train], "tuned": list(res.trainable),
                "initial_loss": res.initial_loss, "best_loss": res.best_loss, "best_step": res.best_step,
                "steps": res.steps, "history": res.history, "grad_norms": res.grad_norms,
                "before": res.initial.values(), "after": res.params.values(), "overrides": overrides,
-               "frames": len(run.names), "events": len(run.events)}
+               "correction_cost": cfg["correction"].get("cost", "paper"),
+               "training": {"per_input": training, "before": mean(training, "before"), "after": mean(training, "after")},
+               "validation": {"per_input": validation, "before": mean(validation, "before"),
+                              "after": mean(validation, "after")},
+               "frames": [len(r.names) for r, _ in train], "events": [len(r.events) for r, _ in train]}
     _plot(res.history, out / "tune_history.png", label)
-    if args.validate:
-        if "obs_scale" in res.trainable:
-            say("gapmap: note: the online mapper does not read tune.observation_scale; --validate ignores it")
-        summary["validation"] = _validate(args, run, cfg, merge(cfg, overrides, where="tuned"), truth_path, out,
-                                          cache_dir)
+    if args.remap:
+        summary["remap"] = _remap(args, valid or train, valid_in if valid else train_in,
+                                  merge(cfg, overrides, where="tuned"), out, cache_dir, span)
     write_json(out / "tune.json", summary)
     print(f"{objective} objective: {res.initial_loss:.6g} -> {res.best_loss:.6g} "
           f"(best at step {res.best_step} of {res.steps})")
     for name in res.trainable:
         print(f"  {name}: {res.initial.values()[name]} -> {res.params.values()[name]}")
-    if "validation" in summary:
-        for which in ("default", "tuned"):
-            v = summary["validation"][which]
-            print(f"  {which} run: " + ", ".join(f"{k} {v[k]:.4g}" for k in v if isinstance(v[k], float)))
+    for which, rows in (("training", training), ("validation", validation)):
+        for r in rows:
+            print(f"  {which} {r['input']}: {r['before']:.6g} -> {r['after']:.6g}")
+    for r in summary.get("remap", []):
+        print(f"  remapped {r['input']}: " + ", ".join(f"{k} {r['default'][k]:.4g} -> {r['tuned'][k]:.4g}"
+                                                   for k in r["default"] if isinstance(r["default"][k], float)))
     print(f"tuned values in {out / 'tuned.toml'}")
     return 0
 
 
-def _validate(args, run, cfg, tuned_cfg, truth_path, out: Path, cache_dir) -> dict:
-    """Errors (with truth) and counts of the recorded (default) run and of a run with the tuned config."""
+def _remap(args, runs, inputs, tuned_cfg, out: Path, cache_dir, span) -> list[dict]:
+    """Errors of each recorded (default) run and of a run with the tuned config: the paper's errors with truth,
+    the STE on AGA correspondences with ``--aga`` (one folder per run, in order)."""
+    from ..evaluation import evaluate_against_aga, evaluate_run
     from ..tuning._session import record_run
-    from ..evaluation import evaluate_run
 
-    tuned = record_run(args.input, out / "tuned_run", tuned_cfg, cache_dir=cache_dir, seed=args.seed,
-                       every=args.every, start=_position(args.start), end=_position(args.end))
-    result = {}
-    for which, r in (("default", run), ("tuned", tuned)):
-        row = {k: r.report.get(k) for k in ("successfully_matched_pairs", "unsuccessful_attempts", "corrections")}
-        if truth_path is not None:
-            m = evaluate_run(r.out_dir, truth_path)
-            for e in ("centre_error", "mosaic_error", "transfer_error"):
-                row[f"{e}_mean"] = float(m[e]["mean"])
-        result[which] = row
-    return result
+    rows = []
+    for n, (run, tp) in enumerate(runs):
+        inp = inputs[n]
+        tuned = record_run(inp, out / f"tuned_{n}", tuned_cfg, cache_dir=cache_dir, **span)
+        row = {"input": str(inp), "default": {}, "tuned": {}}
+        for which, r in (("default", run), ("tuned", tuned)):
+            for key in ("successfully_matched_pairs", "unsuccessful_attempts", "corrections"):
+                row[which][key] = r.report.get(key)
+            if tp is not None:
+                m = evaluate_run(r.out_dir, tp)
+                for e in ("centre_error", "mosaic_error", "transfer_error"):
+                    row[which][f"{e}_mean"] = float(m[e]["mean"])
+            if n < len(args.aga):
+                row[which]["aga_transfer_error_mean"] = float(
+                    evaluate_against_aga(r.out_dir, args.aga[n])["aga_transfer_error"]["mean"])
+        rows.append(row)
+    return rows

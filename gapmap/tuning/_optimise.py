@@ -47,6 +47,13 @@ class TuneResult:
     trainable: tuple[str, ...] = field(default_factory=tuple)
 
 
+@eqx.filter_jit
+def _value_and_grad(objective, d, static):
+    """Value and gradient of ``objective(combine(d, static))`` in ``d``: compiled once per objective (a static
+    argument, by identity) and trainable set, so tuning again from another start reuses the program."""
+    return jax.value_and_grad(lambda d_: objective(eqx.combine(d_, static)))(d)
+
+
 def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainable: Sequence[str],
          steps: int = 40, learning_rate: float = 0.1, max_log_change: float = 4.0,
          callback: Callable[[int, float], None] | None = None) -> TuneResult:
@@ -64,9 +71,7 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
     lo = jax.tree.map(lambda a: a - max_log_change, diff0)
     hi = jax.tree.map(lambda a: a + max_log_change, diff0)
 
-    @jax.jit
-    def value_and_grad(d):
-        return jax.value_and_grad(lambda d_: objective(eqx.combine(d_, static)))(d)
+    value_and_grad = lambda d: _value_and_grad(objective, d, static)  # noqa: E731
 
     opt = optax.adam(learning_rate)
 
