@@ -4,8 +4,9 @@
   every frame placed in the mosaic by the estimate and by the truth (the corner form of the paper's mosaic-frame
   error, Eq. 5, smooth in the estimate). ``target="online"`` scores each frame's ONLINE estimate (its mean when
   the next frame arrived: what the online map showed), ``"final"`` the filter's trajectory at the end of the
-  replay. The correction's optimum does not depend on the noise model (the paper's corner cost is unweighted),
-  so after a final correction ``"final"`` is flat in the noise; ``"online"`` is what the noise model changes.
+  replay. With the weighted correction (``correction.cost = "weighted"``) the final map depends on the noise
+  model and ``"final"`` has a real gradient; with the paper's unweighted cost it is flat in the noise after a final
+  correction, and ``"online"`` is what the noise model changes.
 - `nll_loss` (no truth): the innovations' negative log-likelihood per innovation component, summed over the
   informative rows of every update (ReplayResult.nll): works on real footage.
 """
