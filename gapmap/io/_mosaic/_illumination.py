@@ -32,6 +32,8 @@ import dataclasses
 
 import cv2
 import numpy as np
+from scipy import sparse
+from scipy.sparse.linalg import splu
 
 from ..._errors import ConfigError
 from ._layout import similarity_matrix
@@ -242,7 +244,7 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
     # along the track) goes to the per-pixel statistics of the frames (log of their median, `fit_light`),
     # not to zero: their linear term is unbiased for a moving camera. The gains: weakly to 0.
     prior = np.zeros((P, 3))
-    med = np.median(thumbs[present].astype(np.float32), axis=0) if present.sum() >= 2 else None
+    med = np.median(thumbs[present], axis=0) if present.sum() >= 2 else None  # uint8: 1/4 the memory, same values
     if med is not None:
         prior = _fit(np.log(np.maximum(med, 1.0)))[1:]
     ridge = np.r_[np.full(P, 1e-4 * m_total), np.full(n, 1e-2 * m_total / max(n, 1))]
@@ -251,27 +253,23 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
     qi, qj = pi[starts], pj[starts]
     for it in range(2):
         # normal equations of the unknowns [l coefficients (P), gamma (n)], 3 right-hand sides; row r has
-        # D[r] in the l columns, +1 at gamma_pi[r], -1 at gamma_pj[r]; w: 0 for trimmed rows
+        # D[r] in the l columns, +1 at gamma_pi[r], -1 at gamma_pj[r]; w: 0 for trimmed rows. The gamma block is
+        # the pair graph's Laplacian (+ ridge): sparse, so N is assembled and factorised sparse (a dense N of a
+        # 10,000-frame dive is 800 MB, and its solve copies it)
         Dw = D * w[:, None]
-        N = np.diag(ridge)
-        N[:P, :P] += Dw.T @ D
         s_D, s_w, s_d = (np.add.reduceat(z, starts, axis=0) for z in (Dw, w, d * w[:, None]))  # per pair
         cross = np.zeros((n, P))
         np.add.at(cross, qi, s_D)
         np.add.at(cross, qj, -s_D)
-        N[:P, P:] += cross.T
-        N[P:, :P] = N[:P, P:].T
-        G = np.zeros((n, n))
-        np.add.at(G, (qi, qi), s_w)
-        np.add.at(G, (qj, qj), s_w)
-        np.add.at(G, (qi, qj), -s_w)
-        np.add.at(G, (qj, qi), -s_w)
-        N[P:, P:] += G
+        lap = sparse.coo_matrix((np.r_[s_w, s_w, -s_w, -s_w], (np.r_[qi, qj, qi, qj], np.r_[qi, qj, qj, qi])),
+                                shape=(n, n))  # duplicates add up
+        N = sparse.bmat([[Dw.T @ D, cross.T], [cross, lap]], format="csc") + sparse.diags(ridge, format="csc")
         rhs = np.zeros((P + n, 3))
         rhs[:P] = ridge[:P, None] * prior + Dw.T @ d
         np.add.at(rhs, P + qi, s_d)
         np.add.at(rhs, P + qj, -s_d)
-        x = np.linalg.solve(N, rhs)
+        lu = splu(N)
+        x = lu.solve(rhs)
         if it == 1:
             break
         res = np.abs(D @ x[:P] + x[P + pi] - x[P + pj] - d).max(axis=1)
@@ -282,7 +280,6 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
         # log(I_i - c) - log(I_j - c) fits the same model best at the true c. N does not depend on c: one
         # factorisation, one right-hand side per candidate, per channel the candidate of least robust residual.
         lo = np.minimum(va, vb).min(axis=0)
-        chol = np.linalg.cholesky(N)
         best = np.full(3, np.inf)
         base = None
         for c in np.arange(0.0, 60.0, 3.0):
@@ -297,7 +294,7 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
             r[P:] = 0.0
             np.add.at(r, P + qi, s_c)
             np.add.at(r, P + qj, -s_c)
-            xc = np.linalg.solve(chol.T, np.linalg.solve(chol, r))
+            xc = lu.solve(r)
             # scored in grey levels (a log residual times the level): log(I - c) inflates the noise of dark px
             res = (np.abs(D @ xc[:P] + xc[P + pi] - xc[P + pj] - dc) * np.maximum(va - c, 1.0))[w > 0]
             score = np.median(res, axis=0)
