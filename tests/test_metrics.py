@@ -96,3 +96,25 @@ def test_overlapping_pairs_matches_brute_force():
         hit = np.any((q[..., 0] >= 0) & (q[..., 0] <= W - 1) & (q[..., 1] >= 0) & (q[..., 1] <= H - 1), -1)
         want |= {(int(k), int(m)) for k, m in zip(kk[hit], mm[hit])}
     assert got == want and len(want) > 5
+
+
+def test_alignment_per_component_and_rebase():
+    from gapmap.evaluation import align_components, align_first, rebase
+    from gapmap.geometry import host
+
+    rng = np.random.default_rng(4)
+    truth = np.column_stack([np.exp(rng.normal(0, 0.1, 7)), rng.uniform(-3, 3, 7), rng.normal(0, 200, (7, 2))])
+    comps = np.array([0, 0, 0, 1, 1, 2, 2])
+    # each component moved by its own similarity: aligned part by part, the estimate is the truth again
+    moves = np.array([[1.2, 0.3, 40.0, -7.0], [0.8, -1.1, -90.0, 15.0], [1.0, 2.5, 5.0, 300.0]])
+    est = host.compose(moves[comps], truth)
+    np.testing.assert_allclose(host.to_matrix(align_components(est, truth, comps)), host.to_matrix(truth), atol=1e-9)
+    # one component: the same as aligning the first frames
+    one = host.compose(moves[0], truth)
+    np.testing.assert_allclose(align_components(one, truth, np.zeros(7)), align_first(one, truth), atol=1e-12)
+    assert centre_error(align_components(est, truth, np.zeros(7)), truth, W, H, align=False)["max"] > 10.0
+    # rebase: frame k becomes the identity, relative motions are kept
+    r = rebase(truth, 3)
+    np.testing.assert_allclose(r[3], host.identity(), atol=1e-12)
+    np.testing.assert_allclose(host.to_matrix(host.relative(r[1], r[5])),
+                               host.to_matrix(host.relative(truth[1], truth[5])), atol=1e-9)

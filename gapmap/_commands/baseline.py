@@ -11,7 +11,8 @@ from .run import _position, add_input_arguments, summary
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from ..baselines import METHODS
 
-    parser.add_argument("method", choices=list(METHODS), help="; ".join(f"{k}: {m.summary}" for k, m in METHODS.items()))
+    parser.add_argument("method", choices=list(METHODS),
+                        help="; ".join(f"{k}: {m.summary}" for k, m in METHODS.items()))
     add_input_arguments(parser)
     parser.add_argument("--workers", type=int, default=None, metavar="N",
                         help="aga/offline: processes matching pairs in parallel (default offline.workers)")
@@ -28,6 +29,7 @@ def main(args: argparse.Namespace) -> int:
     if not args.quiet:
         line = f"{args.method}: " + summary(rep, args.out)
         if "match_s" in rep:
-            line += f"\n  matching {rep['match_s']:.1f} s on {rep['workers']} worker(s), alignment {rep['alignment_s']:.1f} s"
+            line += (f"\n  matching {rep['match_s']:.1f} s on {rep['workers']} worker(s), "
+                     f"alignment {rep['alignment_s']:.1f} s")
         print(line, file=sys.stderr)
     return 0
