@@ -42,8 +42,7 @@ from gapmap._cache import CachedFrontEnd
 from gapmap._mapper import bank_view, similar_frames
 from gapmap.features import DescriptorBank
 from gapmap.features._covariance import corner_std
-from gapmap.geometry import corners
-from gapmap.geometry._host import relative_np, transform_points_np
+from gapmap.geometry import corners, host
 from gapmap.io import open_frames, read_trajectory
 from gapmap.simulate import simulate_survey
 from gapmap.simulate._overlap import components
@@ -89,8 +88,8 @@ class Survey:
     def corner_error(self, i: int, j: int, params: np.ndarray) -> float:
         """Largest distance (px) between where ``params`` (iHj) and the truth put frame j's corners in frame i."""
         c = np.asarray(corners(self.w, self.h))
-        true = relative_np(self.truth[i], self.truth[j])
-        return float(np.linalg.norm(transform_points_np(true, c) - transform_points_np(params, c), axis=1).max())
+        true = host.relative(self.truth[i], self.truth[j])
+        return float(np.linalg.norm(host.transform_points(true, c) - host.transform_points(params, c), axis=1).max())
 
 
 def _config(**sets) -> dict:

@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..geometry._host import transform_points_np
+from ..geometry import host
 from ._types import Features
 
 _POPCOUNT = np.array([bin(v).count("1") for v in range(256)], np.uint8)
@@ -34,7 +34,7 @@ def guided_matches(fi: Features, fj: Features, params: np.ndarray, radius: float
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if len(fi) == 0 or len(fj) == 0:
         return empty
-    gates = cKDTree(fi.keypoints).query_ball_point(transform_points_np(params, fj.keypoints), r=float(radius))
+    gates = cKDTree(fi.keypoints).query_ball_point(host.transform_points(params, fj.keypoints), r=float(radius))
     jj = np.repeat(np.arange(len(fj)), [len(g) for g in gates])
     if jj.size == 0:
         return empty

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry._host import overlap_fraction_np, transform_points_np
+from ..geometry import host
 from ._covariance import corner_std, similarity_covariance
 from ._matching import match_descriptors
 from ._guided import descriptor_distances, guided_matches
@@ -15,10 +15,10 @@ from ._types import Features, PairResult, failed_pair
 def pair_overlap(params: np.ndarray, image_size: tuple[int, int], n: int = 10) -> float:
     """Fraction of frame j's ``n x n`` grid that ``iHj = H(params)`` maps inside frame i (same-size frames).
 
-    Numpy (`geometry._host`): a 100-point transform per pair; a JAX program would compile once per frame size
+    Numpy (`geometry.host`): a 100-point transform per pair; a JAX program would compile once per frame size
     inside the online loop and cost more in dispatch than the arithmetic."""
-    return float(overlap_fraction_np(np.asarray(params, np.float64), float(image_size[0]), float(image_size[1]),
-                                     int(n)))
+    return float(host.overlap_fraction(np.asarray(params, np.float64), float(image_size[0]), float(image_size[1]),
+                                       int(n)))
 
 
 def _guided(fi: Features, fj: Features, params: np.ndarray, seed_i: np.ndarray, seed_j: np.ndarray,
@@ -32,14 +32,14 @@ def _guided(fi: Features, fj: Features, params: np.ndarray, seed_i: np.ndarray, 
         if len(gi) < len(seed_i):
             break
         pi, pj = fi.keypoints[gi], fj.keypoints[gj]
-        m = np.linalg.norm(transform_points_np(params, pj) - pi, axis=1) < threshold
+        m = np.linalg.norm(host.transform_points(params, pj) - pi, axis=1) < threshold
         if m.sum() < 2:
             break
         refit = fit_similarity_lstsq(pi[m], pj[m])
         if not np.all(np.isfinite(refit)):
             break
         params, pts_i, pts_j = refit, pi, pj
-        mask = np.linalg.norm(transform_points_np(refit, pj) - pi, axis=1) < threshold
+        mask = np.linalg.norm(host.transform_points(refit, pj) - pi, axis=1) < threshold
     return params, pts_i, pts_j, mask
 
 
