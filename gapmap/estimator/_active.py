@@ -5,7 +5,7 @@ of frames in A depends only on the marginal of A before it (conditioning on ``z 
 covariance form marginalising a frame out is deleting its rows. So an EKF that keeps the joint covariance of the
 frames in A only, and drops (evicts) a frame from A by deleting it, gives for A exactly the means and joint
 covariance the full EKF has, as long as no later observation involves an evicted frame. A is the least
-recently used frames (appended, observed or searched), at most ``active_frames``: on a lawnmower every side link
+recently used frames (appended or observed; a search does not count), at most ``active_frames``: on a lawnmower every side link
 goes back at most two tracks, so A >= two tracks (the dive preset: 2 x 173 frames) keeps every consecutive and
 side-link update, and every search block of those frames, equal to `DenseEKF`'s up to round-off.
 
@@ -271,8 +271,7 @@ class ActiveSetEKF(Backend):
     def search(self, ref: int, others, R, width: float, height: float) -> SearchResult:
         """Exact blocks for frames in the active set; an evicted frame: its kept marginal, no cross-covariance."""
         others = np.asarray(others, np.int64).reshape(-1)
-        ref = int(ref)
-        self._touch(np.append(others, ref))
+        ref = int(ref)  # no touch: a candidate is not a link (false visual candidates would crowd A out)
         Pii, Pik, Pkk = self._pair_blocks(ref, others)
         xi, xk = self._x[others].copy(), self._x[ref].copy()
         if len(others) == 0:
