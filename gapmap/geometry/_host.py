@@ -1,6 +1,7 @@
-"""The numpy twins' old names (``*_np``), for the modules that still import them: `gapmap._mapper`,
-`gapmap._cache`'s neighbours in ``features/`` (`_prior`, `_guided`, `_pair`), `estimator._ekf` /
-`_correction`, `io._tables`, `simulate` and two benchmarks. New code uses `gapmap.geometry.host`."""
+"""The numpy twins' old names (``*_np``, aliases of `gapmap.geometry.host`), kept while modules outside the
+geometry still import them: ``estimator/_ekf.py``, ``_active.py``, ``correction/_correct.py``, ``features/_prior.py``,
+``io/_tables.py``, ``simulate/_problem.py``, ``simulate/_overlap.py``, ``benchmarks/bench_ekf.py``,
+``bench_backend.py`` and ``tests/test_sparse_backend.py``. New code uses `gapmap.geometry.host`."""
 
 from .host import (  # noqa: F401
     canonical as canonical_np,
