@@ -15,8 +15,10 @@ pair) whenever a virtual link is open and the real links connect every frame. Ea
 process (its peak RSS is its own); the fidelity run drives both back-ends in lockstep in one process.
 
 Per call: median / p95 / p99 of update, search, correction (ms) and of their sum per frame; peak RSS; XLA
-compilations (`gapmap._compile_log.compilations`). Fidelity (1000 frames, every search): max |d mi|, the share of
-the top-5 mutual-information ranking that agrees, the agreement of the 99 % centre gate (d2 <= 9.21), the
+compilations (`gapmap._compile_log.compilations`). Fidelity (1000 frames, every search; before the first correction and
+after it): max |d mi| (also split by candidates in / evicted from the active set), the share of the top-5
+mutual-information ranking that agrees, the agreement of the 99 % centre gate (d2 <= 9.21), of the set a mapper
+would try (gated, then the top 5 by mutual information), the
 largest block differences, the means' centre distance (px) between the back-ends over time, and the centre error
 against the truth of each back-end's trajectory, before and after the final symmetric-transfer correction
 (`correct_trajectory` over every pair from each back-end's means). Shared 2-core machine: timings are noisy
@@ -236,11 +238,22 @@ def run_fidelity(args) -> dict:
     seq = make_sequence(args.frames[0], args.seed, args.false_candidates)
     c0 = compilations()
     dense, act = DenseEKF(256, GEN_STD), ActiveSetEKF(256, GEN_STD, active_frames=args.active)
-    st = {"dmi": [], "top5": [], "gate": [], "dPii": [], "dPik": [], "dPkk": [], "dxi": [], "corrected": []}
+    st = {"dmi": [], "top5": [], "gate": [], "dPii": [], "dPik": [], "dPkk": [], "dxi": [], "corrected": [],
+          "tried": [], "dmi_active": [], "dmi_evicted": []}
+
+    def tried(r):  # the mapper's choice, approximately: the 99 % centre gate, then the top 5 by mutual information
+        ok = np.flatnonzero(r.d2 <= 9.21)
+        return set(ok[np.argsort(-r.mi[ok], kind="stable")[:5]].tolist())
 
     def on_search(k, ref, others, res):
         d, a = res
         st["corrected"].append(act.corrections > 0)
+        td, ta = tried(d), tried(a)
+        st["tried"].append(len(td & ta) / len(td) if td else float(not ta))
+        ev = act._slot[np.asarray(others)] < 0
+        dm = np.abs(d.mi - a.mi)
+        st["dmi_active"].append(float(np.max(dm[~ev], initial=0.0)))
+        st["dmi_evicted"].append(float(np.max(dm[ev], initial=0.0)))
         st["dmi"].append(float(np.max(np.abs(d.mi - a.mi))))
         top = min(5, len(others))
         st["top5"].append(len(set(np.argsort(-d.mi, kind="stable")[:top]) & set(np.argsort(-a.mi, kind="stable")[:top]))
@@ -270,6 +283,11 @@ def run_fidelity(args) -> dict:
         r["max_abs_dmi"] = float(np.max(np.array(st["dmi"])[sel]))
         r["p99_abs_dmi"] = float(np.percentile(np.array(st["dmi"])[sel], 99))
         r["top5_agreement"] = float(np.mean(np.array(st["top5"])[sel]))
+        r["tried_set_agreement"] = float(np.mean(np.array(st["tried"])[sel]))
+        r["median/max_abs_dmi(active candidates)"] = [float(np.median(np.array(st["dmi_active"])[sel])),
+                                                      float(np.max(np.array(st["dmi_active"])[sel]))]
+        r["median/max_abs_dmi(evicted candidates)"] = [float(np.median(np.array(st["dmi_evicted"])[sel])),
+                                                       float(np.max(np.array(st["dmi_evicted"])[sel]))]
         r["gate_agreement"] = float(np.mean(np.array(st["gate"])[gsel]))
         r["max_rel_dPii/dPik/dPkk"] = [float(np.max(np.array(st[q])[sel])) for q in ("dPii", "dPik", "dPkk")]
         r["median_rel_dPii/dPik/dPkk"] = [float(np.median(np.array(st[q])[sel])) for q in ("dPii", "dPik", "dPkk")]

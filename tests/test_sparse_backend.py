@@ -198,3 +198,26 @@ def test_covariance_refuses_a_huge_output():
         act.update(_obs([(k - 1, k, np.array([1.0, 0, 10.0, 0]), R_OBS)]), append=np.array([1.0, 0, 10.0 * k, 0]))
     with pytest.raises(gapmap.GapmapError, match="covariance_frames"):
         act.covariance()
+
+
+def test_tiny_active_set_readmits_and_corrects(steps):
+    """Links to evicted frames re-admit them (uncorrelated, at their kept marginal); a search block of an evicted
+    frame is its kept marginal with no cross-covariance; the bounded correction holds the frames outside A and
+    stays close to the dense EKF's trajectory."""
+    dense = DenseEKF(64, GEN_STD)
+    act = ActiveSetEKF(4, GEN_STD, active_frames=8)
+    _run([dense, act], steps)
+    assert act.readmissions > 0 and act.corrections >= 1
+    ev = [f for f in range(1, act.count) if act._slot[f] < 0]
+    r = act.search(act.count - 1, ev[:3], np.eye(4), W, H)
+    assert np.all(r.Pik == 0) and np.array_equal(r.Pii, act._marg[ev[:3]])
+    assert np.all(np.isfinite(r.mi)) and np.all(np.isfinite(r.d2))
+    c = np.array([(W - 1) / 2, (H - 1) / 2])
+    cen = lambda x: x[:, 2:] + x[:, :1] * np.column_stack([np.cos(x[:, 1]) * c[0] - np.sin(x[:, 1]) * c[1],  # noqa: E731
+                                                         np.sin(x[:, 1]) * c[0] + np.cos(x[:, 1]) * c[1]])
+    assert np.max(np.hypot(*(cen(act.means()) - cen(dense.means())).T)) < 20.0  # px, on a ~900 x 200 px survey
+
+
+def test_config_options():
+    assert ActiveSetEKF.config_options({"active_frames": 100}) == {"active_frames": 100}
+    assert ActiveSetEKF(8, GEN_STD, **ActiveSetEKF.config_options({})).active_frames == 384
