@@ -258,7 +258,9 @@ class ActiveSetEKF(Backend):
         act = so >= 0
         if np.any(act):
             rows = _blk(so[act])
-            Pii[act] = np.stack([self._sub(r, r) for r in rows.reshape(-1, 4)])
+            r4 = rows.reshape(-1, 4)
+            D = self._P[r4[:, :, None], r4[:, None, :]]  # (m, 4, 4) diagonal blocks, their lower triangles valid
+            Pii[act] = np.where(np.tri(4, dtype=bool), D, np.swapaxes(D, 1, 2))
             if sk >= 0:
                 Pik[act] = self._sub(rows, _blk([sk])).reshape(-1, 4, 4)
         if np.any(~act):
