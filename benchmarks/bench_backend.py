@@ -226,7 +226,8 @@ def run_one(args) -> dict:
         from gapmap.estimator import correct_trajectory
 
         t = time.perf_counter()
-        fin = correct_trajectory(b.means(), out["pairs"], out["z"], float(W), float(H), fixed=out["fixed"], covariance=False)
+        fin = correct_trajectory(b.means(), out["pairs"], out["z"], float(W), float(H), fixed=out["fixed"],
+                                 covariance=False)
         res["final_correction_s"] = time.perf_counter() - t
         res["final_steps"] = int(fin.steps)
         res["final_centre_err_px"] = _centre_err(fin.params, seq["truth"])
@@ -296,8 +297,8 @@ def run_fidelity(args) -> dict:
     res["online_centre_diff_px(max, mean)"] = [float(np.max(np.hypot(*(_cen(md, c) - _cen(ma, c)).T))),
                                                 float(np.mean(np.hypot(*(_cen(md, c) - _cen(ma, c)).T)))]
     res["online_centre_err_px(dense, active)"] = [_centre_err(md, seq["truth"]), _centre_err(ma, seq["truth"])]
-    fin = [correct_trajectory(x, out["pairs"], out["z"], float(W), float(H), fixed=out["fixed"], covariance=False).params
-           for x in (md, ma)]
+    fin = [correct_trajectory(x, out["pairs"], out["z"], float(W), float(H), fixed=out["fixed"],
+                              covariance=False).params for x in (md, ma)]
     res["final_centre_err_px(dense, active)"] = [_centre_err(f, seq["truth"]) for f in fin]
     res["final_centre_diff_px(max)"] = float(np.max(np.hypot(*(_cen(fin[0], c) - _cen(fin[1], c)).T)))
     res["rss_mib(both)"] = _rss_mib()

@@ -58,6 +58,12 @@ def _sequence(n=60, track=15, seed=0):
     return steps, truth
 
 
+def transform_points_np_batch(x, c):
+    """``(N, 2)`` the mosaic position of the frame point ``c`` under each ``H(x[n])``."""
+    return x[:, 2:] + x[:, :1] * np.column_stack([np.cos(x[:, 1]) * c[0] - np.sin(x[:, 1]) * c[1],
+                                                  np.sin(x[:, 1]) * c[0] + np.cos(x[:, 1]) * c[1]])
+
+
 def _obs(rows):
     return Observations.of([r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows], [r[3] for r in rows])
 
@@ -213,9 +219,8 @@ def test_tiny_active_set_readmits_and_corrects(steps):
     assert np.all(r.Pik == 0) and np.array_equal(r.Pii, act._marg[ev[:3]])
     assert np.all(np.isfinite(r.mi)) and np.all(np.isfinite(r.d2))
     c = np.array([(W - 1) / 2, (H - 1) / 2])
-    cen = lambda x: x[:, 2:] + x[:, :1] * np.column_stack([np.cos(x[:, 1]) * c[0] - np.sin(x[:, 1]) * c[1],  # noqa: E731
-                                                         np.sin(x[:, 1]) * c[0] + np.cos(x[:, 1]) * c[1]])
-    assert np.max(np.hypot(*(cen(act.means()) - cen(dense.means())).T)) < 20.0  # px, on a ~900 x 200 px survey
+    gap = transform_points_np_batch(act.means(), c) - transform_points_np_batch(dense.means(), c)
+    assert np.max(np.hypot(*gap.T)) < 20.0  # px, on a ~900 x 200 px survey (measured 7.8)
 
 
 def test_config_options():

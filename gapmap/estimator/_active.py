@@ -5,9 +5,9 @@ of frames in A depends only on the marginal of A before it (conditioning on ``z 
 covariance form marginalising a frame out is deleting its rows. So an EKF that keeps the joint covariance of the
 frames in A only, and drops (evicts) a frame from A by deleting it, gives for A exactly the means and joint
 covariance the full EKF has, as long as no later observation involves an evicted frame. A is the least
-recently used frames (appended or observed; a search does not count), at most ``active_frames``: on a lawnmower every side link
-goes back at most two tracks, so A >= two tracks (the dive preset: 2 x 173 frames) keeps every consecutive and
-side-link update, and every search block of those frames, equal to `DenseEKF`'s up to round-off.
+recently used frames (appended or observed; a search does not count), at most ``active_frames``: on a lawnmower
+every side link goes back at most two tracks, so A >= two tracks (the dive preset: 2 x 173 frames) keeps every
+consecutive and side-link update, and every search block of those frames, equal to `DenseEKF`'s up to round-off.
 
 An evicted frame keeps its mean and its marginal at eviction (marginals only shrink as links are added, so it
 is a conservative bound, as in the exactly sparse delayed-state filters). It is approximate only when it is
@@ -18,9 +18,10 @@ frame a little at each loop closure); the final correction (`set_trajectory` aft
 every frame back.
 
 State: ``x (N, 4)`` every frame's mean (angles wrapped), ``marg (N, 4, 4)`` kept marginals, ``P (4S, 4S)`` the
-joint covariance of the S slots of A (frame-major 4x4 blocks, lower triangle kept; a free slot's rows are zero), ``slot_frame (S,)``
-(-1: free), ``stamp (S,)`` last use. Frame 0 is the identity with zero covariance and never takes a slot. Cost
-per update with K rows: O((4S)^2 4K) (one in-place GEMM), independent of the survey length; memory O(S^2 + N).
+joint covariance of the S slots of A (frame-major 4x4 blocks, lower triangle kept; a free slot's rows are zero),
+``slot_frame (S,)`` (-1: free), ``stamp (S,)`` last use. Frame 0 is the identity with zero covariance and never
+takes a slot. Cost per update with K rows: O((4S)^2 4K) (one in-place SYRK, memory-bound), independent of the
+survey length; memory O(S^2 + N).
 
 Correction (bounded): the paper's symmetric-transfer correction (`correct_trajectory`, the problem's options, as
 `DenseEKF`) over the real links with an end in A, the frames at their other end held (the virtual links are
@@ -58,7 +59,8 @@ class ActiveSetEKF(Backend):
     ``capacity``: initial slots (doubles up to ``active_frames``); ``generic_std (4,)``: std of an appended frame;
     ``iterations``: iterated-EKF passes per update (as `DenseEKF`); ``max_rows``, ``search_rows``: accepted for
     the `DenseEKF` signature (no static shapes here); ``active_frames``: the most frames held jointly (memory
-    ``(4 active_frames)^2`` float64: 19 MB at 384); ``covariance_frames``: `covariance` refuses surveys above it (a dense 4n x 4n output).
+    ``(4 active_frames)^2`` float64: 19 MB at 384); ``covariance_frames``: `covariance` refuses surveys above it
+    (a dense 4n x 4n output).
     """
 
     name: ClassVar[str] = "active_set"
@@ -103,7 +105,8 @@ class ActiveSetEKF(Backend):
             return
         m = max(n, 2 * len(self._x))
         x, marg, slot = np.tile(_IDENTITY, (m, 1)), np.zeros((m, 4, 4)), np.full(m, -1, np.int64)
-        x[: self._n], marg[: self._n], slot[: self._n] = self._x[: self._n], self._marg[: self._n], self._slot[: self._n]
+        h = self._n
+        x[:h], marg[:h], slot[:h] = self._x[:h], self._marg[:h], self._slot[:h]
         self._x, self._marg, self._slot = x, marg, slot
 
     def _grow_slots(self) -> bool:
