@@ -190,6 +190,25 @@ def overlap_means(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, t
     return np.array(pairs), np.array(counts), np.array(mij), np.array(mji)
 
 
+class _BorderedSolve:
+    """Solves ``[[A, B^T], [B, L]] x = r`` for a small dense ``A (P, P)``, ``B (n, P)`` and a sparse SPD ``L (n, n)``
+    through the Schur complement ``S = A - B^T L^-1 B``: one sparse factorisation of ``L`` (little fill: the pair
+    graph), ``P`` solves with it, a ``P x P`` dense solve. A sparse LU of the whole bordered matrix fills in
+    (10,000 frames, 14 border rows: 18 s and 177 MB against 0.3 s and 10 MB)."""
+
+    def __init__(self, A: np.ndarray, B: np.ndarray, L):
+        self._lu = splu(L)
+        self._B = B
+        self._Y = self._lu.solve(B)  # L^-1 B
+        self._S = A - B.T @ self._Y
+
+    def __call__(self, r: np.ndarray) -> np.ndarray:
+        P = self._S.shape[0]
+        z = self._lu.solve(np.ascontiguousarray(r[P:]))
+        x1 = np.linalg.solve(self._S, r[:P] - self._B.T @ z)
+        return np.vstack([x1, z - self._Y @ x1])
+
+
 def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, thumb_to_frame: np.ndarray,
                  image_size: tuple[int, int], samples: int | None = None, seed: int = 0, with_veil: bool = True):
     """Flat field and gains jointly from registered overlaps, whatever the scene (model ``"overlaps"``).
@@ -254,8 +273,8 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
     for it in range(2):
         # normal equations of the unknowns [l coefficients (P), gamma (n)], 3 right-hand sides; row r has
         # D[r] in the l columns, +1 at gamma_pi[r], -1 at gamma_pj[r]; w: 0 for trimmed rows. The gamma block is
-        # the pair graph's Laplacian (+ ridge): sparse, so N is assembled and factorised sparse (a dense N of a
-        # 10,000-frame dive is 800 MB, and its solve copies it)
+        # the pair graph's Laplacian (+ ridge): sparse (a dense N of a 10,000-frame dive is 800 MB, and its solve
+        # copies it), solved through its Schur complement (`_BorderedSolve`)
         Dw = D * w[:, None]
         s_D, s_w, s_d = (np.add.reduceat(z, starts, axis=0) for z in (Dw, w, d * w[:, None]))  # per pair
         cross = np.zeros((n, P))
@@ -263,13 +282,12 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
         np.add.at(cross, qj, -s_D)
         lap = sparse.coo_matrix((np.r_[s_w, s_w, -s_w, -s_w], (np.r_[qi, qj, qi, qj], np.r_[qi, qj, qj, qi])),
                                 shape=(n, n))  # duplicates add up
-        N = sparse.bmat([[Dw.T @ D, cross.T], [cross, lap]], format="csc") + sparse.diags(ridge, format="csc")
+        solve = _BorderedSolve(Dw.T @ D + np.diag(ridge[:P]), cross, (lap + sparse.diags(ridge[P:])).tocsc())
         rhs = np.zeros((P + n, 3))
         rhs[:P] = ridge[:P, None] * prior + Dw.T @ d
         np.add.at(rhs, P + qi, s_d)
         np.add.at(rhs, P + qj, -s_d)
-        lu = splu(N)
-        x = lu.solve(rhs)
+        x = solve(rhs)
         if it == 1:
             break
         res = np.abs(D @ x[:P] + x[P + pi] - x[P + pj] - d).max(axis=1)
@@ -294,7 +312,7 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
             r[P:] = 0.0
             np.add.at(r, P + qi, s_c)
             np.add.at(r, P + qj, -s_c)
-            xc = lu.solve(r)
+            xc = solve(r)
             # scored in grey levels (a log residual times the level): log(I - c) inflates the noise of dark px
             res = (np.abs(D @ xc[:P] + xc[P + pi] - xc[P + pj] - dc) * np.maximum(va - c, 1.0))[w > 0]
             score = np.median(res, axis=0)
