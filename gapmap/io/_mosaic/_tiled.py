@@ -98,14 +98,14 @@ class _PngStream:
         return out
 
 
-def _save_tiff(pyvips, image, path: Path, compression: str) -> None:
+def _save_tiff(image, path: Path, compression: str) -> None:
     kw = (dict(compression="jpeg", Q=JPEG_Q) if compression == "jpeg"
           else dict(compression="deflate", predictor="horizontal"))
     image.tiffsave(str(path), tile=True, tile_width=TILE, tile_height=TILE, pyramid=True, bigtiff=True,
                    region_shrink="mean", **kw)
 
 
-def _save_dzi(pyvips, image, folder: Path, stem: str, compression: str) -> None:
+def _save_dzi(image, folder: Path, stem: str, compression: str) -> None:
     """Deep Zoom under the temporary name ``.stem.tmp`` (`_publish_dzi` renames it)."""
     tmp = f".{stem}.tmp"
     shutil.rmtree(folder / f"{tmp}_files", ignore_errors=True)
@@ -155,13 +155,13 @@ def write_tiled(path: str | Path, strips: Iterator[np.ndarray], size: tuple[int,
             # fail_on: a stream cut short is an error, not a mosaic padded with black
             image = pyvips.Image.new_from_source(source, "", access="sequential", fail_on="truncated")
             if fmt in ("tiff", "both"):
-                _save_tiff(pyvips, image, tmp, compression)
+                _save_tiff(image, tmp, compression)
             else:
-                _save_dzi(pyvips, image, folder, stem, compression)
+                _save_dzi(image, folder, stem, compression)
             if stream.error is not None:
                 raise stream.error
             if fmt == "both":  # the Deep Zoom tiles read back from the finished TIFF: one rendering pass
-                _save_dzi(pyvips, pyvips.Image.new_from_file(str(tmp), access="sequential"), folder, stem,
+                _save_dzi(pyvips.Image.new_from_file(str(tmp), access="sequential"), folder, stem,
                           compression)
         except pyvips.Error as e:
             if stream.error is not None:
