@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._hamming import _hamming_ratio_counts, to_words
+from ._hamming import _hamming_ratio_counts, _hamming_ratio_counts_of, to_words
 from ._matching import ratio_test
 from ._types import Features
 
@@ -94,6 +94,17 @@ class DescriptorBank:
             q = np.ascontiguousarray(self._words(np.asarray(features.descriptors)).T)
             return _hamming_ratio_counts(q, self._bank, self._counts, self._n, float(ratio))
         return self._float_counts(np.asarray(features.descriptors, np.float32), float(ratio))
+
+    def similarity_of(self, features: Features, ratio: float, frames: np.ndarray) -> np.ndarray:
+        """``(len(frames),) int64``: `similarity` for the bank frames ``frames`` only (same counts, cost ~ len(frames))."""
+        frames = np.asarray(frames, np.int64)
+        if self._n == 0 or len(features.descriptors) == 0 or len(frames) == 0:
+            return np.zeros(len(frames), np.int64)
+        self._check(features)
+        if self.binary:
+            q = np.ascontiguousarray(self._words(np.asarray(features.descriptors)).T)
+            return _hamming_ratio_counts_of(q, self._bank, self._counts, frames, float(ratio))
+        return self.similarity(features, ratio)[frames]
 
     def _float_counts(self, q: np.ndarray, ratio: float) -> np.ndarray:
         out = np.zeros(self._n, np.int64)

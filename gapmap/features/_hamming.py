@@ -91,3 +91,35 @@ def to_words(desc: np.ndarray) -> np.ndarray:
     buf = np.zeros((K, W * 8), np.uint8)
     buf[:, :D] = desc
     return buf.view(np.uint64)
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _hamming_ratio_counts_of(query_t, bank, counts, frames, ratio):  # pragma: no cover - compiled
+    """`_hamming_ratio_counts` for the bank frames ``frames (F,)`` int64 only -> ``(F,)`` int64 (same counts)."""
+    W, Q = query_t.shape
+    out = np.zeros(frames.shape[0], np.int64)
+    for i in numba.prange(frames.shape[0]):
+        f = frames[i]
+        n = counts[f]
+        if n < 2:
+            continue
+        d1 = np.full(Q, 1 << 30, np.int32)
+        d2 = np.full(Q, 1 << 30, np.int32)
+        dist = np.empty(Q, np.int32)
+        for k in range(n):
+            for a in range(Q):
+                dist[a] = 0
+            for w in range(W):
+                b = bank[f, k, w]
+                for a in range(Q):
+                    dist[a] += np.int32(_popcount(query_t[w, a] ^ b))
+            for a in range(Q):
+                d, m1 = dist[a], d1[a]
+                d2[a] = min(d2[a], max(d, m1))
+                d1[a] = min(m1, d)
+        c = 0
+        for a in range(Q):
+            if d1[a] < ratio * d2[a]:
+                c += 1
+        out[i] = c
+    return out

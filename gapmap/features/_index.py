@@ -1,0 +1,160 @@
+"""A visual-similarity index whose per-query cost does not grow with the whole survey: a binary inverted file
+shortlists frames, the exact per-frame ratio-test kernel counts the shortlist.
+
+`SimilarityIndex` has `DescriptorBank`'s API (``add(features) -> int``, ``similarity(features, ratio) ->
+(n_frames,) int64``, ``len``). A frame outside the shortlist gets count 0; a shortlisted frame gets its EXACT
+ratio-test count (the bank's kernel on those frames only), so what `gapmap._mapper.similar_frames` picks from
+the shortlist is what the exhaustive bank would give it there.
+
+The shortlist (binary descriptors only):
+- Vocabulary: ``n_words`` k-majority centres (binary k-means under Hamming) learned, seeded, from the first
+  ``train_frames`` frames of the survey (nothing downloaded). Until then, and always for float descriptors,
+  `similarity` is the exhaustive bank's.
+- Inverted file: every descriptor is stored (its words and its frame) in the list of its nearest centre.
+- Votes: each query descriptor probes its ``probes`` nearest lists and votes once for every frame holding a
+  descriptor within ``max_distance_frac`` of the descriptor's bits of it (a pair the ratio test can pass is a
+  close pair; a fixed k-NN let look-alikes crowd the true matches out: measured 0.79 vs 0.95 recall at k 30 vs 10).
+- Shortlist: the ``shortlist`` frames with the most votes, the ``expand_radius`` acquisition neighbours of the
+  best ``expand_top`` of them (a frame beside a good candidate overlaps the query too), and the ``recent``
+  frames before the query.
+
+Cost per query: the centre search (``n_words`` x K distances), the probed lists (``probes / n_words`` of the
+survey's descriptors) and the exact rerank of the shortlist (about ``shortlist + 5 expand_top`` frames), against
+the bank's K x K distances for EVERY frame.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ._bank import DescriptorBank
+from ._hamming import to_words
+from ._ivf import append_to_lists, nearest_centres, train_vocabulary, vote
+from ._types import Features
+
+_SEED = 0x5EA51D  # the vocabulary's sample and initial centres: deterministic for a survey
+
+
+class SimilarityIndex:
+    """`DescriptorBank` counts on an inverted-file shortlist of frames (see the module docstring).
+
+    ``exhaustive_below``: while the index holds fewer frames, `similarity` is the exhaustive bank's (exact for
+    every frame; ``search.similarity_index = "auto"``). The bank itself is kept (the exact rerank needs it).
+    """
+
+    def __init__(self, initial_capacity: int = 64, *, n_words: int = 1024, probes: int = 8,
+                 max_distance_frac: float = 0.25, shortlist: int = 60, expand_top: int = 20, expand_radius: int = 2,
+                 recent: int = 10, train_frames: int = 100, train_iterations: int = 6, exhaustive_below: int = 0):
+        self.bank = DescriptorBank(initial_capacity)
+        self.n_words, self.probes = int(n_words), int(probes)
+        self.max_distance_frac = float(max_distance_frac)
+        self.shortlist_size, self.expand_top, self.expand_radius = int(shortlist), int(expand_top), int(expand_radius)
+        self.recent, self.train_frames, self.train_iterations = int(recent), max(int(train_frames), 1), int(train_iterations)
+        self.exhaustive_below = int(exhaustive_below)
+        self.centres: np.ndarray | None = None      # (L, W) uint64 once trained
+        self._lists: np.ndarray | None = None       # (L, M, W) uint64 descriptor words per list
+        self._owner: np.ndarray | None = None       # (L, M) int32 frame of each entry
+        self._fill: np.ndarray | None = None        # (L,) int64 entries per list
+
+    def __len__(self) -> int:
+        return len(self.bank)
+
+    @property
+    def capacity(self) -> int:
+        return self.bank.capacity
+
+    @property
+    def trained(self) -> bool:
+        return self.centres is not None
+
+    def add(self, features: Features) -> int:
+        """Append a frame (to the exact bank and, once trained, to the inverted file); returns its index."""
+        k = self.bank.add(features)
+        if self.bank.binary:
+            if self.trained:
+                self._append(k, to_words(np.asarray(features.descriptors)))
+            elif len(self.bank) >= self.train_frames:
+                self._train()
+        return k
+
+    def _frame_words(self, f: int) -> np.ndarray:
+        return self.bank._bank[f, : self.bank._counts[f]]
+
+    def _train(self) -> None:
+        x = np.concatenate([self._frame_words(f) for f in range(len(self.bank))])
+        x = np.ascontiguousarray(x)
+        self.centres = train_vocabulary(x, self.n_words, self.train_iterations, _SEED)
+        L, W = self.centres.shape
+        mean = max(len(x) // L, 1)
+        self._lists = np.zeros((L, 4 * mean, W), np.uint64)
+        self._owner = np.zeros((L, 4 * mean), np.int32)
+        self._fill = np.zeros(L, np.int64)
+        for f in range(len(self.bank)):
+            self._append(f, self._frame_words(f))
+
+    def _append(self, f: int, words: np.ndarray) -> None:
+        words = np.ascontiguousarray(words)
+        if len(words) == 0:
+            return
+        assign = nearest_centres(words, self.centres, 1)[:, 0]
+        while not append_to_lists(words, f, self._lists, self._owner, self._fill, assign):
+            L, M, W = self._lists.shape  # a list is full: double every list's room (amortised O(1) per entry)
+            lists = np.zeros((L, 2 * M, W), np.uint64)
+            lists[:, :M] = self._lists
+            owner = np.zeros((L, 2 * M), np.int32)
+            owner[:, :M] = self._owner
+            self._lists, self._owner = lists, owner
+
+    def shortlist(self, features: Features) -> np.ndarray:
+        """``(S,)`` int64 sorted frame indices whose exact counts `similarity` computes (all frames before the
+        vocabulary exists or below ``exhaustive_below``; none for a frame without descriptors)."""
+        n = len(self.bank)
+        if len(features.descriptors) == 0:
+            return np.zeros(0, np.int64)
+        if not self.trained or n < self.exhaustive_below:
+            return np.arange(n, dtype=np.int64)
+        q = np.ascontiguousarray(to_words(np.asarray(features.descriptors)))
+        probes = nearest_centres(q, self.centres, min(self.probes, len(self.centres)))
+        max_d = int(self.max_distance_frac * 64 * q.shape[1])
+        votes = vote(q, probes, self._lists, self._owner, self._fill, n, max_d)
+        best = np.argsort(-votes, kind="stable")[: self.shortlist_size]
+        best = best[votes[best] > 0]
+        near = (best[: self.expand_top, None] + np.arange(-self.expand_radius, self.expand_radius + 1)[None]).ravel()
+        out = np.unique(np.concatenate([best, near, np.arange(n - self.recent, n)]))
+        return out[(out >= 0) & (out < n)].astype(np.int64)
+
+    def similarity(self, features: Features, ratio: float) -> np.ndarray:
+        """``(n_frames,) int64``: exact ratio-test counts on the shortlist, 0 elsewhere."""
+        n = len(self.bank)
+        if not self.trained or n < self.exhaustive_below:
+            return self.bank.similarity(features, ratio)
+        out = np.zeros(n, np.int64)
+        if len(features.descriptors) == 0:
+            return out
+        short = self.shortlist(features)
+        out[short] = self.bank.similarity_of(features, ratio, short)
+        return out
+
+    def memory_bytes(self) -> int:
+        """Bytes held by the inverted file (not counting the exact bank, which the exhaustive search holds too)."""
+        return sum(a.nbytes for a in (self.centres, self._lists, self._owner, self._fill) if a is not None)
+
+
+def make_similarity_index(cfg: dict, initial_capacity: int = 64) -> DescriptorBank | SimilarityIndex:
+    """The visual-similarity store the ``[search]`` settings ask for: ``similarity_index = "exhaustive"`` -> a
+    `DescriptorBank`; ``"ivf"`` -> a `SimilarityIndex`; ``"auto"`` -> a `SimilarityIndex` that stays exhaustive
+    below ``index_exhaustive_below`` frames. ``cfg``: the whole config (`gapmap._config.load_config`)."""
+    from .._errors import ConfigError
+
+    s = cfg["search"]
+    kind = s["similarity_index"]
+    if kind == "exhaustive":
+        return DescriptorBank(initial_capacity)
+    if kind not in ("ivf", "auto"):
+        raise ConfigError(f"search.similarity_index must be exhaustive, ivf or auto, got {kind!r}")
+    return SimilarityIndex(
+        initial_capacity, n_words=s["index_words"], probes=s["index_probes"],
+        max_distance_frac=s["index_max_distance_frac"], shortlist=s["index_shortlist"],
+        expand_top=s["index_expand_top"], expand_radius=s["index_expand_radius"], recent=s["index_recent"],
+        train_frames=s["index_train_frames"],
+        exhaustive_below=s["index_exhaustive_below"] if kind == "auto" else 0)

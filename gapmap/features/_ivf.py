@@ -1,0 +1,116 @@
+"""Numba kernels of the binary inverted file behind `SimilarityIndex`: k-majority vocabulary, list assignment,
+and the per-frame vote of a query frame's descriptors (a leaf module apart from `_hamming`).
+
+Descriptors are ``(N, W)`` uint64 words (`_hamming.to_words`). A vocabulary is ``(L, W)`` uint64 centres
+(binary k-means under Hamming distance: assign to the nearest centre, a centre is the per-bit majority of its
+members). A descriptor lives in the list of its nearest centre; a query descriptor probes its ``nprobe`` nearest
+lists and votes once for every frame that holds a descriptor within ``max_distance`` bits of it there.
+"""
+
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+from ._hamming import _popcount
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def nearest_centres(x, centres, k):  # pragma: no cover - compiled
+    """``(N, k)`` int32 indices of the ``k`` nearest centres of each row of ``x (N, W)`` (nearest first; ties:
+    lowest index)."""
+    N, W = x.shape
+    L = centres.shape[0]
+    out = np.empty((N, k), np.int32)
+    for i in numba.prange(N):
+        d = np.empty(L, np.int32)
+        for c in range(L):
+            s = 0
+            for w in range(W):
+                s += _popcount(x[i, w] ^ centres[c, w])
+            d[c] = s
+        if k == 1:
+            out[i, 0] = np.argmin(d)
+        else:
+            out[i] = np.argsort(d, kind="mergesort")[:k].astype(np.int32)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _majority(x, assign, L, bits):  # pragma: no cover - compiled
+    """``(L, W)`` per-bit majority of the rows of ``x`` assigned to each centre, and the ``(L,)`` member counts."""
+    N, W = x.shape
+    ones = np.zeros((L, bits), np.int32)
+    size = np.zeros(L, np.int64)
+    for i in range(N):
+        c = assign[i]
+        size[c] += 1
+        for w in range(W):
+            v = x[i, w]
+            for b in range(64):
+                ones[c, w * 64 + b] += np.int32((v >> np.uint64(b)) & np.uint64(1))
+    out = np.zeros((L, W), np.uint64)
+    for c in range(L):
+        for w in range(W):
+            v = np.uint64(0)
+            for b in range(64):
+                if 2 * ones[c, w * 64 + b] > size[c]:
+                    v |= np.uint64(1) << np.uint64(b)
+            out[c, w] = v
+    return out, size
+
+
+def train_vocabulary(x: np.ndarray, n_words: int, iterations: int, seed: int) -> np.ndarray:
+    """``(L, W)`` uint64 k-majority centres of ``x (N, W)`` uint64 (``L = min(n_words, N)``), seeded: centres start
+    at a random sample of rows; an emptied centre is re-seeded at a random row."""
+    rng = np.random.default_rng(seed)
+    L = int(min(n_words, len(x)))
+    centres = x[rng.choice(len(x), L, replace=False)].copy()
+    for _ in range(iterations):
+        assign = nearest_centres(x, centres, 1)[:, 0]
+        new, size = _majority(x, assign, L, 64 * x.shape[1])
+        empty = np.flatnonzero(size == 0)
+        new[empty] = x[rng.choice(len(x), len(empty), replace=False)]
+        centres = new
+    return centres
+
+
+@numba.njit(cache=True, nogil=True)
+def append_to_lists(words, owner, lists, list_owner, fill, assign):  # pragma: no cover - compiled
+    """Append descriptors ``words (n, W)`` of frame ``owner`` to their lists ``assign (n,)``; ``lists (L, M, W)``,
+    ``list_owner (L, M)`` int32, ``fill (L,)``. Returns False (and appends nothing) when a list is full."""
+    M = lists.shape[1]
+    need = np.zeros(lists.shape[0], np.int64)
+    for i in range(words.shape[0]):
+        need[assign[i]] += 1
+    for c in range(lists.shape[0]):
+        if fill[c] + need[c] > M:
+            return False
+    for i in range(words.shape[0]):
+        c = assign[i]
+        lists[c, fill[c]] = words[i]
+        list_owner[c, fill[c]] = owner
+        fill[c] += 1
+    return True
+
+
+@numba.njit(cache=True, nogil=True)
+def vote(query, probes, lists, list_owner, fill, n_frames, max_distance):  # pragma: no cover - compiled
+    """``(n_frames,)`` int64: for each frame, how many query descriptors ``query (Q, W)`` have a descriptor of that
+    frame within ``max_distance`` bits in one of their probed lists ``probes (Q, P)``."""
+    Q, W = query.shape
+    votes = np.zeros(n_frames, np.int64)
+    stamp = np.full(n_frames, -1, np.int64)  # the last query that voted for the frame: one vote per query
+    for a in range(Q):
+        for p in range(probes.shape[1]):
+            c = probes[a, p]
+            for e in range(fill[c]):
+                s = 0
+                for w in range(W):
+                    s += _popcount(query[a, w] ^ lists[c, e, w])
+                if s <= max_distance:
+                    f = list_owner[c, e]
+                    if stamp[f] != a:
+                        stamp[f] = a
+                        votes[f] += 1
+    return votes

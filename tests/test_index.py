@@ -1,0 +1,135 @@
+"""SimilarityIndex: exact counts on its shortlist, recall of the exhaustive candidates, determinism, growth."""
+
+import cv2
+import numpy as np
+import pytest
+from conftest import SEABED_PAIR, real_data_fixture
+
+import gapmap
+from gapmap._mapper import similar_frames
+from gapmap.features import DescriptorBank, Features, SimilarityIndex, make_extractor, make_similarity_index
+from gapmap.io import read_table
+from gapmap.simulate import simulate_survey
+
+SMALL = dict(n_words=128, train_frames=15, shortlist=20, expand_top=6, recent=4)  # sized for a 60-frame survey
+
+
+@real_data_fixture(SEABED_PAIR[0], scope="module")
+def real_survey(tmp_path_factory):
+    """Features of a 60-frame lawnmower (~30 % side overlap) over a real seabed photograph, 256x192."""
+    out = tmp_path_factory.mktemp("index_survey")
+    simulate_survey(out, "sidelap_scene", seed=0, n_frames=60, image_size=(256, 192), source=SEABED_PAIR[0])
+    ex = make_extractor(gapmap.load_config())
+    t = read_table(out / "true_pairs.csv", ["i", "j"])
+    return ([ex.extract(cv2.imread(str(f))) for f in sorted((out / "images").glob("frame_*.png"))],
+            {(int(i), int(j)) for i, j in zip(t["i"], t["j"])})
+
+
+def _random_frames(n, k=40, seed=0, width=32):
+    rng = np.random.default_rng(seed)
+    base = rng.integers(0, 256, (n // 3 + 1, k, width), dtype=np.uint8)
+    out = []
+    for i in range(n):  # frames in threes share descriptors (with a flipped bit): something to find
+        d = base[i // 3].copy()
+        d[np.arange(k), rng.integers(0, width, k)] ^= np.uint8(1 << int(rng.integers(8)))
+        out.append(Features(np.zeros((k, 2)), d, True, (64, 48), 1.0))
+    return out
+
+
+def _online(store, feats, ratio=0.7):
+    sims = []
+    for k, f in enumerate(feats):
+        if k >= 2:
+            sims.append(store.similarity(f, ratio))
+        store.add(f)
+    return sims
+
+
+def test_counts_on_the_shortlist_are_the_banks_and_recall_is_high(real_survey):
+    cfg = gapmap.load_config()["search"]
+    ratio, mc, mm = cfg["similarity_ratio"], cfg["similarity_max_candidates"], cfg["similarity_min_matches"]
+    feats, overlapping = real_survey
+    bank, ix = DescriptorBank(8), SimilarityIndex(8, **SMALL)
+    hit = tot = hit_true = tot_true = 0
+    for k, f in enumerate(feats):
+        if k >= 2:
+            exact, got = bank.similarity(f, ratio), ix.similarity(f, ratio)
+            assert got.dtype == np.int64 and got.shape == (k,)
+            short = ix.shortlist(f)
+            np.testing.assert_array_equal(got[short], exact[short])   # exact counts where shortlisted ...
+            assert not np.delete(got, short).any()                      # ... and 0 elsewhere
+            if ix.trained:
+                assert k < 40 or len(short) < k - 10                    # an actual shortlist
+                want = similar_frames(exact, k, mc, mm)
+                found = set(similar_frames(got, k, mc, mm))
+                true = {c for c in want if (c, k) in overlapping}
+                hit, tot = hit + len(found & set(want)), tot + len(want)
+                hit_true, tot_true = hit_true + len(found & true), tot_true + len(true)
+            else:
+                np.testing.assert_array_equal(got, exact)               # before the vocabulary: exhaustive
+        bank.add(f)
+        ix.add(f)
+    assert ix.trained and tot > 100
+    # Measured here: 0.81 of all (139/171), 1.00 of the true (133/133); the full-size table is benchmarks/bench_index.py. "true": of the
+    # exhaustive candidates that overlap the query (the others are look-alike counts of 4-7 an index cannot find).
+    assert hit / tot >= 0.7 and hit_true / tot_true >= 0.85, (hit, tot, hit_true, tot_true)
+
+
+def test_deterministic_and_capacity_growth():
+    feats = _random_frames(60)
+    a = SimilarityIndex(2, n_words=16, train_frames=10, shortlist=5, expand_top=2, recent=2)
+    b = SimilarityIndex(50, n_words=16, train_frames=10, shortlist=5, expand_top=2, recent=2)
+    sa, sb = _online(a, feats), _online(b, feats)
+    assert len(a) == 60 and a.capacity >= 60 and a.trained
+    for x, y in zip(sa, sb):
+        np.testing.assert_array_equal(x, y)
+    np.testing.assert_array_equal(a.centres, b.centres)
+    # The lists grew (more entries than their first room) and nothing was lost: every descriptor is in one list.
+    assert a._fill.sum() == 60 * 40
+    # A frame's copies (same third) are found: its best count is on a frame of its own group.
+    q = feats[59]
+    s = a.similarity(q, 0.7)
+    assert s[57] > 30 and s[58] > 30
+
+
+def test_edge_cases():
+    ix = SimilarityIndex(1, n_words=4, train_frames=2)
+    f = _random_frames(3)
+    assert len(ix) == 0 and ix.similarity(f[0], 0.7).shape == (0,)
+    assert ix.add(f[0]) == 0
+    ref = DescriptorBank()
+    ref.add(f[0])
+    np.testing.assert_array_equal(ix.similarity(f[1], 0.7), ref.similarity(f[1], 0.7))
+    assert ix.similarity(f[1], 0.7).shape == (1,)
+    empty = Features(np.zeros((0, 2)), np.zeros((0, 32), np.uint8), True, (64, 48), 1.0)
+    ix.add(f[1])
+    assert ix.trained
+    assert ix.similarity(empty, 0.7).tolist() == [0, 0]
+    assert ix.add(empty) == 2 and len(ix) == 3
+    assert ix.similarity(f[2], 0.7).shape == (3,)
+    # Float descriptors (SIFT): the index stays the exhaustive bank.
+    rng = np.random.default_rng(1)
+    fl = [Features(np.zeros((20, 2)), rng.normal(size=(20, 8)).astype(np.float32), False, (64, 48), 1.0)
+          for _ in range(5)]
+    ix2, bank = SimilarityIndex(2, n_words=4, train_frames=2), DescriptorBank(2)
+    for x, y in zip(_online(ix2, fl), _online(bank, fl)):
+        np.testing.assert_array_equal(x, y)
+    assert not ix2.trained
+
+
+def test_factory_follows_the_settings():
+    cfg = gapmap.load_config()
+    assert isinstance(make_similarity_index(cfg, 16), SimilarityIndex)  # default "auto"
+    assert make_similarity_index(cfg, 16).exhaustive_below == cfg["search"]["index_exhaustive_below"]
+    ex = gapmap.load_config(sets=["search.similarity_index=exhaustive"])
+    assert type(make_similarity_index(ex, 16)) is DescriptorBank
+    ivf = make_similarity_index(gapmap.load_config(sets=["search.similarity_index=ivf"]), 16)
+    assert isinstance(ivf, SimilarityIndex) and ivf.exhaustive_below == 0
+    with pytest.raises(gapmap.ConfigError):
+        gapmap.load_config(sets=["search.similarity_index=faiss"])
+    # "auto" below its threshold: exhaustive counts even once the vocabulary exists.
+    auto = SimilarityIndex(4, n_words=8, train_frames=5, exhaustive_below=1000)
+    feats = _random_frames(20)
+    for x, y in zip(_online(auto, feats), _online(DescriptorBank(4), feats)):
+        np.testing.assert_array_equal(x, y)
+    assert auto.trained
