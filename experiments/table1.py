@@ -1,11 +1,14 @@
 """Table 1 of the paper: proposed vs ITI vs offline vs AGA, on simulated analogues of Datasets 1-3 and the real video.
 
     .venv/bin/python experiments/table1.py [--datasets dense,sparse,large,sparus] [--workers 2] [--out DIR]
+        [--costs paper,weighted]
 
 Per dataset and method: matched pairs, unsuccessful attempts, the three errors (px) and the run time.
 Errors: ``aga_*`` on the AGA run's correspondences (the paper's way, and the only one on real data: centre
 distance to the AGA trajectory, symmetric transfer error (Eq. 4), mosaic-frame error (Eq. 5)); on simulated
 data also against the exact truth (``centre_error``, ``transfer_error_truth``, ``mosaic_error``).
+``--costs paper,weighted``: the proposed method once per correction cost (``correction.cost``; the paper's
+unweighted Eq. 4 is ``proposed``, the noise-weighted robust cost of issue 15 is ``proposed_weighted``).
 Writes ``table1.csv``, ``table1.md``, ``trajectories_<dataset>.png``, ``similarity_<dataset>.png`` (Fig. 6) and keeps every run folder (trajectory.csv,
 pairs.csv, report.json, mosaic.png, ...) under ``experiments/results/_work/table1``.
 """
@@ -39,7 +42,7 @@ def plot_trajectories(runs: dict[str, Path], truth_csv: Path | None, path: Path,
 
     fig, ax = plt.subplots(figsize=(7, 6), dpi=130)
     style = {"aga": ("tab:blue", "-"), "proposed": ("k", "-"), "offline": ("tab:green", "--"),
-             "iti": ("tab:red", ":"), "truth": ("tab:orange", "-")}
+             "iti": ("tab:red", ":"), "truth": ("tab:orange", "-"), "proposed_weighted": ("tab:purple", "-.")}
     series = dict(runs)
     if truth_csv is not None:
         series = {"truth": truth_csv, **series}
@@ -84,6 +87,16 @@ def run_dataset(name: str, args, cfg) -> list[dict]:
             continue
         dirs[m] = runs / m
         run_method(m, input_, dirs[m], cfg, cdir, args.workers, render=not args.no_pictures, reuse=not args.rerun)
+    costs = [c for c in args.costs.split(",") if c]
+    if "weighted" in costs and "proposed" in args.methods:  # the proposed method with the weighted robust cost
+        from gapmap._config import merge
+
+        dirs["proposed_weighted"] = runs / "proposed_weighted"
+        run_method("proposed", input_, dirs["proposed_weighted"], merge(cfg, {"correction": {"cost": "weighted"}},
+                                                                       where="--costs"),
+                   cdir, args.workers, render=not args.no_pictures, reuse=not args.rerun)
+    if "paper" not in costs:
+        dirs.pop("proposed", None)
     rows = []
     aga_ste = None
     for m, d in dirs.items():
@@ -91,7 +104,7 @@ def run_dataset(name: str, args, cfg) -> list[dict]:
         if m == "aga":
             aga_ste = row["aga_transfer_error"]["mean"]
         row["ste_vs_aga_pct"] = 100.0 * (row["aga_transfer_error"]["mean"] / aga_ste - 1.0)
-        row["paper_ste_mean"] = PAPER_TABLE1_STE.get(name, {}).get(m)
+        row["paper_ste_mean"] = PAPER_TABLE1_STE.get(name, {}).get(m.split("_")[0])
         rows.append(row)
     args.out.mkdir(parents=True, exist_ok=True)
     if "offline" in dirs and (dirs["offline"] / "similarity.npy").is_file():  # the paper's Fig. 6
@@ -113,6 +126,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", type=Path, default=RESULTS / "table1")
     p.add_argument("--rerun", action="store_true", help="do not reuse complete runs in the work folder")
     p.add_argument("--no-pictures", action="store_true", help="skip mosaics (faster)")
+    p.add_argument("--costs", default="paper", help="correction costs of the proposed method: paper, weighted")
     args = p.parse_args(argv)
     args.methods = set(args.methods.split(",")) | {"aga"}
     cfg = load_config()
