@@ -1,6 +1,7 @@
 """Benchmark of the trajectory correction (symmetric transfer error on 4 corners): prints measured numbers.
 
     .venv/bin/python benchmarks/bench_correction.py [--sizes 250:1100,1000:3300] [--optx-sizes 250:1100]
+        [--weighted-sizes 250:1100,1000:3300]
 
 For each size: a synthetic lawnmower survey (256x192 frames, heading reversed on alternate legs) with N frames
 and M pairs (all consecutive pairs + random overlapping loop pairs), noisy relative motions z, started from the
@@ -9,7 +10,9 @@ Prints compile time (first call) and run time after compilation (median of repea
 cost, gradient max-norm, RMS corner error vs truth, and the covariance hand-over to the filter, before
 (dense inverse ``cov``, then `set_trajectory(cov)` refactors it: potrf + potri + psd_sqrt's Cholesky) and after
 (``sqrt_covariance=True``: potrf + trtri, `set_trajectory(sqrt_cov=...)` takes it as it is). Then the XLA
-compilations of an online-like series of corrections (growing N and M, padded capacities 1024 x4). Timings
+compilations of an online-like series of corrections (growing N and M, padded capacities 1024 x4). Then the
+weighted robust cost (issue 15: each pair whitened by its own covariance, Cauchy loss, scale 3) on the same
+problems with two wrong loop links, beside the paper's cost: run time, steps and RMS corner error. Timings
 on a shared 2-core machine are noisy (+-30 % or more): minima of repeats are printed with the load average.
 """
 
@@ -110,6 +113,30 @@ def compile_series(n_final, m_final, steps=6):
 
 
 
+def bench_weighted(n, m, repeats):
+    """The paper's cost vs the weighted Cauchy cost, per-pair noise varying 400x and two wrong loop links."""
+    truth, pairs, z, init = lawnmower(n, m)
+    rng = np.random.default_rng(1)
+    f = np.exp(rng.uniform(np.log(0.05), np.log(20.0), len(pairs)))
+    base = np.array([0.002, 0.002, 0.5, 0.5])
+    cov = f[:, None, None] * np.diag(base**2)[None]
+    z = z + (np.sqrt(f) - 1.0).clip(0)[:, None] * base * rng.standard_normal(z.shape)
+    loops = np.flatnonzero(pairs[:, 1] - pairs[:, 0] > 1)
+    for k in loops[[1, len(loops) // 2]]:
+        z[k] = z[k] + np.array([0.0, 0.03, 15.0, -12.0])
+    for label, kw in (("paper", {}), ("weighted cauchy", dict(cost="weighted", pair_cov=cov, robust_loss="cauchy",
+                                                               robust_scale=3.0))):
+        correct_trajectory(init, pairs, z, W, H, covariance=False, **kw)  # compile
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            res = correct_trajectory(init, pairs, z, W, H, covariance=False, **kw)
+            times.append(time.perf_counter() - t0)
+        print(f"{label:16s} N={n:5d} M={len(pairs):5d}  run min {min(times):7.3f} s  steps {res.steps:3d}  "
+              f"converged {res.converged}  RMS corner err vs truth {rms_corner_error(res.params, truth):.3f} px",
+              flush=True)
+
+
 def _sizes(text):
     return [tuple(int(v) for v in item.split(":")) for item in text.split(",") if item]
 
@@ -120,6 +147,7 @@ def main():
     ap.add_argument("--optx-sizes", default="250:1100")
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compile-sizes", default="250:1100,1000:3300")
+    ap.add_argument("--weighted-sizes", default="250:1100,1000:3300")
     a = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.1f}", flush=True)
     for n, m in _sizes(a.compile_sizes):  # first: a fresh process, so counts start from nothing
@@ -128,6 +156,8 @@ def main():
         bench(n, m, "sparse", a.repeats)
     for n, m in _sizes(a.optx_sizes):
         bench(n, m, "optimistix", 1)
+    for n, m in _sizes(a.weighted_sizes):
+        bench_weighted(n, m, a.repeats)
 
 
 if __name__ == "__main__":

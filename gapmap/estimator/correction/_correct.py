@@ -39,6 +39,7 @@ from ._sparse import SparseLM
 
 SOLVERS = ("sparse", "optimistix")
 COSTS = ("paper", "weighted")
+_IRLS_COST_RTOL = 1e-10  # the robust stage's cost criterion (`SparseLM`)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -225,32 +226,56 @@ def correct_trajectory(
         white = whitening(args[1], jax.device_put(_padded_cov(pair_cov, len(Z))), pts)
     pair_w = [None]
 
-    def lin(P):
-        """``(cost, CSC data, gradient)`` at the padded trajectory ``P`` (the real pairs only)."""
-        if white is None:
-            c, blocks, grads = jax.device_get(linearise(jax.device_put(P), *args))
-        else:
-            c, blocks, grads, w = jax.device_get(linearise_weighted(jax.device_put(P), *args, white, loss, scale))
-            pair_w[0] = np.asarray(w[:m])
-        data, g = pattern.assemble(blocks[:m], grads[:m])
-        return float(c), data, g
+    def lin_with(loss_, weighted=True):
+        def lin(P):
+            """``(cost, CSC data, gradient)`` at the padded trajectory ``P`` (the real pairs only)."""
+            if white is None or not weighted:
+                c, blocks, grads = jax.device_get(linearise(jax.device_put(P), *args))
+            else:
+                c, blocks, grads, w = jax.device_get(linearise_weighted(jax.device_put(P), *args, white, loss_,
+                                                                        scale))
+                pair_w[0] = np.asarray(w[:m])
+            data, g = pattern.assemble(blocks[:m], grads[:m])
+            return float(c), data, g
 
+        return lin
+
+    lin = lin_with(loss)
+    # Continuation for the weighted cost: its metric differs by pair and a redescending loss is not convex, so
+    # from a broken start (a chained trajectory hundreds of px off, frames turned by ~pi) LM crawls or stalls.
+    # The paper's cost converges from anywhere; from its optimum the whitened least squares, then the robust
+    # loss, take few steps. Only the last solve's optimum matters (also for the implicit adjoint).
+    stages = [("paper", "none")]
+    if white is not None:
+        stages = [("paper", "none"), ("weighted", "none")] + ([("weighted", loss)] if loss != "none" else [])
+    initial_cost = lin(P)[0]
+    steps, history = 0, ()
     if solver == "sparse":
-        sol = SparseLM(max_steps, rtol, atol).solve(lin, P, n, free, pattern, m)
-        params, cost_v, steps, converged = sol.params, sol.cost, sol.steps, sol.converged
-        history, gnorm, data, initial_cost = tuple(sol.history), sol.grad_norm, sol.normal_data, sol.history[0]
+        for kind, stage in stages:
+            lm = SparseLM(max_steps, rtol, atol, cost_rtol=_IRLS_COST_RTOL if stage != "none" else None)
+            sol = lm.solve(lin_with(stage, kind == "weighted"), P, n, free, pattern, m)
+            P = np.concatenate([sol.params, P[n:]])
+            steps += sol.steps
+        params, cost_v, converged = sol.params, sol.cost, sol.converged
+        history, gnorm, data = tuple(sol.history), sol.grad_norm, sol.normal_data
+        if len(stages) == 1:
+            initial_cost = sol.history[0]
         if white is not None:
-            lin(np.concatenate([params, P[n:]]))  # the IRLS weights at the end point (the last trial may differ)
+            lin(P)  # the IRLS weights at the end point (the last trial may differ)
     else:
-        initial_cost = lin(P)[0]
-        sol = OptimistixLM(max_steps, rtol, atol).solve(
-            jnp.asarray(init), jnp.asarray(pairs, jnp.int32), jnp.asarray(z), jnp.asarray(sqrt_w), pts,
-            jnp.asarray(free), white=None if white is None else white[:m], loss=loss, scale=scale)
+        start = jnp.asarray(init)
+        for kind, stage in stages:
+            sol = OptimistixLM(max_steps, rtol, atol).solve(
+                start, jnp.asarray(pairs, jnp.int32), jnp.asarray(z), jnp.asarray(sqrt_w), pts,
+                jnp.asarray(free), white=None if (white is None or kind == "paper") else white[:m], loss=stage,
+                scale=scale)
+            start = sol.params
+            steps += int(sol.steps)
         params = np.asarray(sol.params)
-        steps, converged = int(sol.steps), bool(sol.converged)
+        converged = bool(sol.converged)
         P[:n] = params
         cost_v, data, g = lin(P)
-        gnorm, history = float(np.max(np.abs(g), initial=0.0)), ()
+        gnorm = float(np.max(np.abs(g), initial=0.0))
     params = params.copy()
     # numpy, not geometry.wrap_angle: an eager jax op on an (N,) array compiles once per N
     params[:, 1] = wrap_angle_np(params[:, 1])

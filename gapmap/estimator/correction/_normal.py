@@ -68,8 +68,8 @@ def linearise(params, pairs, z, sqrt_w, pts):
 
 def _linearise_weighted(params, pairs, z, sqrt_w, pts, white, loss: str, scale):
     r, J = _pair_jacobians(params, pairs, z, pts)
-    rw = jnp.einsum("mab,mb->ma", white, r) * sqrt_w[:, None]  # (M, 4)
-    Jw = jnp.einsum("mab,mbc->mac", white, J) * sqrt_w[:, None, None]  # (M, 4, 8)
+    rw = jnp.einsum("mab,mb->ma", white, r) * sqrt_w[:, None]  # (M, 16)
+    Jw = jnp.einsum("mab,mbc->mac", white, J) * sqrt_w[:, None, None]  # (M, 16, 8)
     s = jnp.sum(rw**2, -1)
     w = robust_weight(s, loss, scale)
     blocks = w[:, None, None] * jnp.einsum("mai,maj->mij", Jw, Jw)
@@ -79,7 +79,7 @@ def _linearise_weighted(params, pairs, z, sqrt_w, pts, white, loss: str, scale):
 
 linearise_weighted = jax.jit(_linearise_weighted, static_argnames="loss")
 linearise_weighted.__doc__ = """The weighted cost: ``(cost, blocks (M, 8, 8), gradients (M, 8), IRLS weights (M,))`` with
-``white (M, 4, 16)`` the pairs' whitening, ``loss`` static, ``scale`` the robust scale (module docstring)."""
+``white (M, 16, 16)`` the pairs' whitening, ``loss`` static, ``scale`` the robust scale (module docstring)."""
 
 
 def free_index(fixed_mask: np.ndarray) -> np.ndarray:

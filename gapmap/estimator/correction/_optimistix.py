@@ -6,7 +6,7 @@ optimistix passes no preconditioner to the linear solve, so the variables are sc
 (``y = p / scale``, the diagonal of the normal matrix at the start; a constant change of variables under
 ``stop_gradient``, so the implicit adjoint stays exact).
 
-The weighted cost goes to optimistix as a plain least-squares problem: per pair the 4 whitened residuals
+The weighted cost goes to optimistix as a plain least-squares problem: per pair the 16 whitened residuals
 ``W r`` times ``sqrt(rho(s) / s)`` (`robust_ratio`), whose squared norm is ``rho(s)`` exactly; same optimum as the
 sparse solver's IRLS, and the implicit adjoint linearises the exact gradient of that cost (the robust loss's
 curvature included).
@@ -38,7 +38,7 @@ class OptxSolution(NamedTuple):
 
 
 def _weighted_residuals(params, pairs, z, sqrt_w, pts, white, loss: str, scale):
-    """``(M, 4)`` residuals whose squared norms are the pairs' ``w_m rho(s_m)`` (module docstring)."""
+    """``(M, 16)`` residuals whose squared norms are the pairs' ``w_m rho(s_m)`` (module docstring)."""
     r = all_residuals(params, pairs, z, jnp.ones_like(sqrt_w), pts)
     rw = jnp.einsum("mab,mb->ma", white, r) * sqrt_w[:, None]
     s = jnp.sum(rw**2, -1)
@@ -143,6 +143,12 @@ def corrected_params(
     if cost == "weighted":
         white = whitening(z, jnp.asarray(pair_cov, jnp.float64), pts)
     solver = OptimistixLM(max_steps, rtol, atol, cg_rtol, cg_atol, cg_max_steps)
-    return solver.solve(jnp.asarray(init, jnp.float64), pairs, z, sqrt_w, pts, free, white=white,
-                        loss=robust_loss if cost == "weighted" else "none",
-                        scale=jnp.asarray(robust_scale, jnp.float64)).params
+    loss = robust_loss if cost == "weighted" else "none"
+    scale = jnp.asarray(robust_scale, jnp.float64)
+    start = jnp.asarray(init, jnp.float64)
+    if white is not None:  # continuation: the paper's cost, then the whitened least squares (`correct_trajectory`)
+        stages = [(None, "none")] + ([(white, "none")] if loss != "none" else [])
+        for w_, l_ in stages:
+            first = solver.solve(start, pairs, z, sqrt_w, pts, free, white=w_, loss=l_, scale=scale).params
+            start = start.at[free].set(jax.lax.stop_gradient(first[free]))  # fixed frames keep init (and gradient)
+    return solver.solve(start, pairs, z, sqrt_w, pts, free, white=white, loss=loss, scale=scale).params

@@ -7,12 +7,18 @@ then the 4 corners of frame i mapped into frame j by ``inv(z)`` minus by ``inv(h
 Whitening (the ``"weighted"`` cost, `whitening`): the observation noise ``z ~ N(z_true, C)`` (``C = pair_cov``, the
 first-order covariance the pair's own correspondences give) reaches the residuals through ``J_z = dr/dz (16, 4)``
 (the Jacobian of the corner transfer: constant per pair, it does not depend on the trajectory), so
-``cov(r) = J_z C J_z^T``, of rank 4. Its pseudo-inverse whitens: ``W = L_C^-1 J_z^+ (4, 16)`` with ``C = L_C L_C^T``
-and ``J_z^+ = (J_z^T J_z)^-1 J_z^T``; ``|W r|^2 = r^T (J_z C J_z^T)^+ r`` is chi-square with 4 degrees of freedom
-for a correct link (to first order), whatever the pair's overlap, inlier count or spread.
+``cov(r) = J_z C J_z^T``, of rank 4. It is made full-rank by the pair's mean corner variance,
+``Sigma = J_z C J_z^T + sigma_c^2 I`` with ``sigma_c^2 = trace(J_z C J_z^T) / 16``, and whitens the 16 residuals:
+``W = L^-1``, ``Sigma = L L^T``. Why not the pseudo-inverse (``|W r|^2 = r^T (J_z C J_z^T)^+ r``, exactly the
+pair's Mahalanobis distance to first order): it projects the corner errors on the tangent space at ``z``, and a
+frame turned by ~pi (a chained start over identity links) then reads as a scale error with no gradient in the
+angle, so LM stalls far from the optimum. With the floor the metric's condition number is bounded (~5-20: the
+range eigenvalues are ~4 sigma_c^2), so far from the optimum the cost behaves like the paper's, and near it like
+the pair's Mahalanobis distance deflated by ~20 % (``E|W r|^2 ~ 3`` for a correct link), whatever the pair's
+overlap, inlier count or spread.
 
 Robust losses ``rho(s)`` of a pair's squared whitened norm ``s = |W r|^2`` (`robust_rho`, `robust_weight`), with
-scale ``c`` (in whitened std units, i.e. multiples of the pair's own noise): ``"none"``: ``s``; ``"huber"``:
+scale ``c`` (in whitened std units, i.e. multiples of the pair's own noise; a correct link has ``s ~ 3``): ``"none"``: ``s``; ``"huber"``:
 ``s`` for ``s <= c^2``, ``2 c sqrt(s) - c^2`` beyond; ``"cauchy"``: ``c^2 log(1 + s / c^2)``. All have
 ``rho(s) ~ s`` near 0, so a correct link counts as in the least squares.
 """
@@ -48,14 +54,15 @@ def all_residuals(params: jax.Array, pairs: jax.Array, z: jax.Array, sqrt_w: jax
 def _whitening_one(z: jax.Array, C: jax.Array, pts: jax.Array) -> jax.Array:
     x8 = jnp.array([1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0], z.dtype)  # dr/dz does not depend on the trajectory
     Jz = jax.jacfwd(lambda zz: pair_fn(x8, zz, pts))(z)  # (16, 4)
-    pinv = jnp.linalg.solve(Jz.T @ Jz, Jz.T)  # (4, 16)
-    Lc = jnp.linalg.cholesky(0.5 * (C + C.T))
-    return jax.scipy.linalg.solve_triangular(Lc, pinv, lower=True)
+    cov = Jz @ (0.5 * (C + C.T)) @ Jz.T
+    cov = cov + (jnp.trace(cov) / cov.shape[0]) * jnp.eye(cov.shape[0], dtype=cov.dtype)
+    L = jnp.linalg.cholesky(0.5 * (cov + cov.T))
+    return jax.scipy.linalg.solve_triangular(L, jnp.eye(L.shape[0], dtype=L.dtype), lower=True)
 
 
 @jax.jit
 def whitening(z: jax.Array, pair_cov: jax.Array, pts: jax.Array) -> jax.Array:
-    """``(M, 4, 16)`` the whitening ``W = L_C^-1 J_z^+`` of each pair's 16 corner residuals (module docstring);
+    """``(M, 16, 16)`` the whitening ``W = L^-1`` of each pair's 16 corner residuals (module docstring);
     ``z (M, 4)``, ``pair_cov (M, 4, 4)`` positive definite. Differentiable in ``pair_cov``."""
     return jax.vmap(_whitening_one, in_axes=(0, 0, None))(z, pair_cov, pts)
 

@@ -37,10 +37,15 @@ class SparseSolution(NamedTuple):
 class SparseLM:
     """LM with Marquardt damping relative to ``diag(J^T J)`` (Nielsen's update). Converged when an accepted
     step changes the cost by at most ``atol + rtol * cost`` and every variable by at most ``atol + rtol * |x|``,
-    when the gradient's max-norm is at most ``atol``, or when the model predicts no decrease beyond that."""
+    when the gradient's max-norm is at most ``atol``, or when the model predicts no decrease beyond that.
+    ``cost_rtol`` (None: off): also converged when an accepted step lowers the cost by at most ``cost_rtol * cost``
+    (for IRLS with a robust loss: Gauss-Newton at the IRLS weights ignores ``rho''``, so along the flat directions
+    of a down-weighted link it converges linearly, in ever smaller decreases of the cost while the step stays
+    above ``atol + rtol |x|``)."""
 
-    def __init__(self, max_steps: int, rtol: float, atol: float):
+    def __init__(self, max_steps: int, rtol: float, atol: float, cost_rtol: float | None = None):
         self.max_steps, self.rtol, self.atol = int(max_steps), float(rtol), float(atol)
+        self.cost_rtol = cost_rtol
 
     def solve(self, linearise: Linearise, P: np.ndarray, n: int, free: np.ndarray, pattern: NormalPattern,
               m: int) -> SparseSolution:
@@ -83,6 +88,8 @@ class SparseLM:
                 mu *= max(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3)
                 nu = 2.0
                 converged = (decrease <= atol + rtol * cost and small_step) or np.max(np.abs(g)) <= atol
+                if self.cost_rtol is not None and decrease <= self.cost_rtol * cost:
+                    converged = True
             else:
                 mu *= nu
                 nu *= 2.0
