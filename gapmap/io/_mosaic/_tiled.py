@@ -1,7 +1,7 @@
 """The mosaic of a whole dive: a tiled, multi-resolution output written strip by strip, in bounded memory.
 
-A dive's full-resolution canvas (10,000 frames of 256x192: hundreds of megapixels) does not fit one PNG or one
-array. `write_tiled` takes the canvas as an iterator of row strips (``(h, W, 3)`` uint8 BGR, top to bottom, the
+A dive's full-resolution canvas (a 10,000-frame lawnmower of 256x192 frames at 30 % side overlap: 141 MP) does not
+fit one PNG or one array. `write_tiled` takes the canvas as an iterator of row strips (``(h, W, 3)`` uint8 BGR, top to bottom, the
 tile rows of `render_tiles`) and streams it to libvips (pyvips) as a PNG byte stream (`_PngStream`: stored,
 uncompressed deflate blocks, so encoding costs a copy): libvips reads it sequentially and writes
 
@@ -11,6 +11,9 @@ uncompressed deflate blocks, so encoding costs a copy): libvips reads it sequent
 - ``"dzi"``: ``mosaic.dzi`` + ``mosaic_files/<level>/<col>_<row>.jpg`` (Deep Zoom, 256 px tiles, no overlap) and
   ``mosaic.html``, a self-contained pan/zoom viewer (no script fetched from anywhere: it works from file://);
 - ``"both"``: the TIFF, then the Deep Zoom tiles read back from it (one rendering pass).
+
+``"auto"`` picks the TIFF: one file, georeferenced for QGIS. Measured on that dive (experiments/results/mosaic/
+dive.md): TIFF 76.5 MiB in 3029 tiles, Deep Zoom 34.5 MiB in 3037 files, the same time and memory.
 
 Memory: one strip (``tile_px x W x 3`` bytes) on our side plus libvips' per-level tile-row buffers (a few
 ``256 x W_level x 3``); neither depends on the canvas height, the number of frames or the pyramid depth.
