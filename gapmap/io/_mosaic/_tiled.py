@@ -2,8 +2,8 @@
 
 A dive's full-resolution canvas (a 10,000-frame lawnmower of 256x192 frames at 30 % side overlap: 141 MP) does not
 fit one PNG or one array. `write_tiled` takes the canvas as an iterator of row strips (``(h, W, 3)`` uint8 BGR, top
-to bottom, the tile rows of `render_tiles`) and streams it to libvips (pyvips) as a PNG byte stream (`_PngStream`: stored,
-uncompressed deflate blocks, so encoding costs a copy): libvips reads it sequentially and writes
+to bottom, the tile rows of `render_tiles`) and streams it to libvips (pyvips) as a PNG byte stream (`_PngStream`:
+stored, uncompressed deflate blocks, so encoding costs a copy): libvips reads it sequentially and writes
 
 - ``"tiff"``: ``mosaic.tif``, a tiled (256 px) pyramidal BigTIFF, JPEG (Q 90) or deflate tiles, every level 2x2
   mean-reduced from the one above while the strips arrive; GDAL/QGIS read its levels as overviews. Beside it
