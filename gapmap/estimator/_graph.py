@@ -140,8 +140,9 @@ def components_of(n: int, edges) -> np.ndarray:
     """``(n,)`` connected-component id of every frame ``0 .. n-1`` in the graph of ``edges (M, 2)`` (ids ``0, 1,
     ...`` in order of each component's lowest frame; self-links and repeats are ignored): `LinkGraph.components`
     for a list of links, the one union-find of the package."""
+    edges = np.asarray(edges, np.int64).reshape(-1, 2)
     graph = LinkGraph()
-    for i, j in np.asarray(edges, np.int64).reshape(-1, 2):
-        if i != j:
-            graph.add_link(int(i), int(j))
+    graph._grow(max(int(n), int(edges.max()) + 1 if len(edges) else 0))
+    for i, j in edges.tolist():  # the union-find alone: no link list or adjacency to keep
+        graph._union(i, j)
     return graph.components(n)

@@ -104,19 +104,7 @@ def overlapping_pairs(quads: np.ndarray, min_area: float = 0.0) -> tuple[np.ndar
 
 def components(n: int, pairs: np.ndarray) -> np.ndarray:
     """``(n,)`` connected-component label of every frame in the graph of ``pairs`` (labels 0, 1, ...
-    in order of each component's first frame)."""
-    parent = np.arange(n)
+    in order of each component's first frame): `gapmap.estimator.components_of`, the package's one union-find."""
+    from ..estimator import components_of
 
-    def find(x):
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    for i, j in np.asarray(pairs).reshape(-1, 2):
-        ri, rj = find(int(i)), find(int(j))
-        if ri != rj:
-            parent[max(ri, rj)] = min(ri, rj)
-    roots = np.array([find(k) for k in range(n)])
-    _, labels = np.unique(roots, return_inverse=True)
-    return labels.astype(np.int64)
+    return components_of(n, pairs)
