@@ -4,15 +4,21 @@ the likelihood objective on the real AUV video, scored by the STE on AGA corresp
 1. Map every survey (sim:tiny, ``--train`` and ``--test`` seeds) once with the weighted robust correction
    (``correction.cost = "weighted"``); inject ``--wrong`` wrong loop links into each event log
    (`gapmap.tuning._inject.inject_wrong_links`: ``z`` moved by ``--offset``, the link keeps its claimed noise).
-   The decisions stay as recorded: every map below is the replay of that log under a noise model, i.e. what
-   the estimator computes from those decisions (the replay reproduces the mapper to ~1e-9, tests/test_tune.py).
+   The decisions stay as recorded. The final map under a noise model is the final correction of that log
+   (`estimator.corrected_params`, the weighted robust cost with each link's noise ``(sigma / sigma0)^2 D C D`` and
+   the robust scale), started from the recorded final trajectory, held frames where the mapper left them: the
+   mapper's own final correction at the recorded values. (The whole replay with gradients through its three
+   corrections compiled for over 30 min on the loaded 2-core machine; this is the part of it that moves the final
+   map: virtual and generic stds act only through the held frames' filter means, kept as recorded.)
 2. From each start (``--starts``): ``default`` (the shipped values), ``misset`` (pixel noise 10x too small,
-   robust scale 10x too large), ``loose`` (robust scale 10x too large only), tune ``--params`` by the FINAL
-   trajectory error summed over the training surveys (gradients through the corrections' implicit adjoint).
+   robust scale 10x too large), ``loose`` (robust scale 10x too large only), ``tight`` (pixel noise 10x too small
+   only), tune ``--params`` by the FINAL trajectory error summed over the training surveys (gradients through the
+   correction's implicit adjoint).
 3. Report the final-map centre error (px, mean over frames, ``gapmap.evaluation.centre_error``) on training and
    held-out surveys before and after, and for reference the paper's unweighted cost on the same final links.
-4. Real video (``--video``, ``--video-frames``): tune by the innovation NLL (no truth); map again with the tuned
-   values and score both maps by the symmetric transfer error on all-pairs (AGA) correspondences.
+4. Real video (``--video``, ``--video-frames``): tune by the innovation NLL (no truth; the replay's filter without
+   its corrections, for the compile time); map again with the tuned values and score both maps by the symmetric
+   transfer error on all-pairs (AGA) correspondences.
 
 Writes ``tune_noise.csv`` / ``.md`` / ``.json`` and ``tune_noise.png`` (training histories) into ``--out``
 (default experiments/results/tune_noise); surveys, runs and the match cache go to ``--work`` (git-ignored).
@@ -37,7 +43,7 @@ from gapmap._config import merge
 from gapmap.estimator import correct_trajectory
 from gapmap.evaluation import centre_error
 from gapmap.simulate import simulate_survey
-from gapmap.tuning import NoiseParams, build_log, make_objective, parse_tunable, replay_fn, sum_objectives, tune
+from gapmap.tuning import NoiseParams, build_log, make_objective, parse_tunable, sum_objectives, tune
 from gapmap.tuning._inject import inject_wrong_links
 from gapmap.tuning._session import load_truth, record_run, tuned_overrides
 
@@ -66,29 +72,49 @@ def _start(p0: NoiseParams, name: str) -> NoiseParams:
                                    log_robust_scale=p0.log_robust_scale + LN10)
     if name == "loose":
         return dataclasses.replace(p0, log_robust_scale=p0.log_robust_scale + LN10)
+    if name == "tight":
+        return dataclasses.replace(p0, log_pixel_noise=p0.log_pixel_noise - LN10)
     raise SystemExit(f"unknown start {name!r}")
 
 
 class Survey:
-    """One recorded survey with injected wrong links: its replay log, truth and a compiled final-map function."""
+    """One recorded survey with injected wrong links: its final correction as a differentiable function of the
+    noise model, the truth, and the final-map errors."""
 
     def __init__(self, spec, d, run, truth, cfg, wrong, offset, seed):
+        from gapmap.estimator import corrected_params
+        from gapmap.io import read_trajectory
+        from gapmap.tuning import align_truth, corner_sq_errors
+
         self.spec, self.d, self.run, self.truth = spec, d, run, truth
         self.events, self.wrong = inject_wrong_links(run.events, wrong, seed=seed, offset=offset)
-        self.log = build_log(self.events, *run.image_size, cfg)
-        self.objective = make_objective(self.log, "truth", truth=truth, target="final")
-        n = self.log.n_frames
-        self.final = jax.jit(lambda p: replay_fn(p, self.log).mean[:n])
+        self.corr = corr = [e for e in self.events if e.type == "correction" and e.final][-1]
+        _, self.init, _ = read_trajectory(run.out_dir / "trajectory.csv")  # held frames: where the mapper left them
+        d0 = np.asarray(cfg["tune"]["observation_scale"], np.float64)
+        C0 = jnp.asarray(np.asarray(corr.pair_cov) / (d0[:, None] * d0[None, :]))
+        sigma0 = float(cfg["matching"]["pixel_noise_std_proc_px"])
+        c = cfg["correction"]
         self.size = run.image_size
+        w, h = self.size
+        t = align_truth(truth)
+
+        def final(p: NoiseParams):
+            dd = jnp.exp(p.log_obs_scale)
+            pc = jnp.exp(2.0 * (p.log_pixel_noise - np.log(sigma0))) * C0 * dd[:, None] * dd[None, :]
+            return corrected_params(self.init, corr.pairs, corr.z, w, h, fixed=tuple(corr.fixed), cost="weighted",
+                                    pair_cov=pc, robust_loss=c["robust_loss"], robust_scale=jnp.exp(p.log_robust_scale),
+                                    max_steps=int(c["max_steps"]), rtol=float(c["rtol"]), atol=float(c["atol"]))
+
+        self.objective = lambda p: jnp.mean(corner_sq_errors(final(p), t, w, h)[1:])
+        self.final = jax.jit(final)
 
     def centre(self, p: NoiseParams) -> float:
         return float(centre_error(np.asarray(self.final(p)), self.truth, *self.size)["mean"])
 
     def paper_centre(self, p: NoiseParams) -> float:
-        """The paper's unweighted cost on the same final links (held frames where the weighted replay put them)."""
-        corr = [e for e in self.events if e.type == "correction" and e.final][-1]
-        init = np.asarray(self.final(p))
-        res = correct_trajectory(init, corr.pairs, corr.z, *self.size, fixed=corr.fixed, covariance=False)
+        """The paper's unweighted cost on the same final links (held frames where the mapper left them)."""
+        res = correct_trajectory(self.init, self.corr.pairs, self.corr.z, *self.size, fixed=self.corr.fixed,
+                                 covariance=False)
         return float(centre_error(res.params, self.truth, *self.size)["mean"])
 
 
@@ -102,8 +128,9 @@ def main() -> None:
     ap.add_argument("--size", default="320x240")
     ap.add_argument("--wrong", type=int, default=2, help="wrong loop links injected per survey")
     ap.add_argument("--offset", default="0,0.03,15,-12", help="what a wrong link adds to z: s,theta,tx,ty")
-    ap.add_argument("--params", default="pixel_noise,robust_scale,obs_scale,virtual_std")
-    ap.add_argument("--starts", default="misset,default,loose")
+    ap.add_argument("--params", default="pixel_noise,robust_scale,obs_scale")
+    ap.add_argument("--video-params", default="pixel_noise,obs_scale,virtual_std")
+    ap.add_argument("--starts", default="misset,loose,tight,default")
     ap.add_argument("--steps", type=int, default=15)
     ap.add_argument("--lr", type=float, default=0.2)
     ap.add_argument("--video", default=str(VIDEO))
@@ -161,14 +188,14 @@ def main() -> None:
                          "centre_after_px": a, "change_pct": 100.0 * (a - b) / b,
                          "paper_cost_px": np.mean([r["paper_cost_px"] for r in sel])})
 
-    video = _video(args, cfg, p0, trainable, work, cache) if args.video and Path(args.video).is_file() else {}
+    video = _video(args, cfg, p0, parse_tunable(args.video_params), work, cache) if args.video and Path(args.video).is_file() else {}
     _plot(histories, out / "tune_noise.png")
     (out / "tune_noise.json").write_text(json.dumps(
         {"train": args.train, "test": args.test, "frames": args.frames, "size": args.size, "wrong": args.wrong,
          "offset": offset, "params": list(trainable), "rows": rows, "histories": histories, "values": values,
          "video": video, "wall_s": time.perf_counter() - t0}, indent=1, default=float))
-    note = ("Final-map centre error (px, mean over frames, first frames aligned) of the replayed weighted robust "
-            "correction, before / after tuning on the training surveys (final-trajectory objective); "
+    note = ("Final-map centre error (px, mean over frames, first frames aligned) of the weighted robust final "
+            "correction (the mapper's, re-solved under each noise model), before / after tuning on the training surveys (final-trajectory objective); "
             "paper_cost_px: the paper's unweighted cost on the same final links at the start values. "
             f"{args.wrong} wrong loop links per survey (z + {offset}). ")
     if "ste_default" in video:
@@ -190,7 +217,7 @@ def _video(args, cfg, p0, trainable, work, cache) -> dict:
     aga_dir = work / "runs" / "sparus_aga"
     if not (aga_dir / "correspondences.npz").is_file():
         run_baseline("aga", args.video, aga_dir, cfg, cache_dir=cache, end=args.video_frames, force=True)
-    log = build_log(run.events, *run.image_size, cfg, final_correction=False)
+    log = build_log([e for e in run.events if e.type != "correction"], *run.image_size, cfg)
     try:
         r = tune(make_objective(log, "nll"), p0, trainable, steps=args.video_steps, learning_rate=args.lr)
     except gapmap.GapmapError as e:
