@@ -13,9 +13,10 @@ One frame k >= 1 (the paper's variables Flag, Switch, Empty):
    inside frame k-1. Failure: an immediate EKF virtual update (identity, ``virtual_std``), Flag += 1,
    overlap = 0, Switch = 1, Empty = 0.
 3. If overlap < ``search.overlap_threshold``: candidates are the earlier frames whose visual similarity
-   (`DescriptorBank` ratio-test counts) reaches ``similarity_min_matches`` (the best
+   (ratio-test counts, `features.make_similarity_index`: exhaustive, or an inverted file past
+   ``search.index_exhaustive_below`` frames) reaches ``similarity_min_matches`` (the best
    ``similarity_max_candidates``); when Flag == 0 they must also pass the spatial gate (Mahalanobis distance
-   between frame centres, `estimator.centre_mahalanobis`). More than ``subset_size`` are ranked by observation
+   between frame centres, `estimator.spatial_gate`). More than ``subset_size`` are ranked by observation
    mutual information with one shared R (``omi_R_std``) and the top ``subset_size`` are matched. A candidate
    the fast front-end fails on is tried again (issue 11): within frame k's piece, inside the gates of the
    filter's prediction of the pair (``loop.prior_guided``, `features.match_pair_prior`); across pieces, with the
@@ -81,7 +82,7 @@ from ._errors import ConfigError, InputError
 from ._events import Augment, Correction, Init, Recentre, Update
 from ._records import FrameReport, MapResult, PairRow, percentiles_ms
 from .estimator import Observations
-from .features import DescriptorBank, predict_pair
+from .features import make_similarity_index, predict_pair
 from .features._types import failed_pair
 from .geometry import host
 
@@ -191,7 +192,7 @@ class OnlineMapper:
             self.backend_name, self.cfg["filter"], capacity=self._capacity0, generic_std=self._gen_std,
             iterations=self._iterations, max_rows=self._K, search_rows=self._max_cand)
         self.graph = est.LinkGraph()
-        self.bank = DescriptorBank(self._capacity0)
+        self.bank = make_similarity_index(self.cfg, self._capacity0)  # exhaustive, or an index for long surveys
         self.frames: list[FrameFeatures] = []
         self.names: list[str] = []
         self.image_size: tuple[int, int] | None = None
