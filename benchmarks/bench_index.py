@@ -157,6 +157,7 @@ def main(argv=None) -> int:
     ap.add_argument("--work", default="/tmp/bench_index", help="survey + descriptor cache folder")
     ap.add_argument("--variants", default="default", help="comma list of index variants: default, words=N, "
                     "probes=N, shortlist=N, dist=F, noexpand (each changes one setting of the default)")
+    ap.add_argument("--timing-only", action="store_true", help="skip the recall table (descriptors of the first survey)")
     args = ap.parse_args(argv)
     cfg = load_config()
     work = Path(args.work)
@@ -185,6 +186,8 @@ def main(argv=None) -> int:
     for spec in surveys:
         feats, overlapping = survey_features(spec, work, cfg)
         feats0 = feats0 if feats0 is not None and len(feats0) >= len(feats) else feats
+        if args.timing_only:
+            break
         for r in recall(feats, overlapping, cfg, variants):
             print(f"| {spec} | {len(feats)} | {r['variant']} | {r['recall']:.3f} | {r['recall_true']:.3f} | "
                   f"{r.get('candidates', '')} | {r['shortlist']:.0f} | {r['cpu_ms']:.2f} | {r.get('add_ms', 0):.2f} |",

@@ -15,24 +15,40 @@ import numpy as np
 from ._hamming import _popcount
 
 
-@numba.njit(parallel=True, cache=True, nogil=True)
-def nearest_centres(x, centres, k):  # pragma: no cover - compiled
-    """``(N, k)`` int32 indices of the ``k`` nearest centres of each row of ``x (N, W)`` (nearest first; ties:
-    lowest index)."""
-    N, W = x.shape
+@numba.njit(cache=True, nogil=True)
+def _nearest_row(x, i, centres, k, out):  # pragma: no cover - compiled
+    """``out[i] = `` the ``k`` nearest centres of row ``i`` of ``x`` (nearest first; ties: lowest index)."""
+    W = x.shape[1]
     L = centres.shape[0]
-    out = np.empty((N, k), np.int32)
-    for i in numba.prange(N):
-        d = np.empty(L, np.int32)
-        for c in range(L):
-            s = 0
-            for w in range(W):
-                s += _popcount(x[i, w] ^ centres[c, w])
-            d[c] = s
-        if k == 1:
-            out[i, 0] = np.argmin(d)
-        else:
-            out[i] = np.argsort(d, kind="mergesort")[:k].astype(np.int32)
+    d = np.empty(L, np.int32)
+    for c in range(L):
+        s = 0
+        for w in range(W):
+            s += _popcount(x[i, w] ^ centres[c, w])
+        d[c] = s
+    if k == 1:
+        out[i, 0] = np.argmin(d)
+    else:
+        out[i] = np.argsort(d, kind="mergesort")[:k].astype(np.int32)
+
+
+# One frame's few hundred rows: serial (a parallel launch for 1 ms of work cost 5-10 ms on a loaded machine);
+# the vocabulary's tens of thousands of rows: parallel.
+@numba.njit(cache=True, nogil=True)
+def nearest_centres(x, centres, k):  # pragma: no cover - compiled
+    """``(N, k)`` int32 indices of the ``k`` nearest centres of each row of ``x (N, W)`` uint64."""
+    out = np.empty((x.shape[0], k), np.int32)
+    for i in range(x.shape[0]):
+        _nearest_row(x, i, centres, k, out)
+    return out
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _nearest_parallel(x, centres, k):  # pragma: no cover - compiled
+    """`nearest_centres`, parallel over rows."""
+    out = np.empty((x.shape[0], k), np.int32)
+    for i in numba.prange(x.shape[0]):
+        _nearest_row(x, i, centres, k, out)
     return out
 
 
@@ -67,7 +83,7 @@ def train_vocabulary(x: np.ndarray, n_words: int, iterations: int, seed: int) ->
     L = int(min(n_words, len(x)))
     centres = x[rng.choice(len(x), L, replace=False)].copy()
     for _ in range(iterations):
-        assign = nearest_centres(x, centres, 1)[:, 0]
+        assign = _nearest_parallel(x, centres, 1)[:, 0]
         new, size = _majority(x, assign, L, 64 * x.shape[1])
         empty = np.flatnonzero(size == 0)
         new[empty] = x[rng.choice(len(x), len(empty), replace=False)]
