@@ -226,3 +226,11 @@ def test_tiny_active_set_readmits_and_corrects(steps):
 def test_config_options():
     assert ActiveSetEKF.config_options({"active_frames": 100}) == {"active_frames": 100}
     assert ActiveSetEKF(8, GEN_STD, **ActiveSetEKF.config_options({})).active_frames == 384
+
+
+def test_deferred_downdates_change_only_round_off(steps):
+    """``pending_rank`` defers the covariance downdates (P - U U^T); applying each at once gives the same EKF."""
+    a, b = ActiveSetEKF(4, GEN_STD, active_frames=20), ActiveSetEKF(4, GEN_STD, active_frames=20, pending_rank=0)
+    _run([a, b], steps)
+    _close(a.means(), b.means(), 1e3, rtol=1e-9)
+    _close(a.marginals(np.arange(a.count)), b.marginals(np.arange(b.count)), 1e8, rtol=1e-14)

@@ -60,7 +60,9 @@ class ActiveSetEKF(Backend):
     ``iterations``: iterated-EKF passes per update (as `DenseEKF`); ``max_rows``, ``search_rows``: accepted for
     the `DenseEKF` signature (no static shapes here); ``active_frames``: the most frames held jointly (memory
     ``(4 active_frames)^2`` float64: 19 MB at 384); ``covariance_frames``: `covariance` refuses surveys above it
-    (a dense 4n x 4n output).
+    (a dense 4n x 4n output); ``pending_rank``: columns of deferred downdates kept before they are applied to P
+    (0: every update applies its own; the flush costs a rank-``pending_rank`` SYRK once every ~pending_rank / 8
+    frames).
     """
 
     name: ClassVar[str] = "active_set"
@@ -71,7 +73,7 @@ class ActiveSetEKF(Backend):
         return {"active_frames": int(filter_cfg.get("active_frames", 384))}
 
     def __init__(self, capacity: int, generic_std, iterations: int = 1, max_rows: int = 6, search_rows: int = 10,
-                 active_frames: int = 384, covariance_frames: int = 2048):
+                 active_frames: int = 384, covariance_frames: int = 2048, pending_rank: int = 256):
         self.generic_std = np.asarray(generic_std, np.float64).reshape(4)
         self.iterations = max(int(iterations), 1)
         self.max_rows, self.search_rows = int(max_rows), int(search_rows)
@@ -83,6 +85,11 @@ class ActiveSetEKF(Backend):
         self._marg = np.zeros((len(self._x), 4, 4))
         self._slot = np.full(len(self._x), -1, np.int64)  # frame -> slot (-1: evicted, or frame 0)
         self._P = np.zeros((4 * S, 4 * S), order="F")
+        # deferred downdates: the covariance is P - U[:, :r] U[:, :r]^T; U is applied to P (one rank-r SYRK) only
+        # when full, so an update writes 4K columns instead of reading and writing all of P
+        self.pending_rank = max(int(pending_rank), 0)
+        self._U = np.zeros((4 * S, self.pending_rank), order="F")
+        self._r = 0
         self._slot_frame = np.full(S, -1, np.int64)
         self._stamp = np.zeros(S, np.int64)
         self._clock = 0
@@ -114,12 +121,20 @@ class ActiveSetEKF(Backend):
         if S >= self.active_frames:
             return False
         T = min(2 * S, self.active_frames)
+        self._flush()
+        self._U = np.zeros((4 * T, self.pending_rank), order="F")
         P = np.zeros((4 * T, 4 * T), order="F")
         P[: 4 * S, : 4 * S] = self._P
         self._P = P
         self._slot_frame = np.concatenate([self._slot_frame, np.full(T - S, -1, np.int64)])
         self._stamp = np.concatenate([self._stamp, np.zeros(T - S, np.int64)])
         return True
+
+    def _flush(self) -> None:
+        """Apply the deferred downdates: ``P <- P - U U^T`` (lower triangle)."""
+        if self._r:
+            self._P = blas.dsyrk(-1.0, self._U[:, : self._r], beta=1.0, c=self._P, lower=1, overwrite_c=1)
+            self._r = 0
 
     def _touch(self, frames) -> None:
         s = self._slot[np.asarray(frames, np.int64)]
@@ -135,6 +150,7 @@ class ActiveSetEKF(Backend):
         self._marg[f] = self._sub(b, b)
         self._P[b, :] = 0.0
         self._P[:, b] = 0.0
+        self._U[b, :] = 0.0
         self._slot[f] = -1
         self._slot_frame[slot] = -1
         self.evictions += 1
@@ -162,7 +178,10 @@ class ActiveSetEKF(Backend):
     def _sub(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """``P[rows][:, cols]`` (scalar indices) of the symmetric P, whose LOWER triangle alone is kept (`dsyrk`)."""
         rows, cols = np.asarray(rows, np.int64), np.asarray(cols, np.int64)
-        return np.where(rows[:, None] >= cols[None, :], self._P[np.ix_(rows, cols)], self._P[np.ix_(cols, rows)].T)
+        out = np.where(rows[:, None] >= cols[None, :], self._P[np.ix_(rows, cols)], self._P[np.ix_(cols, rows)].T)
+        if self._r:
+            out -= self._U[rows, : self._r] @ self._U[cols, : self._r].T
+        return out
 
     def _block(self, f: int) -> np.ndarray:
         """``(4, 4)`` frame f's marginal: its active block, its kept marginal, or zero (frame 0)."""
@@ -250,7 +269,13 @@ class ActiveSetEKF(Backend):
         # P <- P - G Sig^-1 G^T = P - W W^T, W = G L^-T: one in-place SYRK on the lower triangle of the
         # Fortran-ordered P (memory-bound: half the traffic of a full GEMM)
         W = np.asfortranarray(lapack.dtrtrs(cf[0], G.T, lower=1)[0].T)  # (n4, 4K): solves L W^T = G^T
-        self._P = blas.dsyrk(-1.0, W, beta=1.0, c=self._P, lower=1, overwrite_c=1)
+        if 4 * K > self.pending_rank:
+            self._P = blas.dsyrk(-1.0, W, beta=1.0, c=self._P, lower=1, overwrite_c=1)
+            return
+        if self._r + 4 * K > self.pending_rank:
+            self._flush()
+        self._U[:, self._r : self._r + 4 * K] = W
+        self._r += 4 * K
 
     # ------------------------------------------------------------------------------------------ search
     def _pair_blocks(self, ref: int, others: np.ndarray):
@@ -264,6 +289,9 @@ class ActiveSetEKF(Backend):
             r4 = rows.reshape(-1, 4)
             D = self._P[r4[:, :, None], r4[:, None, :]]  # (m, 4, 4) diagonal blocks, their lower triangles valid
             Pii[act] = np.where(np.tri(4, dtype=bool), D, np.swapaxes(D, 1, 2))
+            if self._r:
+                Ur = self._U[r4, : self._r]  # (m, 4, r)
+                Pii[act] -= Ur @ np.swapaxes(Ur, 1, 2)
             if sk >= 0:
                 Pik[act] = self._sub(rows, _blk([sk])).reshape(-1, 4, 4)
         if np.any(~act):
@@ -362,6 +390,7 @@ class ActiveSetEKF(Backend):
         # the solved frames' joint covariance; every other active frame keeps its marginal, uncorrelated
         used = np.flatnonzero(self._slot_frame >= 0)
         diag = {int(s): self._sub(_blk([s]), _blk([s])) for s in used}
+        self._r = 0
         self._P[:] = 0.0
         for s, blk in diag.items():
             b = _blk([s])
@@ -387,6 +416,7 @@ class ActiveSetEKF(Backend):
         marginals = np.asarray(marginals, np.float64).reshape(n, 4, 4)
         self._marg[1:n] = marginals[1:n]
         used = np.flatnonzero((self._slot_frame >= 0))
+        self._r = 0
         self._P[:] = 0.0
         for s in used:
             f = int(self._slot_frame[s])
@@ -397,7 +427,8 @@ class ActiveSetEKF(Backend):
     def state_dict(self) -> dict:
         n = self._n
         return {"backend": self.name, "count": n, "x": self._x[:n].copy(), "marg": self._marg[:n].copy(),
-                "slot": self._slot[:n].copy(), "P": np.array(self._P, copy=True), "slot_frame": self._slot_frame.copy(),
+                "slot": self._slot[:n].copy(), "P": np.array(self._P, copy=True),
+                "U": np.array(self._U[:, : self._r], copy=True), "slot_frame": self._slot_frame.copy(),
                 "stamp": self._stamp.copy(), "clock": self._clock, "evictions": self.evictions,
                 "readmissions": self.readmissions, "corrections": self.corrections}
 
@@ -409,6 +440,10 @@ class ActiveSetEKF(Backend):
         self._n = n
         self._x[:n], self._marg[:n], self._slot[:n] = d["x"], d["marg"], d["slot"]
         self._P = np.asfortranarray(np.array(d["P"], np.float64, copy=True))
+        U = np.asarray(d.get("U", np.zeros((len(self._P), 0))), np.float64)
+        self._U = np.zeros((len(self._P), self.pending_rank), order="F")
+        self._r = U.shape[1]
+        self._U[:, : self._r] = U
         self._slot_frame, self._stamp = d["slot_frame"].copy(), d["stamp"].copy()
         self._clock, self.evictions, self.readmissions = int(d["clock"]), int(d["evictions"]), int(d["readmissions"])
         self.corrections = int(d.get("corrections", 0))
