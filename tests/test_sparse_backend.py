@@ -230,7 +230,7 @@ def test_config_options():
 
 def test_deferred_downdates_change_only_round_off(steps):
     """``pending_rank`` defers the covariance downdates (P - U U^T); applying each at once gives the same EKF."""
-    a, b = ActiveSetEKF(4, GEN_STD, active_frames=20), ActiveSetEKF(4, GEN_STD, active_frames=20, pending_rank=0)
+    a, b = ActiveSetEKF(4, GEN_STD, active_frames=20, pending_rank=64), ActiveSetEKF(4, GEN_STD, active_frames=20)
     _run([a, b], steps)
     _close(a.means(), b.means(), 1e3, rtol=1e-9)
     _close(a.marginals(np.arange(a.count)), b.marginals(np.arange(b.count)), 1e8, rtol=1e-14)

@@ -61,8 +61,8 @@ class ActiveSetEKF(Backend):
     the `DenseEKF` signature (no static shapes here); ``active_frames``: the most frames held jointly (memory
     ``(4 active_frames)^2`` float64: 19 MB at 384); ``covariance_frames``: `covariance` refuses surveys above it
     (a dense 4n x 4n output); ``pending_rank``: columns of deferred downdates kept before they are applied to P
-    (0: every update applies its own; the flush costs a rank-``pending_rank`` SYRK once every ~pending_rank / 8
-    frames).
+    (0, the default: every update applies its own; measured at 384 active frames on the loaded 2-core machine,
+    256 deferred columns made the update slower, median 106 vs 67 ms, as the column reads copy U's rows).
     """
 
     name: ClassVar[str] = "active_set"
@@ -73,7 +73,7 @@ class ActiveSetEKF(Backend):
         return {"active_frames": int(filter_cfg.get("active_frames", 384))}
 
     def __init__(self, capacity: int, generic_std, iterations: int = 1, max_rows: int = 6, search_rows: int = 10,
-                 active_frames: int = 384, covariance_frames: int = 2048, pending_rank: int = 256):
+                 active_frames: int = 384, covariance_frames: int = 2048, pending_rank: int = 0):
         self.generic_std = np.asarray(generic_std, np.float64).reshape(4)
         self.iterations = max(int(iterations), 1)
         self.max_rows, self.search_rows = int(max_rows), int(search_rows)
