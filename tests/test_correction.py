@@ -278,7 +278,7 @@ def test_weighted_covariance_is_the_inverse_irls_normal_matrix():
 
 def test_gradient_through_the_weighted_robust_correction():
     """d/d(log sigma) and d/d(log robust scale) of a loss of the corrected trajectory (implicit adjoint of the
-    weighted Cauchy cost) against central differences of the independent sparse solver."""
+    weighted Cauchy cost) against central differences of the forward solve."""
     _, pairs, _, _, _ = heterogeneous(n_legs=1, per_leg=6, seed=14)
     bad = int(np.flatnonzero(pairs[:, 1] - pairs[:, 0] > 1)[0])
     truth, pairs, z, init, cov = heterogeneous(n_legs=1, per_leg=6, seed=14, wrong=(bad,))
@@ -296,11 +296,11 @@ def test_gradient_through_the_weighted_robust_correction():
     g = jax.grad(f, argnums=(0, 1))(*x0)
     assert np.all(np.isfinite(g))
 
+    # Differences of the forward solve itself (tight tolerances): the sparse solver's IRLS stage stops on a cost
+    # criterion (`SparseLM.cost_rtol`) along the flat directions of a down-weighted link, so its endpoint is too
+    # coarse for differences at h = 1e-3 (measured: -230 against 0.13).
     def fd_loss(log_sigma, log_scale):
-        res = correct_trajectory(init, pairs, z, W, H, cost="weighted", pair_cov=np.exp(2 * log_sigma) * cov,
-                                 robust_loss="cauchy", robust_scale=float(np.exp(log_scale)), rtol=1e-14, atol=1e-14,
-                                 covariance=False)
-        return float(loss_of(jnp.asarray(res.params)))
+        return float(f(log_sigma, log_scale))
 
     h = 1e-3
     fd = [(fd_loss(x0[0] + h, x0[1]) - fd_loss(x0[0] - h, x0[1])) / (2 * h),
@@ -309,5 +309,5 @@ def test_gradient_through_the_weighted_robust_correction():
     for ad, d in zip(g, fd):
         assert abs(d) > 1e-6  # the noise model moves the corrected map: the check can fail
         assert float(ad) == pytest.approx(d, rel=1e-3, abs=1e-8)
-    # sigma and the robust scale enter only through their product (the threshold in px): opposite gradients
-    assert float(g[0]) == pytest.approx(-float(g[1]), rel=1e-5)
+    # sigma and the robust scale enter only through their product (the threshold in px): equal gradients in logs
+    assert float(g[0]) == pytest.approx(float(g[1]), rel=1e-5)
