@@ -97,7 +97,7 @@ def as_event(ev) -> Event:
     if t == "augment":
         return Augment(int(ev["frame"]), np.asarray(ev["mean"], np.float64), np.asarray(ev["std"], np.float64))
     if t == "recentre":
-        return Recentre(int(ev["frame"]), np.asarray(ev["mean"], np.float64), int(ev["from"]))
+        return Recentre(int(ev["frame"]), np.asarray(ev["mean"], np.float64), int(ev.get("source", ev.get("from"))))
     if t == "update":
         n = len(ev["i"])
         virtual = list(ev.get("virtual", [False] * n))
