@@ -205,9 +205,9 @@ def update(state: FilterState, i, j, z, R, mask, iterations: int = 2, append=Non
     return (_update_traced if traced else _update)(state, *args, int(iterations))
 
 
-def _update_kernel(state: FilterState, i, j, z, R, mask, do_append, append_mean, append_std, iterations: int,
-                   dynamic: bool) -> FilterState:
-    state = _append_frame(state, do_append, append_mean, append_std)
+def _update_core(state: FilterState, i, j, z, R, mask, iterations: int, dynamic: bool):
+    """The stacked update of ``state`` and its first pass's `Innovation` (the likelihood's terms, which `update`
+    drops: XLA removes their triangular solve from its program)."""
     S, x0 = state.sqrt_cov, state.mean
     C4 = S.shape[0]
     K = z.shape[0]
@@ -218,6 +218,7 @@ def _update_kernel(state: FilterState, i, j, z, R, mask, do_append, append_mean,
     Si, Sj = Sr[i], Sr[j]  # (K, 4, 4C): the only rows of S the linearisation needs
     x0i, x0j = x0[i], x0[j]
     xi, xj = x0i, x0j
+    innovation = None
     for it in range(max(int(iterations), 1)):
         Ji, Jj = geometry.relative_jacobians(xi, xj)
         Ji, Jj = jnp.where(m, Ji, 0.0), jnp.where(m, Jj, 0.0)
@@ -228,6 +229,10 @@ def _update_kernel(state: FilterState, i, j, z, R, mask, do_append, append_mean,
         y = jnp.where(mask[:, None], y, 0.0).reshape(-1)
         At = (jnp.einsum("kab,kbn->kan", Ji, Si) + jnp.einsum("kab,kbn->kan", Jj, Sj)).reshape(-1, C4)  # H S
         L = jnp.linalg.cholesky(At @ At.T + Lr @ Lr.T)  # Sigma = H P H^T + R
+        if it == 0:
+            w = jax.scipy.linalg.solve_triangular(L, y, lower=True)
+            innovation = Innovation(w.reshape(K, 4),
+                                    jnp.where(mask[:, None], jnp.log(jnp.diagonal(L)).reshape(K, 4), 0.0))
         u = At.T @ jax.scipy.linalg.cho_solve((L, True), y)  # (4C,): x' = x0 + S u
         if it + 1 < iterations:  # the new linearisation point at frames i, j: from their rows of S
             xi, xj = x0i + jnp.einsum("kan,n->ka", Si, u), x0j + jnp.einsum("kan,n->ka", Sj, u)
@@ -237,7 +242,13 @@ def _update_kernel(state: FilterState, i, j, z, R, mask, do_append, append_mean,
                                             lower=True, trans="T")
     S_new, dx = _factor_passes(S, At.T, u, FAt, state.count, dynamic)
     x = x0 + dx.reshape(x0.shape)
-    return FilterState(x.at[:, 1].set(geometry.wrap_angle(x[:, 1])), S_new, state.count)
+    return FilterState(x.at[:, 1].set(geometry.wrap_angle(x[:, 1])), S_new, state.count), innovation
+
+
+def _update_kernel(state: FilterState, i, j, z, R, mask, do_append, append_mean, append_std, iterations: int,
+                   dynamic: bool) -> FilterState:
+    state = _append_frame(state, do_append, append_mean, append_std)
+    return _update_core(state, i, j, z, R, mask, iterations, dynamic)[0]
 
 
 # The online kernel visits only the rows in use (a dynamic trip count); the traced one (grad) all of them.
@@ -350,39 +361,7 @@ class Innovation(eqx.Module):
 def _update_innovation_kernel(state: FilterState, i, j, z, R, mask, iterations: int):
     """`_update_kernel` (no append, every row of S visited) that also returns the first pass's `Innovation`:
     the update's own ``L`` and ``y``, no second factorisation."""
-    S, x0 = state.sqrt_cov, state.mean
-    C4 = S.shape[0]
-    K = z.shape[0]
-    m = mask[:, None, None]
-    R = jnp.where(m, R, jnp.eye(4, dtype=x0.dtype))
-    Lr = (jnp.eye(K, dtype=x0.dtype)[:, None, :, None] * jnp.linalg.cholesky(R)[:, :, None, :]).reshape(4 * K, 4 * K)
-    Sr = S.reshape(C4 // 4, 4, C4)
-    Si, Sj = Sr[i], Sr[j]
-    x0i, x0j = x0[i], x0[j]
-    xi, xj = x0i, x0j
-    innovation = None
-    for it in range(max(int(iterations), 1)):
-        Ji, Jj = geometry.relative_jacobians(xi, xj)
-        Ji, Jj = jnp.where(m, Ji, 0.0), jnp.where(m, Jj, 0.0)
-        y = (geometry.difference(z, geometry.relative(xi, xj))
-             - jnp.einsum("kab,kb->ka", Ji, geometry.difference(x0i, xi))
-             - jnp.einsum("kab,kb->ka", Jj, geometry.difference(x0j, xj)))
-        y = jnp.where(mask[:, None], y, 0.0).reshape(-1)
-        At = (jnp.einsum("kab,kbn->kan", Ji, Si) + jnp.einsum("kab,kbn->kan", Jj, Sj)).reshape(-1, C4)
-        L = jnp.linalg.cholesky(At @ At.T + Lr @ Lr.T)
-        if it == 0:
-            w = jax.scipy.linalg.solve_triangular(L, y, lower=True)
-            innovation = Innovation(w.reshape(K, 4), jnp.where(mask[:, None], jnp.log(jnp.diagonal(L)).reshape(K, 4),
-                                                               0.0))
-        u = At.T @ jax.scipy.linalg.cho_solve((L, True), y)  # as `update` computes it
-        if it + 1 < iterations:
-            xi, xj = x0i + jnp.einsum("kan,n->ka", Si, u), x0j + jnp.einsum("kan,n->ka", Sj, u)
-            xi, xj = xi.at[:, 1].set(geometry.wrap_angle(xi[:, 1])), xj.at[:, 1].set(geometry.wrap_angle(xj[:, 1]))
-    FAt = jax.scipy.linalg.solve_triangular(L, jax.scipy.linalg.solve_triangular(L + Lr, At, lower=True),
-                                            lower=True, trans="T")
-    S_new, dx = _factor_passes(S, At.T, u, FAt, state.count, False)
-    x = x0 + dx.reshape(x0.shape)
-    return FilterState(x.at[:, 1].set(geometry.wrap_angle(x[:, 1])), S_new, state.count), innovation
+    return _update_core(state, i, j, z, R, mask, iterations, False)
 
 
 _update_innovation = jax.jit(_update_innovation_kernel, static_argnums=6)
