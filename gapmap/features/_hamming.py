@@ -24,34 +24,38 @@ def _popcount(typingctx, x):
     return sig, codegen
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _frame_ratio_count(query_t, bank, f, n, ratio):  # pragma: no cover - compiled
+    """Ratio-test matches of the queries ``query_t (W, Q)`` against the ``n`` descriptors of bank frame ``f``."""
+    W, Q = query_t.shape
+    d1 = np.full(Q, 1 << 30, np.int32)  # int32 lanes: twice the SIMD width of int64 (measured 40 -> 32 ms)
+    d2 = np.full(Q, 1 << 30, np.int32)
+    dist = np.empty(Q, np.int32)
+    for k in range(n):
+        for a in range(Q):
+            dist[a] = 0
+        for w in range(W):
+            b = bank[f, k, w]
+            for a in range(Q):
+                dist[a] += np.int32(_popcount(query_t[w, a] ^ b))
+        for a in range(Q):  # branchless running top-2
+            d, m1 = dist[a], d1[a]
+            d2[a] = min(d2[a], max(d, m1))
+            d1[a] = min(m1, d)
+    c = 0
+    for a in range(Q):
+        if d1[a] < ratio * d2[a]:
+            c += 1
+    return c
+
+
 @numba.njit(parallel=True, cache=True, nogil=True)
 def _hamming_ratio_counts(query_t, bank, counts, n_frames, ratio):  # pragma: no cover - compiled
     """query_t ``(W, Q)`` uint64 (transposed: queries contiguous), bank ``(C, K, W)`` uint64 -> ``(n_frames,)``."""
-    W, Q = query_t.shape
     out = np.zeros(n_frames, np.int64)
     for f in numba.prange(n_frames):
-        n = counts[f]
-        if n < 2:
-            continue
-        d1 = np.full(Q, 1 << 30, np.int32)  # int32 lanes: twice the SIMD width of int64 (measured 40 -> 32 ms)
-        d2 = np.full(Q, 1 << 30, np.int32)
-        dist = np.empty(Q, np.int32)
-        for k in range(n):
-            for a in range(Q):
-                dist[a] = 0
-            for w in range(W):
-                b = bank[f, k, w]
-                for a in range(Q):
-                    dist[a] += np.int32(_popcount(query_t[w, a] ^ b))
-            for a in range(Q):  # branchless running top-2
-                d, m1 = dist[a], d1[a]
-                d2[a] = min(d2[a], max(d, m1))
-                d1[a] = min(m1, d)
-        c = 0
-        for a in range(Q):
-            if d1[a] < ratio * d2[a]:
-                c += 1
-        out[f] = c
+        if counts[f] >= 2:
+            out[f] = _frame_ratio_count(query_t, bank, f, counts[f], ratio)
     return out
 
 
@@ -96,30 +100,9 @@ def to_words(desc: np.ndarray) -> np.ndarray:
 @numba.njit(parallel=True, cache=True, nogil=True)
 def _hamming_ratio_counts_of(query_t, bank, counts, frames, ratio):  # pragma: no cover - compiled
     """`_hamming_ratio_counts` for the bank frames ``frames (F,)`` int64 only -> ``(F,)`` int64 (same counts)."""
-    W, Q = query_t.shape
     out = np.zeros(frames.shape[0], np.int64)
     for i in numba.prange(frames.shape[0]):
         f = frames[i]
-        n = counts[f]
-        if n < 2:
-            continue
-        d1 = np.full(Q, 1 << 30, np.int32)
-        d2 = np.full(Q, 1 << 30, np.int32)
-        dist = np.empty(Q, np.int32)
-        for k in range(n):
-            for a in range(Q):
-                dist[a] = 0
-            for w in range(W):
-                b = bank[f, k, w]
-                for a in range(Q):
-                    dist[a] += np.int32(_popcount(query_t[w, a] ^ b))
-            for a in range(Q):
-                d, m1 = dist[a], d1[a]
-                d2[a] = min(d2[a], max(d, m1))
-                d1[a] = min(m1, d)
-        c = 0
-        for a in range(Q):
-            if d1[a] < ratio * d2[a]:
-                c += 1
-        out[i] = c
+        if counts[f] >= 2:
+            out[i] = _frame_ratio_count(query_t, bank, f, counts[f], ratio)
     return out
