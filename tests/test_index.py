@@ -3,6 +3,8 @@
 import cv2
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from conftest import SEABED_PAIR, real_data_fixture
 
 import gapmap
@@ -133,3 +135,20 @@ def test_factory_follows_the_settings():
     for x, y in zip(_online(auto, feats), _online(DescriptorBank(4), feats)):
         np.testing.assert_array_equal(x, y)
     assert auto.trained
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(1, 40), st.integers(1, 3), st.integers(1, 12), st.integers(0, 2**32 - 1), st.booleans())
+def test_nearest_centres_is_a_stable_argsort(n_rows, n_words, k, seed, few_bits):
+    """The k nearest centres, nearest first, ties to the lowest index: what a stable argsort of the distances gives
+    (``few_bits`` makes ties common)."""
+    from gapmap.features._ivf import nearest_centres
+
+    rng = np.random.default_rng(seed)
+    L = int(rng.integers(k, 3 * k + 2))
+    hi = 4 if few_bits else 2**63
+    x = rng.integers(0, hi, (n_rows, n_words), dtype=np.uint64)
+    centres = rng.integers(0, hi, (L, n_words), dtype=np.uint64)
+    d = np.array([[sum(bin(int(a) ^ int(b)).count("1") for a, b in zip(r, c)) for c in centres] for r in x])
+    want = np.argsort(d, axis=1, kind="stable")[:, :k]
+    np.testing.assert_array_equal(nearest_centres(x, centres, k), want)

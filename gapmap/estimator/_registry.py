@@ -15,7 +15,7 @@ def choose_backend(filter_cfg: dict, expected_frames: int | None = None) -> str:
     known to be longer than ``filter.sparse_above_frames``: then the active-set EKF (`ActiveSetEKF`)."""
     name = str(filter_cfg.get("backend", "auto"))
     if name == "auto":
-        big = expected_frames is not None and expected_frames > int(filter_cfg.get("sparse_above_frames", 1500))
+        big = expected_frames is not None and expected_frames > int(filter_cfg.get("sparse_above_frames", 400))
         return ActiveSetEKF.name if big else DenseEKF.name
     if name not in BACKENDS:
         raise ConfigError(f"filter.backend must be one of auto, {', '.join(BACKENDS)}; got {name!r}")

@@ -28,8 +28,23 @@ def _nearest_row(x, i, centres, k, out):  # pragma: no cover - compiled
         d[c] = s
     if k == 1:
         out[i, 0] = np.argmin(d)
-    else:
-        out[i] = np.argsort(d, kind="mergesort")[:k].astype(np.int32)
+        return
+    # the k smallest by insertion (a stable argsort of all L centres per row cost 11 of the 20 ms a query took
+    # at 1000 frames): strict < keeps the lowest index first among ties, as the stable sort did
+    best_d = np.full(k, 1 << 30, np.int32)
+    best_i = np.zeros(k, np.int32)
+    for c in range(L):
+        dc = d[c]
+        if dc < best_d[k - 1]:
+            j = k - 1
+            while j > 0 and best_d[j - 1] > dc:
+                best_d[j] = best_d[j - 1]
+                best_i[j] = best_i[j - 1]
+                j -= 1
+            best_d[j] = dc
+            best_i[j] = c
+    for j in range(k):
+        out[i, j] = best_i[j]
 
 
 # One frame's few hundred rows: serial (a parallel launch for 1 ms of work cost 5-10 ms on a loaded machine);
