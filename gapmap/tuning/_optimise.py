@@ -34,7 +34,11 @@ def trainable_mask(names: Sequence[str]) -> NoiseParams:
 @dataclass
 class TuneResult:
     """``params``: the best parameters seen; ``history``: the objective before every step (and at the end);
-    ``initial_loss`` / ``best_loss``; ``grad_norms`` per step; ``steps`` taken."""
+    ``initial_loss`` / ``best_loss``; ``grad_norms`` per step; ``steps`` taken; ``stopped``: why the run ended
+    (``"steps"``: all steps taken; ``"non-finite value at step k"`` / ``"non-finite gradient at step k"``).
+    ``best_step == 0`` with ``stopped == "steps"`` is no failure: no step improved on the start (Adam's first
+    steps move every log-parameter by about the learning rate, which overshoots a start already that close to
+    the optimum)."""
 
     params: NoiseParams
     initial: NoiseParams
@@ -45,6 +49,7 @@ class TuneResult:
     best_step: int
     steps: int
     trainable: tuple[str, ...] = field(default_factory=tuple)
+    stopped: str = "steps"
 
 
 @eqx.filter_jit
@@ -84,6 +89,7 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
     d, state = diff0, opt.init(diff0)
     history, gnorms = [], []
     best, best_d, best_step = np.inf, diff0, 0
+    stopped = "steps"
     for k in range(int(steps) + 1):
         v, g = value_and_grad(d)
         v = float(v)
@@ -93,6 +99,7 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
         if callback is not None:
             callback(k, v)
         if not (np.isfinite(v) and np.isfinite(gn)):
+            stopped = f"non-finite {'value' if not np.isfinite(v) else 'gradient'} at step {k}"
             break
         if v < best:
             best, best_d, best_step = v, d, k
@@ -100,4 +107,4 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
             break
         d, state = apply(d, g, state)
     return TuneResult(eqx.combine(best_d, static), p0, history, gnorms, history[0], float(best), best_step,
-                      len(history) - 1, trainable)
+                      len(history) - 1, trainable, stopped)

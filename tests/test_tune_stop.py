@@ -1,0 +1,37 @@
+"""`gapmap.tuning.tune` says why it stopped: all steps taken (also when no step beat the start), or a non-finite
+value / gradient (and at which step). The sparus likelihood run of issue 15 ended with ``best_step = 0`` and was
+read as a non-finite gradient; its history and gradient norms were finite: Adam's first step (about the learning
+rate in every log-parameter) overshot a start within ~0.01 of the optimum. Pure objectives, no mapping: fast."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+
+from gapmap.tuning import NoiseParams, tune
+
+P0 = NoiseParams(jnp.asarray(0.0), jnp.zeros(4), jnp.zeros(4), jnp.zeros(4), jnp.array([1.0, 0.0, 0.0, 0.0]),
+                 jnp.asarray(np.log(3.0)))
+
+
+def test_all_steps_taken_and_a_start_next_to_the_optimum_is_kept():
+    # minimum 0.007 from the start in log pixel noise, curvature ~2 (the sparus NLL's shape around the defaults)
+    f = lambda p: (p.log_pixel_noise + 0.007) ** 2  # noqa: E731
+    res = tune(f, P0, ("pixel_noise",), steps=4, learning_rate=0.1)
+    assert res.stopped == "steps" and res.steps == 4
+    assert np.all(np.isfinite(res.history)) and np.all(np.isfinite(res.grad_norms))
+    assert res.best_step == 0 and res.history[1] > res.history[0]  # the first Adam step (0.1) overshoots
+    assert float(res.params.log_pixel_noise) == 0.0
+
+
+def test_non_finite_value_and_gradient_are_named_with_their_step():
+    # finite at the start, NaN once the first step has lowered the pixel noise
+    f = lambda p: jnp.where(p.log_pixel_noise < -0.05, jnp.nan, (p.log_pixel_noise + 1.0) ** 2)  # noqa: E731
+    res = tune(f, P0, ("pixel_noise",), steps=5, learning_rate=0.1)
+    assert res.stopped == "non-finite value at step 1" and res.steps == 1
+    assert res.best_step == 0 and float(res.params.log_pixel_noise) == 0.0  # the last finite parameters
+
+    g = lambda p: jnp.sqrt(jnp.abs(p.log_robust_scale - np.log(3.0)))  # noqa: E731  value 0, gradient inf
+    res = tune(g, P0, ("robust_scale",), steps=5, learning_rate=0.1)
+    assert res.stopped == "non-finite gradient at step 0" and res.steps == 0
+    assert np.isfinite(res.history[0]) and not np.isfinite(res.grad_norms[0])
