@@ -29,7 +29,8 @@ One frame k >= 1 (the paper's variables Flag, Switch, Empty):
    (`LinkGraph.is_connected`; frames that no real link reaches at all, e.g. a blurred frame nothing matched,
    do not block it, see `_correctable`): correct the trajectory (`correct_trajectory` over every real pair,
    frame 0 fixed, such isolated frames held), put it into the filter (`set_trajectory`), drop the virtual
-   links inside frame 0's component, Flag = 0.
+   links inside frame 0's component, Flag = 0. When every open virtual link touches such an isolated frame
+   (``correction.skip_isolated``, default), they move no linked frame: Flag = 0 without a correction.
 
 ``finish()``: a final correction over every real pair; frames of an unconnected survey keep one fixed frame
 per connected component (its first), so every part stays internally consistent, and the virtual links
@@ -181,6 +182,9 @@ class OnlineMapper:
         lp = cfg.get("loop", {})
         self._max_second = int(lp.get("max_second_chances", 0)) if lp.get("second_chance", False) else 0
         self._prior_guided = bool(lp.get("prior_guided", False))
+        self._skip_isolated = bool(cfg.get("correction", {}).get("skip_isolated", False))
+        self._refresh_frames = int(cfg.get("correction", {}).get("refresh_frames", 0))
+        self._last_correction = 0
         self.seed = int(seed)
         self.forbid_pairs: frozenset[tuple[int, int]] = frozenset(
             (min(int(a), int(b)), max(int(a), int(b))) for a, b in forbid_pairs)
@@ -204,7 +208,7 @@ class OnlineMapper:
         self.counts = dict(successfully_matched_pairs=0, unsuccessful_attempts=0, virtual_links_added=0,
                            virtual_links_removed=0, corrections=0, consecutive_matched=0, consecutive_failed=0,
                            loop_matched=0, loop_failed=0, second_chance_attempts=0, second_chance_matched=0,
-                           prior_guided_attempts=0, prior_guided_matched=0)
+                           prior_guided_attempts=0, prior_guided_matched=0, corrections_skipped_isolated=0)
         self.timings = {s: 0.0 for s in STAGES}
         self.latencies: list[float] = []
         self._compiles = 0
@@ -324,6 +328,11 @@ class OnlineMapper:
         self._stacked_update(k, obs, self._recentre(k, obs, consecutive))
         tm["update"] += time.perf_counter() - t
         if self.flag >= 1 and self._correctable(k + 1):
+            if (self._skip_isolated and self._open_virtual_isolated()
+                    and k - self._last_correction < self._refresh_frames):
+                self.flag = 0  # nothing to correct: the open virtual links only place frames no real link reaches
+                self.counts["corrections_skipped_isolated"] += 1
+                return False
             t = time.perf_counter()
             self._correct(k, final=False)
             tm["correction"] = time.perf_counter() - t
@@ -448,6 +457,12 @@ class OnlineMapper:
         self.events.append(Update(k, batch, [o.kind for o in obs], [o.pair.points_i for o in obs],
                                   [o.pair.points_j for o in obs], pixel_std, self._obs_scale.copy()))
 
+    def _open_virtual_isolated(self) -> bool:
+        """Whether every open virtual link has an end that no real link reaches (a blurred or textureless frame
+        between two frames that other links place): such links distort no linked frame, a correction would
+        leave the linked frames where the filter has them (``correction.skip_isolated``)."""
+        return all(self._degree[a] == 0 or self._degree[b] == 0 for a, b in self.graph.virtual_links)
+
     def _correctable(self, n: int) -> bool:
         """Whether every frame that has a real link is reachable from frame 0 through real links alone.
 
@@ -497,6 +512,7 @@ class OnlineMapper:
                 self.graph.add_link(a, b, virtual=True)
         self.counts["virtual_links_removed"] += len(removed)
         self.counts["corrections"] += 1
+        self._last_correction = k
         self.flag = 0
         self.events.append(Correction(k, pairs, z, pair_cov, fixed, final, removed, out.cost, out.initial_cost,
                                       out.steps, out.converged))
@@ -622,7 +638,7 @@ class OnlineMapper:
             "events": list(self.events), "flag": self.flag, "counts": dict(self.counts),
             "timings": dict(self.timings), "latencies": list(self.latencies), "compiles": self._compiles,
             "compile_counts": dict(self.compile_counts), "finished": self.finished,
-            "finish_time": self._finish_time,
+            "finish_time": self._finish_time, "last_correction": self._last_correction,
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -643,6 +659,7 @@ class OnlineMapper:
         self.pairs = list(d["pairs"])
         self.events = list(d["events"])
         self.flag = int(d["flag"])
+        self._last_correction = int(d.get("last_correction", 0))
         self.counts = {**self.counts, **d["counts"]}  # a checkpoint from before a counter existed: it starts at 0
         self.timings = dict(d["timings"])
         self.latencies = list(d["latencies"])

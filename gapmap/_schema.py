@@ -168,6 +168,8 @@ SCHEMA: dict[str, Spec] = {
     "correction.cost": S("paper", "weighted"),
     "correction.robust_loss": S("none", "huber", "cauchy"),
     "correction.robust_scale": F(0, 1e6, lo_open=True),
+    "correction.skip_isolated": B(),
+    "correction.refresh_frames": I(0, 10**9),
     # [mosaic]
     "mosaic.max_pixels": I(10_000, 10**12),
     "mosaic.blend": B(),

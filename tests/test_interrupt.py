@@ -48,7 +48,9 @@ def survey(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def cfg(jit_cache_dir):
-    return load_config(sets=["run.checkpoint_every=3", f"run.jit_cache_dir={jit_cache_dir}"])
+    # the paper's correction trigger: this 10-frame survey then corrects twice mid-run (interrupted below)
+    return load_config(sets=["run.checkpoint_every=3", f"run.jit_cache_dir={jit_cache_dir}",
+                             "correction.skip_isolated=false"])
 
 
 @pytest.fixture(scope="module")
@@ -164,7 +166,8 @@ def test_ctrl_c_from_outside_then_resume(survey, reference, tmp_path, jit_cache_
     """The issue's reproduction: a real process, a real SIGINT once the first checkpoint is on disk."""
     out = tmp_path / "int"
     cmd = [sys.executable, "-m", "gapmap", "run", str(survey), "--out", str(out), "--quiet",
-           "--set", "run.checkpoint_every=3", "--set", f"run.jit_cache_dir={jit_cache_dir}"]
+           "--set", "run.checkpoint_every=3", "--set", f"run.jit_cache_dir={jit_cache_dir}",
+           "--set", "correction.skip_isolated=false"]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while not (out / "report.json").is_file() and proc.poll() is None and time.time() - t0 < 240:
@@ -176,7 +179,8 @@ def test_ctrl_c_from_outside_then_resume(survey, reference, tmp_path, jit_cache_
     assert json.loads((out / "report.json").read_text())["complete"] is False
     capsys.readouterr()
     assert cli_main(["run", str(survey), "--out", str(out), "--quiet", "--resume",
-                     "--set", "run.checkpoint_every=3", "--set", f"run.jit_cache_dir={jit_cache_dir}"]) == 0
+                     "--set", "run.checkpoint_every=3", "--set", f"run.jit_cache_dir={jit_cache_dir}",
+           "--set", "correction.skip_isolated=false"]) == 0
     _same_outputs(out, reference)
 
 
@@ -184,7 +188,7 @@ def test_sigterm_through_the_cli_exits_143_with_progress_saved(survey, cfg, refe
                                                                capsys, jit_cache_dir):
     out = tmp_path / "term"
     args = ["run", str(survey), "--out", str(out), "--quiet", "--set", "run.checkpoint_every=3",
-            "--set", f"run.jit_cache_dir={jit_cache_dir}"]
+            "--set", f"run.jit_cache_dir={jit_cache_dir}", "--set", "correction.skip_isolated=false"]
     capsys.readouterr()
     with monkeypatch.context() as m:
         _hit(m, CachedFrontEnd, "features", 6, signal.SIGTERM)

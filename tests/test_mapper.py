@@ -307,3 +307,26 @@ def test_active_set_backend_maps_the_survey_as_the_dense_ekf(survey, mapped):
     np.testing.assert_array_equal(b.components(), full.components())
     np.testing.assert_allclose(b.trajectory(), full.trajectory(), rtol=1e-6, atol=1e-3)
     np.testing.assert_allclose(b.std(), full.std(), rtol=0.5, atol=1e-6)
+
+
+def test_virtual_links_around_an_isolated_frame_close_without_a_correction(survey, mapped):
+    """A frame nothing can match (here: every pair of frame 5 forbidden, as a blurred frame) leaves two virtual
+    links open; once frame 6 is linked past it, the paper's trigger corrects, ``correction.skip_isolated``
+    closes them without one (they place only frame 5). Same pairs, same final map; Flag 0 either way."""
+    frames, _ = survey
+    _, _, cache = mapped
+    forbid = [(5, j) for j in range(len(frames)) if j != 5]
+    runs = {}
+    for skip in (False, True):
+        cfg = gapmap.load_config(None, [f"correction.skip_isolated={str(skip).lower()}"])
+        m = OnlineMapper(cfg, cache=cache, forbid_pairs=forbid)
+        reports = [m.add_frame(f.image, f.name) for f in frames]
+        m.finish()
+        runs[skip] = m, reports
+    (paper, rp), (skip, rs) = runs[False], runs[True]
+    assert skip.counts["corrections_skipped_isolated"] >= 1 and paper.counts["corrections_skipped_isolated"] == 0
+    assert skip.counts["corrections"] == paper.counts["corrections"] - skip.counts["corrections_skipped_isolated"]
+    assert [r.flag for r in rs] == [r.flag for r in rp]
+    assert list(skip.pairs) == list(paper.pairs)
+    linked = np.asarray(skip._degree) > 0
+    np.testing.assert_allclose(skip.trajectory()[linked], paper.trajectory()[linked], rtol=1e-6, atol=1e-2)
