@@ -19,16 +19,20 @@ takes the forward LM steps). Finite differences of the replay are noise-bound (t
 px costs the filter ~6 digits; the LM endpoint): check with h ~ 3e-3 and an absolute tolerance of ~1e-4.
 tests/test_correction.py checks the weighted robust correction's gradient against finite differences of the
 independent sparse solver; compiling the implicit adjoint inside a whole replay takes minutes on the 2-core
-machine, so the replay's gradient tests stay correction-free.
+machine, so the replay's gradient tests stay correction-free. `FinalCorrection` (`_implicit`) differentiates
+an objective of the FINAL correction without differentiating a solver: the host solver's optimum, then the
+implicit function theorem in one small plain-JAX program (tests/test_tune_implicit.py checks it against finite
+differences); experiments/tune_noise.py tunes through it.
 """
 
 from ._objectives import (OBJECTIVES, TARGETS, align_truth, corner_sq_errors, evaluate_many, make_objective,
                           nll_loss, sum_objectives, trajectory_loss)
+from ._implicit import FinalCorrection
 from ._optimise import TuneResult, parse_tunable, trainable_mask, tune
 from ._replay import TUNABLE, Correction, NoiseParams, ReplayLog, ReplayResult, Segment, build_log, replay, replay_fn
 
 __all__ = [
-    "OBJECTIVES", "TARGETS", "TUNABLE", "align_truth", "corner_sq_errors", "evaluate_many", "make_objective",
+    "FinalCorrection", "OBJECTIVES", "TARGETS", "TUNABLE", "align_truth", "corner_sq_errors", "evaluate_many", "make_objective",
     "nll_loss", "sum_objectives", "trajectory_loss", "TuneResult", "parse_tunable", "trainable_mask", "tune",
     "Correction", "NoiseParams", "ReplayLog", "ReplayResult", "Segment", "build_log", "replay", "replay_fn",
 ]

@@ -1,0 +1,102 @@
+"""The gradient of an objective of the FINAL correction in the noise model, without differentiating a solver.
+
+`corrected_params` differentiates optimistix's LM through ``optx.ImplicitAdjoint``: exact, but compiling the LM
+loops (three continuation stages) under reverse mode took over 20 min per survey shape on the shared 2-core
+machine (experiments/README.md). The implicit function theorem needs none of that: at the optimum ``x*(theta)`` of
+the weighted cost ``F(x, theta)`` (free frames only) ``g(x*, theta) = dF/dx = 0``, so for an objective
+``L(x*)``::
+
+    dL/dtheta = -(dg/dtheta)^T v,   H v = dL/dx,   H = d^2F/dx^2 at (x*, theta)
+
+(``-d/dtheta [v . g(x*, theta)]`` with ``v`` held: one vector-Jacobian product). The optimum comes from the host
+solver (`estimator.correct_trajectory`, sparse LM: the mapper's own correction), the rest is one small jit program
+of plain JAX (the exact Hessian of ``F``, dense ``4F x 4F``: meant for surveys of up to a few hundred frames).
+Only the last stage's optimum (the robust weighted cost) matters: the continuation stages only bring LM there.
+
+``theta`` is a `NoiseParams`; the pair noise is ``(sigma / sigma0)^2 D C D`` (`_replay._real_noise`), the robust
+scale ``exp(log_robust_scale)``; the other fields do not enter the final correction (gradient zero).
+"""
+
+from __future__ import annotations
+
+from typing import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .. import geometry
+from ..estimator import correct_trajectory
+from ..estimator.correction import all_residuals, robust_rho, whitening
+from ._replay import NoiseParams, _real_noise
+
+
+def _weighted_cost(x_free, p: NoiseParams, base, free, pairs, z, cov0, pts, loss: str, pixel_noise0: float):
+    """``sum_m rho(|W_m r_m|^2)`` over the pairs, at the trajectory ``base`` with its free frames ``x_free``."""
+    params = base.at[free].set(x_free.reshape(-1, 4))
+    white = whitening(z, _real_noise(p, cov0, pixel_noise0), pts)
+    r = all_residuals(params, pairs, z, jnp.ones(pairs.shape[0]), pts)  # (M, 16)
+    s = jnp.sum(jnp.einsum("mab,mb->ma", white, r) ** 2, -1)
+    return jnp.sum(robust_rho(s, loss, jnp.exp(p.log_robust_scale)))
+
+
+class FinalCorrection:
+    """The weighted robust final correction of one recorded survey as a function of the noise model.
+
+    ``init (N, 4)``: the start and the held frames' values (``fixed``: held, frame 0 first); ``pairs (M, 2)``,
+    ``z (M, 4)``: the correction's links; ``cov0 (M, 4, 4)``: their recorded covariances without the
+    observation scale, at the recording's pixel noise ``pixel_noise0``; ``width, height``; ``robust_loss``.
+    `params(p)` solves on the host; `value_and_grad(objective, p)` gives ``objective(x*(p))`` and its gradient in
+    ``p`` (a `NoiseParams`) by the implicit function theorem (module docstring).
+    """
+
+    def __init__(self, init, pairs, z, cov0, width: float, height: float, *, fixed: Sequence[int] = (0,),
+                 robust_loss: str = "cauchy", pixel_noise0: float = 1.0, max_steps: int = 100, rtol: float = 1e-8,
+                 atol: float = 1e-8):
+        self.init = np.asarray(init, np.float64)
+        self.pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+        self.z = np.asarray(z, np.float64).reshape(-1, 4)
+        self.cov0 = np.asarray(cov0, np.float64).reshape(-1, 4, 4)
+        self.size = (float(width), float(height))
+        self.fixed = tuple(int(f) for f in fixed)
+        self.loss, self.sigma0 = str(robust_loss), float(pixel_noise0)
+        self.lm = dict(max_steps=int(max_steps), rtol=float(rtol), atol=float(atol))
+        mask = np.ones(len(self.init), bool)
+        mask[list(self.fixed)] = False
+        self.free = np.flatnonzero(mask)
+        self._grad = {}
+
+    def pair_cov(self, p: NoiseParams) -> np.ndarray:
+        return np.asarray(_real_noise(p, jnp.asarray(self.cov0), self.sigma0))
+
+    def params(self, p: NoiseParams) -> np.ndarray:
+        """``(N, 4)`` the corrected trajectory under ``p`` (the host solver, the mapper's correction)."""
+        return correct_trajectory(self.init, self.pairs, self.z, *self.size, fixed=self.fixed, cost="weighted",
+                                  pair_cov=self.pair_cov(p), robust_loss=self.loss,
+                                  robust_scale=float(np.exp(np.asarray(p.log_robust_scale))), covariance=False,
+                                  **self.lm).params
+
+    def value_and_grad(self, objective: Callable[[jax.Array], jax.Array], p: NoiseParams):
+        """``(objective(x*), d objective / d p)``; ``objective(params (N, 4)) -> scalar`` in JAX (compiled once
+        per objective, by identity)."""
+        x = self.params(p)
+        fn = self._grad.get(id(objective))
+        if fn is None:
+            fn = self._grad[id(objective)] = (objective, jax.jit(self._implicit(objective)))
+        return fn[1](jnp.asarray(x), p)
+
+    def _implicit(self, objective):
+        pts = geometry.corners(*self.size)
+        free, pairs, z, cov0 = (jnp.asarray(a) for a in (self.free, self.pairs, self.z, self.cov0))
+        loss, sigma0 = self.loss, self.sigma0
+
+        def run(x, p):
+            cost = lambda xf, pp: _weighted_cost(xf, pp, x, free, pairs, z, cov0, pts, loss, sigma0)  # noqa: E731
+            xf = x[free].reshape(-1)
+            value, dl = jax.value_and_grad(lambda xf_: objective(x.at[free].set(xf_.reshape(-1, 4))))(xf)
+            H = jax.hessian(cost)(xf, p)
+            v = jnp.linalg.solve(0.5 * (H + H.T), dl)
+            g_p = jax.grad(lambda pp: -jnp.dot(v, jax.grad(cost)(xf, pp)))(p)
+            return value, g_p
+
+        return run

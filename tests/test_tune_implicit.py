@@ -1,0 +1,51 @@
+"""`gapmap.tuning.FinalCorrection`: the gradient of a final-map objective in the noise model by the implicit
+function theorem at the host solver's optimum, against central differences of the host solve (the weighted
+Cauchy cost, pairs of different noise, one wrong link). Small problem: one compilation of a plain JAX program."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import gapmap  # noqa: F401  (before jax)
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gapmap.simulate import lawnmower_problem
+from gapmap.tuning import FinalCorrection, NoiseParams, corner_sq_errors
+
+W, H = 256, 192
+
+
+def test_implicit_gradient_of_the_final_correction_matches_finite_differences():
+    truth, pairs, z, init = lawnmower_problem(width=W, height=H, n_legs=2, per_leg=5, noise=(0, 0, 0, 0),
+                                              virtual_every=4, seed=3)
+    rng = np.random.default_rng(3)
+    base = np.array([0.002, 0.002, 0.5, 0.5])
+    f = np.exp(rng.uniform(np.log(0.05), np.log(20.0), len(pairs)))
+    cov = f[:, None, None] * np.diag(base**2)[None]
+    z = z + np.sqrt(f)[:, None] * base * rng.standard_normal(z.shape)
+    z[np.flatnonzero(pairs[:, 1] - pairs[:, 0] > 1)[0]] += np.array([0.01, 0.05, 12.0, -9.0])  # a wrong link
+    p = NoiseParams(jnp.asarray(np.log(0.7)), jnp.asarray([0.1, -0.2, 0.0, 0.3]), jnp.zeros(4), jnp.zeros(4),
+                    jnp.array([1.0, 0.0, 0.0, 0.0]), jnp.asarray(np.log(3.0)))
+    fc = FinalCorrection(init, pairs, z, cov, W, H, robust_loss="cauchy", pixel_noise0=1.0, max_steps=200,
+                         rtol=1e-12, atol=1e-12)
+    t = jnp.asarray(truth)
+    objective = lambda x: jnp.mean(corner_sq_errors(x, t, W, H)[1:])  # noqa: E731
+    value, g = fc.value_and_grad(objective, p)
+    assert float(value) == pytest.approx(float(objective(jnp.asarray(fc.params(p)))), rel=1e-12)
+
+    def fd(field, k=None, h=1e-3):
+        a = getattr(p, field)
+        e = jnp.full_like(a, h) if k is None else jnp.zeros_like(a).at[k].set(h)
+        val = lambda q: float(objective(jnp.asarray(fc.params(q))))  # noqa: E731
+        return (val(dataclasses.replace(p, **{field: a + e})) - val(dataclasses.replace(p, **{field: a - e}))) / (2 * h)
+
+    checks = [(float(g.log_pixel_noise), fd("log_pixel_noise")), (float(g.log_robust_scale), fd("log_robust_scale")),
+              (float(g.log_obs_scale[0]), fd("log_obs_scale", 0)), (float(g.log_obs_scale[3]), fd("log_obs_scale", 3))]
+    for ad, num in checks:
+        assert abs(ad) > 1e-4  # every checked direction moves the final map here
+        assert ad == pytest.approx(num, rel=2e-2, abs=1e-5), checks
+    # sigma and the robust scale enter through their product (tests/test_tune_misset.py): equal gradients
+    assert float(g.log_pixel_noise) == pytest.approx(float(g.log_robust_scale), rel=1e-2)
+    assert float(jnp.abs(g.log_virtual_std).max()) == 0.0 and float(jnp.abs(g.generic_mean).max()) == 0.0
