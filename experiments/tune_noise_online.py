@@ -17,7 +17,9 @@ Writes ``tune_noise_online.csv`` / ``.md`` / ``.json`` into ``--out`` (default r
 from __future__ import annotations
 
 import argparse
+import collections
 import json
+import re
 import sys
 import time
 from pathlib import Path
@@ -25,9 +27,10 @@ from pathlib import Path
 import numpy as np
 
 import gapmap
+from gapmap._cache import CachedFrontEnd, MatchCache
 from gapmap._config import merge
 from gapmap.evaluation import centre_error
-from gapmap.io import read_pairs, read_trajectory
+from gapmap.io import open_frames, read_pairs, read_trajectory
 from gapmap.tuning._session import load_truth, record_run
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -41,6 +44,18 @@ MODELS = {"default": (1.0, 1.0), "tight": (0.1, 1.0), "loose": (1.0, 10.0), "mis
 def _links(out_dir: Path) -> set[tuple[int, int]]:
     return {(r["i"], r["j"]) for r in read_pairs(out_dir / "pairs.csv")
             if r["status"] == "matched" and r["kind"] != "virtual"}
+
+
+def _refusals(images: Path, extra, cfg, cache_dir: Path) -> str:
+    """Why the DEFAULT front-end refuses the links ``extra`` (its plain pair match; reasons with the numbers
+    taken out, counted)."""
+    fe = CachedFrontEnd(cfg, MatchCache(cache_dir))
+    frames = [(f.name, f.image) for f in open_frames(images)]
+    c = collections.Counter()
+    for i, j in sorted(extra):
+        r = fe.match(fe.features(*frames[i]), fe.features(*frames[j]))
+        c[re.sub(r"[0-9.]+", "#", r.reason).replace("ok", "ok (not attempted)")] += 1
+    return "; ".join(f"{k}: {v}" for k, v in c.most_common())
 
 
 def main() -> int:
@@ -70,6 +85,7 @@ def main() -> int:
             ce = centre_error(est, truth, *run.image_size)
             if name == "default":
                 ref = links
+            why = _refusals(d / "images", links - ref, base, work / "cache") if links - ref else ""
             rep = run.report
             row = {"survey": spec, "model": name, "pixel_noise": sigma0 * fs, "robust_scale": scale0 * fc,
                    "links": len(links), "links_not_in_default": len(links - ref), "default_links_missing":
@@ -77,7 +93,7 @@ def main() -> int:
                    "prior_guided": f"{rep.get('prior_guided_matched')}/{rep.get('prior_guided_attempts')}",
                    "virtual_links": rep.get("virtual_links_added"), "corrections": rep.get("corrections"),
                    "components": rep.get("components"), "centre_mean_px": float(ce["mean"]),
-                   "centre_max_px": float(ce["max"])}
+                   "centre_max_px": float(ce["max"]), "new_links_refused_by_default_as": why}
             rows.append(row)
             print(f"[{time.perf_counter() - t0:5.0f} s] {spec} {name}: {row}", flush=True)
     out.mkdir(parents=True, exist_ok=True)
@@ -86,8 +102,10 @@ def main() -> int:
                 title="Online decisions under a mis-set noise model (weighted cost, fresh maps)",
                 notes="tight: pixel noise 10x too small; loose: robust scale 10x too large; misset: both. links: "
                       "matched real links (pairs.csv); links_not_in_default / default_links_missing: set differences "
-                      "against the defaults' map of the same survey; centre_*: final-map image-centre error against "
-                      f"the truth (px). {machine_note()}")
+                      "against the defaults' map of the same survey; new_links_refused_by_default_as: the default "
+                      "front-end's verdict on the links the model adds (its plain pair match; 'ok (not attempted)': "
+                      "it matches, but the defaults' map never tried it); centre_*: final-map image-centre error "
+                      f"against the truth (px). {machine_note()}")
     print((out / "tune_noise_online.md").read_text())
     return 0
 

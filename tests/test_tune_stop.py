@@ -35,3 +35,19 @@ def test_non_finite_value_and_gradient_are_named_with_their_step():
     res = tune(g, P0, ("robust_scale",), steps=5, learning_rate=0.1)
     assert res.stopped == "non-finite gradient at step 0" and res.steps == 0
     assert np.isfinite(res.history[0]) and not np.isfinite(res.grad_norms[0])
+
+
+def test_a_supplied_value_and_grad_replaces_reverse_mode():
+    """`tune(None, ..., value_and_grad=)`: what `FinalCorrection` feeds it (a host solve + implicit gradient)."""
+    target = 0.5
+
+    def vg(p):
+        d = p.log_pixel_noise - target
+        zero = jnp.zeros(4)
+        return d**2, NoiseParams(2.0 * d, zero + 1.0, zero, zero, zero, jnp.asarray(7.0))  # untrained: ignored
+
+    res = tune(None, P0, ("pixel_noise",), steps=40, learning_rate=0.1, value_and_grad=vg)
+    assert res.stopped == "steps" and res.best_loss < 0.01 * res.initial_loss
+    assert abs(float(res.params.log_pixel_noise) - target) < 0.1
+    np.testing.assert_array_equal(np.asarray(res.params.log_obs_scale), np.zeros(4))
+    assert float(res.params.log_robust_scale) == float(P0.log_robust_scale)

@@ -61,12 +61,17 @@ def _value_and_grad(objective, d, static):
 
 def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainable: Sequence[str],
          steps: int = 40, learning_rate: float = 0.1, max_log_change: float = 4.0,
-         callback: Callable[[int, float], None] | None = None) -> TuneResult:
+         callback: Callable[[int, float], None] | None = None,
+         value_and_grad: Callable[[NoiseParams], tuple] | None = None) -> TuneResult:
     """Minimise ``objective(p)`` over the ``trainable`` fields of ``p`` by Adam.
 
     The log-parameters move by about ``learning_rate`` per step and stay within ``+-max_log_change`` of ``p0``
     (a box projection: the noise model is kept physically sensible even where the objective is flat). A
     non-finite value or gradient ends the run; the best parameters seen are returned.
+
+    ``value_and_grad``: ``p -> (value, gradient as a NoiseParams)`` supplied by the caller instead of reverse mode
+    through ``objective`` (e.g. `FinalCorrection.value_and_grad`: a host solve and the implicit function theorem);
+    ``objective`` is then unused (pass None).
     """
     if steps < 0 or learning_rate <= 0 or max_log_change <= 0:
         raise ConfigError("tune: steps >= 0, learning_rate > 0 and max_log_change > 0 are required")
@@ -76,7 +81,12 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
     lo = jax.tree.map(lambda a: a - max_log_change, diff0)
     hi = jax.tree.map(lambda a: a + max_log_change, diff0)
 
-    value_and_grad = lambda d: _value_and_grad(objective, d, static)  # noqa: E731
+    if value_and_grad is None:
+        vg = lambda d: _value_and_grad(objective, d, static)  # noqa: E731
+    else:
+        def vg(d):
+            v, g = value_and_grad(eqx.combine(d, static))
+            return v, eqx.partition(g, mask)[0]
 
     opt = optax.adam(learning_rate)
 
@@ -91,7 +101,7 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
     best, best_d, best_step = np.inf, diff0, 0
     stopped = "steps"
     for k in range(int(steps) + 1):
-        v, g = value_and_grad(d)
+        v, g = vg(d)
         v = float(v)
         gn = float(optax.tree.norm(g))
         history.append(v)
