@@ -167,7 +167,8 @@ def main() -> None:
         for role, group in (("train", train), ("held-out", test)):
             for s in group:
                 b, a = s.centre(ps), s.centre(res.params)
-                rows.append({"start": start, "role": role, "survey": s.spec, "centre_before_px": b,
+                rows.append({"start": start, "sigma_x_scale_start": float(np.exp(ps.log_pixel_noise + ps.log_robust_scale)),
+                             "role": role, "survey": s.spec, "centre_before_px": b,
                              "centre_after_px": a, "change_pct": 100.0 * (a - b) / b,
                              "paper_cost_px": s.paper_centre(), **{f"{n}_after": res.params.values()[n]
                                                                      for n in trainable}})
@@ -176,7 +177,8 @@ def main() -> None:
         for role in ("train", "held-out"):
             sel = [r for r in rows if r["start"] == start and r["role"] == role]
             b, a = np.mean([r["centre_before_px"] for r in sel]), np.mean([r["centre_after_px"] for r in sel])
-            rows.append({"start": start, "role": f"{role} mean", "survey": "", "centre_before_px": b,
+            rows.append({"start": start, "sigma_x_scale_start": float(np.exp(ps.log_pixel_noise + ps.log_robust_scale)),
+                         "role": f"{role} mean", "survey": "", "centre_before_px": b,
                          "centre_after_px": a, "change_pct": 100.0 * (a - b) / b,
                          "paper_cost_px": np.mean([r["paper_cost_px"] for r in sel])})
 
@@ -188,7 +190,11 @@ def main() -> None:
     note = ("Final-map centre error (px, mean over frames, first frames aligned) of the weighted robust final "
             "correction (the mapper's, re-solved under each noise model), before / after tuning on the training surveys (final-trajectory objective); "
             "paper_cost_px: the paper's unweighted cost on the same final links at the start values. "
-            f"{args.wrong} wrong loop links per survey (z + {offset}). ")
+            f"{args.wrong} wrong loop links per survey (z + {offset}). sigma_x_scale_start: pixel noise x robust scale "
+            "at the start, the only combination of the two the weighted correction depends on (a common factor of "
+            "every pair's covariance does not move its minimiser, experiments/README.md): misset (sigma / 10, scale "
+            "x 10) has the defaults' product and gives the defaults' rows; loose (scale x 10) is the mis-set that "
+            "moves the final map. ")
     write_table(rows, out, args.name, title=f"Tuning the noise model moves the final map ({args.frames} frames, "
                 f"{args.size}); trained on {args.train}, tuned {args.params}", notes=note + machine_note())
     print((out / f"{args.name}.md").read_text())

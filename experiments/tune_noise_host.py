@@ -112,21 +112,27 @@ def main():
         for role, group in (("train", train), ("held-out", test)):
             for s in group:
                 b, af = s.centre(starts[name]), s.centre(bx)
-                rows.append({"start": name, "role": role, "survey": s.spec, "centre_before_px": b, "centre_after_px": af,
+                rows.append({"start": name, "sigma_x_scale_start": float(np.exp(starts[name].sum())), "role": role,
+                             "survey": s.spec, "centre_before_px": b, "centre_after_px": af,
                              "change_pct": 100 * (af - b) / b, "paper_cost_px": s.paper(),
                              "sigma_after": float(np.exp(bx[0])), "scale_after": float(np.exp(bx[1]))})
                 print(f"    {role} {s.spec}: {b:.3f} -> {af:.3f} px ({rows[-1]['change_pct']:+.1f} %), paper "
                       f"{rows[-1]['paper_cost_px']:.3f}", flush=True)
             sel = [r for r in rows if r["start"] == name and r["role"] == role]
             b, af = np.mean([r["centre_before_px"] for r in sel]), np.mean([r["centre_after_px"] for r in sel])
-            rows.append({"start": name, "role": f"{role} mean", "survey": "", "centre_before_px": b,
+            rows.append({"start": name, "sigma_x_scale_start": float(np.exp(starts[name].sum())),
+                         "role": f"{role} mean", "survey": "", "centre_before_px": b,
                          "centre_after_px": af, "change_pct": 100 * (af - b) / b,
                          "paper_cost_px": float(np.mean([r["paper_cost_px"] for r in sel]))})
     out.mkdir(parents=True, exist_ok=True)
     (out / "tune_noise_host.json").write_text(json.dumps({"rows": rows, "histories": hist}, indent=1, default=float))
     write_table(rows, out, "tune_noise_host", title="Final-map centre error before/after tuning (host solver, FD-Adam)",
                 notes=f"{a.wrong} wrong loop links per survey (z + {offset}); training objective: final-map mean "
-                      "squared corner error of the weighted Cauchy correction. " + machine_note())
+                      "squared corner error of the weighted Cauchy correction. sigma_x_scale_start: pixel noise x "
+                      "robust scale at the start, the only combination of the two the weighted correction depends on "
+                      "(experiments/README.md): misset (sigma / 10, scale x 10) has the defaults' product and gives "
+                      "the defaults' rows; loose (scale x 10) is the mis-set that moves the final map. "
+                      + machine_note())
     print((out / "tune_noise_host.md").read_text())
 
 
