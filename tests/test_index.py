@@ -152,3 +152,56 @@ def test_nearest_centres_is_a_stable_argsort(n_rows, n_words, k, seed, few_bits)
     d = np.array([[sum(bin(int(a) ^ int(b)).count("1") for a, b in zip(r, c)) for c in centres] for r in x])
     want = np.argsort(d, axis=1, kind="stable")[:, :k]
     np.testing.assert_array_equal(nearest_centres(x, centres, k), want)
+
+
+def _brute_votes(ix, frames, query):
+    """The shortlist votes from first principles: every stored descriptor in the lists the query probes."""
+    from gapmap.features._hamming import to_words
+    from gapmap.features._ivf import nearest_centres
+
+    q = np.ascontiguousarray(to_words(query.descriptors))
+    probes = nearest_centres(q, ix.centres, ix.probes)
+    max_d = int(ix.max_distance_frac * 64 * q.shape[1])
+    words = [np.ascontiguousarray(to_words(f.descriptors)) for f in frames]
+    lists = [nearest_centres(w, ix.centres, 1)[:, 0] for w in words]
+    votes = np.zeros(len(frames), np.int64)
+    for a in range(len(q)):
+        for f, (w, lst) in enumerate(zip(words, lists)):
+            near = np.isin(lst, probes[a])
+            d = np.array([sum(bin(int(x) ^ int(y)).count("1") for x, y in zip(r, q[a])) for r in w[near]])
+            votes[f] += bool(len(d) and (d <= max_d).any())
+    return votes
+
+
+def test_inverted_file_votes_equal_brute_force_across_chunk_growth():
+    """The chunked lists (grown: 120 frames x 40 descriptors into 2 words, ~10 chunks a list) hold every
+    descriptor in its list: the votes are those of a brute-force scan."""
+    from gapmap.features._ivf import vote
+    from gapmap.features._hamming import to_words
+    from gapmap.features._ivf import nearest_centres
+
+    feats = _random_frames(120, k=40, seed=3)
+    ix = SimilarityIndex(4, n_words=2, probes=1, train_frames=5, shortlist=5, expand_top=2, recent=2)
+    for f in feats[:-1]:
+        ix.add(f)
+    assert ix._table.shape[1] > 8 and ix._n_pool > 16  # the chunk table and the pool grew
+    q = feats[-1]
+    qw = np.ascontiguousarray(to_words(q.descriptors))
+    got = vote(qw, nearest_centres(qw, ix.centres, ix.probes), ix._pool_words, ix._pool_owner, ix._table,
+               ix._fill, len(ix), int(ix.max_distance_frac * 64 * qw.shape[1]))
+    np.testing.assert_array_equal(got, _brute_votes(ix, feats[:-1], q))
+
+
+def test_memory_follows_the_entries_when_one_word_takes_everything():
+    """A repetitive seabed: every descriptor of every frame nearly the same, so one list holds a fifth. The
+    index's memory stays about the entries' (40 B each), not n_words times the longest list."""
+    rng = np.random.default_rng(1)
+    base = rng.integers(0, 256, (1, 32), dtype=np.uint8)
+    ix = SimilarityIndex(64, n_words=256, train_frames=20)
+    for i in range(400):
+        d = np.repeat(base, 100, axis=0)
+        d[np.arange(100), rng.integers(0, 32, 100)] ^= np.uint8(1 << int(rng.integers(8)))
+        ix.add(Features(np.zeros((100, 2)), d, True, (64, 48), 1.0))
+    entries = int(ix._fill.sum())
+    assert entries == 400 * 100 and ix._fill.max() > 0.2 * entries  # one word holds a fifth of everything
+    assert ix.memory_bytes() < 4 * 40 * entries + 256 * 64 * 40  # 2x doubling slack, centres, tables

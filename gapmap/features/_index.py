@@ -33,6 +33,14 @@ from ._ivf import append_to_lists, nearest_centres, train_vocabulary, vote
 from ._types import Features
 
 _SEED = 0x5EA51D  # the vocabulary's sample and initial centres: deterministic for a survey
+_CHUNK = 256      # entries per chunk of the inverted file's pool
+
+
+def _grown(a: np.ndarray, rows: int) -> np.ndarray:
+    """``a`` with its first axis grown to ``rows`` (zeros after)."""
+    out = np.zeros((rows, *a.shape[1:]), a.dtype)
+    out[: len(a)] = a
+    return out
 
 
 class SimilarityIndex:
@@ -52,8 +60,11 @@ class SimilarityIndex:
         self.recent, self.train_frames, self.train_iterations = int(recent), max(int(train_frames), 1), int(train_iterations)
         self.exhaustive_below = int(exhaustive_below)
         self.centres: np.ndarray | None = None      # (L, W) uint64 once trained
-        self._lists: np.ndarray | None = None       # (L, M, W) uint64 descriptor words per list
-        self._owner: np.ndarray | None = None       # (L, M) int32 frame of each entry
+        # the lists (`_ivf`'s chunk pool): chunks of _CHUNK entries, each list a chain of them
+        self._pool_words: np.ndarray | None = None  # (P, _CHUNK, W) uint64 descriptor words
+        self._pool_owner: np.ndarray | None = None  # (P, _CHUNK) int32 frame of each entry
+        self._n_pool = 0                            # chunks in use
+        self._table: np.ndarray | None = None       # (L, T) int32 chunk ids of each list, in order
         self._fill: np.ndarray | None = None        # (L,) int64 entries per list
 
     def __len__(self) -> int:
@@ -85,9 +96,11 @@ class SimilarityIndex:
         x = np.ascontiguousarray(x)
         self.centres = train_vocabulary(x, self.n_words, self.train_iterations, _SEED)
         L, W = self.centres.shape
-        mean = max(len(x) // L, 1)
-        self._lists = np.zeros((L, 4 * mean, W), np.uint64)
-        self._owner = np.zeros((L, 4 * mean), np.int32)
+        chunks = 2 * (len(x) // _CHUNK + L)  # room for the training frames twice over
+        self._pool_words = np.zeros((chunks, _CHUNK, W), np.uint64)
+        self._pool_owner = np.zeros((chunks, _CHUNK), np.int32)
+        self._n_pool = 0
+        self._table = np.zeros((L, 8), np.int32)
         self._fill = np.zeros(L, np.int64)
         for f in range(len(self.bank)):
             self._append(f, self._frame_words(f))
@@ -97,13 +110,20 @@ class SimilarityIndex:
         if len(words) == 0:
             return
         assign = nearest_centres(words, self.centres, 1)[:, 0]
-        while not append_to_lists(words, f, self._lists, self._owner, self._fill, assign):
-            L, M, W = self._lists.shape  # a list is full: double every list's room (amortised O(1) per entry)
-            lists = np.zeros((L, 2 * M, W), np.uint64)
-            lists[:, :M] = self._lists
-            owner = np.zeros((L, 2 * M), np.int32)
-            owner[:, :M] = self._owner
-            self._lists, self._owner = lists, owner
+        while True:
+            n = append_to_lists(words, f, assign, self._pool_words, self._pool_owner, self._n_pool, self._table,
+                                self._fill)
+            if n >= 0:
+                self._n_pool = n
+                return
+            # full: double the pool (entries) or the chunk table (the longest list), amortised O(1) per entry
+            P, T = len(self._pool_words), self._table.shape[1]
+            if self._n_pool + len(words) > P:  # (a frame opens at most one chunk per descriptor)
+                self._pool_words = _grown(self._pool_words, 2 * P)
+                self._pool_owner = _grown(self._pool_owner, 2 * P)
+            longest = int(self._fill.max(initial=0)) + len(words)
+            if -(-longest // _CHUNK) > T:
+                self._table = _grown(self._table.T, 2 * T).T.copy()
 
     def shortlist(self, features: Features) -> np.ndarray:
         """``(S,)`` int64 sorted frame indices whose exact counts `similarity` computes (all frames before the
@@ -116,7 +136,7 @@ class SimilarityIndex:
         q = np.ascontiguousarray(to_words(np.asarray(features.descriptors)))
         probes = nearest_centres(q, self.centres, min(self.probes, len(self.centres)))
         max_d = int(self.max_distance_frac * 64 * q.shape[1])
-        votes = vote(q, probes, self._lists, self._owner, self._fill, n, max_d)
+        votes = vote(q, probes, self._pool_words, self._pool_owner, self._table, self._fill, n, max_d)
         best = np.argsort(-votes, kind="stable")[: self.shortlist_size]
         best = best[votes[best] > 0]
         near = (best[: self.expand_top, None] + np.arange(-self.expand_radius, self.expand_radius + 1)[None]).ravel()
@@ -137,7 +157,8 @@ class SimilarityIndex:
 
     def memory_bytes(self) -> int:
         """Bytes held by the inverted file (not counting the exact bank, which the exhaustive search holds too)."""
-        return sum(a.nbytes for a in (self.centres, self._lists, self._owner, self._fill) if a is not None)
+        return sum(a.nbytes for a in (self.centres, self._pool_words, self._pool_owner, self._table, self._fill)
+                   if a is not None)
 
 
 def make_similarity_index(cfg: dict, initial_capacity: int = 64) -> DescriptorBank | SimilarityIndex:

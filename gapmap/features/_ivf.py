@@ -106,42 +106,65 @@ def train_vocabulary(x: np.ndarray, n_words: int, iterations: int, seed: int) ->
     return centres
 
 
+# The inverted file's storage: a pool of fixed-size chunks (``pool_words (P, B, W)`` uint64, ``pool_owner (P, B)``
+# int32), each list a chain of chunks (``table (L, T)`` int32 chunk ids, ``fill (L,)`` entries). Memory follows
+# the total number of entries, not L times the longest list (a skewed vocabulary on a repetitive seabed put a
+# tenth of the descriptors in one word: L x its length x 32 bytes ran out of memory).
+
+
 @numba.njit(cache=True, nogil=True)
-def append_to_lists(words, owner, lists, list_owner, fill, assign):  # pragma: no cover - compiled
-    """Append descriptors ``words (n, W)`` of frame ``owner`` to their lists ``assign (n,)``; ``lists (L, M, W)``,
-    ``list_owner (L, M)`` int32, ``fill (L,)``. Returns False (and appends nothing) when a list is full."""
-    M = lists.shape[1]
-    need = np.zeros(lists.shape[0], np.int64)
+def append_to_lists(words, owner, assign, pool_words, pool_owner, n_pool, table, fill):  # pragma: no cover
+    """Append descriptors ``words (n, W)`` of frame ``owner`` to their lists ``assign (n,)``. Returns the new
+    number of chunks in use, or -1 (and appends nothing) when the pool or a list's chunk table is full."""
+    L, T = table.shape
+    B = pool_words.shape[1]
+    need = np.zeros(L, np.int64)
     for i in range(words.shape[0]):
         need[assign[i]] += 1
-    for c in range(lists.shape[0]):
-        if fill[c] + need[c] > M:
-            return False
+    new = 0
+    for c in range(L):
+        if need[c]:
+            have = -(-fill[c] // B)
+            want = -(-(fill[c] + need[c]) // B)
+            if want > T:
+                return -1
+            new += want - have
+    if n_pool + new > pool_words.shape[0]:
+        return -1
     for i in range(words.shape[0]):
         c = assign[i]
-        lists[c, fill[c]] = words[i]
-        list_owner[c, fill[c]] = owner
-        fill[c] += 1
-    return True
+        pos = fill[c]
+        ch = pos // B
+        if pos % B == 0:  # the list's last chunk is full (or it has none): chain a fresh one
+            table[c, ch] = n_pool
+            n_pool += 1
+        slot = table[c, ch]
+        pool_words[slot, pos % B] = words[i]
+        pool_owner[slot, pos % B] = owner
+        fill[c] = pos + 1
+    return n_pool
 
 
 @numba.njit(cache=True, nogil=True)
-def vote(query, probes, lists, list_owner, fill, n_frames, max_distance):  # pragma: no cover - compiled
+def vote(query, probes, pool_words, pool_owner, table, fill, n_frames, max_distance):  # pragma: no cover
     """``(n_frames,)`` int64: for each frame, how many query descriptors ``query (Q, W)`` have a descriptor of that
     frame within ``max_distance`` bits in one of their probed lists ``probes (Q, P)``."""
     Q, W = query.shape
+    B = pool_words.shape[1]
     votes = np.zeros(n_frames, np.int64)
     stamp = np.full(n_frames, -1, np.int64)  # the last query that voted for the frame: one vote per query
     for a in range(Q):
         for p in range(probes.shape[1]):
             c = probes[a, p]
-            for e in range(fill[c]):
-                s = 0
-                for w in range(W):
-                    s += _popcount(query[a, w] ^ lists[c, e, w])
-                if s <= max_distance:
-                    f = list_owner[c, e]
-                    if stamp[f] != a:
-                        stamp[f] = a
-                        votes[f] += 1
+            for ch in range(-(-fill[c] // B)):
+                words, owners = pool_words[table[c, ch]], pool_owner[table[c, ch]]
+                for r in range(min(B, fill[c] - ch * B)):
+                    s = 0
+                    for w in range(W):
+                        s += _popcount(query[a, w] ^ words[r, w])
+                    if s <= max_distance:
+                        f = owners[r]
+                        if stamp[f] != a:
+                            stamp[f] = a
+                            votes[f] += 1
     return votes
