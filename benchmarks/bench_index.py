@@ -64,7 +64,8 @@ def survey_features(spec: str, work: Path, cfg) -> tuple[list[Features], set]:
         ex = make_extractor(cfg)
         _save(cache, [ex.extract(cv2.imread(str(f))).descriptors for f in sorted((out / "images").glob("frame_*.png"))])
     z = np.load(cache)
-    feats = [Features(np.zeros((c, 2)), z["desc"][i, :c], True, (256, 192), 1.0) for i, c in enumerate(z["counts"])]
+    desc = z["desc"]  # once: every z["desc"] reads the whole array again (1000 frames x 8 MB held by the views)
+    feats = [Features(np.zeros((c, 2)), desc[i, :c], True, (256, 192), 1.0) for i, c in enumerate(z["counts"])]
     t = read_table(out / "true_pairs.csv", ["i", "j"])
     return feats, {(int(i), int(j)) for i, j in zip(t["i"], t["j"])}
 

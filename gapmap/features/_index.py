@@ -61,7 +61,7 @@ class SimilarityIndex:
         self.exhaustive_below = int(exhaustive_below)
         self.centres: np.ndarray | None = None      # (L, W) uint64 once trained
         # the lists (`_ivf`'s chunk pool): chunks of _CHUNK entries, each list a chain of them
-        self._pool_words: np.ndarray | None = None  # (P, _CHUNK, W) uint64 descriptor words
+        self._pool_words: np.ndarray | None = None  # (P, W, _CHUNK) uint64 descriptor words (word-major)
         self._pool_owner: np.ndarray | None = None  # (P, _CHUNK) int32 frame of each entry
         self._n_pool = 0                            # chunks in use
         self._table: np.ndarray | None = None       # (L, T) int32 chunk ids of each list, in order
@@ -97,7 +97,7 @@ class SimilarityIndex:
         self.centres = train_vocabulary(x, self.n_words, self.train_iterations, _SEED)
         L, W = self.centres.shape
         chunks = 2 * (len(x) // _CHUNK + L)  # room for the training frames twice over
-        self._pool_words = np.zeros((chunks, _CHUNK, W), np.uint64)
+        self._pool_words = np.zeros((chunks, W, _CHUNK), np.uint64)
         self._pool_owner = np.zeros((chunks, _CHUNK), np.int32)
         self._n_pool = 0
         self._table = np.zeros((L, 8), np.int32)

@@ -106,8 +106,8 @@ def train_vocabulary(x: np.ndarray, n_words: int, iterations: int, seed: int) ->
     return centres
 
 
-# The inverted file's storage: a pool of fixed-size chunks (``pool_words (P, B, W)`` uint64, ``pool_owner (P, B)``
-# int32), each list a chain of chunks (``table (L, T)`` int32 chunk ids, ``fill (L,)`` entries). Memory follows
+# The inverted file's storage: a pool of fixed-size chunks (``pool_words (P, W, B)`` uint64, word-major so the
+# distance loop runs over contiguous entries; ``pool_owner (P, B)`` int32), each list a chain of chunks (``table (L, T)`` int32 chunk ids, ``fill (L,)`` entries). Memory follows
 # the total number of entries, not L times the longest list (a skewed vocabulary on a repetitive seabed put a
 # tenth of the descriptors in one word: L x its length x 32 bytes ran out of memory).
 
@@ -117,7 +117,7 @@ def append_to_lists(words, owner, assign, pool_words, pool_owner, n_pool, table,
     """Append descriptors ``words (n, W)`` of frame ``owner`` to their lists ``assign (n,)``. Returns the new
     number of chunks in use, or -1 (and appends nothing) when the pool or a list's chunk table is full."""
     L, T = table.shape
-    B = pool_words.shape[1]
+    B = pool_words.shape[2]
     need = np.zeros(L, np.int64)
     for i in range(words.shape[0]):
         need[assign[i]] += 1
@@ -139,7 +139,7 @@ def append_to_lists(words, owner, assign, pool_words, pool_owner, n_pool, table,
             table[c, ch] = n_pool
             n_pool += 1
         slot = table[c, ch]
-        pool_words[slot, pos % B] = words[i]
+        pool_words[slot, :, pos % B] = words[i]
         pool_owner[slot, pos % B] = owner
         fill[c] = pos + 1
     return n_pool
@@ -148,21 +148,28 @@ def append_to_lists(words, owner, assign, pool_words, pool_owner, n_pool, table,
 @numba.njit(cache=True, nogil=True)
 def vote(query, probes, pool_words, pool_owner, table, fill, n_frames, max_distance):  # pragma: no cover
     """``(n_frames,)`` int64: for each frame, how many query descriptors ``query (Q, W)`` have a descriptor of that
-    frame within ``max_distance`` bits in one of their probed lists ``probes (Q, P)``."""
+    frame within ``max_distance`` bits in one of their probed lists ``probes (Q, P)``.
+
+    (Grouping the queries by list to read each list once was 2x slower: most lists are probed by 1-3 queries.)"""
     Q, W = query.shape
-    B = pool_words.shape[1]
+    B = pool_words.shape[2]
     votes = np.zeros(n_frames, np.int64)
     stamp = np.full(n_frames, -1, np.int64)  # the last query that voted for the frame: one vote per query
+    dist = np.empty(B, np.int32)
     for a in range(Q):
         for p in range(probes.shape[1]):
             c = probes[a, p]
             for ch in range(-(-fill[c] // B)):
                 words, owners = pool_words[table[c, ch]], pool_owner[table[c, ch]]
-                for r in range(min(B, fill[c] - ch * B)):
-                    s = 0
-                    for w in range(W):
-                        s += _popcount(query[a, w] ^ words[r, w])
-                    if s <= max_distance:
+                m = min(B, fill[c] - ch * B)
+                for r in range(m):  # entries contiguous per word: this loop vectorises (as `_hamming`'s)
+                    dist[r] = 0
+                for w in range(W):
+                    qw = query[a, w]
+                    for r in range(m):
+                        dist[r] += np.int32(_popcount(qw ^ words[w, r]))
+                for r in range(m):
+                    if dist[r] <= max_distance:
                         f = owners[r]
                         if stamp[f] != a:
                             stamp[f] = a
