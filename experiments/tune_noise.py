@@ -195,6 +195,14 @@ def main() -> None:
             "every pair's covariance does not move its minimiser, experiments/README.md): misset (sigma / 10, scale "
             "x 10) has the defaults' product and gives the defaults' rows; loose (scale x 10) is the mis-set that "
             "moves the final map. ")
+    if "misset" in histories and "default" in histories:  # the two starts the weighted correction cannot tell apart
+        hm, hd = np.asarray(histories["misset"]), np.asarray(histories["default"])
+        n = min(len(hm), len(hd))
+        cm = np.array([r["centre_after_px"] for r in rows if r["start"] == "misset"])
+        cd = np.array([r["centre_after_px"] for r in rows if r["start"] == "default"])
+        note += (f"Measured: the misset and default training histories agree to "
+                 f"{float(np.max(np.abs(hm[:n] - hd[:n]) / np.abs(hd[:n]))):.1e} relative over {n} values, their "
+                 f"tuned centre errors to {float(np.max(np.abs(cm - cd))):.1e} px. ")
     write_table(rows, out, args.name, title=f"Tuning the noise model moves the final map ({args.frames} frames, "
                 f"{args.size}); trained on {args.train}, tuned {args.params}", notes=note + machine_note())
     print((out / f"{args.name}.md").read_text())

@@ -124,6 +124,14 @@ def main():
                          "role": f"{role} mean", "survey": "", "centre_before_px": b,
                          "centre_after_px": af, "change_pct": 100 * (af - b) / b,
                          "paper_cost_px": float(np.mean([r["paper_cost_px"] for r in sel]))})
+    extra = ""
+    if "misset" in hist and "default" in hist:  # the two starts the weighted correction cannot tell apart
+        hm, hd = np.asarray(hist["misset"]), np.asarray(hist["default"])
+        cm = np.array([r["centre_after_px"] for r in rows if r["start"] == "misset"])
+        cd = np.array([r["centre_after_px"] for r in rows if r["start"] == "default"])
+        extra = (f"Measured: the misset and default training histories agree to "
+                 f"{float(np.max(np.abs(hm - hd) / np.abs(hd))):.1e} relative over {len(hd)} values, their tuned "
+                 f"centre errors to {float(np.max(np.abs(cm - cd))):.1e} px. ")
     out.mkdir(parents=True, exist_ok=True)
     (out / "tune_noise_host.json").write_text(json.dumps({"rows": rows, "histories": hist}, indent=1, default=float))
     write_table(rows, out, "tune_noise_host", title="Final-map centre error before/after tuning (host solver, FD-Adam)",
@@ -132,7 +140,7 @@ def main():
                       "robust scale at the start, the only combination of the two the weighted correction depends on "
                       "(experiments/README.md): misset (sigma / 10, scale x 10) has the defaults' product and gives "
                       "the defaults' rows; loose (scale x 10) is the mis-set that moves the final map. "
-                      + machine_note())
+                      + extra + machine_note())
     print((out / "tune_noise_host.md").read_text())
 
 
