@@ -3,6 +3,11 @@ visual-similarity search, and the pieces of the online map against the truth gra
 
     .venv/bin/python benchmarks/bench_recall.py [--per-bin 40] [--backends surf_ldb,orb,akaze,sift]
                                                 [--surveys sim,scene1,scene2] [--no-online] [--out DIR]
+                                                [--bins 0.1-0.2,0.3-0.4] [--only-default] [--no-candidates]
+                                                [--loop-set key=value ...]
+
+A quick check while tuning the loop path: ``--per-bin 20 --surveys scene1,scene2 --bins 0.1-0.2,0.3-0.4
+--only-default --no-candidates --no-online --no-sparus`` (``--loop-set ratio=0.85`` tries a ``[loop]`` value).
 
 Surveys (simulated, 256x192 frames, every degradation on: vignetting, haze, colour cast, noise, blur, 3 jumps or
 more, blurred and low-texture frames): ``sim`` the `sidelap` preset on the built-in texture (200 frames), and
@@ -92,7 +97,7 @@ class Survey:
         return float(np.linalg.norm(host.transform_points(true, c) - host.transform_points(params, c), axis=1).max())
 
 
-def _config(**sets) -> dict:
+def _base_config(**sets) -> dict:
     cfg = gapmap.load_config()
     for key, v in sets.items():
         sec, k = key.split("__")
@@ -114,18 +119,24 @@ def sample_pairs(sv: Survey, per_bin: int, seed: int = 0):
     return out, non[:300]
 
 
-def pair_recall(sv: Survey, images, cfg: dict, loop_path: bool, per_bin: int) -> dict:
-    """Recall / false rate per bin for one front-end configuration (``loop_path``: then the second chance)."""
+def pair_recall(sv: Survey, images, cfg: dict, loop_path: bool, per_bin: int, only_bins=None) -> dict:
+    """Recall / false rate per bin for one front-end configuration (``loop_path``: then the second chance).
+    ``only_bins``: the bins to sample (None: all); the others stay empty. Each cell also counts the recall over
+    the pairs without a frame the simulator ruined on purpose (``recall_clean``: what can be matched at all)."""
     fe = CachedFrontEnd(cfg)
     t = time.perf_counter()
     frames = [fe.features(n, im) for n, im in zip(sv.names, images)]
     t_extract = (time.perf_counter() - t) / len(frames)
     bins, non = sample_pairs(sv, per_bin)
+    if only_bins is not None:
+        bins = {b: (ps if b in only_bins else []) for b, ps in bins.items()}
     stats, t_fast, t_strong, n_fast, n_strong = {}, 0.0, 0.0, 0, 0
     t_strong_feat = 0.0
     for key, ps in list(bins.items()) + [("none", non)]:
-        ok = false = wrong = gross = 0
+        ok = false = wrong = gross = ok_clean = n_clean = 0
         for i, j in ps:
+            clean = i not in sv.ruined and j not in sv.ruined
+            n_clean += clean
             t = time.perf_counter()
             r = fe.match(frames[i], frames[j])
             t_fast += time.perf_counter() - t
@@ -146,10 +157,12 @@ def pair_recall(sv: Survey, images, cfg: dict, loop_path: bool, per_bin: int) ->
             err = sv.corner_error(i, j, r.params)
             std = corner_std(r.params, r.cov, (sv.w, sv.h))
             ok += err <= 3.0
+            ok_clean += err <= 3.0 and clean
             false += err > 3.0
             wrong += err > max(3.0, 3.0 * std)
             gross += err > 20.0
-        stats[key] = dict(n=len(ps), recall=ok / max(len(ps), 1), false=false, wrong=wrong, gross=gross)
+        stats[key] = dict(n=len(ps), recall=ok / max(len(ps), 1), false=false, wrong=wrong, gross=gross,
+                          n_clean=n_clean, recall_clean=ok_clean / max(n_clean, 1))
     n_strong_frames = len(getattr(fe, "_strong", {}))
     return dict(bins=stats, extract_ms=1e3 * t_extract, fast_pair_ms=1e3 * t_fast / max(n_fast, 1),
                 strong_pair_ms=1e3 * t_strong / max(n_strong, 1), strong_pairs=n_strong,
@@ -225,7 +238,11 @@ def _fmt_bins(stats: dict) -> str:
     cells = []
     for lo, hi in BINS:
         s = stats[(lo, hi)]
-        cells.append("-" if s["n"] == 0 else f"{100 * s['recall']:.0f}% ({s['false']}/{s['wrong']}/{s['gross']})")
+        if s["n"] == 0:
+            cells.append("-")
+            continue
+        clean = "" if s["n_clean"] == s["n"] else f" [{100 * s['recall_clean']:.0f}%]"
+        cells.append(f"{100 * s['recall']:.0f}%{clean} ({s['false']}/{s['wrong']}/{s['gross']})")
     return " | ".join(cells)
 
 
@@ -236,8 +253,27 @@ def main() -> int:
     ap.add_argument("--surveys", default="sim,scene1,scene2")
     ap.add_argument("--no-online", action="store_true")
     ap.add_argument("--no-sparus", action="store_true")
+    ap.add_argument("--no-candidates", action="store_true", help="skip the candidate recall of the similarity search")
+    ap.add_argument("--bins", default=None, help="only these overlap bins, e.g. 0.1-0.2,0.3-0.4 (pair recall)")
+    ap.add_argument("--only-default", action="store_true", help="pair recall of the default loop path only")
+    ap.add_argument("--loop-set", action="append", default=[], metavar="KEY=VALUE",
+                    help="a [loop] value for every configuration of this run (repeatable), e.g. ratio=0.85")
     ap.add_argument("--out", default=None, help="also write the tables and raw numbers (recall.md, recall.json) here")
     args = ap.parse_args()
+    only_bins = None if args.bins is None else {tuple(round(float(v), 1) for v in b.split("-"))
+                                                for b in args.bins.split(",")}
+    if only_bins is not None and not only_bins <= set(BINS):
+        ap.error(f"--bins: known bins are {', '.join(f'{a}-{b}' for a, b in BINS)}")
+    loop_defaults, loop_sets = gapmap.load_config()["loop"], {}
+    for kv in args.loop_set:
+        k, _, v = kv.partition("=")
+        if k not in loop_defaults:
+            ap.error(f"--loop-set: no [loop] key {k!r}")
+        kind = type(loop_defaults[k])
+        loop_sets[f"loop__{k}"] = (v.lower() in ("1", "true", "yes")) if kind is bool else kind(v)
+
+    def _config(**sets):  # this run's configuration: the defaults, the --loop-set values, then ``sets``
+        return _base_config(**{**loop_sets, **sets})
     lines = [f"load average at start: {os.getloadavg()[0]:.1f}", ""]
     raw: dict = {}
 
@@ -249,8 +285,12 @@ def main() -> int:
            " | non-overlapping: matched | extract ms/frame | ms/pair |"
     with tempfile.TemporaryDirectory() as tmp:
         surveys = [Survey(Path(tmp), n, SURVEYS[n]) for n in args.surveys.split(",")]
-        emit("## Pair recall by true overlap (cell: recall within 3 px (corner error > 3 px / > 3 px and > 3 sigma of "
-             "the link's own covariance / > 20 px))")
+        emit("## Pair recall by true overlap (cell: recall within 3 px [the same over the pairs without a frame the "
+             "simulator ruined on purpose, where some are] (corner error > 3 px / > 3 px and > 3 sigma of the link's "
+             "own covariance / > 20 px))")
+        if loop_sets:
+            emit()
+            emit("[loop] values of this run: " + ", ".join(f"{k[6:]} = {v}" for k, v in loop_sets.items()))
         emit()
         emit(head)
         emit("|" + "---|" * (head.count("|") - 1))
@@ -260,8 +300,10 @@ def main() -> int:
             variants.append(("default: surf_ldb + loop path", _config(), True))
             variants.insert(0, ("surf_ldb, no illumination flattening",
                                 _config(frontend__illumination_sigma_proc_px=0.0), False))
+            if args.only_default:
+                variants = variants[-1:]
             for tag, cfg, lp in variants:
-                r = pair_recall(sv, images, cfg, lp, args.per_bin)
+                r = pair_recall(sv, images, cfg, lp, args.per_bin, only_bins)
                 raw.setdefault(sv.name, {})[tag] = {**r, "bins": {f"{k[0]}-{k[1]}" if isinstance(k, tuple) else k: v
                                                                   for k, v in r["bins"].items()}}
                 cost = f"{r['fast_pair_ms']:.2f}"
@@ -270,15 +312,16 @@ def main() -> int:
                             f"{r['strong_features_ms']:.0f} ms/frame features)"
                 emit(f"| {sv.name} | {tag} | {_fmt_bins(r['bins'])} | {r['bins']['none']['gross']}/"
                      f"{r['bins']['none']['n']} | {r['extract_ms']:.1f} | {cost} |")
-        emit()
-        emit("## Candidate recall of the visual-similarity search (pair listed among frame j's candidates)")
-        emit()
-        emit("| survey | " + " | ".join(f"{lo:.1f}-{hi:.1f}" for lo, hi in BINS) + " |")
-        emit("|" + "---|" * (len(BINS) + 1))
-        for sv in surveys:
-            c = candidate_recall(sv, sv.images(), _config())
-            emit(f"| {sv.name} | " + " | ".join("-" if c[b]["n"] == 0 else f"{100 * c[b]['recall']:.0f}% of {c[b]['n']}"
-                                                for b in BINS) + " |")
+        if not args.no_candidates:
+            emit()
+            emit("## Candidate recall of the visual-similarity search (pair listed among frame j's candidates)")
+            emit()
+            emit("| survey | " + " | ".join(f"{lo:.1f}-{hi:.1f}" for lo, hi in BINS) + " |")
+            emit("|" + "---|" * (len(BINS) + 1))
+            for sv in surveys:
+                c = candidate_recall(sv, sv.images(), _config())
+                emit(f"| {sv.name} | " + " | ".join("-" if c[b]["n"] == 0 else
+                                                    f"{100 * c[b]['recall']:.0f}% of {c[b]['n']}" for b in BINS) + " |")
         if not args.no_online:
             emit()
             emit("## Online map (defaults, front-end every frame): pieces against the truth graph at >= 25 % overlap")

@@ -109,6 +109,7 @@ SCHEMA: dict[str, Spec] = {
     "matching.max_corner_std_proc_px": F(0, 1000),
     "matching.guided_radius_proc_px": F(0, 100),
     "matching.guided_min_seed_inliers": I(3, 100_000),
+    "matching.guided_distance_factor": F(1, 100),
     "matching.prior_max_radius_proc_px": F(0, 1000),
     "matching.prior_min_inliers": I(3, 100_000),
     "loop.prior_guided": B(),
@@ -127,6 +128,7 @@ SCHEMA: dict[str, Spec] = {
     "loop.cache_frames": I(1, 1_000_000),
     "loop.guided_radius_proc_px": F(0, 100),
     "loop.guided_min_seed_inliers": I(3, 100_000),
+    "loop.guided_distance_factor": F(1, 100),
     "loop.max_corner_std_proc_px": F(0, 1000),
     # [search]
     "search.overlap_threshold": F(0, 1),

@@ -307,6 +307,77 @@ def test_guided_matching_raises_the_inliers_of_a_low_overlap_pair(seabed):
     assert r1.inliers >= (r0.inliers if r0.success else 0)
 
 
+def test_guided_distance_factor_admits_the_partners_the_consensus_descriptors_are_closer_than():
+    from gapmap.features._pair import _guided
+
+    rng = np.random.default_rng(5)
+    params = np.array([1.02, 2.9, 300.0, 150.0])      # a side pair: frame j turned by ~pi
+    pj = rng.uniform([0, 0], [256, 192], (90, 2))
+    fj = _random_features(rng, pj)
+    # frame i: 60 partners of j's first keypoints where the motion puts them; the first 20 (the MSAC seed) with 2
+    # flipped bits, the other 40 with 3 (further than any seed: what the nearest-descriptor test lost); clutter
+    true_i = host.transform_points(params, pj[:60]) + rng.normal(0, 0.3, (60, 2))
+    desc = fj.descriptors[:60].copy()
+    desc[:, 0] ^= 0b00000011
+    desc[20:, 1] ^= 0b00000001
+    clutter = rng.uniform([0, 0], [256, 192], (150, 2))
+    fi = Features(np.vstack([true_i, clutter]), np.vstack([desc, rng.integers(0, 256, (150, 32), dtype=np.uint8)]),
+                  True, (256, 192), 1.0)
+    seed = np.arange(20)
+    p1, pi1, pj1, m1 = _guided(fi, fj, params, seed, seed, radius=2.0, threshold=2.0)
+    p2, pi2, pj2, m2 = _guided(fi, fj, params, seed, seed, radius=2.0, threshold=2.0, distance_factor=1.6)
+    assert m1.sum() == 20 and m2.sum() >= 55                # the seeds only; then the far partners too
+    err = np.linalg.norm(host.transform_points(params, pj2[m2]) - pi2[m2], axis=1)
+    assert err.max() < 1.5                                   # and nothing but partners
+    c = np.array([[0.0, 0.0], [255.0, 0.0], [255.0, 191.0], [0.0, 191.0]])
+    assert np.abs(host.transform_points(p2, c) - host.transform_points(params, c)).max() < 1.0
+
+
+_PREVIOUS_LOOP = dict(loop__ratio=0.8, loop__min_inliers=15, loop__sift_contrast_threshold=0.02,
+                      loop__guided_radius_proc_px=3.0, loop__guided_distance_factor=1.0,
+                      loop__max_corner_std_proc_px=4.0)
+
+
+@pytest.mark.slow
+def test_loop_path_joins_side_pairs_of_real_seabed_down_to_10_percent_without_false_links(scene_survey):
+    d, meta, names, truth, images = scene_survey
+    w, h = meta["image_size"]
+    ruined = set(meta["blurred_frames"]) | set(meta["low_texture_frames"])
+    tp = np.genfromtxt(d / "true_pairs.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
+    area = truth[:, 0] ** 2 * (w - 1) * (h - 1)
+    overlap = {(int(a), int(b)): x / min(area[int(a)], area[int(b)])
+               for a, b, x in zip(tp["i"], tp["j"], tp["intersection_px"]) if not {int(a), int(b)} & ruined}
+    rng = np.random.default_rng(0)
+    bins = {}
+    for lo, hi in ((0.1, 0.2), (0.2, 0.4)):
+        ps = sorted(p for p, o in overlap.items() if lo <= o < hi)
+        rng.shuffle(ps)
+        bins[lo] = ps[:24]
+    c = np.array([[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]])
+    matched = {}
+    for tag, cfg in (("new", _cfg()), ("previous", _cfg(**_PREVIOUS_LOOP))):
+        fe = CachedFrontEnd(cfg)
+        frames = {}
+        for lo, ps in bins.items():
+            ok = 0
+            for i, j in ps:
+                for k in (i, j):
+                    frames.setdefault(k, fe.features(names[k], images[k]))
+                r = fe.match(frames[i], frames[j])
+                if not r.success:
+                    r = fe.match_strong(frames[i], frames[j])
+                if not r.success:
+                    continue
+                err = np.linalg.norm(host.transform_points(host.relative(truth[i], truth[j]), c)
+                                     - host.transform_points(r.params, c), axis=1).max()
+                if tag == "new":
+                    assert err <= 3.0, ((i, j), err)  # no false link, by the strict corner rule
+                ok += err <= 3.0
+            matched[tag, lo] = ok
+    assert matched["new", 0.2] >= 0.9 * len(bins[0.2])
+    assert matched["new", 0.1] >= matched["previous", 0.1] + 2, matched
+
+
 # ------------------------------------------------------------------------------------ prior-guided matching
 def test_predicted_pair_covariance_matches_monte_carlo():
     from gapmap.features import predict_pair

@@ -16,7 +16,8 @@ import copy
 # the [loop] keys that override the [frontend] / [matching] keys of the same name in the loop path's config
 LOOP_FRONTEND_KEYS = ("backend", "max_features", "sift_contrast_threshold")
 LOOP_MATCHING_KEYS = ("ratio", "mutual", "msac_iterations", "min_inliers", "min_inlier_ratio",
-                      "guided_radius_proc_px", "guided_min_seed_inliers", "max_corner_std_proc_px")
+                      "guided_radius_proc_px", "guided_min_seed_inliers", "guided_distance_factor",
+                      "max_corner_std_proc_px")
 
 def loop_config(cfg: dict) -> dict:
     """A whole config for the loop path: ``cfg`` with the ``[loop]`` overrides of ``[frontend]`` and

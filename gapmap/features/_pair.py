@@ -22,10 +22,12 @@ def pair_overlap(params: np.ndarray, image_size: tuple[int, int], n: int = 10) -
 
 
 def _guided(fi: Features, fj: Features, params: np.ndarray, seed_i: np.ndarray, seed_j: np.ndarray,
-            radius: float, threshold: float, rounds: int = 2):
-    """Guided matching around ``params`` (`guided_matches`), refit by least squares on the correspondences within
+            radius: float, threshold: float, rounds: int = 2, distance_factor: float = 1.0):
+    """Guided matching around ``params`` (`guided_matches`: descriptor distance at most ``distance_factor`` times
+    the seed consensus' largest), refit by least squares on the correspondences within
     ``threshold``, ``rounds`` times; returns ``(params, pts_i, pts_j, inlier mask)`` over the guided matches."""
-    max_d = float(descriptor_distances(fi.descriptors[seed_i], fj.descriptors[seed_j], fi.binary).max())
+    max_d = distance_factor * float(descriptor_distances(fi.descriptors[seed_i], fj.descriptors[seed_j],
+                                                         fi.binary).max())
     pts_i, pts_j, mask = fi.keypoints[seed_i], fj.keypoints[seed_j], np.ones(len(seed_i), bool)
     for _ in range(rounds):
         gi, gj = guided_matches(fi, fj, params, radius, max_d)
@@ -71,7 +73,8 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
     if radius > 0 and np.all(np.isfinite(params)) and n_in >= seed_min:
         # guided matching from the MSAC hypothesis: a small consensus is enough to look for the rest
         params, pts_i, pts_j, mask = _guided(fi, fj, params, ia[mask], ib[mask], radius,
-                                             float(mc["msac_threshold_proc_px"]) / scale)
+                                             float(mc["msac_threshold_proc_px"]) / scale,
+                                             distance_factor=float(mc.get("guided_distance_factor", 1.0)))
         n_matches = max(n_matches, len(mask))
         n_in = int(mask.sum())
     if not np.all(np.isfinite(params)) or n_in < min_inliers:
