@@ -29,8 +29,10 @@ N_FRAMES = 24
 
 @pytest.fixture(scope="module")
 def survey(tmp_path_factory):
-    """A mapped survey with an intermediate correction: events, per-frame online estimates, truth."""
-    cfg = gapmap.load_config()
+    """A mapped survey with an intermediate correction: events, per-frame online estimates, truth. The paper's
+    correction trigger (``correction.skip_isolated = false``): with the default since 64c30d8 (true) this survey
+    has only its final correction (measured), and the replay of a mid-run correction would go untested."""
+    cfg = gapmap.load_config(overrides={"correction": {"skip_isolated": False}})
     d = tmp_path_factory.mktemp("tune") / "survey"
     simulate_survey(d, "tiny", seed=1, n_frames=N_FRAMES, image_size=(320, 240))
     cache = d.parent / "cache"  # the CLI test maps the same frames again: features and pairs come from here
