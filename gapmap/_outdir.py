@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 import socket
 import sys
@@ -72,6 +73,23 @@ def _legacy_manifest(out: Path, files: list[str]) -> dict | None:
     if isinstance(rep, dict) and {"method", "skipped_frames", "successfully_matched_pairs"} <= set(rep):
         return {"gapmap": _MANIFEST_VERSION, "kind": None, "settings": None, "files": files, "legacy": True}
     return None
+
+
+_TILE = re.compile(r"\d+_\d+\.(jpe?g|png|webp)")
+
+
+def _only_tiles(folder: Path) -> bool:
+    """Whether ``folder`` holds only what a tiled mosaic writes: level folders (``0``, ``1``, ...) of
+    ``<col>_<row>.<ext>`` tiles. Anything else in it (a user's file) keeps the whole folder."""
+    try:
+        for level in folder.iterdir():
+            if level.is_symlink() or not level.is_dir() or not level.name.isdigit():
+                return False
+            if not all(t.is_file() and not t.is_symlink() and _TILE.fullmatch(t.name) for t in level.iterdir()):
+                return False
+    except OSError:
+        return False
+    return True
 
 
 def _pid_alive(pid: int) -> bool:
@@ -250,6 +268,8 @@ class OutputFolder:
                 continue  # a manifest naming a path outside the folder is not followed
             if p.is_file() or p.is_symlink():
                 p.unlink()
+            elif p.is_dir() and _only_tiles(p):
+                shutil.rmtree(p)  # a Deep Zoom pyramid (mosaic_files/): a folder of tile folders, nothing else
 
     def _write_manifest(self) -> None:
         m = {"gapmap": _MANIFEST_VERSION, "kind": self.kind, "settings": self.settings, "files": self.files}

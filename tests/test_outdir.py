@@ -17,8 +17,8 @@ from gapmap._outdir import LOCK, MANIFEST, OutputFolder
 FILES = ["trajectory.csv", "report.json", "checkpoint/mapper.pkl"]
 
 
-def _open(path, **kw):
-    return OutputFolder(path, "run", {"input": "x"}, FILES, **kw)
+def _open(path, files=FILES, **kw):
+    return OutputFolder(path, "run", {"input": "x"}, files, **kw)
 
 
 def test_a_second_run_into_a_held_folder_is_refused(tmp_path):
@@ -177,3 +177,18 @@ def test_write_errors_are_one_line_naming_the_file(tmp_path):
     with pytest.raises(GapmapError, match=r"^cannot read or write /media/x\.mp4: Input/output error$"):
         with writing(str(tmp_path / "o")):
             raise OSError(errno.EIO, "Input/output error", "/media/x.mp4")
+
+
+def test_force_removes_a_tile_pyramid_it_wrote_but_not_a_folder_with_a_users_file(tmp_path):
+    """``mosaic_files/`` (Deep Zoom tiles) is a folder: --force removes it (a re-run without tiles left stale
+    ones behind), unless something other than tiles is in it."""
+    for extra, kept in ((None, False), ("notes.txt", True)):
+        out = tmp_path / f"o{kept}"
+        _open(out, files=[*FILES, "mosaic_files"]).release()
+        for level in ("0", "1"):
+            (out / "mosaic_files" / level).mkdir(parents=True)
+            (out / "mosaic_files" / level / "0_0.jpg").write_bytes(b"x")
+        if extra:
+            (out / "mosaic_files" / "1" / extra).write_text("mine")
+        _open(out, force=True, files=[*FILES, "mosaic_files"]).release()
+        assert (out / "mosaic_files").exists() is kept
