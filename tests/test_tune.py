@@ -192,7 +192,7 @@ def test_tune_cli(survey, tmp_path, capsys):
               "--steps", "3", "--quiet", "--start", "10", "--end", "22", "--cache-dir", str(survey["cache"])])
     assert rc == 0
     summary = json.loads((out / "tune.json").read_text())
-    assert summary["objective"] == "nll" and len(summary["history"]) == 4
+    assert summary["objective"] == "nll" and len(summary["history"]) == 4 and summary["stopped"] == "steps"
     assert len(summary["inputs"]) == 1 and len(summary["validate"]) == 1
     tr, va = summary["training"], summary["validation"]
     assert tr["before"] == pytest.approx(summary["initial_loss"], rel=1e-9)

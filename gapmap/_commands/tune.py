@@ -197,7 +197,7 @@ def _tune(args, cfg, out: Path) -> int:
                "target": target if objective == "truth" else None, "label": label,
                "truth": [None if tp is None else str(tp) for _, tp in train], "tuned": list(res.trainable),
                "initial_loss": res.initial_loss, "best_loss": res.best_loss, "best_step": res.best_step,
-               "steps": res.steps, "history": res.history, "grad_norms": res.grad_norms,
+               "steps": res.steps, "stopped": res.stopped, "history": res.history, "grad_norms": res.grad_norms,
                "before": res.initial.values(), "after": res.params.values(), "overrides": overrides,
                "correction_cost": cfg["correction"].get("cost", "paper"),
                "training": {"per_input": training, "before": mean(training, "before"), "after": mean(training, "after")},
@@ -210,7 +210,7 @@ def _tune(args, cfg, out: Path) -> int:
                                   merge(cfg, overrides, where="tuned"), out, cache_dir, span)
     write_json(out / "tune.json", summary)
     print(f"{objective} objective: {res.initial_loss:.6g} -> {res.best_loss:.6g} "
-          f"(best at step {res.best_step} of {res.steps})")
+          f"(best at step {res.best_step} of {res.steps}; stopped: {res.stopped})")
     for name in res.trainable:
         print(f"  {name}: {res.initial.values()[name]} -> {res.params.values()[name]}")
     for which, rows in (("training", training), ("validation", validation)):
