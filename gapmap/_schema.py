@@ -218,6 +218,8 @@ SCHEMA: dict[str, Spec] = {
     "tune.learning_rate": F(0, 100, lo_open=True),
     "tune.max_log_change": F(0, 50, lo_open=True),
     "tune.target": S("online", "final"),
+    "tune.select": S("auto", "training", "validation"),
+    "tune.prior": F(0, 1e6),
     "tune.observation_scale": L(float, 0, 1e6, length=4, lo_open=True),
     # [offline]
     "offline.workers": I(1, 4096),
