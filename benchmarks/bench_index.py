@@ -74,7 +74,8 @@ def index_kwargs(cfg) -> dict:
     s = cfg["search"]
     return dict(n_words=s["index_words"], probes=s["index_probes"], max_distance_frac=s["index_max_distance_frac"],
                 shortlist=s["index_shortlist"], expand_top=s["index_expand_top"],
-                expand_radius=s["index_expand_radius"], recent=s["index_recent"], train_frames=s["index_train_frames"])
+                expand_radius=s["index_expand_radius"], recent=s["index_recent"], train_frames=s["index_train_frames"],
+                max_descriptors=s.get("index_max_descriptors", 0))
 
 
 def recall(feats, overlapping, cfg, variants: dict) -> list[dict]:
@@ -157,7 +158,8 @@ def main(argv=None) -> int:
     ap.add_argument("--queries", type=int, default=40, help="queries per timing")
     ap.add_argument("--work", default="/tmp/bench_index", help="survey + descriptor cache folder")
     ap.add_argument("--variants", default="default", help="comma list of index variants: default, words=N, "
-                    "probes=N, shortlist=N, dist=F, noexpand (each changes one setting of the default)")
+                    "probes=N, shortlist=N, dist=F, desc=M (index only each frame's strongest M descriptors), noexpand; "
+                    "joined by + to change several settings of the default at once (probes=4+desc=200)")
     ap.add_argument("--timing-only", action="store_true", help="skip the recall table (descriptors of the first survey)")
     args = ap.parse_args(argv)
     cfg = load_config()
@@ -167,16 +169,21 @@ def main(argv=None) -> int:
     variants = {}
     for v in args.variants.split(","):
         kw = dict(base)
-        if v.startswith("words="):
-            kw["n_words"] = int(v[6:])
-        elif v.startswith("probes="):
-            kw["probes"] = int(v[7:])
-        elif v.startswith("shortlist="):
-            kw["shortlist"] = int(v[10:])
-        elif v.startswith("dist="):
-            kw["max_distance_frac"] = float(v[5:])
-        elif v == "noexpand":
-            kw["expand_top"] = 0
+        for part in v.split("+"):  # several changes at once: probes=4+desc=200
+            if part.startswith("words="):
+                kw["n_words"] = int(part[6:])
+            elif part.startswith("probes="):
+                kw["probes"] = int(part[7:])
+            elif part.startswith("shortlist="):
+                kw["shortlist"] = int(part[10:])
+            elif part.startswith("dist="):
+                kw["max_distance_frac"] = float(part[5:])
+            elif part.startswith("desc="):
+                kw["max_descriptors"] = int(part[5:])
+            elif part == "noexpand":
+                kw["expand_top"] = 0
+            elif part != "default":
+                ap.error(f"unknown variant {part!r}")
         variants[f"ivf {v}"] = kw
     print(f"gapmap {gapmap.__version__}; settings {base}; timings are noisy on a shared machine", flush=True)
     surveys = args.survey or ["real:scene1", "large", "sidelap:1000"]

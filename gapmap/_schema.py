@@ -146,6 +146,7 @@ SCHEMA: dict[str, Spec] = {
     "search.index_expand_top": I(0, 10**6),
     "search.index_expand_radius": I(0, 1000),
     "search.index_recent": I(0, 10**6),
+    "search.index_max_descriptors": I(0, 100_000),
     "search.spatial_chi2": F(0, 1e6, lo_open=True),
     "search.spatial_radius_frac": F(0, 1000, lo_open=True),
     "search.overlap_grid": I(2, 200),

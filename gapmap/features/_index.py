@@ -18,6 +18,11 @@ The shortlist (binary descriptors only):
   best ``expand_top`` of them (a frame beside a good candidate overlaps the query too), and the ``recent``
   frames before the query.
 
+- ``max_descriptors`` > 0: the lists hold, and a query votes with, only each frame's strongest this many
+  descriptors (the scan shrinks with its square; the rerank still counts every descriptor).
+- A query whose probed lists hold more than ``_PARALLEL_SCAN`` entries votes on every numba thread, its rows
+  cut by scan work (`_ivf.vote_parallel`: integer counts, the same votes whatever the thread count).
+
 Cost per query: the centre search (``n_words`` x K distances), the probed lists (``probes / n_words`` of the
 survey's descriptors) and the exact rerank of the shortlist (about ``shortlist + 5 expand_top`` frames), against
 the bank's K x K distances for EVERY frame.
@@ -29,11 +34,15 @@ import numpy as np
 
 from ._bank import DescriptorBank
 from ._hamming import to_words
-from ._ivf import append_to_lists, nearest_centres, train_vocabulary, vote
+import numba
+
+from ._ivf import append_to_lists, nearest_centres, train_vocabulary, vote, vote_parallel
 from ._types import Features
 
 _SEED = 0x5EA51D  # the vocabulary's sample and initial centres: deterministic for a survey
 _CHUNK = 256      # entries per chunk of the inverted file's pool
+_PARALLEL_SCAN = 200_000  # list entries a query scans above which its vote runs on every thread (below, the
+                          # launch costs more than it saves)
 
 
 def _grown(a: np.ndarray, rows: int) -> np.ndarray:
@@ -52,13 +61,15 @@ class SimilarityIndex:
 
     def __init__(self, initial_capacity: int = 64, *, n_words: int = 1024, probes: int = 8,
                  max_distance_frac: float = 0.25, shortlist: int = 60, expand_top: int = 20, expand_radius: int = 2,
-                 recent: int = 10, train_frames: int = 100, train_iterations: int = 6, exhaustive_below: int = 0):
+                 recent: int = 10, train_frames: int = 100, train_iterations: int = 6, exhaustive_below: int = 0,
+                 max_descriptors: int = 0):
         self.bank = DescriptorBank(initial_capacity)
         self.n_words, self.probes = int(n_words), int(probes)
         self.max_distance_frac = float(max_distance_frac)
         self.shortlist_size, self.expand_top, self.expand_radius = int(shortlist), int(expand_top), int(expand_radius)
         self.recent, self.train_frames, self.train_iterations = int(recent), max(int(train_frames), 1), int(train_iterations)
         self.exhaustive_below = int(exhaustive_below)
+        self.max_descriptors = int(max_descriptors)  # > 0: only each frame's strongest this many enter the lists
         self.centres: np.ndarray | None = None      # (L, W) uint64 once trained
         # the lists (`_ivf`'s chunk pool): chunks of _CHUNK entries, each list a chain of them
         self._pool_words: np.ndarray | None = None  # (P, W, _CHUNK) uint64 descriptor words (word-major)
@@ -83,13 +94,18 @@ class SimilarityIndex:
         k = self.bank.add(features)
         if self.bank.binary:
             if self.trained:
-                self._append(k, to_words(np.asarray(features.descriptors)))
+                self._append(k, self._indexed(to_words(np.asarray(features.descriptors))))
             elif len(self.bank) >= self.train_frames:
                 self._train()
         return k
 
+    def _indexed(self, words: np.ndarray) -> np.ndarray:
+        """The rows of a frame's ``words (K, W)`` the inverted file holds and votes with: its strongest
+        ``max_descriptors`` (features come strongest first), all when 0."""
+        return words[: self.max_descriptors] if self.max_descriptors > 0 else words
+
     def _frame_words(self, f: int) -> np.ndarray:
-        return self.bank._bank[f, : self.bank._counts[f]]
+        return self._indexed(self.bank._bank[f, : self.bank._counts[f]])
 
     def _train(self) -> None:
         x = np.concatenate([self._frame_words(f) for f in range(len(self.bank))])
@@ -133,10 +149,15 @@ class SimilarityIndex:
             return np.zeros(0, np.int64)
         if not self.trained or n < self.exhaustive_below:
             return np.arange(n, dtype=np.int64)
-        q = np.ascontiguousarray(to_words(np.asarray(features.descriptors)))
+        q = np.ascontiguousarray(self._indexed(to_words(np.asarray(features.descriptors))))
         probes = nearest_centres(q, self.centres, min(self.probes, len(self.centres)))
         max_d = int(self.max_distance_frac * 64 * q.shape[1])
-        votes = vote(q, probes, self._pool_words, self._pool_owner, self._table, self._fill, n, max_d)
+        lists = (self._pool_words, self._pool_owner, self._table, self._fill)
+        threads = numba.get_num_threads()
+        if threads > 1 and self._fill[probes].sum() > _PARALLEL_SCAN:
+            votes = vote_parallel(q, probes, *lists, n, max_d, threads)
+        else:
+            votes = vote(q, probes, *lists, n, max_d)
         best = np.argsort(-votes, kind="stable")[: self.shortlist_size]
         best = best[votes[best] > 0]
         near = (best[: self.expand_top, None] + np.arange(-self.expand_radius, self.expand_radius + 1)[None]).ravel()
@@ -177,5 +198,5 @@ def make_similarity_index(cfg: dict, initial_capacity: int = 64) -> DescriptorBa
         initial_capacity, n_words=s["index_words"], probes=s["index_probes"],
         max_distance_frac=s["index_max_distance_frac"], shortlist=s["index_shortlist"],
         expand_top=s["index_expand_top"], expand_radius=s["index_expand_radius"], recent=s["index_recent"],
-        train_frames=s["index_train_frames"],
+        train_frames=s["index_train_frames"], max_descriptors=s["index_max_descriptors"],
         exhaustive_below=s["index_exhaustive_below"] if kind == "auto" else 0)
