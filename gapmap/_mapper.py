@@ -136,6 +136,17 @@ class _Observed(NamedTuple):
     kind: str         # "consecutive" | "loop"
 
 
+def piece_frames(piece: dict, most: int = 8) -> str:
+    """The frames of an `OnlineMapper.unattached` piece in words: ``"29-31"`` for a run of frames, else the
+    frames themselves (``"29, 31"``; the first ``most`` then ``", ..."``): ``first-last`` alone would read as a
+    run where the piece skips frames (a report of 29 and 31 was read as 29-31 with frame 30 apart)."""
+    a, b = piece["frames"]
+    members = piece.get("members")
+    if members is None or len(members) == b - a + 1:
+        return f"{a}-{b}" if a != b else f"{a}"
+    return ", ".join(str(k) for k in members[:most]) + (", ..." if len(members) > most else "")
+
+
 class OnlineMapper:
     """The paper's online mapper. ``cache``: a `MatchCache` (or a directory) for front-end results.
 
@@ -565,7 +576,8 @@ class OnlineMapper:
 
     def unattached(self, comps: np.ndarray | None = None) -> list[dict]:
         """Every piece of the map but frame 0's, with why it is apart: ``{"frames": [first, last], "size",
-        "attempts": match attempts between its frames and other pieces (all failed), "why"}``.
+        "members": every frame of it (a piece need not be a run: frames 29 and 31 without 30), "attempts": match
+        attempts between its frames and other pieces (all failed), "why"}``; `piece_frames` says which frames.
 
         ``why``: ``"isolated frame: nothing matched it"`` (a single frame without real links: blurred,
         textureless), ``"no frame of another piece was a candidate"`` (the visual-similarity search never
@@ -589,7 +601,7 @@ class OnlineMapper:
             else:
                 why = "every attempt to join another piece failed"
             out.append({"frames": [int(members[0]), int(members[-1])], "size": int(len(members)),
-                        "attempts": int(tried[c]), "why": why})
+                        "members": members.tolist(), "attempts": int(tried[c]), "why": why})
         return out
 
     def report(self) -> dict:

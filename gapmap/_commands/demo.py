@@ -29,6 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from .._config import load_config
+    from .._mapper import piece_frames
     from .._run import prepare_out_dir, run_mapping
     from ..baselines import run_baseline
     from ..simulate import simulate_survey
@@ -59,7 +60,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"\nproposed: {p['virtual_links_added']} virtual links added, {p['virtual_links_removed']} removed, "
           f"{p['corrections']} corrections")
     rep = json.loads((out / "proposed" / "report.json").read_text())
-    apart = "; ".join(f"frames {a['frames'][0]}-{a['frames'][1]}: {a['why']}" for a in rep.get("unattached", []))
+    apart = "; ".join(f"frames {piece_frames(a)}: {a['why']}" for a in rep.get("unattached", []))
     print(f"map: {rep['components']} piece(s), largest {max(rep['component_sizes'])} of {rep['frames']} frames "
           f"({meta['jumps']} gaps at ~{100 * meta.get('side_overlap', 0):.0f} % side overlap; loop path: "
           f"{rep.get('second_chance_matched', 0)} of {rep.get('second_chance_attempts', 0)} second chances joined "

@@ -37,6 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def summary(rep: dict, out) -> str:
+    from .._mapper import piece_frames
     lat = rep.get("latency_ms") or {}
     lines = [f"mapped {rep['frames']} frames into {out} in {rep.get('wall_s', rep['runtime_s']):.1f} s",
              f"  matched pairs {rep['successfully_matched_pairs']}, unsuccessful attempts "
@@ -47,8 +48,7 @@ def summary(rep: dict, out) -> str:
     if rep.get("components", 1) > 1:
         lines.append(f"  {rep['components']} pieces (sizes {rep.get('component_sizes')})")
         for piece in rep.get("unattached", [])[:5]:
-            a, b = piece["frames"]
-            lines.append(f"    frames {a}-{b} ({piece['size']}) apart: {piece['why']}"
+            lines.append(f"    frames {piece_frames(piece)} ({piece['size']}) apart: {piece['why']}"
                          + (f" ({piece['attempts']} attempts)" if piece["attempts"] else ""))
     if rep.get("skipped_frames"):
         lines.append(f"  skipped {len(rep['skipped_frames'])} frame(s): "
