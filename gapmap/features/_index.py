@@ -41,8 +41,8 @@ from ._types import Features
 
 _SEED = 0x5EA51D  # the vocabulary's sample and initial centres: deterministic for a survey
 _CHUNK = 256      # entries per chunk of the inverted file's pool
-_PARALLEL_SCAN = 200_000  # list entries a query scans above which its vote runs on every thread (below, the
-                          # launch costs more than it saves)
+_PARALLEL_SCAN = 1_000_000  # list entries (~5 ms of work) above which a query's vote runs on every thread: below,
+                            # the launch's tail cost more than it saved (dive 1000 frames: similarity p95 22 -> 48 ms)
 
 
 def _grown(a: np.ndarray, rows: int) -> np.ndarray:
