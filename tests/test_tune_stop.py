@@ -51,3 +51,29 @@ def test_a_supplied_value_and_grad_replaces_reverse_mode():
     assert abs(float(res.params.log_pixel_noise) - target) < 0.1
     np.testing.assert_array_equal(np.asarray(res.params.log_obs_scale), np.zeros(4))
     assert float(res.params.log_robust_scale) == float(P0.log_robust_scale)
+
+
+def test_validation_selects_the_step_and_never_leaves_a_start_it_cannot_beat():
+    """`tune(validate=)`: the kept step is the one of the lowest validation value, the start (step 0) included."""
+    train = lambda p: (p.log_pixel_noise - 1.0) ** 2  # noqa: E731  training keeps pulling towards 1
+    val_mid = lambda p: float((p.log_pixel_noise - 0.3) ** 2)  # noqa: E731  validation prefers 0.3
+    res = tune(train, P0, ("pixel_noise",), steps=20, learning_rate=0.1, validate=val_mid)
+    assert res.selected_by == "validation" and len(res.validation_history) == 21
+    assert res.best_step == int(np.argmin(res.validation_history)) and 0 < res.best_step < 20
+    assert abs(float(res.params.log_pixel_noise) - 0.3) < 0.06  # Adam's steps are ~0.1
+    assert res.best_loss == res.history[res.best_step] and res.best_loss > min(res.history)  # not the training best
+    val_up = lambda p: float(p.log_pixel_noise ** 2)  # noqa: E731  every move is worse on validation
+    res = tune(train, P0, ("pixel_noise",), steps=5, learning_rate=0.1, validate=val_up)
+    assert res.best_step == 0 and float(res.params.log_pixel_noise) == 0.0 and res.best_validation == 0.0
+    flat = lambda p: 1.0  # noqa: E731  a tie keeps the start
+    assert tune(train, P0, ("pixel_noise",), steps=5, learning_rate=0.1, validate=flat).best_step == 0
+
+
+def test_the_prior_pulls_towards_the_start_relative_to_the_start_value():
+    """``prior * |f(p0)| * |d - d0|^2``: with f = (x - 1)^2 (f(p0) = 1) the penalised minimum is 1 / (1 + prior)."""
+    f = lambda p: (p.log_pixel_noise - 1.0) ** 2  # noqa: E731
+    res = tune(f, P0, ("pixel_noise",), steps=300, learning_rate=0.02, prior=1.0)
+    assert abs(float(res.params.log_pixel_noise) - 0.5) < 0.02
+    assert res.prior_history[0] == 0.0 and res.prior_history[res.best_step] > 0.2
+    res0 = tune(f, P0, ("pixel_noise",), steps=300, learning_rate=0.02)
+    assert abs(float(res0.params.log_pixel_noise) - 1.0) < 0.02 and max(res0.prior_history) == 0.0

@@ -18,9 +18,16 @@ mapper reads: ``matching.pixel_noise_std_proc_px``, ``tune.observation_scale``, 
 
 The final map and the noise model: with ``correction.cost = "weighted"`` the correction whitens each link by the
 covariance its correspondences give and applies the robust loss, so the final map depends on the pixel noise,
-the observation scale and the robust scale, and ``--target final`` has a real gradient (through the corrections'
-implicit adjoint). With the paper's unweighted cost (``"paper"``) the corrected trajectory does not depend on the
-noise values: tune the online target then.
+the observation scale and the robust scale, and ``--target final`` has a real gradient: the recorded final
+correction re-solved on the host under each noise model (held frames where the run left them), differentiated by
+the implicit function theorem at its optimum (`gapmap.tuning.FinalCorrection`; no solver is differentiated). With
+the paper's unweighted cost (``"paper"``) the corrected trajectory does not depend on the noise values: tune the
+online target then.
+
+Which values are kept: with validation inputs (``--select auto`` or ``validation``) the step whose parameters
+give the lowest VALIDATION objective, the start (step 0) included, so the tuned values are never worse than the
+start on the validation surveys; without, the lowest training objective. ``--prior W`` adds a Gaussian prior
+on the tuned log-parameters around the start (``W |objective(start)| |d - d0|^2``).
 """
 
 from __future__ import annotations
@@ -54,6 +61,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "robust_scale (default tune.params)")
     parser.add_argument("--steps", type=int, default=None, help="gradient steps (default tune.steps)")
     parser.add_argument("--learning-rate", type=float, default=None, help="Adam step, log units (default tune.learning_rate)")
+    parser.add_argument("--select", default=None, choices=("auto", "training", "validation"),
+                        help="keep the step of the lowest validation objective (the start included) or training "
+                             "objective (default tune.select; auto: validation when there are validation inputs)")
+    parser.add_argument("--prior", type=float, default=None, metavar="W",
+                        help="weight of a prior on the tuned log-parameters around the start, relative to the "
+                             "start's objective (default tune.prior; 0: none)")
     parser.add_argument("--target", default=None, choices=("online", "final"),
                         help="trajectory error of the online estimates or of the final map (default tune.target; "
                              "final moves with the noise only under correction.cost = weighted)")
@@ -107,9 +120,12 @@ def main(args: argparse.Namespace) -> int:
     if cfg["tune"]["target"] not in ("online", "final") or cfg["tune"]["objective"] not in ("auto", "truth", "nll"):
         raise ConfigError("tune.target must be online or final, tune.objective auto, truth or nll")
     # the flags that stand for [tune] keys get the keys' declared ranges (NaN / negative steps refused)
-    for flag, key in (("steps", "tune.steps"), ("learning_rate", "tune.learning_rate")):
+    for flag, key in (("steps", "tune.steps"), ("learning_rate", "tune.learning_rate"), ("prior", "tune.prior")):
         if getattr(args, flag) is not None:
             check_value(f"--{flag.replace('_', '-')} ({key})", getattr(args, flag), SCHEMA[key])
+    args.select = select = args.select or cfg["tune"]["select"]
+    if select == "validation" and not (args.holdout or args.validate):
+        raise InputError("--select validation needs validation inputs (--validate INPUT ... or --holdout K)")
     if args.holdout < 0 or args.holdout >= len(args.inputs):
         raise InputError(f"--holdout must leave at least one INPUT to tune on (0 <= K < {len(args.inputs)})")
     if args.truth is not None and len(args.inputs) + len(args.validate) > 1:
@@ -132,7 +148,9 @@ def _tune(args, cfg, out: Path) -> int:
     from .._config import merge
     from .._errors import InputError
     from ..io import write_json
-    from ..tuning import NoiseParams, build_log, make_objective, parse_tunable, sum_objectives, tune
+    from ..io import read_trajectory
+    from ..tuning import (FinalMapObjective, NoiseParams, build_log, final_correction_of, make_objective,
+                          mean_value_and_grad, parse_tunable, sum_objectives, tune)
     from ..tuning._session import choose_objective, find_truth, load_truth, overrides_toml, record_run, tuned_overrides
 
     cache_dir = args.cache_dir if args.cache_dir is not None else out / "cache"
@@ -157,14 +175,30 @@ def _tune(args, cfg, out: Path) -> int:
     objective = choose_objective(wanted, True if have_truth else None)
     target = args.target or cfg["tune"]["target"]
     final = objective == "truth" and target == "final"
+    # The final map under the weighted cost: the recorded final correction re-solved on the host and differentiated
+    # by the implicit function theorem (FinalCorrection), instead of reverse mode through optimistix's LM inside
+    # the replay (minutes to compile per survey shape). Every run needs its final correction for that.
+    implicit = None
+    if final and cfg["correction"].get("cost", "paper") == "weighted":
+        implicit = [final_correction_of(r.events, read_trajectory(r.out_dir / "trajectory.csv")[1], *r.image_size,
+                                        cfg) for r, _ in train + valid]
+        if any(fc is None for fc in implicit):
+            say("gapmap tune: a run has no final correction (no real link): the final target goes through the replay")
+            implicit = None
 
-    def objective_of(run, tp):
-        log = build_log(run.events, *run.image_size, cfg, final_correction=final)
+    def objective_of(n, run, tp):
+        """``(value(p) -> float, value_and_grad(p) or None)`` of one run."""
         truth = load_truth(tp, run.names) if objective == "truth" else None
-        return make_objective(log, objective, truth=truth, target=target)
+        if implicit is not None:
+            o = FinalMapObjective(implicit[n], truth)
+            return o, o
+        log = build_log(run.events, *run.image_size, cfg, final_correction=final)
+        f = make_objective(log, objective, truth=truth, target=target)
+        jf = jax.jit(f)  # one compilation for every value of this run
+        return f, (lambda p: float(jf(p)))
 
-    f_train = [objective_of(r, tp) for r, tp in train]
-    f_valid = [objective_of(r, tp) for r, tp in valid]
+    scored = [objective_of(n, r, tp) for n, (r, tp) in enumerate(train + valid)]
+    f_train, f_valid = scored[: len(train)], scored[len(train):]
 
     def cb(step, v):
         if step % 5 == 0:
@@ -172,16 +206,20 @@ def _tune(args, cfg, out: Path) -> int:
 
     tc = cfg["tune"]
     p0 = NoiseParams.from_config(cfg)
-    res = tune(sum_objectives(f_train), p0, parse_tunable(args.params or tc["params"]),
-               steps=int(tc["steps"] if args.steps is None else args.steps),
-               learning_rate=float(tc["learning_rate"] if args.learning_rate is None else args.learning_rate),
-               max_log_change=float(tc["max_log_change"]), callback=cb)
+    select = args.select if args.select != "auto" else ("validation" if f_valid else "training")
+    validate = (lambda p: sum(v(p) for _, v in f_valid) / len(f_valid)) if select == "validation" else None
+    trainable = parse_tunable(args.params or tc["params"])
+    common = dict(steps=int(tc["steps"] if args.steps is None else args.steps),
+                  learning_rate=float(tc["learning_rate"] if args.learning_rate is None else args.learning_rate),
+                  max_log_change=float(tc["max_log_change"]), callback=cb, validate=validate,
+                  prior=float(tc["prior"] if args.prior is None else args.prior))
+    if implicit is not None:
+        res = tune(None, p0, trainable, value_and_grad=mean_value_and_grad([o for o, _ in f_train]), **common)
+    else:
+        res = tune(sum_objectives([f for f, _ in f_train]), p0, trainable, **common)
+
     def per_input(fs, ins):
-        rows = []
-        for f, i in zip(fs, ins):
-            jf = jax.jit(f)  # one compilation for both values
-            rows.append({"input": str(i), "before": float(jf(p0)), "after": float(jf(res.params))})
-        return rows
+        return [{"input": str(i), "before": float(v(p0)), "after": float(v(res.params))} for (_, v), i in zip(fs, ins)]
 
     training = per_input(f_train, train_in)
     validation = per_input(f_valid, valid_in)
@@ -196,7 +234,11 @@ def _tune(args, cfg, out: Path) -> int:
     summary = {"inputs": [str(i) for i in train_in], "validate": [str(i) for i in valid_in], "objective": objective,
                "target": target if objective == "truth" else None, "label": label,
                "truth": [None if tp is None else str(tp) for _, tp in train], "tuned": list(res.trainable),
+               "gradient": ("implicit: the final correction re-solved on the host, held frames as recorded"
+                            if implicit is not None else "replay (reverse mode)"),
                "initial_loss": res.initial_loss, "best_loss": res.best_loss, "best_step": res.best_step,
+               "selected_by": res.selected_by, "validation_history": res.validation_history,
+               "prior": common["prior"], "prior_history": res.prior_history,
                "steps": res.steps, "stopped": res.stopped, "history": res.history, "grad_norms": res.grad_norms,
                "before": res.initial.values(), "after": res.params.values(), "overrides": overrides,
                "correction_cost": cfg["correction"].get("cost", "paper"),
@@ -209,8 +251,10 @@ def _tune(args, cfg, out: Path) -> int:
         summary["remap"] = _remap(args, valid or train, valid_in if valid else train_in,
                                   merge(cfg, overrides, where="tuned"), out, cache_dir, span)
     write_json(out / "tune.json", summary)
+    picked = (f"validation {res.validation_history[0]:.6g} -> {res.best_validation:.6g}"
+              if res.selected_by == "validation" else "lowest training objective")
     print(f"{objective} objective: {res.initial_loss:.6g} -> {res.best_loss:.6g} "
-          f"(best at step {res.best_step} of {res.steps}; stopped: {res.stopped})")
+          f"(kept step {res.best_step} of {res.steps}, by {picked}; stopped: {res.stopped})")
     for name in res.trainable:
         print(f"  {name}: {res.initial.values()[name]} -> {res.params.values()[name]}")
     for which, rows in (("training", training), ("validation", validation)):

@@ -22,17 +22,22 @@ independent sparse solver; compiling the implicit adjoint inside a whole replay 
 machine, so the replay's gradient tests stay correction-free. `FinalCorrection` (`_implicit`) differentiates
 an objective of the FINAL correction without differentiating a solver: the host solver's optimum, then the
 implicit function theorem in one small plain-JAX program (tests/test_tune_implicit.py checks it against finite
-differences); experiments/tune_noise.py tunes through it.
+differences); `gapmap tune --target final` under the weighted cost and experiments/tune_noise.py tune through
+it (`final_correction_of`, `FinalMapObjective`: a recorded run's final correction, held frames as recorded).
+
+Keeping what generalises: `tune(validate=...)` keeps the step of the lowest validation objective (surveys not
+tuned on), the start included, so the kept values are never worse than the start on validation
+(`TuneResult.selected_by`, ``validation_history``); ``prior=`` adds a Gaussian prior around the start.
 """
 
 from ._objectives import (OBJECTIVES, TARGETS, align_truth, corner_sq_errors, evaluate_many, make_objective,
                           nll_loss, sum_objectives, trajectory_loss)
-from ._implicit import FinalCorrection
+from ._implicit import FinalCorrection, FinalMapObjective, final_correction_of, mean_value_and_grad
 from ._optimise import TuneResult, parse_tunable, trainable_mask, tune
 from ._replay import TUNABLE, Correction, NoiseParams, ReplayLog, ReplayResult, Segment, build_log, replay, replay_fn
 
 __all__ = [
-    "FinalCorrection", "OBJECTIVES", "TARGETS", "TUNABLE", "align_truth", "corner_sq_errors", "evaluate_many", "make_objective",
+    "FinalCorrection", "FinalMapObjective", "final_correction_of", "mean_value_and_grad", "OBJECTIVES", "TARGETS", "TUNABLE", "align_truth", "corner_sq_errors", "evaluate_many", "make_objective",
     "nll_loss", "sum_objectives", "trajectory_loss", "TuneResult", "parse_tunable", "trainable_mask", "tune",
     "Correction", "NoiseParams", "ReplayLog", "ReplayResult", "Segment", "build_log", "replay", "replay_fn",
 ]

@@ -15,6 +15,14 @@ Only the last stage's optimum (the robust weighted cost) matters: the continuati
 
 ``theta`` is a `NoiseParams`; the pair noise is ``(sigma / sigma0)^2 D C D`` (`_replay._real_noise`), the robust
 scale ``exp(log_robust_scale)``; the other fields do not enter the final correction (gradient zero).
+
+`final_correction_of(events, init, ...)` builds it from a recorded run's event log (what `gapmap tune --target
+final` does under ``correction.cost = "weighted"``), `FinalMapObjective` is the final-map trajectory error of one
+such run against its truth (value on the host, gradient by the implicit function theorem), `mean_value_and_grad`
+the mean over runs. What it differentiates: the final correction re-solved under the noise model with the held
+frames (the first frame of each unconnected piece) where the recorded run left them; the replay's ``target =
+"final"`` would also move the held frames through the online filter, but only by differentiating the mid-run
+corrections' LM (the slow compile above). For a survey in one piece the two are the same function.
 """
 
 from __future__ import annotations
@@ -26,8 +34,11 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import geometry
+from .._errors import InputError
+from .._events import Correction as CorrectionEvent, as_event
 from ..estimator import correct_trajectory
 from ..estimator.correction import all_residuals, robust_rho, whitening
+from ._objectives import align_truth, corner_sq_errors
 from ._replay import NoiseParams, _real_noise
 
 
@@ -100,3 +111,60 @@ class FinalCorrection:
             return value, g_p
 
         return run
+
+
+def final_correction_of(events, init, width: float, height: float, cfg: dict) -> FinalCorrection | None:
+    """The recorded run's final correction (its last `Correction` event with ``final``) as a `FinalCorrection`, or
+    None when the run had none (no real link). ``init (N, 4)``: the run's final trajectory (its held frames stay
+    there); ``cfg``: the recorded run's config (its pixel noise, observation scale and correction settings)."""
+    corr = [e for e in (as_event(e) for e in events) if isinstance(e, CorrectionEvent) and e.final]
+    if not corr:
+        return None
+    corr = corr[-1]
+    init = np.asarray(init, np.float64).reshape(-1, 4)
+    if int(corr.frame) + 1 != len(init):
+        raise InputError(f"event log: the final correction covers {int(corr.frame) + 1} frames, the run has {len(init)}")
+    d0 = np.asarray(cfg["tune"]["observation_scale"], np.float64) if "tune" in cfg else np.ones(4)
+    c = cfg["correction"]
+    # the event's pair_cov is D0 C D0 at the recording's pixel noise: FinalCorrection wants C (no scale D0)
+    cov0 = np.asarray(corr.pair_cov, np.float64).reshape(-1, 4, 4) / (d0[:, None] * d0[None, :])
+    return FinalCorrection(init, corr.pairs, corr.z, cov0, width, height, fixed=tuple(int(f) for f in corr.fixed),
+                           robust_loss=str(c.get("robust_loss", "cauchy")),
+                           pixel_noise0=float(cfg["matching"]["pixel_noise_std_proc_px"]),
+                           max_steps=int(c["max_steps"]), rtol=float(c["rtol"]), atol=float(c["atol"]))
+
+
+class FinalMapObjective:
+    """The final-map trajectory error of one recorded run: the mean over frames 1..N-1 of the squared corner error
+    (px^2, `corner_sq_errors`, truth aligned to frame 0) of `FinalCorrection.params` (the replay's
+    ``trajectory_loss(..., target="final")`` on the same map). ``truth (N, 4)`` in the run's frame order.
+
+    ``obj(p) -> float`` (a host solve); ``obj.value_and_grad(p) -> (value, NoiseParams gradient)``."""
+
+    def __init__(self, fc: FinalCorrection, truth):
+        truth = np.asarray(truth, np.float64)
+        if truth.shape != fc.init.shape:
+            raise InputError(f"ground truth has {truth.shape[0]} frames, the run has {len(fc.init)}")
+        t = align_truth(truth)
+        w, h = fc.size
+        self.fc = fc
+        self.loss = lambda x: jnp.mean(corner_sq_errors(x, t, w, h)[1:])  # noqa: E731  (one identity: one compile)
+
+    def __call__(self, p: NoiseParams) -> float:
+        return float(self.loss(jnp.asarray(self.fc.params(p))))
+
+    def value_and_grad(self, p: NoiseParams):
+        return self.fc.value_and_grad(self.loss, p)
+
+
+def mean_value_and_grad(objectives: Sequence[FinalMapObjective]) -> Callable:
+    """``p -> (mean value, mean gradient)`` over several runs' `FinalMapObjective` (what `tune` takes as
+    ``value_and_grad``)."""
+    objectives = list(objectives)
+
+    def vg(p):
+        vs = [o.value_and_grad(p) for o in objectives]
+        return (sum(float(v) for v, _ in vs) / len(vs),
+                jax.tree.map(lambda *g: sum(g) / len(g), *[g for _, g in vs]))
+
+    return vg

@@ -33,12 +33,17 @@ def trainable_mask(names: Sequence[str]) -> NoiseParams:
 
 @dataclass
 class TuneResult:
-    """``params``: the best parameters seen; ``history``: the objective before every step (and at the end);
-    ``initial_loss`` / ``best_loss``; ``grad_norms`` per step; ``steps`` taken; ``stopped``: why the run ended
-    (``"steps"``: all steps taken; ``"non-finite value at step k"`` / ``"non-finite gradient at step k"``).
-    ``best_step == 0`` with ``stopped == "steps"`` is no failure: no step improved on the start (Adam's first
-    steps move every log-parameter by about the learning rate, which overshoots a start already that close to
-    the optimum)."""
+    """``params``: the parameters of the SELECTED step ``best_step``; ``history``: the training objective before
+    every step (and at the end); ``initial_loss`` = ``history[0]``; ``best_loss`` = ``history[best_step]``;
+    ``grad_norms`` per step; ``steps`` taken; ``stopped``: why the run ended (``"steps"``: all steps taken;
+    ``"non-finite value at step k"`` / ``"non-finite gradient at step k"``).
+
+    ``selected_by``: ``"training"`` (the step of the lowest training objective, prior included) or
+    ``"validation"`` (the lowest ``validation_history`` value, the validation objective at every step's
+    parameters; step 0, the start, included, and a later step only when strictly lower: the selected values are
+    never worse than the start ON VALIDATION). ``prior_history``: the prior's penalty at every step (zeros without
+    one). ``path``: the parameters of every finite step (``path[best_step] == params``). ``best_step == 0`` with
+    ``stopped == "steps"`` is no failure: no step improved on the start."""
 
     params: NoiseParams
     initial: NoiseParams
@@ -50,6 +55,14 @@ class TuneResult:
     steps: int
     trainable: tuple[str, ...] = field(default_factory=tuple)
     stopped: str = "steps"
+    selected_by: str = "training"
+    validation_history: list[float] = field(default_factory=list)
+    prior_history: list[float] = field(default_factory=list)
+    path: list[NoiseParams] = field(default_factory=list)
+
+    @property
+    def best_validation(self) -> float | None:
+        return self.validation_history[self.best_step] if self.validation_history else None
 
 
 @eqx.filter_jit
@@ -62,19 +75,29 @@ def _value_and_grad(objective, d, static):
 def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainable: Sequence[str],
          steps: int = 40, learning_rate: float = 0.1, max_log_change: float = 4.0,
          callback: Callable[[int, float], None] | None = None,
-         value_and_grad: Callable[[NoiseParams], tuple] | None = None) -> TuneResult:
+         value_and_grad: Callable[[NoiseParams], tuple] | None = None,
+         validate: Callable[[NoiseParams], float] | None = None, prior: float = 0.0) -> TuneResult:
     """Minimise ``objective(p)`` over the ``trainable`` fields of ``p`` by Adam.
 
     The log-parameters move by about ``learning_rate`` per step and stay within ``+-max_log_change`` of ``p0``
     (a box projection: the noise model is kept physically sensible even where the objective is flat). A
-    non-finite value or gradient ends the run; the best parameters seen are returned.
+    non-finite value or gradient ends the run.
 
     ``value_and_grad``: ``p -> (value, gradient as a NoiseParams)`` supplied by the caller instead of reverse mode
     through ``objective`` (e.g. `FinalCorrection.value_and_grad`: a host solve and the implicit function theorem);
     ``objective`` is then unused (pass None).
+
+    ``validate``: ``p -> float``, an objective of surveys NOT tuned on, evaluated at the start and after every
+    step; the parameters returned are those of its lowest value (ties keep the earlier step, so the start unless a
+    step is strictly better): early stopping by validation, never worse than the start on it. Without it, the
+    step of the lowest training objective.
+
+    ``prior`` (>= 0): a Gaussian prior on the trained log-parameters around their start, added to the minimised
+    objective as ``prior * |objective(p0)| * sum (d - d0)^2`` (relative to the start's value, so one weight fits
+    objectives of any unit: ``prior = 1e-3`` makes a move of 1 log unit (e ~ 2.7x) cost 0.1 % of the objective).
     """
-    if steps < 0 or learning_rate <= 0 or max_log_change <= 0:
-        raise ConfigError("tune: steps >= 0, learning_rate > 0 and max_log_change > 0 are required")
+    if steps < 0 or learning_rate <= 0 or max_log_change <= 0 or not prior >= 0:
+        raise ConfigError("tune: steps >= 0, learning_rate > 0, max_log_change > 0 and prior >= 0 are required")
     trainable = tuple(trainable)
     mask = trainable_mask(trainable)
     diff0, static = eqx.partition(p0, mask)
@@ -88,6 +111,12 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
             v, g = value_and_grad(eqx.combine(d, static))
             return v, eqx.partition(g, mask)[0]
 
+    @jax.jit
+    def penalty(d, weight):
+        """``(weight * sum (d - d0)^2, its gradient)``."""
+        sq = sum(jnp.sum((a - b) ** 2) for a, b in zip(jax.tree.leaves(d), jax.tree.leaves(diff0)))
+        return weight * sq, jax.tree.map(lambda a, b: 2.0 * weight * (a - b), d, diff0)
+
     opt = optax.adam(learning_rate)
 
     @jax.jit
@@ -97,24 +126,37 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
         return jax.tree.map(jnp.clip, d, lo, hi), s
 
     d, state = diff0, opt.init(diff0)
-    history, gnorms = [], []
-    best, best_d, best_step = np.inf, diff0, 0
+    history, gnorms, vhist, phist, chosen = [], [], [], [], []
+    weight = 0.0
     stopped = "steps"
     for k in range(int(steps) + 1):
         v, g = vg(d)
         v = float(v)
+        if k == 0 and prior > 0 and np.isfinite(v):
+            weight = float(prior) * abs(v)
+        pv, pg = penalty(d, weight)
+        g = jax.tree.map(jnp.add, g, pg)
         gn = float(optax.tree.norm(g))
         history.append(v)
+        phist.append(float(pv))
         gnorms.append(gn)
         if callback is not None:
             callback(k, v)
         if not (np.isfinite(v) and np.isfinite(gn)):
             stopped = f"non-finite {'value' if not np.isfinite(v) else 'gradient'} at step {k}"
             break
-        if v < best:
-            best, best_d, best_step = v, d, k
+        chosen.append(d)
+        if validate is not None:
+            vv = float(validate(eqx.combine(d, static)))
+            vhist.append(vv if np.isfinite(vv) else np.inf)
         if k == int(steps):
             break
         d, state = apply(d, g, state)
-    return TuneResult(eqx.combine(best_d, static), p0, history, gnorms, history[0], float(best), best_step,
-                      len(history) - 1, trainable, stopped)
+    # the selection: the first minimum (np.argmin: ties go to the earlier step, step 0 = the start first)
+    score = vhist if validate is not None else [h + q for h, q in zip(history, phist)][: len(chosen)]
+    best_step = int(np.argmin(score)) if chosen else 0
+    best_d = chosen[best_step] if chosen else diff0
+    return TuneResult(eqx.combine(best_d, static), p0, history, gnorms, history[0],
+                      float(history[best_step]) if chosen else float("nan"), best_step, len(history) - 1, trainable,
+                      stopped, "validation" if validate is not None else "training", vhist, phist,
+                      [eqx.combine(c, static) for c in chosen])
