@@ -14,14 +14,21 @@ exact gradients through the final correction (the implicit function theorem at t
    Adam (`gapmap.tuning.tune`) on the FINAL trajectory error averaged over the training surveys, with exact
    gradients: the implicit function theorem at the host optimum (`FinalCorrection.value_and_grad`, one small
    plain-JAX program per survey; differentiating optimistix's LM instead compiled for over 30 min per survey).
-3. Report the final-map centre error (px, mean over frames, ``gapmap.evaluation.centre_error``) on training and
-   held-out surveys before and after, and for reference the paper's unweighted cost on the same final links.
+3. Which step to keep (the rule of `gapmap tune`, `tune(validate=...)`): ``--select validation`` keeps the step
+   whose parameters give the lowest final-map objective on the VALIDATION surveys (``--validate``, never trained
+   on, never reported as held-out), the start (step 0) included; ``training`` the lowest training objective (the
+   old rule). Adam's path does not depend on the rule, so one run per start gives both (``--select both``).
+   ``--priors W,...``: a Gaussian prior on the log-parameters around the start (``tune(prior=W)``), one run each.
+4. Report the final-map centre error (px, mean over frames, ``gapmap.evaluation.centre_error``) on training,
+   validation and held-out surveys before and after, and for reference the paper's unweighted cost on the same
+   final links.
 The real video (the likelihood objective) is experiments/tune_noise_sparus.py.
 
 Writes ``tune_noise.csv`` / ``.md`` / ``.json`` and ``tune_noise.png`` (training histories) into ``--out``
 (default experiments/results/tune_noise); surveys, runs and the match cache go to ``--work`` (git-ignored).
 
-    .venv/bin/python experiments/tune_noise.py [--frames 24] [--train tiny:1,tiny:2] [--test tiny:3,tiny:4]
+    .venv/bin/python experiments/tune_noise.py [--frames 24] [--train tiny:1,tiny:2] [--validate tiny:5,tiny:6]
+        [--test tiny:3,tiny:4] [--select both] [--priors 0]
 """
 
 from __future__ import annotations
@@ -100,13 +107,19 @@ class Survey:
         return self.fc.value_and_grad(self.objective, p)
 
     def centre(self, p: NoiseParams) -> float:
-        return float(centre_error(self.fc.params(p), self.truth, *self.size)["mean"])
+        key = tuple(np.concatenate([np.ravel(np.asarray(a)) for a in jax.tree.leaves(p)]).tolist())
+        cache = self.__dict__.setdefault("_centre", {})  # a host solve each: the start's is asked for again and again
+        if key not in cache:
+            cache[key] = float(centre_error(self.fc.params(p), self.truth, *self.size)["mean"])
+        return cache[key]
 
     def paper_centre(self) -> float:
         """The paper's unweighted cost on the same final links (held frames where the mapper left them)."""
-        res = correct_trajectory(self.init, self.corr.pairs, self.corr.z, *self.size, fixed=self.corr.fixed,
-                                 covariance=False)
-        return float(centre_error(res.params, self.truth, *self.size)["mean"])
+        if getattr(self, "_paper", None) is None:
+            res = correct_trajectory(self.init, self.corr.pairs, self.corr.z, *self.size, fixed=self.corr.fixed,
+                                     covariance=False)
+            self._paper = float(centre_error(res.params, self.truth, *self.size)["mean"])
+        return self._paper
 
 
 def main() -> None:
@@ -114,7 +127,10 @@ def main() -> None:
     ap.add_argument("--out", default=str(RESULTS / "tune_noise"))
     ap.add_argument("--work", default=str(WORK / "tune_noise"))
     ap.add_argument("--train", default="tiny:1,tiny:2", help="PRESET:SEED,... (a bare SEED means tiny)")
-    ap.add_argument("--test", default="tiny:3,tiny:4")
+    ap.add_argument("--test", default="tiny:3,tiny:4", help="held-out surveys: only reported")
+    ap.add_argument("--validate", default="tiny:5,tiny:6", help="validation surveys: the step is chosen on them")
+    ap.add_argument("--select", default="both", choices=("both", "validation", "training"))
+    ap.add_argument("--priors", default="0", help="prior weights (tune(prior=)), one Adam run each")
     ap.add_argument("--frames", type=int, default=24)
     ap.add_argument("--size", default="320x240")
     ap.add_argument("--wrong", type=int, default=2, help="wrong loop links injected per survey")
@@ -147,44 +163,73 @@ def main() -> None:
 
     train = [recorded(s, k) for k, s in enumerate(args.train.split(","))]
     test = [recorded(s, 10 + k) for k, s in enumerate(args.test.split(","))]
+    valid = [recorded(s, 20 + k) for k, s in enumerate(args.validate.split(","))] if args.validate else []
+    if args.select != "training" and not valid:
+        raise SystemExit("--select validation/both needs --validate surveys")
+    names = {s.spec for s in train} | {s.spec for s in test}
+    if any(s.spec in names for s in valid) or {s.spec for s in train} & {s.spec for s in test}:
+        raise SystemExit("training, validation and held-out surveys must all differ")
 
     def value_and_grad(p):
         vs = [s.value_and_grad(p) for s in train]
         return sum(v for v, _ in vs) / len(vs), jax.tree.map(lambda *g: sum(g) / len(g), *[g for _, g in vs])
 
-    rows, histories, values = [], {}, {}
+    def validate(p):  # the training objective (final-map mean sq. corner error) on the validation surveys
+        return sum(float(s.objective(jnp.asarray(s.fc.params(p)))) for s in valid) / len(valid)
+
+    rules = ["training", "validation"] if args.select == "both" else [args.select]
+    rows, histories, values, runs = [], {}, {}, []
     for start in args.starts.split(","):
         ps = _start(p0, start)
-        res = tune(None, ps, trainable, steps=args.steps, learning_rate=args.lr, value_and_grad=value_and_grad,
-                   callback=lambda k, v: print(f"  {start} step {k:3d}: final mean sq. corner error {v:.2f} px^2",
-                                               flush=True) if k % 5 == 0 else None)
-        histories[start] = res.history
-        values[start] = {"before": ps.values(), "after": res.params.values()}
-        print(f"[{time.perf_counter() - t0:5.0f} s] {start}: training objective {res.initial_loss:.2f} -> "
-              f"{res.best_loss:.2f} px^2 (best step {res.best_step})", flush=True)
-        for name in trainable:
-            print(f"    {name}: {ps.values()[name]} -> {res.params.values()[name]}")
-        for role, group in (("train", train), ("held-out", test)):
-            for s in group:
-                b, a = s.centre(ps), s.centre(res.params)
-                rows.append({"start": start, "sigma_x_scale_start": float(np.exp(ps.log_pixel_noise + ps.log_robust_scale)),
-                             "role": role, "survey": s.spec, "centre_before_px": b,
-                             "centre_after_px": a, "change_pct": 100.0 * (a - b) / b,
-                             "paper_cost_px": s.paper_centre(), **{f"{n}_after": res.params.values()[n]
-                                                                     for n in trainable}})
-                print(f"    {role} {s.spec}: final centre error {b:.3f} -> {a:.3f} px ({rows[-1]['change_pct']:+.1f} %)"
-                      f"; paper cost {rows[-1]['paper_cost_px']:.3f} px", flush=True)
-        for role in ("train", "held-out"):
-            sel = [r for r in rows if r["start"] == start and r["role"] == role]
-            b, a = np.mean([r["centre_before_px"] for r in sel]), np.mean([r["centre_after_px"] for r in sel])
-            rows.append({"start": start, "sigma_x_scale_start": float(np.exp(ps.log_pixel_noise + ps.log_robust_scale)),
-                         "role": f"{role} mean", "survey": "", "centre_before_px": b,
-                         "centre_after_px": a, "change_pct": 100.0 * (a - b) / b,
-                         "paper_cost_px": np.mean([r["paper_cost_px"] for r in sel])})
+        for prior in (float(w) for w in args.priors.split(",")):
+            key = start if prior == 0 else f"{start} prior {prior:g}"
+            res = tune(None, ps, trainable, steps=args.steps, learning_rate=args.lr, value_and_grad=value_and_grad,
+                       validate=validate if valid else None, prior=prior,
+                       callback=lambda k, v: print(f"  {key} step {k:3d}: final mean sq. corner error {v:.2f} px^2",
+                                                   flush=True) if k % 5 == 0 else None)
+            histories[key] = res.history
+            score = [h + q for h, q in zip(res.history, res.prior_history)]
+            steps = {"training": int(np.argmin(score)), "validation": res.best_step if valid else None}
+            runs.append({"run": key, "start": start, "prior": prior, "history": res.history,
+                         "validation_history": res.validation_history, "prior_history": res.prior_history,
+                         "step_by_training": steps["training"], "step_by_validation": steps["validation"]})
+            print(f"[{time.perf_counter() - t0:5.0f} s] {key}: training objective {res.initial_loss:.2f} -> "
+                  f"{min(res.history):.2f} px^2; step kept by training {steps['training']}, by validation "
+                  f"{steps['validation']} (validation {res.validation_history[0] if valid else float('nan'):.3f} -> "
+                  f"{res.best_validation if valid else float('nan'):.3f})", flush=True)
+            path = res.path  # the parameters of every step (Adam's path is the same for both rules)
+            for rule in rules:
+                k = steps[rule]
+                pk = path[k]
+                values[f"{key} / {rule}"] = {"before": ps.values(), "after": pk.values(), "step": k}
+                for name in trainable:
+                    print(f"    {rule} (step {k}) {name}: {ps.values()[name]} -> {pk.values()[name]}")
+                for role, group in (("train", train), ("validate", valid), ("held-out", test)):
+                    sel = []
+                    for s in group:
+                        b, a = s.centre(ps), s.centre(pk)
+                        rows.append({"start": start, "prior": f"{prior:g}", "select": rule, "step": k,
+                                     "sigma_x_scale_start": float(np.exp(ps.log_pixel_noise + ps.log_robust_scale)),
+                                     "role": role, "survey": s.spec, "centre_before_px": b,
+                                     "centre_after_px": a, "change_pct": 100.0 * (a - b) / b,
+                                     "paper_cost_px": s.paper_centre(), **{f"{n}_after": pk.values()[n]
+                                                                             for n in trainable}})
+                        sel.append(rows[-1])
+                        print(f"    {rule} {role} {s.spec}: final centre error {b:.3f} -> {a:.3f} px "
+                              f"({rows[-1]['change_pct']:+.1f} %)", flush=True)
+                    if sel:
+                        b, a = np.mean([r["centre_before_px"] for r in sel]), np.mean([r["centre_after_px"] for r in sel])
+                        rows.append({"start": start, "prior": f"{prior:g}", "select": rule, "step": k,
+                                     "sigma_x_scale_start": sel[0]["sigma_x_scale_start"],
+                                     "role": f"{role} mean", "survey": "", "centre_before_px": b,
+                                     "centre_after_px": a, "change_pct": 100.0 * (a - b) / b,
+                                     "paper_cost_px": np.mean([r["paper_cost_px"] for r in sel])})
+                        print(f"    {rule} {role} mean: {b:.3f} -> {a:.3f} px ({rows[-1]['change_pct']:+.1f} %)",
+                              flush=True)
 
     _plot(histories, out / f"{args.name}.png")
     (out / f"{args.name}.json").write_text(json.dumps(
-        {"train": args.train, "test": args.test, "frames": args.frames, "size": args.size, "wrong": args.wrong,
+        {"train": args.train, "validate": args.validate, "test": args.test, "runs": runs, "frames": args.frames, "size": args.size, "wrong": args.wrong,
          "offset": offset, "params": list(trainable), "rows": rows, "histories": histories, "values": values,
          "wall_s": time.perf_counter() - t0}, indent=1, default=float))
     note = ("Final-map centre error (px, mean over frames, first frames aligned) of the weighted robust final "
