@@ -180,6 +180,8 @@ def main(argv=None) -> int:
                 kw["max_distance_frac"] = float(part[5:])
             elif part.startswith("desc="):
                 kw["max_descriptors"] = int(part[5:])
+            elif part.startswith("minvotes="):
+                kw["min_votes"] = int(part[9:])
             elif part == "noexpand":
                 kw["expand_top"] = 0
             elif part != "default":

@@ -248,3 +248,25 @@ def test_memory_follows_the_entries_when_one_word_takes_everything():
     entries = int(ix._fill.sum())
     assert entries == 400 * 100 and ix._fill.max() > 0.2 * entries  # one word holds a fifth of everything
     assert ix.memory_bytes() < 4 * 40 * entries + 256 * 64 * 40  # 2x doubling slack, centres, tables
+
+
+def test_min_votes_leaves_frames_with_fewer_votes_out_of_the_shortlist():
+    """``min_votes``: a frame voted for by fewer query descriptors is reranked only as a neighbour or a recent
+    frame; with ``expand_top = recent = 0`` the shortlist is exactly the frames with enough votes."""
+    from gapmap.features._hamming import to_words
+    from gapmap.features._ivf import nearest_centres, vote
+
+    feats = _random_frames(60, k=40, seed=11)
+    ix = SimilarityIndex(8, n_words=4, probes=2, train_frames=10, shortlist=60, expand_top=0, recent=0,
+                         min_votes=3)
+    for f in feats[:-1]:
+        ix.add(f)
+    # a query sharing 1 descriptor with frames 0-2, 2 with frames 9-11 and 5 with frames 18-20 (frames in threes
+    # share theirs)
+    d = np.concatenate([feats[0].descriptors[:1], feats[10].descriptors[:2], feats[20].descriptors[:5]])
+    q = Features(np.zeros((len(d), 2)), d, True, (64, 48), 1.0)
+    qw = np.ascontiguousarray(to_words(d))
+    votes = vote(qw, nearest_centres(qw, ix.centres, ix.probes), ix._pool_words, ix._pool_owner, ix._table,
+                 ix._fill, len(ix), int(ix.max_distance_frac * 64 * qw.shape[1]))
+    np.testing.assert_array_equal(np.flatnonzero(votes), [0, 1, 2, 9, 10, 11, 18, 19, 20])
+    np.testing.assert_array_equal(ix.shortlist(q), [18, 19, 20])

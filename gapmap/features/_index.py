@@ -14,7 +14,7 @@ The shortlist (binary descriptors only):
 - Votes: each query descriptor probes its ``probes`` nearest lists and votes once for every frame holding a
   descriptor within ``max_distance_frac`` of the descriptor's bits of it (a pair the ratio test can pass is a
   close pair; a fixed k-NN let look-alikes crowd the true matches out: measured 0.79 vs 0.95 recall at k 30 vs 10).
-- Shortlist: the ``shortlist`` frames with the most votes, the ``expand_radius`` acquisition neighbours of the
+- Shortlist: the ``shortlist`` frames with the most votes (at least ``min_votes``), the ``expand_radius`` acquisition neighbours of the
   best ``expand_top`` of them (a frame beside a good candidate overlaps the query too), and the ``recent``
   frames before the query.
 
@@ -62,7 +62,7 @@ class SimilarityIndex:
     def __init__(self, initial_capacity: int = 64, *, n_words: int = 1024, probes: int = 8,
                  max_distance_frac: float = 0.25, shortlist: int = 60, expand_top: int = 20, expand_radius: int = 2,
                  recent: int = 10, train_frames: int = 100, train_iterations: int = 6, exhaustive_below: int = 0,
-                 max_descriptors: int = 0):
+                 max_descriptors: int = 0, min_votes: int = 1):
         self.bank = DescriptorBank(initial_capacity)
         self.n_words, self.probes = int(n_words), int(probes)
         self.max_distance_frac = float(max_distance_frac)
@@ -70,6 +70,7 @@ class SimilarityIndex:
         self.recent, self.train_frames, self.train_iterations = int(recent), max(int(train_frames), 1), int(train_iterations)
         self.exhaustive_below = int(exhaustive_below)
         self.max_descriptors = int(max_descriptors)  # > 0: only each frame's strongest this many enter the lists
+        self.min_votes = max(int(min_votes), 1)      # a frame needs this many votes to be reranked on its own
         self.centres: np.ndarray | None = None      # (L, W) uint64 once trained
         # the lists (`_ivf`'s chunk pool): chunks of _CHUNK entries, each list a chain of them
         self._pool_words: np.ndarray | None = None  # (P, W, _CHUNK) uint64 descriptor words (word-major)
@@ -159,7 +160,7 @@ class SimilarityIndex:
         else:
             votes = vote(q, probes, *lists, n, max_d)
         best = np.argsort(-votes, kind="stable")[: self.shortlist_size]
-        best = best[votes[best] > 0]
+        best = best[votes[best] >= self.min_votes]
         near = (best[: self.expand_top, None] + np.arange(-self.expand_radius, self.expand_radius + 1)[None]).ravel()
         out = np.unique(np.concatenate([best, near, np.arange(n - self.recent, n)]))
         return out[(out >= 0) & (out < n)].astype(np.int64)
@@ -199,4 +200,5 @@ def make_similarity_index(cfg: dict, initial_capacity: int = 64) -> DescriptorBa
         max_distance_frac=s["index_max_distance_frac"], shortlist=s["index_shortlist"],
         expand_top=s["index_expand_top"], expand_radius=s["index_expand_radius"], recent=s["index_recent"],
         train_frames=s["index_train_frames"], max_descriptors=s["index_max_descriptors"],
+        min_votes=s["index_min_votes"],
         exhaustive_below=s["index_exhaustive_below"] if kind == "auto" else 0)
