@@ -33,6 +33,7 @@ from ._errors import InputError
 from .features import (Features, PairResult, loop_config, make_extractor, match_pair, match_pair_prior,
                        preprocess)
 from .features._types import failed_pair
+from .features._photometric import refine_loop_link
 
 _SCHEMA = 1
 _DB_NAME = "matches.sqlite"
@@ -212,7 +213,8 @@ class CachedFrontEnd:
         fa, fb = self.strong_features(a), self.strong_features(b)
         if fa is None or fb is None:
             return failed_pair("no processing image for the loop path")
-        return self._match(fa, fb, a.digest, b.digest, self.loop_settings, self.loop_cfg)
+        r = self._match(fa, fb, a.digest, b.digest, self.loop_settings, self.loop_cfg)
+        return refine_loop_link(r, a.grey, b.grey, a.proc_scale, tuple(a.features.image_size), self.loop_cfg)
 
     def match_prior(self, a: FrameFeatures, b: FrameFeatures, z_pred: np.ndarray, P_pred: np.ndarray) -> PairResult:
         """`features.match_pair_prior` of ``(a, b)`` (fast-path features) under the filter's prediction
