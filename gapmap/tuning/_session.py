@@ -87,17 +87,26 @@ def tune_recorded(run: RecordedRun, *, truth=None, objective: str = "auto", para
                   steps: int | None = None, learning_rate: float | None = None, target: str | None = None,
                   callback=None) -> tuple[TuneResult, ReplayLog, str]:
     """Tune the noise model of a recorded run; settings default to the run config's ``[tune]`` section."""
+    from ..io import read_trajectory
+    from ._implicit import FinalMapObjective, final_correction_of
+
     tc = run.cfg["tune"]
     objective = choose_objective(objective if objective != "auto" else tc["objective"], truth)
     target = target or tc["target"]
+    final = objective == "truth" and target == "final"
     # The final correction matters only to the final-trajectory objective (see `_objectives`).
-    log = build_log(run.events, *run.image_size, run.cfg,
-                    final_correction=(objective == "truth" and target == "final"))
-    f = make_objective(log, objective, truth=truth, target=target)
-    res = tune(f, NoiseParams.from_config(run.cfg), parse_tunable(params or tc["params"]),
-               steps=int(tc["steps"] if steps is None else steps),
-               learning_rate=float(tc["learning_rate"] if learning_rate is None else learning_rate),
-               max_log_change=float(tc["max_log_change"]), callback=callback)
+    log = build_log(run.events, *run.image_size, run.cfg, final_correction=final)
+    common = dict(steps=int(tc["steps"] if steps is None else steps),
+                  learning_rate=float(tc["learning_rate"] if learning_rate is None else learning_rate),
+                  max_log_change=float(tc["max_log_change"]), callback=callback, prior=float(tc.get("prior", 0.0)))
+    p0, trainable = NoiseParams.from_config(run.cfg), parse_tunable(params or tc["params"])
+    # under the weighted cost the final map goes through FinalCorrection (as `gapmap tune` does), not the replay's LM
+    fc = (final_correction_of(run.events, read_trajectory(run.out_dir / "trajectory.csv")[1], *run.image_size, run.cfg)
+          if final and run.cfg["correction"].get("cost", "paper") == "weighted" else None)
+    if fc is not None:
+        res = tune(None, p0, trainable, value_and_grad=FinalMapObjective(fc, truth).value_and_grad, **common)
+    else:
+        res = tune(make_objective(log, objective, truth=truth, target=target), p0, trainable, **common)
     return res, log, objective
 
 
