@@ -335,7 +335,8 @@ def test_guided_distance_factor_admits_the_partners_the_consensus_descriptors_ar
 
 _PREVIOUS_LOOP = dict(loop__ratio=0.8, loop__min_inliers=15, loop__sift_contrast_threshold=0.02,
                       loop__guided_radius_proc_px=3.0, loop__guided_distance_factor=1.0,
-                      loop__max_corner_std_proc_px=4.0)
+                      loop__max_corner_std_proc_px=4.0, loop__photometric_refine=False)
+_UNREFINED_LOOP = dict(loop__photometric_refine=False, loop__max_corner_std_proc_px=2.5)  # 04b39f7's loop path
 
 
 @pytest.mark.slow
@@ -355,7 +356,7 @@ def test_loop_path_joins_side_pairs_of_real_seabed_down_to_10_percent_without_fa
         bins[lo] = ps[:24]
     c = np.array([[0.0, 0.0], [w - 1.0, 0.0], [w - 1.0, h - 1.0], [0.0, h - 1.0]])
     matched = {}
-    for tag, cfg in (("new", _cfg()), ("previous", _cfg(**_PREVIOUS_LOOP))):
+    for tag, cfg in (("new", _cfg()), ("previous", _cfg(**_PREVIOUS_LOOP)), ("unrefined", _cfg(**_UNREFINED_LOOP))):
         fe = CachedFrontEnd(cfg)
         frames = {}
         for lo, ps in bins.items():
@@ -374,9 +375,11 @@ def test_loop_path_joins_side_pairs_of_real_seabed_down_to_10_percent_without_fa
                     assert err <= 3.0, ((i, j), err)  # no false link, by the strict corner rule
                 ok += err <= 3.0
             matched[tag, lo] = ok
-    # measured (OpenCV 5.1): 22 of 24 at 20-40 % (previous settings 19), 5 of 24 at 10-20 % (previous 3)
+    # measured (OpenCV 5.1): 22 of 24 at 20-40 % (previous settings 19, unrefined 22), 14 of 24 at 10-20 %
+    # (previous 3, unrefined: 04b39f7's loop path without the photometric refinement, 5)
     assert matched["new", 0.2] >= 0.85 * len(bins[0.2]), matched
     assert matched["new", 0.1] > matched["previous", 0.1], matched
+    assert matched["new", 0.1] > matched["unrefined", 0.1], matched  # the photometric refinement's gain
 
 
 # ------------------------------------------------------------------------------------ prior-guided matching
