@@ -85,9 +85,13 @@ def refine_link(grey_i: np.ndarray, grey_j: np.ndarray, proc_scale, params: np.n
         m = (u >= margin) & (u <= wi - 1 - margin) & (v >= margin) & (v <= hi - 1 - margin)
         if m.sum() < min_pixels:
             return None
-        if it == 0 and m.sum() > max_pixels:  # a large overlap: every k-th row and column is plenty
-            k = int(np.ceil(np.sqrt(m.sum() / max_pixels)))
-            keep = (xs % k == 0) & (ys % k == 0)
+        if it == 0:
+            # from here on only the pixels inside frame i at the start (the steps move them by a few px): the
+            # full grid costs 5x the overlap's at 10-20 %; a large overlap: every k-th row and column is plenty
+            keep = (u >= 0) & (u <= wi - 1) & (v >= 0) & (v <= hi - 1)
+            if m.sum() > max_pixels:
+                k = int(np.ceil(np.sqrt(m.sum() / max_pixels)))
+                keep &= (xs % k == 0) & (ys % k == 0)
             xs, ys, target, u, v, m = xs[keep], ys[keep], target[keep], u[keep], v[keep], m[keep]
         Iw, Gx, Gy = _sample((Ii, gx, gy), u[m], v[m])
         x, y, t = xs[m], ys[m], target[m]
