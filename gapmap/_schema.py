@@ -134,6 +134,7 @@ SCHEMA: dict[str, Spec] = {
     "loop.photometric_local_sigma_proc_px": F(0, 1000),
     "loop.photometric_min_ncc": F(-1, 1),
     "loop.photometric_max_move_sigma": F(0, 1000),
+    "loop.photometric_move_floor_proc_px": F(0, 1000),
     "loop.max_corner_std_unrefined_proc_px": F(0, 1000),
     # [search]
     "search.overlap_threshold": F(0, 1),

@@ -67,6 +67,9 @@ def test_loop_link_refined_or_refused():
     r = refine_loop_link(_result(START, 2.0 * bound), gi, gj, (1.0, 1.0), (W, H), cfg)
     assert r.success and _corner_err(r.params, TRUE) < 0.5
     assert corner_std(r.params, r.cov, (W, H)) <= bound * (1 + 1e-9)  # and weighs as a link within the bound
+    # the same link claiming to be precise: the well-correlated pixels put frame j > 3 px away, they disagree
+    confident = refine_loop_link(_result(START, 0.3), gi, gj, (1.0, 1.0), (W, H), cfg)
+    assert not confident.success and "disagree" in confident.reason
     # the same link claimed between frames that do not overlap at all (frame j from another texture):
     # nothing confirms it, so a loose link is refused and a tight one stands as the keypoints gave it
     other = _frame(_texture(1), P_J)

@@ -121,7 +121,8 @@ def refine_loop_link(result, grey_i, grey_j, proc_scale, image_size, cfg: dict):
     """The loop path's last check of a `PairResult` ``result`` of ``(i, j)`` (`CachedFrontEnd.match_strong`):
     with ``loop.photometric_refine`` its ``params`` are replaced by `refine_link`'s when the refined overlap
     correlates (``ncc >= loop.photometric_min_ncc``) and the refinement moves frame j's corners by at most
-    ``loop.photometric_max_move_sigma`` of the link's own corner std; a link the refinement does not confirm
+    ``loop.photometric_max_move_sigma`` of the link's own corner std (plus ``loop.photometric_move_floor_proc_px``);
+    a link the correlated pixels put further away is refused (they disagree); a link the refinement does not confirm
     stands only within ``loop.max_corner_std_unrefined_proc_px`` (the keypoint link alone). A refined link keeps
     the keypoints' covariance, scaled down to that bound where it is looser (refined links were measured within
     2 px at every corner where the keypoints put them up to 8 px off)."""
@@ -146,8 +147,13 @@ def refine_loop_link(result, grey_i, grey_j, proc_scale, image_size, cfg: dict):
         move = float(np.linalg.norm(host.transform_points(params, c) - host.transform_points(result.params, c),
                                     axis=1).max())
         smax = float(cfg["matching"]["max_scale_change"])
-        if (ncc >= float(lp["photometric_min_ncc"]) and move <= float(lp["photometric_max_move_sigma"]) * std
-                and 1.0 / smax <= params[0] <= smax):
+        agree = move <= float(lp["photometric_max_move_sigma"]) * std + float(lp["photometric_move_floor_proc_px"]) / fx
+        if ncc >= float(lp["photometric_min_ncc"]) and not agree:
+            # the overlap's pixels, well correlated, put frame j elsewhere than the keypoints' confident link
+            # (a motion-blurred frame against a sharp one: 45 inliers 12 px off at a corner, the pixels 6.6 px away)
+            return failed_pair(f"keypoints and pixels disagree: corners {move:.1f} px apart", result.matches,
+                               result.inliers)
+        if ncc >= float(lp["photometric_min_ncc"]) and 1.0 / smax <= params[0] <= smax:
             ov = pair_overlap(params, image_size)
             if ov > 0:
                 cov = result.cov
