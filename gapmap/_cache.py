@@ -31,9 +31,8 @@ import numpy as np
 from ._config import Config, frontend_key
 from ._errors import InputError
 from .features import (Features, PairResult, loop_config, make_extractor, match_pair, match_pair_prior,
-                       preprocess)
+                       preprocess, refine_loop_link)
 from .features._types import failed_pair
-from .features._photometric import refine_loop_link
 
 _SCHEMA = 1
 _DB_NAME = "matches.sqlite"

@@ -9,6 +9,7 @@ from ._loop import loop_config
 from ._matching import match_descriptors
 from ._msac import fit_similarity_lstsq, fit_similarity_msac
 from ._pair import match_pair, pair_overlap
+from ._photometric import refine_link, refine_loop_link
 from ._prior import match_pair_prior, predict_pair
 from ._surf_ldb import SurfLdbDetector
 from ._types import Features, PairResult
@@ -16,6 +17,6 @@ from ._types import Features, PairResult
 __all__ = [
     "BACKENDS", "DescriptorBank", "Extractor", "Features", "PairResult", "fit_similarity_lstsq",
     "fit_similarity_msac", "loop_config", "make_extractor", "match_descriptors", "match_pair", "match_pair_prior",
-    "predict_pair", "pair_overlap", "preprocess",
+    "predict_pair", "pair_overlap", "preprocess", "refine_link", "refine_loop_link",
     "similarity_covariance", "SimilarityIndex", "make_similarity_index", "SurfLdbDetector",
 ]
