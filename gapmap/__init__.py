@@ -14,6 +14,7 @@ The curated API (heavier modules load on first use, so ``import gapmap`` stays l
 
 import importlib
 
+from . import _threads  # noqa: F401  (one BLAS thread unless the user says otherwise, before numpy loads)
 from . import _jaxsetup  # noqa: F401  (float64 and XLA flags before anything touches jax)
 from ._config import default_config, load_config
 from ._errors import ConfigError, GapmapError, InputError
