@@ -27,7 +27,7 @@ import numpy as np
 import gapmap
 from gapmap._config import load_config
 from gapmap._mapper import similar_frames
-from gapmap.features import DescriptorBank, Features, SimilarityIndex, make_extractor
+from gapmap.features import DescriptorBank, Features, SimilarityIndex, index_settings, make_extractor
 from gapmap.io import read_table
 from gapmap.simulate import simulate_survey
 
@@ -68,14 +68,6 @@ def survey_features(spec: str, work: Path, cfg) -> tuple[list[Features], set]:
     feats = [Features(np.zeros((c, 2)), desc[i, :c], True, (256, 192), 1.0) for i, c in enumerate(z["counts"])]
     t = read_table(out / "true_pairs.csv", ["i", "j"])
     return feats, {(int(i), int(j)) for i, j in zip(t["i"], t["j"])}
-
-
-def index_kwargs(cfg) -> dict:
-    s = cfg["search"]
-    return dict(n_words=s["index_words"], probes=s["index_probes"], max_distance_frac=s["index_max_distance_frac"],
-                shortlist=s["index_shortlist"], expand_top=s["index_expand_top"],
-                expand_radius=s["index_expand_radius"], recent=s["index_recent"], train_frames=s["index_train_frames"],
-                max_descriptors=s.get("index_max_descriptors", 0))
 
 
 def recall(feats, overlapping, cfg, variants: dict) -> list[dict]:
@@ -124,7 +116,7 @@ def timing(feats, cfg, sizes: list[int], queries: int) -> list[dict]:
     rows = []
     rng = np.random.default_rng(0)
     for n in sizes:
-        bank, ix = DescriptorBank(n), SimilarityIndex(n, **index_kwargs(cfg))
+        bank, ix = DescriptorBank(n), SimilarityIndex(n, **index_settings(cfg))
         t_add = 0.0
         for k in range(n):
             f = feats[k % len(feats)]
@@ -165,7 +157,7 @@ def main(argv=None) -> int:
     cfg = load_config()
     work = Path(args.work)
     work.mkdir(parents=True, exist_ok=True)
-    base = index_kwargs(cfg)
+    base = index_settings(cfg)
     variants = {}
     for v in args.variants.split(","):
         kw = dict(base)

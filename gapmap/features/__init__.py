@@ -4,7 +4,7 @@ similarity with its covariance, and the descriptor bank for visual-similarity se
 from ._bank import DescriptorBank
 from ._covariance import similarity_covariance
 from ._extract import BACKENDS, Extractor, make_extractor, preprocess
-from ._index import SimilarityIndex, make_similarity_index
+from ._index import SimilarityIndex, index_settings, make_similarity_index
 from ._loop import loop_config
 from ._matching import match_descriptors
 from ._msac import fit_similarity_lstsq, fit_similarity_msac
@@ -18,5 +18,5 @@ __all__ = [
     "BACKENDS", "DescriptorBank", "Extractor", "Features", "PairResult", "fit_similarity_lstsq",
     "fit_similarity_msac", "loop_config", "make_extractor", "match_descriptors", "match_pair", "match_pair_prior",
     "predict_pair", "pair_overlap", "preprocess", "refine_link", "refine_loop_link",
-    "similarity_covariance", "SimilarityIndex", "make_similarity_index", "SurfLdbDetector",
+    "similarity_covariance", "SimilarityIndex", "index_settings", "make_similarity_index", "SurfLdbDetector",
 ]

@@ -186,10 +186,15 @@ def make_similarity_index(cfg: dict, initial_capacity: int = 64) -> DescriptorBa
         return DescriptorBank(initial_capacity)
     if kind not in ("ivf", "auto"):
         raise ConfigError(f"search.similarity_index must be exhaustive, ivf or auto, got {kind!r}")
-    return SimilarityIndex(
-        initial_capacity, n_words=s["index_words"], probes=s["index_probes"],
-        max_distance_frac=s["index_max_distance_frac"], shortlist=s["index_shortlist"],
-        expand_top=s["index_expand_top"], expand_radius=s["index_expand_radius"], recent=s["index_recent"],
-        train_frames=s["index_train_frames"], max_descriptors=s["index_max_descriptors"],
-        min_votes=s["index_min_votes"],
-        exhaustive_below=s["index_exhaustive_below"] if kind == "auto" else 0)
+    return SimilarityIndex(initial_capacity, **index_settings(cfg),
+                           exhaustive_below=s["index_exhaustive_below"] if kind == "auto" else 0)
+
+
+def index_settings(cfg: dict) -> dict:
+    """The `SimilarityIndex` keyword arguments of the ``[search]`` settings (all but ``exhaustive_below``, which
+    only ``similarity_index = "auto"`` sets)."""
+    s = cfg["search"]
+    return dict(n_words=s["index_words"], probes=s["index_probes"], max_distance_frac=s["index_max_distance_frac"],
+                shortlist=s["index_shortlist"], expand_top=s["index_expand_top"],
+                expand_radius=s["index_expand_radius"], recent=s["index_recent"], train_frames=s["index_train_frames"],
+                max_descriptors=s["index_max_descriptors"], min_votes=s["index_min_votes"])
