@@ -223,6 +223,7 @@ def test_numpy_twins_are_the_jax_functions(a, b, pts):
     H = host.to_matrix(np.stack([a, b]))
     np.testing.assert_allclose(host.from_matrix(H), np.asarray(G.from_matrix(jnp.asarray(H))), atol=1e-12)
     np.testing.assert_array_equal(host.identity(), np.asarray(G.identity()))
+    np.testing.assert_array_equal(host.corners(256, 192), np.asarray(G.corners(256, 192)))
     # batched like the JAX ones: a (2, 4) batch of parameters and a (2, K, 2) batch of points
     np.testing.assert_allclose(host.transform_points(np.stack([a, b]), np.stack([pts, pts])),
                                np.asarray(G.transform_points(jnp.stack([ja, jb]), jnp.asarray(np.stack([pts, pts])))),

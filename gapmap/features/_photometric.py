@@ -142,8 +142,7 @@ def refine_loop_link(result, grey_i, grey_j, proc_scale, image_size, cfg: dict):
         grey_i, grey_j, proc_scale, result.params, local_sigma=float(lp["photometric_local_sigma_proc_px"]))
     if ref is not None and np.all(np.isfinite(ref[0])):
         params, ncc, _ = ref
-        c = np.array([[0.0, 0.0], [image_size[0] - 1.0, 0.0], [image_size[0] - 1.0, image_size[1] - 1.0],
-                      [0.0, image_size[1] - 1.0]])
+        c = host.corners(*image_size)
         move = float(np.linalg.norm(host.transform_points(params, c) - host.transform_points(result.params, c),
                                     axis=1).max())
         smax = float(cfg["matching"]["max_scale_change"])

@@ -96,6 +96,12 @@ def canonical(params: np.ndarray) -> np.ndarray:
     return p
 
 
+def corners(width: float, height: float) -> np.ndarray:
+    """``(4, 2)`` corners, clockwise from the top-left pixel centre."""
+    w, h = float(width) - 1.0, float(height) - 1.0
+    return np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]], np.float64)
+
+
 def overlap_fraction(p_ij: np.ndarray, width: float, height: float, n: int = 10) -> np.ndarray:
     """Fraction of an ``n x n`` grid of frame j (border included) that ``iHj = H(p_ij)`` maps inside frame i;
     ``p_ij (..., 4)`` -> ``(...)`` in ``[0, 1]`` (same-size frames)."""
@@ -108,5 +114,5 @@ def overlap_fraction(p_ij: np.ndarray, width: float, height: float, n: int = 10)
     return inside.mean(-1)
 
 
-__all__ = ["canonical", "compose", "difference", "from_matrix", "identity", "inverse", "overlap_fraction",
+__all__ = ["canonical", "compose", "corners", "difference", "from_matrix", "identity", "inverse", "overlap_fraction",
            "relative", "to_matrix", "transform_points", "wrap_angle"]

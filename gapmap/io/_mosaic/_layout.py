@@ -12,6 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ...geometry import host
+
 
 def similarity_matrix(p: np.ndarray) -> np.ndarray:
     """``(3, 3)`` ``H`` of one ``[s, theta, tx, ty]``."""
@@ -21,7 +23,7 @@ def similarity_matrix(p: np.ndarray) -> np.ndarray:
 
 def footprints(params: np.ndarray, width: int, height: int) -> np.ndarray:
     """``(N, 4, 2)`` mosaic coordinates of every frame's corner pixel centres."""
-    c = np.array([[0.0, 0.0], [width - 1.0, 0.0], [width - 1.0, height - 1.0], [0.0, height - 1.0]])
+    c = host.corners(width, height)
     s, t, tx, ty = (params[:, k][:, None] for k in range(4))
     x = s * (np.cos(t) * c[:, 0] - np.sin(t) * c[:, 1]) + tx
     y = s * (np.sin(t) * c[:, 0] + np.cos(t) * c[:, 1]) + ty
