@@ -13,9 +13,6 @@ started already and this changes nothing (`blas_threads_pinned` says so).
 import os
 import sys
 
-_VARS = ("OPENBLAS_NUM_THREADS",)
-
 blas_threads_pinned = "numpy" not in sys.modules
 if blas_threads_pinned:
-    for _v in _VARS:
-        os.environ.setdefault(_v, "1")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")

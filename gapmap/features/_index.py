@@ -14,10 +14,9 @@ The shortlist (binary descriptors only):
 - Votes: each query descriptor probes its ``probes`` nearest lists and votes once for every frame holding a
   descriptor within ``max_distance_frac`` of the descriptor's bits of it (a pair the ratio test can pass is a
   close pair; a fixed k-NN let look-alikes crowd the true matches out: measured 0.79 vs 0.95 recall at k 30 vs 10).
-- Shortlist: the ``shortlist`` frames with the most votes (at least ``min_votes``), the ``expand_radius`` acquisition neighbours of the
-  best ``expand_top`` of them (a frame beside a good candidate overlaps the query too), and the ``recent``
-  frames before the query.
-
+- Shortlist: the ``shortlist`` frames with the most votes (at least ``min_votes``), the ``expand_radius``
+  acquisition neighbours of the best ``expand_top`` of them (a frame beside a good candidate overlaps the query
+  too), and the ``recent`` frames before the query.
 - ``max_descriptors`` > 0: the lists hold, and a query votes with, only each frame's strongest this many
   descriptors (the scan shrinks with its square; the rerank still counts every descriptor).
 
