@@ -1,4 +1,5 @@
-"""LDB, the Local Difference Binary descriptor (Yang & Cheng 2012, 2014), vectorised over keypoints.
+"""LDB, the Local Difference Binary descriptor (Yang & Cheng 2012, 2014): OpenCV samples the patches, one serial
+numba kernel does the rest keypoint by keypoint (channels, cell means, bit tests, packing).
 
 For each keypoint a square patch of side ``patch_sigmas * sigma`` is sampled on a ``P x P`` grid, rotated by the
 keypoint's orientation (so the patch is the same for a rotated image) and read from a Gaussian-blurred copy of
@@ -20,6 +21,7 @@ from functools import lru_cache
 from itertools import combinations
 
 import cv2
+import numba
 import numpy as np
 
 _BLUR_LEVELS = (0.0, 0.75, 1.5, 3.0, 6.0)  # Gaussian sigmas (px) of the pre-blurred images
@@ -63,6 +65,26 @@ def _blur_levels(sigma: np.ndarray, patch_sigmas: float, patch_samples: int) -> 
     return np.argmin(np.abs(np.asarray(_BLUR_LEVELS)[None, :] - want[:, None]), axis=1)
 
 
+@numba.njit(cache=True, nogil=True)
+def _sample_maps(c, s, x0, y0, n):  # pragma: no cover - compiled
+    """remap's maps ``(K n, n)`` float32 of `sample_patches`: sample ``(u, v)`` (column, row offsets from the
+    patch centre, ``grid = arange(n) - (n - 1) / 2``) of keypoint ``k`` at ``x = (c_k u - s_k v) + x0_k``,
+    ``y = (s_k u + c_k v) + y0_k``, all float32 (``c = cos(angle) t``, ``s = sin(angle) t``)."""
+    k = c.shape[0]
+    grid = np.arange(n).astype(np.float32) - np.float32((n - 1) / 2.0)
+    mx, my = np.empty((k * n, n), np.float32), np.empty((k * n, n), np.float32)
+    for i in range(k):
+        ci, si, xi, yi = c[i], s[i], x0[i], y0[i]
+        for r in range(n):
+            v = grid[r]
+            sv, cv = si * v, ci * v
+            for col in range(n):
+                u = grid[col]
+                mx[i * n + r, col] = (ci * u - sv) + xi
+                my[i * n + r, col] = (si * u + cv) + yi
+    return mx, my
+
+
 def _sample_by_level(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle: np.ndarray,
                      patch_sigmas: float, patch_samples: int, margin: int) -> tuple[np.ndarray, np.ndarray]:
     """`sample_patches` in blur-level order: ``(patches (K, n, n), order (K,))`` where ``patches[i]`` is the
@@ -76,16 +98,10 @@ def _sample_by_level(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle:
     xy, sigma, angle, level = xy[order], sigma[order], angle[order], level[order]
     img = np.asarray(gray, np.float32)
     step = patch_sigmas * sigma / p                                       # (K,)
-    grid = (np.arange(n, dtype=np.float32) - np.float32((n - 1) / 2.0))    # (n,)
-    u, v = grid[None, None, :], grid[None, :, None]                        # columns, rows
-    c = (np.cos(angle) * step).astype(np.float32)[:, None, None]
-    s = (np.sin(angle) * step).astype(np.float32)[:, None, None]
-    x0, y0 = (xy.astype(np.float32)[:, i, None, None] for i in (0, 1))
-    mx = np.subtract(c * u, s * v)                                        # (K, n, n), then + x0 in place
-    mx += x0
-    my = np.add(s * u, c * v)
-    my += y0
-    mx, my = mx.reshape(-1, n), my.reshape(-1, n)                         # (K n, n): keypoint k's rows k n..
+    c = (np.cos(angle) * step).astype(np.float32)
+    s = (np.sin(angle) * step).astype(np.float32)
+    xy32 = xy.astype(np.float32)
+    mx, my = _sample_maps(c, s, xy32[:, 0].copy(), xy32[:, 1].copy(), n)  # (K n, n): keypoint k's rows k n..
     out = np.empty((k * n, n), np.float32)
     starts = np.flatnonzero(np.diff(level, prepend=-1, append=len(_BLUR_LEVELS))).tolist()
     for a, b in zip(starts[:-1], starts[1:]):
@@ -116,77 +132,138 @@ def sample_patches(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle: n
     return out
 
 
-def _raw_channels(patches: np.ndarray) -> np.ndarray:
-    """``(K, P + 2, P + 2)`` float32 patches -> ``(P, P, 3, K)`` float64: intensity and the central differences
+@numba.njit(cache=True, nogil=True)
+def _channels_into(patch, ch):  # pragma: no cover - compiled
+    """``patch (P + 2, P + 2)`` float32 -> ``ch (3, P, P)`` float64: intensity and the central differences
     ``2 d/du``, ``2 d/dv`` along the patch axes, twice the gradients: halving is exact (a power of two), so it
-    scales every cell sum and mean exactly and no comparison of them needs it. Keypoints last, so the running
-    sums of `_cell_sums` are vector adds over whole rows; channels before keypoints, so each channel is
-    written contiguously."""
-    k, n, _ = patches.shape
-    p = cv2.transpose(patches.reshape(k, n * n)).astype(np.float64).reshape(n, n, k)   # (P + 2, P + 2, K)
-    out = np.empty((n - 2, n - 2, 3, k))
-    out[:, :, 0] = p[1:-1, 1:-1]
-    np.subtract(p[1:-1, 2:], p[1:-1, :-2], out=out[:, :, 1])
-    np.subtract(p[2:, 1:-1], p[:-2, 1:-1], out=out[:, :, 2])
+    scales every cell sum and mean exactly and no comparison of them needs it."""
+    p = ch.shape[1]
+    for r in range(p):
+        for c in range(p):
+            ch[0, r, c] = np.float64(patch[r + 1, c + 1])
+            ch[1, r, c] = np.float64(patch[r + 1, c + 2]) - np.float64(patch[r + 1, c])
+            ch[2, r, c] = np.float64(patch[r + 2, c + 1]) - np.float64(patch[r, c + 1])
+
+
+@numba.njit(cache=True, nogil=True)
+def _cell_sums_into(x, row_slot, col_at, idx, acc, colrows, ii, sums):  # pragma: no cover - compiled
+    """Sums ``sums (C,)`` of ``x (P, P)`` float64 over the cells whose corners are ``idx (C, 4)``, indices into
+    the corner rows / columns of the summed-area table ``ii (R + 1, S + 1)`` (`_corner_rows`; row and column 0
+    are zero, set by the caller); ``acc (P,)``, ``colrows (P, R)`` are scratch.
+
+    ``ii[r, c] = x[:r, :c].sum()`` is accumulated down the columns first, then along the rows, each a running
+    sum from its first element (that order fixes the float rounding), and kept only at the rows
+    (``row_slot[r] >= 0``: table row ``r + 1`` is corner row ``row_slot[r]``) and columns (``col_at``) the
+    corners use. Along the rows the corner rows run side by side (``colrows`` column-major): independent adds."""
+    p = x.shape[0]
+    for c in range(p):
+        acc[c] = x[0, c]
+    for r in range(p):
+        if r:
+            for c in range(p):
+                acc[c] += x[r, c]
+        j = row_slot[r]
+        if j >= 0:
+            for c in range(p):
+                colrows[c, j] = acc[c]
+    n_r = colrows.shape[1]
+    for c in range(1, p):
+        for i in range(n_r):
+            colrows[c, i] += colrows[c - 1, i]
+    for j in range(col_at.shape[0]):
+        for i in range(n_r):
+            ii[i + 1, j + 1] = colrows[col_at[j], i]
+    for k in range(idx.shape[0]):
+        r0, r1, c0, c1 = idx[k, 0], idx[k, 1], idx[k, 2], idx[k, 3]
+        sums[k] = ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]
+
+
+@numba.njit(cache=True, nogil=True)
+def _channels_kernel(patches):  # pragma: no cover - compiled
+    """``(K, P + 2, P + 2)`` float32 -> ``(K, 3, P, P)`` float64, `_channels_into` per patch."""
+    k, n = patches.shape[0], patches.shape[1]
+    out = np.empty((k, 3, n - 2, n - 2))
+    for i in range(k):
+        _channels_into(patches[i], out[i])
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _cell_means_kernel(x, row_slot, col_at, idx, areas):  # pragma: no cover - compiled
+    """Means ``(N, C)`` of the planes ``x (N, P, P)`` float64 over the cells ``idx`` (`_cell_sums_into`)."""
+    n, p, n_r = x.shape[0], x.shape[1], int(row_slot.max()) + 1
+    acc, colrows, ii = np.empty(p), np.empty((p, n_r)), np.zeros((n_r + 1, col_at.shape[0] + 1))
+    out = np.empty((n, idx.shape[0]))
+    for i in range(n):
+        _cell_sums_into(x[i], row_slot, col_at, idx, acc, colrows, ii, out[i])
+        for c in range(idx.shape[0]):
+            out[i, c] /= areas[c]
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _describe_kernel(patches, order, row_slot, col_at, idx, areas, chan, a, b):  # pragma: no cover - compiled
+    """Packed LDB bits ``(K, ceil(B / 8))`` uint8 of ``patches (K, P + 2, P + 2)`` float32; patch ``i`` is
+    keypoint ``order[i]``'s and its bytes go to that row. Per patch: the channels, their cell means, bit ``j`` =
+    ``means[chan[j], a[j]] > means[chan[j], b[j]]``, big-endian within a byte (``numpy.packbits``)."""
+    k, n = patches.shape[0], patches.shape[1]
+    p, n_cells, n_bits, n_r = n - 2, idx.shape[0], chan.shape[0], int(row_slot.max()) + 1
+    ch = np.empty((3, p, p))
+    acc, colrows, ii = np.empty(p), np.empty((p, n_r)), np.zeros((n_r + 1, col_at.shape[0] + 1))
+    means = np.empty((3, n_cells))
+    out = np.empty((k, (n_bits + 7) // 8), np.uint8)
+    for i in range(k):
+        _channels_into(patches[i], ch)
+        for q in range(3):
+            _cell_sums_into(ch[q], row_slot, col_at, idx, acc, colrows, ii, means[q])
+            for c in range(n_cells):
+                means[q, c] /= areas[c]
+        o = order[i]
+        for byte in range(out.shape[1]):
+            v = 0
+            for j in range(8 * byte, min(8 * byte + 8, n_bits)):
+                v |= (means[chan[j], a[j]] > means[chan[j], b[j]]) << (7 - (j & 7))
+            out[o, byte] = v
     return out
 
 
 def patch_channels(patches: np.ndarray) -> np.ndarray:
     """``(K, P + 2, P + 2)`` patches -> ``(P, P, K, 3)`` float64 channels: intensity, d/du, d/dv (central
     differences along the patch axes)."""
-    out = _raw_channels(np.asarray(patches, np.float32))
-    out[:, :, 1:] *= 0.5
-    return np.moveaxis(out, 2, 3)
+    out = _channels_kernel(np.ascontiguousarray(patches, np.float32))   # (K, 3, P, P), gradients x 2
+    out[:, 1:] *= 0.5
+    return out.transpose(2, 3, 0, 1)
 
 
 @lru_cache(maxsize=32)
-def _corner_rows(bounds_key: bytes, n_cells: int):
-    """The summed-area-table rows and columns ``bounds`` uses (``edges (E,)`` sorted, 0 first) and each cell's
-    corners as indices into them ``(C, 4) [r0, r1, c0, c1]``."""
+def _corner_rows(bounds_key: bytes, n_cells: int, p: int):
+    """What `_cell_sums_into` needs of the cells ``bounds (C, 4)`` on a ``(p, p)`` plane: ``(row_slot (p,),
+    col_at (S,), idx (C, 4), areas (C,) float64 sample counts)``. The summed-area-table rows (columns) the cells'
+    corners use are 0 and the ``R`` (``S``) distinct nonzero bounds: table row ``r + 1`` is corner row
+    ``row_slot[r]`` (-1: unused), corner column ``j + 1`` table column ``col_at[j] + 1``; ``idx`` holds each
+    cell's ``[r0, r1, c0, c1]`` as corner indices."""
     bounds = np.frombuffer(bounds_key, np.int64).reshape(n_cells, 4)
     r_edges, c_edges = np.unique(np.concatenate([[0], bounds[:, :2].ravel()])), \
         np.unique(np.concatenate([[0], bounds[:, 2:].ravel()]))
     idx = np.stack([np.searchsorted(r_edges, bounds[:, 0]), np.searchsorted(r_edges, bounds[:, 1]),
                     np.searchsorted(c_edges, bounds[:, 2]), np.searchsorted(c_edges, bounds[:, 3])], 1)
-    return r_edges, c_edges, idx
+    row_slot = np.full(p, -1, np.int64)
+    row_slot[r_edges[1:] - 1] = np.arange(len(r_edges) - 1)
+    r0, r1, c0, c1 = bounds.T
+    return row_slot, (c_edges[1:] - 1).astype(np.int64), idx.astype(np.int64), \
+        ((r1 - r0) * (c1 - c0)).astype(np.float64)
 
 
-def _cell_sums(x: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """Sums ``(C, N)`` of ``x (P, P, N)`` float64 over the cells ``bounds (C, 4)``, OVERWRITING ``x``.
-
-    The summed-area table ``ii[r, c] = x[:r, :c].sum()`` is accumulated down the rows first, then along them
-    (that order fixes the float rounding), but kept only at the rows and columns the cells' corners use: the
-    row pass runs in place in ``x``, the column pass on the corner rows only, column-major so that both passes
-    are adds of contiguous blocks."""
-    p = x.shape[0]
-    r_edges, c_edges, idx = _corner_rows(np.ascontiguousarray(bounds, np.int64).tobytes(), len(bounds))
-    # row-by-row running sums: numpy's cumsum over a leading axis is ~8x slower than P vector adds
-    for i in range(1, p):
-        x[i] += x[i - 1]
-    cols = np.empty((p, len(r_edges) - 1, x.shape[2]))         # ii rows r_edges[1:], column-major  (P, R, N)
-    for i, r in enumerate(r_edges[1:] - 1):                     # (a transposing copy per row: 15x faster here)
-        cols[:, i] = x[r]
-    for j in range(1, p):
-        cols[j] += cols[j - 1]
-    ii = np.zeros((len(r_edges), len(c_edges), x.shape[2]))
-    ii[1:, 1:] = cols[c_edges[1:] - 1].transpose(1, 0, 2)
-    r0, r1, c0, c1 = idx.T
-    return ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]
+def _cells(bounds: np.ndarray, p: int):
+    return _corner_rows(np.ascontiguousarray(bounds, np.int64).tobytes(), len(bounds), p)
 
 
 def cell_means(channels: np.ndarray, bounds: np.ndarray) -> np.ndarray:
     """Means ``(K, 3, C)`` of ``channels (P, P, K, 3)`` over the cells ``bounds (C, 4) [r0, r1, c0, c1]``
     (half-open, in samples), each from four look-ups in the channels' integral images."""
     p, _, k, ch = channels.shape
-    sums = _cell_sums(np.array(channels, np.float64, order="C").reshape(p, p, k * ch), bounds)  # (C, 3K)
-    means = sums / _cell_areas(bounds)[:, None]
-    return means.reshape(-1, k, ch).transpose(1, 2, 0)
-
-
-def _cell_areas(bounds: np.ndarray) -> np.ndarray:
-    """Sample counts ``(C,)`` float64 of the cells ``bounds (C, 4)``."""
-    r0, r1, c0, c1 = bounds.T
-    return ((r1 - r0) * (c1 - c0)).astype(np.float64)
+    planes = np.ascontiguousarray(np.asarray(channels, np.float64).transpose(2, 3, 0, 1)).reshape(k * ch, p, p)
+    return _cell_means_kernel(planes, *_cells(bounds, p)).reshape(k, ch, -1)
 
 
 def ldb_describe(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle: np.ndarray, *,
@@ -206,11 +283,5 @@ def ldb_describe(gray: np.ndarray, xy: np.ndarray, sigma: np.ndarray, angle: np.
     # every step is per keypoint, so work in the patch sampler's blur-level order and put the bytes back at the end
     patches, order = _sample_by_level(gray, np.asarray(xy, np.float64), np.asarray(sigma, np.float64),
                                       np.asarray(angle, np.float64), patch_sigmas, int(patch_samples), 1)
-    ch = _raw_channels(patches)                                            # (P, P, 3, K), gradients x 2
-    p = ch.shape[0]
-    means = _cell_sums(ch.reshape(p, p, 3 * k), bounds).reshape(-1, 3, k)  # (C, 3, K)
-    means /= _cell_areas(bounds)[:, None, None]
-    bits = means[a, chan] > means[b, chan]                                 # (B, K)
-    out = np.empty((k, (n_out + 7) // 8), np.uint8)
-    out[order] = np.packbits(bits, axis=0).T
-    return out
+    return _describe_kernel(patches, order.astype(np.int64), *_cells(bounds, int(patch_samples)),
+                            chan.astype(np.int64), a.astype(np.int64), b.astype(np.int64))
