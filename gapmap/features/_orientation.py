@@ -1,8 +1,10 @@
 """SURF dominant orientation (Bay et al. 2008): Haar wavelet responses around a keypoint, a sliding 60-degree
-sector. Integral-image look-ups at scattered samples, vectorised over all keypoints at once."""
+sector. Integral-image look-ups at scattered samples, one numba kernel over the keypoints (serial: the mapper's
+other stages use the second core)."""
 
 from __future__ import annotations
 
+import numba
 import numpy as np
 
 ORI_RADIUS = 6           # orientation samples within 6 sigma (SURF)
@@ -14,6 +16,36 @@ _ORI_OFFSETS = np.array([(i, j) for j in range(-ORI_RADIUS, ORI_RADIUS + 1)
                          for i in range(-ORI_RADIUS, ORI_RADIUS + 1) if i * i + j * j < ORI_RADIUS ** 2 + 1],
                         dtype=np.float64)  # (113, 2) in sigmas, radius <= 6, (x, y)
 _ORI_WEIGHTS = np.exp(-(_ORI_OFFSETS ** 2).sum(1) / (2 * ORI_GAUSS ** 2))
+_ORI_WIDTH = int(round(ORI_WINDOW / (2 * np.pi) * ORI_STEPS))  # bins per sector (12)
+_BIN_SCALE = ORI_STEPS / (2 * np.pi)
+
+
+@numba.njit(cache=True, nogil=True)
+def _haar_into(ii, x, y, sigma, offsets, dx, dy):  # pragma: no cover - compiled
+    """`haar_responses` of one keypoint into ``dx, dy (M,)``."""
+    hh, ww = ii.shape[0] - 1, ii.shape[1] - 1
+    h = np.int64(max(np.rint(2 * sigma), 1.0))   # half the Haar side
+    for m in range(offsets.shape[0]):
+        px = np.int64(np.rint(x + offsets[m, 0] * sigma))
+        py = np.int64(np.rint(y + offsets[m, 1] * sigma))
+        # the two wavelets share 8 integral-image corners: x in {px-h, px, px+h} x y in {py-h, py, py+h}
+        x0, x1, x2 = min(max(px - h, 0), ww), min(max(px, 0), ww), min(max(px + h, 0), ww)
+        y0, y1, y2 = min(max(py - h, 0), hh), min(max(py, 0), hh), min(max(py + h, 0), hh)
+        v00, v01, v02 = ii[y0, x0], ii[y1, x0], ii[y2, x0]   # v_ij: x index i, y index j
+        v10, v12 = ii[y0, x1], ii[y2, x1]
+        v20, v21, v22 = ii[y0, x2], ii[y1, x2], ii[y2, x2]
+        # dx = right half - left half; dy = lower half - upper half (each a box of side 2h)
+        dx[m] = (v22 - v20 + v02 - v00) - 2.0 * (v12 - v10)
+        dy[m] = (v22 - v02 + v20 - v00) - 2.0 * (v21 - v01)
+
+
+@numba.njit(cache=True, nogil=True)
+def _haar_kernel(ii, xy, sigma, offsets):  # pragma: no cover - compiled
+    k, m = xy.shape[0], offsets.shape[0]
+    dx, dy = np.empty((k, m)), np.empty((k, m))
+    for i in range(k):
+        _haar_into(ii, xy[i, 0], xy[i, 1], sigma[i], offsets, dx[i], dy[i])
+    return dx, dy
 
 
 def haar_responses(ii: np.ndarray, xy: np.ndarray, sigma: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -21,20 +53,45 @@ def haar_responses(ii: np.ndarray, xy: np.ndarray, sigma: np.ndarray) -> tuple[n
     ``round(xy_k + sigma_k * offset)`` of every keypoint: ``dx`` = sum of the right half minus the left half of
     the square of side ``2 round(2 sigma)`` centred on the sample (pixels ``[p - h, p + h)``), ``dy`` lower minus
     upper half; squares are clipped to the image."""
-    s = sigma[:, None]
-    hh, ww = ii.shape[0] - 1, ii.shape[1] - 1
-    px = np.rint(xy[:, 0:1] + _ORI_OFFSETS[None, :, 0] * s).astype(np.int64)
-    py = np.rint(xy[:, 1:2] + _ORI_OFFSETS[None, :, 1] * s).astype(np.int64)
-    h = np.maximum(np.rint(2 * sigma), 1).astype(np.int64)[:, None]   # half the Haar side
-    # the two Haar wavelets share 8 integral-image corners: x in {px-h, px, px+h} x y in {py-h, py, py+h}
-    xs = [np.clip(px + d, 0, ww) for d in (-h, 0, h)]
-    ys = [np.clip(py + d, 0, hh) * (ww + 1) for d in (-h, 0, h)]
-    flat = ii.ravel()
-    v = {(i, j): flat.take(ys[j] + xs[i]) for i in range(3) for j in range(3) if (i, j) != (1, 1)}
-    # dx = right half - left half; dy = lower half - upper half (each a box of side 2h)
-    dx = (v[2, 2] - v[2, 0] + v[0, 2] - v[0, 0]) - 2.0 * (v[1, 2] - v[1, 0])
-    dy = (v[2, 2] - v[0, 2] + v[2, 0] - v[0, 0]) - 2.0 * (v[2, 1] - v[0, 1])
-    return dx, dy
+    return _haar_kernel(np.ascontiguousarray(ii, np.float64), np.ascontiguousarray(xy, np.float64),
+                        np.ascontiguousarray(sigma, np.float64), _ORI_OFFSETS)
+
+
+@numba.njit(cache=True, nogil=True)
+def _orientation_kernel(ii, xy, sigma, offsets, weights, n_steps, width, bin_scale):  # pragma: no cover
+    """`surf_orientation`'s best sector sums ``(sx, sy)`` per keypoint, ``(K,)`` each."""
+    k, m = xy.shape[0], offsets.shape[0]
+    dx, dy = np.empty(m), np.empty(m)
+    hx, hy = np.empty(n_steps + width), np.empty(n_steps + width)
+    out_x, out_y = np.empty(k), np.empty(k)
+    two_pi = 2 * np.pi
+    for i in range(k):
+        _haar_into(ii, xy[i, 0], xy[i, 1], sigma[i], offsets, dx, dy)
+        # a 5-degree histogram of the weighted (dx, dy) after a leading 0; each sector sums `width` whole bins
+        # (circularly), so a sample counts in exactly the sectors whose bins it falls in
+        hx[:] = 0.0
+        hy[:] = 0.0
+        for j in range(m):
+            wx, wy = dx[j] * weights[j], dy[j] * weights[j]
+            ang = np.arctan2(wy, wx)
+            if ang < 0:
+                ang += two_pi  # mod 2 pi, exact on [-pi, 0)
+            b = min(np.int64(ang * bin_scale), n_steps - 1)
+            hx[1 + b] += wx
+            hy[1 + b] += wy
+        for j in range(1, width):                 # the first width - 1 bins again, after the last
+            hx[n_steps + j], hy[n_steps + j] = hx[j], hy[j]
+        for j in range(1, n_steps + width):       # running sums: every circular sector is one difference
+            hx[j] += hx[j - 1]
+            hy[j] += hy[j - 1]
+        best, bx, by, bn = 0, 0.0, 0.0, -1.0
+        for s in range(n_steps):
+            sx, sy = hx[s + width] - hx[s], hy[s + width] - hy[s]
+            norm = sx * sx + sy * sy
+            if norm > bn:                          # the first of equal maxima, as argmax
+                best, bx, by, bn = s, sx, sy, norm
+        out_x[i], out_y[i] = bx, by
+    return out_x, out_y
 
 
 def surf_orientation(ii: np.ndarray, xy: np.ndarray, sigma: np.ndarray) -> np.ndarray:
@@ -44,26 +101,9 @@ def surf_orientation(ii: np.ndarray, xy: np.ndarray, sigma: np.ndarray) -> np.nd
     60-degree sector (72 positions) with the longest summed ``(dx, dy)`` gives the angle of that sum.
     Rotating the image by ``a`` (points ``p -> R(a) p``) shifts the orientation by ``a``.
     """
-    k = len(xy)
-    if k == 0:
+    if len(xy) == 0:
         return np.zeros(0)
-    dx, dy = haar_responses(ii, xy, sigma)
-    dx, dy = dx * _ORI_WEIGHTS, dy * _ORI_WEIGHTS
-    # Sectors from a 5-degree histogram of (dx, dy): each sector sums 12 whole bins (circularly), so a sample
-    # counts in exactly the sectors whose bins it falls in; O(K M) instead of O(K M S).
-    ang = np.arctan2(dy, dx)
-    ang += (ang < 0) * (2 * np.pi)  # np.mod(ang, 2 pi) bit for bit on [-pi, pi] (fmod is exact there), 8x faster
-    bins = np.minimum((ang * (ORI_STEPS / (2 * np.pi))).astype(np.int64), ORI_STEPS - 1)
-    flat = (bins + ORI_STEPS * np.arange(k)[:, None]).ravel()
-    width = int(round(ORI_WINDOW / (2 * np.pi) * ORI_STEPS))
-    # (dx, dy) histograms (2, K, 1 + S + width - 1): a leading 0, the bins, the first width - 1 bins again;
-    # their running sums give every circular sector as one difference (bincount sums are never -0.0, so the
-    # leading 0 adds nothing)
-    hist = np.zeros((2, k, ORI_STEPS + width))
-    for i, w in enumerate((dx, dy)):
-        hist[i, :, 1: ORI_STEPS + 1] = np.bincount(flat, w.ravel(), minlength=k * ORI_STEPS).reshape(k, ORI_STEPS)
-    hist[:, :, ORI_STEPS + 1:] = hist[:, :, 1: width]
-    run = np.cumsum(hist, axis=2)
-    sx, sy = run[:, :, width: width + ORI_STEPS] - run[:, :, :ORI_STEPS]
-    best = np.argmax(sx * sx + sy * sy, axis=1)
-    return np.arctan2(sy[np.arange(k), best], sx[np.arange(k), best])
+    sx, sy = _orientation_kernel(np.ascontiguousarray(ii, np.float64), np.ascontiguousarray(xy, np.float64),
+                                 np.ascontiguousarray(sigma, np.float64), _ORI_OFFSETS, _ORI_WEIGHTS,
+                                 ORI_STEPS, _ORI_WIDTH, _BIN_SCALE)
+    return np.arctan2(sy, sx)
