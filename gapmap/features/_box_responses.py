@@ -10,20 +10,19 @@ Two ways to the same sums:
 
 - the reference, `hessian_responses_strided`: four corners per box in an edge-padded summed-area table, on the
   grid of every ``step``-th pixel (``step = 1``: every pixel), in float64; what a float image takes;
-- the exact integer paths of a uint8 image (what the extractor's processing frame is): every box sum and table
-  entry is an integer, exact in float32 below 2^24 (float64 below 2^53) whatever the order or grouping of the
-  additions, so separable filters with integer taps (full resolution, `hessian_responses`) and separable
-  look-up passes (coarse octaves, `strided_exact`, a float32 table where it is exact) give the same bits as four
-  corners per box, faster.
+- the exact integer path of a uint8 image (what the extractor's processing frame is): an int32 table (float64
+  when its sums would overflow int32, still exact below 2^53), every box sum an exact integer whatever the
+  order or grouping of the additions, four corners per box in a serial numba kernel that also forms
+  ``det(H)`` and the trace (`det_trace`), so no response plane is written.
 
-Full-resolution responses are divided by the area in float32, strided ones in float64 (`_normalised`).
+Full-resolution responses are divided by the area in float32, strided ones in float64 (`_normalised`), on both
+paths.
 """
 
 from __future__ import annotations
 
-from functools import lru_cache
-
 import cv2
+import numba
 import numpy as np
 
 
@@ -71,42 +70,104 @@ def hessian_responses_strided(ii: np.ndarray, side: int, step: int,
     return _normalised(side, *_corner_sums(ii, side, step, pad))
 
 
-@lru_cache(maxsize=16)
-def _separable_kernels(side: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """1-D factors of the three filters of side ``L = 3 l``: ``(2l-1)`` ones, lobes ``+1 -2 +1`` (``3l``), and
-    ``l`` ones, a zero, ``l`` minus ones (``2l+1``, Dxy's lobes along either axis), float32."""
-    lobe = side // 3
-    return (np.ones(2 * lobe - 1, np.float32), np.repeat(np.float32([1, -2, 1]), lobe),
-            np.concatenate([np.ones(lobe, np.float32), [0], -np.ones(lobe, np.float32)]).astype(np.float32))
+HESSIAN_XY_WEIGHT = 0.9  # Bay et al.: balances the box-filter approximation of Dxy against Dxx, Dyy
 
 
-def _separable_sums(img: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`_box_sums` of a uint8 ``img`` as three separable filters: integer taps on integer pixels, so every
-    partial sum is an exact float32 integer and the sums are the same bits (where the filter fits inside the
-    image: the borders are replicated differently), in 3 passes of OpenCV instead of 5 box filters + 7 of numpy."""
-    ones, lobes, pair = _separable_kernels(side)
-    border = cv2.BORDER_REPLICATE
-    return (cv2.sepFilter2D(img, cv2.CV_32F, lobes, ones, borderType=border),
-            cv2.sepFilter2D(img, cv2.CV_32F, ones, lobes, borderType=border),
-            cv2.sepFilter2D(img, cv2.CV_32F, pair, pair, borderType=border))
+@numba.njit(cache=True, nogil=True)
+def _det_at(dxx, dyy, dxy):  # pragma: no cover - compiled
+    """``det(H) = Dxx Dyy - (0.9 Dxy)^2`` in float32, in this order."""
+    w = dxy * np.float32(HESSIAN_XY_WEIGHT)
+    return dxx * dyy - w * w
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _responses_at(t, y, x, lobe, half, mid, f32_area, inv32, inv64):  # pragma: no cover - compiled
+    """Area-normalised float32 ``(Dxx, Dyy, Dxy)`` at table sample ``(y, x)``: four corners per box in the
+    exact-integer table ``t``, divided by the area in float32 (``f32_area``: ``inv32``) or float64 (``inv64``)."""
+    u = np.uint64  # unsigned column indices: no negative-index wraparound, so the row loops vectorise
+    xl, xr = u(x + 1 - lobe), u(x + lobe)
+    xh0, xh1, xm0, xm1 = u(x - half), u(x + half + 1), u(x - mid), u(x + mid + 1)
+    xa, xb, xc, xd = u(x - lobe), u(x), u(x + 1), u(x + lobe + 1)
+    a0, a1, a2, a3 = t[y - half], t[y + half + 1], t[y - mid], t[y + mid + 1]   # Dyy's box rows
+    b0, b1 = t[y + 1 - lobe], t[y + lobe]                                       # Dxx's
+    c0, c1, c2, c3 = t[y - lobe], t[y], t[y + 1], t[y + lobe + 1]              # Dxy's
+    # Dyy: the 3l x (2l-1) box minus 3x its middle lobe; Dxx the transpose; Dxy: (TL + BR) - (TR + BL)
+    dyy = (a1[xr] - a0[xr] - a1[xl] + a0[xl]) - 3 * (a3[xr] - a2[xr] - a3[xl] + a2[xl])
+    dxx = (b1[xh1] - b0[xh1] - b1[xh0] + b0[xh0]) - 3 * (b1[xm1] - b0[xm1] - b1[xm0] + b0[xm0])
+    dxy = ((c1[xb] - c0[xb] - c1[xa] + c0[xa]) + (c3[xd] - c2[xd] - c3[xc] + c2[xc])) \
+        - ((c1[xd] - c0[xd] - c1[xc] + c0[xc]) + (c3[xb] - c2[xb] - c3[xa] + c2[xa]))
+    if f32_area:
+        return np.float32(dxx) * inv32, np.float32(dyy) * inv32, np.float32(dxy) * inv32
+    return np.float32(np.float64(dxx) * inv64), np.float32(np.float64(dyy) * inv64), \
+        np.float32(np.float64(dxy) * inv64)
+
+
+@numba.njit(cache=True, nogil=True)
+def _det_trace_kernel(t, pad, side, step, f32_area, det, trace):  # pragma: no cover - compiled
+    """`det_trace` of an exact-integer table ``t`` edge-padded by ``pad``."""
+    nr, nc = det.shape
+    lobe, half = side // 3, side // 2
+    inv32, inv64 = np.float32(1.0 / (side * side)), 1.0 / (side * side)
+    for i in range(nr):
+        for j in range(nc):
+            dxx, dyy, dxy = _responses_at(t, pad + i * step, pad + j * step, lobe, half, (lobe - 1) // 2, f32_area,
+                                          inv32, inv64)
+            det[i, j] = _det_at(dxx, dyy, dxy)
+            trace[i, j] = dxx + dyy
+
+
+@numba.njit(cache=True, nogil=True)
+def _responses_kernel(t, pad, side, h, w):  # pragma: no cover - compiled
+    """`hessian_responses` ``(3, H, W)`` of an exact-integer table ``t`` edge-padded by ``pad``."""
+    lobe, half = side // 3, side // 2
+    inv32, inv64 = np.float32(1.0 / (side * side)), 1.0 / (side * side)
+    out = np.empty((3, h, w), np.float32)
+    for i in range(h):
+        for j in range(w):
+            out[0, i, j], out[1, i, j], out[2, i, j] = _responses_at(t, pad + i, pad + j, lobe, half, (lobe - 1) // 2,
+                                                                     True, inv32, inv64)
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _det_trace_planes(dxx, dyy, dxy, det, trace):  # pragma: no cover - compiled
+    nr, nc = det.shape
+    for i in range(nr):
+        for j in range(nc):
+            det[i, j] = _det_at(dxx[i, j], dyy[i, j], dxy[i, j])
+            trace[i, j] = dxx[i, j] + dyy[i, j]
+
+
+def det_trace(tab: tuple[np.ndarray, int, bool], side: int, step: int, det: np.ndarray, trace: np.ndarray) -> None:
+    """``det(H) = Dxx Dyy - (0.9 Dxy)^2`` and ``trace = Dxx + Dyy`` (float32) of side ``L`` on the grid of every
+    ``step``-th pixel into ``det, trace (ceil(H/step), ceil(W/step))``, from ``tab`` (`table`). Full-resolution
+    responses are divided by the area in float32, strided ones in float64 (as `hessian_responses`,
+    `hessian_responses_strided`)."""
+    iip, pad, exact = tab
+    if exact:
+        _det_trace_kernel(iip, pad, side, step, step == 1, det, trace)
+        return
+    responses = _full_resolution(iip, side, pad) if step == 1 else hessian_responses_strided(iip, side, step, pad=pad)
+    _det_trace_planes(*responses, det, trace)
+
+
+def _full_resolution(iip: np.ndarray, side: int, pad: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The reference's full-resolution responses: four corners per box in float64, divided in float32."""
+    inv_area = np.float32(1.0 / (side * side))
+    return tuple(d.astype(np.float32) * inv_area for d in _corner_sums(iip, side, 1, pad))
 
 
 def hessian_responses(img: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Area-normalised box-filter ``(Dxx, Dyy, Dxy)`` of side ``L`` at every pixel of ``img (H, W)`` uint8 (exact
-    integer sums by separable filters) or float (the reference's four corners per box), float32, divided by the
-    area in float32. An integer-valued float image gives the uint8 image's bits wherever the filter fits inside
-    the image; samples closer than ``L/2`` to the border are not meaningful.
+    """Area-normalised box-filter ``(Dxx, Dyy, Dxy)`` of side ``L`` at every pixel of ``img (H, W)`` uint8 (the
+    exact integer table) or float (the reference's four corners per box), float32, divided by the area in
+    float32; boxes leaving the image are truncated. An integer-valued float image gives the uint8 image's bits.
     """
     if img.dtype == np.uint8:
-        dxx, dyy, dxy = _separable_sums(img, side)
-    else:
-        pad = side // 2 + 2
-        dxx, dyy, dxy = (d.astype(np.float32) for d in _corner_sums(_padded(integral_image(img), pad), side, 1, pad))
-    inv_area = np.float32(1.0 / (side * side))
-    dxx *= inv_area
-    dyy *= inv_area
-    dxy *= inv_area
-    return dxx, dyy, dxy
+        iip, pad, _ = _table(img, side // 2 + 2, side)
+        dxx, dyy, dxy = _responses_kernel(iip, pad, side, *img.shape)
+        return dxx, dyy, dxy
+    pad = side // 2 + 2
+    return _full_resolution(_padded(integral_image(img), pad), side, pad)
 
 
 def _normalised(side: int, *sums: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -116,50 +177,21 @@ def _normalised(side: int, *sums: np.ndarray) -> tuple[np.ndarray, ...]:
     return tuple(np.multiply(d, inv_area, dtype=np.float64).astype(np.float32) for d in sums)
 
 
-def strided_exact(iip: np.ndarray, side: int, step: int, pad: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`hessian_responses_strided` for a table of exact integers (integer image; float32 while its sums stay
-    below 2^24): every response is separable, so one pass of look-up differences along one axis over the rows
-    (columns) the filter reaches, then one along the other axis on the sample grid, about half the passes of
-    four corners per box. The sums are exact in any grouping, so the responses are the same bits."""
-    lobe, half, mid = side // 3, side // 2, (side // 3 - 1) // 2
-    nr, nc = -(-(iip.shape[0] - 2 * pad - 1) // step), -(-(iip.shape[1] - 2 * pad - 1) // step)
-
-    def grid(d, n):  # table indices d px off the n grid points along an axis
-        return slice(pad + d, pad + d + step * n, step)
-
-    def band(n, reach):  # every table index within offsets -reach..reach + 1 of the n grid points
-        return slice(pad - reach, pad + step * (n - 1) + reach + 2)
-
-    def on(d, n, reach):  # `grid` inside `band`
-        return slice(reach + d, reach + d + step * n, step)
-
-    rows, cols = band(nr, half), band(nc, half)
-    # Dyy: the (2l - 1)-wide box sum of each band row, then row lobes +1 -2 +1 (outer box - 3 inner box)
-    col_box = iip[rows, grid(lobe, nc)] - iip[rows, grid(1 - lobe, nc)]
-    dyy = (col_box[on(half + 1, nr, half)] - col_box[on(-half, nr, half)]) \
-        - 3.0 * (col_box[on(mid + 1, nr, half)] - col_box[on(-mid, nr, half)])
-    row_box = iip[grid(lobe, nr), cols] - iip[grid(1 - lobe, nr), cols]
-    dxx = (row_box[:, on(half + 1, nc, half)] - row_box[:, on(-half, nc, half)]) \
-        - 3.0 * (row_box[:, on(mid + 1, nc, half)] - row_box[:, on(-mid, nc, half)])
-    # Dxy: upper minus lower lobe (rows -l..-1, 1..l) of each band column (contiguous rows: faster than
-    # columns first), then left minus right lobe
-    cols = band(nc, lobe)
-    ud = (iip[grid(0, nr), cols] - iip[grid(-lobe, nr), cols]) \
-        - (iip[grid(lobe + 1, nr), cols] - iip[grid(1, nr), cols])
-    dxy = (ud[:, on(0, nc, lobe)] - ud[:, on(-lobe, nc, lobe)]) \
-        - (ud[:, on(lobe + 1, nc, lobe)] - ud[:, on(1, nc, lobe)])
-    return _normalised(side, dxx, dyy, dxy)
-
-
 def table(img: np.ndarray, pad: int, n_octaves: int) -> tuple[np.ndarray, int, bool]:
-    """``(summed-area table edge-padded by pad, pad, exact)`` of ``img (H, W)`` for the strided octaves.
+    """``(summed-area table edge-padded by pad, pad, exact)`` of ``img (H, W)``, for `det_trace`.
 
     ``exact``: ``img`` is uint8, so every box sum is an integer and any grouping of the look-ups gives the same
-    bits; the table is then float32 where those sums stay below 2^24 (half the memory traffic), else float64.
+    bits; the table is then float32 where those sums stay below 2^24 (exact, and 8 lanes of the kernel's SIMD),
+    else float64.
     """
+    return _table(img, pad, filter_side(n_octaves - 1, 3))
+
+
+def _table(img: np.ndarray, pad: int, max_side: int) -> tuple[np.ndarray, int, bool]:
+    """`table` for filters of sides up to ``max_side``."""
     if img.dtype != np.uint8:
         return _padded(integral_image(img), pad), pad, False
-    lobe = filter_side(n_octaves - 1, 3) // 3
+    lobe = max_side // 3
     small = 255 * max(img.size, 3 * lobe * (2 * lobe - 1)) < 2 ** 24  # the table, and 3x the widest inner lobe
     ii = cv2.integral(img, sdepth=cv2.CV_32F if small else cv2.CV_64F)
     return _padded(ii, pad), pad, True

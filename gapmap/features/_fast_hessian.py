@@ -18,25 +18,13 @@ detectors collapse under contention, see ../shared/notes/measured-frontend.md).
 
 from __future__ import annotations
 
-import cv2
+import numba
 import numpy as np
 
-from ._box_responses import filter_side, hessian_responses, hessian_responses_strided, strided_exact, table
+from ._box_responses import det_trace, filter_side, table
+from ._box_responses import hessian_responses, hessian_responses_strided  # noqa: F401  (test_surf_ldb imports them from here)
 from ._box_responses import integral_image  # noqa: F401  (test_surf_ldb imports it from here, as before the split)
 from ._orientation import haar_responses  # noqa: F401  (test_surf_ldb imports it from here, as before the split)
-
-HESSIAN_XY_WEIGHT = 0.9  # Bay et al.: balances the box-filter approximation of Dxy against Dxx, Dyy
-
-
-def _det_trace(dxx: np.ndarray, dyy: np.ndarray, dxy: np.ndarray, det: np.ndarray, trace: np.ndarray) -> None:
-    """``det = Dxx Dyy - (0.9 Dxy)^2`` and ``trace = Dxx + Dyy`` (float32) into the given arrays; ``dxy`` is
-    overwritten."""
-    np.multiply(dxx, dyy, out=det)
-    dxy *= HESSIAN_XY_WEIGHT
-    np.multiply(dxy, dxy, out=dxy)
-    det -= dxy
-    np.add(dxx, dyy, out=trace)
-
 
 def _octave_stack(img: np.ndarray, octave: int, n_layers: int, cache: dict, tab: tuple[np.ndarray, int, bool]):
     """``det(H)`` and trace of the layers of one octave, each ``(n_layers, nr, nc)`` float32 on its sample grid
@@ -48,20 +36,13 @@ def _octave_stack(img: np.ndarray, octave: int, n_layers: int, cache: dict, tab:
     h, w = img.shape
     nr, nc = -(-h // step), -(-w // step)
     dets, traces = np.empty((2, n_layers, nr, nc), np.float32)
-    iip, pad, exact = tab
     for i, side in enumerate(sides):
         if side in cache:
             st, det_full, tr_full = cache[side]
             k = step // st
             dets[i], traces[i] = det_full[::k, ::k], tr_full[::k, ::k]
             continue
-        if step == 1:
-            responses = hessian_responses(img, side)
-        elif exact:
-            responses = strided_exact(iip, side, step, pad)
-        else:
-            responses = hessian_responses_strided(iip, side, step, pad=pad)
-        _det_trace(*responses, dets[i], traces[i])
+        det_trace(tab, side, step, dets[i], traces[i])
         cache[side] = (step, dets[i], traces[i])
     margin = sides[-1] // 2 + 1  # the largest filter of the octave fits with a pixel to spare
     rows = np.flatnonzero((np.arange(nr) * step >= margin) & (np.arange(nr) * step <= h - 1 - margin))
@@ -70,22 +51,44 @@ def _octave_stack(img: np.ndarray, octave: int, n_layers: int, cache: dict, tab:
     return dets, traces, box, sides
 
 
-_DILATE_3X3 = np.ones((3, 3), np.uint8)
+@numba.njit(cache=True, nogil=True)
+def _maxima_kernel(dets, r0, r1, c0, c1, thr):  # pragma: no cover - compiled
+    """`_maxima` as ``(K, 3)`` int64 rows ``(layer, row, col)``. The 27-neighbourhood max is separable (along
+    the columns, the rows, then the layers), each pass branch-free over slices indexed from 0 (so they
+    vectorise); no NaN here, so ``v >= max`` is ``v >=`` every neighbour."""
+    n, h, w = dets.shape[0], r1 - r0, c1 - c0
+    across = np.empty((h + 2, w), np.float32)      # 1x3 max, rows r0 - 1 .. r1
+    plane = np.empty((n, h, w), np.float32)        # 3x3 max
+    for li in range(n):
+        for r in range(h + 2):
+            d, o = dets[li, r0 - 1 + r, c0 - 1: c1 + 1], across[r]
+            for c in range(w):
+                m = max(d[c], d[c + 1])
+                o[c] = max(m, d[c + 2])
+        for r in range(h):
+            a, b, e, o = across[r], across[r + 1], across[r + 2], plane[li, r]
+            for c in range(w):
+                m = max(a[c], b[c])
+                o[c] = max(m, e[c])
+    out = np.empty(((n - 2) * h * w, 3), np.int64)
+    k = 0
+    for li in range(1, n - 1):
+        for r in range(h):
+            v, a, b, e = dets[li, r0 + r, c0: c1], plane[li - 1, r], plane[li, r], plane[li + 1, r]
+            for c in range(w):
+                m = max(max(a[c], b[c]), e[c])
+                if v[c] > thr and v[c] >= m:
+                    out[k, 0], out[k, 1], out[k, 2] = li, r0 + r, c0 + c
+                    k += 1
+    return out[:k]
 
 
 def _maxima(dets: np.ndarray, box: tuple[int, int, int, int], threshold: float):
     """``(layer, row, col)`` int arrays of the samples of the middle layers of ``dets (n, nr, nc)`` inside
-    ``box`` that exceed ``threshold`` and are ``>=`` their 26 neighbours, in row-major order."""
-    n, nr, nc = dets.shape
-    # 3x3 in-plane max of all layers in one dilation of the layers stacked as one tall image: rows 0 and nr - 1,
-    # where the next layer leaks in, are never within one row of the box (its margin is >= 12 samples)
-    plane_max = cv2.dilate(dets.reshape(n * nr, nc), _DILATE_3X3).reshape(n, nr, nc)
-    r0, r1, c0, c1 = box
-    pm, mid = plane_max[:, r0:r1, c0:c1], dets[1:-1, r0:r1, c0:c1]
-    neigh = np.maximum(np.maximum(pm[:-2], pm[2:]), pm[1:-1])  # then the max over the layers below/above
-    peak = (mid > threshold) & (mid >= neigh)
-    li, r, c = np.unravel_index(np.flatnonzero(peak), peak.shape)  # 1-D nonzero: ~10x faster than 3-D
-    return li + 1, r + r0, c + c0
+    ``box`` that exceed ``threshold`` (compared in float32, as numpy compares a float32 array with a Python
+    float) and are ``>=`` their 26 neighbours, in row-major order."""
+    found = _maxima_kernel(dets, *(int(v) for v in box), np.float32(threshold))
+    return found[:, 0], found[:, 1], found[:, 2]
 
 
 def _neighbourhoods(dets: np.ndarray, li: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
