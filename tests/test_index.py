@@ -177,7 +177,7 @@ def test_inverted_file_votes_equal_brute_force_across_chunk_growth():
     """The chunked lists (grown: 120 frames x 40 descriptors into 2 words, ~10 chunks a list) hold every
     descriptor in its list: the votes are those of a brute-force scan."""
     from gapmap.features._hamming import to_words
-    from gapmap.features._ivf import nearest_centres, vote
+    from gapmap.features._ivf import nearest_centres, vote, vote_parallel
 
     feats = _random_frames(120, k=40, seed=3)
     ix = SimilarityIndex(4, n_words=2, probes=1, train_frames=5, shortlist=5, expand_top=2, recent=2)
@@ -189,6 +189,24 @@ def test_inverted_file_votes_equal_brute_force_across_chunk_growth():
     got = vote(qw, nearest_centres(qw, ix.centres, ix.probes), ix._pool_words, ix._pool_owner, ix._table,
                ix._fill, len(ix), int(ix.max_distance_frac * 64 * qw.shape[1]))
     np.testing.assert_array_equal(got, _brute_votes(ix, feats[:-1], q))
+    for parts in (1, 2, 3, 7):  # the threaded vote: the rows cut by scan work, each part its own counts
+        par = vote_parallel(qw, nearest_centres(qw, ix.centres, ix.probes), ix._pool_words, ix._pool_owner,
+                            ix._table, ix._fill, len(ix), int(ix.max_distance_frac * 64 * qw.shape[1]), parts)
+        np.testing.assert_array_equal(par, got)
+
+
+def test_the_threaded_vote_is_the_serial_one_in_the_shortlist(monkeypatch):
+    """Above the scan threshold `shortlist` votes on every thread: the same shortlist as one thread."""
+    import gapmap.features._index as index_module
+
+    feats = _random_frames(90, k=40, seed=5)
+    ix = SimilarityIndex(8, n_words=4, probes=2, train_frames=10, shortlist=6, expand_top=2, recent=2)
+    for f in feats[:-1]:
+        ix.add(f)
+    serial = ix.shortlist(feats[-1])
+    monkeypatch.setattr(index_module, "PARALLEL_SCAN", 0)
+    monkeypatch.setattr(index_module.numba, "get_num_threads", lambda: 2)
+    np.testing.assert_array_equal(ix.shortlist(feats[-1]), serial)
 
 
 def test_max_descriptors_indexes_and_votes_with_the_strongest_only():

@@ -30,18 +30,31 @@ def _frame_ratio_count(query_t, bank, f, n, ratio):  # pragma: no cover - compil
     W, Q = query_t.shape
     d1 = np.full(Q, 1 << 30, np.int32)  # int32 lanes: twice the SIMD width of int64 (measured 40 -> 32 ms)
     d2 = np.full(Q, 1 << 30, np.int32)
-    dist = np.empty(Q, np.int32)
-    for k in range(n):
-        for a in range(Q):
-            dist[a] = 0
-        for w in range(W):
-            b = bank[f, k, w]
+    if W == 4:
+        # 256-bit descriptors (the default LDB): the four words' distance in registers, no distance array
+        # (the same counts; 0.7x the time of the general loop, measured on the dive's descriptors)
+        q0, q1, q2, q3 = query_t[0], query_t[1], query_t[2], query_t[3]
+        for k in range(n):
+            b0, b1, b2, b3 = bank[f, k, 0], bank[f, k, 1], bank[f, k, 2], bank[f, k, 3]
             for a in range(Q):
-                dist[a] += np.int32(_popcount(query_t[w, a] ^ b))
-        for a in range(Q):  # branchless running top-2
-            d, m1 = dist[a], d1[a]
-            d2[a] = min(d2[a], max(d, m1))
-            d1[a] = min(m1, d)
+                d = np.int32(_popcount(q0[a] ^ b0) + _popcount(q1[a] ^ b1) + _popcount(q2[a] ^ b2)
+                             + _popcount(q3[a] ^ b3))
+                m1 = d1[a]  # branchless running top-2
+                d2[a] = min(d2[a], max(d, m1))
+                d1[a] = min(m1, d)
+    else:
+        dist = np.empty(Q, np.int32)
+        for k in range(n):
+            for a in range(Q):
+                dist[a] = 0
+            for w in range(W):
+                b = bank[f, k, w]
+                for a in range(Q):
+                    dist[a] += np.int32(_popcount(query_t[w, a] ^ b))
+            for a in range(Q):
+                d, m1 = dist[a], d1[a]
+                d2[a] = min(d2[a], max(d, m1))
+                d1[a] = min(m1, d)
     c = 0
     for a in range(Q):
         if d1[a] < ratio * d2[a]:

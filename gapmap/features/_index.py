@@ -19,6 +19,8 @@ The shortlist (binary descriptors only):
   too), and the ``recent`` frames before the query.
 - ``max_descriptors`` > 0: the lists hold, and a query votes with, only each frame's strongest this many
   descriptors (the scan shrinks with its square; the rerank still counts every descriptor).
+- A query whose probed lists hold more than `PARALLEL_SCAN` entries votes on every numba thread, its rows
+  cut by scan work (`_ivf.vote_parallel`: integer counts, the same votes whatever the thread count).
 
 Cost per query: the centre search (``n_words`` x K distances), the probed lists (``probes / n_words`` of the
 survey's descriptors) and the exact rerank of the shortlist (about ``shortlist + 5 expand_top`` frames), against
@@ -31,11 +33,14 @@ import numpy as np
 
 from ._bank import DescriptorBank
 from ._hamming import to_words
-from ._ivf import append_to_lists, nearest_centres, train_vocabulary, vote
+import numba
+
+from ._ivf import append_to_lists, nearest_centres, train_vocabulary, vote, vote_parallel
 from ._types import Features
 
 _SEED = 0x5EA51D  # the vocabulary's sample and initial centres: deterministic for a survey
 _CHUNK = 256      # entries per chunk of the inverted file's pool
+PARALLEL_SCAN = 1_000_000  # list entries (~5 ms of work) above which a query votes on every numba thread
 
 
 def _grown(a: np.ndarray, rows: int) -> np.ndarray:
@@ -146,9 +151,12 @@ class SimilarityIndex:
         q = np.ascontiguousarray(self._indexed(to_words(np.asarray(features.descriptors))))
         probes = nearest_centres(q, self.centres, min(self.probes, len(self.centres)))
         max_d = int(self.max_distance_frac * 64 * q.shape[1])
-        # (one thread: a vote split over both cores measured 1 ms faster at the median and 26 ms slower at p95 in
-        # the 10,000-frame dive, where the filter's BLAS and XLA threads share the cores)
-        votes = vote(q, probes, self._pool_words, self._pool_owner, self._table, self._fill, n, max_d)
+        lists = (self._pool_words, self._pool_owner, self._table, self._fill)
+        threads = numba.get_num_threads()
+        if threads > 1 and self._fill[probes].sum() > PARALLEL_SCAN:
+            votes = vote_parallel(q, probes, *lists, n, max_d, threads)
+        else:
+            votes = vote(q, probes, *lists, n, max_d)
         best = np.argsort(-votes, kind="stable")[: self.shortlist_size]
         best = best[votes[best] >= self.min_votes]
         near = (best[: self.expand_top, None] + np.arange(-self.expand_radius, self.expand_radius + 1)[None]).ravel()

@@ -146,17 +146,15 @@ def append_to_lists(words, owner, assign, pool_words, pool_owner, n_pool, table,
 
 
 @numba.njit(cache=True, nogil=True)
-def vote(query, probes, pool_words, pool_owner, table, fill, n_frames, max_distance):  # pragma: no cover
-    """``(n_frames,)`` int64: for each frame, how many query descriptors ``query (Q, W)`` have a descriptor of that
-    frame within ``max_distance`` bits in one of their probed lists ``probes (Q, P)``.
+def _vote_rows(query, a0, a1, probes, pool_words, pool_owner, table, fill, max_distance, votes):  # pragma: no cover
+    """Add to ``votes (n_frames,)`` the votes of query rows ``a0 .. a1-1`` (see `vote`).
 
     (Grouping the queries by list to read each list once was 2x slower: most lists are probed by 1-3 queries.)"""
-    Q, W = query.shape
+    W = query.shape[1]
     B = pool_words.shape[2]
-    votes = np.zeros(n_frames, np.int64)
-    stamp = np.full(n_frames, -1, np.int64)  # the last query that voted for the frame: one vote per query
+    stamp = np.full(votes.shape[0], -1, np.int64)  # the last query that voted for the frame: one vote per query
     dist = np.empty(B, np.int32)
-    for a in range(Q):
+    for a in range(a0, a1):
         for p in range(probes.shape[1]):
             c = probes[a, p]
             for ch in range(-(-fill[c] // B)):
@@ -174,4 +172,33 @@ def vote(query, probes, pool_words, pool_owner, table, fill, n_frames, max_dista
                         if stamp[f] != a:
                             stamp[f] = a
                             votes[f] += 1
+
+
+@numba.njit(cache=True, nogil=True)
+def vote(query, probes, pool_words, pool_owner, table, fill, n_frames, max_distance):  # pragma: no cover
+    """``(n_frames,)`` int64: for each frame, how many query descriptors ``query (Q, W)`` have a descriptor of that
+    frame within ``max_distance`` bits in one of their probed lists ``probes (Q, P)``."""
+    votes = np.zeros(n_frames, np.int64)
+    _vote_rows(query, 0, query.shape[0], probes, pool_words, pool_owner, table, fill, max_distance, votes)
     return votes
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def vote_parallel(query, probes, pool_words, pool_owner, table, fill, n_frames, max_distance, parts):  # pragma: no cover
+    """`vote` split over ``parts`` threads: the query rows cut into ``parts`` runs of about equal list entries to
+    scan, each counted into its own votes, summed (integer counts: the same result as `vote`, whatever ``parts``)."""
+    Q = query.shape[0]
+    work = np.zeros(Q + 1, np.int64)  # work[a]: list entries the rows before a scan
+    for a in range(Q):
+        s = 0
+        for p in range(probes.shape[1]):
+            s += fill[probes[a, p]]
+        work[a + 1] = work[a] + s
+    cut = np.zeros(parts + 1, np.int64)
+    for t in range(1, parts):
+        cut[t] = np.searchsorted(work, work[Q] * t // parts)
+    cut[parts] = Q
+    out = np.zeros((parts, n_frames), np.int64)
+    for t in numba.prange(parts):
+        _vote_rows(query, cut[t], cut[t + 1], probes, pool_words, pool_owner, table, fill, max_distance, out[t])
+    return out.sum(axis=0)
