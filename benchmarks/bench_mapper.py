@@ -80,21 +80,29 @@ def truth_pieces(d: Path, min_overlap: float = 0.2) -> tuple[int, set]:
 
 
 def map_once(frames, cache: MatchCache | None, sets: list[str] = (), n: int | None = None,
-             survey_dir: Path | None = None) -> dict:
+             survey_dir: Path | None = None, per_frame: Path | None = None) -> dict:
     """Map ``frames`` (an iterable: decoded up front or read as they come) with a fresh `OnlineMapper` (defaults +
     ``sets`` overrides, ``filter.backend = auto`` chooses by ``n``); latencies, stage times, compilations, counts,
-    pieces against the truth and the final centre error."""
+    pieces against the truth and the final centre error. ``per_frame``: a CSV of every frame's latency and stage
+    times (ms) is written there."""
     cfg = gapmap.load_config(None, list(sets))
     m = OnlineMapper(cfg, cache=cache, expected_frames=n)
     c0, h0 = compilations(), compile_cache_hits()
     stage_ms = collections.defaultdict(list)
+    rows = []
     t0 = time.perf_counter()
     for fr in frames:  # a streamed source decodes the next PNG here, outside add_frame's latency
         r = m.add_frame(fr.image, fr.name)
         for s, v in r.timings.items():
             if v > 0:
                 stage_ms[s].append(v * 1e3)
+        if per_frame is not None:
+            rows.append([r.index, r.latency_s * 1e3] + [r.timings.get(s, 0.0) * 1e3 for s in STAGES]
+                        + [r.candidates, r.attempted, r.loops_matched, int(r.corrected)])
     t_loop = time.perf_counter() - t0
+    if per_frame is not None:
+        head = ["frame", "latency"] + list(STAGES) + ["candidates", "attempted", "loops_matched", "corrected"]
+        np.savetxt(per_frame, np.asarray(rows), fmt="%.3f", delimiter=",", header=",".join(head), comments="")
     t = time.perf_counter()
     m.finish()
     t_finish = time.perf_counter() - t
@@ -176,6 +184,8 @@ def main() -> None:
     ap.add_argument("--stream-above", type=int, default=2000, help="read frames from disk as they come above this")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                     help="config override for the mapper, e.g. loop.second_chance=false (repeatable)")
+    ap.add_argument("--per-frame", default=None, metavar="PREFIX",
+                    help="write each pass's per-frame latency and stage times (ms) to PREFIX-N-pP.csv")
     args = ap.parse_args()
     size = tuple(int(v) for v in args.size.lower().split("x"))
     work = Path(args.work)
@@ -199,7 +209,8 @@ def main() -> None:
             print(f"\n{n} frames: match cache {d / 'cache'} holds {len(cache)} records before pass 1")
         for p in range(1, max(args.passes, 1) + 1):
             src = open_frames(d / "images") if stream and p > 1 else frames
-            show(n, p, map_once(src, cache, args.set, n=n, survey_dir=d))
+            pf = Path(f"{args.per_frame}-{n}-p{p}.csv") if args.per_frame else None
+            show(n, p, map_once(src, cache, args.set, n=n, survey_dir=d, per_frame=pf))
 
 
 if __name__ == "__main__":
