@@ -103,3 +103,41 @@ def test_covariance_is_consistent_nees(robust):
     nees = np.array(nees)
     assert 3.5 < nees.mean() < 4.5
     assert 0.91 < np.mean(nees < chi2.ppf(0.95, 4)) < 0.985
+
+
+def _numpy_best_hypothesis(pi, pj, a, b, t2):
+    """The vectorised numpy scoring the kernel replaces (the direct reference)."""
+    zi, zj = pi[:, 0] + 1j * pi[:, 1], pj[:, 0] + 1j * pj[:, 1]
+    dj = zj[a] - zj[b]
+    ok = np.abs(dj) > 1e-9
+    if not ok.any():
+        return None
+    a, b, dj = a[ok], b[ok], dj[ok]
+    A = (zi[a] - zi[b]) / dj
+    T = zi[a] - A * zj[a]
+    r2 = np.abs(zi[None, :] - (A[:, None] * zj[None, :] + T[:, None])) ** 2
+    best = int(np.argmin(np.minimum(r2, t2).sum(axis=1)))
+    return A[best], T[best], r2[best] < t2
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_hypothesis_kernel_is_numpys_arithmetic(seed):
+    """`_best_hypothesis` picks the same hypothesis, bit for bit, as numpy's vectorised scoring (its pairwise
+    sums above 128 points included), degenerate samples skipped."""
+    from gapmap.features._msac import _best_hypothesis, _pairwise_sum
+    rng = np.random.default_rng(seed)
+    for K in (2, 5, 17, 128, 129, 300):
+        p, pi, pj, _ = _scene(rng, n=K, outlier_frac=0.5, sigma=0.5, p=np.array([1.3, 2.0, -30.0, 12.0]))
+        pj[: K // 3] = pj[0]  # degenerate pairs among the samples
+        a = rng.integers(0, K, 400)
+        b = (a + rng.integers(1, K, 400)) % K if K > 1 else a
+        ref = _numpy_best_hypothesis(pi, pj, a, b, 4.0)
+        found, Ar, Ai, Tr, Ti, mask = _best_hypothesis(pi, pj, a, b, 4.0)
+        assert found == (ref is not None)
+        if found:
+            assert (Ar, Ai, Tr, Ti) == (ref[0].real, ref[0].imag, ref[1].real, ref[1].imag)
+            assert np.array_equal(mask, ref[2])
+        x = np.abs(rng.normal(size=K)) * 10.0 ** rng.uniform(-6, 6, K)
+        assert 0.0 + _pairwise_sum(x, K) == x[None, :].repeat(2, 0).sum(axis=1)[1]
+    found, *_ = _best_hypothesis(np.ones((4, 2)), np.ones((4, 2)), np.array([0, 1]), np.array([1, 2]), 4.0)
+    assert not found

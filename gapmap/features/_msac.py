@@ -1,12 +1,168 @@
-"""Robust 4-DOF similarity from point correspondences: vectorised MSAC with 2-point minimal samples.
+"""Robust 4-DOF similarity from point correspondences: MSAC with 2-point minimal samples.
 
 Points are handled as complex numbers ``z = x + i y``: a similarity is ``z_i = A z_j + T`` with
 ``A = s e^{i theta}``, so a 2-point hypothesis and the least-squares refit are closed-form.
+
+The hypotheses are scored by a serial numba kernel that does numpy's own arithmetic, operation for operation,
+so the result is bit for bit that of the vectorised numpy form (``r2 = |z_i - (A z_j + T)|^2`` over
+``(iterations, K)``, ``cost = min(r2, t^2).sum(1)``, ``argmin``) without its ``(iterations, K)`` temporaries:
+numpy 2's AVX2 loops (this x86-64) multiply complex numbers with an FMA and take ``|z|`` as
+``max * sqrt(fma(q, q, 1))`` (``q = min / max``), and divide complex numbers by Smith's method; a row sum is
+numpy's pairwise summation. The random draws stay in numpy (same generator, same samples).
 """
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
+from numba import types
+from numba.extending import intrinsic
+
+
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """``a * b + c`` rounded once (LLVM fma), as numpy's FMA loops compute it."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+
+    return sig, codegen
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cabs(re, im):  # pragma: no cover - compiled
+    """numpy's ``abs`` of a complex number (its SIMD loop: larger * sqrt(1 + ratio^2), inf/nan as numpy)."""
+    re, im = abs(re), abs(im)
+    if re == math.inf or im == math.inf:
+        return math.inf
+    if re != re or im != im:
+        return math.nan
+    larger, smaller = max(re, im), min(re, im)
+    ratio = 0.0 if larger == 0.0 else smaller / larger
+    return math.sqrt(_fma(ratio, ratio, 1.0)) * larger
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _cdiv(ar, ai, br, bi):  # pragma: no cover - compiled
+    """numpy's complex division (Smith's method) of ``a / b`` for ``b != 0``."""
+    if abs(br) >= abs(bi):
+        rat = bi / br
+        scl = 1.0 / (br + bi * rat)
+        return (ar + ai * rat) * scl, (ai - ar * rat) * scl
+    rat = br / bi
+    scl = 1.0 / (bi + br * rat)
+    return (ar * rat + ai) * scl, (ai * rat - ar) * scl
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _pairwise_block(a, lo, n):  # pragma: no cover - compiled
+    """numpy's pairwise summation of ``a[lo:lo + n]``, ``n <= 128``: 8 accumulators (in order under 8 values)."""
+    if n < 8:
+        r = 0.0
+        for i in range(n):
+            r += a[lo + i]
+        return r
+    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
+    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    i = 8
+    while i < n - n % 8:
+        r0 += a[lo + i]
+        r1 += a[lo + i + 1]
+        r2 += a[lo + i + 2]
+        r3 += a[lo + i + 3]
+        r4 += a[lo + i + 4]
+        r5 += a[lo + i + 5]
+        r6 += a[lo + i + 6]
+        r7 += a[lo + i + 7]
+        i += 8
+    res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
+    while i < n:
+        res += a[lo + i]
+        i += 1
+    return res
+
+
+@numba.njit(cache=True, nogil=True)
+def _pairwise_sum(a, n):  # pragma: no cover - compiled
+    """numpy's pairwise summation of ``a[:n]`` (float64): blocks of up to 128 values, halved (``n2 = n // 2``
+    rounded down to a multiple of 8) above that. The halving tree is walked with an explicit stack, not by
+    recursion, which numba cannot cache."""
+    if n <= 128:
+        return _pairwise_block(a, 0, n)
+    los = np.empty(64, np.int64)
+    ns = np.empty(64, np.int64)
+    left = np.empty(64)
+    right_pending = np.zeros(64, np.bool_)  # a node whose left half is summed
+    top = 0
+    los[0], ns[0], right_pending[0] = 0, n, False
+    while True:
+        m = ns[top]
+        if m > 128:  # descend into the left half
+            n2 = m // 2
+            n2 -= n2 % 8
+            los[top + 1], ns[top + 1], right_pending[top + 1] = los[top], n2, False
+            top += 1
+            continue
+        v = _pairwise_block(a, los[top], m)
+        while True:  # hand v up: a left half waits for its right half, a right half completes its node
+            top -= 1
+            if top < 0:
+                return v
+            if not right_pending[top]:
+                left[top], right_pending[top] = v, True
+                n2 = ns[top] // 2
+                n2 -= n2 % 8
+                los[top + 1], ns[top + 1], right_pending[top + 1] = los[top] + n2, ns[top] - n2, False
+                top += 1
+                break
+            v = left[top] + v
+
+
+@numba.njit(cache=True, nogil=True)
+def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
+    """The lowest-cost 2-point hypothesis ``(a[n], b[n])`` (first one on ties; a NaN cost wins, as in
+    ``np.argmin``), skipping degenerate samples ``|z_j[a] - z_j[b]| <= 1e-9``.
+    pi, pj: ``(K, 2)`` float64; a, b: ``(n,)`` int64; t2: squared threshold.
+    Returns ``(found, A.re, A.im, T.re, T.im, inlier mask (K,) bool)`` of ``z_i = A z_j + T``."""
+    xi, yi, xj, yj = pi[:, 0], pi[:, 1], pj[:, 0], pj[:, 1]
+    K = xi.shape[0]
+    row = np.empty(K)
+    found, best_cost = False, math.inf
+    bAr = bAi = bTr = bTi = 0.0
+    for n in range(a.shape[0]):
+        p, q = a[n], b[n]
+        djr, dji = xj[p] - xj[q], yj[p] - yj[q]
+        if not _cabs(djr, dji) > 1e-9:
+            continue
+        Ar, Ai = _cdiv(xi[p] - xi[q], yi[p] - yi[q], djr, dji)
+        Tr = xi[p] - _fma(Ar, xj[p], -(Ai * yj[p]))
+        Ti = yi[p] - _fma(Ar, yj[p], Ai * xj[p])
+        for k in range(K):
+            ex = xi[k] - (_fma(Ar, xj[k], -(Ai * yj[k])) + Tr)
+            ey = yi[k] - (_fma(Ar, yj[k], Ai * xj[k]) + Ti)
+            ax, ay = abs(ex), abs(ey)
+            if ax * ax >= t2 or ay * ay >= t2:  # rounded |e| >= max(|ex|, |ey|) too: an outlier, no sqrt needed
+                row[k] = t2
+                continue
+            r = _cabs(ex, ey)
+            r2 = r * r
+            row[k] = t2 if r2 >= t2 else r2  # np.minimum: a NaN stays NaN
+        cost = 0.0 + _pairwise_sum(row, K)
+        if not found or cost < best_cost or cost != cost:
+            found, best_cost = True, cost
+            bAr, bAi, bTr, bTi = Ar, Ai, Tr, Ti
+            if cost != cost:
+                break  # np.argmin returns the first NaN
+    mask = np.zeros(K, np.bool_)
+    if found:
+        for k in range(K):
+            r = _cabs(xi[k] - (_fma(bAr, xj[k], -(bAi * yj[k])) + bTr),
+                      yi[k] - (_fma(bAr, yj[k], bAi * xj[k]) + bTi))
+            mask[k] = r * r < t2
+    return found, bAr, bAi, bTr, bTi, mask
 
 
 def _as_complex(pts: np.ndarray) -> np.ndarray:
@@ -48,8 +204,8 @@ def fit_similarity_msac(pts_i: np.ndarray, pts_j: np.ndarray, threshold: float, 
     Returns ``(params (4,) [s, theta, tx, ty], inlier mask (K,) bool)``; fewer than 2 points or only
     degenerate samples give NaN params and an empty mask.
     """
-    pts_i = np.asarray(pts_i, dtype=np.float64).reshape(-1, 2)
-    pts_j = np.asarray(pts_j, dtype=np.float64).reshape(-1, 2)
+    pts_i = np.ascontiguousarray(np.asarray(pts_i, dtype=np.float64).reshape(-1, 2))
+    pts_j = np.ascontiguousarray(np.asarray(pts_j, dtype=np.float64).reshape(-1, 2))
     zi, zj = _as_complex(pts_i), _as_complex(pts_j)
     K = zi.shape[0]
     fail = (np.full(4, np.nan), np.zeros(K, bool))
@@ -59,18 +215,11 @@ def fit_similarity_msac(pts_i: np.ndarray, pts_j: np.ndarray, threshold: float, 
     t2 = float(threshold) ** 2
     a = rng.integers(0, K, size=iterations)
     b = (a + rng.integers(1, K, size=iterations)) % K  # b != a without rejection
-    dj = zj[a] - zj[b]
-    ok = np.abs(dj) > 1e-9
-    if not ok.any():
+    found, Ar, Ai, Tr, Ti, mask = _best_hypothesis(pts_i, pts_j, a, b, t2)
+    if not found:
         return fail
-    a, b, dj = a[ok], b[ok], dj[ok]
-    A = (zi[a] - zi[b]) / dj                           # (n,)
-    T = zi[a] - A * zj[a]
-    r2 = np.abs(zi[None, :] - (A[:, None] * zj[None, :] + T[:, None])) ** 2   # (n, K)
-    cost = np.minimum(r2, t2).sum(axis=1)
-    best = int(np.argmin(cost))
-    params = np.array([np.abs(A[best]), np.angle(A[best]), T[best].real, T[best].imag])
-    mask = r2[best] < t2
+    A, T = complex(Ar, Ai), complex(Tr, Ti)
+    params = np.array([np.abs(A), np.angle(A), T.real, T.imag])
     for _ in range(refits):
         if mask.sum() < 2:
             break
