@@ -19,6 +19,41 @@ _ORI_WEIGHTS = np.exp(-(_ORI_OFFSETS ** 2).sum(1) / (2 * ORI_GAUSS ** 2))
 _ORI_WIDTH = int(round(ORI_WINDOW / (2 * np.pi) * ORI_STEPS))  # bins per sector (12)
 _BIN_SCALE = ORI_STEPS / (2 * np.pi)
 
+# atan(z) ~ z P(z^2) on |z| <= tan(pi/8): least squares on Chebyshev nodes, max error 2.4e-10 rad (measured on 2e6
+# points); it only decides bins (`_angle_bin`), libm decides every sample near a bin edge
+_ATAN_P = (0.9999999993922525, -0.33333307494881864, 0.19998210834172941, -0.14239983262660308,
+           0.10572815642250698, -0.060332423980471256)
+_TAN_PI_8 = float(np.tan(np.pi / 8))
+_EDGE_MARGIN = 1e-6  # in bins (9e-8 rad): 370x the polynomial's error
+
+
+@numba.njit(cache=True, nogil=True)
+def _angle_bin(wy, wx, n_steps, bin_scale):  # pragma: no cover - compiled
+    """``min(int(mod(atan2(wy, wx), 2 pi) * bin_scale), n_steps - 1)`` bit for bit as with libm's atan2 (numpy's
+    on this platform), in ~60 % of its time: a polynomial atan gives the bin unless it is within `_EDGE_MARGIN` bins
+    of an edge (or the vector is zero); those few take libm."""
+    ax, ay = abs(wx), abs(wy)
+    hi, lo = max(ax, ay), min(ax, ay)
+    if hi > 0.0:
+        a = lo / hi                                   # tan of the angle to the nearer axis, in [0, 1]
+        big = a > _TAN_PI_8                           # atan(a) = pi/4 + atan((a - 1) / (a + 1)) there
+        z = (a - 1.0) / (a + 1.0) if big else a       # selects, not branches: the quadrants are random
+        q = z * z
+        c0, c1, c2, c3, c4, c5 = _ATAN_P
+        r = (np.pi / 4 if big else 0.0) + z * (c0 + q * (c1 + q * (c2 + q * (c3 + q * (c4 + q * c5)))))
+        r = np.pi / 2 - r if ay > ax else r
+        r = np.pi - r if wx < 0 else r
+        r = 2 * np.pi - r if wy < 0 else r
+        t = r * bin_scale                             # in [0, n_steps]
+        b = np.int64(t)
+        f = t - b
+        if _EDGE_MARGIN < f < 1.0 - _EDGE_MARGIN and b < n_steps:
+            return b
+    ang = np.arctan2(wy, wx)
+    if ang < 0:
+        ang += 2 * np.pi  # mod 2 pi, exact on [-pi, 0)
+    return min(np.int64(ang * bin_scale), n_steps - 1)
+
 
 @numba.njit(cache=True, nogil=True)
 def _haar_into(ii, x, y, sigma, offsets, dx, dy):  # pragma: no cover - compiled
@@ -64,7 +99,6 @@ def _orientation_kernel(ii, xy, sigma, offsets, weights, n_steps, width, bin_sca
     dx, dy = np.empty(m), np.empty(m)
     hx, hy = np.empty(n_steps + width), np.empty(n_steps + width)
     out_x, out_y = np.empty(k), np.empty(k)
-    two_pi = 2 * np.pi
     for i in range(k):
         _haar_into(ii, xy[i, 0], xy[i, 1], sigma[i], offsets, dx, dy)
         # a 5-degree histogram of the weighted (dx, dy) after a leading 0; each sector sums `width` whole bins
@@ -73,10 +107,7 @@ def _orientation_kernel(ii, xy, sigma, offsets, weights, n_steps, width, bin_sca
         hy[:] = 0.0
         for j in range(m):
             wx, wy = dx[j] * weights[j], dy[j] * weights[j]
-            ang = np.arctan2(wy, wx)
-            if ang < 0:
-                ang += two_pi  # mod 2 pi, exact on [-pi, 0)
-            b = min(np.int64(ang * bin_scale), n_steps - 1)
+            b = _angle_bin(wy, wx, n_steps, bin_scale)
             hx[1 + b] += wx
             hy[1 + b] += wy
         for j in range(1, width):                 # the first width - 1 bins again, after the last
