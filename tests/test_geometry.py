@@ -246,3 +246,27 @@ def test_numpy_overlap_fraction_is_the_jax_one(a):
     a = np.asarray(a, np.float64)
     assert float(host.overlap_fraction(a, 256.0, 192.0, 10)) == pytest.approx(
         float(G.overlap_fraction(jnp.asarray(a), 256.0, 192.0, 10)), abs=1e-12)
+
+
+def _overlap_fraction_numpy(p, width, height, n):
+    """The numpy form `host.overlap_fraction`'s kernel replaces (the direct reference)."""
+    gx, gy = np.meshgrid(np.linspace(0.0, width - 1.0, n), np.linspace(0.0, height - 1.0, n))
+    q = host.to_matrix(p)[..., :2, :] @ np.stack([gx.ravel(), gy.ravel(), np.ones(n * n)])
+    eps = 1e-6
+    inside = ((q[..., 0, :] >= -eps) & (q[..., 0, :] <= width - 1.0 + eps)
+              & (q[..., 1, :] >= -eps) & (q[..., 1, :] <= height - 1.0 + eps))
+    return inside.mean(-1)
+
+
+@SETTINGS
+@given(params, st.sampled_from([2, 3, 10, 17]), st.sampled_from([(256.0, 192.0), (5.0, 3.0), (1.0, 40.0)]))
+def test_overlap_fraction_kernel_is_the_numpy_form(a, n, size):
+    """Every grid point inside or out exactly as the numpy form decides (border points of near-identities
+    included), batched or not."""
+    a = np.asarray(a, np.float64)
+    w, h = size
+    assert host.overlap_fraction(a, w, h, n) == _overlap_fraction_numpy(a, w, h, n)
+    for p in (np.array([1.0, 0.0, 0.0, 0.0]), np.array([1.0, 1e-9, 1e-7, -1e-7]), np.array([1.0, np.pi, w - 1, h - 1])):
+        assert host.overlap_fraction(p, w, h, n) == _overlap_fraction_numpy(p, w, h, n)
+    batch = np.stack([a, a * np.array([1.0, -1.0, 0.5, 2.0])])[None]
+    np.testing.assert_array_equal(host.overlap_fraction(batch, w, h, n), _overlap_fraction_numpy(batch, w, h, n))

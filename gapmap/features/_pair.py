@@ -15,8 +15,8 @@ from ._types import Features, PairResult, failed_pair
 def pair_overlap(params: np.ndarray, image_size: tuple[int, int], n: int = 10) -> float:
     """Fraction of frame j's ``n x n`` grid that ``iHj = H(params)`` maps inside frame i (same-size frames).
 
-    Numpy (`geometry.host`): a 100-point transform per pair; a JAX program would compile once per frame size
-    inside the online loop and cost more in dispatch than the arithmetic."""
+    `geometry.host` (a numba kernel, microseconds): a JAX program would compile once per frame size inside the
+    online loop and cost more in dispatch than the arithmetic."""
     return float(host.overlap_fraction(np.asarray(params, np.float64), float(image_size[0]), float(image_size[1]),
                                        int(n)))
 

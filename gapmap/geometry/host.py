@@ -9,7 +9,12 @@ float64; angles wrap to ``(-pi, pi]``.
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
+from numba import types
+from numba.extending import intrinsic
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
@@ -102,16 +107,52 @@ def corners(width: float, height: float) -> np.ndarray:
     return np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]], np.float64)
 
 
+@intrinsic
+def _fma(typingctx, a, b, c):
+    """``a * b + c`` rounded once (LLVM fma)."""
+    sig = types.float64(types.float64, types.float64, types.float64)
+
+    def codegen(context, builder, signature, args):
+        return builder.fma(*args)
+
+    return sig, codegen
+
+
+@numba.njit(cache=True, nogil=True)
+def _overlap_kernel(p, width, height, n):  # pragma: no cover - compiled
+    """`overlap_fraction` of ``p (N, 4)`` -> ``(N,)``, with the arithmetic of its former numpy form (``to_matrix``
+    then ``H[:2] @ [x, y, 1]`` by OpenBLAS's FMA kernel: ``fma(-s sin t, y, s cos t * x) + tx``; ``linspace``'s
+    ``k * step`` with the end point exact), so each grid point is inside or not exactly as it was."""
+    out = np.empty(p.shape[0])
+    xs, ys = np.empty(n), np.empty(n)
+    for g, stop in ((xs, width - 1.0), (ys, height - 1.0)):
+        step = stop / (n - 1) if n > 1 else stop
+        for k in range(n):
+            g[k] = k * step + 0.0 if step != 0.0 else (k / (n - 1)) * stop
+        if n > 1:
+            g[n - 1] = stop
+    eps = 1e-6  # px: the grid includes the border, so round-off must not push border points outside
+    xmax, ymax = width - 1.0 + eps, height - 1.0 + eps
+    for b in range(p.shape[0]):
+        c, si = p[b, 0] * math.cos(p[b, 1]), p[b, 0] * math.sin(p[b, 1])
+        count = 0
+        for iy in range(n):
+            y = ys[iy]
+            for ix in range(n):
+                x = xs[ix]
+                qx = _fma(-si, y, c * x) + p[b, 2]
+                qy = _fma(c, y, si * x) + p[b, 3]
+                count += (qx >= -eps) & (qx <= xmax) & (qy >= -eps) & (qy <= ymax)
+        out[b] = count / (n * n)
+    return out
+
+
 def overlap_fraction(p_ij: np.ndarray, width: float, height: float, n: int = 10) -> np.ndarray:
     """Fraction of an ``n x n`` grid of frame j (border included) that ``iHj = H(p_ij)`` maps inside frame i;
-    ``p_ij (..., 4)`` -> ``(...)`` in ``[0, 1]`` (same-size frames)."""
-    gx, gy = np.meshgrid(np.linspace(0.0, width - 1.0, n), np.linspace(0.0, height - 1.0, n))
-    g = np.stack([gx.ravel(), gy.ravel(), np.ones(n * n)])  # (3, n^2) homogeneous
-    q = to_matrix(p_ij)[..., :2, :] @ g  # (..., 2, n^2)
-    eps = 1e-6  # px: the grid includes the border, so round-off must not push border points outside
-    inside = ((q[..., 0, :] >= -eps) & (q[..., 0, :] <= width - 1.0 + eps)
-              & (q[..., 1, :] >= -eps) & (q[..., 1, :] <= height - 1.0 + eps))
-    return inside.mean(-1)
+    ``p_ij (..., 4)`` -> ``(...)`` in ``[0, 1]`` (same-size frames; a numpy scalar for one ``(4,)``)."""
+    p = np.asarray(p_ij, np.float64)
+    out = _overlap_kernel(np.ascontiguousarray(p.reshape(-1, 4)), float(width), float(height), int(n))
+    return out.reshape(p.shape[:-1])[()]
 
 
 __all__ = ["canonical", "compose", "corners", "difference", "from_matrix", "identity", "inverse", "overlap_fraction",
