@@ -10,9 +10,13 @@ support is refused, which is what lets the consensus be smaller.
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
-from ..geometry._host import compose_np, difference_np, relative_np
+from ..geometry._host import difference_np
+from ._msac import _fma
 from ._covariance import corner_variance
 from ._guided import guided_matches
 from ._msac import fit_similarity_msac
@@ -22,12 +26,68 @@ from ._types import Features, PairResult, failed_pair
 CHI2_4DOF_99 = 13.277  # 99 % quantile of the chi-square distribution with 4 degrees of freedom
 
 
-def _jacobian(fn, x: np.ndarray, eps: np.ndarray) -> np.ndarray:
-    """``(4, 4)`` central-difference Jacobian of ``fn: (..., 4) -> (..., 4)`` (batched; angles wrapped): the 8
-    perturbed points in one call."""
-    E = np.diag(eps)
-    F = fn(np.concatenate([x + E, x - E]))           # (8, 4)
-    return (difference_np(F[:4], F[4:]) / (2 * eps[:, None])).T
+_TWO_PI = 2.0 * np.pi
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _wrap(t):  # pragma: no cover - compiled
+    """`geometry.host.wrap_angle`, the same operations."""
+    return t + _TWO_PI * math.floor((math.pi - t) / _TWO_PI)
+
+
+@numba.njit(cache=True, nogil=True)
+def _similarity(kind, v, w):  # pragma: no cover - compiled
+    """``kind`` 0: ``relative(v, w)``, 1: ``relative(w, v)``, 2: ``compose(v, w)``, 3: ``compose(w, v)`` of ``(4,)``
+    parameters, with `geometry.host`'s operations in its order (bit for bit its numpy results)."""
+    a, b = (v, w) if kind == 0 or kind == 2 else (w, v)
+    if kind <= 1:  # inverse(a)
+        c, si = math.cos(a[1]), math.sin(a[1])
+        a = np.array([1.0 / a[0], _wrap(-a[1]), -(c * a[2] + si * a[3]) / a[0], -(-si * a[2] + c * a[3]) / a[0]])
+    c, s = math.cos(a[1]), math.sin(a[1])
+    return np.array([a[0] * b[0], _wrap(a[1] + b[1]), a[2] + a[0] * (c * b[2] - s * b[3]),
+                     a[3] + a[0] * (s * b[2] + c * b[3])])
+
+
+@numba.njit(cache=True, nogil=True)
+def _jacobian(kind, x, w, eps):  # pragma: no cover - compiled
+    """``(4, 4)`` central-difference Jacobian in ``x`` of ``_similarity(kind, x, w)`` (angle differences wrapped),
+    ``eps (4,)`` the steps."""
+    J = np.empty((4, 4))
+    for r in range(4):
+        xp, xm = x.copy(), x.copy()
+        for k in range(4):  # x + diag(eps)[r], x - diag(eps)[r], as numpy adds the zeros too
+            e = eps[r] if k == r else 0.0
+            xp[k], xm[k] = x[k] + e, x[k] - e
+        d = _similarity(kind, xp, w) - _similarity(kind, xm, w)
+        d[1] = _wrap(d[1])
+        for m in range(4):
+            J[m, r] = d[m] / (2.0 * eps[r])
+    return J
+
+
+@numba.njit(cache=True, nogil=True)
+def _mm(a, b):  # pragma: no cover - compiled
+    """``a @ b`` as numpy's matmul (OpenBLAS) rounds it here: one FMA chain over k per entry."""
+    out = np.empty((a.shape[0], b.shape[1]))
+    for i in range(a.shape[0]):
+        for j in range(b.shape[1]):
+            acc = a[i, 0] * b[0, j]
+            for k in range(1, a.shape[1]):
+                acc = _fma(a[i, k], b[k, j], acc)
+            out[i, j] = acc
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _predict(x_c, x_r, P_cc, P_cr, P_rr, z_rk, R_rk, eps):  # pragma: no cover - compiled
+    """`predict_pair`: first-order propagation with finite-difference Jacobians, in numpy's former order."""
+    z_cr = _similarity(0, x_c, x_r)
+    Jc, Jr = _jacobian(0, x_c, x_r, eps), _jacobian(1, x_r, x_c, eps)
+    P_rel = (((_mm(_mm(Jc, P_cc), Jc.T) + _mm(_mm(Jr, P_rr), Jr.T)) + _mm(_mm(Jc, P_cr), Jr.T))
+             + _mm(_mm(Jr, P_cr.T), Jc.T))
+    A, B = _jacobian(2, z_cr, z_rk, eps), _jacobian(3, z_rk, z_cr, eps)
+    P = _mm(_mm(A, P_rel), A.T) + _mm(_mm(B, R_rk), B.T)
+    return _similarity(2, z_cr, z_rk), 0.5 * (P + P.T)
 
 
 _EPS = np.array([1e-6, 1e-6, 1e-4, 1e-4])
@@ -37,15 +97,12 @@ def predict_pair(x_c: np.ndarray, x_r: np.ndarray, P_cc: np.ndarray, P_cr: np.nd
                  z_rk: np.ndarray, R_rk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The predicted ``z_ck = cHk`` and its ``(4, 4)`` covariance for a new frame k placed by ``z_rk`` (with
     noise ``R_rk``) on a frame r of the filter, and a frame c of the filter; ``P_cc, P_cr, P_rr``: the joint
-    covariance blocks of c and r (cross terms included: within one piece they are large and correlated)."""
-    z_cr = relative_np(x_c, x_r)
-    Jc = _jacobian(lambda v: relative_np(v, x_r), x_c, _EPS)
-    Jr = _jacobian(lambda v: relative_np(x_c, v), x_r, _EPS)
-    P_cr_rel = Jc @ P_cc @ Jc.T + Jr @ P_rr @ Jr.T + Jc @ P_cr @ Jr.T + Jr @ P_cr.T @ Jc.T
-    A = _jacobian(lambda v: compose_np(v, z_rk), z_cr, _EPS)
-    B = _jacobian(lambda v: compose_np(z_cr, v), z_rk, _EPS)
-    P = A @ P_cr_rel @ A.T + B @ R_rk @ B.T
-    return compose_np(z_cr, z_rk), 0.5 * (P + P.T)
+    covariance blocks of c and r (cross terms included: within one piece they are large and correlated).
+
+    Central differences (steps ``_EPS``) for the Jacobians of ``relative`` and ``compose``, in one serial numba
+    kernel that rounds as the former numpy code did (bit-identical)."""
+    f = [np.ascontiguousarray(v, np.float64) for v in (x_c, x_r, P_cc, P_cr, P_rr, z_rk, R_rk)]
+    return _predict(*f, _EPS)
 
 
 def gate_radius(z: np.ndarray, P: np.ndarray, image_size: tuple[int, int], chi2: float = 9.21) -> float:
