@@ -139,10 +139,12 @@ def _channels_into(patch, ch):  # pragma: no cover - compiled
     scales every cell sum and mean exactly and no comparison of them needs it."""
     p = ch.shape[1]
     for r in range(p):
+        up, mid, down = patch[r], patch[r + 1], patch[r + 2]   # row views indexed from 0: the loop vectorises
+        i, du, dv = ch[0, r], ch[1, r], ch[2, r]
         for c in range(p):
-            ch[0, r, c] = np.float64(patch[r + 1, c + 1])
-            ch[1, r, c] = np.float64(patch[r + 1, c + 2]) - np.float64(patch[r + 1, c])
-            ch[2, r, c] = np.float64(patch[r + 2, c + 1]) - np.float64(patch[r, c + 1])
+            i[c] = np.float64(mid[c + 1])
+            du[c] = np.float64(mid[c + 2]) - np.float64(mid[c])
+            dv[c] = np.float64(down[c + 1]) - np.float64(up[c + 1])
 
 
 @numba.njit(cache=True, nogil=True)
@@ -156,12 +158,14 @@ def _cell_sums_into(x, row_slot, col_at, idx, acc, colrows, ii, sums):  # pragma
     (``row_slot[r] >= 0``: table row ``r + 1`` is corner row ``row_slot[r]``) and columns (``col_at``) the
     corners use. Along the rows the corner rows run side by side (``colrows`` column-major): independent adds."""
     p = x.shape[0]
+    x0 = x[0]
     for c in range(p):
-        acc[c] = x[0, c]
+        acc[c] = x0[c]
     for r in range(p):
         if r:
+            xr = x[r]
             for c in range(p):
-                acc[c] += x[r, c]
+                acc[c] += xr[c]
         j = row_slot[r]
         if j >= 0:
             for c in range(p):
