@@ -342,3 +342,111 @@ def test_ldb_is_per_keypoint_whatever_the_order(sparus_frames, detector):
         one = sample_patches(sparus_frames[1], xy[perm][i:i + 1], sig[perm][i:i + 1], ang[perm][i:i + 1],
                              detector.patch_sigmas, detector.patch_samples, margin=1)
         np.testing.assert_array_equal(patches[i], one[0])
+
+
+# ---------------------------------------------------------------- numba kernels against direct references
+
+
+def _ldb_direct(patch, bounds, chan, a, b):
+    """One keypoint's packed LDB bytes from its ``(P + 2, P + 2)`` patch, in plain numpy with the kernel's
+    summation order (running sums down the columns, then along the rows), so the bytes must be equal."""
+    p = patch.astype(np.float64)
+    planes = (p[1:-1, 1:-1], p[1:-1, 2:] - p[1:-1, :-2], p[2:, 1:-1] - p[:-2, 1:-1])   # gradients x 2
+    means = np.empty((3, len(bounds)))
+    for q, x in enumerate(planes):
+        ii = np.zeros((x.shape[0] + 1, x.shape[1] + 1))
+        ii[1:, 1:] = np.cumsum(np.cumsum(x, axis=0), axis=1)
+        for c, (r0, r1, c0, c1) in enumerate(bounds):
+            means[q, c] = (ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]) / ((r1 - r0) * (c1 - c0))
+    return np.packbits(means[chan, a] > means[chan, b])
+
+
+def test_ldb_kernel_matches_direct_per_keypoint_reference(sparus_frames, detector):
+    out = detector.detect_and_describe_full(sparus_frames[2])
+    xy, sig, ang = out["keypoints"], out["sigma"], out["orientation"]
+    patches = sample_patches(sparus_frames[2], xy, sig, ang, detector.patch_sigmas, detector.patch_samples, margin=1)
+    for n_bits in (detector.n_bits, 0):
+        bounds, chan, a, b = bit_layout(detector.levels, detector.patch_samples, n_bits, detector.seed)
+        desc = out["descriptors"] if n_bits else SurfLdbDetector({**FRONTEND, "ldb_bits": 0}).detect_and_describe_full(
+            sparus_frames[2])["descriptors"]
+        for i in (0, 1, len(xy) // 3, len(xy) // 2, len(xy) - 1):
+            np.testing.assert_array_equal(desc[i], _ldb_direct(patches[i], bounds, chan, a, b), err_msg=f"{n_bits} {i}")
+
+
+def _orientation_direct(ii, xy, sigma):
+    """SURF orientation with numpy (Haar responses, np.arctan2 bins, running-sum sectors): the kernel's order."""
+    from gapmap.features import _orientation as ori
+    dx, dy = haar_responses(ii, xy, sigma)
+    dx, dy = dx * ori._ORI_WEIGHTS, dy * ori._ORI_WEIGHTS
+    ang = np.arctan2(dy, dx)
+    ang += (ang < 0) * (2 * np.pi)
+    bins = np.minimum((ang * ori._BIN_SCALE).astype(np.int64), ori.ORI_STEPS - 1)
+    out = np.empty(len(xy))
+    w = ori._ORI_WIDTH
+    for k in range(len(xy)):
+        hist = np.zeros((2, ori.ORI_STEPS + w))
+        for j in range(len(bins[k])):
+            hist[0, 1 + bins[k, j]] += dx[k, j]
+            hist[1, 1 + bins[k, j]] += dy[k, j]
+        hist[:, ori.ORI_STEPS + 1:] = hist[:, 1:w]
+        run = np.cumsum(hist, axis=1)
+        sx, sy = run[:, w: w + ori.ORI_STEPS] - run[:, :ori.ORI_STEPS]
+        best = np.argmax(sx * sx + sy * sy)
+        out[k] = np.arctan2(sy[best], sx[best])
+    return out
+
+
+def test_orientation_kernel_matches_direct_reference(sparus_frames, detector):
+    from gapmap.features._orientation import surf_orientation
+    img = sparus_frames[3]
+    out = detector.detect_and_describe_full(img)
+    ii = integral_image(img)
+    idx = np.arange(0, len(out["keypoints"]), 7)
+    xy, sig = out["keypoints"][idx], out["sigma"][idx]
+    np.testing.assert_array_equal(surf_orientation(ii, xy, sig), _orientation_direct(ii, xy, sig))
+    np.testing.assert_array_equal(out["orientation"][idx], _orientation_direct(ii, xy, sig))
+
+
+def test_orientation_bins_match_libm_at_the_edges():
+    """`_angle_bin` takes a polynomial atan away from the bin edges and libm's atan2 near them: the same bins as
+    numpy's arctan2 everywhere, edges, axes and zero vectors included."""
+    import numba
+
+    from gapmap.features import _orientation as ori
+
+    @numba.njit
+    def bins(y, x):
+        out = np.empty(len(x), np.int64)
+        for i in range(len(x)):
+            out[i] = ori._angle_bin(y[i], x[i], ori.ORI_STEPS, ori._BIN_SCALE)
+        return out
+
+    rng = np.random.default_rng(7)
+    edges = np.arange(ori.ORI_STEPS + 1) * (2 * np.pi / ori.ORI_STEPS)
+    near = (edges[:, None] + rng.uniform(-1e-9, 1e-9, (len(edges), 300))).ravel()
+    r = 10 ** rng.uniform(-4, 4, near.size)
+    x = np.concatenate([rng.normal(size=50000) * 10 ** rng.uniform(-6, 6, 50000), r * np.cos(near),
+                        [0.0, 0.0, -0.0, -0.0, 1.0, -1.0, 0.0, 0.0, -3.0, 5e-324]])
+    y = np.concatenate([rng.normal(size=50000) * 10 ** rng.uniform(-6, 6, 50000), r * np.sin(near),
+                        [0.0, -0.0, 0.0, -0.0, 0.0, 0.0, 1.0, -1.0, -0.0, 0.0]])
+    ang = np.arctan2(y, x)
+    ang += (ang < 0) * (2 * np.pi)
+    np.testing.assert_array_equal(bins(y, x), np.minimum((ang * ori._BIN_SCALE).astype(np.int64), ori.ORI_STEPS - 1))
+
+
+def test_maxima_kernel_matches_brute_force():
+    from gapmap.features._fast_hessian import _maxima
+    rng = np.random.default_rng(8)
+    dets = cv2.GaussianBlur(rng.normal(size=(4 * 40, 50)).astype(np.float32), (0, 0), 1.0).reshape(4, 40, 50)
+    dets[1, 20, 20:23] = dets[2, 20:23, 30] = 5.0   # plateaus: ties are maxima (>=)
+    box, thr = (3, 37, 2, 47), 0.05
+    want = []
+    for li in (1, 2):
+        for r in range(box[0], box[1]):
+            for c in range(box[2], box[3]):
+                v = dets[li, r, c]
+                if v > np.float32(thr) and v >= dets[li - 1:li + 2, r - 1:r + 2, c - 1:c + 2].max():
+                    want.append((li, r, c))
+    got = np.stack(_maxima(dets, box, thr), 1)
+    assert len(want) > 10
+    np.testing.assert_array_equal(got, np.array(want).reshape(-1, 3))
