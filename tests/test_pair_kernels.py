@@ -46,3 +46,55 @@ def test_predict_pair_is_the_numpy_propagation(seed):
         ref = _predict_pair_numpy(x_c, x_r, P[:4, :4], P[:4, 4:], P[4:, 4:], z_rk, R)
         np.testing.assert_array_equal(got[0], ref[0])
         np.testing.assert_array_equal(got[1], ref[1])
+
+
+def _guided_matches_numpy(fi, fj, params, radius, max_distance, ratio=0.9):
+    """The cKDTree + lexsort form of `guided_matches`."""
+    from scipy.spatial import cKDTree
+
+    from gapmap.features._guided import descriptor_distances
+    empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
+    gates = cKDTree(fi.keypoints).query_ball_point(host.transform_points(params, fj.keypoints), r=float(radius))
+    jj = np.repeat(np.arange(len(fj)), [len(g) for g in gates])
+    if jj.size == 0:
+        return empty
+    ii = np.fromiter((i for g in gates for i in g), np.int64, count=jj.size)
+    d = descriptor_distances(fi.descriptors[ii], fj.descriptors[jj], fi.binary)
+    order = np.lexsort((d, jj))
+    jj, ii, d = jj[order], ii[order], d[order]
+    first = np.flatnonzero(np.r_[True, jj[1:] != jj[:-1]])
+    has_second = np.r_[first[1:], jj.size] - first > 1
+    d2 = np.where(has_second, d[np.minimum(first + 1, jj.size - 1)], np.inf)
+    keep = first[(d[first] <= max_distance) & (d[first] < ratio * d2)]
+    ii, jj, d = ii[keep], jj[keep], d[keep]
+    if ii.size == 0:
+        return empty
+    o = np.lexsort((d, ii))
+    uniq = o[np.r_[True, ii[o][1:] != ii[o][:-1]]]
+    uniq.sort()
+    return ii[uniq], jj[uniq]
+
+
+@pytest.mark.parametrize("binary", [True, False])
+def test_guided_matches_is_the_kdtree_form(binary):
+    """The same matches, in the same order, as cKDTree gates + lexsort selection: random keypoints on a lattice
+    (ties in distance, duplicated keypoints) and coarse descriptors (ties in descriptor distance)."""
+    from gapmap.features import Features
+    from gapmap.features._guided import guided_matches
+    rng = np.random.default_rng(3 + binary)
+    for trial in range(40):
+        ni, nj = int(rng.integers(1, 300)), int(rng.integers(1, 300))
+        kp_i = rng.uniform(0, 256, (ni, 2)) if trial % 2 else rng.integers(0, 64, (ni, 2)) * 4.0
+        kp_j = rng.uniform(0, 256, (nj, 2)) if trial % 2 else rng.integers(0, 64, (nj, 2)) * 4.0
+        if binary:
+            di, dj = (rng.integers(0, 4, (n, 32)).astype(np.uint8) for n in (ni, nj))
+        else:
+            di, dj = (rng.integers(0, 3, (n, 16)).astype(np.float32) for n in (ni, nj))
+        fi, fj = (Features(k, d, binary, (256, 256), 1.0) for k, d in ((kp_i, di), (kp_j, dj)))
+        params = np.array([1.0, 0.0, 4.0, -8.0]) if trial % 2 == 0 else np.array([1.05, 0.1, 10.0, -5.0])
+        for radius, max_d, ratio in ((8.0, np.inf, 0.8), (4.0, 6.0, 0.9), (30.0, 3.0, 1.0), (0.0, np.inf, 0.9)):
+            got = guided_matches(fi, fj, params, radius, max_d, ratio)
+            ref = _guided_matches_numpy(fi, fj, params, radius, max_d, ratio)
+            np.testing.assert_array_equal(got[0], ref[0])
+            np.testing.assert_array_equal(got[1], ref[1])
+            assert got[0].dtype == got[1].dtype == np.int64
