@@ -34,7 +34,7 @@ from .features import (Features, PairResult, loop_config, make_extractor, match_
                        preprocess, refine_loop_link)
 from .features._types import failed_pair
 
-_SCHEMA = 1
+_SCHEMA = 2
 _DB_NAME = "matches.sqlite"
 
 

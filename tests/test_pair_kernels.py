@@ -98,3 +98,47 @@ def test_guided_matches_is_the_kdtree_form(binary):
             np.testing.assert_array_equal(got[0], ref[0])
             np.testing.assert_array_equal(got[1], ref[1])
             assert got[0].dtype == got[1].dtype == np.int64
+
+
+def _similarity_covariance_numpy(pi, pj, params, sigma):
+    s, t = float(params[0]), float(params[1])
+    x, y = pj[:, 0], pj[:, 1]
+    one, zero = np.ones_like(x), np.zeros_like(x)
+    M = np.concatenate([np.stack([x, -y, one, zero], 1), np.stack([y, x, zero, one], 1)], 0)
+    cov_q = sigma**2 * (1.0 + s**2) * np.linalg.inv(M.T @ M)
+    a, b = s * np.cos(t), s * np.sin(t)
+    J = np.eye(4)
+    J[0, :2] = [a / s, b / s]
+    J[1, :2] = [-b / s**2, a / s**2]
+    cov = J @ cov_q @ J.T
+    return 0.5 * (cov + cov.T)
+
+
+def _scaled_error(a, b):
+    d = np.sqrt(np.diag(b))
+    return np.max(np.abs(a - b) / np.outer(d, d))
+
+
+def test_similarity_covariance_closed_form_is_the_normal_equations():
+    """The closed form equals sigma^2 (1 + s^2) J (M^T M)^-1 J^T to round-off (relative to each entry's scale,
+    sqrt(C_ii C_jj)): narrow strips, far-off centres, many points; singular sets give all-inf."""
+    from gapmap.features import similarity_covariance
+    from gapmap.features._covariance import corner_variance
+    rng = np.random.default_rng(7)
+    for trial in range(300):
+        K = int(rng.integers(2, 400))
+        lo = rng.uniform(-500, 500, 2)
+        pj = lo + rng.uniform(0, 1, (K, 2)) * rng.uniform([1, 1], [300, 300]) ** rng.uniform(0.2, 1, 2)
+        params = np.array([rng.uniform(0.5, 2.0), rng.uniform(-np.pi, np.pi), *rng.normal(0, 50, 2)])
+        pi = host.transform_points(params, pj)
+        got, ref = similarity_covariance(pi, pj, params, 0.7), _similarity_covariance_numpy(pi, pj, params, 0.7)
+        assert np.array_equal(got, got.T) and _scaled_error(got, ref) < 1e-9
+        J = np.stack([np.array([[c * px - sn * py, params[0] * (-sn * px - c * py), 1, 0],
+                                [sn * px + c * py, params[0] * (c * px - sn * py), 0, 1]])
+                      for c, sn in [(np.cos(params[1]), np.sin(params[1]))]
+                      for px, py in ((0, 0), (255, 0), (255, 191), (0, 191))])
+        ref_var = max(np.linalg.eigvalsh(J @ ref @ np.swapaxes(J, 1, 2)).max(), 0.0)
+        assert corner_variance(params, got, (256, 192)) == pytest.approx(ref_var, rel=1e-9)
+    assert np.all(np.isinf(similarity_covariance(np.ones((5, 2)), np.ones((5, 2)), np.array([1.0, 0, 0, 0]), 1.0)))
+    assert np.all(np.isinf(similarity_covariance(np.ones((1, 2)), np.ones((1, 2)), np.array([1.0, 0, 0, 0]), 1.0)))
+    assert corner_variance(np.array([1.0, 0, 0, 0]), np.zeros((4, 4)), (256, 192)) == 0.0
