@@ -123,19 +123,24 @@ def _numpy_best_hypothesis(pi, pj, a, b, t2):
 @pytest.mark.parametrize("seed", range(6))
 def test_hypothesis_kernel_is_numpys_arithmetic(seed):
     """`_best_hypothesis` picks the same hypothesis, bit for bit, as numpy's vectorised scoring (its pairwise
-    sums above 128 points included), degenerate samples skipped."""
+    sums above 128 points included), degenerate samples skipped, NaN and inf points by numpy's rules."""
     from gapmap.features._msac import _best_hypothesis, _pairwise_sum
     rng = np.random.default_rng(seed)
     for K in (2, 5, 17, 128, 129, 300):
         p, pi, pj, _ = _scene(rng, n=K, outlier_frac=0.5, sigma=0.5, p=np.array([1.3, 2.0, -30.0, 12.0]))
         pj[: K // 3] = pj[0]  # degenerate pairs among the samples
+        if K == 17:
+            pi[5] = np.nan  # every cost NaN: the first hypothesis, as np.argmin
+        if K == 129:
+            pi[7, 0] = np.inf
         a = rng.integers(0, K, 400)
         b = (a + rng.integers(1, K, 400)) % K if K > 1 else a
         ref = _numpy_best_hypothesis(pi, pj, a, b, 4.0)
         found, Ar, Ai, Tr, Ti, mask = _best_hypothesis(pi, pj, a, b, 4.0)
         assert found == (ref is not None)
         if found:
-            assert (Ar, Ai, Tr, Ti) == (ref[0].real, ref[0].imag, ref[1].real, ref[1].imag)
+            assert np.array_equal([Ar, Ai, Tr, Ti], [ref[0].real, ref[0].imag, ref[1].real, ref[1].imag],
+                                  equal_nan=True)
             assert np.array_equal(mask, ref[2])
         x = np.abs(rng.normal(size=K)) * 10.0 ** rng.uniform(-6, 6, K)
         assert 0.0 + _pairwise_sum(x, K) == x[None, :].repeat(2, 0).sum(axis=1)[1]

@@ -9,6 +9,8 @@ so the result is bit for bit that of the vectorised numpy form (``r2 = |z_i - (A
 numpy 2's AVX2 loops (this x86-64) multiply complex numbers with an FMA and take ``|z|`` as
 ``max * sqrt(fma(q, q, 1))`` (``q = min / max``), and divide complex numbers by Smith's method; a row sum is
 numpy's pairwise summation. The random draws stay in numpy (same generator, same samples).
+A residual with ``max(|ex|, |ey|)^2 >= t^2`` is an outlier without its square root (the rounded ``|e|`` is at
+least that component), decided in a branch-free, vectorised first pass.
 """
 
 from __future__ import annotations
@@ -127,9 +129,10 @@ def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
     ``np.argmin``), skipping degenerate samples ``|z_j[a] - z_j[b]| <= 1e-9``.
     pi, pj: ``(K, 2)`` float64; a, b: ``(n,)`` int64; t2: squared threshold.
     Returns ``(found, A.re, A.im, T.re, T.im, inlier mask (K,) bool)`` of ``z_i = A z_j + T``."""
-    xi, yi, xj, yj = pi[:, 0], pi[:, 1], pj[:, 0], pj[:, 1]
+    xi, yi = pi[:, 0].copy(), pi[:, 1].copy()  # contiguous columns: the first residual pass vectorises
+    xj, yj = pj[:, 0].copy(), pj[:, 1].copy()
     K = xi.shape[0]
-    row = np.empty(K)
+    row, ex, ey = np.empty(K), np.empty(K), np.empty(K)
     found, best_cost = False, math.inf
     bAr = bAi = bTr = bTi = 0.0
     for n in range(a.shape[0]):
@@ -140,16 +143,17 @@ def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
         Ar, Ai = _cdiv(xi[p] - xi[q], yi[p] - yi[q], djr, dji)
         Tr = xi[p] - _fma(Ar, xj[p], -(Ai * yj[p]))
         Ti = yi[p] - _fma(Ar, yj[p], Ai * xj[p])
-        for k in range(K):
-            ex = xi[k] - (_fma(Ar, xj[k], -(Ai * yj[k])) + Tr)
-            ey = yi[k] - (_fma(Ar, yj[k], Ai * xj[k]) + Ti)
-            ax, ay = abs(ex), abs(ey)
-            if ax * ax >= t2 or ay * ay >= t2:  # rounded |e| >= max(|ex|, |ey|) too: an outlier, no sqrt needed
-                row[k] = t2
-                continue
-            r = _cabs(ex, ey)
-            r2 = r * r
-            row[k] = t2 if r2 >= t2 else r2  # np.minimum: a NaN stays NaN
+        for k in range(K):  # branch-free, vectorised: residuals, and t^2 where max(|ex|, |ey|)^2 >= t^2
+            ex[k] = xi[k] - (_fma(Ar, xj[k], -(Ai * yj[k])) + Tr)
+            ey[k] = yi[k] - (_fma(Ar, yj[k], Ai * xj[k]) + Ti)
+            ax, ay = abs(ex[k]), abs(ey[k])
+            out = ((ax * ax >= t2) | (ay * ay >= t2)) & (ax == ax) & (ay == ay)  # a NaN: numpy's rules below
+            row[k] = t2 if out else -1.0
+        for k in range(K):  # the rest (few: most points are outliers of most hypotheses) exactly as numpy
+            if row[k] < 0.0:  # rounded |e| >= max(|ex|, |ey|), so the others are outliers in numpy's |e| too
+                r = _cabs(ex[k], ey[k])
+                r2 = r * r
+                row[k] = t2 if r2 >= t2 else r2  # np.minimum: a NaN stays NaN
         cost = 0.0 + _pairwise_sum(row, K)
         if not found or cost < best_cost or cost != cost:
             found, best_cost = True, cost
