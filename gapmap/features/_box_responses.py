@@ -131,6 +131,7 @@ def _responses_kernel(t, pad, side, h, w):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _det_trace_planes(dxx, dyy, dxy, det, trace):  # pragma: no cover - compiled
+    """`det_trace` from response planes (the float reference's)."""
     nr, nc = det.shape
     for i in range(nr):
         for j in range(nc):

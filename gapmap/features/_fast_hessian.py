@@ -9,11 +9,11 @@ Scale space (Bay et al. Sec. 4.1): octave ``o`` (0-based), layer ``i`` in 0..3 h
 ``2**o`` pixels; a layer's Gaussian scale is ``sigma = 1.2 * L / 9``. Maxima of ``det(H) = Dxx Dyy - (0.9 Dxy)^2``
 over their 26 neighbours in the middle two layers of an octave are the keypoints.
 
-The full-resolution layers are filters at every pixel, the coarse octaves strided look-ups in an edge-padded
-integral image (`_box_responses`: exact integer paths for a uint8 image, the four-corner reference for a float
-one). Everything is vectorised numpy/OpenCV over the whole sample grid at once: at 256x192 the arrays are small
-enough that torch's per-op overhead and thread pool bring nothing on the 2-core machine (and kornia's CPU
-detectors collapse under contention, see ../shared/notes/measured-frontend.md).
+Every layer is four-corner look-ups in an edge-padded integral image on its sample grid (`_box_responses`: a
+serial numba kernel on the exact table of a uint8 image, the float64 numpy reference for a float one), the
+maxima a serial numba pass; the sub-sample fits stay batched numpy (LAPACK). Serial: at 256x192 a second thread
+brings little, and the mapper's other stages use the second core (torch's per-op overhead and kornia's CPU
+detectors were slower still, see ../shared/notes/measured-frontend.md).
 """
 
 from __future__ import annotations
@@ -22,9 +22,10 @@ import numba
 import numpy as np
 
 from ._box_responses import det_trace, filter_side, table
-from ._box_responses import hessian_responses, hessian_responses_strided  # noqa: F401  (test_surf_ldb imports them from here)
+from ._box_responses import hessian_responses, hessian_responses_strided  # noqa: F401  (test_surf_ldb imports them)
 from ._box_responses import integral_image  # noqa: F401  (test_surf_ldb imports it from here, as before the split)
 from ._orientation import haar_responses  # noqa: F401  (test_surf_ldb imports it from here, as before the split)
+
 
 def _octave_stack(img: np.ndarray, octave: int, n_layers: int, cache: dict, tab: tuple[np.ndarray, int, bool]):
     """``det(H)`` and trace of the layers of one octave, each ``(n_layers, nr, nc)`` float32 on its sample grid
@@ -45,9 +46,9 @@ def _octave_stack(img: np.ndarray, octave: int, n_layers: int, cache: dict, tab:
         det_trace(tab, side, step, dets[i], traces[i])
         cache[side] = (step, dets[i], traces[i])
     margin = sides[-1] // 2 + 1  # the largest filter of the octave fits with a pixel to spare
-    rows = np.flatnonzero((np.arange(nr) * step >= margin) & (np.arange(nr) * step <= h - 1 - margin))
-    cols = np.flatnonzero((np.arange(nc) * step >= margin) & (np.arange(nc) * step <= w - 1 - margin))
-    box = (rows[0], rows[-1] + 1, cols[0], cols[-1] + 1) if rows.size and cols.size else (0, 0, 0, 0)
+    # samples s with margin <= s * step <= size - 1 - margin
+    r0, r1, c0, c1 = -(-margin // step), (h - 1 - margin) // step + 1, -(-margin // step), (w - 1 - margin) // step + 1
+    box = (r0, r1, c0, c1) if r1 > r0 and c1 > c0 else (0, 0, 0, 0)
     return dets, traces, box, sides
 
 
@@ -57,6 +58,8 @@ def _maxima_kernel(dets, r0, r1, c0, c1, thr):  # pragma: no cover - compiled
     the columns, the rows, then the layers), each pass branch-free over slices indexed from 0 (so they
     vectorise); no NaN here, so ``v >= max`` is ``v >=`` every neighbour."""
     n, h, w = dets.shape[0], r1 - r0, c1 - c0
+    if h <= 0 or w <= 0:
+        return np.empty((0, 3), np.int64)
     across = np.empty((h + 2, w), np.float32)      # 1x3 max, rows r0 - 1 .. r1
     plane = np.empty((n, h, w), np.float32)        # 3x3 max
     for li in range(n):
