@@ -135,7 +135,8 @@ def test_hypothesis_kernel_is_numpys_arithmetic(seed):
             pi[7, 0] = np.inf
         a = rng.integers(0, K, 400)
         b = (a + rng.integers(1, K, 400)) % K if K > 1 else a
-        ref = _numpy_best_hypothesis(pi, pj, a, b, 4.0)
+        with np.errstate(invalid="ignore"):
+            ref = _numpy_best_hypothesis(pi, pj, a, b, 4.0)
         found, Ar, Ai, Tr, Ti, mask = _best_hypothesis(pi, pj, a, b, 4.0)
         assert found == (ref is not None)
         if found:
