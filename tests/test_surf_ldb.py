@@ -418,7 +418,8 @@ def test_orientation_bins_match_libm_at_the_edges():
     def bins(y, x):
         out = np.empty(len(x), np.int64)
         for i in range(len(x)):
-            out[i] = ori._angle_bin(y[i], x[i], ori.ORI_STEPS, ori._BIN_SCALE)
+            out[i] = ori._angle_bin(y[i], x[i], ori._approx_bins(y[i], x[i], ori._BIN_SCALE), ori.ORI_STEPS,
+                                    ori._BIN_SCALE)
         return out
 
     rng = np.random.default_rng(7)

@@ -27,28 +27,33 @@ _TAN_PI_8 = float(np.tan(np.pi / 8))
 _EDGE_MARGIN = 1e-6  # in bins (9e-8 rad): 370x the polynomial's error
 
 
-@numba.njit(cache=True, nogil=True)
-def _angle_bin(wy, wx, n_steps, bin_scale):  # pragma: no cover - compiled
-    """``min(int(mod(atan2(wy, wx), 2 pi) * bin_scale), n_steps - 1)`` bit for bit as with libm's atan2 (numpy's
-    on this platform), in ~60 % of its time: a polynomial atan gives the bin unless it is within `_EDGE_MARGIN` bins
-    of an edge (or the vector is zero); those few take libm."""
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _approx_bins(wy, wx, bin_scale):  # pragma: no cover - compiled
+    """``mod(atan2(wy, wx), 2 pi) * bin_scale`` from the polynomial atan, within 3e-9 bins; 0 for a zero vector.
+    Branch-free (selects, no zero-division check: ``error_model="numpy"``), so a loop over samples vectorises."""
     ax, ay = abs(wx), abs(wy)
     hi, lo = max(ax, ay), min(ax, ay)
-    if hi > 0.0:
-        a = lo / hi                                   # tan of the angle to the nearer axis, in [0, 1]
-        big = a > _TAN_PI_8                           # atan(a) = pi/4 + atan((a - 1) / (a + 1)) there
-        z = (a - 1.0) / (a + 1.0) if big else a       # selects, not branches: the quadrants are random
-        q = z * z
-        c0, c1, c2, c3, c4, c5 = _ATAN_P
-        r = (np.pi / 4 if big else 0.0) + z * (c0 + q * (c1 + q * (c2 + q * (c3 + q * (c4 + q * c5)))))
-        r = np.pi / 2 - r if ay > ax else r
-        r = np.pi - r if wx < 0 else r
-        r = 2 * np.pi - r if wy < 0 else r
-        t = r * bin_scale                             # in [0, n_steps]
-        b = np.int64(t)
-        f = t - b
-        if _EDGE_MARGIN < f < 1.0 - _EDGE_MARGIN and b < n_steps:
-            return b
+    a = lo / (hi if hi > 0.0 else 1.0)                # tan of the angle to the nearer axis, in [0, 1]
+    big = a > _TAN_PI_8                               # atan(a) = pi/4 + atan((a - 1) / (a + 1)) there
+    z = (a - 1.0) / (a + 1.0) if big else a
+    q = z * z
+    c0, c1, c2, c3, c4, c5 = _ATAN_P
+    r = (np.pi / 4 if big else 0.0) + z * (c0 + q * (c1 + q * (c2 + q * (c3 + q * (c4 + q * c5)))))
+    r = np.pi / 2 - r if ay > ax else r
+    r = np.pi - r if wx < 0 else r
+    r = 2 * np.pi - r if wy < 0 else r
+    return r * bin_scale                              # in [0, n_steps]
+
+
+@numba.njit(cache=True, nogil=True)
+def _angle_bin(wy, wx, t, n_steps, bin_scale):  # pragma: no cover - compiled
+    """``min(int(mod(atan2(wy, wx), 2 pi) * bin_scale), n_steps - 1)`` bit for bit as with libm's atan2 (numpy's
+    on this platform) given ``t = _approx_bins(wy, wx, bin_scale)``: its bin unless it is within `_EDGE_MARGIN`
+    bins of an edge (a zero vector gives 0, an edge); those few take libm."""
+    b = np.int64(t)
+    f = t - b
+    if _EDGE_MARGIN < f < 1.0 - _EDGE_MARGIN and b < n_steps:
+        return b
     ang = np.arctan2(wy, wx)
     if ang < 0:
         ang += 2 * np.pi  # mod 2 pi, exact on [-pi, 0)
@@ -96,7 +101,7 @@ def haar_responses(ii: np.ndarray, xy: np.ndarray, sigma: np.ndarray) -> tuple[n
 def _orientation_kernel(ii, xy, sigma, offsets, weights, n_steps, width, bin_scale):  # pragma: no cover
     """`surf_orientation`'s best sector sums ``(sx, sy)`` per keypoint, ``(K,)`` each."""
     k, m = xy.shape[0], offsets.shape[0]
-    dx, dy = np.empty(m), np.empty(m)
+    dx, dy, t = np.empty(m), np.empty(m), np.empty(m)
     hx, hy = np.empty(n_steps + width), np.empty(n_steps + width)
     out_x, out_y = np.empty(k), np.empty(k)
     for i in range(k):
@@ -105,11 +110,14 @@ def _orientation_kernel(ii, xy, sigma, offsets, weights, n_steps, width, bin_sca
         # (circularly), so a sample counts in exactly the sectors whose bins it falls in
         hx[:] = 0.0
         hy[:] = 0.0
+        for j in range(m):                        # weighted; the bins' polynomial part vectorises
+            dx[j] *= weights[j]
+            dy[j] *= weights[j]
+            t[j] = _approx_bins(dy[j], dx[j], bin_scale)
         for j in range(m):
-            wx, wy = dx[j] * weights[j], dy[j] * weights[j]
-            b = _angle_bin(wy, wx, n_steps, bin_scale)
-            hx[1 + b] += wx
-            hy[1 + b] += wy
+            b = _angle_bin(dy[j], dx[j], t[j], n_steps, bin_scale)
+            hx[1 + b] += dx[j]
+            hy[1 + b] += dy[j]
         for j in range(1, width):                 # the first width - 1 bins again, after the last
             hx[n_steps + j], hy[n_steps + j] = hx[j], hy[j]
         for j in range(1, n_steps + width):       # running sums: every circular sector is one difference
