@@ -147,3 +147,24 @@ def test_hypothesis_kernel_is_numpys_arithmetic(seed):
         assert 0.0 + _pairwise_sum(x, K) == x[None, :].repeat(2, 0).sum(axis=1)[1]
     found, *_ = _best_hypothesis(np.ones((4, 2)), np.ones((4, 2)), np.array([0, 1]), np.array([1, 2]), 4.0)
     assert not found
+
+
+def _numpy_lstsq(pts_i, pts_j):
+    """The complex-numpy least squares `fit_similarity_lstsq`'s kernel replaces (the direct reference)."""
+    zi, zj = pts_i[:, 0] + 1j * pts_i[:, 1], pts_j[:, 0] + 1j * pts_j[:, 1]
+    ci, cj = zi.mean(), zj.mean()
+    dj = zj - cj
+    den = np.sum(np.abs(dj) ** 2)
+    if not np.isfinite(den) or den <= 0.0:
+        return np.full(4, np.nan)
+    A = np.sum(np.conj(dj) * (zi - ci)) / den
+    T = ci - A * cj
+    return np.array([np.abs(A), np.angle(A), T.real, T.imag])
+
+
+def test_lstsq_kernel_is_numpys_arithmetic():
+    """Bit for bit the complex-numpy fit (numpy's pairwise complex sums across its block and halving sizes)."""
+    rng = np.random.default_rng(11)
+    for K in list(range(2, 70)) + [127, 128, 129, 200, 255, 256, 257, 300, 513]:
+        p, pi, pj, _ = _scene(rng, n=K, outlier_frac=0.2, sigma=0.7, p=np.array([0.8, -2.5, 100.0, -3.0]))
+        np.testing.assert_array_equal(fit_similarity_lstsq(pi, pj), _numpy_lstsq(pi, pj))

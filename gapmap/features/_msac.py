@@ -87,19 +87,51 @@ def _pairwise_block(a, lo, n):  # pragma: no cover - compiled
     return res
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _pairwise_cblock(re, im, lo, m):  # pragma: no cover - compiled
+    """numpy's pairwise sum of the complex ``re + i im`` ``[lo:lo + m]``, ``m <= 64``: 4 accumulators a part."""
+    if m < 4:
+        sr, si = 0.0, 0.0
+        for e in range(lo, lo + m):
+            sr += re[e]
+            si += im[e]
+        return sr, si
+    r0, r1, r2, r3 = re[lo], re[lo + 1], re[lo + 2], re[lo + 3]
+    i0, i1, i2, i3 = im[lo], im[lo + 1], im[lo + 2], im[lo + 3]
+    e = 4
+    while e < m - m % 4:
+        r0 += re[lo + e]
+        r1 += re[lo + e + 1]
+        r2 += re[lo + e + 2]
+        r3 += re[lo + e + 3]
+        i0 += im[lo + e]
+        i1 += im[lo + e + 1]
+        i2 += im[lo + e + 2]
+        i3 += im[lo + e + 3]
+        e += 4
+    sr, si = (r0 + r1) + (r2 + r3), (i0 + i1) + (i2 + i3)
+    while e < m:
+        sr += re[lo + e]
+        si += im[lo + e]
+        e += 1
+    return sr, si
+
+
 @numba.njit(cache=True, nogil=True)
-def _pairwise_sum(a, n):  # pragma: no cover - compiled
-    """numpy's pairwise summation of ``a[:n]`` (float64): blocks of up to 128 values, halved (``n2 = n // 2``
-    rounded down to a multiple of 8) above that. The halving tree is walked with an explicit stack, not by
-    recursion, which numba cannot cache."""
-    if n <= 128:
-        return _pairwise_block(a, 0, n)
+def _pairwise(re, im, n, cplx):  # pragma: no cover - compiled
+    """numpy's pairwise summation of ``re[:n]`` (float64; ``cplx`` False) or of the complex ``re + i im``
+    ``[:n]`` -> ``(sum.re, sum.im)``. numpy counts a complex number as two doubles: blocks of up to 128 doubles,
+    halved above that (``n2 = n // 2`` doubles, rounded down to a multiple of 8). The halving tree is walked with
+    an explicit stack, not by recursion, which numba cannot cache."""
+    w = 2 if cplx else 1  # doubles per value
+    if w * n <= 128:  # one block: no stack
+        return _pairwise_cblock(re, im, 0, n) if cplx else (_pairwise_block(re, 0, n), 0.0)
     los = np.empty(64, np.int64)
-    ns = np.empty(64, np.int64)
-    left = np.empty(64)
+    ns = np.empty(64, np.int64)    # in doubles
+    left_r, left_i = np.empty(64), np.empty(64)
     right_pending = np.zeros(64, np.bool_)  # a node whose left half is summed
     top = 0
-    los[0], ns[0], right_pending[0] = 0, n, False
+    los[0], ns[0], right_pending[0] = 0, w * n, False
     while True:
         m = ns[top]
         if m > 128:  # descend into the left half
@@ -108,19 +140,30 @@ def _pairwise_sum(a, n):  # pragma: no cover - compiled
             los[top + 1], ns[top + 1], right_pending[top + 1] = los[top], n2, False
             top += 1
             continue
-        v = _pairwise_block(a, los[top], m)
+        if cplx:
+            vr, vi = _pairwise_cblock(re, im, los[top] // 2, m // 2)
+        else:
+            vr, vi = _pairwise_block(re, los[top], m), 0.0
         while True:  # hand v up: a left half waits for its right half, a right half completes its node
             top -= 1
             if top < 0:
-                return v
+                return vr, vi
             if not right_pending[top]:
-                left[top], right_pending[top] = v, True
+                left_r[top], left_i[top], right_pending[top] = vr, vi, True
                 n2 = ns[top] // 2
                 n2 -= n2 % 8
                 los[top + 1], ns[top + 1], right_pending[top + 1] = los[top] + n2, ns[top] - n2, False
                 top += 1
                 break
-            v = left[top] + v
+            vr, vi = left_r[top] + vr, left_i[top] + vi
+
+
+@numba.njit(cache=True, nogil=True)
+def _pairwise_sum(a, n):  # pragma: no cover - compiled
+    """numpy's pairwise summation of ``a[:n]`` (float64)."""
+    if n <= 128:
+        return _pairwise_block(a, 0, n)
+    return _pairwise(a, a, n, False)[0]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -169,31 +212,74 @@ def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
     return found, bAr, bAi, bTr, bTi, mask
 
 
-def _as_complex(pts: np.ndarray) -> np.ndarray:
-    pts = np.asarray(pts, dtype=np.float64).reshape(-1, 2)
-    return pts[:, 0] + 1j * pts[:, 1]
+@numba.njit(cache=True, nogil=True)
+def _lstsq(xi, yi, xj, yj):  # pragma: no cover - compiled
+    """`fit_similarity_lstsq` on ``(K,)`` coordinate columns -> ``(4,)``, rounding as its numpy form did: complex
+    means as a pairwise sum times ``1 / K`` (numpy's complex-by-real scalar division), ``conj(d_j) * (z_i - c_i)``
+    with numpy's FMA complex multiply, ``A = sum * (1 / den)``, ``T = c_i - A c_j`` (plain scalar products)."""
+    K = xi.shape[0]
+    sr, si = _pairwise(xi, yi, K, True)
+    cir, cii = (0.0 + sr) * (1.0 / K), (0.0 + si) * (1.0 / K)
+    sr, si = _pairwise(xj, yj, K, True)
+    cjr, cji = (0.0 + sr) * (1.0 / K), (0.0 + si) * (1.0 / K)
+    sq, pr, pim = np.empty(K), np.empty(K), np.empty(K)
+    for k in range(K):
+        djr, dji = xj[k] - cjr, yj[k] - cji
+        r = _cabs(djr, dji)
+        sq[k] = r * r
+        wr, wi = xi[k] - cir, yi[k] - cii
+        pr[k] = _fma(djr, wr, -((-dji) * wi))
+        pim[k] = _fma(djr, wi, (-dji) * wr)
+    den = 0.0 + _pairwise_sum(sq, K)
+    if not (math.isfinite(den) and den > 0.0):
+        return np.full(4, np.nan)
+    nr, ni = _pairwise(pr, pim, K, True)
+    Ar, Ai = (0.0 + nr) * (1.0 / den), (0.0 + ni) * (1.0 / den)
+    return np.array([_cabs(Ar, Ai), math.atan2(Ai, Ar), cir - (Ar * cjr - Ai * cji), cii - (Ar * cji + Ai * cjr)])
+
+
+@numba.njit(cache=True, nogil=True)
+def _inliers(params, xi, yi, xj, yj, t2):  # pragma: no cover - compiled
+    """``|z_i - (A z_j + T)|^2 < t2`` with ``A = s e^{i theta}`` as numpy forms it (``s cos, s sin``)."""
+    Ar, Ai = params[0] * math.cos(params[1]), params[0] * math.sin(params[1])
+    mask = np.empty(xi.shape[0], np.bool_)
+    for k in range(xi.shape[0]):
+        r = _cabs(xi[k] - (_fma(Ar, xj[k], -(Ai * yj[k])) + params[2]),
+                  yi[k] - (_fma(Ar, yj[k], Ai * xj[k]) + params[3]))
+        mask[k] = r * r < t2
+    return mask
+
+
+@numba.njit(cache=True, nogil=True)
+def _refine(pi, pj, params, mask, t2, refits):  # pragma: no cover - compiled
+    """MSAC's least-squares refits (`fit_similarity_msac`): refit on the inliers, re-select, until the set is
+    stable, ``refits`` times at most; stops (keeping the last good fit) on fewer than 2 inliers or a NaN fit."""
+    xi, yi, xj, yj = pi[:, 0].copy(), pi[:, 1].copy(), pj[:, 0].copy(), pj[:, 1].copy()
+    for _ in range(refits):
+        if mask.sum() < 2:
+            break
+        refit = _lstsq(xi[mask], yi[mask], xj[mask], yj[mask])
+        if not np.all(np.isfinite(refit)):
+            break
+        new_mask = _inliers(refit, xi, yi, xj, yj, t2)
+        if new_mask.sum() < 2:
+            break
+        params, stop = refit, np.array_equal(new_mask, mask)
+        mask = new_mask
+        if stop:
+            break
+    return params, mask
 
 
 def fit_similarity_lstsq(pts_i: np.ndarray, pts_j: np.ndarray) -> np.ndarray:
     """Linear least squares ``pts_i ~ H pts_j`` over ``(K, 2)`` points (K >= 2) -> ``[s, theta, tx, ty]``.
 
-    Minimises ``sum |z_i - (A z_j + T)|^2`` in ``(Re A, Im A, tx, ty)``: centred closed form.
+    Minimises ``sum |z_i - (A z_j + T)|^2`` in ``(Re A, Im A, tx, ty)``: centred closed form (`_lstsq`);
+    NaN when the points of j coincide.
     """
-    zi, zj = _as_complex(pts_i), _as_complex(pts_j)
-    ci, cj = zi.mean(), zj.mean()
-    dj = zj - cj
-    den = np.sum(np.abs(dj) ** 2)
-    if not np.isfinite(den) or den <= 0.0:
-        return np.full(4, np.nan)
-    A = np.sum(np.conj(dj) * (zi - ci)) / den
-    T = ci - A * cj
-    return np.array([np.abs(A), np.angle(A), T.real, T.imag])
-
-
-def _residuals_sq(params: np.ndarray, zi: np.ndarray, zj: np.ndarray) -> np.ndarray:
-    A = params[0] * np.exp(1j * params[1])
-    T = params[2] + 1j * params[3]
-    return np.abs(zi - (A * zj + T)) ** 2
+    pi = np.asarray(pts_i, dtype=np.float64).reshape(-1, 2)
+    pj = np.asarray(pts_j, dtype=np.float64).reshape(-1, 2)
+    return _lstsq(pi[:, 0].copy(), pi[:, 1].copy(), pj[:, 0].copy(), pj[:, 1].copy())
 
 
 def fit_similarity_msac(pts_i: np.ndarray, pts_j: np.ndarray, threshold: float, iterations: int,
@@ -202,16 +288,15 @@ def fit_similarity_msac(pts_i: np.ndarray, pts_j: np.ndarray, threshold: float, 
     """MSAC similarity ``pts_i ~ H pts_j`` (H maps frame j into frame i).
 
     pts_i, pts_j: ``(K, 2)`` corresponding points. threshold: inlier distance (same units).
-    Hypotheses from ``iterations`` random 2-point samples are scored all at once by the truncated
-    quadratic ``sum min(r^2, t^2)``; the best is refit by least squares on its inliers ``refits`` times
+    Hypotheses from ``iterations`` random 2-point samples are scored by the truncated quadratic
+    ``sum min(r^2, t^2)``; the best is refit by least squares on its inliers ``refits`` times
     (re-selecting inliers each time). Deterministic for a given ``rng`` seed (None means seed 0).
     Returns ``(params (4,) [s, theta, tx, ty], inlier mask (K,) bool)``; fewer than 2 points or only
     degenerate samples give NaN params and an empty mask.
     """
     pts_i = np.ascontiguousarray(np.asarray(pts_i, dtype=np.float64).reshape(-1, 2))
     pts_j = np.ascontiguousarray(np.asarray(pts_j, dtype=np.float64).reshape(-1, 2))
-    zi, zj = _as_complex(pts_i), _as_complex(pts_j)
-    K = zi.shape[0]
+    K = pts_i.shape[0]
     fail = (np.full(4, np.nan), np.zeros(K, bool))
     if K < 2:
         return fail
@@ -222,19 +307,5 @@ def fit_similarity_msac(pts_i: np.ndarray, pts_j: np.ndarray, threshold: float, 
     found, Ar, Ai, Tr, Ti, mask = _best_hypothesis(pts_i, pts_j, a, b, t2)
     if not found:
         return fail
-    A, T = complex(Ar, Ai), complex(Tr, Ti)
-    params = np.array([np.abs(A), np.angle(A), T.real, T.imag])
-    for _ in range(refits):
-        if mask.sum() < 2:
-            break
-        refit = fit_similarity_lstsq(pts_i[mask], pts_j[mask])
-        if not np.all(np.isfinite(refit)):
-            break
-        new_mask = _residuals_sq(refit, zi, zj) < t2
-        if new_mask.sum() < 2:
-            break
-        params, stop = refit, np.array_equal(new_mask, mask)
-        mask = new_mask
-        if stop:
-            break
-    return params, mask
+    params = np.array([np.abs(complex(Ar, Ai)), np.angle(complex(Ar, Ai)), Tr, Ti])
+    return _refine(pts_i, pts_j, params, mask, t2, int(refits))
