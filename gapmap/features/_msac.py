@@ -10,7 +10,8 @@ numpy 2's AVX2 loops (this x86-64) multiply complex numbers with an FMA and take
 ``max * sqrt(fma(q, q, 1))`` (``q = min / max``), and divide complex numbers by Smith's method; a row sum is
 numpy's pairwise summation. The random draws stay in numpy (same generator, same samples).
 A residual with ``max(|ex|, |ey|)^2 >= t^2`` is an outlier without its square root (the rounded ``|e|`` is at
-least that component), decided in a branch-free, vectorised first pass.
+least that component), decided in a branch-free, vectorised first pass; a hypothesis whose outliers alone
+cost more than the best so far (with a rigorous round-off margin) is dropped there, unsummed.
 """
 
 from __future__ import annotations
@@ -178,6 +179,9 @@ def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
     row, ex, ey = np.empty(K), np.empty(K), np.empty(K)
     found, best_cost = False, math.inf
     bAr = bAi = bTr = bTi = 0.0
+    # any float sum of K non-negative terms is >= (1 - slack) times the exact sum (and the product n_out t^2
+    # rounds by one more unit): a hypothesis whose outliers alone exceed best_cost / (1 - slack) loses
+    slack = (K + 2) * 2.0 ** -52
     for n in range(a.shape[0]):
         p, q = a[n], b[n]
         djr, dji = xj[p] - xj[q], yj[p] - yj[q]
@@ -186,12 +190,18 @@ def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
         Ar, Ai = _cdiv(xi[p] - xi[q], yi[p] - yi[q], djr, dji)
         Tr = xi[p] - _fma(Ar, xj[p], -(Ai * yj[p]))
         Ti = yi[p] - _fma(Ar, yj[p], Ai * xj[p])
+        n_out, finite = 0, True
         for k in range(K):  # branch-free, vectorised: residuals, and t^2 where max(|ex|, |ey|)^2 >= t^2
             ex[k] = xi[k] - (_fma(Ar, xj[k], -(Ai * yj[k])) + Tr)
             ey[k] = yi[k] - (_fma(Ar, yj[k], Ai * xj[k]) + Ti)
             ax, ay = abs(ex[k]), abs(ey[k])
-            out = ((ax * ax >= t2) | (ay * ay >= t2)) & (ax == ax) & (ay == ay)  # a NaN: numpy's rules below
+            ok = (ax == ax) & (ay == ay)
+            out = ((ax * ax >= t2) | (ay * ay >= t2)) & ok  # a NaN: numpy's rules below
             row[k] = t2 if out else -1.0
+            n_out += out
+            finite &= ok
+        if found and finite and n_out * t2 * (1.0 - slack) > best_cost:
+            continue  # the outliers alone cost more than the best: it cannot win, whatever the rounding
         for k in range(K):  # the rest (few: most points are outliers of most hypotheses) exactly as numpy
             if row[k] < 0.0:  # rounded |e| >= max(|ex|, |ey|), so the others are outliers in numpy's |e| too
                 r = _cabs(ex[k], ey[k])
