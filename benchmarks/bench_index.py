@@ -90,7 +90,7 @@ def recall(feats, overlapping, cfg, variants: dict) -> list[dict]:
                 got = similar_frames(ix.similarity(f, ratio), k, mc, mm)
                 st["cpu"] += time.process_time() - c0
                 st["wall"] += time.perf_counter() - w0
-                st["short"] += len(ix.shortlist(f))
+                st["short"] += len(ix.shortlist(f, ratio))
                 st["hit"] += len(set(got) & set(want))
                 st["tot"] += len(want)
                 st["thit"] += len(set(got) & set(true))
@@ -174,6 +174,10 @@ def main(argv=None) -> int:
                 kw["max_descriptors"] = int(part[5:])
             elif part.startswith("minvotes="):
                 kw["min_votes"] = int(part[9:])
+            elif part.startswith("top="):
+                kw["expand_top"] = int(part[4:])
+            elif part == "bycounts":
+                kw["expand_by"] = "counts"
             elif part == "noexpand":
                 kw["expand_top"] = 0
             elif part != "default":

@@ -150,6 +150,7 @@ SCHEMA: dict[str, Spec] = {
     "search.index_max_distance_frac": F(0, 1),
     "search.index_shortlist": I(1, 10**6),
     "search.index_expand_top": I(0, 10**6),
+    "search.index_expand_by": S("votes", "counts"),
     "search.index_expand_radius": I(0, 1000),
     "search.index_recent": I(0, 10**6),
     "search.index_max_descriptors": I(0, 100_000),

@@ -47,17 +47,26 @@ def _online(store, feats, ratio=0.7):
     return sims
 
 
-def test_counts_on_the_shortlist_are_the_banks_and_recall_is_high(real_survey):
+@pytest.mark.parametrize("expand_by", ["votes", "counts"])
+def test_counts_on_the_shortlist_are_the_banks_and_recall_is_high(real_survey, expand_by):
     cfg = gapmap.load_config()["search"]
     ratio, mc, mm = cfg["similarity_ratio"], cfg["similarity_max_candidates"], cfg["similarity_min_matches"]
     feats, overlapping = real_survey
-    bank, ix = DescriptorBank(8), SimilarityIndex(8, **SMALL)
+    bank, ix = DescriptorBank(8), SimilarityIndex(8, **SMALL, expand_by=expand_by)
     hit = tot = hit_true = tot_true = 0
     for k, f in enumerate(feats):
         if k >= 2:
             exact, got = bank.similarity(f, ratio), ix.similarity(f, ratio)
             assert got.dtype == np.int64 and got.shape == (k,)
-            short = ix.shortlist(f)
+            short = ix.shortlist(f, ratio)
+            if ix.trained and expand_by == "counts":  # the neighbours of the voted frames' best by exact count too
+                votes = ix._votes(f)
+                voted = np.argsort(-votes, kind="stable")[: SMALL["shortlist"]]
+                first = np.union1d(voted[votes[voted] >= ix.min_votes], np.arange(k - SMALL["recent"], k))
+                best = first[np.argsort(-exact[first], kind="stable")[: SMALL["expand_top"]]]
+                best = best[exact[best] > 0]
+                near = (best[:, None] + np.arange(-2, 3)[None]).ravel()
+                assert set(near[(near >= 0) & (near < k)].tolist()) <= set(short.tolist())
             np.testing.assert_array_equal(got[short], exact[short])   # exact counts where shortlisted ...
             assert not np.delete(got, short).any()                      # ... and 0 elsewhere
             if ix.trained:

@@ -60,7 +60,7 @@ class SimilarityIndex:
     def __init__(self, initial_capacity: int = 64, *, n_words: int = 1024, probes: int = 8,
                  max_distance_frac: float = 0.25, shortlist: int = 60, expand_top: int = 20, expand_radius: int = 2,
                  recent: int = 10, train_frames: int = 100, train_iterations: int = 6, exhaustive_below: int = 0,
-                 max_descriptors: int = 0, min_votes: int = 1):
+                 max_descriptors: int = 0, min_votes: int = 1, expand_by: str = "votes"):
         self.bank = DescriptorBank(initial_capacity)
         self.n_words, self.probes = int(n_words), int(probes)
         self.max_distance_frac = float(max_distance_frac)
@@ -69,6 +69,9 @@ class SimilarityIndex:
         self.exhaustive_below = int(exhaustive_below)
         self.max_descriptors = int(max_descriptors)  # > 0: only each frame's strongest this many enter the lists
         self.min_votes = max(int(min_votes), 1)      # a frame needs this many votes to be reranked on its own
+        if expand_by not in ("votes", "counts"):
+            raise ValueError(f"expand_by must be votes or counts, got {expand_by!r}")
+        self.expand_by = expand_by                  # whose best the neighbours of: the votes' or the exact counts'
         self.centres: np.ndarray | None = None      # (L, W) uint64 once trained
         # the lists (`_ivf`'s chunk pool): chunks of _CHUNK entries, each list a chain of them
         self._pool_words: np.ndarray | None = None  # (P, W, _CHUNK) uint64 descriptor words (word-major)
@@ -140,28 +143,56 @@ class SimilarityIndex:
             if -(-longest // _CHUNK) > T:
                 self._table = _grown(self._table.T, 2 * T).T.copy()
 
-    def shortlist(self, features: Features) -> np.ndarray:
-        """``(S,)`` int64 sorted frame indices whose exact counts `similarity` computes (all frames before the
-        vocabulary exists or below ``exhaustive_below``; none for a frame without descriptors)."""
+    def _votes(self, features: Features) -> np.ndarray:
+        """``(n_frames,)`` int64 votes of the inverted file for the query ``features`` (see the module docstring)."""
         n = len(self.bank)
-        if len(features.descriptors) == 0:
-            return np.zeros(0, np.int64)
-        if not self.trained or n < self.exhaustive_below:
-            return np.arange(n, dtype=np.int64)
         q = np.ascontiguousarray(self._indexed(to_words(np.asarray(features.descriptors))))
         probes = nearest_centres(q, self.centres, min(self.probes, len(self.centres)))
         max_d = int(self.max_distance_frac * 64 * q.shape[1])
         lists = (self._pool_words, self._pool_owner, self._table, self._fill)
         threads = numba.get_num_threads()
         if threads > 1 and self._fill[probes].sum() > PARALLEL_SCAN:
-            votes = vote_parallel(q, probes, *lists, n, max_d, threads)
-        else:
-            votes = vote(q, probes, *lists, n, max_d)
+            return vote_parallel(q, probes, *lists, n, max_d, threads)
+        return vote(q, probes, *lists, n, max_d)
+
+    def _neighbours(self, frames: np.ndarray) -> np.ndarray:
+        """The acquisition neighbours (``expand_radius`` either side) of ``frames``, in range."""
+        n = len(self.bank)
+        near = (frames[:, None] + np.arange(-self.expand_radius, self.expand_radius + 1)[None]).ravel()
+        return near[(near >= 0) & (near < n)]
+
+    def _ranked(self, features: Features, ratio: float | None) -> tuple[np.ndarray, np.ndarray | None]:
+        """The shortlist ``(S,)`` int64 sorted and, with ``expand_by = "counts"``, its exact counts ``(S,)``."""
+        n = len(self.bank)
+        if len(features.descriptors) == 0:
+            return np.zeros(0, np.int64), None
+        if not self.trained or n < self.exhaustive_below:
+            return np.arange(n, dtype=np.int64), None
+        votes = self._votes(features)
         best = np.argsort(-votes, kind="stable")[: self.shortlist_size]
         best = best[votes[best] >= self.min_votes]
-        near = (best[: self.expand_top, None] + np.arange(-self.expand_radius, self.expand_radius + 1)[None]).ravel()
-        out = np.unique(np.concatenate([best, near, np.arange(n - self.recent, n)]))
-        return out[(out >= 0) & (out < n)].astype(np.int64)
+        recent = np.arange(max(n - self.recent, 0), n)
+        if self.expand_by == "votes":
+            out = np.unique(np.concatenate([best, self._neighbours(best[: self.expand_top]), recent]))
+            return out.astype(np.int64), None
+        if ratio is None:
+            raise ValueError('expand_by = "counts" ranks by exact counts: pass the ratio')
+        # the neighbours of the best by EXACT count, not by votes: counted in a second pass
+        first = np.unique(np.concatenate([best, recent])).astype(np.int64)
+        c1 = self.bank.similarity_of(features, ratio, first)
+        rank = np.argsort(-c1, kind="stable")[: self.expand_top]
+        near = np.setdiff1d(self._neighbours(first[rank][c1[rank] > 0]), first)
+        c2 = self.bank.similarity_of(features, ratio, near.astype(np.int64))
+        frames = np.concatenate([first, near]).astype(np.int64)
+        counts = np.concatenate([c1, c2])
+        order = np.argsort(frames, kind="stable")
+        return frames[order], counts[order]
+
+    def shortlist(self, features: Features, ratio: float | None = None) -> np.ndarray:
+        """``(S,)`` int64 sorted frame indices whose exact counts `similarity` computes (all frames before the
+        vocabulary exists or below ``exhaustive_below``; none for a frame without descriptors). ``ratio``: needed
+        with ``expand_by = "counts"`` (the expansion follows the exact counts)."""
+        return self._ranked(features, ratio)[0]
 
     def similarity(self, features: Features, ratio: float) -> np.ndarray:
         """``(n_frames,) int64``: exact ratio-test counts on the shortlist, 0 elsewhere."""
@@ -171,8 +202,8 @@ class SimilarityIndex:
         out = np.zeros(n, np.int64)
         if len(features.descriptors) == 0:
             return out
-        short = self.shortlist(features)
-        out[short] = self.bank.similarity_of(features, ratio, short)
+        short, counts = self._ranked(features, ratio)
+        out[short] = self.bank.similarity_of(features, ratio, short) if counts is None else counts
         return out
 
     def memory_bytes(self) -> int:
@@ -204,4 +235,5 @@ def index_settings(cfg: dict) -> dict:
     return dict(n_words=s["index_words"], probes=s["index_probes"], max_distance_frac=s["index_max_distance_frac"],
                 shortlist=s["index_shortlist"], expand_top=s["index_expand_top"],
                 expand_radius=s["index_expand_radius"], recent=s["index_recent"], train_frames=s["index_train_frames"],
-                max_descriptors=s["index_max_descriptors"], min_votes=s["index_min_votes"])
+                max_descriptors=s["index_max_descriptors"], min_votes=s["index_min_votes"],
+                expand_by=s["index_expand_by"])
