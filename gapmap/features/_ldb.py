@@ -139,7 +139,7 @@ def _channels_into(patch, ch):  # pragma: no cover - compiled
     scales every cell sum and mean exactly and no comparison of them needs it."""
     p = ch.shape[1]
     for r in range(p):
-        up, mid, down = patch[r], patch[r + 1], patch[r + 2]   # row views indexed from 0: the loop vectorises
+        up, mid, down = patch[r], patch[r + 1], patch[r + 2]
         i, du, dv = ch[0, r], ch[1, r], ch[2, r]
         for c in range(p):
             i[c] = np.float64(mid[c + 1])
@@ -259,6 +259,7 @@ def _corner_rows(bounds_key: bytes, n_cells: int, p: int):
 
 
 def _cells(bounds: np.ndarray, p: int):
+    """`_corner_rows` of ``bounds (C, 4)`` on ``(p, p)`` planes (cached by value)."""
     return _corner_rows(np.ascontiguousarray(bounds, np.int64).tobytes(), len(bounds), p)
 
 
