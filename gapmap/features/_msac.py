@@ -9,9 +9,10 @@ so the result is bit for bit that of the vectorised numpy form (``r2 = |z_i - (A
 numpy 2's AVX2 loops (this x86-64) multiply complex numbers with an FMA and take ``|z|`` as
 ``max * sqrt(fma(q, q, 1))`` (``q = min / max``), and divide complex numbers by Smith's method; a row sum is
 numpy's pairwise summation. The random draws stay in numpy (same generator, same samples).
-A residual with ``max(|ex|, |ey|)^2 >= t^2`` is an outlier without its square root (the rounded ``|e|`` is at
-least that component), decided in a branch-free, vectorised first pass; a hypothesis whose outliers alone
-cost more than the best so far (with a rigorous round-off margin) is dropped there, unsummed.
+numpy's rounded ``|e|`` is at least ``max(|ex|, |ey|)``, so ``sum min(max(|ex|, |ey|)^2, t^2)`` bounds a
+hypothesis' cost from below without square roots: one that costs more than the best so far by that bound
+(with a rigorous round-off margin) is dropped after a first vectorised pass; the others get numpy's exact
+``|e|`` in a second one.
 """
 
 from __future__ import annotations
@@ -37,14 +38,16 @@ def _fma(typingctx, a, b, c):
 
 @numba.njit(cache=True, nogil=True, inline="always")
 def _cabs(re, im):  # pragma: no cover - compiled
-    """numpy's ``abs`` of a complex number (its SIMD loop: larger * sqrt(1 + ratio^2), inf/nan as numpy)."""
-    re, im = abs(re), abs(im)
-    if re == math.inf or im == math.inf:
-        return math.inf
-    if re != re or im != im:
-        return math.nan
-    larger, smaller = max(re, im), min(re, im)
-    ratio = 0.0 if larger == 0.0 else smaller / larger
+    """numpy's ``abs`` of a complex number: its SIMD loop's ``larger * sqrt(fma(q, q, 1))``, ``q = smaller /
+    larger``, with its inf/nan masks; selects only, so a loop of it vectorises (under ``error_model="numpy"``)."""
+    ar, ai = abs(re), abs(im)
+    ai2 = math.inf if ar == math.inf else ai
+    ar2 = math.inf if ai == math.inf else ar
+    ai3 = ai2 if ar2 == ar2 else math.nan
+    ar3 = ar2 if ai2 == ai2 else math.nan
+    larger = ar3 if ar3 > ai3 else ai3
+    smaller = ai3 if ai3 < ar3 else ar3
+    ratio = 0.0 if (larger == 0.0 or smaller == math.inf) else smaller / larger
     return math.sqrt(_fma(ratio, ratio, 1.0)) * larger
 
 
@@ -167,20 +170,21 @@ def _pairwise_sum(a, n):  # pragma: no cover - compiled
     return _pairwise(a, a, n, False)[0]
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
     """The lowest-cost 2-point hypothesis ``(a[n], b[n])`` (first one on ties; a NaN cost wins, as in
     ``np.argmin``), skipping degenerate samples ``|z_j[a] - z_j[b]| <= 1e-9``.
     pi, pj: ``(K, 2)`` float64; a, b: ``(n,)`` int64; t2: squared threshold.
-    Returns ``(found, A.re, A.im, T.re, T.im, inlier mask (K,) bool)`` of ``z_i = A z_j + T``."""
+    Returns ``(found, A.re, A.im, T.re, T.im, inlier mask (K,) bool)`` of ``z_i = A z_j + T``.
+    ``error_model="numpy"``: IEEE division, no zero-division branch, so both passes vectorise."""
     xi, yi = pi[:, 0].copy(), pi[:, 1].copy()  # contiguous columns: the first residual pass vectorises
     xj, yj = pj[:, 0].copy(), pj[:, 1].copy()
     K = xi.shape[0]
     row, ex, ey = np.empty(K), np.empty(K), np.empty(K)
     found, best_cost = False, math.inf
     bAr = bAi = bTr = bTi = 0.0
-    # any float sum of K non-negative terms is >= (1 - slack) times the exact sum (and the product n_out t^2
-    # rounds by one more unit): a hypothesis whose outliers alone exceed best_cost / (1 - slack) loses
+    # any float sum of K non-negative terms is within (K - 1) units of the exact sum: with a termwise lower
+    # bound summed in floating point too, (K + 2) 2^-52 covers both sums and the product
     slack = (K + 2) * 2.0 ** -52
     for n in range(a.shape[0]):
         p, q = a[n], b[n]
@@ -190,23 +194,20 @@ def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
         Ar, Ai = _cdiv(xi[p] - xi[q], yi[p] - yi[q], djr, dji)
         Tr = xi[p] - _fma(Ar, xj[p], -(Ai * yj[p]))
         Ti = yi[p] - _fma(Ar, yj[p], Ai * xj[p])
-        n_out, finite = 0, True
-        for k in range(K):  # branch-free, vectorised: residuals, and t^2 where max(|ex|, |ey|)^2 >= t^2
+        finite = True
+        for k in range(K):  # vectorised: residuals, and a lower bound of each term without the square root
             ex[k] = xi[k] - (_fma(Ar, xj[k], -(Ai * yj[k])) + Tr)
             ey[k] = yi[k] - (_fma(Ar, yj[k], Ai * xj[k]) + Ti)
             ax, ay = abs(ex[k]), abs(ey[k])
-            ok = (ax == ax) & (ay == ay)
-            out = ((ax * ax >= t2) | (ay * ay >= t2)) & ok  # a NaN: numpy's rules below
-            row[k] = t2 if out else -1.0
-            n_out += out
-            finite &= ok
-        if found and finite and n_out * t2 * (1.0 - slack) > best_cost:
-            continue  # the outliers alone cost more than the best: it cannot win, whatever the rounding
-        for k in range(K):  # the rest (few: most points are outliers of most hypotheses) exactly as numpy
-            if row[k] < 0.0:  # rounded |e| >= max(|ex|, |ey|), so the others are outliers in numpy's |e| too
-                r = _cabs(ex[k], ey[k])
-                r2 = r * r
-                row[k] = t2 if r2 >= t2 else r2  # np.minimum: a NaN stays NaN
+            finite &= (ax == ax) & (ay == ay)
+            m = ax if ax > ay else ay
+            row[k] = min(m * m, t2)  # numpy's rounded |e| >= max(|ex|, |ey|): each term >= this one
+        if found and finite and _pairwise_sum(row, K) * (1.0 - slack) > best_cost:
+            continue  # it costs more than the best whatever the rounding of either sum: it cannot win
+        for k in range(K):  # vectorised: numpy's |e|, squared, truncated at t^2 (a NaN stays NaN)
+            r = _cabs(ex[k], ey[k])
+            r2 = r * r
+            row[k] = t2 if r2 >= t2 else r2
         cost = 0.0 + _pairwise_sum(row, K)
         if not found or cost < best_cost or cost != cost:
             found, best_cost = True, cost
