@@ -18,6 +18,7 @@ import numpy as np
 from ._hamming import _popcount, to_words
 from ._types import Features
 
+
 @numba.njit(cache=True, nogil=True)
 def _hamming_rows(wa, wb):  # pragma: no cover - compiled
     """``(M,)`` float64 Hamming distances between the rows of ``(M, W)`` uint64 words ``wa`` and ``wb``."""
@@ -95,12 +96,13 @@ def _select(ii, jj, d, max_distance, ratio):  # pragma: no cover - compiled
     n = jj.shape[0]
     ki, kj = np.empty(n, np.int64), np.empty(n, np.int64)
     kd = np.empty(n)
+    if n == 0:
+        return ki, kj
     m = 0
     start = 0
     while start < n:
-        end = start
         b1, d1, d2 = start, d[start], np.inf
-        end += 1
+        end = start + 1
         while end < n and jj[end] == jj[start]:
             if d[end] < d1:
                 b1, d2, d1 = end, d1, d[end]
@@ -111,7 +113,7 @@ def _select(ii, jj, d, max_distance, ratio):  # pragma: no cover - compiled
             ki[m], kj[m], kd[m] = ii[b1], jj[b1], d1
             m += 1
         start = end
-    best = np.full(max(ii.max() + 1, 1) if n else 1, -1, np.int64)  # per i: the kept entry it goes to
+    best = np.full(ii.max() + 1, -1, np.int64)  # per i: the kept entry it goes to
     for k in range(m):
         b = best[ki[k]]
         if b < 0 or kd[k] < kd[b]:
@@ -131,8 +133,8 @@ def guided_matches(fi: Features, fj: Features, params: np.ndarray, radius: float
     empty = (np.zeros(0, np.int64), np.zeros(0, np.int64))
     if len(fi) == 0 or len(fj) == 0:
         return empty
-    ii, jj = _gate_pairs(np.ascontiguousarray(fi.keypoints, np.float64), np.ascontiguousarray(fj.keypoints, np.float64),
-                         np.asarray(params, np.float64), float(radius))
+    kp_i, kp_j = (np.ascontiguousarray(f.keypoints, np.float64) for f in (fi, fj))
+    ii, jj = _gate_pairs(kp_i, kp_j, np.asarray(params, np.float64), float(radius))
     if jj.size == 0:
         return empty
     d = descriptor_distances(fi.descriptors[ii], fj.descriptors[jj], fi.binary)

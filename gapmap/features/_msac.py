@@ -223,7 +223,7 @@ def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
     return found, bAr, bAi, bTr, bTi, mask
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # no points: NaN means, as numpy
 def _lstsq(xi, yi, xj, yj):  # pragma: no cover - compiled
     """`fit_similarity_lstsq` on ``(K,)`` coordinate columns -> ``(4,)``, rounding as its numpy form did: complex
     means as a pairwise sum times ``1 / K`` (numpy's complex-by-real scalar division), ``conj(d_j) * (z_i - c_i)``

@@ -35,7 +35,7 @@ def _wrap(t):  # pragma: no cover - compiled
     return t + _TWO_PI * math.floor((math.pi - t) / _TWO_PI)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division by a zero scale, as numpy
 def _similarity(kind, v, w):  # pragma: no cover - compiled
     """``kind`` 0: ``relative(v, w)``, 1: ``relative(w, v)``, 2: ``compose(v, w)``, 3: ``compose(w, v)`` of ``(4,)``
     parameters, with `geometry.host`'s operations in its order (bit for bit its numpy results)."""

@@ -118,7 +118,7 @@ def _fma(typingctx, a, b, c):
     return sig, codegen
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")  # n = 0: NaN, as numpy's empty mean
 def _overlap_kernel(p, width, height, n):  # pragma: no cover - compiled
     """`overlap_fraction` of ``p (N, 4)`` -> ``(N,)``, with the arithmetic of its former numpy form (``to_matrix``
     then ``H[:2] @ [x, y, 1]`` by OpenBLAS's FMA kernel: ``fma(-s sin t, y, s cos t * x) + tx``; ``linspace``'s
