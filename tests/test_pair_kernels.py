@@ -142,3 +142,16 @@ def test_similarity_covariance_closed_form_is_the_normal_equations():
     assert np.all(np.isinf(similarity_covariance(np.ones((5, 2)), np.ones((5, 2)), np.array([1.0, 0, 0, 0]), 1.0)))
     assert np.all(np.isinf(similarity_covariance(np.ones((1, 2)), np.ones((1, 2)), np.array([1.0, 0, 0, 0]), 1.0)))
     assert corner_variance(np.array([1.0, 0, 0, 0]), np.zeros((4, 4)), (256, 192)) == 0.0
+
+
+def test_spread_extent_is_numpys():
+    """finish_pair's spread check: the bounding-box diagonal and the frame diagonal exactly as np.hypot gives them."""
+    from gapmap.features._pair import _extent
+    rng = np.random.default_rng(2)
+    for trial in range(500):
+        K = int(rng.integers(1, 300))
+        pts = rng.uniform(0, 10 ** rng.uniform(0, 4), (K, 2))
+        w, h = int(rng.integers(1, 4000)), int(rng.integers(1, 4000))
+        assert _extent(pts, float(w), float(h)) == (float(np.hypot(*(pts.max(0) - pts.min(0)))), float(np.hypot(w, h)))
+    pts[0, 1] = np.nan
+    assert np.isnan(_extent(pts, 1.0, 1.0)[0])

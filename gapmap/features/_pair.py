@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
 from ..geometry import host
@@ -19,6 +22,22 @@ def pair_overlap(params: np.ndarray, image_size: tuple[int, int], n: int = 10) -
     online loop and cost more in dispatch than the arithmetic."""
     return float(host.overlap_fraction(np.asarray(params, np.float64), float(image_size[0]), float(image_size[1]),
                                        int(n)))
+
+
+@numba.njit(cache=True, nogil=True)
+def _extent(pts, w, h):  # pragma: no cover - compiled
+    """``(hypot of the bounding-box sides of pts (K >= 1, 2), hypot(w, h))``: libm's hypot, as ``np.hypot``; a
+    NaN coordinate makes the extent NaN, as ``max``/``min`` would."""
+    lo_x = hi_x = pts[0, 0]
+    lo_y = hi_y = pts[0, 1]
+    nan = False
+    for k in range(pts.shape[0]):
+        x, y = pts[k, 0], pts[k, 1]
+        nan |= (x != x) | (y != y)
+        lo_x, hi_x = min(lo_x, x), max(hi_x, x)
+        lo_y, hi_y = min(lo_y, y), max(hi_y, y)
+    extent = math.nan if nan else math.hypot(hi_x - lo_x, hi_y - lo_y)
+    return extent, math.hypot(w, h)
 
 
 def _guided(fi: Features, fj: Features, params: np.ndarray, seed_i: np.ndarray, seed_j: np.ndarray,
@@ -97,8 +116,7 @@ def finish_pair(fi: Features, fj: Features, cfg: dict, params: np.ndarray, in_i:
     if not (1.0 / smax <= params[0] <= smax):
         return failed_pair(f"implausible scale change {params[0]:.3g}", n_matches, n_in)
     for pts, f, name in ((in_i, fi, "i"), (in_j, fj, "j")):
-        diag = float(np.hypot(*f.image_size))
-        extent = float(np.hypot(*(pts.max(0) - pts.min(0))))
+        extent, diag = _extent(np.ascontiguousarray(pts, np.float64), float(f.image_size[0]), float(f.image_size[1]))
         if extent < float(mc["min_spread_frac"]) * diag:
             return failed_pair(f"degenerate inlier spread in frame {name} ({extent:.0f} px)", n_matches, n_in)
     overlap = pair_overlap(params, fj.image_size, grid) if tuple(fi.image_size) == tuple(fj.image_size) else 1.0
