@@ -207,7 +207,9 @@ def test_tune_cli(survey, tmp_path, capsys):
         events = pickle.load(fh)
     log = build_log(events, *survey["size"], survey["cfg"], final_correction=False)
     f = make_objective(log, "nll")
-    assert float(f(NoiseParams.from_config(tuned))) == pytest.approx(summary["best_loss"], rel=1e-9)
+    # (rel 1e-8: the values written are natural units, read back through a log, 1 ulp from the tuned log values,
+    # and this objective moves by up to 7.5e-9 across such an ulp: measured, f(L - 1 ulp) = the reported loss)
+    assert float(f(NoiseParams.from_config(tuned))) == pytest.approx(summary["best_loss"], rel=1e-8)
     assert float(f(NoiseParams.from_config(survey["cfg"]))) == pytest.approx(summary["initial_loss"], rel=1e-9)
     assert summary["best_loss"] < summary["initial_loss"] - 1e-6
     assert tuned["filter"]["virtual_std"] == pytest.approx(summary["after"]["virtual_std"])
