@@ -21,19 +21,8 @@ import math
 
 import numba
 import numpy as np
-from numba import types
-from numba.extending import intrinsic
 
-
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """``a * b + c`` rounded once (LLVM fma), as numpy's FMA loops compute it."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):
-        return builder.fma(*args)
-
-    return sig, codegen
+from .._intrinsics import fma as _fma
 
 
 @numba.njit(cache=True, nogil=True, inline="always")

@@ -13,8 +13,8 @@ import math
 
 import numba
 import numpy as np
-from numba import types
-from numba.extending import intrinsic
+
+from .._intrinsics import fma as _fma
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
 
@@ -105,17 +105,6 @@ def corners(width: float, height: float) -> np.ndarray:
     """``(4, 2)`` corners, clockwise from the top-left pixel centre."""
     w, h = float(width) - 1.0, float(height) - 1.0
     return np.array([[0.0, 0.0], [w, 0.0], [w, h], [0.0, h]], np.float64)
-
-
-@intrinsic
-def _fma(typingctx, a, b, c):
-    """``a * b + c`` rounded once (LLVM fma)."""
-    sig = types.float64(types.float64, types.float64, types.float64)
-
-    def codegen(context, builder, signature, args):
-        return builder.fma(*args)
-
-    return sig, codegen
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # n = 0: NaN, as numpy's empty mean
