@@ -7,6 +7,8 @@ import math
 import numba
 import numpy as np
 
+from ..geometry import host
+
 
 @numba.njit(cache=True, nogil=True)
 def _similarity_covariance(pj, s, t, sigma):  # pragma: no cover - compiled
@@ -62,10 +64,8 @@ def similarity_covariance(pts_i: np.ndarray, pts_j: np.ndarray, params: np.ndarr
 def corner_jacobians(params: np.ndarray, image_size: tuple[int, int]) -> np.ndarray:
     """``(4, 2, 4)``: d(where ``iHj = params`` puts each corner of frame j, ``image_size = (w, h)``) / d params."""
     s, t = float(params[0]), float(params[1])
-    w, h = image_size
     c, sn = np.cos(t), np.sin(t)
-    px = np.array([0.0, w - 1.0, w - 1.0, 0.0])
-    py = np.array([0.0, 0.0, h - 1.0, h - 1.0])
+    px, py = host.corners(*image_size).T
     J = np.zeros((4, 2, 4))
     J[:, 0, 0], J[:, 0, 1], J[:, 0, 2] = c * px - sn * py, s * (-sn * px - c * py), 1.0
     J[:, 1, 0], J[:, 1, 1], J[:, 1, 3] = sn * px + c * py, s * (c * px - sn * py), 1.0
@@ -73,13 +73,14 @@ def corner_jacobians(params: np.ndarray, image_size: tuple[int, int]) -> np.ndar
 
 
 @numba.njit(cache=True, nogil=True)
-def _corner_variance(s, t, cov, w, h):  # pragma: no cover - compiled
-    """`corner_variance`: per corner the 2x2 ``J cov J^T`` (J: `corner_jacobians`' rows) and its larger
-    eigenvalue in closed form; NaN if any is NaN."""
+def _corner_variance(s, t, cov, corners):  # pragma: no cover - compiled
+    """`corner_variance`: per corner of ``corners (4, 2)`` the 2x2 ``J cov J^T`` (J: `corner_jacobians`' rows)
+    and its larger eigenvalue in closed form; NaN if any is NaN."""
     c, sn = math.cos(t), math.sin(t)
     best = 0.0
     J = np.zeros((2, 4))
-    for px, py in ((0.0, 0.0), (w - 1.0, 0.0), (w - 1.0, h - 1.0), (0.0, h - 1.0)):
+    for q in range(corners.shape[0]):
+        px, py = corners[q, 0], corners[q, 1]
         J[0, 0], J[0, 1], J[0, 2] = c * px - sn * py, s * (-sn * px - c * py), 1.0
         J[1, 0], J[1, 1], J[1, 3] = sn * px + c * py, s * (c * px - sn * py), 1.0
         V = J @ cov @ J.T
@@ -94,9 +95,8 @@ def _corner_variance(s, t, cov, w, h):  # pragma: no cover - compiled
 def corner_variance(params: np.ndarray, cov: np.ndarray, image_size: tuple[int, int]) -> float:
     """The largest first-order variance (px^2, along its worst direction) of where ``iHj`` (``params`` with
     covariance ``cov (4, 4)``) puts a corner of frame j in frame i (0 if none is positive)."""
-    w, h = image_size
     return float(_corner_variance(float(params[0]), float(params[1]), np.ascontiguousarray(cov, np.float64),
-                                  float(w), float(h)))
+                                  host.corners(*image_size)))
 
 
 def corner_std(params: np.ndarray, cov: np.ndarray, image_size: tuple[int, int]) -> float:

@@ -15,26 +15,14 @@ import math
 import numba
 import numpy as np
 
-from ._hamming import _popcount, to_words
+from ._hamming import hamming_rows, to_words
 from ._types import Features
-
-
-@numba.njit(cache=True, nogil=True)
-def _hamming_rows(wa, wb):  # pragma: no cover - compiled
-    """``(M,)`` float64 Hamming distances between the rows of ``(M, W)`` uint64 words ``wa`` and ``wb``."""
-    out = np.empty(wa.shape[0])
-    for m in range(wa.shape[0]):
-        c = 0
-        for w in range(wa.shape[1]):
-            c += _popcount(wa[m, w] ^ wb[m, w])
-        out[m] = c
-    return out
 
 
 def descriptor_distances(da: np.ndarray, db: np.ndarray, binary: bool) -> np.ndarray:
     """``(M,)`` distances between the rows ``da[m]`` and ``db[m]`` (``(M, D)`` each): Hamming (packed bits) or L2."""
     if binary:
-        return _hamming_rows(to_words(da), to_words(db))
+        return hamming_rows(to_words(da), to_words(db))
     return np.linalg.norm(da.astype(np.float64) - db.astype(np.float64), axis=1)
 
 

@@ -98,6 +98,18 @@ def hamming_top2(query_t, train):  # pragma: no cover - compiled
     return best, d1, d2
 
 
+@numba.njit(cache=True, nogil=True)
+def hamming_rows(wa, wb):  # pragma: no cover - compiled
+    """``(M,)`` float64 Hamming distances between the rows of ``(M, W)`` uint64 words ``wa`` and ``wb``."""
+    out = np.empty(wa.shape[0])
+    for m in range(wa.shape[0]):
+        c = 0
+        for w in range(wa.shape[1]):
+            c += _popcount(wa[m, w] ^ wb[m, w])
+        out[m] = c
+    return out
+
+
 def to_words(desc: np.ndarray) -> np.ndarray:
     """``(K, D)`` uint8 packed bits -> ``(K, ceil(D/8))`` uint64, zero-padded (padding XORs to zero)."""
     desc = np.asarray(desc, np.uint8)

@@ -148,8 +148,9 @@ def _channels_into(patch, ch):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
-def _cell_sums_into(x, row_slot, col_at, idx, acc, colrows, ii, sums):  # pragma: no cover - compiled
-    """Sums ``sums (C,)`` of ``x (P, P)`` float64 over the cells whose corners are ``idx (C, 4)``, indices into
+def _cell_means_into(x, row_slot, col_at, idx, areas, acc, colrows, ii, means):  # pragma: no cover - compiled
+    """Means ``means (C,)`` of ``x (P, P)`` float64 over the cells whose corners are ``idx (C, 4)`` (sums divided
+    by the sample counts ``areas (C,)``), indices into
     the corner rows / columns of the summed-area table ``ii (R + 1, S + 1)`` (`_corner_rows`; row and column 0
     are zero, set by the caller); ``acc (P,)``, ``colrows (P, R)`` are scratch.
 
@@ -179,7 +180,7 @@ def _cell_sums_into(x, row_slot, col_at, idx, acc, colrows, ii, sums):  # pragma
             ii[i + 1, j + 1] = colrows[col_at[j], i]
     for k in range(idx.shape[0]):
         r0, r1, c0, c1 = idx[k, 0], idx[k, 1], idx[k, 2], idx[k, 3]
-        sums[k] = ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]
+        means[k] = (ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]) / areas[k]
 
 
 @numba.njit(cache=True, nogil=True)
@@ -194,14 +195,12 @@ def _channels_kernel(patches):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _cell_means_kernel(x, row_slot, col_at, idx, areas):  # pragma: no cover - compiled
-    """Means ``(N, C)`` of the planes ``x (N, P, P)`` float64 over the cells ``idx`` (`_cell_sums_into`)."""
+    """Means ``(N, C)`` of the planes ``x (N, P, P)`` float64 over the cells ``idx`` (`_cell_means_into`)."""
     n, p, n_r = x.shape[0], x.shape[1], int(row_slot.max()) + 1
     acc, colrows, ii = np.empty(p), np.empty((p, n_r)), np.zeros((n_r + 1, col_at.shape[0] + 1))
     out = np.empty((n, idx.shape[0]))
     for i in range(n):
-        _cell_sums_into(x[i], row_slot, col_at, idx, acc, colrows, ii, out[i])
-        for c in range(idx.shape[0]):
-            out[i, c] /= areas[c]
+        _cell_means_into(x[i], row_slot, col_at, idx, areas, acc, colrows, ii, out[i])
     return out
 
 
@@ -219,9 +218,7 @@ def _describe_kernel(patches, order, row_slot, col_at, idx, areas, chan, a, b): 
     for i in range(k):
         _channels_into(patches[i], ch)
         for q in range(3):
-            _cell_sums_into(ch[q], row_slot, col_at, idx, acc, colrows, ii, means[q])
-            for c in range(n_cells):
-                means[q, c] /= areas[c]
+            _cell_means_into(ch[q], row_slot, col_at, idx, areas, acc, colrows, ii, means[q])
         o = order[i]
         for byte in range(out.shape[1]):
             v = 0
@@ -241,7 +238,7 @@ def patch_channels(patches: np.ndarray) -> np.ndarray:
 
 @lru_cache(maxsize=32)
 def _corner_rows(bounds_key: bytes, n_cells: int, p: int):
-    """What `_cell_sums_into` needs of the cells ``bounds (C, 4)`` on a ``(p, p)`` plane: ``(row_slot (p,),
+    """What `_cell_means_into` needs of the cells ``bounds (C, 4)`` on a ``(p, p)`` plane: ``(row_slot (p,),
     col_at (S,), idx (C, 4), areas (C,) float64 sample counts)``. The summed-area-table rows (columns) the cells'
     corners use are 0 and the ``R`` (``S``) distinct nonzero bounds: table row ``r + 1`` is corner row
     ``row_slot[r]`` (-1: unused), corner column ``j + 1`` table column ``col_at[j] + 1``; ``idx`` holds each

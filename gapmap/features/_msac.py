@@ -159,6 +159,16 @@ def _pairwise_sum(a, n):  # pragma: no cover - compiled
     return _pairwise(a, a, n, False)[0]
 
 
+@numba.njit(cache=True, nogil=True, inline="always")
+def _inlier_mask(Ar, Ai, Tr, Ti, xi, yi, xj, yj, t2):  # pragma: no cover - compiled
+    """``|z_i - (A z_j + T)|^2 < t2`` per point, numpy's FMA complex product and ``|z|``."""
+    mask = np.empty(xi.shape[0], np.bool_)
+    for k in range(xi.shape[0]):
+        r = _cabs(xi[k] - (_fma(Ar, xj[k], -(Ai * yj[k])) + Tr), yi[k] - (_fma(Ar, yj[k], Ai * xj[k]) + Ti))
+        mask[k] = r * r < t2
+    return mask
+
+
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
     """The lowest-cost 2-point hypothesis ``(a[n], b[n])`` (first one on ties; a NaN cost wins, as in
@@ -203,12 +213,7 @@ def _best_hypothesis(pi, pj, a, b, t2):  # pragma: no cover - compiled
             bAr, bAi, bTr, bTi = Ar, Ai, Tr, Ti
             if cost != cost:
                 break  # np.argmin returns the first NaN
-    mask = np.zeros(K, np.bool_)
-    if found:
-        for k in range(K):
-            r = _cabs(xi[k] - (_fma(bAr, xj[k], -(bAi * yj[k])) + bTr),
-                      yi[k] - (_fma(bAr, yj[k], bAi * xj[k]) + bTi))
-            mask[k] = r * r < t2
+    mask = _inlier_mask(bAr, bAi, bTr, bTi, xi, yi, xj, yj, t2) if found else np.zeros(K, np.bool_)
     return found, bAr, bAi, bTr, bTi, mask
 
 
@@ -240,14 +245,9 @@ def _lstsq(xi, yi, xj, yj):  # pragma: no cover - compiled
 
 @numba.njit(cache=True, nogil=True)
 def _inliers(params, xi, yi, xj, yj, t2):  # pragma: no cover - compiled
-    """``|z_i - (A z_j + T)|^2 < t2`` with ``A = s e^{i theta}`` as numpy forms it (``s cos, s sin``)."""
+    """`_inlier_mask` of ``params [s, theta, tx, ty]``, ``A = s e^{i theta}`` as numpy forms it (``s cos, s sin``)."""
     Ar, Ai = params[0] * math.cos(params[1]), params[0] * math.sin(params[1])
-    mask = np.empty(xi.shape[0], np.bool_)
-    for k in range(xi.shape[0]):
-        r = _cabs(xi[k] - (_fma(Ar, xj[k], -(Ai * yj[k])) + params[2]),
-                  yi[k] - (_fma(Ar, yj[k], Ai * xj[k]) + params[3]))
-        mask[k] = r * r < t2
-    return mask
+    return _inlier_mask(Ar, Ai, params[2], params[3], xi, yi, xj, yj, t2)
 
 
 @numba.njit(cache=True, nogil=True)

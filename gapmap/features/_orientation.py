@@ -123,12 +123,12 @@ def _orientation_kernel(ii, xy, sigma, offsets, weights, n_steps, width, bin_sca
         for j in range(1, n_steps + width):       # running sums: every circular sector is one difference
             hx[j] += hx[j - 1]
             hy[j] += hy[j - 1]
-        best, bx, by, bn = 0, 0.0, 0.0, -1.0
+        bx, by, bn = 0.0, 0.0, -1.0
         for s in range(n_steps):
             sx, sy = hx[s + width] - hx[s], hy[s + width] - hy[s]
             norm = sx * sx + sy * sy
             if norm > bn:                          # the first of equal maxima, as argmax
-                best, bx, by, bn = s, sx, sy, norm
+                bx, by, bn = sx, sy, norm
         out_x[i], out_y[i] = bx, by
     return out_x, out_y
 

@@ -15,8 +15,8 @@ import math
 import numba
 import numpy as np
 
+from .._intrinsics import fma as _fma
 from ..geometry._host import difference_np
-from ._msac import _fma
 from ._covariance import corner_variance
 from ._guided import guided_matches
 from ._msac import fit_similarity_msac
