@@ -119,14 +119,12 @@ def _clahe(clip: float, tiles: int):
     return _CLAHE_CACHE[key]
 
 
-def _strongest(kps, n: int, responses=None):
-    """The ``n`` keypoints with the largest response (stable order: ties keep detection order); ``responses``:
-    theirs when ``kps`` are not OpenCV keypoints."""
+def _strongest(kps, n: int) -> list[int]:
+    """Indices of the ``n`` OpenCV keypoints ``kps`` with the largest response (stable order: ties keep detection
+    order); all of them, in detection order, when there are at most ``n``."""
     if len(kps) <= n:
-        return list(kps)
-    r = [k.response for k in kps] if responses is None else responses
-    order = np.argsort(-np.asarray(r, np.float64), kind="stable")[:n]
-    return [kps[i] for i in order]
+        return list(range(len(kps)))
+    return np.argsort(-np.array([k.response for k in kps]), kind="stable")[:n].tolist()
 
 
 class _OpenCVBackend:
@@ -144,10 +142,11 @@ class _OpenCVBackend:
         if self.one_pass:
             kps, desc = self.detector.detectAndCompute(grey, None)
             if len(kps) > self.max_features:
-                keep = _strongest(list(range(len(kps))), self.max_features, [k.response for k in kps])
+                keep = _strongest(kps, self.max_features)
                 kps, desc = [kps[i] for i in keep], desc[keep]
         else:
-            kps = _strongest(self.detector.detect(grey, None), self.max_features)
+            kps = self.detector.detect(grey, None)
+            kps = [kps[i] for i in _strongest(kps, self.max_features)]
             if kps:
                 kps, desc = self.detector.compute(grey, kps)
         if not kps or desc is None:
