@@ -183,6 +183,7 @@ class CachedFrontEnd:
             self.loop_extractor = make_extractor(self.loop_cfg)
             self._strong: OrderedDict[str, Features] = OrderedDict()  # LRU: digest -> stronger features
             self._strong_cap = max(int(lp.get("cache_frames", 256)), 1)
+            self._strong_lock = threading.Lock()  # the mapper's bridge worker (gapmap._bridges) computes them too
 
     def features(self, name: str, image: np.ndarray) -> FrameFeatures:
         """`FrameFeatures` of ``image`` (looked up by ``name`` and pixel digest, else extracted and stored)."""
@@ -225,10 +226,11 @@ class CachedFrontEnd:
     def strong_features(self, ff: FrameFeatures) -> Features | None:
         """The ``[loop]`` front-end's features of a frame, from its stored processing image (memory LRU, then the
         match cache, then computed). Deterministic: a recomputed entry equals the evicted one."""
-        hit = self._strong.get(ff.digest)
-        if hit is not None:
-            self._strong.move_to_end(ff.digest)
-            return hit
+        with self._strong_lock:
+            hit = self._strong.get(ff.digest)
+            if hit is not None:
+                self._strong.move_to_end(ff.digest)
+                return hit
         f = None
         if self.cache is not None:
             f = self.cache.get_features(self.loop_settings, ff.name, ff.digest)
@@ -238,9 +240,10 @@ class CachedFrontEnd:
             f = self.loop_extractor.describe(ff.grey, ff.proc_scale, tuple(ff.features.image_size))
             if self.cache is not None:
                 self.cache.put_features(self.loop_settings, ff.name, ff.digest, f)
-        self._strong[ff.digest] = f
-        if len(self._strong) > self._strong_cap:
-            self._strong.popitem(last=False)
+        with self._strong_lock:
+            self._strong[ff.digest] = f
+            if len(self._strong) > self._strong_cap:
+                self._strong.popitem(last=False)
         return f
 
     def _pair_rng(self, da: str, db: str, tag: str = "") -> np.random.Generator:

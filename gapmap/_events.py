@@ -6,7 +6,10 @@ on the noise model (means, covariances, innovations) is what a replay recomputes
 
 - `Init`: frame 0 is the identity with zero covariance; the filter's first capacity.
 - `Augment`: frame k appended with the generic values ``mean``, ``std`` (``[s, theta, tx, ty]``).
-- `Recentre`: before frame k's stacked update its mean was set to ``x_source (+) z_source,k``.
+- `Recentre`: before frame k's stacked update its mean was set to ``x_source (+) z_source,k``. With ``piece =
+  (first, last)`` (a bridge integrated frames later, `gapmap._mapper`): the frames ``first..last`` (frame k's piece,
+  k among them) were moved rigidly with it, each ``x_f <- T (+) x_f`` with ``T = mean (+) x_k^-1``; frame k itself
+  is set to ``mean`` exactly.
 - `Update`: ONE update with the rows ``obs`` (`estimator.Observations`, unpadded): ``obs.z[m] = params(iHj)``
   with noise ``obs.R[m]``, exactly what the estimator used. Real rows carry their inlier correspondences
   (``points_i ~ iHj points_j``) and ``obs.R = D C D``: ``C`` the first-order propagation of the correspondences at
@@ -50,12 +53,14 @@ class Recentre:
     frame: int
     mean: np.ndarray
     source: int
+    piece: tuple[int, int] | None = None  # (first, last) frames moved with frame k (None: frame k alone)
 
 
 @dataclass(frozen=True)
 class Update:
     type: ClassVar[str] = "update"
-    frame: int
+    frame: int                          # the frame being mapped; a deferred bridge: the frame at whose arrival
+                                        # it was integrated (before its augmentation), the frame count at the end
     obs: Observations
     kind: list[str]                     # per row: "consecutive" | "loop" | "virtual"
     points_i: list[np.ndarray]          # per row (n, 2), empty for a virtual row
@@ -97,7 +102,9 @@ def as_event(ev) -> Event:
     if t == "augment":
         return Augment(int(ev["frame"]), np.asarray(ev["mean"], np.float64), np.asarray(ev["std"], np.float64))
     if t == "recentre":
-        return Recentre(int(ev["frame"]), np.asarray(ev["mean"], np.float64), int(ev.get("source", ev.get("from"))))
+        piece = ev.get("piece")
+        return Recentre(int(ev["frame"]), np.asarray(ev["mean"], np.float64), int(ev.get("source", ev.get("from"))),
+                        None if piece is None else (int(piece[0]), int(piece[1])))
     if t == "update":
         n = len(ev["i"])
         virtual = list(ev.get("virtual", [False] * n))

@@ -76,6 +76,7 @@ from typing import NamedTuple
 import numpy as np
 
 from . import estimator as est
+from ._bridges import BridgeWorker, PendingBridge
 from ._cache import CachedFrontEnd, FrameFeatures, MatchCache
 from ._compile_log import compilations, compile_log
 from ._config import Config
@@ -192,6 +193,10 @@ class OnlineMapper:
         self.frontend = CachedFrontEnd(cfg, cache, seed=seed)
         lp = cfg.get("loop", {})
         self._max_second = int(lp.get("max_second_chances", 0)) if lp.get("second_chance", False) else 0
+        self._defer = int(lp.get("defer_frames", 0))  # 0: second chances inline (gapmap._bridges)
+        if self._defer < 0:
+            raise ConfigError(f"loop.defer_frames must be >= 0, got {lp['defer_frames']!r}")
+        self._worker = BridgeWorker()
         self._prior_guided = bool(lp.get("prior_guided", False))
         self._skip_isolated = bool(cfg.get("correction", {}).get("skip_isolated", False))
         self._refresh_frames = int(cfg.get("correction", {}).get("refresh_frames", 0))
@@ -203,6 +208,8 @@ class OnlineMapper:
         self._reset()
 
     def _reset(self) -> None:
+        self._worker.close()
+        self._pending: list[PendingBridge] = []  # second chances in the worker, integrated at their due frame
         self.estimator: est.Backend = est.make_backend(
             self.backend_name, self.cfg["filter"], capacity=self._capacity0, generic_std=self._gen_std,
             iterations=self._iterations, max_rows=self._K, search_rows=self._max_cand)
@@ -253,6 +260,7 @@ class OnlineMapper:
         ff = self.frontend.features(name, img)  # may raise InputError: nothing has changed yet
         tm["extract"] = time.perf_counter() - t
         self.image_size = size
+        bridged = self._integrate_pending(tm, due=k)
         if k == 0:
             self._append(ff)
             return self._finish_frame(FrameReport(0, name, "first", 1.0, 0, 0, 0, self.flag, False, 0.0, tm),
@@ -261,16 +269,19 @@ class OnlineMapper:
         # program per frame); until then frame k is not in it, which is what the search around k-1 sees anyway
         self.events.append(Augment(k, self._gen_mean.copy(), self._gen_std.copy()))
         consecutive, overlap = self._consecutive_step(k, ff, tm)
-        loops, n_cand, n_att = [], 0, 0
+        loops, n_cand, n_att, asked = [], 0, 0, []
         if overlap < self._thr and self._n_subset > 0 and k >= 2:
-            loops, n_cand, n_att = self._loop_step(k, ff, consecutive, tm)
+            loops, n_cand, n_att, asked = self._loop_step(k, ff, consecutive, tm)
         if consecutive is None and loops:
             self.flag -= 1  # the frame whose consecutive match failed has a real link after all (Switch)
         obs = ([_Observed(k - 1, k, consecutive, "consecutive")] if consecutive is not None else []) + loops
         corrected = self._integrate_step(k, obs, consecutive is not None, tm)
         self._append(ff)
+        for c in asked:  # after this frame's own correction, if any (it resets Flag: see PendingBridge)
+            self._pending.append(PendingBridge(c, k, k + self._defer, consecutive is None and not loops,
+                                               self.counts["corrections"]))
         report = FrameReport(k, name, "matched" if consecutive is not None else "failed", overlap, n_cand,
-                             n_att, len(loops), self.flag, corrected, 0.0, tm)
+                             n_att, len(loops), self.flag, corrected or bridged, 0.0, tm)
         return self._finish_frame(report, t_start, c0)
 
     def _consecutive_step(self, k: int, ff: FrameFeatures, tm: dict):
@@ -294,9 +305,11 @@ class OnlineMapper:
         self.flag += 1
         return None, 0.0
 
-    def _loop_step(self, k: int, ff: FrameFeatures, consecutive, tm: dict) -> tuple[list[_Observed], int, int]:
+    def _loop_step(self, k: int, ff: FrameFeatures, consecutive,
+                   tm: dict) -> tuple[list[_Observed], int, int, list[int]]:
         """Step 9: the non-consecutive overlapping pairs. Returns the successful matches, how many candidates
-        the search produced and how many were attempted (<= subset_size)."""
+        the search produced, how many were attempted (<= subset_size) and the candidates whose second chance
+        was handed to the worker (``loop.defer_frames``; their outcome is integrated later)."""
         t = time.perf_counter()
         sims = self.bank.similarity(self._bank_view(ff.features), self._sim_ratio)
         tm["similarity"] = time.perf_counter() - t
@@ -304,7 +317,7 @@ class OnlineMapper:
         chosen, n_cand, priors = self._candidates(k, sims, consecutive)
         tm["search"] = time.perf_counter() - t
         t = time.perf_counter()
-        loops, second = [], 0
+        loops, second, asked = [], 0, []
         for c in chosen:
             r = self._match(c, k, ff)
             if not r.success and c in priors and self.graph.connected(c, k):
@@ -317,17 +330,26 @@ class OnlineMapper:
                 # the loop path: a second chance, with stronger features, for a pair that would join two
                 # pieces of the map (a bridge across a gap; within a piece the prior above serves).
                 # Not to a frame nothing has matched (blurred, textureless): it is no bridge.
-                second += 1
-                r = self._match(c, k, ff, strong=True)
-                self.counts["second_chance_attempts"] += 1
-                self.counts["second_chance_matched"] += int(r.success)
+                if not self._defer:
+                    second += 1
+                    r = self._match(c, k, ff, strong=True)
+                    self.counts["second_chance_attempts"] += 1
+                    self.counts["second_chance_matched"] += int(r.success)
+                elif (c, k) not in self.forbid_pairs and not any(self.graph.connected(p.k, k) for p in self._pending):
+                    # off the critical path; none while a bridge of this frame's piece is in flight (it may join
+                    # the piece: a jump's first frame asks, the frames after it wait for its outcome)
+                    second += 1
+                    self._worker.submit((c, k), self.frontend.match_strong, self.frames[c], ff)
+                    self.counts["second_chance_attempts"] += 1
+                    asked.append(c)
+                    continue  # its outcome is recorded when it is integrated
             if r.success:
                 self._record_match(c, k, "loop", r)
                 loops.append(_Observed(c, k, r, "loop"))
             else:
                 self._record_failure(c, k, "loop")
         tm["match_loops"] = time.perf_counter() - t
-        return loops, n_cand, len(chosen)
+        return loops, n_cand, len(chosen), asked
 
     def _integrate_step(self, k: int, obs: list[_Observed], consecutive: bool, tm: dict) -> bool:
         """Step 11: one stacked update with every successful observation of frame k (recentred first), then the
@@ -338,6 +360,11 @@ class OnlineMapper:
         t = time.perf_counter()
         self._stacked_update(k, obs, self._recentre(k, obs, consecutive))
         tm["update"] += time.perf_counter() - t
+        return self._maybe_correct(k, tm)
+
+    def _maybe_correct(self, k: int, tm: dict) -> bool:
+        """The correction after an update of the first k+1 frames, when virtual links are open and the real links
+        connect everything (`_correctable`). Returns whether it corrected."""
         if self.flag >= 1 and self._correctable(k + 1):
             if (self._skip_isolated and self._open_virtual_isolated()
                     and k - self._last_correction < self._refresh_frames):
@@ -346,9 +373,62 @@ class OnlineMapper:
                 return False
             t = time.perf_counter()
             self._correct(k, final=False)
-            tm["correction"] = time.perf_counter() - t
+            tm["correction"] += time.perf_counter() - t
             return True
         return False
+
+    # ------------------------------------------------------------------------------ deferred bridges
+    def _integrate_pending(self, tm: dict, due: int | None) -> bool:
+        """Integrate the second chances due when frame ``due`` arrives (every pending one when None: the end of
+        the survey, no correction here, the final one follows). Each success is a loop link of its frame k: if it
+        still joins two pieces and frame k's piece (not frame 0's) is one run of frames, that piece first moves
+        rigidly to where the link puts frame k (as a new frame is recentred; event ``Recentre`` with ``piece``),
+        then one single-row update. Returns whether a correction ran."""
+        now = [p for p in self._pending if due is None or p.due <= due]
+        if not now:
+            return False
+        self._pending = [p for p in self._pending if p not in now]
+        corrected = False
+        for p in now:
+            t = time.perf_counter()
+            r = self._worker.result((p.i, p.k), self.frontend.match_strong, self.frames[p.i], self.frames[p.k])
+            tm["match_loops"] += time.perf_counter() - t  # the wait for the worker, if any
+            self.counts["second_chance_matched"] += int(r.success)
+            if not r.success:
+                self._record_failure(p.i, p.k, "loop")
+                continue
+            t = time.perf_counter()
+            moved = self._move_piece(p.i, p.k, np.asarray(r.params, np.float64))
+            self._record_match(p.i, p.k, "loop", r)
+            self._stacked_update(self.n, [_Observed(p.i, p.k, r, "loop")], None)  # at frame n: before it arrives
+            tm["update"] += time.perf_counter() - t
+            if p.switch and moved and self.counts["corrections"] == p.corrections:
+                self.flag = max(self.flag - 1, 0)  # frame k's virtual link resolved, as inline (Switch)
+            if due is not None:
+                corrected |= self._maybe_correct(self.n - 1, tm)
+        return corrected
+
+    def _move_piece(self, i: int, k: int, z: np.ndarray) -> bool:
+        """Before the bridge ``(i, k)`` (``z = iHk``) is integrated: move frame k's piece rigidly so that frame k
+        sits at ``x_i (+) z``, the point the link is linearised at (frame k alone is what `_recentre` moves for a
+        new frame). Valid because only virtual links (identity, ``virtual_std``) place that piece against the
+        rest: its prior mean is immaterial, its internal relative poses are kept exactly. Only when the link still
+        joins two pieces, frame 0's is not the one moved and the piece is one run of frames (what a replay can
+        name); else the link is an ordinary update and the correction that follows places the piece."""
+        if self.graph.connected(i, k) or self.graph.connected(0, k):
+            return False
+        comps = self.graph.components(self.n)
+        piece = np.flatnonzero(comps == comps[k])
+        first, last = int(piece[0]), int(piece[-1])
+        if last - first + 1 != len(piece):
+            return False
+        means = self.estimator.means()
+        target = host.compose(means[i], z)
+        shift = host.compose(target, host.inverse(means[k]))
+        for f in range(first, last + 1):
+            self.estimator.set_mean(f, target if f == k else host.compose(shift, means[f]))
+        self.events.append(Recentre(k, target, int(i), (first, last)))
+        return True
 
     def _match(self, i: int, k: int, ff: FrameFeatures, strong: bool = False, prior=None):
         """The front-end's match of frame ``i`` (mapped) with the new frame ``k`` (``ff``): ``params = iHk``;
@@ -534,6 +614,11 @@ class OnlineMapper:
             return
         t = time.perf_counter()
         c0 = compilations()
+        tm = {s: 0.0 for s in STAGES}
+        self._integrate_pending(tm, due=None)
+        self._worker.close()
+        for s, v in tm.items():
+            self.timings[s] += v
         if self.n >= 2 and self._links:
             self._correct(self.n - 1, final=True)
         self.timings["correction"] += time.perf_counter() - t
@@ -651,6 +736,7 @@ class OnlineMapper:
             "timings": dict(self.timings), "latencies": list(self.latencies), "compiles": self._compiles,
             "compile_counts": dict(self.compile_counts), "finished": self.finished,
             "finish_time": self._finish_time, "last_correction": self._last_correction,
+            "pending": list(self._pending),
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -679,3 +765,6 @@ class OnlineMapper:
         self.compile_counts = dict(d.get("compile_counts", {}))
         self.finished = bool(d["finished"])
         self._finish_time = float(d.get("finish_time", 0.0))
+        self._pending = list(d.get("pending", []))
+        for p in self._pending:  # the worker's jobs are not state: ask again (same result, the match is pure)
+            self._worker.submit((p.i, p.k), self.frontend.match_strong, self.frames[p.i], self.frames[p.k])

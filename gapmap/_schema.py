@@ -117,6 +117,7 @@ SCHEMA: dict[str, Spec] = {
     # [loop]: the second-chance path (features/_loop.py)
     "loop.second_chance": B(),
     "loop.max_second_chances": I(0, 100),
+    "loop.defer_frames": I(0, 1000),
     "loop.backend": Spec(str, choices=_backends),
     "loop.max_features": I(8, 100_000),
     "loop.sift_contrast_threshold": F(0, 1, lo_open=True),

@@ -114,14 +114,19 @@ class Segment(eqx.Module):
     """``E`` scan steps of at most ``K`` rows: ``augment (E,)`` bool (append a frame first), then one stacked
     update over the rows ``i, j (E, K)`` int, ``z (E, K, 4)``, ``cov (E, K, 4, 4)`` (the recorded covariance
     of real rows without the observation scale, zeros elsewhere), ``virtual, mask, in_nll (E, K)`` bool. An
-    all-masked step is a no-op. ``recentre (E,)`` bool: before the update, the newest frame's mean is set to
-    ``x[recentre_from] (+) recentre_z`` (the mapper's re-linearisation after a failed consecutive match).
+    all-masked step is a no-op. ``recentre (E,)`` bool: before the update, frame ``recentre_frame``'s mean is set
+    to ``x[recentre_from] (+) recentre_z`` (the mapper's re-linearisation of a new frame after a failed consecutive
+    match, or of a bridged frame), and the frames ``recentre_first..recentre_last`` around it (its piece; itself
+    alone for a new frame) move rigidly with it (`gapmap._events.Recentre`).
     """
 
     augment: jax.Array
     recentre: jax.Array
     recentre_from: jax.Array
     recentre_z: jax.Array
+    recentre_frame: jax.Array
+    recentre_first: jax.Array
+    recentre_last: jax.Array
     i: jax.Array
     j: jax.Array
     z: jax.Array
@@ -147,7 +152,8 @@ class ReplayLog(eqx.Module):
     """A recorded run in fixed shapes: ``segments[s]`` is followed by ``corrections[s]`` (None: none).
 
     ``last_event (F,)``: for frame k, the global step index after which its ONLINE estimate is read (the
-    last step before frame k+1 is augmented; after the correction that may follow it, unless final).
+    last step before frame k+1 is augmented, or before a bridge integrated as frame k+1 arrives; after the
+    correction that may follow it, unless final).
     ``capacity`` >= frames; ``width, height`` original px; ``pixel_noise0``: the recording's
     ``matching.pixel_noise_std_proc_px``; ``corner_noise``, ``lm``, ``cost``, ``robust_loss``: the correction's
     settings.
@@ -227,7 +233,8 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
         if isinstance(ev, Init):
             continue  # frame 0: the identity with zero covariance (every replay starts there)
         if isinstance(ev, Recentre):
-            parsed.append(("recentre", (int(ev.frame), int(ev.source))))
+            first, last = (int(ev.frame), int(ev.frame)) if ev.piece is None else ev.piece
+            parsed.append(("recentre", (int(ev.frame), int(ev.source), int(first), int(last))))
         elif isinstance(ev, Augment):
             parsed.append(("augment", int(ev.frame)))
             n_frames = max(n_frames, int(ev.frame) + 1)
@@ -241,7 +248,7 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
                 if not r["virtual"]:
                     real[(r["i"], r["j"])] = (r["z"], r["cov"])
             rows.sort(key=lambda r: r["in_nll"])  # stable: initialising rows first (see module docstring)
-            parsed.append(("update", rows))
+            parsed.append(("update", (int(ev.frame), rows)))
             K = max(K, len(rows))
         elif isinstance(ev, CorrectionEvent):
             pairs = np.asarray(ev.pairs, np.int64).reshape(-1, 2)
@@ -278,6 +285,7 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
         E = max(len(current), 1)
         aug = np.zeros(E, bool)
         rec, rec_from, rec_z = np.zeros(E, bool), np.zeros(E, np.int32), np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (E, 1))
+        rec_frame, rec_first, rec_last = (np.zeros(E, np.int32) for _ in range(3))
         ii, jj = np.zeros((E, K), np.int32), np.zeros((E, K), np.int32)
         z = np.tile(np.array([1.0, 0.0, 0.0, 0.0]), (E, K, 1))
         cov = np.zeros((E, K, 4, 4))
@@ -285,20 +293,24 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
         for e, step in enumerate(current):
             aug[e] = step["augment"]
             if step.get("recentre") is not None:
-                frame, src = step["recentre"]
+                frame, src, first, last = step["recentre"]
                 match = [r for r in step["rows"] if r["i"] == src and r["j"] == frame and not r["virtual"]]
                 if not match:
                     raise InputError(f"event log: frame {frame} was recentred on frame {src} without that observation")
+                if not first <= frame <= last:
+                    raise InputError(f"event log: frame {frame} was recentred with the piece {first}..{last}")
                 rec[e], rec_from[e], rec_z[e] = True, src, match[0]["z"]
+                rec_frame[e], rec_first[e], rec_last[e] = frame, first, last
             for r, row in enumerate(step["rows"]):
                 ii[e, r], jj[e, r], z[e, r], cov[e, r] = row["i"], row["j"], row["z"], row["cov"]
                 virt[e, r], mask[e, r], nll[e, r] = row["virtual"], True, row["in_nll"]
-        segments.append(Segment(*(jnp.asarray(a) for a in (aug, rec, rec_from, rec_z, ii, jj, z, cov, virt, mask,
-                                                           nll))))
+        segments.append(Segment(*(jnp.asarray(a) for a in (aug, rec, rec_from, rec_z, rec_frame, rec_first, rec_last,
+                                                           ii, jj, z, cov, virt, mask, nll))))
         corrections.append(corr)
         current = []
 
     pending_recentre = None
+    closed = -1  # the newest frame whose online estimate was read already: an update of a later frame came
     for t, payload in parsed:
         if t == "recentre":
             pending_recentre = payload  # applies to the next update, in the same step
@@ -309,18 +321,25 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
             global_index = sum(sg.augment.shape[0] for sg in segments)
             continue
         if t == "augment":
-            if payload > 0:
+            if payload > 0 and closed != payload - 1:
                 last_event[payload - 1] = global_index - 1
             newest = payload
             current.append({"augment": True, "rows": []})
             global_index += 1
-        elif current and current[-1]["augment"] and not current[-1]["rows"] and pending_recentre is None:
-            current[-1]["rows"] = payload
+            continue
+        frame, rows = payload
+        if frame > newest and closed != newest:
+            # a bridge integrated as frame `frame` arrives (or at the end, frame = count): the newest frame's
+            # online estimate was what the map showed before it (gapmap._bridges)
+            last_event[newest] = global_index - 1
+            closed = newest
+        if current and current[-1]["augment"] and not current[-1]["rows"] and pending_recentre is None:
+            current[-1]["rows"] = rows
         else:
-            current.append({"augment": False, "rows": payload, "recentre": pending_recentre})
+            current.append({"augment": False, "rows": rows, "recentre": pending_recentre})
             global_index += 1
             pending_recentre = None
-    last_event[newest:] = global_index - 1
+    last_event[newest + (closed == newest):] = global_index - 1
     flush(None)
     cc = cfg["correction"]
     cost = str(cc.get("cost", "paper"))
@@ -375,10 +394,14 @@ def _scan_segment(p: NoiseParams, log: ReplayLog, state, seg: Segment):
     gen_std = jnp.exp(p.log_generic_std)
 
     def step(state, ev):
-        augment, recentre, rec_from, rec_z, i, j, z, cov, virtual, mask, in_nll = ev
+        augment, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last, i, j, z, cov, virtual, mask, in_nll = ev
         state = _augment_where(state, augment, p.generic_mean, gen_std)
-        k = jnp.maximum(state.count - 1, 0)
-        moved = state.mean.at[k].set(geometry.compose(state.mean[rec_from], rec_z))
+        target = geometry.compose(state.mean[rec_from], rec_z)
+        # the piece moves rigidly with the recentred frame; the frame itself is set exactly (as the mapper does)
+        shift = geometry.compose(target, geometry.inverse(state.mean[rec_frame]))
+        frames = jnp.arange(state.mean.shape[0])
+        in_piece = (frames >= rec_first) & (frames <= rec_last)
+        moved = jnp.where(in_piece[:, None], geometry.compose(shift, state.mean), state.mean).at[rec_frame].set(target)
         state = estimator.FilterState(jnp.where(recentre, moved, state.mean), state.sqrt_cov, state.count)
         R = _observation_noise(p, cov, virtual, log.pixel_noise0)
         state, inn = _ekf.update_with_innovation(state, i, j, z, R, mask, iterations=log.iterations)
@@ -386,8 +409,8 @@ def _scan_segment(p: NoiseParams, log: ReplayLog, state, seg: Segment):
         newest = state.mean[jnp.maximum(state.count - 1, 0)]
         return state, (newest, nll, dims)
 
-    xs = (seg.augment, seg.recentre, seg.recentre_from, seg.recentre_z, seg.i, seg.j, seg.z, seg.cov, seg.virtual,
-          seg.mask, seg.in_nll)
+    xs = (seg.augment, seg.recentre, seg.recentre_from, seg.recentre_z, seg.recentre_frame, seg.recentre_first,
+          seg.recentre_last, seg.i, seg.j, seg.z, seg.cov, seg.virtual, seg.mask, seg.in_nll)
     return lax.scan(step, state, xs)
 
 
