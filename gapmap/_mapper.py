@@ -210,6 +210,7 @@ class OnlineMapper:
     def _reset(self) -> None:
         self._worker.close()
         self._pending: list[PendingBridge] = []  # second chances in the worker, integrated at their due frame
+        self._waiting: dict[tuple[int, int], list[tuple[int, int]]] = {}  # bridge -> loop pairs awaiting it
         self.estimator: est.Backend = est.make_backend(
             self.backend_name, self.cfg["filter"], capacity=self._capacity0, generic_std=self._gen_std,
             iterations=self._iterations, max_rows=self._K, search_rows=self._max_cand)
@@ -325,6 +326,11 @@ class OnlineMapper:
                 r = self._match(c, k, ff, prior=predict_pair(*priors[c]))
                 self.counts["prior_guided_attempts"] += 1
                 self.counts["prior_guided_matched"] += int(r.success)
+            if not r.success and self._defer and self._prior_guided and not self.graph.connected(c, k):
+                held = next((p for p in self._pending if self.graph.connected(p.k, k)), None)
+                if held is not None:  # a bridge of this frame's piece is in flight: if it joins, c is inside
+                    self._waiting.setdefault((held.i, held.k), []).append((c, k))
+                    continue  # retried with the filter's prior then (`_retry_inside`), recorded then
             if (not r.success and second < self._max_second and self._degree[c] > 0
                     and not self.graph.connected(c, k)):
                 # the loop path: a second chance, with stronger features, for a pair that would join two
@@ -394,19 +400,56 @@ class OnlineMapper:
             r = self._worker.result((p.i, p.k), self.frontend.match_strong, self.frames[p.i], self.frames[p.k])
             tm["match_loops"] += time.perf_counter() - t  # the wait for the worker, if any
             self.counts["second_chance_matched"] += int(r.success)
+            waiting = self._waiting.pop((p.i, p.k), [])
             if not r.success:
                 self._record_failure(p.i, p.k, "loop")
+                for c, f in waiting:
+                    self._record_failure(c, f, "loop")
                 continue
             t = time.perf_counter()
             moved = self._move_piece(p.i, p.k, np.asarray(r.params, np.float64))
             self._record_match(p.i, p.k, "loop", r)
             self._stacked_update(self.n, [_Observed(p.i, p.k, r, "loop")], None)  # at frame n: before it arrives
             tm["update"] += time.perf_counter() - t
+            self._retry_inside(waiting, tm)
             if p.switch and moved and self.counts["corrections"] == p.corrections:
                 self.flag = max(self.flag - 1, 0)  # frame k's virtual link resolved, as inline (Switch)
             if due is not None:
                 corrected |= self._maybe_correct(self.n - 1, tm)
         return corrected
+
+    def _retry_inside(self, waiting: list[tuple[int, int]], tm: dict) -> None:
+        """The loop pairs ``(c, f)`` that frames after a jump failed on while the jump's bridge was in flight,
+        once it is integrated: those now inside one piece get the prior-guided match (``loop.prior_guided``) they
+        would have had had the bridge been found inline; every pair is recorded here, matched or failed, and the
+        matches are one more update."""
+        t = time.perf_counter()
+        by_frame: dict[int, list[int]] = {}
+        for c, f in waiting:
+            by_frame.setdefault(f, []).append(c)
+        found, (w, h) = [], self.image_size
+        for f, cands in by_frame.items():
+            inside = [c for c in cands if self.graph.connected(c, f)]
+            priors = {}
+            if inside:  # the filter's joint blocks of (c, f): the pair's prediction is their relative pose
+                sr = self.estimator.search(f, inside, self._R_omi, float(w), float(h))
+                priors = {c: (sr.xi[m], sr.xk, sr.Pii[m], sr.Pik[m], sr.Pkk) for m, c in enumerate(inside)}
+            for c in cands:
+                r = None
+                if c in priors:
+                    r = self._match(c, f, self.frames[f], prior=predict_pair(*priors[c], _IDENTITY, np.zeros((4, 4))))
+                    self.counts["prior_guided_attempts"] += 1
+                    self.counts["prior_guided_matched"] += int(r.success)
+                if r is not None and r.success:
+                    self._record_match(c, f, "loop", r)
+                    found.append(_Observed(c, f, r, "loop"))
+                else:
+                    self._record_failure(c, f, "loop")
+        tm["match_loops"] += time.perf_counter() - t
+        t = time.perf_counter()
+        for a in range(0, len(found), self._K):
+            self._stacked_update(self.n, found[a: a + self._K], None)
+        tm["update"] += time.perf_counter() - t
 
     def _move_piece(self, i: int, k: int, z: np.ndarray) -> bool:
         """Before the bridge ``(i, k)`` (``z = iHk``) is integrated: move frame k's piece rigidly so that frame k
@@ -736,7 +779,7 @@ class OnlineMapper:
             "timings": dict(self.timings), "latencies": list(self.latencies), "compiles": self._compiles,
             "compile_counts": dict(self.compile_counts), "finished": self.finished,
             "finish_time": self._finish_time, "last_correction": self._last_correction,
-            "pending": list(self._pending),
+            "pending": list(self._pending), "waiting": {b: list(v) for b, v in self._waiting.items()},
         }
 
     def load_state_dict(self, d: dict) -> None:
@@ -766,5 +809,6 @@ class OnlineMapper:
         self.finished = bool(d["finished"])
         self._finish_time = float(d.get("finish_time", 0.0))
         self._pending = list(d.get("pending", []))
+        self._waiting = {b: list(v) for b, v in d.get("waiting", {}).items()}
         for p in self._pending:  # the worker's jobs are not state: ask again (same result, the match is pure)
             self._worker.submit((p.i, p.k), self.frontend.match_strong, self.frames[p.i], self.frames[p.k])
