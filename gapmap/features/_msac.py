@@ -25,7 +25,7 @@ import numpy as np
 from .._intrinsics import fma as _fma
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _cabs(re, im):  # pragma: no cover - compiled
     """numpy's ``abs`` of a complex number: its SIMD loop's ``larger * sqrt(fma(q, q, 1))``, ``q = smaller /
     larger``, with its inf/nan masks; selects only, so a loop of it vectorises (under ``error_model="numpy"``)."""
@@ -40,7 +40,7 @@ def _cabs(re, im):  # pragma: no cover - compiled
     return math.sqrt(_fma(ratio, ratio, 1.0)) * larger
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _cdiv(ar, ai, br, bi):  # pragma: no cover - compiled
     """numpy's complex division (Smith's method) of ``a / b`` for ``b != 0``."""
     if abs(br) >= abs(bi):
@@ -52,60 +52,60 @@ def _cdiv(ar, ai, br, bi):  # pragma: no cover - compiled
     return (ar * rat + ai) * scl, (ai * rat - ar) * scl
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _pairwise_block(a, lo, n):  # pragma: no cover - compiled
-    """numpy's pairwise summation of ``a[lo:lo + n]``, ``n <= 128``: 8 accumulators (in order under 8 values)."""
+@numba.njit(cache=True, nogil=True)
+def _pairwise_block(a, n):  # pragma: no cover - compiled
+    """numpy's pairwise summation of ``a[:n]``, ``n <= 128``: 8 accumulators (in order under 8 values)."""
     if n < 8:
         r = 0.0
         for i in range(n):
-            r += a[lo + i]
+            r += a[i]
         return r
-    r0, r1, r2, r3 = a[lo], a[lo + 1], a[lo + 2], a[lo + 3]
-    r4, r5, r6, r7 = a[lo + 4], a[lo + 5], a[lo + 6], a[lo + 7]
+    r0, r1, r2, r3 = a[0], a[1], a[2], a[3]
+    r4, r5, r6, r7 = a[4], a[5], a[6], a[7]
     i = 8
     while i < n - n % 8:
-        r0 += a[lo + i]
-        r1 += a[lo + i + 1]
-        r2 += a[lo + i + 2]
-        r3 += a[lo + i + 3]
-        r4 += a[lo + i + 4]
-        r5 += a[lo + i + 5]
-        r6 += a[lo + i + 6]
-        r7 += a[lo + i + 7]
+        r0 += a[i]
+        r1 += a[i + 1]
+        r2 += a[i + 2]
+        r3 += a[i + 3]
+        r4 += a[i + 4]
+        r5 += a[i + 5]
+        r6 += a[i + 6]
+        r7 += a[i + 7]
         i += 8
     res = ((r0 + r1) + (r2 + r3)) + ((r4 + r5) + (r6 + r7))
     while i < n:
-        res += a[lo + i]
+        res += a[i]
         i += 1
     return res
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _pairwise_cblock(re, im, lo, m):  # pragma: no cover - compiled
-    """numpy's pairwise sum of the complex ``re + i im`` ``[lo:lo + m]``, ``m <= 64``: 4 accumulators a part."""
+@numba.njit(cache=True, nogil=True)
+def _pairwise_cblock(re, im, m):  # pragma: no cover - compiled
+    """numpy's pairwise sum of the complex ``re + i im`` ``[:m]``, ``m <= 64``: 4 accumulators a part."""
     if m < 4:
         sr, si = 0.0, 0.0
-        for e in range(lo, lo + m):
+        for e in range(m):
             sr += re[e]
             si += im[e]
         return sr, si
-    r0, r1, r2, r3 = re[lo], re[lo + 1], re[lo + 2], re[lo + 3]
-    i0, i1, i2, i3 = im[lo], im[lo + 1], im[lo + 2], im[lo + 3]
+    r0, r1, r2, r3 = re[0], re[1], re[2], re[3]
+    i0, i1, i2, i3 = im[0], im[1], im[2], im[3]
     e = 4
     while e < m - m % 4:
-        r0 += re[lo + e]
-        r1 += re[lo + e + 1]
-        r2 += re[lo + e + 2]
-        r3 += re[lo + e + 3]
-        i0 += im[lo + e]
-        i1 += im[lo + e + 1]
-        i2 += im[lo + e + 2]
-        i3 += im[lo + e + 3]
+        r0 += re[e]
+        r1 += re[e + 1]
+        r2 += re[e + 2]
+        r3 += re[e + 3]
+        i0 += im[e]
+        i1 += im[e + 1]
+        i2 += im[e + 2]
+        i3 += im[e + 3]
         e += 4
     sr, si = (r0 + r1) + (r2 + r3), (i0 + i1) + (i2 + i3)
     while e < m:
-        sr += re[lo + e]
-        si += im[lo + e]
+        sr += re[e]
+        si += im[e]
         e += 1
     return sr, si
 
@@ -118,7 +118,7 @@ def _pairwise(re, im, n, cplx):  # pragma: no cover - compiled
     an explicit stack, not by recursion, which numba cannot cache."""
     w = 2 if cplx else 1  # doubles per value
     if w * n <= 128:  # one block: no stack
-        return _pairwise_cblock(re, im, 0, n) if cplx else (_pairwise_block(re, 0, n), 0.0)
+        return _pairwise_cblock(re, im, n) if cplx else (_pairwise_block(re, n), 0.0)
     los = np.empty(64, np.int64)
     ns = np.empty(64, np.int64)    # in doubles
     left_r, left_i = np.empty(64), np.empty(64)
@@ -134,9 +134,10 @@ def _pairwise(re, im, n, cplx):  # pragma: no cover - compiled
             top += 1
             continue
         if cplx:
-            vr, vi = _pairwise_cblock(re, im, los[top] // 2, m // 2)
+            lo = los[top] // 2
+            vr, vi = _pairwise_cblock(re[lo:], im[lo:], m // 2)
         else:
-            vr, vi = _pairwise_block(re, los[top], m), 0.0
+            vr, vi = _pairwise_block(re[los[top]:], m), 0.0
         while True:  # hand v up: a left half waits for its right half, a right half completes its node
             top -= 1
             if top < 0:
@@ -155,11 +156,11 @@ def _pairwise(re, im, n, cplx):  # pragma: no cover - compiled
 def _pairwise_sum(a, n):  # pragma: no cover - compiled
     """numpy's pairwise summation of ``a[:n]`` (float64)."""
     if n <= 128:
-        return _pairwise_block(a, 0, n)
-    return _pairwise(a, a, n, False)[0]
+        return _pairwise_block(a, n)
+    return _pairwise(a, a, n, np.bool_(False))[0]
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _inlier_mask(Ar, Ai, Tr, Ti, xi, yi, xj, yj, t2):  # pragma: no cover - compiled
     """``|z_i - (A z_j + T)|^2 < t2`` per point, numpy's FMA complex product and ``|z|``."""
     mask = np.empty(xi.shape[0], np.bool_)
@@ -223,9 +224,9 @@ def _lstsq(xi, yi, xj, yj):  # pragma: no cover - compiled
     means as a pairwise sum times ``1 / K`` (numpy's complex-by-real scalar division), ``conj(d_j) * (z_i - c_i)``
     with numpy's FMA complex multiply, ``A = sum * (1 / den)``, ``T = c_i - A c_j`` (plain scalar products)."""
     K = xi.shape[0]
-    sr, si = _pairwise(xi, yi, K, True)
+    sr, si = _pairwise(xi, yi, K, np.bool_(True))
     cir, cii = (0.0 + sr) * (1.0 / K), (0.0 + si) * (1.0 / K)
-    sr, si = _pairwise(xj, yj, K, True)
+    sr, si = _pairwise(xj, yj, K, np.bool_(True))
     cjr, cji = (0.0 + sr) * (1.0 / K), (0.0 + si) * (1.0 / K)
     sq, pr, pim = np.empty(K), np.empty(K), np.empty(K)
     for k in range(K):
@@ -238,7 +239,7 @@ def _lstsq(xi, yi, xj, yj):  # pragma: no cover - compiled
     den = 0.0 + _pairwise_sum(sq, K)
     if not (math.isfinite(den) and den > 0.0):
         return np.full(4, np.nan)
-    nr, ni = _pairwise(pr, pim, K, True)
+    nr, ni = _pairwise(pr, pim, K, np.bool_(True))
     Ar, Ai = (0.0 + nr) * (1.0 / den), (0.0 + ni) * (1.0 / den)
     return np.array([_cabs(Ar, Ai), math.atan2(Ai, Ar), cir - (Ar * cjr - Ai * cji), cii - (Ar * cji + Ai * cjr)])
 
