@@ -29,7 +29,7 @@ CHI2_4DOF_99 = 13.277  # 99 % quantile of the chi-square distribution with 4 deg
 _TWO_PI = 2.0 * np.pi
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@numba.njit(cache=True, nogil=True)
 def _wrap(t):  # pragma: no cover - compiled
     """`geometry.host.wrap_angle`, the same operations."""
     return t + _TWO_PI * math.floor((math.pi - t) / _TWO_PI)
@@ -81,13 +81,16 @@ def _mm(a, b):  # pragma: no cover - compiled
 @numba.njit(cache=True, nogil=True)
 def _predict(x_c, x_r, P_cc, P_cr, P_rr, z_rk, R_rk, eps):  # pragma: no cover - compiled
     """`predict_pair`: first-order propagation with finite-difference Jacobians, in numpy's former order."""
-    z_cr = _similarity(0, x_c, x_r)
-    Jc, Jr = _jacobian(0, x_c, x_r, eps), _jacobian(1, x_r, x_c, eps)
+    # the kinds as int64, not literals: a literal argument compiles a specialisation of _similarity and
+    # _jacobian per value (4 of each, ~3 s of the first compilation)
+    k0, k1, k2, k3 = np.int64(0), np.int64(1), np.int64(2), np.int64(3)
+    z_cr = _similarity(k0, x_c, x_r)
+    Jc, Jr = _jacobian(k0, x_c, x_r, eps), _jacobian(k1, x_r, x_c, eps)
     P_rel = (((_mm(_mm(Jc, P_cc), Jc.T) + _mm(_mm(Jr, P_rr), Jr.T)) + _mm(_mm(Jc, P_cr), Jr.T))
              + _mm(_mm(Jr, P_cr.T), Jc.T))
-    A, B = _jacobian(2, z_cr, z_rk, eps), _jacobian(3, z_rk, z_cr, eps)
+    A, B = _jacobian(k2, z_cr, z_rk, eps), _jacobian(k3, z_rk, z_cr, eps)
     P = _mm(_mm(A, P_rel), A.T) + _mm(_mm(B, R_rk), B.T)
-    return _similarity(2, z_cr, z_rk), 0.5 * (P + P.T)
+    return _similarity(k2, z_cr, z_rk), 0.5 * (P + P.T)
 
 
 _EPS = np.array([1e-6, 1e-6, 1e-4, 1e-4])
