@@ -137,6 +137,15 @@ class _Observed(NamedTuple):
     kind: str         # "consecutive" | "loop"
 
 
+class _Waiting(NamedTuple):
+    """A frame whose loop search waits for a bridge of its piece (`OnlineMapper._loop_step`): its visual
+    similarity ``sims`` and its consecutive match (a `features.PairResult`)."""
+
+    frame: int
+    sims: np.ndarray
+    consecutive: object
+
+
 def piece_frames(piece: dict, most: int = 8) -> str:
     """The frames of an `OnlineMapper.unattached` piece in words: ``"29-31"`` for a run of frames, else the
     frames themselves (``"29, 31"``; the first ``most`` then ``", ..."``): ``first-last`` alone would read as a
@@ -210,7 +219,7 @@ class OnlineMapper:
     def _reset(self) -> None:
         self._worker.close()
         self._pending: list[PendingBridge] = []  # second chances in the worker, integrated at their due frame
-        self._waiting: dict[tuple[int, int], list[tuple[int, int]]] = {}  # bridge -> loop pairs awaiting it
+        self._waiting: dict[tuple[int, int], list[_Waiting]] = {}  # bridge -> frames whose search awaits it
         self.estimator: est.Backend = est.make_backend(
             self.backend_name, self.cfg["filter"], capacity=self._capacity0, generic_std=self._gen_std,
             iterations=self._iterations, max_rows=self._K, search_rows=self._max_cand)
@@ -290,7 +299,7 @@ class OnlineMapper:
         virtual link at once (it enters the estimator there, at the generic values) and raises Flag."""
         t = time.perf_counter()
         res = self._match(k - 1, k, ff)
-        tm["match_consecutive"] = time.perf_counter() - t
+        tm["match_consecutive"] += time.perf_counter() - t
         if res.success:
             self._record_match(k - 1, k, "consecutive", res)
             return res, float(res.overlap)
@@ -310,13 +319,33 @@ class OnlineMapper:
                    tm: dict) -> tuple[list[_Observed], int, int, list[int]]:
         """Step 9: the non-consecutive overlapping pairs. Returns the successful matches, how many candidates
         the search produced, how many were attempted (<= subset_size) and the candidates whose second chance
-        was handed to the worker (``loop.defer_frames``; their outcome is integrated later)."""
+        was handed to the worker (``loop.defer_frames``; their outcome is integrated later).
+
+        While a bridge of frame k's own piece is in flight (a jump's first frame asked it; frame k is linked to
+        that frame), the search waits for its outcome: the pieces, Flag and so the spatial gate and the
+        prior-guided matches depend on it. Frame k's visual similarity (which does not) is kept, the rest runs
+        when the bridge is integrated (`_late_loop_steps`), as it would have run had the bridge been inline."""
         t = time.perf_counter()
         sims = self.bank.similarity(self._bank_view(ff.features), self._sim_ratio)
-        tm["similarity"] = time.perf_counter() - t
+        tm["similarity"] += time.perf_counter() - t
+        held = self._bridge_of_piece(k)
+        if held is not None:
+            self._waiting.setdefault((held.i, held.k), []).append(_Waiting(k, np.asarray(sims), consecutive))
+            return [], 0, 0, []
+        return self._search_and_match(k, ff, sims, consecutive, tm)
+
+    def _bridge_of_piece(self, k: int) -> PendingBridge | None:
+        """A bridge in flight asked by a frame of frame k's piece (real links), or None."""
+        return next((p for p in self._pending if self.graph.connected(p.k, k)), None)
+
+    def _search_and_match(self, k: int, ff: FrameFeatures, sims: np.ndarray, consecutive,
+                          tm: dict) -> tuple[list[_Observed], int, int, list[int]]:
+        """The candidates of frame k (`_candidates`) and their matches: the fast path, then within a piece the
+        prior-guided match, across pieces the loop path's second chance (inline, or asked of the worker unless
+        a bridge of the piece is in flight: a late search, `_late_loop_steps`, then records the failure)."""
         t = time.perf_counter()
         chosen, n_cand, priors = self._candidates(k, sims, consecutive)
-        tm["search"] = time.perf_counter() - t
+        tm["search"] += time.perf_counter() - t
         t = time.perf_counter()
         loops, second, asked = [], 0, []
         for c in chosen:
@@ -326,11 +355,6 @@ class OnlineMapper:
                 r = self._match(c, k, ff, prior=predict_pair(*priors[c]))
                 self.counts["prior_guided_attempts"] += 1
                 self.counts["prior_guided_matched"] += int(r.success)
-            if not r.success and self._defer and self._prior_guided and not self.graph.connected(c, k):
-                held = next((p for p in self._pending if self.graph.connected(p.k, k)), None)
-                if held is not None:  # a bridge of this frame's piece is in flight: if it joins, c is inside
-                    self._waiting.setdefault((held.i, held.k), []).append((c, k))
-                    continue  # retried with the filter's prior then (`_retry_inside`), recorded then
             if (not r.success and second < self._max_second and self._degree[c] > 0
                     and not self.graph.connected(c, k)):
                 # the loop path: a second chance, with stronger features, for a pair that would join two
@@ -341,10 +365,8 @@ class OnlineMapper:
                     r = self._match(c, k, ff, strong=True)
                     self.counts["second_chance_attempts"] += 1
                     self.counts["second_chance_matched"] += int(r.success)
-                elif (c, k) not in self.forbid_pairs and not any(self.graph.connected(p.k, k) for p in self._pending):
-                    # off the critical path; none while a bridge of this frame's piece is in flight (it may join
-                    # the piece: a jump's first frame asks, the frames after it wait for its outcome)
-                    second += 1
+                elif (c, k) not in self.forbid_pairs and self._bridge_of_piece(k) is None:
+                    second += 1  # off the critical path (gapmap._bridges)
                     self._worker.submit((c, k), self.frontend.match_strong, self.frames[c], ff)
                     self.counts["second_chance_attempts"] += 1
                     asked.append(c)
@@ -354,7 +376,7 @@ class OnlineMapper:
                 loops.append(_Observed(c, k, r, "loop"))
             else:
                 self._record_failure(c, k, "loop")
-        tm["match_loops"] = time.perf_counter() - t
+        tm["match_loops"] += time.perf_counter() - t
         return loops, n_cand, len(chosen), asked
 
     def _integrate_step(self, k: int, obs: list[_Observed], consecutive: bool, tm: dict) -> bool:
@@ -389,7 +411,8 @@ class OnlineMapper:
         the survey, no correction here, the final one follows). Each success is a loop link of its frame k: if it
         still joins two pieces and frame k's piece (not frame 0's) is one run of frames, that piece first moves
         rigidly to where the link puts frame k (as a new frame is recentred; event ``Recentre`` with ``piece``),
-        then one single-row update. Returns whether a correction ran."""
+        then one single-row update. Then the searches that waited for it (`_late_loop_steps`), then the
+        correction if it is due. Returns whether a correction ran."""
         now = [p for p in self._pending if due is None or p.due <= due]
         if not now:
             return False
@@ -400,52 +423,31 @@ class OnlineMapper:
             r = self._worker.result((p.i, p.k), self.frontend.match_strong, self.frames[p.i], self.frames[p.k])
             tm["match_loops"] += time.perf_counter() - t  # the wait for the worker, if any
             self.counts["second_chance_matched"] += int(r.success)
-            waiting = self._waiting.pop((p.i, p.k), [])
-            if not r.success:
+            if r.success:
+                t = time.perf_counter()
+                moved = self._move_piece(p.i, p.k, np.asarray(r.params, np.float64))
+                self._record_match(p.i, p.k, "loop", r)
+                self._stacked_update(self.n, [_Observed(p.i, p.k, r, "loop")], None)  # as frame n: before it comes
+                tm["update"] += time.perf_counter() - t
+                if p.switch and moved and self.counts["corrections"] == p.corrections:
+                    self.flag = max(self.flag - 1, 0)  # frame k's virtual link resolved, as inline (Switch)
+            else:
                 self._record_failure(p.i, p.k, "loop")
-                for c, f in waiting:
-                    self._record_failure(c, f, "loop")
-                continue
-            t = time.perf_counter()
-            moved = self._move_piece(p.i, p.k, np.asarray(r.params, np.float64))
-            self._record_match(p.i, p.k, "loop", r)
-            self._stacked_update(self.n, [_Observed(p.i, p.k, r, "loop")], None)  # at frame n: before it arrives
-            tm["update"] += time.perf_counter() - t
-            self._retry_inside(waiting, tm)
-            if p.switch and moved and self.counts["corrections"] == p.corrections:
-                self.flag = max(self.flag - 1, 0)  # frame k's virtual link resolved, as inline (Switch)
+            self._late_loop_steps(self._waiting.pop((p.i, p.k), []), tm)
             if due is not None:
                 corrected |= self._maybe_correct(self.n - 1, tm)
         return corrected
 
-    def _retry_inside(self, waiting: list[tuple[int, int]], tm: dict) -> None:
-        """The loop pairs ``(c, f)`` that frames after a jump failed on while the jump's bridge was in flight,
-        once it is integrated: those now inside one piece get the prior-guided match (``loop.prior_guided``) they
-        would have had had the bridge been found inline; every pair is recorded here, matched or failed, and the
-        matches are one more update."""
-        t = time.perf_counter()
-        by_frame: dict[int, list[int]] = {}
-        for c, f in waiting:
-            by_frame.setdefault(f, []).append(c)
-        found, (w, h) = [], self.image_size
-        for f, cands in by_frame.items():
-            inside = [c for c in cands if self.graph.connected(c, f)]
-            priors = {}
-            if inside:  # the filter's joint blocks of (c, f): the pair's prediction is their relative pose
-                sr = self.estimator.search(f, inside, self._R_omi, float(w), float(h))
-                priors = {c: (sr.xi[m], sr.xk, sr.Pii[m], sr.Pik[m], sr.Pkk) for m, c in enumerate(inside)}
-            for c in cands:
-                r = None
-                if c in priors:
-                    r = self._match(c, f, self.frames[f], prior=predict_pair(*priors[c], _IDENTITY, np.zeros((4, 4))))
-                    self.counts["prior_guided_attempts"] += 1
-                    self.counts["prior_guided_matched"] += int(r.success)
-                if r is not None and r.success:
-                    self._record_match(c, f, "loop", r)
-                    found.append(_Observed(c, f, r, "loop"))
-                else:
-                    self._record_failure(c, f, "loop")
-        tm["match_loops"] += time.perf_counter() - t
+    def _late_loop_steps(self, waiting: list[_Waiting], tm: dict) -> None:
+        """The searches of the frames that waited for a bridge of their piece (`_loop_step`), in their order, now
+        that its outcome is known: candidates from their kept similarity, matches (`_search_and_match`), and one
+        update of every match (frames already placed by their consecutive links: no recentre)."""
+        found = []
+        for w in waiting:
+            loops, _, _, asked = self._search_and_match(w.frame, self.frames[w.frame], w.sims, w.consecutive, tm)
+            found += loops
+            for c in asked:  # the bridge failed and this frame asks its own (due defer_frames from now)
+                self._pending.append(PendingBridge(c, w.frame, self.n + self._defer, False, self.counts["corrections"]))
         t = time.perf_counter()
         for a in range(0, len(found), self._K):
             self._stacked_update(self.n, found[a: a + self._K], None)
@@ -658,7 +660,8 @@ class OnlineMapper:
         t = time.perf_counter()
         c0 = compilations()
         tm = {s: 0.0 for s in STAGES}
-        self._integrate_pending(tm, due=None)
+        while self._pending:  # a late search may ask once more (its bridge failed): integrated here too
+            self._integrate_pending(tm, due=None)
         self._worker.close()
         for s, v in tm.items():
             self.timings[s] += v
