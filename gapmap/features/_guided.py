@@ -27,14 +27,13 @@ def descriptor_distances(da: np.ndarray, db: np.ndarray, binary: bool) -> np.nda
 
 
 @numba.njit(cache=True, nogil=True)
-def _gate_pairs(kp_i, kp_j, params, radius):  # pragma: no cover - compiled
+def _gate_pairs(kp_i, kp_j, order, params, radius):  # pragma: no cover - compiled
     """The pairs ``(i, j)`` with ``kp_i[i]`` within ``radius`` of where ``params`` (``iHj``) puts ``kp_j[j]``
-    (``(Ni, 2)``, ``(Nj, 2)``): by j, then i, ascending.
+    (``(Ni, 2)``, ``(Nj, 2)``; ``order``: the stable argsort of ``kp_i[:, 0]``): by j, then i, ascending.
 
     The mapping has `geometry.host.transform_points`' operations (``c x - s y + tx``, ``c = s cos t``), the test
     is cKDTree's (``query_ball_point``, p = 2: ``dx*dx + dy*dy <= r*r``); the candidates come from a window in x
     around each mapped point, widened by a relative 1e-9 so round-off cannot drop one."""
-    order = np.argsort(kp_i[:, 0], kind="mergesort")
     xs, ys = kp_i[order, 0], kp_i[order, 1]  # sorted copies: the window scan reads them in order
     c, si = params[0] * math.cos(params[1]), params[0] * math.sin(params[1])
     r2 = radius * radius
@@ -47,7 +46,7 @@ def _gate_pairs(kp_i, kp_j, params, radius):  # pragma: no cover - compiled
         qx = c * kp_j[j, 0] - si * kp_j[j, 1] + params[2]
         qy = si * kp_j[j, 0] + c * kp_j[j, 1] + params[3]
         n = 0
-        for k in range(np.searchsorted(xs, qx - w), xs.shape[0]):
+        for k in range(_search_left(xs, qx - w), xs.shape[0]):
             if xs[k] > qx + w:
                 break
             dx, dy = xs[k] - qx, ys[k] - qy
@@ -69,9 +68,24 @@ def _gate_pairs(kp_i, kp_j, params, radius):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _search_left(a, v):  # pragma: no cover - compiled
+    """``np.searchsorted(a, v)`` (side left) of a sorted ``a``, with numpy's order (NaN last): a bisection here
+    rather than numba's searchsorted, which costs ~0.6 s more of first compilation."""
+    lo, hi = 0, a.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if a[mid] < v or (v != v and a[mid] == a[mid]):
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+@numba.njit(cache=True, nogil=True)
 def _grow(a, n, cap):  # pragma: no cover - compiled
     b = np.empty(cap, a.dtype)
-    b[:n] = a[:n]
+    for k in range(n):  # a loop, not b[:n] = a[:n]: numba's slice assignment compiles its broadcasting (~2 s)
+        b[k] = a[k]
     return b
 
 
@@ -122,7 +136,9 @@ def guided_matches(fi: Features, fj: Features, params: np.ndarray, radius: float
     if len(fi) == 0 or len(fj) == 0:
         return empty
     kp_i, kp_j = (np.ascontiguousarray(f.keypoints, np.float64) for f in (fi, fj))
-    ii, jj = _gate_pairs(kp_i, kp_j, np.asarray(params, np.float64), float(radius))
+    # the sort in numpy (the same stable permutation): numba's argsort costs ~1.3 s of first compilation
+    order = np.argsort(kp_i[:, 0], kind="mergesort")
+    ii, jj = _gate_pairs(kp_i, kp_j, order, np.asarray(params, np.float64), float(radius))
     if jj.size == 0:
         return empty
     d = descriptor_distances(fi.descriptors[ii], fj.descriptors[jj], fi.binary)
