@@ -58,10 +58,10 @@ def _jacobian(kind, x, w, eps):  # pragma: no cover - compiled
         for k in range(4):  # x + diag(eps)[r], x - diag(eps)[r], as numpy adds the zeros too
             e = eps[r] if k == r else 0.0
             xp[k], xm[k] = x[k] + e, x[k] - e
-        d = _similarity(kind, xp, w) - _similarity(kind, xm, w)
-        d[1] = _wrap(d[1])
-        for m in range(4):
-            J[m, r] = d[m] / (2.0 * eps[r])
+        sp, sm = _similarity(kind, xp, w), _similarity(kind, xm, w)
+        for m in range(4):  # loops, not array expressions: the same operations, a shorter first compilation
+            d = sp[m] - sm[m]
+            J[m, r] = (_wrap(d) if m == 1 else d) / (2.0 * eps[r])
     return J
 
 
@@ -86,11 +86,19 @@ def _predict(x_c, x_r, P_cc, P_cr, P_rr, z_rk, R_rk, eps):  # pragma: no cover -
     k0, k1, k2, k3 = np.int64(0), np.int64(1), np.int64(2), np.int64(3)
     z_cr = _similarity(k0, x_c, x_r)
     Jc, Jr = _jacobian(k0, x_c, x_r, eps), _jacobian(k1, x_r, x_c, eps)
-    P_rel = (((_mm(_mm(Jc, P_cc), Jc.T) + _mm(_mm(Jr, P_rr), Jr.T)) + _mm(_mm(Jc, P_cr), Jr.T))
-             + _mm(_mm(Jr, P_cr.T), Jc.T))
+    X0, X1 = _mm(_mm(Jc, P_cc), Jc.T), _mm(_mm(Jr, P_rr), Jr.T)
+    X2, X3 = _mm(_mm(Jc, P_cr), Jr.T), _mm(_mm(Jr, P_cr.T), Jc.T)
+    P_rel = np.empty((4, 4))
+    for i in range(4):  # ((X0 + X1) + X2) + X3
+        for j in range(4):
+            P_rel[i, j] = ((X0[i, j] + X1[i, j]) + X2[i, j]) + X3[i, j]
     A, B = _jacobian(k2, z_cr, z_rk, eps), _jacobian(k3, z_rk, z_cr, eps)
-    P = _mm(_mm(A, P_rel), A.T) + _mm(_mm(B, R_rk), B.T)
-    return _similarity(k2, z_cr, z_rk), 0.5 * (P + P.T)
+    Y0, Y1 = _mm(_mm(A, P_rel), A.T), _mm(_mm(B, R_rk), B.T)
+    P = np.empty((4, 4))
+    for i in range(4):  # 0.5 * (P + P.T) of P = Y0 + Y1
+        for j in range(4):
+            P[i, j] = 0.5 * ((Y0[i, j] + Y1[i, j]) + (Y0[j, i] + Y1[j, i]))
+    return _similarity(k2, z_cr, z_rk), P
 
 
 _EPS = np.array([1e-6, 1e-6, 1e-4, 1e-4])
