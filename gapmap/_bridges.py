@@ -48,6 +48,10 @@ class BridgeWorker:
             self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="gapmap-bridge")
         self._jobs[key] = self._pool.submit(fn, *args)
 
+    def busy(self) -> bool:
+        """Whether a job is running or queued."""
+        return any(not job.done() for job in self._jobs.values())
+
     def result(self, key: tuple[int, int], fn: Callable, *args):
         """The job's result (waits for it; re-raises its exception); ``fn(*args)`` here when it was never submitted."""
         job = self._jobs.pop(key, None)

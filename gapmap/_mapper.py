@@ -73,6 +73,7 @@ import dataclasses
 import time
 from typing import NamedTuple
 
+import numba
 import numpy as np
 
 from . import estimator as est
@@ -252,6 +253,15 @@ class OnlineMapper:
     def add_frame(self, image: np.ndarray, name: str | None = None) -> FrameReport:
         """Map one new frame (any dtype, grey or BGR); raises `InputError` for an unusable frame, in which case
         the mapper is left exactly as before."""
+        threads = numba.get_num_threads()
+        if self._worker.busy():  # the bridge worker holds a core: a kernel on every core would wait for it
+            numba.set_num_threads(max(threads - 1, 1))  # this thread's parallel kernels only (thread-local)
+        try:
+            return self._add_frame(image, name)
+        finally:
+            numba.set_num_threads(threads)
+
+    def _add_frame(self, image: np.ndarray, name: str | None) -> FrameReport:
         t_start = time.perf_counter()
         c0 = compilations()
         k = self.n

@@ -21,7 +21,7 @@ from gapmap.io import read_trajectory
 from gapmap.simulate import simulate_survey
 from gapmap.tuning import NoiseParams, build_log, replay
 
-DEFER = 3
+DEFER = 3  # at 4 the bridged piece of this survey is no longer one run of frames (it is then not moved)
 
 
 @pytest.fixture(scope="module")
