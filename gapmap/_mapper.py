@@ -22,6 +22,12 @@ One frame k >= 1 (the paper's variables Flag, Switch, Empty):
    filter's prediction of the pair (``loop.prior_guided``, `features.match_pair_prior`); across pieces, with the
    loop path's stronger features (``loop.second_chance``, at most ``loop.max_second_chances`` a frame). Any
    success: Empty = 1 and, if Switch == 1, Flag -= 1 (once for the frame).
+   The second chance runs off the frame's critical path (``loop.defer_frames`` = m > 0, `gapmap._bridges`): in
+   a worker thread, integrated when frame k+m arrives (after its features, before its augmentation): if it still
+   joins two pieces, frame k's piece first moves rigidly to where the link puts frame k (the recentre below, for
+   a piece), then a single-row update; Switch as if inline. Frames of frame k's piece that come meanwhile keep
+   their visual similarity and search for loops only then (`_late_loop_steps`), as they would have after an
+   inline bridge. Deterministic: the schedule never depends on the worker's speed.
 4. If Empty == 1: frame k's mean is set to its linearisation point ``x_a (+) z_ak`` (a = k-1 when the
    consecutive match succeeded, else its best loop match; event ``"recentre"``), then ONE stacked EKF update
    with every successful observation of the frame, each with its first-order covariance (`PairResult.cov`),
