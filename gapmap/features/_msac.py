@@ -152,9 +152,10 @@ def _pairwise(re, im, n, cplx):  # pragma: no cover - compiled
             vr, vi = left_r[top] + vr, left_i[top] + vi
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, inline="always")
 def _pairwise_sum(a, n):  # pragma: no cover - compiled
-    """numpy's pairwise summation of ``a[:n]`` (float64)."""
+    """numpy's pairwise summation of ``a[:n]`` (float64). Inlined (two calls: cheap to re-type), so MSAC's
+    scoring loop calls `_pairwise_block` directly: one call level per sum, not two."""
     if n <= 128:
         return _pairwise_block(a, n)
     return _pairwise(a, a, n, np.bool_(False))[0]
@@ -252,21 +253,51 @@ def _inliers(params, xi, yi, xj, yj, t2):  # pragma: no cover - compiled
 
 
 @numba.njit(cache=True, nogil=True)
+def _count(mask):  # pragma: no cover - compiled
+    """``mask.sum()`` of a bool mask."""
+    n = 0
+    for k in range(mask.shape[0]):
+        n += mask[k]
+    return n
+
+
+@numba.njit(cache=True, nogil=True)
+def _compress(x, mask, n):  # pragma: no cover - compiled
+    """``x[mask]`` (``n`` = ``mask.sum()``)."""
+    out = np.empty(n)
+    m = 0
+    for k in range(x.shape[0]):
+        if mask[k]:
+            out[m] = x[k]
+            m += 1
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
 def _refine(pi, pj, params, mask, t2, refits):  # pragma: no cover - compiled
     """MSAC's least-squares refits (`fit_similarity_msac`): refit on the inliers, re-select, until the set is
-    stable, ``refits`` times at most; stops (keeping the last good fit) on fewer than 2 inliers or a NaN fit."""
+    stable, ``refits`` times at most; stops (keeping the last good fit) on fewer than 2 inliers or a NaN fit.
+    Counts, selections and comparisons in loops, not numba's boolean indexing and reductions (the same
+    values; a shorter first compilation)."""
     xi, yi, xj, yj = pi[:, 0].copy(), pi[:, 1].copy(), pj[:, 0].copy(), pj[:, 1].copy()
     for _ in range(refits):
-        if mask.sum() < 2:
+        n = _count(mask)
+        if n < 2:
             break
-        refit = _lstsq(xi[mask], yi[mask], xj[mask], yj[mask])
-        if not np.all(np.isfinite(refit)):
+        refit = _lstsq(_compress(xi, mask, n), _compress(yi, mask, n), _compress(xj, mask, n),
+                       _compress(yj, mask, n))
+        if not (math.isfinite(refit[0]) and math.isfinite(refit[1]) and math.isfinite(refit[2])
+                and math.isfinite(refit[3])):
             break
         new_mask = _inliers(refit, xi, yi, xj, yj, t2)
-        if new_mask.sum() < 2:
+        if _count(new_mask) < 2:
             break
-        params, stop = refit, np.array_equal(new_mask, mask)
-        mask = new_mask
+        stop = True
+        for k in range(mask.shape[0]):
+            if new_mask[k] != mask[k]:
+                stop = False
+                break
+        params, mask = refit, new_mask
         if stop:
             break
     return params, mask
