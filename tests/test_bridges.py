@@ -139,3 +139,17 @@ def test_the_replay_reproduces_a_run_with_a_moved_piece(deferred):
 def test_defer_frames_must_be_a_count():
     with pytest.raises(ConfigError, match="defer_frames"):
         gapmap.load_config(None, ["loop.defer_frames=-1"])
+
+
+def test_finish_integrates_a_bridge_still_in_flight(side, deferred):
+    """A survey that ends while a bridge is in flight: `finish` waits for it and the map holds its link."""
+    names, images, _ = side
+    ref, _, _ = deferred
+    mv = _moves(ref)[0]
+    m = OnlineMapper(_cfg())
+    _map(m, names, images, stop=mv.frame + 1)  # the last frame asked the bridge
+    assert [(p.i, p.k) for p in m.state_dict()["pending"]] == [(mv.source, mv.frame)]
+    m.finish()
+    assert not m.state_dict()["pending"]
+    assert any((i, j) == (mv.source, mv.frame) for i, j, _, _ in m._links)
+    assert m.components()[mv.frame] == m.components()[mv.source]
