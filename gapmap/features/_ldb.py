@@ -210,7 +210,10 @@ def _describe_kernel(patches, order, row_slot, col_at, idx, areas, chan, a, b): 
     keypoint ``order[i]``'s and its bytes go to that row. Per patch: the channels, their cell means, bit ``j`` =
     ``means[chan[j], a[j]] > means[chan[j], b[j]]``, big-endian within a byte (``numpy.packbits``)."""
     k, n = patches.shape[0], patches.shape[1]
-    p, n_cells, n_bits, n_r = n - 2, idx.shape[0], chan.shape[0], int(row_slot.max()) + 1
+    top = row_slot[0]
+    for r in range(1, row_slot.shape[0]):  # row_slot.max() in a loop: numba's max costs ~0.5 s of first compilation
+        top = max(top, row_slot[r])
+    p, n_cells, n_bits, n_r = n - 2, idx.shape[0], chan.shape[0], int(top) + 1
     ch = np.empty((3, p, p))
     acc, colrows, ii = np.empty(p), np.empty((p, n_r)), np.zeros((n_r + 1, col_at.shape[0] + 1))
     means = np.empty((3, n_cells))
