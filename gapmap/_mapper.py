@@ -673,7 +673,7 @@ class OnlineMapper:
         """The final correction (paper: once more when the acquisition is complete). Idempotent."""
         if self.finished:
             return
-        t = time.perf_counter()
+        t0 = time.perf_counter()
         c0 = compilations()
         tm = {s: 0.0 for s in STAGES}
         while self._pending:  # a late search may ask once more (its bridge failed): integrated here too
@@ -681,10 +681,11 @@ class OnlineMapper:
         self._worker.close()
         for s, v in tm.items():
             self.timings[s] += v
+        t = time.perf_counter()
         if self.n >= 2 and self._links:
             self._correct(self.n - 1, final=True)
         self.timings["correction"] += time.perf_counter() - t
-        self._finish_time = time.perf_counter() - t
+        self._finish_time = time.perf_counter() - t0
         self._count_compiles(c0)
         self.finished = True
 
