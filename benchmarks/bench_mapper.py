@@ -138,6 +138,7 @@ def map_once(frames, cache: MatchCache | None, sets: list[str] = (), n: int | No
         "virtual": rep["virtual_links_added"], "removed": rep["virtual_links_removed"],
         "corrections": rep["corrections"], "components": rep["components"],
         "second": (rep.get("second_chance_attempts", 0), rep.get("second_chance_matched", 0)),
+        "bridge_wait": rep.get("bridge_wait_ms", {}),
         "prior": (rep.get("prior_guided_attempts", 0), rep.get("prior_guided_matched", 0)),
         "correction_s": rep["stage_timings_s"]["correction"],
         "snapshot_s": t_snap, "pickle_s": t_pickle, "checkpoint_mib": ckpt_mib,
@@ -167,6 +168,10 @@ def show(n: int, p: int, r: dict) -> None:
           f"(removed {r['removed']}), corrections {r['corrections']} ({r['correction_s']:.2f} s in all), "
           f"components {r['components']}; loop path second chances {r['second'][0]} ({r['second'][1]} matched), "
           f"prior-guided {r['prior'][0]} ({r['prior'][1]} matched)")
+    if r["bridge_wait"]:
+        w = r["bridge_wait"]
+        print(f"  waits for the bridge worker at the due frames: median {w['median']:.1f} ms, p95 {w['p95']:.1f}, "
+              f"max {w['max']:.1f}")
     print(f"  a checkpoint at the end: snapshot in the loop {r['snapshot_s'] * 1e3:.0f} ms, then "
           f"{r['checkpoint_mib']:.0f} MiB pickled in {r['pickle_s']:.2f} s (background thread in gapmap run)")
     print(f"  load average now {os.getloadavg()[0]:.1f}")

@@ -246,6 +246,7 @@ class OnlineMapper:
                            prior_guided_attempts=0, prior_guided_matched=0, corrections_skipped_isolated=0)
         self.timings = {s: 0.0 for s in STAGES}
         self.latencies: list[float] = []
+        self.bridge_waits: list[float] = []  # s the mapper waited for the bridge worker, per integrated bridge
         self._compiles = 0
         self.compile_counts: dict[str, int] = {}  # XLA compilations inside this mapper, per function
         self.finished = False
@@ -437,7 +438,8 @@ class OnlineMapper:
         for p in now:
             t = time.perf_counter()
             r = self._worker.result((p.i, p.k), self.frontend.match_strong, self.frames[p.i], self.frames[p.k])
-            tm["match_loops"] += time.perf_counter() - t  # the wait for the worker, if any
+            self.bridge_waits.append(time.perf_counter() - t)
+            tm["match_loops"] += self.bridge_waits[-1]  # the wait for the worker, if any
             self.counts["second_chance_matched"] += int(r.success)
             if r.success:
                 t = time.perf_counter()
@@ -768,6 +770,8 @@ class OnlineMapper:
             "runtime_s": float(sum(self.latencies) + self._finish_time),
             "stage_timings_s": {s: float(v) for s, v in self.timings.items()},
             "latency_ms": percentiles_ms(self.latencies),
+            # the waits for the bridge worker at the due frames (loop.defer_frames): all near 0 when it keeps up
+            "bridge_wait_ms": percentiles_ms(self.bridge_waits),
             "jit_compilations": int(self._compiles),
             "jit_compilations_by_function": dict(sorted(self.compile_counts.items(), key=lambda kv: -kv[1])),
             "components": len(sizes),
@@ -797,6 +801,7 @@ class OnlineMapper:
             "links": list(self._links), "graph": copy.deepcopy(self.graph), "pairs": list(self.pairs),
             "events": list(self.events), "flag": self.flag, "counts": dict(self.counts),
             "timings": dict(self.timings), "latencies": list(self.latencies), "compiles": self._compiles,
+            "bridge_waits": list(self.bridge_waits),
             "compile_counts": dict(self.compile_counts), "finished": self.finished,
             "finish_time": self._finish_time, "last_correction": self._last_correction,
             "pending": list(self._pending), "waiting": {b: list(v) for b, v in self._waiting.items()},
@@ -824,6 +829,7 @@ class OnlineMapper:
         self.counts = {**self.counts, **d["counts"]}  # a checkpoint from before a counter existed: it starts at 0
         self.timings = dict(d["timings"])
         self.latencies = list(d["latencies"])
+        self.bridge_waits = list(d.get("bridge_waits", []))
         self._compiles = int(d["compiles"])
         self.compile_counts = dict(d.get("compile_counts", {}))
         self.finished = bool(d["finished"])
