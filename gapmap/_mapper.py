@@ -425,7 +425,7 @@ class OnlineMapper:
     # ------------------------------------------------------------------------------ deferred bridges
     def _integrate_pending(self, tm: dict, due: int | None) -> bool:
         """Integrate the second chances due when frame ``due`` arrives (every pending one when None: the end of
-        the survey, no correction here, the final one follows). Each success is a loop link of its frame k: if it
+        the survey). Each success is a loop link of its frame k: if it
         still joins two pieces and frame k's piece (not frame 0's) is one run of frames, that piece first moves
         rigidly to where the link puts frame k (as a new frame is recentred; event ``Recentre`` with ``piece``),
         then one single-row update. Then the searches that waited for it (`_late_loop_steps`), then the
@@ -451,8 +451,12 @@ class OnlineMapper:
                     self.flag = max(self.flag - 1, 0)  # frame k's virtual link resolved, as inline (Switch)
             else:
                 self._record_failure(p.i, p.k, "loop")
-            self._late_loop_steps(self._waiting.pop((p.i, p.k), []), tm)
-            if due is not None:
+            # as inline: the bridge's own correction check (or Flag's reset, correction.skip_isolated) comes before
+            # the later frames search (their spatial gate needs Flag == 0), and each of them checks after its matches
+            corrected |= self._maybe_correct(self.n - 1, tm)
+            waiting = self._waiting.pop((p.i, p.k), [])
+            if waiting:
+                self._late_loop_steps(waiting, tm)
                 corrected |= self._maybe_correct(self.n - 1, tm)
         return corrected
 
@@ -472,25 +476,31 @@ class OnlineMapper:
         tm["update"] += time.perf_counter() - t
 
     def _move_piece(self, i: int, k: int, z: np.ndarray) -> bool:
-        """Before the bridge ``(i, k)`` (``z = iHk``) is integrated: move frame k's piece rigidly so that frame k
-        sits at ``x_i (+) z``, the point the link is linearised at (frame k alone is what `_recentre` moves for a
-        new frame). Valid because only virtual links (identity, ``virtual_std``) place that piece against the
-        rest: its prior mean is immaterial, its internal relative poses are kept exactly. Only when the link still
-        joins two pieces, frame 0's is not the one moved and the piece is one run of frames (what a replay can
-        name); else the link is an ordinary update and the correction that follows places the piece."""
-        if self.graph.connected(i, k) or self.graph.connected(0, k):
+        """Before the bridge ``(i, k)`` (``z = iHk``) is integrated: move the piece that does not hold frame 0
+        (frame k's, else frame i's) rigidly so that the link holds at its mean (frame k at ``x_i (+) z``, or frame i
+        at ``x_k (+) z^-1``), the point it is linearised at (`_recentre` moves a new frame alone). Valid because only
+        virtual links (identity, ``virtual_std``) place that piece against the rest: its prior mean is immaterial,
+        its internal relative poses are kept exactly. The frames moved are the run ``first..last`` of the piece's
+        frames, the ones between that no real link reaches (a blurred frame, placed by its virtual links alone) going
+        with them (what a replay can name, event ``Recentre`` with ``piece``); when a frame of another piece lies in
+        between, nothing moves: the link is an ordinary update and the correction that follows places the piece."""
+        if self.graph.connected(i, k):
+            return False
+        moving, anchor, z_am = (k, i, z) if not self.graph.connected(0, k) else (i, k, host.inverse(z))
+        if self.graph.connected(0, moving):
             return False
         comps = self.graph.components(self.n)
-        piece = np.flatnonzero(comps == comps[k])
+        piece = np.flatnonzero(comps == comps[moving])
         first, last = int(piece[0]), int(piece[-1])
-        if last - first + 1 != len(piece):
+        span = comps[first: last + 1]
+        if not np.all((span == comps[moving]) | (np.asarray(self._degree[first: last + 1]) == 0)):
             return False
         means = self.estimator.means()
-        target = host.compose(means[i], z)
-        shift = host.compose(target, host.inverse(means[k]))
+        target = host.compose(means[anchor], z_am)
+        shift = host.compose(target, host.inverse(means[moving]))
         for f in range(first, last + 1):
-            self.estimator.set_mean(f, target if f == k else host.compose(shift, means[f]))
-        self.events.append(Recentre(k, target, int(i), (first, last)))
+            self.estimator.set_mean(f, target if f == moving else host.compose(shift, means[f]))
+        self.events.append(Recentre(moving, target, int(anchor), (first, last)))
         return True
 
     def _match(self, i: int, k: int, ff: FrameFeatures, strong: bool = False, prior=None):

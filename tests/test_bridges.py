@@ -21,13 +21,13 @@ from gapmap.io import read_trajectory
 from gapmap.simulate import simulate_survey
 from gapmap.tuning import NoiseParams, build_log, replay
 
-DEFER = 3  # at 4 the bridged piece of this survey is no longer one run of frames (it is then not moved)
+DEFER = 4
 
 
 @pytest.fixture(scope="module")
 def side(tmp_path_factory):
     """40 frames of the sidelap preset (30 % side overlap, jumps, ruined frames): after a jump only a side pair
-    bridges the new segment, through the loop path (measured: one bridge moves the piece 27..28)."""
+    bridges the new segment, through the loop path (measured: two bridges, the pieces 27..30 and 7..39 moved)."""
     d = tmp_path_factory.mktemp("bridges") / "side"
     simulate_survey(d, "sidelap", seed=0, n_frames=40, image_size=(256, 192), side_overlap=0.3)
     names, truth, _ = read_trajectory(d / "groundtruth.csv")
@@ -66,13 +66,19 @@ def test_a_bridge_is_integrated_defer_frames_later_with_its_piece_moved(deferred
     assert moves, "the survey's bridge was not deferred"
     ev = m.events
     for mv in moves:
-        at = ev.index(mv)
-        up, nxt = ev[at + 1], ev[at + 2]
-        assert up.type == "update" and list(up.obs.i) == [mv.source] and list(up.obs.j) == [mv.frame]
-        # integrated when frame k + DEFER arrived: after its features, before its augmentation
-        assert nxt.type == "augment" and nxt.frame == mv.frame + DEFER == up.frame
+        at = next(n for n, e in enumerate(ev) if e is mv)
+        up = ev[at + 1]
+        assert up.type == "update" and len(up.obs.i) == 1
+        i, k = int(up.obs.i[0]), int(up.obs.j[0])  # the bridge: frame k asked, i mapped before
+        assert {i, k} == {mv.frame, mv.source}  # the piece of either end moves (not frame 0's)
         first, last = mv.piece
-        assert first <= mv.frame <= last < mv.frame + DEFER
+        assert first <= mv.frame <= last < k + DEFER
+        # integrated when frame k + DEFER arrived (after its features, before its augmentation), or by finish()
+        nxt = next((e for e in ev[at + 2:] if e.type == "augment"), None)
+        if k + DEFER < m.n:
+            assert nxt.frame == k + DEFER == up.frame
+        else:
+            assert nxt is None and up.frame == m.n
     assert m.report()["second_chance_attempts"] >= len(moves)
 
 
@@ -97,7 +103,7 @@ def test_the_map_does_not_depend_on_the_workers_speed(side, deferred, monkeypatc
 def test_a_checkpoint_with_a_bridge_in_flight_resumes_to_the_same_map(side, deferred):
     names, images, _ = side
     ref, _, _ = deferred
-    k = _moves(ref)[0].frame + 1  # frame k asked, its bridge is due DEFER - 1 frames later
+    k = _moves(ref)[0].frame + 1  # the first bridge's frame asked, its bridge is due DEFER - 1 frames later
     a = OnlineMapper(_cfg())
     _map(a, names, images, stop=k)
     state = a.state_dict()

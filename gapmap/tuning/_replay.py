@@ -45,6 +45,7 @@ import numpy as np
 from jax import lax
 
 from .. import estimator, geometry
+from ..geometry import host
 from .._errors import InputError
 from .._events import Augment, Correction as CorrectionEvent, Init, Recentre, Update, as_event
 from ..estimator import _ekf
@@ -294,12 +295,15 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
             aug[e] = step["augment"]
             if step.get("recentre") is not None:
                 frame, src, first, last = step["recentre"]
-                match = [r for r in step["rows"] if r["i"] == src and r["j"] == frame and not r["virtual"]]
+                match = [r["z"] for r in step["rows"] if r["i"] == src and r["j"] == frame and not r["virtual"]]
+                # a bridge's piece may be the one of its mapped frame: the row is (frame, src), its inverse places it
+                match += [host.inverse(r["z"]) for r in step["rows"]
+                          if r["i"] == frame and r["j"] == src and not r["virtual"]]
                 if not match:
                     raise InputError(f"event log: frame {frame} was recentred on frame {src} without that observation")
                 if not first <= frame <= last:
                     raise InputError(f"event log: frame {frame} was recentred with the piece {first}..{last}")
-                rec[e], rec_from[e], rec_z[e] = True, src, match[0]["z"]
+                rec[e], rec_from[e], rec_z[e] = True, src, match[0]
                 rec_frame[e], rec_first[e], rec_last[e] = frame, first, last
             for r, row in enumerate(step["rows"]):
                 ii[e, r], jj[e, r], z[e, r], cov[e, r] = row["i"], row["j"], row["z"], row["cov"]
