@@ -7,7 +7,7 @@ import math
 import numba
 import numpy as np
 
-from .._intrinsics import fma as _fma
+from .._intrinsics import matmul as _matmul
 from ..geometry import host
 
 
@@ -80,26 +80,11 @@ def _corner_variance(s, t, cov, corners):  # pragma: no cover - compiled
     c, sn = math.cos(t), math.sin(t)
     best = 0.0
     J = np.zeros((2, 4))
-    JC = np.empty((2, 4))
-    V = np.empty((2, 2))
     for q in range(corners.shape[0]):
         px, py = corners[q, 0], corners[q, 1]
         J[0, 0], J[0, 1], J[0, 2] = c * px - sn * py, s * (-sn * px - c * py), 1.0
         J[1, 0], J[1, 1], J[1, 3] = sn * px + c * py, s * (c * px - sn * py), 1.0
-        # V = J @ cov @ J.T as numba's matmul (OpenBLAS dgemm) rounds it: one FMA chain over k per entry
-        # (0 differences in 200,000 random products); numba's matmul costs ~1 s of first compilation
-        for m in range(2):
-            for n in range(4):
-                acc = J[m, 0] * cov[0, n]
-                for k in range(1, 4):
-                    acc = _fma(J[m, k], cov[k, n], acc)
-                JC[m, n] = acc
-        for m in range(2):
-            for n in range(2):
-                acc = JC[m, 0] * J[n, 0]
-                for k in range(1, 4):
-                    acc = _fma(JC[m, k], J[n, k], acc)
-                V[m, n] = acc
+        V = _matmul(_matmul(J, cov), J.T)  # as J @ cov @ J.T rounds (0 differences in 200,000 random products)
         a, d, b = V[0, 0], V[1, 1], 0.5 * (V[0, 1] + V[1, 0])
         lam = 0.5 * (a + d) + math.hypot(0.5 * (a - d), b)
         if lam != lam:

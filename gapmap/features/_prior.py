@@ -15,7 +15,7 @@ import math
 import numba
 import numpy as np
 
-from .._intrinsics import fma as _fma
+from .._intrinsics import matmul as _mm
 from ..geometry._host import difference_np
 from ._covariance import corner_variance
 from ._guided import guided_matches
@@ -63,19 +63,6 @@ def _jacobian(kind, x, w, eps):  # pragma: no cover - compiled
             d = sp[m] - sm[m]
             J[m, r] = (_wrap(d) if m == 1 else d) / (2.0 * eps[r])
     return J
-
-
-@numba.njit(cache=True, nogil=True)
-def _mm(a, b):  # pragma: no cover - compiled
-    """``a @ b`` as numpy's matmul (OpenBLAS) rounds it here: one FMA chain over k per entry."""
-    out = np.empty((a.shape[0], b.shape[1]))
-    for i in range(a.shape[0]):
-        for j in range(b.shape[1]):
-            acc = a[i, 0] * b[0, j]
-            for k in range(1, a.shape[1]):
-                acc = _fma(a[i, k], b[k, j], acc)
-            out[i, j] = acc
-    return out
 
 
 @numba.njit(cache=True, nogil=True)
