@@ -59,8 +59,6 @@ class BridgeWorker:
 
     def close(self) -> None:
         """Drop every job (a running one finishes in its thread, unobserved) and stop the thread."""
-        for job in self._jobs.values():
-            job.cancel()
         self._jobs.clear()
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)

@@ -24,8 +24,8 @@ One frame k >= 1 (the paper's variables Flag, Switch, Empty):
    success: Empty = 1 and, if Switch == 1, Flag -= 1 (once for the frame).
    The second chance runs off the frame's critical path (``loop.defer_frames`` = m > 0, `gapmap._bridges`): in
    a worker thread, integrated when frame k+m arrives (after its features, before its augmentation): if it still
-   joins two pieces, frame k's piece first moves rigidly to where the link puts frame k (the recentre below, for
-   a piece), then a single-row update; Switch as if inline. Frames of frame k's piece that come meanwhile keep
+   joins two pieces, the piece not holding frame 0 (frame k's, else the mapped frame's) first moves rigidly to
+   where the link puts it (the recentre below, for a piece), then a single-row update; Switch as if inline. Frames of frame k's piece that come meanwhile keep
    their visual similarity and search for loops only then (`_late_loop_steps`), as they would have after an
    inline bridge. Deterministic: the schedule never depends on the worker's speed.
 4. If Empty == 1: frame k's mean is set to its linearisation point ``x_a (+) z_ak`` (a = k-1 when the
@@ -425,11 +425,10 @@ class OnlineMapper:
     # ------------------------------------------------------------------------------ deferred bridges
     def _integrate_pending(self, tm: dict, due: int | None) -> bool:
         """Integrate the second chances due when frame ``due`` arrives (every pending one when None: the end of
-        the survey). Each success is a loop link of its frame k: if it
-        still joins two pieces and frame k's piece (not frame 0's) is one run of frames, that piece first moves
-        rigidly to where the link puts frame k (as a new frame is recentred; event ``Recentre`` with ``piece``),
-        then one single-row update. Then the searches that waited for it (`_late_loop_steps`), then the
-        correction if it is due. Returns whether a correction ran."""
+        the survey). Each success is a loop link of its frame k: if it still joins two pieces, the piece not
+        holding frame 0 first moves rigidly to where the link puts it (`_move_piece`), then one single-row update.
+        Then the correction check, the searches that waited for it (`_late_loop_steps`) and the check again, as
+        inline. Returns whether a correction ran."""
         now = [p for p in self._pending if due is None or p.due <= due]
         if not now:
             return False
