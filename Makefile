@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench install clean
+.PHONY: demo test bench install clean settings
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -18,6 +18,10 @@ demo: $(STAMP)
 
 test: $(STAMP)
 	$(PY) -m pytest -n 2 tests
+
+# gapmap/data/default.toml is generated from the declarations in gapmap/_settings.py
+settings: $(STAMP)
+	$(PY) -c "import gapmap._schema as s; print(s.write_toml())"
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py

@@ -1,5 +1,5 @@
-"""Configuration: `gapmap/data/default.toml` (package data, read through `importlib.resources`) is the single
-source of every tunable.
+"""Configuration: `gapmap/data/default.toml` (package data, read through `importlib.resources`; generated from
+the declarations of `gapmap._settings`) holds every tunable.
 
 A config is a nested ``dict`` (section -> key -> value). User files and ``--set key=value`` overrides may
 only change keys that exist in the defaults, with a value of a compatible type and inside the key's declared
@@ -17,7 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from ._errors import ConfigError
-from ._schema import validate
+from ._schema import coerce, validate
 
 
 Config = dict[str, dict[str, Any]]
@@ -26,43 +26,6 @@ Config = dict[str, dict[str, Any]]
 def default_config() -> Config:
     """The defaults from the package's ``data/default.toml`` (a fresh copy; works from a wheel or a zip too)."""
     return tomllib.loads(resources.files("gapmap").joinpath("data", "default.toml").read_text(encoding="utf-8"))
-
-
-def _coerce(key: str, value: Any, like: Any) -> Any:
-    if isinstance(like, bool):
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
-            return value.lower() in ("true", "1", "yes")
-        raise ConfigError(f"{key} must be true or false, got {value!r}")
-    if isinstance(like, (int, float)) and not isinstance(like, bool):
-        if isinstance(value, str):
-            try:
-                value = float(value) if (isinstance(like, float) or any(c in value for c in ".eE")) else int(value)
-            except ValueError:
-                raise ConfigError(f"{key} must be a number, got {value!r}") from None
-        if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key} must be a number, got {value!r}")
-        if isinstance(like, int) and isinstance(value, float):
-            if not value.is_integer():
-                raise ConfigError(f"{key} must be a whole number, got {value!r}")
-            value = int(value)
-        return float(value) if isinstance(like, float) else value
-    if isinstance(like, list):
-        if isinstance(value, str):
-            try:
-                value = json.loads(value)
-            except json.JSONDecodeError:
-                raise ConfigError(f"{key} must be a list like [1, 2], got {value!r}") from None
-        if not isinstance(value, list) or not value:
-            raise ConfigError(f"{key} must be a non-empty list like {like!r}, got {value!r}")
-        # Element types follow the default's; the length is checked by the module that uses the key.
-        return [_coerce(key, v, like[min(k, len(like) - 1)]) for k, v in enumerate(value)]
-    if isinstance(like, str):
-        if not isinstance(value, str):
-            raise ConfigError(f"{key} must be text, got {value!r}")
-        return value
-    return value
 
 
 def merge(base: Config, updates: dict[str, Any], where: str = "config") -> Config:
@@ -79,7 +42,7 @@ def merge(base: Config, updates: dict[str, Any], where: str = "config") -> Confi
         for key, value in values.items():
             if key not in out[section]:
                 raise ConfigError(f"unknown config key {section}.{key} in {where}")
-            out[section][key] = _coerce(f"{section}.{key}", value, out[section][key])
+            out[section][key] = coerce(f"{section}.{key}", value, out[section][key])
             touched.append(f"{section}.{key}")
     return validate(out, touched)
 

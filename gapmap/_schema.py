@@ -1,243 +1,49 @@
-"""The settings schema: the declared type and valid range of every key of ``gapmap/data/default.toml``.
+"""The settings schema: checks a config against the declarations of `gapmap._settings` and writes the TOML.
 
-One table, ``SCHEMA``, keyed by ``"section.key"``; `validate` checks a config against it in one pass before
-any work (the commands call it through `gapmap._config.load_config`, `run_mapping` once more for API callers).
-A bad value is a `ConfigError` of one line that names the key and the range. Every float, declared or not,
-must be finite: a NaN compares false with every threshold and silently switches a test off.
+Design: each setting is declared once, in ``gapmap._settings.SETTINGS`` (key, default, type and range, one
+line of doc, an optional note with the measurements behind the default); the two-key checks are
+``gapmap._settings.RULES``. ``gapmap/data/default.toml``, what users read and what `gapmap._config` loads, is
+generated from that table by `render_toml` (``make settings`` runs `write_toml`); ``tests/test_schema.py``
+fails when the shipped file differs from it. `SCHEMA` (``"section.key"`` -> `Spec`) is derived from the table.
+
+`validate` checks a config in one pass before any work (the commands call it through
+`gapmap._config.load_config`, `run_mapping` once more for API callers); `check` and `check_section` check the
+keyword arguments of API functions that stand for settings against the same declarations, so a check lives
+here only. A bad value is a `ConfigError` of one line that names the key and the range. Every float, declared
+or not, must be finite: a NaN compares false with every threshold and silently switches a test off.
 
 Ranges are what the code can use, not what is sensible: they stop NaN/inf, negative sizes and sizes whose
 arrays cannot be allocated (``search.subset_size = 1e9`` asked for 29.8 GiB). Sizes that only fail together
 (the filter's square-root factor, the mosaic canvas) are checked against the machine's memory by
-`check_memory`. ``tests/test_schema.py`` asserts that every default key has an entry here.
+`check_memory`.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import os
-from typing import Any, Callable, NamedTuple
+import textwrap
+from pathlib import Path
+from typing import Any
 
 from ._errors import ConfigError
+from ._settings import HEADER, INF, RULES, SECTION_NOTES, SETTINGS, Rule, Setting, Spec
 
-INF = math.inf
+__all__ = ["SCHEMA", "SETTINGS", "RULES", "Spec", "Setting", "Rule", "describe", "check_value", "check",
+           "check_section", "coerce", "validate", "check_memory", "physical_memory", "section_defaults",
+           "render_toml", "write_toml"]
 
-
-class Spec(NamedTuple):
-    """``kind``: ``int | float | bool | str | list``; ``lo``/``hi``: inclusive bounds (``lo_open``: ``> lo``);
-    ``choices``: allowed texts (a callable for lists owned elsewhere); ``item``: element kind of a list,
-    ``length``: its exact length (None: 1 to ``max_length``). List bounds apply to every element."""
-
-    kind: type
-    lo: float = -INF
-    hi: float = INF
-    lo_open: bool = False
-    choices: tuple[str, ...] | Callable[[], tuple[str, ...]] | None = None
-    item: type | None = None
-    length: int | None = None
-    max_length: int = 64
+SCHEMA: dict[str, Spec] = {s.key: s.spec for s in SETTINGS}
 
 
-def I(lo: float = -INF, hi: float = INF) -> Spec:  # noqa: E743 - short names keep the table readable
-    """A whole number in ``[lo, hi]``."""
-    return Spec(int, lo, hi)
+def section_defaults(section: str) -> dict[str, Any]:
+    """The declared defaults of one section (a fresh dict), for API callers that pass part of a section."""
+    return {s.key.split(".", 1)[1]: _copy(s.default) for s in SETTINGS if s.key.startswith(section + ".")}
 
 
-def F(lo: float = -INF, hi: float = INF, lo_open: bool = False) -> Spec:
-    """A finite number in ``[lo, hi]`` (``(lo, hi]`` with ``lo_open``)."""
-    return Spec(float, lo, hi, lo_open)
-
-
-def B() -> Spec:
-    """true or false."""
-    return Spec(bool)
-
-
-def S(*choices: str) -> Spec:
-    """Text; one of ``choices`` when given."""
-    return Spec(str, choices=choices or None)
-
-
-def L(item: type, lo: float = -INF, hi: float = INF, length: int | None = None, lo_open: bool = False,
-      max_length: int = 64) -> Spec:
-    """A list of ``item`` numbers, each in the range."""
-    return Spec(list, lo, hi, lo_open, None, item, length, max_length)
-
-
-def _backends() -> tuple[str, ...]:
-    from .features._extract import BACKENDS  # the front end owns the list (it grows there)
-
-    return tuple(BACKENDS)
-
-
-SCHEMA: dict[str, Spec] = {
-    # [frontend]
-    "frontend.backend": Spec(str, choices=_backends),
-    "frontend.process_width": I(16, 8192),
-    "frontend.process_height": I(16, 8192),
-    "frontend.max_features": I(8, 100_000),
-    "frontend.illumination_sigma_proc_px": F(0, 1000),
-    "frontend.clahe": B(),
-    "frontend.clahe_clip": F(0, 100, lo_open=True),
-    "frontend.clahe_tiles": I(1, 64),
-    "frontend.orb_fast_threshold": I(1, 255),
-    "frontend.orb_edge_threshold": I(1, 256),
-    "frontend.orb_scale_factor": F(1, 4, lo_open=True),
-    "frontend.orb_levels": I(1, 16),
-    "frontend.akaze_threshold": F(0, 1, lo_open=True),
-    "frontend.sift_contrast_threshold": F(0, 1, lo_open=True),
-    "frontend.surf_hessian_threshold": F(0, 1e6),
-    "frontend.surf_octaves": I(1, 6),
-    "frontend.surf_refine": B(),
-    "frontend.surf_upright": B(),
-    "frontend.ldb_levels": L(int, 1, 16, max_length=8),
-    "frontend.ldb_bits": I(0, 100_000),
-    "frontend.ldb_seed": I(0, 2**32 - 1),
-    "frontend.ldb_patch_sigmas": F(1, 200),
-    "frontend.ldb_patch_samples": I(4, 256),
-    "frontend.kornia_device": S("auto", "cpu", "cuda"),
-    "frontend.kornia_threads": I(0, 1024),
-    # [matching]
-    "matching.ratio": F(0, 1, lo_open=True),
-    "matching.msac_threshold_proc_px": F(0, 1000, lo_open=True),
-    "matching.msac_iterations": I(1, 1_000_000),
-    "matching.min_inliers": I(2, 100_000),
-    "matching.min_inlier_ratio": F(0, 1),
-    "matching.min_spread_frac": F(0, 1),
-    "matching.max_scale_change": F(1, 1000),
-    "matching.pixel_noise_std_proc_px": F(0, 1000, lo_open=True),
-    "matching.mutual": B(),
-    "matching.max_corner_std_proc_px": F(0, 1000),
-    "matching.guided_radius_proc_px": F(0, 100),
-    "matching.guided_min_seed_inliers": I(3, 100_000),
-    "matching.guided_distance_factor": F(1, 100),
-    "matching.prior_max_radius_proc_px": F(0, 1000),
-    "matching.prior_min_inliers": I(3, 100_000),
-    "loop.prior_guided": B(),
-    "search.similarity_max_descriptors": I(0, 100_000),
-    # [loop]: the second-chance path (features/_loop.py)
-    "loop.second_chance": B(),
-    "loop.max_second_chances": I(0, 100),
-    "loop.defer_frames": I(0, 1000),
-    "loop.backend": Spec(str, choices=_backends),
-    "loop.max_features": I(8, 100_000),
-    "loop.sift_contrast_threshold": F(0, 1, lo_open=True),
-    "loop.ratio": F(0, 1, lo_open=True),
-    "loop.mutual": B(),
-    "loop.msac_iterations": I(1, 1_000_000),
-    "loop.min_inliers": I(2, 100_000),
-    "loop.min_inlier_ratio": F(0, 1),
-    "loop.cache_frames": I(1, 1_000_000),
-    "loop.guided_radius_proc_px": F(0, 100),
-    "loop.guided_min_seed_inliers": I(3, 100_000),
-    "loop.guided_distance_factor": F(1, 100),
-    "loop.max_corner_std_proc_px": F(0, 1000),
-    "loop.photometric_refine": B(),
-    "loop.photometric_local_sigma_proc_px": F(0, 1000),
-    "loop.photometric_min_ncc": F(-1, 1),
-    "loop.photometric_max_move_sigma": F(0, 1000),
-    "loop.photometric_move_floor_proc_px": F(0, 1000),
-    "loop.max_corner_std_unrefined_proc_px": F(0, 1000),
-    # [search]
-    "search.overlap_threshold": F(0, 1),
-    "search.subset_size": I(0, 100),
-    "search.similarity_ratio": F(0, 1, lo_open=True),
-    "search.similarity_min_matches": I(1, 100_000),
-    "search.similarity_max_candidates": I(1, 10_000),
-    "search.similarity_index": S("exhaustive", "ivf", "auto"),
-    "search.index_exhaustive_below": I(0, 10**9),
-    "search.index_words": I(2, 1 << 20),
-    "search.index_train_frames": I(1, 10**6),
-    "search.index_probes": I(1, 1 << 20),
-    "search.index_max_distance_frac": F(0, 1),
-    "search.index_shortlist": I(1, 10**6),
-    "search.index_expand_top": I(0, 10**6),
-    "search.index_expand_by": S("votes", "counts"),
-    "search.index_expand_radius": I(0, 1000),
-    "search.index_recent": I(0, 10**6),
-    "search.index_max_descriptors": I(0, 100_000),
-    "search.index_min_votes": I(1, 100_000),
-    "search.spatial_chi2": F(0, 1e6, lo_open=True),
-    "search.spatial_radius_frac": F(0, 1000, lo_open=True),
-    "search.overlap_grid": I(2, 200),
-    "search.omi_R_std": L(float, 0, 1e9, length=4, lo_open=True),
-    # [filter]
-    "filter.backend": S("auto", "dense_ekf", "active_set"),
-    "filter.sparse_above_frames": I(2, 10_000_000),
-    "filter.active_frames": I(2, 8192),  # (4 n)^2 float64 held: 2 GiB at 8192
-    "filter.initial_capacity": I(2, 65_536),
-    "filter.generic_mean": L(float, -1e9, 1e9, length=4),
-    "filter.generic_std": L(float, 0, 1e9, length=4, lo_open=True),
-    "filter.virtual_std": L(float, 0, 1e9, length=4, lo_open=True),
-    "filter.max_observations_per_frame": I(1, 1000),
-    "filter.iterations": I(1, 100),
-    "filter.sqrt_jitter": F(0, 1),
-    # [correction]
-    "correction.max_steps": I(1, 100_000),
-    "correction.rtol": F(0, 1),
-    "correction.atol": F(0, 1e6),
-    "correction.solver": S("sparse", "optimistix"),
-    "correction.corner_noise_px": F(0, 1e6, lo_open=True),
-    "correction.cost": S("paper", "weighted"),
-    "correction.robust_loss": S("none", "huber", "cauchy"),
-    "correction.robust_scale": F(0, 1e6, lo_open=True),
-    "correction.skip_isolated": B(),
-    "correction.refresh_frames": I(0, 10**9),
-    # [mosaic]
-    "mosaic.max_pixels": I(10_000, 10**12),
-    "mosaic.blend": B(),
-    "mosaic.method": S("multiband", "nearest", "feather", "last_on_top"),
-    "mosaic.illumination": S("overlaps", "affine", "multiplicative", "none"),
-    "mosaic.frame_gain": B(),
-    "mosaic.bands": I(1, 10),
-    "mosaic.tile_px": I(16, 65536),
-    "mosaic.memory_mb": I(1, 10**7),
-    "mosaic.pictures": B(),
-    "mosaic.tiled": S("auto", "off", "tiff", "dzi", "both"),
-    "mosaic.tiled_compression": S("jpeg", "deflate"),
-    "mosaic.tiled_max_pixels": I(10_000, 10**13),
-    # [run]
-    "run.cache": B(),
-    "run.checkpoint_every": I(1, 10**9),
-    "run.jit_cache": B(),
-    "run.jit_cache_dir": S(),
-    # [simulate]
-    "simulate.texture_scale": F(0.05, 20),
-    "simulate.jump_diagonals": F(0, 100),
-    "simulate.margin_px": I(0, 100_000),
-    "simulate.motion_blur_px": I(1, 1001),
-    "simulate.low_texture_sigma_px": F(0, 1000),
-    "simulate.low_texture_contrast": F(0, 1),
-    "simulate.vignetting": F(0, 1),
-    "simulate.colour_gain_bgr": L(float, 0, 10, length=3),
-    "simulate.haze_bgr": L(float, 0, 1, length=3),
-    "simulate.haze": F(0, 1),
-    "simulate.noise_std": F(0, 255),
-    "simulate.blur_sigma_px": F(0, 100),
-    "simulate.png_compression": I(0, 9),
-    "simulate.overview_max_px": I(16, 100_000),
-    "simulate.tile_texture_above_mpx": F(0, 1e6),
-    "simulate.texture_tile_px": I(256, 16384),
-    # [sweep]
-    "sweep.workers": I(0, 4096),
-    "sweep.plots": B(),
-    "sweep.seeds": S(),
-    # [tune]
-    "tune.objective": S("truth", "nll", "auto"),
-    "tune.params": S(),
-    "tune.steps": I(0, 1_000_000),
-    "tune.learning_rate": F(0, 100, lo_open=True),
-    "tune.max_log_change": F(0, 50, lo_open=True),
-    "tune.target": S("online", "final"),
-    "tune.select": S("auto", "training", "validation"),
-    "tune.prior": F(0, 1e6),
-    "tune.observation_scale": L(float, 0, 1e6, length=4, lo_open=True),
-    # [offline]
-    "offline.workers": I(1, 4096),
-    "offline.chunk_pairs": I(1, 10**7),
-    "offline.similarity_min_matches": I(1, 100_000),
-    "offline.min_predicted_overlap": F(0, 1),
-    "offline.refine_rounds": I(0, 100),
-}
+def _copy(v: Any) -> Any:
+    return list(v) if isinstance(v, list) else v
 
 
 def _fmt(x: float) -> str:
@@ -246,28 +52,38 @@ def _fmt(x: float) -> str:
     return f"{x:g}"
 
 
+def _choices(spec: Spec) -> tuple[str, ...] | None:
+    return spec.choices() if callable(spec.choices) else spec.choices
+
+
+def _range(spec: Spec) -> str:
+    lo, hi = spec.lo, spec.hi
+    if lo == -INF and hi == INF:
+        return ""
+    if hi == INF:
+        return f" {'>' if spec.lo_open else '>='} {_fmt(lo)}"
+    if lo == -INF:
+        return f" <= {_fmt(hi)}"
+    return f" in {'(' if spec.lo_open else '['}{_fmt(lo)}, {_fmt(hi)}]"
+
+
 def describe(spec: Spec) -> str:
     """The range in words, e.g. ``a number in (0, 1]``, ``a whole number in [1, 100]``."""
     if spec.kind is bool:
         return "true or false"
     if spec.kind is str:
-        choices = spec.choices() if callable(spec.choices) else spec.choices
+        choices = _choices(spec)
+        if spec.sep and spec.item is int:
+            return f"whole numbers{_range(spec)} separated by '{spec.sep}'"
+        if spec.sep:
+            return "one or more of " + ", ".join(repr(c) for c in choices or ()) + f" separated by '{spec.sep}'"
         return "one of " + ", ".join(repr(c) for c in choices) if choices else "text"
     item = spec.item if spec.kind is list else spec.kind
     what = "whole number" if item is int else "finite number"
-    lo, hi = spec.lo, spec.hi
-    if lo == -INF and hi == INF:
-        rng = ""
-    elif hi == INF:
-        rng = f" {'>' if spec.lo_open else '>='} {_fmt(lo)}"
-    elif lo == -INF:
-        rng = f" <= {_fmt(hi)}"
-    else:
-        rng = f" in {'(' if spec.lo_open else '['}{_fmt(lo)}, {_fmt(hi)}]"
     if spec.kind is list:
         n = f"{spec.length}" if spec.length else f"1 to {spec.max_length}"
-        return f"a list of {n} {what}s, each{rng}"
-    return f"a {what}{rng}"
+        return f"a list of {n} {what}s, each{_range(spec)}"
+    return f"a {what}{_range(spec)}"
 
 
 def _number_ok(v: Any, item: type, spec: Spec) -> bool:
@@ -278,6 +94,19 @@ def _number_ok(v: Any, item: type, spec: Spec) -> bool:
     if isinstance(v, float) and not math.isfinite(v):
         return False
     return (v > spec.lo if spec.lo_open else v >= spec.lo) and v <= spec.hi
+
+
+def _text_ok(value: str, spec: Spec) -> bool:
+    choices = _choices(spec)
+    if not spec.sep:
+        return not choices or value in choices
+    parts = [p.strip() for p in value.split(spec.sep) if p.strip()]
+    if spec.item is int:
+        try:
+            return bool(parts) and all(_number_ok(int(p), int, spec) for p in parts)
+        except ValueError:
+            return False
+    return bool(parts) and all(p in (choices or ()) for p in parts)
 
 
 def check_value(key: str, value: Any, spec: Spec | None) -> None:
@@ -291,8 +120,7 @@ def check_value(key: str, value: Any, spec: Spec | None) -> None:
     if spec.kind is bool:
         ok = isinstance(value, bool)
     elif spec.kind is str:
-        choices = spec.choices() if callable(spec.choices) else spec.choices
-        ok = isinstance(value, str) and (not choices or value in choices)
+        ok = isinstance(value, str) and _text_ok(value, spec)
     elif spec.kind is list:
         ok = (isinstance(value, list) and 1 <= len(value) <= spec.max_length
               and (spec.length is None or len(value) == spec.length)
@@ -301,6 +129,74 @@ def check_value(key: str, value: Any, spec: Spec | None) -> None:
         ok = _number_ok(value, spec.kind, spec)
     if not ok:
         raise ConfigError(f"{key} must be {describe(spec)}, got {value!r}")
+
+
+def check(key: str, value: Any, name: str | None = None) -> Any:
+    """``value`` if it fits the declaration of setting ``key``, else a one-line `ConfigError` naming ``name``
+    (default ``key``; e.g. ``"--steps (tune.steps)"`` for a flag). Numpy scalars count as numbers."""
+    if type(value).__module__ == "numpy" and getattr(value, "ndim", None) == 0:
+        value = value.item()  # numpy scalar -> Python number
+    check_value(name or key, value, SCHEMA[key])
+    return value
+
+
+def _check_rules(get, present, touched=None) -> None:
+    for rule in RULES:
+        if all(k in present for k in rule.keys) and (touched is None or any(k in touched for k in rule.keys)):
+            problem = rule.problem(*(get(k) for k in rule.keys))
+            if problem is not None:
+                raise ConfigError(problem)
+
+
+def check_section(section: str, values: dict) -> dict:
+    """Check the declared keys of ``values`` (a ``[section]`` table, complete or not) and the `RULES` whose keys
+    all lie in it; returns ``values``. Keys not declared are left alone (a caller's own options)."""
+    present = set()
+    for name, value in values.items():
+        key = f"{section}.{name}"
+        if key in SCHEMA:
+            check(key, value)
+            present.add(key)
+    _check_rules(lambda k: values[k.split(".", 1)[1]], present)
+    return values
+
+
+def coerce(key: str, value: Any, like: Any) -> Any:
+    """``value`` (from a TOML file, or a ``--set`` text) as the type of the default ``like`` of ``key``."""
+    if isinstance(like, bool):
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, str) and value.lower() in ("true", "false", "1", "0", "yes", "no"):
+            return value.lower() in ("true", "1", "yes")
+        raise ConfigError(f"{key} must be true or false, got {value!r}")
+    if isinstance(like, (int, float)):
+        if isinstance(value, str):
+            try:
+                value = float(value) if (isinstance(like, float) or any(c in value for c in ".eE")) else int(value)
+            except ValueError:
+                raise ConfigError(f"{key} must be a number, got {value!r}") from None
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ConfigError(f"{key} must be a number, got {value!r}")
+        if isinstance(like, int) and isinstance(value, float):
+            if not value.is_integer():
+                raise ConfigError(f"{key} must be a whole number, got {value!r}")
+            value = int(value)
+        return float(value) if isinstance(like, float) else value
+    if isinstance(like, list):
+        if isinstance(value, str):
+            try:
+                value = json.loads(value)
+            except json.JSONDecodeError:
+                raise ConfigError(f"{key} must be a list like [1, 2], got {value!r}") from None
+        if not isinstance(value, list) or not value:
+            raise ConfigError(f"{key} must be a non-empty list like {like!r}, got {value!r}")
+        # Element types follow the default's; the length is checked by `validate`.
+        return [coerce(key, v, like[min(k, len(like) - 1)]) for k, v in enumerate(value)]
+    if isinstance(like, str):
+        if not isinstance(value, str):
+            raise ConfigError(f"{key} must be text, got {value!r}")
+        return value
+    return value
 
 
 def physical_memory() -> int:
@@ -339,7 +235,8 @@ def check_memory(cfg: dict, memory: int | None = None) -> None:
 
 
 def validate(cfg: dict, keys: list[str] | None = None) -> dict:
-    """Check ``cfg`` (every key, or only ``keys`` given as ``"section.key"``) against `SCHEMA`; returns it.
+    """Check ``cfg`` (every key, or only ``keys`` given as ``"section.key"``) against `SCHEMA` and the `RULES`
+    that involve those keys; returns it.
 
     Sections / keys not in the schema (a section a caller added) get the finite-float check only.
     """
@@ -348,5 +245,63 @@ def validate(cfg: dict, keys: list[str] | None = None) -> dict:
     for key in keys:
         section, name = key.split(".", 1)
         check_value(key, cfg[section][name], SCHEMA.get(key))
+    present = {f"{s}.{k}" for s, sec in cfg.items() if isinstance(sec, dict) for k in sec}
+    _check_rules(lambda k: cfg[k.split(".")[0]][k.split(".", 1)[1]], present, set(keys))
     check_memory(cfg)
     return cfg
+
+
+# ------------------------------------------------------------------------------------------ the TOML
+_DOC_COLUMN = 29  # where a key's comment starts
+_WIDTH = 118
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return f"{v:_}" if abs(v) >= 100_000 else str(v)
+    if isinstance(v, float):
+        text = repr(v)
+        if "e" in text:
+            mantissa, exp = text.split("e")
+            text = f"{mantissa if '.' in mantissa else mantissa + '.0'}e{int(exp)}"
+        return text
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"no TOML form for {v!r}")
+
+
+def _comment(text: str, indent: int) -> list[str]:
+    width = _WIDTH - indent - 2
+    return [" " * indent + "# " + line for line in textwrap.wrap(text, width, break_on_hyphens=False)]
+
+
+def render_toml() -> str:
+    """``gapmap/data/default.toml`` as generated from `SETTINGS`: per key ``name = default  # doc``, then its
+    note as comment lines below; the sections in declaration order."""
+    out = ["# " + line if line else "#" for line in HEADER.splitlines()]
+    section = None
+    for s in SETTINGS:
+        sec, name = s.key.split(".", 1)
+        if sec != section:
+            section = sec
+            out += ["", f"[{sec}]"]
+            if sec in SECTION_NOTES:
+                out += _comment(SECTION_NOTES[sec], 0)
+        line = f"{name} = {_toml_value(s.default)}"
+        out.append(f"{line:<{_DOC_COLUMN - 1}} # {s.doc}")
+        if s.note:
+            out += _comment(s.note, _DOC_COLUMN)
+    return "\n".join(out) + "\n"
+
+
+DEFAULT_TOML = Path(__file__).parent / "data" / "default.toml"
+
+
+def write_toml() -> Path:
+    """Regenerate ``gapmap/data/default.toml`` from `SETTINGS` (``make settings``); returns its path."""
+    DEFAULT_TOML.write_text(render_toml(), encoding="utf-8")
+    return DEFAULT_TOML

@@ -119,3 +119,81 @@ def test_each_example_config_loads_as_a_partial_override(path):
             assert cfg[section][key] == value
     changed = {(s, k) for s in defaults for k in defaults[s] if cfg[s][k] != defaults[s][k]}
     assert changed <= {(s, k) for s, v in given.items() for k in v}  # partial: nothing else moves
+
+
+# ------------------------------------------------------------------ one declaration per setting
+def test_the_shipped_toml_is_the_one_generated_from_the_declarations():
+    from gapmap._schema import DEFAULT_TOML, render_toml
+
+    assert DEFAULT_TOML.read_text(encoding="utf-8") == render_toml(), (
+        "gapmap/data/default.toml differs from gapmap/_settings.py: run `make settings`")
+
+
+def test_the_toml_keys_types_and_defaults_are_the_declared_ones():
+    from gapmap._schema import SETTINGS
+
+    declared = {}
+    for s in SETTINGS:
+        section, name = s.key.split(".", 1)
+        declared.setdefault(section, {})[name] = s.default
+    loaded = default_config()
+    assert list(loaded) == list(declared)
+    for section, values in declared.items():
+        assert list(loaded[section]) == list(values), section
+    for s in SETTINGS:
+        section, name = s.key.split(".", 1)
+        value = loaded[section][name]
+        assert value == s.default and type(value) is s.spec.kind, s.key
+        if s.spec.kind is list:
+            assert all(type(v) is s.spec.item for v in value), s.key
+
+
+def test_every_setting_has_one_line_of_doc_and_one_declaration():
+    from gapmap._schema import SETTINGS
+
+    keys = [s.key for s in SETTINGS]
+    assert len(keys) == len(set(keys)) == len(SCHEMA)
+    for s in SETTINGS:
+        assert s.doc.strip() and "\n" not in s.doc and len(s.doc) <= 110, s.key
+        assert "\n" not in s.note, s.key
+
+
+@pytest.mark.parametrize("items, key", [
+    (["frontend.ldb_levels=[2, 3, 13]"], "frontend.ldb_levels"),                  # > ldb_patch_samples / 2
+    (["frontend.ldb_patch_samples=8"], "frontend.ldb_levels"),                   # the same, from the other key
+    (["frontend.ldb_bits=100"], "frontend.ldb_bits"),                            # not a multiple of 8
+    (["frontend.ldb_levels=[2]", "frontend.ldb_bits=256"], "frontend.ldb_bits"),  # more than the 18 bits
+    (["mosaic.tiled=tiff", "mosaic.method=feather"], "mosaic.tiled"),
+    (["mosaic.tiled=dzi", "mosaic.blend=true"], "mosaic.tiled"),
+    (["tune.params=pixel_noise,bogus"], "tune.params"),
+    (["tune.params= , "], "tune.params"),
+    (["sweep.seeds=1,x"], "sweep.seeds"),
+    (["sweep.seeds=-1"], "sweep.seeds"),
+])
+def test_rules_of_several_keys_are_refused_at_load_with_one_line(items, key):
+    with pytest.raises(ConfigError) as e:
+        load_config(sets=items)
+    msg = str(e.value)
+    assert msg.startswith(key) and "\n" not in msg, msg
+
+
+def test_rules_pass_where_the_keys_agree():
+    cfg = load_config(sets=["frontend.ldb_levels=[2]", "frontend.ldb_bits=16", "mosaic.tiled=tiff",
+                            "tune.params=obs_scale, robust_scale", "sweep.seeds=0,1,2"])
+    assert cfg["frontend"]["ldb_bits"] == 16 and cfg["mosaic"]["tiled"] == "tiff"
+    load_config(sets=["frontend.ldb_bits=0", "mosaic.method=feather", "mosaic.tiled=auto"])
+
+
+def test_api_arguments_are_checked_against_the_same_declarations():
+    import numpy as np
+
+    from gapmap._schema import check, check_section, section_defaults
+
+    assert check("mosaic.bands", np.int64(4)) == 4 and type(check("mosaic.bands", np.int64(4))) is int
+    with pytest.raises(ConfigError, match=r"^--steps \(tune\.steps\) must be a whole number in"):
+        check("tune.steps", -1, "--steps (tune.steps)")
+    fe = section_defaults("frontend")
+    assert fe == default_config()["frontend"] and check_section("frontend", fe) is fe
+    check_section("frontend", {"ldb_bits": 100, "unknown_option": object()})  # the rule needs both keys
+    with pytest.raises(ConfigError, match=r"^frontend\.ldb_bits must be 0 \(all\) or a multiple of 8"):
+        check_section("frontend", {**fe, "ldb_bits": 100})
