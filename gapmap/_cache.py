@@ -58,7 +58,7 @@ def features_digest(f: Features) -> str:
 
 def settings_key(cfg: Config) -> str:
     """Everything in ``cfg`` that changes a front-end result."""
-    grid = int(cfg.get("search", {}).get("overlap_grid", 10))
+    grid = int(cfg["search"]["overlap_grid"])
     return f"v{_SCHEMA}|{frontend_key(cfg)}|grid={grid}"
 
 
@@ -176,13 +176,13 @@ class CachedFrontEnd:
         self.seed = int(seed)
         self.settings = settings_key(cfg)
         self.extractor = make_extractor(cfg)
-        lp = cfg.get("loop", {})
-        self.loop_cfg = loop_config(cfg) if lp.get("second_chance", False) else None
+        lp = cfg["loop"]
+        self.loop_cfg = loop_config(cfg) if lp["second_chance"] else None
         if self.loop_cfg is not None:
             self.loop_settings = settings_key(self.loop_cfg)
             self.loop_extractor = make_extractor(self.loop_cfg)
             self._strong: OrderedDict[str, Features] = OrderedDict()  # LRU: digest -> stronger features
-            self._strong_cap = max(int(lp.get("cache_frames", 256)), 1)
+            self._strong_cap = int(lp["cache_frames"])
             self._strong_lock = threading.Lock()  # the mapper's bridge worker (gapmap._bridges) computes them too
 
     def features(self, name: str, image: np.ndarray) -> FrameFeatures:

@@ -31,7 +31,7 @@ from ._errors import ConfigError
 from ._settings import HEADER, INF, RULES, SECTION_NOTES, SETTINGS, Rule, Setting, Spec
 
 __all__ = ["SCHEMA", "SETTINGS", "RULES", "Spec", "Setting", "Rule", "describe", "check_value", "check",
-           "check_section", "coerce", "validate", "check_memory", "physical_memory", "section_defaults",
+           "check_section", "choices", "coerce", "validate", "check_memory", "physical_memory", "section_defaults",
            "render_toml", "write_toml"]
 
 SCHEMA: dict[str, Spec] = {s.key: s.spec for s in SETTINGS}
@@ -42,6 +42,13 @@ def section_defaults(section: str) -> dict[str, Any]:
     return {s.key.split(".", 1)[1]: _copy(s.default) for s in SETTINGS if s.key.startswith(section + ".")}
 
 
+def choices(key: str) -> tuple[str, ...]:
+    """The declared choices of text setting ``key`` (modules that dispatch on it take their list from here)."""
+    found = SCHEMA[key].choices
+    assert found, key
+    return found
+
+
 def _copy(v: Any) -> Any:
     return list(v) if isinstance(v, list) else v
 
@@ -50,10 +57,6 @@ def _fmt(x: float) -> str:
     if x == int(x) and abs(x) < 1e15:
         return f"{int(x):_}" if abs(x) >= 100_000 else str(int(x))
     return f"{x:g}"
-
-
-def _choices(spec: Spec) -> tuple[str, ...] | None:
-    return spec.choices() if callable(spec.choices) else spec.choices
 
 
 def _range(spec: Spec) -> str:
@@ -72,7 +75,7 @@ def describe(spec: Spec) -> str:
     if spec.kind is bool:
         return "true or false"
     if spec.kind is str:
-        choices = _choices(spec)
+        choices = spec.choices
         if spec.sep and spec.item is int:
             return f"whole numbers{_range(spec)} separated by '{spec.sep}'"
         if spec.sep:
@@ -97,7 +100,7 @@ def _number_ok(v: Any, item: type, spec: Spec) -> bool:
 
 
 def _text_ok(value: str, spec: Spec) -> bool:
-    choices = _choices(spec)
+    choices = spec.choices
     if not spec.sep:
         return not choices or value in choices
     parts = [p.strip() for p in value.split(spec.sep) if p.strip()]

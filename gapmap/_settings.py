@@ -18,7 +18,7 @@ INF = math.inf
 
 class Spec(NamedTuple):
     """``kind``: ``int | float | bool | str | list``; ``lo``/``hi``: inclusive bounds (``lo_open``: ``> lo``);
-    ``choices``: allowed texts (a callable for lists owned elsewhere); ``item``: element kind of a list,
+    ``choices``: allowed texts (modules that dispatch on them read them from here); ``item``: element kind of a list,
     ``length``: its exact length (None: 1 to ``max_length``). List bounds apply to every element. ``sep``: a text
     of ``sep``-separated items, each one of ``choices`` (or, with ``item = int``, a whole number)."""
 
@@ -26,7 +26,7 @@ class Spec(NamedTuple):
     lo: float = -INF
     hi: float = INF
     lo_open: bool = False
-    choices: tuple[str, ...] | Callable[[], tuple[str, ...]] | None = None
+    choices: tuple[str, ...] | None = None
     item: type | None = None
     length: int | None = None
     max_length: int = 64
@@ -48,11 +48,9 @@ def B() -> Spec:
     return Spec(bool)
 
 
-def S(*choices: str | Callable[[], tuple[str, ...]]) -> Spec:
-    """Text; one of ``choices`` when given (one callable: choices owned by another module)."""
-    if len(choices) == 1 and callable(choices[0]):
-        return Spec(str, choices=choices[0])
-    return Spec(str, choices=tuple(choices) or None)  # type: ignore[arg-type]
+def S(*choices: str) -> Spec:
+    """Text; one of ``choices`` when given."""
+    return Spec(str, choices=choices or None)
 
 
 def L(item: type, lo: float = -INF, hi: float = INF, length: int | None = None, lo_open: bool = False,
@@ -90,12 +88,8 @@ class Rule(NamedTuple):
 K = Setting
 
 
-def _backends() -> tuple[str, ...]:
-    from .features._extract import BACKENDS  # the front end owns the list (it grows there)
-
-    return tuple(BACKENDS)
-
-
+# The feature backends (gapmap.features._extract dispatches on these names).
+FEATURES = ("surf_ldb", "akaze", "orb", "sift", "kornia_sift")
 # What `gapmap tune` can tune (gapmap.tuning.NoiseParams fields, by these names).
 TUNABLE = ("pixel_noise", "obs_scale", "virtual_std", "generic_std", "generic_mean", "robust_scale")
 
@@ -116,7 +110,7 @@ SECTION_NOTES = {
 
 SETTINGS: tuple[Setting, ...] = (
     # [frontend]
-    K("frontend.backend", "surf_ldb", S(_backends),
+    K("frontend.backend", "surf_ldb", S(*FEATURES),
       "features: surf_ldb (the paper's pairing) | akaze | orb | sift | kornia_sift (GPU)",
       "chosen by benchmarks/bench_frontend.py on the real data: 5-8 ms/frame, 0.04 ms/pair, synthetic corner "
       "error 0.12 px (orb 0.29), 12/12 sparus pairs 10 frames apart (orb 10/12)"),
@@ -290,7 +284,7 @@ SETTINGS: tuple[Setting, ...] = (
       "then, as inline. Inline, a second chance is on the frame's critical path (~50 ms). Dive cut, 1000 frames: "
       "p95 65 ms inline, 50 ms at 3 (the worker, ~90 ms beside the mapper, not done yet), 44 ms at 4; centre "
       "error within the inline run's seed-to-seed spread"),
-    K("loop.backend", "sift", S(_backends),
+    K("loop.backend", "sift", S(*FEATURES),
       "any frontend.backend; SIFT at 256x192 after illumination flattening"),
     K("loop.max_features", 1000, I(8, 100_000),
       "keypoints kept per frame by the loop path"),

@@ -35,16 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no per-run progress lines")
 
 
-def _seeds(text: str) -> list[int]:
-    from .._errors import ConfigError
+def _seeds(text: str, name: str = "sweep.seeds") -> list[int]:
+    from .._schema import check
 
-    try:
-        seeds = [int(s) for s in str(text).split(",") if s.strip()]
-    except ValueError:
-        raise ConfigError(f"seeds must be whole numbers separated by commas, got {text!r}") from None
-    if not seeds:
-        raise ConfigError("at least one seed is needed")
-    return seeds
+    return [int(s) for s in check("sweep.seeds", str(text), name).split(",") if s.strip()]
 
 
 def summarise(table, param_keys: list[str]) -> str:
@@ -71,7 +65,7 @@ def main(args: argparse.Namespace) -> int:
     if args.surveys:
         spec.surveys = list(args.surveys)
     if args.seeds is not None:
-        spec.seeds = _seeds(args.seeds)
+        spec.seeds = _seeds(args.seeds, "--seeds (sweep.seeds)")
     elif not args.sweep_file:
         spec.seeds = _seeds(cfg["sweep"]["seeds"])
     if not spec.surveys:

@@ -109,20 +109,18 @@ def _plot(history: list[float], path: Path, label: str) -> None:
 
 def main(args: argparse.Namespace) -> int:
     from .._config import load_config
-    from .._errors import ConfigError, InputError
+    from .._errors import InputError
     from .._outdir import command_folder
-    from .._schema import SCHEMA, check_value
+    from .._schema import check
     from ..io import open_frames
     from ..tuning import parse_tunable
 
     cfg = load_config(args.config, args.set)
     parse_tunable(args.params or cfg["tune"]["params"])  # nonsense options fail before any mapping
-    if cfg["tune"]["target"] not in ("online", "final") or cfg["tune"]["objective"] not in ("auto", "truth", "nll"):
-        raise ConfigError("tune.target must be online or final, tune.objective auto, truth or nll")
     # the flags that stand for [tune] keys get the keys' declared ranges (NaN / negative steps refused)
     for flag, key in (("steps", "tune.steps"), ("learning_rate", "tune.learning_rate"), ("prior", "tune.prior")):
         if getattr(args, flag) is not None:
-            check_value(f"--{flag.replace('_', '-')} ({key})", getattr(args, flag), SCHEMA[key])
+            check(key, getattr(args, flag), f"--{flag.replace('_', '-')} ({key})")
     args.select = select = args.select or cfg["tune"]["select"]
     if select == "validation" and not (args.holdout or args.validate):
         raise InputError("--select validation needs validation inputs (--validate INPUT ... or --holdout K)")

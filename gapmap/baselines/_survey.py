@@ -10,7 +10,8 @@ import numpy as np
 
 from .._cache import CachedFrontEnd, FrameFeatures
 from .._config import Config
-from .._errors import ConfigError, InputError
+from .._errors import InputError
+from .._schema import check
 from ._alignment import global_alignment
 from ._method import Outcome
 from ._pairs import PairSet
@@ -46,14 +47,9 @@ def extract_frames(source, frontend: CachedFrontEnd) -> tuple[list[FrameFeatures
 
 def batch_settings(cfg: Config, workers: int | None) -> tuple[int, int]:
     """``(workers, chunk_pairs)`` of the ``[offline]`` section (``workers`` overrides ``offline.workers``)."""
-    if "offline" not in cfg:
-        raise ConfigError("the config has no [offline] section (use gapmap/data/default.toml as a base)")
     o = cfg["offline"]
-    w = int(o["workers"] if workers is None else workers)
-    chunk = int(o["chunk_pairs"])
-    if w < 1 or chunk < 1:
-        raise ConfigError(f"offline.workers and offline.chunk_pairs must be >= 1, got {w} and {chunk}")
-    return w, chunk
+    w = int(o["workers"]) if workers is None else check("offline.workers", workers, "--workers (offline.workers)")
+    return w, int(o["chunk_pairs"])
 
 
 def map_survey(method: str, search: PairSearch, source, cfg: Config, frontend: CachedFrontEnd,

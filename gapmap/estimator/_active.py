@@ -69,8 +69,10 @@ class ActiveSetEKF(Backend):
 
     @classmethod
     def config_options(cls, filter_cfg: dict) -> dict:
-        """``filter.active_frames`` (the default when absent)."""
-        return {"active_frames": int(filter_cfg.get("active_frames", 384))}
+        """``filter.active_frames`` (the declared default when absent)."""
+        from .._schema import section_defaults
+
+        return {"active_frames": int({**section_defaults("filter"), **filter_cfg}["active_frames"])}
 
     def __init__(self, capacity: int, generic_std, iterations: int = 1, max_rows: int = 6, search_rows: int = 10,
                  active_frames: int = 384, covariance_frames: int = 2048, pending_rank: int = 0):

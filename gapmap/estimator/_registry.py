@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .._errors import ConfigError
+from .._schema import check
 from ._active import ActiveSetEKF
 from ._backend import Backend
 from ._dense import DenseEKF
@@ -13,12 +13,10 @@ BACKENDS: dict[str, type[Backend]] = {DenseEKF.name: DenseEKF, ActiveSetEKF.name
 def choose_backend(filter_cfg: dict, expected_frames: int | None = None) -> str:
     """The back-end name ``filter.backend`` asks for; ``"auto"``: the dense EKF (the paper's) unless the survey is
     known to be longer than ``filter.sparse_above_frames``: then the active-set EKF (`ActiveSetEKF`)."""
-    name = str(filter_cfg.get("backend", "auto"))
+    name = check("filter.backend", filter_cfg["backend"])
     if name == "auto":
-        big = expected_frames is not None and expected_frames > int(filter_cfg.get("sparse_above_frames", 400))
+        big = expected_frames is not None and expected_frames > int(filter_cfg["sparse_above_frames"])
         return ActiveSetEKF.name if big else DenseEKF.name
-    if name not in BACKENDS:
-        raise ConfigError(f"filter.backend must be one of auto, {', '.join(BACKENDS)}; got {name!r}")
     return name
 
 

@@ -14,9 +14,10 @@ import cv2
 import numpy as np
 
 from .._errors import ConfigError, InputError
+from .._schema import check_section, choices
 from ._types import Features
 
-BACKENDS = ("surf_ldb", "akaze", "orb", "sift", "kornia_sift")
+BACKENDS = choices("frontend.backend")
 
 
 def _frontend_section(cfg: dict) -> dict:
@@ -77,7 +78,7 @@ def preprocess(image: np.ndarray, cfg: dict) -> tuple[np.ndarray, tuple[float, f
     w, h = max(int(round(W * f)), 1), max(int(round(H * f)), 1)
     if (w, h) != (W, H):
         grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
-    sigma = float(fe.get("illumination_sigma_proc_px", 0.0))
+    sigma = float(fe["illumination_sigma_proc_px"])
     if sigma > 0:
         grey = flatten_illumination(grey, sigma)
     if fe["clahe"]:
@@ -175,23 +176,18 @@ def _make_backend(fe: dict):
         except ImportError as e:
             raise ConfigError(f"frontend.backend = 'surf_ldb' is not available: {e}") from None
         return SurfLdbDetector(fe), True
-    if name == "kornia_sift":
-        try:  # lazy: the constructor imports torch/kornia, only when this backend is used
-            from ._kornia import KorniaSiftDetector
-            return KorniaSiftDetector(fe), False  # float RootSIFT: the L2 ratio test
-        except ImportError as e:
-            raise ConfigError(f"frontend.backend = 'kornia_sift' is not available: {e}") from None
-    raise ConfigError(f"unknown frontend.backend {name!r} (known: {', '.join(BACKENDS)})")
+    try:  # "kornia_sift" (the schema allows no other name); the constructor imports torch/kornia
+        from ._kornia import KorniaSiftDetector
+        return KorniaSiftDetector(fe), False  # float RootSIFT: the L2 ratio test
+    except ImportError as e:
+        raise ConfigError(f"frontend.backend = 'kornia_sift' is not available: {e}") from None
 
 
 class Extractor:
     """``extract(image) -> Features`` for one configured backend (see `make_extractor`)."""
 
     def __init__(self, cfg: dict):
-        self.cfg = _frontend_section(cfg)
-        for key in ("process_width", "process_height", "max_features"):
-            if int(self.cfg[key]) < 1:
-                raise ConfigError(f"frontend.{key} must be positive, got {self.cfg[key]!r}")
+        self.cfg = check_section("frontend", _frontend_section(cfg))
         self.backend_name = self.cfg["backend"]
         self._backend, self.binary = _make_backend(self.cfg)
 

@@ -216,14 +216,12 @@ def make_similarity_index(cfg: dict, initial_capacity: int = 64) -> DescriptorBa
     """The visual-similarity store the ``[search]`` settings ask for: ``similarity_index = "exhaustive"`` -> a
     `DescriptorBank`; ``"ivf"`` -> a `SimilarityIndex`; ``"auto"`` -> a `SimilarityIndex` that stays exhaustive
     below ``index_exhaustive_below`` frames. ``cfg``: the whole config (`gapmap._config.load_config`)."""
-    from .._errors import ConfigError
+    from .._schema import check
 
     s = cfg["search"]
-    kind = s["similarity_index"]
+    kind = check("search.similarity_index", s["similarity_index"])
     if kind == "exhaustive":
         return DescriptorBank(initial_capacity)
-    if kind not in ("ivf", "auto"):
-        raise ConfigError(f"search.similarity_index must be exhaustive, ivf or auto, got {kind!r}")
     return SimilarityIndex(initial_capacity, **index_settings(cfg),
                            exhaustive_below=s["index_exhaustive_below"] if kind == "auto" else 0)
 

@@ -15,8 +15,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._errors import ConfigError, InputError
-
-DEFAULTS = {"max_features": 250, "kornia_device": "auto", "kornia_threads": 1}
+from .._schema import check_section, section_defaults
 
 
 class KorniaSiftDetector:
@@ -26,17 +25,11 @@ class KorniaSiftDetector:
         import torch  # lazy: only a kornia_sift front-end pays the torch import
         import kornia.feature as KF
 
-        cfg = {k: cfg_frontend.get(k, v) for k, v in DEFAULTS.items()}
+        cfg = check_section("frontend", {**section_defaults("frontend"), **cfg_frontend})
         self.max_features = int(cfg["max_features"])
-        if self.max_features < 1:
-            raise ConfigError(f"frontend.max_features must be positive, got {self.max_features}")
         want, threads = str(cfg["kornia_device"]), int(cfg["kornia_threads"])
-        if want not in ("auto", "cpu", "cuda"):
-            raise ConfigError(f"frontend.kornia_device must be 'auto', 'cpu' or 'cuda', got {want!r}")
-        if want == "cuda" and not torch.cuda.is_available():
+        if want == "cuda" and not torch.cuda.is_available():  # this machine's, not a setting's, limit
             raise ConfigError("frontend.kornia_device = 'cuda' but torch sees no CUDA device (use 'auto' or 'cpu')")
-        if threads < 0:
-            raise ConfigError(f"frontend.kornia_threads must be >= 0 (0 = torch's default), got {threads}")
         self.device = torch.device("cuda" if want == "cuda" or (want == "auto" and torch.cuda.is_available())
                                    else "cpu")
         if self.device.type == "cpu" and threads > 0:

@@ -78,7 +78,7 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
     min_inliers = max(int(mc["min_inliers"]), 3)
     if fi.binary != fj.binary:
         raise ValueError("cannot match binary descriptors against float descriptors")
-    ia, ib = match_descriptors(fi, fj, float(mc["ratio"]), bool(mc.get("mutual", False)))
+    ia, ib = match_descriptors(fi, fj, float(mc["ratio"]), bool(mc["mutual"]))
     n_matches = int(ia.size)
     if n_matches < min_inliers:
         return failed_pair(f"too few matches ({n_matches} < {min_inliers})", n_matches)
@@ -87,13 +87,13 @@ def match_pair(fi: Features, fj: Features, cfg: dict, rng: np.random.Generator |
     params, mask = fit_similarity_msac(pts_i, pts_j, float(mc["msac_threshold_proc_px"]) / scale,
                                        int(mc["msac_iterations"]), rng)
     n_in = int(mask.sum())
-    seed_min = max(min(int(mc.get("guided_min_seed_inliers", min_inliers)), min_inliers), 3)
-    radius = float(mc.get("guided_radius_proc_px", 0.0)) / scale
+    seed_min = max(min(int(mc["guided_min_seed_inliers"]), min_inliers), 3)
+    radius = float(mc["guided_radius_proc_px"]) / scale
     if radius > 0 and np.all(np.isfinite(params)) and n_in >= seed_min:
         # guided matching from the MSAC hypothesis: a small consensus is enough to look for the rest
         params, pts_i, pts_j, mask = _guided(fi, fj, params, ia[mask], ib[mask], radius,
                                              float(mc["msac_threshold_proc_px"]) / scale,
-                                             distance_factor=float(mc.get("guided_distance_factor", 1.0)))
+                                             distance_factor=float(mc["guided_distance_factor"]))
         n_matches = max(n_matches, len(mask))
         n_in = int(mask.sum())
     if not np.all(np.isfinite(params)) or n_in < min_inliers:
@@ -109,7 +109,7 @@ def finish_pair(fi: Features, fj: Features, cfg: dict, params: np.ndarray, in_i:
     `match_pair_prior`): a plausible scale, inliers spread over both frames, some overlap, a finite covariance
     that does not put frame j's corners too far (``max_corner_std_proc_px``)."""
     mc = cfg["matching"] if "matching" in cfg else cfg
-    grid = int(cfg.get("search", {}).get("overlap_grid", 10)) if "matching" in cfg else 10
+    grid = int(cfg["search"]["overlap_grid"]) if "matching" in cfg else 10  # a [matching] section alone: 10
     scale = float(fi.scale)
     n_in = len(in_i)
     smax = float(mc["max_scale_change"])
@@ -126,7 +126,7 @@ def finish_pair(fi: Features, fj: Features, cfg: dict, params: np.ndarray, in_i:
     cov = similarity_covariance(in_i, in_j, params, sigma)
     if not np.all(np.isfinite(cov)):
         return failed_pair("singular covariance", n_matches, n_in)
-    max_std = float(mc.get("max_corner_std_proc_px", 0.0))
+    max_std = float(mc["max_corner_std_proc_px"])
     if max_std > 0:
         std = corner_std(params, cov, fj.image_size) * scale
         if std > max_std:

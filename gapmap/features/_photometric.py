@@ -133,7 +133,7 @@ def refine_loop_link(result, grey_i, grey_j, proc_scale, image_size, cfg: dict):
     from ._types import failed_pair
 
     lp = cfg["loop"]
-    if not result.success or not lp.get("photometric_refine", False):
+    if not result.success or not lp["photometric_refine"]:
         return result
     bound = float(lp["max_corner_std_unrefined_proc_px"])
     fx = float(proc_scale[0])

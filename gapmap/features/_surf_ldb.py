@@ -1,6 +1,6 @@
 """The paper's feature pairing: SURF fast-Hessian keypoints with SURF orientation, described by LDB.
 
-``SurfLdbDetector(cfg_frontend)`` reads its keys (prefixed ``surf_`` / ``ldb_``, defaults below) and
+``SurfLdbDetector(cfg_frontend)`` reads its keys (prefixed ``surf_`` / ``ldb_``, declared in `gapmap._settings`) and
 ``max_features`` from the ``[frontend]`` config section. Input is the 8-bit grey processing frame (~256x192,
 CLAHE already applied by the extractor); output keypoints are in that frame's pixels (pixel centres,
 ``(0, 0)`` top-left). Pure numpy/OpenCV: no torch threads, nothing downloaded.
@@ -10,31 +10,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from .._errors import ConfigError, InputError
+from .._errors import InputError
+from .._schema import check_section, section_defaults
 from ._box_responses import integral_image
 from ._fast_hessian import fast_hessian
 from ._orientation import surf_orientation
 from ._ldb import full_bit_count, ldb_describe
 
-DEFAULTS = {
-    "max_features": 250,
-    "surf_hessian_threshold": 15.0,  # det(H) on the 0..255 scale, OpenCV hessianThreshold units
-    "surf_octaves": 3,
-    "surf_refine": True,
-    "surf_upright": False,
-    "ldb_levels": [2, 3, 4, 5],
-    "ldb_bits": 256,
-    "ldb_seed": 0,
-    "ldb_patch_sigmas": 20.0,
-    "ldb_patch_samples": 24,
-}
-
 
 class SurfLdbDetector:
-    """SURF fast-Hessian + LDB, configured by the ``[frontend]`` section (missing keys take `DEFAULTS`)."""
+    """SURF fast-Hessian + LDB, configured by the ``[frontend]`` section (missing keys take the declared
+    defaults; the values are checked against the schema)."""
 
     def __init__(self, cfg_frontend: dict):
-        cfg = {k: cfg_frontend.get(k, v) for k, v in DEFAULTS.items()}
+        cfg = check_section("frontend", {**section_defaults("frontend"), **cfg_frontend})
         self.max_features = int(cfg["max_features"])
         self.threshold = float(cfg["surf_hessian_threshold"])
         self.octaves = int(cfg["surf_octaves"])
@@ -45,21 +34,7 @@ class SurfLdbDetector:
         self.seed = int(cfg["ldb_seed"])
         self.patch_sigmas = float(cfg["ldb_patch_sigmas"])
         self.patch_samples = int(cfg["ldb_patch_samples"])
-        if self.max_features < 1:
-            raise ConfigError(f"frontend.max_features must be positive, got {self.max_features}")
-        if self.threshold < 0:
-            raise ConfigError(f"frontend.surf_hessian_threshold must be >= 0, got {self.threshold}")
-        if not 1 <= self.octaves <= 6:
-            raise ConfigError(f"frontend.surf_octaves must be in 1..6, got {self.octaves}")
-        if not self.levels or min(self.levels) < 2 or max(self.levels) > self.patch_samples // 2:
-            raise ConfigError("frontend.ldb_levels must be grid sizes in 2..ldb_patch_samples/2, "
-                              f"got {list(self.levels)}")
         full = full_bit_count(self.levels)
-        if self.n_bits > 0 and (self.n_bits % 8 or self.n_bits > full):
-            raise ConfigError(f"frontend.ldb_bits must be a multiple of 8 and at most {full} for levels "
-                              f"{list(self.levels)} (0: all), got {self.n_bits}")
-        if self.patch_sigmas <= 0 or self.patch_samples < 4:
-            raise ConfigError("frontend.ldb_patch_sigmas must be > 0 and ldb_patch_samples >= 4")
         self.descriptor_bits = self.n_bits if self.n_bits > 0 else full
         self.descriptor_bytes = (self.descriptor_bits + 7) // 8
 

@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 
 from .._errors import ConfigError
+from .._schema import check_section, choices
 from ._mosaic import (
     FrameStore,
     annotate_labels,
@@ -58,13 +59,10 @@ from ._mosaic import (
     world_file,
     write_world_file,
 )
-from ._mosaic._illumination import MODELS as ILLUMINATION_MODELS
-from ._mosaic._tiled import COMPRESSIONS as TILED_COMPRESSIONS
-from ._mosaic._tiled import FORMATS as TILED_FORMATS
 from ._mosaic._tiled import Overview, require_pyvips, write_tiled
 
 _CHI2_95_2DOF = 5.991
-METHODS = ("multiband", "nearest", "feather", "last_on_top")
+METHODS = choices("mosaic.method")
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
@@ -179,13 +177,9 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
         if c.get("pictures", False):
             seams_path, flat_path = Path(path).with_name("seams.png"), Path(path).with_name("flatfield.png")
     method = method or ("feather" if blend else "last_on_top")
-    if method not in METHODS:
-        raise ConfigError(f"mosaic.method must be one of {', '.join(METHODS)}, got {method!r}")
-    if illumination not in ILLUMINATION_MODELS:
-        raise ConfigError(f"mosaic.illumination must be one of {', '.join(ILLUMINATION_MODELS)}, "
-                          f"got {illumination!r}")
-    if not 1 <= int(bands) <= 10:
-        raise ConfigError(f"mosaic.bands must be between 1 and 10, got {bands!r}")
+    # bad settings fail here, before any frame is read (the tiled output's method too: gapmap._settings.RULES)
+    check_section("mosaic", {"method": method, "illumination": illumination, "bands": int(bands),
+                             "tiled": str(tiled), "tiled_compression": str(tiled_compression)})
     params = np.asarray(params, np.float64).reshape(-1, 4)
     n = len(params)
     w, h = (int(v) for v in image_size)
@@ -361,20 +355,12 @@ def _tiled_strips(store, params, idx, image_size, pre, S, size, method, bands, t
 
 def _tiled_format(tiled: str, compression: str, method: str, full_pixels: int,
                   max_pixels: int) -> tuple[str | None, str | None]:
-    """``(format or None, note)``: what ``mosaic.tiled`` asks for (module docstring), and why "auto" said no;
-    bad settings fail here, before any frame is read."""
-    if tiled not in TILED_FORMATS:
-        raise ConfigError(f"mosaic.tiled must be one of {', '.join(TILED_FORMATS)}, got {tiled!r}")
-    if compression not in TILED_COMPRESSIONS:
-        raise ConfigError(f"mosaic.tiled_compression must be one of {', '.join(TILED_COMPRESSIONS)}, "
-                          f"got {compression!r}")
+    """``(format or None, note)``: what ``mosaic.tiled`` asks for (module docstring), and why "auto" said no
+    (the settings are checked: an explicit format has a seam method)."""
     if tiled == "off" or (tiled == "auto" and full_pixels <= max_pixels):
         return None, None
     if method not in ("multiband", "nearest"):
-        if tiled == "auto":
-            return None, f"no tiled full-resolution mosaic: mosaic.method = {method!r} draws one canvas"
-        raise ConfigError(f"mosaic.tiled = {tiled!r} needs mosaic.method \"multiband\" or \"nearest\" "
-                          f"(tile by tile), got {method!r}")
+        return None, f"no tiled full-resolution mosaic: mosaic.method = {method!r} draws one canvas"
     if tiled == "auto":
         try:
             require_pyvips()

@@ -12,17 +12,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from .._errors import ConfigError
-from ._replay import TUNABLE, NoiseParams, field_name
+from .._schema import check
+from ._replay import NoiseParams, field_name
 
 
 def parse_tunable(text: str | Sequence[str]) -> tuple[str, ...]:
-    """``"pixel_noise,virtual_std"`` -> ``("pixel_noise", "virtual_std")`` (validated against `TUNABLE`)."""
-    names = [n.strip() for n in (text.split(",") if isinstance(text, str) else text) if n.strip()]
-    bad = [n for n in names if n not in TUNABLE]
-    if bad or not names:
-        raise ConfigError(f"tune.params: choose from {', '.join(TUNABLE)} (got {', '.join(bad) or 'nothing'})")
-    return tuple(dict.fromkeys(names))
+    """``"pixel_noise,virtual_std"`` -> ``("pixel_noise", "virtual_std")`` (names declared for ``tune.params``)."""
+    text = check("tune.params", text if isinstance(text, str) else ",".join(text))
+    return tuple(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
 
 
 def trainable_mask(names: Sequence[str]) -> NoiseParams:
@@ -96,8 +93,9 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
     objective as ``prior * |objective(p0)| * sum (d - d0)^2`` (relative to the start's value, so one weight fits
     objectives of any unit: ``prior = 1e-3`` makes a move of 1 log unit (e ~ 2.7x) cost 0.1 % of the objective).
     """
-    if steps < 0 or learning_rate <= 0 or max_log_change <= 0 or not prior >= 0:
-        raise ConfigError("tune: steps >= 0, learning_rate > 0, max_log_change > 0 and prior >= 0 are required")
+    for key, value in (("steps", steps), ("learning_rate", learning_rate), ("max_log_change", max_log_change),
+                       ("prior", prior)):
+        check(f"tune.{key}", value)
     trainable = tuple(trainable)
     mask = trainable_mask(trainable)
     diff0, static = eqx.partition(p0, mask)

@@ -47,12 +47,13 @@ from jax import lax
 from .. import estimator, geometry
 from ..geometry import host
 from .._errors import InputError
+from .._schema import choices
 from .._events import Augment, Correction as CorrectionEvent, Init, Recentre, Update, as_event
 from ..estimator import _ekf
 from ..estimator.correction import (corrected_params, dense_normal, linearise, linearise_weighted, place_sqrt,
                                     sqrt_covariance_jax, whitening)
 
-TUNABLE = ("pixel_noise", "obs_scale", "virtual_std", "generic_std", "generic_mean", "robust_scale")
+TUNABLE = choices("tune.params")  # the NoiseParams fields `field_name` maps these names to
 
 
 class NoiseParams(eqx.Module):
@@ -77,7 +78,7 @@ class NoiseParams(eqx.Module):
         return NoiseParams(jnp.log(f(cfg["matching"]["pixel_noise_std_proc_px"])),
                            f(np.log(cfg["tune"]["observation_scale"]) if "tune" in cfg else np.zeros(4)),
                            jnp.log(f(cfg["filter"]["virtual_std"])), jnp.log(f(cfg["filter"]["generic_std"])),
-                           f(cfg["filter"]["generic_mean"]), jnp.log(f(cfg["correction"].get("robust_scale", 3.0))))
+                           f(cfg["filter"]["generic_mean"]), jnp.log(f(cfg["correction"]["robust_scale"])))
 
     def values(self) -> dict[str, Any]:
         """Natural-unit values, keyed by `TUNABLE` names (floats / lists)."""
@@ -346,12 +347,11 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
     last_event[newest + (closed == newest):] = global_index - 1
     flush(None)
     cc = cfg["correction"]
-    cost = str(cc.get("cost", "paper"))
+    cost = str(cc["cost"])
     return ReplayLog(tuple(segments), tuple(corrections), jnp.asarray(np.maximum(last_event, 0)), n_frames, C,
                      float(width), float(height), float(cfg["matching"]["pixel_noise_std_proc_px"]),
                      float(cc["corner_noise_px"]), (int(cc["max_steps"]), float(cc["rtol"]), float(cc["atol"])),
-                     int(cfg["filter"].get("iterations", 1)), cost,
-                     str(cc.get("robust_loss", "none")) if cost == "weighted" else "none")
+                     int(cfg["filter"]["iterations"]), cost, str(cc["robust_loss"]) if cost == "weighted" else "none")
 
 
 # ------------------------------------------------------------------------------------------- the replay

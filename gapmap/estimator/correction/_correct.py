@@ -29,16 +29,17 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..._errors import ConfigError, GapmapError
+from ..._errors import GapmapError
+from ..._schema import check, choices
 from ...geometry import corners
 from ...geometry._host import wrap_angle_np
 from ._normal import NormalPattern, capacity, free_index, linearise, linearise_weighted, trajectory_covariance_host
 from ._optimistix import OptimistixLM
-from ._residuals import LOSSES, whitening
+from ._residuals import whitening
 from ._sparse import SparseLM
 
-SOLVERS = ("sparse", "optimistix")
-COSTS = ("paper", "weighted")
+SOLVERS = choices("correction.solver")
+COSTS = choices("correction.cost")
 _IRLS_COST_RTOL = 1e-10  # the robust stage's cost criterion (`SparseLM`)
 
 
@@ -78,8 +79,8 @@ def correction_options(cfg) -> dict:
     ``fixed``, ``pair_cov`` and ``sqrt_covariance``)."""
     c = cfg["correction"]
     return dict(solver=str(c["solver"]), max_steps=int(c["max_steps"]), rtol=float(c["rtol"]),
-                atol=float(c["atol"]), corner_noise_px=float(c["corner_noise_px"]), cost=str(c.get("cost", "paper")),
-                robust_loss=str(c.get("robust_loss", "none")), robust_scale=float(c.get("robust_scale", 3.0)))
+                atol=float(c["atol"]), corner_noise_px=float(c["corner_noise_px"]), cost=str(c["cost"]),
+                robust_loss=str(c["robust_loss"]), robust_scale=float(c["robust_scale"]))
 
 
 def _padded(init: np.ndarray, pairs: np.ndarray, z: np.ndarray, sqrt_w: np.ndarray):
@@ -142,12 +143,9 @@ def _check_inputs(init, pairs, z, fixed, weights):
 
 
 def _check_noise_model(cost, pair_cov, m, robust_loss, robust_scale):
-    if cost not in COSTS:
-        raise ConfigError(f"correction.cost must be one of {', '.join(COSTS)}, got {cost!r}")
-    if robust_loss not in LOSSES:
-        raise ConfigError(f"correction.robust_loss must be one of {', '.join(LOSSES)}, got {robust_loss!r}")
-    if not (np.isfinite(robust_scale) and robust_scale > 0):
-        raise ConfigError(f"correction.robust_scale must be finite and > 0, got {robust_scale!r}")
+    check("correction.cost", cost)
+    check("correction.robust_loss", robust_loss)
+    check("correction.robust_scale", robust_scale)
     if cost == "paper":
         return None
     if pair_cov is None:
@@ -208,8 +206,7 @@ def correct_trajectory(
     Returns:
         `CorrectionResult` (numpy). Padded jit shapes: capacities ``1024 * 4^k`` in N and M.
     """
-    if solver not in SOLVERS:
-        raise ConfigError(f"correction.solver must be one of {', '.join(SOLVERS)}, got {solver!r}")
+    check("correction.solver", solver)
     init, pairs, z, weights, fixed_mask = _check_inputs(init, pairs, z, fixed, weights)
     pair_cov = _check_noise_model(cost, pair_cov, len(pairs), robust_loss, float(robust_scale))
     n, m = len(init), len(pairs)

@@ -28,9 +28,10 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
+from ..._schema import choices
 from ...geometry import inverse, relative, transform_points
 
-LOSSES = ("none", "huber", "cauchy")
+LOSSES = choices("correction.robust_loss")
 
 
 def pair_residuals(p_i: jax.Array, p_j: jax.Array, z: jax.Array, pts: jax.Array) -> jax.Array:

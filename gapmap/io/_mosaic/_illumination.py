@@ -35,10 +35,10 @@ import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
 
-from ..._errors import ConfigError
+from ..._schema import check, choices
 from ._layout import similarity_matrix
 
-MODELS = ("overlaps", "affine", "multiplicative", "none")
+MODELS = choices("mosaic.illumination")
 _DEGREE = 4
 _NEIGHBOURS = 8           # overlap pairs per frame (flat field and gains)
 _MAX_STATS_FRAMES = 400   # a median over more frames changes nothing visible and costs memory
@@ -105,8 +105,7 @@ def _evaluate(coef: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 def fit_light(thumbs: np.ndarray, model: str):
     """Polynomial coefficients ``(mu, sigma)`` (sigma None unless affine) of the robust per-pixel location and
     scale of ``thumbs (K, th, tw, 3)`` uint8; None for ``model = "none"`` or fewer than 2 frames."""
-    if model not in MODELS:
-        raise ConfigError(f"mosaic.illumination must be one of {', '.join(MODELS)}, got {model!r}")
+    check("mosaic.illumination", model)
     if model == "none" or len(thumbs) < 2:
         return None
     if len(thumbs) > _MAX_STATS_FRAMES:

@@ -31,10 +31,11 @@ from pathlib import Path
 import numpy as np
 
 from ..._errors import ConfigError
+from ..._schema import check, choices
 from ._layout import write_world_file
 
-FORMATS = ("auto", "off", "tiff", "dzi", "both")
-COMPRESSIONS = ("jpeg", "deflate")
+FORMATS = choices("mosaic.tiled")
+COMPRESSIONS = choices("mosaic.tiled_compression")
 TILE = 256  # output tile side (TIFF tiles, Deep Zoom tiles): what GDAL and browsers expect
 JPEG_Q = 90  # libvips keeps full chroma at Q >= 90: seabed colour detail survives
 _ROWS = 32  # PNG rows per IDAT chunk: pieces of 32 x W x 3 bytes, whatever the strip height
@@ -140,10 +141,9 @@ def write_tiled(path: str | Path, strips: Iterator[np.ndarray], size: tuple[int,
 
     Returns ``{"format", "size", "tile", "levels", "compression", "files": {role: name}, "bytes"}``."""
     pyvips = require_pyvips()
-    if fmt not in ("tiff", "dzi", "both"):
-        raise ConfigError(f"mosaic.tiled must be one of {', '.join(FORMATS)}, got {fmt!r}")
-    if compression not in COMPRESSIONS:
-        raise ConfigError(f"mosaic.tiled_compression must be one of {', '.join(COMPRESSIONS)}, got {compression!r}")
+    if fmt not in ("tiff", "dzi", "both"):  # "auto" and "off" are decided by the caller
+        raise ValueError(f"write_tiled writes tiff, dzi or both, got {fmt!r}")
+    check("mosaic.tiled_compression", compression)
     path = Path(path)
     folder, stem = path.parent, path.stem
     folder.mkdir(parents=True, exist_ok=True)
