@@ -19,7 +19,7 @@ demo: $(STAMP)
 test: $(STAMP)
 	$(PY) -m pytest -n 2 tests
 
-# gapmap/data/default.toml is generated from the declarations in gapmap/_settings.py
+# gapmap/data/default.toml is generated from the declarations in gapmap/data/settings.toml
 settings: $(STAMP)
 	$(PY) -c "import gapmap._schema as s; print(s.write_toml())"
 

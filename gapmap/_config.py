@@ -1,5 +1,5 @@
 """Configuration: `gapmap/data/default.toml` (package data, read through `importlib.resources`; generated from
-the declarations of `gapmap._settings`) holds every tunable.
+the declarations of ``gapmap/data/settings.toml``) holds every tunable.
 
 A config is a nested ``dict`` (section -> key -> value). User files and ``--set key=value`` overrides may
 only change keys that exist in the defaults, with a value of a compatible type and inside the key's declared

@@ -1,10 +1,11 @@
 """The settings schema: checks a config against the declarations of `gapmap._settings` and writes the TOML.
 
-Design: each setting is declared once, in ``gapmap._settings.SETTINGS`` (key, default, type and range, one
-line of doc, an optional note with the measurements behind the default); the two-key checks are
-``gapmap._settings.RULES``. ``gapmap/data/default.toml``, what users read and what `gapmap._config` loads, is
-generated from that table by `render_toml` (``make settings`` runs `write_toml`); ``tests/test_schema.py``
-fails when the shipped file differs from it. `SCHEMA` (``"section.key"`` -> `Spec`) is derived from the table.
+Design: each setting is declared once, in ``gapmap/data/settings.toml`` (default, type and range, one line of
+doc, an optional note with the measurements behind the default), read by `gapmap._settings` into `SETTINGS`;
+the checks of two keys are ``gapmap._settings.RULES``. ``gapmap/data/default.toml``, what users read and what
+`gapmap._config` loads, is generated from the declarations by `render_toml` (``make settings`` runs
+`write_toml`); ``tests/test_schema.py`` fails when the shipped file differs. `SCHEMA` (``"section.key"`` ->
+`Spec`) is derived from `SETTINGS`.
 
 `validate` checks a config in one pass before any work (the commands call it through
 `gapmap._config.load_config`, `run_mapping` once more for API callers); `check` and `check_section` check the
@@ -266,9 +267,12 @@ def _toml_value(v: Any) -> str:
         return f"{v:_}" if abs(v) >= 100_000 else str(v)
     if isinstance(v, float):
         text = repr(v)
+        if v.is_integer() and abs(v) >= 1e4:  # 10000.0 -> 1.0e4
+            text = f"{v:e}"
         if "e" in text:
             mantissa, exp = text.split("e")
-            text = f"{mantissa if '.' in mantissa else mantissa + '.0'}e{int(exp)}"
+            mantissa = mantissa.rstrip("0") if "." in mantissa else mantissa + "."
+            text = f"{mantissa}{'0' if mantissa.endswith('.') else ''}e{int(exp)}"
         return text
     if isinstance(v, str):
         return json.dumps(v)

@@ -126,7 +126,7 @@ def test_the_shipped_toml_is_the_one_generated_from_the_declarations():
     from gapmap._schema import DEFAULT_TOML, render_toml
 
     assert DEFAULT_TOML.read_text(encoding="utf-8") == render_toml(), (
-        "gapmap/data/default.toml differs from gapmap/_settings.py: run `make settings`")
+        "gapmap/data/default.toml differs from gapmap/data/settings.toml: run `make settings`")
 
 
 def test_the_toml_keys_types_and_defaults_are_the_declared_ones():
