@@ -11,18 +11,22 @@ that are NOT tuned on and reports their objective before and after: whether the 
 paper's errors of both maps (with truth) or, with ``--aga AGA_DIR ...`` (one `gapmap baseline aga` folder per
 remapped input), the symmetric transfer error on all-pairs correspondences (footage without truth).
 
-Writes ``DIR/tuned.toml`` (use it with ``gapmap run --config``), ``DIR/tune.json`` (histories, training and
-validation losses before/after, values before/after) and ``DIR/tune_history.png``. Every tuned value is one the
-mapper reads: ``matching.pixel_noise_std_proc_px``, ``tune.observation_scale``, ``filter.virtual_std``,
-``filter.generic_std`` / ``generic_mean`` and ``correction.robust_scale``.
+Writes ``DIR/tuned.toml``, ``DIR/tune.json`` (histories, training and validation losses before/after, the values
+before/after and at every step, the ``gapmap run`` command) and ``DIR/tune_history.png``. Every tuned value is one
+the mapper reads: ``matching.pixel_noise_std_proc_px``, ``tune.observation_scale``, ``filter.virtual_std``,
+``filter.generic_std`` / ``generic_mean`` and ``correction.robust_scale``. ``tuned.toml`` holds the tuned values
+AND the settings they were tuned under (`gapmap.tuning._session.tuned_config`: every key the objective reads, the
+cost, robust loss and estimator among them, and every key given by ``--config`` / ``--set``), so the printed
+``gapmap run INPUT --out OUT_DIR --config DIR/tuned.toml`` (with the tuning's frame selection and seed) maps as
+tuned; ``--remap`` maps with that file.
 
 The final map and the noise model: with ``correction.cost = "weighted"`` the correction whitens each link by the
 covariance its correspondences give and applies the robust loss, so the final map depends on the pixel noise,
 the observation scale and the robust scale, and ``--target final`` has a real gradient: the recorded final
 correction re-solved on the host under each noise model (held frames where the run left them), differentiated by
 the implicit function theorem at its optimum (`gapmap.tuning.FinalCorrection`; no solver is differentiated). With
-the paper's unweighted cost (``"paper"``) the corrected trajectory does not depend on the noise values: tune the
-online target then.
+the paper's unweighted cost (``"paper"``) the corrected trajectory does not depend on the noise values:
+``--target final`` is refused there (`refuse_flat_final`) before any mapping; tune the online target then.
 
 Which values are kept: with validation inputs (``--select auto`` or ``validation``) the step whose parameters
 give the lowest VALIDATION objective, the start (step 0) included, so the tuned values are never worse than the
@@ -39,8 +43,9 @@ from pathlib import Path
 
 EPILOG = ("The final map depends on the noise model only with correction.cost = weighted (each link whitened by its "
           "own covariance, under the robust loss): then --target final has a real gradient. With the paper's "
-          "unweighted cost the corrected trajectory does not depend on the noise values; tune the online target "
-          "(each frame's estimate when the next arrived) instead.")
+          "unweighted cost the corrected trajectory does not depend on the noise values: --target final is refused; "
+          "tune the online target (each frame's estimate when the next arrived) instead. tuned.toml holds the tuned "
+          "values and the settings they were tuned under; map with the gapmap run command printed at the end.")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -69,7 +74,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "start's objective (default tune.prior; 0: none)")
     parser.add_argument("--target", default=None, choices=("online", "final"),
                         help="trajectory error of the online estimates or of the final map (default tune.target; "
-                             "final moves with the noise only under correction.cost = weighted)")
+                             "final needs correction.cost = weighted: the paper cost's final map does not move with the noise)")
     parser.add_argument("--remap", action="store_true",
                         help="map the validation inputs (else the training ones) again with the tuned values and compare")
     parser.add_argument("--aga", nargs="+", default=[], metavar="AGA_DIR",
@@ -114,8 +119,10 @@ def main(args: argparse.Namespace) -> int:
     from .._schema import SCHEMA, check_value
     from ..io import open_frames
     from ..tuning import parse_tunable
+    from ..tuning._session import refuse_flat_final
 
     cfg = load_config(args.config, args.set)
+    refuse_flat_final(args.target or cfg["tune"]["target"], cfg)
     parse_tunable(args.params or cfg["tune"]["params"])  # nonsense options fail before any mapping
     if cfg["tune"]["target"] not in ("online", "final") or cfg["tune"]["objective"] not in ("auto", "truth", "nll"):
         raise ConfigError("tune.target must be online or final, tune.objective auto, truth or nll")
@@ -145,13 +152,15 @@ def _tune(args, cfg, out: Path) -> int:
     """The tuning itself, in the locked folder ``out``."""
     import jax
 
-    from .._config import merge
+    from .._config import load_config, merge
     from .._errors import InputError
     from ..io import write_json
     from ..io import read_trajectory
     from ..tuning import (FinalMapObjective, NoiseParams, build_log, final_correction_of, make_objective,
                           mean_value_and_grad, parse_tunable, sum_objectives, tune)
-    from ..tuning._session import choose_objective, find_truth, load_truth, overrides_toml, record_run, tuned_overrides
+    from ..tuning._replay import CONFIG_KEYS
+    from ..tuning._session import (choose_objective, explicit_keys, find_truth, load_truth, overrides_toml,
+                                   record_run, tuned_config, tuned_overrides)
 
     cache_dir = args.cache_dir if args.cache_dir is not None else out / "cache"
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
@@ -179,7 +188,7 @@ def _tune(args, cfg, out: Path) -> int:
     # by the implicit function theorem (FinalCorrection), instead of reverse mode through optimistix's LM inside
     # the replay (minutes to compile per survey shape). Every run needs its final correction for that.
     implicit = None
-    if final and cfg["correction"].get("cost", "paper") == "weighted":
+    if final:  # the weighted cost (refuse_flat_final)
         implicit = [final_correction_of(r.events, read_trajectory(r.out_dir / "trajectory.csv")[1], *r.image_size,
                                         cfg) for r, _ in train + valid]
         if any(fc is None for fc in implicit):
@@ -225,11 +234,20 @@ def _tune(args, cfg, out: Path) -> int:
     validation = per_input(f_valid, valid_in)
     overrides = tuned_overrides(res)
     label = "mean squared corner error (px^2)" if objective == "truth" else "innovation NLL per component"
-    (out / "tuned.toml").write_text(overrides_toml(
-        overrides, f"gapmap tune: {objective} objective ({target if objective == 'truth' else 'likelihood'}) on "
-                   f"{', '.join(map(str, train_in))}, {res.steps} steps\n"
-                   f"objective {res.initial_loss:.6g} -> {res.best_loss:.6g}\n"
-                   "use with: gapmap run INPUT --out OUT --config tuned.toml"))
+    advice = run_command(out / "tuned.toml", args)
+    written = tuned_config(cfg, res, explicit_keys(args.config, args.set))
+    backends = sorted({str(r.report.get("backend")) for r, _ in train + valid})
+    notes = {".".join(CONFIG_KEYS[n]): f"tuned; start {res.initial.values()[n]}" for n in res.trainable}
+    notes["filter.backend"] = f"the tuning runs: {', '.join(backends)}"
+    (out / "tuned.toml").write_text(overrides_toml(written, (
+        f"gapmap tune: {objective} objective ({target if objective == 'truth' else 'likelihood'}) on "
+        f"{', '.join(map(str, train_in))}, {res.steps} steps; objective {res.initial_loss:.6g} -> {res.best_loss:.6g}\n"
+        "The tuned values (marked) and the settings they were tuned under: every setting the objective reads and\n"
+        "every one given by --config / --set. Under other values of these the tuned values do not give this map.\n"
+        f"Map with: {advice}"), notes))
+    tuned_cfg = load_config(out / "tuned.toml")  # what the advice maps with
+    if tuned_cfg != merge(cfg, overrides, where="tuned"):
+        raise AssertionError("tuned.toml does not reproduce the tuned config")
     mean = lambda rows, key: float(sum(r[key] for r in rows) / len(rows)) if rows else None  # noqa: E731
     summary = {"inputs": [str(i) for i in train_in], "validate": [str(i) for i in valid_in], "objective": objective,
                "target": target if objective == "truth" else None, "label": label,
@@ -241,6 +259,7 @@ def _tune(args, cfg, out: Path) -> int:
                "prior": common["prior"], "prior_history": res.prior_history,
                "steps": res.steps, "stopped": res.stopped, "history": res.history, "grad_norms": res.grad_norms,
                "before": res.initial.values(), "after": res.params.values(), "overrides": overrides,
+               "path": [q.values() for q in res.path], "run_command": advice,
                "correction_cost": cfg["correction"].get("cost", "paper"),
                "training": {"per_input": training, "before": mean(training, "before"), "after": mean(training, "after")},
                "validation": {"per_input": validation, "before": mean(validation, "before"),
@@ -249,7 +268,7 @@ def _tune(args, cfg, out: Path) -> int:
     _plot(res.history, out / "tune_history.png", label)
     if args.remap:
         summary["remap"] = _remap(args, valid or train, valid_in if valid else train_in,
-                                  merge(cfg, overrides, where="tuned"), out, cache_dir, span)
+                                  tuned_cfg, out, cache_dir, span)
     write_json(out / "tune.json", summary)
     picked = (f"validation {res.validation_history[0]:.6g} -> {res.best_validation:.6g}"
               if res.selected_by == "validation" else "lowest training objective")
@@ -263,8 +282,22 @@ def _tune(args, cfg, out: Path) -> int:
     for r in summary.get("remap", []):
         print(f"  remapped {r['input']}: " + ", ".join(f"{k} {r['default'][k]:.4g} -> {r['tuned'][k]:.4g}"
                                                    for k in r["default"] if isinstance(r["default"][k], float)))
-    print(f"tuned values in {out / 'tuned.toml'}")
+    print(f"tuned values and the settings they were tuned under in {out / 'tuned.toml'}; map with them:")
+    print(f"  {advice}")
     return 0
+
+
+def run_command(toml: Path, args) -> str:
+    """The ``gapmap run`` command that maps with ``toml`` as the tuning mapped (its frame selection and seed);
+    ``INPUT`` and ``OUT_DIR`` stand for the user's survey and output folder."""
+    import shlex
+
+    words = ["gapmap", "run", "INPUT", "--out", "OUT_DIR", "--config", str(toml)]
+    for flag, value, default in (("--every", args.every, 1), ("--start", args.start, None), ("--end", args.end, None),
+                                 ("--seed", args.seed, 0)):
+        if value != default:
+            words += [flag, str(value)]
+    return shlex.join(words)
 
 
 def _remap(args, runs, inputs, tuned_cfg, out: Path, cache_dir, span) -> list[dict]:

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from .._config import Config
-from .._errors import InputError
+from .._errors import ConfigError, InputError
 from ._objectives import make_objective
 from ._optimise import TuneResult, parse_tunable, tune
 from ._replay import CONFIG_KEYS, NoiseParams, ReplayLog, build_log
@@ -83,6 +83,13 @@ def choose_objective(objective: str, truth) -> str:
     return objective
 
 
+def refuse_flat_final(target: str, cfg) -> None:
+    """A `ConfigError` (one line) for the final target under a cost whose optimum no noise value moves."""
+    if target == "final" and cfg["correction"]["cost"] != "weighted":
+        raise ConfigError(f"--target final: under correction.cost = {cfg['correction']['cost']} the final map does not "
+                          "depend on the noise values; add --set correction.cost=weighted (or tune --target online)")
+
+
 def tune_recorded(run: RecordedRun, *, truth=None, objective: str = "auto", params: str | None = None,
                   steps: int | None = None, learning_rate: float | None = None, target: str | None = None,
                   callback=None) -> tuple[TuneResult, ReplayLog, str]:
@@ -93,6 +100,7 @@ def tune_recorded(run: RecordedRun, *, truth=None, objective: str = "auto", para
     tc = run.cfg["tune"]
     objective = choose_objective(objective if objective != "auto" else tc["objective"], truth)
     target = target or tc["target"]
+    refuse_flat_final(target, run.cfg)
     final = objective == "truth" and target == "final"
     # The final correction matters only to the final-trajectory objective (see `_objectives`).
     log = build_log(run.events, *run.image_size, run.cfg, final_correction=final)
@@ -102,7 +110,7 @@ def tune_recorded(run: RecordedRun, *, truth=None, objective: str = "auto", para
     p0, trainable = NoiseParams.from_config(run.cfg), parse_tunable(params or tc["params"])
     # under the weighted cost the final map goes through FinalCorrection (as `gapmap tune` does), not the replay's LM
     fc = (final_correction_of(run.events, read_trajectory(run.out_dir / "trajectory.csv")[1], *run.image_size, run.cfg)
-          if final and run.cfg["correction"].get("cost", "paper") == "weighted" else None)
+          if final else None)
     if fc is not None:
         res = tune(None, p0, trainable, value_and_grad=FinalMapObjective(fc, truth).value_and_grad, **common)
     else:
@@ -122,12 +130,17 @@ def _toml_value(v: Any) -> str:
     return json.dumps(str(v))
 
 
-def overrides_toml(overrides: dict[str, dict[str, Any]], header: str = "") -> str:
-    """A TOML config file of ``overrides`` (usable as ``gapmap run --config``)."""
-    lines = [f"# {line}" for line in header.splitlines()] if header else []
+def overrides_toml(overrides: dict[str, dict[str, Any]], header: str = "",
+                   notes: dict[str, str] | None = None) -> str:
+    """A TOML config file of ``overrides`` (usable as ``gapmap run --config``); ``notes``: a trailing comment per
+    ``"section.key"``."""
+    notes = notes or {}
+    lines = [f"# {line}" if line else "#" for line in header.splitlines()] if header else []
     for section, values in overrides.items():
         lines.append(f"\n[{section}]")
-        lines += [f"{k} = {_toml_value(v)}" for k, v in values.items()]
+        for k, v in values.items():
+            note = notes.get(f"{section}.{k}")
+            lines.append(f"{k} = {_toml_value(v)}" + (f"  # {note}" if note else ""))
     return "\n".join(lines).lstrip("\n") + "\n"
 
 
@@ -139,4 +152,40 @@ def tuned_overrides(res: TuneResult) -> dict[str, dict[str, Any]]:
     for name in res.trainable:
         sec, key = keys[name]
         out.setdefault(sec, {})[key] = full[sec][key]
+    return out
+
+
+# Every setting a tuning objective reads besides the tuned values (`build_log`, the replay, `final_correction_of`):
+# the noise model, the estimator, the correction's cost, robust loss and solver. A run under other values of these
+# is not the map that was tuned.
+OBJECTIVE_KEYS = ("matching.pixel_noise_std_proc_px", "tune.observation_scale", "filter.backend", "filter.iterations",
+                  "filter.generic_mean", "filter.generic_std", "filter.virtual_std", "correction.cost",
+                  "correction.robust_loss", "correction.robust_scale", "correction.corner_noise_px",
+                  "correction.max_steps", "correction.rtol", "correction.atol")
+
+
+def explicit_keys(config_path=None, sets: list[str] | None = None) -> list[str]:
+    """``"section.key"`` of every setting given by a TOML file at ``config_path`` and by ``--set`` items (the
+    keys, whatever their values: a default given explicitly is a choice too)."""
+    from .._config import parse_set, read_toml
+
+    given = dict(read_toml(config_path, "config file")) if config_path is not None else {}
+    out = [f"{sec}.{k}" for sec, vals in given.items() if isinstance(vals, dict) for k in vals]
+    out += [f"{sec}.{k}" for sec, vals in parse_set(list(sets or [])).items() for k in vals]
+    return list(dict.fromkeys(out))
+
+
+def tuned_config(cfg: Config, res: TuneResult, explicit=()) -> dict[str, dict[str, Any]]:
+    """What ``tuned.toml`` holds: the tuned values, and the value in ``cfg`` (the config tuned under) of every key
+    in `OBJECTIVE_KEYS` and in ``explicit`` (the user's ``--config`` / ``--set`` keys), in the defaults' order.
+    ``load_config`` of it equals ``cfg`` with the tuned values: ``gapmap run --config tuned.toml`` maps as tuned."""
+    from .._config import default_config
+
+    tuned = tuned_overrides(res)
+    wanted = set(OBJECTIVE_KEYS) | set(explicit) | {f"{s}.{k}" for s, vals in tuned.items() for k in vals}
+    out: dict[str, dict[str, Any]] = {}
+    for sec, vals in default_config().items():
+        for k in vals:
+            if f"{sec}.{k}" in wanted:
+                out.setdefault(sec, {})[k] = tuned.get(sec, {}).get(k, cfg[sec][k])
     return out
