@@ -237,7 +237,8 @@ def _tune(args, cfg, out: Path) -> int:
     advice = run_command(out / "tuned.toml", args)
     written = tuned_config(cfg, res, explicit_keys(args.config, args.set))
     backends = sorted({str(r.report.get("backend")) for r, _ in train + valid})
-    notes = {".".join(CONFIG_KEYS[n]): f"tuned; start {res.initial.values()[n]}" for n in res.trainable}
+    short = lambda v: f"{v:.6g}" if isinstance(v, float) else "[" + ", ".join(f"{x:.6g}" for x in v) + "]"  # noqa: E731
+    notes = {".".join(CONFIG_KEYS[n]): f"tuned; start {short(res.initial.values()[n])}" for n in res.trainable}
     notes["filter.backend"] = f"the tuning runs: {', '.join(backends)}"
     (out / "tuned.toml").write_text(overrides_toml(written, (
         f"gapmap tune: {objective} objective ({target if objective == 'truth' else 'likelihood'}) on "
