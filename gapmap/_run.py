@@ -42,6 +42,7 @@ from ._mapper import OnlineMapper
 from ._records import MapResult
 from ._outdir import OutputFolder, note, read_manifest, writing
 from ._schema import physical_memory, validate
+from .estimator import choose_backend
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
 
 OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png",
@@ -87,23 +88,38 @@ MIN_FRAME_PX = 16    # smaller frames hold no usable keypoint (the smallest dete
 SMALL_FRAME_PX = 64  # below this a frame holds few keypoints: mapped, with a warning
 
 
-def check_survey_memory(n_frames: int | None, cfg: Config, memory: int | None = None) -> None:
-    """Refuse a survey whose filter cannot fit in memory before mapping it (a MemoryError hours into a run).
+# What a mapped frame keeps beside the filter (features for the similarity search and the loop path, its pair
+# records, its row of the tables), measured on the 10,000-frame dive preset at 256x192 processing: ~1.8 GiB.
+FRAME_BYTES = 180 << 10
 
-    The square-root factor is ``4C x 4C`` float64 with ``C`` the capacity (``filter.initial_capacity`` doubled
-    until it holds every frame), with a working copy in the update: ``2 (4C)^2 8`` bytes.
+
+def check_survey_memory(n_frames: int | None, cfg: Config, memory: int | None = None) -> None:
+    """Refuse a survey that cannot fit in memory before mapping it (a MemoryError hours into a run).
+
+    Sized for the back-end ``filter.backend`` picks for ``n_frames`` (`estimator.choose_backend`): the dense
+    EKF's square-root factor is ``4C x 4C`` float64 with ``C`` the capacity (``filter.initial_capacity`` doubled
+    until it holds every frame), with a working copy in the update: ``2 (4C)^2 8`` bytes; the active-set EKF's
+    covariance is bounded by ``filter.active_frames`` (the same formula at that size) plus a mean and a marginal
+    per frame. Every frame also keeps ``FRAME_BYTES`` of features and records.
     """
     if not n_frames:
         return
     memory = physical_memory() if memory is None else memory
-    cap = max(int(cfg["filter"]["initial_capacity"]), 2)
-    while cap < n_frames:
-        cap *= 2
-    need = 2 * (4 * cap) ** 2 * 8
+    f = cfg["filter"]
+    if choose_backend(f, n_frames) == "active_set":
+        slots = min(int(f["active_frames"]), n_frames)
+        filt = 2 * (4 * slots) ** 2 * 8 + n_frames * 20 * 8
+    else:
+        cap = max(int(f["initial_capacity"]), 2)
+        while cap < n_frames:
+            cap *= 2
+        filt = 2 * (4 * cap) ** 2 * 8
+    need = filt + n_frames * FRAME_BYTES
     if need > 0.8 * memory:
         gib = 1 << 30
-        raise InputError(f"{n_frames} frames need about {need / gib:.0f} GiB for the filter, more than this machine's "
-                         f"{memory / gib:.1f} GiB allows: map the survey in parts (--start/--end) or use --every")
+        raise InputError(f"{n_frames} frames need about {need / gib:.1f} GiB ({filt / gib:.1f} GiB for the filter), "
+                         f"more than this machine's {memory / gib:.1f} GiB allows: map the survey in parts "
+                         "(--start/--end) or use --every")
 
 
 def check_frame_size(source) -> None:

@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from gapmap import load_config
+from gapmap._errors import InputError
 from gapmap._cli import main as cli_main
 from gapmap._outdir import LOCK, MANIFEST
 from gapmap._run import run_mapping
@@ -377,10 +378,24 @@ def test_a_survey_too_long_for_memory_is_refused_before_mapping(world, tmp_path,
     for k in range(2049):
         os.link(frame, images / f"f{k:05d}.png")
     monkeypatch.setattr(run_module, "physical_memory", lambda: 4 << 30)
-    rc, _, err = gapmap_here(capsys, "run", images, "--out", tmp_path / "o")
-    assert rc == 2 and err.startswith("gapmap: 2049 frames need about 4 GiB for the filter")
+    rc, _, err = gapmap_here(capsys, "run", images, "--out", tmp_path / "o", "--set", "filter.backend=dense_ekf")
+    assert rc == 2 and err.startswith("gapmap: 2049 frames need about 4.4 GiB (4.0 GiB for the filter)")
     assert not (tmp_path / "o").exists()
-    check_survey_memory(2048, load_config(), memory=4 << 30)  # 2048 fit: 1 GiB
+    dense = load_config(sets=["filter.backend=dense_ekf"])
+    check_survey_memory(2048, dense, memory=4 << 30)  # 2048 fit: 1 GiB + 0.35 GiB
+
+
+def test_a_dive_is_sized_for_the_back_end_that_maps_it():
+    """``filter.backend = "auto"`` maps a 10,000-frame dive with the active-set EKF (bounded covariance): it fits a
+    24 GiB machine (the dense factor alone would need 64 GiB); an hour of 30 fps video, every frame a state, not."""
+    from gapmap._run import check_survey_memory
+
+    cfg = load_config()
+    check_survey_memory(10_000, cfg, memory=24 << 30)
+    with pytest.raises(InputError, match="^108000 frames need about 18.6 GiB"):
+        check_survey_memory(108_000, cfg, memory=16 << 30)
+    with pytest.raises(InputError, match="^10000 frames need about 65.7 GiB .64.0 GiB for the filter"):
+        check_survey_memory(10_000, load_config(sets=["filter.backend=dense_ekf"]), memory=24 << 30)
 
 
 def test_two_runs_into_one_folder_at_once_one_is_refused(world, tmp_path, capsys):
