@@ -7,7 +7,7 @@ on the noise model (means, covariances, innovations) is what a replay recomputes
 - `Init`: frame 0 is the identity with zero covariance; the filter's first capacity.
 - `Augment`: frame k appended with the generic values ``mean``, ``std`` (``[s, theta, tx, ty]``).
 - `Recentre`: before frame k's stacked update its mean was set to ``x_source (+) z_source,k``. With ``piece =
-  (first, last)`` (a bridge integrated frames later, `gapmap._mapper`): the frames ``first..last`` (frame k's piece,
+  (first, last)`` (a bridge integrated frames later, `gapmap._bridges`): the frames ``first..last`` (frame k's piece,
   k among them) were moved rigidly with it, each ``x_f <- T (+) x_f`` with ``T = mean (+) x_k^-1``; frame k itself
   is set to ``mean`` exactly.
 - `Update`: ONE update with the rows ``obs`` (`estimator.Observations`, unpadded): ``obs.z[m] = params(iHj)``
