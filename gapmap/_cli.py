@@ -19,6 +19,7 @@ COMMANDS = {
     "simulate": "write a synthetic survey with ground truth",
     "run": "online mapping of a folder of images, a glob or a video",
     "baseline": "the comparison methods: iti, aga, offline",
+    "calibrate": "a lens calibration file from views of a chessboard or ChArUco board",
     "eval": "errors of a run against ground truth (or on AGA correspondences)",
     "sweep": "parameter sweeps over configs, surveys and seeds",
     "tune": "gradient-based tuning of noise covariances",

@@ -209,13 +209,20 @@ def _input_digest(source) -> str | None:
     return hashlib.sha256(json.dumps(listing).encode()).hexdigest()[:16] if listing else None
 
 
+def _calibration_setting(source) -> dict:
+    """The lens calibration of the settings, only when there is one (a run without keeps its manifest as it was)."""
+    cal = getattr(source, "calibration", None)
+    return {} if cal is None else {"calibration": cal.to_dict()}
+
+
 def _settings(input, cfg: Config, seed: int, every: int, start, end, source=None) -> dict:
     return {"input": str(Path(os.fspath(input)).resolve()) if Path(os.fspath(input)).exists() else str(input),
             "input_digest": None if source is None else _input_digest(source),
             # every section that changes the result (run.* and mosaic.* do not: a resume may change them)
             "config": json.loads(json.dumps({k: v for k, v in cfg.items() if k not in ("run", "mosaic")})),
             "seed": int(seed), "every": int(every),
-            "start": None if start is None else str(start), "end": None if end is None else str(end)}
+            "start": None if start is None else str(start), "end": None if end is None else str(end),
+            } | _calibration_setting(source)
 
 
 def _progress(total: int | None, initial: int, quiet: bool):
@@ -227,8 +234,11 @@ def _progress(total: int | None, initial: int, quiet: bool):
 
 def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, resume: bool = False,
                 force: bool = False, quiet: bool = True, every: int = 1, start=None, end=None,
-                render: bool = True, stop_after: int | None = None) -> dict:
+                render: bool = True, stop_after: int | None = None, calibration=None) -> dict:
     """Map ``input`` (folder, glob or video) online into ``out_dir``; returns the report (also ``report.json``).
+
+    ``calibration``: a `gapmap.io.Calibration` or its file: every frame is undistorted as it is read (INTERFACE.md,
+    Geometry); the manifest records it, so ``resume`` with another calibration is refused.
 
     ``cache_dir``: the match cache (default ``out_dir/cache``; ``run.cache = false`` disables it).
     ``stop_after``: map at most this many new frames, checkpoint and return (``"complete": false``), for
@@ -241,7 +251,8 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     t_wall = time.perf_counter()
     validate(cfg)
     every_n = int(cfg["run"]["checkpoint_every"])
-    source = open_frames(input, every=every, start=start, end=end)  # bad input fails before OUT is touched
+    source = open_frames(input, every=every, start=start, end=end,  # bad input fails before OUT is touched
+                         calibration=calibration)
     check_frame_size(source)
     try:
         check_survey_memory(len(source), cfg)
@@ -309,6 +320,7 @@ class _Progress:
         rep = self.mapper.report()
         skipped = [{"name": n, "reason": r} for n, r in list(self.source.skipped) + self.rejected]
         rep.update(complete=complete, method="proposed", input=self.settings["input"], skipped_frames=skipped,
+                   camera=self.source.camera,
                    wall_s=self.prior_wall + time.perf_counter() - self.t_wall,
                    jit_compilations_process=compilations() - self._c0)
         return rep

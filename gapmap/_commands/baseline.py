@@ -25,7 +25,8 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.set)
     rep = run_baseline(args.method, args.input, args.out, cfg, cache_dir=args.cache_dir, seed=args.seed,
                        force=args.force, quiet=args.quiet, every=args.every, start=_position(args.start),
-                       end=_position(args.end), render=not args.no_pictures, workers=args.workers)
+                       end=_position(args.end), render=not args.no_pictures, workers=args.workers,
+                       calibration=args.calibration)
     if not args.quiet:
         line = f"{args.method}: " + summary(rep, args.out)
         if "match_s" in rep:

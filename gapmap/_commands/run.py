@@ -22,6 +22,9 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite the outputs in a non-empty OUT_DIR")
     parser.add_argument("--quiet", action="store_true", help="no progress bar or summary (for scripts)")
     parser.add_argument("--no-pictures", action="store_true", help="skip mosaic.png and trajectory.png")
+    parser.add_argument("--calibration", default=None, metavar="FILE",
+                        help="lens calibration (OpenCV YAML/JSON or ROS camera_info YAML, e.g. from gapmap "
+                             "calibrate): every frame is undistorted first")
 
 
 def _position(text):
@@ -43,6 +46,9 @@ def summary(rep: dict, out) -> str:
              f"  matched pairs {rep['successfully_matched_pairs']}, unsuccessful attempts "
              f"{rep['unsuccessful_attempts']}, virtual links {rep['virtual_links_added']} added / "
              f"{rep['virtual_links_removed']} removed, corrections {rep['corrections']}"]
+    if rep.get("camera"):
+        cam = rep["camera"]
+        lines.append(f"  frames undistorted ({cam['model']}, {cam['coefficients']} coefficients) with {cam['file']}")
     if lat:
         lines.append(f"  per-frame latency: median {lat['median']:.0f} ms, p95 {lat['p95']:.0f} ms")
     if rep.get("components", 1) > 1:
@@ -66,7 +72,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.set)
     rep = run_mapping(args.input, args.out, cfg, cache_dir=args.cache_dir, seed=args.seed, resume=args.resume,
                       force=args.force, quiet=args.quiet, every=args.every, start=_position(args.start),
-                      end=_position(args.end), render=not args.no_pictures)
+                      end=_position(args.end), render=not args.no_pictures, calibration=args.calibration)
     if not args.quiet:
         print(summary(rep, args.out), file=sys.stderr)
     return 0

@@ -61,9 +61,10 @@ class _Announced:
 
 def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, force: bool = False,
                  quiet: bool = True, every: int = 1, start=None, end=None, render: bool = True,
-                 workers: int | None = None) -> dict:
+                 workers: int | None = None, calibration=None) -> dict:
     """Run the comparison method ``method`` on ``input`` and write what `run_mapping` writes, plus the method's
-    own files; the same checks first, the same output-folder rules. Returns the report (also ``report.json``)."""
+    own files; the same checks first, the same output-folder rules (``calibration``: frames undistorted first, as
+    `run_mapping`'s). Returns the report (also ``report.json``)."""
     from .._outdir import OutputFolder, writing
     from .._run import OUTPUT_FILES, _settings, check_frame_size
     from .._schema import validate
@@ -72,7 +73,8 @@ def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, se
     m = get_method(method)
     t_wall = time.perf_counter()
     validate(cfg)
-    source = open_frames(input, every=every, start=start, end=end)  # bad input fails before OUT is touched
+    source = open_frames(input, every=every, start=start, end=end,  # bad input fails before OUT is touched
+                         calibration=calibration)
     check_frame_size(source)
     m.check(cfg, workers)
     settings = _settings(input, cfg, seed, every, start, end, source)
@@ -109,7 +111,7 @@ def _outputs(m: Baseline, source, out: Path, closing: ExitStack, cfg: Config, *,
     result = outcome.result
     rep = dict(result.report)
     skipped = [{"name": n, "reason": r} for n, r in source.skipped]
-    rep.update(complete=True, method=m.name, input=str(input),
+    rep.update(complete=True, method=m.name, input=str(input), camera=source.camera,
                skipped_frames=skipped + rep.pop("rejected_frames", []), jit_compilations=compilations() - c0)
     if outcome.pairs is not None:
         save_correspondences(out / CORRESPONDENCES, result.names, outcome.pairs, result.image_size)

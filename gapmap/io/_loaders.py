@@ -9,6 +9,9 @@ with one line) and returns a re-iterable `FrameSource` of `Frame(index, name, im
   comparable across the survey). Float images are taken as 0..1 when their maximum is <= 1, else 0..255.
 - ``index``: 0-based position among the frames yielded; ``name``: the file name, or ``frame_000123``
   (the frame number in the video) for a video.
+- With a lens calibration (``open_frames(..., calibration=)``, `gapmap.io._calibration`) every frame is
+  undistorted into the calibration's K at its own size as it is read, so every consumer (front-end, mosaic)
+  sees undistorted frames; a calibration for another aspect ratio is refused at opening.
 - Policy for bad frames mid-survey: a corrupt, truncated or unreadable frame, or one whose size differs
   from the first frame's, is SKIPPED and listed in ``FrameSource.skipped`` as ``(name, reason)``; the
   survey goes on. Only when no frame at all can be read is it an error.
@@ -130,7 +133,8 @@ class FrameSource:
 
     ``image_size``: ``(w, h)`` of the first readable frame; ``kind``: ``"images"`` or ``"video"``;
     ``len()``: the number of selected frames where known (frames skipped while reading still count);
-    ``skipped``: ``(name, reason)`` of the frames left out by the last iteration (and at opening).
+    ``skipped``: ``(name, reason)`` of the frames left out by the last iteration (and at opening);
+    ``calibration``: the `Calibration` frames are undistorted with (None: frames as stored).
     """
 
     def __init__(self, kind: str, description: str, files: list[Path] | None = None,
@@ -142,7 +146,22 @@ class FrameSource:
         self.fps, self.frame_count = fps, frame_count
         self.skipped: list[tuple[str, str]] = []
         self._bits: int | None = None
+        self.calibration, self._undistort = None, None
         self.image_size = self._probe()
+
+    def undistort_with(self, calibration) -> None:
+        """Undistort every frame with ``calibration`` from now on; `InputError` if it cannot be scaled to the
+        frames' size (another aspect ratio)."""
+        from ._calibration import Undistorter
+
+        undistort = Undistorter(calibration)
+        undistort.check(*self.image_size)  # the refusal comes before any frame is read
+        self.calibration, self._undistort = calibration, undistort
+
+    @property
+    def camera(self) -> dict | None:
+        """What ``report.json`` says under ``camera``: the lens model that ran and its file (None: no calibration)."""
+        return None if self.calibration is None else self.calibration.describe(self.image_size)
 
     # -- opening -------------------------------------------------------------------------------------------
     def _probe(self) -> tuple[int, int]:
@@ -205,7 +224,8 @@ class FrameSource:
                 self.skipped.append((name, f"size {w}x{h} differs from the survey's "
                                            f"{self.image_size[0]}x{self.image_size[1]}"))
                 continue
-            yield Frame(index, name, to_uint8(raw, self._bits))
+            image = to_uint8(raw, self._bits)
+            yield Frame(index, name, image if self._undistort is None else self._undistort(image))
             index += 1
 
     def __len__(self) -> int:
@@ -244,14 +264,26 @@ def _position(value, fps: float | None, what: str, video: bool) -> int | None:
     return int(value)
 
 
-def open_frames(input, every: int = 1, start=None, end=None) -> FrameSource:
+def open_frames(input, every: int = 1, start=None, end=None, calibration=None) -> FrameSource:
     """Open a folder of images (natural sort), a glob pattern, a video file or one image.
 
     ``every``: keep every k-th frame; ``start``/``end``: a frame range ``[start, end)`` (ints, counted in
     the folder / video), or for a video a time range in seconds (floats, or text like ``"12.5s"``).
+    ``calibration``: a `Calibration` or the path of a calibration file: frames come undistorted.
     Raises `InputError` (one line) for a missing path, an empty folder, a folder without images, a file
     that is neither image nor video, a video that cannot be opened, or nonsense ranges.
     """
+    if calibration is not None and not hasattr(calibration, "camera_matrix"):
+        from ._calibration import load_calibration
+
+        calibration = load_calibration(calibration)
+    source = _open(input, every, start, end)
+    if calibration is not None:
+        source.undistort_with(calibration)
+    return source
+
+
+def _open(input, every, start, end) -> FrameSource:
     if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
         raise InputError(f"every must be a whole number >= 1, got {every!r}")
     every = int(every)
