@@ -14,7 +14,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder of images, glob pattern (quoted) or video of the board")
     parser.add_argument("--board", required=True, metavar="SPEC",
                         help="chessboard:COLSxROWS:SQUARE (inner corners, e.g. chessboard:9x6:0.025) or "
-                             "charuco:COLSxROWS:SQUARE:MARKER:DICT (squares, e.g. charuco:11x8:0.015:0.011:DICT_5X5_100)")
+                             "charuco:COLSxROWS:SQUARE:MARKER:DICT (squares, e.g. "
+                             "charuco:11x8:0.015:0.011:DICT_5X5_100)")
     parser.add_argument("--out", required=True, metavar="FILE", help="calibration file to write (.yaml, .yml or .json)")
     model = parser.add_mutually_exclusive_group()
     model.add_argument("--fisheye", action="store_true", help="the fisheye model (cv2.fisheye, 4 coefficients)")

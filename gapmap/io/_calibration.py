@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
@@ -51,7 +51,7 @@ class Calibration:
     distortion: np.ndarray
     model: str = "plumb_bob"
     image_size: tuple[int, int] | None = None
-    source: str | None = field(default=None, compare=False)
+    source: str | None = None
 
     def __post_init__(self):
         K = np.asarray(self.camera_matrix, np.float64)
