@@ -105,8 +105,9 @@ def test_covariance_is_consistent_nees(robust):
     assert 0.91 < np.mean(nees < chi2.ppf(0.95, 4)) < 0.985
 
 
-def _numpy_best_hypothesis(pi, pj, a, b, t2):
-    """The vectorised numpy scoring the kernel replaces (the direct reference)."""
+def _numpy_hypotheses(pi, pj, a, b, t2):
+    """The vectorised numpy scoring the kernel replaces (the direct reference): the non-degenerate hypotheses'
+    ``A``, ``T`` and truncated costs ``sum min(r^2, t^2)``, or None when every sample is degenerate."""
     zi, zj = pi[:, 0] + 1j * pi[:, 1], pj[:, 0] + 1j * pj[:, 1]
     dj = zj[a] - zj[b]
     ok = np.abs(dj) > 1e-9
@@ -116,35 +117,65 @@ def _numpy_best_hypothesis(pi, pj, a, b, t2):
     A = (zi[a] - zi[b]) / dj
     T = zi[a] - A * zj[a]
     r2 = np.abs(zi[None, :] - (A[:, None] * zj[None, :] + T[:, None])) ** 2
-    best = int(np.argmin(np.minimum(r2, t2).sum(axis=1)))
-    return A[best], T[best], r2[best] < t2
+    return A, T, np.minimum(r2, t2).sum(axis=1)
+
+
+def _close(x, y, tol):
+    """``|x - y| <= tol``, infinities of one sign and NaNs equal."""
+    return (np.abs(x - y) <= tol) | (x == y) | (np.isnan(x) & np.isnan(y))
 
 
 @pytest.mark.parametrize("seed", range(6))
-def test_hypothesis_kernel_is_numpys_arithmetic(seed):
-    """`_best_hypothesis` picks the same hypothesis, bit for bit, as numpy's vectorised scoring (its pairwise
-    sums above 128 points included), degenerate samples skipped, NaN and inf points by numpy's rules."""
+def test_hypothesis_kernel_picks_numpys_best(seed):
+    """`_best_hypothesis` picks numpy's lowest-cost hypothesis (its pairwise sums above 128 points included),
+    degenerate samples skipped, NaN and inf points by numpy's rules (a NaN cost wins, the first one, as
+    `np.argmin`). The two round differently (numpy's complex loops differ per CPU: FMA or not), so hypotheses
+    whose costs tie to round-off may go either way: the pick must be one of those, its inlier mask numpy's except
+    for points whose squared residual ties ``t^2`` to round-off."""
     from gapmap.features._msac import _best_hypothesis, _pairwise_sum
     rng = np.random.default_rng(seed)
+    t2 = 4.0
     for K in (2, 5, 17, 128, 129, 300):
         p, pi, pj, _ = _scene(rng, n=K, outlier_frac=0.5, sigma=0.5, p=np.array([1.3, 2.0, -30.0, 12.0]))
         pj[: K // 3] = pj[0]  # degenerate pairs among the samples
         if K == 17:
             pi[5] = np.nan  # every cost NaN: the first hypothesis, as np.argmin
         if K == 129:
-            pi[7, 0] = np.inf
+            pi[7, 0] = np.inf  # NaN costs where point 7 is a sample, a truncated inf residual elsewhere
         a = rng.integers(0, K, 400)
         b = (a + rng.integers(1, K, 400)) % K if K > 1 else a
         with np.errstate(invalid="ignore"):
-            ref = _numpy_best_hypothesis(pi, pj, a, b, 4.0)
-        found, Ar, Ai, Tr, Ti, mask = _best_hypothesis(pi, pj, a, b, 4.0)
-        assert found == (ref is not None)
-        if found:
-            assert np.array_equal([Ar, Ai, Tr, Ti], [ref[0].real, ref[0].imag, ref[1].real, ref[1].imag],
-                                  equal_nan=True)
-            assert np.array_equal(mask, ref[2])
+            ref = _numpy_hypotheses(pi, pj, a, b, t2)
+        out = _best_hypothesis(pi, pj, a, b, t2)
         x = np.abs(rng.normal(size=K)) * 10.0 ** rng.uniform(-6, 6, K)
-        assert 0.0 + _pairwise_sum(x, K) == x[None, :].repeat(2, 0).sum(axis=1)[1]
+        # non-negative terms: any summation order is within (K - 1) eps of the sum
+        assert _pairwise_sum(x, K) == pytest.approx(x.sum(), rel=K * 2.0**-52)
+        n = rng.integers(0, 2**40, K).astype(np.float64)  # integers: every term counted, exactly
+        assert _pairwise_sum(n, K) == n.sum() == float(n.astype(np.int64).sum())
+        found, Ar, Ai, Tr, Ti, mask = out
+        assert found == (ref is not None)
+        assert all(np.array_equal(x, y, equal_nan=True) for x, y in zip(out, _best_hypothesis(pi, pj, a, b, t2)))
+        if not found:
+            continue
+        A, T, cost = ref
+        # round-off of A (a quotient of exact differences) is a few ulp; of T and the residuals, a few ulp of
+        # the coordinates' scale; a cost sums K terms of that: bounds 1e3 times over what two CPUs give
+        xy = np.concatenate([pi, pj])
+        scale = np.abs(xy[np.isfinite(xy)]).max()
+        if np.isnan(cost).any():
+            tied = np.arange(len(cost)) == np.flatnonzero(np.isnan(cost))[0]  # a position, not a rounding
+        else:
+            tied = cost <= cost.min() + 1e-12 * K * t2
+        with np.errstate(invalid="ignore"):
+            tol_A = 1e-12 * np.where(np.isfinite(A), np.abs(A), 1.0)
+            same = (_close(A.real, Ar, tol_A) & _close(A.imag, Ai, tol_A)
+                    & _close(T.real, Tr, 1e-12 * scale) & _close(T.imag, Ti, 1e-12 * scale))
+        assert same[tied].any(), (K, Ar, Ai, Tr, Ti)
+        zi, zj = pi[:, 0] + 1j * pi[:, 1], pj[:, 0] + 1j * pj[:, 1]
+        with np.errstate(invalid="ignore"):
+            r2 = np.abs(zi - (complex(Ar, Ai) * zj + complex(Tr, Ti))) ** 2  # numpy's residuals of the pick
+        firm = ~(np.abs(r2 - t2) <= 1e-9 * t2)
+        assert np.array_equal(mask[firm], (r2 < t2)[firm])
     found, *_ = _best_hypothesis(np.ones((4, 2)), np.ones((4, 2)), np.array([0, 1]), np.array([1, 2]), 4.0)
     assert not found
 
@@ -162,9 +193,20 @@ def _numpy_lstsq(pts_i, pts_j):
     return np.array([np.abs(A), np.angle(A), T.real, T.imag])
 
 
-def test_lstsq_kernel_is_numpys_arithmetic():
-    """Bit for bit the complex-numpy fit (numpy's pairwise complex sums across its block and halving sizes)."""
+def test_lstsq_kernel_is_the_numpy_fit_to_round_off():
+    """The complex-numpy fit (numpy's pairwise complex sums across its block and halving sizes), to round-off:
+    numpy's complex loops round per CPU (FMA or not), so the two agree to a few ulp of the sums, not bit for bit.
+    The same input twice gives the same bits."""
     rng = np.random.default_rng(11)
+    eps = np.finfo(float).eps
     for K in list(range(2, 70)) + [127, 128, 129, 200, 255, 256, 257, 300, 513]:
         p, pi, pj, _ = _scene(rng, n=K, outlier_frac=0.2, sigma=0.7, p=np.array([0.8, -2.5, 100.0, -3.0]))
-        np.testing.assert_array_equal(fit_similarity_lstsq(pi, pj), _numpy_lstsq(pi, pj))
+        got = fit_similarity_lstsq(pi, pj)
+        # sums of K products: round-off within a few K eps of |A| (s, theta) and of the coordinates' scale
+        # (tx, ty: T = c_i - A c_j cancels terms of that size); numpy with and without FMA differ by <= 5 ulp of
+        # s and 100 ulp of ty (~3) here, a tenth of this bound; a wrong term or weight is off by far more
+        scale = np.abs(np.concatenate([pi, pj])).max()
+        tol = 16 * K * eps * np.array([1, 1, scale, scale])
+        ref = _numpy_lstsq(pi, pj)
+        assert np.all(np.abs(got - ref) <= tol), (K, got - ref)
+        np.testing.assert_array_equal(fit_similarity_lstsq(pi, pj), got)

@@ -1,5 +1,6 @@
 """The per-pair matching path's numba kernels against the numpy forms they replaced (direct references, written
-out here): bit for bit where the kernel rounds as numpy did, to round-off where it says so."""
+out here): to a stated round-off bound where floats are compared (numba and numpy round per CPU: FMA contraction,
+SIMD loops, BLAS kernels), exactly where the output is integers decided with a margin."""
 
 import numpy as np
 import pytest
@@ -33,7 +34,8 @@ def _pose(rng):
 
 @pytest.mark.parametrize("seed", range(4))
 def test_predict_pair_is_the_numpy_propagation(seed):
-    """Same mean and covariance, bit for bit, as the numpy finite-difference propagation (angles near +-pi too)."""
+    """Same mean and covariance, to round-off, as the numpy finite-difference propagation (angles near +-pi too);
+    the same input twice gives the same bits."""
     rng = np.random.default_rng(seed)
     for trial in range(50):
         x_c, x_r, z_rk = _pose(rng), _pose(rng), _pose(rng)
@@ -44,8 +46,14 @@ def test_predict_pair_is_the_numpy_propagation(seed):
         R = np.diag(rng.uniform(1e-6, 1e-2, 4))
         got = predict_pair(x_c, x_r, P[:4, :4], P[:4, 4:], P[4:, 4:], z_rk, R)
         ref = _predict_pair_numpy(x_c, x_r, P[:4, :4], P[:4, 4:], P[4:, 4:], z_rk, R)
-        np.testing.assert_array_equal(got[0], ref[0])
-        np.testing.assert_array_equal(got[1], ref[1])
+        d = host.difference(got[0], ref[0])  # theta wrapped: +-pi may come out on either side
+        assert np.all(np.abs(d) <= 1e-12 * np.maximum(1.0, np.abs(ref[0]))), d
+        # each finite-difference step (1e-6, 1e-4) turns a 1-ulp difference of a pose (another libm's sin and
+        # cos) into ~1e-10 of a Jacobian entry; CPUs differ by ~1e-15 here, a wrong term is off by O(1)
+        assert _scaled_error(got[1], ref[1]) < 1e-8
+        again = predict_pair(x_c, x_r, P[:4, :4], P[:4, 4:], P[4:, 4:], z_rk, R)
+        np.testing.assert_array_equal(again[0], got[0])
+        np.testing.assert_array_equal(again[1], got[1])
 
 
 def _guided_matches_numpy(fi, fj, params, radius, max_distance, ratio=0.9):
@@ -145,13 +153,16 @@ def test_similarity_covariance_closed_form_is_the_normal_equations():
 
 
 def test_spread_extent_is_numpys():
-    """finish_pair's spread check: the bounding-box diagonal and the frame diagonal exactly as np.hypot gives them."""
+    """finish_pair's spread check: the bounding-box diagonal and the frame diagonal as np.hypot gives them, to
+    libm's hypot error (< 1 ulp each; numba's and numpy's may be different libms)."""
     from gapmap.features._pair import _extent
     rng = np.random.default_rng(2)
     for trial in range(500):
         K = int(rng.integers(1, 300))
         pts = rng.uniform(0, 10 ** rng.uniform(0, 4), (K, 2))
         w, h = int(rng.integers(1, 4000)), int(rng.integers(1, 4000))
-        assert _extent(pts, float(w), float(h)) == (float(np.hypot(*(pts.max(0) - pts.min(0)))), float(np.hypot(w, h)))
+        got = _extent(pts, float(w), float(h))
+        want = (float(np.hypot(*(pts.max(0) - pts.min(0)))), float(np.hypot(w, h)))
+        np.testing.assert_array_max_ulp(np.array(got), np.array(want), maxulp=2)
     pts[0, 1] = np.nan
     assert np.isnan(_extent(pts, 1.0, 1.0)[0])
