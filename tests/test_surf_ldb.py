@@ -348,8 +348,9 @@ def test_ldb_is_per_keypoint_whatever_the_order(sparus_frames, detector):
 
 
 def _ldb_direct(patch, bounds, chan, a, b):
-    """One keypoint's packed LDB bytes from its ``(P + 2, P + 2)`` patch, in plain numpy with the kernel's
-    summation order (running sums down the columns, then along the rows), so the bytes must be equal."""
+    """One keypoint's LDB bits ``(n_bits,)`` bool from its ``(P + 2, P + 2)`` patch, in plain numpy with the
+    kernel's summation order (running sums down the columns, then along the rows), and which of them are firm:
+    not a tie of the two cell means to round-off (1e-9 grey levels: each mean sums <= 576 values < 256)."""
     p = patch.astype(np.float64)
     planes = (p[1:-1, 1:-1], p[1:-1, 2:] - p[1:-1, :-2], p[2:, 1:-1] - p[:-2, 1:-1])   # gradients x 2
     means = np.empty((3, len(bounds)))
@@ -358,10 +359,12 @@ def _ldb_direct(patch, bounds, chan, a, b):
         ii[1:, 1:] = np.cumsum(np.cumsum(x, axis=0), axis=1)
         for c, (r0, r1, c0, c1) in enumerate(bounds):
             means[q, c] = (ii[r1, c1] - ii[r0, c1] - ii[r1, c0] + ii[r0, c0]) / ((r1 - r0) * (c1 - c0))
-    return np.packbits(means[chan, a] > means[chan, b])
+    return means[chan, a] > means[chan, b], np.abs(means[chan, a] - means[chan, b]) > 1e-9
 
 
 def test_ldb_kernel_matches_direct_per_keypoint_reference(sparus_frames, detector):
+    """The kernel's bits are the direct reference's, but for the comparisons that tie to round-off (equal cells
+    of flat patches are exact ties: both say 0)."""
     out = detector.detect_and_describe_full(sparus_frames[2])
     xy, sig, ang = out["keypoints"], out["sigma"], out["orientation"]
     patches = sample_patches(sparus_frames[2], xy, sig, ang, detector.patch_sigmas, detector.patch_samples, margin=1)
@@ -370,17 +373,26 @@ def test_ldb_kernel_matches_direct_per_keypoint_reference(sparus_frames, detecto
         desc = out["descriptors"] if n_bits else SurfLdbDetector({**FRONTEND, "ldb_bits": 0}).detect_and_describe_full(
             sparus_frames[2])["descriptors"]
         for i in (0, 1, len(xy) // 3, len(xy) // 2, len(xy) - 1):
-            np.testing.assert_array_equal(desc[i], _ldb_direct(patches[i], bounds, chan, a, b), err_msg=f"{n_bits} {i}")
+            want, firm = _ldb_direct(patches[i], bounds, chan, a, b)
+            got = np.unpackbits(desc[i])[: len(want)].astype(bool)
+            assert firm.mean() > 0.9, (n_bits, i, firm.mean())
+            np.testing.assert_array_equal(got[firm], want[firm], err_msg=f"{n_bits} {i}")
 
 
 def _orientation_direct(ii, xy, sigma):
-    """SURF orientation with numpy (Haar responses, np.arctan2 bins, running-sum sectors): the kernel's order."""
+    """SURF orientation with numpy (Haar responses, np.arctan2 bins, running-sum sectors): the kernel's order.
+    Returns the angles and which keypoints are firm: no sample within 1e-12 bins (~70 ulp) of a bin edge (numpy's
+    arctan2 is another implementation than the kernel's libm one on some CPUs, e.g. SVML under AVX-512: an ulp there
+    moves a sample across an edge) but for a zero dx or dy (atan2's exact special values, in any libm). With the
+    same bins, the sums are the same additions in the same order."""
     from gapmap.features import _orientation as ori
     dx, dy = haar_responses(ii, xy, sigma)
     dx, dy = dx * ori._ORI_WEIGHTS, dy * ori._ORI_WEIGHTS
     ang = np.arctan2(dy, dx)
     ang += (ang < 0) * (2 * np.pi)
-    bins = np.minimum((ang * ori._BIN_SCALE).astype(np.int64), ori.ORI_STEPS - 1)
+    v = ang * ori._BIN_SCALE
+    bins = np.minimum(v.astype(np.int64), ori.ORI_STEPS - 1)
+    firm = ~((np.abs(v - np.rint(v)) <= 1e-12) & (dx != 0) & (dy != 0)).any(axis=1)
     out = np.empty(len(xy))
     w = ori._ORI_WIDTH
     for k in range(len(xy)):
@@ -393,46 +405,23 @@ def _orientation_direct(ii, xy, sigma):
         sx, sy = run[:, w: w + ori.ORI_STEPS] - run[:, :ori.ORI_STEPS]
         best = np.argmax(sx * sx + sy * sy)
         out[k] = np.arctan2(sy[best], sx[best])
-    return out
+    return out, firm
 
 
 def test_orientation_kernel_matches_direct_reference(sparus_frames, detector):
+    """The kernel's orientations are the direct reference's at every firm keypoint, to 1e-12 rad (room for another
+    arctan2); the detector's are the kernel's, bit for bit (one implementation, one machine)."""
     from gapmap.features._orientation import surf_orientation
     img = sparus_frames[3]
     out = detector.detect_and_describe_full(img)
     ii = integral_image(img)
-    idx = np.arange(0, len(out["keypoints"]), 7)
+    idx = np.arange(0, len(out["keypoints"]), 3)
     xy, sig = out["keypoints"][idx], out["sigma"][idx]
-    np.testing.assert_array_equal(surf_orientation(ii, xy, sig), _orientation_direct(ii, xy, sig))
-    np.testing.assert_array_equal(out["orientation"][idx], _orientation_direct(ii, xy, sig))
-
-
-def test_orientation_bins_match_libm_at_the_edges():
-    """`_angle_bin` takes a polynomial atan away from the bin edges and libm's atan2 near them: the same bins as
-    numpy's arctan2 everywhere, edges, axes and zero vectors included."""
-    import numba
-
-    from gapmap.features import _orientation as ori
-
-    @numba.njit
-    def bins(y, x):
-        out = np.empty(len(x), np.int64)
-        for i in range(len(x)):
-            out[i] = ori._angle_bin(y[i], x[i], ori._approx_bins(y[i], x[i], ori._BIN_SCALE), ori.ORI_STEPS,
-                                    ori._BIN_SCALE)
-        return out
-
-    rng = np.random.default_rng(7)
-    edges = np.arange(ori.ORI_STEPS + 1) * (2 * np.pi / ori.ORI_STEPS)
-    near = (edges[:, None] + rng.uniform(-1e-9, 1e-9, (len(edges), 300))).ravel()
-    r = 10 ** rng.uniform(-4, 4, near.size)
-    x = np.concatenate([rng.normal(size=50000) * 10 ** rng.uniform(-6, 6, 50000), r * np.cos(near),
-                        [0.0, 0.0, -0.0, -0.0, 1.0, -1.0, 0.0, 0.0, -3.0, 5e-324]])
-    y = np.concatenate([rng.normal(size=50000) * 10 ** rng.uniform(-6, 6, 50000), r * np.sin(near),
-                        [0.0, -0.0, 0.0, -0.0, 0.0, 0.0, 1.0, -1.0, -0.0, 0.0]])
-    ang = np.arctan2(y, x)
-    ang += (ang < 0) * (2 * np.pi)
-    np.testing.assert_array_equal(bins(y, x), np.minimum((ang * ori._BIN_SCALE).astype(np.int64), ori.ORI_STEPS - 1))
+    got = surf_orientation(ii, xy, sig)
+    want, firm = _orientation_direct(ii, xy, sig)
+    assert firm.mean() > 0.8, firm.mean()  # samples at exactly 45 degrees (dx = dy) sit on an edge
+    np.testing.assert_allclose(np.angle(np.exp(1j * (got - want)))[firm], 0.0, atol=1e-12)
+    np.testing.assert_array_equal(out["orientation"][idx], got)
 
 
 def test_maxima_kernel_matches_brute_force():
