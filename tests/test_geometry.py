@@ -243,30 +243,39 @@ def test_old_twin_names_are_the_host_functions():
 @SETTINGS
 @given(params)
 def test_numpy_overlap_fraction_is_the_jax_one(a):
+    """The same grid points inside, but for those on a border to round-off (numba and XLA round apart)."""
     a = np.asarray(a, np.float64)
+    _, ties = _overlap_fraction_numpy(a, 256.0, 192.0, 10)
     assert float(host.overlap_fraction(a, 256.0, 192.0, 10)) == pytest.approx(
-        float(G.overlap_fraction(jnp.asarray(a), 256.0, 192.0, 10)), abs=1e-12)
+        float(G.overlap_fraction(jnp.asarray(a), 256.0, 192.0, 10)), abs=ties / 100 + 1e-12)
 
 
 def _overlap_fraction_numpy(p, width, height, n):
-    """The numpy form `host.overlap_fraction`'s kernel replaces (the direct reference)."""
+    """The numpy form `host.overlap_fraction`'s kernel replaces (the direct reference) -> (fraction, ties): ties
+    counts the grid points within 1e-9 px of a border (1e-6 px outside the frame), which another rounding of
+    ``H x`` (numba, BLAS, FMA or not: a few ulp of the ~300 px coordinates) may put on either side."""
     gx, gy = np.meshgrid(np.linspace(0.0, width - 1.0, n), np.linspace(0.0, height - 1.0, n))
     q = host.to_matrix(p)[..., :2, :] @ np.stack([gx.ravel(), gy.ravel(), np.ones(n * n)])
     eps = 1e-6
-    inside = ((q[..., 0, :] >= -eps) & (q[..., 0, :] <= width - 1.0 + eps)
-              & (q[..., 1, :] >= -eps) & (q[..., 1, :] <= height - 1.0 + eps))
-    return inside.mean(-1)
+    x, y = q[..., 0, :], q[..., 1, :]
+    inside = (x >= -eps) & (x <= width - 1.0 + eps) & (y >= -eps) & (y <= height - 1.0 + eps)
+    near = np.minimum(np.minimum(np.abs(x + eps), np.abs(x - (width - 1.0 + eps))),
+                      np.minimum(np.abs(y + eps), np.abs(y - (height - 1.0 + eps)))) <= 1e-9
+    return inside.mean(-1), near.sum(-1)
 
 
 @SETTINGS
 @given(params, st.sampled_from([2, 3, 10, 17]), st.sampled_from([(256.0, 192.0), (5.0, 3.0), (1.0, 40.0)]))
 def test_overlap_fraction_kernel_is_the_numpy_form(a, n, size):
-    """Every grid point inside or out exactly as the numpy form decides (border points of near-identities
-    included), batched or not."""
+    """Every grid point inside or out as the numpy form decides, but for those on a border to round-off (none for
+    the near-identities below: their border points are 1e-7 px or more from the 1e-6 px margin), batched or not."""
     a = np.asarray(a, np.float64)
     w, h = size
-    assert host.overlap_fraction(a, w, h, n) == _overlap_fraction_numpy(a, w, h, n)
+    want, ties = _overlap_fraction_numpy(a, w, h, n)
+    assert abs(host.overlap_fraction(a, w, h, n) - want) <= ties / n**2 + 1e-12
     for p in (np.array([1.0, 0.0, 0.0, 0.0]), np.array([1.0, 1e-9, 1e-7, -1e-7]), np.array([1.0, np.pi, w - 1, h - 1])):
-        assert host.overlap_fraction(p, w, h, n) == _overlap_fraction_numpy(p, w, h, n)
+        want, ties = _overlap_fraction_numpy(p, w, h, n)
+        assert ties == 0 and host.overlap_fraction(p, w, h, n) == want
     batch = np.stack([a, a * np.array([1.0, -1.0, 0.5, 2.0])])[None]
-    np.testing.assert_array_equal(host.overlap_fraction(batch, w, h, n), _overlap_fraction_numpy(batch, w, h, n))
+    want, ties = _overlap_fraction_numpy(batch, w, h, n)
+    assert np.all(np.abs(host.overlap_fraction(batch, w, h, n) - want) <= ties / n**2 + 1e-12)
