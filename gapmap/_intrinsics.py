@@ -1,5 +1,5 @@
 """LLVM intrinsics, and the small products built on them, for the numba kernels that repeat numpy's arithmetic
-bit for bit (a leaf module)."""
+operation for operation (a leaf module)."""
 
 from __future__ import annotations
 

@@ -172,7 +172,7 @@ def _make_backend(fe: dict):
         return _OpenCVBackend(det, n, False, one_pass=True), False
     if name == "surf_ldb":
         try:
-            from ._surf_ldb import SurfLdbDetector  # lazy: torch/kornia only when this backend is used
+            from ._surf_ldb import SurfLdbDetector  # lazy: numba's kernels compile only when this backend is used
         except ImportError as e:
             raise ConfigError(f"frontend.backend = 'surf_ldb' is not available: {e}") from None
         return SurfLdbDetector(fe), True

@@ -23,8 +23,8 @@ import numpy as np
 
 from ._box_responses import det_trace, filter_side, table
 from ._box_responses import hessian_responses, hessian_responses_strided  # noqa: F401  (test_surf_ldb imports them)
-from ._box_responses import integral_image  # noqa: F401  (test_surf_ldb imports it from here, as before the split)
-from ._orientation import haar_responses  # noqa: F401  (test_surf_ldb imports it from here, as before the split)
+from ._box_responses import integral_image  # noqa: F401  (re-exported: part of the detector's API)
+from ._orientation import haar_responses  # noqa: F401  (re-exported: part of the detector's API)
 
 
 def _octave_stack(img: np.ndarray, octave: int, n_layers: int, cache: dict, tab: tuple[np.ndarray, int, bool]):

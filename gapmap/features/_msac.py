@@ -4,7 +4,8 @@ Points are handled as complex numbers ``z = x + i y``: a similarity is ``z_i = A
 ``A = s e^{i theta}``, so a 2-point hypothesis and the least-squares refit are closed-form.
 
 The hypotheses are scored by a serial numba kernel that does numpy's own arithmetic, operation for operation,
-so the result is bit for bit that of the vectorised numpy form (``r2 = |z_i - (A z_j + T)|^2`` over
+so the result is that of the vectorised numpy form to round-off (on CPUs whose numpy loops round as
+below, bit for bit) (``r2 = |z_i - (A z_j + T)|^2`` over
 ``(iterations, K)``, ``cost = min(r2, t^2).sum(1)``, ``argmin``) without its ``(iterations, K)`` temporaries:
 numpy 2's AVX2 loops (this x86-64) multiply complex numbers with an FMA and take ``|z|`` as
 ``max * sqrt(fma(q, q, 1))`` (``q = min / max``), and divide complex numbers by Smith's method; a row sum is

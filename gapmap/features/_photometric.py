@@ -1,4 +1,4 @@
-"""Photometric refinement of a loop-path link over the frames' overlap (issue 11, 10-20 % overlap).
+"""Photometric refinement of a loop-path link over the frames' overlap (made for 10-20 % overlap).
 
 At 10-20 % overlap a link rests on 13-40 keypoint correspondences in one strip of the frames: it is well placed
 there and extrapolates poorly to frame j's far corners (the links bench_recall counts false, 3-5 px at a corner,

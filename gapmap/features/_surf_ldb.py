@@ -3,7 +3,8 @@
 ``SurfLdbDetector(cfg_frontend)`` reads its keys (prefixed ``surf_`` / ``ldb_``, declared in `gapmap._settings`) and
 ``max_features`` from the ``[frontend]`` config section. Input is the 8-bit grey processing frame (~256x192,
 CLAHE already applied by the extractor); output keypoints are in that frame's pixels (pixel centres,
-``(0, 0)`` top-left). Pure numpy/OpenCV: no torch threads, nothing downloaded.
+``(0, 0)`` top-left). numpy/OpenCV with serial numba kernels (`_box_responses`, `_fast_hessian`, `_orientation`, `_ldb`): no
+torch threads, nothing downloaded.
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ composited by one of `METHODS`:
 Before compositing, ``illumination`` (``"overlaps"`` | ``"affine"`` | ``"multiplicative"`` | ``"none"``) removes the
 light fall-off estimated from the survey itself and ``frame_gain`` equalises the exposure of every frame
 (`_mosaic._illumination`). With ``illumination="none"``, ``frame_gain=False`` the last-on-top and feather
-renderings are exactly those of earlier versions. The canvas is the bounding box of all frame footprints; when
+renderings are the plain ones. The canvas is the bounding box of all frame footprints; when
 it would exceed ``max_pixels`` it is downscaled to fit (a warning is returned and the caller prints it): memory
 stays bounded by ``max_pixels`` whatever the trajectory (a diverged estimate spanning 1e6 px still gives a small
 picture, never an out-of-memory). Beside ``mosaic.png``: ``mosaic.pgw`` (world file, INTERFACE.md) always, and
@@ -24,7 +24,7 @@ QGIS; ``mosaic.dzi`` + ``mosaic_files/`` + ``mosaic.html``: Deep Zoom and a brow
 tile row from `render_tiles` (seam methods only), memory independent of the canvas size; ``mosaic.png`` is then the
 same tiles box-reduced by the smallest power of two that fits ``max_pixels`` (its ``.pgw`` describes it), one
 rendering pass. ``"auto"``: ``"tiff"`` when the full-resolution canvas exceeds ``max_pixels`` (a small survey keeps
-the one PNG, exactly as before), ``"off"``: never. The tiled canvas is itself capped by ``tiled_max_pixels``
+the one PNG), ``"off"``: never. The tiled canvas is itself capped by ``tiled_max_pixels``
 (a diverged trajectory must not fill the disk).
 
 `render_trajectory`: frame centres (coloured by connected component), consecutive links (grey), non-consecutive
@@ -153,7 +153,7 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
     """Write the mosaic to ``path`` (PNG) and its world file beside it (``path`` with suffix ``.pgw``).
 
     ``images`` yields ``(frame index, image)`` in drawing order, read once. ``method`` (one of `METHODS`; None:
-    ``"feather"`` if ``blend`` else ``"last_on_top"``, the earlier behaviour). ``illumination``/``frame_gain``:
+    ``"feather"`` if ``blend`` else ``"last_on_top"``). ``illumination``/``frame_gain``:
     module docstring. ``bands``: pyramid levels of ``"multiband"``; ``tile_px``: tile side of the seam methods;
     ``memory_mb``: frames beyond this are kept in a memory-mapped temporary file. ``seams_path``,
     ``flat_path``: optional PNGs of the seam map and of the flat field (grey, brightest = 255). ``tiled``,

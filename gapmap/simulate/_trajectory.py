@@ -45,7 +45,7 @@ PRESETS: dict[str, Preset] = {
     "tiny": Preset(36, 2, 1, 1, 0.3, 0.5, 16, cut_tracks=(1, 2), min_loop_overlap=0.4,
                    description="fast test/demo survey: 3 tracks, 2 jumps, each closable by a loop at once"),
     # Tracks at ~30 % side overlap, as real lawnmower surveys have: the segments after the jumps can only be
-    # re-attached through side pairs overlapping 20-35 % (the case of issue 11, shown by `gapmap demo`).
+    # re-attached through side pairs overlapping 20-35 % (shown by `gapmap demo`).
     "demo": Preset(100, 3, 2, 1, 0.3, 0.7, 24, altitude_std=0.04, min_loop_overlap=0.2,
                    description="~100 frames, ~30 % side overlap, 3 gaps only side pairs can bridge"),
     "dense": Preset(245, 6, 3, 2, 0.18, 0.4, 40, 4, description="paper Dataset 1: dense, 6 large jumps"),
@@ -57,7 +57,7 @@ PRESETS: dict[str, Preset] = {
                      description="paper Dataset 3: sparse, ~15 non-overlapping pairs"),
     # Lawnmower tracks at ~30 % side overlap (spacing 0.7 of the frame width) with 6 jumps inside tracks: the
     # segment after a jump can only be re-attached through side pairs overlapping 20-35 %, the case real
-    # surveys have and the generous presets above hide (issue 11). Redrawn until the pairs overlapping
+    # surveys have and the generous presets above hide. Redrawn until the pairs overlapping
     # >= 20 % connect every frame.
     "sidelap": Preset(200, 6, 3, 1, 0.3, 0.7, 30, altitude_std=0.04, min_loop_overlap=0.2,
                       description="~30 % side overlap, 6 jumps bridged only by 20-35 % side pairs"),
@@ -67,11 +67,11 @@ PRESETS: dict[str, Preset] = {
                             description="sidelap sized for a 1920x1080 --source texture at 256x192: 3 jumps"),
     "transects": Preset(92, 0, 1, 0, 0.3, 0.55, 22, transects=2, tracks_per_transect=2,
                         description="paper Dataset 4: two unconnected transects"),
-    # Issue 14's benchmark survey, a whole dive: 10,000 frames of 256x192 on a ~30 % side-overlap lawnmower, 58
+    # The benchmark survey of a whole dive: 10,000 frames of 256x192 on a ~30 % side-overlap lawnmower, 58
     # tracks of 170 frames (a roughly square area, ~10,000 x 11,000 texture px: made lazily in tiles), gaps at the
     # rate of `sidelap` (a jump every ~500 frames, 1 % blurred, 0.5 % textureless).
     "dive": Preset(10_000, 20, 100, 50, 0.3, 0.7, 170, altitude_std=0.04, min_loop_overlap=0.2, image_size=(256, 192),
-                   description="issue 14's whole dive: 10,000 frames of 256x192, ~30 % side overlap, 20 jumps"),
+                   description="a whole dive: 10,000 frames of 256x192, ~30 % side overlap, 20 jumps"),
 }
 
 
