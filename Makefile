@@ -9,6 +9,7 @@ $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[dev]'
+	$(PY) -m gapmap warmup --quiet  # numba's kernels compiled for this CPU now, not in the first run
 	touch $(STAMP)
 
 install: $(STAMP)

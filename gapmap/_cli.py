@@ -2,6 +2,7 @@
 
 Every user error (`GapmapError`) becomes one line on stderr and exit status 2; Ctrl-C exits 130, SIGTERM 143
 (`gapmap run` first saves its progress: `gapmap._interrupt`).
+A command that maps starts the numba warm-up in the background when numba's cache is cold (`gapmap._warmup`).
 Each sub-command lives in its own module ``gapmap/_commands/<name>.py`` exposing
 ``add_arguments(parser)`` and ``main(args) -> int``; modules are imported only when their command runs,
 so ``gapmap --help`` stays fast.
@@ -23,7 +24,10 @@ COMMANDS = {
     "sweep": "parameter sweeps over configs, surveys and seeds",
     "tune": "gradient-based tuning of noise covariances",
     "demo": "the whole pipeline on a built-in synthetic survey",
+    "warmup": "compile the numba kernels into numba's cache (once, after installing)",
 }
+# Commands that run the numba kernels: on a cold cache they start the background warm-up (gapmap._warmup).
+_WARMS_UP = ("run", "baseline", "sweep", "tune", "demo")
 
 
 def _module(name: str):
@@ -57,6 +61,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        if args.command in _WARMS_UP:
+            from ._warmup import start_background
+            start_background()
         return int(_module(args.command).main(args) or 0)
     except GapmapError as e:
         print(f"gapmap: {e}", file=sys.stderr)

@@ -9,6 +9,10 @@ from hypothesis import settings
 
 import gapmap  # noqa: F401  (float64 + XLA flags before jax is used anywhere)
 
+# The CLI's background numba warm-up (gapmap._warmup) stays off in the suite's subprocesses: every test process
+# compiles what it calls, and tests/test_warmup.py tests the warm-up itself.
+os.environ.setdefault("GAPMAP_WARMUP", "0")
+
 # Property tests draw the same examples on every run (the suite is deterministic); settings made in the test
 # modules (max_examples, deadline) inherit this profile.
 settings.register_profile("gapmap", derandomize=True, database=None)
