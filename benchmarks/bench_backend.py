@@ -42,8 +42,8 @@ import numpy as np
 from gapmap._compile_log import compilations
 from gapmap.estimator import CorrectionProblem, DenseEKF, Observations
 from gapmap.estimator._active import ActiveSetEKF
-from gapmap.geometry._host import compose_np, overlap_fraction_np, relative_np
-from gapmap.simulate import PRESETS, pose_matrices, similarity_params
+from gapmap.geometry import host
+from gapmap.simulate import PRESETS, pose_matrices
 from gapmap.simulate._trajectory import _cut_lawnmower
 
 W, H = 256, 192
@@ -64,7 +64,7 @@ def _pairs_near(truth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
                                                   np.sin(truth[:, 1]) * c[0] + np.cos(truth[:, 1]) * c[1]], 1)
     r = np.hypot(W, H) * truth[:, 0].max()
     pr = np.array(sorted(cKDTree(cen).query_pairs(r)), np.int64).reshape(-1, 2)
-    frac = overlap_fraction_np(relative_np(truth[pr[:, 0]], truth[pr[:, 1]]), W, H, 8)
+    frac = host.overlap_fraction(host.relative(truth[pr[:, 0]], truth[pr[:, 1]]), W, H, 8)
     keep = frac > 0
     return pr[keep], frac[keep]
 
@@ -76,7 +76,7 @@ def make_sequence(n: int, seed: int, false_candidates: int) -> dict:
     preset = dataclasses.replace(PRESETS["dive"], jumps=max(1, round(20 * n / 10_000)))  # the dive's rate of gaps
     poses, _ = _cut_lawnmower(rng, preset, n, W, H, 1.5)
     G = pose_matrices(poses, W, H)
-    truth = similarity_params(np.linalg.inv(G[0])[None] @ G)
+    truth = host.from_matrix(np.linalg.inv(G[0])[None] @ G)
     pairs, frac = _pairs_near(truth)
     over = {(int(a), int(b)): float(f) for (a, b), f in zip(pairs, frac)}
     by_j: dict = {}
@@ -85,7 +85,7 @@ def make_sequence(n: int, seed: int, false_candidates: int) -> dict:
 
     def noisy(i, j):
         R = R_BASE * rng.uniform(0.5, 2.0)
-        return relative_np(truth[i], truth[j]) + rng.multivariate_normal(np.zeros(4), R), R
+        return host.relative(truth[i], truth[j]) + rng.multivariate_normal(np.zeros(4), R), R
 
     frames = []
     for k in range(1, n):
@@ -157,7 +157,7 @@ def drive(backends: list, seq: dict, on_search=None) -> dict:
             ob = Observations.of([r[0] for r in rows], [r[1] if len(r) == 4 else k for r in rows],
                                  [r[-2] for r in rows], [r[-1] for r in rows])
             for m, b in enumerate(backends):
-                app = None if st["cons"] is None else compose_np(b.means()[k - 1], st["cons"][0])
+                app = None if st["cons"] is None else host.compose(b.means()[k - 1], st["cons"][0])
                 spent[m] += timed(m, "update", lambda b=b, app=app: b.update(ob, append=app))[1]
             for r in rows:
                 a = r[0]
@@ -306,9 +306,7 @@ def run_fidelity(args) -> dict:
 
 
 def _cen(x, c):
-    from gapmap.geometry._host import transform_points_np
-
-    return np.array([transform_points_np(p, c[None])[0] for p in np.asarray(x)])
+    return np.array([host.transform_points(p, c[None])[0] for p in np.asarray(x)])
 
 
 def main() -> None:

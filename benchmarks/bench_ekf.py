@@ -32,7 +32,7 @@ from gapmap import estimator as E
 from gapmap import geometry
 from gapmap._config import default_config
 from gapmap.estimator import _ekf
-from gapmap.geometry._host import compose_np
+from gapmap.geometry import host
 
 
 
@@ -175,7 +175,7 @@ def bench_sequence(n_frames, rng, cfg, initial: int, growth: int):
                              append=(gm, gs), growth=growth)
         else:
             # the mapper's recentring: the new frame enters at x_{k-1} (+) z
-            prior = compose_np(np.asarray(state.mean)[k - 1], np.array([1.0, 0.0, 30.0, 0.0]))
+            prior = host.compose(np.asarray(state.mean)[k - 1], np.array([1.0, 0.0, 30.0, 0.0]))
             rows = K if n % 10 == 0 and n > 4 else 1
             i, j = np.zeros(rows, np.int32), np.full(rows, k, np.int32)
             z = np.tile([1.0, 0.0, 0.0, 0.0], (rows, 1))

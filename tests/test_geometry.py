@@ -1,5 +1,6 @@
-"""The 4-DOF similarity group by its axioms (jaxlie style), for the JAX functions and their numpy twins
-(`geometry.host`) alike, the twins against the JAX functions, Jacobians vs finite differences, frame overlap."""
+"""The 4-DOF similarity group by its axioms (jaxlie style), for the JAX functions and the host ones
+(`geometry.host`) alike, the host functions against the JAX ones, Jacobians vs finite differences and vs
+``jax.jacfwd``, frame overlap."""
 
 import gapmap  # noqa: F401  (float64 before jax)
 import jax
@@ -118,16 +119,18 @@ def test_wrap_angle_boundaries_and_difference():
     assert d[1] == pytest.approx(-0.2)
 
 
-def _fd_jacobians(a, b, h=1e-6):
-    """Central differences of `relative`, all 4 directions of both arguments in one batched call."""
+def _fd_jacobians(a, b, h=1e-6, f=None):
+    """Central differences of ``f`` (default the JAX `relative`; host functions too), all 4 directions of both
+    arguments in one batched call."""
+    f = G.relative if f is None else f
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     ea = np.diag(h * np.maximum(1.0, np.abs(a)))
     eb = np.diag(h * np.maximum(1.0, np.abs(b)))
     A = np.concatenate([a + ea, a - ea, np.tile(a, (8, 1))])
     B = np.concatenate([np.tile(b, (8, 1)), b + eb, b - eb])
-    r = G.relative(jnp.asarray(A), jnp.asarray(B))
-    Ja = np.asarray(G.difference(r[0:4], r[4:8])).T / (2 * np.diag(ea))[None, :]
-    Jb = np.asarray(G.difference(r[8:12], r[12:16])).T / (2 * np.diag(eb))[None, :]
+    r = np.asarray(f(A, B))
+    Ja = host.difference(r[0:4], r[4:8]).T / (2 * np.diag(ea))[None, :]
+    Jb = host.difference(r[8:12], r[12:16]).T / (2 * np.diag(eb))[None, :]
     return Ja, Jb
 
 
@@ -154,6 +157,68 @@ def test_relative_jacobians_batched():
     # a (2, 3) batch as well
     Ja2, _ = G.relative_jacobians(jnp.asarray(a).reshape(2, 3, 4), jnp.asarray(b).reshape(2, 3, 4))
     np.testing.assert_allclose(np.asarray(Ja2).reshape(6, 4, 4), np.asarray(Ja), atol=1e-12)
+
+
+# the host Jacobians (closed form, numba) against the JAX group's forward-mode derivatives: different compilers
+# and formulas, so a tolerance (1e-10 of the Jacobian's largest entry: round-off, far below any wrong term)
+_JACFWD = {name: jax.jit(jax.jacfwd(getattr(_G, name), argnums=(0, 1))) for name in ("relative", "compose")}
+
+
+def _assert_jacobians(got, want, rtol=1e-10):
+    scale = 1.0 + max(np.abs(np.asarray(w)).max() for w in want)
+    for g, w in zip(got, want):
+        np.testing.assert_allclose(g, np.asarray(w), rtol=rtol, atol=rtol * scale)
+
+
+@SETTINGS
+@given(params, params)
+def test_host_jacobians_are_jacfwd_of_the_jax_group(a, b):
+    ja, jb = jnp.asarray(a), jnp.asarray(b)
+    _assert_jacobians(host.relative_jacobians(a, b), _JACFWD["relative"](ja, jb))
+    _assert_jacobians(host.compose_jacobians(a, b), _JACFWD["compose"](ja, jb))
+    # the JAX module's own relative_jacobians (vmapped jacfwd) agrees as well
+    _assert_jacobians(host.relative_jacobians(a, b), G.relative_jacobians(ja, jb))
+
+
+@SETTINGS
+@given(params, params)
+def test_host_jacobians_vs_finite_differences(a, b):
+    for jac, f in ((host.relative_jacobians, host.relative), (host.compose_jacobians, host.compose)):
+        Ja, Jb = jac(a, b)
+        Fa, Fb = _fd_jacobians(a, b, f=f)
+        scale = 1.0 + np.abs(Fa).max() + np.abs(Fb).max()
+        np.testing.assert_allclose(Ja, Fa, atol=1e-6 * scale, err_msg=f.__name__)
+        np.testing.assert_allclose(Jb, Fb, atol=1e-6 * scale, err_msg=f.__name__)
+
+
+def test_host_group_broadcasts_and_kernels_may_write_in_place():
+    rng = np.random.default_rng(1)
+    a = np.c_[rng.uniform(0.5, 2, 6), rng.uniform(-3, 3, 6), rng.uniform(-200, 200, (6, 2))]
+    b = np.c_[rng.uniform(0.5, 2, 6), rng.uniform(-3, 3, 6), rng.uniform(-200, 200, (6, 2))]
+    A, B = a.reshape(2, 3, 4), b.reshape(2, 3, 4)
+    for name in ("compose", "relative"):
+        f = getattr(host, name)
+        assert f(A, B).shape == (2, 3, 4) and f(a[0], b[0]).shape == (4,)
+        np.testing.assert_array_equal(f(A, B).reshape(6, 4), np.stack([f(x, y) for x, y in zip(a, b)]))
+        np.testing.assert_array_equal(f(a[0], b), np.stack([f(a[0], y) for y in b]))  # (4,) against (6, 4)
+        jac = getattr(host, name + "_jacobians")
+        Ja, Jb = jac(A, b[:3])
+        assert Ja.shape == Jb.shape == (2, 3, 4, 4)
+        np.testing.assert_array_equal(Ja[1, 2], jac(a[5], b[2])[0])
+    assert host.inverse(A).shape == (2, 3, 4) and host.compose(a[:0], b[:0]).shape == (0, 4)
+    assert np.ndim(host.wrap_angle(7.0)) == 0 and host.wrap_angle(np.zeros((2, 3))).shape == (2, 3)
+    frozen = a.copy()
+    frozen.flags.writeable = False  # e.g. np.asarray of a jax array
+    np.testing.assert_array_equal(host.relative(frozen, b), host.relative(a, b))
+    # the numba kernels read all of their inputs before writing: the output may be an input
+    for kernel, f in ((host.compose_into, host.compose), (host.relative_into, host.relative)):
+        for k in (0, 1):
+            x, y = a[0].copy(), b[0].copy()
+            kernel(x, y, (x, y)[k])
+            np.testing.assert_array_equal((x, y)[k], f(a[0], b[0]))
+    x = a[0].copy()
+    host.inverse_into(x, x)
+    np.testing.assert_array_equal(x, host.inverse(a[0]))
 
 
 def test_frame_points():
@@ -206,17 +271,17 @@ def test_overlap_fraction_is_the_shared_area(a):
     assert float(G.overlap_fraction(jnp.asarray(a), float(w), float(h), 60)) == pytest.approx(area, abs=0.05)
 
 
-_TWINS = ("to_matrix", "compose", "inverse", "relative", "difference", "transform_points", "wrap_angle")
+_HOST = ("to_matrix", "compose", "inverse", "relative", "difference", "transform_points", "wrap_angle")
 
 
 @SETTINGS
 @given(params, params, st.lists(st.tuples(st.floats(-300, 300), st.floats(-300, 300)), min_size=1, max_size=6))
-def test_numpy_twins_are_the_jax_functions(a, b, pts):
+def test_host_functions_are_the_jax_functions(a, b, pts):
     pts = np.asarray(pts, np.float64)
     ja, jb = jnp.asarray(a), jnp.asarray(b)
     args = {"to_matrix": (a,), "compose": (a, b), "inverse": (a,), "relative": (a, b), "difference": (a, b),
             "transform_points": (a, pts), "wrap_angle": (np.asarray(7.0 * a[1]),)}
-    for name in _TWINS:
+    for name in _HOST:
         got = getattr(host, name)(*args[name])
         want = np.asarray(getattr(G, name)(*(jnp.asarray(x) for x in args[name])))
         np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-9, err_msg=name)
@@ -231,13 +296,6 @@ def test_numpy_twins_are_the_jax_functions(a, b, pts):
     flipped = a * np.array([-1.0, 1.0, 1.0, 1.0]) + np.array([0.0, np.pi, 0.0, 0.0])  # (-s, theta + pi)
     np.testing.assert_allclose(host.to_matrix(host.canonical(flipped)), host.to_matrix(flipped[None]), atol=1e-9)
     assert host.canonical(flipped)[0, 0] > 0
-
-
-def test_old_twin_names_are_the_host_functions():
-    from gapmap.geometry import _host
-
-    assert _host.matrix_np is host.to_matrix and _host.params_np is host.from_matrix
-    assert _host.compose_np is host.compose and _host.canonical_np is host.canonical
 
 
 @SETTINGS

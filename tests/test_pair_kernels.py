@@ -1,30 +1,28 @@
 """The per-pair matching path's numba kernels against the numpy forms they replaced (direct references, written
 out here): bit for bit where the kernel rounds as numpy did, to round-off where it says so."""
 
+import gapmap  # noqa: F401  (float64 before jax)
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-import gapmap  # noqa: F401
+from gapmap import geometry
 from gapmap.features import predict_pair
 from gapmap.geometry import host
 
-
-def _fd_jacobian(fn, x, eps):
-    E = np.diag(eps)
-    F = fn(np.concatenate([x + E, x - E]))
-    return (host.difference(F[:4], F[4:]) / (2 * eps[:, None])).T
+_JACFWD = {name: jax.jit(jax.jacfwd(getattr(geometry, name), argnums=(0, 1))) for name in ("relative", "compose")}
 
 
-def _predict_pair_numpy(x_c, x_r, P_cc, P_cr, P_rr, z_rk, R_rk):
-    eps = np.array([1e-6, 1e-6, 1e-4, 1e-4])
+def _predict_pair_jax(x_c, x_r, P_cc, P_cr, P_rr, z_rk, R_rk):
+    """The first-order propagation written out with numpy products and ``jax.jacfwd`` Jacobians of the JAX group
+    (an independent reference)."""
+    Jc, Jr = (np.asarray(J) for J in _JACFWD["relative"](jnp.asarray(x_c), jnp.asarray(x_r)))
     z_cr = host.relative(x_c, x_r)
-    Jc = _fd_jacobian(lambda v: host.relative(v, x_r), x_c, eps)
-    Jr = _fd_jacobian(lambda v: host.relative(x_c, v), x_r, eps)
     P_rel = Jc @ P_cc @ Jc.T + Jr @ P_rr @ Jr.T + Jc @ P_cr @ Jr.T + Jr @ P_cr.T @ Jc.T
-    A = _fd_jacobian(lambda v: host.compose(v, z_rk), z_cr, eps)
-    B = _fd_jacobian(lambda v: host.compose(z_cr, v), z_rk, eps)
+    A, B = (np.asarray(J) for J in _JACFWD["compose"](jnp.asarray(z_cr), jnp.asarray(z_rk)))
     P = A @ P_rel @ A.T + B @ R_rk @ B.T
-    return host.compose(z_cr, z_rk), 0.5 * (P + P.T)
+    return 0.5 * (P + P.T)
 
 
 def _pose(rng):
@@ -32,8 +30,10 @@ def _pose(rng):
 
 
 @pytest.mark.parametrize("seed", range(4))
-def test_predict_pair_is_the_numpy_propagation(seed):
-    """Same mean and covariance, bit for bit, as the numpy finite-difference propagation (angles near +-pi too)."""
+def test_predict_pair_is_the_first_order_propagation(seed):
+    """The mean is ``compose(relative(x_c, x_r), z_rk)`` (the same host kernels: the same bits), the covariance the
+    propagation through the JAX group's ``jacfwd`` Jacobians to round-off (entries to 1e-9 of
+    ``sqrt(P_ii P_jj)``: two compilers, products summed in other orders), angles near +-pi too."""
     rng = np.random.default_rng(seed)
     for trial in range(50):
         x_c, x_r, z_rk = _pose(rng), _pose(rng), _pose(rng)
@@ -42,10 +42,12 @@ def test_predict_pair_is_the_numpy_propagation(seed):
         L = rng.normal(size=(8, 8)) * np.array([1e-3, 1e-3, 1, 1] * 2)
         P = L @ L.T
         R = np.diag(rng.uniform(1e-6, 1e-2, 4))
-        got = predict_pair(x_c, x_r, P[:4, :4], P[:4, 4:], P[4:, 4:], z_rk, R)
-        ref = _predict_pair_numpy(x_c, x_r, P[:4, :4], P[:4, 4:], P[4:, 4:], z_rk, R)
-        np.testing.assert_array_equal(got[0], ref[0])
-        np.testing.assert_array_equal(got[1], ref[1])
+        z, Pz = predict_pair(x_c, x_r, P[:4, :4], P[:4, 4:], P[4:, 4:], z_rk, R)
+        np.testing.assert_array_equal(z, host.compose(host.relative(x_c, x_r), z_rk))
+        ref = _predict_pair_jax(x_c, x_r, P[:4, :4], P[:4, 4:], P[4:, 4:], z_rk, R)
+        d = np.sqrt(np.diag(ref))
+        assert np.all(np.abs(Pz - ref) <= 1e-9 * np.outer(d, d)), np.abs(Pz - ref) / np.outer(d, d)
+        np.testing.assert_array_equal(Pz, Pz.T)
 
 
 def _guided_matches_numpy(fi, fj, params, radius, max_distance, ratio=0.9):

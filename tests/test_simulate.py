@@ -12,6 +12,7 @@ from hypothesis import strategies as st
 
 import gapmap
 from gapmap import geometry
+from gapmap.geometry import host
 from gapmap.io import read_table, read_trajectory
 from gapmap.simulate import (
     PRESETS,
@@ -22,11 +23,9 @@ from gapmap.simulate import (
     overlapping_pairs,
     polygon_area,
     procedural_seabed,
-    similarity_matrix,
     simulate_survey,
 )
 from gapmap.simulate._trajectory import generate_poses, pose_matrices
-from gapmap.simulate._overlap import similarity_params
 
 from conftest import REPO, SEABED_PAIR
 
@@ -99,9 +98,9 @@ def test_clip_matches_raster_and_is_symmetric(s, theta, tx, ty):
 def test_footprints_follow_interface_convention():
     p = np.array([[2.0, np.pi / 2, 10.0, 20.0]])
     q = footprints(p, 5, 3)[0]
-    H = similarity_matrix(p[0])
+    H = host.to_matrix(p[0])
     assert np.allclose(q[2], (H @ [4.0, 2.0, 1.0])[:2])
-    assert np.allclose(similarity_params(H), p[0])
+    assert np.allclose(host.from_matrix(H), p[0])
 
 
 def test_components_labels():
@@ -116,7 +115,7 @@ def test_presets_have_their_jumps_and_stay_connected(name):
     p = PRESETS[name]
     poses, jumps = generate_poses(np.random.default_rng(0), p, p.frames, W, H)
     assert len(poses) == p.frames and len(jumps) == p.jumps
-    quads = footprints(similarity_params(pose_matrices(poses, W, H)), W, H)
+    quads = footprints(host.from_matrix(pose_matrices(poses, W, H)), W, H)
     diag = np.hypot(W, H)
     centres = quads.mean(1)
     for k in jumps:
@@ -149,7 +148,7 @@ def test_every_tiny_gap_closes_by_a_large_loop_overlap(tmp_path):
 def test_transects_never_overlap_each_other():
     p = PRESETS["transects"]
     poses, jumps = generate_poses(np.random.default_rng(0), p, p.frames, W, H)
-    quads = footprints(similarity_params(pose_matrices(poses, W, H)), W, H)
+    quads = footprints(host.from_matrix(pose_matrices(poses, W, H)), W, H)
     pairs, _ = overlapping_pairs(quads)
     lab = components(len(poses), pairs)
     assert lab.max() == 1 and jumps == [p.frames // 2]
@@ -192,7 +191,7 @@ def test_survey_files_and_counts(tiny_clean):
 
 def _warp_into(img_j, p_i, p_j):
     """Frame j resampled in frame i's pixels with iHj = inv(H_i) H_j, and the valid mask."""
-    iHj = np.linalg.inv(similarity_matrix(p_i)) @ similarity_matrix(p_j)
+    iHj = np.linalg.inv(host.to_matrix(p_i)) @ host.to_matrix(p_j)
     jHi = np.linalg.inv(iHj)
     warped = cv2.warpAffine(img_j, jHi[:2], (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
     mask = cv2.warpAffine(np.ones((H, W), np.uint8), jHi[:2], (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)
@@ -238,8 +237,8 @@ def test_seed_reproduces_bytes_and_shuffle_keeps_geometry(tmp_path):
     assert np.allclose(ps[0], [1, 0, 0, 0])
     # Same relative motion between the same two survey frames, whatever the written order.
     for i, j in [(0, 1), (2, 5), (4, 3)]:
-        rel_s = np.linalg.inv(similarity_matrix(ps[i])) @ similarity_matrix(ps[j])
-        rel_0 = np.linalg.inv(similarity_matrix(p0[order[i]])) @ similarity_matrix(p0[order[j]])
+        rel_s = np.linalg.inv(host.to_matrix(ps[i])) @ host.to_matrix(ps[j])
+        rel_0 = np.linalg.inv(host.to_matrix(p0[order[i]])) @ host.to_matrix(p0[order[j]])
         assert np.allclose(rel_s, rel_0, atol=1e-9)
     assert s["non_overlapping_consecutive_pairs"] >= 0
 
@@ -386,7 +385,7 @@ def test_large_texture_is_tiled_and_frames_stay_consistent(tmp_path):
     names, params, _ = read_trajectory(out / "groundtruth.csv")
     gi = cv2.imread(str(out / "images" / names[0]), cv2.IMREAD_GRAYSCALE).astype(float)
     gj = cv2.imread(str(out / "images" / names[1]), cv2.IMREAD_GRAYSCALE)
-    iHj = np.linalg.inv(similarity_matrix(params[0])) @ similarity_matrix(params[1])
+    iHj = np.linalg.inv(host.to_matrix(params[0])) @ host.to_matrix(params[1])
     warped = cv2.warpAffine(gj, np.linalg.inv(iHj)[:2], (256, 192), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
     mask = cv2.warpAffine(np.ones((192, 256), np.uint8), np.linalg.inv(iHj)[:2], (256, 192),
                           flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP)

@@ -15,9 +15,8 @@ import gapmap  # noqa: F401  (float64, XLA flags)
 from gapmap.estimator import DenseEKF, Observations, _ekf
 from gapmap.estimator._active import ActiveSetEKF
 from gapmap.estimator._backend import CorrectionProblem
-from gapmap.estimator._blocks_np import centre_d2_np, mi_from_blocks_np, relative_jacobians_np
-from gapmap.geometry import relative_jacobians
-from gapmap.geometry._host import compose_np, relative_np
+from gapmap.estimator._blocks import centre_d2, mutual_information
+from gapmap.geometry import host, relative_jacobians
 
 W, H = 256.0, 192.0
 GEN_STD = np.array([1.0, np.pi, 1e4, 1e4])
@@ -33,10 +32,10 @@ def _sequence(n=60, track=15, seed=0):
         t, p = divmod(k, track)
         x = p * 60.0 if t % 2 == 0 else (track - 1 - p) * 60.0
         truth[k] = [1.0 + 0.02 * np.sin(k), 0.05 * np.sin(0.3 * k), x, t * 55.0]
-    truth = relative_np(truth[0], truth)  # frame 0 the identity
+    truth = host.relative(truth[0], truth)  # frame 0 the identity
 
     def noisy(i, j):
-        return relative_np(truth[i], truth[j]) + rng.multivariate_normal(np.zeros(4), R_OBS)
+        return host.relative(truth[i], truth[j]) + rng.multivariate_normal(np.zeros(4), R_OBS)
 
     steps, virtual_at = [], {22, 23}
     flag = 0
@@ -83,7 +82,7 @@ def _run(backends, steps, check=None):
         rows = later if zc is None else first
         for b in backends:
             if rows:  # frame k recentred at x_{k-1} (+) z, as the mapper does
-                b.update(_obs(rows), append=None if zc is None else compose_np(b.means()[k - 1], zc))
+                b.update(_obs(rows), append=None if zc is None else host.compose(b.means()[k - 1], zc))
         for r in rows:
             pairs.append(r[:2]), zs.append(r[2]), covs.append(r[3])
         if corr:
@@ -107,7 +106,7 @@ def test_numpy_twins_match_jax():
     rng = np.random.default_rng(3)
     xi = np.column_stack([rng.uniform(0.8, 1.2, 7), rng.uniform(-3, 3, 7), rng.normal(0, 300, (7, 2))])
     xk = np.array([1.1, 0.4, 120.0, -40.0])
-    Ji, Jj = relative_jacobians_np(xi, np.broadcast_to(xk, xi.shape))
+    Ji, Jj = host.relative_jacobians(xi, np.broadcast_to(xk, xi.shape))
     Ja, Jb = relative_jacobians(xi, np.broadcast_to(xk, xi.shape))
     np.testing.assert_allclose(Ji, np.asarray(Ja), rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose(Jj, np.asarray(Jb), rtol=1e-12, atol=1e-12)
@@ -118,9 +117,9 @@ def test_numpy_twins_match_jax():
     Pkk = P[28:32, 28:32]
     R = np.diag([0.01, 0.01, 2.0, 2.0]) ** 2
     blocks = _ekf.PairBlocks(Pii, Pik, Pkk, xi, xk)
-    np.testing.assert_allclose(mi_from_blocks_np(Pii, Pik, Pkk, xi, xk, R),
+    np.testing.assert_allclose(mutual_information(Pii, Pik, Pkk, xi, xk, R),
                                np.asarray(_ekf.mutual_information_from_blocks(blocks, R)), rtol=1e-10)
-    np.testing.assert_allclose(centre_d2_np(Pii, Pik, Pkk, xi, xk, W, H),
+    np.testing.assert_allclose(centre_d2(Pii, Pik, Pkk, xi, xk, W, H),
                                np.asarray(_ekf.centre_mahalanobis_from_blocks(blocks, W, H)), rtol=1e-9)
 
 

@@ -39,9 +39,9 @@ import numpy as np
 from scipy.linalg import blas, cho_factor, cho_solve, lapack
 
 from .._errors import GapmapError
-from ..geometry._host import difference_np, relative_np, wrap_angle_np
+from ..geometry import host
 from ._backend import Backend, CorrectionOutcome, CorrectionProblem, SearchResult
-from ._blocks_np import centre_d2_np, mi_from_blocks_np, relative_jacobians_np
+from ._blocks import centre_d2, mutual_information
 from .correction import correct_trajectory
 from ._observations import Observations
 
@@ -209,7 +209,7 @@ class ActiveSetEKF(Backend):
             k = self._n
             self._grow_frames(k + 1)
             self._x[k] = np.asarray(append, np.float64).reshape(4)
-            self._x[k, 1] = wrap_angle_np(self._x[k, 1])
+            self._x[k, 1] = host.wrap_angle(self._x[k, 1])
             self._n = k + 1
             self._admit(k, np.diag(self.generic_std**2), protect=frames)
         if len(o) == 0:
@@ -244,10 +244,10 @@ class ActiveSetEKF(Backend):
         for m in range(K):
             Rbig[4 * m : 4 * m + 4, 4 * m : 4 * m + 4] = R[m]
         for it in range(self.iterations):
-            Ji, Jj = relative_jacobians_np(xi, xj)
+            Ji, Jj = host.relative_jacobians(xi, xj)
             Ji[si < 0], Jj[sj < 0] = 0.0, 0.0
-            y = (difference_np(z, relative_np(xi, xj)) - np.einsum("kab,kb->ka", Ji, difference_np(x0i, xi))
-                 - np.einsum("kab,kb->ka", Jj, difference_np(x0j, xj))).reshape(-1)
+            y = (host.difference(z, host.relative(xi, xj)) - np.einsum("kab,kb->ka", Ji, host.difference(x0i, xi))
+                 - np.einsum("kab,kb->ka", Jj, host.difference(x0j, xj))).reshape(-1)
             G = (np.einsum("nkb,kab->nka", Pc_i, Ji) + np.einsum("nkb,kab->nka", Pc_j, Jj)).reshape(n4, 4 * K)
             # H P H^T from the rows of G at the involved slots (frame 0's rows: Ji = 0, so they add nothing)
             Gi = G[rows_i.reshape(-1)].reshape(K, 4, 4 * K)
@@ -260,12 +260,12 @@ class ActiveSetEKF(Backend):
                 dx_i = np.where(si[:, None] >= 0, Gi.reshape(K, 4, 4 * K) @ u, 0.0)
                 dx_j = np.where(sj[:, None] >= 0, Gj.reshape(K, 4, 4 * K) @ u, 0.0)
                 xi, xj = x0i + dx_i, x0j + dx_j
-                xi[:, 1], xj[:, 1] = wrap_angle_np(xi[:, 1]), wrap_angle_np(xj[:, 1])
+                xi[:, 1], xj[:, 1] = host.wrap_angle(xi[:, 1]), host.wrap_angle(xj[:, 1])
         dx = (G @ u).reshape(-1, 4)
         used = np.flatnonzero(self._slot_frame >= 0)
         fr = self._slot_frame[used]
         self._x[fr] += dx[used]
-        self._x[fr, 1] = wrap_angle_np(self._x[fr, 1])
+        self._x[fr, 1] = host.wrap_angle(self._x[fr, 1])
         # P <- P - G Sig^-1 G^T = P - W W^T, W = G L^-T: one in-place SYRK on the lower triangle of the
         # Fortran-ordered P (memory-bound: half the traffic of a full GEMM)
         W = np.asfortranarray(lapack.dtrtrs(cf[0], G.T, lower=1)[0].T)  # (n4, 4K): solves L W^T = G^T
@@ -310,8 +310,8 @@ class ActiveSetEKF(Backend):
         if len(others) == 0:
             return SearchResult(xi, xk, Pii, Pik, Pkk, np.zeros(0), np.zeros(0))
         R = np.asarray(R, np.float64)
-        return SearchResult(xi, xk, Pii, Pik, Pkk, mi_from_blocks_np(Pii, Pik, Pkk, xi, xk, R),
-                            centre_d2_np(Pii, Pik, Pkk, xi, xk, float(width), float(height)))
+        return SearchResult(xi, xk, Pii, Pik, Pkk, mutual_information(Pii, Pik, Pkk, xi, xk, R),
+                            centre_d2(Pii, Pik, Pkk, xi, xk, float(width), float(height)))
 
     def marginals(self, frames) -> np.ndarray:
         frames = np.asarray(frames, np.int64).reshape(-1)
@@ -386,7 +386,7 @@ class ActiveSetEKF(Backend):
             B = np.mean([self._block(f) for f in bound], axis=0)
             covF = covF + np.kron(np.ones((len(F), len(F))), B)
         self._x[F] = params[lf]
-        self._x[F, 1] = wrap_angle_np(self._x[F, 1])
+        self._x[F, 1] = host.wrap_angle(self._x[F, 1])
         # the solved frames' joint covariance; every other active frame keeps its marginal, uncorrelated
         used = np.flatnonzero(self._slot_frame >= 0)
         diag = {int(s): self._sub(_blk([s]), _blk([s])) for s in used}
@@ -409,7 +409,7 @@ class ActiveSetEKF(Backend):
         if n > self._n:
             self._grow_frames(n)
         self._x[:n] = params
-        self._x[:n, 1] = wrap_angle_np(self._x[:n, 1])
+        self._x[:n, 1] = host.wrap_angle(self._x[:n, 1])
         self._x[0] = _IDENTITY
         if marginals is None:
             return

@@ -44,7 +44,6 @@ import numpy as np
 from jax import lax
 
 from .. import geometry
-from ..geometry._host import wrap_angle_np
 from .._errors import GapmapError
 
 
@@ -329,7 +328,7 @@ def set_trajectory(state: FilterState, mean, cov=None, jitter: float = 1e-12, *,
     C = _capacity_for(state.capacity, n)
     m = np.zeros((C, 4))
     m[:n] = mean
-    m[:n, 1] = wrap_angle_np(m[:n, 1])
+    m[:n, 1] = geometry.host.wrap_angle(m[:n, 1])
     M = np.zeros((4 * C, 4 * C))
     M[: 4 * n, : 4 * n] = given
     S = jax.device_put(M) if sqrt_cov is not None else psd_sqrt(M, jitter=float(jitter))

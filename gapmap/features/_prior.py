@@ -10,13 +10,11 @@ support is refused, which is what lets the consensus be smaller.
 
 from __future__ import annotations
 
-import math
-
 import numba
 import numpy as np
 
 from .._intrinsics import matmul as _mm
-from ..geometry._host import difference_np
+from ..geometry import host
 from ._covariance import corner_variance
 from ._guided import guided_matches
 from ._msac import fit_similarity_msac
@@ -26,69 +24,27 @@ from ._types import Features, PairResult, failed_pair
 CHI2_4DOF_99 = 13.277  # 99 % quantile of the chi-square distribution with 4 degrees of freedom
 
 
-_TWO_PI = 2.0 * np.pi
-
-
-@numba.njit(cache=True, nogil=True)
-def _wrap(t):  # pragma: no cover - compiled
-    """`geometry.host.wrap_angle`, the same operations."""
-    return t + _TWO_PI * math.floor((math.pi - t) / _TWO_PI)
-
-
 @numba.njit(cache=True, nogil=True, error_model="numpy")  # IEEE division by a zero scale, as numpy
-def _similarity(kind, v, w):  # pragma: no cover - compiled
-    """``kind`` 0: ``relative(v, w)``, 1: ``relative(w, v)``, 2: ``compose(v, w)``, 3: ``compose(w, v)`` of ``(4,)``
-    parameters, with `geometry.host`'s operations in its order (bit for bit its numpy results)."""
-    a, b = (v, w) if kind == 0 or kind == 2 else (w, v)
-    if kind <= 1:  # inverse(a)
-        c, si = math.cos(a[1]), math.sin(a[1])
-        a = np.array([1.0 / a[0], _wrap(-a[1]), -(c * a[2] + si * a[3]) / a[0], -(-si * a[2] + c * a[3]) / a[0]])
-    c, s = math.cos(a[1]), math.sin(a[1])
-    return np.array([a[0] * b[0], _wrap(a[1] + b[1]), a[2] + a[0] * (c * b[2] - s * b[3]),
-                     a[3] + a[0] * (s * b[2] + c * b[3])])
-
-
-@numba.njit(cache=True, nogil=True)
-def _jacobian(kind, x, w, eps):  # pragma: no cover - compiled
-    """``(4, 4)`` central-difference Jacobian in ``x`` of ``_similarity(kind, x, w)`` (angle differences wrapped),
-    ``eps (4,)`` the steps."""
-    J = np.empty((4, 4))
-    for r in range(4):
-        xp, xm = x.copy(), x.copy()
-        for k in range(4):  # x + diag(eps)[r], x - diag(eps)[r], as numpy adds the zeros too
-            e = eps[r] if k == r else 0.0
-            xp[k], xm[k] = x[k] + e, x[k] - e
-        sp, sm = _similarity(kind, xp, w), _similarity(kind, xm, w)
-        for m in range(4):  # loops, not array expressions: the same operations, a shorter first compilation
-            d = sp[m] - sm[m]
-            J[m, r] = (_wrap(d) if m == 1 else d) / (2.0 * eps[r])
-    return J
-
-
-@numba.njit(cache=True, nogil=True)
-def _predict(x_c, x_r, P_cc, P_cr, P_rr, z_rk, R_rk, eps):  # pragma: no cover - compiled
-    """`predict_pair`: first-order propagation with finite-difference Jacobians, in numpy's former order."""
-    # the kinds as int64, not literals: a literal argument compiles a specialisation of _similarity and
-    # _jacobian per value (4 of each, ~3 s of the first compilation)
-    k0, k1, k2, k3 = np.int64(0), np.int64(1), np.int64(2), np.int64(3)
-    z_cr = _similarity(k0, x_c, x_r)
-    Jc, Jr = _jacobian(k0, x_c, x_r, eps), _jacobian(k1, x_r, x_c, eps)
+def _predict(x_c, x_r, P_cc, P_cr, P_rr, z_rk, R_rk):  # pragma: no cover - compiled
+    """`predict_pair`: first-order propagation with the group's closed-form Jacobians (`geometry.host`)."""
+    z_cr, z_ck = np.empty(4), np.empty(4)
+    Jc, Jr, A, B = np.empty((4, 4)), np.empty((4, 4)), np.empty((4, 4)), np.empty((4, 4))
+    host.relative_into(x_c, x_r, z_cr)
+    host.relative_jacobians_into(x_c, x_r, Jc, Jr)
     X0, X1 = _mm(_mm(Jc, P_cc), Jc.T), _mm(_mm(Jr, P_rr), Jr.T)
     X2, X3 = _mm(_mm(Jc, P_cr), Jr.T), _mm(_mm(Jr, P_cr.T), Jc.T)
     P_rel = np.empty((4, 4))
     for i in range(4):  # ((X0 + X1) + X2) + X3
         for j in range(4):
             P_rel[i, j] = ((X0[i, j] + X1[i, j]) + X2[i, j]) + X3[i, j]
-    A, B = _jacobian(k2, z_cr, z_rk, eps), _jacobian(k3, z_rk, z_cr, eps)
+    host.compose_into(z_cr, z_rk, z_ck)
+    host.compose_jacobians_into(z_cr, z_rk, A, B)
     Y0, Y1 = _mm(_mm(A, P_rel), A.T), _mm(_mm(B, R_rk), B.T)
     P = np.empty((4, 4))
     for i in range(4):  # 0.5 * (P + P.T) of P = Y0 + Y1
         for j in range(4):
             P[i, j] = 0.5 * ((Y0[i, j] + Y1[i, j]) + (Y0[j, i] + Y1[j, i]))
-    return _similarity(k2, z_cr, z_rk), P
-
-
-_EPS = np.array([1e-6, 1e-6, 1e-4, 1e-4])
+    return z_ck, P
 
 
 def predict_pair(x_c: np.ndarray, x_r: np.ndarray, P_cc: np.ndarray, P_cr: np.ndarray, P_rr: np.ndarray,
@@ -97,10 +53,10 @@ def predict_pair(x_c: np.ndarray, x_r: np.ndarray, P_cc: np.ndarray, P_cr: np.nd
     noise ``R_rk``) on a frame r of the filter, and a frame c of the filter; ``P_cc, P_cr, P_rr``: the joint
     covariance blocks of c and r (cross terms included: within one piece they are large and correlated).
 
-    Central differences (steps ``_EPS``) for the Jacobians of ``relative`` and ``compose``, in one serial numba
-    kernel that rounds as the former numpy code did (bit-identical)."""
+    ``z_ck = compose(relative(x_c, x_r), z_rk)``; its covariance by first-order propagation through the
+    closed-form Jacobians of ``relative`` and ``compose``, in one serial numba kernel."""
     f = [np.ascontiguousarray(v, np.float64) for v in (x_c, x_r, P_cc, P_cr, P_rr, z_rk, R_rk)]
-    return _predict(*f, _EPS)
+    return _predict(*f)
 
 
 def gate_radius(z: np.ndarray, P: np.ndarray, image_size: tuple[int, int], chi2: float = 9.21) -> float:
@@ -138,7 +94,7 @@ def match_pair_prior(fi: Features, fj: Features, cfg: dict, z_pred: np.ndarray, 
     result = finish_pair(fi, fj, cfg, params, pts_i[mask], pts_j[mask], len(ii))
     if not result.success:
         return result
-    d = difference_np(result.params, z_pred)
+    d = host.difference(result.params, z_pred)
     try:
         m2 = float(d @ np.linalg.solve(P_pred + result.cov, d))
     except np.linalg.LinAlgError:

@@ -1,10 +1,13 @@
-"""Numpy twins of the similarity group (`gapmap.geometry`'s JAX functions, the SAME names), for host-side code
-(simulator, evaluation, baselines, I/O, the front-end's checks) that must not compile a JAX program per array
-shape. Same conventions as `_similarity.py` and `_frame.py`; ``tests/test_geometry.py`` checks them against the
-JAX functions by the group axioms. Use as ``from gapmap.geometry import host`` then ``host.compose(a, b)``.
+"""The similarity group and frame geometry on the host (numpy in, numpy out): `gapmap.geometry`'s JAX functions
+under the SAME names, for host-side code (simulator, evaluation, baselines, I/O, the front-end, the active-set
+filter) that must not compile a JAX program per array shape. Use as ``from gapmap.geometry import host`` then
+``host.compose(a, b)``; ``tests/test_geometry.py`` checks them against the JAX functions.
 
 All take ``(..., 4)`` ``[s, theta, tx, ty]`` parameters (leading batch dimensions broadcast) and return numpy
-float64; angles wrap to ``(-pi, pi]``.
+float64; angles wrap to ``(-pi, pi]``. The group operations and their Jacobians run the numba kernels of
+`_kernels.py`, which numba code calls directly (``host.compose_into``, ``host.relative_into``,
+``host.inverse_into``, ``host.relative_jacobians_into``, ``host.compose_jacobians_into``, ``host.wrap``): one
+host implementation of the group.
 """
 
 from __future__ import annotations
@@ -15,8 +18,29 @@ import numba
 import numpy as np
 
 from .._intrinsics import fma as _fma
+from . import _kernels
+from ._kernels import (  # noqa: F401  (the kernels, for numba callers)
+    compose_into,
+    compose_jacobians_into,
+    inverse_into,
+    relative_into,
+    relative_jacobians_into,
+    wrap,
+)
 
 IDENTITY = (1.0, 0.0, 0.0, 0.0)
+
+
+def _rows(x: np.ndarray) -> np.ndarray:
+    """``x (..., 4)`` as a writable C-ordered float64 ``(N, 4)``: the one array type the kernels compile for."""
+    r = np.ascontiguousarray(np.reshape(x, (-1, 4)), np.float64)
+    return r if r.flags.writeable else r.copy()
+
+
+def _pair(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, tuple[int, ...]]:
+    """``a, b`` broadcast against each other -> their ``(N, 4)`` rows and the batch shape."""
+    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
+    return _rows(a), _rows(b), a.shape[:-1]
 
 
 def identity() -> np.ndarray:
@@ -25,9 +49,10 @@ def identity() -> np.ndarray:
 
 
 def wrap_angle(theta: np.ndarray) -> np.ndarray:
-    """Angles wrapped to ``(-pi, pi]`` (``pi`` and ``-pi`` both map to ``pi``)."""
+    """Angles wrapped to ``(-pi, pi]`` (``pi`` and ``-pi`` both map to ``pi``); a numpy scalar for a scalar."""
     theta = np.asarray(theta, np.float64)
-    return theta + 2.0 * np.pi * np.floor((np.pi - theta) / (2.0 * np.pi))
+    t = np.ascontiguousarray(theta.reshape(-1))
+    return _kernels.wrap_rows(t if t.flags.writeable else t.copy()).reshape(theta.shape)[()]
 
 
 def to_matrix(p: np.ndarray) -> np.ndarray:
@@ -55,23 +80,34 @@ def from_matrix(H: np.ndarray) -> np.ndarray:
 
 def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Parameters of ``H(a) @ H(b)`` (apply b first), in closed form."""
-    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    c, s = np.cos(a[..., 1]), np.sin(a[..., 1])
-    return np.stack([a[..., 0] * b[..., 0], wrap_angle(a[..., 1] + b[..., 1]),
-                     a[..., 2] + a[..., 0] * (c * b[..., 2] - s * b[..., 3]),
-                     a[..., 3] + a[..., 0] * (s * b[..., 2] + c * b[..., 3])], -1)
+    ra, rb, shape = _pair(a, b)
+    return _kernels.pair_rows(0, ra, rb).reshape(shape + (4,))
 
 
 def inverse(p: np.ndarray) -> np.ndarray:
     """Parameters of ``inv(H(p))``."""
-    s, t, x, y = np.moveaxis(np.asarray(p, np.float64), -1, 0)
-    c, si = np.cos(t), np.sin(t)
-    return np.stack([1.0 / s, wrap_angle(-t), -(c * x + si * y) / s, -(-si * x + c * y) / s], -1)
+    p = np.asarray(p, np.float64)
+    return _kernels.inverse_rows(_rows(p)).reshape(p.shape)
 
 
 def relative(p_i: np.ndarray, p_j: np.ndarray) -> np.ndarray:
     """Parameters of ``iHj = inv(H_i) @ H_j``: maps frame j's pixels into frame i (the observation model)."""
-    return compose(inverse(p_i), p_j)
+    ri, rj, shape = _pair(p_i, p_j)
+    return _kernels.pair_rows(1, ri, rj).reshape(shape + (4,))
+
+
+def relative_jacobians(p_i: np.ndarray, p_j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(d relative / d p_i, d relative / d p_j)``, each ``(..., 4, 4)``, in closed form."""
+    ri, rj, shape = _pair(p_i, p_j)
+    J_i, J_j = _kernels.jacobian_rows(1, ri, rj)
+    return J_i.reshape(shape + (4, 4)), J_j.reshape(shape + (4, 4))
+
+
+def compose_jacobians(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(d compose / d a, d compose / d b)``, each ``(..., 4, 4)``, in closed form."""
+    ra, rb, shape = _pair(a, b)
+    J_a, J_b = _kernels.jacobian_rows(0, ra, rb)
+    return J_a.reshape(shape + (4, 4)), J_b.reshape(shape + (4, 4))
 
 
 def difference(z: np.ndarray, z_pred: np.ndarray) -> np.ndarray:
@@ -144,5 +180,6 @@ def overlap_fraction(p_ij: np.ndarray, width: float, height: float, n: int = 10)
     return out.reshape(p.shape[:-1])[()]
 
 
-__all__ = ["canonical", "compose", "corners", "difference", "from_matrix", "identity", "inverse", "overlap_fraction",
-           "relative", "to_matrix", "transform_points", "wrap_angle"]
+__all__ = ["canonical", "compose", "compose_jacobians", "corners", "difference", "from_matrix", "identity", "inverse",
+           "overlap_fraction", "relative", "relative_jacobians", "to_matrix", "transform_points", "wrap_angle",
+           "compose_into", "compose_jacobians_into", "inverse_into", "relative_into", "relative_jacobians_into", "wrap"]

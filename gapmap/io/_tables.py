@@ -19,7 +19,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from .._errors import InputError
-from ..geometry._host import canonical_np
+from ..geometry import host
 
 TRAJECTORY_COLUMNS = ("frame", "filename", "s", "theta", "tx", "ty")
 PAIR_COLUMNS = ("i", "j", "kind", "status", "inliers")
@@ -123,9 +123,9 @@ def read_table(path: str | Path, required: Sequence[str] = ()) -> dict[str, np.n
 
 
 def canonical_params(params: np.ndarray) -> np.ndarray:
-    """``(N, 4)`` with ``s > 0`` (`geometry._host.canonical_np`): INTERFACE.md files always carry the positive
+    """``(N, 4)`` with ``s > 0`` (`geometry.host.canonical`): INTERFACE.md files always carry the positive
     scale."""
-    return canonical_np(params)
+    return host.canonical(params)
 
 
 def write_trajectory(path: str | Path, names: Sequence[str], params: np.ndarray,

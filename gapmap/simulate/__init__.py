@@ -9,8 +9,6 @@ from ._overlap import (
     intersection_area,
     overlapping_pairs,
     polygon_area,
-    similarity_matrix,
-    similarity_params,
 )
 from ._problem import lawnmower_problem
 from ._survey import simulate_survey
@@ -20,5 +18,5 @@ from ._trajectory import PRESETS, Preset, pose_matrices
 __all__ = [
     "simulate_survey", "lawnmower_problem", "procedural_seabed", "PRESETS", "Preset", "pose_matrices", "clip_convex",
     "components", "consecutive_overlaps", "footprints", "intersection_area", "overlapping_pairs",
-    "polygon_area", "similarity_matrix", "similarity_params",
+    "polygon_area",
 ]

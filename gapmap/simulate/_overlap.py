@@ -9,19 +9,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry._host import matrix_np, params_np
-
-
-# numpy twins of geometry.to_matrix / from_matrix, under the simulator's historical names
-similarity_matrix = matrix_np
-similarity_params = params_np
+from ..geometry import host
 
 
 def footprints(params: np.ndarray, width: int, height: int) -> np.ndarray:
     """``(N, 4)`` frame similarities -> ``(N, 4, 2)`` corner quads (clockwise in image axes, y down)."""
     w, h = width - 1.0, height - 1.0
     corners = np.array([[0.0, 0.0, 1.0], [w, 0.0, 1.0], [w, h, 1.0], [0.0, h, 1.0]])
-    H = similarity_matrix(np.atleast_2d(params))
+    H = host.to_matrix(np.atleast_2d(params))
     return np.einsum("nij,kj->nki", H, corners)[..., :2]
 
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ..geometry._host import matrix_np, overlap_fraction_np, params_np
+from ..geometry import host
 
 
 def lawnmower_problem(n_legs: int = 3, per_leg: int = 16, *, noise=(0.002, 0.002, 0.5, 0.5),
@@ -35,16 +35,16 @@ def lawnmower_problem(n_legs: int = 3, per_leg: int = 16, *, noise=(0.002, 0.002
     c = np.array([(width - 1) / 2, (height - 1) / 2])  # put each frame's centre at (x, y)
     tx = x - s * (np.cos(th) * c[0] - np.sin(th) * c[1])
     ty = y - s * (np.sin(th) * c[0] + np.cos(th) * c[1])
-    Ht = np.linalg.inv(matrix_np(np.stack([s, th, tx, ty], -1)[0])) @ matrix_np(np.stack([s, th, tx, ty], -1))
-    truth = params_np(Ht)  # gauge: frame 0 is the identity
+    Ht = np.linalg.inv(host.to_matrix(np.stack([s, th, tx, ty], -1)[0])) @ host.to_matrix(np.stack([s, th, tx, ty], -1))
+    truth = host.from_matrix(Ht)  # gauge: frame 0 is the identity
 
     def relative(i, j):
-        return params_np(np.linalg.inv(Ht[i]) @ Ht[j])
+        return host.from_matrix(np.linalg.inv(Ht[i]) @ Ht[j])
 
     ii, jj = np.triu_indices(n, 1)
     near = np.hypot(x[ii] - x[jj], y[ii] - y[jj]) < np.hypot(width, height) * 1.2  # cheap pre-filter
     ii, jj = ii[near], jj[near]
-    ov = overlap_fraction_np(relative(ii, jj), width, height)
+    ov = host.overlap_fraction(relative(ii, jj), width, height)
     ii, jj = ii[ov >= min_overlap], jj[ov >= min_overlap]
     broken = np.zeros(n - 1, bool)
     if virtual_every:
@@ -62,6 +62,6 @@ def lawnmower_problem(n_legs: int = 3, per_leg: int = 16, *, noise=(0.002, 0.002
     zc = relative(k[:-1], k[1:]) + rng.standard_normal((n - 1, 4)) * np.asarray(noise)
     zc[broken] = [1.0, 0.0, 0.0, 0.0]
     Hs = [np.eye(3)]
-    for m in matrix_np(zc):
+    for m in host.to_matrix(zc):
         Hs.append(Hs[-1] @ m)
-    return truth, pairs, z, params_np(np.stack(Hs))
+    return truth, pairs, z, host.from_matrix(np.stack(Hs))

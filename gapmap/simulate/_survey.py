@@ -19,7 +19,8 @@ import numpy as np
 
 from .._config import load_config
 from .._errors import ConfigError, InputError
-from ._overlap import components, consecutive_overlaps, footprints, overlapping_pairs, similarity_params
+from ..geometry import host
+from ._overlap import components, consecutive_overlaps, footprints, overlapping_pairs
 from ._texture import TiledSeabed, procedural_seabed
 from ._trajectory import PRESETS, Preset, generate_poses, pick_frames, pose_matrices
 
@@ -162,7 +163,7 @@ def _overview(texture, G, width, height, jumps_nonoverlap, blurred, low, max_px)
         img = _tiled_thumbnail(texture, f)
     else:
         img = cv2.resize(texture, None, fx=f, fy=f, interpolation=cv2.INTER_AREA) if f < 1 else texture.copy()
-    quads = footprints(similarity_params(G), width, height) * f
+    quads = footprints(host.from_matrix(G), width, height) * f
     centres = (G[:, :2, :2] @ np.array([(width - 1) / 2.0, (height - 1) / 2.0]) + G[:, :2, 2]) * f
     layer = img.copy()
     for q in quads:
@@ -231,7 +232,7 @@ def _layout(rng: np.random.Generator, p: Preset, n: int, width: int, height: int
     scale = float(cfg["texture_scale"])
     poses = poses * np.array([scale, 1.0, scale, scale])
     G = pose_matrices(poses, width, height)
-    quads = footprints(similarity_params(G), width, height)
+    quads = footprints(host.from_matrix(G), width, height)
     margin = int(cfg["margin_px"])
     lo, hi = quads.reshape(-1, 2).min(0), quads.reshape(-1, 2).max(0)
     tex_w, tex_h = (int(np.ceil(v)) + 2 * margin + 1 for v in (hi - lo))
@@ -359,7 +360,7 @@ def simulate_survey(out_dir: str | Path, preset: str | Preset | dict = "dense", 
     if shuffle:
         order = np.random.default_rng(shuffle_seed).permutation(n)
     Gw = G[order]
-    truth = similarity_params(np.linalg.inv(Gw[0]) @ Gw)
+    truth = host.from_matrix(np.linalg.inv(Gw[0]) @ Gw)
     truth[0] = (1.0, 0.0, 0.0, 0.0)  # exact identity, not 1e-17 noise
     is_blur = np.isin(order, blurred)
     is_low = np.isin(order, low)

@@ -12,8 +12,8 @@ import dataclasses
 
 import numpy as np
 
-from ._overlap import (components, footprints, intersection_area, overlapping_pairs, polygon_area,
-                       similarity_params)
+from ..geometry import host
+from ._overlap import components, footprints, intersection_area, overlapping_pairs, polygon_area
 
 
 @dataclasses.dataclass(frozen=True)
@@ -141,7 +141,7 @@ def _far_apart(a: np.ndarray, b: np.ndarray, width: int, height: int, diagonals:
     diag = np.hypot(width, height) * max(a[0], b[0])
     if np.hypot(a[2] - b[2], a[3] - b[3]) < diagonals * diag:
         return False
-    quads = footprints(similarity_params(pose_matrices(np.stack([a, b]), width, height)), width, height)
+    quads = footprints(host.from_matrix(pose_matrices(np.stack([a, b]), width, height)), width, height)
     return intersection_area(quads[0], quads[1]) == 0.0
 
 
@@ -169,7 +169,7 @@ def generate_poses(rng: np.random.Generator, p: Preset, n_frames: int, width: in
     # A cut can disconnect the survey (cuts in neighbouring tracks side by side): draw again, seeded.
     for _ in range(12):  # rarely needs more than two; a survey too short to reconnect keeps the last draw
         poses, jumps = _cut_lawnmower(rng, p, n_frames, width, height, jump_diagonals)
-        quads = footprints(similarity_params(pose_matrices(poses, width, height)), width, height)
+        quads = footprints(host.from_matrix(pose_matrices(poses, width, height)), width, height)
         if overlap_components(quads, p.min_loop_overlap).max() == 0:
             break
     return poses, jumps

@@ -30,8 +30,7 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
 from ..._errors import ConfigError, GapmapError
-from ...geometry import corners
-from ...geometry._host import wrap_angle_np
+from ...geometry import corners, host
 from ._normal import NormalPattern, capacity, free_index, linearise, linearise_weighted, trajectory_covariance_host
 from ._optimistix import OptimistixLM
 from ._residuals import LOSSES, whitening
@@ -278,7 +277,7 @@ def correct_trajectory(
         gnorm = float(np.max(np.abs(g), initial=0.0))
     params = params.copy()
     # numpy, not geometry.wrap_angle: an eager jax op on an (N,) array compiles once per N
-    params[:, 1] = wrap_angle_np(params[:, 1])
+    params[:, 1] = host.wrap_angle(params[:, 1])
     cov = sqrt_cov = None
     if covariance:
         noise = float(corner_noise_px) if cost == "paper" else 1.0
