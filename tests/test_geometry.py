@@ -219,6 +219,8 @@ def test_host_group_broadcasts_and_kernels_may_write_in_place():
     x = a[0].copy()
     host.inverse_into(x, x)
     np.testing.assert_array_equal(x, host.inverse(a[0]))
+    for t in (np.pi, -np.pi, 0.0, 7.5, -1e3):  # the kernels' scalar wrap is wrap_angle
+        assert host.wrap(t) == pytest.approx(float(host.wrap_angle(t)), abs=1e-12)
 
 
 def test_frame_points():

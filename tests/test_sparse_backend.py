@@ -102,7 +102,7 @@ def steps():
     return _sequence()[0]
 
 
-def test_numpy_twins_match_jax():
+def test_host_search_blocks_match_jax():
     rng = np.random.default_rng(3)
     xi = np.column_stack([rng.uniform(0.8, 1.2, 7), rng.uniform(-3, 3, 7), rng.normal(0, 300, (7, 2))])
     xk = np.array([1.1, 0.4, 120.0, -40.0])

@@ -1,4 +1,4 @@
-"""Geometry of 4-DOF similarities and image frames (pure JAX), and `host`: their numpy twins, same names."""
+"""Geometry of 4-DOF similarities and image frames (pure JAX), and `host`: the same on numpy arrays (numba kernels)."""
 
 from . import host
 from ._frame import centre, corners, grid_points, overlap_fraction

@@ -26,34 +26,28 @@ def wrap(t):  # pragma: no cover - compiled
 
 
 @numba.njit(**_JIT)
-def _compose(sa, ta, xa, ya, sb, tb, xb, yb):  # pragma: no cover - compiled
-    c, s = math.cos(ta), math.sin(ta)
-    return sa * sb, wrap(ta + tb), xa + sa * (c * xb - s * yb), ya + sa * (s * xb + c * yb)
-
-
-@numba.njit(**_JIT)
-def _inverse(s, t, x, y):  # pragma: no cover - compiled
-    c, si = math.cos(t), math.sin(t)
-    return 1.0 / s, wrap(-t), -(c * x + si * y) / s, -(-si * x + c * y) / s
-
-
-@numba.njit(**_JIT)
 def compose_into(a, b, out):  # pragma: no cover - compiled
     """``out (4,)`` <- the parameters of ``H(a) @ H(b)`` (apply b first)."""
-    out[0], out[1], out[2], out[3] = _compose(a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3])
+    sa, ta, xa, ya, sb, tb, xb, yb = a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3]
+    c, s = math.cos(ta), math.sin(ta)
+    out[0], out[1] = sa * sb, wrap(ta + tb)
+    out[2], out[3] = xa + sa * (c * xb - s * yb), ya + sa * (s * xb + c * yb)
 
 
 @numba.njit(**_JIT)
 def inverse_into(p, out):  # pragma: no cover - compiled
     """``out (4,)`` <- the parameters of ``inv(H(p))``."""
-    out[0], out[1], out[2], out[3] = _inverse(p[0], p[1], p[2], p[3])
+    s, t, x, y = p[0], p[1], p[2], p[3]
+    c, si = math.cos(t), math.sin(t)
+    out[0], out[1], out[2], out[3] = 1.0 / s, wrap(-t), -(c * x + si * y) / s, -(-si * x + c * y) / s
 
 
 @numba.njit(**_JIT)
 def relative_into(p_i, p_j, out):  # pragma: no cover - compiled
     """``out (4,)`` <- the parameters of ``iHj = inv(H(p_i)) @ H(p_j)`` (maps frame j into frame i)."""
-    s, t, x, y = _inverse(p_i[0], p_i[1], p_i[2], p_i[3])
-    out[0], out[1], out[2], out[3] = _compose(s, t, x, y, p_j[0], p_j[1], p_j[2], p_j[3])
+    q = np.empty(4)
+    inverse_into(p_i, q)
+    compose_into(q, p_j, out)
 
 
 @numba.njit(**_JIT)
@@ -96,34 +90,19 @@ def compose_jacobians_into(a, b, J_a, J_b):  # pragma: no cover - compiled
     J_b[3, 2], J_b[3, 3] = sa * s, sa * c
 
 
-# ------------------------------------------------------------------------ the array forms (one signature each)
-@numba.njit(**_JIT)
-def wrap_rows(t):  # pragma: no cover - compiled
-    """`wrap` of every entry of ``t (N,)``."""
-    out = np.empty(t.shape[0])
-    for k in range(t.shape[0]):
-        out[k] = wrap(t[k])
-    return out
-
-
-@numba.njit(**_JIT)
-def inverse_rows(p):  # pragma: no cover - compiled
-    """`inverse_into` of every row of ``p (N, 4)`` -> ``(N, 4)``."""
-    out = np.empty((p.shape[0], 4))
-    for k in range(p.shape[0]):
-        inverse_into(p[k], out[k])
-    return out
-
-
+# ----------------------------------------------- the array forms (one signature each: few first compilations)
 @numba.njit(**_JIT)
 def pair_rows(kind, a, b):  # pragma: no cover - compiled
-    """``kind`` 0: `compose_into`, 1: `relative_into` of the rows of ``a, b (N, 4)`` -> ``(N, 4)``."""
+    """``kind`` 0: `compose_into`, 1: `relative_into` of the rows of ``a, b (N, 4)``, 2: `inverse_into` of the rows
+    of ``a`` (``b`` unused) -> ``(N, 4)``. One kernel for the three: one first compilation."""
     out = np.empty((a.shape[0], 4))
     for k in range(a.shape[0]):
         if kind == 0:
             compose_into(a[k], b[k], out[k])
-        else:
+        elif kind == 1:
             relative_into(a[k], b[k], out[k])
+        else:
+            inverse_into(a[k], out[k])
     return out
 
 

@@ -49,10 +49,10 @@ def identity() -> np.ndarray:
 
 
 def wrap_angle(theta: np.ndarray) -> np.ndarray:
-    """Angles wrapped to ``(-pi, pi]`` (``pi`` and ``-pi`` both map to ``pi``); a numpy scalar for a scalar."""
+    """Angles wrapped to ``(-pi, pi]`` (``pi`` and ``-pi`` both map to ``pi``): the kernels' `wrap`, the same
+    operations as numpy ufuncs (floor, division, product and sum: correctly rounded, the same bits)."""
     theta = np.asarray(theta, np.float64)
-    t = np.ascontiguousarray(theta.reshape(-1))
-    return _kernels.wrap_rows(t if t.flags.writeable else t.copy()).reshape(theta.shape)[()]
+    return theta + _kernels._TWO_PI * np.floor((np.pi - theta) / _kernels._TWO_PI)
 
 
 def to_matrix(p: np.ndarray) -> np.ndarray:
@@ -87,7 +87,8 @@ def compose(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def inverse(p: np.ndarray) -> np.ndarray:
     """Parameters of ``inv(H(p))``."""
     p = np.asarray(p, np.float64)
-    return _kernels.inverse_rows(_rows(p)).reshape(p.shape)
+    r = _rows(p)
+    return _kernels.pair_rows(2, r, r).reshape(p.shape)
 
 
 def relative(p_i: np.ndarray, p_j: np.ndarray) -> np.ndarray:
