@@ -4,8 +4,9 @@ call (``from gapmap.geometry import host`` then ``host.compose_into(a, b, out)``
 
 Conventions as `_similarity.py`: ``H(p) = [[s cos t, -s sin t, tx], [s sin t, s cos t, ty], [0, 0, 1]]``,
 results' angles wrapped to ``(-pi, pi]``. Each kernel reads all of its inputs before it writes ``out`` (so ``out``
-may be an input). The formulas are the JAX functions', operation for operation; a zero scale gives IEEE infinities
-(``error_model="numpy"``), as numpy.
+may be an input). compose, inverse and relative are the JAX functions' formulas, operation for operation; the
+Jacobians are closed forms (``tests/test_geometry.py``: against ``jax.jacfwd`` and finite differences). A zero scale
+gives IEEE infinities (``error_model="numpy"``), as numpy.
 """
 
 from __future__ import annotations

@@ -49,10 +49,10 @@ def identity() -> np.ndarray:
 
 
 def wrap_angle(theta: np.ndarray) -> np.ndarray:
-    """Angles wrapped to ``(-pi, pi]`` (``pi`` and ``-pi`` both map to ``pi``): the kernels' `wrap`, the same
-    operations as numpy ufuncs (floor, division, product and sum: correctly rounded, the same bits)."""
+    """Angles wrapped to ``(-pi, pi]`` (``pi`` and ``-pi`` both map to ``pi``): the kernels' `wrap`, its
+    operations as numpy ufuncs (a numba kernel for this one line would cost a first compilation)."""
     theta = np.asarray(theta, np.float64)
-    return theta + _kernels._TWO_PI * np.floor((np.pi - theta) / _kernels._TWO_PI)
+    return theta + 2.0 * np.pi * np.floor((np.pi - theta) / (2.0 * np.pi))
 
 
 def to_matrix(p: np.ndarray) -> np.ndarray:
