@@ -45,7 +45,7 @@ _S1, _S2, _S3, _B1 = _a(_f4, 1), _a(_f4, 2), _a(_f4, 3), _a(_b1, 1)
 
 _FEAT = "gapmap.features."
 # (module, kernel, argument types) of the kernels called from Python, in the order a run first calls them; the
-# kernels they call (``_msac._lstsq`` from ``_refine``, ``_prior._similarity`` ...) are compiled and cached with them.
+# kernels they call (``_msac._lstsq`` from ``_refine``, ``geometry._kernels.compose_into`` ...) are compiled and cached with them.
 _FIRST: tuple[tuple[str, str, tuple], ...] = (
     (_FEAT + "_box_responses", "_det_trace_kernel", (_S2, _i8, _i8, _i8, _b1, _S2, _S2)),
     (_FEAT + "_fast_hessian", "_maxima_kernel", (_S3, _i8, _i8, _i8, _i8, _f4)),
@@ -58,12 +58,14 @@ _FIRST: tuple[tuple[str, str, tuple], ...] = (
     (_FEAT + "_msac", "_lstsq", (_F1, _F1, _F1, _F1)),
     (_FEAT + "_pair", "_extent", (_F2, _f8, _f8)),
     ("gapmap.geometry.host", "_overlap_kernel", (_F2, _f8, _f8, _i8)),
+    ("gapmap.geometry._kernels", "pair_rows", (_i8, _F2, _F2)),
+    ("gapmap.geometry._kernels", "jacobian_rows", (_i8, _F2, _F2)),
     (_FEAT + "_covariance", "_similarity_covariance", (_F2, _f8, _f8, _f8)),
     (_FEAT + "_covariance", "_corner_variance", (_f8, _f8, _F2, _F2)),
     (_FEAT + "_hamming", "_hamming_ratio_counts", (_W2, _W3, _I1, _i8, _f8)),
     (_FEAT + "_guided", "_gate_pairs", (_F2, _F2, _I1, _F1, _f8)),
     (_FEAT + "_guided", "_select", (_I1, _I1, _F1, _f8, _f8)),
-    (_FEAT + "_prior", "_predict", (_F1, _r(_f8, 1), _F2, _F2, _r(_f8, 2), _F1, _F2, _F1)),
+    (_FEAT + "_prior", "_predict", (_F1, _r(_f8, 1), _F2, _F2, _r(_f8, 2), _F1, _F2)),
     (_FEAT + "_hamming", "hamming_rows", (_W2, _W2)),
     (_FEAT + "_ivf", "_nearest_parallel", (_W2, _W2, _i8)),
     (_FEAT + "_ivf", "_majority", (_W2, _J1, _i8, _i8)),
