@@ -231,6 +231,12 @@ def _calibration_setting(source) -> dict:
     return {} if cal is None else {"calibration": cal.to_dict()}
 
 
+def _topic_setting(source) -> dict:
+    """A ROS bag's image topic (another topic of the same bag is another run's input)."""
+    topic = getattr(source, "topic", None)
+    return {} if topic is None else {"topic": topic}
+
+
 def _settings(input, cfg: Config, seed: int, every: int, start, end, source=None) -> dict:
     return {"input": str(Path(os.fspath(input)).resolve()) if Path(os.fspath(input)).exists() else str(input),
             "input_digest": None if source is None else _input_digest(source),
@@ -238,7 +244,7 @@ def _settings(input, cfg: Config, seed: int, every: int, start, end, source=None
             "config": json.loads(json.dumps({k: v for k, v in cfg.items() if k not in ("run", "mosaic")})),
             "seed": int(seed), "every": int(every),
             "start": None if start is None else str(start), "end": None if end is None else str(end),
-            } | _calibration_setting(source)
+            } | _calibration_setting(source) | _topic_setting(source)
 
 
 def _progress(total: int | None, initial: int, quiet: bool):
@@ -250,11 +256,14 @@ def _progress(total: int | None, initial: int, quiet: bool):
 
 def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, resume: bool = False,
                 force: bool = False, quiet: bool = True, every: int = 1, start=None, end=None,
-                render: bool = True, stop_after: int | None = None, calibration=None) -> dict:
-    """Map ``input`` (folder, glob or video) online into ``out_dir``; returns the report (also ``report.json``).
+                render: bool = True, stop_after: int | None = None, calibration=None, topic: str | None = None,
+                camera_info: str | bool | None = None) -> dict:
+    """Map ``input`` (folder, glob, video or ROS bag) online into ``out_dir``; returns the report (also ``report.json``).
 
     ``calibration``: a `gapmap.io.Calibration` or its file: every frame is undistorted as it is read (INTERFACE.md,
-    Geometry); the manifest records it, so ``resume`` with another calibration is refused.
+    Geometry); the manifest records it, so ``resume`` with another calibration is refused. ``topic`` /
+    ``camera_info``: a ROS bag's image topic and CameraInfo topic (`gapmap.io.open_frames`; the camera_info's
+    calibration serves when no ``calibration`` is given).
 
     ``cache_dir``: the match cache (default ``out_dir/cache``; ``run.cache = false`` disables it).
     ``stop_after``: map at most this many new frames, checkpoint and return (``"complete": false``), for
@@ -268,7 +277,7 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     validate(cfg)
     every_n = int(cfg["run"]["checkpoint_every"])
     source = open_frames(input, every=every, start=start, end=end,  # bad input fails before OUT is touched
-                         calibration=calibration)
+                         calibration=calibration, topic=topic, camera_info=camera_info)
     check_frame_size(source)
     try:
         check_survey_memory(len(source), cfg)

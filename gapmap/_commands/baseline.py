@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .run import _position, add_input_arguments, summary
+from .run import _position, add_input_arguments, bag_options, summary
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -26,7 +26,7 @@ def main(args: argparse.Namespace) -> int:
     rep = run_baseline(args.method, args.input, args.out, cfg, cache_dir=args.cache_dir, seed=args.seed,
                        force=args.force, quiet=args.quiet, every=args.every, start=_position(args.start),
                        end=_position(args.end), render=not args.no_pictures, workers=args.workers,
-                       calibration=args.calibration)
+                       calibration=args.calibration, **bag_options(args))
     if not args.quiet:
         line = f"{args.method}: " + summary(rep, args.out)
         if "match_s" in rep:

@@ -43,13 +43,13 @@ def main(args: argparse.Namespace) -> int:
         raise InputError(f"--out: folder not found: {out.parent}")
     if args.max_views < 1:
         raise ConfigError(f"--max-views must be >= 1, got {args.max_views}")
-    source = open_frames(args.input)
+    source = open_frames(args.input, camera_info=False)  # a bag's camera_info would undistort the board views
     try:
         every = max(1, -(-len(source) // args.max_views))
     except TypeError:  # a video that does not say how many frames it has
         every = 1
     if every > 1:
-        source = open_frames(args.input, every=every)
+        source = open_frames(args.input, every=every, camera_info=False)
     views = find_views(source, board)
     for name, reason in source.skipped[:3]:
         print(f"gapmap: skipped {name}: {reason}", file=sys.stderr)

@@ -1,4 +1,4 @@
-"""`gapmap run INPUT --out OUT_DIR`: online mapping of a folder of images, a glob or a video (gapmap._run)."""
+"""`gapmap run INPUT --out OUT_DIR`: online mapping of a folder of images, a glob, a video or a ROS bag (gapmap._run)."""
 
 from __future__ import annotations
 
@@ -8,7 +8,8 @@ import sys
 
 def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     """The options `run` and `baseline` share: input selection, config, output folder, cache."""
-    parser.add_argument("input", metavar="INPUT", help="folder of images, glob pattern (quoted) or video file")
+    parser.add_argument("input", metavar="INPUT", help="folder of images, glob pattern (quoted), video file or ROS bag "
+                                                       "(.bag, ROS 2 bag folder, .mcap, .db3)")
     parser.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
     parser.add_argument("--config", default=None, metavar="FILE", help="TOML config file (defaults: gapmap/data/default.toml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -25,6 +26,17 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--calibration", default=None, metavar="FILE",
                         help="lens calibration (OpenCV YAML/JSON or ROS camera_info YAML, e.g. from gapmap "
                              "calibrate): every frame is undistorted first")
+    parser.add_argument("--topic", default=None, metavar="NAME",
+                        help="ROS bag: the image topic (sensor_msgs/Image or CompressedImage; default: the only one)")
+    parser.add_argument("--camera-info", default=None, metavar="TOPIC",
+                        help="ROS bag: the sensor_msgs/CameraInfo topic used as the calibration when no --calibration "
+                             "is given (default: the one beside the image topic; 'none': frames as recorded)")
+
+
+def bag_options(args: argparse.Namespace) -> dict:
+    """``topic`` and ``camera_info`` for `open_frames` from ``--topic`` / ``--camera-info`` (``none``: False)."""
+    info = args.camera_info
+    return {"topic": args.topic, "camera_info": False if info is not None and info.lower() == "none" else info}
 
 
 def _position(text):
@@ -72,7 +84,8 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.set)
     rep = run_mapping(args.input, args.out, cfg, cache_dir=args.cache_dir, seed=args.seed, resume=args.resume,
                       force=args.force, quiet=args.quiet, every=args.every, start=_position(args.start),
-                      end=_position(args.end), render=not args.no_pictures, calibration=args.calibration)
+                      end=_position(args.end), render=not args.no_pictures, calibration=args.calibration,
+                      **bag_options(args))
     if not args.quiet:
         print(summary(rep, args.out), file=sys.stderr)
     return 0

@@ -61,10 +61,11 @@ class _Announced:
 
 def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, force: bool = False,
                  quiet: bool = True, every: int = 1, start=None, end=None, render: bool = True,
-                 workers: int | None = None, calibration=None) -> dict:
+                 workers: int | None = None, calibration=None, topic: str | None = None,
+                 camera_info: str | bool | None = None) -> dict:
     """Run the comparison method ``method`` on ``input`` and write what `run_mapping` writes, plus the method's
     own files; the same checks first, the same output-folder rules (``calibration``: frames undistorted first, as
-    `run_mapping`'s). Returns the report (also ``report.json``)."""
+    `run_mapping`'s; ``topic`` / ``camera_info``: a ROS bag's, `gapmap.io.open_frames`). Returns the report (also ``report.json``)."""
     from .._outdir import OutputFolder, writing
     from .._run import OUTPUT_FILES, _settings, check_frame_size
     from .._schema import validate
@@ -74,7 +75,7 @@ def run_baseline(method: str, input, out_dir, cfg: Config, *, cache_dir=None, se
     t_wall = time.perf_counter()
     validate(cfg)
     source = open_frames(input, every=every, start=start, end=end,  # bad input fails before OUT is touched
-                         calibration=calibration)
+                         calibration=calibration, topic=topic, camera_info=camera_info)
     check_frame_size(source)
     m.check(cfg, workers)
     settings = _settings(input, cfg, seed, every, start, end, source)

@@ -1,4 +1,4 @@
-"""Input frames: a folder of images, a glob pattern, a video file (or a single image).
+"""Input frames: a folder of images, a glob pattern, a video file, a ROS bag (`gapmap.io._bags`) or one image.
 
 `open_frames` checks the input at once (a missing path, an empty folder, a non-image raise `InputError`
 with one line) and returns a re-iterable `FrameSource` of `Frame(index, name, image)`:
@@ -8,7 +8,8 @@ with one line) and returns a re-iterable `FrameSource` of `Frame(index, name, im
   uses (12-bit data in 16-bit files stays bright; every frame gets the same factor, so brightness is
   comparable across the survey). Float images are taken as 0..1 when their maximum is <= 1, else 0..255.
 - ``index``: 0-based position among the frames yielded; ``name``: the file name, or ``frame_000123``
-  (the frame number in the video) for a video.
+  (the frame number in the video, the message number in the bag's topic) for a video or a bag; ``time_s``:
+  for a bag, the message's bag time in seconds from the topic's first message (None where unknown).
 - With a lens calibration (``open_frames(..., calibration=)``, `gapmap.io._calibration`) every frame is
   undistorted into the calibration's K at its own size as it is read, so every consumer (front-end, mosaic)
   sees undistorted frames; a calibration for another aspect ratio is refused at opening.
@@ -41,11 +42,13 @@ VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".m4v", ".w
 
 
 class Frame(NamedTuple):
-    """One input frame: ``index`` (0-based, in yield order), ``name``, ``image`` uint8 (H,W) or (H,W,3)."""
+    """One input frame: ``index`` (0-based, in yield order), ``name``, ``image`` uint8 (H,W) or (H,W,3), ``time_s``
+    (seconds from the start of the input, or None)."""
 
     index: int
     name: str
     image: np.ndarray
+    time_s: float | None = None
 
 
 def natural_key(name: str) -> list:
@@ -131,7 +134,7 @@ def _size(img: np.ndarray) -> tuple[int, int]:
 class FrameSource:
     """Re-iterable frames of a survey (see the module docstring).
 
-    ``image_size``: ``(w, h)`` of the first readable frame; ``kind``: ``"images"`` or ``"video"``;
+    ``image_size``: ``(w, h)`` of the first readable frame; ``kind``: ``"images"``, ``"video"`` or ``"bag"``;
     ``len()``: the number of selected frames where known (frames skipped while reading still count);
     ``skipped``: ``(name, reason)`` of the frames left out by the last iteration (and at opening);
     ``calibration``: the `Calibration` frames are undistorted with (None: frames as stored).
@@ -167,7 +170,7 @@ class FrameSource:
     def _probe(self) -> tuple[int, int]:
         """Find the first readable frame (its size and bit depth); nothing readable is an `InputError`."""
         reasons = []
-        for frame_name, raw, reason in self._raw():
+        for frame_name, raw, reason, *_ in self._raw():
             if raw is None:
                 reasons.append((frame_name, reason))
                 continue
@@ -178,7 +181,8 @@ class FrameSource:
         first = f" (first: {reasons[0][0]}: {reasons[0][1]})" if reasons else ""
         raise InputError(f"no readable image among {self.description}{first}")
 
-    def _raw(self) -> Iterator[tuple[str, np.ndarray | None, str]]:
+    def _raw(self) -> Iterator[tuple]:
+        """``(name, raw image or None, reason[, time_s])`` of each selected frame, in order."""
         if self.kind == "images":
             for path in self.files:
                 img, reason = _decode(path)
@@ -215,7 +219,7 @@ class FrameSource:
     def __iter__(self) -> Iterator[Frame]:
         self.skipped = []
         index = 0
-        for name, raw, reason in self._raw():
+        for name, raw, reason, *stamp in self._raw():
             if raw is None:
                 self.skipped.append((name, reason))
                 continue
@@ -225,7 +229,8 @@ class FrameSource:
                                            f"{self.image_size[0]}x{self.image_size[1]}"))
                 continue
             image = to_uint8(raw, self._bits)
-            yield Frame(index, name, image if self._undistort is None else self._undistort(image))
+            yield Frame(index, name, image if self._undistort is None else self._undistort(image),
+                        stamp[0] if stamp else None)
             index += 1
 
     def __len__(self) -> int:
@@ -264,26 +269,31 @@ def _position(value, fps: float | None, what: str, video: bool) -> int | None:
     return int(value)
 
 
-def open_frames(input, every: int = 1, start=None, end=None, calibration=None) -> FrameSource:
-    """Open a folder of images (natural sort), a glob pattern, a video file or one image.
+def open_frames(input, every: int = 1, start=None, end=None, calibration=None, topic: str | None = None,
+                camera_info: str | bool | None = None) -> FrameSource:
+    """Open a folder of images (natural sort), a glob pattern, a video file, a ROS bag or one image.
 
     ``every``: keep every k-th frame; ``start``/``end``: a frame range ``[start, end)`` (ints, counted in
-    the folder / video), or for a video a time range in seconds (floats, or text like ``"12.5s"``).
-    ``calibration``: a `Calibration` or the path of a calibration file: frames come undistorted.
+    the folder / video / bag topic), or for a video or a bag a time range in seconds (floats, or text like
+    ``"12.5s"``). ``calibration``: a `Calibration` or the path of a calibration file: frames come undistorted.
+    A ROS bag (``.bag``, ``.db3``, ``.mcap``, or a ROS 2 bag folder; `gapmap.io._bags`): ``topic`` is the image
+    topic (None: the bag's only one); ``camera_info`` the CameraInfo topic whose calibration undistorts the frames
+    when no ``calibration`` is given (None: the one beside the image topic, if any; False: none).
     Raises `InputError` (one line) for a missing path, an empty folder, a folder without images, a file
-    that is neither image nor video, a video that cannot be opened, or nonsense ranges.
+    that is neither image nor video nor bag, a video or bag that cannot be opened, or nonsense ranges.
     """
     if calibration is not None and not hasattr(calibration, "camera_matrix"):
         from ._calibration import load_calibration
 
         calibration = load_calibration(calibration)
-    source = _open(input, every, start, end)
+    source = _open(input, every, start, end, topic, camera_info)
+    calibration = calibration if calibration is not None else getattr(source, "camera_info", None)
     if calibration is not None:
         source.undistort_with(calibration)
     return source
 
 
-def _open(input, every, start, end) -> FrameSource:
+def _open(input, every, start, end, topic=None, camera_info=None) -> FrameSource:
     if isinstance(every, bool) or not isinstance(every, (int, np.integer)) or every < 1:
         raise InputError(f"every must be a whole number >= 1, got {every!r}")
     every = int(every)
@@ -292,6 +302,14 @@ def _open(input, every, start, end) -> FrameSource:
     except TypeError:
         raise InputError(f"input must be a path to a folder, a glob pattern or a video, got {input!r}") from None
     path = Path(text)
+    from ._bags import is_bag, open_bag
+
+    if is_bag(path):
+        return open_bag(path, every, start, end, topic, camera_info)
+    if topic is not None or camera_info not in (None, False):
+        what = "topic" if topic is not None else "camera_info topic"
+        raise InputError(f"a {what} applies to a ROS bag input (.bag, .db3, .mcap or a ROS 2 bag folder), "
+                         f"not to {text}")
     if path.is_dir():
         entries = [p for p in path.iterdir() if not p.name.startswith(".")]
         if not entries:
