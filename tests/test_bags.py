@@ -20,11 +20,9 @@ from test_cli_run import gapmap, gapmap_here
 from gapmap._cli import main as cli_main
 from gapmap.io import Calibration, Undistorter, open_frames, read_trajectory
 from gapmap.simulate import simulate_survey
-
-rosbags = pytest.importorskip("rosbags")
-from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
-from rosbags.rosbag2 import StoragePlugin, Writer as Writer2  # noqa: E402
-from rosbags.typesys import Stores, get_typestore  # noqa: E402
+from rosbags.rosbag1 import Writer as Writer1
+from rosbags.rosbag2 import StoragePlugin, Writer as Writer2
+from rosbags.typesys import Stores, get_typestore
 
 N_FRAMES = 10
 SIZE = (320, 240)
@@ -175,6 +173,22 @@ def test_jpeg_frames_within_tolerance_and_padded_rows(images, bags):
     msgs = [(TOPIC, "sensor_msgs/msg/Image", image_message(ts, images[0], "bgr8", pad=16), T0)]
     (frame,) = open_frames(write_bag(bags / "padded", msgs, ros=2))
     np.testing.assert_array_equal(frame.image, images[0])
+
+
+def test_bayer_and_yuv_encodings_come_as_bgr(bags):
+    ts = _store(2)
+    h, w = 8, 12
+    bayer = np.zeros((h, w), np.uint8)  # RGGB mosaic of a uniform colour B 50, G 100, R 200
+    bayer[0::2, 0::2], bayer[0::2, 1::2], bayer[1::2, 0::2], bayer[1::2, 1::2] = 200, 100, 100, 50
+    uyvy = np.full((h, w, 2), 128, np.uint8)  # U Y V Y with no chroma: grey, video range (Y 90 -> 86)
+    uyvy[..., 1] = 90
+    msgs = [("/bayer", "sensor_msgs/msg/Image", image_message(ts, bayer, "bayer_rggb8"), T0),
+            ("/uyvy", "sensor_msgs/msg/Image", image_message(ts, uyvy, "uyvy"), T0)]
+    path = write_bag(bags / "encodings", msgs, ros=2)
+    (frame,) = open_frames(path, topic="/bayer")
+    np.testing.assert_array_equal(frame.image[2:-2, 2:-2], np.broadcast_to([50, 100, 200], (h - 4, w - 4, 3)))
+    (frame,) = open_frames(path, topic="/uyvy")
+    assert frame.image.shape == (h, w, 3) and np.abs(frame.image.astype(int) - (90 - 16) * 255 / 219).max() < 1
 
 
 def test_every_start_and_end_in_frames_and_seconds(images, bags):

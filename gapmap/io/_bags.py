@@ -50,7 +50,7 @@ def is_bag(path: Path) -> bool:
 
 def _short(t: str | None) -> str:
     """``sensor_msgs/msg/Image`` -> ``sensor_msgs/Image`` (the name users know from both ROS versions)."""
-    return str(t).replace("/msg/", "/")
+    return "messages of several types" if t is None else str(t).replace("/msg/", "/")
 
 
 def _why(e: BaseException) -> str:
