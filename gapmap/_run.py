@@ -258,7 +258,7 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
                 force: bool = False, quiet: bool = True, every: int = 1, start=None, end=None,
                 render: bool = True, stop_after: int | None = None, calibration=None, topic: str | None = None,
                 camera_info: str | bool | None = None) -> dict:
-    """Map ``input`` (folder, glob, video or ROS bag) online into ``out_dir``; returns the report (also ``report.json``).
+    """Map ``input`` (folder, glob, video or ROS bag) online into ``out_dir``; returns the report (``report.json``).
 
     ``calibration``: a `gapmap.io.Calibration` or its file: every frame is undistorted as it is read (INTERFACE.md,
     Geometry); the manifest records it, so ``resume`` with another calibration is refused. ``topic`` /

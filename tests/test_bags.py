@@ -330,7 +330,8 @@ def test_bad_bags_get_one_clear_line(images, bags, capsys, jit_cache_dir):
         (("run", two, "--out", kept), "2 image topics, choose one with --topic: /left/image_raw, /right/image_raw"),
         (("run", good, "--camera-info", "/nope", "--out", kept), "no topic /nope; its camera_info topics: " + INFO),
         (("run", kept, "--topic", TOPIC, "--out", bags / "o"), "applies to a ROS bag input"),
-        (("run", resized, "--out", bags / "resized_out", "--quiet"), "change size at frame_000001 (320x240 -> 160x120)"),
+        (("run", resized, "--out", bags / "resized_out", "--quiet"),
+         "change size at frame_000001 (320x240 -> 160x120)"),
     ]
     for k, (args, says) in enumerate(cases):
         if k < 2:  # real processes: exactly one line, no start-up warning or traceback

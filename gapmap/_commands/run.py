@@ -1,4 +1,5 @@
-"""`gapmap run INPUT --out OUT_DIR`: online mapping of a folder of images, a glob, a video or a ROS bag (gapmap._run)."""
+"""`gapmap run INPUT --out OUT_DIR`: online mapping of a folder of images, a glob, a video or a ROS bag
+(gapmap._run)."""
 
 from __future__ import annotations
 

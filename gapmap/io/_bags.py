@@ -37,7 +37,8 @@ from .._errors import ConfigError, InputError
 from ._loaders import FrameSource, _position, _quiet_stderr
 
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
-IMAGE, COMPRESSED, CAMERA_INFO = "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "sensor_msgs/msg/CameraInfo"
+IMAGE, COMPRESSED = "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"
+CAMERA_INFO = "sensor_msgs/msg/CameraInfo"
 IMAGE_TYPES = (IMAGE, COMPRESSED)
 
 
@@ -333,9 +334,3 @@ class BagSource(FrameSource):
 
     def __repr__(self) -> str:
         return f"BagSource({self.description}, size={self.image_size})"
-
-
-def open_bag(path: Path, every: int, start, end, topic: str | None = None,
-             camera_info: str | bool | None = None) -> BagSource:
-    """`BagSource` of ``path`` (see `gapmap.io.open_frames`)."""
-    return BagSource(path, topic, every, start, end, camera_info)

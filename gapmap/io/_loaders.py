@@ -302,10 +302,10 @@ def _open(input, every, start, end, topic=None, camera_info=None) -> FrameSource
     except TypeError:
         raise InputError(f"input must be a path to a folder, a glob pattern or a video, got {input!r}") from None
     path = Path(text)
-    from ._bags import is_bag, open_bag
+    from ._bags import BagSource, is_bag
 
     if is_bag(path):
-        return open_bag(path, every, start, end, topic, camera_info)
+        return BagSource(path, topic, every, start, end, camera_info)
     if topic is not None or camera_info not in (None, False):
         what = "topic" if topic is not None else "camera_info topic"
         raise InputError(f"a {what} applies to a ROS bag input (.bag, .db3, .mcap or a ROS 2 bag folder), "
