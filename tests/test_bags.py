@@ -207,8 +207,9 @@ def test_every_start_and_end_in_frames_and_seconds(images, bags):
 def test_a_corrupt_message_mid_bag_is_skipped_and_reported(images, bags):
     ts = _store(1)
     times = [T0 + k * DT for k in range(4)]
-    msgs = [(TOPIC, "sensor_msgs/msg/Image", image_message(ts, images[k], "bgr8", k, t), t)
+    good = [(TOPIC, "sensor_msgs/msg/Image", image_message(ts, images[k], "bgr8", k, t), t)
             for k, t in enumerate(times)]
+    msgs = list(good)
     msgs[1] = (TOPIC, "sensor_msgs/msg/Image", b"\x01\x02\x03", times[1])  # not a serialised Image
     source = open_frames(write_bag(bags / "corrupt.bag", msgs))
     frames = list(source)
@@ -222,6 +223,15 @@ def test_a_corrupt_message_mid_bag_is_skipped_and_reported(images, bags):
     assert [f.name for f in source] == ["frame_000000", "frame_000001", "frame_000003"]
     assert [n for n, _ in source.skipped] == ["frame_000002"]
     assert "not a decodable jpeg image" in source.skipped[0][1]
+    # a record header damaged mid-bag: the frames end there, reported (the ones before are kept)
+    data = bytearray(write_bag(bags / "damaged.bag", good).read_bytes())
+    records = [i for i in range(len(data)) if data[i:i + 4] == b"op=\x02"]  # ROS 1 message data records
+    assert len(records) == 4
+    data[records[2]:records[2] + 4] = b"XXXX"
+    (bags / "damaged.bag").write_bytes(bytes(data))
+    source = open_frames(bags / "damaged.bag")
+    assert [f.name for f in source] == ["frame_000000", "frame_000001"]
+    assert [n for n, _ in source.skipped] == ["frame_000002"] and "damaged from here on" in source.skipped[0][1]
 
 
 # -- camera_info ---------------------------------------------------------------------------------------------------
