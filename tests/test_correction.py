@@ -121,15 +121,22 @@ def test_bad_arguments():
 
 
 def test_no_recompilation_within_a_capacity():
+    """Corrections of 20 to 24 frames share one padded capacity: after the first, XLA compiles nothing more (every
+    compilation of the process, jit programs and eager ops alike, in gapmap's compile log: what
+    ``report()["jit_compilations"]`` counts)."""
+    from gapmap._compile_log import compilations, compile_log
+
     truth, pairs, z, init = lawnmower(n_legs=2, per_leg=12, seed=7)
-    correct_trajectory(init[:20], pairs[(pairs < 20).all(1)], z[(pairs < 20).all(1)], W, H, covariance=False)
-    before = C.linearise._cache_size()
-    for n in (21, 22, 24):  # same capacities (64 frames, 64/128 pairs): no new compilation
-        sel = (pairs < n).all(1)
-        if C.capacity(sel.sum()) != C.capacity(((pairs < 20).all(1)).sum()):
-            continue
-        correct_trajectory(init[:n], pairs[sel], z[sel], W, H, covariance=False)
-    assert C.linearise._cache_size() == before
+    sel = {n: (pairs < n).all(1) for n in (20, 21, 22, 24)}
+    assert len({(C.capacity(n), C.capacity(s.sum())) for n, s in sel.items()}) == 1  # one capacity for them all
+    jax.clear_caches()  # so the first correction compiles, whatever ran before: the log is seen to count
+    c0 = compilations()
+    for n, s in sel.items():
+        correct_trajectory(init[:n], pairs[s], z[s], W, H, covariance=False)
+        if n == 20:
+            assert any("linearise" in name for name, _ in compile_log(c0))
+            c1 = compilations()
+    assert compile_log(c1) == [], "a correction recompiled within its capacity"
 
 
 def test_gradient_through_the_optimistix_solve():
