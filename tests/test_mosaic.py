@@ -187,6 +187,55 @@ def test_config_renders_the_seamless_mosaic_and_its_pictures(tmp_path):
         render_mosaic(tmp_path / "x.png", params, (W, H), frames, method="median")
 
 
+def _seam_steps(mosaic, seams, truth):
+    """Mean ``|log(mosaic / truth)|`` change over 2 px (grey) ``(across a seam, within a frame)``: pixel pairs of
+    two frames' colours in ``seams`` (seams.png) with the seam between them, and pairs of one frame's colour."""
+    key = seams.astype(np.int64) @ np.array([1 << 16, 1 << 8, 1])
+    colours, counts = np.unique(key, return_counts=True)
+    frame = np.isin(key, colours[counts >= 200])  # a frame's colour: not the seams, uncovered, or the digits
+    frame &= (key != 0) & (key != 40 * 0x010101)
+    rho = np.log(np.maximum(mosaic.mean(axis=2), 1.0) / truth.mean(axis=2))
+    across, within = [], []
+    for a, b in (((slice(None), slice(0, -2)), (slice(None), slice(2, None))),
+                 ((slice(0, -2), slice(None)), (slice(2, None), slice(None)))):
+        both = frame[a] & frame[b]
+        step = np.abs(rho[a] - rho[b])
+        across.append(step[both & (key[a] != key[b])])
+        within.append(step[both & (key[a] == key[b])])
+    across, within = np.concatenate(across), np.concatenate(within)
+    assert len(across) > 500  # the seams of 20 frames
+    return across.mean(), within.mean()
+
+
+def test_the_blend_leaves_no_step_at_the_seams_where_hard_seams_do(tmp_path):
+    """Frames whose exposures differ by up to +-25 %, gains left uncorrected: the default blend (multi-band) crosses
+    each seam of seams.png with a step several times smaller than hard seams on the same seams (``nearest``)."""
+    rng = np.random.default_rng(12)
+    n, tex = 20, _texture(12)
+    off = np.stack([rng.integers(0, tex.shape[1] - W, n), rng.integers(0, tex.shape[0] - H, n)], 1)
+    gains = rng.uniform(0.75, 1.25, n)
+    frames = [(k, np.clip(tex[y:y + H, x:x + W] * gains[k] + 0.5, 0, 255).astype(np.uint8))
+              for k, (x, y) in enumerate(off)]
+    params = np.column_stack([np.ones(n), np.zeros(n), off[:, 0], off[:, 1]]).astype(np.float64)
+    default = load_config()["mosaic"]
+    steps, seams = {}, {}
+    for name in ("default", "nearest"):
+        m = dict(default, illumination="none", frame_gain=False, tiled="off", pictures=True)
+        if name == "nearest":
+            m["method"] = "nearest"
+        info = render_mosaic(tmp_path / name / "mosaic.png", params, (W, H), frames, config=m)
+        x0, y0 = (int(v) for v in info["report"]["origin"])
+        mosaic = cv2.imread(str(tmp_path / name / "mosaic.png")).astype(np.float64)
+        seams[name] = cv2.imread(str(tmp_path / name / "seams.png"))
+        truth = tex[y0:y0 + mosaic.shape[0], x0:x0 + mosaic.shape[1]].astype(np.float64)
+        steps[name] = _seam_steps(mosaic, seams[name], truth)
+    np.testing.assert_array_equal(seams["default"], seams["nearest"])  # the same seams, blended or not
+    (hard, hard_within), (blend, _) = steps["nearest"], steps["default"]
+    # measured: hard seams 0.144 across against 0.002 within a frame; the blend 0.021 across
+    assert hard > 20 * hard_within
+    assert blend < 0.3 * hard, steps
+
+
 def test_a_blurred_frame_gives_its_cell_to_sharper_neighbours():
     from gapmap.io._mosaic import blur_penalty, label_box
     from gapmap.io._mosaic._seams import centre_distance_map
