@@ -257,17 +257,13 @@ def _pieces_of(rows, n):
     return components(n, np.array(real, np.int64).reshape(-1, 2))
 
 
-@pytest.fixture(scope="module")
-def tiny_calls(tiny_survey):
-    """The tiny survey mapped with the default settings (second chances deferred), every loop-path second chance
-    and prior-guided match of the front-end recorded: ``(mapper, strong, prior, rows_before)`` with ``strong``
-    ``[(c, k)]``, ``prior`` ``[(c, k, records so far)]`` (main thread: the mapper's state at the call) and
-    ``rows_before[k]`` the mapper's records before frame k came."""
-    names, _, _ = read_trajectory(tiny_survey / "groundtruth.csv")
-    images = [cv2.imread(str(tiny_survey / "images" / n)) for n in names]
+def _spied_map(cfg, names, images):
+    """`_map` with every loop-path second chance and prior-guided match of the front-end recorded:
+    ``(mapper, strong, prior, rows_before)`` with ``strong`` ``[(c, k)]``, ``prior`` ``[(c, k, records so far)]``
+    (main thread: the mapper's state at the call) and ``rows_before[k]`` the mapper's records before frame k came."""
     index = {n: k for k, n in enumerate(names)}
     strong, prior, rows_before = [], [], []
-    m = gapmap.OnlineMapper(_cfg())
+    m = gapmap.OnlineMapper(cfg)
     match_strong, match_prior = CachedFrontEnd.match_strong, CachedFrontEnd.match_prior
 
     def spy_strong(self, a, b):  # the worker's thread: names only
@@ -288,10 +284,18 @@ def tiny_calls(tiny_survey):
     return m, strong, prior, rows_before
 
 
-def test_second_chances_only_go_to_pairs_between_pieces(tiny_survey, tiny_calls):
+@pytest.fixture(scope="module")
+def tiny_spied(tiny_survey):
+    """`_spied_map` of the tiny survey with the default settings (second chances deferred)."""
+    names, _, _ = read_trajectory(tiny_survey / "groundtruth.csv")
+    images = [cv2.imread(str(tiny_survey / "images" / n)) for n in names]
+    return (names, images, *_spied_map(_cfg(), names, images))
+
+
+def test_second_chances_only_go_to_pairs_between_pieces(tiny_spied):
     """On a survey whose gaps the fast path closes, every second chance was for a pair of different pieces at
     the time: none within a piece; with the loop path off there are none at all."""
-    m, strong, _, rows_before = tiny_calls
+    names, images, m, strong, _, rows_before = tiny_spied
     on = m.report()
     assert len(strong) == on["second_chance_attempts"] >= 1  # measured: 2, (0, 22) and (21, 32), both joined
     for c, k in strong:
@@ -301,8 +305,6 @@ def test_second_chances_only_go_to_pairs_between_pieces(tiny_survey, tiny_calls)
         before += [r for r in m.pairs[rows_before[k]:] if (r.i, r.j, r.kind) == (k - 1, k, "consecutive")]
         pieces = _pieces_of(before, k + 1)
         assert c < k and pieces[c] != pieces[k], f"a second chance within a piece: ({c}, {k})"
-    names, _, _ = read_trajectory(tiny_survey / "groundtruth.csv")
-    images = [cv2.imread(str(tiny_survey / "images" / n)) for n in names]
     off = _map(_cfg(loop__second_chance=False), names, images).report()
     assert off["second_chance_attempts"] == 0
     assert on["second_chance_attempts"] <= 3 * on["frames"]
@@ -468,17 +470,15 @@ def test_prior_guided_match_agrees_with_a_right_prediction_and_refuses_a_wrong_o
     assert not vague.success and vague.reason == "prior too vague"
 
 
-def test_mapper_uses_the_prior_only_within_a_piece(tiny_survey, tiny_calls):
+def test_mapper_uses_the_prior_only_within_a_piece(tiny_spied):
     """Every prior-guided match is of two frames of one piece when it runs (the mapper's records so far); with
     ``loop.prior_guided`` off there are none, and the prior never costs a match."""
-    m, _, prior, _ = tiny_calls
+    names, images, m, _, prior, _ = tiny_spied
     rep = m.report()
     assert len(prior) == rep["prior_guided_attempts"] >= 5  # measured: 20, 3 matched
     for c, k, n_rows in prior:
         pieces = _pieces_of(m.pairs[:n_rows], k + 1)
         assert c < k and pieces[c] == pieces[k], f"a prior-guided match across pieces: ({c}, {k})"
-    names, _, _ = read_trajectory(tiny_survey / "groundtruth.csv")
-    images = [cv2.imread(str(tiny_survey / "images" / n)) for n in names]
     off = _map(_cfg(loop__prior_guided=False), names, images)
     assert off.report()["prior_guided_attempts"] == 0
     assert rep["prior_guided_matched"] <= rep["prior_guided_attempts"]
