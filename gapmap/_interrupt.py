@@ -1,17 +1,24 @@
-"""Interrupts that never leave a half-mapped frame: SIGINT / SIGTERM are deferred to a frame boundary.
+"""Interrupts that never leave a half-mapped frame: SIGINT / SIGTERM are deferred to the next safe point.
 
 Why: a ``KeyboardInterrupt`` raised inside ``OnlineMapper.add_frame`` leaves the mapper half-updated (the frame
 appended, its loop updates not); checkpointing that state lost the frame on ``--resume`` and changed the map
 (issue 12). Inside `deferred_signals` the first SIGINT or SIGTERM only records itself; the driver polls
-``requested`` between frames, checkpoints a consistent state and raises `Interrupted`. A second signal raises
+``requested`` at its safe points (between frames, and after the last one before each long stage: `gapmap._run`),
+saves what is consistent and raises `Interrupted`. A second signal raises
 `Interrupted` at once (an impatient user): the driver then saves nothing, the last checkpoint on disk is
 consistent and ``--resume`` continues from it, as after ``kill -9``.
+
+`pause_point` is a test hook (inert unless ``GAPMAP_TEST_PAUSE_AT`` is set): it holds the run at a named stage
+until a signal is recorded, so a test can signal or ``SIGKILL`` a real ``gapmap run`` at exactly that stage.
 """
 
 from __future__ import annotations
 
+import os
 import signal
+import sys
 import threading
+import time
 from contextlib import contextmanager
 from typing import Iterator
 
@@ -38,6 +45,11 @@ class SignalState:
         self.requested = signum
 
 
+_ACTIVE: list[SignalState] = []  # the states of the `deferred_signals` blocks running, innermost last
+_REACHED: dict[str, int] = {}  # pause_point: how often each stage was reached in this process
+PAUSE_TIMEOUT_S = 300.0
+
+
 @contextmanager
 def deferred_signals() -> Iterator[SignalState]:
     """Defer SIGINT / SIGTERM while the block runs (main thread only; elsewhere signals cannot be caught)."""
@@ -48,8 +60,29 @@ def deferred_signals() -> Iterator[SignalState]:
     previous = {s: signal.getsignal(s) for s in _SIGNALS}
     for s in _SIGNALS:
         signal.signal(s, state.handler)
+    _ACTIVE.append(state)
     try:
         yield state
     finally:
+        _ACTIVE.remove(state)
         for s, h in previous.items():
             signal.signal(s, h if h is not None else signal.SIG_DFL)
+
+
+def pause_point(stage: str) -> None:
+    """A test hook, inert unless ``GAPMAP_TEST_PAUSE_AT=STAGE[@N]``: the N-th time (default the first) this process
+    reaches ``stage``, print ``gapmap-test: paused at STAGE@N`` on stderr and wait there (any thread) until the run's
+    `deferred_signals` records a signal, or ``PAUSE_TIMEOUT_S``. A test waits for the line, then sends SIGINT /
+    SIGTERM (the run goes on to its next safe point and stops there) or SIGKILL (the process dies at the stage).
+    The stages are `gapmap._run`'s (its module docstring)."""
+    want = os.environ.get("GAPMAP_TEST_PAUSE_AT")
+    if not want:
+        return
+    n = _REACHED[stage] = _REACHED.get(stage, 0) + 1
+    name, _, nth = want.rpartition("@") if "@" in want else (want, "", "1")
+    if name != stage or n != int(nth):
+        return
+    print(f"gapmap-test: paused at {stage}@{n}", file=sys.stderr, flush=True)
+    state, t0 = (_ACTIVE or [None])[-1], time.monotonic()
+    while (state is None or state.requested is None) and time.monotonic() - t0 < PAUSE_TIMEOUT_S:
+        time.sleep(0.005)  # the handler runs in the main thread between these sleeps (or after this one's)

@@ -7,8 +7,10 @@ std_tx, std_ty, component``), ``pairs.csv``, ``report.json``, ``mosaic.png``, ``
 Crash safety: every ``run.checkpoint_every`` mapped frames (and on SIGINT / SIGTERM, and at the end) the mapper
 state is pickled to ``OUT/checkpoint/mapper.pkl`` and the partial tables are rewritten, each by a temporary file
 and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoint and consistent tables
-(``report.json``: ``"complete": false``). Signals are deferred to the next frame boundary (`gapmap._interrupt`):
-a checkpoint never holds a half-mapped frame. ``resume=True`` reloads the checkpoint, checks that the input and
+(``report.json``: ``"complete": false``). Signals are deferred to the next safe point (`gapmap._interrupt`): a frame
+boundary (a checkpoint never holds a half-mapped frame), before the final correction (the same, every frame saved),
+before the mosaic and before ``events.pkl`` (the last checkpoint is kept); once the final tables are being written
+the run finishes them. ``resume=True`` reloads the checkpoint, checks that the input and
 settings are the same, skips the frames already mapped and continues: the mapper is deterministic, so the result
 equals an uninterrupted run's. ``"complete": true`` only when every selected frame is in the map or listed in
 ``skipped_frames`` with its reason.
@@ -18,6 +20,11 @@ input and settings, ``--force`` only over files gapmap wrote; the match cache in
 valid for any run with the same front-end settings). Settings (`gapmap._schema.validate`), input and the output
 folder are checked before anything is written; a run that fails before its first checkpoint leaves the folder as
 it found it. Write failures are one line (``cannot write PATH: reason``) and keep the last checkpoint.
+
+Test hook stages (`gapmap._interrupt.pause_point`): ``frame`` (a frame mapped, before its boundary's signal check),
+``replace:NAME`` (a pickle's temporary file written, before its rename: ``mapper.pkl`` is the checkpoint, written in
+a thread during the frames), ``finish`` (before the final correction), ``mosaic``, ``events``, then ``write:NAME``
+before each of ``trajectory.csv``, ``pairs.csv``, ``report.json`` and the final ``checkpoint``.
 """
 
 from __future__ import annotations
@@ -36,7 +43,7 @@ import numpy as np
 from ._cache import MatchCache
 from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
-from ._interrupt import Interrupted, deferred_signals
+from ._interrupt import Interrupted, deferred_signals, pause_point
 from ._compile_log import compilations
 from ._mapper import OnlineMapper
 from ._records import MapResult
@@ -121,6 +128,7 @@ def _atomic_pickle(path: Path, obj) -> None:
     try:
         with open(tmp, "wb") as f:
             pickle.dump(obj, f, protocol=pickle.HIGHEST_PROTOCOL)
+        pause_point(f"replace:{path.name}")
         os.replace(tmp, path)
     finally:
         tmp.unlink(missing_ok=True)
@@ -165,15 +173,19 @@ class _BackgroundWriter:
             raise e
 
 
-def write_outputs(out: Path, result: MapResult, report: dict) -> None:
-    """``trajectory.csv``, ``pairs.csv``, ``report.json`` (atomic writes)."""
+def write_outputs(out: Path, result: MapResult, report: dict, before=None) -> None:
+    """``trajectory.csv``, ``pairs.csv``, ``report.json`` (atomic writes); ``before(name)`` is called before each."""
+    before = before or (lambda name: None)
     extra = {}
     if result.std is not None:
         for k, name in enumerate(("std_s", "std_theta", "std_tx", "std_ty")):
             extra[name] = result.std[:, k]
     extra["component"] = np.asarray(result.components, np.int64)
+    before("trajectory.csv")
     write_trajectory(out / "trajectory.csv", result.names, result.params, extra)
+    before("pairs.csv")
     write_pairs(out / "pairs.csv", [r._asdict() for r in result.pairs])
+    before("report.json")
     write_json(out / "report.json", report)
 
 
@@ -235,8 +247,9 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     tests of ``resume`` and for mapping a long survey in sessions.
 
     Order: settings, input and output folder are checked before anything is written (`gapmap._outdir`);
-    SIGINT / SIGTERM stop at the next frame boundary with a checkpoint (`gapmap._interrupt`), then raise
-    `Interrupted`; a write failure is one `GapmapError` line and keeps the last checkpoint.
+    SIGINT / SIGTERM stop at the next safe point (module docstring: a frame boundary or the final correction with a
+    checkpoint, the mosaic or ``events.pkl`` with the last one kept), then raise `Interrupted`; a write failure is
+    one `GapmapError` line and keeps the last checkpoint.
     """
     t_wall = time.perf_counter()
     validate(cfg)
@@ -263,6 +276,16 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
         raise
     finally:
         folder.release()
+
+
+def _remove_stale_temporaries(out: Path) -> None:
+    """The temporary files of a killed run's atomic writes (``.NAME.tmpPID``, ``.STEM.tmp.png``): the folder is
+    locked by this run, so nothing is writing them."""
+    for name in RUN_FILES:
+        p = out / name
+        for tmp in [*p.parent.glob(f".{p.name}.tmp*"), p.with_name(f".{p.stem}.tmp{p.suffix}")]:
+            if tmp.is_file():
+                tmp.unlink()
 
 
 def _load_checkpoint(out: Path, settings: dict) -> dict | None:
@@ -346,6 +369,7 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
          resume, quiet, render, stop_after, every_n, t_wall) -> dict:
     """The body of `run_mapping` once the folder is ours (locked, manifest written); ``closing`` closes the match
     cache when the run ends (its write-ahead log merged: the folder does not change after gapmap exits)."""
+    _remove_stale_temporaries(out)
     ckpt = _load_checkpoint(out, settings) if resume else None
     if ckpt is not None and ckpt.get("complete") and _report_complete(out):
         if not quiet:
@@ -404,6 +428,7 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
                 if not quiet:
                     bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
                                     ms=f"{r.latency_s * 1e3:.0f}", refresh=False)
+            pause_point("frame")
             if signals.requested is not None:
                 stop_here()
                 if mapper.n:
@@ -428,6 +453,20 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
     if mapper.n == 0:
         first = (list(source.skipped) + rejected)[:1]
         raise InputError("no frame could be mapped" + (f" ({first[0][0]}: {first[0][1]})" if first else ""))
+
+    def stop_point(stage: str) -> None:
+        """A safe point after the last frame: a signal recorded since stops the run here."""
+        pause_point(stage)
+        if signals.requested is None:
+            return
+        saved = stage == "finish"  # before the final correction the mapper still is a frame boundary's
+        if saved:
+            progress.stop_here()
+        print(f"gapmap: interrupted; {'progress saved' if saved else 'the last checkpoint is kept'} in {out} "
+              "(continue with --resume)", file=sys.stderr)
+        raise Interrupted(signals.requested, saved=saved)
+
+    stop_point("finish")
     mapper.finish()
     result = mapper.result()
     # complete = every selected frame is in the map or listed as skipped with its reason
@@ -437,12 +476,16 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
               f"{len(rejected) + len(source.skipped)} skipped: the run is not complete")
     rep = progress.report(accounted)
     if render:
+        stop_point("mosaic")
         t = time.perf_counter()
         info = render_outputs(out, source, result, cfg, quiet=quiet)
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
+    stop_point("events")
     _atomic_pickle(out / "events.pkl", mapper.events)
-    write_outputs(out, result, rep)  # report.json says complete only once every table is there
+    # from here the run finishes (a signal waits for the end): report.json says complete only once every table is there
+    write_outputs(out, result, rep, before=lambda name: pause_point(f"write:{name}"))
+    pause_point("write:checkpoint")
     progress.checkpoint(accounted)
     return rep
 

@@ -1,10 +1,11 @@
 """Interrupts at any moment, then ``--resume``, give the outputs of an uninterrupted run (issue 12, defect 2).
 
-The interrupt points are hit deterministically: a wrapper around the stage (extraction, matching, correction,
-final writing) sends the signal to this process on its n-th call, or raises `_Crash` (a ``kill -9`` stand-in:
-a BaseException nothing in gapmap catches, so the folder holds what the last checkpoint wrote). One real
-process gets a real SIGINT from outside, as a user's Ctrl-C. A 10-frame survey of 256x192 frames (no
-downscaling) with 2 jumps: 4 virtual links, 3 corrections (frames 3 and 5, and the final one), ~2 s a run.
+Mid-frame signals (extraction, matching, correction) come from inside this process: a wrapper around the stage
+sends the signal to this process on its n-th call. Every stage of a real ``python -m gapmap run`` is reached in a
+subprocess through the test hook ``GAPMAP_TEST_PAUSE_AT`` (`gapmap._interrupt.pause_point`: the run prints a line
+and waits at the stage), then the test sends a real SIGKILL (no ``finally`` runs: the folder holds what the disk
+held), SIGINT or SIGTERM. A 10-frame survey of 256x192 frames (no downscaling) with 2 jumps: 4 virtual links,
+3 corrections (frames 3 and 5, and the final one), ~2 s a run.
 """
 
 from __future__ import annotations
@@ -14,8 +15,8 @@ import os
 import signal
 import subprocess
 import sys
+import queue
 import threading
-import time
 
 import pytest
 
@@ -31,12 +32,9 @@ import gapmap._run as run_module
 from gapmap.simulate import simulate_survey
 
 COMPARED = ("trajectory.csv", "pairs.csv", "mosaic.png", "mosaic.pgw")
+SETS = ["run.checkpoint_every=3", "correction.skip_isolated=false"]
 REPORT_KEYS = ("frames", "successfully_matched_pairs", "unsuccessful_attempts", "virtual_links_added",
                "virtual_links_removed", "corrections", "complete", "skipped_frames", "components")
-
-
-class _Crash(BaseException):
-    """The process dies here (what ``kill -9`` does, without killing pytest)."""
 
 
 @pytest.fixture(scope="module")
@@ -49,8 +47,7 @@ def survey(tmp_path_factory):
 @pytest.fixture(scope="module")
 def cfg(jit_cache_dir):
     # the paper's correction trigger: this 10-frame survey then corrects twice mid-run (interrupted below)
-    return load_config(sets=["run.checkpoint_every=3", f"run.jit_cache_dir={jit_cache_dir}",
-                             "correction.skip_isolated=false"])
+    return load_config(sets=[*SETS, f"run.jit_cache_dir={jit_cache_dir}"])
 
 
 @pytest.fixture(scope="module")
@@ -69,77 +66,142 @@ def _same_outputs(out, ref):
     assert a["complete"] is True
 
 
-def _hit(monkeypatch, owner, attr, nth, action, after=False):
-    """Wrap ``owner.attr``: on its ``nth`` call (main thread) send ``action`` (a signal number, or "crash")."""
+def _hit(monkeypatch, owner, attr, nth, action):
+    """Wrap ``owner.attr``: on its ``nth`` call (main thread) send ``action`` (a signal number or a tuple) to this
+    process, before the call."""
     original = getattr(owner, attr)
     calls = {"n": 0}
-
-    def fire():
-        if action == "crash":
-            raise _Crash(attr)
-        for sig in (action if isinstance(action, tuple) else (action,)):
-            os.kill(os.getpid(), sig)
 
     def wrapper(*a, **kw):
         if threading.current_thread() is threading.main_thread():
             calls["n"] += 1
-        hit = calls["n"] == nth and threading.current_thread() is threading.main_thread()
-        if hit and not after:
-            fire()
-        out = original(*a, **kw)
-        if hit and after:
-            fire()
-        return out
+            if calls["n"] == nth:
+                for sig in (action if isinstance(action, tuple) else (action,)):
+                    os.kill(os.getpid(), sig)
+        return original(*a, **kw)
 
     monkeypatch.setattr(owner, attr, wrapper)
     return calls
 
 
-POINTS = {  # name: (owner, attribute, n-th call, fire after the call)
-    "extraction": (CachedFrontEnd, "features", 7, False),
-    "matching": (CachedFrontEnd, "match", 10, False),
-    "correction": (est.DenseEKF, "correct", 2, False),
-    "final_correction": (est.DenseEKF, "correct", 3, False),  # in finish(), after the last frame
-    "final_writing": (run_module, "write_outputs", 1, True),  # main thread: only the final tables
+POINTS = {  # name: (owner, attribute, n-th call)
+    "extraction": (CachedFrontEnd, "features", 7),
+    "matching": (CachedFrontEnd, "match", 10),
+    "correction": (est.DenseEKF, "correct", 2),
 }
 
 
-CASES = [  # every point with a signal or a kill (a kill mid-match: the second-signal test below); SIGTERM takes
-    # SIGINT's path (once here, once through the CLI)
-    ("extraction", signal.SIGINT), ("matching", signal.SIGINT), ("correction", signal.SIGTERM),
-    ("final_writing", signal.SIGINT),
-    ("extraction", "crash"), ("final_correction", "crash"), ("final_writing", "crash"),
+@pytest.mark.parametrize("point, sig", [("extraction", signal.SIGINT), ("matching", signal.SIGINT),
+                                        ("correction", signal.SIGTERM)])
+def test_a_signal_mid_frame_stops_at_the_frame_boundary_then_resume_equals_an_uninterrupted_run(
+        point, sig, survey, cfg, reference, tmp_path, monkeypatch):
+    out = tmp_path / "run"
+    owner, attr, nth = POINTS[point]
+    with monkeypatch.context() as m:
+        calls = _hit(m, owner, attr, nth, sig)
+        with pytest.raises(Interrupted) as e:
+            run_mapping(survey, out, cfg)
+    assert calls["n"] >= nth, f"the run never reached {point} call {nth}"
+    assert e.value.signum == sig and e.value.saved
+    partial = json.loads((out / "report.json").read_text())
+    assert partial["complete"] is False and len(partial["skipped_frames"]) == 0
+    assert not (out / ".gapmap.lock").exists()
+    assert run_mapping(survey, out, cfg, resume=True)["complete"] is True
+    _same_outputs(out, reference)
+
+
+def _paused_run(survey, out, stage, jit_cache_dir, timeout=240):
+    """A ``python -m gapmap run`` held at ``stage`` (``GAPMAP_TEST_PAUSE_AT``): the process, once it said so."""
+    cmd = [sys.executable, "-m", "gapmap", "run", str(survey), "--out", str(out), "--quiet",
+           "--set", f"run.jit_cache_dir={jit_cache_dir}", *(a for kv in SETS for a in ("--set", kv))]
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "GAPMAP_TEST_PAUSE_AT": stage})
+    lines: queue.Queue = queue.Queue()
+    threading.Thread(target=lambda: [lines.put(x) for x in proc.stderr] + [lines.put(None)], daemon=True).start()
+    seen = []
+    while True:
+        try:
+            line = lines.get(timeout=timeout)
+        except queue.Empty:
+            proc.kill()
+            raise AssertionError(f"no pause at {stage} within {timeout} s") from None
+        if line is None:
+            raise AssertionError(f"the run ended ({proc.wait()}) without pausing at {stage}: {''.join(seen)[-2000:]}")
+        seen.append(line)
+        if line.startswith("gapmap-test: paused at"):
+            assert line.split()[-1] == (stage if "@" in stage else f"{stage}@1")
+            return proc, lines, seen
+
+
+def _rest(lines, seen):
+    """The process's stderr after the pause line (the reader thread has ended: the process closed it)."""
+    while (line := lines.get(timeout=60)) is not None:
+        seen.append(line)
+    return "".join(seen[[i for i, x in enumerate(seen) if x.startswith("gapmap-test:")][-1] + 1:])
+
+
+def _resume(survey, out, jit_cache_dir, capsys):
+    capsys.readouterr()
+    rc = cli_main(["run", str(survey), "--out", str(out), "--quiet", "--resume",
+                   "--set", f"run.jit_cache_dir={jit_cache_dir}", *(a for kv in SETS for a in ("--set", kv))])
+    assert rc == 0, capsys.readouterr().err
+
+
+KILL_STAGES = [  # the stage, and what the folder holds at the kill
+    "replace:mapper.pkl@2",  # during the frames: the second checkpoint's temporary file written, not yet renamed
+                             # (the writer's thread; frames 7-9 are mapped meanwhile, in memory only)
+    "finish",                # every frame mapped, the final correction not run
+    "mosaic",                # the final correction done, in memory only
+    "write:pairs.csv",       # the final writing half done: trajectory.csv final, pairs.csv and report.json partial
 ]
 
 
-@pytest.mark.parametrize("point, action", CASES, ids=[f"{p}-{getattr(a, 'name', 'kill')}" for p, a in CASES])
-def test_interrupt_then_resume_equals_an_uninterrupted_run(point, action, survey, cfg, reference, tmp_path,
-                                                           monkeypatch):
+@pytest.mark.parametrize("stage", KILL_STAGES)
+def test_sigkill_at_each_stage_then_resume_equals_an_uninterrupted_run(stage, survey, reference, tmp_path,
+                                                                       jit_cache_dir, capsys):
     out = tmp_path / "run"
-    owner, attr, nth, after = POINTS[point]
-    with monkeypatch.context() as m:
-        calls = _hit(m, owner, attr, nth, action, after)
-        try:
-            rep = run_mapping(survey, out, cfg)
-            stopped = None
-        except Interrupted as e:
-            stopped, rep = e, None
-        except _Crash:
-            stopped, rep = "crash", None
-    assert calls["n"] >= nth, f"the run never reached {point} call {nth}"
-    if point.startswith("final") and action != "crash":
-        # the signal came after the last frame: the run finishes its outputs first
-        assert stopped is None and rep["complete"] is True
+    proc, _, _ = _paused_run(survey, out, stage, jit_cache_dir)
+    os.kill(proc.pid, signal.SIGKILL)
+    assert proc.wait(timeout=60) == -signal.SIGKILL
+    assert json.loads((out / "report.json").read_text())["complete"] is False  # never claims what it lacks
+    if stage == "write:pairs.csv":
+        assert (out / "trajectory.csv").read_bytes() == (reference / "trajectory.csv").read_bytes()
+        assert (out / "pairs.csv").read_bytes() != (reference / "pairs.csv").read_bytes()
+    _resume(survey, out, jit_cache_dir, capsys)
+    _same_outputs(out, reference)
+    assert not [p.name for p in out.rglob("*.tmp*")]  # nothing the killed writer left half-done stays
+
+
+SIGNAL_STAGES = [  # (stage, signal, stops): a stop at the next safe point, or the final writing finished (None)
+    ("frame@5", signal.SIGINT, "progress saved"),  # a user's Ctrl-C mid-run: the frame boundary
+    ("finish", signal.SIGTERM, "progress saved"),  # every frame mapped: all of them saved
+    ("mosaic", signal.SIGINT, "the last checkpoint is kept"),  # the final correction done, in memory
+    ("write:pairs.csv", signal.SIGTERM, None),  # the final writing half done: finished
+]
+
+
+@pytest.mark.parametrize("stage, sig, stops", SIGNAL_STAGES, ids=[f"{s}-{g.name}" for s, g, _ in SIGNAL_STAGES])
+def test_a_signal_from_outside_stops_at_the_next_safe_point_or_the_run_finishes(
+        stage, sig, stops, survey, reference, tmp_path, jit_cache_dir, capsys):
+    """The contract (README): after Ctrl-C or SIGTERM nothing mapped is lost and ``--resume`` gives the same
+    result. Up to the final tables the run stops at the next safe point (exit 128 + signal, the folder
+    resumable); once they are being written it finishes them (exit 0, complete)."""
+    out = tmp_path / "run"
+    proc, lines, seen = _paused_run(survey, out, stage, jit_cache_dir)
+    os.kill(proc.pid, sig)
+    rc = proc.wait(timeout=120)
+    err = _rest(lines, seen)
+    assert "Traceback" not in err
+    report = json.loads((out / "report.json").read_text())
+    if stops is None:
+        assert rc == 0 and report["complete"] is True, err
     else:
-        assert stopped is not None
-        if isinstance(stopped, Interrupted):
-            assert stopped.signum == action and stopped.saved
-            partial = json.loads((out / "report.json").read_text())
-            assert partial["complete"] is False
-            assert len(partial["skipped_frames"]) == 0
-        assert not (out / ".gapmap.lock").exists()
-        rep = run_mapping(survey, out, cfg, resume=True)
-    assert rep["complete"] is True
+        assert rc == 128 + sig, err
+        assert err.strip().splitlines() == [f"gapmap: interrupted; {stops} in {out} (continue with --resume)"]
+        assert report["complete"] is False and not (out / ".gapmap.lock").exists()
+        if stops == "progress saved":  # every frame is in the checkpoint: nothing mapped is lost
+            assert report["frames"] == (5 if stage == "frame@5" else 10)
+        _resume(survey, out, jit_cache_dir, capsys)
     _same_outputs(out, reference)
 
 
@@ -160,28 +222,6 @@ def test_complete_only_when_every_frame_is_mapped_or_skipped(survey, cfg, tmp_pa
     rep = run_mapping(survey, out, cfg, stop_after=5)
     assert rep["complete"] is False and rep["frames"] == 5
     assert json.loads((out / "report.json").read_text())["complete"] is False
-
-
-def test_ctrl_c_from_outside_then_resume(survey, reference, tmp_path, jit_cache_dir, capsys):
-    """The issue's reproduction: a real process, a real SIGINT once the first checkpoint is on disk."""
-    out = tmp_path / "int"
-    cmd = [sys.executable, "-m", "gapmap", "run", str(survey), "--out", str(out), "--quiet",
-           "--set", "run.checkpoint_every=3", "--set", f"run.jit_cache_dir={jit_cache_dir}",
-           "--set", "correction.skip_isolated=false"]
-    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    t0 = time.time()
-    while not (out / "report.json").is_file() and proc.poll() is None and time.time() - t0 < 240:
-        time.sleep(0.02)
-    proc.send_signal(signal.SIGINT)
-    err = proc.communicate(timeout=240)[1]
-    assert proc.returncode == 130, err
-    assert "Traceback" not in err and "progress saved" in err
-    assert json.loads((out / "report.json").read_text())["complete"] is False
-    capsys.readouterr()
-    assert cli_main(["run", str(survey), "--out", str(out), "--quiet", "--resume",
-                     "--set", "run.checkpoint_every=3", "--set", f"run.jit_cache_dir={jit_cache_dir}",
-           "--set", "correction.skip_isolated=false"]) == 0
-    _same_outputs(out, reference)
 
 
 def test_sigterm_through_the_cli_exits_143_with_progress_saved(survey, cfg, reference, tmp_path, monkeypatch,
