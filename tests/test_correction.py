@@ -129,7 +129,7 @@ def test_no_recompilation_within_a_capacity():
     truth, pairs, z, init = lawnmower(n_legs=2, per_leg=12, seed=7)
     sel = {n: (pairs < n).all(1) for n in (20, 21, 22, 24)}
     assert len({(C.capacity(n), C.capacity(s.sum())) for n, s in sel.items()}) == 1  # one capacity for them all
-    jax.clear_caches()  # so the first correction compiles, whatever ran before: the log is seen to count
+    C.linearise.clear_cache()  # so the first correction compiles, whatever ran before: the log is seen to count
     c0 = compilations()
     for n, s in sel.items():
         correct_trajectory(init[:n], pairs[s], z[s], W, H, covariance=False)
