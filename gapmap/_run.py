@@ -1,8 +1,15 @@
 """The driver: `run_mapping` maps a `FrameSource` with the `OnlineMapper` and writes the outputs of INTERFACE.md.
 
-Output folder ``OUT``: ``trajectory.csv`` (``frame, filename, s, theta, tx, ty``, then ``std_s, std_theta,
-std_tx, std_ty, component``), ``pairs.csv``, ``report.json``, ``mosaic.png``, ``trajectory.png``, ``events.pkl``
-(the mapper's replay log, pickled), ``cache/`` (the match cache, unless ``--cache-dir``) and ``checkpoint/``.
+Output folder ``OUT``: ``trajectory.csv`` (``frame, filename, s, theta, tx, ty``, then ``time_s`` for a video,
+then ``std_s, std_theta, std_tx, std_ty, component``), ``pairs.csv``, ``report.json``, ``mosaic.png``,
+``trajectory.png``, ``events.pkl`` (the mapper's replay log, pickled), ``cache/`` (the match cache, unless
+``--cache-dir``) and ``checkpoint/``.
+
+Frame numbers in the files: the mapper numbers its states 0..N-1 in the order it mapped them (``events.pkl``
+keeps those); the driver keeps each state's input frame (`gapmap.io.Frame.index`, its place among ALL frames of
+the input, and ``time_s``) and writes that: ``trajectory.csv``'s ``frame``, ``pairs.csv``'s ``i`` and ``j`` and
+``report.json``'s pieces (``unattached``) are input frame indices, so with ``--every``, a range or skipped frames
+they still line up with the input and its truth (`input_frames`).
 
 Crash safety: every ``run.checkpoint_every`` mapped frames (and on SIGINT / SIGTERM, and at the end) the mapper
 state is pickled to ``OUT/checkpoint/mapper.pkl`` and the partial tables are rewritten, each by a temporary file
@@ -51,7 +58,7 @@ OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mos
                 "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
 CHECKPOINT = Path("checkpoint") / "mapper.pkl"
 RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix())  # what `--force` may remove (the match cache stays: still valid)
-_CHECKPOINT_VERSION = 1
+_CHECKPOINT_VERSION = 2  # 2: the mapped frames' input indices and times ("frames")
 
 
 def enable_jit_cache(cfg: Config) -> Path | None:
@@ -181,15 +188,43 @@ class _BackgroundWriter:
             raise e
 
 
-def write_outputs(out: Path, result: MapResult, report: dict) -> None:
-    """``trajectory.csv``, ``pairs.csv``, ``report.json`` (atomic writes)."""
+def input_frames(result: MapResult, frames: list | None) -> tuple[np.ndarray, list | None]:
+    """``(indices (N,), times [N] or None)`` of the mapped frames: ``frames`` holds ``(Frame.index, Frame.time_s)``
+    per state, in map order (None: the states are the input's frames 0..N-1); ``times`` is None when no frame
+    has a time (stills)."""
+    n = len(result.names)
+    if frames is None:
+        return np.arange(n), None
+    if len(frames) != n:
+        raise ValueError(f"{len(frames)} input frames for {n} mapped frames")
+    times = [t for _, t in frames]
+    return np.asarray([k for k, _ in frames], np.int64), (times if any(t is not None for t in times) else None)
+
+
+def renumber_pieces(report: dict, indices: np.ndarray) -> dict:
+    """``report`` with its pieces (``unattached``: ``frames``, ``members``) in input frame indices."""
+    pieces = report.get("unattached")
+    if pieces:
+        report["unattached"] = [p | {"frames": [int(indices[k]) for k in p["frames"]],
+                                     **({"members": [int(indices[k]) for k in p["members"]]} if "members" in p else {})}
+                                for p in pieces]
+    return report
+
+
+def write_outputs(out: Path, result: MapResult, report: dict, frames: list | None = None) -> None:
+    """``trajectory.csv``, ``pairs.csv``, ``report.json`` (atomic writes); ``frames``: `input_frames`' (the input
+    frame of every state): ``frame``, ``time_s`` and the pairs' ``i, j`` are written in input indices."""
+    indices, times = input_frames(result, frames)
     extra = {}
+    if times is not None:
+        extra["time_s"] = [np.nan if t is None else float(t) for t in times]
     if result.std is not None:
         for k, name in enumerate(("std_s", "std_theta", "std_tx", "std_ty")):
             extra[name] = result.std[:, k]
     extra["component"] = np.asarray(result.components, np.int64)
-    write_trajectory(out / "trajectory.csv", result.names, result.params, extra)
-    write_pairs(out / "pairs.csv", [r._asdict() for r in result.pairs])
+    write_trajectory(out / "trajectory.csv", result.names, result.params, extra, frames=indices)
+    write_pairs(out / "pairs.csv", [r._asdict() | {"i": int(indices[r.i]), "j": int(indices[r.j])}
+                                    for r in result.pairs])
     write_json(out / "report.json", report)
 
 
@@ -302,6 +337,9 @@ def _load_checkpoint(out: Path, settings: dict) -> dict | None:
     except Exception as e:  # noqa: BLE001 - any unreadable checkpoint is one clear error
         raise InputError(f"cannot read the checkpoint {path} ({type(e).__name__}); use --force to "
                          "start over") from None
+    if isinstance(ckpt, dict) and ckpt.get("version") != _CHECKPOINT_VERSION and ckpt.get("settings") == settings:
+        raise InputError(f"--resume: the checkpoint in {out} was written by another gapmap version (checkpoint "
+                         f"{ckpt.get('version')}, this gapmap writes {_CHECKPOINT_VERSION}); use --force to start over")
     if not isinstance(ckpt, dict) or ckpt.get("version") != _CHECKPOINT_VERSION or ckpt.get("settings") != settings:
         raise ConfigError(f"--resume: the run in {out} used another input or other settings; use --force to "
                           "start over, or the same options")
@@ -312,7 +350,9 @@ class _Progress:
     """A run's progress on disk: the checkpoint (``OUT/checkpoint/mapper.pkl``), the partial tables and the report.
 
     ``seen``: names of the frames consumed (mapped or rejected), in order; ``rejected``: ``(name, reason)`` of the
-    frames the mapper refused. A checkpoint never counts a frame it does not hold (``seen`` grows after the frame).
+    frames the mapper refused; ``frames``: ``(Frame.index, Frame.time_s)`` of every mapped frame, in map order (the
+    input frame of each mapper state). A checkpoint never counts a frame it does not hold (``seen`` grows after
+    the frame).
     """
 
     def __init__(self, out: Path, settings: dict, mapper: OnlineMapper, source, t_wall: float):
@@ -321,6 +361,7 @@ class _Progress:
         self.t_wall, self.prior_wall = t_wall, 0.0
         self.seen: list[str] = []
         self.rejected: list[tuple[str, str]] = []
+        self.frames: list[tuple[int, float | None]] = []
         self.consumed = 0  # frames consumed before this session (from the checkpoint)
         self.writer = _BackgroundWriter()
         self._c0 = compilations()
@@ -330,10 +371,11 @@ class _Progress:
         self.consumed, self.prior_wall = int(ckpt["consumed"]), float(ckpt["wall_s"])
         self.rejected[:] = list(ckpt["rejected"])
         self.seen[:] = list(ckpt["seen"])
+        self.frames[:] = [(int(k), t) for k, t in ckpt["frames"]]
         self._c0 = compilations()
 
     def report(self, complete: bool) -> dict:
-        rep = self.mapper.report()
+        rep = renumber_pieces(self.mapper.report(), np.asarray([k for k, _ in self.frames], np.int64))
         skipped = [{"name": n, "reason": r} for n, r in list(self.source.skipped) + self.rejected]
         rep.update(complete=complete, method="proposed", input=self.settings["input"], skipped_frames=skipped,
                    camera=self.source.camera,
@@ -343,7 +385,8 @@ class _Progress:
 
     def _record(self, complete: bool) -> dict:
         return {"version": _CHECKPOINT_VERSION, "settings": self.settings, "consumed": len(self.seen),
-                "seen": list(self.seen), "rejected": list(self.rejected), "complete": complete,
+                "seen": list(self.seen), "rejected": list(self.rejected), "frames": list(self.frames),
+                "complete": complete,
                 "mapper": self.mapper.state_dict(), "wall_s": self.prior_wall + time.perf_counter() - self.t_wall}
 
     def checkpoint(self, complete: bool) -> None:
@@ -353,11 +396,11 @@ class _Progress:
     def in_background(self) -> None:
         """Checkpoint, then the partial tables (in that order: tables never run ahead of the checkpoint)."""
         record, result, rep = self._record(False), self.mapper.result(), self.report(False)
-        out = self.out
+        out, frames = self.out, list(self.frames)
 
         def job():
             _atomic_pickle(self.path, record)
-            write_outputs(out, result, rep)
+            write_outputs(out, result, rep, frames)
 
         self.writer.submit(job)
 
@@ -366,7 +409,7 @@ class _Progress:
         self.writer.wait()
         if self.mapper.n:
             self.checkpoint(False)
-            write_outputs(self.out, self.mapper.result(), self.report(False))
+            write_outputs(self.out, self.mapper.result(), self.report(False), self.frames)
         return self.report(False)
 
 
@@ -393,7 +436,7 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
     progress = _Progress(out, settings, mapper, source, t_wall)
     if ckpt is not None:
         progress.restore(ckpt)
-    done, seen, rejected = progress.consumed, progress.seen, progress.rejected
+    done, seen, rejected, mapped = progress.consumed, progress.seen, progress.rejected, progress.frames
     bar = _progress(total, done, quiet)
 
     def stop_here() -> dict:
@@ -428,6 +471,7 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
             seen.append(fr.name)  # after the frame: a checkpoint never counts a frame it does not hold
             bar.update(1)
             if r is not None:
+                mapped.append((int(fr.index), fr.time_s))
                 new += 1
                 if not quiet:
                     bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
@@ -470,7 +514,7 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
     _atomic_pickle(out / "events.pkl", mapper.events)
-    write_outputs(out, result, rep)  # report.json says complete only once every table is there
+    write_outputs(out, result, rep, mapped)  # report.json says complete only once every table is there
     progress.checkpoint(accounted)
     return rep
 

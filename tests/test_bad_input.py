@@ -150,6 +150,12 @@ CASES = {
     "seconds on images": lambda w: _run(w, "--start", "2.5s"),
     "start not a number": lambda w: _run(w, "--start", "abc"),
     "negative start": lambda w: _run(w, "--start", "-3"),
+    "start infs": lambda w: _run(w, "--start", "infs"),
+    "end 1e400s": lambda w: _run(w, "--end", "1e400s"),
+    "negative start time": lambda w: _run(w, "--start", "-2s"),
+    "start 00:75": lambda w: _run(w, "--start", "00:75"),
+    "fractional frame number": lambda w: _run(w, "--start", "2.5"),
+    "clock time on images": lambda w: _run(w, "--start", "00:00:01"),
     "--seed abc": lambda w: _run(w, "--seed", "abc"),
     # ---- output folder
     "out is a file": lambda w: ["run", w.images, "--out", w.root / "afile"],

@@ -94,7 +94,7 @@ def test_corrupt_and_mixed_frames_are_skipped(folder, rng, capfd):
     src = open_frames(folder)
     frames = list(src)
     assert [f.name for f in frames] == ["frame1.png", "frame2.png", "frame3.png", "frame10.png"]
-    assert [f.index for f in frames] == [0, 1, 2, 3]
+    assert [f.index for f in frames] == [0, 1, 2, 7]  # places in the sorted listing, the skipped ones counted
     reasons = dict(src.skipped)
     assert set(reasons) == {"frame4.png", "frame5.png", "frame6.png", "frame7.png"}
     assert "corrupt or truncated" in reasons["frame4.png"] and "empty" in reasons["frame6.png"]

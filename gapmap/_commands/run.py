@@ -14,8 +14,9 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a config key, e.g. --set search.subset_size=3 (repeatable)")
     parser.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th frame")
-    parser.add_argument("--start", default=None, help="first frame (number, or seconds like 12.5s for a video)")
-    parser.add_argument("--end", default=None, help="end frame, exclusive (number, or seconds for a video)")
+    parser.add_argument("--start", default=None,
+                        help="first frame: a frame number, or for a video a time (12.5s, MM:SS or HH:MM:SS.fff)")
+    parser.add_argument("--end", default=None, help="end frame, exclusive (a frame number or, for a video, a time)")
     parser.add_argument("--cache-dir", default=None, metavar="DIR",
                         help="match cache folder (default OUT_DIR/cache; share it between runs and sweeps)")
     parser.add_argument("--seed", type=int, default=0, help="MSAC seed (runs are deterministic for a seed)")

@@ -84,7 +84,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cache-dir", default=None, metavar="DIR", help="match cache (default DIR/cache)")
     parser.add_argument("--seed", type=int, default=0, help="MSAC seed")
     parser.add_argument("--every", type=int, default=1, metavar="K", help="use every K-th frame")
-    parser.add_argument("--start", default=None, help="first frame (number, or seconds like 12.5s for a video)")
+    parser.add_argument("--start", default=None,
+                        help="first frame: a frame number, or for a video a time (12.5s, MM:SS or HH:MM:SS.fff)")
     parser.add_argument("--end", default=None, help="end frame, exclusive")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 

@@ -38,10 +38,13 @@ def run_method(method: str, source, cfg: Config, *, cache: MatchCache | str | No
 
 
 class _Announced:
-    """The frames of ``source``, each counted on ``bar``, and the frames the source skips warned as they go."""
+    """The frames of ``source``, each counted on ``bar``, and the frames the source skips warned as they go;
+    ``where``: frame name -> ``(Frame.index, Frame.time_s)`` of every frame yielded (the methods number the frames
+    they keep 0..N-1; the files carry the input's indices, as `run_mapping`'s)."""
 
     def __init__(self, source, bar):
         self.source, self.bar = source, bar
+        self.where: dict[str, tuple[int, float | None]] = {}
 
     @property
     def skipped(self):
@@ -56,6 +59,7 @@ class _Announced:
                 _warn(f"skipped frame {name}: {reason}")
             warned = len(self.source.skipped)
             self.bar.update(1)
+            self.where[fr.name] = (int(fr.index), getattr(fr, "time_s", None))
             yield fr
 
 
@@ -106,7 +110,8 @@ def _outputs(m: Baseline, source, out: Path, closing: ExitStack, cfg: Config, *,
         total = None
     bar = _progress(total, 0, quiet)
     c0 = compilations()
-    outcome = m.run(_Announced(source, bar), cfg, frontend, workers)
+    announced = _Announced(source, bar)
+    outcome = m.run(announced, cfg, frontend, workers)
     bar.close()
     result = outcome.result
     rep = dict(result.report)
@@ -125,5 +130,5 @@ def _outputs(m: Baseline, source, out: Path, closing: ExitStack, cfg: Config, *,
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
     rep["wall_s"] = time.perf_counter() - t_wall
-    write_outputs(out, result, rep)
+    write_outputs(out, result, rep, [announced.where[n] for n in result.names])
     return rep

@@ -1,6 +1,7 @@
 """Evaluating an output folder of ``gapmap run`` / ``baseline``: what ``gapmap eval`` writes to ``metrics.json``.
 
-Rows of the run's ``trajectory.csv`` and of the truth are aligned by file name (any acquisition order); the
+Rows of the run's ``trajectory.csv`` and of the truth are aligned by file name (any acquisition order), or by
+``frame`` (the input frame index) when the names differ (a video of the survey's frames); the
 truth is re-expressed in the run's mosaic frame (its first frame). Errors (px, ``{"mean", "std", "max"}``):
 ``centre_error``, ``transfer_error`` (Eq. 4 on exact correspondences of every truly overlapping pair: a 10 x 10
 grid of frame j inside frame i, mapped by the truth), ``mosaic_error`` (Eq. 5). An unconnected run (several
@@ -93,7 +94,7 @@ def evaluate_run(run_dir, truth_path, write: bool = True) -> dict:
     if not traj.is_file():
         raise InputError(f"no trajectory.csv in {run_dir} (is it the output folder of gapmap run?)")
     names, est, extra = read_trajectory(traj)
-    truth = truth_for(names, truth_path)
+    truth = truth_for(names, truth_path, extra["frame"])
     w, h = _image_size(run_dir)
     e = errors_against_truth(est, truth, w, h, extra.get("component", np.zeros(len(names))))
     metrics = {"centre_error": e["centre_error"], "transfer_error": e["transfer_error"],

@@ -25,15 +25,21 @@ def truth_correspondences(truth: np.ndarray, pairs: np.ndarray, w: int, h: int, 
     return pi, pj
 
 
-def truth_for(names: list[str], truth_path) -> np.ndarray:
+def truth_for(names: list[str], truth_path, frames=None) -> np.ndarray:
     """``(N, 4)`` the truth of the frames ``names`` (matched by file name, any acquisition order), re-expressed
-    in the run's mosaic frame (its first frame, `rebase`), so a shuffled run compares directly. A frame missing
-    from the truth is an `InputError`."""
+    in the run's mosaic frame (its first frame, `rebase`), so a shuffled run compares directly. When the names
+    are not the truth's (a video of a simulated survey: ``frame_000012`` for ``frame_00012.png``), ``frames
+    (N,)``, the run's ``frame`` column (input frame indices, INTERFACE.md), is matched with the truth's instead.
+    A frame missing from the truth is an `InputError`."""
     from ..io import read_trajectory
 
-    tnames, truth_all, _ = read_trajectory(truth_path)
+    tnames, truth_all, textra = read_trajectory(truth_path)
     where = {n: k for k, n in enumerate(tnames)}
     missing = [n for n in names if n not in where]
+    if missing and frames is not None:
+        by_frame = {int(f): k for k, f in enumerate(textra["frame"])}
+        if all(int(f) in by_frame for f in frames):
+            return rebase(truth_all[[by_frame[int(f)] for f in frames]])
     if missing:
         raise InputError(f"{len(missing)} frame(s) of the run are not in {truth_path} (first: {missing[0]})")
     return rebase(truth_all[[where[n] for n in names]])

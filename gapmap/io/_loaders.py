@@ -1,14 +1,23 @@
 """Input frames: a folder of images, a glob pattern, a video file (or a single image).
 
 `open_frames` checks the input at once (a missing path, an empty folder, a non-image raise `InputError`
-with one line) and returns a re-iterable `FrameSource` of `Frame(index, name, image)`:
+with one line) and returns a re-iterable `FrameSource` of `Frame(index, name, image, time_s)`:
 
 - ``image``: uint8, ``(H, W)`` grey or ``(H, W, 3)`` BGR as stored (alpha dropped). 16-bit frames are
   scaled by one survey-wide factor, ``255 / (2**bits - 1)`` with ``bits`` the bit depth the FIRST frame
   uses (12-bit data in 16-bit files stays bright; every frame gets the same factor, so brightness is
   comparable across the survey). Float images are taken as 0..1 when their maximum is <= 1, else 0..255.
-- ``index``: 0-based position among the frames yielded; ``name``: the file name, or ``frame_000123``
-  (the frame number in the video) for a video.
+- ``index``: the frame's 0-based position among ALL frames of the input, whatever ``every``/``start``/``end``
+  select and whatever is skipped (INTERFACE.md, ``trajectory.csv``'s ``frame``): for a folder or a glob its
+  place in the naturally sorted file list, for a video its frame number; ``name``: the file name, or
+  ``frame_000123`` (that frame number) for a video.
+- ``time_s``: for a video the frame's presentation time in seconds from the start of the stream (OpenCV's
+  ``CAP_PROP_POS_MSEC`` after the frame is read; ``index / fps`` when the container gives none); ``None`` for
+  images.
+- ``start``/``end`` (`open_frames`): a frame number (an int, or text of digits), or for a video a time: seconds
+  (a float, or text like ``"12.5s"``) or a clock time ``"HH:MM:SS(.fff)"`` / ``"MM:SS(.fff)"``. A time becomes
+  the frame nearest it by the container's frame rate (``round(t * fps)``), so ``[1 s, 2 s)`` at 30 fps is frames
+  30..59.
 - With a lens calibration (``open_frames(..., calibration=)``, `gapmap.io._calibration`) every frame is
   undistorted into the calibration's K at its own size as it is read, so every consumer (front-end, mosaic)
   sees undistorted frames; a calibration for another aspect ratio is refused at opening.
@@ -24,6 +33,7 @@ from __future__ import annotations
 
 import contextlib
 import glob as _glob
+import math
 import os
 import re
 from pathlib import Path
@@ -41,11 +51,13 @@ VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".m4v", ".w
 
 
 class Frame(NamedTuple):
-    """One input frame: ``index`` (0-based, in yield order), ``name``, ``image`` uint8 (H,W) or (H,W,3)."""
+    """One input frame: ``index`` (0-based among all frames of the input), ``name``, ``image`` uint8 (H,W) or
+    (H,W,3), ``time_s`` (seconds from the start of the input; None for stills)."""
 
     index: int
     name: str
     image: np.ndarray
+    time_s: float | None = None
 
 
 def natural_key(name: str) -> list:
@@ -132,6 +144,7 @@ class FrameSource:
     """Re-iterable frames of a survey (see the module docstring).
 
     ``image_size``: ``(w, h)`` of the first readable frame; ``kind``: ``"images"`` or ``"video"``;
+    ``files``: the selected files, ``indices``: their places in the whole sorted list (``Frame.index``);
     ``len()``: the number of selected frames where known (frames skipped while reading still count);
     ``skipped``: ``(name, reason)`` of the frames left out by the last iteration (and at opening);
     ``calibration``: the `Calibration` frames are undistorted with (None: frames as stored).
@@ -139,9 +152,10 @@ class FrameSource:
 
     def __init__(self, kind: str, description: str, files: list[Path] | None = None,
                  video: Path | None = None, every: int = 1, start: int = 0, end: int | None = None,
-                 fps: float | None = None, frame_count: int | None = None):
+                 fps: float | None = None, frame_count: int | None = None, indices: list[int] | None = None):
         self.kind, self.description = kind, description
         self.files, self.video = files, video
+        self.indices = None if files is None else list(range(len(files)) if indices is None else indices)
         self.every, self.start, self.end = every, start, end
         self.fps, self.frame_count = fps, frame_count
         self.skipped: list[tuple[str, str]] = []
@@ -167,7 +181,7 @@ class FrameSource:
     def _probe(self) -> tuple[int, int]:
         """Find the first readable frame (its size and bit depth); nothing readable is an `InputError`."""
         reasons = []
-        for frame_name, raw, reason in self._raw():
+        for _, frame_name, raw, reason, _ in self._raw():
             if raw is None:
                 reasons.append((frame_name, reason))
                 continue
@@ -178,17 +192,18 @@ class FrameSource:
         first = f" (first: {reasons[0][0]}: {reasons[0][1]})" if reasons else ""
         raise InputError(f"no readable image among {self.description}{first}")
 
-    def _raw(self) -> Iterator[tuple[str, np.ndarray | None, str]]:
+    def _raw(self) -> Iterator[tuple[int, str, np.ndarray | None, str, float | None]]:
+        """``(index, name, raw image or None, reason, time_s)`` of every selected frame, in order."""
         if self.kind == "images":
-            for path in self.files:
+            for index, path in zip(self.indices, self.files):
                 img, reason = _decode(path)
-                yield path.name, img, reason
+                yield index, path.name, img, reason, None
             return
         with _quiet_stderr():
             cap = cv2.VideoCapture(str(self.video))
         try:
             if not cap.isOpened():
-                yield f"frame_{0:06d}", None, "video cannot be opened"
+                yield 0, f"frame_{0:06d}", None, "video cannot be opened", None
                 return
             k = 0
             while k < self.start:  # grab (no decode) up to the start: exact, unlike seeking
@@ -200,9 +215,9 @@ class FrameSource:
                     ok, img = cap.read()
                 if not ok or img is None:
                     if self.frame_count and k < self.frame_count and (self.end is None or k < self.end):
-                        yield f"frame_{k:06d}", None, "video ended early (truncated or corrupt stream)"
+                        yield k, f"frame_{k:06d}", None, "video ended early (truncated or corrupt stream)", None
                     return
-                yield f"frame_{k:06d}", img, ""
+                yield k, f"frame_{k:06d}", img, "", _presentation_time(cap, k, self.fps)
                 k += 1
                 for _ in range(self.every - 1):
                     if (self.end is not None and k >= self.end) or not cap.grab():
@@ -214,8 +229,7 @@ class FrameSource:
     # -- iteration -----------------------------------------------------------------------------------------
     def __iter__(self) -> Iterator[Frame]:
         self.skipped = []
-        index = 0
-        for name, raw, reason in self._raw():
+        for index, name, raw, reason, time_s in self._raw():
             if raw is None:
                 self.skipped.append((name, reason))
                 continue
@@ -225,8 +239,7 @@ class FrameSource:
                                            f"{self.image_size[0]}x{self.image_size[1]}"))
                 continue
             image = to_uint8(raw, self._bits)
-            yield Frame(index, name, image if self._undistort is None else self._undistort(image))
-            index += 1
+            yield Frame(index, name, image if self._undistort is None else self._undistort(image), time_s)
 
     def __len__(self) -> int:
         if self.kind == "images":
@@ -240,35 +253,78 @@ class FrameSource:
         return f"FrameSource({self.kind}: {self.description}, size={self.image_size})"
 
 
-def _position(value, fps: float | None, what: str, video: bool) -> int | None:
-    """A start/end: int / ``"120"`` (frame number) or float / ``"12.5"`` / ``"12.5s"`` (seconds, video only)
-    -> frame number."""
+def _presentation_time(cap, k: int, fps: float | None) -> float | None:
+    """Seconds from the start of the stream of frame ``k``, just read from ``cap``: the container's time stamp,
+    else ``k / fps`` (a container without time stamps reports 0 for every frame)."""
+    ms = float(cap.get(cv2.CAP_PROP_POS_MSEC))
+    if math.isfinite(ms) and (ms > 0 or (k == 0 and ms == 0)):
+        return ms / 1000.0
+    return k / fps if fps else None
+
+
+_CLOCK = re.compile(r"(?:(\d+):)?(\d+):(\d+(?:\.\d*)?)")
+_POSITION_FORMS = "a frame number, seconds like 12.5s or a time like 01:02:03.5 or 02:03"
+
+
+def parse_position(value, what: str) -> int | float | None:
+    """A start/end as given -> a frame number (int) or seconds (float); `InputError` (one line) for anything
+    else, a negative value, or a time that is not finite (``infs``, ``1e400s``).
+
+    Accepted: an int or digits (``"120"``: frame 120); a float or ``"12.5s"`` (seconds); ``"HH:MM:SS(.fff)"`` or
+    ``"MM:SS(.fff)"`` (minutes and seconds below 60, except the leading field).
+    """
     if value is None:
         return None
+    shown = value
     if isinstance(value, str):
         text = value.strip().lower()
-        try:
-            value = float(text[:-1]) if text.endswith("s") else float(text) if "." in text else int(text)
-        except ValueError:
-            raise InputError(f"{what} must be a frame number or seconds like 12.5s, got {value!r}") from None
+        clock = _CLOCK.fullmatch(text)
+        if clock:
+            h, m, sec = clock.groups()
+            if float(sec) >= 60 or (h is not None and int(m) >= 60):
+                raise InputError(f"{what} {shown!r}: minutes and seconds must be below 60")
+            value = (int(h or 0) * 60 + int(m)) * 60 + float(sec)
+        elif re.fullmatch(r"[+-]?\d+", text):
+            value = int(text)
+        elif text.endswith("s"):
+            try:
+                value = float(text[:-1])
+            except ValueError:
+                raise InputError(f"{what} must be {_POSITION_FORMS}, got {shown!r}") from None
+        elif re.fullmatch(r"[+-]?\d*\.\d*(e[+-]?\d+)?", text) and any(c.isdigit() for c in text):
+            raise InputError(f"{what} {shown!r} is not a frame number: write {text}s for seconds")
+        else:
+            raise InputError(f"{what} must be {_POSITION_FORMS}, got {shown!r}")
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise InputError(f"{what} must be a frame number or seconds, got {value!r}")
-    if isinstance(value, (float, np.floating)):
-        if not video:
-            raise InputError(f"{what} in seconds ({value}) needs a video input; give a frame number")
-        if not fps or fps <= 0:
-            raise InputError(f"{what} in seconds needs the video's frame rate, which it does not report")
-        value = int(round(float(value) * fps))
+        raise InputError(f"{what} must be {_POSITION_FORMS}, got {shown!r}")
+    if isinstance(value, (float, np.floating)) and not math.isfinite(value):
+        raise InputError(f"{what} must be a finite time, got {shown!r}")
     if value < 0:
-        raise InputError(f"{what} must not be negative, got {value}")
-    return int(value)
+        raise InputError(f"{what} must not be negative, got {shown!r}")
+    return int(value) if isinstance(value, (int, np.integer)) else float(value)
+
+
+def _position(value, fps: float | None, what: str, video: bool) -> int | None:
+    """A start/end (`parse_position`) -> a frame number: a time becomes the frame nearest it by the frame rate."""
+    value = parse_position(value, what)
+    if isinstance(value, float):
+        if not video:
+            raise InputError(f"{what} as a time ({value:g} s) needs a video input; give a frame number")
+        if not fps or fps <= 0:
+            raise InputError(f"{what} as a time needs the video's frame rate, which it does not report")
+        frames = value * fps
+        if frames > 2 ** 62:
+            raise InputError(f"{what} ({value:g} s) is beyond any video's length")
+        value = math.floor(frames + 0.5)  # the nearest frame: a container's fps is often a rounded figure
+    return value
 
 
 def open_frames(input, every: int = 1, start=None, end=None, calibration=None) -> FrameSource:
     """Open a folder of images (natural sort), a glob pattern, a video file or one image.
 
     ``every``: keep every k-th frame; ``start``/``end``: a frame range ``[start, end)`` (ints, counted in
-    the folder / video), or for a video a time range in seconds (floats, or text like ``"12.5s"``).
+    the folder / video), or for a video a time range (seconds as floats or ``"12.5s"``, or ``"HH:MM:SS.fff"`` /
+    ``"MM:SS"``: `parse_position`). ``Frame.index`` counts every frame of the input whatever is selected.
     ``calibration``: a `Calibration` or the path of a calibration file: frames come undistorted.
     Raises `InputError` (one line) for a missing path, an empty folder, a folder without images, a file
     that is neither image nor video, a video that cannot be opened, or nonsense ranges.
@@ -331,10 +387,10 @@ def _images(files: list[Path], description: str, every: int, start, end) -> Fram
     b = _position(end, None, "end", video=False)
     if b is not None and b <= a:
         raise InputError(f"end ({b}) must be after start ({a})")
-    chosen = files[a:b:every]
+    chosen = range(len(files))[a:b:every]
     if not chosen:
         raise InputError(f"the range start={a}, end={b} selects no frame of the {len(files)} in {description}")
-    return FrameSource("images", description, files=chosen)
+    return FrameSource("images", description, files=[files[k] for k in chosen], indices=list(chosen))
 
 
 def _video(path: Path, every: int, start, end) -> FrameSource:

@@ -129,23 +129,29 @@ def canonical_params(params: np.ndarray) -> np.ndarray:
 
 
 def write_trajectory(path: str | Path, names: Sequence[str], params: np.ndarray,
-                     extra: Mapping[str, Sequence[Any] | np.ndarray] | None = None) -> None:
+                     extra: Mapping[str, Sequence[Any] | np.ndarray] | None = None,
+                     frames: Sequence[int] | np.ndarray | None = None) -> None:
     """Write ``trajectory.csv`` / ``groundtruth.csv`` (INTERFACE.md): ``frame, filename, s, theta, tx, ty``
-    then the ``extra`` columns (name -> ``(N,)`` values: standard deviations, component ids, ...).
+    then the ``extra`` columns (name -> ``(N,)`` values: ``time_s``, standard deviations, component ids, ...).
 
-    ``names (N,)`` frame file names; ``params (N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic).
+    ``names (N,)`` frame file names; ``params (N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic);
+    ``frames (N,)`` each row's ``frame``: its index among ALL frames of the input, increasing (default
+    ``0..N-1``: every frame mapped).
     """
     params = canonical_params(params)
     names = [str(n) for n in names]
     if len(names) != len(params):
         raise ValueError(f"{len(names)} names for {len(params)} parameter rows")
+    frames = np.arange(len(names)) if frames is None else np.asarray(frames, np.int64).reshape(-1)
+    if len(frames) != len(names) or np.any(np.diff(frames) <= 0) or (len(frames) and frames[0] < 0):
+        raise ValueError(f"frames must be {len(names)} increasing indices >= 0")
     extra = dict(extra or {})
     for k, v in extra.items():
         if k in TRAJECTORY_COLUMNS:
             raise ValueError(f"extra column {k!r} clashes with a standard column")
         if len(v) != len(names):
             raise ValueError(f"extra column {k!r} has {len(v)} values for {len(names)} frames")
-    cols = {"frame": range(len(names)), "filename": names, "s": params[:, 0], "theta": params[:, 1],
+    cols = {"frame": frames, "filename": names, "s": params[:, 0], "theta": params[:, 1],
             "tx": params[:, 2], "ty": params[:, 3]}
     cols.update(extra)
     write_table(path, cols)
