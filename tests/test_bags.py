@@ -196,7 +196,7 @@ def test_every_start_and_end_in_frames_and_seconds(images, bags):
     names = lambda **kw: [f.name[-2:] for f in open_frames(path, **kw)]  # noqa: E731
     assert names(every=3) == ["00", "03", "06", "09"]
     assert names(start=2, end=7, every=2) == ["02", "04", "06"]
-    assert names(start="0.5", end="1.3s") == ["03", "04", "05", "06"]  # bag time 0.6 .. 1.2 s
+    assert names(start="0.5s", end="1.3s") == ["03", "04", "05", "06"]  # bag time 0.6 .. 1.2 s
     assert names(start=0.4, every=2) == ["02", "04", "06", "08"]
     src = open_frames(path, start=8)
     assert len(src) == 2 and [f.time_s for f in src] == pytest.approx([1.6, 1.8])

@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from .._errors import ConfigError, InputError
-from ._loaders import FrameSource, _position, _quiet_stderr
+from ._loaders import FrameSource, _position, _quiet_stderr, parse_position
 
 BAG_SUFFIXES = (".bag", ".db3", ".mcap")
 IMAGE, COMPRESSED = "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage"
@@ -218,23 +218,17 @@ def image_from_message(msg) -> tuple[np.ndarray | None, str]:
 
 
 # -- the source ----------------------------------------------------------------------------------------------------
-def _seconds(value) -> bool:
-    """A start/end given in seconds (a float, or text that is not a plain frame number)."""
-    if isinstance(value, str):
-        return not value.strip().lstrip("+").isdigit()
-    return isinstance(value, (float, np.floating))
-
-
 def _bounds(start, end) -> tuple[int, int | None, int | None, int | None]:
     """``(first frame, end frame or None, first ns or None, end ns or None)`` of a range; ns from the first message."""
     frames, times = [0, None], [None, None]
     for k, (value, what) in enumerate(((start, "start"), (end, "end"))):
         if value is None:
             continue
-        if _seconds(value):
-            times[k] = _position(value, 1e9, what, video=True)  # seconds -> ns, through the video's parser
+        value = parse_position(value, what)  # a frame number (int) or seconds (float), checked
+        if isinstance(value, float):
+            times[k] = _position(value, 1e9, what, video=True)  # seconds -> ns
         else:
-            frames[k] = _position(value, None, what, video=True)
+            frames[k] = value
     if frames[1] is not None and frames[1] <= frames[0]:
         raise InputError(f"end (frame {frames[1]}) must be after start (frame {frames[0]})")
     if None not in times and times[1] <= times[0]:
@@ -295,8 +289,9 @@ class BagSource(FrameSource):
             print(f"gapmap: warning: {source} not used as the calibration ({_why(e)})", file=sys.stderr, flush=True)
             return None
 
-    def _raw(self) -> Iterator[tuple[str, np.ndarray | None, str, float]]:
-        """``(name, image as stored or None, reason, time_s)`` of each selected message, in bag-time order."""
+    def _raw(self) -> Iterator[tuple[int, str, np.ndarray | None, str, float | None]]:
+        """``(index, name, image as stored or None, reason, time_s)`` of each selected message, in bag-time order
+        (``index``: the message's place among all messages of the topic)."""
         size = getattr(self, "image_size", None)  # None while the first frame is probed
         with _reader(self.bag) as reader:
             conns = reader.topics[self.topic].connections
@@ -308,7 +303,7 @@ class BagSource(FrameSource):
                 except StopIteration:
                     return
                 except Exception as e:  # noqa: BLE001 - a damaged chunk: the frames end here, reported
-                    yield f"frame_{k + 1:06d}", None, f"the bag is damaged from here on ({_why(e)})", None
+                    yield k + 1, f"frame_{k + 1:06d}", None, f"the bag is damaged from here on ({_why(e)})", None
                     return
                 k += 1
                 t0 = t if t0 is None else t0
@@ -323,14 +318,14 @@ class BagSource(FrameSource):
                 try:
                     msg = reader.deserialize(raw, conn.msgtype)
                 except Exception as e:  # noqa: BLE001 - one corrupt message: skipped and reported
-                    yield name, None, f"corrupt message ({_why(e)})", time_s
+                    yield k, name, None, f"corrupt message ({_why(e)})", time_s
                     continue
                 img, reason = image_from_message(msg)
                 if img is not None and size is not None and (img.shape[1], img.shape[0]) != tuple(size):
                     raise InputError(
                         f"the frames of topic {self.topic} of {self.bag} change size at {name} ({size[0]}x{size[1]} "
                         f"-> {img.shape[1]}x{img.shape[0]}): map each part on its own, with --end {k} / --start {k}")
-                yield name, img, reason, time_s
+                yield k, name, img, reason, time_s
 
     def __repr__(self) -> str:
         return f"BagSource({self.description}, size={self.image_size})"
