@@ -8,9 +8,11 @@ Two kinds of record, each keyed by the front-end settings (`gapmap._config.front
   (a pair result is a function of exactly these), so it is valid whatever the frames are called.
 
 Storage: one SQLite database ``<dir>/matches.sqlite`` (WAL journal): each write is an atomic transaction,
-several processes (sweep workers) may share it, and a killed run leaves no half-written record. Records are
-pickled dicts of their dataclass fields (plain numpy / Python values), rebuilt with the dataclass
-constructor, so adding a field with a default to `Features` / `PairResult` keeps old caches readable.
+several processes (sweep workers) may share it, and a killed run leaves no half-written record. Records are data
+only, in typed columns (`_FEATURE_COLUMNS`, `_PAIR_COLUMNS`): numbers as SQLite numbers, each array as its raw
+bytes beside its dtype (shapes from the counts), checked on read; a record that does not check out (a truncated
+or foreign blob) is a miss, recomputed and replaced. The tables are named by the schema version
+(``features_v3``, ``pairs_v3``): a cache written by an older gapmap (pickled records) is never read.
 
 `CachedFrontEnd` is what the mapper and the baselines use: ``features(name, image)`` and ``match(a, b)``
 through the cache (or straight through when there is none).
@@ -20,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import pickle
 import sqlite3
 import threading
 from collections import OrderedDict
@@ -34,7 +35,7 @@ from .features import (Features, PairResult, loop_config, make_extractor, match_
                        preprocess, refine_loop_link)
 from .features._types import failed_pair
 
-_SCHEMA = 2
+_SCHEMA = 3
 _DB_NAME = "matches.sqlite"
 
 
@@ -62,18 +63,62 @@ def settings_key(cfg: Config) -> str:
     return f"v{_SCHEMA}|{frontend_key(cfg)}|grid={grid}"
 
 
-def _to_record(obj) -> bytes:
-    d = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
-    return pickle.dumps(d, protocol=pickle.HIGHEST_PROTOCOL)
+_KEYPOINT_DTYPES = ("<f8", "<f4")
+_DESCRIPTOR_DTYPES = ("|u1", "<f4")
+_FEATURES = f"features_v{_SCHEMA}"
+_PAIRS = f"pairs_v{_SCHEMA}"
+_FEATURE_COLUMNS = ("n INTEGER", "kp_dtype TEXT", "keypoints BLOB", "desc_dtype TEXT", "desc_cols INTEGER",
+                    "descriptors BLOB", "binary INTEGER", "width INTEGER", "height INTEGER", "scale REAL")
+_PAIR_COLUMNS = ("success INTEGER", "params BLOB", "cov BLOB", "inliers INTEGER", "reason TEXT", "n_points INTEGER",
+                 "points_i BLOB", "points_j BLOB", "matches INTEGER", "overlap REAL")
 
 
-def _from_record(cls, blob: bytes):
-    d = pickle.loads(blob)
-    names = {f.name for f in dataclasses.fields(cls)}
-    obj = cls(**{k: v for k, v in d.items() if k in names})
-    if cls is Features:  # tuples come back as tuples already; keep the type exact for equality checks
-        object.__setattr__(obj, "image_size", tuple(int(v) for v in obj.image_size))
-    return obj
+class _Damaged(ValueError):
+    """A cache record that does not check out: treated as a miss."""
+
+
+def _array(blob, dtype: str, shape: tuple[int, ...], allowed: tuple[str, ...]) -> np.ndarray:
+    """The array of raw ``blob`` bytes, checked against ``dtype`` (one of ``allowed``) and ``shape``."""
+    if dtype not in allowed or not isinstance(blob, bytes) or any(not isinstance(s, int) or s < 0 for s in shape):
+        raise _Damaged
+    dt = np.dtype(dtype)
+    if len(blob) != int(np.prod(shape)) * dt.itemsize:
+        raise _Damaged
+    return np.frombuffer(blob, dt).reshape(shape).copy()  # writeable, owns its memory
+
+
+def _features_row(f: Features) -> tuple:
+    kp, desc = np.ascontiguousarray(f.keypoints), np.ascontiguousarray(f.descriptors)
+    return (int(kp.shape[0]), kp.dtype.str, kp.tobytes(), desc.dtype.str, int(desc.shape[1]) if desc.ndim == 2 else 0,
+            desc.tobytes(), int(bool(f.binary)), int(f.image_size[0]), int(f.image_size[1]), float(f.scale))
+
+
+def _features_of(row: tuple) -> Features:
+    n, kp_dtype, kp, desc_dtype, cols, desc, binary, w, h, scale = row
+    if not all(isinstance(v, int) for v in (n, cols, binary, w, h)) or not isinstance(scale, float):
+        raise _Damaged
+    return Features(_array(kp, kp_dtype, (n, 2), _KEYPOINT_DTYPES), _array(desc, desc_dtype, (n, cols), _DESCRIPTOR_DTYPES),
+                    bool(binary), (w, h), scale)
+
+
+def _pair_row(r: PairResult) -> tuple:
+    f8 = lambda a: np.ascontiguousarray(a, np.float64).tobytes()  # noqa: E731
+    pi = np.asarray(r.points_i, np.float64).reshape(-1, 2)
+    return (int(bool(r.success)), f8(r.params), f8(r.cov), int(r.inliers), str(r.reason), int(pi.shape[0]), f8(pi),
+            f8(np.asarray(r.points_j, np.float64).reshape(-1, 2)), int(r.matches), float(r.overlap))
+
+
+def _pair_of(row: tuple) -> PairResult:
+    success, params, cov, inliers, reason, n, pi, pj, matches, overlap = row
+    if not all(isinstance(v, int) for v in (success, inliers, n, matches)) or not isinstance(reason, str) \
+            or not isinstance(overlap, float):
+        raise _Damaged
+    f8 = ("<f8",)
+    r = PairResult(bool(success), _array(params, "<f8", (4,), f8), _array(cov, "<f8", (4, 4), f8), inliers, reason,
+                   _array(pi, "<f8", (n, 2), f8), _array(pj, "<f8", (n, 2), f8), matches, overlap)
+    if r.success and not np.all(np.isfinite(r.params)):
+        raise _Damaged
+    return r
 
 
 class MatchCache:
@@ -90,53 +135,60 @@ class MatchCache:
             self._db = sqlite3.connect(str(self.directory / _DB_NAME), timeout=60.0, check_same_thread=False)
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.execute("PRAGMA synchronous=NORMAL")
-            self._db.execute("CREATE TABLE IF NOT EXISTS features (key TEXT PRIMARY KEY, record BLOB)")
-            self._db.execute("CREATE TABLE IF NOT EXISTS pairs (key TEXT PRIMARY KEY, record BLOB)")
+            for table, columns in ((_FEATURES, _FEATURE_COLUMNS), (_PAIRS, _PAIR_COLUMNS)):
+                self._db.execute(f"CREATE TABLE IF NOT EXISTS {table} (key TEXT PRIMARY KEY, {', '.join(columns)})")
             self._db.commit()
         except (OSError, sqlite3.Error) as e:
             raise InputError(f"cannot open the match cache in {self.directory}: {e}") from None
         self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0
+        self.damaged = 0  # records that did not check out (misses, replaced when recomputed)
 
     @staticmethod
     def _hash(*parts: object) -> str:
-        return hashlib.blake2b("\x1f".join(map(str, parts)).encode(), digest_size=20).hexdigest()
+        text = "\x1f".join(map(str, parts)).encode("utf-8", "surrogateescape")  # names need not be valid UTF-8
+        return hashlib.blake2b(text, digest_size=20).hexdigest()
 
-    def _get(self, table: str, key: str) -> bytes | None:
+    def _get(self, table: str, key: str, columns: tuple[str, ...], decode):
+        names = ", ".join(c.split()[0] for c in columns)
         with self._lock:
-            row = self._db.execute(f"SELECT record FROM {table} WHERE key = ?", (key,)).fetchone()
-        if row is None:
-            self.misses += 1
-            return None
-        self.hits += 1
-        return row[0]
+            row = self._db.execute(f"SELECT {names} FROM {table} WHERE key = ?", (key,)).fetchone()
+        if row is not None:
+            try:
+                value = decode(row)
+            except (_Damaged, ValueError, TypeError):
+                self.damaged += 1
+            else:
+                self.hits += 1
+                return value
+        self.misses += 1
+        return None
 
-    def _put(self, table: str, key: str, blob: bytes) -> None:
+    def _put(self, table: str, key: str, values: tuple) -> None:
         with self._lock:
             try:
-                self._db.execute(f"INSERT OR REPLACE INTO {table} (key, record) VALUES (?, ?)", (key, blob))
+                marks = ", ".join("?" * (len(values) + 1))
+                self._db.execute(f"INSERT OR REPLACE INTO {table} VALUES ({marks})", (key, *values))
                 self._db.commit()
             except sqlite3.Error:  # a full disk or a locked db must not stop a mapping run: the cache is optional
                 self._db.rollback()
 
     def get_features(self, settings: str, name: str, digest: str) -> Features | None:
-        blob = self._get("features", self._hash(settings, name, digest))
-        return None if blob is None else _from_record(Features, blob)
+        return self._get(_FEATURES, self._hash(settings, name, digest), _FEATURE_COLUMNS, _features_of)
 
     def put_features(self, settings: str, name: str, digest: str, features: Features) -> None:
-        self._put("features", self._hash(settings, name, digest), _to_record(features))
+        self._put(_FEATURES, self._hash(settings, name, digest), _features_row(features))
 
     def get_pair(self, settings: str, da: str, db: str, seed: int) -> PairResult | None:
-        blob = self._get("pairs", self._hash(settings, da, db, seed))
-        return None if blob is None else _from_record(PairResult, blob)
+        return self._get(_PAIRS, self._hash(settings, da, db, seed), _PAIR_COLUMNS, _pair_of)
 
     def put_pair(self, settings: str, da: str, db: str, seed: int, result: PairResult) -> None:
-        self._put("pairs", self._hash(settings, da, db, seed), _to_record(result))
+        self._put(_PAIRS, self._hash(settings, da, db, seed), _pair_row(result))
 
     def __len__(self) -> int:
         with self._lock:
-            return sum(self._db.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in ("features", "pairs"))
+            return sum(self._db.execute(f"SELECT COUNT(*) FROM {t}").fetchone()[0] for t in (_FEATURES, _PAIRS))
 
     def close(self) -> None:
         with self._lock:

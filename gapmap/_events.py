@@ -1,5 +1,5 @@
 """The event log of an online run: what the mapper observed and decided, in order (``OnlineMapper.events``,
-``events.pkl``), and what `gapmap tune` replays. One definition of the log format.
+``events.npz``, `gapmap._checkpoint`), and what `gapmap tune` replays. One definition of the log format.
 
 Every decision (which pairs were attempted, which matched, when a correction ran) is frozen here; what depends
 on the noise model (means, covariances, innovations) is what a replay recomputes. Arrays are numpy, ORIGINAL px.

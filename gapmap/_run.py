@@ -1,11 +1,11 @@
 """The driver: `run_mapping` maps a `FrameSource` with the `OnlineMapper` and writes the outputs of INTERFACE.md.
 
 Output folder ``OUT``: ``trajectory.csv`` (``frame, filename, s, theta, tx, ty``, then ``std_s, std_theta,
-std_tx, std_ty, component``), ``pairs.csv``, ``report.json``, ``mosaic.png``, ``trajectory.png``, ``events.pkl``
-(the mapper's replay log, pickled), ``cache/`` (the match cache, unless ``--cache-dir``) and ``checkpoint/``.
+std_tx, std_ty, component``), ``pairs.csv``, ``report.json``, ``mosaic.png``, ``trajectory.png``, ``events.npz``
+(the mapper's replay log, `gapmap._checkpoint`), ``cache/`` (the match cache, unless ``--cache-dir``) and ``checkpoint/``.
 
 Crash safety: every ``run.checkpoint_every`` mapped frames (and on SIGINT / SIGTERM, and at the end) the mapper
-state is pickled to ``OUT/checkpoint/mapper.pkl`` and the partial tables are rewritten, each by a temporary file
+state is written to ``OUT/checkpoint/mapper.npz`` (data only, `gapmap._checkpoint`) and the partial tables are rewritten, each by a temporary file
 and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoint and consistent tables
 (``report.json``: ``"complete": false``). Signals are deferred to the next frame boundary (`gapmap._interrupt`):
 a checkpoint never holds a half-mapped frame. ``resume=True`` reloads the checkpoint, checks that the input and
@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import sys
 import threading
 import time
@@ -34,23 +33,25 @@ from pathlib import Path
 import numpy as np
 
 from ._cache import MatchCache
+from ._checkpoint import (CHECKPOINT, EVENTS, LEGACY_FILES, legacy_files, read_checkpoint, write_checkpoint,
+                          write_events)
 from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
 from ._interrupt import Interrupted, deferred_signals
 from ._compile_log import compilations
 from ._mapper import OnlineMapper
 from ._records import MapResult
-from ._outdir import OutputFolder, note, read_manifest, writing
+from ._outdir import OutputFolder, note, writing
 from ._schema import physical_memory, validate
 from .estimator import choose_backend
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
 
 OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png",
-                "trajectory.png", "events.pkl", "metrics.json",
+                "trajectory.png", EVENTS, "metrics.json",
                 # the tiled full-resolution mosaic (mosaic.tiled): pyramidal TIFF + world file, Deep Zoom + viewer
                 "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
-CHECKPOINT = Path("checkpoint") / "mapper.pkl"
-RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix())  # what `--force` may remove (the match cache stays: still valid)
+# what `--force` may remove (the match cache stays: still valid), the pickles of an older gapmap included
+RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix(), *LEGACY_FILES)
 _CHECKPOINT_VERSION = 1
 
 
@@ -131,21 +132,14 @@ def check_frame_size(source) -> None:
         note(f"frames of {w}x{h} px are very small: expect few keypoints and failed matches")
 
 
-def _atomic_pickle(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            pickle.dump(obj, f, protocol=pickle.HIGHEST_PROTOCOL)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+def _write_checkpoint(path: Path, record: dict) -> None:
+    write_checkpoint(path, record)  # atomic, data only (`gapmap._checkpoint`)
 
 
 class _BackgroundWriter:
     """Runs write jobs one at a time in a thread, so a checkpoint is not a latency spike in the loop.
 
-    Why: at 1000 frames a checkpoint pickles the 4n x 4n square-root factor (128 MB) and the features of
+    Why: at 1000 frames a checkpoint writes the 4n x 4n square-root factor (128 MB) and the features of
     every frame; the loop only takes the snapshot (`OnlineMapper.state_dict` copies). ``submit`` waits for
     the previous job first (never two checkpoints in flight, so they land in order); ``wait`` re-raises a
     job's exception in the caller.
@@ -275,8 +269,9 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     except TypeError:  # a video that does not say how many frames it has
         pass
     settings = _settings(input, cfg, seed, every, start, end, source)
-    if resume and read_manifest(Path(out_dir)) is None and (Path(out_dir) / CHECKPOINT).is_file():
-        _load_checkpoint(Path(out_dir), settings)  # a run from before manifests: its checkpoint decides, untouched
+    if resume and not (Path(out_dir) / CHECKPOINT).is_file() and legacy_files(Path(out_dir)):
+        raise InputError(f"--resume: {out_dir} holds a checkpoint of an older gapmap ({legacy_files(Path(out_dir))[0]}, "
+                         "a format this version never opens); use --force to start over")
     folder = OutputFolder(out_dir, "run", settings, RUN_FILES, resume=resume, force=force)
     out = folder.path
     try:
@@ -293,15 +288,16 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
 
 
 def _load_checkpoint(out: Path, settings: dict) -> dict | None:
+    """The checkpoint in ``out`` (after `OutputFolder` has checked the folder's manifest and settings)."""
     path = out / CHECKPOINT
     if not path.is_file():
         return None
     try:
-        with open(path, "rb") as f:
-            ckpt = pickle.load(f)
-    except Exception as e:  # noqa: BLE001 - any unreadable checkpoint is one clear error
-        raise InputError(f"cannot read the checkpoint {path} ({type(e).__name__}); use --force to "
-                         "start over") from None
+        ckpt = read_checkpoint(path)  # data only, its shapes checked (`gapmap._checkpoint`)
+    except OSError as e:
+        raise InputError(f"cannot read the checkpoint {path}: {e.strerror or e}; use --force to start over") from None
+    except GapmapError as e:
+        raise InputError(f"{e}; use --force to start over") from None
     if not isinstance(ckpt, dict) or ckpt.get("version") != _CHECKPOINT_VERSION or ckpt.get("settings") != settings:
         raise ConfigError(f"--resume: the run in {out} used another input or other settings; use --force to "
                           "start over, or the same options")
@@ -309,7 +305,7 @@ def _load_checkpoint(out: Path, settings: dict) -> dict | None:
 
 
 class _Progress:
-    """A run's progress on disk: the checkpoint (``OUT/checkpoint/mapper.pkl``), the partial tables and the report.
+    """A run's progress on disk: the checkpoint (``OUT/checkpoint/mapper.npz``), the partial tables and the report.
 
     ``seen``: names of the frames consumed (mapped or rejected), in order; ``rejected``: ``(name, reason)`` of the
     frames the mapper refused. A checkpoint never counts a frame it does not hold (``seen`` grows after the frame).
@@ -326,7 +322,12 @@ class _Progress:
         self._c0 = compilations()
 
     def restore(self, ckpt: dict) -> None:
-        self.mapper.load_state_dict(ckpt["mapper"])
+        try:
+            self.mapper.load_state_dict(ckpt["mapper"])
+        except (KeyError, TypeError, ValueError, IndexError, AssertionError) as e:  # checked, yet inconsistent
+            raise InputError(f"the checkpoint {self.path} does not fit this mapper ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0] if str(e) else '-'}); "
+                             "use --force to start over") from None
         self.consumed, self.prior_wall = int(ckpt["consumed"]), float(ckpt["wall_s"])
         self.rejected[:] = list(ckpt["rejected"])
         self.seen[:] = list(ckpt["seen"])
@@ -348,7 +349,7 @@ class _Progress:
 
     def checkpoint(self, complete: bool) -> None:
         self.writer.wait()
-        _atomic_pickle(self.path, self._record(complete))
+        _write_checkpoint(self.path, self._record(complete))
 
     def in_background(self) -> None:
         """Checkpoint, then the partial tables (in that order: tables never run ahead of the checkpoint)."""
@@ -356,7 +357,7 @@ class _Progress:
         out = self.out
 
         def job():
-            _atomic_pickle(self.path, record)
+            _write_checkpoint(self.path, record)
             write_outputs(out, result, rep)
 
         self.writer.submit(job)
@@ -469,7 +470,7 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
         info = render_outputs(out, source, result, cfg, quiet=quiet)
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
-    _atomic_pickle(out / "events.pkl", mapper.events)
+    write_events(out / EVENTS, mapper.events)
     write_outputs(out, result, rep)  # report.json says complete only once every table is there
     progress.checkpoint(accounted)
     return rep

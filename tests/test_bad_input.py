@@ -311,7 +311,7 @@ def test_a_disk_full_write_is_one_line_and_keeps_the_checkpoint(world, tmp_path,
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1 and "Traceback" not in err
     assert lines[0] == f"gapmap: cannot write {out / 'mosaic.png'}: No space left on device"
-    assert (out / "checkpoint" / "mapper.pkl").is_file()  # what was mapped is kept
+    assert (out / "checkpoint" / "mapper.npz").is_file()  # what was mapped is kept
     rc, _, err = gapmap_here(capsys, *args, "--resume")
     assert rc == 0, err
     assert json.loads((out / "report.json").read_text())["complete"] is True and (out / "mosaic.png").is_file()
@@ -425,7 +425,7 @@ def test_a_permission_error_in_a_background_checkpoint_is_one_line_and_keeps_the
     import gapmap._run as run_module
 
     out = tmp_path / "perm"
-    original = run_module._atomic_pickle
+    original = run_module._write_checkpoint
     calls = {"n": 0}
 
     def second_fails(path, obj):
@@ -437,11 +437,11 @@ def test_a_permission_error_in_a_background_checkpoint_is_one_line_and_keeps_the
     args = ("run", world.images, "--out", out, "--quiet", "--no-pictures", "--set", "run.checkpoint_every=2",
             "--set", f"run.jit_cache_dir={world.jit}")
     with monkeypatch.context() as m:
-        m.setattr(run_module, "_atomic_pickle", second_fails)
+        m.setattr(run_module, "_write_checkpoint", second_fails)
         rc, _, err = gapmap_here(capsys, *args)
     assert rc == 2 and err.strip().splitlines() == [
-        f"gapmap: cannot write {out / 'checkpoint' / 'mapper.pkl'}: Permission denied"]
-    assert (out / "checkpoint" / "mapper.pkl").is_file()  # the first checkpoint is kept
+        f"gapmap: cannot write {out / 'checkpoint' / 'mapper.npz'}: Permission denied"]
+    assert (out / "checkpoint" / "mapper.npz").is_file()  # the first checkpoint is kept
     rc, _, err = gapmap_here(capsys, *args, "--resume")
     assert rc == 0, err
     assert json.loads((out / "report.json").read_text())["frames"] == 8

@@ -5,7 +5,6 @@ moved piece; the inline path (``defer_frames = 0``) joins the same pieces."""
 
 from __future__ import annotations
 
-import pickle
 import random
 import time
 
@@ -109,7 +108,9 @@ def test_a_checkpoint_with_a_bridge_in_flight_resumes_to_the_same_map(side, defe
     state = a.state_dict()
     assert state["pending"], "no bridge in flight at the checkpoint"
     b = OnlineMapper(_cfg())
-    b.load_state_dict(pickle.loads(pickle.dumps(state)))
+    from gapmap._datafile import dumps, loads, state_types
+
+    b.load_state_dict(loads(dumps(state, "test", 1, state_types()), "test", (1,), state_types())[0])  # as on disk
     _map(b, names, images, start=k)
     b.finish()
     np.testing.assert_allclose(b.trajectory(), ref.trajectory(), rtol=0, atol=1e-9)

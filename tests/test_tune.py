@@ -201,10 +201,9 @@ def test_tune_cli(survey, tmp_path, capsys):
     tuned = gapmap.load_config(out / "tuned.toml")  # a valid config file for gapmap run --config
     # The reported best loss is the objective at the values written (re-evaluated from the run's own log), and
     # it is below the start: both can fail (a best-of-history that is never re-read could not).
-    import pickle
+    from gapmap._checkpoint import read_events
 
-    with open(out / "run" / "events.pkl", "rb") as fh:
-        events = pickle.load(fh)
+    events = read_events(out / "run" / "events.npz")
     log = build_log(events, *survey["size"], survey["cfg"], final_correction=False)
     f = make_objective(log, "nll")
     # (rel 1e-8: the values written are natural units, read back through a log, 1 ulp from the tuned log values,

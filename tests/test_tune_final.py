@@ -12,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-import pickle
 import shlex
 import subprocess
 import sys
@@ -23,6 +22,7 @@ import numpy as np
 import pytest
 
 import gapmap
+from gapmap._checkpoint import read_events
 from gapmap.evaluation import evaluate_run
 from gapmap.io import read_trajectory
 from gapmap.simulate import simulate_survey
@@ -63,8 +63,7 @@ def _objective(tuned, folder: str, survey, **correction):
     """What the CLI minimises for one of its recorded runs (its own event log and final trajectory, recorded under
     START)."""
     run = tuned["out"] / folder
-    with open(run / "events.pkl", "rb") as fh:
-        events = pickle.load(fh)
+    events = read_events(run / "events.npz")
     names, traj, _ = read_trajectory(run / "trajectory.csv")
     cfg = gapmap.load_config(overrides={**START, "correction": {**START["correction"], **correction}})
     return FinalMapObjective(final_correction_of(events, traj, W, H, cfg), load_truth(survey / "groundtruth.csv", names))

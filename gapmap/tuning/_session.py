@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import json
 import math
-import pickle
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -43,9 +42,10 @@ def record_run(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, ev
 
     report = run_mapping(input, out_dir, cfg, cache_dir=cache_dir, seed=seed, force=True, render=False,
                          every=every, start=start, end=end)
+    from .._checkpoint import EVENTS, read_events
+
     out = Path(out_dir)
-    with open(out / "events.pkl", "rb") as f:
-        events = pickle.load(f)
+    events = read_events(out / EVENTS)  # data only, never a pickle
     names, _, _ = read_trajectory(out / "trajectory.csv")
     w, h = report["image_size"]
     return RecordedRun(events, list(names), (int(w), int(h)), report, out, cfg)
