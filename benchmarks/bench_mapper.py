@@ -17,7 +17,7 @@ Surveys are simulated once and reused: ``WORK/<preset>-<frames>-<WxH>`` (``dense
 Per pass it prints the per-frame latency median / p95 / max (and the p95 of the last 100 frames), per-stage
 medians (over the frames where the stage ran), the XLA compilations inside the pass (by function), the peak
 resident memory, the corrections and the total time; then what a checkpoint costs (the snapshot taken in the
-loop, and the pickle written by `gapmap._run` in a background thread).
+loop, and the file `gapmap._run` writes in a background thread, `gapmap._checkpoint`).
 
 Targets (issue 5, 2-core machine): p95 < 100 ms per frame at 256x192 up to 1000 frames, <= ~12 compilations,
 1000 frames < 2 GiB. Timings on the shared machine are noisy (+-30 % or more under load): the load average
@@ -30,8 +30,8 @@ import argparse
 import collections
 import json
 import os
-import pickle
 import resource
+import tempfile
 import time
 from pathlib import Path
 
@@ -39,12 +39,19 @@ import gapmap  # noqa: F401  (float64 + XLA flags before jax)
 import numpy as np
 
 from gapmap._cache import MatchCache
+from gapmap._checkpoint import read_checkpoint, write_checkpoint
 from gapmap._compile_log import compilations, compile_cache_hits, compile_log
 from gapmap._mapper import STAGES, OnlineMapper
 from gapmap.estimator import components_of
 from gapmap.evaluation import align_components, centre_error
 from gapmap.io import open_frames, read_trajectory
 from gapmap.simulate import simulate_survey
+
+
+def _record(snap: dict, names: list[str]) -> dict:
+    """A checkpoint record as `gapmap._run` writes it around the mapper's state."""
+    return {"version": 1, "settings": {}, "consumed": len(names), "seen": list(names), "rejected": [],
+            "complete": False, "mapper": snap, "wall_s": 0.0}
 
 
 def _peak_rss_mib() -> float:
@@ -110,14 +117,18 @@ def map_once(frames, cache: MatchCache | None, sets: list[str] = (), n: int | No
     rep = m.report()
     by_fun = collections.Counter(f for f, _ in compile_log(c0))
     compile_s = sum(s for _, s in compile_log(c0))
-    # what a checkpoint costs: the snapshot in the loop, the pickle in the background writer
+    # what a checkpoint costs: the snapshot in the loop, the file in the background writer, and reading it back
     t = time.perf_counter()
     snap = m.state_dict()
     t_snap = time.perf_counter() - t
-    t = time.perf_counter()
-    blob = pickle.dumps(snap, protocol=pickle.HIGHEST_PROTOCOL)
-    t_pickle, ckpt_mib = time.perf_counter() - t, len(blob) / 2**20
-    del blob, snap
+    with tempfile.TemporaryDirectory() as tmp:
+        t = time.perf_counter()
+        ckpt_mib = write_checkpoint(Path(tmp) / "mapper.npz", _record(snap, m.names)) / 2**20
+        t_pickle = time.perf_counter() - t
+        t = time.perf_counter()
+        read_checkpoint(Path(tmp) / "mapper.npz")
+        t_read = time.perf_counter() - t
+    del snap
     pieces = truth = err = None
     if survey_dir is not None:
         truth, ruined = truth_pieces(survey_dir)
@@ -141,7 +152,7 @@ def map_once(frames, cache: MatchCache | None, sets: list[str] = (), n: int | No
         "bridge_wait": rep.get("bridge_wait_ms", {}),
         "prior": (rep.get("prior_guided_attempts", 0), rep.get("prior_guided_matched", 0)),
         "correction_s": rep["stage_timings_s"]["correction"],
-        "snapshot_s": t_snap, "pickle_s": t_pickle, "checkpoint_mib": ckpt_mib,
+        "snapshot_s": t_snap, "write_s": t_pickle, "read_s": t_read, "checkpoint_mib": ckpt_mib,
     }
 
 
@@ -173,7 +184,8 @@ def show(n: int, p: int, r: dict) -> None:
         print(f"  waits for the bridge worker at the due frames: median {w['median']:.1f} ms, p95 {w['p95']:.1f}, "
               f"max {w['max']:.1f}")
     print(f"  a checkpoint at the end: snapshot in the loop {r['snapshot_s'] * 1e3:.0f} ms, then "
-          f"{r['checkpoint_mib']:.0f} MiB pickled in {r['pickle_s']:.2f} s (background thread in gapmap run)")
+          f"{r['checkpoint_mib']:.0f} MiB written in {r['write_s']:.2f} s (background thread in gapmap run), "
+          f"read in {r['read_s']:.2f} s")
     print(f"  load average now {os.getloadavg()[0]:.1f}")
 
 

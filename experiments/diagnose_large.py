@@ -2,7 +2,7 @@
 
     .venv/bin/python experiments/diagnose_large.py [--run experiments/results/_work/table1/large_s0] [--proposed NAME]
 
-Loads the proposed run's events.pkl (its real pairs, their z and inlier correspondences, the final correction's
+Loads the proposed run's events.npz (its real pairs, their z and inlier correspondences, the final correction's
 cost / steps) and the AGA run's correspondences, and prints: per-pair STE on AGA correspondences (worst
 pairs), the pairs AGA has that the proposed lacks, and the final LM over the SAME pairs from the filter's start
 and from a spanning-tree chain (`chain_trajectory`).
@@ -17,7 +17,6 @@ With the current code (recentring before every stacked update) the run matches t
 from __future__ import annotations
 
 import argparse
-import pickle
 import sys
 from pathlib import Path
 
@@ -26,6 +25,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 
 from _common import WORK, load_config, load_correspondences  # noqa: E402
+from gapmap._checkpoint import read_events  # noqa: E402
 from gapmap.baselines import chain_trajectory  # noqa: E402
 from gapmap.estimator.correction import correct_trajectory  # noqa: E402
 from gapmap.evaluation import apply_matrices as _apply, correspondences_for  # noqa: E402
@@ -58,7 +58,7 @@ def main(argv=None) -> int:
     args = p.parse_args(argv)
     cfg = load_config()
     prop, aga = args.run / args.proposed, args.run / "aga"
-    events = pickle.loads((prop / "events.pkl").read_bytes())
+    events = read_events(prop / "events.npz")
     names, est, extra = read_trajectory(prop / "trajectory.csv")
     _, agat, _ = read_trajectory(aga / "trajectory.csv")
     corr = load_correspondences(aga)

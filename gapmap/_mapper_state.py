@@ -13,8 +13,9 @@ from ._mapper_steps import Link
 def state_dict(m) -> dict:
     """Everything needed to continue exactly where the mapper ``m`` is (`OnlineMapper.state_dict`).
 
-    A snapshot: nothing in it is shared with objects the mapper mutates later, so it may be pickled in
-    another thread while mapping goes on (`gapmap._run` writes checkpoints in the background).
+    A snapshot: nothing in it is shared with objects the mapper mutates later, so it may be written to a file
+    (`gapmap._checkpoint`) in another thread while mapping goes on (`gapmap._run` writes checkpoints in the
+    background).
     """
     return {
         "version": 2, "n": m.n, "backend": m.backend_name, "estimator": m.estimator.state_dict(),

@@ -355,13 +355,15 @@ def test_resume_refuses_an_input_whose_files_changed(world, tmp_path, capsys):
     assert snapshot(out) == before
 
 
-def test_resume_of_a_run_from_before_manifests_checks_its_checkpoint_first(world, tmp_path, capsys):
+def test_resume_of_a_run_from_before_manifests_is_refused_without_opening_its_checkpoint(world, tmp_path, capsys):
     out = tmp_path / "legacy"
     shutil.copytree(world.run, out)
-    (out / MANIFEST).unlink()  # as a gapmap from before manifests left it
+    (out / MANIFEST).unlink()  # as a gapmap from before manifests left it: a pickled checkpoint
+    (out / "checkpoint" / "mapper.npz").unlink()
+    (out / "checkpoint" / "mapper.pkl").write_bytes(b"\x80\x05not opened")
     before = snapshot(out)
-    rc, _, err = gapmap_here(capsys, "run", world.images, "--out", out, "--resume", "--set", "search.subset_size=2")
-    assert rc == 2 and "another input or other settings" in err
+    rc, _, err = gapmap_here(capsys, "run", world.images, "--out", out, "--resume")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "older gapmap" in err and "--force" in err
     assert snapshot(out) == before
 
 
