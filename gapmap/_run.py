@@ -2,21 +2,21 @@
 
 Output folder ``OUT``: ``trajectory.csv`` (``frame, filename, s, theta, tx, ty``, then ``time_s`` for a video,
 then ``std_s, std_theta, std_tx, std_ty, component``), ``pairs.csv``, ``report.json``, ``mosaic.png``,
-``trajectory.png``, ``events.pkl`` (the mapper's replay log, pickled), ``cache/`` (the match cache, unless
-``--cache-dir``) and ``checkpoint/``.
+``trajectory.png``, ``events.npz`` (the mapper's replay log, `gapmap._checkpoint`), ``cache/`` (the match cache,
+unless ``--cache-dir``) and ``checkpoint/``.
 
-Frame numbers in the files: the mapper numbers its states 0..N-1 in the order it mapped them (``events.pkl``
+Frame numbers in the files: the mapper numbers its states 0..N-1 in the order it mapped them (``events.npz``
 keeps those); the driver keeps each state's input frame (`gapmap.io.Frame.index`, its place among ALL frames of
 the input, and ``time_s``) and writes that: ``trajectory.csv``'s ``frame``, ``pairs.csv``'s ``i`` and ``j`` and
 ``report.json``'s pieces (``unattached``) are input frame indices, so with ``--every``, a range or skipped frames
 they still line up with the input and its truth (`input_frames`).
 
 Crash safety: every ``run.checkpoint_every`` mapped frames (and on SIGINT / SIGTERM, and at the end) the mapper
-state is pickled to ``OUT/checkpoint/mapper.pkl`` and the partial tables are rewritten, each by a temporary file
+state is written to ``OUT/checkpoint/mapper.npz`` (data only, `gapmap._checkpoint`) and the partial tables are rewritten, each by a temporary file
 and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoint and consistent tables
 (``report.json``: ``"complete": false``). Signals are deferred to the next safe point (`gapmap._interrupt`): a frame
 boundary (a checkpoint never holds a half-mapped frame), before the final correction (the same, every frame saved),
-before the mosaic and before ``events.pkl`` (the last checkpoint is kept); once the final tables are being written
+before the mosaic and before ``events.npz`` (the last checkpoint is kept); once the final tables are being written
 the run finishes them. ``resume=True`` reloads the checkpoint, checks that the input and
 settings are the same, skips the frames already mapped and continues: the mapper is deterministic, so the result
 equals an uninterrupted run's. ``"complete": true`` only when every selected frame is in the map or listed in
@@ -29,7 +29,7 @@ folder are checked before anything is written; a run that fails before its first
 it found it. Write failures are one line (``cannot write PATH: reason``) and keep the last checkpoint.
 
 Test hook stages (`gapmap._interrupt.pause_point`): ``frame`` (a frame mapped, before its boundary's signal check),
-``replace:NAME`` (a pickle's temporary file written, before its rename: ``mapper.pkl`` is the checkpoint, written in
+``replace:NAME`` (a data file's temporary file written, before its rename: ``mapper.npz`` is the checkpoint, written in
 a thread during the frames), ``finish`` (before the final correction), ``mosaic``, ``events``, then ``write:NAME``
 before each of ``trajectory.csv``, ``pairs.csv``, ``report.json`` and the final ``checkpoint``.
 """
@@ -38,7 +38,6 @@ from __future__ import annotations
 
 import json
 import os
-import pickle
 import sys
 import threading
 import time
@@ -48,23 +47,25 @@ from pathlib import Path
 import numpy as np
 
 from ._cache import MatchCache
+from ._checkpoint import (CHECKPOINT, EVENTS, LEGACY_FILES, legacy_files, read_checkpoint, write_checkpoint,
+                          write_events)
 from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
 from ._interrupt import Interrupted, deferred_signals, pause_point
 from ._compile_log import compilations
 from ._mapper import OnlineMapper
 from ._records import MapResult
-from ._outdir import OutputFolder, note, read_manifest, writing
+from ._outdir import OutputFolder, note, writing
 from ._schema import physical_memory, validate
 from .estimator import choose_backend
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
 
 OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png",
-                "trajectory.png", "events.pkl", "metrics.json",
+                "trajectory.png", EVENTS, "metrics.json",
                 # the tiled full-resolution mosaic (mosaic.tiled): pyramidal TIFF + world file, Deep Zoom + viewer
                 "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
-CHECKPOINT = Path("checkpoint") / "mapper.pkl"
-RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix())  # what `--force` may remove (the match cache stays: still valid)
+# what `--force` may remove (the match cache stays: still valid), the pickles of an older gapmap included
+RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix(), *LEGACY_FILES)
 _CHECKPOINT_VERSION = 2  # 2: the mapped frames' input indices and times ("frames")
 
 
@@ -145,22 +146,14 @@ def check_frame_size(source) -> None:
         note(f"frames of {w}x{h} px are very small: expect few keypoints and failed matches")
 
 
-def _atomic_pickle(path: Path, obj) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    try:
-        with open(tmp, "wb") as f:
-            pickle.dump(obj, f, protocol=pickle.HIGHEST_PROTOCOL)
-        pause_point(f"replace:{path.name}")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+def _write_checkpoint(path: Path, record: dict) -> None:
+    write_checkpoint(path, record)  # atomic, data only (`gapmap._checkpoint`)
 
 
 class _BackgroundWriter:
     """Runs write jobs one at a time in a thread, so a checkpoint is not a latency spike in the loop.
 
-    Why: at 1000 frames a checkpoint pickles the 4n x 4n square-root factor (128 MB) and the features of
+    Why: at 1000 frames a checkpoint writes the 4n x 4n square-root factor (128 MB) and the features of
     every frame; the loop only takes the snapshot (`OnlineMapper.state_dict` copies). ``submit`` waits for
     the previous job first (never two checkpoints in flight, so they land in order); ``wait`` re-raises a
     job's exception in the caller.
@@ -319,7 +312,7 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
 
     Order: settings, input and output folder are checked before anything is written (`gapmap._outdir`);
     SIGINT / SIGTERM stop at the next safe point (module docstring: a frame boundary or the final correction with a
-    checkpoint, the mosaic or ``events.pkl`` with the last one kept), then raise `Interrupted`; a write failure is
+    checkpoint, the mosaic or ``events.npz`` with the last one kept), then raise `Interrupted`; a write failure is
     one `GapmapError` line and keeps the last checkpoint.
     """
     t_wall = time.perf_counter()
@@ -333,8 +326,9 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     except TypeError:  # a video that does not say how many frames it has
         pass
     settings = _settings(input, cfg, seed, every, start, end, source)
-    if resume and read_manifest(Path(out_dir)) is None and (Path(out_dir) / CHECKPOINT).is_file():
-        _load_checkpoint(Path(out_dir), settings)  # a run from before manifests: its checkpoint decides, untouched
+    if resume and not (Path(out_dir) / CHECKPOINT).is_file() and legacy_files(Path(out_dir)):
+        raise InputError(f"--resume: {out_dir} holds a checkpoint of an older gapmap ({legacy_files(Path(out_dir))[0]}, "
+                         "a format this version never opens); use --force to start over")
     folder = OutputFolder(out_dir, "run", settings, RUN_FILES, resume=resume, force=force)
     out = folder.path
     try:
@@ -361,15 +355,16 @@ def _remove_stale_temporaries(out: Path) -> None:
 
 
 def _load_checkpoint(out: Path, settings: dict) -> dict | None:
+    """The checkpoint in ``out`` (after `OutputFolder` has checked the folder's manifest and settings)."""
     path = out / CHECKPOINT
     if not path.is_file():
         return None
     try:
-        with open(path, "rb") as f:
-            ckpt = pickle.load(f)
-    except Exception as e:  # noqa: BLE001 - any unreadable checkpoint is one clear error
-        raise InputError(f"cannot read the checkpoint {path} ({type(e).__name__}); use --force to "
-                         "start over") from None
+        ckpt = read_checkpoint(path)  # data only, its shapes checked (`gapmap._checkpoint`)
+    except OSError as e:
+        raise InputError(f"cannot read the checkpoint {path}: {e.strerror or e}; use --force to start over") from None
+    except GapmapError as e:
+        raise InputError(f"{e}; use --force to start over") from None
     if isinstance(ckpt, dict) and ckpt.get("version") != _CHECKPOINT_VERSION and ckpt.get("settings") == settings:
         raise InputError(f"--resume: the checkpoint in {out} was written by another gapmap version (checkpoint "
                          f"{ckpt.get('version')}, this gapmap writes {_CHECKPOINT_VERSION}); use --force to start over")
@@ -380,7 +375,7 @@ def _load_checkpoint(out: Path, settings: dict) -> dict | None:
 
 
 class _Progress:
-    """A run's progress on disk: the checkpoint (``OUT/checkpoint/mapper.pkl``), the partial tables and the report.
+    """A run's progress on disk: the checkpoint (``OUT/checkpoint/mapper.npz``), the partial tables and the report.
 
     ``seen``: names of the frames consumed (mapped or rejected), in order; ``rejected``: ``(name, reason)`` of the
     frames the mapper refused; ``frames``: ``(Frame.index, Frame.time_s)`` of every mapped frame, in map order (the
@@ -400,7 +395,12 @@ class _Progress:
         self._c0 = compilations()
 
     def restore(self, ckpt: dict) -> None:
-        self.mapper.load_state_dict(ckpt["mapper"])
+        try:
+            self.mapper.load_state_dict(ckpt["mapper"])
+        except (KeyError, TypeError, ValueError, IndexError, AssertionError) as e:  # checked, yet inconsistent
+            raise InputError(f"the checkpoint {self.path} does not fit this mapper ({type(e).__name__}: "
+                             f"{str(e).splitlines()[0] if str(e) else '-'}); "
+                             "use --force to start over") from None
         self.consumed, self.prior_wall = int(ckpt["consumed"]), float(ckpt["wall_s"])
         self.rejected[:] = list(ckpt["rejected"])
         self.seen[:] = list(ckpt["seen"])
@@ -424,7 +424,7 @@ class _Progress:
 
     def checkpoint(self, complete: bool) -> None:
         self.writer.wait()
-        _atomic_pickle(self.path, self._record(complete))
+        _write_checkpoint(self.path, self._record(complete))
 
     def in_background(self) -> None:
         """Checkpoint, then the partial tables (in that order: tables never run ahead of the checkpoint)."""
@@ -432,7 +432,7 @@ class _Progress:
         out, frames = self.out, list(self.frames)
 
         def job():
-            _atomic_pickle(self.path, record)
+            _write_checkpoint(self.path, record)
             write_outputs(out, result, rep, frames)
 
         self.writer.submit(job)
@@ -564,7 +564,7 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
     stop_point("events")
-    _atomic_pickle(out / "events.pkl", mapper.events)
+    write_events(out / EVENTS, mapper.events)
     # from here the run finishes (a signal waits for the end): report.json says complete only once every table is there
     write_outputs(out, result, rep, mapped, before=lambda name: pause_point(f"write:{name}"))
     pause_point("write:checkpoint")

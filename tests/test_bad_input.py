@@ -317,7 +317,7 @@ def test_a_disk_full_write_is_one_line_and_keeps_the_checkpoint(world, tmp_path,
     lines = err.strip().splitlines()
     assert rc == 2 and len(lines) == 1 and "Traceback" not in err
     assert lines[0] == f"gapmap: cannot write {out / 'mosaic.png'}: No space left on device"
-    assert (out / "checkpoint" / "mapper.pkl").is_file()  # what was mapped is kept
+    assert (out / "checkpoint" / "mapper.npz").is_file()  # what was mapped is kept
     rc, _, err = gapmap_here(capsys, *args, "--resume")
     assert rc == 0, err
     assert json.loads((out / "report.json").read_text())["complete"] is True and (out / "mosaic.png").is_file()
@@ -361,13 +361,15 @@ def test_resume_refuses_an_input_whose_files_changed(world, tmp_path, capsys):
     assert snapshot(out) == before
 
 
-def test_resume_of_a_run_from_before_manifests_checks_its_checkpoint_first(world, tmp_path, capsys):
+def test_resume_of_a_run_from_before_manifests_is_refused_without_opening_its_checkpoint(world, tmp_path, capsys):
     out = tmp_path / "legacy"
     shutil.copytree(world.run, out)
-    (out / MANIFEST).unlink()  # as a gapmap from before manifests left it
+    (out / MANIFEST).unlink()  # as a gapmap from before manifests left it: a pickled checkpoint
+    (out / "checkpoint" / "mapper.npz").unlink()
+    (out / "checkpoint" / "mapper.pkl").write_bytes(b"\x80\x05not opened")
     before = snapshot(out)
-    rc, _, err = gapmap_here(capsys, "run", world.images, "--out", out, "--resume", "--set", "search.subset_size=2")
-    assert rc == 2 and "another input or other settings" in err
+    rc, _, err = gapmap_here(capsys, "run", world.images, "--out", out, "--resume")
+    assert rc == 2 and len(err.strip().splitlines()) == 1 and "older gapmap" in err and "--force" in err
     assert snapshot(out) == before
 
 
@@ -431,7 +433,7 @@ def test_a_permission_error_in_a_background_checkpoint_is_one_line_and_keeps_the
     import gapmap._run as run_module
 
     out = tmp_path / "perm"
-    original = run_module._atomic_pickle
+    original = run_module._write_checkpoint
     calls = {"n": 0}
 
     def second_fails(path, obj):
@@ -443,11 +445,11 @@ def test_a_permission_error_in_a_background_checkpoint_is_one_line_and_keeps_the
     args = ("run", world.images, "--out", out, "--quiet", "--no-pictures", "--set", "run.checkpoint_every=2",
             "--set", f"run.jit_cache_dir={world.jit}")
     with monkeypatch.context() as m:
-        m.setattr(run_module, "_atomic_pickle", second_fails)
+        m.setattr(run_module, "_write_checkpoint", second_fails)
         rc, _, err = gapmap_here(capsys, *args)
     assert rc == 2 and err.strip().splitlines() == [
-        f"gapmap: cannot write {out / 'checkpoint' / 'mapper.pkl'}: Permission denied"]
-    assert (out / "checkpoint" / "mapper.pkl").is_file()  # the first checkpoint is kept
+        f"gapmap: cannot write {out / 'checkpoint' / 'mapper.npz'}: Permission denied"]
+    assert (out / "checkpoint" / "mapper.npz").is_file()  # the first checkpoint is kept
     rc, _, err = gapmap_here(capsys, *args, "--resume")
     assert rc == 0, err
     assert json.loads((out / "report.json").read_text())["frames"] == 8

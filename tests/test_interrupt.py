@@ -148,7 +148,7 @@ def _resume(survey, out, jit_cache_dir, capsys):
 
 
 KILL_STAGES = [  # the stage, and what the folder holds at the kill
-    "replace:mapper.pkl@2",  # during the frames: the second checkpoint's temporary file written, not yet renamed
+    "replace:mapper.npz@2",  # during the frames: the second checkpoint's temporary file written, not yet renamed
                              # (the writer's thread; frames 7-9 are mapped meanwhile, in memory only)
     "finish",                # every frame mapped, the final correction not run
     "mosaic",                # the final correction done, in memory only
