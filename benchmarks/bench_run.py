@@ -1,0 +1,173 @@
+"""Benchmark of `gapmap run` as a user types it (a subprocess, nothing in-process): time, memory, latency, pieces.
+
+    .venv/bin/python benchmarks/bench_run.py [--frames 1000 10000] [--work /tmp/gapmap_bench_run]
+                                             [--set KEY=VALUE ...] [--keep-cache] [--no-warmup] [--json OUT]
+
+Per ``--frames N``: the survey ``WORK/dive-N`` is simulated once (``gapmap simulate WORK/dive-N --preset dive
+--frames N``, reused while its ``meta.json`` is there), then mapped by ``python -m gapmap run WORK/dive-N/images
+--out WORK/run-N --force --quiet`` (``--set`` options passed on) from a fresh ``WORK/run-N`` (``--keep-cache``
+keeps its match cache: a rerun's figures, not a first run's), then scored by ``gapmap eval``. Before the first run
+``gapmap warmup --quiet`` fills numba's kernel cache, as ``make install`` does (``--no-warmup``: a bare install's
+first run). The gapmap that runs is this checkout's (the subprocesses start in the repository root).
+
+Measured: start to exit of the ``gapmap run`` process and start to its last output file (mtimes), its peak RSS
+(``os.wait4``: that process alone), from ``report.json`` the per-frame latency median / p95 / p99 (``latency_ms``),
+the driver's ``wall_s`` (its start to the last estimate), ``render_s`` (the mosaic, tiled output included) and
+the XLA compilations; pieces of the map against what the truth allows (`bench_mapper.truth_pieces`: the frames
+the simulator did not ruin, through true pairs overlapping >= 20 %), the centre error from ``metrics.json``.
+Targets (10,000-frame dive): p95 <= 100 ms, median <= 40 ms, <= 4 GiB, start to last file < 25 min, tiled mosaic
+included. Prints the machine, its load average before and after, the date and the commit; asserts nothing.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's gapmap (the editable install may point at another)
+
+from bench_mapper import truth_pieces  # noqa: E402
+
+from gapmap.io import read_trajectory  # noqa: E402
+
+
+def machine() -> dict:
+    """CPU model, cores, memory, date and commit of the checkout (``+dirty`` with uncommitted changes)."""
+    cpu = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                if ln.startswith("model name")), "?")
+    mem = next(int(ln.split()[1]) for ln in Path("/proc/meminfo").read_text().splitlines() if ln.startswith("MemTotal"))
+    git = ["git", "-C", str(REPO)]
+    commit = subprocess.run(git + ["rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    dirty = subprocess.run(git + ["status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True)
+    return {"cpu": cpu, "cores": os.cpu_count(), "memory_gib": round(mem / 2**20, 1),
+            "date": datetime.datetime.now().isoformat(timespec="seconds"),
+            "commit": commit + ("+dirty" if dirty.stdout.strip() else "")}
+
+
+def gapmap(args: list, log: Path) -> dict:
+    """``python -m gapmap ARGS`` in the repository root, output to ``log``: exit status, seconds from start to
+    exit, peak RSS (MiB, this process alone: ``os.wait4``) and the start time (epoch s, for file mtimes)."""
+    with open(log, "w") as f:
+        t0, p0 = time.time(), time.perf_counter()
+        p = subprocess.Popen([sys.executable, "-m", "gapmap", *map(str, args)], cwd=REPO, stdout=f, stderr=f,
+                             stdin=subprocess.DEVNULL)
+        _, status, ru = os.wait4(p.pid, 0)
+        p.returncode = os.waitstatus_to_exitcode(status)
+    r = {"rc": p.returncode, "exit_s": time.perf_counter() - p0, "peak_rss_mib": ru.ru_maxrss / 1024, "t0": t0}
+    if r["rc"] != 0:
+        sys.exit(f"gapmap {' '.join(map(str, args[:2]))} failed (exit {r['rc']}):\n{log.read_text()[-2000:]}")
+    return r
+
+
+def survey(n: int, work: Path) -> Path:
+    d = work / f"dive-{n}"
+    if not (d / "meta.json").is_file():
+        r = gapmap(["simulate", d, "--preset", "dive", "--frames", n, "--force"], work / f"simulate-{n}.log")
+        print(f"  simulated {n} dive frames into {d} in {r['exit_s']:.0f} s", flush=True)
+    return d
+
+
+def last_file(out: Path, t0: float) -> tuple[float, str]:
+    """Seconds from ``t0`` to the newest file under ``out`` (metrics.json apart: gapmap eval writes it), its name."""
+    files = [p for p in out.rglob("*") if p.is_file() and p.name != "metrics.json"]
+    newest = max(files, key=lambda p: p.stat().st_mtime)
+    return newest.stat().st_mtime - t0, str(newest.relative_to(out))
+
+
+def pieces(out: Path, d: Path) -> tuple[int, int]:
+    """Pieces of the run's map among the frames the simulator did not ruin, and how many the truth allows."""
+    truth, ruined = truth_pieces(d)
+    _, _, extra = read_trajectory(out / "trajectory.csv")
+    comps = {int(c) for f, c in zip(extra["frame"], extra["component"]) if int(f) not in ruined}
+    return len(comps), truth
+
+
+def bench(n: int, work: Path, sets: list[str], keep_cache: bool) -> dict:
+    d = survey(n, work)
+    out = work / f"run-{n}"
+    if not keep_cache and out.exists():
+        shutil.rmtree(out)  # a first run: no match cache (--force keeps it)
+    load0 = os.getloadavg()
+    args = ["run", d / "images", "--out", out, "--force", "--quiet"] + [a for s in sets for a in ("--set", s)]
+    r = gapmap(args, work / f"run-{n}.log")
+    r["last_file_s"], r["last_file"] = last_file(out, r.pop("t0"))
+    rep = json.loads((out / "report.json").read_text())
+    gapmap(["eval", out, "--truth", d / "groundtruth.csv"], work / f"eval-{n}.log")
+    met = json.loads((out / "metrics.json").read_text())
+    mosaic = rep.get("mosaic", {})
+    tiled = mosaic.get("tiled")
+    r.update(frames=rep["frames"], complete=rep.get("complete"), backend=rep.get("backend"),
+             latency_ms=rep.get("latency_ms"), wall_s=rep.get("wall_s"), runtime_s=rep.get("runtime_s"),
+             render_s=rep.get("render_s"), compilations=rep.get("jit_compilations"),
+             compilations_process=rep.get("jit_compilations_process"), components=rep.get("components"),
+             skipped=len(rep.get("skipped_frames", [])), centre_error=met["centre_error"],
+             mosaic_size=mosaic.get("size"), mosaic_method=mosaic.get("method"),
+             tiled=None if tiled is None else {k: tiled.get(k) for k in ("format", "size", "files", "bytes")},
+             load_before=load0, load_after=os.getloadavg(), settings=sets)
+    r["pieces"], r["truth_pieces"] = pieces(out, d)
+    return r
+
+
+HEAD = ("| survey | latency per frame, median / p95 / p99 | pieces (truth) | centre error, mean | peak memory | "
+        "mapping time | start to last file | mosaic | compilations | load before / after |")
+
+
+def row(n: int, r: dict) -> str:
+    lat, ce = r["latency_ms"], r["centre_error"]
+    t = r["tiled"]
+    mosaic = (f"{r['render_s']:.0f} s, {r['mosaic_size'][0]}x{r['mosaic_size'][1]} PNG"
+              + (f" + tiled {t['format']} {t['size'][0]}x{t['size'][1]}, {t['bytes'] / 2**20:.0f} MiB" if t else ""))
+    return (f"| `dive`, {n} frames | {lat['median']:.1f} / {lat['p95']:.1f} / {lat['p99']:.1f} ms | "
+            f"{r['pieces']} ({r['truth_pieces']}) | {ce['mean']:.1f} px | {r['peak_rss_mib'] / 1024:.2f} GiB | "
+            f"{r['wall_s'] / 60:.1f} min | {r['last_file_s'] / 60:.1f} min | {mosaic} | {r['compilations']} | "
+            f"{r['load_before'][0]:.1f} / {r['load_after'][0]:.1f} |")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, nargs="+", default=[1000])
+    ap.add_argument("--work", default="/tmp/gapmap_bench_run", help="folder for the surveys (reused) and runs")
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="passed on to gapmap run")
+    ap.add_argument("--keep-cache", action="store_true", help="keep WORK/run-N's match cache (a rerun)")
+    ap.add_argument("--no-warmup", action="store_true", help="skip gapmap warmup (a bare install's first run)")
+    ap.add_argument("--json", default=None, metavar="OUT", help="also write the figures to this JSON file")
+    args = ap.parse_args()
+    work = Path(args.work).resolve()
+    work.mkdir(parents=True, exist_ok=True)
+    info = machine() | {"load_start": os.getloadavg()}
+    print(f"bench_run: {info['cpu']}, {info['cores']} cores, {info['memory_gib']} GiB; {info['date']}, commit "
+          f"{info['commit']}; load average {info['load_start'][0]:.1f}; settings {args.set or 'defaults'}", flush=True)
+    if not args.no_warmup:
+        w = gapmap(["warmup", "--quiet"], work / "warmup.log")
+        print(f"  gapmap warmup: {w['exit_s']:.0f} s", flush=True)
+    rows = {}
+    for n in sorted(args.frames):
+        r = rows[n] = bench(n, work, args.set, args.keep_cache)
+        print(f"  {n} frames: exit {r['exit_s']:.0f} s, last file {r['last_file']} at {r['last_file_s']:.0f} s; "
+              f"driver {r['wall_s']:.0f} s to the last estimate (mapper {r['runtime_s']:.0f} s), render "
+              f"{r['render_s']:.0f} s, so {r['exit_s'] - r['wall_s'] - r['render_s']:.0f} s of start-up and writes; "
+              f"{r['backend']}, {r['components']} components, {r['skipped']} skipped, complete {r['complete']}, "
+              f"compilations {r['compilations']} ({r['compilations_process']} in the process), "
+              f"max latency {r['latency_ms']['max']:.0f} ms, centre error max {r['centre_error']['max']:.1f} px",
+              flush=True)
+    info["load_end"] = os.getloadavg()
+    print("\n" + HEAD)
+    print("|---" * (HEAD.count("|") - 1) + "|")
+    for n, r in rows.items():
+        print(row(n, r))
+    print(f"load average at start {info['load_start'][0]:.1f}, at end {info['load_end'][0]:.1f} "
+          f"(1-min; {info['cores']} cores)")
+    if args.json:
+        Path(args.json).write_text(json.dumps({"machine": info, "runs": rows}, indent=1) + "\n")
+
+
+if __name__ == "__main__":
+    main()
