@@ -11,9 +11,10 @@ keeps its match cache: a rerun's figures, not a first run's), then scored by ``g
 first run). The gapmap that runs is this checkout's (the subprocesses start in the repository root).
 
 Measured: start to exit of the ``gapmap run`` process and start to its last output file (mtimes), its peak RSS
-(``os.wait4``: that process alone), from ``report.json`` the per-frame latency median / p95 / p99 (``latency_ms``),
-the driver's ``wall_s`` (its start to the last estimate), ``render_s`` (the mosaic, tiled output included) and
-the XLA compilations; pieces of the map against what the truth allows (`bench_mapper.truth_pieces`: the frames
+(``os.wait4``: that process alone; /proc polled every 0.25 s gives the peak up to the last estimate, which is
+``trajectory.png``'s mtime less ``render_s``), from ``report.json`` the per-frame latency median / p95 / p99
+(``latency_ms``), the driver's ``wall_s`` (its start to the last estimate), ``render_s`` (the mosaic, tiled
+output included) and the XLA compilations; pieces of the map against what the truth allows (`bench_mapper.truth_pieces`: the frames
 the simulator did not ruin, through true pairs overlapping >= 20 %), the centre error from ``metrics.json``.
 Targets (10,000-frame dive): p95 <= 100 ms, median <= 40 ms, <= 4 GiB, start to last file < 25 min, tiled mosaic
 included. Prints the machine, its load average before and after, the date and the commit; asserts nothing.
@@ -28,6 +29,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -52,6 +54,17 @@ def machine() -> dict:
             "commit": commit + ("+dirty" if dirty.stdout.strip() else "")}
 
 
+def _poll_rss(pid: int, p0: float, samples: list, done: threading.Event, every: float = 0.25) -> None:
+    """``(seconds since p0, RSS MiB)`` of ``pid`` from /proc every ``every`` s until ``done``: when the peak came."""
+    while not done.wait(every):
+        try:
+            kib = next(int(ln.split()[1]) for ln in Path(f"/proc/{pid}/status").read_text().splitlines()
+                       if ln.startswith("VmRSS"))
+        except (OSError, StopIteration):  # exited (a zombie has no VmRSS)
+            continue
+        samples.append((time.perf_counter() - p0, kib / 1024))
+
+
 def gapmap(args: list, log: Path) -> dict:
     """``python -m gapmap ARGS`` in the repository root, output to ``log``: exit status, seconds from start to
     exit, peak RSS (MiB, this process alone: ``os.wait4``) and the start time (epoch s, for file mtimes)."""
@@ -59,9 +72,14 @@ def gapmap(args: list, log: Path) -> dict:
         t0, p0 = time.time(), time.perf_counter()
         p = subprocess.Popen([sys.executable, "-m", "gapmap", *map(str, args)], cwd=REPO, stdout=f, stderr=f,
                              stdin=subprocess.DEVNULL)
+        samples: list[tuple[float, float]] = []
+        done = threading.Event()
+        threading.Thread(target=_poll_rss, args=(p.pid, p0, samples, done), daemon=True).start()
         _, status, ru = os.wait4(p.pid, 0)
+        done.set()
         p.returncode = os.waitstatus_to_exitcode(status)
-    r = {"rc": p.returncode, "exit_s": time.perf_counter() - p0, "peak_rss_mib": ru.ru_maxrss / 1024, "t0": t0}
+    r = {"rc": p.returncode, "exit_s": time.perf_counter() - p0, "peak_rss_mib": ru.ru_maxrss / 1024, "t0": t0,
+         "rss": samples}
     if r["rc"] != 0:
         sys.exit(f"gapmap {' '.join(map(str, args[:2]))} failed (exit {r['rc']}):\n{log.read_text()[-2000:]}")
     return r
@@ -98,8 +116,14 @@ def bench(n: int, work: Path, sets: list[str], keep_cache: bool) -> dict:
     load0 = os.getloadavg()
     args = ["run", d / "images", "--out", out, "--force", "--quiet"] + [a for s in sets for a in ("--set", s)]
     r = gapmap(args, work / f"run-{n}.log")
-    r["last_file_s"], r["last_file"] = last_file(out, r.pop("t0"))
+    t0, rss = r.pop("t0"), r.pop("rss")
+    r["last_file_s"], r["last_file"] = last_file(out, t0)
     rep = json.loads((out / "report.json").read_text())
+    # render_outputs ends with trajectory.png: the mosaic began render_s before it, right after the last estimate
+    pic = out / "trajectory.png"
+    r["last_estimate_s"] = pic.stat().st_mtime - t0 - rep["render_s"] if "render_s" in rep and pic.is_file() else None
+    r["mapping_rss_mib"] = max((m for t, m in rss if r["last_estimate_s"] is None or t < r["last_estimate_s"]),
+                               default=None)
     gapmap(["eval", out, "--truth", d / "groundtruth.csv"], work / f"eval-{n}.log")
     met = json.loads((out / "metrics.json").read_text())
     mosaic = rep.get("mosaic", {})
@@ -151,13 +175,15 @@ def main() -> None:
     rows = {}
     for n in sorted(args.frames):
         r = rows[n] = bench(n, work, args.set, args.keep_cache)
-        print(f"  {n} frames: exit {r['exit_s']:.0f} s, last file {r['last_file']} at {r['last_file_s']:.0f} s; "
-              f"driver {r['wall_s']:.0f} s to the last estimate (mapper {r['runtime_s']:.0f} s), render "
-              f"{r['render_s']:.0f} s, so {r['exit_s'] - r['wall_s'] - r['render_s']:.0f} s of start-up and writes; "
-              f"{r['backend']}, {r['components']} components, {r['skipped']} skipped, complete {r['complete']}, "
-              f"compilations {r['compilations']} ({r['compilations_process']} in the process), "
-              f"max latency {r['latency_ms']['max']:.0f} ms, centre error max {r['centre_error']['max']:.1f} px",
-              flush=True)
+        est = r["last_estimate_s"] if r["last_estimate_s"] is not None else float("nan")
+        print(f"  {n} frames: exit {r['exit_s']:.0f} s, last file {r['last_file']} at {r['last_file_s']:.0f} s; last "
+              f"estimate at {est:.0f} s ({est - r['wall_s']:.0f} s of start-up before the driver's wall_s "
+              f"{r['wall_s']:.0f} s; mapper runtime_s {r['runtime_s']:.0f} s), then render {r['render_s']:.0f} s; "
+              f"peak RSS {r['mapping_rss_mib'] or float('nan'):.0f} MiB up to the last estimate (/proc), "
+              f"{r['peak_rss_mib']:.0f} MiB in all; {r['backend']}, {r['components']} components, {r['skipped']} "
+              f"skipped, complete {r['complete']}, compilations {r['compilations']} ({r['compilations_process']} "
+              f"in the process), max latency {r['latency_ms']['max']:.0f} ms, centre error max "
+              f"{r['centre_error']['max']:.1f} px", flush=True)
     info["load_end"] = os.getloadavg()
     print("\n" + HEAD)
     print("|---" * (HEAD.count("|") - 1) + "|")
