@@ -66,6 +66,10 @@ OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mos
                 "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
 # what `--force` may remove (the match cache stays: still valid), the pickles of an older gapmap included
 RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix(), *LEGACY_FILES)
+# what a run claims in its folder's manifest (`gapmap._outdir.OutputFolder.claim`) before writing it
+_TABLES = (CHECKPOINT.as_posix(), "trajectory.csv", "pairs.csv", "report.json", "metrics.json")
+_PICTURES = ("mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png", "trajectory.png",
+             "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
 _CHECKPOINT_VERSION = 2  # 2: the mapped frames' input indices and times ("frames")
 
 
@@ -329,16 +333,20 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     if resume and not (Path(out_dir) / CHECKPOINT).is_file() and legacy_files(Path(out_dir)):
         raise InputError(f"--resume: {out_dir} holds a checkpoint of an older gapmap ({legacy_files(Path(out_dir))[0]}, "
                          "a format this version never opens); use --force to start over")
-    folder = OutputFolder(out_dir, "run", settings, RUN_FILES, resume=resume, force=force)
+    own_cache = cache_dir is None and cfg["run"]["cache"]
+    folder = OutputFolder(out_dir, "run", settings, RUN_FILES, resume=resume, force=force, claims=True,
+                          keep=("cache",) if own_cache else ())
     out = folder.path
     try:
         with deferred_signals() as signals, writing(str(out)), ExitStack() as closing:
-            return _map(source, out, closing, cfg, settings, signals, cache_dir=cache_dir, seed=seed,
-                        resume=resume, quiet=quiet, render=render, stop_after=stop_after, every_n=every_n,
-                        t_wall=t_wall)
-    except GapmapError:
+            rep = _map(source, folder, closing, cfg, settings, signals, cache_dir=cache_dir, seed=seed,
+                       resume=resume, quiet=quiet, render=render, stop_after=stop_after, every_n=every_n,
+                       t_wall=t_wall)
+            folder.settle()  # the manifest names what this run wrote, no more
+            return rep
+    except BaseException:
         if not (out / CHECKPOINT).is_file():
-            folder.restore()  # nothing mapped: the folder goes back to how the user had it
+            folder.restore()  # nothing mapped: the folder (a --force run's predecessor too) goes back as it was
         raise
     finally:
         folder.release()
@@ -446,10 +454,12 @@ class _Progress:
         return self.report(False)
 
 
-def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, signals, *, cache_dir, seed,
-         resume, quiet, render, stop_after, every_n, t_wall) -> dict:
+def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings: dict, signals, *, cache_dir,
+         seed, resume, quiet, render, stop_after, every_n, t_wall) -> dict:
     """The body of `run_mapping` once the folder is ours (locked, manifest written); ``closing`` closes the match
-    cache when the run ends (its write-ahead log merged: the folder does not change after gapmap exits)."""
+    cache when the run ends (its write-ahead log merged: the folder does not change after gapmap exits). Every
+    file is claimed in the manifest before it is written (`OutputFolder.claim`)."""
+    out = folder.path
     _remove_stale_temporaries(out)
     ckpt = _load_checkpoint(out, settings) if resume else None
     if ckpt is not None and ckpt.get("complete") and _report_complete(out):
@@ -467,6 +477,7 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
     except TypeError:
         total = None
     mapper = OnlineMapper(cfg, cache=cache, seed=seed, expected_frames=total)
+    folder.claim(*_TABLES)
     progress = _Progress(out, settings, mapper, source, t_wall)
     if ckpt is not None:
         progress.restore(ckpt)
@@ -559,11 +570,13 @@ def _map(source, out: Path, closing: ExitStack, cfg: Config, settings: dict, sig
     rep = progress.report(accounted)
     if render:
         stop_point("mosaic")
+        folder.claim(*_PICTURES)
         t = time.perf_counter()
         info = render_outputs(out, source, result, cfg, quiet=quiet)
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
     stop_point("events")
+    folder.claim(EVENTS)
     write_events(out / EVENTS, mapper.events)
     # from here the run finishes (a signal waits for the end): report.json says complete only once every table is there
     write_outputs(out, result, rep, mapped, before=lambda name: pause_point(f"write:{name}"))

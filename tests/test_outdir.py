@@ -85,15 +85,27 @@ def test_resume_into_another_kind_of_run_is_refused(tmp_path):
 
 
 def test_restore_puts_a_fresh_folder_back(tmp_path):
-    f = _open(tmp_path / "new")
+    f = _open(tmp_path / "new", keep=("cache",))
     (tmp_path / "new" / "cache").mkdir()
+    (tmp_path / "new" / "checkpoint").mkdir()
+    (tmp_path / "new" / "checkpoint" / ".mapper.pkl.tmp123").write_text("x")  # a write cut short
     f.restore()
     assert not (tmp_path / "new").exists()
     (tmp_path / "empty").mkdir()
     f = _open(tmp_path / "empty")
-    (tmp_path / "empty" / "x").write_text("x")
+    (tmp_path / "empty" / "trajectory.csv").write_text("x")
     f.restore()
     assert (tmp_path / "empty").is_dir() and not any((tmp_path / "empty").iterdir())
+
+
+def test_restore_removes_only_what_the_run_wrote(tmp_path):
+    """A note the user put in the folder while the run went on stays (and so does the folder)."""
+    out = tmp_path / "new"
+    f = _open(out)
+    (out / "report.json").write_text("x")
+    (out / "note.txt").write_text("mine")
+    f.restore()
+    assert sorted(os.listdir(out)) == ["note.txt"]
 
 
 def test_a_refused_lock_never_removes_the_folder_of_the_run_that_holds_it(tmp_path):

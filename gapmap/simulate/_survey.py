@@ -19,6 +19,7 @@ import numpy as np
 
 from .._config import load_config
 from .._errors import ConfigError, InputError
+from .._outdir import refuse_symlinks
 from ..geometry import host
 from ._overlap import components, consecutive_overlaps, footprints, overlapping_pairs
 from ._texture import TiledSeabed, procedural_seabed
@@ -46,6 +47,7 @@ def _check_out_dir(out: Path, force: bool) -> None:
     if out.is_dir() and any(out.iterdir()):
         if not force:
             raise InputError(f"output folder {out} is not empty (use --force to overwrite)")
+        refuse_symlinks(out, [*OUTPUT_FILES, "images"])  # never a user's frames behind a link out of the folder
         # Only what a survey writes is removed, and only from a folder that holds a survey: other files of the
         # user stay, and a user's own groundtruth.csv in a folder gapmap did not write is never touched.
         ours = any((out / name).exists() for name in OUTPUT_FILES) or (out / "images").is_dir()
