@@ -12,7 +12,7 @@ import sys
 import pytest
 
 from gapmap import InputError
-from gapmap._outdir import LOCK, MANIFEST, OutputFolder
+from gapmap._outdir import ASIDE, LOCK, MANIFEST, OutputFolder
 
 FILES = ["trajectory.csv", "report.json", "checkpoint/mapper.pkl"]
 
@@ -204,3 +204,70 @@ def test_force_removes_a_tile_pyramid_it_wrote_but_not_a_folder_with_a_users_fil
             (out / "mosaic_files" / "1" / extra).write_text("mine")
         _open(out, force=True, files=[*FILES, "mosaic_files"]).release()
         assert (out / "mosaic_files").exists() is kept
+
+
+def test_force_moves_the_previous_run_aside_and_restore_puts_it_back(tmp_path):
+    out = tmp_path / "o"
+    _open(out).release()
+    (out / "checkpoint").mkdir()
+    for name in FILES:
+        (out / name).write_text(f"old {name}")
+    manifest = (out / MANIFEST).read_bytes()
+    f = _open(out, force=True, claims=True)
+    assert not (out / "report.json").exists()  # aside, not deleted
+    f.claim("report.json")
+    (out / "report.json").write_text("new, half written")
+    f.restore()  # the new run failed before its first checkpoint
+    assert all((out / name).read_text() == f"old {name}" for name in FILES)
+    assert (out / MANIFEST).read_bytes() == manifest and not (out / ASIDE).exists()
+
+
+def test_a_force_run_killed_before_its_checkpoint_gets_the_previous_run_back(tmp_path, capsys):
+    from gapmap._outdir import _HELD
+
+    out = tmp_path / "o"
+    _open(out).release()
+    (out / "report.json").write_text("old")
+    f = _open(out, force=True, claims=True)
+    _HELD.discard(f._token)  # the process is gone: its lock is stale, its ASIDE still there
+    _open(out, resume=True).release()
+    assert (out / "report.json").read_text() == "old" and not (out / ASIDE).exists()
+    assert "put back" in capsys.readouterr().err
+
+
+def test_a_manifest_lists_only_what_the_run_claimed_and_wrote(tmp_path):
+    out = tmp_path / "o"
+    f = _open(out, files=[*FILES, "mosaic_files"], claims=True)
+    f.claim("report.json", "mosaic_files")
+    (out / "report.json").write_text("x")
+    f.settle()  # no tiles were written after all
+    f.release()
+    assert json.loads((out / MANIFEST).read_text())["files"] == ["report.json"]
+
+
+def test_a_symlink_on_a_gapmap_path_is_refused_and_nothing_changes(tmp_path):
+    out, elsewhere = tmp_path / "o", tmp_path / "elsewhere"
+    _open(out).release()
+    elsewhere.mkdir()
+    (elsewhere / "mapper.pkl").write_text("theirs")
+    (out / "checkpoint").symlink_to(elsewhere, target_is_directory=True)
+    before = sorted(os.listdir(out))
+    for kw in ({"force": True}, {"resume": True}):
+        with pytest.raises(InputError, match=r"checkpoint is a symbolic link: gapmap never writes or deletes"):
+            _open(out, **kw)
+    assert sorted(os.listdir(out)) == before and (elsewhere / "mapper.pkl").read_text() == "theirs"
+
+
+def test_a_write_error_without_errno_says_why(tmp_path, monkeypatch):
+    import shutil
+    from collections import namedtuple
+
+    from gapmap import GapmapError
+    from gapmap._outdir import writing
+
+    usage = namedtuple("usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: usage(100, 100, 0))
+    (tmp_path / "o").mkdir()
+    with pytest.raises(GapmapError, match=r"^cannot write .*/o/mosaic\.png: No space left on device$"):
+        with writing(str(tmp_path / "o")):
+            raise OSError(f"cannot write {tmp_path / 'o' / 'mosaic.png'}")  # cv2.imwrite gives no reason
