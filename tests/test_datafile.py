@@ -255,6 +255,9 @@ def test_a_crafted_pickle_never_runs_and_old_folders_are_refused(world, tmp_path
     (given / CHECKPOINT).unlink()
     (given / "checkpoint" / "mapper.pkl").write_bytes(pickle.dumps({"version": 1, "x": Payload(marker)}))
     (given / "events.pkl").write_bytes(pickle.dumps([Payload(marker)]))
+    manifest = json.loads((given / "gapmap-run.json").read_text())  # an older gapmap listed its pickles
+    manifest["files"] += ["checkpoint/mapper.pkl", "events.pkl"]
+    (given / "gapmap-run.json").write_text(json.dumps(manifest))
     _plant_cache_payloads(given / "cache", marker)
     jit = ("--set", f"run.jit_cache_dir={world['jit']}", "--no-pictures", "--quiet")
     rc, err = gapmap_here(capsys, "run", world["images"], "--out", given, "--resume", *jit)
