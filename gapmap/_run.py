@@ -11,7 +11,8 @@ the input, and ``time_s``) and writes that: ``trajectory.csv``'s ``frame``, ``pa
 ``report.json``'s pieces (``unattached``) are input frame indices, so with ``--every``, a range or skipped frames
 they still line up with the input and its truth (`input_frames`).
 
-Crash safety: every ``run.checkpoint_every`` mapped frames (and on SIGINT / SIGTERM, and at the end) the mapper
+Crash safety: every ``run.checkpoint_every`` mapped frames (later when the last checkpoint is still being written
+or the checkpoints would take more than ``CHECKPOINT_SHARE`` of the time; and on SIGINT / SIGTERM, and at the end) the mapper
 state is written to ``OUT/checkpoint/mapper.npz`` (data only, `gapmap._checkpoint`) and the partial tables are rewritten, each by a temporary file
 and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoint and consistent tables
 (``report.json``: ``"complete": false``). Signals are deferred to the next safe point (`gapmap._interrupt`): a frame
@@ -56,8 +57,8 @@ from ._compile_log import compilations
 from ._mapper import OnlineMapper
 from ._records import MapResult
 from ._outdir import OutputFolder, note, writing
-from ._schema import physical_memory, validate
-from .estimator import choose_backend
+from ._schema import validate
+from ._survey_checks import check_frame_size, check_survey_memory  # noqa: F401  (API)
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
 
 OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png",
@@ -70,6 +71,8 @@ RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix(), *LEGACY_FILES)
 _TABLES = (CHECKPOINT.as_posix(), "trajectory.csv", "pairs.csv", "report.json", "metrics.json")
 _PICTURES = ("mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png", "trajectory.png",
              "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
+# at most this share of a run's time goes to background checkpoints (`_Progress.due`)
+CHECKPOINT_SHARE = 0.1
 _CHECKPOINT_VERSION = 2  # 2: the mapped frames' input indices and times ("frames")
 
 
@@ -103,53 +106,6 @@ def prepare_out_dir(out_dir: str | Path, resume: bool = False, force: bool = Fal
     return folder.path
 
 
-MIN_FRAME_PX = 16    # smaller frames hold no usable keypoint (the smallest detector filter is 9 px)
-SMALL_FRAME_PX = 64  # below this a frame holds few keypoints: mapped, with a warning
-
-
-# What a mapped frame keeps beside the filter (features for the similarity search and the loop path, its pair
-# records, its row of the tables), measured on the 10,000-frame dive preset at 256x192 processing: ~1.8 GiB.
-FRAME_BYTES = 180 << 10
-
-
-def check_survey_memory(n_frames: int | None, cfg: Config, memory: int | None = None) -> None:
-    """Refuse a survey that cannot fit in memory before mapping it (a MemoryError hours into a run).
-
-    Sized for the back-end ``filter.backend`` picks for ``n_frames`` (`estimator.choose_backend`): the dense
-    EKF's square-root factor is ``4C x 4C`` float64 with ``C`` the capacity (``filter.initial_capacity`` doubled
-    until it holds every frame), with a working copy in the update: ``2 (4C)^2 8`` bytes; the active-set EKF's
-    covariance is bounded by ``filter.active_frames`` (the same formula at that size) plus a mean and a marginal
-    per frame. Every frame also keeps ``FRAME_BYTES`` of features and records.
-    """
-    if not n_frames:
-        return
-    memory = physical_memory() if memory is None else memory
-    f = cfg["filter"]
-    if choose_backend(f, n_frames) == "active_set":
-        slots = min(int(f["active_frames"]), n_frames)
-        filt = 2 * (4 * slots) ** 2 * 8 + n_frames * 20 * 8
-    else:
-        cap = max(int(f["initial_capacity"]), 2)
-        while cap < n_frames:
-            cap *= 2
-        filt = 2 * (4 * cap) ** 2 * 8
-    need = filt + n_frames * FRAME_BYTES
-    if need > 0.8 * memory:
-        gib = 1 << 30
-        raise InputError(f"{n_frames} frames need about {need / gib:.1f} GiB ({filt / gib:.1f} GiB for the filter), "
-                         f"more than this machine's {memory / gib:.1f} GiB allows: map the survey in parts "
-                         "(--start/--end) or use --every")
-
-
-def check_frame_size(source) -> None:
-    """Refuse frames too small to hold a keypoint (a 1x1 image), warn about very small ones."""
-    w, h = source.image_size
-    if min(w, h) < MIN_FRAME_PX:
-        raise InputError(f"frames of {w}x{h} px are too small to map (at least {MIN_FRAME_PX}x{MIN_FRAME_PX} px)")
-    if min(w, h) < SMALL_FRAME_PX:
-        note(f"frames of {w}x{h} px are very small: expect few keypoints and failed matches")
-
-
 def _write_checkpoint(path: Path, record: dict) -> None:
     write_checkpoint(path, record)  # atomic, data only (`gapmap._checkpoint`)
 
@@ -172,6 +128,10 @@ class _BackgroundWriter:
             job()
         except BaseException as e:  # noqa: BLE001 - handed to the main thread by wait()
             self._error = e
+
+    def busy(self) -> bool:
+        """A job still in flight."""
+        return self._thread is not None and self._thread.is_alive()
 
     def submit(self, job) -> None:
         self.wait()
@@ -401,6 +361,7 @@ class _Progress:
         self.consumed = 0  # frames consumed before this session (from the checkpoint)
         self.writer = _BackgroundWriter()
         self._c0 = compilations()
+        self._next_at = 0.0  # perf_counter time before which no background checkpoint starts (`due`)
 
     def restore(self, ckpt: dict) -> None:
         try:
@@ -434,15 +395,27 @@ class _Progress:
         self.writer.wait()
         _write_checkpoint(self.path, self._record(complete))
 
+    def due(self) -> bool:
+        """Whether a background checkpoint may start now: the last one is written and the mapping since it has
+        taken at least ``1 / CHECKPOINT_SHARE - 1`` times what it cost. A checkpoint grows with the survey (the
+        features of every frame: ~90 MiB at 1000 frames) while ``run.checkpoint_every`` counts frames; without
+        this bound the writer of a long dive never rested, and the loop waited for it at every due frame."""
+        return not self.writer.busy() and time.perf_counter() >= self._next_at
+
     def in_background(self) -> None:
         """Checkpoint, then the partial tables (in that order: tables never run ahead of the checkpoint)."""
+        t0 = time.perf_counter()
         record, result, rep = self._record(False), self.mapper.result(), self.report(False)
-        out, frames = self.out, list(self.frames)
+        out, frames, snapshot_s = self.out, list(self.frames), time.perf_counter() - t0
 
         def job():
+            t = time.perf_counter()
             _write_checkpoint(self.path, record)
             write_outputs(out, result, rep, frames)
+            cost = snapshot_s + time.perf_counter() - t
+            self._next_at = time.perf_counter() + cost * (1.0 / CHECKPOINT_SHARE - 1.0)
 
+        self._next_at = float("inf")  # until the job has measured itself
         self.writer.submit(job)
 
     def stop_here(self) -> dict:
@@ -529,7 +502,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                 raise Interrupted(signals.requested, saved=True)
             if stop_after is not None and new >= stop_after:
                 return stop_here()
-            if r is not None and mapper.n % every_n == 0:
+            if r is not None and mapper.n % every_n == 0 and progress.due():
                 progress.in_background()
         warn_skipped()
     except Interrupted as e:

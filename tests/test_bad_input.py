@@ -377,7 +377,7 @@ def test_a_survey_too_long_for_memory_is_refused_before_mapping(world, tmp_path,
     """2049 frames need a 4096-frame filter: 2 x 16384^2 x 8 B = 4 GiB, refused on a (pretended) 4 GiB machine."""
     import os
 
-    import gapmap._run as run_module
+    import gapmap._survey_checks as survey_checks
     from gapmap._run import check_survey_memory
 
     frame = sorted(world.images.iterdir())[0]
@@ -385,7 +385,7 @@ def test_a_survey_too_long_for_memory_is_refused_before_mapping(world, tmp_path,
     images.mkdir()
     for k in range(2049):
         os.link(frame, images / f"f{k:05d}.png")
-    monkeypatch.setattr(run_module, "physical_memory", lambda: 4 << 30)
+    monkeypatch.setattr(survey_checks, "physical_memory", lambda: 4 << 30)
     rc, _, err = gapmap_here(capsys, "run", images, "--out", tmp_path / "o", "--set", "filter.backend=dense_ekf")
     assert rc == 2 and err.startswith("gapmap: 2049 frames need about 4.4 GiB (4.0 GiB for the filter)")
     assert not (tmp_path / "o").exists()
