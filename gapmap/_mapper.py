@@ -87,7 +87,6 @@ import numpy as np
 from . import _mapper_report, _mapper_state
 from . import estimator as est
 from ._bridges import Bridges
-from ._bridges import Waiting as _Waiting  # noqa: F401  (checkpoints written before the split name it here)
 from ._cache import CachedFrontEnd, FrameFeatures, MatchCache
 from ._compile_log import compilations, compile_log
 from ._config import Config
@@ -95,8 +94,7 @@ from ._events import Augment, Init
 from ._loop import bank_view, loop_step, similar_frames  # noqa: F401  (similar_frames: imported from here)
 from ._mapper_params import MapperParams
 from ._mapper_report import piece_frames  # noqa: F401  (imported from here by the commands)
-from ._mapper_steps import STAGES, Observed, checked_frame, consecutive_step, update_step
-from ._mapper_steps import Link as _Link  # noqa: F401  (checkpoints written before the split name it here)
+from ._mapper_steps import STAGES, Link, Observed, checked_frame, consecutive_step, update_step
 from ._online_correction import correct, maybe_correct
 from ._records import FrameReport, MapResult, PairRow
 from .features import make_similarity_index
@@ -140,7 +138,7 @@ class OnlineMapper:
         self.frames: list[FrameFeatures] = []
         self.names: list[str] = []
         self.image_size: tuple[int, int] | None = None
-        self._links: list[_Link] = []                          # real links, in the order they were made
+        self._links: list[Link] = []                          # real links, in the order they were made
         self._degree: list[int] = []                           # real links per frame
         self.pairs: list[PairRow] = []
         self.events: list = [Init(0, p.capacity0)]
