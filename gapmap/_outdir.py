@@ -125,6 +125,12 @@ def _why_unwritable(folder: str) -> str | None:
     return None
 
 
+def temporaries(path: Path) -> list[Path]:
+    """The temporary files gapmap's atomic writes of ``path`` leave beside it when killed (``.NAME.tmpPID``,
+    ``.STEM.tmp.SUFFIX``)."""
+    return [*path.parent.glob(f".{path.name}.tmp*"), path.with_name(f".{path.stem}.tmp{path.suffix}")]
+
+
 def _write_json(path: Path, obj: dict) -> None:
     """``obj`` to ``path`` by a temporary file and a rename (a manifest is never half written)."""
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
@@ -408,8 +414,7 @@ class OutputFolder:
             p = self._inside(name)
             if p is None:
                 continue
-            temporaries = [*p.parent.glob(f".{p.name}.tmp*"), p.with_name(f".{p.stem}.tmp{p.suffix}")]
-            for q in [p, *temporaries]:
+            for q in [p, *temporaries(p)]:
                 if q.is_symlink() or q.is_file():
                     q.unlink()
                 elif q.is_dir() and (_only_tiles(q) or name in self.keep):

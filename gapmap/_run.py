@@ -56,7 +56,7 @@ from ._interrupt import Interrupted, deferred_signals, pause_point
 from ._compile_log import compilations
 from ._mapper import OnlineMapper
 from ._records import MapResult
-from ._outdir import OutputFolder, note, writing
+from ._outdir import OutputFolder, note, temporaries, writing
 from ._schema import validate
 from ._survey_checks import check_frame_size, check_survey_memory  # noqa: F401  (API)
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
@@ -104,10 +104,6 @@ def prepare_out_dir(out_dir: str | Path, resume: bool = False, force: bool = Fal
     folder = OutputFolder(out_dir, kind, settings or {}, OUTPUT_FILES, resume=resume, force=force)
     folder.release()
     return folder.path
-
-
-def _write_checkpoint(path: Path, record: dict) -> None:
-    write_checkpoint(path, record)  # atomic, data only (`gapmap._checkpoint`)
 
 
 class _BackgroundWriter:
@@ -317,7 +313,7 @@ def _remove_stale_temporaries(out: Path) -> None:
     locked by this run, so nothing is writing them."""
     for name in RUN_FILES:
         p = out / name
-        for tmp in [*p.parent.glob(f".{p.name}.tmp*"), p.with_name(f".{p.stem}.tmp{p.suffix}")]:
+        for tmp in temporaries(p):
             if tmp.is_file():
                 tmp.unlink()
 
@@ -393,7 +389,7 @@ class _Progress:
 
     def checkpoint(self, complete: bool) -> None:
         self.writer.wait()
-        _write_checkpoint(self.path, self._record(complete))
+        write_checkpoint(self.path, self._record(complete))
 
     def due(self) -> bool:
         """Whether a background checkpoint may start now: the last one is written and the mapping since it has
@@ -410,7 +406,7 @@ class _Progress:
 
         def job():
             t = time.perf_counter()
-            _write_checkpoint(self.path, record)
+            write_checkpoint(self.path, record)
             write_outputs(out, result, rep, frames)
             cost = snapshot_s + time.perf_counter() - t
             self._next_at = time.perf_counter() + cost * (1.0 / CHECKPOINT_SHARE - 1.0)

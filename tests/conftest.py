@@ -80,3 +80,16 @@ def pytest_collection_modifyitems(config, items):
         missing = [p for p in paths if not p.exists()]
         if missing:
             item.add_marker(pytest.mark.skip(reason=REAL_DATA_REASON.format(missing[0])))
+
+
+def gapmap_here(capsys, *args):
+    """``gapmap ARGS`` through the CLI entry point in this process: ``(exit status, stdout, stderr)``."""
+    from gapmap._cli import main as cli_main
+
+    capsys.readouterr()
+    try:
+        rc = cli_main([str(a) for a in args])
+    except SystemExit as e:  # argparse errors exit from inside parse_args
+        rc = e.code
+    out, err = capsys.readouterr()
+    return rc, out, err

@@ -22,23 +22,14 @@ import cv2
 import numpy as np
 import pytest
 
+from conftest import gapmap_here
 from gapmap import load_config
 from gapmap._errors import InputError
-from gapmap._cli import main as cli_main
 from gapmap._outdir import LOCK, MANIFEST
 from gapmap._run import run_mapping
 from gapmap.simulate import simulate_survey
 
 
-def gapmap_here(capsys, *args):
-    """``gapmap ARGS`` in this process: ``(exit status, stdout, stderr)``."""
-    capsys.readouterr()
-    try:
-        rc = cli_main([str(a) for a in args])
-    except SystemExit as e:  # argparse errors exit from inside parse_args
-        rc = e.code
-    out, err = capsys.readouterr()
-    return rc, out, err
 
 
 def snapshot(root: Path) -> dict:
@@ -433,7 +424,7 @@ def test_a_permission_error_in_a_background_checkpoint_is_one_line_and_keeps_the
     import gapmap._run as run_module
 
     out = tmp_path / "perm"
-    original = run_module._write_checkpoint
+    original = run_module.write_checkpoint
     calls = {"n": 0}
 
     def second_fails(path, obj):
@@ -445,7 +436,7 @@ def test_a_permission_error_in_a_background_checkpoint_is_one_line_and_keeps_the
     args = ("run", world.images, "--out", out, "--quiet", "--no-pictures", "--set", "run.checkpoint_every=2",
             "--set", f"run.jit_cache_dir={world.jit}")
     with monkeypatch.context() as m:
-        m.setattr(run_module, "_write_checkpoint", second_fails)
+        m.setattr(run_module, "write_checkpoint", second_fails)
         rc, _, err = gapmap_here(capsys, *args)
     assert rc == 2 and err.strip().splitlines() == [
         f"gapmap: cannot write {out / 'checkpoint' / 'mapper.npz'}: Permission denied"]

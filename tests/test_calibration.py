@@ -17,9 +17,8 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import REPO, gapmap_here
 
-from gapmap._cli import main as cli_main
 from gapmap._errors import ConfigError, InputError
 from gapmap.io import Calibration, Undistorter, load_calibration, open_frames, save_calibration
 from gapmap.io._board import parse_board
@@ -30,14 +29,6 @@ FISHEYE = np.array([0.05, -0.02, 0.01, -0.003])
 CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
 
 
-def gapmap_here(capsys, *args):
-    capsys.readouterr()
-    try:
-        rc = cli_main([str(a) for a in args])
-    except SystemExit as e:
-        rc = e.code
-    out, err = capsys.readouterr()
-    return rc, out, err
 
 
 def gapmap_process(*args):

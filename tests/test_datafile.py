@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import gapmap_here
 from gapmap import load_config
 from gapmap._checkpoint import CHECKPOINT, read_checkpoint, read_events, write_checkpoint
-from gapmap._cli import main as cli_main
 from gapmap._datafile import DataFileError, dumps, loads, read, state_types, write
 from gapmap._errors import InputError
 from gapmap._events import Augment, Correction, Init, Recentre, Update
@@ -216,11 +216,6 @@ def world(tmp_path_factory, jit_cache_dir):
     return dict(root=root, images=root / "sv" / "images", jit=jit_cache_dir, cfg=cfg)
 
 
-def gapmap_here(capsys, *args):
-    capsys.readouterr()
-    rc = cli_main([str(a) for a in args])
-    _, err = capsys.readouterr()
-    return rc, err
 
 
 def _plant_cache_payloads(cache: Path, marker: Path) -> None:
@@ -260,22 +255,22 @@ def test_a_crafted_pickle_never_runs_and_old_folders_are_refused(world, tmp_path
     (given / "gapmap-run.json").write_text(json.dumps(manifest))
     _plant_cache_payloads(given / "cache", marker)
     jit = ("--set", f"run.jit_cache_dir={world['jit']}", "--no-pictures", "--quiet")
-    rc, err = gapmap_here(capsys, "run", world["images"], "--out", given, "--resume", *jit)
+    rc, _, err = gapmap_here(capsys, "run", world["images"], "--out", given, "--resume", *jit)
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "older gapmap" in err and "mapper.pkl" in err
     assert not marker.exists()
     # --cache-dir GIVEN: every planted record is a miss, recomputed: the run is the reference run
-    rc, err = gapmap_here(capsys, "run", world["images"], "--out", tmp_path / "cached", "--cache-dir",
+    rc, _, err = gapmap_here(capsys, "run", world["images"], "--out", tmp_path / "cached", "--cache-dir",
                           given / "cache", *jit)
     assert rc == 0, err
     assert (tmp_path / "cached" / "trajectory.csv").read_bytes() == \
         (world["root"] / "ref" / "trajectory.csv").read_bytes()
     _plant_cache_payloads(given / "cache", marker)
-    rc, err = gapmap_here(capsys, "baseline", "iti", world["images"], "--out", tmp_path / "iti", "--cache-dir",
+    rc, _, err = gapmap_here(capsys, "baseline", "iti", world["images"], "--out", tmp_path / "iti", "--cache-dir",
                           given / "cache", "--quiet", "--no-pictures")
     assert rc == 0, err
     # --force keeps cache/ (planted again) and deletes the old pickles as gapmap's own files
     _plant_cache_payloads(given / "cache", marker)
-    rc, err = gapmap_here(capsys, "run", world["images"], "--out", given, "--force", *jit)
+    rc, _, err = gapmap_here(capsys, "run", world["images"], "--out", given, "--force", *jit)
     assert rc == 0, err
     assert not (given / "events.pkl").exists() and not (given / "checkpoint" / "mapper.pkl").exists()
     assert (given / "trajectory.csv").read_bytes() == (world["root"] / "ref" / "trajectory.csv").read_bytes()
@@ -309,7 +304,7 @@ def test_a_tampered_checkpoint_is_one_line_on_resume(world, tmp_path, capsys, ta
     else:
         path.write_bytes(path.read_bytes()[:-1000])
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
-    rc, err = gapmap_here(capsys, "run", world["images"], "--out", out, "--resume", "--quiet", "--no-pictures",
+    rc, _, err = gapmap_here(capsys, "run", world["images"], "--out", out, "--resume", "--quiet", "--no-pictures",
                           "--set", f"run.jit_cache_dir={world['jit']}")
     assert rc == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
     assert f"cannot read {path}" in err and "--force" in err
@@ -322,13 +317,13 @@ def test_tune_never_runs_a_planted_pickle(world, tmp_path, capsys):
     out = tmp_path / "tune"
     args = ("tune", world["images"], "--out", out, "--objective", "nll", "--steps", "1", "--quiet", "--set",
             f"run.jit_cache_dir={world['jit']}")
-    rc, err = gapmap_here(capsys, *args)
+    rc, _, err = gapmap_here(capsys, *args)
     assert rc == 0, err
     run = next(p.parent for p in out.rglob("events.npz"))
     (run / "events.pkl").write_bytes(pickle.dumps([Payload(marker)]))
     for cache in out.rglob("matches.sqlite"):
         _plant_cache_payloads(cache.parent, marker)
-    rc, err = gapmap_here(capsys, *args)
+    rc, _, err = gapmap_here(capsys, *args)
     assert rc == 0, err
     assert not marker.exists()
     names, _, _ = read_trajectory(run / "trajectory.csv")

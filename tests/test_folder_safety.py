@@ -12,19 +12,12 @@ from pathlib import Path
 
 import pytest
 
+from conftest import gapmap_here
 from gapmap._cli import main as cli_main
 from gapmap._outdir import ASIDE, MANIFEST
 from gapmap.simulate import simulate_survey
 
 
-def gapmap_here(capsys, *args):
-    """``gapmap ARGS`` in this process: ``(exit status, stderr)``."""
-    capsys.readouterr()
-    try:
-        rc = cli_main([str(a) for a in args])
-    except SystemExit as e:
-        rc = e.code
-    return rc, capsys.readouterr().err
 
 
 def snapshot(root: Path) -> dict:
@@ -62,7 +55,7 @@ def test_simulate_force_never_deletes_frames_behind_a_linked_images_folder(tmp_p
     shutil.move(survey / "images", outside)  # the user's frames, elsewhere, and S/images a link to them
     (survey / "images").symlink_to(outside, target_is_directory=True)
     before, survey_before = snapshot(outside), snapshot(survey)
-    rc, err = gapmap_here(capsys, "simulate", survey, "--force", "--preset", "tiny", "--frames", "3",
+    rc, _, err = gapmap_here(capsys, "simulate", survey, "--force", "--preset", "tiny", "--frames", "3",
                           "--size", "64x48")
     assert rc == 2 and "is a symbolic link" in one_line(err)
     assert snapshot(outside) == before and snapshot(survey) == survey_before
@@ -74,7 +67,7 @@ def test_run_force_never_writes_a_checkpoint_through_a_link(world, tmp_path, cap
     shutil.move(out / "checkpoint", outside)
     (out / "checkpoint").symlink_to(outside, target_is_directory=True)
     before, out_before = snapshot(outside), snapshot(out)
-    rc, err = gapmap_here(capsys, *_run_args(world, out, "--force", "--no-pictures"))
+    rc, _, err = gapmap_here(capsys, *_run_args(world, out, "--force", "--no-pictures"))
     assert rc == 2 and one_line(err) == (f"gapmap: {out / 'checkpoint'} is a symbolic link: gapmap never writes or "
                                          "deletes through one; remove it or choose another output folder "
                                          "(nothing was changed)")
@@ -87,7 +80,7 @@ def test_force_with_a_bad_cache_dir_keeps_the_complete_run_byte_identical(world,
     afile.write_text("a file where the cache folder should be")
     before = snapshot(out)
     assert {"trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "checkpoint/mapper.npz"} <= set(before)
-    rc, err = gapmap_here(capsys, *_run_args(world, out, "--force", "--cache-dir", afile))
+    rc, _, err = gapmap_here(capsys, *_run_args(world, out, "--force", "--cache-dir", afile))
     assert rc == 2 and one_line(err).startswith("gapmap: ")
     assert snapshot(out) == before and not (out / ASIDE).exists()
 
@@ -102,7 +95,7 @@ def test_a_full_disk_keeps_the_users_note_and_says_why(world, tmp_path, capsys, 
         raise OSError(errno.ENOSPC, "No space left on device", str(path))
 
     monkeypatch.setattr(run_module, "render_mosaic", full_disk)
-    rc, err = gapmap_here(capsys, *_run_args(world, out, "--set", "run.checkpoint_every=1000"))
+    rc, _, err = gapmap_here(capsys, *_run_args(world, out, "--set", "run.checkpoint_every=1000"))
     assert rc == 2 and one_line(err) == f"gapmap: cannot write {out / 'mosaic.png'}: No space left on device"
     assert sorted(p.name for p in out.iterdir()) == ["note.txt"]  # nothing of the run's, the note kept
 
@@ -115,7 +108,7 @@ def test_force_keeps_a_users_file_under_mosaic_files_of_a_run_without_tiles(worl
     tile = out / "mosaic_files" / "0" / "0_0.png"
     tile.parent.mkdir(parents=True)
     tile.write_bytes(b"the user's picture")
-    rc, err = gapmap_here(capsys, *_run_args(world, out, "--force", "--no-pictures"))
+    rc, _, err = gapmap_here(capsys, *_run_args(world, out, "--force", "--no-pictures"))
     assert rc == 0, err
     assert tile.read_bytes() == b"the user's picture"
     assert not (out / ASIDE).exists() and json.loads((out / "report.json").read_text())["complete"] is True

@@ -16,25 +16,16 @@ import pytest
 
 import gapmap
 from gapmap import load_config
-from gapmap._cli import main as cli_main
 from gapmap._run import run_mapping
 from gapmap.evaluation import errors_against_truth, rebase
 from gapmap.io import open_frames, read_pairs, read_trajectory
 from gapmap.io._loaders import parse_position
 
-from conftest import SPARUS_VIDEO
+from conftest import SPARUS_VIDEO, gapmap_here
 
 FPS = 10.0
 
 
-def gapmap_here(capsys, *args):
-    """``gapmap ARGS`` in this process: ``(exit status, stderr)``."""
-    capsys.readouterr()
-    try:
-        rc = cli_main([str(a) for a in args])
-    except SystemExit as e:  # argparse errors exit from inside parse_args
-        rc = e.code
-    return rc, capsys.readouterr().err
 
 
 @pytest.fixture(scope="module")
@@ -112,7 +103,7 @@ def test_every_second_frame_keeps_the_input_numbers_through_a_resume(tiny_survey
     assert part["complete"] is False
     names, _, extra = read_trajectory(out / "trajectory.csv")
     assert list(extra["frame"]) == list(range(0, 14, 2))  # the partial table too
-    rc, err = gapmap_here(capsys, "run", tiny_survey / "images", "--out", out, "--every", 2, "--resume", "--quiet",
+    rc, _, err = gapmap_here(capsys, "run", tiny_survey / "images", "--out", out, "--every", 2, "--resume", "--quiet",
                           "--no-pictures")
     assert rc == 0, err
     names, est, extra = read_trajectory(out / "trajectory.csv")
@@ -142,7 +133,7 @@ def test_every_second_frame_keeps_the_input_numbers_through_a_resume(tiny_survey
 
 def test_a_second_of_video_maps_its_frames_with_their_numbers_and_times(video, tiny_survey, tmp_path, capsys):
     out = tmp_path / "second"
-    rc, err = gapmap_here(capsys, "run", video, "--out", out, "--start", "00:00:01", "--end", "00:00:02",
+    rc, _, err = gapmap_here(capsys, "run", video, "--out", out, "--start", "00:00:01", "--end", "00:00:02",
                           "--quiet", "--no-pictures")
     assert rc == 0, err
     names, _, extra = read_trajectory(out / "trajectory.csv")
@@ -163,7 +154,7 @@ def test_bad_ranges_of_a_video_are_one_line_exit_2(video, tmp_path, capsys, star
     args = ["run", video, "--out", tmp_path / "out"]
     args += ["--start", start] if start is not None else []
     args += ["--end", end] if end is not None else []
-    rc, err = gapmap_here(capsys, *args)
+    rc, _, err = gapmap_here(capsys, *args)
     lines = [ln for ln in err.strip().splitlines() if ln.strip()]
     assert rc == 2 and len(lines) == 1 and lines[0].startswith("gapmap: ") and "Traceback" not in err, err
     assert not (tmp_path / "out").exists()

@@ -40,6 +40,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from .run import _position
+
 
 EPILOG = ("The final map depends on the noise model only with correction.cost = weighted (each link whitened by its "
           "own covariance, under the robust loss): then --target final has a real gradient. With the paper's "
@@ -88,13 +90,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="first frame: a frame number, or for a video a time (12.5s, MM:SS or HH:MM:SS.fff)")
     parser.add_argument("--end", default=None, help="end frame, exclusive")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
-
-
-def _position(text):
-    if text is None:
-        return None
-    t = str(text).strip()
-    return int(t) if t.lstrip("+-").isdigit() else t
 
 
 def _plot(history: list[float], path: Path, label: str) -> None:
