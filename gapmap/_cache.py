@@ -139,7 +139,9 @@ class MatchCache:
                 self._db.execute(f"CREATE TABLE IF NOT EXISTS {table} (key TEXT PRIMARY KEY, {', '.join(columns)})")
             self._db.commit()
         except (OSError, sqlite3.Error) as e:
-            raise InputError(f"cannot open the match cache in {self.directory}: {e}") from None
+            hint = f" (delete {self.directory / _DB_NAME} or give another --cache-dir)" \
+                if isinstance(e, sqlite3.DatabaseError) else ""
+            raise InputError(f"cannot open the match cache in {self.directory}: {e}{hint}") from None
         self._lock = threading.Lock()
         self.hits = 0
         self.misses = 0

@@ -14,6 +14,7 @@ import argparse
 import importlib
 import sys
 
+from ._environment import check_environment
 from ._errors import GapmapError
 
 COMMANDS = {
@@ -62,6 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.print_help()
         return 2
     try:
+        check_environment()  # numba / JAX settings that would fail mid-command
         if args.command in _WARMS_UP:
             from ._warmup import start_background
             start_background()

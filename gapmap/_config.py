@@ -62,15 +62,19 @@ def parse_set(items: list[str]) -> dict[str, dict[str, Any]]:
 def read_toml(path: str | Path, what: str) -> dict[str, Any]:
     """A user's TOML file, or a `ConfigError` naming ``what`` (e.g. "config file") when missing or invalid."""
     p = Path(path)
-    if p.is_dir():
-        raise ConfigError(f"{what} {p} is a folder, not a TOML file")
-    if not p.is_file():
-        raise ConfigError(f"{what} not found: {p}")
     try:
+        if p.is_dir():
+            raise ConfigError(f"{what} {p} is a folder, not a TOML file")
+        if not p.is_file():
+            raise ConfigError(f"{what} not found: {p}")
         with open(p, "rb") as f:
             return tomllib.load(f)
+    except OSError as e:  # no read permission, or none to search its folder
+        raise ConfigError(f"cannot read {what} {p}: {e.strerror or e}") from None
     except (tomllib.TOMLDecodeError, UnicodeDecodeError) as e:
         raise ConfigError(f"{what} {p} is not valid TOML: {e}") from None
+    except RecursionError:  # tomllib recurses once per nesting level of arrays and inline tables
+        raise ConfigError(f"{what} {p} nests arrays or tables too deeply to be a config") from None
 
 
 def load_config(path: str | Path | None = None, sets: list[str] | None = None,

@@ -312,9 +312,11 @@ class OutputFolder:
                 raise InputError(f"output folder {self.path} is in use by another gapmap run (lock {lock})")
             held = json.loads(text or '{"pid": 0, "host": "", "token": ""}')
             pid, host, token = int(held["pid"]), str(held["host"] or socket.gethostname()), str(held.get("token", ""))
+            if not 0 <= pid < 2 ** 31:  # no process has such an id (os.kill would overflow)
+                raise ValueError(pid)
         except FileNotFoundError:
             return False  # released meanwhile
-        except (OSError, ValueError, KeyError, TypeError):
+        except (OSError, ValueError, KeyError, TypeError, OverflowError, AttributeError):
             raise InputError(f"output folder {self.path} has an unreadable lock {lock}; if no gapmap run uses "
                              "the folder, delete that file") from None
         if host != socket.gethostname():

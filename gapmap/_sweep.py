@@ -124,13 +124,25 @@ def load_sweep_file(path: str | Path) -> SweepSpec:
     if unknown:
         raise ConfigError(f"unknown table(s) {', '.join(sorted(unknown))} in sweep file {p}")
     meta = data.get("sweep", {})
+    shape = {"sweep": dict, "grid": dict, "points": list}
+    for table, kind in shape.items():
+        if table in data and not isinstance(data[table], kind):
+            form = f"a [{table}] table" if kind is dict else f"[[{table}]] tables"
+            raise ConfigError(f"{table} in sweep file {p} must be {form}, got {type(data[table]).__name__}")
+    if not all(isinstance(pt, dict) for pt in data.get("points", [])):
+        raise ConfigError(f"points in sweep file {p} must be [[points]] tables of keys")
+    seeds, surveys = meta.get("seeds", [0]), meta.get("surveys", [])
+    if not (isinstance(seeds, list) and seeds and all(isinstance(v, int) and not isinstance(v, bool)
+                                                    and 0 <= v < 2 ** 32 for v in seeds)):
+        raise ConfigError(f"sweep.seeds in sweep file {p} must be a list of whole numbers in [0, 2^32), got {seeds!r}"[:300])
+    if not (isinstance(surveys, list) and all(isinstance(v, str) for v in surveys)):
+        raise ConfigError(f"sweep.surveys in sweep file {p} must be a list of paths or sim:PRESET texts")
     points: list[dict[str, Any]] = []
     if "grid" in data:
         points += expand_grid({k: list(v) if isinstance(v, list) else [v] for k, v in data["grid"].items()})
     for pt in data.get("points", []):
         points.append({k: v for k, v in pt.items()})
-    return SweepSpec(points=points or [{}], surveys=[str(s) for s in meta.get("surveys", [])],
-                     seeds=[int(s) for s in meta.get("seeds", [0])])
+    return SweepSpec(points=points or [{}], surveys=list(surveys), seeds=list(seeds))
 
 
 # ----------------------------------------------------------------------------------------------- tasks

@@ -42,15 +42,27 @@ def guard_metrics(run_dir) -> None:
         raise InputError(f"{path} was not written by gapmap eval: not overwritten (move it away first)")
 
 
-def _image_size(run_dir: Path) -> tuple[int, int]:
+def _report(run_dir: Path) -> dict | None:
+    """The run's ``report.json`` (None: there is none); anything but a JSON object is an `InputError`."""
     from ..io import read_json
 
     rep = run_dir / "report.json"
-    if rep.is_file():
-        size = read_json(rep).get("image_size")
-        if size:
-            return int(size[0]), int(size[1])
-    raise InputError(f"{rep} gives no image_size; cannot evaluate")
+    if not rep.is_file():
+        return None
+    r = read_json(rep)
+    if not isinstance(r, dict):
+        raise InputError(f"{rep} is not a gapmap report (a JSON object), it holds a {type(r).__name__}")
+    return r
+
+
+def _image_size(run_dir: Path) -> tuple[int, int]:
+    rep, size = run_dir / "report.json", (_report(run_dir) or {}).get("image_size")
+    if size is None:
+        raise InputError(f"{rep} gives no image_size; cannot evaluate")
+    if not (isinstance(size, list) and len(size) == 2
+            and all(isinstance(v, int) and not isinstance(v, bool) and 0 < v < 2 ** 20 for v in size)):
+        raise InputError(f"{rep}: image_size must be [width, height] in whole pixels, got {json.dumps(size)[:60]}")
+    return int(size[0]), int(size[1])
 
 
 def errors_against_truth(est, truth, width: int, height: int, components=None) -> dict:
@@ -72,11 +84,8 @@ def errors_against_truth(est, truth, width: int, height: int, components=None) -
 
 
 def _with_report(metrics: dict, run_dir: Path, keys) -> dict:
-    from ..io import read_json
-
-    rep = run_dir / "report.json"
-    if rep.is_file():
-        r = read_json(rep)
+    r = _report(run_dir)
+    if r is not None:
         for k in keys:
             if k in r:
                 metrics[k] = r[k]

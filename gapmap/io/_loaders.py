@@ -337,7 +337,11 @@ def open_frames(input, every: int = 1, start=None, end=None, calibration=None, t
         from ._calibration import load_calibration
 
         calibration = load_calibration(calibration)
-    source = _open(input, every, start, end, topic, camera_info)
+    try:
+        source = _open(input, every, start, end, topic, camera_info)
+    except OSError as e:  # a folder without read or search (execute) permission, say
+        where = f" ({e.filename})" if e.filename and str(e.filename) != str(input) else ""
+        raise InputError(f"cannot read the input {input}: {e.strerror or e}{where}") from None
     calibration = calibration if calibration is not None else getattr(source, "camera_info", None)
     if calibration is not None:
         source.undistort_with(calibration)
