@@ -376,7 +376,7 @@ class _Progress:
         rep = renumber_pieces(self.mapper.report(), np.asarray([k for k, _ in self.frames], np.int64))
         skipped = [{"name": n, "reason": r} for n, r in list(self.source.skipped) + self.rejected]
         rep.update(complete=complete, method="proposed", input=self.settings["input"], skipped_frames=skipped,
-                   camera=self.source.camera,
+                   camera=self.source.camera, decoding=getattr(self.source, "decoding", None),
                    wall_s=self.prior_wall + time.perf_counter() - self.t_wall,
                    jit_compilations_process=compilations() - self._c0)
         return rep

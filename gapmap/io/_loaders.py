@@ -3,14 +3,22 @@
 `open_frames` checks the input at once (a missing path, an empty folder, a non-image raise `InputError`
 with one line) and returns a re-iterable `FrameSource` of `Frame(index, name, image, time_s)`:
 
-- ``image``: uint8, ``(H, W)`` grey or ``(H, W, 3)`` BGR as stored (alpha dropped). 16-bit frames are
-  scaled by one survey-wide factor, ``255 / (2**bits - 1)`` with ``bits`` the bit depth the FIRST frame
-  uses (12-bit data in 16-bit files stays bright; every frame gets the same factor, so brightness is
-  comparable across the survey). Float images are taken as 0..1 when their maximum is <= 1, else 0..255.
+- ``image``: uint8, ``(H, W)`` grey or ``(H, W, 3)`` BGR as stored (alpha dropped). Deeper frames (16-bit
+  PNG / TIFF) are scaled by ``255 / (2**D - 1)`` with ``D`` the survey's depth: the bits the first frame and up to
+  4 more spread over the survey use, rounded up to a sensor depth (10, 12, 14, 16), so 12-bit data in 16-bit files
+  stays bright and brightness is comparable across the survey. A frame that uses more bits than ``D`` is scaled
+  by its own container's depth (never saturated), warned about once and listed in `FrameSource.decoding`
+  (``report.json``'s ``decoding``). Float images are taken as 0..1 when their maximum is <= 1, else 0..255.
+- Animated and multi-page files (GIF, APNG, animated WebP, multi-page TIFF): every page is a frame, in order
+  (``cv2.imcount`` at opening, ``cv2.imdecodemulti`` once per file while reading), named ``NAME#K`` (page K).
 - ``index``: the frame's 0-based position among ALL frames of the input, whatever ``every``/``start``/``end``
   select and whatever is skipped (INTERFACE.md, ``trajectory.csv``'s ``frame``): for a folder or a glob its
-  place in the naturally sorted file list, for a video its frame number, for a bag the message's place among
-  the topic's messages; ``name``: the file name, or ``frame_000123`` (that number) for a video or a bag.
+  place in the naturally sorted file list (pages of a file in order), for a video its frame number, for a bag
+  the message's place among the topic's messages.
+- ``name``: the file name; when a glob gives several files of one name (``a/f0.png``, ``b/f0.png``) every name is
+  the path from the files' common folder (``a/f0.png``), so frames are kept apart by their path. Bytes of a name
+  that are not UTF-8 are written as ``\\xHH`` (Python's ``backslashreplace``), so every output can hold it
+  (`display_name`). A video's or a bag's frame is ``frame_000123`` (that number).
 - ``time_s``: for a video the frame's presentation time in seconds from the start of the stream (OpenCV's
   ``CAP_PROP_POS_MSEC`` after the frame is read; ``index / fps`` when the container gives none); for a bag the
   message's bag time from the topic's first message; ``None`` for images.
@@ -45,7 +53,8 @@ import numpy as np
 from .._errors import InputError
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".tif", ".tiff", ".bmp", ".pgm", ".ppm", ".pnm", ".webp",
-                    ".jp2", ".exr", ".hdr")
+                    ".jp2", ".exr", ".hdr", ".gif", ".apng")
+_MULTI_PAGE = (".png", ".apng", ".gif", ".tif", ".tiff", ".webp")  # formats that may hold several frames
 VIDEO_EXTENSIONS = (".mp4", ".avi", ".mov", ".mkv", ".mpg", ".mpeg", ".m4v", ".wmv", ".webm", ".mts",
                     ".ts", ".flv", ".3gp", ".ogv")
 
@@ -65,13 +74,45 @@ def natural_key(name: str) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
+def display_name(name: str) -> str:
+    """``name`` as every output writes it: a name decoded from bytes that are not UTF-8 (``os.fsdecode`` leaves
+    them as lone surrogates, which no UTF-8 file can hold) gets each such byte as ``\\xHH``."""
+    try:
+        name.encode("utf-8")
+        return name
+    except UnicodeEncodeError:
+        return name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+
+
+def frame_names(files: list[Path]) -> list[str]:
+    """The frame names of ``files`` (`display_name`): their file names, or when two share one, every file's path
+    from the files' common folder (posix separators), so frames of two folders are kept apart."""
+    names = [p.name for p in files]
+    if len(set(names)) < len(names):
+        paths = [os.path.abspath(p) for p in files]
+        top = os.path.commonpath([os.path.dirname(p) for p in paths])
+        names = [Path(os.path.relpath(p, top)).as_posix() for p in paths]
+    return [display_name(n) for n in names]
+
+
 def _bits(img: np.ndarray) -> int:
+    """The bits ``img``'s values use (8 at least; at most its integer type's)."""
     m = int(img.max()) if img.size else 0
-    return int(min(16, max(8, m.bit_length())))
+    return int(min(8 * img.dtype.itemsize, max(8, m.bit_length())))
+
+
+_SENSOR_DEPTHS = (8, 10, 12, 14, 16, 24, 32)
+
+
+def sensor_depth(bits: int) -> int:
+    """The smallest common sensor depth that holds ``bits`` bits (11 -> 12, 15 -> 16)."""
+    return next((d for d in _SENSOR_DEPTHS if d >= bits), 32)
 
 
 def to_uint8(img: np.ndarray, bits: int | None = None) -> np.ndarray:
-    """Any decoded image -> uint8 with 1 or 3 channels (see the module docstring for the scaling)."""
+    """Any decoded image -> uint8 with 1 or 3 channels (see the module docstring for the scaling): an integer
+    image deeper than 8 bits is scaled by ``255 / (2**b - 1)``, ``b = bits`` (the survey's depth) unless the image
+    uses more bits (then its container's), or without ``bits`` the `sensor_depth` of the bits it uses."""
     if img.ndim == 3 and img.shape[2] == 4:
         img = img[..., :3]
     elif img.ndim == 3 and img.shape[2] == 1:
@@ -81,7 +122,8 @@ def to_uint8(img: np.ndarray, bits: int | None = None) -> np.ndarray:
     if img.dtype == np.uint8:
         return np.ascontiguousarray(img)
     if img.dtype in (np.uint16, np.int16, np.uint32, np.int32):
-        b = bits if bits is not None else _bits(img)
+        own = _bits(img)
+        b = sensor_depth(own) if bits is None else (bits if own <= bits else 8 * img.dtype.itemsize)
         out = img.astype(np.float32) * (255.0 / (2 ** b - 1))
         return np.clip(out + 0.5, 0, 255).astype(np.uint8)
     if img.dtype.kind == "f":
@@ -123,6 +165,35 @@ def _decode(path: Path) -> tuple[np.ndarray | None, str]:
     return img, ""
 
 
+def page_count(path: Path) -> int:
+    """How many frames the image file ``path`` holds (an animated GIF / APNG / WebP or a multi-page TIFF: its
+    pages; anything else, or a file OpenCV cannot count, 1). Reads headers only (``cv2.imcount``)."""
+    if path.suffix.lower() not in _MULTI_PAGE:
+        return 1
+    try:
+        str(path).encode("utf-8")  # OpenCV crashes (SIGSEGV) on a path that is not valid UTF-8
+        with _quiet_stderr():
+            n = int(cv2.imcount(str(path)))
+    except (cv2.error, UnicodeEncodeError, SystemError, OverflowError):  # counted by decoding the file's bytes
+        n = len(_decode_pages(path)[0] or [None])
+    return max(1, n)
+
+
+def _decode_pages(path: Path) -> tuple[list[np.ndarray] | None, str]:
+    """``(every page of the file, decoded, or None, reason)``: never raises for a bad file."""
+    try:
+        data = np.fromfile(str(path), np.uint8)
+    except OSError as e:
+        return None, f"unreadable ({e.strerror or e})"
+    with _quiet_stderr():
+        try:
+            ok, pages = cv2.imdecodemulti(data, cv2.IMREAD_UNCHANGED) if data.size else (False, [])
+        except cv2.error:
+            ok, pages = False, []
+    pages = [p for p in pages if p is not None and p.size] if ok else []
+    return (pages or None), ("" if pages else "not a decodable image (corrupt or truncated)")
+
+
 def read_image(path: str | Path) -> np.ndarray:
     """Read one image file as uint8 (grey or BGR); `InputError` if it is missing or not an image."""
     path = Path(path)
@@ -152,14 +223,20 @@ class FrameSource:
 
     def __init__(self, kind: str, description: str, files: list[Path] | None = None,
                  video: Path | None = None, every: int = 1, start: int = 0, end: int | None = None,
-                 fps: float | None = None, frame_count: int | None = None, indices: list[int] | None = None):
+                 fps: float | None = None, frame_count: int | None = None, indices: list[int] | None = None,
+                 names: list[str] | None = None, pages: list[int | None] | None = None):
         self.kind, self.description = kind, description
         self.files, self.video = files, video
         self.indices = None if files is None else list(range(len(files)) if indices is None else indices)
+        self.names = None if files is None else (frame_names(files) if names is None else list(names))
+        self.pages = None if files is None else ([None] * len(files) if pages is None else list(pages))
         self.every, self.start, self.end = every, start, end
         self.fps, self.frame_count = fps, frame_count
         self.skipped: list[tuple[str, str]] = []
         self._bits: int | None = None
+        self._first_bits: int | None = None
+        self._deeper: dict[str, int] = {}  # frames that use more bits than the first: name -> bits
+        self._warned_depth = False
         self.calibration, self._undistort = None, None
         self.image_size = self._probe()
 
@@ -171,6 +248,18 @@ class FrameSource:
         undistort = Undistorter(calibration)
         undistort.check(*self.image_size)  # the refusal comes before any frame is read
         self.calibration, self._undistort = calibration, undistort
+
+    @property
+    def decoding(self) -> dict | None:
+        """What ``report.json`` says under ``decoding``: how frames deeper than 8 bits were scaled (None: 8-bit
+        input), with the frames read so far that use more bits than the survey's depth."""
+        if self._bits is None or (self._bits == 8 and not self._deeper):
+            return None
+        deeper = sorted(self._deeper.items(), key=lambda kv: natural_key(kv[0]))
+        return {"survey_bits": self._bits, "first_frame_bits": self._first_bits,
+                "scaling": f"255 / (2^{self._bits} - 1); a frame using more bits: by its own container's depth",
+                "frames_deeper_than_survey": len(deeper),
+                "deeper_frames": [{"name": n, "bits": b} for n, b in deeper[:20]]}
 
     @property
     def camera(self) -> dict | None:
@@ -185,19 +274,44 @@ class FrameSource:
             if raw is None:
                 reasons.append((frame_name, reason))
                 continue
-            self._bits = _bits(raw) if raw.dtype in (np.uint16, np.int16, np.uint32, np.int32) else None
+            self._bits = self._survey_depth(raw) if raw.dtype.kind in "iu" else None  # 8: 8-bit; None: float
             return _size(raw)
         if self.kind == "video":
             raise InputError(f"no frame could be read from video {self.description} in the selected range")
         first = f" (first: {reasons[0][0]}: {reasons[0][1]})" if reasons else ""
         raise InputError(f"no readable image among {self.description}{first}")
 
+    def _survey_depth(self, first: np.ndarray) -> int:
+        """The `sensor_depth` of the bits used by ``first`` and by up to 4 more frames spread over a folder."""
+        bits = _bits(first)
+        if first.dtype.itemsize > 1 and self.kind == "images" and len(self.files) > 1:
+            for k in sorted(set(np.linspace(0, len(self.files) - 1, 5).round().astype(int).tolist()) - {0}):
+                path, page = self.files[k], self.pages[k]
+                img = _decode(path)[0] if page is None else ((_decode_pages(path)[0] or [])[page:page + 1] or [None])[0]
+                if img is not None and img.dtype == first.dtype:
+                    bits = max(bits, _bits(img))
+        self._first_bits = _bits(first)
+        if first.dtype.itemsize > 1 and sensor_depth(self._first_bits) < sensor_depth(bits):
+            from .._outdir import note
+
+            note(f"the first frame uses {self._first_bits} bits, other frames {bits}: every frame is scaled as "
+                 f"{sensor_depth(bits)}-bit data (report.json: decoding)")
+        return sensor_depth(bits)
+
     def _raw(self) -> Iterator[tuple[int, str, np.ndarray | None, str, float | None]]:
         """``(index, name, raw image or None, reason, time_s)`` of every selected frame, in order."""
         if self.kind == "images":
-            for index, path in zip(self.indices, self.files):
-                img, reason = _decode(path)
-                yield index, path.name, img, reason, None
+            held: tuple[Path | None, list | None, str] = (None, None, "")  # the pages of the file being read
+            for index, path, name, page in zip(self.indices, self.files, self.names, self.pages):
+                if page is None:
+                    img, reason = _decode(path)
+                else:
+                    if held[0] != path:
+                        held = (path, *_decode_pages(path))
+                    pages, reason = held[1], held[2]
+                    img = pages[page] if pages is not None and page < len(pages) else None
+                    reason = reason or ("" if img is not None else f"page {page} cannot be decoded")
+                yield index, name, img, reason, None
             return
         with _quiet_stderr():
             cap = cv2.VideoCapture(str(self.video))
@@ -238,8 +352,23 @@ class FrameSource:
                 self.skipped.append((name, f"size {w}x{h} differs from the survey's "
                                            f"{self.image_size[0]}x{self.image_size[1]}"))
                 continue
+            if self._bits is not None and raw.dtype.itemsize > 1 and raw.dtype.kind in "iu":  # 16-bit, 32-bit
+                self._note_depth(name, _bits(raw))
             image = to_uint8(raw, self._bits)
             yield Frame(index, name, image if self._undistort is None else self._undistort(image), time_s)
+
+    def _note_depth(self, name: str, bits: int) -> None:
+        """Count (and warn once about) a frame that uses more bits than the survey's depth."""
+        if bits <= self._bits:
+            self._deeper.pop(name, None)
+            return
+        self._deeper[name] = bits
+        if not self._warned_depth:
+            self._warned_depth = True
+            from .._outdir import note
+
+            note(f"frame {name} uses {bits} bits, the survey {self._bits} (its first frame and 4 more): frames of "
+                 "different bit depths; each deeper one is scaled by its own depth (report.json: decoding)")
 
     def __len__(self) -> int:
         if self.kind == "images":
@@ -382,6 +511,7 @@ def _open(input, every, start, end, topic=None, camera_info=None) -> FrameSource
             return _images([path], f"image {path}", every, start, end)
         if ext in IMAGE_EXTENSIONS:
             raise InputError(f"{path} is not a readable image (corrupt, truncated or empty)")
+        _utf8_path(path)
         with _quiet_stderr():
             cap = cv2.VideoCapture(str(path))
             ok = cap.isOpened() and cap.read()[0]
@@ -404,13 +534,28 @@ def _images(files: list[Path], description: str, every: int, start, end) -> Fram
     b = _position(end, None, "end", video=False)
     if b is not None and b <= a:
         raise InputError(f"end ({b}) must be after start ({a})")
-    chosen = range(len(files))[a:b:every]
+    names, entries = frame_names(files), []
+    for path, name in zip(files, names):  # an animated / multi-page file: one entry per page
+        n = page_count(path)
+        entries += [(path, name, None)] if n == 1 else [(path, f"{name}#{k}", k) for k in range(n)]
+    chosen = range(len(entries))[a:b:every]
     if not chosen:
-        raise InputError(f"the range start={a}, end={b} selects no frame of the {len(files)} in {description}")
-    return FrameSource("images", description, files=[files[k] for k in chosen], indices=list(chosen))
+        raise InputError(f"the range start={a}, end={b} selects no frame of the {len(entries)} in {description}")
+    return FrameSource("images", description, files=[entries[k][0] for k in chosen], indices=list(chosen),
+                       names=[entries[k][1] for k in chosen], pages=[entries[k][2] for k in chosen])
+
+
+def _utf8_path(path: Path) -> None:
+    """OpenCV's video reader takes a path as UTF-8 (and crashes on one that is not): one line instead."""
+    try:
+        str(path).encode("utf-8")
+    except UnicodeEncodeError:
+        raise InputError(f"{display_name(str(path))}: OpenCV cannot open a video whose path is not valid UTF-8; "
+                         "rename it") from None
 
 
 def _video(path: Path, every: int, start, end) -> FrameSource:
+    _utf8_path(path)
     with _quiet_stderr():  # FFmpeg's own lines about a broken file; we raise one clear error
         cap = cv2.VideoCapture(str(path))
     if not cap.isOpened():
