@@ -52,6 +52,7 @@ from ._checkpoint import (CHECKPOINT, EVENTS, LEGACY_FILES, legacy_files, read_c
                           write_events)
 from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
+from ._input_digest import MappedFrames, check_resumed, frame_digest, note_missing, recorded_digests
 from ._interrupt import Interrupted, deferred_signals, pause_point
 from ._compile_log import compilations
 from ._mapper import OnlineMapper
@@ -195,18 +196,14 @@ def write_outputs(out: Path, result: MapResult, report: dict, frames: list | Non
 
 
 def render_outputs(out: Path, source, result: MapResult, cfg: Config, quiet: bool = False,
-                   title: str | None = None) -> dict:
-    """``mosaic.png`` (frames re-read from ``source``) and ``trajectory.png``; returns the mosaic info."""
-    index = {name: k for k, name in enumerate(result.names)}
-
-    def frames():
-        for fr in source:
-            k = index.get(fr.name)
-            if k is not None:
-                yield k, fr.image
-
+                   title: str | None = None, digests: dict | None = None) -> dict:
+    """``mosaic.png`` (frames re-read from ``source``; ``digests``: name -> `frame_digest` as mapped, a frame that
+    no longer matches is not drawn) and ``trajectory.png``; returns the mosaic info, ``missing``: the mapped frames
+    not drawn (`gapmap._input_digest.MappedFrames`)."""
+    frames = MappedFrames(source, result.names, digests)
     m = cfg["mosaic"]
-    info = render_mosaic(out / "mosaic.png", result.params, result.image_size, frames(), config=m)
+    info = render_mosaic(out / "mosaic.png", result.params, result.image_size, iter(frames), config=m)
+    info["missing"] = frames.missing()
     if info["warning"]:  # a warning, not progress: --quiet does not hide it
         _warn(info["warning"])
     render_trajectory(out / "trajectory.png", result.params, result.image_size, result.pairs, result.marginals,
@@ -354,6 +351,8 @@ class _Progress:
         self.seen: list[str] = []
         self.rejected: list[tuple[str, str]] = []
         self.frames: list[tuple[int, float | None]] = []
+        self.digests: list[str] = []  # `frame_digest` of every frame in ``seen`` ("" : unknown)
+        self.recorded: list[str] | None = None  # the checkpoint's (`check_resumed`)
         self.consumed = 0  # frames consumed before this session (from the checkpoint)
         self.writer = _BackgroundWriter()
         self._c0 = compilations()
@@ -369,6 +368,8 @@ class _Progress:
         self.consumed, self.prior_wall = int(ckpt["consumed"]), float(ckpt["wall_s"])
         self.rejected[:] = list(ckpt["rejected"])
         self.seen[:] = list(ckpt["seen"])
+        self.recorded = recorded_digests(ckpt)
+        self.digests[:] = self.recorded or [""] * len(self.seen)
         self.frames[:] = [(int(k), t) for k, t in ckpt["frames"]]
         self._c0 = compilations()
 
@@ -383,7 +384,7 @@ class _Progress:
 
     def _record(self, complete: bool) -> dict:
         return {"version": _CHECKPOINT_VERSION, "settings": self.settings, "consumed": len(self.seen),
-                "seen": list(self.seen), "rejected": list(self.rejected), "frames": list(self.frames),
+                "seen": list(self.seen), "seen_digests": list(self.digests), "rejected": list(self.rejected), "frames": list(self.frames),
                 "complete": complete,
                 "mapper": self.mapper.state_dict(), "wall_s": self.prior_wall + time.perf_counter() - self.t_wall}
 
@@ -475,6 +476,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                 if fr.name != seen[consumed - 1]:
                     raise InputError(f"--resume: frame {fr.name} is not where the checkpoint expects it; the input "
                                      "changed (use --force to start over)")
+                check_resumed(progress.recorded, consumed - 1, source, fr)
                 continue
             try:
                 r = mapper.add_frame(fr.image, fr.name)
@@ -483,6 +485,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                 _warn(f"skipped frame {fr.name}: {e}")
                 r = None
             seen.append(fr.name)  # after the frame: a checkpoint never counts a frame it does not hold
+            progress.digests.append(frame_digest(source, fr))
             bar.update(1)
             if r is not None:
                 mapped.append((int(fr.index), fr.time_s))
@@ -541,9 +544,10 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         stop_point("mosaic")
         folder.claim(*_PICTURES)
         t = time.perf_counter()
-        info = render_outputs(out, source, result, cfg, quiet=quiet)
+        info = render_outputs(out, source, result, cfg, quiet=quiet, digests=dict(zip(seen, progress.digests)))
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
+        note_missing(rep, info["missing"], _warn)
     stop_point("events")
     folder.claim(EVENTS)
     write_events(out / EVENTS, mapper.events)

@@ -101,6 +101,19 @@ def world(tmp_path_factory, jit_cache_dir, live_pid):
     (cfgs / "top_level.toml").write_text("subset_size = 2\n")
     (cfgs / "date.toml").write_text("[search]\nsubset_size = 1979-05-27\n")
     (cfgs / "mixed_list.toml").write_text('[search]\nomi_R_std = [1, "a", 2, 3]\n')
+    (cfgs / "deep.toml").write_text("a = " + "[" * 2000 + "]" * 2000 + "\n")  # past Python's recursion limit
+    (cfgs / "deep_tables.toml").write_text("[search]\nx = " + "{a = " * 2000 + "1" + "}" * 2000 + "\n")
+    (cfgs / "seeds_text.toml").write_text('[sweep]\nseeds = ["a"]\n')
+    (cfgs / "grid_number.toml").write_text("grid = 3\n")
+    (cfgs / "points_number.toml").write_text("points = 3\n")
+    (cfgs / "surveys_number.toml").write_text("[sweep]\nsurveys = [1]\n")
+    w.video = root / "clip.avi"  # 12 frames of the survey, MJPG (every OpenCV build writes it)
+    writer = cv2.VideoWriter(str(w.video), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (256, 192))
+    for src in sorted(w.images.iterdir())[:6] * 2:
+        writer.write(cv2.imread(str(src)))
+    writer.release()
+    (root / "bad_cache").mkdir()
+    (root / "bad_cache" / "matches.sqlite").write_bytes(b"SQLite format 3\x00" + bytes(200))  # a truncated db
     # a gapmap run of the default settings, stopped after 3 frames (what --resume continues)
     w.run = root / "gm"
     run_mapping(w.images, w.run, load_config(), stop_after=3)
@@ -110,6 +123,15 @@ def world(tmp_path_factory, jit_cache_dir, live_pid):
                                              "token": "x"}))
     w.other_input = root / "sv_copy"
     shutil.copytree(w.images, w.other_input)
+    w.huge_pid = root / "gm_huge_pid"  # a lock holding a pid no process can have
+    shutil.copytree(w.run, w.huge_pid)
+    (w.huge_pid / LOCK).write_text(json.dumps({"pid": 10 ** 20, "host": __import__("socket").gethostname(),
+                                               "token": "x"}))
+    for k, report in enumerate(("[1, 2]", '{"image_size": "ab"}', '{"image_size": [1e400, 3]}',
+                                '{"image_size": [true, 5]}')):  # report.json tampered with
+        d = root / f"tampered{k}"
+        shutil.copytree(w.run, d)
+        (d / "report.json").write_text(report)
     return w
 
 
@@ -147,6 +169,9 @@ CASES = {
     "start 00:75": lambda w: _run(w, "--start", "00:75"),
     "fractional frame number": lambda w: _run(w, "--start", "2.5"),
     "clock time on images": lambda w: _run(w, "--start", "00:00:01"),
+    "video --start infs": lambda w: ["run", w.video, "--out", w.root / "out", "--start", "infs"],
+    "video --end 1e400s": lambda w: ["run", w.video, "--out", w.root / "out", "--end", "1e400s"],
+    "video --start 1e300s": lambda w: ["run", w.video, "--out", w.root / "out", "--start", "1e300s"],
     "--seed abc": lambda w: _run(w, "--seed", "abc"),
     # ---- output folder
     "out is a file": lambda w: ["run", w.images, "--out", w.root / "afile"],
@@ -165,6 +190,8 @@ CASES = {
     "--resume with another frame range": lambda w: ["run", w.images, "--out", w.run, "--resume", "--every", "2"],
     "run into a stopped run": lambda w: ["run", w.images, "--out", w.run],
     "folder locked by a live run": lambda w: ["run", w.images, "--out", w.locked, "--resume"],
+    "lock holding pid 10^20": lambda w: ["run", w.images, "--out", w.huge_pid, "--resume"],
+    "truncated match cache": lambda w: _run(w, "--cache-dir", w.root / "bad_cache"),
     "--force on a locked folder": lambda w: ["run", w.images, "--out", w.locked, "--force"],
     "baseline --force over the user's folder": lambda w: ["baseline", "iti", w.images, "--out", w.root / "mine",
                                                           "--force"],
@@ -208,6 +235,8 @@ CASES = {
     "config key outside a section": lambda w: _run(w, "--config", w.root / "cfg" / "top_level.toml"),
     "config date for a count": lambda w: _run(w, "--config", w.root / "cfg" / "date.toml"),
     "config text in a vector": lambda w: _run(w, "--config", w.root / "cfg" / "mixed_list.toml"),
+    "config nested 2000 deep": lambda w: _run(w, "--config", w.root / "cfg" / "deep.toml"),
+    "config tables nested 2000 deep": lambda w: _run(w, "--config", w.root / "cfg" / "deep_tables.toml"),
     # ---- other commands
     "sweep unknown preset": lambda w: ["sweep", "sim:nosuch", "--out", w.root / "out", "--quiet"],
     "sweep one-frame survey": lambda w: ["sweep", "sim:tiny:1", "--out", w.root / "out", "--quiet"],
@@ -216,11 +245,25 @@ CASES = {
     "tune into the user's folder": lambda w: ["tune", w.images, "--out", w.root / "mine"],
     "sweep bad grid": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--grid",
                                  "search.overlap_threshold=nan"],
+    "sweep seeds as text": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet", "--sweep-file",
+                                      w.root / "cfg" / "seeds_text.toml"],
+    "sweep grid = 3": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet", "--sweep-file",
+                                 w.root / "cfg" / "grid_number.toml"],
+    "sweep points = 3": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet", "--sweep-file",
+                                   w.root / "cfg" / "points_number.toml"],
+    "sweep surveys = [1]": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet", "--sweep-file",
+                                      w.root / "cfg" / "surveys_number.toml"],
+    "sweep file nested 2000 deep": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet",
+                                              "--sweep-file", w.root / "cfg" / "deep.toml"],
     "baseline unknown method": lambda w: ["baseline", "nope", w.images, "--out", w.root / "out"],
     "eval without a run": lambda w: ["eval", w.root / "empty", "--truth", w.truth],
     "eval missing truth": lambda w: ["eval", w.run, "--truth", w.root / "missing.csv"],
     "eval over the user's metrics.json": lambda w: ["eval", w.root / "mine", "--truth", w.truth],
     "eval --aga over the user's metrics.json": lambda w: ["eval", w.root / "mine", "--aga", w.run],
+    "eval of a report.json that is a list": lambda w: ["eval", w.root / "tampered0", "--truth", w.truth],
+    "eval of image_size as text": lambda w: ["eval", w.root / "tampered1", "--truth", w.truth],
+    "eval of an infinite image_size": lambda w: ["eval", w.root / "tampered2", "--truth", w.truth],
+    "eval of image_size true": lambda w: ["eval", w.root / "tampered3", "--truth", w.truth],
     "simulate unknown preset": lambda w: ["simulate", w.root / "out", "--preset", "nosuch"],
     "simulate nan setting": lambda w: ["simulate", w.root / "out", "--set", "simulate.haze=nan"],
     "tune nan learning rate": lambda w: ["tune", w.images, "--out", w.root / "out", "--learning-rate", "nan"],

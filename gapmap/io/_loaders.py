@@ -41,6 +41,7 @@ from __future__ import annotations
 
 import contextlib
 import glob as _glob
+import hashlib
 import math
 import os
 import re
@@ -150,12 +151,20 @@ def _quiet_stderr():
         os.close(fd)
 
 
-def _decode(path: Path) -> tuple[np.ndarray | None, str]:
-    """``(raw decoded image or None, reason)``: never raises for a bad file."""
+def bytes_digest(data) -> str:
+    """The blake2b digest (32 hex digits) of a file's bytes (``data``: any buffer)."""
+    return hashlib.blake2b(memoryview(data), digest_size=16).hexdigest()
+
+
+def _decode(path: Path, digests: dict | None = None, name: str = "") -> tuple[np.ndarray | None, str]:
+    """``(raw decoded image or None, reason)``: never raises for a bad file. ``digests[name]``: the file's
+    `bytes_digest` (when ``digests`` is given and the file could be read)."""
     try:
         data = np.fromfile(str(path), np.uint8)
     except OSError as e:
         return None, f"unreadable ({e.strerror or e})"
+    if digests is not None:
+        digests[name] = bytes_digest(data)
     if data.size == 0:
         return None, "empty file"
     with _quiet_stderr():
@@ -179,19 +188,20 @@ def page_count(path: Path) -> int:
     return max(1, n)
 
 
-def _decode_pages(path: Path) -> tuple[list[np.ndarray] | None, str]:
-    """``(every page of the file, decoded, or None, reason)``: never raises for a bad file."""
+def _decode_pages(path: Path) -> tuple[list[np.ndarray] | None, str, str | None]:
+    """``(every page of the file, decoded, or None, reason, the file's bytes_digest or None)``: never raises for a
+    bad file."""
     try:
         data = np.fromfile(str(path), np.uint8)
     except OSError as e:
-        return None, f"unreadable ({e.strerror or e})"
+        return None, f"unreadable ({e.strerror or e})", None
     with _quiet_stderr():
         try:
             ok, pages = cv2.imdecodemulti(data, cv2.IMREAD_UNCHANGED) if data.size else (False, [])
         except cv2.error:
             ok, pages = False, []
     pages = [p for p in pages if p is not None and p.size] if ok else []
-    return (pages or None), ("" if pages else "not a decodable image (corrupt or truncated)")
+    return (pages or None), ("" if pages else "not a decodable image (corrupt or truncated)"), bytes_digest(data)
 
 
 def read_image(path: str | Path) -> np.ndarray:
@@ -236,6 +246,8 @@ class FrameSource:
         self._bits: int | None = None
         self._first_bits: int | None = None
         self._deeper: dict[str, int] = {}  # frames that use more bits than the first: name -> bits
+        # the `bytes_digest` of every image file (page) read, by frame name (`gapmap._input_digest`)
+        self.file_digests: dict[str, str] = {}
         self._warned_depth = False
         self.calibration, self._undistort = None, None
         self.image_size = self._probe()
@@ -301,14 +313,18 @@ class FrameSource:
     def _raw(self) -> Iterator[tuple[int, str, np.ndarray | None, str, float | None]]:
         """``(index, name, raw image or None, reason, time_s)`` of every selected frame, in order."""
         if self.kind == "images":
-            held: tuple[Path | None, list | None, str] = (None, None, "")  # the pages of the file being read
+            held: tuple = (None, None, "", None)  # the pages of the file being read, its digest
             for index, path, name, page in zip(self.indices, self.files, self.names, self.pages):
+                self.file_digests.pop(name, None)
                 if page is None:
-                    img, reason = _decode(path)
+                    img, reason = _decode(path, self.file_digests, name)
                 else:
                     if held[0] != path:
                         held = (path, *_decode_pages(path))
                     pages, reason = held[1], held[2]
+                    if held[3] is not None:
+                        self.file_digests[name] = hashlib.blake2b(f"{held[3]}#{page}".encode(),
+                                                                  digest_size=16).hexdigest()
                     img = pages[page] if pages is not None and page < len(pages) else None
                     reason = reason or ("" if img is not None else f"page {page} cannot be decoded")
                 yield index, name, img, reason, None

@@ -1,0 +1,98 @@
+"""Whether the frames a run reads are the frames it mapped: per-frame digests for ``--resume`` and the mosaic.
+
+The manifest's ``input_digest`` (`gapmap._run`) covers the selected files' names and sizes, so another survey with
+other names or sizes is refused before anything is opened. That misses a survey replaced by one with the same
+names and sizes, and frames rewritten in place. So every frame consumed gets a `frame_digest` as it is read
+(no extra I/O: it hashes the bytes the loader read anyway), kept in the checkpoint beside its name
+(``seen_digests``):
+
+- at ``--resume`` the frames mapped before the checkpoint are read again (they are, to reach the first new one):
+  the first whose digest differs is named in one line (`check_resumed`) before the run changes anything;
+- the mosaic stage re-reads the mapped frames: one that is gone or changed is not drawn from the new bytes,
+  it is warned about (one line) and listed in ``report.json``'s ``mosaic.missing_frames``, and the report is not
+  ``complete`` (`MappedFrames`).
+
+Digest of a frame: the blake2b of its image file's bytes (a page of an animated file: with the page number),
+`gapmap.io._loaders.bytes_digest`; a video's or a bag's frame, the blake2b of its decoded pixels (of every 4th
+row and column above 1 MiB). Cost: hashing
+the bytes already in memory, about 1 ms per MB on this machine (benchmarks/results/input_digest.md).
+"""
+
+from __future__ import annotations
+
+import hashlib
+
+import numpy as np
+
+from ._errors import InputError
+
+_FULL = 1 << 20  # decoded frames up to this many bytes are hashed whole
+
+
+def frame_digest(source, frame) -> str:
+    """The digest of ``frame`` as ``source`` just read it (see the module docstring)."""
+    d = getattr(source, "file_digests", {}).get(frame.name)
+    if d is not None:
+        return d
+    img = np.asarray(frame.image)
+    h = hashlib.blake2b(repr((img.shape, img.dtype.str)).encode(), digest_size=16)
+    # a video's 1080p frame: every 4th row and column (6 MB would cost ~7 ms a frame; its file is in the manifest)
+    h.update(memoryview(np.ascontiguousarray(img if img.nbytes <= _FULL else img[::4, ::4])).cast("B"))
+    return h.hexdigest()
+
+
+def recorded_digests(ckpt: dict) -> list[str] | None:
+    """The checkpoint's digests of its consumed frames (None: a checkpoint without them, or a malformed list)."""
+    d = ckpt.get("seen_digests")
+    if isinstance(d, list) and len(d) == len(ckpt.get("seen", ())) and all(isinstance(v, str) for v in d):
+        return list(d)
+    return None
+
+
+def check_resumed(digests: list[str] | None, k: int, source, frame) -> None:
+    """``--resume``: `InputError` (one line) when the ``k``-th consumed frame is not the one the checkpoint holds."""
+    if digests and k < len(digests) and digests[k] and digests[k] != frame_digest(source, frame):
+        raise InputError(f"--resume: frame {frame.name} changed since it was mapped (its contents differ from the "
+                         "checkpoint's); the input is not the one mapped (use --force to start over)")
+
+
+class MappedFrames:
+    """The mapped frames as the mosaic re-reads them from ``source``: iterating gives ``(state k, image)`` for
+    every frame named in ``names`` (state order) whose digest still matches ``expected`` (name -> digest; None:
+    not checked). `missing` then lists ``(name, reason)`` of the mapped frames not drawn."""
+
+    def __init__(self, source, names: list[str], expected: dict[str, str] | None = None):
+        self.source, self.names, self.expected = source, list(names), expected
+        self._index = {name: k for k, name in enumerate(self.names)}
+        self._changed: dict[int, str] = {}
+        self._drawn: set[int] = set()
+
+    def __iter__(self):
+        self._drawn.clear()
+        self._changed.clear()
+        for fr in self.source:
+            k = self._index.get(fr.name)
+            if k is None:
+                continue
+            want = None if self.expected is None else self.expected.get(fr.name)
+            if want and want != frame_digest(self.source, fr):
+                self._changed[k] = "changed since it was mapped"
+                continue
+            self._drawn.add(k)
+            yield k, fr.image
+
+    def missing(self) -> list[tuple[str, str]]:
+        skipped = dict(getattr(self.source, "skipped", ()))
+        return [(name, self._changed.get(k) or skipped.get(name) or "not found when the mosaic was drawn")
+                for k, name in enumerate(self.names) if k not in self._drawn]
+
+
+def note_missing(rep: dict, missing: list[tuple[str, str]], warn) -> None:
+    """Put the mapped frames the mosaic lacks into ``rep`` (``mosaic.missing_frames``, not ``complete``) and say so
+    in one ``warn`` line."""
+    if not missing:
+        return
+    rep["complete"] = False
+    rep.setdefault("mosaic", {})["missing_frames"] = [{"name": n, "reason": r} for n, r in missing]
+    name, reason = missing[0]
+    warn(f"the mosaic lacks {len(missing)} mapped frame(s) (first: {name}: {reason}); the run is not complete")
