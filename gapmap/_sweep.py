@@ -134,7 +134,8 @@ def load_sweep_file(path: str | Path) -> SweepSpec:
     seeds, surveys = meta.get("seeds", [0]), meta.get("surveys", [])
     if not (isinstance(seeds, list) and seeds and all(isinstance(v, int) and not isinstance(v, bool)
                                                     and 0 <= v < 2 ** 32 for v in seeds)):
-        raise ConfigError(f"sweep.seeds in sweep file {p} must be a list of whole numbers in [0, 2^32), got {seeds!r}"[:300])
+        raise ConfigError(f"sweep.seeds in sweep file {p} must be a list of whole numbers in [0, 2^32), "
+                          f"got {seeds!r}"[:300])
     if not (isinstance(surveys, list) and all(isinstance(v, str) for v in surveys)):
         raise ConfigError(f"sweep.surveys in sweep file {p} must be a list of paths or sim:PRESET texts")
     points: list[dict[str, Any]] = []

@@ -181,7 +181,10 @@ def test_resume_refuses_a_survey_replaced_by_one_with_the_same_names_and_sizes(s
     shutil.rmtree(images)
     _uncompressed(other, images)
     assert [p.stat().st_size for p in sorted(images.iterdir())] == sizes
-    mapped = lambda: {p: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.name != "gapmap-run.json"}  # noqa: E731
+
+    def mapped():  # the manifest aside: the refused run claimed its tables in it
+        return {p: p.read_bytes() for p in out.rglob("*") if p.is_file() and p.name != "gapmap-run.json"}
+
     before = mapped()
     rc, _, err = gapmap_here(capsys, "run", images, "--out", out, "--resume", "--quiet")
     lines = err.strip().splitlines()
