@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/bench_input_digest.py [--frames 1000] [--hd 200] [--work /tmp/gapmap_bench_digest]
 
-The digest is the blake2b of the bytes the loader reads anyway (`gapmap.io._loaders.bytes_digest`); `gapmap run`
+The digest is the blake2b of the bytes the loader reads anyway (`gapmap.io._decode.bytes_digest`); `gapmap run`
 has no switch to turn it off, so this times the three steps of reading a frame one by one, interleaved per file
 (read the bytes, decode them, hash them), on ``--frames`` 256x192 PNGs (the paper's frame size) and ``--hd``
 1920x1080 JPEGs (quality 90), written once under ``--work``; and the pixel digest of a decoded 1080p video frame
@@ -22,7 +22,7 @@ import numpy as np
 
 from gapmap._input_digest import frame_digest
 from gapmap.io import Frame
-from gapmap.io._loaders import bytes_digest
+from gapmap.io._decode import bytes_digest
 
 
 def _frames(work: Path, n: int, size: tuple[int, int], ext: str) -> list[Path]:

@@ -13,7 +13,7 @@ names and sizes, and frames rewritten in place. So every frame consumed gets a `
   ``complete`` (`MappedFrames`).
 
 Digest of a frame: the blake2b of its image file's bytes (a page of an animated file: with the page number),
-`gapmap.io._loaders.bytes_digest`; a video's or a bag's frame, the blake2b of its decoded pixels (of every 4th
+`gapmap.io._decode.bytes_digest`; a video's or a bag's frame, the blake2b of its decoded pixels (of every 4th
 row and column above 1 MiB). Cost: hashing
 the bytes already in memory, about 1 ms per MB on this machine (benchmarks/results/input_digest.md).
 """

@@ -143,6 +143,10 @@ def _set(item):
     return lambda w: _run(w, "--set", item)
 
 
+def _sweep_file(name):
+    return lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet", "--sweep-file", w.root / "cfg" / name]
+
+
 CASES = {
     # ---- input
     "missing input": lambda w: ["run", w.root / "nowhere", "--out", w.root / "out"],
@@ -245,16 +249,11 @@ CASES = {
     "tune into the user's folder": lambda w: ["tune", w.images, "--out", w.root / "mine"],
     "sweep bad grid": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--grid",
                                  "search.overlap_threshold=nan"],
-    "sweep seeds as text": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet", "--sweep-file",
-                                      w.root / "cfg" / "seeds_text.toml"],
-    "sweep grid = 3": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet", "--sweep-file",
-                                 w.root / "cfg" / "grid_number.toml"],
-    "sweep points = 3": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet", "--sweep-file",
-                                   w.root / "cfg" / "points_number.toml"],
-    "sweep surveys = [1]": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet", "--sweep-file",
-                                      w.root / "cfg" / "surveys_number.toml"],
-    "sweep file nested 2000 deep": lambda w: ["sweep", "sim:tiny", "--out", w.root / "out", "--quiet",
-                                              "--sweep-file", w.root / "cfg" / "deep.toml"],
+    "sweep seeds as text": _sweep_file("seeds_text.toml"),
+    "sweep grid = 3": _sweep_file("grid_number.toml"),
+    "sweep points = 3": _sweep_file("points_number.toml"),
+    "sweep surveys = [1]": _sweep_file("surveys_number.toml"),
+    "sweep file nested 2000 deep": _sweep_file("deep.toml"),
     "baseline unknown method": lambda w: ["baseline", "nope", w.images, "--out", w.root / "out"],
     "eval without a run": lambda w: ["eval", w.root / "empty", "--truth", w.truth],
     "eval missing truth": lambda w: ["eval", w.run, "--truth", w.root / "missing.csv"],

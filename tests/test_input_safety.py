@@ -48,13 +48,18 @@ def _names(out: Path) -> list[str]:
 
 
 # ---------------------------------------------------------------------------------------------- bit depth
+def _16_bit(survey, folder: Path, factors: list[int]) -> Path:
+    """The survey as 16-bit PNGs, frame k's values times ``factors[k]`` (16: 12-bit data, 257: 16-bit)."""
+    folder.mkdir()
+    for f, img, factor in zip(survey["files"], survey["images"], factors):
+        cv2.imwrite(str(folder / f.name), img.astype(np.uint16) * factor)
+    return folder
+
+
 def test_a_16_bit_survey_whose_first_frame_uses_12_bits_is_not_saturated(survey, tmp_path, jit_cache_dir, capsys):
     """The first frame's values are < 4096, the others use 16 bits: they used to be scaled by 255/4095 (all white,
     0 pairs, exit 0). The survey's depth comes from 5 frames spread over it: every frame is 16-bit data."""
-    d = tmp_path / "deep"
-    d.mkdir()
-    for k, (f, img) in enumerate(zip(survey["files"], survey["images"])):
-        cv2.imwrite(str(d / f.name), img.astype(np.uint16) * (16 if k == 0 else 257))
+    d = _16_bit(survey, tmp_path / "deep", [16] + [257] * 7)
     source = open_frames(d)
     frames = [fr.image for fr in source]
     for k in range(1, 8):
@@ -70,11 +75,7 @@ def test_a_16_bit_survey_whose_first_frame_uses_12_bits_is_not_saturated(survey,
 
 def test_a_frame_deeper_than_the_survey_is_scaled_by_its_own_depth_and_listed(survey, tmp_path, capsys):
     """A 12-bit survey with one 16-bit frame that the depth probe does not sample (frame 3 of 0, 2, 4, 5, 7)."""
-    d = tmp_path / "mixed"
-    d.mkdir()
-    for k, (f, img) in enumerate(zip(survey["files"], survey["images"])):
-        cv2.imwrite(str(d / f.name), img.astype(np.uint16) * (257 if k == 3 else 16))
-    source = open_frames(d)
+    source = open_frames(_16_bit(survey, tmp_path / "mixed", [16, 16, 16, 257, 16, 16, 16, 16]))
     frames = [fr.image for fr in source]
     assert np.abs(frames[3].astype(int) - survey["images"][3]).max() <= 1  # not saturated
     assert np.abs(frames[0].astype(int) - survey["images"][0]).max() <= 1  # 12-bit data stays bright
@@ -147,12 +148,13 @@ def test_a_glob_over_two_folders_with_the_same_names_maps_and_draws_every_frame(
 
 def test_names_that_are_not_utf8_are_written_escaped_and_resume_matches_them(survey, tmp_path, jit_cache_dir,
                                                                              capsys):
-    """``caf\\xe9_0.png`` as raw bytes: mapping completed, then trajectory.csv failed and nothing was saved."""
-    d = os.fsencode(tmp_path / "raw")
+    """``caf\\xe9_0.png`` as raw bytes: mapping completed, then trajectory.csv failed and nothing was saved. The
+    input and output folders' names are not UTF-8 either (OpenCV's imwrite crashed on the mosaic's path)."""
+    d = os.fsencode(tmp_path) + b"/raw\xe9"
     os.mkdir(d)
     for k, f in enumerate(survey["files"]):
         shutil.copy(os.fsencode(f), d + b"/caf\xe9_" + str(k).encode() + b".png")
-    images, out = os.fsdecode(d), tmp_path / "o"
+    images, out = os.fsdecode(d), Path(os.fsdecode(os.fsencode(tmp_path) + b"/out\xe9"))
     run_mapping(images, out, load_config(sets=[f"run.jit_cache_dir={jit_cache_dir}"]), stop_after=3)
     rc, _, err = gapmap_here(capsys, "run", images, "--out", out, "--resume", *_args(jit_cache_dir))
     assert rc == 0, err

@@ -66,10 +66,15 @@ METHODS = choices("mosaic.method")
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
+    """``img`` as PNG at ``path``, by a temporary file and a rename. Encoded in memory and written by Python:
+    ``cv2.imwrite`` crashes (SIGSEGV) on a path that is not valid UTF-8."""
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.stem}.tmp.png")
-    if not cv2.imwrite(str(tmp), img):
+    ok, data = cv2.imencode(".png", img)
+    if not ok:
         raise OSError(f"cannot write {path}")
+    with open(tmp, "wb") as f:
+        f.write(data.tobytes())
     tmp.replace(path)
 
 
