@@ -126,6 +126,7 @@ def test_an_animated_gif_is_mapped_frame_by_frame(survey, tmp_path, jit_cache_di
     rc, _, err = gapmap_here(capsys, "run", gif, "--out", out, "--no-pictures", *_args(jit_cache_dir))
     assert rc == 0, err
     assert _report(out)["frames"] == 8 and _names(out) == [f"dive.gif#{k}" for k in range(8)]
+    assert _report(out)["decoding"] | {"pages": ""} == {"multi_page_files": 1, "page_frames": 8, "pages": ""}
 
 
 # ---------------------------------------------------------------------------------------------- names

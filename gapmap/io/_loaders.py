@@ -121,15 +121,21 @@ class FrameSource:
 
     @property
     def decoding(self) -> dict | None:
-        """What ``report.json`` says under ``decoding``: how frames deeper than 8 bits were scaled (None: 8-bit
-        input), with the frames read so far that use more bits than the survey's depth."""
-        if self._bits is None or (self._bits == 8 and not self._deeper):
-            return None
-        deeper = sorted(self._deeper.items(), key=lambda kv: natural_key(kv[0]))
-        return {"survey_bits": self._bits, "first_frame_bits": self._first_bits,
-                "scaling": f"255 / (2^{self._bits} - 1); a frame using more bits: by its own container's depth",
-                "frames_deeper_than_survey": len(deeper),
-                "deeper_frames": [{"name": n, "bits": b} for n, b in deeper[:20]]}
+        """What ``report.json`` says under ``decoding`` (None: 8-bit single-page files): how frames deeper than 8
+        bits were scaled, with the frames read so far that use more bits than the survey's depth; the animated or
+        multi-page files whose pages are frames (``multi_page_files``, ``page_frames``)."""
+        out = {}
+        if self._bits is not None and (self._bits > 8 or self._deeper):
+            deeper = sorted(self._deeper.items(), key=lambda kv: natural_key(kv[0]))
+            out = {"survey_bits": self._bits, "first_frame_bits": self._first_bits,
+                   "scaling": f"255 / (2^{self._bits} - 1); a frame using more bits: by its own container's depth",
+                   "frames_deeper_than_survey": len(deeper),
+                   "deeper_frames": [{"name": n, "bits": b} for n, b in deeper[:20]]}
+        paged = [f for f, page in zip(self.files or (), self.pages or ()) if page is not None]
+        if paged:
+            out |= {"multi_page_files": len(set(paged)), "page_frames": len(paged),
+                    "pages": "every page of an animated or multi-page file is a frame, in order, named NAME#K"}
+        return out or None
 
     @property
     def camera(self) -> dict | None:
