@@ -276,3 +276,15 @@ def test_files_gapmap_may_not_read_are_one_line(survey, tmp_path, case):
     assert rc == 2 and len(lines) == 1 and "Permission denied" in lines[0], err
     assert lines[0].startswith("gapmap: cannot read ")
     assert not (tmp_path / "o").exists()
+
+
+def test_a_calibration_file_whose_path_is_not_utf8_is_read_and_written(tmp_path):
+    """cv2.FileStorage crashed (SIGSEGV) on such a path: the file is parsed and written from memory."""
+    from gapmap.io import Calibration, load_calibration, save_calibration
+
+    cal = Calibration(np.array([[200.0, 0, 128], [0, 200, 96], [0, 0, 1]]), np.zeros(5), image_size=(256, 192))
+    for suffix in (b".yaml", b".json"):
+        path = os.fsdecode(os.fsencode(tmp_path) + b"/cam\xe9" + suffix)
+        save_calibration(cal, path)
+        back = load_calibration(path)
+        assert np.allclose(back.camera_matrix, cal.camera_matrix) and back.image_size == (256, 192)

@@ -232,9 +232,13 @@ def _fs_value(node):
 def _read_filestorage(path: Path) -> dict:
     from ._loaders import _quiet_stderr
 
+    try:  # parsed from memory: OpenCV crashes (SIGSEGV) on a path that is not valid UTF-8
+        text = Path(path).read_text(encoding="utf-8", errors="replace")
+    except OSError as e:
+        raise InputError(f"cannot read {path}: {e.strerror or e}") from None
     try:
         with _quiet_stderr():
-            fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+            fs = cv2.FileStorage(text, cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_MEMORY)
     except Exception as e:  # noqa: BLE001 - cv2 raises cv2.error or SystemError for a parse error
         cause = str(e.__cause__ or e).strip().splitlines()[-1]
         raise InputError(f"{path} is not a readable OpenCV calibration file ({cause[-160:]})") from None
@@ -289,7 +293,7 @@ def save_calibration(cal: Calibration, path, extra: dict | None = None) -> Path:
         raise ConfigError(f"a calibration file is .yaml, .yml or .json, got {path.name}")
     tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}{path.suffix}")
     try:
-        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | fmt)
+        fs = cv2.FileStorage("", cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY | fmt)  # written by Python below
         if not fs.isOpened():
             raise InputError(f"cannot write {path}")
         if cal.image_size is not None:
@@ -300,7 +304,7 @@ def save_calibration(cal: Calibration, path, extra: dict | None = None) -> Path:
         fs.write("distortion_coefficients", cal.distortion.reshape(1, -1))
         for key, value in (extra or {}).items():
             fs.write(key, value if isinstance(value, (str, int)) else float(value))
-        fs.release()
+        tmp.write_text(fs.releaseAndGetString(), encoding="utf-8")
         os.replace(tmp, path)
     except OSError as e:
         raise InputError(f"cannot write {path}: {e.strerror or e}") from None
