@@ -18,9 +18,9 @@ and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoi
 (``report.json``: ``"complete": false``). Signals are deferred to the next safe point (`gapmap._interrupt`): a frame
 boundary (a checkpoint never holds a half-mapped frame), before the final correction (the same, every frame saved),
 before the mosaic and before ``events.npz`` (the last checkpoint is kept); once the final tables are being written
-the run finishes them. ``resume=True`` reloads the checkpoint, checks that the input and
-settings are the same, skips the frames already mapped and continues: the mapper is deterministic, so the result
-equals an uninterrupted run's. ``"complete": true`` only when every selected frame is in the map or listed in
+the run finishes them. ``resume=True`` reloads the checkpoint, checks that the input (names and sizes, then each
+re-read frame's digest: `gapmap._input_digest`) and settings are the same, skips the frames already mapped and
+continues: the mapper is deterministic, so the result equals an uninterrupted run's. ``"complete": true`` only when every selected frame is in the map or listed in
 ``skipped_frames`` with its reason.
 
 The output folder follows `gapmap._outdir` (manifest, lock; ``--resume`` only into a gapmap run of the same
@@ -384,8 +384,8 @@ class _Progress:
 
     def _record(self, complete: bool) -> dict:
         return {"version": _CHECKPOINT_VERSION, "settings": self.settings, "consumed": len(self.seen),
-                "seen": list(self.seen), "seen_digests": list(self.digests), "rejected": list(self.rejected), "frames": list(self.frames),
-                "complete": complete,
+                "seen": list(self.seen), "seen_digests": list(self.digests), "rejected": list(self.rejected),
+                "frames": list(self.frames), "complete": complete,
                 "mapper": self.mapper.state_dict(), "wall_s": self.prior_wall + time.perf_counter() - self.t_wall}
 
     def checkpoint(self, complete: bool) -> None:
