@@ -49,3 +49,38 @@ def test_implicit_gradient_of_the_final_correction_matches_finite_differences():
     # sigma and the robust scale enter through their product (tests/test_tune_misset.py): equal gradients
     assert float(g.log_pixel_noise) == pytest.approx(float(g.log_robust_scale), rel=1e-2)
     assert float(jnp.abs(g.log_virtual_std).max()) == 0.0 and float(jnp.abs(g.generic_mean).max()) == 0.0
+
+
+def test_sparse_hessian_solve_equals_the_dense_implicit_gradient():
+    """The block-sparse exact Hessian (per-pair 8x8 blocks, SuperLU) gives the gradient the dense ``4F x 4F``
+    Hessian of the whole cost gives, to rounding (held frames: frame 0 and one more)."""
+    import jax
+
+    from gapmap import geometry
+    from gapmap.tuning._implicit import _weighted_cost
+
+    truth, pairs, z, init = lawnmower_problem(width=W, height=H, n_legs=2, per_leg=4, noise=(0, 0, 0, 0),
+                                              virtual_every=3, seed=5)
+    rng = np.random.default_rng(5)
+    base = np.array([0.002, 0.002, 0.5, 0.5])
+    cov = np.exp(rng.uniform(-1, 1, len(pairs)))[:, None, None] * np.diag(base**2)[None]
+    z = z + base * rng.standard_normal(z.shape)
+    p = NoiseParams(jnp.asarray(0.0), jnp.zeros(4), jnp.zeros(4), jnp.zeros(4), jnp.array([1.0, 0.0, 0.0, 0.0]),
+                    jnp.asarray(np.log(2.0)))
+    fc = FinalCorrection(init, pairs, z, cov, W, H, fixed=(0, 3), robust_loss="cauchy", max_steps=200,
+                         rtol=1e-12, atol=1e-12)
+    t = jnp.asarray(truth)
+    objective = lambda x: jnp.mean(corner_sq_errors(x, t, W, H)[1:])  # noqa: E731
+    _, g = fc.value_and_grad(objective, p)
+
+    x = jnp.asarray(fc.params(p))
+    free, pts = jnp.asarray(fc.free), geometry.corners(W, H)
+    args = (x, free, jnp.asarray(fc.pairs), jnp.asarray(fc.z), jnp.asarray(fc.cov0), pts, "cauchy", 1.0)
+    cost = lambda xf, pp: _weighted_cost(xf, pp, *args)  # noqa: E731
+    xf = x[free].reshape(-1)
+    dl = jax.grad(lambda y: objective(x.at[free].set(y.reshape(-1, 4))))(xf)
+    Hd = jax.hessian(cost)(xf, p)
+    v = jnp.linalg.solve(0.5 * (Hd + Hd.T), dl)
+    g_dense = jax.grad(lambda pp: -jnp.dot(v, jax.grad(cost)(xf, pp)))(p)
+    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_dense)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-12)

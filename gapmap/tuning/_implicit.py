@@ -9,8 +9,11 @@ the weighted cost ``F(x, theta)`` (free frames only) ``g(x*, theta) = dF/dx = 0`
     dL/dtheta = -(dg/dtheta)^T v,   H v = dL/dx,   H = d^2F/dx^2 at (x*, theta)
 
 (``-d/dtheta [v . g(x*, theta)]`` with ``v`` held: one vector-Jacobian product). The optimum comes from the host
-solver (`estimator.correct_trajectory`, sparse LM: the mapper's own correction), the rest is one small jit program
-of plain JAX (the exact Hessian of ``F``, dense ``4F x 4F``: meant for surveys of up to a few hundred frames).
+solver (`estimator.correct_trajectory`, sparse LM: the mapper's own correction). Each pair's cost touches two
+frames, so the exact Hessian ``H`` is block sparse with the correction's own pattern: two small jit programs of
+plain JAX give the per-pair ``8x8`` exact Hessians (robust ``rho''`` term included) and the final vector-Jacobian
+product, and the host scatters the blocks into a CSC matrix (`NormalPattern`) and solves ``H v = dL/dx`` with
+SuperLU. Time and memory follow the pairs and the factor's fill, not the square of the frames.
 Only the last stage's optimum (the robust weighted cost) matters: the continuation stages only bring LM there.
 
 ``theta`` is a `NoiseParams`; the pair noise is ``(sigma / sigma0)^2 D C D`` (`_replay._real_noise`), the robust
@@ -32,12 +35,13 @@ from typing import Callable, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+import scipy.sparse.linalg as spla
 
 from .. import geometry
 from .._errors import InputError
 from .._events import Correction as CorrectionEvent, as_event
 from ..estimator import correct_trajectory
-from ..estimator.correction import all_residuals, robust_rho, whitening
+from ..estimator.correction import NormalPattern, all_residuals, free_index, pair_fn, robust_rho, whitening
 from ._objectives import align_truth, corner_sq_errors
 from ._replay import NoiseParams, _real_noise
 
@@ -93,22 +97,44 @@ class FinalCorrection:
         x = self.params(p)
         fn = self._grad.get(id(objective))
         if fn is None:
-            fn = self._grad[id(objective)] = (objective, jax.jit(self._implicit(objective)))
+            fn = self._grad[id(objective)] = (objective, self._implicit(objective))
         return fn[1](jnp.asarray(x), p)
 
     def _implicit(self, objective):
         pts = geometry.corners(*self.size)
         free, pairs, z, cov0 = (jnp.asarray(a) for a in (self.free, self.pairs, self.z, self.cov0))
         loss, sigma0 = self.loss, self.sigma0
+        mask = np.zeros(len(self.init), bool)
+        mask[list(self.fixed)] = True
+        pattern = NormalPattern(self.pairs, free_index(mask), len(self.free))
 
-        def run(x, p):
-            cost = lambda xf, pp: _weighted_cost(xf, pp, x, free, pairs, z, cov0, pts, loss, sigma0)  # noqa: E731
+        def pair_cost(x8, zm, white, scale):
+            r = white @ pair_fn(x8, zm, pts)
+            return robust_rho(jnp.sum(r**2), loss, scale)
+
+        @jax.jit
+        def linear_system(x, p):
+            """``(value, dL/dx_free (4F,), per-pair exact Hessians (M, 8, 8))``."""
             xf = x[free].reshape(-1)
             value, dl = jax.value_and_grad(lambda xf_: objective(x.at[free].set(xf_.reshape(-1, 4))))(xf)
-            H = jax.hessian(cost)(xf, p)
-            v = jnp.linalg.solve(0.5 * (H + H.T), dl)
-            g_p = jax.grad(lambda pp: -jnp.dot(v, jax.grad(cost)(xf, pp)))(p)
-            return value, g_p
+            white = whitening(z, _real_noise(p, cov0, sigma0), pts)
+            x8 = jnp.concatenate([x[pairs[:, 0]], x[pairs[:, 1]]], -1)
+            blocks = jax.vmap(jax.hessian(pair_cost), in_axes=(0, 0, 0, None))(x8, z, white,
+                                                                              jnp.exp(p.log_robust_scale))
+            return value, dl, blocks
+
+        @jax.jit
+        def theta_gradient(x, p, v):
+            cost = lambda xf, pp: _weighted_cost(xf, pp, x, free, pairs, z, cov0, pts, loss, sigma0)  # noqa: E731
+            xf = x[free].reshape(-1)
+            return jax.grad(lambda pp: -jnp.dot(v, jax.grad(cost)(xf, pp)))(p)
+
+        def run(x, p):
+            value, dl, blocks = linear_system(x, p)
+            data, _ = pattern.assemble(np.asarray(blocks), np.zeros((len(self.pairs), 8)))
+            H = pattern.matrix(data)
+            v = spla.splu(0.5 * (H + H.T).tocsc()).solve(np.asarray(dl)) if pattern.n else np.zeros(0)
+            return value, theta_gradient(x, p, jnp.asarray(v))
 
         return run
 

@@ -9,15 +9,15 @@
 """
 
 from ._correct import COSTS, SOLVERS, CorrectionResult, correct_trajectory, correction_options
-from ._normal import (capacity, dense_normal, linearise, linearise_weighted, NormalPattern, place_sqrt,
+from ._normal import (capacity, dense_normal, free_index, linearise, linearise_weighted, NormalPattern, place_sqrt,
                       sqrt_covariance_jax)
 from ._optimistix import OptimistixLM, OptxSolution, corrected_params
-from ._residuals import LOSSES, all_residuals, pair_residuals, robust_rho, robust_weight, whitening
+from ._residuals import LOSSES, all_residuals, pair_fn, pair_residuals, robust_rho, robust_weight, whitening
 from ._sparse import SparseLM, SparseSolution
 
 __all__ = [
     "COSTS", "SOLVERS", "LOSSES", "CorrectionResult", "correct_trajectory", "correction_options", "corrected_params",
     "SparseLM", "SparseSolution", "OptimistixLM", "OptxSolution", "pair_residuals", "all_residuals", "whitening",
     "robust_rho", "robust_weight", "linearise", "linearise_weighted", "NormalPattern", "dense_normal",
-    "sqrt_covariance_jax", "place_sqrt", "capacity",
+    "sqrt_covariance_jax", "place_sqrt", "capacity", "free_index", "pair_fn",
 ]
