@@ -72,6 +72,8 @@ def _objective(tuned, folder: str, survey, **correction):
 def test_cli_final_target_uses_the_implicit_gradient_and_keeps_the_best_validation_step(tuned):
     s = tuned["summary"]
     assert s["gradient"].startswith("implicit") and s["target"] == "final" and s["correction_cost"] == "weighted"
+    d = s["differentiated"]
+    assert d["filter"] is None and "block-sparse" in d["correction"] and d["mapped_with"]
     assert s["selected_by"] == "validation" and s["stopped"] == "steps" and len(s["history"]) == 4
     vh = s["validation_history"]
     assert len(vh) == 4 and s["best_step"] == int(np.argmin(vh))  # the first minimum: step 0 wins a tie

@@ -249,6 +249,7 @@ def _tune(args, cfg, out: Path) -> int:
                "truth": [None if tp is None else str(tp) for _, tp in train], "tuned": list(res.trainable),
                "gradient": ("implicit: the final correction re-solved on the host, held frames as recorded"
                             if implicit is not None else "replay (reverse mode)"),
+               "differentiated": _differentiated(implicit is not None, backends, cfg),
                "initial_loss": res.initial_loss, "best_loss": res.best_loss, "best_step": res.best_step,
                "selected_by": res.selected_by, "validation_history": res.validation_history,
                "prior": common["prior"], "prior_history": res.prior_history,
@@ -280,6 +281,17 @@ def _tune(args, cfg, out: Path) -> int:
     print(f"tuned values and the settings they were tuned under in {out / 'tuned.toml'}; map with them:")
     print(f"  {advice}")
     return 0
+
+
+def _differentiated(implicit: bool, backends: list[str], cfg: dict) -> dict:
+    """What the gradient went through: the filter and correction solver of the tuning runs (``mapped_with``)
+    and those the gradient differentiated, so a user sees where the two differ."""
+    if implicit:
+        return {"mapped_with": backends, "filter": None,
+                "correction": f"host {cfg['correction'].get('solver', 'sparse')} LM optimum (the runs' own), "
+                              "exact block-sparse Hessian, SuperLU (implicit function theorem)"}
+    return {"mapped_with": backends, "filter": "dense_ekf (the replay, square-root form)",
+            "correction": "optimistix LM (reverse mode inside the replay)"}
 
 
 def run_command(toml: Path, args) -> str:
