@@ -340,6 +340,10 @@ def test_bad_bags_get_one_clear_line(images, bags, capsys, jit_cache_dir):
         (("run", two, "--out", kept), "2 image topics, choose one with --topic: /left/image_raw, /right/image_raw"),
         (("run", good, "--camera-info", "/nope", "--out", kept), "no topic /nope; its camera_info topics: " + INFO),
         (("run", kept, "--topic", TOPIC, "--out", bags / "o"), "applies to a ROS bag input"),
+        (("tune", two, "--topic", "/nope", "--out", bags / "t"), "no topic /nope; its image topics: /left/image_raw"),
+        (("tune", two, "--out", bags / "t"), "2 image topics, choose one with --topic"),
+        (("calibrate", two, "--topic", "/nope", "--board", "chessboard:9x6:0.025", "--out", bags / "c.yaml"),
+         "no topic /nope; its image topics: /left/image_raw"),
         (("run", resized, "--out", bags / "resized_out", "--quiet"),
          "change size at frame_000001 (320x240 -> 160x120)"),
     ]
@@ -353,5 +357,5 @@ def test_bad_bags_get_one_clear_line(images, bags, capsys, jit_cache_dir):
         assert rc == 2, (args, rc, err)
         assert len(lines) == 1 and lines[0].startswith("gapmap: ") and says in lines[0], (args, err)
     assert sorted(p.name for p in kept.iterdir()) == ["notes.txt"] and (kept / "notes.txt").read_text() == "mine"
-    assert not (bags / "o").exists()
+    assert not (bags / "o").exists() and not (bags / "t").exists() and not (bags / "c.yaml").exists()
     assert not (bags / "resized_out").exists() or not any((bags / "resized_out").iterdir())

@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .run import add_camera_arguments
+
 DEFAULT_MAX_VIEWS = 40
 
 
@@ -22,6 +24,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     model.add_argument("--rational", action="store_true", help="the rational model (8 coefficients)")
     parser.add_argument("--max-views", type=int, default=DEFAULT_MAX_VIEWS, metavar="N",
                         help=f"look at N frames at most, evenly spread over the input (default {DEFAULT_MAX_VIEWS})")
+    add_camera_arguments(parser, calibration=False)
     parser.add_argument("--force", action="store_true", help="overwrite an existing FILE")
     parser.add_argument("--quiet", action="store_true", help="print nothing but errors")
 
@@ -43,13 +46,14 @@ def main(args: argparse.Namespace) -> int:
         raise InputError(f"--out: folder not found: {out.parent}")
     if args.max_views < 1:
         raise ConfigError(f"--max-views must be >= 1, got {args.max_views}")
-    source = open_frames(args.input, camera_info=False)  # a bag's camera_info would undistort the board views
+    # a bag's camera_info would undistort the board views
+    source = open_frames(args.input, camera_info=False, topic=args.topic)
     try:
         every = max(1, -(-len(source) // args.max_views))
     except TypeError:  # a video that does not say how many frames it has
         every = 1
     if every > 1:
-        source = open_frames(args.input, every=every, camera_info=False)
+        source = open_frames(args.input, every=every, camera_info=False, topic=args.topic)
     views = find_views(source, board)
     for name, reason in source.skipped[:3]:
         print(f"gapmap: skipped {name}: {reason}", file=sys.stderr)

@@ -25,20 +25,34 @@ def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="overwrite the outputs in a non-empty OUT_DIR")
     parser.add_argument("--quiet", action="store_true", help="no progress bar or summary (for scripts)")
     parser.add_argument("--no-pictures", action="store_true", help="skip mosaic.png and trajectory.png")
-    parser.add_argument("--calibration", default=None, metavar="FILE",
-                        help="lens calibration (OpenCV YAML/JSON or ROS camera_info YAML, e.g. from gapmap "
-                             "calibrate): every frame is undistorted first")
+    add_camera_arguments(parser)
+
+
+def add_camera_arguments(parser: argparse.ArgumentParser, calibration: bool = True) -> None:
+    """The options `run`, `baseline`, `tune` and (``calibration=False``) `calibrate` share: the lens and a ROS
+    bag's topics."""
+    if calibration:
+        parser.add_argument("--calibration", default=None, metavar="FILE",
+                            help="lens calibration (OpenCV YAML/JSON or ROS camera_info YAML, e.g. from gapmap "
+                                 "calibrate): every frame is undistorted first")
     parser.add_argument("--topic", default=None, metavar="NAME",
                         help="ROS bag: the image topic (sensor_msgs/Image or CompressedImage; default: the only one)")
-    parser.add_argument("--camera-info", default=None, metavar="TOPIC",
-                        help="ROS bag: the sensor_msgs/CameraInfo topic used as the calibration when no --calibration "
-                             "is given (default: the one beside the image topic; 'none': frames as recorded)")
+    if calibration:
+        parser.add_argument("--camera-info", default=None, metavar="TOPIC",
+                            help="ROS bag: the sensor_msgs/CameraInfo topic used as the calibration when no "
+                                 "--calibration is given (default: the one beside the image topic; 'none': frames "
+                                 "as recorded)")
 
 
 def bag_options(args: argparse.Namespace) -> dict:
     """``topic`` and ``camera_info`` for `open_frames` from ``--topic`` / ``--camera-info`` (``none``: False)."""
     info = args.camera_info
     return {"topic": args.topic, "camera_info": False if info is not None and info.lower() == "none" else info}
+
+
+def camera_options(args: argparse.Namespace) -> dict:
+    """`bag_options` and ``calibration`` (``--calibration``): what `run_mapping` takes about the camera."""
+    return {"calibration": args.calibration, **bag_options(args)}
 
 
 def _position(text):
@@ -86,8 +100,7 @@ def main(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.set)
     rep = run_mapping(args.input, args.out, cfg, cache_dir=args.cache_dir, seed=args.seed, resume=args.resume,
                       force=args.force, quiet=args.quiet, every=args.every, start=_position(args.start),
-                      end=_position(args.end), render=not args.no_pictures, calibration=args.calibration,
-                      **bag_options(args))
+                      end=_position(args.end), render=not args.no_pictures, **camera_options(args))
     if not args.quiet:
         print(summary(rep, args.out), file=sys.stderr)
     return 0

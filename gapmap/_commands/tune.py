@@ -40,7 +40,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .run import _position
+from .run import _position, add_camera_arguments, bag_options, camera_options
 
 
 EPILOG = ("The final map depends on the noise model only with correction.cost = weighted (each link whitened by its "
@@ -89,6 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", default=None,
                         help="first frame: a frame number, or for a video a time (12.5s, MM:SS or HH:MM:SS.fff)")
     parser.add_argument("--end", default=None, help="end frame, exclusive")
+    add_camera_arguments(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -134,7 +135,7 @@ def main(args: argparse.Namespace) -> int:
     if args.aga and not args.remap:
         raise InputError("--aga scores the maps of --remap: give --remap too")
     for inp in list(args.inputs) + list(args.validate):  # before OUT
-        open_frames(inp, every=args.every, start=_position(args.start), end=_position(args.end))
+        open_frames(inp, every=args.every, start=_position(args.start), end=_position(args.end), **bag_options(args))
     folder = command_folder(args.out, "tune", legacy=("tune.json",))  # locked; re-running reuses its runs
     try:
         return _tune(args, cfg, folder.path)
@@ -160,7 +161,8 @@ def _tune(args, cfg, out: Path) -> int:
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     k = len(args.inputs) - args.holdout
     train_in, valid_in = list(args.inputs[:k]), list(args.inputs[k:]) + list(args.validate)
-    span = dict(seed=args.seed, every=args.every, start=_position(args.start), end=_position(args.end))
+    span = dict(seed=args.seed, every=args.every, start=_position(args.start), end=_position(args.end),
+                **camera_options(args))
 
     def recorded(inp, folder):
         say(f"gapmap tune: mapping {inp} (recording the event log)")
@@ -301,7 +303,8 @@ def run_command(toml: Path, args) -> str:
 
     words = ["gapmap", "run", "INPUT", "--out", "OUT_DIR", "--config", str(toml)]
     for flag, value, default in (("--every", args.every, 1), ("--start", args.start, None), ("--end", args.end, None),
-                                 ("--seed", args.seed, 0)):
+                                 ("--seed", args.seed, 0), ("--calibration", args.calibration, None),
+                                 ("--topic", args.topic, None), ("--camera-info", args.camera_info, None)):
         if value != default:
             words += [flag, str(value)]
     return shlex.join(words)

@@ -34,14 +34,15 @@ class RecordedRun:
 
 
 def record_run(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, every: int = 1, start=None,
-               end=None) -> RecordedRun:
+               end=None, **camera) -> RecordedRun:
     """Map ``input`` with the online mapper into ``out_dir`` (no pictures; the match cache makes a rerun cost
-    estimator time only) and read back its event log."""
+    estimator time only) and read back its event log. ``camera``: `run_mapping`'s ``calibration``, ``topic``,
+    ``camera_info``."""
     from .._run import run_mapping
     from ..io import read_trajectory
 
     report = run_mapping(input, out_dir, cfg, cache_dir=cache_dir, seed=seed, force=True, render=False,
-                         every=every, start=start, end=end)
+                         every=every, start=start, end=end, **camera)
     from .._checkpoint import EVENTS, read_events
 
     out = Path(out_dir)
