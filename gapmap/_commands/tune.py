@@ -40,7 +40,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .run import _position
+from .run import _position, add_camera_arguments, bag_options, camera_options
 
 
 EPILOG = ("The final map depends on the noise model only with correction.cost = weighted (each link whitened by its "
@@ -89,6 +89,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--start", default=None,
                         help="first frame: a frame number, or for a video a time (12.5s, MM:SS or HH:MM:SS.fff)")
     parser.add_argument("--end", default=None, help="end frame, exclusive")
+    add_camera_arguments(parser)
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
 
 
@@ -134,7 +135,7 @@ def main(args: argparse.Namespace) -> int:
     if args.aga and not args.remap:
         raise InputError("--aga scores the maps of --remap: give --remap too")
     for inp in list(args.inputs) + list(args.validate):  # before OUT
-        open_frames(inp, every=args.every, start=_position(args.start), end=_position(args.end))
+        open_frames(inp, every=args.every, start=_position(args.start), end=_position(args.end), **bag_options(args))
     folder = command_folder(args.out, "tune", legacy=("tune.json",))  # locked; re-running reuses its runs
     try:
         return _tune(args, cfg, folder.path)
@@ -160,7 +161,8 @@ def _tune(args, cfg, out: Path) -> int:
     say = (lambda *a: None) if args.quiet else (lambda *a: print(*a, file=sys.stderr))
     k = len(args.inputs) - args.holdout
     train_in, valid_in = list(args.inputs[:k]), list(args.inputs[k:]) + list(args.validate)
-    span = dict(seed=args.seed, every=args.every, start=_position(args.start), end=_position(args.end))
+    span = dict(seed=args.seed, every=args.every, start=_position(args.start), end=_position(args.end),
+                **camera_options(args))
 
     def recorded(inp, folder):
         say(f"gapmap tune: mapping {inp} (recording the event log)")
@@ -188,6 +190,10 @@ def _tune(args, cfg, out: Path) -> int:
         if any(fc is None for fc in implicit):
             say("gapmap tune: a run has no final correction (no real link): the final target goes through the replay")
             implicit = None
+
+    if implicit is None and any(str(r.report.get("backend")) != "dense_ekf" for r, _ in train + valid):
+        say("gapmap tune: note: the runs mapped with the active-set filter; the replay's gradient goes through the "
+            "dense EKF (tune.json 'differentiated'); set filter.backend = \"dense_ekf\" to tune the filter that maps")
 
     def objective_of(n, run, tp):
         """``(value(p) -> float, value_and_grad(p) or None)`` of one run."""
@@ -249,6 +255,7 @@ def _tune(args, cfg, out: Path) -> int:
                "truth": [None if tp is None else str(tp) for _, tp in train], "tuned": list(res.trainable),
                "gradient": ("implicit: the final correction re-solved on the host, held frames as recorded"
                             if implicit is not None else "replay (reverse mode)"),
+               "differentiated": _differentiated(implicit is not None, backends, cfg),
                "initial_loss": res.initial_loss, "best_loss": res.best_loss, "best_step": res.best_step,
                "selected_by": res.selected_by, "validation_history": res.validation_history,
                "prior": common["prior"], "prior_history": res.prior_history,
@@ -282,6 +289,17 @@ def _tune(args, cfg, out: Path) -> int:
     return 0
 
 
+def _differentiated(implicit: bool, backends: list[str], cfg: dict) -> dict:
+    """What the gradient went through: the filter and correction solver of the tuning runs (``mapped_with``)
+    and those the gradient differentiated, so a user sees where the two differ."""
+    if implicit:
+        return {"mapped_with": backends, "filter": None,
+                "correction": f"host {cfg['correction'].get('solver', 'sparse')} LM optimum (the runs' own), "
+                              "exact block-sparse Hessian, SuperLU (implicit function theorem)"}
+    return {"mapped_with": backends, "filter": "dense_ekf (the replay, square-root form)",
+            "correction": "optimistix LM (reverse mode inside the replay)"}
+
+
 def run_command(toml: Path, args) -> str:
     """The ``gapmap run`` command that maps with ``toml`` as the tuning mapped (its frame selection and seed);
     ``INPUT`` and ``OUT_DIR`` stand for the user's survey and output folder."""
@@ -289,7 +307,8 @@ def run_command(toml: Path, args) -> str:
 
     words = ["gapmap", "run", "INPUT", "--out", "OUT_DIR", "--config", str(toml)]
     for flag, value, default in (("--every", args.every, 1), ("--start", args.start, None), ("--end", args.end, None),
-                                 ("--seed", args.seed, 0)):
+                                 ("--seed", args.seed, 0), ("--calibration", args.calibration, None),
+                                 ("--topic", args.topic, None), ("--camera-info", args.camera_info, None)):
         if value != default:
             words += [flag, str(value)]
     return shlex.join(words)
