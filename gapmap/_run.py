@@ -53,6 +53,7 @@ from ._checkpoint import (CHECKPOINT, EVENTS, LEGACY_FILES, legacy_files, read_c
 from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
 from ._interrupt import Interrupted, deferred_signals, pause_point
+from ._keyframes import frame_feed
 from ._compile_log import compilations
 from ._mapper import OnlineMapper
 from ._records import MapResult
@@ -356,6 +357,7 @@ class _Progress:
         self.frames: list[tuple[int, float | None]] = []
         self.consumed = 0  # frames consumed before this session (from the checkpoint)
         self.writer = _BackgroundWriter()
+        self.feed = frame_feed(mapper.cfg, source.kind, mapper)  # keyframes, or every frame (`gapmap._keyframes`)
         self._c0 = compilations()
         self._next_at = 0.0  # perf_counter time before which no background checkpoint starts (`due`)
 
@@ -370,13 +372,14 @@ class _Progress:
         self.rejected[:] = list(ckpt["rejected"])
         self.seen[:] = list(ckpt["seen"])
         self.frames[:] = [(int(k), t) for k, t in ckpt["frames"]]
+        self.feed.load_state_dict(ckpt.get("keyframes"))
         self._c0 = compilations()
 
     def report(self, complete: bool) -> dict:
         rep = renumber_pieces(self.mapper.report(), np.asarray([k for k, _ in self.frames], np.int64))
         skipped = [{"name": n, "reason": r} for n, r in list(self.source.skipped) + self.rejected]
         rep.update(complete=complete, method="proposed", input=self.settings["input"], skipped_frames=skipped,
-                   camera=self.source.camera,
+                   camera=self.source.camera, keyframes=self.feed.summary(),
                    wall_s=self.prior_wall + time.perf_counter() - self.t_wall,
                    jit_compilations_process=compilations() - self._c0)
         return rep
@@ -384,7 +387,7 @@ class _Progress:
     def _record(self, complete: bool) -> dict:
         return {"version": _CHECKPOINT_VERSION, "settings": self.settings, "consumed": len(self.seen),
                 "seen": list(self.seen), "rejected": list(self.rejected), "frames": list(self.frames),
-                "complete": complete,
+                "complete": complete, "keyframes": self.feed.state_dict(),
                 "mapper": self.mapper.state_dict(), "wall_s": self.prior_wall + time.perf_counter() - self.t_wall}
 
     def checkpoint(self, complete: bool) -> None:
@@ -467,6 +470,24 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
 
     consumed = 0
     new = 0  # frames mapped in this session
+
+    def settle(frames) -> bool:
+        """Record the frames the feed settled (mapped, tracked or refused); whether one was mapped."""
+        nonlocal new
+        r = None
+        for s in frames:
+            seen.append(s.name)  # after the frame: a checkpoint never counts a frame it does not hold
+            if s.fate == "rejected":
+                rejected.append((s.name, s.reason))
+                _warn(f"skipped frame {s.name}: {s.reason}")
+            if s.report is not None:
+                r = s.report
+                mapped.append((s.index, s.time_s))
+                new += 1
+        if r is not None and not quiet:
+            bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
+                            ms=f"{r.latency_s * 1e3:.0f}", refresh=False)
+        return r is not None
     try:
         for fr in source:
             warn_skipped()
@@ -476,20 +497,8 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                     raise InputError(f"--resume: frame {fr.name} is not where the checkpoint expects it; the input "
                                      "changed (use --force to start over)")
                 continue
-            try:
-                r = mapper.add_frame(fr.image, fr.name)
-            except InputError as e:
-                rejected.append((fr.name, str(e)))
-                _warn(f"skipped frame {fr.name}: {e}")
-                r = None
-            seen.append(fr.name)  # after the frame: a checkpoint never counts a frame it does not hold
+            r = settle(progress.feed.push(fr))
             bar.update(1)
-            if r is not None:
-                mapped.append((int(fr.index), fr.time_s))
-                new += 1
-                if not quiet:
-                    bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
-                                    ms=f"{r.latency_s * 1e3:.0f}", refresh=False)
             pause_point("frame")
             if signals.requested is not None:
                 stop_here()
@@ -498,8 +507,9 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                 raise Interrupted(signals.requested, saved=True)
             if stop_after is not None and new >= stop_after:
                 return stop_here()
-            if r is not None and mapper.n % every_n == 0 and progress.due():
+            if r and mapper.n % every_n == 0 and progress.due():
                 progress.in_background()
+        settle(progress.feed.flush())
         warn_skipped()
     except Interrupted as e:
         if not e.saved:  # a second signal mid-frame: the mapper may be half-updated, the last checkpoint is not
@@ -532,7 +542,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     mapper.finish()
     result = mapper.result()
     # complete = every selected frame is in the map or listed as skipped with its reason
-    accounted = len(result.names) + len(rejected) == len(seen) and (total is None or len(seen) + len(source.skipped) == total)
+    accounted = len(result.names) + len(rejected) + progress.feed.unmapped == len(seen) and (total is None or len(seen) + len(source.skipped) == total)
     if not accounted:
         _warn(f"{len(seen) + len(source.skipped)} frames read, {len(result.names)} mapped and "
               f"{len(rejected) + len(source.skipped)} skipped: the run is not complete")

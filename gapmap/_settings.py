@@ -118,9 +118,16 @@ def _tiled_blend(tiled: str, blend: bool) -> str | None:
     return f"mosaic.tiled = {tiled!r} needs mosaic.blend = false (blend draws one feathered canvas)"
 
 
+def _keyframe_overlaps(lo: float, hi: float) -> str | None:
+    if lo <= hi:
+        return None
+    return f"keyframes.min_overlap ({lo}) must not exceed keyframes.max_overlap ({hi})"
+
+
 RULES: tuple[Rule, ...] = (
     Rule(("frontend.ldb_levels", "frontend.ldb_patch_samples"), _ldb_levels),
     Rule(("frontend.ldb_bits", "frontend.ldb_levels"), _ldb_bits),
     Rule(("mosaic.tiled", "mosaic.method"), _tiled_method),
     Rule(("mosaic.tiled", "mosaic.blend"), _tiled_blend),
+    Rule(("keyframes.min_overlap", "keyframes.max_overlap"), _keyframe_overlaps),
 )

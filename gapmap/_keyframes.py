@@ -1,0 +1,326 @@
+"""Video keyframes: only a frame that adds coverage enters the map; the others are tracked against the last keyframe.
+
+Why: video frames at 25-30 fps overlap 95-99 %; mapping each one makes a state, a loop search and a similarity-bank
+entry of frames that add nothing, and an hour of video (108,000 frames) would not fit in memory. Here every frame
+is matched with the last keyframe only (one fast-path match, `CachedFrontEnd.match`: "tracked"), and the mapper
+(`OnlineMapper.add_frame`) sees only the keyframes, as if they were the survey: its consecutive pair is then
+(last keyframe, new keyframe), and everything the paper does with a failed consecutive match (a virtual link, the
+loop search, the correction that later drops the link) works unchanged.
+
+The decision (`decide`, pure) over the frames since the last keyframe (``pending``, in input order):
+
+- a tracked frame whose overlap with the last keyframe (`coverage_overlap`: the area fraction of the frame inside
+  the keyframe, from the match) is below ``keyframes.max_overlap`` opens the WINDOW; it closes after ``keyframes.window`` tracked frames,
+  or at a frame overlapping less than ``keyframes.min_overlap``, or at the end of the input; the SHARPEST tracked
+  frame of the window (`sharpness`: variance of the Laplacian at the processing resolution) becomes the keyframe
+  (reason ``coverage``), so a blurred frame gives way to a sharper neighbour;
+- ``keyframes.lost_frames`` consecutive frames that fail to track: the fallback. When some frame since the last
+  keyframe tracked, the window's sharpest (else the last tracked frame) becomes a keyframe (``fallback``) and the
+  failed frames are tracked again against it; when none did (a gap in the video), the sharpest of the failed frames
+  enters the map (``lost``): its consecutive match fails in the mapper, which adds the virtual link and searches
+  for loops as the paper does, and later loop closures can join it. A single failed frame between frames that
+  track (motion blur) is left out (``untracked``).
+
+After a new keyframe the frames after it are tracked again against it (`KeyframeSelector`), so the state at any
+moment is a function of the last keyframe and the frames after it: a resumed run, which replays the frames after
+the last settled one, reproduces an uninterrupted run. Memory: a pending frame keeps its image and features only
+while it can still become a keyframe (the window, the last tracked frame, the failed frames of the current run):
+at most a few frames, whatever the length of the input; a settled frame keeps nothing.
+
+``keyframes.mode``: ``auto`` (on for video and bags, off for folders of stills), ``on``, ``off``. Off, `PassThrough`
+maps every frame as before.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import NamedTuple
+
+import cv2
+import numpy as np
+
+from ._errors import InputError
+from ._mapper_steps import checked_frame
+
+TRACKED, FAILED, REJECTED = "tracked", "failed", "rejected"
+REASONS = ("first", "coverage", "fallback", "lost")
+_UNTRACKED_LISTED = 100  # the report lists the first untracked frames' input indices, not all of them
+
+
+class KeyframeParams(NamedTuple):
+    mode: str = "auto"
+    max_overlap: float = 0.8
+    min_overlap: float = 0.6
+    window: int = 5
+    lost_frames: int = 3
+
+    @classmethod
+    def from_config(cls, cfg) -> "KeyframeParams":
+        k = cfg["keyframes"]
+        return cls(str(k["mode"]), float(k["max_overlap"]), float(k["min_overlap"]), int(k["window"]),
+                   int(k["lost_frames"]))
+
+    def enabled_for(self, kind: str) -> bool:
+        """Whether keyframes run for an input of ``kind`` (`FrameSource.kind`: ``images`` are stills)."""
+        return self.mode == "on" or (self.mode == "auto" and kind != "images")
+
+
+def sharpness(image: np.ndarray, scale: float) -> float:
+    """Variance of the Laplacian of ``image`` (grey or BGR, any size) resized by ``scale`` (processing px per
+    original px, `Features.scale`): at the resolution the features see, so noise the front-end never sees does
+    not count as detail. Larger is sharper; only compared between neighbouring frames of one input."""
+    img = np.asarray(image)
+    grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY) if img.ndim == 3 and img.shape[2] == 3 else img.reshape(img.shape[:2])
+    h, w = grey.shape
+    size = (max(1, round(w * scale)), max(1, round(h * scale)))
+    small = cv2.resize(grey, size, interpolation=cv2.INTER_AREA) if size != (w, h) else grey
+    return float(cv2.Laplacian(small.astype(np.float32), cv2.CV_32F).var())
+
+
+def coverage_overlap(params: np.ndarray, width: int, height: int) -> float:
+    """Area fraction of frame j inside frame i for ``params = iHj`` (`PairResult.params`), both ``width x height``:
+    the exact polygon intersection of the frames' outlines (pixel edges, ``-0.5 .. w - 0.5``). The matcher's
+    `PairResult.overlap` counts a 10 x 10 grid (steps of 0.1, and low: 0.72 for a true 0.88), too coarse to space
+    keyframes by."""
+    from .geometry import host
+
+    rect = np.array([[-0.5, -0.5], [width - 0.5, -0.5], [width - 0.5, height - 0.5], [-0.5, height - 0.5]])
+    quad = host.transform_points(np.asarray(params, np.float64), rect)
+    area, _ = cv2.intersectConvexConvex(rect.astype(np.float32), quad.astype(np.float32))
+    whole = abs(cv2.contourArea(quad.astype(np.float32)))
+    return float(np.clip(area / whole, 0.0, 1.0)) if whole > 0 else 0.0
+
+
+def _sharpest(positions: list[int], sharp) -> int:
+    return max(positions, key=lambda i: (sharp[i], i))  # a tie goes to the later frame (more coverage)
+
+
+def decide(states, overlaps, sharp, p: KeyframeParams, final: bool = False) -> tuple[int, str] | None:
+    """Which pending frame becomes the next keyframe now, and why (module docstring), or None (wait).
+
+    ``states [n]``: ``tracked`` / ``failed`` / ``rejected`` (ignored: unusable frames) of the frames since the last
+    keyframe, in input order; ``overlaps [n]``: each tracked frame's overlap with the last keyframe; ``sharp [n]``:
+    `sharpness`; ``final``: the input has ended (an open window closes). Returns ``(position in pending, reason)``.
+    """
+    live = [i for i, s in enumerate(states) if s != REJECTED]
+    tracked = [i for i in live if states[i] == TRACKED]
+    tail: list[int] = []  # the failed frames since the last tracked one
+    for i in reversed(live):
+        if states[i] == TRACKED:
+            break
+        tail.append(i)
+    start = next((i for i in tracked if overlaps[i] < p.max_overlap), None)
+    window = [] if start is None else [i for i in tracked if i >= start]
+    if len(tail) >= p.lost_frames:
+        if tracked:
+            return (_sharpest(window, sharp) if window else tracked[-1]), "fallback"
+        return _sharpest(tail, sharp), "lost"
+    if window and (final or len(window) >= p.window or (not tail and overlaps[live[-1]] < p.min_overlap)):
+        return _sharpest(window, sharp), "coverage"
+    return None
+
+
+@dataclasses.dataclass
+class Pending:
+    """A frame since the last keyframe: its input place, its image and features while it may still be promoted,
+    its tracking outcome against the last keyframe."""
+
+    index: int
+    name: str
+    time_s: float | None
+    image: np.ndarray | None
+    ff: object | None          # `FrameFeatures`
+    sharp: float = 0.0
+    state: str = FAILED
+    overlap: float = 0.0
+    reason: str = ""           # why it was rejected
+
+
+class Settled(NamedTuple):
+    """A frame whose fate is decided: ``fate`` ``keyframe`` (``report``: the mapper's `FrameReport`, ``reason``: one
+    of `REASONS`), ``tracked``, ``untracked`` (failed to track and left out) or ``rejected`` (``reason``: why)."""
+
+    index: int
+    name: str
+    time_s: float | None
+    fate: str
+    reason: str = ""
+    report: object | None = None
+
+
+def _counts() -> dict:
+    return dict(frames=0, keyframes=0, tracked=0, untracked=0, rejected=0, sharper_than_latest=0,
+                **{f"reason_{r}": 0 for r in REASONS}, tracking_s=0.0, untracked_frames=[])
+
+
+class PassThrough:
+    """Keyframes off: every frame is mapped (the mapper's `InputError` makes it ``rejected``)."""
+
+    enabled = False
+
+    def __init__(self, mapper):
+        self.mapper = mapper
+        self.counts = _counts()
+
+    @property
+    def unmapped(self) -> int:
+        return 0
+
+    def push(self, fr) -> list[Settled]:
+        try:
+            r = self.mapper.add_frame(fr.image, fr.name)
+        except InputError as e:
+            return [Settled(int(fr.index), fr.name, fr.time_s, "rejected", str(e))]
+        return [Settled(int(fr.index), fr.name, fr.time_s, "keyframe", "", r)]
+
+    def flush(self) -> list[Settled]:
+        return []
+
+    def state_dict(self) -> dict:
+        return {}
+
+    def load_state_dict(self, d) -> None:
+        pass
+
+    def summary(self) -> dict:
+        return {"enabled": False}
+
+
+class KeyframeSelector(PassThrough):
+    """The stateful side of `decide`: tracks each frame against the mapper's last frame (its last keyframe), maps
+    the frames `decide` promotes (`OnlineMapper.add_frame`), and returns the frames it settles, in input order
+    (`Settled`; a frame is settled once nothing later can change its fate)."""
+
+    enabled = True
+
+    def __init__(self, mapper, params: KeyframeParams):
+        super().__init__(mapper)
+        self.params = params
+        self.pending: list[Pending] = []
+
+    @property
+    def unmapped(self) -> int:
+        """Settled frames that are not states: tracked or left out."""
+        return self.counts["tracked"] + self.counts["untracked"]
+
+    def push(self, fr) -> list[Settled]:
+        if self.mapper.n == 0 and not self.pending:
+            p = Pending(int(fr.index), fr.name, fr.time_s, fr.image, None)
+            return self._map(p, "first")
+        return self._feed(self._track(Pending(int(fr.index), fr.name, fr.time_s, fr.image, None)))
+
+    def flush(self) -> list[Settled]:
+        """The input has ended: an open window gives its keyframe, the rest is settled."""
+        out: list[Settled] = []
+        while True:
+            act = self._decide(final=True)
+            if act is None:
+                break
+            out += self._promote(*act)
+        out += self._settle(len(self.pending))
+        return out
+
+    # -------------------------------------------------------------------------------------------- inside
+    def _decide(self, final: bool = False):
+        ps = self.pending
+        return decide([p.state for p in ps], [p.overlap for p in ps], [p.sharp for p in ps], self.params, final)
+
+    def _track(self, p: Pending) -> Pending:
+        """``p`` matched with the last keyframe (its features extracted first, once)."""
+        t = time.perf_counter()
+        m = self.mapper
+        try:
+            if p.ff is None:
+                _, img, _ = checked_frame(m, p.image, p.name)
+                p.ff = m.frontend.features(p.name, img)
+                p.sharp = sharpness(img, float(p.ff.features.scale))
+            r = m.frontend.match(m.frames[-1], p.ff)
+            w, h = p.ff.features.image_size
+            p.state, p.overlap = (TRACKED, coverage_overlap(r.params, int(w), int(h))) if r.success else (FAILED, 0.0)
+        except InputError as e:
+            p.state, p.reason, p.image, p.ff = REJECTED, str(e), None, None
+        self.counts["tracking_s"] += time.perf_counter() - t
+        return p
+
+    def _feed(self, p: Pending) -> list[Settled]:
+        self.pending.append(p)
+        act = self._decide()
+        if act is None:
+            return self._prune()
+        return self._promote(*act)
+
+    def _promote(self, pos: int, reason: str) -> list[Settled]:
+        """Pending frame ``pos`` becomes a keyframe; the frames before it are settled, those after it tracked
+        again against it."""
+        ps = self.pending
+        if reason == "coverage" and pos != max(i for i, q in enumerate(ps) if q.state == TRACKED):
+            self.counts["sharper_than_latest"] += 1
+        out = self._settle(pos)
+        chosen, rest = self.pending[0], self.pending[1:]
+        self.pending = []
+        out += self._map(chosen, reason)
+        for q in rest:
+            if q.state != REJECTED:
+                q = self._track(q)
+            out += self._feed(q)
+        return out
+
+    def _map(self, p: Pending, reason: str) -> list[Settled]:
+        try:
+            r = self.mapper.add_frame(p.image, p.name)
+        except InputError as e:
+            self.counts["frames"] += 1
+            self.counts["rejected"] += 1
+            return [Settled(p.index, p.name, p.time_s, "rejected", str(e))]
+        self.counts["frames"] += 1
+        self.counts["keyframes"] += 1
+        self.counts[f"reason_{reason}"] += 1
+        return [Settled(p.index, p.name, p.time_s, "keyframe", reason, r)]
+
+    def _prune(self) -> list[Settled]:
+        """Settle the frames that can no longer become a keyframe: those before the open window, else before the
+        last tracked frame (the fallback's)."""
+        ps = self.pending
+        tracked = [i for i, q in enumerate(ps) if q.state == TRACKED]
+        start = next((i for i in tracked if ps[i].overlap < self.params.max_overlap), None)
+        return self._settle(start if start is not None else (tracked[-1] if tracked else 0))
+
+    def _settle(self, upto: int) -> list[Settled]:
+        """The first ``upto`` pending frames leave: tracked, untracked or rejected (their image and features go)."""
+        out = []
+        c = self.counts
+        for q in self.pending[:upto]:
+            fate = {TRACKED: "tracked", FAILED: "untracked", REJECTED: "rejected"}[q.state]
+            c["frames"] += 1
+            c[fate] += 1
+            if fate == "untracked" and len(c["untracked_frames"]) < _UNTRACKED_LISTED:
+                c["untracked_frames"].append(q.index)
+            out.append(Settled(q.index, q.name, q.time_s, fate, q.reason))
+        del self.pending[:upto]
+        return out
+
+    # ---------------------------------------------------------------------------------------- checkpoint
+    def state_dict(self) -> dict:
+        """The counts of the settled frames (the pending ones are replayed on resume: module docstring)."""
+        return {k: (list(v) if isinstance(v, list) else v) for k, v in self.counts.items()}
+
+    def load_state_dict(self, d) -> None:
+        if d:
+            self.counts = _counts() | {k: (list(v) if isinstance(v, list) else v) for k, v in d.items()}
+        self.pending = []
+
+    def summary(self) -> dict:
+        """What ``report.json`` says under ``keyframes``."""
+        c = self.counts
+        return {"enabled": True, "frames_read": c["frames"], "keyframes": c["keyframes"], "tracked": c["tracked"],
+                "untracked": c["untracked"], "rejected": c["rejected"],
+                "reasons": {r: c[f"reason_{r}"] for r in REASONS},
+                "sharper_than_latest": c["sharper_than_latest"], "untracked_frames": list(c["untracked_frames"]),
+                "tracking_s": round(float(c["tracking_s"]), 3), "settings": self.params._asdict()}
+
+
+def frame_feed(cfg, kind: str, mapper) -> PassThrough:
+    """The frame feed of a run: `KeyframeSelector` when keyframes are on for an input of ``kind``, else `PassThrough`."""
+    p = KeyframeParams.from_config(cfg)
+    return KeyframeSelector(mapper, p) if p.enabled_for(kind) else PassThrough(mapper)
