@@ -299,7 +299,7 @@ def test_ros1_bag_with_camera_info_maps_like_the_folder(images, bags, folder_run
     # camera_info without distortion: used as the calibration (reported), the pixels stay as recorded
     path = frames_bag(bags / "dive.bag", images, "bgr8", 1, info=camera_info_message(_store(1)))
     out = bags / "ros1_run"
-    p = gapmap("run", path, "--topic", TOPIC, "--out", out, jit_dir=jit_cache_dir)
+    p = gapmap("run", path, "--topic", TOPIC, "--out", out, "--set", "keyframes.mode=off", jit_dir=jit_cache_dir)
     _same_trajectory(folder_run, out)
     rep = json.loads((out / "report.json").read_text())
     assert rep["camera"] == {"model": "plumb_bob", "file": f"{path}:{INFO}", "coefficients": 5,
@@ -310,7 +310,7 @@ def test_ros1_bag_with_camera_info_maps_like_the_folder(images, bags, folder_run
 def test_ros2_compressed_bag_maps_like_the_folder(images, bags, folder_run, jit_cache_dir, capsys):
     path = frames_bag(bags / "dive_ros2", images, "png", 2, "mcap")
     out = bags / "ros2_run"
-    gapmap_here(capsys, "run", path, "--out", out, "--quiet", jit_dir=jit_cache_dir)
+    gapmap_here(capsys, "run", path, "--out", out, "--quiet", "--set", "keyframes.mode=off", jit_dir=jit_cache_dir)
     _same_trajectory(folder_run, out)
     assert json.loads((out / "gapmap-run.json").read_text())["settings"]["topic"] == TOPIC  # resume checks it
     assert json.loads((out / "report.json").read_text()).get("camera") is None

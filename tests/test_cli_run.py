@@ -219,7 +219,8 @@ def test_bad_input_gets_one_clear_line(work, tiny, tiny_run, capsys):
 @pytest.mark.real_data(SPARUS_VIDEO)
 def test_real_auv_video_maps_every_frame(work, jit_cache_dir, capsys):
     out = work / "sparus"
-    gapmap_here(capsys, "run", SPARUS_VIDEO, "--out", out, "--quiet", jit_dir=jit_cache_dir)
+    gapmap_here(capsys, "run", SPARUS_VIDEO, "--out", out, "--quiet", "--set", "keyframes.mode=off",
+                jit_dir=jit_cache_dir)
     rep = _report(out)
     names, params, extra = read_trajectory(out / "trajectory.csv")
     assert rep["frames"] == len(names) == 22 and rep["skipped_frames"] == []

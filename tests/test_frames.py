@@ -134,7 +134,7 @@ def test_every_second_frame_keeps_the_input_numbers_through_a_resume(tiny_survey
 def test_a_second_of_video_maps_its_frames_with_their_numbers_and_times(video, tiny_survey, tmp_path, capsys):
     out = tmp_path / "second"
     rc, _, err = gapmap_here(capsys, "run", video, "--out", out, "--start", "00:00:01", "--end", "00:00:02",
-                          "--quiet", "--no-pictures")
+                          "--quiet", "--no-pictures", "--set", "keyframes.mode=off")  # every frame a state
     assert rc == 0, err
     names, _, extra = read_trajectory(out / "trajectory.csv")
     header = (out / "trajectory.csv").read_text().splitlines()[0].split(",")

@@ -1,0 +1,207 @@
+"""Video keyframes (`gapmap._keyframes`): the decision by itself, then `gapmap run` on a short video of real texture.
+
+The video (`benchmarks/bench_keyframes.crop_video`): 150 frames of 480x270 cropped from the real seabed photograph
+in two rows overlapping 50 %, 96 % consecutive overlap, frames 20 and 21 blurred, a gap (no overlap) between the
+rows; its truth is indexed by input frame.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import REPO, SEABED_PAIR, SPARUS_VIDEO, gapmap_here, real_data_fixture
+
+from gapmap._keyframes import KeyframeParams, coverage_overlap, decide, sharpness
+from gapmap.io import read_pairs, read_trajectory
+
+sys.path.insert(0, str(REPO / "benchmarks"))
+from bench_keyframes import crop_video  # noqa: E402
+
+FRAMES, BLURRED, FPS = 150, (20, 21), 30.0
+P = KeyframeParams(mode="on", max_overlap=0.8, min_overlap=0.6, window=3, lost_frames=3)
+T, F, X = "tracked", "failed", "rejected"
+
+
+# ---- the decision -------------------------------------------------------------------------------------------
+
+def test_the_window_opens_below_max_overlap_and_gives_its_sharpest_frame():
+    states, ov, sharp = [T, T, T, T], [0.95, 0.85, 0.75, 0.7], [9.0, 9.0, 3.0, 5.0]
+    for n in range(1, 5):  # two frames in the window: it waits for the third
+        assert decide(states[:n], ov[:n], sharp[:n], P) is None
+    assert decide(states + [T], ov + [0.65], sharp + [4.0], P) == (3, "coverage")  # not 0/1: before the window
+    # the sharpest even when it is the first of the window; a tie goes to the later frame
+    assert decide([T, T, T], [0.75, 0.7, 0.65], [8.0, 1.0, 2.0], P) == (0, "coverage")
+    assert decide([T, T, T], [0.75, 0.7, 0.65], [2.0, 2.0, 1.0], P) == (1, "coverage")
+
+
+def test_the_window_closes_early_below_min_overlap_and_at_the_end():
+    assert decide([T, T], [0.75, 0.55], [5.0, 1.0], P) == (0, "coverage")
+    assert decide([T], [0.75], [1.0], P) is None
+    assert decide([T], [0.75], [1.0], P, final=True) == (0, "coverage")
+    assert decide([T, T], [0.9, 0.85], [1.0, 1.0], P, final=True) is None  # nothing new to cover
+
+
+def test_a_blurred_frame_that_fails_to_track_waits_and_is_left_out():
+    assert decide([T, F], [0.9, 0.0], [5.0, 0.5], P) is None
+    assert decide([T, F, F], [0.9, 0.0, 0.0], [5.0, 0.5, 0.4], P) is None
+    assert decide([T, F, T, F, F], [0.9, 0, 0.85, 0, 0], [5, 0.5, 5, 1, 1], P) is None  # runs of 1 and 2 failures
+
+
+def test_lost_tracking_promotes_the_last_tracked_frame_then_enters_with_a_virtual_link():
+    # some frame tracked: it becomes the keyframe (no window open: the last tracked one; else the window's sharpest)
+    assert decide([T, T, F, F, F], [0.95, 0.9, 0, 0, 0], [5.0, 4.0, 1.0, 1.0, 1.0], P) == (1, "fallback")
+    assert decide([T, T, T, F, F, F], [0.75, 0.7, 0.95, 0, 0, 0], [9, 1, 1, 1, 1, 1], P) == (0, "fallback")
+    # nothing tracked since the last keyframe (a gap): the sharpest of the failed frames enters the map
+    assert decide([F, F, F], [0, 0, 0], [1.0, 3.0, 2.0], P) == (1, "lost")
+    # an unusable frame counts for nothing
+    assert decide([F, X, F], [0, 0, 0], [1.0, 9.0, 2.0], P) is None
+    assert decide([X, X], [0, 0], [1.0, 1.0], P) is None
+
+
+def test_sharpness_and_overlap_measures():
+    img = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_COLOR)[:270, :480] if SEABED_PAIR[0].exists() else \
+        np.random.default_rng(0).integers(0, 255, (270, 480, 3), dtype=np.uint8)
+    blurred = cv2.GaussianBlur(img, (0, 0), 3.0)
+    assert sharpness(blurred, 0.5) < 0.5 * sharpness(img, 0.5)
+    assert sharpness(img[..., 0], 1.0) > 0
+    assert coverage_overlap(np.array([1.0, 0.0, 0.0, 0.0]), 480, 270) == pytest.approx(1.0)
+    assert coverage_overlap(np.array([1.0, 0.0, 120.0, 0.0]), 480, 270) == pytest.approx(0.75)
+    assert coverage_overlap(np.array([1.0, 0.0, 240.0, 135.0]), 480, 270) == pytest.approx(0.25)
+    assert coverage_overlap(np.array([1.0, 0.0, 500.0, 0.0]), 480, 270) == 0.0
+    assert coverage_overlap(np.array([0.5, 0.0, 120.0, 67.5]), 480, 270) == pytest.approx(1.0)  # inside
+
+
+# ---- gapmap run on a video ----------------------------------------------------------------------------------
+
+@real_data_fixture(SEABED_PAIR[0], scope="module")
+def crop(tmp_path_factory):
+    d = tmp_path_factory.mktemp("kf_video")
+    return crop_video(d, FRAMES, (480, 270), blurred=BLURRED, fps=FPS), d / "groundtruth.csv"
+
+
+def _run(capsys, video, out, truth, *sets):
+    args = ["run", video, "--out", out, "--quiet", "--no-pictures"] + [a for s in sets for a in ("--set", s)]
+    rc, _, err = gapmap_here(capsys, *args)
+    assert rc == 0, err
+    rc, _, err = gapmap_here(capsys, "eval", out, "--truth", truth)
+    assert rc == 0, err
+    return (json.loads((out / "report.json").read_text()), json.loads((out / "metrics.json").read_text()),
+            read_trajectory(out / "trajectory.csv"))
+
+
+@pytest.fixture(scope="module")
+def runs(crop, tmp_path_factory):
+    d = tmp_path_factory.mktemp("kf_runs")
+    video, truth = crop
+    capsys = _NoCapture()
+    return {"on": _run(capsys, video, d / "on", truth), "off": _run(capsys, video, d / "off", truth,
+                                                                    "keyframes.mode=off"), "dir": d}
+
+
+class _NoCapture:
+    """`gapmap_here` outside a test (a module fixture has no capsys): nothing to capture."""
+
+    def readouterr(self):
+        return "", ""
+
+
+def test_a_video_maps_far_fewer_states_than_frames_and_accounts_for_every_frame(runs):
+    rep, _, (names, params, extra) = runs["on"]
+    kf = rep["keyframes"]
+    assert kf["enabled"] and kf["frames_read"] == FRAMES and rep["complete"] is True
+    assert rep["frames"] == kf["keyframes"] == len(names) <= FRAMES // 3
+    assert kf["keyframes"] + kf["tracked"] + kf["untracked"] + kf["rejected"] == FRAMES
+    assert kf["reasons"]["first"] == 1 and kf["reasons"]["coverage"] >= 10
+    # the gap: nothing tracks across it, a frame after it enters with a virtual link, and a loop joins it again
+    assert kf["reasons"]["lost"] >= 1 and rep["virtual_links_added"] >= 1
+    assert set(extra["component"]) == {0} and rep.get("unattached", []) == []
+    assert runs["off"][0]["frames"] == FRAMES and runs["off"][0]["keyframes"] == {"enabled": False}
+
+
+def test_keyframes_avoid_the_blurred_frames_and_keep_input_numbers_and_times(runs):
+    rep, _, (names, params, extra) = runs["on"]
+    frames = list(extra["frame"])
+    assert not set(BLURRED) & set(frames)
+    assert frames[0] == 0 and all(a < b for a, b in zip(frames, frames[1:])) and frames[-1] < FRAMES
+    assert names == [f"frame_{k:06d}" for k in frames]
+    assert np.allclose(extra["time_s"], np.asarray(frames) / FPS, atol=1e-3, rtol=0)
+    pairs = read_pairs(runs["dir"] / "on" / "pairs.csv")
+    assert pairs and {p["i"] for p in pairs} | {p["j"] for p in pairs} <= set(frames)
+    # consecutive keyframes overlap about max_overlap: the spacing follows the 19.5 px a frame the camera moves
+    steps = np.diff(frames)[:20]
+    assert np.median(steps) >= 3
+
+
+def test_keyframe_trajectory_is_as_accurate_as_mapping_every_frame(runs):
+    on, off = runs["on"][1], runs["off"][1]
+    assert on["frames"] < off["frames"] == FRAMES  # eval lined the keyframes up with the truth by frame
+    assert on["centre_error"]["mean"] <= off["centre_error"]["mean"] + 1.0
+    assert on["centre_error"]["max"] <= max(3.0, 1.5 * off["centre_error"]["max"])
+
+
+def test_a_resumed_keyframe_run_equals_an_uninterrupted_one(crop, runs, tmp_path):
+    """Stopped after 6 keyframes (frames pending in the selector are not in the checkpoint) and resumed: the frames
+    after the last settled one are tracked again, so the result is the uninterrupted run's."""
+    from gapmap._config import load_config
+    from gapmap._run import run_mapping
+
+    video, _ = crop
+    out = tmp_path / "resumed"
+    part = run_mapping(video, out, load_config(), end=60, stop_after=6, render=False)
+    assert part["complete"] is False and part["keyframes"]["keyframes"] == 6
+    whole = run_mapping(video, tmp_path / "whole", load_config(), end=60, render=False)
+    rest = run_mapping(video, out, load_config(), end=60, resume=True, render=False)
+    drop = lambda kf: {k: v for k, v in kf.items() if k != "tracking_s"}  # noqa: E731  (a time)
+    assert drop(rest["keyframes"]) == drop(whole["keyframes"]) and rest["complete"] is True
+    a, b = read_trajectory(out / "trajectory.csv"), read_trajectory(tmp_path / "whole" / "trajectory.csv")
+    assert a[0] == b[0] and np.allclose(a[1], b[1], atol=1e-6)
+
+
+def test_stills_map_every_frame_by_default(crop, tmp_path, capsys):
+    video, _ = crop
+    cap, d = cv2.VideoCapture(str(video)), tmp_path / "stills"
+    d.mkdir()
+    for k in range(12):
+        ok, img = cap.read()
+        cv2.imwrite(str(d / f"img_{k:03d}.png"), img)
+    cap.release()
+    rc, _, err = gapmap_here(capsys, "run", d, "--out", tmp_path / "out", "--quiet", "--no-pictures")
+    assert rc == 0, err
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["frames"] == 12 and rep["keyframes"] == {"enabled": False} and rep["complete"] is True
+    rc, _, err = gapmap_here(capsys, "run", d, "--out", tmp_path / "kf", "--quiet", "--no-pictures",
+                             "--set", "keyframes.mode=on")
+    assert rc == 0, err
+    rep = json.loads((tmp_path / "kf" / "report.json").read_text())
+    assert rep["keyframes"]["enabled"] and rep["frames"] < 12 and rep["keyframes"]["frames_read"] == 12
+
+
+def test_bad_keyframe_settings_are_one_line(crop, tmp_path, capsys):
+    video, _ = crop
+    for sets in (["keyframes.mode=sometimes"], ["keyframes.max_overlap=0.5", "keyframes.min_overlap=0.7"]):
+        rc, _, err = gapmap_here(capsys, "run", video, "--out", tmp_path / "o", "--quiet",
+                                 *[a for s in sets for a in ("--set", s)])
+        assert rc == 2 and len(err.strip().splitlines()) == 1 and "keyframes." in err, err
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.real_data(SPARUS_VIDEO)
+def test_the_real_auv_video_still_maps_with_keyframes(tmp_path, capsys):
+    rc, _, err = gapmap_here(capsys, "run", SPARUS_VIDEO, "--out", tmp_path / "o", "--quiet", "--no-pictures")
+    assert rc == 0, err
+    rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    names, params, extra = read_trajectory(tmp_path / "o" / "trajectory.csv")
+    kf = rep["keyframes"]
+    assert kf["enabled"] and kf["frames_read"] == 22 and rep["complete"] is True
+    # the camera turns slowly (5 fps): a keyframe every ~10 frames, each matched with the one before, to the end
+    assert rep["frames"] == len(names) == kf["keyframes"] >= 3 and np.all(np.isfinite(params))
+    assert kf["keyframes"] + kf["tracked"] == 22 and rep["virtual_links_added"] == 0
+    assert extra["frame"][-1] >= 15 and set(extra["component"]) == {0}
+    consecutive = {(p["i"], p["j"]) for p in read_pairs(tmp_path / "o" / "pairs.csv")
+                   if p["kind"] == "consecutive" and p["status"] == "matched"}
+    assert consecutive == set(zip(extra["frame"][:-1], extra["frame"][1:]))
