@@ -205,3 +205,24 @@ def test_the_real_auv_video_still_maps_with_keyframes(tmp_path, capsys):
     consecutive = {(p["i"], p["j"]) for p in read_pairs(tmp_path / "o" / "pairs.csv")
                    if p["kind"] == "consecutive" and p["status"] == "matched"}
     assert consecutive == set(zip(extra["frame"][:-1], extra["frame"][1:]))
+
+
+def test_only_a_few_frames_are_held_whatever_the_length(crop):
+    """Memory follows the map: the selector holds images and features only of the frames that may still become a
+    keyframe (the window, the last tracked frame, the failed ones), a few at any moment."""
+    from gapmap._config import load_config
+    from gapmap._keyframes import KeyframeSelector
+    from gapmap._mapper import OnlineMapper
+    from gapmap.io import open_frames
+
+    video, _ = crop
+    mapper = OnlineMapper(load_config())
+    sel = KeyframeSelector(mapper, KeyframeParams.from_config(load_config())._replace(mode="on"))
+    held, settled = [], []
+    for fr in open_frames(video, end=90):
+        settled += sel.push(fr)
+        held.append(sum(p.image is not None for p in sel.pending))
+    settled += sel.flush()
+    assert [s.index for s in settled] == list(range(90)) and not sel.pending
+    assert max(held) <= sel.params.window + sel.params.lost_frames
+    assert mapper.n == sum(s.fate == "keyframe" for s in settled) < 30
