@@ -9,7 +9,9 @@ Frame numbers in the files: the mapper numbers its states 0..N-1 in the order it
 keeps those); the driver keeps each state's input frame (`gapmap.io.Frame.index`, its place among ALL frames of
 the input, and ``time_s``) and writes that: ``trajectory.csv``'s ``frame``, ``pairs.csv``'s ``i`` and ``j`` and
 ``report.json``'s pieces (``unattached``) are input frame indices, so with ``--every``, a range or skipped frames
-they still line up with the input and its truth (`input_frames`).
+they still line up with the input and its truth (`input_frames`). The frames reach the mapper through the run's
+feed (`gapmap._keyframes`): for a video or a bag only keyframes become states, the other frames are tracked;
+``seen`` and the checkpoint count the frames the feed has settled, so a resume replays the ones it still held.
 
 Crash safety: every ``run.checkpoint_every`` mapped frames (later when the last checkpoint is still being written
 or the checkpoints would take more than ``CHECKPOINT_SHARE`` of the time; and on SIGINT / SIGTERM, and at the end) the mapper
