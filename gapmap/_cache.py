@@ -237,8 +237,9 @@ class CachedFrontEnd:
             self._strong_cap = int(lp["cache_frames"])
             self._strong_lock = threading.Lock()  # the mapper's bridge worker (gapmap._bridges) computes them too
 
-    def features(self, name: str, image: np.ndarray) -> FrameFeatures:
-        """`FrameFeatures` of ``image`` (looked up by ``name`` and pixel digest, else extracted and stored)."""
+    def features(self, name: str, image: np.ndarray, store: bool = True) -> FrameFeatures:
+        """`FrameFeatures` of ``image`` (looked up by ``name`` and pixel digest, else extracted and, when ``store``,
+        stored: a video frame that is only tracked is not, `gapmap._keyframes`)."""
         f = None
         if self.cache is not None:
             digest = image_digest(image)
@@ -246,16 +247,17 @@ class CachedFrontEnd:
         pre = preprocess(image, self.cfg) if (f is None or self.loop_cfg is not None) else None
         if f is None:
             f = self.extractor.describe(*pre)
-            if self.cache is not None:
+            if self.cache is not None and store:
                 self.cache.put_features(self.settings, name, digest, f)
         if self.loop_cfg is None:
             return FrameFeatures(name, f, features_digest(f))
         # raw, not PNG: encoding costs 1.5-4 ms a frame, the raw image 49 KB at 256x192
         return FrameFeatures(name, f, features_digest(f), np.ascontiguousarray(pre[0]), tuple(float(v) for v in pre[1]))
 
-    def match(self, a: FrameFeatures, b: FrameFeatures) -> PairResult:
-        """`PairResult` of the pair ``(a, b)``: ``params`` is ``aHb`` (maps frame b into frame a)."""
-        return self._match(a.features, b.features, a.digest, b.digest, self.settings, self.cfg)
+    def match(self, a: FrameFeatures, b: FrameFeatures, store: bool = True) -> PairResult:
+        """`PairResult` of the pair ``(a, b)``: ``params`` is ``aHb`` (maps frame b into frame a); ``store``: put a
+        new result in the cache."""
+        return self._match(a.features, b.features, a.digest, b.digest, self.settings, self.cfg, store)
 
     def match_strong(self, a: FrameFeatures, b: FrameFeatures) -> PairResult:
         """The loop path's `PairResult` of ``(a, b)``: the ``[loop]`` front-end's features and thresholds
@@ -303,12 +305,13 @@ class CachedFrontEnd:
         seed = int.from_bytes(hashlib.blake2b(f"{self.seed}|{da}|{db}{tag}".encode(), digest_size=8).digest(), "little")
         return np.random.default_rng(seed)
 
-    def _match(self, fa: Features, fb: Features, da: str, db: str, settings: str, cfg: Config) -> PairResult:
+    def _match(self, fa: Features, fb: Features, da: str, db: str, settings: str, cfg: Config,
+               store: bool = True) -> PairResult:
         if self.cache is not None:
             hit = self.cache.get_pair(settings, da, db, self.seed)
             if hit is not None:
                 return hit
         result = match_pair(fa, fb, cfg, rng=self._pair_rng(da, db))
-        if self.cache is not None:
+        if self.cache is not None and store:
             self.cache.put_pair(settings, da, db, self.seed, result)
         return result

@@ -25,7 +25,8 @@ After a new keyframe the frames after it are tracked again against it (`Keyframe
 moment is a function of the last keyframe and the frames after it: a resumed run, which replays the frames after
 the last settled one, reproduces an uninterrupted run. Memory: a pending frame keeps its image and features only
 while it can still become a keyframe (the window, the last tracked frame, the failed frames of the current run):
-at most a few frames, whatever the length of the input; a settled frame keeps nothing.
+at most a few frames, whatever the length of the input; a settled frame keeps nothing, and the match cache stores
+only the keyframes' features and pairs (a tracked frame's would grow it by ~15 KB a frame).
 
 ``keyframes.mode``: ``auto`` (on for video and bags, off for folders of stills), ``on``, ``off``. Off, `PassThrough`
 maps every frame as before.
@@ -233,9 +234,9 @@ class KeyframeSelector(PassThrough):
         try:
             if p.ff is None:
                 _, img, _ = checked_frame(m, p.image, p.name)
-                p.ff = m.frontend.features(p.name, img)
+                p.ff = m.frontend.features(p.name, img, store=False)  # a keyframe's are stored when mapped
                 p.sharp = sharpness(img, float(p.ff.features.scale))
-            r = m.frontend.match(m.frames[-1], p.ff)
+            r = m.frontend.match(m.frames[-1], p.ff, store=False)
             w, h = p.ff.features.image_size
             p.state, p.overlap = (TRACKED, coverage_overlap(r.params, int(w), int(h))) if r.success else (FAILED, 0.0)
         except InputError as e:
