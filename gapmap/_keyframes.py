@@ -230,19 +230,23 @@ class KeyframeSelector(PassThrough):
     def _track(self, p: Pending) -> Pending:
         """``p`` matched with the last keyframe (its features extracted first, once)."""
         t = time.perf_counter()
-        m = self.mapper
         try:
-            if p.ff is None:
-                _, img, _ = checked_frame(m, p.image, p.name)
-                p.ff = m.frontend.features(p.name, img, store=False)  # a keyframe's are stored when mapped
-                p.sharp = sharpness(img, float(p.ff.features.scale))
-            r = m.frontend.match(m.frames[-1], p.ff, store=False)
-            w, h = p.ff.features.image_size
-            p.state, p.overlap = (TRACKED, coverage_overlap(r.params, int(w), int(h))) if r.success else (FAILED, 0.0)
+            with self.mapper.bridges.cores():  # one numba thread fewer while the mapper's bridge worker holds a core
+                self._match_last(p)
         except InputError as e:
             p.state, p.reason, p.image, p.ff = REJECTED, str(e), None, None
         self.counts["tracking_s"] += time.perf_counter() - t
         return p
+
+    def _match_last(self, p: Pending) -> None:
+        m = self.mapper
+        if p.ff is None:
+            _, img, _ = checked_frame(m, p.image, p.name)
+            p.ff = m.frontend.features(p.name, img, store=False)  # a keyframe's are stored when mapped
+            p.sharp = sharpness(img, float(p.ff.features.scale))
+        r = m.frontend.match(m.frames[-1], p.ff, store=False)
+        w, h = p.ff.features.image_size
+        p.state, p.overlap = (TRACKED, coverage_overlap(r.params, int(w), int(h))) if r.success else (FAILED, 0.0)
 
     def _feed(self, p: Pending) -> list[Settled]:
         self.pending.append(p)
