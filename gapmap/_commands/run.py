@@ -60,6 +60,11 @@ def summary(rep: dict, out) -> str:
              f"  matched pairs {rep['successfully_matched_pairs']}, unsuccessful attempts "
              f"{rep['unsuccessful_attempts']}, virtual links {rep['virtual_links_added']} added / "
              f"{rep['virtual_links_removed']} removed, corrections {rep['corrections']}"]
+    kf = rep.get("keyframes") or {}
+    if kf.get("enabled"):
+        why = ", ".join(f"{n} {r}" for r, n in kf["reasons"].items() if n)
+        lines.append(f"  keyframes: {kf['keyframes']} of {kf['frames_read']} frames read ({why}); {kf['tracked']} "
+                     f"tracked, {kf['untracked']} failed to track")
     if rep.get("camera"):
         cam = rep["camera"]
         lines.append(f"  frames undistorted ({cam['model']}, {cam['coefficients']} coefficients) with {cam['file']}")
