@@ -192,9 +192,10 @@ def test_bad_keyframe_settings_are_one_line(crop, tmp_path, capsys):
 
 @pytest.mark.real_data(SPARUS_VIDEO)
 def test_the_real_auv_video_still_maps_with_keyframes(tmp_path, capsys):
-    rc, _, err = gapmap_here(capsys, "run", SPARUS_VIDEO, "--out", tmp_path / "o", "--quiet", "--no-pictures")
+    rc, _, err = gapmap_here(capsys, "run", SPARUS_VIDEO, "--out", tmp_path / "o", "--no-pictures")
     assert rc == 0, err
     rep = json.loads((tmp_path / "o" / "report.json").read_text())
+    assert f"keyframes: {rep['frames']} of 22 frames read (1 first, " in err  # the summary says so
     names, params, extra = read_trajectory(tmp_path / "o" / "trajectory.csv")
     kf = rep["keyframes"]
     assert kf["enabled"] and kf["frames_read"] == 22 and rep["complete"] is True
