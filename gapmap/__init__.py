@@ -3,6 +3,8 @@
 The curated API (heavier modules load on first use, so ``import gapmap`` stays light):
 
 - `OnlineMapper`: the paper's online loop, one frame at a time (live use).
+- `KeyframeSelector`: video frames into an `OnlineMapper`, only those that add coverage (what ``gapmap run`` does
+  for a video).
 - `run_mapping`: map a folder, glob or video into an output folder (what ``gapmap run`` does).
 - `simulate_survey`: a synthetic survey with exact ground truth (``gapmap simulate``).
 - `open_frames`: read a folder, glob or video as frames.
@@ -21,6 +23,7 @@ from ._errors import ConfigError, GapmapError, InputError
 
 _LAZY = {
     "OnlineMapper": "gapmap._mapper",
+    "KeyframeSelector": "gapmap._keyframes",
     "run_mapping": "gapmap._run",
     "simulate_survey": "gapmap.simulate",
     "open_frames": "gapmap.io",

@@ -191,13 +191,19 @@ class PassThrough:
 class KeyframeSelector(PassThrough):
     """The stateful side of `decide`: tracks each frame against the mapper's last frame (its last keyframe), maps
     the frames `decide` promotes (`OnlineMapper.add_frame`), and returns the frames it settles, in input order
-    (`Settled`; a frame is settled once nothing later can change its fate)."""
+    (`Settled`; a frame is settled once nothing later can change its fate). ``params``: default the mapper's
+    ``[keyframes]`` settings.
+
+    From Python, frames of a live camera: ``sel = KeyframeSelector(mapper)``; ``for fr in frames: sel.push(fr)``
+    (``fr``: a `gapmap.io.Frame`, or anything with ``index, name, image, time_s``); ``sel.flush()`` at the end,
+    then ``mapper.finish()``.
+    """
 
     enabled = True
 
-    def __init__(self, mapper, params: KeyframeParams):
+    def __init__(self, mapper, params: KeyframeParams | None = None):
         super().__init__(mapper)
-        self.params = params
+        self.params = KeyframeParams.from_config(mapper.cfg) if params is None else params
         self.pending: list[Pending] = []
 
     @property

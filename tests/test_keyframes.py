@@ -227,3 +227,15 @@ def test_only_a_few_frames_are_held_whatever_the_length(crop):
     assert [s.index for s in settled] == list(range(90)) and not sel.pending
     assert max(held) <= sel.params.window + sel.params.lost_frames
     assert mapper.n == sum(s.fate == "keyframe" for s in settled) < 30
+
+
+def test_the_python_api_selects_the_same_keyframes_as_the_command(crop, runs):
+    import gapmap
+    from gapmap.io import open_frames
+
+    video, _ = crop
+    mapper = gapmap.OnlineMapper(gapmap.load_config())
+    sel = gapmap.KeyframeSelector(mapper)
+    keyframes = [s.index for fr in open_frames(video) for s in sel.push(fr) if s.fate == "keyframe"]
+    keyframes += [s.index for s in sel.flush() if s.fate == "keyframe"]
+    assert keyframes == list(runs["on"][2][2]["frame"])
