@@ -126,7 +126,8 @@ def test_a_video_maps_far_fewer_states_than_frames_and_accounts_for_every_frame(
 def test_keyframes_avoid_the_blurred_frames_and_keep_input_numbers_and_times(runs):
     rep, _, (names, params, extra) = runs["on"]
     frames = list(extra["frame"])
-    assert not set(BLURRED) & set(frames)
+    # the window after keyframe 15 opens at frame 20 (overlap just below 0.8): 20 and 21 are its first members
+    assert 15 in frames and not set(BLURRED) & set(frames)
     assert frames[0] == 0 and all(a < b for a, b in zip(frames, frames[1:])) and frames[-1] < FRAMES
     assert names == [f"frame_{k:06d}" for k in frames]
     assert np.allclose(extra["time_s"], np.asarray(frames) / FPS, atol=1e-3, rtol=0)
