@@ -9,7 +9,9 @@ Frame numbers in the files: the mapper numbers its states 0..N-1 in the order it
 keeps those); the driver keeps each state's input frame (`gapmap.io.Frame.index`, its place among ALL frames of
 the input, and ``time_s``) and writes that: ``trajectory.csv``'s ``frame``, ``pairs.csv``'s ``i`` and ``j`` and
 ``report.json``'s pieces (``unattached``) are input frame indices, so with ``--every``, a range or skipped frames
-they still line up with the input and its truth (`input_frames`).
+they still line up with the input and its truth (`input_frames`). The frames reach the mapper through the run's
+feed (`gapmap._keyframes`): for a video or a bag only keyframes become states, the other frames are tracked;
+``seen`` and the checkpoint count the frames the feed has settled, so a resume replays the ones it still held.
 
 Crash safety: every ``run.checkpoint_every`` mapped frames (later when the last checkpoint is still being written
 or the checkpoints would take more than ``CHECKPOINT_SHARE`` of the time; and on SIGINT / SIGTERM, and at the end) the mapper
@@ -54,6 +56,7 @@ from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
 from ._input_digest import MappedFrames, check_resumed, frame_digest, note_missing, recorded_digests
 from ._interrupt import Interrupted, deferred_signals, pause_point
+from ._keyframes import frame_feed
 from ._compile_log import compilations
 from ._mapper import OnlineMapper
 from ._records import MapResult
@@ -355,6 +358,7 @@ class _Progress:
         self.recorded: list[str] | None = None  # the checkpoint's (`check_resumed`)
         self.consumed = 0  # frames consumed before this session (from the checkpoint)
         self.writer = _BackgroundWriter()
+        self.feed = frame_feed(mapper.cfg, source.kind, mapper)  # keyframes, or every frame (`gapmap._keyframes`)
         self._c0 = compilations()
         self._next_at = 0.0  # perf_counter time before which no background checkpoint starts (`due`)
 
@@ -371,6 +375,7 @@ class _Progress:
         self.recorded = recorded_digests(ckpt)
         self.digests[:] = self.recorded or [""] * len(self.seen)
         self.frames[:] = [(int(k), t) for k, t in ckpt["frames"]]
+        self.feed.load_state_dict(ckpt.get("keyframes"))
         self._c0 = compilations()
 
     def report(self, complete: bool) -> dict:
@@ -378,6 +383,7 @@ class _Progress:
         skipped = [{"name": n, "reason": r} for n, r in list(self.source.skipped) + self.rejected]
         rep.update(complete=complete, method="proposed", input=self.settings["input"], skipped_frames=skipped,
                    camera=self.source.camera, decoding=getattr(self.source, "decoding", None),
+                   keyframes=self.feed.summary(),
                    wall_s=self.prior_wall + time.perf_counter() - self.t_wall,
                    jit_compilations_process=compilations() - self._c0)
         return rep
@@ -385,7 +391,7 @@ class _Progress:
     def _record(self, complete: bool) -> dict:
         return {"version": _CHECKPOINT_VERSION, "settings": self.settings, "consumed": len(self.seen),
                 "seen": list(self.seen), "seen_digests": list(self.digests), "rejected": list(self.rejected),
-                "frames": list(self.frames), "complete": complete,
+                "frames": list(self.frames), "complete": complete, "keyframes": self.feed.state_dict(),
                 "mapper": self.mapper.state_dict(), "wall_s": self.prior_wall + time.perf_counter() - self.t_wall}
 
     def checkpoint(self, complete: bool) -> None:
@@ -468,6 +474,26 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
 
     consumed = 0
     new = 0  # frames mapped in this session
+    pushed: dict[str, str] = {}  # digests of the frames the feed holds, until they settle
+
+    def settle(frames) -> bool:
+        """Record the frames the feed settled (mapped, tracked or refused); whether one was mapped."""
+        nonlocal new
+        r = None
+        for s in frames:
+            seen.append(s.name)  # after the frame: a checkpoint never counts a frame it does not hold
+            progress.digests.append(pushed.pop(s.name, ""))
+            if s.fate == "rejected":
+                rejected.append((s.name, s.reason))
+                _warn(f"skipped frame {s.name}: {s.reason}")
+            if s.report is not None:
+                r = s.report
+                mapped.append((s.index, s.time_s))
+                new += 1
+        if r is not None and not quiet:
+            bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
+                            ms=f"{r.latency_s * 1e3:.0f}", refresh=False)
+        return r is not None
     try:
         for fr in source:
             warn_skipped()
@@ -478,21 +504,9 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                                      "changed (use --force to start over)")
                 check_resumed(progress.recorded, consumed - 1, source, fr)
                 continue
-            try:
-                r = mapper.add_frame(fr.image, fr.name)
-            except InputError as e:
-                rejected.append((fr.name, str(e)))
-                _warn(f"skipped frame {fr.name}: {e}")
-                r = None
-            seen.append(fr.name)  # after the frame: a checkpoint never counts a frame it does not hold
-            progress.digests.append(frame_digest(source, fr))
+            pushed[fr.name] = frame_digest(source, fr)  # now: a tracked frame's image is gone when it settles
+            r = settle(progress.feed.push(fr))
             bar.update(1)
-            if r is not None:
-                mapped.append((int(fr.index), fr.time_s))
-                new += 1
-                if not quiet:
-                    bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
-                                    ms=f"{r.latency_s * 1e3:.0f}", refresh=False)
             pause_point("frame")
             if signals.requested is not None:
                 stop_here()
@@ -501,8 +515,9 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                 raise Interrupted(signals.requested, saved=True)
             if stop_after is not None and new >= stop_after:
                 return stop_here()
-            if r is not None and mapper.n % every_n == 0 and progress.due():
+            if r and mapper.n % every_n == 0 and progress.due():
                 progress.in_background()
+        settle(progress.feed.flush())
         warn_skipped()
     except Interrupted as e:
         if not e.saved:  # a second signal mid-frame: the mapper may be half-updated, the last checkpoint is not
@@ -535,7 +550,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     mapper.finish()
     result = mapper.result()
     # complete = every selected frame is in the map or listed as skipped with its reason
-    accounted = len(result.names) + len(rejected) == len(seen) and (total is None or len(seen) + len(source.skipped) == total)
+    accounted = len(result.names) + len(rejected) + progress.feed.unmapped == len(seen) and (total is None or len(seen) + len(source.skipped) == total)
     if not accounted:
         _warn(f"{len(seen) + len(source.skipped)} frames read, {len(result.names)} mapped and "
               f"{len(rejected) + len(source.skipped)} skipped: the run is not complete")
