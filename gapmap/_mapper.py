@@ -97,6 +97,7 @@ from ._mapper_report import piece_frames  # noqa: F401  (imported from here by t
 from ._mapper_steps import STAGES, Link, Observed, checked_frame, consecutive_step, update_step
 from ._online_correction import correct, maybe_correct
 from ._records import FrameReport, MapResult, PairRow
+from ._updates import Publisher, Subscription
 from .features import make_similarity_index
 from .geometry import host
 
@@ -123,6 +124,7 @@ class OnlineMapper:
         self.frontend = CachedFrontEnd(cfg, cache, seed=seed)
         self.bridges = Bridges(self.params.defer)  # the deferred second chances and their worker thread
         self.seed = int(seed)
+        self.updates = Publisher()  # map updates for live displays (`subscribe`); costs nothing unsubscribed
         self.forbid_pairs: frozenset[tuple[int, int]] = frozenset(
             (min(int(a), int(b)), max(int(a), int(b))) for a, b in forbid_pairs)
         self._reset()
@@ -164,8 +166,19 @@ class OnlineMapper:
     def add_frame(self, image: np.ndarray, name: str | None = None) -> FrameReport:
         """Map one new frame (any dtype, grey or BGR); raises `InputError` for an unusable frame, in which case
         the mapper is left exactly as before."""
+        t_frame = time.time()
         with self.bridges.cores():  # one numba thread fewer while the bridge worker holds a core
-            return self._add_frame(image, name)
+            report = self._add_frame(image, name)
+        self.updates.frame(self, report, image, t_frame)  # hands a snapshot to the subscribers, never waits
+        return report
+
+    def subscribe(self, preview_px: int = 0, callback=None) -> Subscription:
+        """Map updates (`gapmap._updates.MapUpdate`) after every frame and after `finish`: iterate the returned
+        `Subscription` (or ``get(timeout)``), or pass ``callback(update)``, called on a thread of its own. The
+        mapping thread never waits for a reader: a reader that falls behind gets the newest state with what
+        changed meanwhile merged in. ``preview_px`` > 0: each update carries the new frame at most that many px
+        on a side (``previews``). ``close()`` the subscription to stop."""
+        return self.updates.subscribe(preview_px, callback)
 
     def _add_frame(self, image: np.ndarray, name: str | None) -> FrameReport:
         t_start, c0, tm = time.perf_counter(), compilations(), {s: 0.0 for s in STAGES}
@@ -241,18 +254,20 @@ class OnlineMapper:
         self._finish_time = time.perf_counter() - t0
         self._count_compiles(c0)
         self.finished = True
+        self.updates.finished(self)
 
     # ------------------------------------------------------------------------------------------ queries
     def trajectory(self) -> np.ndarray:
         """``(N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic frame = frame 0), ORIGINAL px."""
         return host.canonical(self.estimator.means()[: self.n]) if self.n else np.zeros((0, 4))
 
-    def marginals(self) -> np.ndarray:
-        """``(N, 4, 4)`` marginal covariance of every frame (of the canonical ``s > 0`` form)."""
-        if not self.n:
+    def marginals(self, frames=None) -> np.ndarray:
+        """``(N, 4, 4)`` marginal covariance of every frame (or of ``frames``) in the canonical ``s > 0`` form."""
+        frames = np.arange(self.n) if frames is None else np.asarray(frames, np.int64).reshape(-1)
+        if not len(frames):
             return np.zeros((0, 4, 4))
-        marg = self.estimator.marginals(np.arange(self.n))
-        neg = self.estimator.means()[: self.n, 0] < 0  # in the canonical s > 0 form, d s flips sign
+        marg = self.estimator.marginals(frames)
+        neg = self.estimator.means()[frames, 0] < 0  # in the canonical s > 0 form, d s flips sign
         marg[neg, 0, 1:] *= -1.0
         marg[neg, 1:, 0] *= -1.0
         return marg

@@ -62,14 +62,14 @@ from ._survey_checks import check_frame_size, check_survey_memory  # noqa: F401 
 from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
 
 OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png",
-                "trajectory.png", EVENTS, "metrics.json",
+                "coverage.png", "coverage.pgw", "trajectory.png", EVENTS, "metrics.json",
                 # the tiled full-resolution mosaic (mosaic.tiled): pyramidal TIFF + world file, Deep Zoom + viewer
                 "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
 # what `--force` may remove (the match cache stays: still valid), the pickles of an older gapmap included
 RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix(), *LEGACY_FILES)
 # what a run claims in its folder's manifest (`gapmap._outdir.OutputFolder.claim`) before writing it
 _TABLES = (CHECKPOINT.as_posix(), "trajectory.csv", "pairs.csv", "report.json", "metrics.json")
-_PICTURES = ("mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png", "trajectory.png",
+_PICTURES = ("mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png", "coverage.png", "coverage.pgw", "trajectory.png",
              "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
 # at most this share of a run's time goes to background checkpoints (`_Progress.due`)
 CHECKPOINT_SHARE = 0.1
@@ -258,7 +258,7 @@ def _progress(total: int | None, initial: int, quiet: bool):
 def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, resume: bool = False,
                 force: bool = False, quiet: bool = True, every: int = 1, start=None, end=None,
                 render: bool = True, stop_after: int | None = None, calibration=None, topic: str | None = None,
-                camera_info: str | bool | None = None) -> dict:
+                camera_info: str | bool | None = None, watch=None) -> dict:
     """Map ``input`` (folder, glob, video or ROS bag) online into ``out_dir``; returns the report (``report.json``).
 
     ``calibration``: a `gapmap.io.Calibration` or its file: every frame is undistorted as it is read (INTERFACE.md,
@@ -269,6 +269,8 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     ``cache_dir``: the match cache (default ``out_dir/cache``; ``run.cache = false`` disables it).
     ``stop_after``: map at most this many new frames, checkpoint and return (``"complete": false``), for
     tests of ``resume`` and for mapping a long survey in sessions.
+    ``watch(mapper, source)``: called once the mapper exists, before the first frame, e.g. to
+    `OnlineMapper.subscribe` to its map updates (``gapmap run --live`` does, `gapmap.live`).
 
     Order: settings, input and output folder are checked before anything is written (`gapmap._outdir`);
     SIGINT / SIGTERM stop at the next safe point (module docstring: a frame boundary or the final correction with a
@@ -297,7 +299,7 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
         with deferred_signals() as signals, writing(str(out)), ExitStack() as closing:
             rep = _map(source, folder, closing, cfg, settings, signals, cache_dir=cache_dir, seed=seed,
                        resume=resume, quiet=quiet, render=render, stop_after=stop_after, every_n=every_n,
-                       t_wall=t_wall)
+                       t_wall=t_wall, watch=watch)
             folder.settle()  # the manifest names what this run wrote, no more
             return rep
     except BaseException:
@@ -424,7 +426,7 @@ class _Progress:
 
 
 def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings: dict, signals, *, cache_dir,
-         seed, resume, quiet, render, stop_after, every_n, t_wall) -> dict:
+         seed, resume, quiet, render, stop_after, every_n, t_wall, watch=None) -> dict:
     """The body of `run_mapping` once the folder is ours (locked, manifest written); ``closing`` closes the match
     cache when the run ends (its write-ahead log merged: the folder does not change after gapmap exits). Every
     file is claimed in the manifest before it is written (`OutputFolder.claim`)."""
@@ -450,6 +452,8 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     progress = _Progress(out, settings, mapper, source, t_wall)
     if ckpt is not None:
         progress.restore(ckpt)
+    if watch is not None:
+        watch(mapper, source)
     done, seen, rejected, mapped = progress.consumed, progress.seen, progress.rejected, progress.frames
     bar = _progress(total, done, quiet)
 

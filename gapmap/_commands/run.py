@@ -51,6 +51,13 @@ def _position(text):
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_input_arguments(parser)
     parser.add_argument("--resume", action="store_true", help="continue the interrupted run in OUT_DIR")
+    parser.add_argument("--live", nargs="?", type=int, const=8765, default=None, metavar="PORT",
+                        help="serve a live view of the map on http://127.0.0.1:PORT/ (default 8765; 0: a free port; "
+                             "the address: --set run.live_host=...); after the run it keeps showing the final map "
+                             "until Ctrl-C (see --live-linger)")
+    parser.add_argument("--live-linger", type=float, default=None, metavar="SECONDS",
+                        help="with --live: keep serving the final map this long after the run, then exit "
+                             "(0: exit at once; default: until Ctrl-C)")
 
 
 def summary(rep: dict, out) -> str:
@@ -84,10 +91,41 @@ def main(args: argparse.Namespace) -> int:
     if args.resume and args.force:
         raise ConfigError("--resume and --force exclude each other")
     cfg = load_config(args.config, args.set)
-    rep = run_mapping(args.input, args.out, cfg, cache_dir=args.cache_dir, seed=args.seed, resume=args.resume,
-                      force=args.force, quiet=args.quiet, every=args.every, start=_position(args.start),
-                      end=_position(args.end), render=not args.no_pictures, calibration=args.calibration,
-                      **bag_options(args))
-    if not args.quiet:
-        print(summary(rep, args.out), file=sys.stderr)
+    live = _live_server(args, cfg)  # binds its port now: a port in use fails before any mapping
+    rep = None
+    try:
+        rep = run_mapping(args.input, args.out, cfg, cache_dir=args.cache_dir, seed=args.seed, resume=args.resume,
+                          force=args.force, quiet=args.quiet, every=args.every, start=_position(args.start),
+                          end=_position(args.end), render=not args.no_pictures, calibration=args.calibration,
+                          watch=None if live is None else live.attach, **bag_options(args))
+        if not args.quiet:
+            print(summary(rep, args.out), file=sys.stderr)
+        if live is not None:
+            live.finish_run(rep)
+            live.linger(args.live_linger)
+    finally:
+        if live is not None:
+            if rep is None:
+                live.finish_run(None)
+            live.close()
     return 0
+
+
+def _live_server(args: argparse.Namespace, cfg):
+    """The `gapmap.live.LiveServer` of ``--live PORT`` (None without it), its address printed."""
+    from .._errors import ConfigError
+
+    if args.live is None:
+        if args.live_linger is not None:
+            raise ConfigError("--live-linger needs --live")
+        return None
+    if not 0 <= args.live <= 65535:
+        raise ConfigError(f"--live: port {args.live} is not a port number (0-65535)")
+    if args.live_linger is not None and not args.live_linger >= 0:
+        raise ConfigError("--live-linger: give a number of seconds >= 0")
+    from ..live import LiveServer
+
+    r = cfg["run"]
+    live = LiveServer(r["live_host"], args.live, r["live_preview_px"], r["live_max_pixels"])
+    print(f"gapmap: live view at {live.url}", file=sys.stderr, flush=True)
+    return live

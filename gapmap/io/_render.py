@@ -57,6 +57,7 @@ from ._mosaic import (
     store_to_frame,
     to_bgr,
     world_file,
+    write_coverage,
     write_world_file,
 )
 from ._mosaic._tiled import Overview, require_pyvips, write_tiled
@@ -149,7 +150,7 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
                   frame_gain: bool = False, bands: int = 4, tile_px: int = 1024, memory_mb: int = 512,
                   seams_path: str | Path | None = None, flat_path: str | Path | None = None,
                   tiled: str = "off", tiled_compression: str = "jpeg", tiled_max_pixels: int = 4_000_000_000,
-                  config: dict | None = None) -> dict:
+                  coverage_path: str | Path | None = None, config: dict | None = None) -> dict:
     """Write the mosaic to ``path`` (PNG) and its world file beside it (``path`` with suffix ``.pgw``).
 
     ``images`` yields ``(frame index, image)`` in drawing order, read once. ``method`` (one of `METHODS`; None:
@@ -157,9 +158,12 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
     module docstring. ``bands``: pyramid levels of ``"multiband"``; ``tile_px``: tile side of the seam methods;
     ``memory_mb``: frames beyond this are kept in a memory-mapped temporary file. ``seams_path``,
     ``flat_path``: optional PNGs of the seam map and of the flat field (grey, brightest = 255). ``tiled``,
-    ``tiled_compression``, ``tiled_max_pixels``: the tiled full-resolution output (module docstring). ``config``: a
-    ``[mosaic]`` section (gapmap/data/default.toml): its keys replace the keyword arguments, and with
-    ``pictures = true`` the seam map and flat field go beside ``path`` as ``seams.png`` and ``flatfield.png``.
+    ``tiled_compression``, ``tiled_max_pixels``: the tiled full-resolution output (module docstring).
+    ``coverage_path``: ``coverage.png`` (+ ``.pgw``), how many frames saw each point and the holes
+    (`_mosaic._coverage`), its numbers in ``report["coverage"]``. ``config``: a ``[mosaic]`` section
+    (gapmap/data/default.toml): its keys replace the keyword arguments, and with ``pictures = true`` the seam map
+    and flat field go beside ``path`` as ``seams.png`` and ``flatfield.png``, with ``coverage = true`` the coverage as
+    ``coverage.png``.
 
     Returns ``{"size": (W, H), "scale": mosaic px -> canvas px, "frames": drawn, "warning": str | None,
     "report": the dict for report.json (size, scale, origin, world_file, method, illumination, ...; with a tiled
@@ -176,6 +180,8 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
         tiled_max_pixels = int(c.get("tiled_max_pixels", tiled_max_pixels))
         if c.get("pictures", False):
             seams_path, flat_path = Path(path).with_name("seams.png"), Path(path).with_name("flatfield.png")
+        if c.get("coverage", False):
+            coverage_path = Path(path).with_name("coverage.png")
     method = method or ("feather" if blend else "last_on_top")
     # bad settings fail here, before any frame is read (the tiled output's method too: gapmap._settings.RULES)
     check_section("mosaic", {"method": method, "illumination": illumination, "bands": int(bands),
@@ -186,9 +192,10 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
     _, _, (FW, FH) = mosaic_layout(params, (w, h), tiled_max_pixels)
     fmt, note = _tiled_format(str(tiled), str(tiled_compression), method, FW * FH, int(max_pixels))
     if fmt is not None:
-        return _render_tiled(Path(path), params, (w, h), images, int(max_pixels), method, illumination,
+        info = _render_tiled(Path(path), params, (w, h), images, int(max_pixels), method, illumination,
                              bool(frame_gain), int(bands), int(tile_px), int(memory_mb), seams_path, flat_path,
                              fmt, str(tiled_compression), int(tiled_max_pixels))
+        return _with_coverage(coverage_path, params, (w, h), info)
     scale, origin, (W, H) = mosaic_layout(params, (w, h), max_pixels)
     warning = None
     if scale < 1.0:
@@ -222,8 +229,18 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
                                                          method, eff_bands, int(tile_px), want_labels)
         finally:
             store.close()
-    return _finish(Path(path), canvas, labels, illum, params, scale, origin, drawn, warning, method, illumination,
-                   frame_gain, seams_path, flat_path)
+    return _with_coverage(coverage_path, params, (w, h),
+                          _finish(Path(path), canvas, labels, illum, params, scale, origin, drawn, warning, method,
+                                  illumination, frame_gain, seams_path, flat_path))
+
+
+def _with_coverage(coverage_path, params, image_size, info: dict) -> dict:
+    """``info`` of `render_mosaic` with ``coverage.png`` written on the PNG's canvas (`_mosaic._coverage`)."""
+    if coverage_path is not None:
+        rep = info["report"]
+        info["report"]["coverage"] = write_coverage(coverage_path, params, image_size, rep["scale"],
+                                                    np.asarray(rep["origin"]), tuple(rep["size"]))
+    return info
 
 
 def _finish(path: Path, canvas, labels, illum, params, scale, origin, drawn, warning, method, illumination,
