@@ -2,7 +2,7 @@
 
 On a canvas of the mosaic's geometry (`_layout`: canvas px = ``S @ mosaic px``), every frame's footprint (the
 quadrilateral of its pixel AREA, corners at ``-0.5`` and ``w - 0.5``, mapped by ``H_i``) adds one to the pixels
-whose centre it covers (`cv2.fillConvexPoly` with sub-pixel vertices). A hole is a connected set of uncovered
+whose centre it contains. A hole is a connected set of uncovered
 pixels (4-connected) that does not reach the canvas border: enclosed by the survey, so the vehicle could have gone
 back there; an uncovered notch that opens to the outside is not a hole. Holes under ``min_hole_px`` canvas pixels
 (slivers where two footprints meet) are left out.
@@ -21,7 +21,6 @@ import numpy as np
 
 from ._layout import canvas_matrix, world_file, write_world_file
 
-_SHIFT = 4  # sub-pixel bits of the polygon vertices
 MAX_PIXELS = 8_000_000  # a larger mosaic gets its coverage at a reduced scale (its own world file)
 HOLE_BGRA = (40, 40, 230, 255)
 
@@ -40,30 +39,33 @@ def area_footprints(params: np.ndarray, image_size: tuple[int, int]) -> np.ndarr
 
 def coverage_counts(params: np.ndarray, image_size: tuple[int, int], S: np.ndarray, size: tuple[int, int],
                     frames=None) -> np.ndarray:
-    """``(H, W) uint16``: the number of frames (all, or ``frames``) whose footprint covers each canvas pixel
-    centre; ``S (3, 3)`` mosaic px -> canvas px, ``size (W, H)``."""
+    """``(H, W) uint16``: the number of frames (all, or ``frames``) whose pixel area contains each canvas pixel
+    centre; ``S (3, 3)`` mosaic px -> canvas px (a scale and a shift, `canvas_matrix`), ``size (W, H)``.
+
+    Exact per pixel over each footprint's bounding box (the centre mapped back into the frame), where a polygon
+    filler rounds the edges outwards by up to half a pixel and so counts an overlap that is not there."""
     W, H = size
+    w, h = image_size
+    k, ox, oy = float(S[0, 0]), float(S[0, 2]), float(S[1, 2])
     counts = np.zeros((H, W), np.uint16)
     quads = area_footprints(params, image_size)
-    idx = range(len(quads)) if frames is None else frames
-    one = np.zeros((0, 0), np.uint8)
-    for k in idx:
-        q = quads[k]
-        if not np.all(np.isfinite(q)):
+    p = np.asarray(params, np.float64).reshape(-1, 4)
+    for n in range(len(quads)) if frames is None else frames:
+        q = quads[n]
+        if not (np.all(np.isfinite(q)) and p[n, 0] > 0):
             continue
-        c = q @ S[:2, :2].T + S[:2, 2]
-        x0, y0 = np.maximum(np.floor(c.min(0)).astype(int) - 1, 0)
-        x1, y1 = np.minimum(np.ceil(c.max(0)).astype(int) + 2, [W, H])
+        c = q * k + [ox, oy]
+        x0, y0 = np.maximum(np.floor(c.min(0)).astype(int), 0)
+        x1, y1 = np.minimum(np.ceil(c.max(0)).astype(int) + 1, [W, H])
         if x1 <= x0 or y1 <= y0:
             continue
-        if one.shape[0] < y1 - y0 or one.shape[1] < x1 - x0:
-            one = np.zeros((max(y1 - y0, one.shape[0]), max(x1 - x0, one.shape[1])), np.uint8)
-        roi = one[: y1 - y0, : x1 - x0]
-        roi[:] = 0
-        # fillConvexPoly fills pixels whose centre is inside: vertices in pixel-centre coordinates
-        pts = np.round((c - [x0, y0]) * (1 << _SHIFT)).astype(np.int32)
-        cv2.fillConvexPoly(roi, pts, 1, lineType=cv2.LINE_8, shift=_SHIFT)
-        counts[y0:y1, x0:x1] += roi
+        s, t, tx, ty = p[n]
+        cs, sn = np.cos(t) / s, np.sin(t) / s
+        dx = ((np.arange(x0, x1) - ox) / k - tx)[None, :]
+        dy = ((np.arange(y0, y1) - oy) / k - ty)[:, None]
+        u = cs * dx + sn * dy   # inv(H_n): mosaic -> frame n
+        v = cs * dy - sn * dx
+        counts[y0:y1, x0:x1] += (u >= -0.5) & (u <= w - 0.5) & (v >= -0.5) & (v <= h - 0.5)
     return counts
 
 
