@@ -101,7 +101,11 @@ function connect() {
   es.onerror = () => { if (last && last.done) es.close(); else $("status").textContent = "reconnecting"; };
 }
 
-for (const id of ["show-mosaic", "show-coverage", "show-trajectory", "show-ellipses", "show-links"])
+// ?show=mosaic,coverage,... picks the layers (a bookmark, a screenshot); by default all but the coverage
+const asked = new URLSearchParams(location.search).get("show");
+for (const id of ["show-mosaic", "show-coverage", "show-trajectory", "show-ellipses", "show-links"]) {
+  if (asked !== null) $(id).checked = asked.split(",").includes(id.slice(5));
   $(id).addEventListener("change", () => last && render(last));
+}
 window.addEventListener("resize", () => last && render(last));
 fetch("/state.json").then((r) => r.json()).then(render).catch(() => {}).finally(connect);
