@@ -12,8 +12,9 @@ Indices are the mapper's state indices 0..N-1 (the order frames were mapped; `ga
 input frame indices in its tables).
 
 Uncertainty: the marginal covariance of every frame changes a little with every update, but reading all of them
-costs a pass over the filter per ~10 frames (`OnlineMapper.marginals`), so an update refreshes one program call's
-worth: the new frame, frames that moved, then the others in turn; the final update refreshes all. ``centre_cov``
+costs a pass over the filter per ~10 frames (`OnlineMapper.marginals`), so at most every ``COV_EVERY_S`` (and after
+a correction) an update refreshes one program call's worth: the frames that have none yet, frames that moved,
+then the others in turn; the final update refreshes all. ``centre_cov``
 holds the refreshed rows (``centre_cov_frames``); a reader keeps its previous values for the others.
 """
 
@@ -28,6 +29,9 @@ import numpy as np
 
 # a frame "moved" when one of its corners moved more than this (ORIGINAL px) since the previous update
 MOVED_PX = 0.5
+# covariances are refreshed at most this often (s) between corrections: a refresh is one filter program call,
+# a few ms the mapping thread would otherwise pay every frame
+COV_EVERY_S = 0.5
 _MAX_RAW = 32    # frames a mailbox keeps unshrunk; past this the mapping thread shrinks them itself
 
 
@@ -207,6 +211,8 @@ class Publisher:
         self._npairs = 0
         self._nframes = 0
         self._cursor = 0  # the next frame whose covariance is refreshed in turn
+        self._cov_at = 0.0  # perf_counter time of the next covariance refresh
+        self._cov_upto = 0  # frames below this have had a covariance
         self.publish_s: list[float] = []
 
     def subscribe(self, preview_px: int = 0, callback: Callable | None = None) -> Subscription:
@@ -238,10 +244,9 @@ class Publisher:
                       image, final=False)
         self.publish_s.append(time.perf_counter() - t0)
 
-    def _cov_frames(self, n: int, new_frames: np.ndarray, moved: np.ndarray, mapper) -> np.ndarray:
-        """The frames whose covariance this update refreshes: one program call's worth (the estimator's
-        ``search_rows``): the new frames, then the moved ones, then the others in turn."""
-        rows = int(getattr(mapper.estimator, "search_rows", 10) or 10)
+    def _cov_frames(self, n: int, rows: int, new_frames: np.ndarray, moved: np.ndarray) -> np.ndarray:
+        """The frames whose covariance this update refreshes: one program call's worth (``rows``, the estimator's
+        ``search_rows``): frames without one yet, then the moved ones, then the others in turn."""
         take = list(new_frames[:rows]) + [int(k) for k in moved[: rows - min(len(new_frames), rows)]]
         while len(take) < min(rows, n):
             self._cursor = self._cursor % n
@@ -262,7 +267,16 @@ class Publisher:
         comps = mapper.components()
         moved = moved_frames(self._poses, poses, size) if n else np.zeros(0, np.int64)
         new_frames = np.arange(self._nframes, n, dtype=np.int64)
-        cov_frames = np.arange(n, dtype=np.int64) if final else self._cov_frames(n, new_frames, moved, mapper)
+        now = time.perf_counter()
+        if final:
+            cov_frames = np.arange(n, dtype=np.int64)
+        elif now >= self._cov_at or corrected:  # one program call (~5 ms), at most every COV_EVERY_S
+            rows = int(getattr(mapper.estimator, "search_rows", 10) or 10)
+            fresh = np.arange(self._cov_upto, min(n, self._cov_upto + rows), dtype=np.int64)
+            cov_frames = self._cov_frames(n, rows, fresh, moved)
+            self._cov_at, self._cov_upto = now + COV_EVERY_S, self._cov_upto + len(fresh)
+        else:
+            cov_frames = np.zeros(0, np.int64)
         marg = mapper.marginals(cov_frames) if len(cov_frames) else np.zeros((0, 4, 4))
         from .io._render import centre_covariances
 

@@ -78,8 +78,11 @@ def chromium() -> str:
     return exe
 
 
-def _browser(url: str, *extra: str, timeout: float = 90.0) -> subprocess.CompletedProcess:
-    cmd = [chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--window-size=1280,860",
+def _browser(url: str, *extra: str, timeout: float = 90.0, exe: str | None = None) -> subprocess.CompletedProcess:
+    """Headless chromium on ``url``. Its virtual time stops while a request is open, so a page following the event
+    stream mid-run never finishes loading: mid-run the page is loaded with ``?once`` (draw the state, no stream);
+    after the run the stream ends (204) and the page as served is loaded."""
+    cmd = [exe or chromium(), "--headless", "--no-sandbox", "--disable-gpu", "--window-size=1280,860",
            "--virtual-time-budget=4000", *extra, url]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
 
@@ -114,7 +117,9 @@ class LiveRun:
         seen, first, second = [], [], []
         t_first = threading.Thread(target=lambda: first.extend(_events(self.base, stop_after=3)), daemon=True)
         t_first.start()
-        t_second = None
+        t_second = t_dom = None
+        dom: list = []
+        exe = shutil.which("chromium")
         next_mosaic = 0.0
         deadline = time.monotonic() + 400
         while time.monotonic() < deadline:
@@ -127,14 +132,19 @@ class LiveRun:
             if t_second is None and (not t_first.is_alive() or s["frames"] >= 12):
                 t_second = threading.Thread(target=lambda: second.extend(_events(self.base)), daemon=True)
                 t_second.start()
+            if exe is not None and t_dom is None and s["frames"] >= 8:  # a browser loads the page mid-run
+                t_dom = threading.Thread(target=lambda: dom.append(
+                    (s["frames"], _browser(self.base + "?once=1", "--dump-dom", exe=exe).stdout)), daemon=True)
+                t_dom.start()
             if s["done"] is not None:
                 break
             assert self.proc.poll() is None, "".join(self.stderr)
             time.sleep(POLL_S)
         t_first.join(60)
-        if t_second is not None:
-            t_second.join(60)
-        return {"seen": seen, "first": first, "second": second, "final": _state(self.base)}
+        for t in (t_second, t_dom):
+            if t is not None:
+                t.join(120)
+        return {"seen": seen, "first": first, "second": second, "final": _state(self.base), "dom": dom}
 
     def stop(self) -> int:
         if self.proc.poll() is None:
@@ -223,7 +233,11 @@ def test_live_final_state_equals_a_run_without_live(live, plain_run):
 
 
 def test_the_page_in_a_headless_browser(live, tmp_path):
-    """What a person sees: the counters, the pieces, the mosaic tiles and the latest frame."""
+    """What a person sees: the counters, the pieces, the mosaic tiles and the latest frame; mid-run and at the end."""
+    chromium()
+    (at, mid), = live.watched["dom"]
+    shown = int(mid.split('<b id="frames">', 1)[1].split("<", 1)[0])
+    assert at <= shown <= 36 and 'src="/tile/' in mid and 'src="/latest.jpg?v=' in mid, mid[-2000:]
     p = _browser(live.base, "--dump-dom")
     dom = p.stdout
     assert '<b id="frames">36</b>' in dom, dom[-2000:]

@@ -42,6 +42,8 @@ def test_wheel_installs_and_runs_outside_the_checkout(tmp_path, jit_cache_dir):
     (wheel,) = wheels.glob("gapmap-*.whl")
     names = zipfile.ZipFile(wheel).namelist()
     assert "gapmap/data/default.toml" in names and "gapmap/_schema.py" in names
+    # the live view's page is served from the package (gapmap run --live works from a wheel, offline)
+    assert {"gapmap/live/static/index.html", "gapmap/live/static/app.js", "gapmap/live/static/style.css"} <= set(names)
 
     target = tmp_path / "site"
     _sh([sys.executable, "-m", "pip", "install", "--no-deps", "--no-index", "-q", "--target", target, wheel])

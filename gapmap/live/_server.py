@@ -164,6 +164,11 @@ class LiveServer:
             if report is None:  # no final update is coming
                 self.subscription.close()
             self.subscription.join(timeout=10.0)
+            if self.subscription.error is not None:  # the view stopped following; the run itself is unharmed
+                import sys
+
+                e = self.subscription.error
+                print(f"gapmap: warning: the live view stopped updating ({type(e).__name__}: {e})", file=sys.stderr)
         self.state.finish_run(report)
 
     def linger(self, seconds: float | None) -> None:

@@ -108,4 +108,7 @@ for (const id of ["show-mosaic", "show-coverage", "show-trajectory", "show-ellip
   $(id).addEventListener("change", () => last && render(last));
 }
 window.addEventListener("resize", () => last && render(last));
-fetch("/state.json").then((r) => r.json()).then(render).catch(() => {}).finally(connect);
+// ?once: draw the state once and follow no events (a headless browser's virtual time never ends while a stream
+// is open); otherwise follow the event stream
+const once = new URLSearchParams(location.search).has("once");
+fetch("/state.json").then((r) => r.json()).then(render).catch(() => {}).finally(() => { if (!once) connect(); });
