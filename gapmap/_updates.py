@@ -226,14 +226,6 @@ class Publisher:
             if sub in self._subs:
                 self._subs.remove(sub)
 
-    @property
-    def active(self) -> bool:
-        return bool(self._subs)
-
-    def reset(self) -> None:
-        """Forget what was published (a mapper restored from a checkpoint: every frame is new again)."""
-        self._poses, self._npairs, self._nframes = np.zeros((0, 4)), 0, 0
-
     def frame(self, mapper, report, image: np.ndarray | None, t_frame: float) -> None:
         """Publish the state after ``report`` (a `FrameReport`); ``image``: the frame as given to the mapper (kept by
         reference until the reader shrinks it to its ``preview_px``: the caller must not write into it)."""

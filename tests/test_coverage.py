@@ -25,7 +25,8 @@ def _ring(rotate_last: bool = False) -> np.ndarray:
         s, t = 1.1, 0.3
         cx, cy = (W - 1) / 2, (H - 1) / 2
         x, y = params[-1][2:]
-        params[-1] = [s, t, x + cx - s * (np.cos(t) * cx - np.sin(t) * cy), y + cy - s * (np.sin(t) * cx + np.cos(t) * cy)]
+        params[-1] = [s, t, x + cx - s * (np.cos(t) * cx - np.sin(t) * cy),
+                      y + cy - s * (np.sin(t) * cx + np.cos(t) * cy)]
     return np.asarray(params)
 
 
