@@ -31,7 +31,10 @@ from ._state import LiveState
 STATIC = Path(__file__).with_name("static")
 _TYPES = {".html": "text/html; charset=utf-8", ".js": "text/javascript; charset=utf-8",
           ".css": "text/css; charset=utf-8"}
-MAX_RATE_HZ = 10.0
+MAX_RATE_HZ = 5.0
+# the view folds in updates at most this often: meanwhile the mailbox merges them, so a fast survey costs the view
+# (and the GIL the mapping thread needs) one pass per interval, not one per frame
+APPLY_EVERY_S = 0.2
 KEEPALIVE_S = 10.0
 _TILE = re.compile(r"^/tile/(-?\d+)_(-?\d+)\.jpg$")
 
@@ -156,7 +159,12 @@ class LiveServer:
     def attach(self, mapper, source=None) -> None:
         """Subscribe to ``mapper``'s updates (`run_mapping`'s ``watch``); ``source``: for its drop counters."""
         self.state.source = source
-        self.subscription = mapper.subscribe(preview_px=self.preview_px, callback=self.state.apply)
+        def apply(update) -> None:
+            self.state.apply(update)
+            if not update.final:
+                self.stopping.wait(APPLY_EVERY_S)
+
+        self.subscription = mapper.subscribe(preview_px=self.preview_px, callback=apply)
 
     def finish_run(self, report: dict | None) -> None:
         """The run ended with ``report`` (None: failed or interrupted); waits briefly for the final update."""
