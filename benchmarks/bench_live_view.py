@@ -1,7 +1,7 @@
 """Benchmark of the live view through `gapmap run` as a user types it: mapper latency with ``--live`` and a client
 connected vs without, and the time from a frame's arrival to its appearance in the page's event stream.
 
-    .venv/bin/python benchmarks/bench_live_view.py [--preset tiny] [--repeats 2] [--work /tmp/gapmap_bench_live]
+    .venv/bin/python benchmarks/bench_live_view.py [--preset tiny] [--repeats 2] [--work /tmp/gapmap_bench_live_view]
 
 The survey ``WORK/<preset>`` is simulated once (``gapmap simulate``). Then, interleaved ``--repeats`` times (the
 machine's load drifts: A/B in turn), ``python -m gapmap run IMAGES --out WORK/run --force --quiet`` without and
@@ -110,7 +110,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--preset", default="tiny")
     ap.add_argument("--repeats", type=int, default=2)
-    ap.add_argument("--work", default="/tmp/gapmap_bench_live")
+    ap.add_argument("--work", default="/tmp/gapmap_bench_live_view")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
