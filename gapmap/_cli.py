@@ -18,7 +18,7 @@ from ._errors import GapmapError
 
 COMMANDS = {
     "simulate": "write a synthetic survey with ground truth",
-    "run": "online mapping of a folder of images, a glob, a video or a ROS bag",
+    "run": "online mapping of a folder of images, a glob, a video, a ROS bag or a live camera / stream",
     "baseline": "the comparison methods: iti, aga, offline",
     "calibrate": "a lens calibration file from views of a chessboard or ChArUco board",
     "eval": "errors of a run against ground truth (or on AGA correspondences)",

@@ -139,12 +139,16 @@ def _write_json(path: Path, obj: dict) -> None:
 
 
 _TILE = re.compile(r"\d+_\d+\.(jpe?g|png|webp)")
+_RECORDED = re.compile(r"frame_\d+\.png")  # a live input's mapped frames (``OUT/frames``, `gapmap.io._sources`)
 
 
 def _only_tiles(folder: Path) -> bool:
     """Whether ``folder`` holds only what a tiled mosaic writes: level folders (``0``, ``1``, ...) of
-    ``<col>_<row>.<ext>`` tiles. Anything else in it (a user's file) keeps the whole folder."""
+    ``<col>_<row>.<ext>`` tiles, or only what a live run records (``frame_000123.png``). Anything else in it (a
+    user's file) keeps the whole folder."""
     try:
+        if folder.name == "frames":
+            return all(f.is_file() and not f.is_symlink() and _RECORDED.fullmatch(f.name) for f in folder.iterdir())
         for level in folder.iterdir():
             if level.is_symlink() or not level.is_dir() or not level.name.isdigit():
                 return False

@@ -59,12 +59,14 @@ from ._records import MapResult
 from ._outdir import OutputFolder, note, temporaries, writing
 from ._schema import validate
 from ._survey_checks import check_frame_size, check_survey_memory  # noqa: F401  (API)
-from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
+from .io import render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
+from .io._sources import RECORDED, FrameReader, live_setting, open_source
 
 OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png",
                 "trajectory.png", EVENTS, "metrics.json",
                 # the tiled full-resolution mosaic (mosaic.tiled): pyramidal TIFF + world file, Deep Zoom + viewer
-                "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
+                "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html",
+                RECORDED)  # a live input's mapped frames (`gapmap.io._sources`)
 # what `--force` may remove (the match cache stays: still valid), the pickles of an older gapmap included
 RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix(), *LEGACY_FILES)
 # what a run claims in its folder's manifest (`gapmap._outdir.OutputFolder.claim`) before writing it
@@ -241,11 +243,12 @@ def _topic_setting(source) -> dict:
 def _settings(input, cfg: Config, seed: int, every: int, start, end, source=None) -> dict:
     return {"input": str(Path(os.fspath(input)).resolve()) if Path(os.fspath(input)).exists() else str(input),
             "input_digest": None if source is None else _input_digest(source),
-            # every section that changes the result (run.* and mosaic.* do not: a resume may change them)
-            "config": json.loads(json.dumps({k: v for k, v in cfg.items() if k not in ("run", "mosaic")})),
+            # every section that changes the result (run.*, mosaic.* and a live input's live.* do not: a resume
+            # may change them)
+            "config": json.loads(json.dumps({k: v for k, v in cfg.items() if k not in ("run", "mosaic", "live")})),
             "seed": int(seed), "every": int(every),
             "start": None if start is None else str(start), "end": None if end is None else str(end),
-            } | _calibration_setting(source) | _topic_setting(source)
+            } | _calibration_setting(source) | _topic_setting(source) | live_setting(source)
 
 
 def _progress(total: int | None, initial: int, quiet: bool):
@@ -258,13 +261,16 @@ def _progress(total: int | None, initial: int, quiet: bool):
 def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, resume: bool = False,
                 force: bool = False, quiet: bool = True, every: int = 1, start=None, end=None,
                 render: bool = True, stop_after: int | None = None, calibration=None, topic: str | None = None,
-                camera_info: str | bool | None = None) -> dict:
+                camera_info: str | bool | None = None, follow: bool = False, realtime: bool = False) -> dict:
     """Map ``input`` (folder, glob, video or ROS bag) online into ``out_dir``; returns the report (``report.json``).
 
     ``calibration``: a `gapmap.io.Calibration` or its file: every frame is undistorted as it is read (INTERFACE.md,
     Geometry); the manifest records it, so ``resume`` with another calibration is refused. ``topic`` /
     ``camera_info``: a ROS bag's image topic and CameraInfo topic (`gapmap.io.open_frames`; the camera_info's
-    calibration serves when no ``calibration`` is given).
+    calibration serves when no ``calibration`` is given). ``follow``, ``realtime``: a folder still being written
+    into, a video read at its frame rate; a camera, stream or pipeline is named by ``input`` (`gapmap.io._sources`:
+    a live input ends on its own, or on SIGINT / SIGTERM with the final correction and every output; ``resume``
+    keeps the map and goes on with what arrives next).
 
     ``cache_dir``: the match cache (default ``out_dir/cache``; ``run.cache = false`` disables it).
     ``stop_after``: map at most this many new frames, checkpoint and return (``"complete": false``), for
@@ -278,8 +284,8 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     t_wall = time.perf_counter()
     validate(cfg)
     every_n = int(cfg["run"]["checkpoint_every"])
-    source = open_frames(input, every=every, start=start, end=end,  # bad input fails before OUT is touched
-                         calibration=calibration, topic=topic, camera_info=camera_info)
+    source = open_source(input, cfg, follow=follow, realtime=realtime, every=every, start=start, end=end,
+                         calibration=calibration, topic=topic, camera_info=camera_info)  # before OUT is touched
     check_frame_size(source)
     try:
         check_survey_memory(len(source), cfg)
@@ -358,6 +364,7 @@ class _Progress:
         self.writer = _BackgroundWriter()
         self._c0 = compilations()
         self._next_at = 0.0  # perf_counter time before which no background checkpoint starts (`due`)
+        self.counts = dict  # the input's counts for the report (`FrameReader.counts`)
 
     def restore(self, ckpt: dict) -> None:
         try:
@@ -378,7 +385,7 @@ class _Progress:
         rep.update(complete=complete, method="proposed", input=self.settings["input"], skipped_frames=skipped,
                    camera=self.source.camera,
                    wall_s=self.prior_wall + time.perf_counter() - self.t_wall,
-                   jit_compilations_process=compilations() - self._c0)
+                   jit_compilations_process=compilations() - self._c0, **self.counts())
         return rep
 
     def _record(self, complete: bool) -> dict:
@@ -448,9 +455,14 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     mapper = OnlineMapper(cfg, cache=cache, seed=seed, expected_frames=total)
     folder.claim(*_TABLES)
     progress = _Progress(out, settings, mapper, source, t_wall)
+    reader = FrameReader.for_run(source, cfg, signals)  # decodes ahead; a live input's drop policy
+    progress.counts = reader.counts
     if ckpt is not None:
         progress.restore(ckpt)
+        reader.continue_after(progress.frames, progress.seen)
     done, seen, rejected, mapped = progress.consumed, progress.seen, progress.rejected, progress.frames
+    done = done if reader.replays else 0  # a live input goes on with what arrives
+    reader.record_into(folder)
     bar = _progress(total, done, quiet)
 
     def stop_here() -> dict:
@@ -468,7 +480,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     consumed = 0
     new = 0  # frames mapped in this session
     try:
-        for fr in source:
+        for fr in reader:
             warn_skipped()
             consumed += 1
             if consumed <= done:  # mapped before the checkpoint
@@ -486,12 +498,13 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
             bar.update(1)
             if r is not None:
                 mapped.append((int(fr.index), fr.time_s))
+                reader.mapped(fr)
                 new += 1
                 if not quiet:
                     bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
                                     ms=f"{r.latency_s * 1e3:.0f}", refresh=False)
             pause_point("frame")
-            if signals.requested is not None:
+            if signals.requested is not None and not reader.end_on_signal(signals):
                 stop_here()
                 if mapper.n:
                     print(f"gapmap: interrupted; progress saved in {out} (continue with --resume)", file=sys.stderr)
@@ -512,6 +525,9 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         raise
     bar.close()
     progress.writer.wait()
+    if getattr(source, "ended", None):
+        print(f"gapmap: {source.description}: {source.ended}; mapping the {len(seen)} frames that arrived",
+              file=sys.stderr)
     if mapper.n == 0:
         first = (list(source.skipped) + rejected)[:1]
         raise InputError("no frame could be mapped" + (f" ({first[0][0]}: {first[0][1]})" if first else ""))
@@ -532,7 +548,8 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     mapper.finish()
     result = mapper.result()
     # complete = every selected frame is in the map or listed as skipped with its reason
-    accounted = len(result.names) + len(rejected) == len(seen) and (total is None or len(seen) + len(source.skipped) == total)
+    accounted = len(result.names) + len(rejected) == len(seen) and (
+        total is None or len(seen) + len(source.skipped) + reader.dropped == total)
     if not accounted:
         _warn(f"{len(seen) + len(source.skipped)} frames read, {len(result.names)} mapped and "
               f"{len(rejected) + len(source.skipped)} skipped: the run is not complete")
@@ -541,7 +558,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         stop_point("mosaic")
         folder.claim(*_PICTURES)
         t = time.perf_counter()
-        info = render_outputs(out, source, result, cfg, quiet=quiet)
+        info = render_outputs(out, reader.replay(result.names), result, cfg, quiet=quiet)
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
     stop_point("events")

@@ -1,5 +1,6 @@
-"""`gapmap run INPUT --out OUT_DIR`: online mapping of a folder of images, a glob, a video or a ROS bag
-(gapmap._run)."""
+"""`gapmap run INPUT --out OUT_DIR`: online mapping of a folder of images, a glob, a video, a ROS bag, or a live
+input: a camera (``/dev/video0``, ``camera:0``), a stream URL, ``gst:PIPELINE``, ``--follow FOLDER``
+(gapmap._run, gapmap.io._sources)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,9 @@ import sys
 def add_input_arguments(parser: argparse.ArgumentParser) -> None:
     """The options `run` and `baseline` share: input selection, config, output folder, cache."""
     parser.add_argument("input", metavar="INPUT", help="folder of images, glob pattern (quoted), video file or ROS bag "
-                                                       "(.bag, ROS 2 bag folder, .mcap, .db3)")
+                                                       "(.bag, ROS 2 bag folder, .mcap, .db3); for run also a "
+                                                       "camera (/dev/video0, camera:0), a stream URL (rtsp://, "
+                                                       "udp://, http://...) or gst:PIPELINE")
     parser.add_argument("--out", required=True, metavar="OUT_DIR", help="output folder")
     parser.add_argument("--config", default=None, metavar="FILE", help="TOML config file (defaults: gapmap/data/default.toml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -50,7 +53,15 @@ def _position(text):
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_input_arguments(parser)
-    parser.add_argument("--resume", action="store_true", help="continue the interrupted run in OUT_DIR")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the interrupted run in OUT_DIR (a live input: keep its map and go on with "
+                             "what arrives now)")
+    parser.add_argument("--follow", action="store_true",
+                        help="INPUT is a folder frames are still being written into: map new files as they appear, "
+                             "end after live.quiet_s without one, or on Ctrl-C")
+    parser.add_argument("--realtime", action="store_true",
+                        help="read a video at its own frame rate, dropping frames the mapper has no time for "
+                             "(live.drop_policy): a rehearsal of a live run")
 
 
 def summary(rep: dict, out) -> str:
@@ -60,6 +71,10 @@ def summary(rep: dict, out) -> str:
              f"  matched pairs {rep['successfully_matched_pairs']}, unsuccessful attempts "
              f"{rep['unsuccessful_attempts']}, virtual links {rep['virtual_links_added']} added / "
              f"{rep['virtual_links_removed']} removed, corrections {rep['corrections']}"]
+    if "drop_policy" in rep:
+        lines.append(f"  frames received {rep['frames_received']}, mapped {rep['frames']}, dropped "
+                     f"{rep['frames_dropped']} (live.drop_policy = {rep['drop_policy']})"
+                     + (f"; input ended: {rep['input_ended']}" if rep.get("input_ended") else ""))
     if rep.get("camera"):
         cam = rep["camera"]
         lines.append(f"  frames undistorted ({cam['model']}, {cam['coefficients']} coefficients) with {cam['file']}")
@@ -87,7 +102,7 @@ def main(args: argparse.Namespace) -> int:
     rep = run_mapping(args.input, args.out, cfg, cache_dir=args.cache_dir, seed=args.seed, resume=args.resume,
                       force=args.force, quiet=args.quiet, every=args.every, start=_position(args.start),
                       end=_position(args.end), render=not args.no_pictures, calibration=args.calibration,
-                      **bag_options(args))
+                      follow=args.follow, realtime=args.realtime, **bag_options(args))
     if not args.quiet:
         print(summary(rep, args.out), file=sys.stderr)
     return 0

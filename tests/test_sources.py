@@ -1,0 +1,330 @@
+"""Live input through `gapmap run`, as a user runs it (subprocesses): an MJPEG stream over HTTP that this test
+serves itself from 127.0.0.1, the drop policy under a source faster than the mapper, a folder written while the
+run maps it (``--follow``), a live run ended by SIGINT, and the bad-input lines. The reader thread's own
+behaviour (order, drops, errors) is tested in-process on small frames.
+
+The stream is the first 20 frames of the ``tiny`` survey (conftest), JPEG-encoded once; the folder run maps the
+same JPEG files, so both runs see the same pixels up to the two JPEG decoders (FFmpeg's and libjpeg's).
+"""
+
+from __future__ import annotations
+
+import http.server
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from conftest import REPO
+
+from gapmap.io import Frame, read_trajectory
+from gapmap.io._sources import FrameReader, live_kind
+
+N = 20
+
+
+def gapmap(*args, jit_dir=None, timeout=300, check=True):
+    cmd = [sys.executable, "-m", "gapmap", *map(str, args)]
+    if jit_dir is not None:
+        cmd += ["--set", f"run.jit_cache_dir={jit_dir}"]
+    p = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=timeout)
+    if check and p.returncode != 0:
+        raise AssertionError(f"{' '.join(cmd)} -> {p.returncode}\n{p.stderr[-3000:]}")
+    return p
+
+
+@pytest.fixture(scope="module")
+def jpegs(tiny_survey, tmp_path_factory):
+    """The first N frames of the tiny survey as JPEG files (what the stream serves, byte for byte)."""
+    d = tmp_path_factory.mktemp("jpegs")
+    for src in sorted((tiny_survey / "images").iterdir())[:N]:
+        cv2.imwrite(str(d / f"{src.stem}.jpg"), cv2.imread(str(src)), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    return d
+
+
+class MJPEGServer:
+    """``http://127.0.0.1:PORT/stream.mjpg``: the files as one multipart/x-mixed-replace stream per connection, at
+    ``fps`` (0: as fast as the client reads), then the connection closes (the stream ends)."""
+
+    def __init__(self, files: list[Path], fps: float = 0.0):
+        frames = [f.read_bytes() for f in files]
+        self.sent = 0
+
+        class Handler(http.server.BaseHTTPRequestHandler):
+            def log_message(self, *a):
+                pass
+
+            def do_GET(h):
+                if h.path != "/stream.mjpg":
+                    h.send_error(404)
+                    return
+                h.send_response(200)
+                h.send_header("Content-Type", "multipart/x-mixed-replace; boundary=gapmapframe")
+                h.end_headers()
+                t0 = time.monotonic()
+                try:
+                    for k, data in enumerate(frames):
+                        if fps:
+                            time.sleep(max(0.0, t0 + k / fps - time.monotonic()))
+                        h.wfile.write(b"--gapmapframe\r\nContent-Type: image/jpeg\r\n"
+                                      + f"Content-Length: {len(data)}\r\n\r\n".encode() + data + b"\r\n")
+                        h.wfile.flush()
+                        server.sent += 1
+                except (BrokenPipeError, ConnectionResetError):
+                    pass
+
+        server = self
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/stream.mjpg"
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+
+    def __enter__(self):
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.httpd.shutdown()
+        self.httpd.server_close()
+
+
+def _traj(out: Path) -> dict:
+    """``trajectory.csv`` as columns: ``filename``, ``s``, ``theta``, ``tx``, ``ty``, ``frame``, ..."""
+    names, params, extra = read_trajectory(out / "trajectory.csv")
+    return {"filename": names, **dict(zip(("s", "theta", "tx", "ty"), params.T)), **extra}
+
+
+def test_mjpeg_stream_maps_like_the_folder(jpegs, tmp_path, jit_cache_dir):
+    files = sorted(jpegs.iterdir())
+    with MJPEGServer(files) as server:
+        p = gapmap("run", server.url, "--out", tmp_path / "live", "--set", "live.drop_policy=keep_all",
+                   jit_dir=jit_cache_dir)
+    rep = json.loads((tmp_path / "live" / "report.json").read_text())
+    assert rep["complete"] and rep["frames"] == N and rep["frames_received"] == N and rep["frames_dropped"] == 0
+    assert rep["drop_policy"] == "keep_all" and "stream" in rep["input_ended"]
+    assert f"frames received {N}, mapped {N}, dropped 0" in p.stderr
+    assert "mapping the 20 frames that arrived" in p.stderr
+    # the mapped frames are kept (the stream cannot be read again), in order, the mosaic drawn from them
+    recorded = sorted((tmp_path / "live" / "frames").iterdir())
+    assert [f.name for f in recorded] == [f"frame_{k:06d}.png" for k in range(N)]
+    for got, sent in zip(recorded, files):  # FFmpeg's JPEG decoder and colour conversion differ by a few levels
+        assert np.abs(cv2.imread(str(got)).astype(int) - cv2.imread(str(sent))).mean() < 2.0
+    assert (tmp_path / "live" / "mosaic.png").stat().st_size > 0
+    # the same frames from a folder map to the same trajectory
+    gapmap("run", tmp_path / "live" / "frames", "--out", tmp_path / "folder", "--quiet", "--no-pictures",
+           jit_dir=jit_cache_dir)
+    live, folder = _traj(tmp_path / "live"), _traj(tmp_path / "folder")
+    np.testing.assert_array_equal(live["frame"], folder["frame"])
+    np.testing.assert_array_equal(live["component"], folder["component"])
+    assert live["time_s"][0] == 0.0 and (np.diff(live["time_s"]) >= 0).all()
+    for k in ("s", "theta"):
+        np.testing.assert_allclose(live[k], folder[k], atol=1e-6)
+    for k in ("tx", "ty"):
+        np.testing.assert_allclose(live[k], folder[k], atol=1e-3)
+
+
+def test_fast_stream_drops_and_the_newest_wins(jpegs, tmp_path, jit_cache_dir):
+    files = sorted(jpegs.iterdir()) * 3  # 60 frames at 60 fps: one second, faster than the mapper's first frames
+    with MJPEGServer(files, fps=60) as server:
+        gapmap("run", server.url, "--out", tmp_path / "r", "--quiet", "--no-pictures", jit_dir=jit_cache_dir)
+    rep = json.loads((tmp_path / "r" / "report.json").read_text())
+    frames = _traj(tmp_path / "r")["frame"]
+    assert rep["drop_policy"] == "newest" and rep["frames_received"] == len(files)
+    assert rep["frames_dropped"] > 0
+    assert rep["frames"] + rep["frames_dropped"] + len(rep["skipped_frames"]) == rep["frames_received"]
+    assert len(frames) == rep["frames"] and (np.diff(frames) >= 1).all() and (np.diff(frames) > 1).any()
+    assert frames[-1] == len(files) - 1  # the last frame that arrived is mapped: the newest wins
+
+
+def test_follow_maps_files_as_they_are_written(jpegs, tmp_path, jit_cache_dir):
+    watched = tmp_path / "incoming"
+    watched.mkdir()
+    files = sorted(jpegs.iterdir())[:8]
+
+    def writer():
+        for f in files:  # each file written in three parts, as a camera's recorder does
+            data = f.read_bytes()
+            with open(watched / f.name, "wb") as out:
+                for part in np.array_split(np.frombuffer(data, np.uint8), 3):
+                    out.write(part.tobytes())
+                    out.flush()
+                    time.sleep(0.04)
+            time.sleep(0.2)
+
+    t = threading.Thread(target=writer)
+    t.start()
+    try:
+        p = gapmap("run", watched, "--follow", "--out", tmp_path / "r", "--no-pictures", "--set", "live.quiet_s=4",
+                   "--set", "live.poll_s=0.1", jit_dir=jit_cache_dir)
+    finally:
+        t.join()
+    rep = json.loads((tmp_path / "r" / "report.json").read_text())
+    traj = _traj(tmp_path / "r")
+    assert rep["complete"] and rep["skipped_frames"] == []
+    assert rep["frames_received"] == len(files) == rep["frames"] + rep["frames_dropped"]
+    assert list(traj["filename"]) == sorted(traj["filename"])  # name order
+    assert "no new file in" in p.stderr and "for 4 s" in p.stderr
+    assert not (tmp_path / "r" / "frames").exists()  # the files stay where they are
+
+
+def test_sigint_ends_a_live_run_with_every_output(jpegs, tmp_path, jit_cache_dir):
+    watched = tmp_path / "incoming"
+    watched.mkdir()
+    for f in sorted(jpegs.iterdir())[:5]:
+        shutil.copy(f, watched / f.name)
+    cmd = [sys.executable, "-m", "gapmap", "run", str(watched), "--follow", "--out", str(tmp_path / "r"),
+           "--set", "live.quiet_s=0", "--set", "live.poll_s=0.1", "--set", "live.drop_policy=keep_all",
+           "--set", f"run.jit_cache_dir={jit_cache_dir}"]
+    env = {**os.environ, "GAPMAP_TEST_PAUSE_AT": "frame@5"}  # held after the 5th frame until the signal
+    proc = subprocess.Popen(cmd, cwd=REPO, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        for line in proc.stderr:
+            if "gapmap-test: paused at frame@5" in line:
+                break
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=240)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err[-2000:]
+    assert "SIGINT: the live input ends here" in err
+    rep = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert rep["complete"] and rep["frames"] == 5 and rep["input_ended"] == "SIGINT"
+    for name in ("trajectory.csv", "pairs.csv", "mosaic.png", "trajectory.png"):
+        assert (tmp_path / "r" / name).is_file()
+    assert (tmp_path / "r" / "checkpoint" / "mapper.npz").is_file()
+    # --resume keeps the map and goes on with the files that came since
+    for f in sorted(jpegs.iterdir())[5:8]:
+        shutil.copy(f, watched / f.name)
+    gapmap("run", watched, "--follow", "--out", tmp_path / "r", "--resume", "--quiet", "--no-pictures",
+           "--set", "live.quiet_s=2", "--set", "live.poll_s=0.1", jit_dir=jit_cache_dir)
+    traj = _traj(tmp_path / "r")
+    assert list(traj["frame"]) == list(range(8))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("args, line", [
+    (["http://127.0.0.1:{port}/stream.mjpg"], "stream cannot be opened: http://127.0.0.1:"),
+    (["/dev/video97"], "camera device /dev/video97 not found"),
+    (["{tmp}/nowhere", "--follow"], "--follow: folder not found:"),
+    (["gst:videotestsrc ! appsink"], None),
+    (["{tmp}", "--realtime"], "--realtime reads a video at its frame rate"),
+    (["camera:0", "--every", "2"], "--every selects frames of a finished input"),
+])
+def test_bad_live_input_is_one_line(tmp_path, args, line):
+    from gapmap.io._sources import gstreamer_available
+
+    if line is None:
+        if gstreamer_available():
+            pytest.skip("this OpenCV has GStreamer: the line for its absence cannot show")
+        line = "gst: pipelines need OpenCV built with GStreamer"
+    args = [a.format(port=_free_port(), tmp=tmp_path) for a in args]
+    p = gapmap("run", *args, "--out", tmp_path / "out", "--set", "live.open_timeout_s=5", check=False)
+    err = p.stderr.strip().splitlines()
+    assert p.returncode == 2 and len(err) == 1 and line in err[0], p.stderr
+    assert not (tmp_path / "out").exists()
+
+
+def test_a_stream_that_stops_keeps_what_arrived(tiny_survey, tmp_path, jit_cache_dir):
+    """The server sends 6 frames and drops the connection mid-frame: the run maps the 6 and says so."""
+    files = sorted((tiny_survey / "images").iterdir())[:6]
+    frames = [cv2.imencode(".jpg", cv2.imread(str(f)))[1].tobytes() for f in files]
+
+    class Handler(http.server.BaseHTTPRequestHandler):
+        def log_message(self, *a):
+            pass
+
+        def do_GET(h):
+            h.send_response(200)
+            h.send_header("Content-Type", "multipart/x-mixed-replace; boundary=b")
+            h.end_headers()
+            for data in frames:
+                h.wfile.write(b"--b\r\nContent-Type: image/jpeg\r\n" + f"Content-Length: {len(data)}\r\n\r\n".encode()
+                              + data + b"\r\n")
+            h.wfile.write(b"--b\r\nContent-Type: image/jpeg\r\nContent-Length: 99999\r\n\r\n" + frames[0][:500])
+            h.wfile.flush()
+
+    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+    threading.Thread(target=httpd.serve_forever, daemon=True).start()
+    try:
+        p = gapmap("run", f"http://127.0.0.1:{httpd.server_address[1]}/x.mjpg", "--out", tmp_path / "r",
+                   "--quiet", "--set", "live.drop_policy=keep_all", "--set", "live.read_timeout_s=3",
+                   jit_dir=jit_cache_dir)
+    finally:
+        httpd.shutdown()
+        httpd.server_close()
+    rep = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert rep["frames"] == 6 and "stream" in rep["input_ended"]
+    lines = [ln for ln in p.stderr.splitlines() if "frames that arrived" in ln]
+    assert len(lines) == 1 and "stopped" in lines[0]
+    assert (tmp_path / "r" / "mosaic.png").is_file()
+
+
+# -- the reader thread, in-process ----------------------------------------------------------------------------
+
+class _Slow:
+    """A source of ``n`` tiny frames, each after ``dt`` seconds (a stand-in for a camera)."""
+
+    live = True
+
+    def __init__(self, n, dt=0.0):
+        self.n, self.dt = n, dt
+        self.stopped = False
+
+    def stop(self):
+        self.stopped = True
+
+    def __iter__(self):
+        for k in range(self.n):
+            if self.stopped:
+                return
+            time.sleep(self.dt)
+            yield Frame(k, f"frame_{k:06d}", np.full((2, 2), k % 256, np.uint8), k * self.dt)
+
+
+def test_reader_keeps_every_frame_in_order_when_asked():
+    got = [fr.index for fr in FrameReader(_Slow(50), depth=3, policy="keep_all")]
+    assert got == list(range(50))
+
+
+def test_reader_drops_all_but_the_newest_under_a_slow_consumer():
+    reader = FrameReader(_Slow(40, 0.002), policy="newest")
+    got = []
+    for fr in reader:
+        got.append(fr.index)
+        time.sleep(0.02)  # a mapper ten times slower than the source
+    assert got[-1] == 39 and got == sorted(got)
+    assert reader.received == 40 and reader.dropped == 40 - len(got) > 0
+
+
+def test_reader_raises_the_source_error_in_the_consumer():
+    def broken():
+        yield Frame(0, "a", np.zeros((2, 2), np.uint8), None)
+        raise OSError("disk gone")
+
+    class Src:
+        def __iter__(self):
+            return broken()
+
+    with pytest.raises(OSError, match="disk gone"):
+        list(FrameReader(Src()))
+
+
+def test_live_kinds():
+    assert live_kind("/dev/video0") == live_kind("camera:2") == "camera"
+    assert live_kind("rtsp://cam/1") == live_kind("http://h/x.mjpg") == live_kind("udp://@:5000") == "stream"
+    assert live_kind("gst:videotestsrc ! appsink") == "gstreamer"
+    assert live_kind("dive.mp4") is None and live_kind("frames/", follow=True) == "follow"
