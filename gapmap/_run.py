@@ -438,7 +438,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     out = folder.path
     _remove_stale_temporaries(out)
     ckpt = _load_checkpoint(out, settings) if resume else None
-    if ckpt is not None and ckpt.get("complete") and _report_complete(out):
+    if ckpt is not None and ckpt.get("complete") and _report_complete(out) and not getattr(source, "live", False):
         if not quiet:
             print(f"gapmap: the run in {out} is already complete", file=sys.stderr)
         with open(out / "report.json") as f:
@@ -460,6 +460,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     if ckpt is not None:
         progress.restore(ckpt)
         reader.continue_after(progress.frames, progress.seen)
+        mapper.finished = mapper.finished and reader.replays  # a live run's end is where the next one goes on
     done, seen, rejected, mapped = progress.consumed, progress.seen, progress.rejected, progress.frames
     done = done if reader.replays else 0  # a live input goes on with what arrives
     reader.record_into(folder)

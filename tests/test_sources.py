@@ -25,7 +25,7 @@ import cv2
 import numpy as np
 import pytest
 
-from conftest import REPO
+from conftest import REPO, gapmap_here
 
 from gapmap.io import Frame, read_trajectory
 from gapmap.io._sources import FrameReader, live_kind
@@ -54,9 +54,10 @@ def jpegs(tiny_survey, tmp_path_factory):
 
 class MJPEGServer:
     """``http://127.0.0.1:PORT/stream.mjpg``: the files as one multipart/x-mixed-replace stream per connection, at
-    ``fps`` (0: as fast as the client reads), then the connection closes (the stream ends)."""
+    ``fps`` (0: as fast as the client reads), then the connection closes (the stream ends); ``cut``: it closes in
+    the middle of one more frame (a camera unplugged, a network gone)."""
 
-    def __init__(self, files: list[Path], fps: float = 0.0):
+    def __init__(self, files: list[Path], fps: float = 0.0, cut: bool = False):
         frames = [f.read_bytes() for f in files]
         self.sent = 0
 
@@ -80,6 +81,10 @@ class MJPEGServer:
                                       + f"Content-Length: {len(data)}\r\n\r\n".encode() + data + b"\r\n")
                         h.wfile.flush()
                         server.sent += 1
+                    if cut:
+                        h.wfile.write(b"--gapmapframe\r\nContent-Type: image/jpeg\r\nContent-Length: 99999\r\n\r\n"
+                                      + frames[0][:500])
+                        h.wfile.flush()
                 except (BrokenPipeError, ConnectionResetError):
                     pass
 
@@ -105,14 +110,15 @@ def _traj(out: Path) -> dict:
 
 def test_mjpeg_stream_maps_like_the_folder(jpegs, tmp_path, jit_cache_dir):
     files = sorted(jpegs.iterdir())
-    with MJPEGServer(files) as server:
+    with MJPEGServer(files, cut=True) as server:  # the stream stops in the middle of a frame
         p = gapmap("run", server.url, "--out", tmp_path / "live", "--set", "live.drop_policy=keep_all",
-                   jit_dir=jit_cache_dir)
+                   "--set", "live.read_timeout_s=3", jit_dir=jit_cache_dir)
     rep = json.loads((tmp_path / "live" / "report.json").read_text())
     assert rep["complete"] and rep["frames"] == N and rep["frames_received"] == N and rep["frames_dropped"] == 0
     assert rep["drop_policy"] == "keep_all" and "stream" in rep["input_ended"]
     assert f"frames received {N}, mapped {N}, dropped 0" in p.stderr
-    assert "mapping the 20 frames that arrived" in p.stderr
+    said = [line for line in p.stderr.splitlines() if "frames that arrived" in line]
+    assert len(said) == 1 and "the stream stopped" in said[0] and "mapping the 20 frames" in said[0]
     # the mapped frames are kept (the stream cannot be read again), in order, the mosaic drawn from them
     recorded = sorted((tmp_path / "live" / "frames").iterdir())
     assert [f.name for f in recorded] == [f"frame_{k:06d}.png" for k in range(N)]
@@ -205,7 +211,8 @@ def test_sigint_ends_a_live_run_with_every_output(jpegs, tmp_path, jit_cache_dir
     for f in sorted(jpegs.iterdir())[5:8]:
         shutil.copy(f, watched / f.name)
     gapmap("run", watched, "--follow", "--out", tmp_path / "r", "--resume", "--quiet", "--no-pictures",
-           "--set", "live.quiet_s=2", "--set", "live.poll_s=0.1", jit_dir=jit_cache_dir)
+           "--set", "live.quiet_s=2", "--set", "live.poll_s=0.1", "--set", "live.drop_policy=keep_all",
+           jit_dir=jit_cache_dir)
     traj = _traj(tmp_path / "r")
     assert list(traj["frame"]) == list(range(8))
 
@@ -221,56 +228,23 @@ def _free_port() -> int:
     (["/dev/video97"], "camera device /dev/video97 not found"),
     (["{tmp}/nowhere", "--follow"], "--follow: folder not found:"),
     (["gst:videotestsrc ! appsink"], None),
-    (["{tmp}", "--realtime"], "--realtime reads a video at its frame rate"),
+    (["{tmp}/still.png", "--realtime"], "--realtime reads a video at its frame rate"),
     (["camera:0", "--every", "2"], "--every selects frames of a finished input"),
 ])
-def test_bad_live_input_is_one_line(tmp_path, args, line):
+def test_bad_live_input_is_one_line(capsys, tmp_path, args, line):
+    """Through the CLI entry point in-process (the same code as the command, without a start-up per case)."""
     from gapmap.io._sources import gstreamer_available
 
     if line is None:
         if gstreamer_available():
             pytest.skip("this OpenCV has GStreamer: the line for its absence cannot show")
         line = "gst: pipelines need OpenCV built with GStreamer"
+    cv2.imwrite(str(tmp_path / "still.png"), np.zeros((48, 64), np.uint8))
     args = [a.format(port=_free_port(), tmp=tmp_path) for a in args]
-    p = gapmap("run", *args, "--out", tmp_path / "out", "--set", "live.open_timeout_s=5", check=False)
-    err = p.stderr.strip().splitlines()
-    assert p.returncode == 2 and len(err) == 1 and line in err[0], p.stderr
+    rc, _, err = gapmap_here(capsys, "run", *args, "--out", tmp_path / "out", "--set", "live.open_timeout_s=5")
+    err = err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and line in err[0], err
     assert not (tmp_path / "out").exists()
-
-
-def test_a_stream_that_stops_keeps_what_arrived(tiny_survey, tmp_path, jit_cache_dir):
-    """The server sends 6 frames and drops the connection mid-frame: the run maps the 6 and says so."""
-    files = sorted((tiny_survey / "images").iterdir())[:6]
-    frames = [cv2.imencode(".jpg", cv2.imread(str(f)))[1].tobytes() for f in files]
-
-    class Handler(http.server.BaseHTTPRequestHandler):
-        def log_message(self, *a):
-            pass
-
-        def do_GET(h):
-            h.send_response(200)
-            h.send_header("Content-Type", "multipart/x-mixed-replace; boundary=b")
-            h.end_headers()
-            for data in frames:
-                h.wfile.write(b"--b\r\nContent-Type: image/jpeg\r\n" + f"Content-Length: {len(data)}\r\n\r\n".encode()
-                              + data + b"\r\n")
-            h.wfile.write(b"--b\r\nContent-Type: image/jpeg\r\nContent-Length: 99999\r\n\r\n" + frames[0][:500])
-            h.wfile.flush()
-
-    httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-    threading.Thread(target=httpd.serve_forever, daemon=True).start()
-    try:
-        p = gapmap("run", f"http://127.0.0.1:{httpd.server_address[1]}/x.mjpg", "--out", tmp_path / "r",
-                   "--quiet", "--set", "live.drop_policy=keep_all", "--set", "live.read_timeout_s=3",
-                   jit_dir=jit_cache_dir)
-    finally:
-        httpd.shutdown()
-        httpd.server_close()
-    rep = json.loads((tmp_path / "r" / "report.json").read_text())
-    assert rep["frames"] == 6 and "stream" in rep["input_ended"]
-    lines = [ln for ln in p.stderr.splitlines() if "frames that arrived" in ln]
-    assert len(lines) == 1 and "stopped" in lines[0]
-    assert (tmp_path / "r" / "mosaic.png").is_file()
 
 
 # -- the reader thread, in-process ----------------------------------------------------------------------------
