@@ -9,7 +9,6 @@ same JPEG files, so both runs see the same pixels up to the two JPEG decoders (F
 
 from __future__ import annotations
 
-import http.server
 import json
 import os
 import shutil
@@ -26,6 +25,7 @@ import numpy as np
 import pytest
 
 from conftest import REPO, gapmap_here
+from mjpeg_server import MJPEGServer
 
 from gapmap.io import Frame, read_trajectory
 from gapmap.io._sources import FrameReader, live_kind
@@ -50,56 +50,6 @@ def jpegs(tiny_survey, tmp_path_factory):
     for src in sorted((tiny_survey / "images").iterdir())[:N]:
         cv2.imwrite(str(d / f"{src.stem}.jpg"), cv2.imread(str(src)), [cv2.IMWRITE_JPEG_QUALITY, 95])
     return d
-
-
-class MJPEGServer:
-    """``http://127.0.0.1:PORT/stream.mjpg``: the files as one multipart/x-mixed-replace stream per connection, at
-    ``fps`` (0: as fast as the client reads), then the connection closes (the stream ends); ``cut``: it closes in
-    the middle of one more frame (a camera unplugged, a network gone)."""
-
-    def __init__(self, files: list[Path], fps: float = 0.0, cut: bool = False):
-        frames = [f.read_bytes() for f in files]
-        self.sent = 0
-
-        class Handler(http.server.BaseHTTPRequestHandler):
-            def log_message(self, *a):
-                pass
-
-            def do_GET(h):
-                if h.path != "/stream.mjpg":
-                    h.send_error(404)
-                    return
-                h.send_response(200)
-                h.send_header("Content-Type", "multipart/x-mixed-replace; boundary=gapmapframe")
-                h.end_headers()
-                t0 = time.monotonic()
-                try:
-                    for k, data in enumerate(frames):
-                        if fps:
-                            time.sleep(max(0.0, t0 + k / fps - time.monotonic()))
-                        h.wfile.write(b"--gapmapframe\r\nContent-Type: image/jpeg\r\n"
-                                      + f"Content-Length: {len(data)}\r\n\r\n".encode() + data + b"\r\n")
-                        h.wfile.flush()
-                        server.sent += 1
-                    if cut:
-                        h.wfile.write(b"--gapmapframe\r\nContent-Type: image/jpeg\r\nContent-Length: 99999\r\n\r\n"
-                                      + frames[0][:500])
-                        h.wfile.flush()
-                except (BrokenPipeError, ConnectionResetError):
-                    pass
-
-        server = self
-        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
-        self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/stream.mjpg"
-        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
-
-    def __enter__(self):
-        self.thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.httpd.shutdown()
-        self.httpd.server_close()
 
 
 def _traj(out: Path) -> dict:

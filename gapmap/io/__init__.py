@@ -23,3 +23,7 @@ __all__ = [
 from ._render import render_mosaic, render_trajectory  # noqa: E402  (pictures of a run: gapmap/_run.py)
 
 __all__ += ["render_mosaic", "render_trajectory"]
+
+from ._sources import FrameReader, LiveSource, open_source  # noqa: E402  (live input: gapmap/io/_sources.py)
+
+__all__ += ["FrameReader", "LiveSource", "open_source"]

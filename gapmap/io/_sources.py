@@ -320,15 +320,16 @@ class FollowSource(LiveSource):
 class FrameReader:
     """The frames of ``source``, decoded ahead by a thread (module docstring); iterate it once.
 
-    ``depth``: frames kept waiting (``keep_all``); ``policy``: ``"keep_all"`` or ``"newest"`` (one frame waits, a
+    ``depth``: frames kept waiting (``keep_all``; 0: no thread, the consumer decodes); ``policy``: ``"keep_all"`` or ``"newest"`` (one frame waits, a
     newer one replaces it); ``pace``: offer each frame at its ``time_s`` from the first (``--realtime``).
     ``received``, ``dropped``: frames the source gave, and those a newer one replaced. ``signals``: a
     `gapmap._interrupt.SignalState`: under a live input its first signal ends the input (`end_on_signal`).
     """
 
     def __init__(self, source, depth: int = 8, policy: str = "keep_all", pace: bool = False, signals=None):
-        self.source, self.depth, self.policy, self.pace, self.signals = source, max(1, int(depth)), policy, pace, signals
         self.live = bool(getattr(source, "live", False) or pace)
+        self.source, self.policy, self.pace, self.signals = source, policy, pace, signals
+        self.depth = max(1 if self.live or policy != "keep_all" else 0, int(depth))  # 0: decoded inline
         self.received = self.dropped = 0
         self.stopped_by: str | None = None
         self._queue: collections.deque = collections.deque()
@@ -389,6 +390,11 @@ class FrameReader:
                 self._cv.notify_all()
 
     def __iter__(self) -> Iterator[Frame]:
+        if self.depth == 0:
+            for fr in self.source:
+                self.received += 1
+                yield fr
+            return
         self._thread = threading.Thread(target=self._work, name="gapmap-reader", daemon=True)
         self._thread.start()
         try:
@@ -468,7 +474,7 @@ class FrameReader:
             self._recorder.shutdown(wait=True)
         src = self.source
         if not getattr(src, "live", False):
-            return FrameReader(src, self.depth)
+            return FrameReader(src, self.depth) if self.depth else src
         if isinstance(src, FollowSource):
             return _files(src.root, names, names, src._undistort, src._bits)
         folder = self._recorded or Path()
