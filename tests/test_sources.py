@@ -97,7 +97,8 @@ def test_fast_stream_drops_and_the_newest_wins(jpegs, tmp_path, jit_cache_dir):
     assert rep["drop_policy"] == "newest" and rep["frames_received"] == len(files)
     assert rep["frames_dropped"] > 0
     assert rep["frames"] + rep["frames_dropped"] + len(rep["skipped_frames"]) == rep["frames_received"]
-    assert len(frames) == rep["frames"] and (np.diff(frames) >= 1).all() and (np.diff(frames) > 1).any()
+    assert len(frames) == rep["frames"] and (np.diff(frames) >= 1).all()
+    assert len(set(range(len(files))) - set(frames)) == rep["frames_dropped"]  # a dropped frame keeps its number
     assert frames[-1] == len(files) - 1  # the last frame that arrived is mapped: the newest wins
 
 

@@ -119,7 +119,6 @@ class LiveSource(FrameSource):
     def __init__(self, kind: str, spec: str, settings: dict):
         self.spec, self.settings = spec, settings
         self.ended: str | None = None
-        self.delivered = 0
         self._stop = threading.Event()
         self.index0, self.time0 = 0, 0.0  # a resumed run numbers on from the checkpoint's last frame
         super().__init__(kind, self._describe(kind, spec))
@@ -200,7 +199,6 @@ class CaptureSource(LiveSource):
                     self.ended = "the stream had ended"
                     return
             while True:
-                self.delivered += 1
                 yield k, f"frame_{k:06d}", img, "", self.time0 + (t - t0)
                 k += 1
                 if self._stop.is_set():
@@ -312,7 +310,6 @@ class FollowSource(LiveSource):
             k += 1
         first, self._first = self._first, None
         for p, img, reason in itertools.chain([(*first, "")] if first else [], self._arriving):
-            self.delivered += 1
             yield k, p.name, img, reason, self.time0 + time.monotonic() - self._t0
             k += 1
 
