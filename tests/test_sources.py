@@ -253,3 +253,22 @@ def test_live_kinds():
     assert live_kind("rtsp://cam/1") == live_kind("http://h/x.mjpg") == live_kind("udp://@:5000") == "stream"
     assert live_kind("gst:videotestsrc ! appsink") == "gstreamer"
     assert live_kind("dive.mp4") is None and live_kind("frames/", follow=True) == "follow"
+
+
+def test_force_moves_a_live_runs_frames_aside_and_never_a_users_file(tmp_path):
+    from gapmap._outdir import OutputFolder
+    from gapmap._run import RUN_FILES
+
+    for extra in (None, "notes.txt"):
+        out = tmp_path / f"r-{extra}"
+        first = OutputFolder(out, "run", {"run": 1}, RUN_FILES, claims=True)
+        first.claim("frames")
+        (out / "frames").mkdir()
+        cv2.imwrite(str(out / "frames" / "frame_000000.png"), np.zeros((4, 4), np.uint8))
+        if extra:
+            (out / "frames" / extra).write_text("mine")
+        first.release()
+        again = OutputFolder(out, "run", {"run": 2}, RUN_FILES, force=True, claims=True)
+        assert (out / "frames").exists() == bool(extra)  # gapmap's frames go aside; a folder with a user's file stays
+        again.restore()  # the new run mapped nothing: everything is back
+        assert (out / "frames" / "frame_000000.png").is_file()
