@@ -3,7 +3,9 @@
 Output folder ``OUT``: ``trajectory.csv`` (``frame, filename, s, theta, tx, ty``, then ``time_s`` for a video,
 then ``std_s, std_theta, std_tx, std_ty, component``), ``pairs.csv``, ``report.json``, ``mosaic.png``,
 ``trajectory.png``, ``events.npz`` (the mapper's replay log, `gapmap._checkpoint`), ``cache/`` (the match cache,
-unless ``--cache-dir``) and ``checkpoint/``.
+unless ``--cache-dir``) and ``checkpoint/``; for a camera, stream or pipeline ``frames/`` (the mapped frames, which the
+input cannot give again: `gapmap.io._sources`). Frames come through a `FrameReader` (a thread decoding ahead; a live
+input's drop policy).
 
 Frame numbers in the files: the mapper numbers its states 0..N-1 in the order it mapped them (``events.npz``
 keeps those); the driver keeps each state's input frame (`gapmap.io.Frame.index`, its place among ALL frames of
