@@ -63,8 +63,8 @@ class KeyframeParams(NamedTuple):
                    int(k["lost_frames"]))
 
     def enabled_for(self, kind: str) -> bool:
-        """Whether keyframes run for an input of ``kind`` (`FrameSource.kind`: ``images`` are stills)."""
-        return self.mode == "on" or (self.mode == "auto" and kind != "images")
+        """Whether keyframes run for an input of ``kind`` (`FrameSource.kind`: ``images`` and a ``follow`` folder are stills)."""
+        return self.mode == "on" or (self.mode == "auto" and kind not in ("images", "follow"))
 
 
 def sharpness(image: np.ndarray, scale: float) -> float:

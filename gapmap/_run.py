@@ -3,7 +3,9 @@
 Output folder ``OUT``: ``trajectory.csv`` (``frame, filename, s, theta, tx, ty``, then ``time_s`` for a video,
 then ``std_s, std_theta, std_tx, std_ty, component``), ``pairs.csv``, ``report.json``, ``mosaic.png``,
 ``trajectory.png``, ``events.npz`` (the mapper's replay log, `gapmap._checkpoint`), ``cache/`` (the match cache,
-unless ``--cache-dir``) and ``checkpoint/``.
+unless ``--cache-dir``) and ``checkpoint/``; for a camera, stream or pipeline ``frames/`` (the mapped frames, which the
+input cannot give again: `gapmap.io._sources`). Frames come through a `FrameReader` (a thread decoding ahead; a live
+input's drop policy).
 
 Frame numbers in the files: the mapper numbers its states 0..N-1 in the order it mapped them (``events.npz``
 keeps those); the driver keeps each state's input frame (`gapmap.io.Frame.index`, its place among ALL frames of
@@ -63,12 +65,14 @@ from ._records import MapResult
 from ._outdir import OutputFolder, note, temporaries, writing
 from ._schema import validate
 from ._survey_checks import check_frame_size, check_survey_memory  # noqa: F401  (API)
-from .io import open_frames, render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
+from .io import render_mosaic, render_trajectory, write_json, write_pairs, write_trajectory
+from .io._sources import RECORDED, FrameReader, live_setting, open_source
 
 OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png",
                 "coverage.png", "coverage.pgw", "trajectory.png", EVENTS, "metrics.json",
                 # the tiled full-resolution mosaic (mosaic.tiled): pyramidal TIFF + world file, Deep Zoom + viewer
-                "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
+                "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html",
+                RECORDED)  # a live input's mapped frames (`gapmap.io._sources`)
 # what `--force` may remove (the match cache stays: still valid), the pickles of an older gapmap included
 RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix(), *LEGACY_FILES)
 # what a run claims in its folder's manifest (`gapmap._outdir.OutputFolder.claim`) before writing it
@@ -241,11 +245,12 @@ def _topic_setting(source) -> dict:
 def _settings(input, cfg: Config, seed: int, every: int, start, end, source=None) -> dict:
     return {"input": str(Path(os.fspath(input)).resolve()) if Path(os.fspath(input)).exists() else str(input),
             "input_digest": None if source is None else _input_digest(source),
-            # every section that changes the result (run.* and mosaic.* do not: a resume may change them)
-            "config": json.loads(json.dumps({k: v for k, v in cfg.items() if k not in ("run", "mosaic")})),
+            # every section that changes the result (run.*, mosaic.* and a live input's live.* do not: a resume
+            # may change them)
+            "config": json.loads(json.dumps({k: v for k, v in cfg.items() if k not in ("run", "mosaic", "live")})),
             "seed": int(seed), "every": int(every),
             "start": None if start is None else str(start), "end": None if end is None else str(end),
-            } | _calibration_setting(source) | _topic_setting(source)
+            } | _calibration_setting(source) | _topic_setting(source) | live_setting(source)
 
 
 def _progress(total: int | None, initial: int, quiet: bool):
@@ -258,13 +263,17 @@ def _progress(total: int | None, initial: int, quiet: bool):
 def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, resume: bool = False,
                 force: bool = False, quiet: bool = True, every: int = 1, start=None, end=None,
                 render: bool = True, stop_after: int | None = None, calibration=None, topic: str | None = None,
-                camera_info: str | bool | None = None, watch=None) -> dict:
+                camera_info: str | bool | None = None, watch=None, follow: bool = False,
+                realtime: bool = False) -> dict:
     """Map ``input`` (folder, glob, video or ROS bag) online into ``out_dir``; returns the report (``report.json``).
 
     ``calibration``: a `gapmap.io.Calibration` or its file: every frame is undistorted as it is read (INTERFACE.md,
     Geometry); the manifest records it, so ``resume`` with another calibration is refused. ``topic`` /
     ``camera_info``: a ROS bag's image topic and CameraInfo topic (`gapmap.io.open_frames`; the camera_info's
-    calibration serves when no ``calibration`` is given).
+    calibration serves when no ``calibration`` is given). ``follow``, ``realtime``: a folder still being written
+    into, a video read at its frame rate; a camera, stream or pipeline is named by ``input`` (`gapmap.io._sources`:
+    a live input ends on its own, or on SIGINT / SIGTERM with the final correction and every output; ``resume``
+    keeps the map and goes on with what arrives next).
 
     ``cache_dir``: the match cache (default ``out_dir/cache``; ``run.cache = false`` disables it).
     ``stop_after``: map at most this many new frames, checkpoint and return (``"complete": false``), for
@@ -280,8 +289,8 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     t_wall = time.perf_counter()
     validate(cfg)
     every_n = int(cfg["run"]["checkpoint_every"])
-    source = open_frames(input, every=every, start=start, end=end,  # bad input fails before OUT is touched
-                         calibration=calibration, topic=topic, camera_info=camera_info)
+    source = open_source(input, cfg, follow=follow, realtime=realtime, every=every, start=start, end=end,
+                         calibration=calibration, topic=topic, camera_info=camera_info)  # before OUT is touched
     check_frame_size(source)
     try:
         check_survey_memory(len(source), cfg)
@@ -363,6 +372,7 @@ class _Progress:
         self.feed = frame_feed(mapper.cfg, source.kind, mapper)  # keyframes, or every frame (`gapmap._keyframes`)
         self._c0 = compilations()
         self._next_at = 0.0  # perf_counter time before which no background checkpoint starts (`due`)
+        self.counts = dict  # the input's counts for the report (`FrameReader.counts`)
 
     def restore(self, ckpt: dict) -> None:
         try:
@@ -387,7 +397,7 @@ class _Progress:
                    camera=self.source.camera, decoding=getattr(self.source, "decoding", None),
                    keyframes=self.feed.summary(),
                    wall_s=self.prior_wall + time.perf_counter() - self.t_wall,
-                   jit_compilations_process=compilations() - self._c0)
+                   jit_compilations_process=compilations() - self._c0, **self.counts())
         return rep
 
     def _record(self, complete: bool) -> dict:
@@ -440,7 +450,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     out = folder.path
     _remove_stale_temporaries(out)
     ckpt = _load_checkpoint(out, settings) if resume else None
-    if ckpt is not None and ckpt.get("complete") and _report_complete(out):
+    if ckpt is not None and ckpt.get("complete") and _report_complete(out) and not getattr(source, "live", False):
         if not quiet:
             print(f"gapmap: the run in {out} is already complete", file=sys.stderr)
         with open(out / "report.json") as f:
@@ -457,11 +467,17 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     mapper = OnlineMapper(cfg, cache=cache, seed=seed, expected_frames=total)
     folder.claim(*_TABLES)
     progress = _Progress(out, settings, mapper, source, t_wall)
+    reader = FrameReader.for_run(source, cfg, signals)  # decodes ahead; a live input's drop policy
+    progress.counts = reader.counts
     if ckpt is not None:
         progress.restore(ckpt)
+        reader.continue_after(progress.frames, progress.seen)
+        mapper.finished = mapper.finished and reader.replays  # a live run's end is where the next one goes on
     if watch is not None:
-        watch(mapper, source)
+        watch(mapper, reader)  # the reader counts a live input's drops
     done, seen, rejected, mapped = progress.consumed, progress.seen, progress.rejected, progress.frames
+    done = done if reader.replays else 0  # a live input goes on with what arrives
+    reader.record_into(folder)
     bar = _progress(total, done, quiet)
 
     def stop_here() -> dict:
@@ -478,7 +494,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
 
     consumed = 0
     new = 0  # frames mapped in this session
-    pushed: dict[str, str] = {}  # digests of the frames the feed holds, until they settle
+    pushed: dict[str, tuple] = {}  # (digest, frame) of the frames the feed holds, until they settle
 
     def settle(frames) -> bool:
         """Record the frames the feed settled (mapped, tracked or refused); whether one was mapped."""
@@ -486,20 +502,23 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         r = None
         for s in frames:
             seen.append(s.name)  # after the frame: a checkpoint never counts a frame it does not hold
-            progress.digests.append(pushed.pop(s.name, ""))
+            digest, fr = pushed.pop(s.name, ("", None))
+            progress.digests.append(digest)
             if s.fate == "rejected":
                 rejected.append((s.name, s.reason))
                 _warn(f"skipped frame {s.name}: {s.reason}")
             if s.report is not None:
                 r = s.report
                 mapped.append((s.index, s.time_s))
+                if fr is not None:
+                    reader.mapped(fr)
                 new += 1
         if r is not None and not quiet:
             bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
                             ms=f"{r.latency_s * 1e3:.0f}", refresh=False)
         return r is not None
     try:
-        for fr in source:
+        for fr in reader:
             warn_skipped()
             consumed += 1
             if consumed <= done:  # mapped before the checkpoint
@@ -508,11 +527,11 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                                      "changed (use --force to start over)")
                 check_resumed(progress.recorded, consumed - 1, source, fr)
                 continue
-            pushed[fr.name] = frame_digest(source, fr)  # now: a tracked frame's image is gone when it settles
+            pushed[fr.name] = (frame_digest(source, fr), fr)  # now: a tracked frame's image is gone when it settles
             r = settle(progress.feed.push(fr))
             bar.update(1)
             pause_point("frame")
-            if signals.requested is not None:
+            if signals.requested is not None and not reader.end_on_signal(signals):
                 stop_here()
                 if mapper.n:
                     print(f"gapmap: interrupted; progress saved in {out} (continue with --resume)", file=sys.stderr)
@@ -534,6 +553,9 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         raise
     bar.close()
     progress.writer.wait()
+    if getattr(source, "ended", None):
+        print(f"gapmap: {source.description}: {source.ended}; mapping the {len(seen)} frames that arrived",
+              file=sys.stderr)
     if mapper.n == 0:
         first = (list(source.skipped) + rejected)[:1]
         raise InputError("no frame could be mapped" + (f" ({first[0][0]}: {first[0][1]})" if first else ""))
@@ -554,7 +576,8 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     mapper.finish()
     result = mapper.result()
     # complete = every selected frame is in the map or listed as skipped with its reason
-    accounted = len(result.names) + len(rejected) + progress.feed.unmapped == len(seen) and (total is None or len(seen) + len(source.skipped) == total)
+    accounted = len(result.names) + len(rejected) + progress.feed.unmapped == len(seen) and (
+        total is None or len(seen) + len(source.skipped) + reader.dropped == total)
     if not accounted:
         _warn(f"{len(seen) + len(source.skipped)} frames read, {len(result.names)} mapped and "
               f"{len(rejected) + len(source.skipped)} skipped: the run is not complete")
@@ -563,7 +586,9 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         stop_point("mosaic")
         folder.claim(*_PICTURES)
         t = time.perf_counter()
-        info = render_outputs(out, source, result, cfg, quiet=quiet, digests=dict(zip(seen, progress.digests)))
+        # a live input's frames are re-read from OUT/frames, not as received: no digest to compare
+        digests = None if getattr(source, "live", False) else dict(zip(seen, progress.digests))
+        info = render_outputs(out, reader.replay(result.names), result, cfg, quiet=quiet, digests=digests)
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
         note_missing(rep, info["missing"], _warn)

@@ -38,7 +38,7 @@ def ellipses(cov: np.ndarray, k: float) -> np.ndarray:
 
 
 def source_counters(source) -> dict:
-    """The input's own counters, where it keeps them: frames ``dropped`` (a live source's drop policy) and
+    """The input's own counters, where it keeps them: frames ``dropped`` (a `FrameReader`'s drop policy) and
     ``skipped`` (unreadable frames)."""
     out = {}
     for name in ("dropped", "drops"):
@@ -47,7 +47,7 @@ def source_counters(source) -> dict:
             out["dropped"] = int(v)
         elif isinstance(v, (list, tuple)):
             out["dropped"] = len(v)
-    skipped = getattr(source, "skipped", None)
+    skipped = getattr(getattr(source, "source", source), "skipped", None)  # a `FrameReader`'s source keeps them
     if skipped is not None:
         out["skipped"] = len(skipped)
     return out
