@@ -12,6 +12,7 @@ import numpy as np
 
 from . import estimator as est
 from ._mapper_steps import Observed, match, record_failure, record_match
+from ._reach import frame_similarity, neighbour_span, reaching_candidates
 from .features import predict_pair
 
 
@@ -49,7 +50,7 @@ def loop_step(m, k: int, ff, consecutive, overlap: float, tm: dict) -> tuple[lis
     if not (overlap < p.overlap_threshold and p.subset_size > 0 and k >= 2):
         return [], 0, 0, []
     t = time.perf_counter()
-    sims = m.bank.similarity(bank_view(ff.features, p.max_descriptors), p.similarity_ratio)
+    sims = frame_similarity(m, bank_view(ff.features, p.max_descriptors), p.similarity_ratio, neighbour_span(m))
     tm["similarity"] += time.perf_counter() - t
     if m.bridges.wait(m.graph, k, sims, consecutive):
         return [], 0, 0, []
@@ -107,7 +108,7 @@ def candidates(m, k: int, sims: np.ndarray, consecutive) -> tuple[list[int], int
     the spatial gate around frame k-1 (`estimator.spatial_gate`); more than ``subset_size``: the top by mutual
     information with one shared R (one search program, `estimator.Backend.search`)."""
     p = m.params
-    cand = similar_frames(sims, k, p.max_candidates, p.min_matches)
+    cand = reaching_candidates(m, k, sims, neighbour_span(m))  # past its near-duplicate neighbours
     if not cand:
         return [], 0, {}
     # the reference frame for the gate and the ranking: k-1 while frame k is not in the estimator yet

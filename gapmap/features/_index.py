@@ -43,6 +43,23 @@ _CHUNK = 256      # entries per chunk of the inverted file's pool
 PARALLEL_SCAN = 1_000_000  # list entries (~5 ms of work) above which a query votes on every numba thread
 
 
+def spread_best(votes: np.ndarray, size: int, spread: int = 1) -> np.ndarray:
+    """``(<= size,)`` frames with the most ``votes (n,)``, best first, none within ``spread - 1`` frames of a better
+    one (non-maximum suppression over acquisition time; ``spread = 1``: the plain top ``size``)."""
+    order = np.argsort(-votes, kind="stable")
+    if spread <= 1:
+        return order[:size]
+    free = np.ones(len(votes), bool)
+    out = []
+    for f in order:
+        if free[f]:
+            out.append(f)
+            if len(out) == size:
+                break
+            free[max(f - spread + 1, 0): f + spread] = False
+    return np.asarray(out, np.int64)
+
+
 def _grown(a: np.ndarray, rows: int) -> np.ndarray:
     """``a`` with its first axis grown to ``rows`` (zeros after)."""
     out = np.zeros((rows, *a.shape[1:]), a.dtype)
@@ -161,7 +178,8 @@ class SimilarityIndex:
         near = (frames[:, None] + np.arange(-self.expand_radius, self.expand_radius + 1)[None]).ravel()
         return near[(near >= 0) & (near < n)]
 
-    def _ranked(self, features: Features, ratio: float | None) -> tuple[np.ndarray, np.ndarray | None]:
+    def _ranked(self, features: Features, ratio: float | None,
+                spread: int = 1) -> tuple[np.ndarray, np.ndarray | None]:
         """The shortlist ``(S,)`` int64 sorted and, with ``expand_by = "counts"``, its exact counts ``(S,)``."""
         n = len(self.bank)
         if len(features.descriptors) == 0:
@@ -169,7 +187,7 @@ class SimilarityIndex:
         if not self.trained or n < self.exhaustive_below:
             return np.arange(n, dtype=np.int64), None
         votes = self._votes(features)
-        best = np.argsort(-votes, kind="stable")[: self.shortlist_size]
+        best = spread_best(votes, self.shortlist_size, spread)
         best = best[votes[best] >= self.min_votes]
         recent = np.arange(max(n - self.recent, 0), n)
         if self.expand_by == "votes":
@@ -188,21 +206,23 @@ class SimilarityIndex:
         order = np.argsort(frames, kind="stable")
         return frames[order], counts[order]
 
-    def shortlist(self, features: Features, ratio: float | None = None) -> np.ndarray:
+    def shortlist(self, features: Features, ratio: float | None = None, spread: int = 1) -> np.ndarray:
         """``(S,)`` int64 sorted frame indices whose exact counts `similarity` computes (all frames before the
         vocabulary exists or below ``exhaustive_below``; none for a frame without descriptors). ``ratio``: needed
-        with ``expand_by = "counts"`` (the expansion follows the exact counts)."""
-        return self._ranked(features, ratio)[0]
+        with ``expand_by = "counts"`` (the expansion follows the exact counts). ``spread``: see `similarity`."""
+        return self._ranked(features, ratio, spread)[0]
 
-    def similarity(self, features: Features, ratio: float) -> np.ndarray:
-        """``(n_frames,) int64``: exact ratio-test counts on the shortlist, 0 elsewhere."""
+    def similarity(self, features: Features, ratio: float, spread: int = 1) -> np.ndarray:
+        """``(n_frames,) int64``: exact ratio-test counts on the shortlist, 0 elsewhere. ``spread > 1``: the vote
+        shortlist takes the best frame of each stretch of ``spread`` frames (`spread_best`), so near-duplicate
+        video frames do not fill it (`gapmap._reach`)."""
         n = len(self.bank)
         if not self.trained or n < self.exhaustive_below:
             return self.bank.similarity(features, ratio)
         out = np.zeros(n, np.int64)
         if len(features.descriptors) == 0:
             return out
-        short, counts = self._ranked(features, ratio)
+        short, counts = self._ranked(features, ratio, spread)
         out[short] = self.bank.similarity_of(features, ratio, short) if counts is None else counts
         return out
 
