@@ -4,7 +4,10 @@ visual-similarity search, and the pieces of the online map against the truth gra
     .venv/bin/python benchmarks/bench_recall.py [--per-bin 40] [--backends surf_ldb,orb,akaze,sift]
                                                 [--surveys sim,scene1,scene2] [--no-online] [--out DIR]
                                                 [--bins 0.1-0.2,0.3-0.4] [--only-default] [--no-candidates]
-                                                [--loop-set key=value ...]
+                                                [--loop-set key=value ...] [--size 960x540]
+
+``--size 960x540`` (or 1920x1080) renders the same surveys at a video's frame size (the photograph upsampled to
+it, as a video crop of it would be) instead of 256x192: the front-end still processes them at 256x192 at most.
 
 A quick check while tuning the loop path: ``--per-bin 20 --surveys scene1,scene2 --bins 0.1-0.2,0.3-0.4
 --only-default --no-candidates --no-online --no-sparus`` (``--loop-set ratio=0.85`` tries a ``[loop]`` value).
@@ -18,7 +21,7 @@ real Sparus AUV video (no truth: matched pairs by frame distance).
 Pair recall: all-against-all on a seeded sample of up to ``--per-bin`` pairs per bin of true
 overlap (intersection / the smaller footprint), for each front-end option with its defaults (the fast path
 alone) and for the default loop path (fast path, then the ``[loop]`` second chance where it failed). A matched
-pair counts as false when a corner of frame j lands > 3 px from where the truth puts it, as WRONG when that error
+pair counts as false when a corner of frame j lands > 3 px (processing px: 11 px at 960x540) from where the truth puts it, as WRONG when that error
 is also beyond 3 sigma of the link's own first-order covariance (an imprecise link says so, a wrong one does
 not) and as GROSS beyond 20 px; 300 pairs that do not overlap at all are tried too (any match there is
 gross). Candidate recall: for each truly
@@ -66,13 +69,15 @@ SURVEYS = {
 class Survey:
     """A simulated survey on disk with its truth: params ``(N, 4)``, pairwise overlaps, ruined frames."""
 
-    def __init__(self, root: Path, name: str, spec: dict):
+    def __init__(self, root: Path, name: str, spec: dict, size: tuple[int, int] = (256, 192)):
         self.name, self.dir = name, root / name
         src = None if spec["source"] is None else DATA / spec["source"]
         self.meta = simulate_survey(self.dir, preset=spec["preset"], seed=spec["seed"], source=src,
-                                    image_size=(256, 192), force=True)
+                                    image_size=size, force=True)
         self.names, self.truth, extra = read_trajectory(self.dir / "groundtruth.csv")
         self.w, self.h = self.meta["image_size"]
+        # original px per processing px (frames fit 256x192): the 3 px / 20 px error bounds are processing px
+        self.px = max(self.w / 256.0, self.h / 192.0, 1.0)
         self.ruined = set(self.meta["blurred_frames"]) | set(self.meta["low_texture_frames"])
         tp = np.genfromtxt(self.dir / "true_pairs.csv", delimiter=",", names=True, dtype=None, encoding="utf-8")
         area = self.truth[:, 0] ** 2 * (self.w - 1) * (self.h - 1)
@@ -156,11 +161,12 @@ def pair_recall(sv: Survey, images, cfg: dict, loop_path: bool, per_bin: int, on
                 continue
             err = sv.corner_error(i, j, r.params)
             std = corner_std(r.params, r.cov, (sv.w, sv.h))
-            ok += err <= 3.0
-            ok_clean += err <= 3.0 and clean
-            false += err > 3.0
-            wrong += err > max(3.0, 3.0 * std)
-            gross += err > 20.0
+            tol = 3.0 * sv.px
+            ok += err <= tol
+            ok_clean += err <= tol and clean
+            false += err > tol
+            wrong += err > max(tol, 3.0 * std)
+            gross += err > 20.0 * sv.px
         stats[key] = dict(n=len(ps), recall=ok / max(len(ps), 1), false=false, wrong=wrong, gross=gross,
                           n_clean=n_clean, recall_clean=ok_clean / max(n_clean, 1))
     n_strong_frames = len(getattr(fe, "_strong", {}))
@@ -258,6 +264,7 @@ def main() -> int:
     ap.add_argument("--only-default", action="store_true", help="pair recall of the default loop path only")
     ap.add_argument("--loop-set", action="append", default=[], metavar="KEY=VALUE",
                     help="a [loop] value for every configuration of this run (repeatable), e.g. ratio=0.85")
+    ap.add_argument("--size", default="256x192", help="frame size of the simulated surveys, e.g. 960x540")
     ap.add_argument("--out", default=None, help="also write the tables and raw numbers (recall.md, recall.json) here")
     args = ap.parse_args()
     only_bins = None if args.bins is None else {tuple(round(float(v), 1) for v in b.split("-"))
@@ -284,7 +291,9 @@ def main() -> int:
     head = "| survey | front-end | " + " | ".join(f"{lo:.1f}-{hi:.1f}" for lo, hi in BINS) + \
            " | non-overlapping: matched | extract ms/frame | ms/pair |"
     with tempfile.TemporaryDirectory() as tmp:
-        surveys = [Survey(Path(tmp), n, SURVEYS[n]) for n in args.surveys.split(",")]
+        size = tuple(int(v) for v in args.size.lower().split("x"))
+        emit(f"frame size {size[0]}x{size[1]}")
+        surveys = [Survey(Path(tmp), n, SURVEYS[n], size) for n in args.surveys.split(",")]
         emit("## Pair recall by true overlap (cell: recall within 3 px [the same over the pairs without a frame the "
              "simulator ruined on purpose, where some are] (corner error > 3 px / > 3 px and > 3 sigma of the link's "
              "own covariance / > 20 px))")
