@@ -29,7 +29,7 @@ def check(survey: Path, run: Path) -> dict:
     w, h = json.loads((survey / "meta.json").read_text())["image_size"]
     c = np.asarray(corners(w, h))
     rep = json.loads((run / "report.json").read_text())
-    errs, cross = [], 0
+    errs = []
     with open(run / "pairs.csv") as f:
         for p in csv.DictReader(f):
             if p["status"] != "matched":
@@ -46,7 +46,7 @@ def check(survey: Path, run: Path) -> dict:
     return dict(frames=len(names), pieces=rep.get("components"), truth25=pieces_allowed(survey, 0.25),
                 matched=len(errs), max_pair_corner_err_px=max(errs), p99_pair_corner_err_px=float(np.percentile(errs, 99)),
                 runtime_s=rep.get("runtime_s"), eval_rc=ev.returncode,
-                transfer_mean_px=metrics.get("symmetric_transfer_error", {}).get("mean"),
+                transfer_mean_px=metrics.get("transfer_error", {}).get("mean"),
                 centre_mean_px=metrics.get("centre_error", {}).get("mean"))
 
 
