@@ -17,7 +17,11 @@ Measured: start to exit of the ``gapmap run`` process and start to its last outp
 output included) and the XLA compilations; pieces of the map against what the truth allows (`bench_mapper.truth_pieces`: the frames
 the simulator did not ruin, through true pairs overlapping >= 20 %), the centre error from ``metrics.json``.
 Targets (10,000-frame dive): p95 <= 100 ms, median <= 40 ms, <= 4 GiB, start to last file < 25 min, tiled mosaic
-included. Prints the machine, its load average before and after, the date and the commit; asserts nothing.
+included. The checkpoints: from ``report.json["checkpoints"]`` how many the run wrote, their bytes, the longest
+write (the writer's thread) and the longest pause of the loop for a snapshot; then ``gapmap run ... --resume`` on
+the finished folder (it reads and checks the whole checkpoint, then says the run is complete and how long the read
+took): the read time of a checkpoint of N frames. Prints the machine, its load average before and after, the date
+and the commit; asserts nothing.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ import argparse
 import datetime
 import json
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -137,7 +142,19 @@ def bench(n: int, work: Path, sets: list[str], keep_cache: bool) -> dict:
              tiled=None if tiled is None else {k: tiled.get(k) for k in ("format", "size", "files", "bytes")},
              load_before=load0, load_after=os.getloadavg(), settings=sets)
     r["pieces"], r["truth_pieces"] = pieces(out, d)
+    r["checkpoints"] = rep.get("checkpoints")
+    r["checkpoint_read_s"], r["checkpoint_bytes"] = read_back(out, d, sets, work / f"resume-{n}.log")
     return r
+
+
+def read_back(out: Path, d: Path, sets: list[str], log: Path) -> tuple[float | None, int]:
+    """``gapmap run --resume`` on the finished run: the seconds it says reading its checkpoint took, and the
+    checkpoint's size on disk (head and chunk log)."""
+    args = ["run", d / "images", "--out", out, "--resume"] + [a for s in sets for a in ("--set", s)]
+    gapmap(args, log)
+    m = re.search(r"read in ([0-9.]+) s", log.read_text())
+    size = sum(p.stat().st_size for p in (out / "checkpoint").iterdir() if p.is_file())
+    return (float(m.group(1)) if m else None), size
 
 
 HEAD = ("| survey | latency per frame, median / p95 / p99 | pieces (truth) | centre error, mean | peak memory | "
@@ -184,6 +201,12 @@ def main() -> None:
               f"skipped, complete {r['complete']}, compilations {r['compilations']} ({r['compilations_process']} "
               f"in the process), max latency {r['latency_ms']['max']:.0f} ms, centre error max "
               f"{r['centre_error']['max']:.1f} px", flush=True)
+        c = r["checkpoints"] or {}
+        print(f"  checkpoints: {c.get('count')} written in the loop, {c.get('bytes', 0) / 2**20:.0f} MiB in all, "
+              f"longest write {c.get('write_s_max', float('nan')):.2f} s (writer thread), longest snapshot pause "
+              f"{c.get('snapshot_ms_max', float('nan')):.0f} ms; the final checkpoint "
+              f"{r['checkpoint_bytes'] / 2**20:.0f} MiB on disk, read back by --resume in "
+              f"{r['checkpoint_read_s'] if r['checkpoint_read_s'] is not None else float('nan'):.2f} s", flush=True)
     info["load_end"] = os.getloadavg()
     print("\n" + HEAD)
     print("|---" * (HEAD.count("|") - 1) + "|")

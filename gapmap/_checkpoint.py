@@ -1,11 +1,26 @@
-"""A run's state on disk as data (`gapmap._datafile`): the checkpoint ``checkpoint/mapper.npz`` and the event log
-``events.npz``; never a pickle.
+"""A run's state on disk as data (`gapmap._datafile`): the checkpoint ``checkpoint/mapper.npz`` with its chunk log
+``checkpoint/mapper.chunks``, and the event log ``events.npz``; never a pickle.
 
-``write_checkpoint(path, record)`` / ``read_checkpoint(path) -> record``: the record `gapmap._run` keeps (``version,
-settings, consumed, seen, rejected, complete, mapper, wall_s``; ``mapper`` is `OnlineMapper.state_dict` output,
-unchanged: the conversion happens here, at the file). Reading checks the format and version, then the record's
-keys and types and the mapper state's shapes (frames, links, the estimator's arrays against its frame count),
-so what reaches `OnlineMapper.load_state_dict` has the shape it expects; any failure is one `InputError` line.
+``write_checkpoint(path, record, log=None) -> ChunkLog`` / ``read_checkpoint(path) -> record`` (``open_checkpoint``:
+``(record, ChunkLog)``): the record `gapmap._run` keeps (``version, settings, consumed, seen, rejected, frames,
+complete, mapper, wall_s``; ``mapper`` is `OnlineMapper.state_dict` output, unchanged: the conversion happens
+here, at the file).
+
+Incremental: a checkpoint costs what changed since the last one, not the survey. The lists that only grow
+(`APPENDED`: the frames consumed, every mapped frame's features, links, pairs, events, latencies) go to the chunk
+log, an append-only file of data blobs (each a `gapmap._datafile` ``.npz`` of the items added since the previous
+checkpoint); the head ``mapper.npz`` holds the rest (the estimator, the link graph, counters: the current state)
+and, per appended list, its length and the index of the log's chunks (offset, length, CRC-32), written beside
+and renamed. A write appends the new chunk (after cutting the log back to the end the head names: a killed write
+leaves bytes no head names), fsyncs it, then renames the new head into place: whatever moment a run is killed,
+the head on disk names chunks that are whole. ``log``: the `ChunkLog` the previous write (or `open_checkpoint`)
+returned; without it the log is written anew (the head, if any, removed first: it would name chunks the new
+log no longer holds).
+
+Reading checks the head's format and version, every chunk's place, length, CRC and format, that the chunks add up
+to the lengths the head names, then the record's keys and types and the mapper state's shapes (frames, links,
+the estimator's arrays against its frame count), so what reaches `OnlineMapper.load_state_dict` has the shape it
+expects; any failure is one `InputError` line. Version 1 heads (everything in the one file) still read.
 
 ``write_events(path, events)`` / ``read_events(path) -> list[Event]`` (`gapmap._events`).
 
@@ -15,15 +30,26 @@ never opened; ``--resume`` refuses such a folder, ``--force`` removes them as ga
 
 from __future__ import annotations
 
+import dataclasses
+import os
+import time
+import zlib
 from pathlib import Path
 
 from . import _datafile as df
 from ._datafile import DataFileError, check_field
+from ._interrupt import pause_point
 
 CHECKPOINT = Path("checkpoint") / "mapper.npz"
+CHUNKS = Path("checkpoint") / "mapper.chunks"  # beside the head: ``chunk_log(CHECKPOINT)``
 EVENTS = "events.npz"
 LEGACY_FILES = ("checkpoint/mapper.pkl", "events.pkl")  # pickles of an older gapmap: never read
-_CHECKPOINT_FORMAT, _EVENTS_FORMAT, _VERSION = "gapmap-checkpoint", "gapmap-events", 1
+_CHECKPOINT_FORMAT, _CHUNK_FORMAT, _EVENTS_FORMAT = "gapmap-checkpoint", "gapmap-checkpoint-chunk", "gapmap-events"
+_VERSION, _HEAD_VERSION = 1, 2  # events and chunks; the checkpoint head (2: lists in the chunk log)
+# the lists that only grow between checkpoints: (record key, mapper key or None)
+APPENDED = (("seen", None), ("rejected", None), ("frames", None), ("mapper", "frames"), ("mapper", "links"),
+            ("mapper", "pairs"), ("mapper", "events"), ("mapper", "latencies"), ("mapper", "bridge_waits"))
+_NAMES = tuple(k if sub is None else f"{k}.{sub}" for k, sub in APPENDED)
 
 _RECORD = {"version": int, "settings": dict, "consumed": int, "seen": list, "rejected": list, "complete": bool,
            "mapper": dict, "wall_s": (float, int)}
@@ -96,17 +122,150 @@ def check_mapper_state(m: dict) -> None:
         raise DataFileError(f"estimator state: {c} frames for a mapper of {n}")
 
 
-def write_checkpoint(path, record: dict) -> int:
-    """Write a run's checkpoint ``record`` atomically; returns the file's size in bytes."""
-    return df.write(path, record, _CHECKPOINT_FORMAT, _VERSION, df.state_types())
+def chunk_log(path) -> Path:
+    """The chunk log beside the checkpoint head ``path`` (``mapper.npz`` -> ``mapper.chunks``)."""
+    return Path(path).with_suffix(".chunks")
 
 
-def read_checkpoint(path) -> dict:
-    """The checkpoint record at ``path``, checked (see the module docstring); `InputError` when it is not one."""
-    record, _ = df.read(path, _CHECKPOINT_FORMAT, (_VERSION,), df.state_types())
+@dataclasses.dataclass(frozen=True)
+class ChunkLog:
+    """What the head on disk says of its chunk log: ``counts`` per appended list (`APPENDED`, by ``_NAMES``),
+    ``index`` ``[(offset, length, crc32)]`` of its chunks, in order from offset 0; ``last``: the last item written
+    of every list (a later write checks by identity that a list only grew); ``bytes``: what the write that made it
+    wrote (head and chunk), ``write_s``: how long it took."""
+
+    counts: dict
+    index: tuple
+    last: dict = dataclasses.field(default_factory=dict, compare=False)
+    bytes: int = 0
+    write_s: float = 0.0
+
+    @property
+    def end(self) -> int:
+        return self.index[-1][0] + self.index[-1][1] if self.index else 0
+
+
+def _lists(record: dict) -> dict:
+    return {name: (record[k] if sub is None else record[k][sub]) for name, (k, sub) in zip(_NAMES, APPENDED)}
+
+
+def _grew(lists: dict, log: ChunkLog | None) -> bool:
+    """Whether every list of ``lists`` extends what ``log`` says was written (lengths, and the last item itself)."""
+    if log is None or set(log.counts) != set(_NAMES):
+        return False
+    for name, items in lists.items():
+        n = log.counts[name]
+        if len(items) < n or (n and not _same(items[n - 1], log.last.get(name))):
+            return False
+    return True
+
+
+def _same(a, b) -> bool:
+    """The same item: itself, or an equal plain value (a frame's ``(index, time)`` is rebuilt on resume)."""
+    return a is b or (type(a) is type(b) and type(a) in (str, int, float, tuple) and a == b)
+
+
+def _head(record: dict, log_name: str, counts: dict, index) -> dict:
+    """``record`` without its appended lists, with the chunk index instead."""
+    head = {k: v for k, v in record.items() if k not in {"seen", "rejected", "frames"}}
+    head["mapper"] = {k: v for k, v in record["mapper"].items() if k not in {sub for _, sub in APPENDED if sub}}
+    head["chunks"] = {"log": log_name, "counts": dict(counts), "index": [list(e) for e in index]}
+    return head
+
+
+def write_checkpoint(path, record: dict, log: ChunkLog | None = None) -> ChunkLog:
+    """Write the checkpoint ``record`` at ``path`` (the head) and ``chunk_log(path)``: the items appended since
+    ``log`` as one new chunk (module docstring), then the head, atomically. Returns the new `ChunkLog`."""
+    t0 = time.perf_counter()
+    path = Path(path)
+    lists = _lists(record)
+    log_path = chunk_log(path)
+    if not _grew(lists, log):  # a log written anew: no head may name chunks it no longer holds
+        log = ChunkLog({name: 0 for name in _NAMES}, ())
+        path.unlink(missing_ok=True)
+        log_path.unlink(missing_ok=True)
+    delta = {name: items[log.counts[name]:] for name, items in lists.items()}
+    index = list(log.index)
+    written = 0
+    if any(delta.values()):
+        blob = df.dumps({k: v for k, v in delta.items() if v}, _CHUNK_FORMAT, _VERSION, df.state_types())
+        log_path.parent.mkdir(parents=True, exist_ok=True)
+        with open(log_path, "ab") as f:
+            f.truncate(log.end)  # bytes of a killed write past what the head names
+            f.seek(log.end)
+            f.write(blob)
+            f.flush()
+            os.fsync(f.fileno())
+        index.append((log.end, len(blob), zlib.crc32(blob)))
+        written = len(blob)
+        pause_point(f"append:{log_path.name}")  # a test hook: a chunk appended that no head names yet
+    counts = {name: len(items) for name, items in lists.items()}
+    written += df.write(path, _head(record, log_path.name, counts, index), _CHECKPOINT_FORMAT, _HEAD_VERSION, df.state_types())
+    last = {name: items[-1] for name, items in lists.items() if items}
+    return ChunkLog(counts, tuple(index), last, written, time.perf_counter() - t0)
+
+
+def _read_chunks(path: Path, chunks) -> tuple[dict, ChunkLog]:
+    """The appended lists named by a head's ``chunks`` entry, from its log beside ``path``."""
+    if not isinstance(chunks, dict) or chunks.get("log") != chunk_log(path).name:
+        raise DataFileError("a malformed chunk index")
+    counts, index = chunks.get("counts"), chunks.get("index")
+    if not (isinstance(counts, dict) and set(counts) == set(_NAMES)
+            and all(type(v) is int and v >= 0 for v in counts.values())
+            and isinstance(index, list) and all(isinstance(e, list) and len(e) == 3
+                                               and all(type(v) is int and v >= 0 for v in e) for e in index)):
+        raise DataFileError("a malformed chunk index")
+    lists: dict = {name: [] for name in _NAMES}
+    log_path = chunk_log(path)
+    if index:
+        try:
+            f = open(log_path, "rb")
+        except FileNotFoundError:
+            raise DataFileError(f"its chunk log {log_path.name} is missing") from None
+        with f:
+            size, end = os.fstat(f.fileno()).st_size, 0
+            for c, (offset, length, crc) in enumerate(index):
+                if offset != end or offset + length > size:
+                    raise DataFileError(f"chunk {c} of {log_path.name} lies outside the file (a truncated or "
+                                        "altered log)")
+                f.seek(offset)
+                blob = f.read(length)
+                end = offset + length
+                if zlib.crc32(blob) != crc:
+                    raise DataFileError(f"chunk {c} of {log_path.name} does not match its checksum (an altered log)")
+                try:
+                    part, _ = df.loads(blob, _CHUNK_FORMAT, (_VERSION,), df.state_types())
+                except DataFileError as e:
+                    raise DataFileError(f"chunk {c} of {log_path.name}: {e}") from None
+                if not isinstance(part, dict) or not set(part) <= set(_NAMES) \
+                        or not all(isinstance(v, list) for v in part.values()):
+                    raise DataFileError(f"chunk {c} of {log_path.name} is not a set of lists")
+                for name, items in part.items():
+                    lists[name].extend(items)
+    for name in _NAMES:
+        if len(lists[name]) != counts[name]:
+            raise DataFileError(f"{log_path.name} holds {len(lists[name])} items of {name!r} where the head "
+                                f"names {counts[name]}")
+    last = {name: items[-1] for name, items in lists.items() if items}
+    return lists, ChunkLog(dict(counts), tuple(tuple(e) for e in index), last)
+
+
+def open_checkpoint(path) -> tuple[dict, ChunkLog | None]:
+    """``(record, log)``: the checkpoint record at ``path``, checked (module docstring), and the `ChunkLog` a
+    next `write_checkpoint` continues (None for a version 1 file: the next write starts a log); `InputError` when
+    it is not one."""
+    path = Path(path)
+    record, version = df.read(path, _CHECKPOINT_FORMAT, (_VERSION, _HEAD_VERSION), df.state_types())
+    log = None
     try:
         if not isinstance(record, dict):
             raise DataFileError("not a checkpoint record")
+        if version == _HEAD_VERSION:
+            if not isinstance(record.get("mapper"), dict):
+                raise DataFileError("checkpoint: missing 'mapper'")
+            lists, log = _read_chunks(path, record.pop("chunks", None))
+            for name, (k, sub) in zip(_NAMES, APPENDED):
+                (record if sub is None else record["mapper"])[k if sub is None else sub] = lists[name]
         _keys(record, _RECORD, "checkpoint")
         if record["consumed"] != len(record["seen"]) or not all(isinstance(s, str) for s in record["seen"]) \
                 or not all(isinstance(r, tuple) and len(r) == 2 and all(isinstance(v, str) for v in r)
@@ -115,7 +274,12 @@ def read_checkpoint(path) -> dict:
         check_mapper_state(record["mapper"])
     except DataFileError as e:
         raise DataFileError(f"cannot read {path}: {e}") from None
-    return record
+    return record, log
+
+
+def read_checkpoint(path) -> dict:
+    """The checkpoint record at ``path``, checked (see the module docstring); `InputError` when it is not one."""
+    return open_checkpoint(path)[0]
 
 
 def write_events(path, events: list) -> int:
@@ -137,3 +301,25 @@ def read_events(path) -> list:
 def legacy_files(out: Path) -> list[str]:
     """The pickles of an older gapmap in the folder ``out`` (`LEGACY_FILES`), never to be opened."""
     return [name for name in LEGACY_FILES if (Path(out) / name).is_file()]
+
+
+class CheckpointStats:
+    """What a run's checkpoints cost (``report.json["checkpoints"]``): ``count``, ``bytes`` written (heads and
+    chunks), ``write_s`` total and max (in the writer's thread), ``snapshot_ms_max`` (the loop's own pause: the
+    state copied between two frames), ``read_s`` (the checkpoint a resume started from)."""
+
+    def __init__(self) -> None:
+        self.count, self.bytes, self.write_s, self.write_s_max, self.snapshot_s_max = 0, 0, 0.0, 0.0, 0.0
+        self.read_s: float | None = None
+
+    def add(self, log: ChunkLog, snapshot_s: float = 0.0) -> None:
+        self.count += 1
+        self.bytes += log.bytes
+        self.write_s += log.write_s
+        self.write_s_max = max(self.write_s_max, log.write_s)
+        self.snapshot_s_max = max(self.snapshot_s_max, snapshot_s)
+
+    def as_dict(self) -> dict:
+        return {"count": self.count, "bytes": self.bytes, "write_s": round(self.write_s, 4),
+                "write_s_max": round(self.write_s_max, 4), "snapshot_ms_max": round(1e3 * self.snapshot_s_max, 2),
+                "read_s": None if self.read_s is None else round(self.read_s, 4)}

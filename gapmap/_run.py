@@ -13,8 +13,9 @@ they still line up with the input and its truth (`input_frames`).
 
 Crash safety: every ``run.checkpoint_every`` mapped frames (later when the last checkpoint is still being written
 or the checkpoints would take more than ``CHECKPOINT_SHARE`` of the time; and on SIGINT / SIGTERM, and at the end) the mapper
-state is written to ``OUT/checkpoint/mapper.npz`` (data only, `gapmap._checkpoint`) and the partial tables are rewritten, each by a temporary file
-and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoint and consistent tables
+state is written to ``OUT/checkpoint/mapper.npz`` (data only, `gapmap._checkpoint`: what was added since the last
+checkpoint appended to ``checkpoint/mapper.chunks``, then the head) and the partial tables are rewritten, each by a
+temporary file and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoint and consistent tables
 (``report.json``: ``"complete": false``). Signals are deferred to the next safe point (`gapmap._interrupt`): a frame
 boundary (a checkpoint never holds a half-mapped frame), before the final correction (the same, every frame saved),
 before the mosaic and before ``events.npz`` (the last checkpoint is kept); once the final tables are being written
@@ -30,8 +31,9 @@ folder are checked before anything is written; a run that fails before its first
 it found it. Write failures are one line (``cannot write PATH: reason``) and keep the last checkpoint.
 
 Test hook stages (`gapmap._interrupt.pause_point`): ``frame`` (a frame mapped, before its boundary's signal check),
-``replace:NAME`` (a data file's temporary file written, before its rename: ``mapper.npz`` is the checkpoint, written in
-a thread during the frames), ``finish`` (before the final correction), ``mosaic``, ``events``, then ``write:NAME``
+``append:mapper.chunks`` (a checkpoint's chunk appended, its head not yet written), ``replace:NAME`` (a data file's
+temporary file written, before its rename: ``mapper.npz`` is the checkpoint's head, written in a thread during the
+frames), ``finish`` (before the final correction), ``mosaic``, ``events``, then ``write:NAME``
 before each of ``trajectory.csv``, ``pairs.csv``, ``report.json`` and the final ``checkpoint``.
 """
 
@@ -48,8 +50,8 @@ from pathlib import Path
 import numpy as np
 
 from ._cache import MatchCache
-from ._checkpoint import (CHECKPOINT, EVENTS, LEGACY_FILES, legacy_files, read_checkpoint, write_checkpoint,
-                          write_events)
+from ._checkpoint import (CHECKPOINT, CHUNKS, EVENTS, LEGACY_FILES, CheckpointStats, legacy_files, open_checkpoint,
+                          write_checkpoint, write_events)
 from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
 from ._interrupt import Interrupted, deferred_signals, pause_point
@@ -66,9 +68,9 @@ OUTPUT_FILES = ("trajectory.csv", "pairs.csv", "report.json", "mosaic.png", "mos
                 # the tiled full-resolution mosaic (mosaic.tiled): pyramidal TIFF + world file, Deep Zoom + viewer
                 "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
 # what `--force` may remove (the match cache stays: still valid), the pickles of an older gapmap included
-RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix(), *LEGACY_FILES)
+RUN_FILES = (*OUTPUT_FILES, CHECKPOINT.as_posix(), CHUNKS.as_posix(), *LEGACY_FILES)
 # what a run claims in its folder's manifest (`gapmap._outdir.OutputFolder.claim`) before writing it
-_TABLES = (CHECKPOINT.as_posix(), "trajectory.csv", "pairs.csv", "report.json", "metrics.json")
+_TABLES = (CHECKPOINT.as_posix(), CHUNKS.as_posix(), "trajectory.csv", "pairs.csv", "report.json", "metrics.json")
 _PICTURES = ("mosaic.png", "mosaic.pgw", "seams.png", "flatfield.png", "trajectory.png",
              "mosaic.tif", "mosaic.tfw", "mosaic.dzi", "mosaic_files", "mosaic.html")
 # at most this share of a run's time goes to background checkpoints (`_Progress.due`)
@@ -318,13 +320,14 @@ def _remove_stale_temporaries(out: Path) -> None:
                 tmp.unlink()
 
 
-def _load_checkpoint(out: Path, settings: dict) -> dict | None:
-    """The checkpoint in ``out`` (after `OutputFolder` has checked the folder's manifest and settings)."""
+def _load_checkpoint(out: Path, settings: dict) -> tuple[dict | None, object]:
+    """The checkpoint in ``out`` (after `OutputFolder` has checked the folder's manifest and settings) and its
+    `gapmap._checkpoint.ChunkLog` (the next checkpoint appends to it)."""
     path = out / CHECKPOINT
     if not path.is_file():
-        return None
+        return None, None
     try:
-        ckpt = read_checkpoint(path)  # data only, its shapes checked (`gapmap._checkpoint`)
+        ckpt, log = open_checkpoint(path)  # data only, its shapes checked (`gapmap._checkpoint`)
     except OSError as e:
         raise InputError(f"cannot read the checkpoint {path}: {e.strerror or e}; use --force to start over") from None
     except GapmapError as e:
@@ -335,7 +338,7 @@ def _load_checkpoint(out: Path, settings: dict) -> dict | None:
     if not isinstance(ckpt, dict) or ckpt.get("version") != _CHECKPOINT_VERSION or ckpt.get("settings") != settings:
         raise ConfigError(f"--resume: the run in {out} used another input or other settings; use --force to "
                           "start over, or the same options")
-    return ckpt
+    return ckpt, log
 
 
 class _Progress:
@@ -356,12 +359,17 @@ class _Progress:
         self.frames: list[tuple[int, float | None]] = []
         self.consumed = 0  # frames consumed before this session (from the checkpoint)
         self.writer = _BackgroundWriter()
+        self.log, self.stats = None, CheckpointStats()  # the chunk log the next checkpoint appends to; its costs
         self._c0 = compilations()
         self._next_at = 0.0  # perf_counter time before which no background checkpoint starts (`due`)
 
-    def restore(self, ckpt: dict) -> None:
+    def restore(self, ckpt: dict, log=None, read_s: float | None = None) -> None:
+        self.log, self.stats.read_s = log, read_s
         try:
             self.mapper.load_state_dict(ckpt["mapper"])
+        except GapmapError as e:  # `OnlineMapper.load_state_dict`'s own checks
+            raise InputError(f"the checkpoint {self.path} does not fit this mapper ({e}); use --force to start "
+                             "over") from None
         except (KeyError, TypeError, ValueError, IndexError, AssertionError) as e:  # checked, yet inconsistent
             raise InputError(f"the checkpoint {self.path} does not fit this mapper ({type(e).__name__}: "
                              f"{str(e).splitlines()[0] if str(e) else '-'}); "
@@ -376,7 +384,7 @@ class _Progress:
         rep = renumber_pieces(self.mapper.report(), np.asarray([k for k, _ in self.frames], np.int64))
         skipped = [{"name": n, "reason": r} for n, r in list(self.source.skipped) + self.rejected]
         rep.update(complete=complete, method="proposed", input=self.settings["input"], skipped_frames=skipped,
-                   camera=self.source.camera,
+                   camera=self.source.camera, checkpoints=self.stats.as_dict(),
                    wall_s=self.prior_wall + time.perf_counter() - self.t_wall,
                    jit_compilations_process=compilations() - self._c0)
         return rep
@@ -389,7 +397,7 @@ class _Progress:
 
     def checkpoint(self, complete: bool) -> None:
         self.writer.wait()
-        write_checkpoint(self.path, self._record(complete))
+        self.log = write_checkpoint(self.path, self._record(complete), self.log)
 
     def due(self) -> bool:
         """Whether a background checkpoint may start now: the last one is written and the mapping since it has
@@ -406,7 +414,8 @@ class _Progress:
 
         def job():
             t = time.perf_counter()
-            write_checkpoint(self.path, record)
+            self.log = write_checkpoint(self.path, record, self.log)  # the items since the last one, then the head
+            self.stats.add(self.log, snapshot_s)
             write_outputs(out, result, rep, frames)
             cost = snapshot_s + time.perf_counter() - t
             self._next_at = time.perf_counter() + cost * (1.0 / CHECKPOINT_SHARE - 1.0)
@@ -430,10 +439,13 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     file is claimed in the manifest before it is written (`OutputFolder.claim`)."""
     out = folder.path
     _remove_stale_temporaries(out)
-    ckpt = _load_checkpoint(out, settings) if resume else None
+    t_read = time.perf_counter()
+    ckpt, log = _load_checkpoint(out, settings) if resume else (None, None)
+    t_read = time.perf_counter() - t_read
     if ckpt is not None and ckpt.get("complete") and _report_complete(out):
         if not quiet:
-            print(f"gapmap: the run in {out} is already complete", file=sys.stderr)
+            print(f"gapmap: the run in {out} is already complete (its checkpoint of {ckpt['mapper']['n']} frames "
+                  f"read in {t_read:.2f} s)", file=sys.stderr)
         with open(out / "report.json") as f:
             return json.load(f)
     enable_jit_cache(cfg)
@@ -446,10 +458,10 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     except TypeError:
         total = None
     mapper = OnlineMapper(cfg, cache=cache, seed=seed, expected_frames=total)
-    folder.claim(*_TABLES)
     progress = _Progress(out, settings, mapper, source, t_wall)
     if ckpt is not None:
-        progress.restore(ckpt)
+        progress.restore(ckpt, log, t_read)  # a state the mapper refuses: one line, the folder as it was
+    folder.claim(*_TABLES)
     done, seen, rejected, mapped = progress.consumed, progress.seen, progress.rejected, progress.frames
     bar = _progress(total, done, quiet)
 

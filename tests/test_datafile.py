@@ -278,7 +278,7 @@ def test_a_crafted_pickle_never_runs_and_old_folders_are_refused(world, tmp_path
 
 
 @pytest.mark.parametrize("tamper", ["object_array", "wrong_dtype", "missing_key", "bad_version", "truncated",
-                                    "shape"])
+                                    "shape", "log_truncated", "log_altered", "log_missing", "log_foreign"])
 def test_a_tampered_checkpoint_is_one_line_on_resume(world, tmp_path, capsys, tamper):
     out = tmp_path / "t"
     shutil.copytree(world["root"] / "partial", out)
@@ -288,10 +288,10 @@ def test_a_tampered_checkpoint_is_one_line_on_resume(world, tmp_path, capsys, ta
     if tamper == "object_array":
         buf = io.BytesIO()
         np.save(buf, np.array([Payload(tmp_path / "MARKER")], dtype=object), allow_pickle=True)
-        big = next(k for k in m if k.startswith("a"))
+        big = next(k for k in m if k[0] in "ap")
         _rewrite(path, {k: v for k, v in m.items() if k != big}, {big: buf.getvalue()})
     elif tamper == "wrong_dtype":
-        big = next(k for k in m if k.startswith("a"))
+        big = next(k for k in m if k[0] in "ap")
         _rewrite(path, {**m, big: m[big].astype(np.float32)})
     elif tamper in ("missing_key", "bad_version", "shape"):
         if tamper == "missing_key":
@@ -301,8 +301,19 @@ def test_a_tampered_checkpoint_is_one_line_on_resume(world, tmp_path, capsys, ta
         else:
             meta["root"]["mapper"]["n"] = 2  # frames for 3, a state for 2
         _rewrite(path, {**m, "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)})
-    else:
+    elif tamper == "truncated":
         path.write_bytes(path.read_bytes()[:-1000])
+    else:  # the chunk log beside the head: cut short, one byte changed, gone, or another data file
+        log = path.with_suffix(".chunks")
+        data = log.read_bytes()
+        if tamper == "log_truncated":
+            log.write_bytes(data[:len(data) // 2])
+        elif tamper == "log_altered":
+            log.write_bytes(data[:len(data) // 2] + bytes([data[len(data) // 2] ^ 1]) + data[len(data) // 2 + 1:])
+        elif tamper == "log_missing":
+            log.unlink()
+        else:
+            log.write_bytes(path.read_bytes())
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     rc, _, err = gapmap_here(capsys, "run", world["images"], "--out", out, "--resume", "--quiet", "--no-pictures",
                           "--set", f"run.jit_cache_dir={world['jit']}")

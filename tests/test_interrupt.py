@@ -25,6 +25,7 @@ from conftest import REPO
 import gapmap.estimator as est
 from gapmap import load_config
 from gapmap._cache import CachedFrontEnd
+from gapmap._checkpoint import CHECKPOINT, CHUNKS, open_checkpoint
 from gapmap._cli import main as cli_main
 from gapmap._interrupt import Interrupted
 from gapmap._run import run_mapping
@@ -150,6 +151,8 @@ def _resume(survey, out, jit_cache_dir, capsys):
 KILL_STAGES = [  # the stage, and what the folder holds at the kill
     "replace:mapper.npz@2",  # during the frames: the second checkpoint's temporary file written, not yet renamed
                              # (the writer's thread; frames 7-9 are mapped meanwhile, in memory only)
+    "append:mapper.chunks@2",  # between incremental chunks: the second checkpoint's chunk appended to the log,
+                               # its head not written (the head on disk names the first chunk only)
     "finish",                # every frame mapped, the final correction not run
     "mosaic",                # the final correction done, in memory only
     "write:pairs.csv",       # the final writing half done: trajectory.csv final, pairs.csv and report.json partial
@@ -167,6 +170,9 @@ def test_sigkill_at_each_stage_then_resume_equals_an_uninterrupted_run(stage, su
     if stage == "write:pairs.csv":
         assert (out / "trajectory.csv").read_bytes() == (reference / "trajectory.csv").read_bytes()
         assert (out / "pairs.csv").read_bytes() != (reference / "pairs.csv").read_bytes()
+    if stage.startswith("append:"):  # the log holds a chunk past the end its head names: resume cuts it off
+        _, log = open_checkpoint(out / CHECKPOINT)
+        assert len(log.index) == 1 and (out / CHUNKS).stat().st_size > log.end
     _resume(survey, out, jit_cache_dir, capsys)
     _same_outputs(out, reference)
     assert not [p.name for p in out.rglob("*.tmp*")]  # nothing the killed writer left half-done stays

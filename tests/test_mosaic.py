@@ -322,10 +322,14 @@ def test_frames_beyond_the_memory_budget_go_to_a_temporary_file(tmp_path):
     frames, params, _ = _survey(n=20, seed=10)
     kw = dict(method="multiband", illumination="overlaps", frame_gain=True)
     render_mosaic(tmp_path / "ram.png", params, (W, H), frames, **kw)
-    render_mosaic(tmp_path / "disk.png", params, (W, H), frames, memory_mb=0, **kw)  # every frame memory-mapped
-    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "ram.png")), cv2.imread(str(tmp_path / "disk.png")))
+    render_mosaic(tmp_path / "disk.png", params, (W, H), frames, memory_mb=0, **kw)  # every frame in the file
+    assert (tmp_path / "ram.png").read_bytes() == (tmp_path / "disk.png").read_bytes()
     store = FrameStore(3, (W, H), 1.0, budget_bytes=0)
-    assert isinstance(store._frames, np.memmap)
+    assert store.on_disk
+    img = np.arange(H * W * 3, dtype=np.uint8).reshape(H, W, 3)
+    store.put(1, img)
+    np.testing.assert_array_equal(store.get(1), img)
+    assert not store.get(2).any() and not store.get(0).any()  # never written: black, like an in-memory store
     store.close()
 
 

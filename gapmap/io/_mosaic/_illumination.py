@@ -82,6 +82,18 @@ def _basis(xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
     return np.stack([xn ** i * yn ** j for i in range(_DEGREE + 1) for j in range(_DEGREE + 1 - i)], -1)
 
 
+def _basis_difference(u: np.ndarray, v: np.ndarray, rows: int = 1 << 16) -> np.ndarray:
+    """``(m, P - 1)`` ``_basis(u) - _basis(v)`` without the constant, for points ``u, v (m, 2)``, ``rows`` at a time:
+    the same numbers (element by element) without the two ``(m, P)`` temporaries (a 10,000-frame dive has ~2M
+    sample rows: 460 MB of them)."""
+    P = (_DEGREE + 1) * (_DEGREE + 2) // 2
+    out = np.empty((len(u), P - 1))
+    for s in range(0, len(u), rows):
+        e = s + rows
+        out[s:e] = (_basis(u[s:e, 0], u[s:e, 1]) - _basis(v[s:e, 0], v[s:e, 1]))[:, 1:]
+    return out
+
+
 def _grid(w: int, h: int) -> tuple[np.ndarray, np.ndarray]:
     """Normalised pixel-centre coordinates in [-1, 1] of a ``w x h`` image (resolution independent)."""
     xs = (np.arange(w) + 0.5) / w * 2.0 - 1.0
@@ -255,7 +267,7 @@ def fit_overlaps(thumbs: np.ndarray, present: np.ndarray, params: np.ndarray, th
     u, v = np.concatenate(cols["u"]), np.concatenate(cols["v"])
     va, vb = np.concatenate(cols["a"]).astype(np.float64), np.concatenate(cols["b"]).astype(np.float64)
     d = np.log(va) - np.log(vb)
-    D = (_basis(u[:, 0], u[:, 1]) - _basis(v[:, 0], v[:, 1]))[:, 1:]  # (m, P): l(u) - l(v) per coefficient
+    D = _basis_difference(u, v)  # (m, P): l(u) - l(v) per coefficient
     del u, v
     m_total, P = D.shape
     # Priors. What overlaps cannot tell apart (along a straight transect a linear fall-off equals a gain ramp

@@ -3,13 +3,16 @@
 The frame source is read once. Every frame is kept as uint8 BGR at the STORE resolution: the original size, or
 shrunk by ``pre`` when the canvas is drawn at ``k < 0.5`` (warping a big frame to a few px with bilinear sampling
 aliases badly). Pixel-centre convention: ``x_orig = (x_store + 0.5) / pre - 0.5`` (`store_to_frame`). Beyond
-``budget_bytes`` the frames live in a memory-mapped temporary file, so resident memory stays bounded for any
-survey length. A ``(N, th, tw, 3)`` uint8 thumbnail of every frame (about 64 px wide) is kept in memory for the
-illumination statistics.
+``budget_bytes`` the frames live in a temporary file, read and written frame by frame (``pread`` / ``pwrite``), so
+resident memory stays bounded for any survey length. Not a memory map: the pages of a map count as the process's
+resident memory once touched (a 10,000-frame dive's 1.5 GB store did, on top of the mapper), those of the page
+cache do not and the kernel drops them first. A ``(N, th, tw, 3)`` uint8 thumbnail of every frame (about 64 px
+wide) is kept in memory for the illumination statistics.
 """
 
 from __future__ import annotations
 
+import os
 import tempfile
 from collections.abc import Iterable
 
@@ -78,12 +81,29 @@ class FrameStore:
         self.present = np.zeros(n, bool)
         self.sharpness = np.zeros(n, np.float32)
         self.thumbs = np.zeros((n, th, tw, 3), np.uint8)
-        self._tmp = None
-        if n * sh * sw * 3 > budget_bytes:
+        self._tmp = self._fd = None
+        self._shape = (sh, sw, 3)
+        self._nbytes = sh * sw * 3
+        if n * self._nbytes > budget_bytes:
             self._tmp = tempfile.TemporaryDirectory(prefix="gapmap-mosaic-")
-            self._frames = np.memmap(f"{self._tmp.name}/frames.u8", np.uint8, "w+", shape=(n, sh, sw, 3))
+            self._fd = os.open(os.path.join(self._tmp.name, "frames.u8"), os.O_RDWR | os.O_CREAT, 0o600)
+            self._frames = None
         else:
             self._frames = np.zeros((n, sh, sw, 3), np.uint8)
+
+    @property
+    def on_disk(self) -> bool:
+        """Whether the frames live in the temporary file (beyond the memory budget)."""
+        return self._fd is not None
+
+    def _write(self, k: int, img: np.ndarray) -> None:
+        if self._fd is None:
+            self._frames[k] = img
+            return
+        data = memoryview(np.ascontiguousarray(img, np.uint8)).cast("B")
+        offset, done = k * self._nbytes, 0
+        while done < len(data):  # a short write is possible in principle: go on from where it stopped
+            done += os.pwrite(self._fd, data[done:], offset + done)
 
     def put(self, k: int, image: np.ndarray) -> None:
         img = to_bgr(image)
@@ -92,22 +112,36 @@ class FrameStore:
             img = cv2.resize(img, (w, h), interpolation=cv2.INTER_AREA)
         if self.size != (w, h):
             img = cv2.resize(img, self.size, interpolation=cv2.INTER_AREA)
-        self._frames[k] = img
+        self._write(k, img)
         self.thumbs[k] = cv2.resize(img, self.thumb_size, interpolation=cv2.INTER_AREA)
         self.sharpness[k] = frame_sharpness(img)
         self.present[k] = True
 
     def get(self, k: int) -> np.ndarray:
-        return np.asarray(self._frames[k])
+        """Frame ``k`` ``(h, w, 3)`` uint8 (in memory: a view of the store; else a fresh array read from the file)."""
+        if self._fd is None:
+            return np.asarray(self._frames[k])
+        out = np.empty(self._shape, np.uint8)
+        view, offset, done = memoryview(out).cast("B"), k * self._nbytes, 0
+        while done < self._nbytes:
+            got = os.preadv(self._fd, [view[done:]], offset + done)
+            if got <= 0:  # never written: a hole in the file reads as zeros, beyond its end nothing
+                view[done:] = bytes(self._nbytes - done)
+                break
+            done += got
+        return out
 
     def correct(self, illum) -> None:
         """Replace every frame by ``illum.apply(frame, k)`` (an `Illumination`), once before compositing: tiles
         visit a frame several times."""
         for k in np.nonzero(self.present)[0]:
-            self._frames[k] = illum.apply(np.asarray(self._frames[k]), int(k))
+            self._write(int(k), illum.apply(self.get(int(k)), int(k)))
 
     def close(self) -> None:
         self._frames = None
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
         if self._tmp is not None:
             self._tmp.cleanup()
             self._tmp = None
