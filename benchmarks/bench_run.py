@@ -105,6 +105,25 @@ def last_file(out: Path, t0: float) -> tuple[float, str]:
     return newest.stat().st_mtime - t0, str(newest.relative_to(out))
 
 
+def stage_peaks(out: Path, t0: float, last_estimate_s: float | None, rss: list) -> dict:
+    """Peak RSS (MiB, /proc samples) per stage after the frames, the stages told apart by the files' mtimes:
+    ``mapping`` (to the last estimate), ``mosaic`` (to trajectory.png), ``events`` (to events.npz), ``tables`` (the
+    final tables and checkpoint, to the end)."""
+    def mtime(name):
+        p = out / name
+        return p.stat().st_mtime - t0 if p.is_file() else None
+
+    ends = [("mapping", last_estimate_s), ("mosaic", mtime("trajectory.png")), ("events", mtime("events.npz")),
+            ("tables", float("inf"))]
+    peaks, start = {}, float("-inf")
+    for name, end in ends:
+        if end is None:
+            continue
+        peaks[name] = max((m for t, m in rss if start <= t < end), default=None)
+        start = end
+    return peaks
+
+
 def pieces(out: Path, d: Path) -> tuple[int, int]:
     """Pieces of the run's map among the frames the simulator did not ruin, and how many the truth allows."""
     truth, ruined = truth_pieces(d)
@@ -129,6 +148,7 @@ def bench(n: int, work: Path, sets: list[str], keep_cache: bool) -> dict:
     r["last_estimate_s"] = pic.stat().st_mtime - t0 - rep["render_s"] if "render_s" in rep and pic.is_file() else None
     r["mapping_rss_mib"] = max((m for t, m in rss if r["last_estimate_s"] is None or t < r["last_estimate_s"]),
                                default=None)
+    r["stage_rss_mib"] = stage_peaks(out, t0, r["last_estimate_s"], rss)
     gapmap(["eval", out, "--truth", d / "groundtruth.csv"], work / f"eval-{n}.log")
     met = json.loads((out / "metrics.json").read_text())
     mosaic = rep.get("mosaic", {})
@@ -201,6 +221,8 @@ def main() -> None:
               f"skipped, complete {r['complete']}, compilations {r['compilations']} ({r['compilations_process']} "
               f"in the process), max latency {r['latency_ms']['max']:.0f} ms, centre error max "
               f"{r['centre_error']['max']:.1f} px", flush=True)
+        print("  peak RSS by stage (MiB): " + ", ".join(f"{k} {v:.0f}" for k, v in r["stage_rss_mib"].items()
+                                                    if v is not None), flush=True)
         c = r["checkpoints"] or {}
         print(f"  checkpoints: {c.get('count')} written in the loop, {c.get('bytes', 0) / 2**20:.0f} MiB in all, "
               f"longest write {c.get('write_s_max', float('nan')):.2f} s (writer thread), longest snapshot pause "

@@ -182,8 +182,9 @@ def write_checkpoint(path, record: dict, log: ChunkLog | None = None) -> ChunkLo
     log_path = chunk_log(path)
     if not _grew(lists, log):  # a log written anew: no head may name chunks it no longer holds
         log = ChunkLog({name: 0 for name in _NAMES}, ())
-        path.unlink(missing_ok=True)
-        log_path.unlink(missing_ok=True)
+        if log_path.exists():  # (a version 1 head names none: it stays until the new head replaces it)
+            path.unlink(missing_ok=True)
+            log_path.unlink()
     delta = {name: items[log.counts[name]:] for name, items in lists.items()}
     index = list(log.index)
     written = 0

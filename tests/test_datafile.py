@@ -243,6 +243,24 @@ def test_the_checkpoint_round_trips_and_resume_matches_the_uninterrupted_run(wor
     same(read_events(out / "events.npz"), read_events(world["root"] / "ref" / "events.npz"))
 
 
+def test_a_checkpoint_appends_only_what_is_new_and_cuts_off_a_killed_write(world, tmp_path):
+    rec = read_checkpoint(world["root"] / "partial" / CHECKPOINT)
+    m = rec["mapper"]
+    early = {**rec, "seen": rec["seen"][:2], "frames": rec["frames"][:2],
+             "mapper": {**m, "frames": m["frames"][:2], "latencies": m["latencies"][:2], "events": m["events"][:3]}}
+    path, chunks = tmp_path / "c.npz", tmp_path / "c.chunks"
+    log = write_checkpoint(path, early)
+    first = chunks.read_bytes()
+    with open(chunks, "ab") as f:
+        f.write(b"the half-written chunk of a killed run")  # past the end the head names
+    log2 = write_checkpoint(path, rec, log)
+    assert [e[0] for e in log2.index] == [0, len(first)] and chunks.stat().st_size == log2.end
+    assert chunks.read_bytes()[:len(first)] == first  # what the earlier head named is never rewritten
+    same(rec, read_checkpoint(path))
+    assert write_checkpoint(path, rec, log2).index == log2.index  # nothing new: the head alone
+    assert len(write_checkpoint(path, early, log2).index) == 1  # lists that did not grow: a log written anew
+
+
 def test_a_crafted_pickle_never_runs_and_old_folders_are_refused(world, tmp_path, capsys):
     marker = tmp_path / "MARKER"
     given = tmp_path / "given"
