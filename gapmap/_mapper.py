@@ -299,10 +299,11 @@ class OnlineMapper:
 
     # ------------------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        """Everything needed to continue exactly where the mapper is (numpy / Python values, picklable), a
-        snapshot that may be pickled in another thread while mapping goes on (`gapmap._mapper_state`)."""
+        """Everything needed to continue exactly where the mapper is (numpy / Python values), a snapshot that may
+        be written in another thread while mapping goes on (`gapmap._mapper_state`)."""
         return _mapper_state.state_dict(self)
 
     def load_state_dict(self, d: dict) -> None:
-        """Restore `state_dict` output (also version 1, written before the estimator back-ends)."""
+        """Restore `state_dict` output, checked first (`gapmap._mapper_state.check_state`): anything else is one
+        `InputError` line and the mapper is left as it was."""
         _mapper_state.load_state_dict(self, d)
