@@ -455,3 +455,13 @@ def test_a_failing_tile_renderer_leaves_no_partial_tiled_file(tmp_path):
         with pytest.raises(KeyboardInterrupt):
             write_tiled(tmp_path / "mosaic.png", strips(), (300, 200), fmt, [1.0, 0.0, 0.0, -1.0, 0.0, 0.0])
         assert list(tmp_path.iterdir()) == []
+
+
+def test_the_seam_picture_in_bands_is_the_picture_in_one_pass():
+    from gapmap.io._mosaic._seams import label_colours
+
+    rng = np.random.default_rng(4)
+    labels = np.repeat(np.repeat(rng.integers(-1, 5000, (60, 50)), 7, 0), 5, 1)[:413, :247].astype(np.int32)
+    whole = label_colours(labels, rows=len(labels))
+    assert np.array_equal(label_colours(labels, rows=64), whole) and np.array_equal(label_colours(labels, rows=1), whole)
+    assert not whole[labels < 0].any()

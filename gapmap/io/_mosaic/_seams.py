@@ -60,14 +60,16 @@ def label_box(frames: list[int], affines: dict[int, np.ndarray], boxes: np.ndarr
     return labels
 
 
-def label_colours(labels: np.ndarray) -> np.ndarray:
+def label_colours(labels: np.ndarray, rows: int = 256) -> np.ndarray:
     """``(h, w, 3)`` uint8 BGR seam map: one pseudo-random colour per frame (golden-ratio hues, stable for a
     frame index), seams drawn dark, uncovered black."""
-    lab = labels.astype(np.int64)
-    hue = ((lab * 0.6180339887) % 1.0 * 180).astype(np.uint8)
-    sat = (160 + (lab * 37) % 96).astype(np.uint8)
-    val = (170 + (lab * 53) % 86).astype(np.uint8)
-    img = cv2.cvtColor(np.stack([hue, sat, val], -1), cv2.COLOR_HSV2BGR)
+    img = np.empty(labels.shape + (3,), np.uint8)
+    for r in range(0, labels.shape[0], rows):  # in bands: a dive's overview (32 MP) made 1 GB of float temporaries
+        lab = labels[r:r + rows].astype(np.int64)
+        hue = ((lab * 0.6180339887) % 1.0 * 180).astype(np.uint8)
+        sat = (160 + (lab * 37) % 96).astype(np.uint8)
+        val = (170 + (lab * 53) % 86).astype(np.uint8)
+        img[r:r + rows] = cv2.cvtColor(np.stack([hue, sat, val], -1), cv2.COLOR_HSV2BGR)
     seam = np.zeros(labels.shape, bool)
     seam[:, 1:] |= labels[:, 1:] != labels[:, :-1]
     seam[1:, :] |= labels[1:, :] != labels[:-1, :]
