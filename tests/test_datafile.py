@@ -243,6 +243,24 @@ def test_the_checkpoint_round_trips_and_resume_matches_the_uninterrupted_run(wor
     same(read_events(out / "events.npz"), read_events(world["root"] / "ref" / "events.npz"))
 
 
+def test_a_checkpoint_appends_only_what_is_new_and_cuts_off_a_killed_write(world, tmp_path):
+    rec = read_checkpoint(world["root"] / "partial" / CHECKPOINT)
+    m = rec["mapper"]
+    early = {**rec, "seen": rec["seen"][:2], "frames": rec["frames"][:2],
+             "mapper": {**m, "frames": m["frames"][:2], "latencies": m["latencies"][:2], "events": m["events"][:3]}}
+    path, chunks = tmp_path / "c.npz", tmp_path / "c.chunks"
+    log = write_checkpoint(path, early)
+    first = chunks.read_bytes()
+    with open(chunks, "ab") as f:
+        f.write(b"the half-written chunk of a killed run")  # past the end the head names
+    log2 = write_checkpoint(path, rec, log)
+    assert [e[0] for e in log2.index] == [0, len(first)] and chunks.stat().st_size == log2.end
+    assert chunks.read_bytes()[:len(first)] == first  # what the earlier head named is never rewritten
+    same(rec, read_checkpoint(path))
+    assert write_checkpoint(path, rec, log2).index == log2.index  # nothing new: the head alone
+    assert len(write_checkpoint(path, early, log2).index) == 1  # lists that did not grow: a log written anew
+
+
 def test_a_crafted_pickle_never_runs_and_old_folders_are_refused(world, tmp_path, capsys):
     marker = tmp_path / "MARKER"
     given = tmp_path / "given"
@@ -278,7 +296,7 @@ def test_a_crafted_pickle_never_runs_and_old_folders_are_refused(world, tmp_path
 
 
 @pytest.mark.parametrize("tamper", ["object_array", "wrong_dtype", "missing_key", "bad_version", "truncated",
-                                    "shape"])
+                                    "shape", "log_truncated", "log_altered", "log_missing", "log_foreign"])
 def test_a_tampered_checkpoint_is_one_line_on_resume(world, tmp_path, capsys, tamper):
     out = tmp_path / "t"
     shutil.copytree(world["root"] / "partial", out)
@@ -288,10 +306,10 @@ def test_a_tampered_checkpoint_is_one_line_on_resume(world, tmp_path, capsys, ta
     if tamper == "object_array":
         buf = io.BytesIO()
         np.save(buf, np.array([Payload(tmp_path / "MARKER")], dtype=object), allow_pickle=True)
-        big = next(k for k in m if k.startswith("a"))
+        big = next(k for k in m if k[0] in "ap")
         _rewrite(path, {k: v for k, v in m.items() if k != big}, {big: buf.getvalue()})
     elif tamper == "wrong_dtype":
-        big = next(k for k in m if k.startswith("a"))
+        big = next(k for k in m if k[0] in "ap")
         _rewrite(path, {**m, big: m[big].astype(np.float32)})
     elif tamper in ("missing_key", "bad_version", "shape"):
         if tamper == "missing_key":
@@ -301,8 +319,19 @@ def test_a_tampered_checkpoint_is_one_line_on_resume(world, tmp_path, capsys, ta
         else:
             meta["root"]["mapper"]["n"] = 2  # frames for 3, a state for 2
         _rewrite(path, {**m, "meta": np.frombuffer(json.dumps(meta).encode(), np.uint8)})
-    else:
+    elif tamper == "truncated":
         path.write_bytes(path.read_bytes()[:-1000])
+    else:  # the chunk log beside the head: cut short, one byte changed, gone, or another data file
+        log = path.with_suffix(".chunks")
+        data = log.read_bytes()
+        if tamper == "log_truncated":
+            log.write_bytes(data[:len(data) // 2])
+        elif tamper == "log_altered":
+            log.write_bytes(data[:len(data) // 2] + bytes([data[len(data) // 2] ^ 1]) + data[len(data) // 2 + 1:])
+        elif tamper == "log_missing":
+            log.unlink()
+        else:
+            log.write_bytes(path.read_bytes())
     before = {p.name: p.read_bytes() for p in out.iterdir() if p.is_file()}
     rc, _, err = gapmap_here(capsys, "run", world["images"], "--out", out, "--resume", "--quiet", "--no-pictures",
                           "--set", f"run.jit_cache_dir={world['jit']}")

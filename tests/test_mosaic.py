@@ -322,10 +322,14 @@ def test_frames_beyond_the_memory_budget_go_to_a_temporary_file(tmp_path):
     frames, params, _ = _survey(n=20, seed=10)
     kw = dict(method="multiband", illumination="overlaps", frame_gain=True)
     render_mosaic(tmp_path / "ram.png", params, (W, H), frames, **kw)
-    render_mosaic(tmp_path / "disk.png", params, (W, H), frames, memory_mb=0, **kw)  # every frame memory-mapped
-    np.testing.assert_array_equal(cv2.imread(str(tmp_path / "ram.png")), cv2.imread(str(tmp_path / "disk.png")))
+    render_mosaic(tmp_path / "disk.png", params, (W, H), frames, memory_mb=0, **kw)  # every frame in the file
+    assert (tmp_path / "ram.png").read_bytes() == (tmp_path / "disk.png").read_bytes()
     store = FrameStore(3, (W, H), 1.0, budget_bytes=0)
-    assert isinstance(store._frames, np.memmap)
+    assert store.on_disk
+    img = np.arange(H * W * 3, dtype=np.uint8).reshape(H, W, 3)
+    store.put(1, img)
+    np.testing.assert_array_equal(store.get(1), img)
+    assert not store.get(2).any() and not store.get(0).any()  # never written: black, like an in-memory store
     store.close()
 
 
@@ -451,3 +455,13 @@ def test_a_failing_tile_renderer_leaves_no_partial_tiled_file(tmp_path):
         with pytest.raises(KeyboardInterrupt):
             write_tiled(tmp_path / "mosaic.png", strips(), (300, 200), fmt, [1.0, 0.0, 0.0, -1.0, 0.0, 0.0])
         assert list(tmp_path.iterdir()) == []
+
+
+def test_the_seam_picture_in_bands_is_the_picture_in_one_pass():
+    from gapmap.io._mosaic._seams import label_colours
+
+    rng = np.random.default_rng(4)
+    labels = np.repeat(np.repeat(rng.integers(-1, 5000, (60, 50)), 7, 0), 5, 1)[:413, :247].astype(np.int32)
+    whole = label_colours(labels, rows=len(labels))
+    assert np.array_equal(label_colours(labels, rows=64), whole) and np.array_equal(label_colours(labels, rows=1), whole)
+    assert not whole[labels < 0].any()
