@@ -41,20 +41,20 @@ def _is_simulated_survey(out: Path) -> bool:
     return isinstance(meta, dict) and "preset" in meta and "files" in meta
 
 
-def _check_out_dir(out: Path, force: bool) -> None:
+def _check_out_dir(out: Path, force: bool, files: tuple[str, ...] = OUTPUT_FILES) -> None:
     if out.exists() and not out.is_dir():
         raise InputError(f"output path exists and is not a folder: {out}")
     if out.is_dir() and any(out.iterdir()):
         if not force:
             raise InputError(f"output folder {out} is not empty (use --force to overwrite)")
-        refuse_symlinks(out, [*OUTPUT_FILES, "images"])  # never a user's frames behind a link out of the folder
+        refuse_symlinks(out, [*files, "images"])  # never a user's frames behind a link out of the folder
         # Only what a survey writes is removed, and only from a folder that holds a survey: other files of the
         # user stay, and a user's own groundtruth.csv in a folder gapmap did not write is never touched.
-        ours = any((out / name).exists() for name in OUTPUT_FILES) or (out / "images").is_dir()
+        ours = any((out / name).exists() for name in files) or (out / "images").is_dir()
         if ours and not _is_simulated_survey(out):
             raise InputError(f"{out} holds files named like a survey's but no survey written by gapmap simulate "
                              "(no meta.json of one): refusing to overwrite them, --force or not")
-        for name in OUTPUT_FILES:
+        for name in files:
             (out / name).unlink(missing_ok=True)
         images = out / "images"
         if images.is_dir():
@@ -322,7 +322,9 @@ def _write_truth(out: Path, names: list[str], truth: np.ndarray, order, is_blur,
 def simulate_survey(out_dir: str | Path, preset: str | Preset | dict = "dense", seed: int = 0,
                     n_frames: int | None = None, source: str | Path | None = None, shuffle: bool = False,
                     overview: bool = False, image_size: tuple[int, int] | None = None, force: bool = False,
-                    degrade: bool = True, config: dict | None = None, side_overlap: float | None = None) -> dict:
+                    degrade: bool = True, config: dict | None = None, side_overlap: float | None = None,
+                    duration_s: float | None = None, fps: float | None = None,
+                    distortion: float | None = None) -> dict:
     """Write a synthetic survey with ground truth to ``out_dir``; returns the meta (also ``meta.json``).
 
     ``preset``: a name in `PRESETS`, a `Preset`, or a dict of `Preset` fields (meta ``preset`` is then
@@ -344,8 +346,18 @@ def simulate_survey(out_dir: str | Path, preset: str | Preset | dict = "dense", 
     ``low_texture_frames``, ``non_overlapping_pairs`` use written frame indices.
     Errors: unknown preset / bad size / fewer than 2 frames -> `ConfigError`; a non-empty ``out_dir``
     without ``force`` or an unreadable ``source`` -> `InputError` (nothing is written).
+
+    ``preset="video"`` (`gapmap.simulate._video`) writes ``video.mp4`` (``image_size`` default 1920x1080, ``fps``
+    default 30, ``n_frames`` or ``duration_s`` long, default 60 s) filmed through a barrel lens of ``distortion``
+    strength (default 0.12, 0: none) and its ``calibration.yaml`` instead of ``images/``; the truth is per video
+    frame (``frame_000123``, with ``time_s``) in undistorted pixels.
     """
     cfg = (config or load_config())["simulate"]
+    if preset == "video":
+        return _simulate_video(out_dir, seed, n_frames, source, shuffle, overview, image_size, force, degrade, cfg,
+                               side_overlap, duration_s, fps, distortion)
+    if duration_s is not None or fps is not None or distortion is not None:
+        raise ConfigError("duration, fps and distortion are options of the video preset (--preset video)")
     name, p = _resolve_preset(preset, side_overlap)
     n, width, height = _check_sizes(p, n_frames, image_size, seed)
     out = Path(out_dir)
@@ -403,5 +415,36 @@ def simulate_survey(out_dir: str | Path, preset: str | Preset | dict = "dense", 
                        set(np.nonzero(is_low)[0].tolist()), int(cfg["overview_max_px"]))
         cv2.imwrite(str(out / "overview.png"), ov)
         meta["files"]["overview"] = "overview.png"
+    write_json(out / "meta.json", meta)
+    return meta
+
+
+def _simulate_video(out_dir, seed, n_frames, source, shuffle, overview, image_size, force, degrade, cfg,
+                    side_overlap, duration_s, fps, distortion) -> dict:
+    """`simulate_survey` for ``preset="video"``: checks as the other presets, then `_video.simulate_video`."""
+    from ..io._tables import write_json
+    from . import _video
+
+    if shuffle:
+        raise ConfigError("a video cannot be shuffled (--shuffle is for the image presets)")
+    fps = _video.FPS if fps is None else float(fps)
+    n = _video.video_frame_count(n_frames, duration_s, fps)
+    so = 0.3 if side_overlap is None else float(side_overlap)
+    if not 0.05 <= so <= 0.95:
+        raise ConfigError(f"side overlap must be between 0.05 and 0.95 of the frame width, got {side_overlap!r}")
+    p = Preset(n, 0, 0, 0, 0.3, 1.0 - so, 20, image_size=_video.DEFAULT_SIZE)
+    n, width, height = _check_sizes(p, n, image_size, seed)
+    strength = _video.DEFAULT_STRENGTH if distortion is None else float(distortion)
+    out = Path(out_dir)
+    _video.check_video(n, width, height, strength, out)
+    src_img = _load_source(source) if source is not None else None
+    _check_out_dir(out, force, (*OUTPUT_FILES, *_video.VIDEO_FILES))
+
+    def texture(tex_w, tex_h, tex_seed, G):
+        return _make_texture(src_img, tex_w, tex_h, tex_seed, G, cfg)
+
+    meta = _video.simulate_video(out, seed, n, width, height, fps, strength, so, degrade, overview, cfg, texture,
+                                 _overview)
+    meta["source"] = None if source is None else str(source)
     write_json(out / "meta.json", meta)
     return meta
