@@ -295,11 +295,26 @@ def _render_frames(images: Path, texture, Gw, order, is_blur, is_low, blur_angle
     return names
 
 
+def write_true_pairs(path: Path, pairs: np.ndarray, areas: np.ndarray, frame_area: np.ndarray,
+                     frames: np.ndarray | None = None) -> None:
+    """``true_pairs.csv``: ``i, j, kind, overlap, intersection_px`` of ``pairs (M, 2)`` (rows of ``frame_area``,
+    the frames' areas; ``frames``: the frame index of each row, default the row itself)."""
+    from ..io._tables import write_table
+
+    ij = pairs if frames is None or not len(pairs) else np.asarray(frames)[pairs]
+    write_table(path, {
+        "i": ij[:, 0], "j": ij[:, 1],
+        "kind": np.where(ij[:, 1] == ij[:, 0] + 1, "consecutive", "loop"),
+        "overlap": areas / frame_area[pairs[:, 1]] if len(pairs) else np.zeros(0),
+        "intersection_px": areas,
+    })
+
+
 def _write_truth(out: Path, names: list[str], truth: np.ndarray, order, is_blur, is_low,
                  width: int, height: int) -> tuple[list[int], np.ndarray, np.ndarray]:
     """``groundtruth.csv`` and ``true_pairs.csv``; returns the non-overlapping consecutive pairs ``k`` (pair
     ``(k, k+1)``), the overlapping pairs and the component labels of the strong ones."""
-    from ..io._tables import write_table, write_trajectory
+    from ..io._tables import write_trajectory
 
     n = len(names)
     write_trajectory(out / "groundtruth.csv", names, truth,
@@ -309,12 +324,7 @@ def _write_truth(out: Path, names: list[str], truth: np.ndarray, order, is_blur,
     non_overlap = [int(k) for k in np.nonzero(cons_area <= 0.0)[0]]  # pair (k, k+1)
     pairs, areas = overlapping_pairs(tq)
     frame_area = truth[:, 0] ** 2 * (width - 1) * (height - 1)
-    write_table(out / "true_pairs.csv", {
-        "i": pairs[:, 0], "j": pairs[:, 1],
-        "kind": np.where(pairs[:, 1] == pairs[:, 0] + 1, "consecutive", "loop"),
-        "overlap": areas / frame_area[pairs[:, 1]] if len(pairs) else np.zeros(0),
-        "intersection_px": areas,
-    })
+    write_true_pairs(out / "true_pairs.csv", pairs, areas, frame_area)
     comp = components(n, pairs[areas >= COMPONENT_MIN_OVERLAP * frame_area[pairs[:, 1]]] if len(pairs) else pairs)
     return non_overlap, pairs, comp
 

@@ -260,7 +260,8 @@ def _truth_tables(out: Path, G: np.ndarray, jumps: list[int], blur: np.ndarray, 
     """``groundtruth.csv`` (every frame: INTERFACE.md columns, ``time_s``, ``blurred``), ``true_pairs.csv`` and
     the components on every `TRUTH_PAIRS_EVERY`-th frame plus both frames of each jump (all pairs of 36,000
     near-duplicate frames would be millions); returns the meta counts."""
-    from ..io._tables import write_table, write_trajectory
+    from ..io._tables import write_trajectory
+    from ._survey import write_true_pairs
 
     n = len(G)
     truth = host.from_matrix(np.linalg.inv(G[0]) @ G)
@@ -273,13 +274,7 @@ def _truth_tables(out: Path, G: np.ndarray, jumps: list[int], blur: np.ndarray, 
     quads = footprints(truth[sample], width, height)
     pairs, areas = overlapping_pairs(quads)
     frame_area = truth[sample, 0] ** 2 * (width - 1) * (height - 1)
-    ij = sample[pairs] if len(pairs) else pairs
-    write_table(out / "true_pairs.csv", {
-        "i": ij[:, 0], "j": ij[:, 1],
-        "kind": np.where(ij[:, 1] == ij[:, 0] + 1, "consecutive", "loop"),
-        "overlap": areas / frame_area[pairs[:, 1]] if len(pairs) else np.zeros(0),
-        "intersection_px": areas,
-    })
+    write_true_pairs(out / "true_pairs.csv", pairs, areas, frame_area, sample)
     strong = pairs[areas >= COMPONENT_MIN_OVERLAP * frame_area[pairs[:, 1]]] if len(pairs) else pairs
     comp = components(len(sample), strong)
     return {"overlapping_pairs_sampled": int(len(pairs)), "components": int(comp.max() + 1)}
