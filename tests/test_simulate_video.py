@@ -140,7 +140,9 @@ def test_run_with_the_calibration_maps_the_video(tmp_path, capsys, survey, jit_c
     assert rep["camera"]["model"] == "plumb_bob"
     assert m["frames"] == SECONDS * 10 and m["transfer_error"]["mean"] < 1.0, m["transfer_error"]
     _, _, extra = read_trajectory(tmp_path / "r" / "trajectory.csv")
+    _, _, truth = read_trajectory(lens / "groundtruth.csv")
     assert np.array_equal(extra["frame"], np.arange(0, SECONDS * 30, 3))
+    assert np.allclose(extra["time_s"], truth["time_s"][extra["frame"]], atol=1e-3)  # the container's time stamps
 
 
 def test_absurd_video_is_one_line(tmp_path):

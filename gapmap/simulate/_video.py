@@ -44,7 +44,7 @@ BLUR_BURSTS_PER_S = 0.1   # camera shakes: a few consecutive frames smeared alon
 COMPONENT_MIN_OVERLAP = 0.25
 TRUTH_PAIRS_EVERY = 10    # true_pairs.csv / components: every 10th frame (and both frames of each jump)
 MP4V_BYTES_PER_PX = 0.05  # disk estimate per frame pixel (mp4v wrote 0.023 here for 1080p seabed)
-RENDER_BYTES_PER_PX = 90  # maps, noise field, light field, texture window, frame buffers
+RENDER_BYTES_PER_PX = 120  # maps, noise field, light field, texture window, frame buffers
 VIDEO_FILES = ("video.mp4", "calibration.yaml")
 _CRITERIA = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-10)
 
