@@ -248,11 +248,32 @@ class _Look:
         return np.clip(f + 0.5, 0, 255).astype(np.uint8)
 
 
-def _open_writer(path: Path, fps: float, width: int, height: int):
-    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
-    if not writer.isOpened():
-        raise InputError(f"OpenCV cannot write an mp4v video at {path}")
-    return writer
+class _Writer:
+    """`cv2.VideoWriter` (``mp4v``) fed from a thread: encoding a 1080p frame costs about as much as rendering it,
+    and OpenCV releases the GIL in both, so on two cores they overlap. At most ``depth`` frames wait."""
+
+    def __init__(self, path: Path, fps: float, width: int, height: int, depth: int = 4):
+        import queue
+        import threading
+
+        self.writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (width, height))
+        if not self.writer.isOpened():
+            raise InputError(f"OpenCV cannot write an mp4v video at {path}")
+        self.queue: queue.Queue = queue.Queue(depth)
+        self.thread = threading.Thread(target=self._drain, name="gapmap-video-writer", daemon=True)
+        self.thread.start()
+
+    def _drain(self) -> None:
+        while (frame := self.queue.get()) is not None:
+            self.writer.write(frame)
+
+    def write(self, frame: np.ndarray) -> None:
+        self.queue.put(frame)
+
+    def close(self) -> None:
+        self.queue.put(None)
+        self.thread.join()
+        self.writer.release()
 
 
 def _truth_tables(out: Path, G: np.ndarray, jumps: list[int], blur: np.ndarray, fps: float, width: int,
@@ -309,7 +330,7 @@ def simulate_video(out: Path, seed: int, n: int, width: int, height: int, fps: f
 
     out.mkdir(parents=True, exist_ok=True)
     partial = out / ".video.partial.mp4"  # renamed when complete: an interrupted run leaves no video.mp4
-    writer = _open_writer(partial, fps, width, height)
+    writer = _Writer(partial, fps, width, height)
     try:
         for k in range(n):
             img, x0, y0 = window.get(G[k])
@@ -322,10 +343,10 @@ def simulate_video(out: Path, seed: int, n: int, width: int, height: int, fps: f
                 frame = look(frame, frame_rng)
             writer.write(frame)
     except BaseException:
-        writer.release()
+        writer.close()
         partial.unlink(missing_ok=True)
         raise
-    writer.release()
+    writer.close()
     os.replace(partial, out / "video.mp4")
     save_calibration(lens, out / "calibration.yaml", extra={"simulated_barrel_strength": float(strength)})
     counts = _truth_tables(out, G, jumps, blur, fps, width, height)
