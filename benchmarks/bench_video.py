@@ -135,8 +135,8 @@ def main() -> int:
            "pipeline_fps": meta["frames"] / wall_v, "vs_decode": wall_v / t_dec, "peak_rss_gib": rss_gib,
            "frames_mapped": mapped, "keyframes": _keyframe_counts(report), "pieces": pieces,
            "truth_pieces_25": meta["components"], "camera": (report.get("camera") or {}).get("model"),
-           "runtime_s": report.get("runtime_s"), "render_s": report.get("render_s"), "stage_timings_s": report.get("stage_timings_s"),
-           "latency_ms": report.get("latency_ms"), "commit": commit}
+           "runtime_s": report.get("runtime_s"), "render_s": report.get("render_s"),
+           "stage_timings_s": report.get("stage_timings_s"), "latency_ms": report.get("latency_ms"), "commit": commit}
     print(f"  gapmap run: {wall_v:.0f} s for {dur:g} s of video = {wall_v / dur:.2f}x real time "
           f"({'faster' if wall_v < dur else 'SLOWER'} than real time), {fig['pipeline_fps']:.1f} fps; "
           f"{fig['vs_decode']:.2f}x the decode floor (target <= 1.5x)", flush=True)
@@ -144,10 +144,12 @@ def main() -> int:
           f"in trajectory.csv, keyframes {fig['keyframes'] or 'not reported'}")
     print(f"  pieces {pieces} (sizes {report.get('component_sizes', [])[:8]}), truth allows "
           f"{meta['components']} at >= {meta['component_min_overlap']:.0%}")
-    print(f"  of it: mapping {report.get('runtime_s') or 0:.0f} s (report runtime_s), mosaic {report.get('render_s') or 0:.0f} s "
-          f"(render_s); latency median / p95 {(report.get('latency_ms') or {}).get('median', 0):.0f} / "
-          f"{(report.get('latency_ms') or {}).get('p95', 0):.0f} ms")
-    print(f"  stage timings (s): {json.dumps({k: round(v, 1) for k, v in (report.get('stage_timings_s') or {}).items()})}")
+    lat = report.get("latency_ms") or {}
+    print(f"  of it: mapping {report.get('runtime_s') or 0:.0f} s (report runtime_s), mosaic "
+          f"{report.get('render_s') or 0:.0f} s (render_s); latency median / p95 {lat.get('median', 0):.0f} / "
+          f"{lat.get('p95', 0):.0f} ms")
+    stages = {k: round(v, 1) for k, v in (report.get("stage_timings_s") or {}).items()}
+    print(f"  stage timings (s): {json.dumps(stages)}")
     print(f"  load after {os.getloadavg()[0]:.1f}")
     if args.json:
         args.json.write_text(json.dumps(fig, indent=1))
