@@ -155,7 +155,8 @@ def test_absurd_video_is_one_line(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-@pytest.mark.parametrize("args,match", [(["--distortion", "0.9"], "between 0 (none) and 0.5"),
+@pytest.mark.parametrize("args,match", [(["--distortion", "0.9"], "between 0 (none) and 0.3"),
+                                         (["--distortion", "0.2", "--size", "200x400"], "cannot be inverted"),
                                          (["--shuffle"], "cannot be shuffled"),
                                          (["--duration", "2", "--frames", "50"], "not both"),
                                          (["--size", "9000x100"], "between 32 and 8192")])

@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        help="length of the video (default 60; or --frames)")
     video.add_argument("--fps", type=float, default=None, help="frame rate (default 30)")
     video.add_argument("--distortion", type=float, default=None, metavar="STRENGTH",
-                       help="barrel lens strength, k1 = -STRENGTH (default 0.12; 0: no distortion)")
+                       help="barrel lens strength, k1 = -STRENGTH, k2 = 0.15 STRENGTH (0-0.3, default 0.12; 0: none)")
     video.add_argument("--no-distortion", action="store_true",
                        help="the same survey through a lens without distortion (as --distortion 0)")
     parser.add_argument("--side-overlap", type=float, default=None, metavar="FRAC",

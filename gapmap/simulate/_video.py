@@ -70,13 +70,28 @@ def undistort_map(cal, width: int, height: int) -> np.ndarray:
     return u.reshape(height, width, 2).astype(np.float32)
 
 
+def _lens_invertible(cal, width: int, height: int) -> bool:
+    """The frame's border pixels, undistorted and imaged through the lens again, land back where they were (far
+    from the centre, as in the corners of a tall frame, `undistortPoints`' iteration can fail to converge)."""
+    xs, ys = np.linspace(0, width - 1, 64), np.linspace(0, height - 1, 64)
+    border = np.concatenate([np.column_stack([xs, np.zeros(64)]), np.column_stack([xs, np.full(64, height - 1.0)]),
+                             np.column_stack([np.zeros(64), ys]), np.column_stack([np.full(64, width - 1.0), ys])])
+    K = cal.camera_matrix
+    u = cv2.undistortPoints(border.reshape(-1, 1, 2), K, cal.distortion, None, None, None, _CRITERIA).reshape(-1, 2)
+    back, _ = cv2.projectPoints(np.column_stack([u, np.ones(len(u))]), np.zeros(3), np.zeros(3), K, cal.distortion)
+    return bool(np.all(np.isfinite(back)) and np.abs(back.reshape(-1, 2) - border).max() < 0.05)
+
+
 def check_video(n: int, width: int, height: int, strength: float, out: Path) -> None:
     """Refuse, in one line, a lens strength outside 0-0.5 or a video this machine cannot write (disk) or render
     (memory), before anything is written."""
     from .._schema import physical_memory
 
-    if not (np.isfinite(strength) and 0.0 <= strength <= 0.5):
-        raise ConfigError(f"distortion strength must be between 0 (none) and 0.5, got {strength!r}")
+    if not (np.isfinite(strength) and 0.0 <= strength <= 0.3):
+        raise ConfigError(f"distortion strength must be between 0 (none) and 0.3, got {strength!r}")
+    if strength > 0 and not _lens_invertible(video_lens(width, height, strength), width, height):
+        raise ConfigError(f"a barrel strength of {strength:g} cannot be inverted at the corners of {width}x{height} "
+                          "frames (OpenCV's undistortPoints does not converge there): choose a smaller --distortion")
 
     px = width * height
     need_disk = n * px * MP4V_BYTES_PER_PX
@@ -131,14 +146,12 @@ def _interpolate(coarse: np.ndarray, jumps: list[int], n: int) -> tuple[np.ndarr
 
 
 def video_layout(rng: np.random.Generator, n: int, width: int, height: int, side_overlap: float,
-                 cfg: dict) -> tuple[np.ndarray, list[int], int, int, float]:
+                 cfg: dict, fps: float = FPS) -> tuple[np.ndarray, list[int], int, int, float]:
     """``G (n, 3, 3)`` video frame (undistorted) px -> texture px, jump indices, texture ``(w, h)`` and the texture
     scale. The texture holds the detail of a 960-px-wide frame (finer would only cost time: the front-end works
     at a few hundred px), so 1080p frames magnify it twice. The footprints are widened by a quarter frame each side
     before the texture is sized, so any lens strength renders the same survey on the same texture."""
-    n_jumps = int(round(n / FPS / SECONDS_PER_JUMP)) if n >= 20 * FPS else 0
-    if n >= 20 * FPS:
-        n_jumps = max(n_jumps, 1)
+    n_jumps = max(1, int(round(n / fps / SECONDS_PER_JUMP))) if n >= 20 * fps else 0
     p = Preset(frames=n, jumps=n_jumps, blurred=0, low_texture=0, step=COARSE_STEP, spacing=1.0 - side_overlap,
                track_frames=20, turn_frames=4, heading_noise_deg=2.0, altitude_std=0.1,
                min_loop_overlap=min(0.2, 0.6 * side_overlap))
@@ -146,7 +159,7 @@ def video_layout(rng: np.random.Generator, n: int, width: int, height: int, side
     coarse, jumps = generate_poses(rng, p, n_coarse, width, height, float(cfg["jump_diagonals"]))
     poses, video_jumps = _interpolate(coarse, jumps, n)
     # A gentle altitude wobble inside tracks (a ~9 s period), on top of the levels between tracks.
-    poses[:, 0] *= np.exp(0.03 * np.sin(2 * np.pi * np.arange(n) / (9.0 * FPS) + rng.uniform(0, 2 * np.pi)))
+    poses[:, 0] *= np.exp(0.03 * np.sin(2 * np.pi * np.arange(n) / (9.0 * fps) + rng.uniform(0, 2 * np.pi)))
     scale = float(cfg["texture_scale"]) * min(1.0, 960.0 / width)
     poses = poses * np.array([scale, 1.0, scale, scale])
     G = pose_matrices(poses, width, height)
@@ -315,7 +328,7 @@ def simulate_video(out: Path, seed: int, n: int, width: int, height: int, fps: f
     seq = np.random.SeedSequence([int(seed), 0x71DE0])
     traj_seed, blur_seed, light_seed, noise_seed, frame_seed, tex_seed = seq.spawn(6)
     G, jumps, tex_w, tex_h, tex_scale = video_layout(np.random.default_rng(traj_seed), n, width, height,
-                                                     side_overlap, cfg)
+                                                     side_overlap, cfg, fps)
     texture, _ = texture_fn(tex_w, tex_h, tex_seed, G)
     blur = blur_bursts(np.random.default_rng(blur_seed), n, jumps, fps)
     lens = video_lens(width, height, strength)
