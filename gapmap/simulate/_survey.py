@@ -41,20 +41,20 @@ def _is_simulated_survey(out: Path) -> bool:
     return isinstance(meta, dict) and "preset" in meta and "files" in meta
 
 
-def _check_out_dir(out: Path, force: bool) -> None:
+def _check_out_dir(out: Path, force: bool, files: tuple[str, ...] = OUTPUT_FILES) -> None:
     if out.exists() and not out.is_dir():
         raise InputError(f"output path exists and is not a folder: {out}")
     if out.is_dir() and any(out.iterdir()):
         if not force:
             raise InputError(f"output folder {out} is not empty (use --force to overwrite)")
-        refuse_symlinks(out, [*OUTPUT_FILES, "images"])  # never a user's frames behind a link out of the folder
+        refuse_symlinks(out, [*files, "images"])  # never a user's frames behind a link out of the folder
         # Only what a survey writes is removed, and only from a folder that holds a survey: other files of the
         # user stay, and a user's own groundtruth.csv in a folder gapmap did not write is never touched.
-        ours = any((out / name).exists() for name in OUTPUT_FILES) or (out / "images").is_dir()
+        ours = any((out / name).exists() for name in files) or (out / "images").is_dir()
         if ours and not _is_simulated_survey(out):
             raise InputError(f"{out} holds files named like a survey's but no survey written by gapmap simulate "
                              "(no meta.json of one): refusing to overwrite them, --force or not")
-        for name in OUTPUT_FILES:
+        for name in files:
             (out / name).unlink(missing_ok=True)
         images = out / "images"
         if images.is_dir():
@@ -295,11 +295,26 @@ def _render_frames(images: Path, texture, Gw, order, is_blur, is_low, blur_angle
     return names
 
 
+def write_true_pairs(path: Path, pairs: np.ndarray, areas: np.ndarray, frame_area: np.ndarray,
+                     frames: np.ndarray | None = None) -> None:
+    """``true_pairs.csv``: ``i, j, kind, overlap, intersection_px`` of ``pairs (M, 2)`` (rows of ``frame_area``,
+    the frames' areas; ``frames``: the frame index of each row, default the row itself)."""
+    from ..io._tables import write_table
+
+    ij = pairs if frames is None or not len(pairs) else np.asarray(frames)[pairs]
+    write_table(path, {
+        "i": ij[:, 0], "j": ij[:, 1],
+        "kind": np.where(ij[:, 1] == ij[:, 0] + 1, "consecutive", "loop"),
+        "overlap": areas / frame_area[pairs[:, 1]] if len(pairs) else np.zeros(0),
+        "intersection_px": areas,
+    })
+
+
 def _write_truth(out: Path, names: list[str], truth: np.ndarray, order, is_blur, is_low,
                  width: int, height: int) -> tuple[list[int], np.ndarray, np.ndarray]:
     """``groundtruth.csv`` and ``true_pairs.csv``; returns the non-overlapping consecutive pairs ``k`` (pair
     ``(k, k+1)``), the overlapping pairs and the component labels of the strong ones."""
-    from ..io._tables import write_table, write_trajectory
+    from ..io._tables import write_trajectory
 
     n = len(names)
     write_trajectory(out / "groundtruth.csv", names, truth,
@@ -309,12 +324,7 @@ def _write_truth(out: Path, names: list[str], truth: np.ndarray, order, is_blur,
     non_overlap = [int(k) for k in np.nonzero(cons_area <= 0.0)[0]]  # pair (k, k+1)
     pairs, areas = overlapping_pairs(tq)
     frame_area = truth[:, 0] ** 2 * (width - 1) * (height - 1)
-    write_table(out / "true_pairs.csv", {
-        "i": pairs[:, 0], "j": pairs[:, 1],
-        "kind": np.where(pairs[:, 1] == pairs[:, 0] + 1, "consecutive", "loop"),
-        "overlap": areas / frame_area[pairs[:, 1]] if len(pairs) else np.zeros(0),
-        "intersection_px": areas,
-    })
+    write_true_pairs(out / "true_pairs.csv", pairs, areas, frame_area)
     comp = components(n, pairs[areas >= COMPONENT_MIN_OVERLAP * frame_area[pairs[:, 1]]] if len(pairs) else pairs)
     return non_overlap, pairs, comp
 
@@ -322,7 +332,9 @@ def _write_truth(out: Path, names: list[str], truth: np.ndarray, order, is_blur,
 def simulate_survey(out_dir: str | Path, preset: str | Preset | dict = "dense", seed: int = 0,
                     n_frames: int | None = None, source: str | Path | None = None, shuffle: bool = False,
                     overview: bool = False, image_size: tuple[int, int] | None = None, force: bool = False,
-                    degrade: bool = True, config: dict | None = None, side_overlap: float | None = None) -> dict:
+                    degrade: bool = True, config: dict | None = None, side_overlap: float | None = None,
+                    duration_s: float | None = None, fps: float | None = None,
+                    distortion: float | None = None) -> dict:
     """Write a synthetic survey with ground truth to ``out_dir``; returns the meta (also ``meta.json``).
 
     ``preset``: a name in `PRESETS`, a `Preset`, or a dict of `Preset` fields (meta ``preset`` is then
@@ -344,8 +356,18 @@ def simulate_survey(out_dir: str | Path, preset: str | Preset | dict = "dense", 
     ``low_texture_frames``, ``non_overlapping_pairs`` use written frame indices.
     Errors: unknown preset / bad size / fewer than 2 frames -> `ConfigError`; a non-empty ``out_dir``
     without ``force`` or an unreadable ``source`` -> `InputError` (nothing is written).
+
+    ``preset="video"`` (`gapmap.simulate._video`) writes ``video.mp4`` (``image_size`` default 1920x1080, ``fps``
+    default 30, ``n_frames`` or ``duration_s`` long, default 60 s) filmed through a barrel lens of ``distortion``
+    strength (default 0.12, 0: none) and its ``calibration.yaml`` instead of ``images/``; the truth is per video
+    frame (``frame_000123``, with ``time_s``) in undistorted pixels.
     """
     cfg = (config or load_config())["simulate"]
+    if preset == "video":
+        return _simulate_video(out_dir, seed, n_frames, source, shuffle, overview, image_size, force, degrade, cfg,
+                               side_overlap, duration_s, fps, distortion)
+    if duration_s is not None or fps is not None or distortion is not None:
+        raise ConfigError("duration, fps and distortion are options of the video preset (--preset video)")
     name, p = _resolve_preset(preset, side_overlap)
     n, width, height = _check_sizes(p, n_frames, image_size, seed)
     out = Path(out_dir)
@@ -403,5 +425,36 @@ def simulate_survey(out_dir: str | Path, preset: str | Preset | dict = "dense", 
                        set(np.nonzero(is_low)[0].tolist()), int(cfg["overview_max_px"]))
         cv2.imwrite(str(out / "overview.png"), ov)
         meta["files"]["overview"] = "overview.png"
+    write_json(out / "meta.json", meta)
+    return meta
+
+
+def _simulate_video(out_dir, seed, n_frames, source, shuffle, overview, image_size, force, degrade, cfg,
+                    side_overlap, duration_s, fps, distortion) -> dict:
+    """`simulate_survey` for ``preset="video"``: checks as the other presets, then `_video.simulate_video`."""
+    from ..io._tables import write_json
+    from . import _video
+
+    if shuffle:
+        raise ConfigError("a video cannot be shuffled (--shuffle is for the image presets)")
+    fps = _video.FPS if fps is None else float(fps)
+    n = _video.video_frame_count(n_frames, duration_s, fps)
+    so = 0.3 if side_overlap is None else float(side_overlap)
+    if not 0.05 <= so <= 0.95:
+        raise ConfigError(f"side overlap must be between 0.05 and 0.95 of the frame width, got {side_overlap!r}")
+    p = Preset(n, 0, 0, 0, 0.3, 1.0 - so, 20, image_size=_video.DEFAULT_SIZE)
+    n, width, height = _check_sizes(p, n, image_size, seed)
+    strength = _video.DEFAULT_STRENGTH if distortion is None else float(distortion)
+    out = Path(out_dir)
+    _video.check_video(n, width, height, strength, out)
+    src_img = _load_source(source) if source is not None else None
+    _check_out_dir(out, force, (*OUTPUT_FILES, *_video.VIDEO_FILES))
+
+    def texture(tex_w, tex_h, tex_seed, G):
+        return _make_texture(src_img, tex_w, tex_h, tex_seed, G, cfg)
+
+    meta = _video.simulate_video(out, seed, n, width, height, fps, strength, so, degrade, overview, cfg, texture,
+                                 _overview)
+    meta["source"] = None if source is None else str(source)
     write_json(out / "meta.json", meta)
     return meta
