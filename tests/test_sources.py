@@ -62,7 +62,7 @@ def test_mjpeg_stream_maps_like_the_folder(jpegs, tmp_path, jit_cache_dir):
     files = sorted(jpegs.iterdir())
     with MJPEGServer(files, cut=True) as server:  # the stream stops in the middle of a frame
         p = gapmap("run", server.url, "--out", tmp_path / "live", "--set", "live.drop_policy=keep_all",
-                   "--set", "live.read_timeout_s=3", jit_dir=jit_cache_dir)
+                   "--set", "live.read_timeout_s=3", "--set", "keyframes.mode=off", jit_dir=jit_cache_dir)
     rep = json.loads((tmp_path / "live" / "report.json").read_text())
     assert rep["complete"] and rep["frames"] == N and rep["frames_received"] == N and rep["frames_dropped"] == 0
     assert rep["drop_policy"] == "keep_all" and "stream" in rep["input_ended"]
@@ -91,7 +91,8 @@ def test_mjpeg_stream_maps_like_the_folder(jpegs, tmp_path, jit_cache_dir):
 def test_fast_stream_drops_and_the_newest_wins(jpegs, tmp_path, jit_cache_dir):
     files = sorted(jpegs.iterdir()) * 3  # 60 frames at 60 fps: one second, faster than the mapper's first frames
     with MJPEGServer(files, fps=60) as server:
-        gapmap("run", server.url, "--out", tmp_path / "r", "--quiet", "--no-pictures", jit_dir=jit_cache_dir)
+        gapmap("run", server.url, "--out", tmp_path / "r", "--quiet", "--no-pictures", "--set", "keyframes.mode=off",
+               jit_dir=jit_cache_dir)
     rep = json.loads((tmp_path / "r" / "report.json").read_text())
     frames = _traj(tmp_path / "r")["frame"]
     assert rep["drop_policy"] == "newest" and rep["frames_received"] == len(files)

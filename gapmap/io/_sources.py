@@ -321,6 +321,8 @@ class FrameReader:
     newer one replaces it); ``pace``: offer each frame at its ``time_s`` from the first (``--realtime``).
     ``received``, ``dropped``: frames the source gave, and those a newer one replaced. ``signals``: a
     `gapmap._interrupt.SignalState`: under a live input its first signal ends the input (`end_on_signal`).
+    Any other attribute is the source's (``skipped``, ``file_digests``, ``camera``, ...), so a reader stands in
+    for its source wherever one is read.
     """
 
     def __init__(self, source, depth: int = 8, policy: str = "keep_all", pace: bool = False, signals=None):
@@ -335,6 +337,11 @@ class FrameReader:
         self._thread: threading.Thread | None = None
         self._recorder: ThreadPoolExecutor | None = None
         self._recorded: Path | None = None
+
+    def __getattr__(self, name):
+        if name.startswith("_") or name == "source":  # not set yet (or private): never the source's
+            raise AttributeError(name)
+        return getattr(self.source, name)
 
     @classmethod
     def for_run(cls, source, cfg, signals=None) -> "FrameReader":
