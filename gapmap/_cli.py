@@ -61,16 +61,20 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 2
+    from ._interrupt import immediate_signals, pause_point
+
     try:
-        if args.command in _WARMS_UP:
-            from ._warmup import start_background
-            start_background()
-        return int(_module(args.command).main(args) or 0)
+        with immediate_signals():  # Ctrl-C before `gapmap run` defers it is never lost in a JAX callback
+            pause_point("start")
+            if args.command in _WARMS_UP:
+                from ._warmup import start_background
+                start_background()
+            return int(_module(args.command).main(args) or 0)
     except GapmapError as e:
         print(f"gapmap: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:  # gapmap._interrupt.Interrupted: the driver already said what it saved
-        if not hasattr(e, "signum"):
+        if not getattr(e, "told", False):
             print("gapmap: interrupted", file=sys.stderr)
         return 128 + int(getattr(e, "signum", 2))
 

@@ -8,12 +8,20 @@ saves what is consistent and raises `Interrupted`. A second signal raises
 `Interrupted` at once (an impatient user): the driver then saves nothing, the last checkpoint on disk is
 consistent and ``--resume`` continues from it, as after ``kill -9``.
 
+The handlers never raise inside a garbage-collector callback or a finalizer (JAX's ``_xla_gc_callback`` runs at
+every collection): an exception raised there is printed as "Exception ignored" and lost, and the run went on to
+exit 0. A signal that lands there is sent again a moment later, so it reaches ordinary code. `immediate_signals`
+(the CLI's whole command) turns SIGINT / SIGTERM into `Interrupted` that way before the driver installs its
+deferred handlers; `stoppable` marks a stage that may stop anywhere (rendering: the last checkpoint is complete),
+where `poll` raises `Interrupted` for a recorded signal.
+
 `pause_point` is a test hook (inert unless ``GAPMAP_TEST_PAUSE_AT`` is set): it holds the run at a named stage
 until a signal is recorded, so a test can signal or ``SIGKILL`` a real ``gapmap run`` at exactly that stage.
 """
 
 from __future__ import annotations
 
+import gc
 import os
 import signal
 import sys
@@ -28,21 +36,53 @@ _SIGNALS = (signal.SIGINT, signal.SIGTERM)
 class Interrupted(KeyboardInterrupt):
     """The run stopped on a signal (``signum``); the CLI exits 128 + signum."""
 
-    def __init__(self, signum: int = signal.SIGINT, saved: bool = False) -> None:
+    def __init__(self, signum: int = signal.SIGINT, saved: bool = False, told: bool = False) -> None:
         super().__init__(signal.Signals(signum).name)
         self.signum, self.saved = signum, saved
+        self.told = told  # the driver has said what it kept (the CLI then prints nothing more)
+
+
+RESEND_S = 0.05  # a signal that landed in a callback is sent again after this
+
+
+def _in_callback(frame) -> bool:
+    """Whether ``frame`` (where a signal handler interrupted the main thread) runs inside a garbage-collector
+    callback or a finalizer, where an exception is printed and dropped."""
+    codes = {getattr(cb, "__code__", None) for cb in gc.callbacks}
+    while frame is not None:
+        if frame.f_code in codes or frame.f_code.co_name in ("__del__", "_xla_gc_callback"):
+            return True
+        frame = frame.f_back
+    return False
+
+
+def _resend(signum: int) -> None:
+    """Send ``signum`` to this process again shortly (from a timer thread: the main thread has left the callback)."""
+    t = threading.Timer(RESEND_S, os.kill, (os.getpid(), signum))
+    t.daemon = True
+    t.start()
 
 
 class SignalState:
-    """What `deferred_signals` yields: ``requested`` is the first signal's number, or None."""
+    """What `deferred_signals` yields: ``requested`` is the first signal's number, or None.
 
-    def __init__(self) -> None:
+    ``deferred``: the first signal only records itself (`deferred_signals`), a second raises `Interrupted`; else
+    the first raises (`immediate_signals`). ``stoppable``: the depth of `stoppable` blocks, where `poll` raises."""
+
+    def __init__(self, deferred: bool = True) -> None:
         self.requested: int | None = None
+        self.deferred = deferred
+        self.stoppable = 0
 
-    def handler(self, signum, _frame) -> None:
-        if self.requested is not None:
-            raise Interrupted(signum)
-        self.requested = signum
+    def handler(self, signum, frame) -> None:
+        if self.deferred and self.requested is None:
+            self.requested = signum
+            return
+        if _in_callback(frame):  # raising here would be lost: raise it again outside
+            _resend(signum)
+            return
+        self.requested = self.requested or signum
+        raise Interrupted(signum)
 
 
 _ACTIVE: list[SignalState] = []  # the states of the `deferred_signals` blocks running, innermost last
@@ -51,9 +91,42 @@ PAUSE_TIMEOUT_S = 300.0
 
 
 @contextmanager
+def immediate_signals() -> Iterator[SignalState]:
+    """SIGINT / SIGTERM raise `Interrupted` while the block runs, never inside a callback (module docstring)."""
+    with _handled(SignalState(deferred=False)) as state:
+        yield state
+
+
+@contextmanager
 def deferred_signals() -> Iterator[SignalState]:
     """Defer SIGINT / SIGTERM while the block runs (main thread only; elsewhere signals cannot be caught)."""
-    state = SignalState()
+    with _handled(SignalState(deferred=True)) as state:
+        yield state
+
+
+@contextmanager
+def stoppable() -> Iterator[None]:
+    """A stage that may stop at any `poll` (nothing half-written is kept: rendering once the tables are saved)."""
+    state = _ACTIVE[-1] if _ACTIVE else None
+    if state is not None:
+        state.stoppable += 1
+    try:
+        yield
+    finally:
+        if state is not None:
+            state.stoppable -= 1
+
+
+def poll() -> None:
+    """A safe point inside a long stage: raise `Interrupted` when a signal was recorded and the stage is
+    `stoppable` (elsewhere the driver's own safe points handle it)."""
+    state = _ACTIVE[-1] if _ACTIVE else None
+    if state is not None and state.stoppable and state.requested is not None:
+        raise Interrupted(state.requested)
+
+
+@contextmanager
+def _handled(state: SignalState) -> Iterator[SignalState]:
     if threading.current_thread() is not threading.main_thread():
         yield state
         return

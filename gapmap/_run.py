@@ -29,10 +29,11 @@ valid for any run with the same front-end settings). Settings (`gapmap._schema.v
 folder are checked before anything is written; a run that fails before its first checkpoint leaves the folder as
 it found it. Write failures are one line (``cannot write PATH: reason``) and keep the last checkpoint.
 
-Test hook stages (`gapmap._interrupt.pause_point`): ``frame`` (a frame mapped, before its boundary's signal check),
-``replace:NAME`` (a data file's temporary file written, before its rename: ``mapper.npz`` is the checkpoint, written in
-a thread during the frames), ``finish`` (before the final correction), ``mosaic``, ``events``, then ``write:NAME``
-before each of ``trajectory.csv``, ``pairs.csv``, ``report.json`` and the final ``checkpoint``.
+Test hook stages (`gapmap._interrupt.pause_point`): ``start`` (the CLI, before the command), ``frame`` (a frame
+mapped, before its boundary's signal check), ``replace:NAME`` (a data file's temporary file written, before its
+rename: ``mapper.npz`` is the checkpoint, written in a thread during the frames), ``finish`` (before the final
+correction), ``mosaic``, ``tile`` (each mosaic tile: the rendering stops at the next), ``events``, then
+``write:NAME`` before each of ``trajectory.csv``, ``pairs.csv``, ``report.json`` and the final ``checkpoint``.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ from ._checkpoint import (CHECKPOINT, EVENTS, LEGACY_FILES, legacy_files, read_c
                           write_events)
 from ._config import Config
 from ._errors import ConfigError, GapmapError, InputError
-from ._interrupt import Interrupted, deferred_signals, pause_point
+from ._interrupt import Interrupted, deferred_signals, pause_point, stoppable
 from ._compile_log import compilations
 from ._mapper import OnlineMapper
 from ._records import MapResult
@@ -495,7 +496,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                 stop_here()
                 if mapper.n:
                     print(f"gapmap: interrupted; progress saved in {out} (continue with --resume)", file=sys.stderr)
-                raise Interrupted(signals.requested, saved=True)
+                raise Interrupted(signals.requested, saved=True, told=bool(mapper.n))
             if stop_after is not None and new >= stop_after:
                 return stop_here()
             if r is not None and mapper.n % every_n == 0 and progress.due():
@@ -506,6 +507,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
             bar.close()
             progress.writer.wait()
             print(f"gapmap: stopped; the last checkpoint in {out} is kept (continue with --resume)", file=sys.stderr)
+            e.told = True
         raise
     except BaseException:
         progress.writer.join()  # no write lands after the error (the folder may be restored next)
@@ -526,7 +528,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
             progress.stop_here()
         print(f"gapmap: interrupted; {'progress saved' if saved else 'the last checkpoint is kept'} in {out} "
               "(continue with --resume)", file=sys.stderr)
-        raise Interrupted(signals.requested, saved=saved)
+        raise Interrupted(signals.requested, saved=saved, told=True)
 
     stop_point("finish")
     mapper.finish()
@@ -541,7 +543,12 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         stop_point("mosaic")
         folder.claim(*_PICTURES)
         t = time.perf_counter()
-        info = render_outputs(out, source, result, cfg, quiet=quiet)
+        try:
+            with stoppable():  # a signal stops the rendering at its next tile or frame
+                info = render_outputs(out, source, result, cfg, quiet=quiet)
+        except Interrupted as e:
+            print(f"gapmap: interrupted; the last checkpoint is kept in {out} (continue with --resume)", file=sys.stderr)
+            raise Interrupted(e.signum, told=True) from None
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
     stop_point("events")

@@ -118,9 +118,25 @@ def _tiled_blend(tiled: str, blend: bool) -> str | None:
     return f"mosaic.tiled = {tiled!r} needs mosaic.blend = false (blend draws one feathered canvas)"
 
 
+def _tile_apron(tile_px: int, bands: int, method: str) -> str | None:
+    from .io._mosaic._tiles import TILE_WORK_MAX, _apron
+
+    def work(t: int) -> float:  # pixels rendered per mosaic pixel on a canvas much larger than a tile
+        return ((t + 2 * _apron(method, bands)) / t) ** 2
+
+    if work(tile_px) <= TILE_WORK_MAX:
+        return None
+    t = tile_px
+    while work(t) > TILE_WORK_MAX:
+        t *= 2
+    return (f"mosaic.tile_px = {tile_px} with mosaic.bands = {bands} renders each tile with a {_apron(method, bands)} "
+            f"px apron, {work(tile_px):.0f} times the mosaic's pixels: use mosaic.tile_px >= {t} or fewer mosaic.bands")
+
+
 RULES: tuple[Rule, ...] = (
     Rule(("frontend.ldb_levels", "frontend.ldb_patch_samples"), _ldb_levels),
     Rule(("frontend.ldb_bits", "frontend.ldb_levels"), _ldb_bits),
     Rule(("mosaic.tiled", "mosaic.method"), _tiled_method),
     Rule(("mosaic.tiled", "mosaic.blend"), _tiled_blend),
+    Rule(("mosaic.tile_px", "mosaic.bands", "mosaic.method"), _tile_apron),
 )

@@ -238,3 +238,68 @@ def test_sigterm_through_the_cli_exits_143_with_progress_saved(survey, cfg, refe
     assert signal.getsignal(signal.SIGTERM) is signal.SIG_DFL  # the handlers are put back
     assert cli_main([*args, "--resume"]) == 0
     _same_outputs(out, reference)
+
+
+def _signal_inside_a_gc_callback(signums):
+    """Run a collection whose callback receives ``signums`` (and runs Python code, where the handler is called)."""
+    import gc
+    import time
+
+    def callback(phase, _info):
+        if phase == "start":
+            for s in signums:
+                os.kill(os.getpid(), s)
+                sum(range(1000))  # the handler runs here, inside the callback
+
+    gc.callbacks.append(callback)
+    try:
+        gc.collect()
+    finally:
+        gc.callbacks.remove(callback)
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < 5.0:  # the signal, sent again, reaches ordinary code
+        time.sleep(0.01)
+
+
+@pytest.mark.parametrize("deferred", [False, True], ids=["immediate", "second-of-deferred"])
+def test_a_signal_inside_a_gc_callback_is_not_lost(deferred, monkeypatch):
+    """JAX's ``_xla_gc_callback`` runs at every collection: ``KeyboardInterrupt`` raised there was printed as
+    "Exception ignored" and dropped, and the run went on to exit 0."""
+    from gapmap._interrupt import deferred_signals, immediate_signals
+
+    dropped = []
+    monkeypatch.setattr(sys, "unraisablehook", dropped.append)
+    with pytest.raises(Interrupted) as e:
+        with (deferred_signals() if deferred else immediate_signals()) as state:
+            _signal_inside_a_gc_callback([signal.SIGINT, signal.SIGINT] if deferred else [signal.SIGTERM])
+    assert e.value.signum == (signal.SIGINT if deferred else signal.SIGTERM)
+    assert state.requested is not None and not dropped
+
+
+def test_ctrl_c_before_the_run_defers_signals_exits_130_with_one_line(survey, tmp_path, jit_cache_dir):
+    out = tmp_path / "run"
+    proc, lines, seen = _paused_run(survey, out, "start", jit_cache_dir)
+    os.kill(proc.pid, signal.SIGINT)
+    assert proc.wait(timeout=60) == 130
+    assert _rest(lines, seen).strip().splitlines() == ["gapmap: interrupted"]
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("signals", [(signal.SIGTERM,), (signal.SIGINT, signal.SIGINT)], ids=["SIGTERM", "2xSIGINT"])
+def test_a_signal_while_rendering_stops_at_the_next_tile_then_resume_equals_an_uninterrupted_run(
+        signals, survey, reference, tmp_path, jit_cache_dir, capsys):
+    """The rendering honours signals (a slow mosaic, ``mosaic.tile_px = 16``, ignored SIGTERM for minutes): it
+    stops at its next tile, the folder keeps the last checkpoint, ``--resume`` completes it."""
+    out = tmp_path / "run"
+    proc, lines, seen = _paused_run(survey, out, "tile", jit_cache_dir)
+    for s in signals:
+        os.kill(proc.pid, s)
+    rc = proc.wait(timeout=120)
+    err = _rest(lines, seen)
+    assert rc == 128 + signals[0], err
+    assert err.strip().splitlines() == [f"gapmap: interrupted; the last checkpoint is kept in {out} "
+                                        "(continue with --resume)"]
+    assert json.loads((out / "report.json").read_text())["complete"] is False
+    assert not (out / ".gapmap.lock").exists()
+    _resume(survey, out, jit_cache_dir, capsys)
+    _same_outputs(out, reference)

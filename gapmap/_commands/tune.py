@@ -115,7 +115,7 @@ def main(args: argparse.Namespace) -> int:
     from .._schema import check
     from ..io import open_frames
     from ..tuning import parse_tunable
-    from ..tuning._session import refuse_flat_final
+    from ..tuning._session import check_tune_memory, find_truth, refuse_flat_final
 
     cfg = load_config(args.config, args.set)
     refuse_flat_final(args.target or cfg["tune"]["target"], cfg)
@@ -133,8 +133,16 @@ def main(args: argparse.Namespace) -> int:
         raise InputError("--truth names the truth of a single INPUT; with several, put groundtruth.csv beside each")
     if args.aga and not args.remap:
         raise InputError("--aga scores the maps of --remap: give --remap too")
+    target = args.target or cfg["tune"]["target"]
+    wanted = args.objective if args.objective != "auto" else cfg["tune"]["objective"]
     for inp in list(args.inputs) + list(args.validate):  # before OUT
-        open_frames(inp, every=args.every, start=_position(args.start), end=_position(args.end))
+        source = open_frames(inp, every=args.every, start=_position(args.start), end=_position(args.end))
+        try:
+            n = len(source)
+        except TypeError:  # a stream that does not say how long it is
+            continue
+        truth = args.truth or find_truth(inp)
+        check_tune_memory(n, implicit=target == "final" and wanted != "nll" and truth is not None)
     folder = command_folder(args.out, "tune", legacy=("tune.json",))  # locked; re-running reuses its runs
     try:
         return _tune(args, cfg, folder.path)

@@ -41,6 +41,7 @@ import cv2
 import numpy as np
 
 from .._errors import ConfigError
+from .._interrupt import poll
 from .._schema import check_section, choices
 from ._mosaic import (
     FrameStore,
@@ -60,6 +61,7 @@ from ._mosaic import (
     write_world_file,
 )
 from ._mosaic._tiled import Overview, require_pyvips, write_tiled
+from ._mosaic._tiles import check_tile_work
 
 _CHI2_95_2DOF = 5.991
 METHODS = choices("mosaic.method")
@@ -102,6 +104,7 @@ def _composite_classic(frames: Iterable[tuple[int, np.ndarray]], params: np.ndar
     P = store_to_frame(pre)  # pixel-centre convention: x_orig = (x_pre + 0.5) / pre - 0.5
     drawn = 0
     for k, img in frames:
+        poll()  # a signal stops the rendering here (`gapmap._interrupt.stoppable`)
         p = params[k]
         if not np.all(np.isfinite(p)):
             continue
@@ -190,6 +193,8 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
                              bool(frame_gain), int(bands), int(tile_px), int(memory_mb), seams_path, flat_path,
                              fmt, str(tiled_compression), int(tiled_max_pixels))
     scale, origin, (W, H) = mosaic_layout(params, (w, h), max_pixels)
+    if method in ("multiband", "nearest"):  # before any frame is read
+        check_tile_work((W, H), int(tile_px), max(1, int(round(int(bands) + np.log2(scale)))), method, int(bands))
     warning = None
     if scale < 1.0:
         warning = (f"the mosaic would be {int(round(W / scale))}x{int(round(H / scale))} px; "
@@ -276,6 +281,7 @@ def _render_tiled(path: Path, params, image_size, images, max_pixels, method, il
     # the overview factor
     tile = min(int(tile_px), max(64, (256 << 20) // (3 * W)))
     tile = max(-(-tile // factor) * factor, factor)
+    check_tile_work((W, H), tile, max(1, int(round(bands + np.log2(scale)))), method, bands)
     S = canvas_matrix(scale, origin)
     pre = store_factor(scale, (w, h))
     valid = np.all(np.isfinite(params), axis=1)

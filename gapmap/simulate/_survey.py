@@ -41,6 +41,39 @@ def _is_simulated_survey(out: Path) -> bool:
     return isinstance(meta, dict) and "preset" in meta and "files" in meta
 
 
+# What one simulated frame costs at most: its PNG (noisy texture barely compresses: 3.3 KB a 32x32 frame measured)
+# plus its rows of the tables on disk; its pose, random generator and pair records in memory (317 MB peak at 2000
+# frames of 32x32, the interpreter included).
+_FRAME_DISK_EXTRA = 1 << 10
+_FRAME_MEMORY = 16 << 10
+
+
+def _check_resources(out: Path, n: int, width: int, height: int) -> None:
+    """Refuse, before any work, a survey whose frames cannot fit on the disk under ``out`` or in memory (one line
+    with the estimate and the frame count that would fit): ``--frames 1000000000`` grew 75 MB/s with no output."""
+    import shutil
+
+    from .._schema import physical_memory
+
+    per_disk = 3 * width * height + _FRAME_DISK_EXTRA
+    base = out
+    while not base.exists() and base != base.parent:
+        base = base.parent
+    try:
+        free = shutil.disk_usage(base).free
+    except OSError:
+        free = None
+    memory = 0.8 * physical_memory()
+    gib = 1 << 30
+    fit = int(min(memory / _FRAME_MEMORY, free / per_disk if free is not None else float("inf")))
+    if n * per_disk > (free if free is not None else float("inf")):
+        raise ConfigError(f"{n} frames of {width}x{height} px need about {n * per_disk / gib:.1f} GiB of disk, "
+                          f"{free / gib:.1f} GiB are free under {base}: at most {fit} frames fit")
+    if n * _FRAME_MEMORY > memory:
+        raise ConfigError(f"{n} frames need about {n * _FRAME_MEMORY / gib:.1f} GiB of memory to simulate, this "
+                          f"machine allows {memory / gib:.1f} GiB: at most {fit} frames fit")
+
+
 def _check_out_dir(out: Path, force: bool) -> None:
     if out.exists() and not out.is_dir():
         raise InputError(f"output path exists and is not a folder: {out}")
@@ -351,6 +384,7 @@ def simulate_survey(out_dir: str | Path, preset: str | Preset | dict = "dense", 
     out = Path(out_dir)
     src_img = _load_source(source) if source is not None else None  # bad source fails before any writing
     _check_out_dir(out, force)
+    _check_resources(out, n, width, height)
 
     seq = np.random.SeedSequence([int(seed), 3])
     traj_seed, pick_seed, shuffle_seed, light_seed, frame_seed, tex_seed = seq.spawn(6)

@@ -83,6 +83,40 @@ def choose_objective(objective: str, truth) -> str:
     return objective
 
 
+def _implicit_bytes(f: int) -> int:
+    """The final target's gradient (`FinalCorrection`): the dense ``4F x 4F`` Hessian of the cost and its symmetrised
+    copy (``2 (4F)^2 8``), built by forward-over-reverse with ``4F`` tangents through the ``(M, 16)`` residuals of
+    ``M ~ 4F`` pairs (``2 (4F) M 16 8``): 5000 frames ran out of 24 GiB after 11 min."""
+    return 2 * (4 * f) ** 2 * 8 + 2 * (4 * f) * (4 * f) * 16 * 8
+
+
+def _replay_bytes(f: int) -> int:
+    """The replay's gradient (`gapmap.tuning._replay`, reverse mode through a ``lax.scan`` per segment): the scan
+    keeps its carry, the ``4C x 4C`` square-root covariance (``C = F``), for every one of its ~``F`` steps."""
+    return f * (4 * f) ** 2 * 8
+
+
+def check_tune_memory(n_frames: int, implicit: bool, memory: int | None = None) -> None:
+    """Refuse, before any mapping, a tuning whose gradient cannot fit in memory: one line with the estimate and the
+    longest cut that fits. ``implicit``: the final target through `FinalCorrection`, else the replay."""
+    from .._schema import physical_memory
+
+    allow = 0.8 * (physical_memory() if memory is None else memory)
+    need = _implicit_bytes if implicit else _replay_bytes
+    if need(n_frames) <= allow:
+        return
+    fit = n_frames
+    while fit > 2 and need(fit) > allow:
+        fit = int(fit * 0.9)
+    gib = 1 << 30
+    what = ("--target final (a dense Hessian of the final correction)" if implicit
+            else "the replay of the online filter (reverse mode keeps its covariance at every frame)")
+    other = (" or --target online" if implicit and _replay_bytes(n_frames) <= allow else "")
+    raise ConfigError(f"tuning on {n_frames} frames needs about {need(n_frames) / gib:.0f} GiB for {what}, this machine "
+                      f"allows {allow / gib:.1f} GiB: tune on a cut of at most {fit} frames (--start/--end or "
+                      f"--every){other}")
+
+
 def refuse_flat_final(target: str, cfg) -> None:
     """A `ConfigError` (one line) for the final target under a cost whose optimum no noise value moves."""
     if target == "final" and cfg["correction"]["cost"] != "weighted":

@@ -45,15 +45,22 @@ _MAX_STATS_FRAMES = 400   # a median over more frames changes nothing visible an
 _SIGMA_N = 10.0  # grey-level noise of an overlap mean (OpenCV's GainCompensator default)
 # gain prior: OpenCV's 0.1 shrinks the gains (simulated flicker 0.92-1.05: RMS error 0.026 vs 0.007 at 1.0)
 _SIGMA_G = 1.0
+# The light fields are smooth (degree-4 polynomials): for frames above FIELD_MAX_PX they are evaluated on a grid of
+# about FIELD_GRID_PX and upsampled bilinearly per frame, in row bands (two 12000x9000 frames: the fields at full
+# size took 24 GB). Bilinear error on a 1 Mpx grid: < 0.01 grey level.
+FIELD_MAX_PX = 1 << 22
+FIELD_GRID_PX = 1 << 20
+_BAND_BYTES = 64 << 20  # float32 working memory of one band of `Illumination.apply`
 
 
 @dataclasses.dataclass
 class Illumination:
-    """Per-pixel affine map at the STORE resolution and per-frame gains.
+    """Per-pixel affine map at the STORE resolution (or on a coarser grid, `field_size`) and per-frame gains.
 
     ``scale (h, w, 3)``, ``offset (h, w, 3)`` float32: ``I' = (I * scale + offset) * gain[k] + veil``;
     ``gain (N, 3)`` float32; ``flat (h, w, 3)`` float32: the estimated light fall-off ``a(x)`` (mean 1);
-    ``veil (3,)``: the additive backscatter the overlaps model found (0 for the other models).
+    ``veil (3,)``: the additive backscatter the overlaps model found (0 for the other models). Fields smaller
+    than the image are upsampled bilinearly (pixel centres aligned) in `apply`, one band of rows at a time.
     """
 
     model: str
@@ -67,14 +74,46 @@ class Illumination:
         """Corrected ``(h, w, 3)`` uint8 copy of store image ``img`` of frame ``k``."""
         if self.scale is None and self.gain is None:
             return img
+        h, w = img.shape[:2]
+        if self.scale is None or self.scale.shape[:2] == (h, w):
+            return self._corrected(img, k, self.scale, self.offset)
+        out = np.empty(img.shape, np.uint8)
+        rows = max(1, _BAND_BYTES // (w * 3 * 4 * 3))
+        for y0 in range(0, h, rows):
+            y1 = min(y0 + rows, h)
+            out[y0:y1] = self._corrected(img[y0:y1], k, _upsampled(self.scale, (w, h), y0, y1),
+                                         _upsampled(self.offset, (w, h), y0, y1))
+        return out
+
+    def _corrected(self, img: np.ndarray, k: int, scale, offset) -> np.ndarray:
         f = img.astype(np.float32)
-        if self.scale is not None:
-            f = f * self.scale + self.offset
+        if scale is not None:
+            f = f * scale + offset
         if self.gain is not None:
             f *= self.gain[k]
         if self.veil is not None:
             f += self.veil
         return np.clip(f + 0.5, 0, 255).astype(np.uint8)
+
+
+def field_size(size: tuple[int, int]) -> tuple[int, int]:
+    """``(w, h)`` of the grid the light fields of ``size = (w, h)`` frames are evaluated on (module constants)."""
+    w, h = (int(v) for v in size)
+    if w * h <= FIELD_MAX_PX:
+        return w, h
+    f = (FIELD_GRID_PX / (w * h)) ** 0.5
+    return max(2, round(w * f)), max(2, round(h * f))
+
+
+def _upsampled(field: np.ndarray, size: tuple[int, int], y0: int, y1: int) -> np.ndarray:
+    """Rows ``y0:y1`` of ``field (fh, fw, 3)`` float32 resized bilinearly to ``size = (w, h)`` (as ``cv2.resize``:
+    pixel centres aligned, borders replicated), without making the whole resized field."""
+    fh, fw = field.shape[:2]
+    w, h = size
+    sx, sy = fw / w, fh / h
+    M = np.array([[sx, 0.0, 0.5 * sx - 0.5], [0.0, sy, (y0 + 0.5) * sy - 0.5]])
+    return cv2.warpAffine(field, M, (w, y1 - y0), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                          borderMode=cv2.BORDER_REPLICATE)
 
 
 def _basis(xn: np.ndarray, yn: np.ndarray) -> np.ndarray:
@@ -355,7 +394,7 @@ def estimate_illumination(store, params: np.ndarray, model: str = "affine", gain
                            store.image_size) if present.sum() >= 2 else None
         if fit is None:
             return Illumination(model, None, None, None, None)
-        flat = np.exp(_evaluate(fit[0], store.size))
+        flat = np.exp(_evaluate(fit[0], field_size(store.size)))
         flat /= flat.reshape(-1, 3).mean(0)
         g = np.exp(-fit[1]).astype(np.float32) if gain else None
         veil = fit[2].astype(np.float32)
@@ -363,7 +402,7 @@ def estimate_illumination(store, params: np.ndarray, model: str = "affine", gain
         return Illumination(model, (1.0 / flat).astype(np.float32), (-veil / flat).astype(np.float32), g,
                             flat.astype(np.float32), veil)
     fit = fit_light(store.thumbs[present], model)
-    scale, offset, flat = flat_field(fit, store.size, model)
+    scale, offset, flat = flat_field(fit, field_size(store.size), model)
     g = None
     if gain and present.sum() >= 2:
         if scale is not None:  # the thumbnails, flat-fielded with the same fit at their own resolution

@@ -16,6 +16,8 @@ from collections.abc import Iterable
 import cv2
 import numpy as np
 
+from ..._interrupt import poll
+
 THUMB_WIDTH = 64
 
 
@@ -118,6 +120,7 @@ class FrameStore:
         """Read ``(index, image)`` pairs once; indices out of range or with ``valid[k]`` false are skipped."""
         store = cls(n, image_size, pre, budget_bytes)
         for k, image in images:
+            poll()  # a signal stops the reading here (`gapmap._interrupt.stoppable`)
             if 0 <= k < n and valid[k]:
                 store.put(int(k), image)
         return store

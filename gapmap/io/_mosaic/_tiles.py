@@ -24,14 +24,47 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from ..._interrupt import pause_point, poll
 from ._seams import centre_distance_map, label_box
 
 
 _REACH = 2  # frame ROI margin in units of 2**bands (3 changes the demo mosaic by < 0.1 grey level, costs 1.5x)
 
 
+# pixels the tiles' pyramids cover per mosaic pixel beyond which a rendering is refused before it starts
+# (mosaic.tile_px = 16 with mosaic.bands = 10 on 8 frames: every 16 px tile padded by 3072 px, 279 s)
+TILE_WORK_MAX = 64.0
+
+
 def _apron(method: str, bands: int) -> int:
     return 3 << int(bands) if method == "multiband" else 0
+
+
+def tile_work(size: tuple[int, int], tile_px: int, bands: int, method: str) -> float:
+    """Pixels `render_tiles` covers per canvas pixel of ``size = (W, H)``: every tile is rendered with its apron
+    (clipped to the canvas), so small tiles and many bands multiply the work."""
+    W, H = (max(int(v), 1) for v in size)
+    t, a = max(int(tile_px), 16), _apron(method, bands)
+    return -(-W // t) * -(-H // t) * min(t + 2 * a, W) * min(t + 2 * a, H) / (W * H)
+
+
+def check_tile_work(size: tuple[int, int], tile_px: int, bands: int, method: str, asked_bands: int) -> None:
+    """Refuse, before any frame is read, settings whose tiles would render more than ``TILE_WORK_MAX`` times the
+    canvas (one line saying which ``mosaic.tile_px`` would do). ``bands``: the levels used at this canvas scale,
+    ``asked_bands``: ``mosaic.bands``."""
+    work = tile_work(size, tile_px, bands, method)
+    if work <= TILE_WORK_MAX:
+        return
+    from ..._errors import ConfigError
+
+    t = max(int(tile_px), 16)
+    while t < max(size) and tile_work(size, t, bands, method) > TILE_WORK_MAX:
+        t *= 2
+    fix = (f"use mosaic.tile_px >= {t}" if tile_work(size, t, bands, method) <= TILE_WORK_MAX
+           else "use fewer mosaic.bands")
+    raise ConfigError(f"mosaic.tile_px = {int(tile_px)} with mosaic.bands = {int(asked_bands)} would render each "
+                      f"tile with a {_apron(method, bands)} px apron, {work:.0f} times the {size[0]}x{size[1]} px "
+                      f"mosaic: {fix}")
 
 
 def render_tiles(store, illum, affines: dict[int, np.ndarray], boxes: np.ndarray, canvas_size: tuple[int, int],
@@ -50,6 +83,8 @@ def render_tiles(store, illum, affines: dict[int, np.ndarray], boxes: np.ndarray
     order = np.array(sorted(affines), int)
     for ty0 in range(0, H, tile_px):
         for tx0 in range(0, W, tile_px):
+            pause_point("tile")
+            poll()  # a signal stops the rendering here (`gapmap._interrupt.stoppable`)
             tx1, ty1 = min(tx0 + tile_px, W), min(ty0 + tile_px, H)
             px0, py0 = max(tx0 - apron, 0), max(ty0 - apron, 0)
             px1, py1 = min(tx1 + apron, W), min(ty1 + apron, H)
