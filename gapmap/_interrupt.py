@@ -10,7 +10,8 @@ consistent and ``--resume`` continues from it, as after ``kill -9``.
 
 The handlers never raise inside a garbage-collector callback or a finalizer (JAX's ``_xla_gc_callback`` runs at
 every collection): an exception raised there is printed as "Exception ignored" and lost, and the run went on to
-exit 0. A signal that lands there is sent again a moment later, so it reaches ordinary code. `immediate_signals`
+exit 0. A signal that lands there is sent again a moment later, so it reaches ordinary code; one raised where
+Python drops exceptions in other ways (a weakref callback) reaches ``sys.unraisablehook``, which sends it again. `immediate_signals`
 (the CLI's whole command) turns SIGINT / SIGTERM into `Interrupted` that way before the driver installs its
 deferred handlers; `stoppable` marks a stage that may stop anywhere (rendering: the last checkpoint is complete),
 where `poll` raises `Interrupted` for a recorded signal.
@@ -134,9 +135,19 @@ def _handled(state: SignalState) -> Iterator[SignalState]:
     for s in _SIGNALS:
         signal.signal(s, state.handler)
     _ACTIVE.append(state)
+    hook = sys.unraisablehook
+
+    def unraisable(u) -> None:  # raised where Python drops exceptions (a weakref callback, ...): send it again
+        if isinstance(u.exc_value, Interrupted):
+            _resend(u.exc_value.signum)
+        else:
+            hook(u)
+
+    sys.unraisablehook = unraisable
     try:
         yield state
     finally:
+        sys.unraisablehook = hook
         _ACTIVE.remove(state)
         for s, h in previous.items():
             signal.signal(s, h if h is not None else signal.SIG_DFL)

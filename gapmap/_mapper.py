@@ -80,7 +80,11 @@ for the covariance blocks of candidate pairs and for corrections; `estimator.Den
 
 from __future__ import annotations
 
+import functools
+import os
+import threading
 import time
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -90,6 +94,7 @@ from ._bridges import Bridges
 from ._cache import CachedFrontEnd, FrameFeatures, MatchCache
 from ._compile_log import compilations, compile_log
 from ._config import Config
+from ._errors import ConfigError
 from ._events import Augment, Init
 from ._loop import bank_view, loop_step, similar_frames  # noqa: F401  (similar_frames: imported from here)
 from ._mapper_params import MapperParams
@@ -99,6 +104,44 @@ from ._online_correction import correct, maybe_correct
 from ._records import FrameReport, MapResult, PairRow
 from .features import make_similarity_index
 from .geometry import host
+
+_SECTIONS = ("frontend", "matching", "search", "loop", "filter", "correction")  # what the mapper reads
+
+
+def _locked(method):
+    """Run ``method`` holding the mapper's lock (`OnlineMapper`: thread safety)."""
+    @functools.wraps(method)
+    def wrapper(self, *args, **kwargs):
+        with self._lock:
+            return method(self, *args, **kwargs)
+    return wrapper
+
+
+def _checked_arguments(cfg, cache, seed, forbid_pairs, expected_frames) -> None:
+    """One `ConfigError` line naming what is wrong with the constructor's arguments (a traceback from deep inside
+    the mapper, ``KeyError: 'filter'``, said nothing)."""
+    from ._schema import SCHEMA, validate
+
+    if not isinstance(cfg, Mapping):
+        raise ConfigError(f"OnlineMapper needs a config (gapmap.load_config()), got {type(cfg).__name__}")
+    keys = [k for k in SCHEMA if k.split(".")[0] in _SECTIONS]
+    missing = [k for k in keys if not isinstance(cfg.get(k.split(".")[0]), Mapping) or k.split(".", 1)[1]
+               not in cfg[k.split(".")[0]]]
+    if missing:
+        more = f" and {len(missing) - 1} more" if len(missing) > 1 else ""
+        raise ConfigError(f"OnlineMapper: the config lacks {missing[0]}{more} (start from gapmap.load_config())")
+    validate({s: dict(cfg[s]) for s in _SECTIONS}, keys)
+    if cache is not None and not isinstance(cache, (MatchCache, str, os.PathLike)):
+        raise ConfigError(f"OnlineMapper: cache must be a MatchCache or a folder, got {type(cache).__name__}")
+    for what, v in (("seed", seed), ("expected_frames", expected_frames)):
+        if v is not None and (isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 0):
+            raise ConfigError(f"OnlineMapper: {what} must be a whole number >= 0, got {v!r}")
+    try:
+        bad = [p for p in forbid_pairs if len(p) != 2 or not all(isinstance(v, (int, np.integer)) for v in p)]
+    except TypeError:
+        bad = [forbid_pairs]
+    if bad:
+        raise ConfigError(f"OnlineMapper: forbid_pairs must be pairs of frame indices, got {bad[0]!r}")
 
 
 class OnlineMapper:
@@ -110,11 +153,21 @@ class OnlineMapper:
     match attempts fail without being tried, as if the images did not match (the paper's Table 2 removes
     consecutive links this way); a forbidden consecutive pair gets a virtual link like any failure.
     ``expected_frames``: the survey's length when known, for ``filter.backend = "auto"``.
-    Settings are read once into ``params`` (`MapperParams`; `gapmap._schema` has checked their ranges).
+    Settings are read once into ``params`` (`MapperParams`; `gapmap._schema` has checked their ranges); wrong
+    arguments (``OnlineMapper({})``, ``OnlineMapper(None)``, a setting of the wrong type) are one `ConfigError`.
+
+    Thread safety: every method that changes or reads the map holds one re-entrant lock, so frames may be added
+    from several threads (they are mapped one at a time, in the order the lock is taken: the map's order is then
+    the order of arrival) and a query from another thread (`trajectory`, `result`, `state_dict`, ...) sees the
+    state between two frames, never a frame half-mapped (it waits for the frame in progress). The lock costs
+    about a microsecond per call (benchmarks/results/fuzz.md); attributes read directly (``names``, ``pairs``)
+    are not guarded.
     """
 
     def __init__(self, cfg: Config, cache: MatchCache | str | None = None, seed: int = 0,
                  forbid_pairs=(), expected_frames: int | None = None):
+        _checked_arguments(cfg, cache, seed, forbid_pairs, expected_frames)
+        self._lock = threading.RLock()
         if cache is not None and not isinstance(cache, MatchCache):
             cache = MatchCache(cache)
         self.cfg = cfg
@@ -161,6 +214,7 @@ class OnlineMapper:
     def n(self) -> int:
         return len(self.frames)
 
+    @_locked
     def add_frame(self, image: np.ndarray, name: str | None = None) -> FrameReport:
         """Map one new frame (any dtype, grey or BGR); raises `InputError` for an unusable frame, in which case
         the mapper is left exactly as before."""
@@ -221,6 +275,7 @@ class OnlineMapper:
         for fun, _ in new:
             self.compile_counts[fun] = self.compile_counts.get(fun, 0) + 1
 
+    @_locked
     def finish(self) -> None:
         """The bridges still in flight, then the final correction (paper: once more when the acquisition is
         complete). Idempotent."""
@@ -243,10 +298,12 @@ class OnlineMapper:
         self.finished = True
 
     # ------------------------------------------------------------------------------------------ queries
+    @_locked
     def trajectory(self) -> np.ndarray:
         """``(N, 4)`` ``[s, theta, tx, ty]`` of ``H_i`` (frame i -> mosaic frame = frame 0), ORIGINAL px."""
         return host.canonical(self.estimator.means()[: self.n]) if self.n else np.zeros((0, 4))
 
+    @_locked
     def marginals(self) -> np.ndarray:
         """``(N, 4, 4)`` marginal covariance of every frame (of the canonical ``s > 0`` form)."""
         if not self.n:
@@ -257,24 +314,29 @@ class OnlineMapper:
         marg[neg, 1:, 0] *= -1.0
         return marg
 
+    @_locked
     def std(self) -> np.ndarray:
         """``(N, 4)`` standard deviations of ``[s, theta, tx, ty]``."""
         return np.sqrt(np.maximum(np.diagonal(self.marginals(), axis1=1, axis2=2), 0.0))
 
+    @_locked
     def covariance(self) -> np.ndarray:
         """``(4N, 4N)`` joint covariance, frame-major."""
         return self.estimator.covariance()[: 4 * self.n, : 4 * self.n] if self.n else np.zeros((0, 0))
 
+    @_locked
     def isolated_frames(self) -> np.ndarray:
         """``(I,)`` frames without any real link (frame 0 too when nothing matched it), in increasing order."""
         if self.n < 2:
             return np.zeros(0, np.int64)
         return np.flatnonzero(np.asarray(self._degree[: self.n]) == 0).astype(np.int64)
 
+    @_locked
     def components(self) -> np.ndarray:
         """``(N,)`` connected-component id of every frame through real links (frame 0's is 0)."""
         return self.graph.components(self.n) if self.n else np.zeros(0, np.int64)
 
+    @_locked
     def unattached(self, comps: np.ndarray | None = None) -> list[dict]:
         """Every piece of the map but frame 0's, with why it is apart: ``{"frames": [first, last], "size",
         "members": every frame of it (a piece need not be a run: frames 29 and 31 without 30), "attempts": match
@@ -287,10 +349,12 @@ class OnlineMapper:
         comps = self.components() if comps is None else comps
         return _mapper_report.unattached(comps, self.pairs, self._degree)
 
+    @_locked
     def report(self) -> dict:
         """The paper's counts plus timings (s), per-frame latency percentiles (ms) and compilations."""
         return _mapper_report.report(self)
 
+    @_locked
     def result(self) -> MapResult:
         marg = self.marginals()
         std = np.sqrt(np.maximum(np.diagonal(marg, axis1=1, axis2=2), 0.0))
@@ -298,11 +362,13 @@ class OnlineMapper:
                          tuple(self.image_size or (0, 0)), self.report())
 
     # ------------------------------------------------------------------------------------- checkpoints
+    @_locked
     def state_dict(self) -> dict:
         """Everything needed to continue exactly where the mapper is (numpy / Python values, picklable), a
         snapshot that may be pickled in another thread while mapping goes on (`gapmap._mapper_state`)."""
         return _mapper_state.state_dict(self)
 
+    @_locked
     def load_state_dict(self, d: dict) -> None:
         """Restore `state_dict` output (also version 1, written before the estimator back-ends)."""
         _mapper_state.load_state_dict(self, d)

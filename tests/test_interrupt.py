@@ -268,11 +268,15 @@ def test_a_signal_inside_a_gc_callback_is_not_lost(deferred, monkeypatch):
     from gapmap._interrupt import deferred_signals, immediate_signals
 
     dropped = []
-    monkeypatch.setattr(sys, "unraisablehook", dropped.append)
-    with pytest.raises(Interrupted) as e:
+    monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append((u.exc_type, u.object)))
+    e = None
+    try:
         with (deferred_signals() if deferred else immediate_signals()) as state:
             _signal_inside_a_gc_callback([signal.SIGINT, signal.SIGINT] if deferred else [signal.SIGTERM])
-    assert e.value.signum == (signal.SIGINT if deferred else signal.SIGTERM)
+    except Interrupted as caught:
+        e = caught
+    assert e is not None, dropped
+    assert e.signum == (signal.SIGINT if deferred else signal.SIGTERM), dropped
     assert state.requested is not None and not dropped
 
 

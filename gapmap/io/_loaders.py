@@ -116,8 +116,11 @@ def _decode(path: Path) -> tuple[np.ndarray | None, str]:
         return None, f"unreadable ({e.strerror or e})"
     if data.size == 0:
         return None, "empty file"
-    with _quiet_stderr():
-        img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    try:
+        with _quiet_stderr():
+            img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    except cv2.error:  # a header claiming more pixels than OpenCV will allocate (CV_IO_MAX_IMAGE_PIXELS)
+        return None, "not a decodable image (its header claims more pixels than can be decoded)"
     if img is None or img.size == 0:
         return None, "not a decodable image (corrupt or truncated)"
     return img, ""
