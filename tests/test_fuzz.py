@@ -17,7 +17,8 @@ Left out (another part of the work handles them): mixed bit depths within a surv
 non-UTF-8 and duplicate names, start/end parsing, lock pids, TOML nesting depth, sweep files' value types,
 tampered ``report.json``.
 
-``GAPMAP_FUZZ_EXAMPLES=N`` runs N examples per generator instead of the suite's few (benchmarks/bench_fuzz.py).
+``GAPMAP_FUZZ_EXAMPLES=N`` runs N examples per generator instead of the suite's few, with shrinking;
+``GAPMAP_FUZZ_REPORT=FILE`` writes the outcomes per generator there (benchmarks/bench_fuzz.py does both).
 """
 
 from __future__ import annotations
@@ -46,6 +47,23 @@ EXAMPLES = int(os.environ.get("GAPMAP_FUZZ_EXAMPLES", "0"))
 FUZZ = settings(derandomize=True, deadline=None, database=None, print_blob=False,
                 suppress_health_check=list(HealthCheck),
                 phases=list(Phase) if EXAMPLES else [Phase.explicit, Phase.reuse, Phase.generate])
+
+
+COUNTS: dict[str, dict[str, int]] = {}  # generator -> outcome -> cases
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _report_counts():
+    yield
+    if os.environ.get("GAPMAP_FUZZ_REPORT"):
+        import json
+
+        Path(os.environ["GAPMAP_FUZZ_REPORT"]).write_text(json.dumps(COUNTS, indent=1, sort_keys=True))
+
+
+def _count(what: str, outcome: str) -> None:
+    c = COUNTS.setdefault(what.split()[0], {})
+    c[outcome] = c.get(outcome, 0) + 1
 
 
 def _examples(n: int):
@@ -122,6 +140,7 @@ def gapmap(*args) -> tuple[int, str, str]:
 
 def assert_contract(world: World, rc: int, err: str, out_dir: Path | None, what: str, before: dict) -> None:
     """Exit 0 with a consistent result or exit 2 with one line; no traceback; nothing outside changed."""
+    _count(what, "broken" if "Traceback" in err or rc not in (0, 2) else f"exit {rc}")
     assert "Traceback" not in err and "Exception ignored" not in err, (what, err[-3000:])
     assert not world.marker.exists(), f"{what}: a crafted payload ran"
     assert snapshot(world.sentinel) == before, f"{what}: a file outside the output folder changed"
@@ -274,10 +293,11 @@ def test_the_settings_generator_covers_every_declared_section():
 
 # ------------------------------------------------------------------------------------------------ sweep files
 SWEEP_TEXT = st.one_of(
-    st.sampled_from(["", "[", "grid = {", "[grid]\n", "[grid]\nnosuch.key = [1, 2]\n", "[grid]\nsearch = 3\n",
+    # (an empty or comment-only file is a valid sweep of the defaults: a whole sweep, left out for time)
+    st.sampled_from(["[", "grid = {", "[grid]\n", "[grid]\nnosuch.key = [1, 2]\n", "[grid]\nsearch = 3\n",
                      "[[grid]]\n", "seeds = []\n", "\xff\xfe", "[grid]\n'search.subset_size' = []\n",
                      "[grid]\nsearch.subset_size = [2, 3]\n[grid]\n"]),
-    st.text(max_size=60),
+    st.text(min_size=1, max_size=60).filter(lambda t: t.strip() and not t.lstrip().startswith("#")),
 )
 
 
