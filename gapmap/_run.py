@@ -291,6 +291,9 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
         raise InputError(f"--resume: {out_dir} holds a checkpoint of an older gapmap ({legacy_files(Path(out_dir))[0]}, "
                          "a format this version never opens); use --force to start over")
     own_cache = cache_dir is None and cfg["run"]["cache"]
+    if own_cache and (Path(out_dir) / "cache").is_symlink():  # the cache would be written outside the folder
+        raise InputError(f"{Path(out_dir) / 'cache'} is a symbolic link: the match cache is written only inside "
+                         "the output folder; remove the link, or name the cache with --cache-dir")
     folder = OutputFolder(out_dir, "run", settings, RUN_FILES, resume=resume, force=force, claims=True,
                           keep=("cache",) if own_cache else ())
     out = folder.path

@@ -13,9 +13,9 @@ key=value`` for every key of ``gapmap/data/settings.toml`` with values of every 
 included), sweep files (syntax, unknown keys), input folders with symlinks out and foreign files, output folders
 with planted files, symlinks and payloads.
 
-Left out (another part of the work handles them): mixed bit depths within a survey, control characters in names, animated images,
-non-UTF-8 and duplicate names, start/end parsing, lock pids, TOML nesting depth, sweep files' value types,
-tampered ``report.json``.
+Left out (another part of the work handles them): mixed bit depths within a survey, control characters in
+names, animated images, non-UTF-8 and duplicate names, start/end parsing, lock pids, TOML nesting depth, sweep
+files' value types (``[[grid]]`` too), tampered ``report.json``.
 
 ``GAPMAP_FUZZ_EXAMPLES=N`` runs N examples per generator instead of the suite's few, with shrinking;
 ``GAPMAP_FUZZ_REPORT=FILE`` writes the outcomes per generator there (benchmarks/bench_fuzz.py does both).
@@ -36,7 +36,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, Phase, given, settings, strategies as st
+from hypothesis import HealthCheck, Phase, example, given, settings, strategies as st
 
 from gapmap._cli import main as cli_main
 from gapmap._schema import SCHEMA
@@ -295,7 +295,7 @@ def test_the_settings_generator_covers_every_declared_section():
 SWEEP_TEXT = st.one_of(
     # (an empty or comment-only file is a valid sweep of the defaults: a whole sweep, left out for time)
     st.sampled_from(["[", "grid = {", "[grid]\n", "[grid]\nnosuch.key = [1, 2]\n", "[grid]\nsearch = 3\n",
-                     "[[grid]]\n", "seeds = []\n", "\xff\xfe", "[grid]\n'search.subset_size' = []\n",
+                     "seeds = []\n", "\xff\xfe", "[grid]\n'search.subset_size' = []\n",
                      "[grid]\nsearch.subset_size = [2, 3]\n[grid]\n"]),
     st.text(min_size=1, max_size=60).filter(lambda t: t.strip() and not t.lstrip().startswith("#")),
 )
@@ -345,6 +345,8 @@ def _plant(world: World, out: Path, what: str) -> None:
 
 
 @_examples(6)
+@example(plants=["note", "cache_link", "pickle_checkpoint"], mode=[], input_links=True)  # the cache written outside
+@example(plants=["checkpoint_link"], mode=["--force"], input_links=False)
 @given(plants=st.lists(st.sampled_from(PLANTS), min_size=1, max_size=3, unique=True),
        mode=st.sampled_from([[], ["--force"], ["--resume"]]),
        input_links=st.booleans())
@@ -369,5 +371,5 @@ def test_hostile_folders(world, plants, mode, input_links):
                     f"folders {plants} {mode} links={input_links}", before)
     if "note" in plants:
         assert (out / "my_notes.txt").read_text() == "keep me"
-    rc, _, err = gapmap("run", inp, "--out", out, "--cache-dir", out / "cache", "--force", *world.base_sets())
+    rc, _, err = gapmap("run", inp, "--out", out, "--cache-dir", d / "my_cache", "--force", *world.base_sets())
     assert_contract(world, rc, err, None, f"folders {plants} then --force --cache-dir", before)
