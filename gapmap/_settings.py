@@ -1,4 +1,4 @@
-"""Every setting, declared once, in ``gapmap/data/settings.toml``; here as `SETTINGS`, with the two-key `RULES`.
+"""Every setting, declared once, in ``gapmap/data/settings.toml``; here as `SETTINGS`, with the `RULES` over keys.
 
 Each ``[section.name]`` table of ``settings.toml`` declares one setting: ``default`` (its TOML type is the
 setting's type), ``doc`` (one line for the user), an optional ``note`` (why the default is what it is, with the
