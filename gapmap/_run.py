@@ -34,11 +34,12 @@ valid for any run with the same front-end settings). Settings (`gapmap._schema.v
 folder are checked before anything is written; a run that fails before its first checkpoint leaves the folder as
 it found it. Write failures are one line (``cannot write PATH: reason``) and keep the last checkpoint.
 
-Test hook stages (`gapmap._interrupt.pause_point`): ``frame`` (a frame mapped, before its boundary's signal check),
-``append:mapper.chunks`` (a checkpoint's chunk appended, its head not yet written), ``replace:NAME`` (a data file's
-temporary file written, before its rename: ``mapper.npz`` is the checkpoint's head, written in a thread during the
-frames), ``finish`` (before the final correction), ``mosaic``, ``events``, then ``write:NAME``
-before each of ``trajectory.csv``, ``pairs.csv``, ``report.json`` and the final ``checkpoint``.
+Test hook stages (`gapmap._interrupt.pause_point`): ``start`` (the CLI, before the command), ``frame`` (a frame
+mapped, before its boundary's signal check), ``append:mapper.chunks`` (a checkpoint's chunk appended, its head not
+yet written), ``replace:NAME`` (a data file's temporary file written, before its rename: ``mapper.npz`` is the
+checkpoint's head, written in a thread during the frames), ``finish`` (before the final correction), ``mosaic``,
+``tile`` (each mosaic tile: the rendering stops at the next), ``events``, then ``write:NAME`` before each of
+``trajectory.csv``, ``pairs.csv``, ``report.json`` and the final ``checkpoint``.
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ from ._checkpoint import CHECKPOINT, CHUNKS, EVENTS, LEGACY_FILES, legacy_files,
 from ._config import Config
 from ._errors import InputError
 from ._input_digest import MappedFrames, check_resumed, frame_digest, note_missing
-from ._interrupt import Interrupted, deferred_signals, pause_point
+from ._interrupt import Interrupted, deferred_signals, pause_point, stoppable
 from ._mapper import OnlineMapper
 from ._records import MapResult
 # the progress on disk (checkpoint, partial tables); CHECKPOINT_SHARE, input_frames and write_outputs are API here
@@ -208,6 +209,9 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
         raise InputError(f"--resume: {out_dir} holds a checkpoint of an older gapmap ({legacy_files(Path(out_dir))[0]}, "
                          "a format this version never opens); use --force to start over")
     own_cache = cache_dir is None and cfg["run"]["cache"]
+    if own_cache and (Path(out_dir) / "cache").is_symlink():  # the cache would be written outside the folder
+        raise InputError(f"{Path(out_dir) / 'cache'} is a symbolic link: the match cache is written only inside "
+                         "the output folder; remove the link, or name the cache with --cache-dir")
     folder = OutputFolder(out_dir, "run", settings, RUN_FILES, resume=resume, force=force, claims=True,
                           keep=("cache",) if own_cache else ())
     out = folder.path
@@ -332,7 +336,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                 stop_here()
                 if mapper.n:
                     print(f"gapmap: interrupted; progress saved in {out} (continue with --resume)", file=sys.stderr)
-                raise Interrupted(signals.requested, saved=True)
+                raise Interrupted(signals.requested, saved=True, told=bool(mapper.n))
             if stop_after is not None and new >= stop_after:
                 return stop_here()
             if r and mapper.n % every_n == 0 and progress.due():
@@ -344,6 +348,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
             bar.close()
             progress.writer.wait()
             print(f"gapmap: stopped; the last checkpoint in {out} is kept (continue with --resume)", file=sys.stderr)
+            e.told = True
         raise
     except BaseException:
         progress.writer.join()  # no write lands after the error (the folder may be restored next)
@@ -367,7 +372,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
             progress.stop_here()
         print(f"gapmap: interrupted; {'progress saved' if saved else 'the last checkpoint is kept'} in {out} "
               "(continue with --resume)", file=sys.stderr)
-        raise Interrupted(signals.requested, saved=saved)
+        raise Interrupted(signals.requested, saved=saved, told=True)
 
     stop_point("finish")
     mapper.finish()
@@ -385,7 +390,12 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         t = time.perf_counter()
         # a live input's frames are re-read from OUT/frames, not as received: no digest to compare
         digests = None if getattr(source, "live", False) else dict(zip(seen, progress.digests))
-        info = render_outputs(out, reader.replay(result.names), result, cfg, quiet=quiet, digests=digests)
+        try:
+            with stoppable():  # a signal stops the rendering at its next tile or frame
+                info = render_outputs(out, reader.replay(result.names), result, cfg, quiet=quiet, digests=digests)
+        except Interrupted as e:
+            print(f"gapmap: interrupted; the last checkpoint is kept in {out} (continue with --resume)", file=sys.stderr)
+            raise Interrupted(e.signum, told=True) from None
         rep["render_s"] = time.perf_counter() - t
         rep["mosaic"] = info["report"]  # size, scale, warning, origin, world_file (= mosaic.pgw), method, ...
         note_missing(rep, info["missing"], _warn)

@@ -84,6 +84,42 @@ def choose_objective(objective: str, truth) -> str:
     return objective
 
 
+def _implicit_bytes(f: int) -> int:
+    """The final target's gradient (`FinalCorrection`): the per-pair ``8x8`` exact Hessians of ``M`` pairs (up to
+    ``8F`` in a dense dive; a few copies: ``4 M 64 8``) and the sparse LU of the ``4F x 4F`` Hessian, whose fill a
+    nested-dissection-like ordering keeps near ``64 log2(4F)`` per row. 5000 dive frames: 2.19 GiB peak RSS with
+    the mapping (benchmarks/results/tune-final.md), this estimate ~0.3 GiB of it."""
+    n = 4 * f
+    return 4 * (8 * f) * 64 * 8 + int(n * 64 * max(1.0, math.log2(max(n, 2))) * 8)
+
+
+def _replay_bytes(f: int) -> int:
+    """The replay's gradient (`gapmap.tuning._replay`, reverse mode through a ``lax.scan`` per segment): the scan
+    keeps its carry, the ``4C x 4C`` square-root covariance (``C = F``), for every one of its ~``F`` steps."""
+    return f * (4 * f) ** 2 * 8
+
+
+def check_tune_memory(n_frames: int, implicit: bool, memory: int | None = None) -> None:
+    """Refuse, before any mapping, a tuning whose gradient cannot fit in memory: one line with the estimate and the
+    longest cut that fits. ``implicit``: the final target through `FinalCorrection`, else the replay."""
+    from .._schema import physical_memory
+
+    allow = 0.8 * (physical_memory() if memory is None else memory)
+    need = _implicit_bytes if implicit else _replay_bytes
+    if need(n_frames) <= allow:
+        return
+    fit = n_frames
+    while fit > 2 and need(fit) > allow:
+        fit = int(fit * 0.9)
+    gib = 1 << 30
+    what = ("--target final (the sparse Hessian of the final correction)" if implicit
+            else "the replay of the online filter (reverse mode keeps its covariance at every frame)")
+    other = (" or --target online" if implicit and _replay_bytes(n_frames) <= allow else "")
+    raise ConfigError(f"tuning on {n_frames} frames needs about {need(n_frames) / gib:.0f} GiB for {what}, this machine "
+                      f"allows {allow / gib:.1f} GiB: tune on a cut of at most {fit} frames (--start/--end or "
+                      f"--every){other}")
+
+
 def refuse_flat_final(target: str, cfg) -> None:
     """A `ConfigError` (one line) for the final target under a cost whose optimum no noise value moves."""
     if target == "final" and cfg["correction"]["cost"] != "weighted":
