@@ -463,17 +463,17 @@ def test_two_runs_into_one_folder_at_once_one_is_refused(world, tmp_path, capsys
 
 def test_a_permission_error_in_a_background_checkpoint_is_one_line_and_keeps_the_last_one(world, tmp_path, capsys,
                                                                                         monkeypatch):
-    import gapmap._run as run_module
+    import gapmap._run_progress as run_module  # where the background checkpoint is written
 
     out = tmp_path / "perm"
     original = run_module.write_checkpoint
     calls = {"n": 0}
 
-    def second_fails(path, obj):
+    def second_fails(path, obj, *log):
         calls["n"] += 1
         if calls["n"] == 2:  # the second checkpoint, written by the background thread
             raise PermissionError(errno.EACCES, "Permission denied", str(path))
-        return original(path, obj)
+        return original(path, obj, *log)
 
     args = ("run", world.images, "--out", out, "--quiet", "--no-pictures", "--set", "run.checkpoint_every=2",
             "--set", f"run.jit_cache_dir={world.jit}")

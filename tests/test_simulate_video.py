@@ -131,7 +131,7 @@ def test_run_with_the_calibration_maps_the_video(tmp_path, capsys, survey, jit_c
     lens = survey / "lens"
     rc, _, err = gapmap_here(capsys, "run", lens / "video.mp4", "--out", tmp_path / "r", "--calibration",
                              lens / "calibration.yaml", "--every", 3, "--quiet", "--no-pictures", "--set",
-                             f"run.jit_cache_dir={jit_cache_dir}")
+                             "keyframes.mode=off", "--set", f"run.jit_cache_dir={jit_cache_dir}")  # every frame a state
     assert rc == 0, err
     rc, _, err = gapmap_here(capsys, "eval", tmp_path / "r", "--truth", lens / "groundtruth.csv")
     assert rc == 0, err

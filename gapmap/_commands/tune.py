@@ -316,8 +316,9 @@ def run_command(toml: Path, args) -> str:
 
     words = ["gapmap", "run", "INPUT", "--out", "OUT_DIR", "--config", str(toml)]
     for flag, value, default in (("--every", args.every, 1), ("--start", args.start, None), ("--end", args.end, None),
-                                 ("--seed", args.seed, 0), ("--calibration", args.calibration, None),
-                                 ("--topic", args.topic, None), ("--camera-info", args.camera_info, None)):
+                                 ("--seed", args.seed, 0), ("--calibration", getattr(args, "calibration", None), None),
+                                 ("--topic", getattr(args, "topic", None), None),
+                                 ("--camera-info", getattr(args, "camera_info", None), None)):
         if value != default:
             words += [flag, str(value)]
     return shlex.join(words)

@@ -63,22 +63,15 @@ from ._mosaic import (
 )
 from ._mosaic._tiled import Overview, require_pyvips, write_tiled
 from ._mosaic._tiles import check_tile_work
+from ._png import write_png
 
 _CHI2_95_2DOF = 5.991
 METHODS = choices("mosaic.method")
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
-    """``img`` as PNG at ``path``, by a temporary file and a rename. Encoded in memory and written by Python:
-    ``cv2.imwrite`` crashes (SIGSEGV) on a path that is not valid UTF-8."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    ok, data = cv2.imencode(".png", img)
-    if not ok:
-        raise OSError(f"cannot write {path}")
-    with open(tmp, "wb") as f:
-        f.write(data.tobytes())
-    tmp.replace(path)
+    write_png(path, img)
 
 
 def _shrunk(images: Iterable[tuple[int, np.ndarray]], pre: float) -> Iterator[tuple[int, np.ndarray]]:

@@ -43,6 +43,7 @@ import cv2
 import numpy as np
 
 from .._errors import InputError
+from ._png import write_png
 from ._loaders import (IMAGE_EXTENSIONS, Frame, FrameSource, _bits, _decode, _quiet_stderr, natural_key, open_frames,
                        to_uint8)
 
@@ -469,7 +470,7 @@ class FrameReader:
         """``fr`` entered the map: record it (`record_into`)."""
         if self._recorder is not None:
             path = self._recorded / f"{fr.name}.png"
-            self._recorder.submit(cv2.imwrite, str(path), fr.image, [cv2.IMWRITE_PNG_COMPRESSION, 1])
+            self._recorder.submit(write_png, path, fr.image, (cv2.IMWRITE_PNG_COMPRESSION, 1), False)
 
     def replay(self, names: list[str]):
         """The mapped frames again, for the mosaic: a finished input read ahead by a new reader, a ``--follow``

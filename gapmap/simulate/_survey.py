@@ -20,6 +20,7 @@ import numpy as np
 from .._config import load_config
 from .._errors import ConfigError, InputError
 from .._outdir import refuse_symlinks
+from ..io._png import write_png
 from ..geometry import host
 from ._overlap import components, consecutive_overlaps, footprints, overlapping_pairs
 from ._texture import TiledSeabed, procedural_seabed
@@ -323,8 +324,10 @@ def _render_frames(images: Path, texture, Gw, order, is_blur, is_low, blur_angle
             img = _low_texture(img, float(cfg["low_texture_sigma_px"]), float(cfg["low_texture_contrast"]))
         if degrade:
             img = _degrade(img, frame_rngs[idx], cfg, light)
-        if not cv2.imwrite(str(images / names[k]), np.clip(img + 0.5, 0, 255).astype(np.uint8), png):
-            raise InputError(f"could not write {images / names[k]}")
+        try:
+            write_png(images / names[k], np.clip(img + 0.5, 0, 255).astype(np.uint8), tuple(png), atomic=False)
+        except OSError as e:
+            raise InputError(f"could not write {images / names[k]}: {e.strerror or e}") from None
     return names
 
 
@@ -457,7 +460,7 @@ def simulate_survey(out_dir: str | Path, preset: str | Preset | dict = "dense", 
     if overview:
         ov = _overview(texture, Gw, width, height, non_overlap, set(np.nonzero(is_blur)[0].tolist()),
                        set(np.nonzero(is_low)[0].tolist()), int(cfg["overview_max_px"]))
-        cv2.imwrite(str(out / "overview.png"), ov)
+        write_png(out / "overview.png", ov)
         meta["files"]["overview"] = "overview.png"
     write_json(out / "meta.json", meta)
     return meta

@@ -28,6 +28,7 @@ import numpy as np
 
 from .._errors import ConfigError, InputError
 from ..geometry import host
+from ..io._png import write_png
 from ._overlap import components, footprints, overlapping_pairs
 from ._texture import TiledSeabed
 from ._trajectory import Preset, generate_poses, pose_matrices
@@ -386,7 +387,7 @@ def simulate_video(out: Path, seed: int, n: int, width: int, height: int, fps: f
         bad = [i for i, k in enumerate(sample[:-1]) if any(sample[i] < j <= sample[i + 1] for j in jump_set)]
         ov = overview_fn(texture, G[sample], width, height, bad, {i for i, k in enumerate(sample) if blur[k] > 0.3},
                          set(), int(cfg["overview_max_px"]))
-        cv2.imwrite(str(out / "overview.png"), ov)
+        write_png(out / "overview.png", ov)
         meta["files"]["overview"] = "overview.png"
     return meta
 

@@ -19,6 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .._png import write_png
 from ._layout import canvas_matrix, world_file, write_world_file
 
 MAX_PIXELS = 8_000_000  # a larger mosaic gets its coverage at a reduced scale (its own world file)
@@ -126,10 +127,7 @@ def write_coverage(path: str | Path, params: np.ndarray, image_size: tuple[int, 
     counts = coverage_counts(params, image_size, canvas_matrix(scale_c, origin), size_c)
     holes, outlines = coverage_holes(counts, min_hole_px(image_size, scale_c))
     path = Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    if not cv2.imwrite(str(tmp), coverage_picture(counts, holes, outlines)):
-        raise OSError(f"cannot write {path}")
-    tmp.replace(path)
+    write_png(path, coverage_picture(counts, holes, outlines))
     write_world_file(path.with_suffix(".pgw"), world_file(scale_c, origin))
     return coverage_summary(counts, holes, outlines, scale_c) | {
         "size": [int(size_c[0]), int(size_c[1])], "files": [path.name, path.with_suffix(".pgw").name]}
