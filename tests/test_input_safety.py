@@ -166,6 +166,19 @@ def test_names_that_are_not_utf8_are_written_escaped_and_resume_matches_them(sur
     json.loads((out / "gapmap-run.json").read_text(encoding="utf-8"))  # the manifest is valid UTF-8 JSON
 
 
+def test_names_with_control_characters_are_escaped_and_the_tables_read_back(survey, tmp_path, jit_cache_dir, capsys):
+    """A carriage return or a tab in a file name broke trajectory.csv's rows (found by the fuzz harness)."""
+    images = tmp_path / "ctl"
+    images.mkdir()
+    for k, f in enumerate(survey["files"][:4]):
+        shutil.copy(f, images / f"a\r{k}\tb.png")
+    out = tmp_path / "out_ctl"
+    rc, _, err = gapmap_here(capsys, "run", images, "--out", out, "--no-pictures", *_args(jit_cache_dir))
+    assert rc == 0, err
+    assert _names(out) == [f"a\\x0d{k}\\x09b.png" for k in range(4)]
+    assert _report(out)["frames"] == 4
+
+
 # ---------------------------------------------------------------------------------------------- input digest
 def _uncompressed(images, folder: Path) -> None:
     """PNGs without compression: a file's size depends on the frame size only, never on the pixels."""

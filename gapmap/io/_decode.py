@@ -9,6 +9,8 @@ reports a skipped frame once.
 
 from __future__ import annotations
 
+import re
+
 import contextlib
 import hashlib
 import os
@@ -22,14 +24,18 @@ from .._errors import InputError
 _MULTI_PAGE = (".png", ".apng", ".gif", ".tif", ".tiff", ".webp")  # formats that may hold several frames
 
 
+_CONTROL = re.compile(r"[\x00-\x1f\x7f]")
+
+
 def display_name(name: str) -> str:
     """``name`` as every output writes it: a name decoded from bytes that are not UTF-8 (``os.fsdecode`` leaves
-    them as lone surrogates, which no UTF-8 file can hold) gets each such byte as ``\\xHH``."""
+    them as lone surrogates, which no UTF-8 file can hold) gets each such byte as ``\\xHH``, and so does each
+    control character (a carriage return or a tab in a file name would break a CSV row)."""
     try:
         name.encode("utf-8")
-        return name
     except UnicodeEncodeError:
-        return name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+        name = name.encode("utf-8", "surrogateescape").decode("utf-8", "backslashreplace")
+    return _CONTROL.sub(lambda m: f"\\x{ord(m.group()):02x}", name)
 
 
 def frame_names(files: list[Path]) -> list[str]:
