@@ -90,9 +90,9 @@ def _browser(url: str, *extra: str, timeout: float = 90.0, exe: str | None = Non
 class LiveRun:
     """A ``gapmap run --live 0`` subprocess and what a watcher saw of it while it ran."""
 
-    def __init__(self, images: Path, out: Path, jit_dir: Path):
+    def __init__(self, images: Path | str, out: Path, jit_dir: Path, *extra: str):
         self.cmd = [sys.executable, "-m", "gapmap", "run", str(images), "--out", str(out), "--quiet", "--live", "0",
-                    "--live-linger", "300", "--set", f"run.jit_cache_dir={jit_dir}"]
+                    "--live-linger", "300", "--set", f"run.jit_cache_dir={jit_dir}", *extra]
         self.proc = subprocess.Popen(self.cmd, cwd=REPO, stderr=subprocess.PIPE, text=True)
         self.stderr: list[str] = []
         self.lines = threading.Thread(target=self._read, daemon=True)

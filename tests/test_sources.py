@@ -273,3 +273,28 @@ def test_force_moves_a_live_runs_frames_aside_and_never_a_users_file(tmp_path):
         assert (out / "frames").exists() == bool(extra)  # gapmap's frames go aside; a folder with a user's file stays
         again.restore()  # the new run mapped nothing: everything is back
         assert (out / "frames" / "frame_000000.png").is_file()
+
+
+def test_the_live_view_of_an_mjpeg_stream_shows_what_the_run_reports(jpegs, tmp_path, jit_cache_dir):
+    """The issue's whole path: a stream the test serves, `gapmap run URL --live`, the page's state while the frames
+    arrive and at the end against report.json and trajectory.csv; Ctrl-C ends the lingering view (exit 0)."""
+    from test_live_view import LiveRun
+
+    out = tmp_path / "live"
+    with MJPEGServer(sorted(jpegs.iterdir()), fps=10) as server:
+        run = LiveRun(server.url, out, jit_cache_dir, "--set", "live.drop_policy=keep_all", "--set",
+                      "live.read_timeout_s=3", "--set", "keyframes.mode=off")
+        try:
+            watched = run.watch()
+            assert run.done_line.wait(60), "".join(run.stderr)
+        finally:
+            code = run.stop()
+    assert code == 0 and "Traceback" not in "".join(run.stderr), "".join(run.stderr)
+    grew = [s["frames"] for s in watched["seen"]]
+    assert grew == sorted(grew) and len(set(grew)) > 2  # the page followed the frames as they arrived
+    rep = json.loads((out / "report.json").read_text())
+    names, params, _ = read_trajectory(out / "trajectory.csv")
+    fin = watched["final"]
+    assert rep["frames"] == N == fin["frames"] == len(names) and rep["frames_received"] == N
+    assert fin["pieces"] == rep["component_sizes"]
+    assert np.allclose(np.asarray(fin["poses"]), params, atol=1e-6)
