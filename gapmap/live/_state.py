@@ -47,7 +47,7 @@ def source_counters(source) -> dict:
             out["dropped"] = int(v)
         elif isinstance(v, (list, tuple)):
             out["dropped"] = len(v)
-    skipped = getattr(getattr(source, "source", source), "skipped", None)  # a `FrameReader`'s source keeps them
+    skipped = getattr(source, "skipped", None)
     if skipped is not None:
         out["skipped"] = len(skipped)
     return out
