@@ -16,7 +16,7 @@ feed (`gapmap._keyframes`): for a video or a bag only keyframes become states, t
 ``seen`` and the checkpoint count the frames the feed has settled, so a resume replays the ones it still held.
 
 Crash safety: every ``run.checkpoint_every`` mapped frames (later when the last checkpoint is still being written
-or the checkpoints would take more than ``CHECKPOINT_SHARE`` of the time; and on SIGINT / SIGTERM, and at the end) the mapper
+or they would take more than ``run.checkpoint_share`` of the time; and on SIGINT / SIGTERM, and at the end) the mapper
 state is written to ``OUT/checkpoint/mapper.npz`` (data only, `gapmap._checkpoint`: what was added since the last
 checkpoint appended to ``checkpoint/mapper.chunks``, then the head) and the partial tables are rewritten, each by a
 temporary file and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoint and consistent tables
@@ -59,8 +59,8 @@ from ._input_digest import MappedFrames, check_resumed, frame_digest, note_missi
 from ._interrupt import Interrupted, deferred_signals, pause_point, stoppable
 from ._mapper import OnlineMapper
 from ._records import MapResult
-# the progress on disk (checkpoint, partial tables); CHECKPOINT_SHARE, input_frames and write_outputs are API here
-from ._run_progress import CHECKPOINT_SHARE, Progress, input_frames, load_checkpoint, write_outputs  # noqa: F401
+# the progress on disk (checkpoint, partial tables); input_frames and write_outputs are API here
+from ._run_progress import Progress, input_frames, load_checkpoint, write_outputs  # noqa: F401
 from ._outdir import OutputFolder, note, temporaries, writing
 from ._schema import validate
 from ._survey_checks import check_frame_size, check_survey_memory  # noqa: F401  (API)

@@ -19,8 +19,6 @@ from ._mapper import OnlineMapper
 from ._records import MapResult
 from .io import write_json, write_pairs, write_trajectory
 
-# at most this share of a run's time goes to background checkpoints (`Progress.due`)
-CHECKPOINT_SHARE = 0.1
 _CHECKPOINT_VERSION = 2  # 2: the mapped frames' input indices and times ("frames")
 
 
@@ -157,6 +155,7 @@ class Progress:
         self.log, self.stats = None, CheckpointStats()  # the chunk log the next checkpoint appends to; its costs
         self._c0 = compilations()
         self._next_at = 0.0  # perf_counter time before which no background checkpoint starts (`due`)
+        self.share = float(mapper.cfg["run"]["checkpoint_share"])  # `due`: 1 = every due frame, waiting for the writer
         self.counts = dict  # the input's counts for the report (`FrameReader.counts`)
 
     def restore(self, ckpt: dict, log=None, read_s: float | None = None) -> None:
@@ -201,10 +200,12 @@ class Progress:
 
     def due(self) -> bool:
         """Whether a background checkpoint may start now: the last one is written and the mapping since it has
-        taken at least ``1 / CHECKPOINT_SHARE - 1`` times what it cost. A checkpoint grows with the survey (the
+        taken at least ``1 / run.checkpoint_share - 1`` times what it cost. A checkpoint grows with the survey (the
         features of every frame: ~90 MiB at 1000 frames) while ``run.checkpoint_every`` counts frames; without
-        this bound the writer of a long dive never rested, and the loop waited for it at every due frame."""
-        return not self.writer.busy() and time.perf_counter() >= self._next_at
+        this bound the writer of a long dive never rested, and the loop waited for it at every due frame.
+        ``checkpoint_share = 1``: always (`in_background` waits for the previous one), so the checkpoints fall on
+        the same frames on any machine."""
+        return self.share >= 1.0 or (not self.writer.busy() and time.perf_counter() >= self._next_at)
 
     def in_background(self) -> None:
         """Checkpoint, then the partial tables (in that order: tables never run ahead of the checkpoint)."""
@@ -218,7 +219,7 @@ class Progress:
             self.stats.add(self.log, snapshot_s)
             write_outputs(out, result, rep, frames)
             cost = snapshot_s + time.perf_counter() - t
-            self._next_at = time.perf_counter() + cost * (1.0 / CHECKPOINT_SHARE - 1.0)
+            self._next_at = time.perf_counter() + cost * (1.0 / self.share - 1.0)
 
         self._next_at = float("inf")  # until the job has measured itself
         self.writer.submit(job)

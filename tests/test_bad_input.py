@@ -476,7 +476,7 @@ def test_a_permission_error_in_a_background_checkpoint_is_one_line_and_keeps_the
         return original(path, obj, *log)
 
     args = ("run", world.images, "--out", out, "--quiet", "--no-pictures", "--set", "run.checkpoint_every=2",
-            "--set", f"run.jit_cache_dir={world.jit}")
+            "--set", "run.checkpoint_share=1", "--set", f"run.jit_cache_dir={world.jit}")
     with monkeypatch.context() as m:
         m.setattr(run_module, "write_checkpoint", second_fails)
         rc, _, err = gapmap_here(capsys, *args)

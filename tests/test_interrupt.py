@@ -33,7 +33,9 @@ import gapmap._run as run_module
 from gapmap.simulate import simulate_survey
 
 COMPARED = ("trajectory.csv", "pairs.csv", "mosaic.png", "mosaic.pgw")
-SETS = ["run.checkpoint_every=3", "correction.skip_isolated=false"]
+# checkpoints at frames 3, 6 and 9 whatever the machine's speed (the default share skips a due one on a fast one:
+# "the second checkpoint" was then the final one, after report.json said complete)
+SETS = ["run.checkpoint_every=3", "run.checkpoint_share=1", "correction.skip_isolated=false"]
 REPORT_KEYS = ("frames", "successfully_matched_pairs", "unsuccessful_attempts", "virtual_links_added",
                "virtual_links_removed", "corrections", "complete", "skipped_frames", "components")
 
