@@ -13,8 +13,12 @@ frame a pinhole camera would have taken; the truth ``H_i = inv(G_0) G_i`` is in 
 
 Rendering streams: each frame is one `cv2.remap` from a window of the texture through the precomputed
 ``undistort`` map composed with the frame's similarity ``G_i`` (`cv2.transform`), written at once to the
-`cv2.VideoWriter` (``mp4v``); no frame is kept. Texture windows are cut a frame's size beyond the footprint and
-reused while the footprint stays inside (consecutive frames move ~1.5 %), so a tiled texture is read rarely.
+`cv2.VideoWriter` (``mp4v``, in a thread); no frame is kept. Texture windows are cut a frame's size beyond the
+footprint and reused while the footprint stays inside (consecutive frames move ~1.5 %), so a tiled texture is read
+rarely; they are kept as BGRA, since OpenCV's 4-channel `remap` is ~2.5x faster than its 3-channel one (the alpha
+is dropped after). The look (`_Look`) is two passes over the frame (a gain to float32, then offset plus a cut of a
+precomputed noise field, rounded and saturated to uint8 by `cv2.add`), so a 1080p frame renders in ~20 ms of one
+core and the mp4v encoder (~17 ms a frame) sets the pace.
 """
 
 from __future__ import annotations
@@ -215,7 +219,8 @@ class _TextureWindow:
                 int(np.ceil(q[0].max())) + 3, int(np.ceil(q[1].max())) + 3)
 
     def get(self, G: np.ndarray) -> tuple[np.ndarray, int, int]:
-        """The window ``(h, w, 3)`` uint8 (anti-aliased for the frame's scale) covering frame ``G``, its origin."""
+        """The window ``(h, w, 4)`` uint8 BGRA (anti-aliased for the frame's scale) covering frame ``G``, its
+        origin."""
         x0, y0, x1, y1 = self._bounds(G)
         s = float(np.hypot(G[0, 0], G[1, 0]))
         inside = x0 >= self.x0 and y0 >= self.y0 and x1 <= self.x1 and y1 <= self.y1
@@ -230,36 +235,36 @@ class _TextureWindow:
                 img = self.texture[self.y0:self.y1, self.x0:self.x1]
             if s > 1.05:  # sampling a finer texture: low-pass first (anti-aliasing)
                 img = cv2.GaussianBlur(img, (0, 0), 0.5 * np.sqrt(s * s - 1.0))
-            self.image, self.scale = img, s
+            self.image, self.scale = cv2.cvtColor(img, cv2.COLOR_BGR2BGRA), s
         return self.image, self.x0, self.y0
 
 
 class _Look:
     """The underwater look of `_survey._degrade` at video rates: light field, colour gain and haze as one gain map
     and offset, per-frame flicker, mild blur, and sensor noise cut from one larger noise field at a random offset
-    (drawing 6 million normals a frame would cost more than rendering it)."""
+    (drawing 6 million normals a frame would cost more than rendering it); the offset is folded into that field."""
 
     def __init__(self, width: int, height: int, cfg: dict, rng: np.random.Generator, light: np.ndarray):
         gain = np.asarray(cfg["colour_gain_bgr"], np.float32)
         h = float(cfg["haze"])
         self.gain = (light[..., None] * gain * (1.0 - h)).astype(np.float32)
-        self.offset = (np.asarray(cfg["haze_bgr"], np.float32) * 255.0 * h).astype(np.float32)
+        offset = (np.asarray(cfg["haze_bgr"], np.float32) * 255.0 * h).astype(np.float32)
         self.blur = float(cfg["blur_sigma_px"])
         std = float(cfg["noise_std"])
-        self.pad = 64
-        self.noise = (rng.normal(0.0, std, (height + self.pad, width + self.pad, 3)).astype(np.float32)
-                      if std > 0 else None)
+        self.noisy = std > 0
+        self.pad = 64 if self.noisy else 0
+        shape = (height + self.pad, width + self.pad, 3)
+        # offset + noise, one float32 field added in the same pass that rounds and saturates to uint8
+        self.bias = rng.normal(0.0, std, shape).astype(np.float32) if self.noisy else np.zeros(shape, np.float32)
+        self.bias += offset
         self.width, self.height = width, height
 
     def __call__(self, img: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         if self.blur > 0:
             img = cv2.GaussianBlur(img, (0, 0), self.blur)
         f = cv2.multiply(img, self.gain, dtype=cv2.CV_32F, scale=float(rng.uniform(0.92, 1.05)))
-        f += self.offset
-        if self.noise is not None:
-            dx, dy = (int(v) for v in rng.integers(0, self.pad, 2))
-            f += self.noise[dy:dy + self.height, dx:dx + self.width]
-        return np.clip(f + 0.5, 0, 255).astype(np.uint8)
+        dx, dy = (int(v) for v in rng.integers(0, self.pad, 2)) if self.noisy else (0, 0)
+        return cv2.add(f, self.bias[dy:dy + self.height, dx:dx + self.width], dtype=cv2.CV_8U)
 
 
 class _Writer:
@@ -351,6 +356,7 @@ def simulate_video(out: Path, seed: int, n: int, width: int, height: int, fps: f
             A = G[k][:2].astype(np.float32)
             A[:, 2] -= (x0, y0)
             frame = cv2.remap(img, cv2.transform(umap, A), None, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT101)
+            frame = cv2.cvtColor(frame, cv2.COLOR_BGRA2BGR)
             if blur[k] > 0.3:  # along the travel: the frame's vertical
                 frame = _motion_blur(frame, max(3, int(blur_px * blur[k])), np.pi / 2 + frame_rng.uniform(-0.3, 0.3))
             if degrade:
