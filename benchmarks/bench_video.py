@@ -3,11 +3,12 @@ against decoding alone, peak memory, keyframes, pieces against what the truth al
 
     .venv/bin/python benchmarks/bench_video.py [--duration 1200] [--size 1920x1080] [--seed 0]
                                                [--work /tmp/gapmap_bench_video] [--no-pictures]
-                                               [--set KEY=VALUE ...] [--json OUT]
+                                               [--set KEY=VALUE ...] [--json OUT] [--simulate-only]
 
 The video is simulated once per setting and cached (reused while its ``meta.json`` says the same size, duration
 and seed): ``gapmap simulate WORK/video-SIZE-Ds-seedN --preset video --size SIZE --duration D`` (30 fps, barrel
-lens, calibration.yaml beside it; 20 minutes is 36,000 frames, ~2 GB of mp4v). Then:
+lens, calibration.yaml beside it; 20 minutes is 36,000 frames, ~2 GB of mp4v; ``--simulate-only`` stops there, to
+fill the cache ahead of a run on a quiet machine). Then:
 
 - decode floor: a plain ``cv2.VideoCapture.read`` loop over the whole file (frames per second; nothing else);
 - ``/usr/bin/time -v python -m gapmap run VIDEO --calibration calibration.yaml --out WORK/run-... --force --quiet``
@@ -93,6 +94,7 @@ def main() -> int:
     ap.add_argument("--no-pictures", action="store_true", help="passed to gapmap run (no mosaic.png)")
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="passed to gapmap run")
     ap.add_argument("--json", type=Path, default=None, help="also write the figures here")
+    ap.add_argument("--simulate-only", action="store_true", help="only simulate (or find cached) the video")
     args = ap.parse_args()
 
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=REPO, capture_output=True,
@@ -106,6 +108,8 @@ def main() -> int:
     print(f"  video: {meta['frames']} frames {args.size} at {meta['fps']:g} fps ({meta['duration_s']:g} s, "
           f"{video.stat().st_size / 2**30:.2f} GiB), {meta['jumps']} jump(s), truth allows {meta['components']} "
           f"piece(s) at >= {meta['component_min_overlap']:.0%} overlap", flush=True)
+    if args.simulate_only:
+        return 0
 
     n_dec, t_dec = decode_floor(video)
     print(f"  decode only: {n_dec} frames in {t_dec:.1f} s = {n_dec / t_dec:.0f} fps "
