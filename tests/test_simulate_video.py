@@ -164,3 +164,30 @@ def test_bad_video_options(tmp_path, capsys, args, match):
     rc, _, err = gapmap_here(capsys, "simulate", tmp_path / "o", "--preset", "video", *args)
     assert rc == 2 and match in err, err
     assert not (tmp_path / "o").exists()
+
+
+def test_the_look_is_gain_offset_noise_rounded():
+    """`_Look` (two OpenCV passes over a frame) is the plain formula: blurred frame x light gain x flicker +
+    haze offset + the noise field's cut, rounded and saturated to uint8 (within one grey level)."""
+    from gapmap._config import load_config
+    from gapmap.simulate._video import _Look
+
+    cfg = dict(load_config()["simulate"])
+    w, h = 64, 48
+    rng = np.random.default_rng(7)
+    light = rng.uniform(0.3, 1.1, (h, w)).astype(np.float32)
+    look = _Look(w, h, cfg, np.random.default_rng(8), light)
+    img = rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+    img[:4] = 255  # saturates
+    got = look(img, np.random.default_rng(9))
+    r = np.random.default_rng(9)
+    flicker = r.uniform(0.92, 1.05)
+    dx, dy = r.integers(0, look.pad, 2)
+    gain = light[..., None] * np.asarray(cfg["colour_gain_bgr"]) * (1 - cfg["haze"])
+    offset = np.asarray(cfg["haze_bgr"]) * 255.0 * cfg["haze"]
+    noise = np.random.default_rng(8).normal(0.0, cfg["noise_std"], (h + look.pad, w + look.pad, 3))
+    blurred = cv2.GaussianBlur(img, (0, 0), cfg["blur_sigma_px"]).astype(np.float64)
+    want = np.clip(blurred * gain * flicker + offset + noise[dy:dy + h, dx:dx + w] + 0.5, 0, 255).astype(np.uint8)
+    assert got.dtype == np.uint8 and got.shape == img.shape
+    assert np.abs(got.astype(int) - want).max() <= 1 and np.mean(got != want) < 0.01
+    assert np.abs(got.astype(int) - blurred).mean() > 5  # the look changes the frame (the check can fail)
