@@ -15,9 +15,9 @@ they still line up with the input and its truth (`input_frames`). The frames rea
 feed (`gapmap._keyframes`): for a video or a bag only keyframes become states, the other frames are tracked;
 ``seen`` and the checkpoint count the frames the feed has settled, so a resume replays the ones it still held.
 
-Crash safety: every ``run.checkpoint_every`` mapped frames (later when the last checkpoint is still being written
-or they would take more than ``run.checkpoint_share`` of the time; and on SIGINT / SIGTERM, and at the end) the mapper
-state is written to ``OUT/checkpoint/mapper.npz`` (data only, `gapmap._checkpoint`: what was added since the last
+Crash safety: every ``run.checkpoint_every`` input frames read (a video's tracked frames count too; later when the
+last checkpoint is still being written or they would take more than ``run.checkpoint_share`` of the time; and on
+SIGINT / SIGTERM, and at the end) the mapper state is written to ``OUT/checkpoint/mapper.npz`` (data only, `gapmap._checkpoint`: what was added since the last
 checkpoint appended to ``checkpoint/mapper.chunks``, then the head) and the partial tables are rewritten, each by a
 temporary file and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoint and consistent tables
 (``report.json``: ``"complete": false``). Signals are deferred to the next safe point (`gapmap._interrupt`): a frame
@@ -339,7 +339,9 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                 raise Interrupted(signals.requested, saved=True, told=bool(mapper.n))
             if stop_after is not None and new >= stop_after:
                 return stop_here()
-            if r and mapper.n % every_n == 0 and progress.due():
+            # input frames read, not states: a video's keyframes are a few of its frames (`gapmap._keyframes`);
+            # a checkpoint holds the settled frames and the resume replays those the feed held
+            if consumed % every_n == 0 and mapper.n and progress.due():
                 progress.in_background()
         settle(progress.feed.flush())
         warn_skipped()

@@ -240,3 +240,40 @@ def test_the_python_api_selects_the_same_keyframes_as_the_command(crop, runs):
     keyframes = [s.index for fr in open_frames(video) for s in sel.push(fr) if s.fate == "keyframe"]
     keyframes += [s.index for s in sel.flush() if s.fate == "keyframe"]
     assert keyframes == list(runs["on"][2][2]["frame"])
+
+
+def test_checkpoints_count_input_frames_and_a_crash_after_one_resumes_exactly(crop, runs, tmp_path, monkeypatch):
+    """``run.checkpoint_every`` counts the frames read, tracked ones too (a video maps a few of them as states):
+    60 frames, every 10, give 6 background checkpoints. A crash after frame 25 keeps the checkpoint of frame 20,
+    which may fall on a tracked frame with frames pending; the resume equals the uninterrupted run."""
+    import gapmap._run as run_module
+    from gapmap._config import load_config
+    from gapmap._run import run_mapping
+
+    video, _ = crop
+    cfg = load_config(sets=["run.checkpoint_every=10", "run.checkpoint_share=1"])
+    whole = run_mapping(video, tmp_path / "whole", cfg, end=60, render=False)
+    assert whole["keyframes"]["keyframes"] < 30 and whole["checkpoints"]["count"] == 6
+
+    class Crash(Exception):
+        pass
+
+    calls = {"n": 0}
+
+    def crash_at_25(stage):
+        calls["n"] += stage == "frame"
+        if calls["n"] == 25:
+            raise Crash
+
+    out = tmp_path / "crashed"
+    with monkeypatch.context() as m:
+        m.setattr(run_module, "pause_point", crash_at_25)
+        with pytest.raises(Crash):
+            run_mapping(video, out, cfg, end=60, render=False)
+    part = json.loads((out / "report.json").read_text())
+    assert part["complete"] is False and part["keyframes"]["frames_read"] <= 20
+    rest = run_mapping(video, out, cfg, end=60, resume=True, render=False)
+    drop = lambda kf: {k: v for k, v in kf.items() if k != "tracking_s"}  # noqa: E731  (a time)
+    assert drop(rest["keyframes"]) == drop(whole["keyframes"]) and rest["complete"] is True
+    a, b = read_trajectory(out / "trajectory.csv"), read_trajectory(tmp_path / "whole" / "trajectory.csv")
+    assert a[0] == b[0] and np.allclose(a[1], b[1], atol=1e-6)
