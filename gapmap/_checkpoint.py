@@ -3,7 +3,8 @@
 
 ``write_checkpoint(path, record, log=None) -> ChunkLog`` / ``read_checkpoint(path) -> record`` (``open_checkpoint``:
 ``(record, ChunkLog)``): the record `gapmap._run` keeps (``version, settings, consumed, seen, rejected, frames,
-complete, mapper, wall_s``; ``mapper`` is `OnlineMapper.state_dict` output, unchanged: the conversion happens
+complete, mapper, wall_s``, optional ``keyframes`` and ``input_counts``: a live input's frames received and dropped
+before, absent in older checkpoints); ``mapper`` is `OnlineMapper.state_dict` output, unchanged: the conversion happens
 here, at the file).
 
 Incremental: a checkpoint costs what changed since the last one, not the survey. The lists that only grow
@@ -272,6 +273,10 @@ def open_checkpoint(path) -> tuple[dict, ChunkLog | None]:
                 or not all(isinstance(r, tuple) and len(r) == 2 and all(isinstance(v, str) for v in r)
                            for r in record["rejected"]):
             raise DataFileError("checkpoint: malformed frame lists")
+        counts = record.get("input_counts", {})  # optional: a checkpoint from before it reads as none dropped
+        if not isinstance(counts, dict) or not all(isinstance(k, str) and isinstance(v, int) and v >= 0
+                                                   for k, v in counts.items()):
+            raise DataFileError("checkpoint: malformed input counts")
         check_mapper_state(record["mapper"])
     except DataFileError as e:
         raise DataFileError(f"cannot read {path}: {e}") from None

@@ -270,7 +270,8 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     reader = FrameReader.for_run(source, cfg, signals)  # decodes ahead; a live input's drop policy
     progress.counts = reader.counts
     if ckpt is not None:
-        progress.restore(ckpt, log, t_read)  # a state the mapper refuses: one line, the folder as it was
+        # a state the mapper refuses: one line, the folder as it was; a live input adds to its counts
+        progress.restore(ckpt, log, t_read, goes_on=not reader.replays)
         reader.continue_after(progress.frames, progress.seen)
         mapper.finished = mapper.finished and reader.replays  # a live run's end is where the next one goes on
     folder.claim(*_TABLES)

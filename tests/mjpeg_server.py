@@ -12,9 +12,10 @@ from pathlib import Path
 class MJPEGServer:
     """``http://127.0.0.1:PORT/stream.mjpg``: the files as one multipart/x-mixed-replace stream per connection, at
     ``fps`` (0: as fast as the client reads), then the connection closes (the stream ends); ``cut``: it closes in
-    the middle of one more frame (a camera unplugged, a network gone)."""
+    the middle of one more frame (a camera unplugged, a network gone); ``port``: 0 picks a free one (another
+    server on a closed one's port serves the same URL: a resumed run's input)."""
 
-    def __init__(self, files: list[Path], fps: float = 0.0, cut: bool = False):
+    def __init__(self, files: list[Path], fps: float = 0.0, cut: bool = False, port: int = 0):
         frames = [f.read_bytes() for f in files]
         self.sent = 0
 
@@ -46,7 +47,7 @@ class MJPEGServer:
                     pass
 
         server = self
-        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd = http.server.ThreadingHTTPServer(("127.0.0.1", port), Handler)
         self.url = f"http://127.0.0.1:{self.httpd.server_address[1]}/stream.mjpg"
         self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
 

@@ -103,6 +103,24 @@ def test_fast_stream_drops_and_the_newest_wins(jpegs, tmp_path, jit_cache_dir):
     assert frames[-1] == len(files) - 1  # the last frame that arrived is mapped: the newest wins
 
 
+def test_a_resumed_live_run_counts_the_frames_and_drops_of_every_session(jpegs, tmp_path, jit_cache_dir):
+    """The checkpoint keeps the input's counts: after ``--resume`` on the same stream URL, report.json counts the
+    frames received and dropped by both sessions (a checkpoint without them reads as none)."""
+    files = sorted(jpegs.iterdir()) * 3  # 60 frames at 60 fps, twice
+    out, args = tmp_path / "r", ("--quiet", "--no-pictures", "--set", "keyframes.mode=off")
+    with MJPEGServer(files, fps=60) as server:
+        gapmap("run", server.url, "--out", out, *args, jit_dir=jit_cache_dir)
+    first = json.loads((out / "report.json").read_text())
+    assert first["frames_received"] == len(files)
+    with MJPEGServer(files, fps=60, port=int(server.url.split(":")[2].split("/")[0])) as again:
+        assert again.url == server.url
+        gapmap("run", server.url, "--out", out, "--resume", *args, jit_dir=jit_cache_dir)
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames_received"] == 2 * len(files) and rep["frames_dropped"] >= first["frames_dropped"]
+    assert rep["frames"] + rep["frames_dropped"] + len(rep["skipped_frames"]) == rep["frames_received"]
+    assert rep["frames"] > first["frames"]
+
+
 def test_follow_maps_files_as_they_are_written(jpegs, tmp_path, jit_cache_dir):
     watched = tmp_path / "incoming"
     watched.mkdir()
