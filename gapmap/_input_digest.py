@@ -21,6 +21,7 @@ the bytes already in memory, about 1 ms per MB on this machine (benchmarks/resul
 from __future__ import annotations
 
 import hashlib
+from pathlib import Path
 
 import numpy as np
 
@@ -38,6 +39,22 @@ def frame_digest(source, frame) -> str:
     h = hashlib.blake2b(repr((img.shape, img.dtype.str)).encode(), digest_size=16)
     # a video's 1080p frame: every 4th row and column (6 MB would cost ~7 ms a frame; its file is in the manifest)
     h.update(memoryview(np.ascontiguousarray(img if img.nbytes <= _FULL else img[::4, ::4])).cast("B"))
+    return h.hexdigest()
+
+
+def files_digest(root: Path, files: list[Path], chunk: int = 1 << 22) -> str:
+    """The blake2b (32 hex digits) of every file's name relative to ``root`` and its bytes, in order: another survey
+    with the same names and sizes, or a frame rewritten in place, gives another digest. Reads every file once
+    (``chunk`` bytes at a time: a video costs no memory); an unreadable one is an `InputError` line."""
+    h = hashlib.blake2b(digest_size=16)
+    for f in files:
+        h.update(repr((f.relative_to(root).as_posix(), f.stat().st_size)).encode())
+        try:
+            with open(f, "rb") as fh:
+                while block := fh.read(chunk):
+                    h.update(block)
+        except OSError as e:
+            raise InputError(f"cannot read {f}: {e.strerror or e}") from None
     return h.hexdigest()
 
 

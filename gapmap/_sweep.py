@@ -27,6 +27,7 @@ from typing import Any, Callable, Iterable
 
 from ._config import Config, ConfigError, frontend_key, merge, read_toml
 from ._errors import GapmapError, InputError
+from ._input_digest import files_digest
 
 SIM_PREFIX = "sim:"
 
@@ -159,24 +160,23 @@ class SweepTask:
 
 
 def survey_identity(survey: str) -> str:
-    """A stable identity of a survey for the task key: the preset name, or the path with its files' sizes.
+    """A stable identity of a survey for the task key: the preset name, or the path with its files' digest.
 
     Simulated surveys (``sim:PRESET``) are a pure function of preset and seed. For folders and files the
-    identity includes the name and size of every file, so a changed input is a new task.
+    identity includes the name and contents of every file (`gapmap._input_digest.files_digest`), so a changed
+    input (another survey with the same names and sizes too) is a new task.
     """
     if survey.startswith(SIM_PREFIX):
         parse_sim(survey)  # a malformed spec fails before any work
         return survey
     p = Path(survey).expanduser().resolve()
     if p.is_dir():
-        files = sorted(q for q in p.rglob("*") if q.is_file())
-        listing = [(str(q.relative_to(p)), q.stat().st_size) for q in files]
+        root, files = p, sorted(q for q in p.rglob("*") if q.is_file())
     elif p.is_file():
-        listing = [(p.name, p.stat().st_size)]
+        root, files = p.parent, [p]
     else:
         raise InputError(f"survey not found: {survey}")
-    digest = hashlib.sha256(json.dumps(listing).encode()).hexdigest()[:16]
-    return f"{p}#{digest}"
+    return f"{p}#{files_digest(root, files)[:16]}"
 
 
 def task_key(config: Config, survey_id: str, seed: int) -> str:

@@ -66,6 +66,24 @@ def test_task_keys_depend_on_config_survey_seed():
     assert tasks[0].config["search"]["subset_size"] == 1 and tasks[1].config["search"]["subset_size"] == 3
 
 
+def test_a_replaced_survey_with_the_same_names_and_sizes_is_a_new_task(tmp_path):
+    from gapmap._sweep import survey_identity
+
+    folder = tmp_path / "survey"
+    (folder / "images").mkdir(parents=True)
+    for k in range(3):
+        (folder / "images" / f"f{k}.png").write_bytes(bytes([k]) * 100)
+    video = tmp_path / "dive.mp4"
+    video.write_bytes(b"a" * 1000)
+    ids = survey_identity(str(folder)), survey_identity(str(video))
+    assert ids == (survey_identity(str(folder)), survey_identity(str(video)))  # stable
+    (folder / "images" / "f1.png").write_bytes(bytes([9]) * 100)  # same name, same size, other pixels
+    video.write_bytes(b"b" * 1000)
+    assert survey_identity(str(folder)) != ids[0] and survey_identity(str(video)) != ids[1]
+    (folder / "images" / "f1.png").rename(folder / "images" / "f7.png")  # a renamed frame is another survey too
+    assert survey_identity(str(folder)) not in ids
+
+
 def test_sweep_file(tmp_path):
     f = tmp_path / "sweep.toml"
     f.write_text('[sweep]\nsurveys = ["sim:tiny"]\nseeds = [0, 2]\n[grid]\n"search.overlap_threshold" = [0.8, 0.9]\n'
