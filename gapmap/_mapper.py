@@ -231,8 +231,10 @@ class OnlineMapper:
         `Subscription` (or ``get(timeout)``), or pass ``callback(update)``, called on a thread of its own. The
         mapping thread never waits for a reader: a reader that falls behind gets the newest state with what
         changed meanwhile merged in. ``preview_px`` > 0: each update carries the new frame at most that many px
-        on a side (``previews``). ``close()`` the subscription to stop."""
-        return self.updates.subscribe(preview_px, callback)
+        on a side (``previews``). ``close()`` the subscription to stop. A mapper that already holds frames (a resumed
+        run) first gives the map as it stands (``frame`` -1, every frame in ``new_frames``; no previews: the
+        mapper keeps no images). Subscribe from the mapping thread (or between frames)."""
+        return self.updates.subscribe(preview_px, callback, mapper=self)
 
     def _add_frame(self, image: np.ndarray, name: str | None) -> FrameReport:
         t_start, c0, tm = time.perf_counter(), compilations(), {s: 0.0 for s in STAGES}

@@ -270,16 +270,15 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     reader = FrameReader.for_run(source, cfg, signals)  # decodes ahead; a live input's drop policy
     progress.counts = reader.counts
     if ckpt is not None:
-        # a state the mapper refuses: one line, the folder as it was; a live input adds to its counts
-        progress.restore(ckpt, log, t_read, goes_on=not reader.replays)
-        reader.continue_after(progress.frames, progress.seen)
+        progress.restore(ckpt, log, t_read)  # a state the mapper refuses: one line, the folder as it was
+        reader.continue_after(progress.frames, progress.seen, ckpt.get("input_counts"))
         mapper.finished = mapper.finished and reader.replays  # a live run's end is where the next one goes on
     folder.claim(*_TABLES)
+    reader.record_into(folder)
     if watch is not None:
-        watch(mapper, reader)  # the reader counts a live input's drops
+        watch(mapper, reader)  # the reader counts a live input's drops, and reads a resumed run's frames again
     done, seen, rejected, mapped = progress.consumed, progress.seen, progress.rejected, progress.frames
     done = done if reader.replays else 0  # a live input goes on with what arrives
-    reader.record_into(folder)
     bar = _progress(total, done, quiet)
 
     def stop_here() -> dict:

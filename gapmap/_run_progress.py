@@ -19,7 +19,7 @@ from ._mapper import OnlineMapper
 from ._records import MapResult
 from .io import write_json, write_pairs, write_trajectory
 
-_COUNTED = ("frames_received", "frames_dropped")  # the input counts a checkpoint keeps (`Progress.input_counts`)
+_COUNTED = ("frames_received", "frames_dropped")  # the input counts a checkpoint keeps (`FrameReader.counts`)
 _CHECKPOINT_VERSION = 2  # 2: the mapped frames' input indices and times ("frames")
 
 
@@ -158,11 +158,8 @@ class Progress:
         self._next_at = 0.0  # perf_counter time before which no background checkpoint starts (`due`)
         self.share = float(mapper.cfg["run"]["checkpoint_share"])  # `due`: 1 = every due frame, waiting for the writer
         self.counts = dict  # the input's counts for the report (`FrameReader.counts`)
-        self.prior_counts: dict[str, int] = {}  # a live input's counts before the resume (`input_counts`)
 
-    def restore(self, ckpt: dict, log=None, read_s: float | None = None, goes_on: bool = False) -> None:
-        """The state of checkpoint ``ckpt``; ``goes_on``: the input continues after it (a live input, which
-        does not give its frames again), so its received and dropped counts add to the checkpoint's."""
+    def restore(self, ckpt: dict, log=None, read_s: float | None = None) -> None:
         self.log, self.stats.read_s = log, read_s
         try:
             self.mapper.load_state_dict(ckpt["mapper"])
@@ -180,7 +177,6 @@ class Progress:
         self.digests[:] = self.recorded or [""] * len(self.seen)
         self.frames[:] = [(int(k), t) for k, t in ckpt["frames"]]
         self.feed.load_state_dict(ckpt.get("keyframes"))
-        self.prior_counts = dict(ckpt.get("input_counts") or {}) if goes_on else {}  # absent before: none
         self._c0 = compilations()
 
     def report(self, complete: bool) -> dict:
@@ -190,20 +186,16 @@ class Progress:
                    camera=self.source.camera, decoding=getattr(self.source, "decoding", None),
                    keyframes=self.feed.summary(), checkpoints=self.stats.as_dict(),
                    wall_s=self.prior_wall + time.perf_counter() - self.t_wall,
-                   jit_compilations_process=compilations() - self._c0, **self.input_counts())
+                   jit_compilations_process=compilations() - self._c0, **self.counts())
         return rep
-
-    def input_counts(self) -> dict:
-        """``report.json``'s input counts (`FrameReader.counts`), a resumed live run's earlier sessions included."""
-        c = self.counts()
-        return c | {k: c[k] + v for k, v in self.prior_counts.items() if isinstance(c.get(k), int)}
 
     def _record(self, complete: bool) -> dict:
         return {"version": _CHECKPOINT_VERSION, "settings": self.settings, "consumed": len(self.seen),
                 "seen": list(self.seen), "seen_digests": list(self.digests), "rejected": list(self.rejected),
                 "frames": list(self.frames), "complete": complete, "keyframes": self.feed.state_dict(),
                 "mapper": self.mapper.state_dict(), "wall_s": self.prior_wall + time.perf_counter() - self.t_wall,
-                "input_counts": {k: v for k, v in self.input_counts().items() if k in _COUNTED}}
+                # a live input's counts, earlier sessions' included (`FrameReader.continue_after`)
+                "input_counts": {k: v for k, v in self.counts().items() if k in _COUNTED}}
 
     def checkpoint(self, complete: bool) -> None:
         self.writer.wait()

@@ -215,11 +215,26 @@ class Publisher:
         self._cov_upto = 0  # frames below this have had a covariance
         self.publish_s: list[float] = []
 
-    def subscribe(self, preview_px: int = 0, callback: Callable | None = None) -> Subscription:
+    def subscribe(self, preview_px: int = 0, callback: Callable | None = None, mapper=None) -> Subscription:
+        """A new `Subscription`; ``mapper``: when it already holds frames (a resumed run, `OnlineMapper.load_state_dict`),
+        the subscription starts with the map as it stands (`current`)."""
         sub = Subscription(self, preview_px, callback)
+        if mapper is not None and mapper.n:
+            first = self.current(mapper)
+            sub.offer(first)
+            # what the next update says is new starts here (any earlier subscriber got the same map at its start)
+            self._poses, self._npairs, self._nframes = first.poses, len(first.new_pairs), first.frames
+            self._cov_upto = max(self._cov_upto, first.frames)
         with self._lock:
             self._subs.append(sub)
         return sub
+
+    def current(self, mapper) -> MapUpdate:
+        """The whole map as one update (``frame`` -1): every frame new, every pair, every frame's covariance; no
+        previews (the mapper keeps no images)."""
+        n = mapper.n
+        return self._update(mapper, -1, None, False, 0.0, time.time(), np.arange(n, dtype=np.int64),
+                            np.zeros(0, np.int64), np.arange(n, dtype=np.int64), list(mapper.pairs), final=False)
 
     def unsubscribe(self, sub: Subscription) -> None:
         with self._lock:
@@ -269,17 +284,27 @@ class Publisher:
             self._cov_at, self._cov_upto = now + COV_EVERY_S, self._cov_upto + len(fresh)
         else:
             cov_frames = np.zeros(0, np.int64)
-        marg = mapper.marginals(cov_frames) if len(cov_frames) else np.zeros((0, 4, 4))
+        base = self._update(mapper, k, name, corrected, latency_s, t_frame, cov_frames, moved, new_frames,
+                            list(mapper.pairs[self._npairs:]), final, poses, comps)
+        self._poses, self._npairs, self._nframes = poses, len(mapper.pairs), n
+        for sub in list(self._subs):
+            sub.offer(replace(base, previews={k: _Raw(image)} if sub.preview_px > 0 and image is not None else {}))
+
+    @staticmethod
+    def _update(mapper, k: int, name, corrected: bool, latency_s: float, t_frame: float, cov_frames, moved,
+                new_frames, pairs: list, final: bool, poses=None, comps=None) -> MapUpdate:
+        """The `MapUpdate` of the mapper's state (its covariances read for ``cov_frames``)."""
         from .io._render import centre_covariances
 
+        n = mapper.n
+        poses = mapper.trajectory() if poses is None else poses
+        comps = mapper.components() if comps is None else comps
+        size = tuple(mapper.image_size or (0, 0))
+        marg = mapper.marginals(cov_frames) if len(cov_frames) else np.zeros((0, 4, 4))
         cov = centre_covariances(poses[cov_frames], marg, size) if len(cov_frames) else np.zeros((0, 2, 2))
-        pairs = list(mapper.pairs[self._npairs:])
-        base = MapUpdate(
+        return MapUpdate(
             frame=int(k), name=name, frames=n, poses=poses, components=comps,
             pieces=np.bincount(comps).tolist() if n else [], centre_cov=cov, centre_cov_frames=cov_frames,
             moved=moved, new_frames=new_frames, new_pairs=pairs, virtual_open=list(mapper.graph.virtual_links),
             counters=dict(mapper.counts), flag=int(mapper.flag), corrected=corrected, latency_s=latency_s,
             t_frame=float(t_frame), t_published=time.time(), image_size=(int(size[0]), int(size[1])), final=final)
-        self._poses, self._npairs, self._nframes = poses, len(mapper.pairs), n
-        for sub in list(self._subs):
-            sub.offer(replace(base, previews={k: _Raw(image)} if sub.preview_px > 0 and image is not None else {}))

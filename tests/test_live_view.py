@@ -313,6 +313,55 @@ def test_subscribe_reader_that_never_reads_loses_nothing(frames, jit_cache_dir):
     idle.close()
 
 
+def test_a_resumed_mapper_gives_its_map_first_then_only_what_is_new(frames, jit_cache_dir):
+    from gapmap import OnlineMapper
+    from gapmap._run import enable_jit_cache
+
+    cfg = load_config(None, [f"run.jit_cache_dir={jit_cache_dir}"])
+    enable_jit_cache(cfg)
+    before = OnlineMapper(cfg)
+    for image, name in frames[:10]:
+        before.add_frame(image, name)
+    m = OnlineMapper(cfg)
+    m.load_state_dict(before.state_dict())
+    sub = m.subscribe()
+    u = sub.get(timeout=1)
+    assert u is not None and u.frame == -1 and u.frames == 10 and list(u.new_frames) == list(range(10))
+    assert len(u.new_pairs) == len(m.pairs) > 0 and np.array_equal(u.poses, m.trajectory())
+    assert list(u.centre_cov_frames) == list(range(10)) and u.counters == m.counts
+    m.add_frame(*frames[10])
+    v = sub.get(timeout=1)
+    assert v.frame == 10 and list(v.new_frames) == [10] and len(u.new_pairs) + len(v.new_pairs) == len(m.pairs)
+    sub.close()
+
+
+def test_a_resumed_live_run_shows_the_frames_mapped_before(tiny_survey, tmp_path, jit_cache_dir):
+    """``--resume --live``: the page shows the map of the frames mapped before the resume (trajectory, counters,
+    and their pictures in the mosaic, read again from the input), then the new ones."""
+    from gapmap._run import run_mapping
+
+    out = tmp_path / "run"
+    cfg = load_config(None, [f"run.jit_cache_dir={jit_cache_dir}"])
+    assert run_mapping(tiny_survey / "images", out, cfg, stop_after=20, render=False)["frames"] == 20
+    run = LiveRun(tiny_survey / "images", out, jit_cache_dir, "--resume", "--no-pictures")
+    try:
+        assert run.url_ready.wait(120), "".join(run.stderr)
+        events = _events(run.base)
+        final = _state(run.base)
+        pixels = _mosaic_pixels(run.base)
+    finally:
+        assert run.stop() == 0, "".join(run.stderr)
+    rep = json.loads((out / "report.json").read_text())
+    shown = [e["frames"] for e in events if e["frames"]]
+    assert shown and min(shown) >= 20 and final["frames"] == rep["frames"] == 36
+    for key in ("successfully_matched_pairs", "unsuccessful_attempts", "virtual_links_added"):
+        assert final["counters"][key] == rep[key], key
+    assert len(final["links"]) == rep["successfully_matched_pairs"]
+    # the mosaic covers what the trajectory covers: the first 20 frames are drawn too
+    covered = final["coverage"]["area_px"] * final["scale"] ** 2
+    assert pixels >= 0.9 * covered, (pixels, covered)
+
+
 def test_moved_frames_and_merging():
     from gapmap._updates import moved_frames
 

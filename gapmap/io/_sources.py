@@ -358,8 +358,13 @@ class FrameReader:
         continues after the checkpoint's last frame (`continue_after`)."""
         return not self.live
 
-    def continue_after(self, frames: list, seen: list) -> None:
-        """A resumed run: a live input numbers on after ``frames[-1]``; a ``--realtime`` video starts after it."""
+    def continue_after(self, frames: list, seen: list, counts: dict | None = None) -> None:
+        """A resumed run: a live input numbers on after ``frames[-1]``; a ``--realtime`` video starts after it.
+        ``counts``: the checkpoint's ``frames_received`` / ``frames_dropped`` (None: an older one, none): an input
+        that goes on counts on from them (one that `replays` counts its frames again)."""
+        if counts and not self.replays:
+            self.received += int(counts.get("frames_received", 0))
+            self.dropped += int(counts.get("frames_dropped", 0))
         if hasattr(self.source, "continue_after"):
             self.source.continue_after(frames, seen)
         elif self.pace and frames:
@@ -448,8 +453,8 @@ class FrameReader:
 
     # -- what the run reports and keeps ----------------------------------------------------------------------
     def counts(self) -> dict:
-        """``report.json``'s input counts: frames received from the source and dropped by the policy (this
-        session), the policy, and why a live input ended."""
+        """``report.json``'s input counts: frames received from the source and dropped by the policy (a resumed
+        live run's earlier sessions included: `continue_after`), the policy, and why a live input ended."""
         out = {"frames_received": self.received, "frames_dropped": self.dropped}
         if self.live:
             ended = getattr(self.source, "ended", None)
@@ -477,6 +482,11 @@ class FrameReader:
         folder's files, a recorded input's ``OUT/frames``."""
         if self._recorder is not None:
             self._recorder.shutdown(wait=True)
+        return self.earlier(names)
+
+    def earlier(self, names: list[str]):
+        """The frames ``names`` as `replay` reads them, while the run goes on (a resumed run's live view draws the
+        frames mapped before: `gapmap.live.LiveServer.attach`); a recorded input's from ``OUT/frames``."""
         src = self.source
         if not getattr(src, "live", False):
             return FrameReader(src, self.depth) if self.depth else src

@@ -147,6 +147,7 @@ class LiveServer:
         self.httpd.daemon_threads = True
         self.host, self.port = host, int(self.httpd.server_address[1])
         self.subscription = None
+        self._backfilling: threading.Thread | None = None
         self._thread = threading.Thread(target=self.httpd.serve_forever, kwargs={"poll_interval": 0.2},
                                         name="gapmap-live", daemon=True)
         self._thread.start()
@@ -157,17 +158,50 @@ class LiveServer:
         return f"http://{host}:{self.port}/"
 
     def attach(self, mapper, source=None) -> None:
-        """Subscribe to ``mapper``'s updates (`run_mapping`'s ``watch``); ``source``: for its drop counters."""
+        """Subscribe to ``mapper``'s updates (`run_mapping`'s ``watch``); ``source``: for its drop counters. A
+        resumed run's mapper holds frames already: the first update is its map, and their previews are read again
+        from ``source`` (`FrameReader.earlier`) on a thread of its own (`_backfill`)."""
         self.state.source = source
+        names = list(mapper.names)
+
         def apply(update) -> None:
             self.state.apply(update)
             if not update.final:
                 self.stopping.wait(APPLY_EVERY_S)
 
         self.subscription = mapper.subscribe(preview_px=self.preview_px, callback=apply)
+        if names and hasattr(source, "earlier"):
+            self._backfilling = threading.Thread(target=self._backfill, args=(source, names), daemon=True,
+                                                 name="gapmap-live-backfill")
+            self._backfilling.start()
+
+    def _backfill(self, source, names: list[str], batch: int = 16) -> None:
+        """The previews of the frames mapped before the resume, ``batch`` at a time into the state (the mapper
+        keeps no images). A frame that cannot be read again stays undrawn; the run is never disturbed."""
+        from .._input_digest import MappedFrames
+        from .._updates import preview
+
+        got: dict = {}
+        try:
+            for k, image in MappedFrames(source.earlier(names), names):
+                if self.stopping.is_set():
+                    return
+                got[k] = preview(image, self.preview_px)
+                if len(got) >= batch:
+                    self.state.add_previews(got)
+                    got = {}
+        except Exception as e:  # noqa: BLE001 - the view misses those frames; the run goes on
+            import sys
+
+            print(f"gapmap: warning: the live view cannot draw the frames mapped before ({type(e).__name__}: {e})",
+                  file=sys.stderr)
+        if got:
+            self.state.add_previews(got)
 
     def finish_run(self, report: dict | None) -> None:
         """The run ended with ``report`` (None: failed or interrupted); waits briefly for the final update."""
+        if self._backfilling is not None:  # the final map shows every frame
+            self._backfilling.join(timeout=30.0)
         if self.subscription is not None:
             if report is None:  # no final update is coming
                 self.subscription.close()

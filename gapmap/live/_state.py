@@ -124,12 +124,28 @@ class LiveState:
             self.frame, self.t_frame = u.frame, u.t_frame
             if u.frame in u.previews:
                 self.latest, self.latest_version = u.previews[u.frame], self.latest_version + 1
-        if (u.final or time.perf_counter() >= self._coverage_at) and self.canvas.k is not None and n:
-            self.coverage, self.coverage_png = self._coverage(u.poses, u.image_size)
-            self.coverage_version += 1
-            self._coverage_at = time.perf_counter() + COVERAGE_EVERY_S
+        self._refresh_coverage(u.final)
         self.coalesced += u.coalesced
         self.final = self.final or u.final
+
+    def _refresh_coverage(self, now: bool) -> None:
+        if (now or time.perf_counter() >= self._coverage_at) and self.canvas.k is not None and len(self.poses):
+            self.coverage, self.coverage_png = self._coverage(self.poses, self.image_size)
+            self.coverage_version += 1
+            self._coverage_at = time.perf_counter() + COVERAGE_EVERY_S
+
+    def add_previews(self, previews: dict) -> None:
+        """Draw frames mapped before this view began (a resumed run: `LiveServer` reads them again): ``previews``
+        ``{state k: (h, w, 3) uint8}``; a frame the poses do not reach yet is drawn with the update that brings it."""
+        with self.lock:
+            if not len(self.poses):  # the map itself has not come yet: its first update draws them
+                self.canvas.previews.update(previews)
+                return
+            for cell in self.canvas.draw(self.poses, self.image_size, previews, list(previews), ()):
+                self._encoded.pop(("tile", cell), None)
+            self._refresh_coverage(True)
+            self.version += 1
+            self.changed.notify_all()
 
     def _coverage(self, poses: np.ndarray, image_size) -> tuple[dict, bytes]:
         """The coverage of the live canvas' tiles box at its scale: numbers and the BGRA picture (PNG)."""
