@@ -26,12 +26,13 @@ import subprocess
 import sys
 import threading
 import time
-import urllib.request
 from pathlib import Path
 
 import numpy as np
 
 REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))  # this checkout's gapmap, whichever is installed
+from gapmap.live import read_events  # noqa: E402  (the page's event stream, as the tests read it)
 
 
 def machine() -> dict:
@@ -49,19 +50,11 @@ def gapmap(*args) -> list[str]:
     return [sys.executable, "-m", "gapmap", *map(str, args)]
 
 
-def read_events(url: str, out: list) -> None:
+def collect_events(url: str, out: list) -> None:
     """Every ``state`` event of ``/events`` with its arrival time, until the server closes the stream."""
     try:
-        with urllib.request.urlopen(url + "events", timeout=600) as r:
-            data = []
-            for raw in r:
-                line = raw.decode().rstrip("\n")
-                if line.startswith("data: "):
-                    data.append(line[6:])
-                elif line == "" and data:
-                    t = time.time()
-                    out.append((t, json.loads("".join(data))))
-                    data = []
+        for state in read_events(url):
+            out.append((time.time(), state))
     except OSError:
         pass  # the run exited (--live-linger 0)
 
@@ -78,7 +71,7 @@ def one_run(images: Path, out: Path, live: bool, extra: list[str]) -> dict:
         err.append(line)
         if live and reader is None and "live view at " in line:
             url = line.split("live view at ", 1)[1].split()[0]
-            reader = threading.Thread(target=read_events, args=(url, events), daemon=True)
+            reader = threading.Thread(target=collect_events, args=(url, events), daemon=True)
             reader.start()
     rc = p.wait()
     wall = time.perf_counter() - t0

@@ -24,6 +24,7 @@ import pytest
 from conftest import REPO, gapmap_here
 from gapmap import load_config
 from gapmap.io import read_trajectory
+from gapmap.live import read_events
 
 POLL_S = 0.1
 
@@ -43,19 +44,7 @@ def _state(base: str) -> dict:
 def _events(base: str, stop_after: int | None = None, timeout: float = 240.0) -> list[dict]:
     """The ``state`` events of one connection to ``/events``: ``stop_after`` of them (the browser goes away),
     else until the server closes the stream (the run is done)."""
-    out = []
-    with urllib.request.urlopen(base + "events", timeout=timeout) as r:
-        data = []
-        for raw in r:
-            line = raw.decode().rstrip("\n")
-            if line.startswith("data: "):
-                data.append(line[6:])
-            elif line == "" and data:
-                out.append(json.loads("".join(data)))
-                data = []
-                if stop_after is not None and len(out) >= stop_after:
-                    break
-    return out
+    return list(read_events(base, stop_after, timeout))
 
 
 def _mosaic_pixels(base: str) -> int:

@@ -4,11 +4,12 @@ the newest frame, the counters) and keeps showing the final map after the run.
 
 `LiveServer` (the web server, `_server`), `LiveState` (what the page shows, `_state`), `LiveCanvas` (the tiles of the
 live mosaic, `_canvas`). The map updates come from `gapmap.OnlineMapper.subscribe`, which a Python user can read
-directly to drive a display of their own.
+directly to drive a display of their own; `read_events` follows a running view's event stream from Python.
 """
 
 from ._canvas import TILE, LiveCanvas
+from ._client import read_events
 from ._server import LiveServer
 from ._state import LiveState
 
-__all__ = ["LiveCanvas", "LiveServer", "LiveState", "TILE"]
+__all__ = ["LiveCanvas", "LiveServer", "LiveState", "TILE", "read_events"]
