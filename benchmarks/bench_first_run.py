@@ -76,7 +76,8 @@ def main() -> None:
             demo("cold", "nb_cold", "jax_cold")
             demo("cold+background", "nb_bg", "jax_bg", warmup="1")
             env = {**os.environ, "NUMBA_CACHE_DIR": str(tmp / f"nb_aot{r}"), "PYTHONPATH": str(ROOT)}
-            w = _timed([sys.executable, "-m", "gapmap", "warmup", "--quiet"], env)
+            w = _timed([sys.executable, "-m", "gapmap", "warmup", "--quiet",  # JAX's cache too: the one 'after warmup' reads
+                        "--set", f"run.jit_cache_dir={tmp / f'jax_aot{r}'}"], env)
             rows.setdefault("gapmap warmup (itself)", []).append(w)
             print(f"round {r}: {'gapmap warmup (itself)':24s} {w[0]:7.1f} s wall {w[1]:7.1f} s CPU", flush=True)
             demo("after warmup", "nb_aot", "jax_aot")

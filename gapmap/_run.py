@@ -95,6 +95,8 @@ def enable_jit_cache(cfg: Config) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(d))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    if jax.default_backend() == "cpu":  # XLA's GPU caches put their paths in the key: a moved cache would miss
+        jax.config.update("jax_persistent_cache_enable_xla_caches", "")
     return Path(d)
 
 

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from ._checkpoint import CHECKPOINT, CheckpointStats, open_checkpoint, write_checkpoint
-from ._compile_log import compilations
+from ._compile_log import compilations, compile_cache_hits
 from ._errors import ConfigError, GapmapError, InputError
 from ._input_digest import recorded_digests
 from ._keyframes import frame_feed
@@ -154,7 +154,7 @@ class Progress:
         self.writer = BackgroundWriter()
         self.feed = frame_feed(mapper.cfg, source.kind, mapper)  # keyframes, or every frame (`gapmap._keyframes`)
         self.log, self.stats = None, CheckpointStats()  # the chunk log the next checkpoint appends to; its costs
-        self._c0 = compilations()
+        self._c0, self._h0 = compilations(), compile_cache_hits()
         self._next_at = 0.0  # perf_counter time before which no background checkpoint starts (`due`)
         self.share = float(mapper.cfg["run"]["checkpoint_share"])  # `due`: 1 = every due frame, waiting for the writer
         self.counts = dict  # the input's counts for the report (`FrameReader.counts`)
@@ -177,7 +177,7 @@ class Progress:
         self.digests[:] = self.recorded or [""] * len(self.seen)
         self.frames[:] = [(int(k), t) for k, t in ckpt["frames"]]
         self.feed.load_state_dict(ckpt.get("keyframes"))
-        self._c0 = compilations()
+        self._c0, self._h0 = compilations(), compile_cache_hits()
 
     def report(self, complete: bool) -> dict:
         rep = renumber_pieces(self.mapper.report(), np.asarray([k for k, _ in self.frames], np.int64))
@@ -186,7 +186,8 @@ class Progress:
                    camera=self.source.camera, decoding=getattr(self.source, "decoding", None),
                    keyframes=self.feed.summary(), checkpoints=self.stats.as_dict(),
                    wall_s=self.prior_wall + time.perf_counter() - self.t_wall,
-                   jit_compilations_process=compilations() - self._c0, **self.counts())
+                   jit_compilations_process=compilations() - self._c0,
+                   jit_cache_loads_process=compile_cache_hits() - self._h0, **self.counts())
         return rep
 
     def _record(self, complete: bool) -> dict:

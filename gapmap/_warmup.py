@@ -10,6 +10,11 @@ that runs gapmap: by ``gapmap warmup`` (``make install`` runs it after pip), or,
 cold, by `start_background`: warm-up processes that compile the kernels LAST-needed first while the run compiles
 what it needs first on its own, each loading what the other has written; on 2 cores they meet about halfway.
 
+`warm_jit` does the same for JAX's persistent compilation cache (``run.jit_cache_dir``, `gapmap._run.enable_jit_cache`):
+it maps a small simulated survey (the ``tiny`` preset: consecutive and loop matches, virtual links, corrections)
+with the run's settings at each filter capacity a survey of up to 4 x ``filter.initial_capacity`` frames meets,
+so the first ``gapmap run`` loads the online loop's XLA programs instead of compiling them.
+
 A cache folder numba cannot write (read-only install, read-only ``NUMBA_CACHE_DIR``) is numba's own fallback
 (``__pycache__`` beside the module, then the user-wide cache); a kernel that fails to compile here is skipped
 (its first call reports the error as it would have). ``GAPMAP_WARMUP=0`` turns the background warm-up off.
@@ -123,6 +128,33 @@ def warm_up(entries=KERNELS, say=None) -> int:
     return done
 
 
+def warm_jit(cfg, doublings: int = 2, say=None) -> dict:
+    """Fill JAX's persistent cache (``cfg["run"]["jit_cache_dir"]``) with the online loop's programs: the ``tiny``
+    survey mapped once per filter capacity ``filter.initial_capacity * 2**k``, ``k = 0..doublings`` (the capacity
+    doubles as a survey grows: `gapmap.estimator.DenseEKF`). Returns ``{"dir", "compiled", "seconds"}``; ``dir``
+    None when ``run.jit_cache`` is off or the folder cannot be made (nothing compiled)."""
+    from ._compile_log import compilations
+    from ._config import merge
+    from ._run import enable_jit_cache, run_mapping
+    from .simulate import simulate_survey
+
+    where = enable_jit_cache(cfg)
+    if where is None:
+        return {"dir": None, "compiled": 0, "seconds": 0.0}
+    t0, c0 = time.perf_counter(), compilations()
+    with tempfile.TemporaryDirectory(prefix="gapmap-warmup-") as tmp:
+        simulate_survey(os.path.join(tmp, "survey"), "tiny", seed=1)
+        for k in range(doublings + 1):
+            capacity = int(cfg["filter"]["initial_capacity"]) * 2 ** k
+            t, c = time.perf_counter(), compilations()
+            run_cfg = merge(cfg, {"filter": {"initial_capacity": capacity}, "run": {"cache": False}})
+            run_mapping(os.path.join(tmp, "survey", "images"), os.path.join(tmp, f"run{k}"), run_cfg, render=False)
+            if say:
+                say(f"{time.perf_counter() - t:6.2f} s  JAX programs at filter capacity {capacity} "
+                    f"({compilations() - c} built)")
+    return {"dir": str(where), "compiled": compilations() - c0, "seconds": time.perf_counter() - t0}
+
+
 def _lock_path() -> str:
     """One lock per gapmap source tree and user: concurrent runs start one warm-up, not one each."""
     tag = hashlib.blake2b(os.path.dirname(os.path.abspath(__file__)).encode(), digest_size=8).hexdigest()
@@ -167,6 +199,9 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m gapmap._warmup", description=__doc__.splitlines()[0])
     p.add_argument("--jobs", type=int, default=1, help="processes compiling in parallel (default 1)")
     p.add_argument("--quiet", action="store_true", help="no line per kernel")
+    p.add_argument("--no-jit", action="store_true", help="numba's kernels only, not JAX's persistent cache")
+    p.add_argument("--config", default=None, help="TOML config file (its run.jit_cache_dir, filter capacity)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="override a config key")
     p.add_argument("--background", action="store_true", help=argparse.SUPPRESS)  # last-needed first, one lock
     p.add_argument("--part", default="0/1", help=argparse.SUPPRESS)  # I/N: every N-th kernel from the I-th
     args = p.parse_args(argv)
@@ -189,6 +224,13 @@ def main(argv: list[str] | None = None) -> int:
         left = len(cold(entries))
         print(f"gapmap warmup: {done} kernel(s) compiled in {time.perf_counter() - t0:.1f} s"
               + (f", {left} not cached (see above)" if left else ", numba's cache is warm"), file=sys.stderr)
+        if not args.no_jit and n == 1:
+            from ._config import load_config
+
+            jit = warm_jit(load_config(args.config, args.set), say=say)
+            print(f"gapmap warmup: JAX's cache in {jit['dir']}: {jit['compiled']} program(s) built or loaded in "
+                  f"{jit['seconds']:.1f} s" if jit["dir"] else "gapmap warmup: JAX's cache is off (run.jit_cache) "
+                  "or its folder cannot be made", file=sys.stderr)
         return 1 if (rc or left) else 0
     return 0
 

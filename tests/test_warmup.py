@@ -108,3 +108,33 @@ def test_after_warm_up_a_mapping_run_compiles_no_gapmap_kernel(tmp_path):
 def test_background_warm_up_stays_off_when_asked(monkeypatch):
     monkeypatch.setenv("GAPMAP_WARMUP", "0")
     assert _warmup.start_background() == []
+
+
+_WARM_JIT = r"""
+import sys
+from gapmap import load_config
+from gapmap._warmup import warm_jit
+print(warm_jit(load_config(sets=[f"run.jit_cache_dir={sys.argv[1]}"]), doublings=0)["compiled"])
+"""
+
+
+@pytest.mark.slow
+def test_warm_jit_fills_jax_cache_so_the_first_run_builds_no_program(tmp_path):
+    """`warm_jit` maps the tiny survey into JAX's persistent cache (``run.jit_cache_dir``); the first ``gapmap run``
+    of another survey with that cache then loads every XLA program it needs, it compiles none."""
+    from gapmap.simulate import simulate_survey
+
+    jit, env = tmp_path / "jit", {**os.environ, "PYTHONPATH": str(REPO), "GAPMAP_WARMUP": "0"}
+    r = subprocess.run([sys.executable, "-c", _WARM_JIT, str(jit)], env=env, cwd=REPO, capture_output=True,
+                       text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert int(r.stdout.split()[-1]) > 0 and any(jit.iterdir())
+    simulate_survey(tmp_path / "other", "tiny", seed=2, n_frames=16)
+    out = tmp_path / "run"
+    r = subprocess.run([sys.executable, "-m", "gapmap", "run", str(tmp_path / "other" / "images"), "--out", str(out),
+                        "--quiet", "--no-pictures", "--set", f"run.jit_cache_dir={jit}"], env=env, cwd=REPO,
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["jit_compilations_process"] > 0
+    assert rep["jit_cache_loads_process"] == rep["jit_compilations_process"], rep["jit_compilations_by_function"]
