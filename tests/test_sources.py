@@ -254,6 +254,20 @@ def test_reader_drops_all_but_the_newest_under_a_slow_consumer():
     assert reader.received == 40 and reader.dropped == 40 - len(got) > 0
 
 
+def test_a_resumed_reader_counts_on_from_the_checkpoint_and_an_older_one_reads_as_none():
+    counts = {"frames_received": 7, "frames_dropped": 3}
+    live = FrameReader(_Slow(5), policy="newest")
+    live.continue_after([], [], counts)
+    old = FrameReader(_Slow(5), policy="newest")
+    old.continue_after([], [], None)  # a checkpoint from before the counts were kept
+    replayed = FrameReader(type("Finished", (_Slow,), {"live": False})(5), depth=0)
+    replayed.continue_after([], [], counts)  # a finished input is read again from its start: counted again
+    for r in (live, old, replayed):
+        list(r)
+    assert live.counts()["frames_received"] == 12 and live.counts()["frames_dropped"] >= 3
+    assert old.counts()["frames_received"] == 5 and replayed.counts() == {"frames_received": 5, "frames_dropped": 0}
+
+
 def test_reader_raises_the_source_error_in_the_consumer():
     def broken():
         yield Frame(0, "a", np.zeros((2, 2), np.uint8), None)
