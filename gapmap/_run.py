@@ -15,9 +15,9 @@ they still line up with the input and its truth (`input_frames`). The frames rea
 feed (`gapmap._keyframes`): for a video or a bag only keyframes become states, the other frames are tracked;
 ``seen`` and the checkpoint count the frames the feed has settled, so a resume replays the ones it still held.
 
-Crash safety: every ``run.checkpoint_every`` mapped frames (later when the last checkpoint is still being written
-or they would take more than ``run.checkpoint_share`` of the time; and on SIGINT / SIGTERM, and at the end) the mapper
-state is written to ``OUT/checkpoint/mapper.npz`` (data only, `gapmap._checkpoint`: what was added since the last
+Crash safety: every ``run.checkpoint_every`` input frames read (a video's tracked frames count too; later when the
+last checkpoint is still being written or they would take more than ``run.checkpoint_share`` of the time; and on
+SIGINT / SIGTERM, and at the end) the mapper state is written to ``OUT/checkpoint/mapper.npz`` (data only, `gapmap._checkpoint`: what was added since the last
 checkpoint appended to ``checkpoint/mapper.chunks``, then the head) and the partial tables are rewritten, each by a
 temporary file and an atomic rename, so a killed run (``kill -9`` too) leaves the last checkpoint and consistent tables
 (``report.json``: ``"complete": false``). Signals are deferred to the next safe point (`gapmap._interrupt`): a frame
@@ -95,6 +95,8 @@ def enable_jit_cache(cfg: Config) -> Path | None:
     jax.config.update("jax_compilation_cache_dir", str(d))
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+    if jax.default_backend() == "cpu":  # XLA's GPU caches put their paths in the key: a moved cache would miss
+        jax.config.update("jax_persistent_cache_enable_xla_caches", "")
     return Path(d)
 
 
@@ -271,14 +273,14 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
     progress.counts = reader.counts
     if ckpt is not None:
         progress.restore(ckpt, log, t_read)  # a state the mapper refuses: one line, the folder as it was
-        reader.continue_after(progress.frames, progress.seen)
+        reader.continue_after(progress.frames, progress.seen, ckpt.get("input_counts"))
         mapper.finished = mapper.finished and reader.replays  # a live run's end is where the next one goes on
     folder.claim(*_TABLES)
+    reader.record_into(folder)
     if watch is not None:
-        watch(mapper, reader)  # the reader counts a live input's drops
+        watch(mapper, reader)  # the reader counts a live input's drops, and reads a resumed run's frames again
     done, seen, rejected, mapped = progress.consumed, progress.seen, progress.rejected, progress.frames
     done = done if reader.replays else 0  # a live input goes on with what arrives
-    reader.record_into(folder)
     bar = _progress(total, done, quiet)
 
     def stop_here() -> dict:
@@ -339,7 +341,9 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                 raise Interrupted(signals.requested, saved=True, told=bool(mapper.n))
             if stop_after is not None and new >= stop_after:
                 return stop_here()
-            if r and mapper.n % every_n == 0 and progress.due():
+            # input frames read, not states: a video's keyframes are a few of its frames (`gapmap._keyframes`);
+            # a checkpoint holds the settled frames and the resume replays those the feed held
+            if consumed % every_n == 0 and mapper.n and progress.due():
                 progress.in_background()
         settle(progress.feed.flush())
         warn_skipped()

@@ -103,6 +103,24 @@ def test_fast_stream_drops_and_the_newest_wins(jpegs, tmp_path, jit_cache_dir):
     assert frames[-1] == len(files) - 1  # the last frame that arrived is mapped: the newest wins
 
 
+def test_a_resumed_live_run_counts_the_frames_and_drops_of_every_session(jpegs, tmp_path, jit_cache_dir):
+    """The checkpoint keeps the input's counts: after ``--resume`` on the same stream URL, report.json counts the
+    frames received and dropped by both sessions (a checkpoint without them reads as none)."""
+    files = sorted(jpegs.iterdir()) * 3  # 60 frames at 60 fps, twice
+    out, args = tmp_path / "r", ("--quiet", "--no-pictures", "--set", "keyframes.mode=off")
+    with MJPEGServer(files, fps=60) as server:
+        gapmap("run", server.url, "--out", out, *args, jit_dir=jit_cache_dir)
+    first = json.loads((out / "report.json").read_text())
+    assert first["frames_received"] == len(files)
+    with MJPEGServer(files, fps=60, port=int(server.url.split(":")[2].split("/")[0])) as again:
+        assert again.url == server.url
+        gapmap("run", server.url, "--out", out, "--resume", *args, jit_dir=jit_cache_dir)
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["frames_received"] == 2 * len(files) and rep["frames_dropped"] >= first["frames_dropped"]
+    assert rep["frames"] + rep["frames_dropped"] + len(rep["skipped_frames"]) == rep["frames_received"]
+    assert rep["frames"] > first["frames"]
+
+
 def test_follow_maps_files_as_they_are_written(jpegs, tmp_path, jit_cache_dir):
     watched = tmp_path / "incoming"
     watched.mkdir()
@@ -234,6 +252,20 @@ def test_reader_drops_all_but_the_newest_under_a_slow_consumer():
         time.sleep(0.02)  # a mapper ten times slower than the source
     assert got[-1] == 39 and got == sorted(got)
     assert reader.received == 40 and reader.dropped == 40 - len(got) > 0
+
+
+def test_a_resumed_reader_counts_on_from_the_checkpoint_and_an_older_one_reads_as_none():
+    counts = {"frames_received": 7, "frames_dropped": 3}
+    live = FrameReader(_Slow(5), policy="newest")
+    live.continue_after([], [], counts)
+    old = FrameReader(_Slow(5), policy="newest")
+    old.continue_after([], [], None)  # a checkpoint from before the counts were kept
+    replayed = FrameReader(type("Finished", (_Slow,), {"live": False})(5), depth=0)
+    replayed.continue_after([], [], counts)  # a finished input is read again from its start: counted again
+    for r in (live, old, replayed):
+        list(r)
+    assert live.counts()["frames_received"] == 12 and live.counts()["frames_dropped"] >= 3
+    assert old.counts()["frames_received"] == 5 and replayed.counts() == {"frames_received": 5, "frames_dropped": 0}
 
 
 def test_reader_raises_the_source_error_in_the_consumer():
