@@ -84,3 +84,45 @@ def test_sparse_hessian_solve_equals_the_dense_implicit_gradient():
     g_dense = jax.grad(lambda pp: -jnp.dot(v, jax.grad(cost)(xf, pp)))(p)
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_dense)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-12)
+
+
+def test_gradient_at_the_mappers_tolerances_matches_central_differences_to_1e_5():
+    """At the config's LM tolerances (rtol = atol = 1e-8) and a mis-set pixel noise (0.1 px: every link far out on
+    the Cauchy loss, where IRLS converges linearly), the host LM stops well short of ``dF/dx = 0``; the Newton
+    polish on the exact Hessian takes it to rounding, so the implicit gradient agrees with central differences of
+    what `params` returns to <= 1e-5 relative (h = 1e-4 in log space). Without the polish it misses 1e-4."""
+    truth, pairs, z, init = lawnmower_problem(width=W, height=H, n_legs=3, per_leg=10, noise=(0, 0, 0, 0),
+                                              virtual_every=4, seed=3)
+    rng = np.random.default_rng(3)
+    base = np.array([0.002, 0.002, 0.5, 0.5])
+    f = np.exp(rng.uniform(np.log(0.05), np.log(20.0), len(pairs)))
+    cov = f[:, None, None] * np.diag(base**2)[None]
+    z = z + np.sqrt(f)[:, None] * base * rng.standard_normal(z.shape)
+    loops = np.flatnonzero(pairs[:, 1] - pairs[:, 0] > 1)
+    for m in loops[[1, len(loops) // 2]]:
+        z[m] = z[m] + np.array([0.02, 0.1, 40.0, -30.0])  # wrong links claiming their usual precision
+    p = NoiseParams(jnp.asarray(np.log(0.1)), jnp.zeros(4), jnp.zeros(4), jnp.zeros(4), jnp.array([1.0, 0.0, 0.0, 0.0]),
+                    jnp.asarray(np.log(3.0)))
+    t = jnp.asarray(truth)
+    objective = lambda x: jnp.mean(corner_sq_errors(x, t, W, H)[1:])  # noqa: E731
+    h = 1e-4
+
+    def check(fc):
+        _, g = fc.value_and_grad(objective, p)
+        val = lambda q: float(objective(jnp.asarray(fc.params(q))))  # noqa: E731
+        rel = []
+        for field, k in (("log_pixel_noise", None), ("log_obs_scale", 2)):
+            a = getattr(p, field)
+            e = jnp.full_like(a, h) if k is None else jnp.zeros_like(a).at[k].set(h)
+            num = (val(dataclasses.replace(p, **{field: a + e})) - val(dataclasses.replace(p, **{field: a - e}))) / (2 * h)
+            ad = float(getattr(g, field) if k is None else getattr(g, field)[k])
+            assert abs(ad) > 1e-4
+            rel.append(abs(num - ad) / abs(ad))
+        return rel
+
+    polished = FinalCorrection(init, pairs, z, cov, W, H, robust_loss="cauchy")  # the config's tolerances
+    rel = check(polished)
+    assert polished.newton_taken >= 1
+    assert max(rel) <= 1e-5, rel
+    raw = check(FinalCorrection(init, pairs, z, cov, W, H, robust_loss="cauchy", newton_steps=0))
+    assert max(raw) > 1e-4, raw  # what the polish mends: the LM's stopping point is no optimum

@@ -14,6 +14,8 @@ frames, so the exact Hessian ``H`` is block sparse with the correction's own pat
 plain JAX give the per-pair ``8x8`` exact Hessians (robust ``rho''`` term included) and the final vector-Jacobian
 product, and the host scatters the blocks into a CSC matrix (`NormalPattern`) and solves ``H v = dL/dx`` with
 SuperLU. Time and memory follow the pairs and the factor's fill, not the square of the frames.
+The host LM stops short of ``g = 0`` (its stopping rule), so Newton steps on the same exact Hessian polish its
+optimum to rounding first (`FinalCorrection`): the gradient is then the derivative of the map it is taken at.
 Only the last stage's optimum (the robust weighted cost) matters: the continuation stages only bring LM there.
 
 ``theta`` is a `NoiseParams`; the pair noise is ``(sigma / sigma0)^2 D C D`` (`_replay._real_noise`), the robust
@@ -61,13 +63,19 @@ class FinalCorrection:
     ``init (N, 4)``: the start and the held frames' values (``fixed``: held, frame 0 first); ``pairs (M, 2)``,
     ``z (M, 4)``: the correction's links; ``cov0 (M, 4, 4)``: their recorded covariances without the
     observation scale, at the recording's pixel noise ``pixel_noise0``; ``width, height``; ``robust_loss``.
-    `params(p)` solves on the host; `value_and_grad(objective, p)` gives ``objective(x*(p))`` and its gradient in
-    ``p`` (a `NoiseParams`) by the implicit function theorem (module docstring).
+    `params(p)` solves on the host and polishes; `value_and_grad(objective, p)` gives ``objective(x*(p))`` and its
+    gradient in ``p`` (a `NoiseParams`) by the implicit function theorem (module docstring).
+
+    The polish: the implicit gradient is exact only where ``dF/dx = 0``, and the host LM stops short of it (IRLS
+    ignores ``rho''``, so along a down-weighted link it converges linearly and stops on ``cost_rtol``). Newton
+    steps on the exact Hessian (the one the gradient solves with anyway) take its optimum to rounding in 1-3 steps
+    (quadratic convergence), so the gradient is the derivative of what `params` returns, and ``params(p)`` is a
+    smooth function of ``p`` (no stopping rule inside a finite difference). ``newton_steps = 0``: the LM's point.
     """
 
     def __init__(self, init, pairs, z, cov0, width: float, height: float, *, fixed: Sequence[int] = (0,),
                  robust_loss: str = "cauchy", pixel_noise0: float = 1.0, max_steps: int = 100, rtol: float = 1e-8,
-                 atol: float = 1e-8):
+                 atol: float = 1e-8, newton_steps: int = 6):
         self.init = np.asarray(init, np.float64)
         self.pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
         self.z = np.asarray(z, np.float64).reshape(-1, 4)
@@ -76,31 +84,44 @@ class FinalCorrection:
         self.fixed = tuple(int(f) for f in fixed)
         self.loss, self.sigma0 = str(robust_loss), float(pixel_noise0)
         self.lm = dict(max_steps=int(max_steps), rtol=float(rtol), atol=float(atol))
+        self.newton_steps = int(newton_steps)
         mask = np.ones(len(self.init), bool)
         mask[list(self.fixed)] = False
         self.free = np.flatnonzero(mask)
+        self.newton_taken = 0  # Newton steps of the last `params` (a diagnostic)
         self._grad = {}
+        self._programs = None
 
     def pair_cov(self, p: NoiseParams) -> np.ndarray:
         return np.asarray(_real_noise(p, jnp.asarray(self.cov0), self.sigma0))
 
-    def params(self, p: NoiseParams) -> np.ndarray:
-        """``(N, 4)`` the corrected trajectory under ``p`` (the host solver, the mapper's correction)."""
+    def host_params(self, p: NoiseParams) -> np.ndarray:
+        """``(N, 4)`` the host solver's corrected trajectory under ``p`` (the mapper's correction, unpolished)."""
         return correct_trajectory(self.init, self.pairs, self.z, *self.size, fixed=self.fixed, cost="weighted",
                                   pair_cov=self.pair_cov(p), robust_loss=self.loss,
                                   robust_scale=float(np.exp(np.asarray(p.log_robust_scale))), covariance=False,
                                   **self.lm).params
 
+    def params(self, p: NoiseParams) -> np.ndarray:
+        """``(N, 4)`` the corrected trajectory under ``p``: the host solve, polished by Newton (class docstring)."""
+        return self._optimum(p)[0]
+
     def value_and_grad(self, objective: Callable[[jax.Array], jax.Array], p: NoiseParams):
         """``(objective(x*), d objective / d p)``; ``objective(params (N, 4)) -> scalar`` in JAX (compiled once
         per objective, by identity)."""
-        x = self.params(p)
+        x, lu = self._optimum(p)
         fn = self._grad.get(id(objective))
         if fn is None:
-            fn = self._grad[id(objective)] = (objective, self._implicit(objective))
-        return fn[1](jnp.asarray(x), p)
+            fn = self._grad[id(objective)] = (objective, self._objective_grad(objective))
+        value, dl = fn[1](jnp.asarray(x))
+        v = lu.solve(np.asarray(dl)) if lu is not None else np.zeros(0)
+        return value, self._compiled()[1](jnp.asarray(x), p, jnp.asarray(v))
 
-    def _implicit(self, objective):
+    # ------------------------------------------------------------------------------------------- internals
+    def _compiled(self):
+        """``(pair_terms, theta_gradient, pattern)``: two jit programs of this survey's shapes, compiled once."""
+        if self._programs is not None:
+            return self._programs
         pts = geometry.corners(*self.size)
         free, pairs, z, cov0 = (jnp.asarray(a) for a in (self.free, self.pairs, self.z, self.cov0))
         loss, sigma0 = self.loss, self.sigma0
@@ -113,30 +134,70 @@ class FinalCorrection:
             return robust_rho(jnp.sum(r**2), loss, scale)
 
         @jax.jit
-        def linear_system(x, p):
-            """``(value, dL/dx_free (4F,), per-pair exact Hessians (M, 8, 8))``."""
-            xf = x[free].reshape(-1)
-            value, dl = jax.value_and_grad(lambda xf_: objective(x.at[free].set(xf_.reshape(-1, 4))))(xf)
+        def pair_terms(x, p):
+            """``(cost, per-pair gradients (M, 8), per-pair exact Hessians (M, 8, 8))`` of the weighted robust
+            cost at ``x (N, 4)`` (robust ``rho''`` term included)."""
             white = whitening(z, _real_noise(p, cov0, sigma0), pts)
             x8 = jnp.concatenate([x[pairs[:, 0]], x[pairs[:, 1]]], -1)
-            blocks = jax.vmap(jax.hessian(pair_cost), in_axes=(0, 0, 0, None))(x8, z, white,
-                                                                              jnp.exp(p.log_robust_scale))
-            return value, dl, blocks
+            scale = jnp.exp(p.log_robust_scale)
+            vals, grads = jax.vmap(jax.value_and_grad(pair_cost), in_axes=(0, 0, 0, None))(x8, z, white, scale)
+            blocks = jax.vmap(jax.hessian(pair_cost), in_axes=(0, 0, 0, None))(x8, z, white, scale)
+            return jnp.sum(vals), grads, blocks
 
         @jax.jit
         def theta_gradient(x, p, v):
+            """``-d/dtheta [v . dF/dx(x, theta)]`` with ``v`` held: the implicit gradient."""
             cost = lambda xf, pp: _weighted_cost(xf, pp, x, free, pairs, z, cov0, pts, loss, sigma0)  # noqa: E731
             xf = x[free].reshape(-1)
             return jax.grad(lambda pp: -jnp.dot(v, jax.grad(cost)(xf, pp)))(p)
 
-        def run(x, p):
-            value, dl, blocks = linear_system(x, p)
-            data, _ = pattern.assemble(np.asarray(blocks), np.zeros((len(self.pairs), 8)))
-            H = pattern.matrix(data)
-            v = spla.splu(0.5 * (H + H.T).tocsc()).solve(np.asarray(dl)) if pattern.n else np.zeros(0)
-            return value, theta_gradient(x, p, jnp.asarray(v))
+        self._programs = (pair_terms, theta_gradient, pattern)
+        return self._programs
+
+    def _objective_grad(self, objective):
+        free = jnp.asarray(self.free)
+
+        @jax.jit
+        def run(x):
+            """``(value, dL/dx_free (4F,))``."""
+            xf = x[free].reshape(-1)
+            return jax.value_and_grad(lambda xf_: objective(x.at[free].set(xf_.reshape(-1, 4))))(xf)
 
         return run
+
+    def _optimum(self, p: NoiseParams):
+        """``(x (N, 4), LU of the exact Hessian at x over the free variables, or None when nothing is free)``:
+        the host solve, then Newton steps on the exact Hessian while they shrink the gradient (class docstring).
+        A step that does not lower the gradient's max-norm is not taken (rounding reached: the point before it
+        is kept, with its factor)."""
+        x = self.host_params(p)
+        pair_terms, _, pattern = self._compiled()
+        self.newton_taken = 0
+        if not pattern.n:
+            return x, None
+        free = self.free
+        best = None
+        for k in range(self.newton_steps + 1):
+            _, grads, blocks = pair_terms(jnp.asarray(x), p)
+            data, g = pattern.assemble(np.asarray(blocks), np.asarray(grads))
+            gmax = float(np.max(np.abs(g)))
+            if best is not None and not gmax < best[2]:
+                self.newton_taken -= 1  # no progress: rounding reached at the previous point
+                break
+            H = pattern.matrix(data)
+            lu = spla.splu(0.5 * (H + H.T).tocsc())
+            best = (x, lu, gmax)
+            if k == self.newton_steps:
+                break
+            dx = lu.solve(-g)
+            if not (np.all(np.isfinite(dx)) and float(-g @ dx) > 0.0):
+                break  # not a descent direction: the exact Hessian is not positive definite here; keep the point
+            if float(np.max(np.abs(dx) / (1.0 + np.abs(x[free].reshape(-1))))) <= 1e-15:
+                break  # at rounding already
+            x = x.copy()
+            x[free] = x[free] + dx.reshape(-1, 4)
+            self.newton_taken += 1
+        return best[0], best[1]
 
 
 def final_correction_of(events, init, width: float, height: float, cfg: dict) -> FinalCorrection | None:
