@@ -269,6 +269,7 @@ def _tune(args, cfg, out: Path) -> int:
                "selected_by": res.selected_by, "validation_history": res.validation_history,
                "prior": common["prior"], "prior_history": res.prior_history,
                "steps": res.steps, "stopped": res.stopped, "history": res.history, "grad_norms": res.grad_norms,
+               "step_seconds": res.step_seconds,
                "before": res.initial.values(), "after": res.params.values(), "overrides": overrides,
                "path": [q.values() for q in res.path], "run_command": advice,
                "correction_cost": cfg["correction"].get("cost", "paper"),

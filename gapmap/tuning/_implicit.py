@@ -184,6 +184,7 @@ class FinalCorrection:
             if best is not None and not gmax < best[2]:
                 self.newton_taken -= 1  # no progress: rounding reached at the previous point
                 break
+            best = lu = None  # one factor at a time (its fill is the memory of this gradient)
             H = pattern.matrix(data)
             lu = spla.splu(0.5 * (H + H.T).tocsc())
             best = (x, lu, gmax)

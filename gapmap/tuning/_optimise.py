@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import time
 from dataclasses import dataclass, field
 from typing import Callable, Sequence
 
@@ -40,7 +41,8 @@ class TuneResult:
     parameters; step 0, the start, included, and a later step only when strictly lower: the selected values are
     never worse than the start ON VALIDATION). ``prior_history``: the prior's penalty at every step (zeros without
     one). ``path``: the parameters of every finite step (``path[best_step] == params``). ``best_step == 0`` with
-    ``stopped == "steps"`` is no failure: no step improved on the start."""
+    ``stopped == "steps"`` is no failure: no step improved on the start. ``step_seconds``: wall time of each
+    evaluation of the value and gradient (the first includes compilation; validation not included)."""
 
     params: NoiseParams
     initial: NoiseParams
@@ -56,6 +58,7 @@ class TuneResult:
     validation_history: list[float] = field(default_factory=list)
     prior_history: list[float] = field(default_factory=list)
     path: list[NoiseParams] = field(default_factory=list)
+    step_seconds: list[float] = field(default_factory=list)
 
     @property
     def best_validation(self) -> float | None:
@@ -124,12 +127,15 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
         return jax.tree.map(jnp.clip, d, lo, hi), s
 
     d, state = diff0, opt.init(diff0)
-    history, gnorms, vhist, phist, chosen = [], [], [], [], []
+    history, gnorms, vhist, phist, chosen, seconds = [], [], [], [], [], []
     weight = 0.0
     stopped = "steps"
     for k in range(int(steps) + 1):
+        t0 = time.perf_counter()
         v, g = vg(d)
         v = float(v)
+        g = jax.block_until_ready(g)
+        seconds.append(time.perf_counter() - t0)
         if k == 0 and prior > 0 and np.isfinite(v):
             weight = float(prior) * abs(v)
         pv, pg = penalty(d, weight)
@@ -157,4 +163,4 @@ def tune(objective: Callable[[NoiseParams], jax.Array], p0: NoiseParams, trainab
     return TuneResult(eqx.combine(best_d, static), p0, history, gnorms, history[0],
                       float(history[best_step]) if chosen else float("nan"), best_step, len(history) - 1, trainable,
                       stopped, "validation" if validate is not None else "training", vhist, phist,
-                      [eqx.combine(c, static) for c in chosen])
+                      [eqx.combine(c, static) for c in chosen], seconds)
