@@ -68,7 +68,7 @@ class FinalCorrection:
 
     The polish: the implicit gradient is exact only where ``dF/dx = 0``, and the host LM stops short of it (IRLS
     ignores ``rho''``, so along a down-weighted link it converges linearly and stops on ``cost_rtol``). Newton
-    steps on the exact Hessian (the one the gradient solves with anyway) take its optimum to rounding in 1-3 steps
+    steps on the exact Hessian (the one the gradient solves with anyway) take its optimum to rounding in a few steps
     (quadratic convergence), so the gradient is the derivative of what `params` returns, and ``params(p)`` is a
     smooth function of ``p`` (no stopping rule inside a finite difference). ``newton_steps = 0``: the LM's point.
     """
