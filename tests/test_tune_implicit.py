@@ -124,5 +124,6 @@ def test_gradient_at_the_mappers_tolerances_matches_central_differences_to_1e_5(
     rel = check(polished)
     assert polished.newton_taken >= 1
     assert max(rel) <= 1e-5, rel
-    raw = check(FinalCorrection(init, pairs, z, cov, W, H, robust_loss="cauchy", newton_steps=0))
+    polished.newton_steps = 0  # the host LM's point, through the same compiled programs
+    raw = check(polished)
     assert max(raw) > 1e-4, raw  # what the polish mends: the LM's stopping point is no optimum
