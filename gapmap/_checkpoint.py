@@ -64,6 +64,8 @@ _ACTIVE = {"count": int, "x": ("array", _F, (None, 4)), "marg": ("array", _F, (N
            "slot": ("array", "i", (None,)), "P": ("array", _F, (None, None)), "U": ("array", _F, (None, None)),
            "slot_frame": ("array", "i", (None,)), "stamp": ("array", "i", (None,)), "clock": int, "evictions": int,
            "readmissions": int, "corrections": int}
+_ACTIVE_SQRT = {**{k: v for k, v in _ACTIVE.items() if k not in ("P", "U")}, "S": ("array", _F, (None, None)),
+                "colfree": ("array", "b", (None,))}
 
 
 def _keys(d: dict, spec: dict, where: str) -> None:
@@ -112,6 +114,12 @@ def check_mapper_state(m: dict) -> None:
         if est["P"].shape != (S4, S4) or S4 % 4 or est["U"].shape[0] != S4 \
                 or not (len(est["x"]) == len(est["marg"]) == len(est["slot"]) == c) \
                 or len(est["slot_frame"]) != S4 // 4 or len(est["stamp"]) != S4 // 4:
+            raise DataFileError("estimator state: shapes that do not agree with its frame count")
+    elif m["backend"] == "active_sqrt":
+        _keys(est, _ACTIVE_SQRT, "estimator state")
+        c, S4 = est["count"], est["S"].shape[0]
+        if S4 % 4 or est["S"].shape[1] != 4 * len(est["colfree"]) or len(est["slot_frame"]) != S4 // 4 - 1 \
+                or not (len(est["x"]) == len(est["marg"]) == len(est["slot"]) == c):
             raise DataFileError("estimator state: shapes that do not agree with its frame count")
     else:
         _keys(est, _DENSE, "estimator state")

@@ -74,7 +74,7 @@ def check_state(m, d) -> None:
                 or any(not 0 <= int(w.frame) < max(n, 1) for w in v):
             _fail(f"a waiting frame of the bridge ({a}, {b}) is not among its {n} frames")
     est = d["estimator"]
-    means = est["x"] if m.backend_name == "active_set" else est["mean"]
+    means = est["x"] if m.backend_name in ("active_set", "active_sqrt") else est["mean"]
     if not np.all(np.isfinite(means)):
         _fail("the estimator's means are not all finite")
     if m.backend_name == "active_set":

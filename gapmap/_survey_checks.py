@@ -31,7 +31,7 @@ def check_survey_memory(n_frames: int | None, cfg: Config, memory: int | None = 
         return
     memory = physical_memory() if memory is None else memory
     f = cfg["filter"]
-    if choose_backend(f, n_frames) == "active_set":
+    if choose_backend(f, n_frames) in ("active_set", "active_sqrt"):
         slots = min(int(f["active_frames"]), n_frames)
         filt = 2 * (4 * slots) ** 2 * 8 + n_frames * 20 * 8
     else:

@@ -170,12 +170,28 @@ class ActiveSetEKF(Backend):
             self._evict(slot)
         else:
             slot = int(free[0])
-        b = _blk([slot])
-        self._P[np.ix_(b, b)] = cov
+        self._place(slot, cov)
         self._slot[f] = slot
         self._slot_frame[slot] = f
         self._clock += 1
         self._stamp[slot] = self._clock
+
+    def _place(self, slot: int, cov: np.ndarray) -> None:
+        """Write ``cov (4, 4)`` as the free ``slot``'s block (its cross-covariances are zero already)."""
+        b = _blk([slot])
+        self._P[np.ix_(b, b)] = cov
+
+    def _reset(self, blocks: dict, joint=None) -> None:
+        """Replace the active covariance by the diagonal ``blocks {slot: (4, 4)}`` and, when given, ``joint =
+        (slots (m,), cov (4m, 4m))`` over those slots (zero between anything else)."""
+        self._r = 0
+        self._P[:] = 0.0
+        for s, blk in blocks.items():
+            b = _blk([s])
+            self._P[np.ix_(b, b)] = blk
+        if joint is not None:
+            bs = _blk(joint[0])
+            self._P[np.ix_(bs, bs)] = joint[1]
 
     def _sub(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """``P[rows][:, cols]`` (scalar indices) of the symmetric P, whose LOWER triangle alone is kept (`dsyrk`)."""
@@ -184,6 +200,10 @@ class ActiveSetEKF(Backend):
         if self._r:
             out -= self._U[rows, : self._r] @ self._U[cols, : self._r].T
         return out
+
+    def _diagonal(self, slots) -> dict:
+        """``{slot: (4, 4)}`` the active blocks of ``slots``."""
+        return {int(s): self._sub(_blk([s]), _blk([s])) for s in slots}
 
     def _block(self, f: int) -> np.ndarray:
         """``(4, 4)`` frame f's marginal: its active block, its kept marginal, or zero (frame 0)."""
@@ -391,14 +411,7 @@ class ActiveSetEKF(Backend):
         self._x[F, 1] = host.wrap_angle(self._x[F, 1])
         # the solved frames' joint covariance; every other active frame keeps its marginal, uncorrelated
         used = np.flatnonzero(self._slot_frame >= 0)
-        diag = {int(s): self._sub(_blk([s]), _blk([s])) for s in used}
-        self._r = 0
-        self._P[:] = 0.0
-        for s, blk in diag.items():
-            b = _blk([s])
-            self._P[np.ix_(b, b)] = blk
-        bs = _blk(self._slot[F])
-        self._P[np.ix_(bs, bs)] = 0.5 * (covF + covF.T)
+        self._reset(self._diagonal(used), (self._slot[F], 0.5 * (covF + covF.T)))
         self.corrections += 1
         return CorrectionOutcome(float(res.cost), float(res.initial_cost), int(res.steps), bool(res.converged))
 
@@ -418,12 +431,8 @@ class ActiveSetEKF(Backend):
         marginals = np.asarray(marginals, np.float64).reshape(n, 4, 4)
         self._marg[1:n] = marginals[1:n]
         used = np.flatnonzero((self._slot_frame >= 0))
-        self._r = 0
-        self._P[:] = 0.0
-        for s in used:
-            f = int(self._slot_frame[s])
-            b = _blk([s])
-            self._P[np.ix_(b, b)] = marginals[f] if f < n else self._marg[f]
+        self._reset({int(s): marginals[f] if f < n else self._marg[f]
+                     for s, f in zip(used, self._slot_frame[used].tolist())})
 
     # ------------------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:

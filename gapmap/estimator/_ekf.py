@@ -147,10 +147,10 @@ def _n_blocks(count: jax.Array, rows_per_frame_block: int, total_blocks: int, dy
 
 
 def _factor_passes(S: jax.Array, A: jax.Array, u: jax.Array, FAt: jax.Array, count: jax.Array, dynamic: bool):
-    """``(S - (S A) FAt, S u)`` for ``S (n, n)``, ``A (n, r)``, ``u (n,)``, ``FAt (r, n)``: ``S [A | u]`` as one
+    """``(S - (S A) FAt, S u)`` for ``S (n, w)``, ``A (w, r)``, ``u (w,)``, ``FAt (r, w)``: ``S [A | u]`` as one
     big (multi-threaded) GEMM, then the blocked in-place correction of the rows in use (``S - (S A) FAt``
     as written would materialise the product and read S once more)."""
-    n, r = A.shape
+    n, r = S.shape[0], A.shape[1]
     SAu = S @ jnp.concatenate([A, u[:, None]], 1)
     bs = _row_block(n, 128)
 
@@ -213,7 +213,7 @@ def _update_core(state: FilterState, i, j, z, R, mask, iterations: int, dynamic:
     m = mask[:, None, None]
     R = jnp.where(m, R, jnp.eye(4, dtype=x0.dtype))  # masked rows: a harmless unit noise, zero H and innovation
     Lr = (jnp.eye(K, dtype=x0.dtype)[:, None, :, None] * jnp.linalg.cholesky(R)[:, :, None, :]).reshape(4 * K, 4 * K)
-    Sr = S.reshape(C4 // 4, 4, C4)
+    Sr = S.reshape(C4 // 4, 4, S.shape[1])  # S may have more columns than rows (`ActiveSetSqrtEKF`)
     Si, Sj = Sr[i], Sr[j]  # (K, 4, 4C): the only rows of S the linearisation needs
     x0i, x0j = x0[i], x0[j]
     xi, xj = x0i, x0j
@@ -226,7 +226,7 @@ def _update_core(state: FilterState, i, j, z, R, mask, iterations: int, dynamic:
              - jnp.einsum("kab,kb->ka", Ji, geometry.difference(x0i, xi))
              - jnp.einsum("kab,kb->ka", Jj, geometry.difference(x0j, xj)))
         y = jnp.where(mask[:, None], y, 0.0).reshape(-1)
-        At = (jnp.einsum("kab,kbn->kan", Ji, Si) + jnp.einsum("kab,kbn->kan", Jj, Sj)).reshape(-1, C4)  # H S
+        At = (jnp.einsum("kab,kbn->kan", Ji, Si) + jnp.einsum("kab,kbn->kan", Jj, Sj)).reshape(4 * K, -1)  # H S
         L = jnp.linalg.cholesky(At @ At.T + Lr @ Lr.T)  # Sigma = H P H^T + R
         if it == 0:
             w = jax.scipy.linalg.solve_triangular(L, y, lower=True)

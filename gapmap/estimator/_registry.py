@@ -4,10 +4,12 @@ from __future__ import annotations
 
 from .._schema import check
 from ._active import ActiveSetEKF
+from ._active_sqrt import ActiveSetSqrtEKF
 from ._backend import Backend
 from ._dense import DenseEKF
 
-BACKENDS: dict[str, type[Backend]] = {DenseEKF.name: DenseEKF, ActiveSetEKF.name: ActiveSetEKF}
+BACKENDS: dict[str, type[Backend]] = {DenseEKF.name: DenseEKF, ActiveSetEKF.name: ActiveSetEKF,
+                                      ActiveSetSqrtEKF.name: ActiveSetSqrtEKF}
 
 
 def choose_backend(filter_cfg: dict, expected_frames: int | None = None) -> str:
