@@ -536,7 +536,7 @@ def state_types() -> Registry:
                                "grey": (np.ndarray, type(None)), "proc_scale": (tuple, type(None))}),
         record(Observations, {"i": _arr("iu", None), "j": _arr("iu", None), "z": _arr(f8, None, 4),
                               "R": _arr(f8, None, 4, 4), "mask": _arr("b", None)}),
-        record(Init, {"frame": INT, "capacity": INT}),
+        record(Init, {"frame": INT, "capacity": INT, "backend": str, "active_frames": INT}),
         record(Augment, {"frame": INT, "mean": _arr(f8, 4), "std": _arr(f8, 4)}),
         record(Recentre, {"frame": INT, "mean": _arr(f8, 4), "source": INT, "piece": (tuple, type(None))}),
         record(Update, {"frame": INT, "obs": Observations, "kind": list, "points_i": list, "points_j": list,

@@ -4,7 +4,8 @@
 Every decision (which pairs were attempted, which matched, when a correction ran) is frozen here; what depends
 on the noise model (means, covariances, innovations) is what a replay recomputes. Arrays are numpy, ORIGINAL px.
 
-- `Init`: frame 0 is the identity with zero covariance; the filter's first capacity.
+- `Init`: frame 0 is the identity with zero covariance; the filter's first capacity; the back-end that ran and
+  its active set's size (what a replay must replay).
 - `Augment`: frame k appended with the generic values ``mean``, ``std`` (``[s, theta, tx, ty]``).
 - `Recentre`: before frame k's stacked update its mean was set to ``x_source (+) z_source,k``. With ``piece =
   (first, last)`` (a bridge integrated frames later, `gapmap._bridges`): the frames ``first..last`` (frame k's piece,
@@ -37,6 +38,8 @@ class Init:
     type: ClassVar[str] = "init"
     frame: int
     capacity: int
+    backend: str = "dense_ekf"  # the estimator back-end that ran (``filter.backend`` as chosen)
+    active_frames: int = 0      # its active set's size (the active-set back-ends; 0: none)
 
 
 @dataclass(frozen=True)
@@ -98,7 +101,8 @@ def as_event(ev) -> Event:
         return ev
     t = ev["type"]
     if t == "init":
-        return Init(int(ev["frame"]), int(ev["capacity"]))
+        return Init(int(ev["frame"]), int(ev["capacity"]), str(ev.get("backend", "dense_ekf")),
+                    int(ev.get("active_frames", 0)))
     if t == "augment":
         return Augment(int(ev["frame"]), np.asarray(ev["mean"], np.float64), np.asarray(ev["std"], np.float64))
     if t == "recentre":

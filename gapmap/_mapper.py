@@ -196,7 +196,8 @@ class OnlineMapper:
         self._links: list[Link] = []                          # real links, in the order they were made
         self._degree: list[int] = []                           # real links per frame
         self.pairs: list[PairRow] = []
-        self.events: list = [Init(0, p.capacity0)]
+        self.events: list = [Init(0, p.capacity0, self.backend_name,
+                                   int(getattr(self.estimator, "active_frames", 0)))]
         self.flag = 0
         self._last_correction = 0
         self.counts = dict(successfully_matched_pairs=0, unsuccessful_attempts=0, virtual_links_added=0,
@@ -205,6 +206,7 @@ class OnlineMapper:
                            prior_guided_attempts=0, prior_guided_matched=0, corrections_skipped_isolated=0)
         self.timings = {s: 0.0 for s in STAGES}
         self.latencies: list[float] = []
+        self.update_times: list[float] = []  # the update stage per frame, s (this process's frames: not checkpointed)
         self.bridge_waits: list[float] = []  # s the mapper waited for the bridge worker, per integrated bridge
         self._compiles = 0
         self.compile_counts: dict[str, int] = {}  # XLA compilations inside this mapper, per function
@@ -278,6 +280,7 @@ class OnlineMapper:
             self.timings[s] += v
         report.latency_s = time.perf_counter() - t_start
         self.latencies.append(report.latency_s)
+        self.update_times.append(report.timings.get("update", 0.0))
         self._count_compiles(c0)
         return report
 

@@ -59,6 +59,7 @@ def report(m) -> dict:
         "runtime_s": float(sum(m.latencies) + m._finish_time),
         "stage_timings_s": {s: float(v) for s, v in m.timings.items()},
         "latency_ms": percentiles_ms(m.latencies),
+        "update_ms": percentiles_ms(m.update_times),  # the estimator update's own time per frame
         # the waits for the bridge worker at the due frames (loop.defer_frames): all near 0 when it keeps up
         "bridge_wait_ms": percentiles_ms(m.bridge_waits),
         "jit_compilations": int(m._compiles),
