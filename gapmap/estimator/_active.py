@@ -363,19 +363,18 @@ class ActiveSetEKF(Backend):
         return C
 
     # -------------------------------------------------------------------------------------- correction
-    def correct(self, problem: CorrectionProblem) -> CorrectionOutcome | None:
-        """The paper's correction (`correct_trajectory` with ``problem.options``) bounded to the active frames:
-        every real link with an end in A; the frames at the other end, and ``problem.fixed``, held. None if the
-        solve fails (the estimate is kept)."""
-        p = problem
-        pairs = np.asarray(p.pairs, np.int64).reshape(-1, 2)
+    def _bounded(self, n: int, pairs: np.ndarray, fixed):
+        """The bounded correction's problem (None: nothing to solve): ``F`` the solved frames (active, linked,
+        not fixed; ascending), ``inF (count,)``, ``use (M,)`` the pairs with an end in F, ``sub`` F and its
+        boundary (ascending), ``loc (count,)`` their local index, ``held`` the boundary's local indices,
+        ``bound`` the boundary frames not in ``fixed`` (their mean marginal is the common-mode term)."""
         if not len(pairs):
             return None
-        fixed = set(int(f) for f in p.fixed) | {0}
+        fixed = set(int(f) for f in fixed) | {0}
         linked = np.zeros(self._n, bool)
         linked[pairs.reshape(-1)] = True
         act = self._slot_frame[self._slot_frame >= 0]
-        F = np.sort(np.array([f for f in act if f < p.n and linked[f] and f not in fixed], np.int64))
+        F = np.sort(np.array([f for f in act if f < n and linked[f] and f not in fixed], np.int64))
         if not len(F):
             return None
         inF = np.zeros(self._n, bool)
@@ -385,6 +384,19 @@ class ActiveSetEKF(Backend):
         loc = np.full(self._n, -1, np.int64)
         loc[sub] = np.arange(len(sub))
         held = [int(loc[f]) for f in sub if not inF[f]]
+        bound = [int(f) for f in sub if not inF[f] and f not in fixed]
+        return F, inF, use, sub, loc, held, bound
+
+    def correct(self, problem: CorrectionProblem) -> CorrectionOutcome | None:
+        """The paper's correction (`correct_trajectory` with ``problem.options``) bounded to the active frames:
+        every real link with an end in A; the frames at the other end, and ``problem.fixed``, held. None if the
+        solve fails (the estimate is kept)."""
+        p = problem
+        pairs = np.asarray(p.pairs, np.int64).reshape(-1, 2)
+        sel = self._bounded(p.n, pairs, p.fixed)
+        if sel is None:
+            return None
+        F, inF, use, sub, loc, held, bound = sel
         opts = {k: v for k, v in dict(p.options).items() if k not in ("fixed", "covariance", "sqrt_covariance")}
         if opts.get("cost") == "weighted":
             opts["pair_cov"] = np.asarray(p.pair_cov, np.float64).reshape(-1, 4, 4)[use]
@@ -403,7 +415,6 @@ class ActiveSetEKF(Backend):
         covF = cov[np.ix_(bF, bF)]
         # The held boundary frames are uncertain too: their mean kept marginal as a common-mode term (the piece
         # moves with them). It cancels in the relative quantities the search uses.
-        bound = [int(f) for f in sub if not inF[f] and f not in fixed]
         if bound:
             B = np.mean([self._block(f) for f in bound], axis=0)
             covF = covF + np.kron(np.ones((len(F), len(F))), B)

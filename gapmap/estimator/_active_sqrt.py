@@ -23,7 +23,6 @@ Means stay on the host (as `ActiveSetEKF`'s: every frame's, ``(N, 4)``); an upda
 
 from __future__ import annotations
 
-from functools import partial
 from typing import ClassVar
 
 import jax
@@ -38,19 +37,30 @@ from ._observations import Observations
 _IDENTITY = np.array([1.0, 0.0, 0.0, 0.0])
 
 
-@partial(jax.jit, donate_argnums=0)
-def _write_block(S: jax.Array, row: jax.Array, col: jax.Array, L: jax.Array) -> jax.Array:
-    """``S`` with row block ``row`` zero but for ``L (4, 4)`` in column block ``col``."""
+def write_block(S: jax.Array, row, col, L: jax.Array) -> jax.Array:
+    """``S`` with row block ``row`` zero but for ``L (4, 4)`` in column block ``col`` (an admission)."""
     r = jnp.zeros((4, S.shape[1]), S.dtype)
-    r = jax.lax.dynamic_update_slice(r, L.astype(S.dtype), (jnp.int32(0), 4 * col))
-    return jax.lax.dynamic_update_slice(S, r, (4 * row, jnp.int32(0)))
+    r = jax.lax.dynamic_update_slice(r, L.astype(S.dtype), (jnp.int32(0), 4 * jnp.int32(col)))
+    return jax.lax.dynamic_update_slice(S, r, (4 * jnp.int32(row), jnp.int32(0)))
 
 
-@partial(jax.jit, donate_argnums=0)
-def _clear_block(S: jax.Array, row: jax.Array):
+def clear_block(S: jax.Array, row):
     """``(S with row block ``row`` zero, that block's marginal (4, 4))``: marginalising the frame out."""
-    r = jax.lax.dynamic_slice(S, (4 * row, jnp.int32(0)), (4, S.shape[1]))
-    return jax.lax.dynamic_update_slice(S, jnp.zeros_like(r), (4 * row, jnp.int32(0))), r @ r.T
+    r = jax.lax.dynamic_slice(S, (4 * jnp.int32(row), jnp.int32(0)), (4, S.shape[1]))
+    return jax.lax.dynamic_update_slice(S, jnp.zeros_like(r), (4 * jnp.int32(row), jnp.int32(0))), r @ r.T
+
+
+def compact_factor(S: jax.Array, order: jax.Array) -> jax.Array:
+    """An equal factor (``S' S'^T = S S^T``) whose columns past the occupied rows are zero: ``order`` puts the
+    rows in use first (zero rows last); the QR of ``S[order]^T`` leaves the zero rows' columns zero, exactly."""
+    n = S.shape[0]
+    R = jnp.linalg.qr(S[order].T, mode="r")  # (n, n): R^T R = S S^T in the order
+    return jnp.zeros_like(S).at[order, :n].set(R.T)
+
+
+_write_block = jax.jit(write_block, donate_argnums=0)
+_clear_block = jax.jit(clear_block, donate_argnums=0)
+_compact = jax.jit(compact_factor, donate_argnums=0)
 
 
 @jax.jit
@@ -59,15 +69,6 @@ def _blocks(S: jax.Array, rows: jax.Array, ref: jax.Array):
     Sr = S.reshape(S.shape[0] // 4, 4, S.shape[1])
     So, Sk = Sr[rows], Sr[ref]
     return So @ jnp.swapaxes(So, 1, 2), So @ Sk.T, Sk @ Sk.T
-
-
-@partial(jax.jit, donate_argnums=0)
-def _compact(S: jax.Array, order: jax.Array) -> jax.Array:
-    """An equal factor (``S' S'^T = S S^T``) whose columns past the occupied rows are zero: ``order`` puts the
-    rows in use first (zero rows last); the QR of ``S[order]^T`` leaves the zero rows' columns zero, exactly."""
-    n = S.shape[0]
-    R = jnp.linalg.qr(S[order].T, mode="r")  # (n, n): R^T R = S S^T in the order
-    return jnp.zeros_like(S).at[order, :n].set(R.T)
 
 
 class ActiveSetSqrtEKF(ActiveSetEKF):
@@ -109,39 +110,51 @@ class ActiveSetSqrtEKF(ActiveSetEKF):
         self._slot_frame[slot] = -1
         self.evictions += 1
 
-    def _place(self, slot: int, cov: np.ndarray) -> None:
+    def _column(self) -> int:
+        """A free column block for an admission (taken), after a compaction when none is left (host only)."""
         free = np.flatnonzero(self._colfree)
         if not len(free):
             self._compact()
             free = np.flatnonzero(self._colfree)
         c = int(free[0])
-        self._S = _write_block(self._S, np.int32(slot + 1), np.int32(c), _psd_chol(np.asarray(cov, np.float64)))
         self._colfree[c] = False
+        return c
 
-    def _compact(self) -> None:
+    def _compact_order(self) -> np.ndarray:
+        """The rows' order of a compaction (occupied row blocks first), the free columns after it (host only)."""
         occ = np.zeros(self.active_frames + 1, bool)
         occ[1:] = self._slot_frame >= 0
         blocks = np.concatenate([np.flatnonzero(occ), np.flatnonzero(~occ)])
-        self._S = _compact(self._S, _blk(blocks).astype(np.int32))
         self._colfree[:] = True
         self._colfree[: int(occ.sum())] = False
         self.compactions += 1
+        return _blk(blocks).astype(np.int32)
+
+    def _reset_columns(self, slots) -> None:
+        """After `_reset` of the slots ``slots``: each holds its own column block (host only)."""
+        self._colfree[:] = True
+        self._colfree[np.asarray(list(slots), np.int64) + 1] = False
+
+    def _place(self, slot: int, cov: np.ndarray) -> None:
+        c = self._column()
+        self._S = _write_block(self._S, np.int32(slot + 1), np.int32(c), _psd_chol(np.asarray(cov, np.float64)))
+
+    def _compact(self) -> None:
+        self._S = _compact(self._S, self._compact_order())
 
     def _reset(self, blocks: dict, joint=None) -> None:
         """A new factor, built on the host: each block's factor in its own slot's columns (disjoint columns, so no
         cross terms); ``joint``'s factor over its slots' columns."""
         S = np.zeros(self._S.shape)
-        self._colfree[:] = True
         for s, blk in blocks.items():
             b = _blk([s + 1])
             S[np.ix_(b, b)] = _psd_chol(np.asarray(blk, np.float64))
-            self._colfree[s + 1] = False
         if joint is not None:
             slots, cov = np.asarray(joint[0], np.int64), np.asarray(joint[1], np.float64)
             b = _blk(slots + 1)
             S[b, :] = 0.0
             S[np.ix_(b, b)] = _psd_chol(cov)
-            self._colfree[slots + 1] = False
+        self._reset_columns(set(blocks) | (set() if joint is None else set(np.asarray(joint[0]).tolist())))
         self._S = jax.device_put(S)
 
     def _sub(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:

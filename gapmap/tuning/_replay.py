@@ -50,6 +50,9 @@ from .._errors import InputError
 from .._schema import choices
 from .._events import Augment, Correction as CorrectionEvent, Init, Recentre, Update, as_event
 from ..estimator import _ekf
+from ._replay_active import (ACTIVE_BACKENDS, ActiveState, Schedule, active_correct as _active_correct,
+                             active_plan, active_update as _active_update, plan_steps,
+                             run_ops as _replay_active_ops)
 from ..estimator.correction import (corrected_params, dense_normal, linearise, linearise_weighted, place_sqrt,
                                     sqrt_covariance_jax, whitening)
 
@@ -174,6 +177,7 @@ class ReplayLog(eqx.Module):
     iterations: int = eqx.field(static=True, default=1)  # the recording's filter.iterations
     cost: str = eqx.field(static=True, default="paper")
     robust_loss: str = eqx.field(static=True, default="none")
+    active: Any = None  # an active-set run's `_replay_active.ActivePlan` (None: the dense EKF ran)
 
 
 def _legacy_cov(ev: dict) -> dict:
@@ -229,10 +233,13 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
     d0 = np.asarray(cfg["tune"]["observation_scale"], np.float64) if "tune" in cfg else np.ones(4)
     parsed: list[tuple[str, Any]] = []
     n_frames, K = 1, 1
+    sched = None  # an active-set run: its slots' schedule (`_replay_active`)
     seen: set[int] = {0}  # frames with information (frame 0 is known exactly)
     real: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
     for ev in events:
         if isinstance(ev, Init):
+            if ev.backend in ACTIVE_BACKENDS:  # the filter that ran: the active set, in its square-root form
+                sched = Schedule(ev.active_frames or int(cfg["filter"]["active_frames"]))
             continue  # frame 0: the identity with zero covariance (every replay starts there)
         if isinstance(ev, Recentre):
             first, last = (int(ev.frame), int(ev.frame)) if ev.piece is None else ev.piece
@@ -279,6 +286,7 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
     # One scan step = an optional augmentation followed by one stacked update (every augmentation is followed
     # by the frame's virtual or stacked update, so this halves the steps and needs no branch in the scan).
     segments, corrections, current = [], [], []
+    act_steps, act_corr = [], []
     global_index, last_event = 0, np.zeros(n_frames, np.int64)
     newest = 0
 
@@ -312,6 +320,9 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
         segments.append(Segment(*(jnp.asarray(a) for a in (aug, rec, rec_from, rec_z, rec_frame, rec_first, rec_last,
                                                            ii, jj, z, cov, virt, mask, nll))))
         corrections.append(corr)
+        if sched is not None:
+            act_steps.append(plan_steps(sched, current, K))
+            act_corr.append(None if corr is None else sched.correction(corr.n, np.asarray(corr.pairs), corr.fixed))
         current = []
 
     pending_recentre = None
@@ -348,10 +359,12 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
     flush(None)
     cc = cfg["correction"]
     cost = str(cc["cost"])
+    active = None if sched is None else active_plan(sched, act_steps, act_corr, C)
     return ReplayLog(tuple(segments), tuple(corrections), jnp.asarray(np.maximum(last_event, 0)), n_frames, C,
                      float(width), float(height), float(cfg["matching"]["pixel_noise_std_proc_px"]),
                      float(cc["corner_noise_px"]), (int(cc["max_steps"]), float(cc["rtol"]), float(cc["atol"])),
-                     int(cfg["filter"]["iterations"]), cost, str(cc["robust_loss"]) if cost == "weighted" else "none")
+                     int(cfg["filter"]["iterations"]), cost, str(cc["robust_loss"]) if cost == "weighted" else "none",
+                     active)
 
 
 # ------------------------------------------------------------------------------------------- the replay
@@ -394,19 +407,25 @@ def _augment_where(state: estimator.FilterState, flag, mean, std) -> estimator.F
     return jax.tree.map(lambda a, b: jnp.where(flag, a, b), new, state)
 
 
+def _recentred(mean, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last):
+    """``mean (C, 4)`` after a `Segment` step's recentring (when ``recentre``): the piece moves rigidly with the
+    recentred frame; the frame itself is set exactly (as the mapper does)."""
+    target = geometry.compose(mean[rec_from], rec_z)
+    shift = geometry.compose(target, geometry.inverse(mean[rec_frame]))
+    frames = jnp.arange(mean.shape[0])
+    in_piece = (frames >= rec_first) & (frames <= rec_last)
+    moved = jnp.where(in_piece[:, None], geometry.compose(shift, mean), mean).at[rec_frame].set(target)
+    return jnp.where(recentre, moved, mean)
+
+
 def _scan_segment(p: NoiseParams, log: ReplayLog, state, seg: Segment):
     gen_std = jnp.exp(p.log_generic_std)
 
     def step(state, ev):
         augment, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last, i, j, z, cov, virtual, mask, in_nll = ev
         state = _augment_where(state, augment, p.generic_mean, gen_std)
-        target = geometry.compose(state.mean[rec_from], rec_z)
-        # the piece moves rigidly with the recentred frame; the frame itself is set exactly (as the mapper does)
-        shift = geometry.compose(target, geometry.inverse(state.mean[rec_frame]))
-        frames = jnp.arange(state.mean.shape[0])
-        in_piece = (frames >= rec_first) & (frames <= rec_last)
-        moved = jnp.where(in_piece[:, None], geometry.compose(shift, state.mean), state.mean).at[rec_frame].set(target)
-        state = estimator.FilterState(jnp.where(recentre, moved, state.mean), state.sqrt_cov, state.count)
+        mean = _recentred(state.mean, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last)
+        state = estimator.FilterState(mean, state.sqrt_cov, state.count)
         R = _observation_noise(p, cov, virtual, log.pixel_noise0)
         state, inn = _ekf.update_with_innovation(state, i, j, z, R, mask, iterations=log.iterations)
         nll, dims = _innovation_nll(inn, mask, in_nll)
@@ -416,6 +435,91 @@ def _scan_segment(p: NoiseParams, log: ReplayLog, state, seg: Segment):
     xs = (seg.augment, seg.recentre, seg.recentre_from, seg.recentre_z, seg.recentre_frame, seg.recentre_first,
           seg.recentre_last, seg.i, seg.j, seg.z, seg.cov, seg.virtual, seg.mask, seg.in_nll)
     return lax.scan(step, state, xs)
+
+
+def _solver(p: NoiseParams, log: ReplayLog, pairs, z, cov, fixed):
+    """``(solve(x0) -> params, covariance(params) -> (4f, 4f))`` of a correction over ``pairs``, ``fixed`` held:
+    the LM optimum (implicit adjoint) and the first-order covariance of the free frames (`DenseEKF.correct`)."""
+    max_steps, rtol, atol = log.lm
+    pts = geometry.corners(log.width, log.height)
+    weighted = log.cost == "weighted"
+    pair_cov = _real_noise(p, cov, log.pixel_noise0) if weighted else None
+    scale = jnp.exp(p.log_robust_scale)
+
+    def solve(x0):
+        params = corrected_params(x0, pairs, z, log.width, log.height, fixed=tuple(fixed), cost=log.cost,
+                                  pair_cov=pair_cov, robust_loss=log.robust_loss, robust_scale=scale,
+                                  max_steps=max_steps, rtol=rtol, atol=atol)
+        return params.at[:, 1].set(geometry.wrap_angle(params[:, 1]))
+
+    def sqrt_cov(params):
+        n = params.shape[0]
+        ones = jnp.ones(pairs.shape[0])
+        if weighted:
+            white = whitening(z, pair_cov, pts)
+            _, blocks, _, _ = linearise_weighted(params, pairs, z, ones, pts, white, log.robust_loss, scale)
+            noise = 1.0
+        else:
+            _, blocks, _ = linearise(params, pairs, z, ones, pts)
+            noise = log.corner_noise
+        free_mask = np.ones(n, bool)
+        free_mask[list(fixed)] = False
+        free = np.flatnonzero(free_mask)
+        idx = (4 * free[:, None] + np.arange(4)).reshape(-1)
+        return free, sqrt_covariance_jax(dense_normal(blocks, pairs, n)[np.ix_(idx, idx)], noise)
+
+    return solve, sqrt_cov
+
+
+def _replay_active(p: NoiseParams, log: ReplayLog) -> ReplayResult:
+    """`_replay` of an active-set run (`_replay_active`): the slots' recorded operations, the update on the active
+    block, the bounded corrections; the final one then solves every pair for the means (`_online_correction`)."""
+    plan, C = log.active, log.capacity
+    A1 = plan.active_frames + 1
+    x = jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0]), (C, 1))
+    marg, S = jnp.zeros((C, 4, 4)), jnp.zeros((4 * A1, 4 * (A1 + plan.spare)))
+    gen_std = jnp.exp(p.log_generic_std)
+    n = jnp.asarray(1, jnp.int32)
+    newest_all, nll, dims = [], jnp.zeros(()), jnp.zeros((), jnp.int32)
+    for seg, steps, corr, acorr in zip(log.segments, plan.steps, log.corrections, plan.corrections):
+        def step(carry, ev):
+            x, marg, S, n = carry
+            (augment, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last, i, j, z, cov, virtual, mask,
+             in_nll, ops, bf, bi, bj) = ev
+            x = x.at[n].set(jnp.where(augment, p.generic_mean, x[n]), mode="drop")
+            n = n + augment.astype(n.dtype)
+            x = _recentred(x, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last)
+            marg, S = _replay_active_ops(marg, S, ops, plan.orders, gen_std)
+            R = _observation_noise(p, cov, virtual, log.pixel_noise0)
+            x, S, inn = _active_update(x, S, bf, bi, bj, z, R, mask, log.iterations)
+            e_nll, e_dims = _innovation_nll(inn, mask, in_nll)
+            return (x, marg, S, n), (x[n - 1], e_nll, e_dims)
+
+        xs = (seg.augment, seg.recentre, seg.recentre_from, seg.recentre_z, seg.recentre_frame, seg.recentre_first,
+              seg.recentre_last, seg.i, seg.j, seg.z, seg.cov, seg.virtual, seg.mask, seg.in_nll, steps.ops,
+              steps.block_frame, steps.bi, steps.bj)
+        (x, marg, S, n), (newest, n_e, d_e) = lax.scan(step, (x, marg, S, n), xs)
+        newest_all.append(newest)
+        nll, dims = nll + jnp.sum(n_e), dims + jnp.sum(d_e)
+        if corr is None:
+            continue
+        pairs = np.asarray(corr.pairs)
+        use = np.asarray(acorr.use, bool)
+        loc = {f: m for m, f in enumerate(acorr.sub)}
+        sub_pairs = jnp.asarray([[loc[int(a)], loc[int(b)]] for a, b in pairs[use]], jnp.int32).reshape(-1, 2)
+        solve, sqrt_cov = _solver(p, log, sub_pairs, corr.z[use], corr.cov[use], acorr.held)
+        x, marg, S = _active_correct(x, marg, S, acorr, solve, lambda prm: _gram(sqrt_cov(prm)[1]))
+        if corr.final:  # the paper's correction over every pair for the means (the marginals stay)
+            solve_all, _ = _solver(p, log, corr.pairs, corr.z, corr.cov, corr.fixed)
+            x = x.at[: corr.n].set(solve_all(x[: corr.n])).at[0].set(geometry.identity())
+        else:
+            newest_all[-1] = newest_all[-1].at[-1].set(x[corr.n - 1])
+    online = jnp.concatenate(newest_all, 0)[log.last_event].at[0].set(geometry.identity())
+    return ReplayResult(x, online, nll, dims, ActiveState(x, marg, S, plan.final_blocks), ())
+
+
+def _gram(Sf):
+    return Sf @ Sf.T
 
 
 def _correct(p: NoiseParams, log: ReplayLog, state: estimator.FilterState, corr: Correction) -> estimator.FilterState:
@@ -455,6 +559,8 @@ def _correct(p: NoiseParams, log: ReplayLog, state: estimator.FilterState, corr:
 
 
 def _replay(p: NoiseParams, log: ReplayLog) -> ReplayResult:
+    if log.active is not None:
+        return _replay_active(p, log)
     state = estimator.init_filter(log.capacity)
     newest_all, nll, dims, corrected = [], jnp.zeros(()), jnp.zeros((), jnp.int32), []
     for seg, corr in zip(log.segments, log.corrections):
