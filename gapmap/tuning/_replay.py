@@ -503,11 +503,8 @@ def _replay_active(p: NoiseParams, log: ReplayLog) -> ReplayResult:
         nll, dims = nll + jnp.sum(n_e), dims + jnp.sum(d_e)
         if corr is None:
             continue
-        pairs = np.asarray(corr.pairs)
         use = np.asarray(acorr.use, bool)
-        loc = {f: m for m, f in enumerate(acorr.sub)}
-        sub_pairs = jnp.asarray([[loc[int(a)], loc[int(b)]] for a, b in pairs[use]], jnp.int32).reshape(-1, 2)
-        solve, sqrt_cov = _solver(p, log, sub_pairs, corr.z[use], corr.cov[use], acorr.held)
+        solve, sqrt_cov = _solver(p, log, acorr.sub_pairs, corr.z[use], corr.cov[use], acorr.held)
         x, marg, S = _active_correct(x, marg, S, acorr, solve, lambda prm: _gram(sqrt_cov(prm)[1]))
         if corr.final:  # the paper's correction over every pair for the means (the marginals stay)
             solve_all, _ = _solver(p, log, corr.pairs, corr.z, corr.cov, corr.fixed)

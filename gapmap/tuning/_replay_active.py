@@ -93,17 +93,19 @@ class Schedule(ActiveSetSqrtEKF):
         F, inF, use, sub, loc, held, bound = sel
         used = np.flatnonzero(self._slot_frame >= 0)
         self._reset_columns(used)
-        return ActiveCorrection(tuple(int(f) for f in F), tuple(int(f) for f in sub), tuple(held),
+        pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+        return ActiveCorrection(jnp.asarray(loc[pairs[use]], jnp.int32).reshape(-1, 2), tuple(int(f) for f in F), tuple(int(f) for f in sub), tuple(held),
                                 tuple(bool(u) for u in use), tuple(int(b) for b in bound),
                                 tuple(int(self._slot[b]) + 1 for b in bound), tuple(int(s) + 1 for s in used),
                                 tuple(int(self._slot[f]) + 1 for f in F))
 
 
 class ActiveCorrection(eqx.Module):
-    """The static selection of one bounded correction (`ActiveSetEKF._bounded`): frames ``F``, ``sub``, the held
+    """The static selection of one bounded correction (`ActiveSetEKF._bounded`): ``sub_pairs``, frames ``F``, ``sub``, the held
     local indices, the pairs ``use``d, the ``bound`` frames and their row blocks (0: evicted), the row blocks of
     every used slot and of F."""
 
+    sub_pairs: jax.Array  # (m, 2) the used pairs in local indices of ``sub``
     F: tuple = eqx.field(static=True)
     sub: tuple = eqx.field(static=True)
     held: tuple = eqx.field(static=True)
