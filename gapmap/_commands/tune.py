@@ -200,10 +200,6 @@ def _tune(args, cfg, out: Path) -> int:
             say("gapmap tune: a run has no final correction (no real link): the final target goes through the replay")
             implicit = None
 
-    if implicit is None and any(str(r.report.get("backend")) != "dense_ekf" for r, _ in train + valid):
-        say("gapmap tune: note: the runs mapped with the active-set filter; the replay's gradient goes through the "
-            "dense EKF (tune.json 'differentiated'); set filter.backend = \"dense_ekf\" to tune the filter that maps")
-
     def objective_of(n, run, tp):
         """``(value(p) -> float, value_and_grad(p) or None)`` of one run."""
         truth = load_truth(tp, run.names) if objective == "truth" else None
@@ -305,7 +301,8 @@ def _differentiated(implicit: bool, backends: list[str], cfg: dict) -> dict:
         return {"mapped_with": backends, "filter": None,
                 "correction": f"host {cfg['correction'].get('solver', 'sparse')} LM optimum (the runs' own), "
                               "exact block-sparse Hessian, SuperLU (implicit function theorem)"}
-    return {"mapped_with": backends, "filter": "dense_ekf (the replay, square-root form)",
+    return {"mapped_with": backends, "filter": f"{', '.join(backends)} (the replay of the filter that ran, "
+                                              "square-root form)",
             "correction": "optimistix LM (reverse mode inside the replay)"}
 
 

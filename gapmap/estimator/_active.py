@@ -447,25 +447,32 @@ class ActiveSetEKF(Backend):
 
     # ------------------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
+        return {**self._bookkeeping(), "P": np.array(self._P, copy=True),
+                "U": np.array(self._U[:, : self._r], copy=True)}
+
+    def _bookkeeping(self) -> dict:
+        """The state but the active covariance's storage (shared with `ActiveSetSqrtEKF`)."""
         n = self._n
         return {"backend": self.name, "count": n, "x": self._x[:n].copy(), "marg": self._marg[:n].copy(),
-                "slot": self._slot[:n].copy(), "P": np.array(self._P, copy=True),
-                "U": np.array(self._U[:, : self._r], copy=True), "slot_frame": self._slot_frame.copy(),
-                "stamp": self._stamp.copy(), "clock": self._clock, "evictions": self.evictions,
-                "readmissions": self.readmissions, "corrections": self.corrections}
+                "slot": self._slot[:n].copy(), "slot_frame": self._slot_frame.copy(), "stamp": self._stamp.copy(),
+                "clock": self._clock, "evictions": self.evictions, "readmissions": self.readmissions,
+                "corrections": self.corrections}
 
-    def load_state_dict(self, d: dict) -> None:
+    def _load_bookkeeping(self, d: dict) -> None:
         n = int(d["count"])
         self._n = 1
         self._x, self._marg, self._slot = np.tile(_IDENTITY, (2, 1)), np.zeros((2, 4, 4)), np.full(2, -1, np.int64)
         self._grow_frames(n)
         self._n = n
         self._x[:n], self._marg[:n], self._slot[:n] = d["x"], d["marg"], d["slot"]
+        self._slot_frame, self._stamp = d["slot_frame"].copy(), d["stamp"].copy()
+        self._clock, self.evictions, self.readmissions = int(d["clock"]), int(d["evictions"]), int(d["readmissions"])
+        self.corrections = int(d.get("corrections", 0))
+
+    def load_state_dict(self, d: dict) -> None:
+        self._load_bookkeeping(d)
         self._P = np.asfortranarray(np.array(d["P"], np.float64, copy=True))
         U = np.asarray(d.get("U", np.zeros((len(self._P), 0))), np.float64)
         self._U = np.zeros((len(self._P), self.pending_rank), order="F")
         self._r = U.shape[1]
         self._U[:, : self._r] = U
-        self._slot_frame, self._stamp = d["slot_frame"].copy(), d["stamp"].copy()
-        self._clock, self.evictions, self.readmissions = int(d["clock"]), int(d["evictions"]), int(d["readmissions"])
-        self.corrections = int(d.get("corrections", 0))

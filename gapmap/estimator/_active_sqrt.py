@@ -211,22 +211,11 @@ class ActiveSetSqrtEKF(ActiveSetEKF):
 
     # ------------------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
-        n = self._n
-        return {"backend": self.name, "count": n, "x": self._x[:n].copy(), "marg": self._marg[:n].copy(),
-                "slot": self._slot[:n].copy(), "S": self._host_S().copy(), "colfree": self._colfree.copy(),
-                "slot_frame": self._slot_frame.copy(), "stamp": self._stamp.copy(), "clock": self._clock,
-                "evictions": self.evictions, "readmissions": self.readmissions, "corrections": self.corrections,
+        return {**self._bookkeeping(), "S": self._host_S().copy(), "colfree": self._colfree.copy(),
                 "compactions": self.compactions}
 
     def load_state_dict(self, d: dict) -> None:
-        n = int(d["count"])
-        self._n = 1
-        self._x, self._marg, self._slot = np.tile(_IDENTITY, (2, 1)), np.zeros((2, 4, 4)), np.full(2, -1, np.int64)
-        self._grow_frames(n)
-        self._n = n
-        self._x[:n], self._marg[:n], self._slot[:n] = d["x"], d["marg"], d["slot"]
+        self._load_bookkeeping(d)
         self._S = jax.device_put(np.array(d["S"], np.float64, copy=True))
         self._colfree = np.array(d["colfree"], bool, copy=True)
-        self._slot_frame, self._stamp = d["slot_frame"].copy(), d["stamp"].copy()
-        self._clock, self.evictions, self.readmissions = int(d["clock"]), int(d["evictions"]), int(d["readmissions"])
-        self.corrections, self.compactions = int(d.get("corrections", 0)), int(d.get("compactions", 0))
+        self.compactions = int(d.get("compactions", 0))

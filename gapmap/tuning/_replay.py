@@ -503,9 +503,9 @@ def _replay_active(p: NoiseParams, log: ReplayLog) -> ReplayResult:
         nll, dims = nll + jnp.sum(n_e), dims + jnp.sum(d_e)
         if corr is None:
             continue
-        use = np.asarray(acorr.use, bool)
-        solve, sqrt_cov = _solver(p, log, acorr.sub_pairs, corr.z[use], corr.cov[use], acorr.held)
-        x, marg, S = _active_correct(x, marg, S, acorr, solve, lambda prm: _gram(sqrt_cov(prm)[1]))
+        use = np.asarray(acorr.sel.use, bool)
+        solve, sqrt_cov = _solver(p, log, acorr.sub_pairs, corr.z[use], corr.cov[use], acorr.sel.held)
+        x, marg, S = _active_correct(x, marg, S, acorr.sel, solve, lambda prm: _gram(sqrt_cov(prm)[1]))
         if corr.final:  # the paper's correction over every pair for the means (the marginals stay)
             solve_all, _ = _solver(p, log, corr.pairs, corr.z, corr.cov, corr.fixed)
             x = x.at[: corr.n].set(solve_all(x[: corr.n])).at[0].set(geometry.identity())
@@ -523,34 +523,15 @@ def _correct(p: NoiseParams, log: ReplayLog, state: estimator.FilterState, corr:
     """The online correction (`DenseEKF.correct`): LM on the correction's cost, its first-order square-root
     covariance over the free frames, each held frame's block the Cholesky factor of its filter marginal."""
     n, C = corr.n, log.capacity
-    max_steps, rtol, atol = log.lm
-    pts = geometry.corners(log.width, log.height)
-    weighted = log.cost == "weighted"
-    pair_cov = _real_noise(p, corr.cov, log.pixel_noise0) if weighted else None
-    scale = jnp.exp(p.log_robust_scale)
+    solve, sqrt_cov = _solver(p, log, corr.pairs, corr.z, corr.cov, corr.fixed)
     # The online mapper starts LM from its current means; the optimum (and so the implicit gradient) does not
     # depend on the start (for a convex loss), only the number of steps does.
-    params = corrected_params(state.mean[:n], corr.pairs, corr.z, log.width, log.height, fixed=corr.fixed,
-                              cost=log.cost, pair_cov=pair_cov, robust_loss=log.robust_loss, robust_scale=scale,
-                              max_steps=max_steps, rtol=rtol, atol=atol)
-    params = params.at[:, 1].set(geometry.wrap_angle(params[:, 1]))
-    ones = jnp.ones(corr.pairs.shape[0])
-    if weighted:
-        white = whitening(corr.z, pair_cov, pts)
-        _, blocks, _, _ = linearise_weighted(params, corr.pairs, corr.z, ones, pts, white, log.robust_loss, scale)
-        noise = 1.0
-    else:
-        _, blocks, _ = linearise(params, corr.pairs, corr.z, ones, pts)
-        noise = log.corner_noise
-    free_mask = np.ones(n, bool)
-    free_mask[list(corr.fixed)] = False
-    free = np.flatnonzero(free_mask)
-    idx = (4 * free[:, None] + np.arange(4)).reshape(-1)
-    normal = dense_normal(blocks, corr.pairs, n)[np.ix_(idx, idx)]
+    params = solve(state.mean[:n])
+    free, Sf = sqrt_cov(params)
     held = tuple(corr.fixed[1:])
     Sr = state.sqrt_cov.reshape(C, 4, 4 * C)
     marg = jnp.stack([Sr[f] @ Sr[f].T for f in held]) if held else None  # the filter's marginals before
-    S = place_sqrt(sqrt_covariance_jax(normal, noise), free, held, marg, 4 * C)
+    S = place_sqrt(Sf, free, held, marg, 4 * C)
     mean = jnp.zeros((C, 4)).at[:n].set(params)
     return estimator.FilterState(mean, S, jnp.asarray(n, jnp.int32))
 

@@ -13,6 +13,8 @@ ran, not a re-implementation; the numpy covariance form (`active_set`) is the sa
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import equinox as eqx
 import jax
 import jax.numpy as jnp
@@ -94,26 +96,33 @@ class Schedule(ActiveSetSqrtEKF):
         used = np.flatnonzero(self._slot_frame >= 0)
         self._reset_columns(used)
         pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
-        return ActiveCorrection(jnp.asarray(loc[pairs[use]], jnp.int32).reshape(-1, 2), tuple(int(f) for f in F), tuple(int(f) for f in sub), tuple(held),
+        return ActiveCorrection(jnp.asarray(loc[pairs[use]], jnp.int32).reshape(-1, 2), Selection(
+                                tuple(int(f) for f in F), tuple(int(f) for f in sub), tuple(held),
                                 tuple(bool(u) for u in use), tuple(int(b) for b in bound),
                                 tuple(int(self._slot[b]) + 1 for b in bound), tuple(int(s) + 1 for s in used),
-                                tuple(int(self._slot[f]) + 1 for f in F))
+                                tuple(int(self._slot[f]) + 1 for f in F)))
+
+
+class Selection(NamedTuple):
+    """The static selection of one bounded correction (`ActiveSetEKF._bounded`): frames ``F``, ``sub``, the held
+    local indices, the pairs ``use``d, the ``bound`` frames and their row blocks (0: evicted), the row blocks of
+    every used slot and of F (tuples: hashable)."""
+
+    F: tuple
+    sub: tuple
+    held: tuple
+    use: tuple
+    bound: tuple
+    bound_blocks: tuple
+    used_blocks: tuple
+    F_blocks: tuple
 
 
 class ActiveCorrection(eqx.Module):
-    """The static selection of one bounded correction (`ActiveSetEKF._bounded`): ``sub_pairs``, frames ``F``, ``sub``, the held
-    local indices, the pairs ``use``d, the ``bound`` frames and their row blocks (0: evicted), the row blocks of
-    every used slot and of F."""
+    """A bounded correction: ``sub_pairs (m, 2)`` the used pairs in local indices of ``sel.sub``; `Selection`."""
 
-    sub_pairs: jax.Array  # (m, 2) the used pairs in local indices of ``sub``
-    F: tuple = eqx.field(static=True)
-    sub: tuple = eqx.field(static=True)
-    held: tuple = eqx.field(static=True)
-    use: tuple = eqx.field(static=True)
-    bound: tuple = eqx.field(static=True)
-    bound_blocks: tuple = eqx.field(static=True)
-    used_blocks: tuple = eqx.field(static=True)
-    F_blocks: tuple = eqx.field(static=True)
+    sub_pairs: jax.Array
+    sel: Selection = eqx.field(static=True)
 
 
 class ActiveSteps(eqx.Module):
@@ -138,7 +147,7 @@ class ActivePlan(eqx.Module):
 def plan_steps(sched: Schedule, steps: list[dict], K: int) -> ActiveSteps:
     """`ActiveSteps` of one segment's steps (`_replay.build_log`'s), driving ``sched`` through them in order."""
     E = max(len(steps), 1)
-    rec, pending = [], False
+    rec, pending = [], getattr(sched, "pending_append", False)  # an append whose update is in the next segment
     for st in steps:
         pending = pending or st["augment"]
         if st["rows"]:
@@ -192,7 +201,7 @@ def block_marginals(S, marg, blocks, frames):
     return jnp.where((blocks > 0)[:, None, None], Sr @ jnp.swapaxes(Sr, 1, 2), marg[frames])
 
 
-def active_correct(x, marg, S, corr: ActiveCorrection, solve, covariance):
+def active_correct(x, marg, S, corr: Selection, solve, covariance):
     """The bounded correction (`ActiveSetEKF.correct`) of a static selection: ``solve(x_sub, use)`` gives the sub
     problem's params (held frames fixed), ``covariance(params, use)`` its free frames' ``(4|F|, 4|F|)``."""
     sub, F = np.asarray(corr.sub), np.asarray(corr.F)
