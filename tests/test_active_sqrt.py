@@ -96,3 +96,25 @@ def test_no_compilation_once_warm():
 def test_chosen_by_the_backend_setting():
     b = make_backend("active_sqrt", {"active_frames": 16}, capacity=8, generic_std=GEN_STD)
     assert isinstance(b, ActiveSetSqrtEKF) and b.active_frames == 16
+
+
+def test_compaction_keeps_the_covariance_and_its_gradient():
+    """The QR compaction of the rows in use: the same ``S S^T``, the columns past them zero, and a finite
+    derivative (a QR of every row, zero rows included, has none: the replay differentiates through it)."""
+    import jax
+    import jax.numpy as jnp
+
+    from gapmap.estimator._active_sqrt import compact_factor
+
+    S0 = np.random.default_rng(0).normal(size=(12, 16))
+    S0[4:8] = 0.0  # a free slot
+    order = jnp.asarray(np.r_[0:4, 8:12, 4:8], jnp.int32)
+    S1 = np.asarray(compact_factor(jnp.asarray(S0), order, 8))
+    assert _rel(S1 @ S1.T, S0 @ S0.T) < 1e-14 and not np.any(S1[:, 8:]) and not np.any(S1[4:8])
+
+    def f(a):
+        S = compact_factor(jnp.asarray(S0) * a, order, 8)
+        return jnp.sum((S @ S.T) ** 2)
+
+    fd = (float(f(1.3 + 1e-6)) - float(f(1.3 - 1e-6))) / 2e-6
+    assert abs(float(jax.grad(f)(1.3)) - fd) <= 1e-6 * abs(fd)

@@ -50,17 +50,18 @@ def clear_block(S: jax.Array, row):
     return jax.lax.dynamic_update_slice(S, jnp.zeros_like(r), (4 * jnp.int32(row), jnp.int32(0))), r @ r.T
 
 
-def compact_factor(S: jax.Array, order: jax.Array) -> jax.Array:
-    """An equal factor (``S' S'^T = S S^T``) whose columns past the occupied rows are zero: ``order`` puts the
-    rows in use first (zero rows last); the QR of ``S[order]^T`` leaves the zero rows' columns zero, exactly."""
-    n = S.shape[0]
-    R = jnp.linalg.qr(S[order].T, mode="r")  # (n, n): R^T R = S S^T in the order
-    return jnp.zeros_like(S).at[order, :n].set(R.T)
+def compact_factor(S: jax.Array, order: jax.Array, rows: int) -> jax.Array:
+    """An equal factor (``S' S'^T = S S^T``) whose columns past ``rows`` are zero: ``order`` puts the ``rows``
+    rows in use first (the others are zero). The QR of those rows' transpose (full column rank: a differentiable
+    QR, unlike one of all rows) gives ``S'[order[:rows], :rows] = R^T``."""
+    keep = order[:rows]
+    R = jnp.linalg.qr(S[keep].T, mode="r")  # (rows, rows): R^T R = S_keep S_keep^T
+    return jnp.zeros_like(S).at[keep, :rows].set(R.T)
 
 
 _write_block = jax.jit(write_block, donate_argnums=0)
 _clear_block = jax.jit(clear_block, donate_argnums=0)
-_compact = jax.jit(compact_factor, donate_argnums=0)
+_compact = jax.jit(compact_factor, donate_argnums=0, static_argnums=2)
 
 
 @jax.jit
@@ -120,15 +121,16 @@ class ActiveSetSqrtEKF(ActiveSetEKF):
         self._colfree[c] = False
         return c
 
-    def _compact_order(self) -> np.ndarray:
-        """The rows' order of a compaction (occupied row blocks first), the free columns after it (host only)."""
+    def _compact_order(self) -> tuple[np.ndarray, int]:
+        """The rows' order of a compaction (occupied row blocks first) and how many rows are occupied; the free
+        columns after it (host only)."""
         occ = np.zeros(self.active_frames + 1, bool)
         occ[1:] = self._slot_frame >= 0
         blocks = np.concatenate([np.flatnonzero(occ), np.flatnonzero(~occ)])
         self._colfree[:] = True
         self._colfree[: int(occ.sum())] = False
         self.compactions += 1
-        return _blk(blocks).astype(np.int32)
+        return _blk(blocks).astype(np.int32), 4 * int(occ.sum())
 
     def _reset_columns(self, slots) -> None:
         """After `_reset` of the slots ``slots``: each holds its own column block (host only)."""
@@ -140,7 +142,7 @@ class ActiveSetSqrtEKF(ActiveSetEKF):
         self._S = _write_block(self._S, np.int32(slot + 1), np.int32(c), _psd_chol(np.asarray(cov, np.float64)))
 
     def _compact(self) -> None:
-        self._S = _compact(self._S, self._compact_order())
+        self._S = _compact(self._S, *self._compact_order())
 
     def _reset(self, blocks: dict, joint=None) -> None:
         """A new factor, built on the host: each block's factor in its own slot's columns (disjoint columns, so no

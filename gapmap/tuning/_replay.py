@@ -489,7 +489,7 @@ def _replay_active(p: NoiseParams, log: ReplayLog) -> ReplayResult:
             x = x.at[n].set(jnp.where(augment, p.generic_mean, x[n]), mode="drop")
             n = n + augment.astype(n.dtype)
             x = _recentred(x, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last)
-            marg, S = _replay_active_ops(marg, S, ops, plan.orders, gen_std)
+            marg, S = _replay_active_ops(marg, S, ops, plan.orders, plan.compact_rows, gen_std)
             R = _observation_noise(p, cov, virtual, log.pixel_noise0)
             x, S, inn = _active_update(x, S, bf, bi, bj, z, R, mask, log.iterations)
             e_nll, e_dims = _innovation_nll(inn, mask, in_nll)

@@ -46,6 +46,7 @@ class Schedule(ActiveSetSqrtEKF):
         self.compactions = 0
         self.ops: list = []
         self.orders: list[np.ndarray] = []
+        self.compact_rows: set[int] = set()  # rows occupied at a compaction: the same each time (when full)
         self._known: set[int] = set()
         self._admitting = -1
 
@@ -67,7 +68,9 @@ class Schedule(ActiveSetSqrtEKF):
         self._known.add(f)
 
     def _compact(self) -> None:
-        self.orders.append(self._compact_order())
+        order, rows = self._compact_order()
+        self.orders.append(order)
+        self.compact_rows.add(rows)
         self.ops.append((_COMPACT, 0, 0, 0, False, len(self.orders) - 1))
 
     def _ekf_update(self, i, j, z, R) -> None:
@@ -142,6 +145,7 @@ class ActivePlan(eqx.Module):
     final_blocks: jax.Array  # (C,) each frame's row block at the end (0: evicted or frame 0)
     active_frames: int = eqx.field(static=True)
     spare: int = eqx.field(static=True)
+    compact_rows: int = eqx.field(static=True, default=0)  # occupied rows at every compaction
 
 
 def plan_steps(sched: Schedule, steps: list[dict], K: int) -> ActiveSteps:
@@ -170,7 +174,7 @@ def plan_steps(sched: Schedule, steps: list[dict], K: int) -> ActiveSteps:
     return ActiveSteps(jnp.asarray(ops, jnp.int32), jnp.asarray(bf, jnp.int32), jnp.asarray(bi), jnp.asarray(bj))
 
 
-def run_ops(marg, S, ops, orders, gen_std):
+def run_ops(marg, S, ops, orders, rows: int, gen_std):
     """The recorded storage operations of one step (`Schedule`), unrolled. A masked operation acts on row block 0
     (frame 0: zero rows, and zero it stays), so it changes nothing."""
     for o in range(ops.shape[0]):
@@ -178,7 +182,7 @@ def run_ops(marg, S, ops, orders, gen_std):
         ev, ad = kind == _EVICT, kind == _ADMIT
         S, m = clear_block(S, jnp.where(ev, b, 0))
         marg = marg.at[f].set(jnp.where(ev, m, marg[f]))
-        S = lax.cond(kind == _COMPACT, lambda S: compact_factor(S, orders[q]), lambda S: S, S)
+        S = lax.cond(kind == _COMPACT, lambda S: compact_factor(S, orders[q], rows), lambda S: S, S)
         cov = jnp.where(ad & (generic == 0), marg[f], jnp.diag(gen_std**2))
         L = jnp.linalg.cholesky(0.5 * (cov + cov.T))
         S = write_block(S, jnp.where(ad, b, 0), c, jnp.where(ad, L, 0.0))
@@ -249,5 +253,7 @@ def active_plan(sched: Schedule, steps: list, corrections: list, capacity: int) 
     n = min(len(sched._slot), capacity)
     blocks[:n] = np.where(sched._slot[:n] >= 0, sched._slot[:n] + 1, 0)
     blocks[0] = 0
+    if len(sched.compact_rows) > 1:  # cannot happen: a compaction comes with an admission into a full set
+        raise InputError(f"event log: compactions of {sorted(sched.compact_rows)} rows; the replay needs one size")
     return ActivePlan(tuple(steps), tuple(corrections), jnp.asarray(orders, jnp.int32), jnp.asarray(blocks, jnp.int32),
-                      sched.active_frames, sched.spare)
+                      sched.active_frames, sched.spare, max(sched.compact_rows, default=0))
