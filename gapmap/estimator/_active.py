@@ -170,12 +170,28 @@ class ActiveSetEKF(Backend):
             self._evict(slot)
         else:
             slot = int(free[0])
-        b = _blk([slot])
-        self._P[np.ix_(b, b)] = cov
+        self._place(slot, cov)
         self._slot[f] = slot
         self._slot_frame[slot] = f
         self._clock += 1
         self._stamp[slot] = self._clock
+
+    def _place(self, slot: int, cov: np.ndarray) -> None:
+        """Write ``cov (4, 4)`` as the free ``slot``'s block (its cross-covariances are zero already)."""
+        b = _blk([slot])
+        self._P[np.ix_(b, b)] = cov
+
+    def _reset(self, blocks: dict, joint=None) -> None:
+        """Replace the active covariance by the diagonal ``blocks {slot: (4, 4)}`` and, when given, ``joint =
+        (slots (m,), cov (4m, 4m))`` over those slots (zero between anything else)."""
+        self._r = 0
+        self._P[:] = 0.0
+        for s, blk in blocks.items():
+            b = _blk([s])
+            self._P[np.ix_(b, b)] = blk
+        if joint is not None:
+            bs = _blk(joint[0])
+            self._P[np.ix_(bs, bs)] = joint[1]
 
     def _sub(self, rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
         """``P[rows][:, cols]`` (scalar indices) of the symmetric P, whose LOWER triangle alone is kept (`dsyrk`)."""
@@ -184,6 +200,10 @@ class ActiveSetEKF(Backend):
         if self._r:
             out -= self._U[rows, : self._r] @ self._U[cols, : self._r].T
         return out
+
+    def _diagonal(self, slots) -> dict:
+        """``{slot: (4, 4)}`` the active blocks of ``slots``."""
+        return {int(s): self._sub(_blk([s]), _blk([s])) for s in slots}
 
     def _block(self, f: int) -> np.ndarray:
         """``(4, 4)`` frame f's marginal: its active block, its kept marginal, or zero (frame 0)."""
@@ -343,19 +363,18 @@ class ActiveSetEKF(Backend):
         return C
 
     # -------------------------------------------------------------------------------------- correction
-    def correct(self, problem: CorrectionProblem) -> CorrectionOutcome | None:
-        """The paper's correction (`correct_trajectory` with ``problem.options``) bounded to the active frames:
-        every real link with an end in A; the frames at the other end, and ``problem.fixed``, held. None if the
-        solve fails (the estimate is kept)."""
-        p = problem
-        pairs = np.asarray(p.pairs, np.int64).reshape(-1, 2)
+    def _bounded(self, n: int, pairs: np.ndarray, fixed):
+        """The bounded correction's problem (None: nothing to solve): ``F`` the solved frames (active, linked,
+        not fixed; ascending), ``inF (count,)``, ``use (M,)`` the pairs with an end in F, ``sub`` F and its
+        boundary (ascending), ``loc (count,)`` their local index, ``held`` the boundary's local indices,
+        ``bound`` the boundary frames not in ``fixed`` (their mean marginal is the common-mode term)."""
         if not len(pairs):
             return None
-        fixed = set(int(f) for f in p.fixed) | {0}
+        fixed = set(int(f) for f in fixed) | {0}
         linked = np.zeros(self._n, bool)
         linked[pairs.reshape(-1)] = True
         act = self._slot_frame[self._slot_frame >= 0]
-        F = np.sort(np.array([f for f in act if f < p.n and linked[f] and f not in fixed], np.int64))
+        F = np.sort(np.array([f for f in act if f < n and linked[f] and f not in fixed], np.int64))
         if not len(F):
             return None
         inF = np.zeros(self._n, bool)
@@ -365,6 +384,19 @@ class ActiveSetEKF(Backend):
         loc = np.full(self._n, -1, np.int64)
         loc[sub] = np.arange(len(sub))
         held = [int(loc[f]) for f in sub if not inF[f]]
+        bound = [int(f) for f in sub if not inF[f] and f not in fixed]
+        return F, inF, use, sub, loc, held, bound
+
+    def correct(self, problem: CorrectionProblem) -> CorrectionOutcome | None:
+        """The paper's correction (`correct_trajectory` with ``problem.options``) bounded to the active frames:
+        every real link with an end in A; the frames at the other end, and ``problem.fixed``, held. None if the
+        solve fails (the estimate is kept)."""
+        p = problem
+        pairs = np.asarray(p.pairs, np.int64).reshape(-1, 2)
+        sel = self._bounded(p.n, pairs, p.fixed)
+        if sel is None:
+            return None
+        F, inF, use, sub, loc, held, bound = sel
         opts = {k: v for k, v in dict(p.options).items() if k not in ("fixed", "covariance", "sqrt_covariance")}
         if opts.get("cost") == "weighted":
             opts["pair_cov"] = np.asarray(p.pair_cov, np.float64).reshape(-1, 4, 4)[use]
@@ -383,7 +415,6 @@ class ActiveSetEKF(Backend):
         covF = cov[np.ix_(bF, bF)]
         # The held boundary frames are uncertain too: their mean kept marginal as a common-mode term (the piece
         # moves with them). It cancels in the relative quantities the search uses.
-        bound = [int(f) for f in sub if not inF[f] and f not in fixed]
         if bound:
             B = np.mean([self._block(f) for f in bound], axis=0)
             covF = covF + np.kron(np.ones((len(F), len(F))), B)
@@ -391,14 +422,7 @@ class ActiveSetEKF(Backend):
         self._x[F, 1] = host.wrap_angle(self._x[F, 1])
         # the solved frames' joint covariance; every other active frame keeps its marginal, uncorrelated
         used = np.flatnonzero(self._slot_frame >= 0)
-        diag = {int(s): self._sub(_blk([s]), _blk([s])) for s in used}
-        self._r = 0
-        self._P[:] = 0.0
-        for s, blk in diag.items():
-            b = _blk([s])
-            self._P[np.ix_(b, b)] = blk
-        bs = _blk(self._slot[F])
-        self._P[np.ix_(bs, bs)] = 0.5 * (covF + covF.T)
+        self._reset(self._diagonal(used), (self._slot[F], 0.5 * (covF + covF.T)))
         self.corrections += 1
         return CorrectionOutcome(float(res.cost), float(res.initial_cost), int(res.steps), bool(res.converged))
 
@@ -418,34 +442,37 @@ class ActiveSetEKF(Backend):
         marginals = np.asarray(marginals, np.float64).reshape(n, 4, 4)
         self._marg[1:n] = marginals[1:n]
         used = np.flatnonzero((self._slot_frame >= 0))
-        self._r = 0
-        self._P[:] = 0.0
-        for s in used:
-            f = int(self._slot_frame[s])
-            b = _blk([s])
-            self._P[np.ix_(b, b)] = marginals[f] if f < n else self._marg[f]
+        self._reset({int(s): marginals[f] if f < n else self._marg[f]
+                     for s, f in zip(used, self._slot_frame[used].tolist())})
 
     # ------------------------------------------------------------------------------------- checkpoints
     def state_dict(self) -> dict:
+        return {**self._bookkeeping(), "P": np.array(self._P, copy=True),
+                "U": np.array(self._U[:, : self._r], copy=True)}
+
+    def _bookkeeping(self) -> dict:
+        """The state but the active covariance's storage (shared with `ActiveSetSqrtEKF`)."""
         n = self._n
         return {"backend": self.name, "count": n, "x": self._x[:n].copy(), "marg": self._marg[:n].copy(),
-                "slot": self._slot[:n].copy(), "P": np.array(self._P, copy=True),
-                "U": np.array(self._U[:, : self._r], copy=True), "slot_frame": self._slot_frame.copy(),
-                "stamp": self._stamp.copy(), "clock": self._clock, "evictions": self.evictions,
-                "readmissions": self.readmissions, "corrections": self.corrections}
+                "slot": self._slot[:n].copy(), "slot_frame": self._slot_frame.copy(), "stamp": self._stamp.copy(),
+                "clock": self._clock, "evictions": self.evictions, "readmissions": self.readmissions,
+                "corrections": self.corrections}
 
-    def load_state_dict(self, d: dict) -> None:
+    def _load_bookkeeping(self, d: dict) -> None:
         n = int(d["count"])
         self._n = 1
         self._x, self._marg, self._slot = np.tile(_IDENTITY, (2, 1)), np.zeros((2, 4, 4)), np.full(2, -1, np.int64)
         self._grow_frames(n)
         self._n = n
         self._x[:n], self._marg[:n], self._slot[:n] = d["x"], d["marg"], d["slot"]
+        self._slot_frame, self._stamp = d["slot_frame"].copy(), d["stamp"].copy()
+        self._clock, self.evictions, self.readmissions = int(d["clock"]), int(d["evictions"]), int(d["readmissions"])
+        self.corrections = int(d.get("corrections", 0))
+
+    def load_state_dict(self, d: dict) -> None:
+        self._load_bookkeeping(d)
         self._P = np.asfortranarray(np.array(d["P"], np.float64, copy=True))
         U = np.asarray(d.get("U", np.zeros((len(self._P), 0))), np.float64)
         self._U = np.zeros((len(self._P), self.pending_rank), order="F")
         self._r = U.shape[1]
         self._U[:, : self._r] = U
-        self._slot_frame, self._stamp = d["slot_frame"].copy(), d["stamp"].copy()
-        self._clock, self.evictions, self.readmissions = int(d["clock"]), int(d["evictions"]), int(d["readmissions"])
-        self.corrections = int(d.get("corrections", 0))
