@@ -230,6 +230,7 @@ class CachedFrontEnd:
         self.seed = int(seed)
         self.settings = settings_key(cfg)
         self.extractor = make_extractor(cfg)
+        self._offered: tuple[np.ndarray, FrameFeatures] | None = None  # `offer`
         lp = cfg["loop"]
         self.loop_cfg = loop_config(cfg) if lp["second_chance"] else None
         if self.loop_cfg is not None:
@@ -239,14 +240,22 @@ class CachedFrontEnd:
             self._strong_cap = int(lp["cache_frames"])
             self._strong_lock = threading.Lock()  # the mapper's bridge worker (gapmap._bridges) computes them too
 
-    def features(self, name: str, image: np.ndarray, store: bool = True) -> FrameFeatures:
-        """`FrameFeatures` of ``image`` (looked up by ``name`` and pixel digest, else extracted and, when ``store``,
-        stored: a video frame that is only tracked is not, `gapmap._keyframes`)."""
+    def features(self, name: str, image: np.ndarray, store: bool = True, small=None) -> FrameFeatures:
+        """`FrameFeatures` of ``image``: with ``store``, looked up by ``name`` and pixel digest, else extracted and
+        stored; without (a video frame that is only tracked, `gapmap._keyframes`), extracted, the cache not
+        touched (no digest of the 1080p frame either). ``small``: ``image``'s `features.downscale` output, when
+        already computed. An `offer` of this very ``image`` is taken instead of extracting again."""
+        offered, self._offered = self._offered, None
+        if offered is not None and offered[0] is image and offered[1].name == name:
+            ff = offered[1]
+            if self.cache is not None and store:
+                self.cache.put_features(self.settings, name, image_digest(image), ff.features)
+            return ff
         f = None
-        if self.cache is not None:
+        if self.cache is not None and store:
             digest = image_digest(image)
             f = self.cache.get_features(self.settings, name, digest)
-        pre = preprocess(image, self.cfg) if (f is None or self.loop_cfg is not None) else None
+        pre = preprocess(image, self.cfg, small) if (f is None or self.loop_cfg is not None) else None
         if f is None:
             f = self.extractor.describe(*pre)
             if self.cache is not None and store:
@@ -255,6 +264,12 @@ class CachedFrontEnd:
             return FrameFeatures(name, f, features_digest(f))
         # raw, not PNG: encoding costs 1.5-4 ms a frame, the raw image 49 KB at 256x192
         return FrameFeatures(name, f, features_digest(f), np.ascontiguousarray(pre[0]), tuple(float(v) for v in pre[1]))
+
+    def offer(self, image: np.ndarray, ff: FrameFeatures) -> None:
+        """``ff``: what `features` gives for ``image`` (the same array) with ``store=False``, computed already (a
+        tracked video frame about to become a keyframe): the next `features` call for it takes ``ff`` (and stores
+        it) instead of extracting again. Any other next call drops the offer."""
+        self._offered = (image, ff)
 
     def match(self, a: FrameFeatures, b: FrameFeatures, store: bool = True) -> PairResult:
         """`PairResult` of the pair ``(a, b)``: ``params`` is ``aHb`` (maps frame b into frame a); ``store``: put a

@@ -43,6 +43,7 @@ import numpy as np
 
 from ._errors import InputError
 from ._mapper_steps import checked_frame
+from .features import downscale
 
 TRACKED, FAILED, REJECTED = "tracked", "failed", "rejected"
 REASONS = ("first", "coverage", "fallback", "lost")
@@ -248,8 +249,9 @@ class KeyframeSelector(PassThrough):
         m = self.mapper
         if p.ff is None:
             _, img, _ = checked_frame(m, p.image, p.name)
-            p.ff = m.frontend.features(p.name, img, store=False)  # a keyframe's are stored when mapped
-            p.sharp = sharpness(img, float(p.ff.features.scale))
+            small = downscale(img, m.cfg)  # the 1080p frame converted and resized once, for both
+            p.ff = m.frontend.features(p.name, img, store=False, small=small)  # a keyframe's are stored when mapped
+            p.sharp = sharpness(small[0], 1.0)
         r = m.frontend.match(m.frames[-1], p.ff, store=False)
         w, h = p.ff.features.image_size
         p.state, p.overlap = (TRACKED, coverage_overlap(r.params, int(w), int(h))) if r.success else (FAILED, 0.0)
@@ -278,6 +280,8 @@ class KeyframeSelector(PassThrough):
         return out
 
     def _map(self, p: Pending, reason: str) -> list[Settled]:
+        if p.ff is not None:  # its features, extracted when it was tracked, are the mapper's
+            self.mapper.frontend.offer(p.image, p.ff)
         try:
             r = self.mapper.add_frame(p.image, p.name)
         except InputError as e:

@@ -76,6 +76,36 @@ def test_sharpness_and_overlap_measures():
     assert coverage_overlap(np.array([0.5, 0.0, 120.0, 67.5]), 480, 270) == pytest.approx(1.0)  # inside
 
 
+def test_tracking_converts_a_frame_once_and_a_keyframe_keeps_its_tracked_features(tmp_path):
+    """A tracked frame's features and sharpness come from one downscaled grey image (the frame is not converted
+    twice), the cache is not touched for it; once promoted, the mapper takes those very features (`offer`) and
+    stores them, the same as extracting afresh."""
+    from gapmap._cache import CachedFrontEnd, MatchCache, image_digest, settings_key
+    from gapmap._config import load_config
+    from gapmap.features import downscale
+
+    img = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_COLOR)[:540, :960] if SEABED_PAIR[0].exists() else \
+        np.random.default_rng(1).integers(0, 255, (540, 960, 3), dtype=np.uint8)
+    cfg = load_config()
+    small = downscale(img, cfg)
+    assert small[0].shape == (144, 256) and small[2] == (960, 540)
+    fresh = CachedFrontEnd(cfg).features("f", img)
+    assert sharpness(small[0], 1.0) == pytest.approx(sharpness(img, float(fresh.features.scale)))
+    cache = MatchCache(tmp_path / "cache")
+    fe = CachedFrontEnd(cfg, cache=cache)
+    tracked = fe.features("f", img, store=False, small=small)
+    assert tracked.digest == fresh.digest  # the same features as from the frame itself
+    key, digest = settings_key(cfg), image_digest(img)
+    assert cache.get_features(key, "f", digest) is None  # a tracked frame is not stored
+    fe.offer(img, tracked)
+    assert fe.features("f", img) is tracked
+    assert cache.get_features(key, "f", digest) is not None
+    fe.offer(img, tracked)
+    assert fe.features("f", img.copy()).digest == fresh.digest  # another array: the offer is not taken
+    assert fe._offered is None
+    cache.close()
+
+
 # ---- gapmap run on a video ----------------------------------------------------------------------------------
 
 @real_data_fixture(SEABED_PAIR[0], scope="module")

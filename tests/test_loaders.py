@@ -149,3 +149,27 @@ def test_bad_options(folder):
 def test_start_beyond_the_end_of_a_video():
     with pytest.raises(gapmap.InputError, match="beyond the end"):
         open_frames(SPARUS_VIDEO, start=100)
+
+
+@pytest.mark.real_data(SPARUS_VIDEO)
+def test_only_reads_the_named_frames_as_the_whole_source_gives_them():
+    """The mosaic's re-read of a video's keyframes: the named frames, nothing else, each exactly as reading every
+    frame gives it (image, index, time); the reading stops after the last one."""
+    src = open_frames(SPARUS_VIDEO, every=2)
+    whole = {f.name: f for f in src}
+    names = ["frame_000002", "frame_000008", "frame_000014"]
+    sub = src.only(reversed(names))
+    got = list(sub)
+    assert [f.name for f in got] == names and sub.skipped == []
+    for f in got:
+        w = whole[f.name]
+        assert f.index == w.index and f.time_s == pytest.approx(w.time_s) and np.array_equal(f.image, w.image)
+    assert [f.name for f in src.only(["frame_000003"])] == []  # not among every 2nd frame: not selected
+    assert len(list(src)) == len(whole)  # the source itself still reads every selected frame
+
+
+def test_only_reads_the_named_files_of_a_folder(folder):
+    src = open_frames(folder)
+    sub = src.only(["frame10.png", "frame2.png"])
+    assert [f.name for f in sub] == ["frame2.png", "frame10.png"]
+    assert [f.name for f in src] == ["frame1.png", "frame2.png", "frame3.png", "frame10.png"]

@@ -259,6 +259,23 @@ def test_a_blurred_frame_gives_its_cell_to_sharper_neighbours():
     assert pen[2] == pytest.approx(1.0) and (pen[[0, 1, 3]] == 0).all()
 
 
+def test_sharpness_of_a_large_frame_at_half_resolution_ranks_blur_as_the_full_measure():
+    """1080p frames are measured at half resolution; only ratios between frames of a survey count
+    (`blur_penalty`): a motion-blurred frame's ratio to a sharp one within 15 % of the full-resolution ratio."""
+    from gapmap.io._mosaic._store import frame_sharpness
+
+    def full(img):
+        g = cv2.GaussianBlur(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32), (0, 0), 2.0)
+        return float(np.mean(cv2.Sobel(g, cv2.CV_32F, 1, 0) ** 2 + cv2.Sobel(g, cv2.CV_32F, 0, 1) ** 2))
+
+    rng = np.random.default_rng(3)
+    img = cv2.GaussianBlur(rng.integers(0, 255, (1080, 1920, 3), dtype=np.uint8), (0, 0), 2.5)
+    for k in (9, 25, 45):
+        blurred = cv2.blur(img, (k, 1))
+        half = frame_sharpness(blurred) / frame_sharpness(img)
+        assert half < 0.7 and half == pytest.approx(full(blurred) / full(img), rel=0.15)
+
+
 def test_a_downscaled_seamless_mosaic_matches_the_full_one(tmp_path):
     from gapmap.io._mosaic import canvas_matrix
 

@@ -3,7 +3,7 @@ similarity with its covariance, and the descriptor bank for visual-similarity se
 
 from ._bank import DescriptorBank
 from ._covariance import similarity_covariance
-from ._extract import BACKENDS, Extractor, make_extractor, preprocess
+from ._extract import BACKENDS, Extractor, downscale, make_extractor, preprocess
 from ._index import SimilarityIndex, index_settings, make_similarity_index
 from ._loop import loop_config
 from ._matching import match_descriptors
@@ -17,6 +17,6 @@ from ._types import Features, PairResult
 __all__ = [
     "BACKENDS", "DescriptorBank", "Extractor", "Features", "PairResult", "fit_similarity_lstsq",
     "fit_similarity_msac", "loop_config", "make_extractor", "match_descriptors", "match_pair", "match_pair_prior",
-    "predict_pair", "pair_overlap", "preprocess", "refine_link", "refine_loop_link",
+    "predict_pair", "pair_overlap", "preprocess", "downscale", "refine_link", "refine_loop_link",
     "similarity_covariance", "SimilarityIndex", "index_settings", "make_similarity_index", "SurfLdbDetector",
 ]

@@ -65,12 +65,28 @@ def to_grey_u8(image: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-def preprocess(image: np.ndarray, cfg: dict) -> tuple[np.ndarray, tuple[float, float], tuple[int, int]]:
+def preprocess(image: np.ndarray, cfg: dict, small=None) -> tuple[np.ndarray, tuple[float, float], tuple[int, int]]:
     """``image`` -> ``(grey (h, w) uint8 processing frame, (fx, fy), (W, H) original size)``.
 
-    Downscales with INTER_AREA to fit ``process_width x process_height`` (never upscales), removes the
-    uneven illumination (`flatten_illumination`, when ``illumination_sigma_proc_px > 0``), then CLAHE.
+    Downscales with INTER_AREA to fit ``process_width x process_height`` (never upscales: `downscale`), removes
+    the uneven illumination (`flatten_illumination`, when ``illumination_sigma_proc_px > 0``), then CLAHE.
+    ``small``: the `downscale` output of ``image`` when already computed (``image`` is then not read).
     """
+    fe = _frontend_section(cfg)
+    grey, f, size = downscale(image, cfg) if small is None else small
+    sigma = float(fe["illumination_sigma_proc_px"])
+    if sigma > 0:
+        grey = flatten_illumination(grey, sigma)
+    if fe["clahe"]:
+        grey = _clahe(float(fe["clahe_clip"]), int(fe["clahe_tiles"])).apply(grey)
+    return grey, f, size
+
+
+def downscale(image: np.ndarray, cfg: dict) -> tuple[np.ndarray, tuple[float, float], tuple[int, int]]:
+    """The first step of `preprocess`: ``image`` -> ``(grey (h, w) uint8, (fx, fy), (W, H))``, the frame in grey
+    downscaled with INTER_AREA to fit ``process_width x process_height`` (never upscaled), before any
+    photometric step. Shared by the features and the keyframes' sharpness (`gapmap._keyframes.sharpness`), so a
+    1080p frame is converted and resized once."""
     fe = _frontend_section(cfg)
     grey = to_grey_u8(image)
     H, W = grey.shape
@@ -78,11 +94,6 @@ def preprocess(image: np.ndarray, cfg: dict) -> tuple[np.ndarray, tuple[float, f
     w, h = max(int(round(W * f)), 1), max(int(round(H * f)), 1)
     if (w, h) != (W, H):
         grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
-    sigma = float(fe["illumination_sigma_proc_px"])
-    if sigma > 0:
-        grey = flatten_illumination(grey, sigma)
-    if fe["clahe"]:
-        grey = _clahe(float(fe["clahe_clip"]), int(fe["clahe_tiles"])).apply(grey)
     return grey, (w / W, h / H), (W, H)
 
 

@@ -39,6 +39,7 @@ corrupt files are silenced, the skip is reported once in ``skipped``).
 
 from __future__ import annotations
 
+import copy
 import glob as _glob
 import hashlib
 import math
@@ -108,7 +109,18 @@ class FrameSource:
         self.file_digests: dict[str, str] = {}
         self._warned_depth = False
         self.calibration, self._undistort = None, None
+        self._wanted: frozenset[str] | None = None  # `only`: the names read (None: every selected frame)
         self.image_size = self._probe()
+
+    def only(self, names) -> "FrameSource":
+        """This source reading only the frames named in ``names`` (the mosaic's mapped frames, a fraction of a
+        video's): a video's other frames are grabbed (decoded by the codec, which later frames need, but never
+        converted to an image nor undistorted) and the reading stops after the last named one; a folder's other
+        files are not read. Same ``index``, ``name``, ``time_s`` and image for each frame as the whole source gives."""
+        sub = copy.copy(self)
+        sub._wanted = frozenset(str(n) for n in names)
+        sub.skipped = []
+        return sub
 
     def undistort_with(self, calibration) -> None:
         """Undistort every frame with ``calibration`` from now on; `InputError` if it cannot be scaled to the
@@ -179,6 +191,8 @@ class FrameSource:
         if self.kind == "images":
             held: tuple = (None, None, "", None)  # the pages of the file being read, its digest
             for index, path, name, page in zip(self.indices, self.files, self.names, self.pages):
+                if self._wanted is not None and name not in self._wanted:
+                    continue
                 self.file_digests.pop(name, None)
                 if page is None:
                     img, reason = _decode(path, self.file_digests, name)
@@ -204,14 +218,20 @@ class FrameSource:
                 if not cap.grab():
                     return
                 k += 1
-            while self.end is None or k < self.end:
+            left = None if self._wanted is None else len(self._wanted)  # named frames still to come (`only`)
+            while (self.end is None or k < self.end) and left != 0:
+                name = f"frame_{k:06d}"
+                wanted = left is None or name in self._wanted
                 with _quiet_stderr():  # a damaged packet: FFmpeg complains, we skip and report
-                    ok, img = cap.read()
+                    # a frame not wanted (`only`) is grabbed: the codec decodes it, no image is made of it
+                    ok, img = cap.read() if wanted else (cap.grab(), True)
                 if not ok or img is None:
                     if self.frame_count and k < self.frame_count and (self.end is None or k < self.end):
-                        yield k, f"frame_{k:06d}", None, "video ended early (truncated or corrupt stream)", None
+                        yield k, name, None, "video ended early (truncated or corrupt stream)", None
                     return
-                yield k, f"frame_{k:06d}", img, "", _presentation_time(cap, k, self.fps)
+                if wanted:
+                    left = None if left is None else left - 1
+                    yield k, name, img, "", _presentation_time(cap, k, self.fps)
                 k += 1
                 for _ in range(self.every - 1):
                     if (self.end is not None and k >= self.end) or not cap.grab():
@@ -224,6 +244,8 @@ class FrameSource:
     def __iter__(self) -> Iterator[Frame]:
         self.skipped = []
         for index, name, raw, reason, time_s in self._raw():
+            if self._wanted is not None and name not in self._wanted:  # a bag's other messages (`only`)
+                continue
             if raw is None:
                 self.skipped.append((name, reason))
                 continue

@@ -473,12 +473,14 @@ class FrameReader:
             self._recorder.submit(write_png, path, fr.image, (cv2.IMWRITE_PNG_COMPRESSION, 1), False)
 
     def replay(self, names: list[str]):
-        """The mapped frames again, for the mosaic: a finished input read ahead by a new reader, a ``--follow``
+        """The mapped frames again, for the mosaic: a finished input read ahead by a new reader (only the frames
+        named, `FrameSource.only`: with keyframes a video's other frames are never made images), a ``--follow``
         folder's files, a recorded input's ``OUT/frames``."""
         if self._recorder is not None:
             self._recorder.shutdown(wait=True)
         src = self.source
         if not getattr(src, "live", False):
+            src = src.only(names) if hasattr(src, "only") else src
             return FrameReader(src, self.depth) if self.depth else src
         if isinstance(src, FollowSource):
             return _files(src.root, names, names, src._undistort, src._bits)

@@ -43,12 +43,24 @@ def to_bgr(img: np.ndarray) -> np.ndarray:
     return img
 
 
+SHARPNESS_HALF_PX = 720  # frames at least this high and wide: `frame_sharpness` at half resolution
+
+
 def frame_sharpness(img: np.ndarray) -> float:
     """Mean squared gradient of the grey frame smoothed at sigma 2 px: detail at the scale of seabed texture,
-    insensitive to sensor noise (which dominates the plain Laplacian), low for motion-blurred or hazy frames."""
-    g = cv2.GaussianBlur(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY).astype(np.float32), (0, 0), 2.0)
+    insensitive to sensor noise (which dominates the plain Laplacian), low for motion-blurred or hazy frames.
+
+    A frame of at least `SHARPNESS_HALF_PX` on both sides is measured at half resolution (INTER_AREA, sigma 1 px
+    there: the same scale of detail; the squared gradient per original px, so the figure stays comparable), a
+    quarter of the work on a 1080p frame. Only ever compared between frames of one survey (`blur_penalty`)."""
+    grey = cv2.cvtColor(img, cv2.COLOR_BGR2GRAY)
+    h, w = grey.shape
+    d = 2 if min(h, w) >= SHARPNESS_HALF_PX else 1
+    if d > 1:
+        grey = cv2.resize(grey, (w // d, h // d), interpolation=cv2.INTER_AREA)
+    g = cv2.GaussianBlur(grey.astype(np.float32), (0, 0), 2.0 / d)
     gx, gy = cv2.Sobel(g, cv2.CV_32F, 1, 0), cv2.Sobel(g, cv2.CV_32F, 0, 1)
-    return float(np.mean(gx * gx + gy * gy))
+    return float(np.mean(gx * gx + gy * gy)) / (d * d)
 
 
 def store_factor(scale: float, image_size: tuple[int, int]) -> float:
