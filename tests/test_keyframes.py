@@ -270,3 +270,23 @@ def test_the_python_api_selects_the_same_keyframes_as_the_command(crop, runs):
     keyframes = [s.index for fr in open_frames(video) for s in sel.push(fr) if s.fate == "keyframe"]
     keyframes += [s.index for s in sel.flush() if s.fate == "keyframe"]
     assert keyframes == list(runs["on"][2][2]["frame"])
+
+
+def test_the_mosaic_of_a_video_reads_only_its_keyframes_again(crop, runs, tmp_path, capsys, monkeypatch):
+    """The mosaic stage re-reads the keyframes alone (`FrameSource.only`: the other frames are grabbed, never made
+    images) and draws every one of them, the same trajectory as a run without pictures."""
+    from gapmap.io import _loaders
+
+    video, _ = crop
+    read = []
+    real = _loaders._presentation_time
+    monkeypatch.setattr(_loaders, "_presentation_time", lambda cap, k, fps: read.append(k) or real(cap, k, fps))
+    out = tmp_path / "pictures"
+    rc, _, err = gapmap_here(capsys, "run", video, "--out", out, "--quiet")
+    assert rc == 0, err
+    rep = json.loads((out / "report.json").read_text())
+    frames = list(runs["on"][2][2]["frame"])
+    assert rep["complete"] is True and "missing_frames" not in rep["mosaic"] and (out / "mosaic.png").is_file()
+    n = len(frames)  # (before them, the opening reads the first frame)
+    assert read[-n - FRAMES:] == list(range(FRAMES)) + frames  # every frame to map them, then the keyframes alone
+    assert (out / "trajectory.csv").read_text() == (runs["dir"] / "on" / "trajectory.csv").read_text()
