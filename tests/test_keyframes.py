@@ -76,6 +76,36 @@ def test_sharpness_and_overlap_measures():
     assert coverage_overlap(np.array([0.5, 0.0, 120.0, 67.5]), 480, 270) == pytest.approx(1.0)  # inside
 
 
+def test_tracking_converts_a_frame_once_and_a_keyframe_keeps_its_tracked_features(tmp_path):
+    """A tracked frame's features and sharpness come from one downscaled grey image (the frame is not converted
+    twice), the cache is not touched for it; once promoted, the mapper takes those very features (`offer`) and
+    stores them, the same as extracting afresh."""
+    from gapmap._cache import CachedFrontEnd, MatchCache, image_digest, settings_key
+    from gapmap._config import load_config
+    from gapmap.features import downscale
+
+    img = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_COLOR)[:540, :960] if SEABED_PAIR[0].exists() else \
+        np.random.default_rng(1).integers(0, 255, (540, 960, 3), dtype=np.uint8)
+    cfg = load_config()
+    small = downscale(img, cfg)
+    assert small[0].shape == (144, 256) and small[2] == (960, 540)
+    fresh = CachedFrontEnd(cfg).features("f", img)
+    assert sharpness(small[0], 1.0) == pytest.approx(sharpness(img, float(fresh.features.scale)))
+    cache = MatchCache(tmp_path / "cache")
+    fe = CachedFrontEnd(cfg, cache=cache)
+    tracked = fe.features("f", img, store=False, small=small)
+    assert tracked.digest == fresh.digest  # the same features as from the frame itself
+    key, digest = settings_key(cfg), image_digest(img)
+    assert cache.get_features(key, "f", digest) is None  # a tracked frame is not stored
+    fe.offer(img, tracked)
+    assert fe.features("f", img) is tracked
+    assert cache.get_features(key, "f", digest) is not None
+    fe.offer(img, tracked)
+    assert fe.features("f", img.copy()).digest == fresh.digest  # another array: the offer is not taken
+    assert fe._offered is None
+    cache.close()
+
+
 # ---- gapmap run on a video ----------------------------------------------------------------------------------
 
 @real_data_fixture(SEABED_PAIR[0], scope="module")
@@ -277,3 +307,22 @@ def test_checkpoints_count_input_frames_and_a_crash_after_one_resumes_exactly(cr
     assert drop(rest["keyframes"]) == drop(whole["keyframes"]) and rest["complete"] is True
     a, b = read_trajectory(out / "trajectory.csv"), read_trajectory(tmp_path / "whole" / "trajectory.csv")
     assert a[0] == b[0] and np.allclose(a[1], b[1], atol=1e-6)
+
+def test_the_mosaic_of_a_video_reads_only_its_keyframes_again(crop, runs, tmp_path, capsys, monkeypatch):
+    """The mosaic stage re-reads the keyframes alone (`FrameSource.only`: the other frames are grabbed, never made
+    images) and draws every one of them, the same trajectory as a run without pictures."""
+    from gapmap.io import _loaders
+
+    video, _ = crop
+    read = []
+    real = _loaders._presentation_time
+    monkeypatch.setattr(_loaders, "_presentation_time", lambda cap, k, fps: read.append(k) or real(cap, k, fps))
+    out = tmp_path / "pictures"
+    rc, _, err = gapmap_here(capsys, "run", video, "--out", out, "--quiet")
+    assert rc == 0, err
+    rep = json.loads((out / "report.json").read_text())
+    frames = list(runs["on"][2][2]["frame"])
+    assert rep["complete"] is True and "missing_frames" not in rep["mosaic"] and (out / "mosaic.png").is_file()
+    n = len(frames)  # (before them, the opening reads the first frame)
+    assert read[-n - FRAMES:] == list(range(FRAMES)) + frames  # every frame to map them, then the keyframes alone
+    assert (out / "trajectory.csv").read_text() == (runs["dir"] / "on" / "trajectory.csv").read_text()
