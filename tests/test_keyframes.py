@@ -308,6 +308,7 @@ def test_checkpoints_count_input_frames_and_a_crash_after_one_resumes_exactly(cr
     a, b = read_trajectory(out / "trajectory.csv"), read_trajectory(tmp_path / "whole" / "trajectory.csv")
     assert a[0] == b[0] and np.allclose(a[1], b[1], atol=1e-6)
 
+
 def test_the_mosaic_of_a_video_reads_only_its_keyframes_again(crop, runs, tmp_path, capsys, monkeypatch):
     """The mosaic stage re-reads the keyframes alone (`FrameSource.only`: the other frames are grabbed, never made
     images) and draws every one of them, the same trajectory as a run without pictures."""
