@@ -65,7 +65,7 @@ def test_the_run_command_carries_the_frame_selection_and_seed(tmp_path):
 
 
 def test_the_final_target_under_the_paper_cost_is_refused():
-    paper, weighted = gapmap.load_config(), gapmap.load_config(sets=["correction.cost=weighted"])
+    paper, weighted = gapmap.load_config(sets=["correction.cost=paper"]), gapmap.load_config()  # weighted: default
     with pytest.raises(gapmap.ConfigError, match="add --set correction.cost=weighted") as e:
         refuse_flat_final("final", paper)
     assert "\n" not in str(e.value)
