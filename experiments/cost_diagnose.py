@@ -8,7 +8,8 @@ Each ``--variant NAME:KEY=VALUE[,KEY=VALUE...]`` maps the trial once (the remova
 ``(seed, r, t)``). Printed per trial and variant: the centre error (mean / p90 / max), where the frames that are
 worse than in the first variant lie (consecutive-link-less runs), and the links' calibration: the squared
 Mahalanobis norm ``e^T R^-1 e`` of each link's error ``e = z - truth`` (4 dof: 4 on average when ``R`` is right),
-by inlier count and kind. Writes ``<out>/cost_diagnose.json``.
+by predicted std and kind. Writes ``<out>/cost_diagnose.json`` and, per trial and variant, the final links,
+trajectory and pieces (``links_r<R>_t<T>_<name>.npz``) to re-solve the final correction offline.
 """
 
 from __future__ import annotations
