@@ -137,6 +137,37 @@ def bench_weighted(n, m, repeats):
               flush=True)
 
 
+def bench_ab(n, m, rounds):
+    """The hand-written LM (``solver="sparse"``) against optimistix LM with the sparse lineax solver
+    (``solver="optimistix"``) on one problem, interleaved A/B/A/B in this process: compile+first call each,
+    then ``rounds`` timed calls each (min and median), steps, final cost, gradient max-norm, the largest
+    parameter difference between the two, RMS corner error vs truth."""
+    truth, pairs, z, init = lawnmower(n, m)
+    kinds = ("sparse", "optimistix")
+    first, times, res = {}, {k: [] for k in kinds}, {}
+    for k in kinds:
+        t0 = time.perf_counter()
+        res[k] = correct_trajectory(init, pairs, z, W, H, solver=k, covariance=False)
+        first[k] = time.perf_counter() - t0
+    for _ in range(rounds):
+        for k in kinds:
+            t0 = time.perf_counter()
+            res[k] = correct_trajectory(init, pairs, z, W, H, solver=k, covariance=False)
+            times[k].append(time.perf_counter() - t0)
+    a, b = res["sparse"], res["optimistix"]
+    for k in kinds:
+        r = res[k]
+        print(f"A/B {k:10s} N={n:5d} M={len(pairs):5d}  run min {min(times[k]):8.3f} s / median "
+              f"{np.median(times[k]):8.3f} s of {rounds}  compile+first {first[k]:8.3f} s  steps {r.steps:3d}  "
+              f"converged {r.converged}  cost {r.initial_cost:.3e} -> {r.cost:.6e}  |grad|max {r.grad_norm:.2e}  "
+              f"RMS corner err vs truth {rms_corner_error(r.params, truth):.4f} px", flush=True)
+    d = np.abs(a.params - b.params)
+    d[:, 1] = np.abs(np.angle(np.exp(1j * (a.params[:, 1] - b.params[:, 1]))))
+    print(f"A/B N={n} hand-written / optimistix: time (min) {min(times['sparse']) / min(times['optimistix']):.2f}x  "
+          f"cost rel diff {abs(a.cost - b.cost) / a.cost:.2e}  max |param diff| s {d[:, 0].max():.2e} "
+          f"theta {d[:, 1].max():.2e} tx,ty {d[:, 2:].max():.2e} px  load {os.getloadavg()[0]:.1f}", flush=True)
+
+
 def _sizes(text):
     return [tuple(int(v) for v in item.split(":")) for item in text.split(",") if item]
 
@@ -148,6 +179,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--compile-sizes", default="250:1100,1000:3300")
     ap.add_argument("--weighted-sizes", default="250:1100,1000:3300")
+    ap.add_argument("--ab-sizes", default="", help="hand-written vs optimistix-sparse, interleaved, e.g. "
+                    "1000:3300,10000:33000")
+    ap.add_argument("--ab-rounds", type=int, default=2)
     a = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.1f}", flush=True)
     for n, m in _sizes(a.compile_sizes):  # first: a fresh process, so counts start from nothing
@@ -158,6 +192,8 @@ def main():
         bench(n, m, "optimistix", 1)
     for n, m in _sizes(a.weighted_sizes):
         bench_weighted(n, m, a.repeats)
+    for n, m in _sizes(a.ab_sizes):
+        bench_ab(n, m, a.ab_rounds)
 
 
 if __name__ == "__main__":

@@ -14,8 +14,9 @@ pairs ``(i, j)`` with observed relative motions ``z[m] = params(iHj)``, 16 corne
   (no ``corner_noise_px``: the residuals are whitened; a down-weighted pair counts with its weight).
 
 Frames in ``fixed`` are held at their initial value (the gauge). Solvers (one module each): ``"sparse"``
-(`SparseLM`: LM on the block-sparse normal matrix, SuperLU) and ``"optimistix"`` (`OptimistixLM`: optx LM with a
-matrix-free normal CG); both reach the same optimum. The covariance comes from `_normal` (shared with the replay).
+(`SparseLM`: a hand-written LM on the block-sparse normal matrix, SuperLU) and ``"optimistix"``
+(`sparse_solution`: ``optx.LevenbergMarquardt`` whose step is a sparse solve of the same normal matrix,
+`_lineax_sparse`); both reach the same optimum. The covariance comes from `_normal` (shared with the replay).
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from ..._errors import GapmapError
 from ..._schema import check, choices
 from ...geometry import corners, host
 from ._normal import NormalPattern, capacity, free_index, linearise, linearise_weighted, trajectory_covariance_host
-from ._optimistix import OptimistixLM
+from ._optimistix import sparse_solution
 from ._residuals import whitening
 from ._sparse import SparseLM
 
@@ -188,7 +189,8 @@ def correct_trajectory(
         width, height: frame size in original px (the corners ``geometry.corners(width, height)``).
         fixed: frames held at ``init`` (frame 0, and the first frame of every other connected component; a
             component without a fixed frame is an error, its gauge would be free).
-        solver: ``"sparse"`` (block-sparse LM, default) or ``"optimistix"`` (optx.LevenbergMarquardt + CG).
+        solver: ``"sparse"`` (hand-written block-sparse LM) or ``"optimistix"`` (optx.LevenbergMarquardt with
+            the sparse lineax solver).
         max_steps, rtol, atol: LM limits; converged when an accepted step changes the cost by at most
             ``atol + rtol * cost`` and every variable by at most ``atol + rtol * |x|``.
         corner_noise_px: std of the corner correspondences, for the paper's ``cov = noise^2 (J^T W J)^-1``.
@@ -259,17 +261,20 @@ def correct_trajectory(
         if white is not None:
             lin(P)  # the IRLS weights at the end point (the last trial may differ)
     else:
-        start = jnp.asarray(init)
+        # Padded like the sparse solver's kernels (frames, pairs, free variables to their capacities), so an
+        # online series of corrections compiles once per capacity.
+        start = jax.device_put(P)
+        padded_fixed = np.ones(len(P), bool)
+        padded_fixed[:n] = fixed_mask
         for kind, stage in stages:
-            sol = OptimistixLM(max_steps, rtol, atol).solve(
-                start, jnp.asarray(pairs, jnp.int32), jnp.asarray(z), jnp.asarray(sqrt_w), pts,
-                jnp.asarray(free), white=None if (white is None or kind == "paper") else white[:m], loss=stage,
-                scale=scale)
+            sol = sparse_solution(start, pr, args[1], args[2], pts, padded_fixed, m, capacity(len(free)),
+                                  max_steps=max_steps, rtol=rtol, atol=atol,
+                                  white=None if kind == "paper" else white, loss=stage, scale=scale, adjoint=False)
             start = sol.params
             steps += int(sol.steps)
-        params = np.asarray(sol.params)
+        P = np.array(sol.params)
+        params = P[:n]
         converged = bool(sol.converged)
-        P[:n] = params
         cost_v, data, g = lin(P)
         gnorm = float(np.max(np.abs(g), initial=0.0))
     params = params.copy()

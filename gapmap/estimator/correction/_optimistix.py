@@ -1,15 +1,17 @@
-"""`OptimistixLM`: ``optx.LevenbergMarquardt`` with a matrix-free normal CG on Jacobi-scaled variables, and
-`corrected_params`, the differentiable correction (``optx.ImplicitAdjoint``).
+"""The correction through ``optx.LevenbergMarquardt``: `sparse_solution` (the lineax solvers of `_lineax_sparse`
+over the block-sparse structure, for the step and for ``optx.ImplicitAdjoint``), `OptimistixLM` (the same LM with
+a matrix-free normal CG, for pair lists that are traced and so have no host structure), and `corrected_params`,
+the differentiable correction.
 
-The dense Jacobian of this problem (16M x 4N) is never formed: ``lx.Normal(lx.CG)`` needs only its products.
-optimistix passes no preconditioner to the linear solve, so the variables are scaled to unit-norm columns
-(``y = p / scale``, the diagonal of the normal matrix at the start; a constant change of variables under
-``stop_gradient``, so the implicit adjoint stays exact).
+Both minimise on Jacobi-scaled free variables ``y = p / scale`` (``scale`` from the diagonal of the normal matrix
+at the start; a constant change of variables under ``stop_gradient``, so the implicit adjoint stays exact):
+optimistix damps with ``lam I``, which on these variables is Marquardt's ``lam diag(J^T J)`` at the start, and CG
+sees s/theta (~1) and tx/ty (~1e3 px) alike.
 
 The weighted cost goes to optimistix as a plain least-squares problem: per pair the 16 whitened residuals
 ``W r`` times ``sqrt(rho(s) / s)`` (`robust_ratio`), whose squared norm is ``rho(s)`` exactly; same optimum as the
-sparse solver's IRLS, and the implicit adjoint linearises the exact gradient of that cost (the robust loss's
-curvature included).
+hand-written solver's IRLS, and the implicit adjoint linearises the exact gradient of that cost (the robust
+loss's curvature included).
 """
 
 from __future__ import annotations
@@ -25,7 +27,8 @@ import numpy as np
 import optimistix as optx
 
 from ...geometry import corners
-from ._normal import linearise, linearise_weighted
+from ._lineax_sparse import SparseHessian, SparseNormalLM, structure
+from ._normal import free_index, linearise, linearise_weighted
 from ._residuals import all_residuals, robust_ratio, whitening
 
 
@@ -43,6 +46,69 @@ def _weighted_residuals(params, pairs, z, sqrt_w, pts, white, loss: str, scale):
     rw = jnp.einsum("mab,mb->ma", white, r) * sqrt_w[:, None]
     s = jnp.sum(rw**2, -1)
     return rw * jnp.sqrt(robust_ratio(s, loss, scale))[:, None]
+
+
+def _jacobi(P, pairs, z, live, pts, white):
+    """``(N, 4)`` the diagonal of the normal matrix at ``P`` (unit weights on the ``live`` pairs)."""
+    if white is None:
+        _, blocks, _ = linearise(P, pairs, z, live, pts)
+    else:
+        _, blocks, _, _ = linearise_weighted(P, pairs, z, live, pts, white, "none", 1.0)
+    diag = jnp.zeros((P.shape[0], 4), P.dtype)
+    diag = diag.at[pairs[:, 0]].add(jnp.diagonal(blocks[:, :4, :4], axis1=1, axis2=2))
+    return diag.at[pairs[:, 1]].add(jnp.diagonal(blocks[:, 4:, 4:], axis1=1, axis2=2))
+
+
+@functools.partial(jax.jit, static_argnames=("ncol1", "ncol2", "max_steps", "rtol", "atol", "loss"))
+def _sparse_core(P, pairs, z, sqrt_w, pts, free_pad, a, b, real, colour1, colour2, ncol1, ncol2, max_steps, rtol,
+                 atol, white=None, loss="none", scale=1.0):
+    """`OptxSolution` (``params`` over all of ``P (N, 4)``) by optimistix LM with `SparseNormalLM` and
+    `SparseHessian` (`sparse_solution` builds the structure). ``free_pad (Fcap,)``: the free frames, the dummy
+    variables pointing at a scratch row ``N`` that no pair reads."""
+    P = jnp.asarray(P)
+    base = jnp.concatenate([P, P[:1]])  # + the scratch row of the dummy variables
+    live = (sqrt_w > 0).astype(P.dtype)
+    diag = _jacobi(P, pairs, z, live, pts, white)
+    col = jnp.where(real[:, None], 1.0 / jnp.sqrt(jnp.maximum(jnp.concatenate([diag, diag[:1]])[free_pad], 1e-12)),
+                    1.0)
+    col = jax.lax.stop_gradient(col)
+
+    def fn(y, args):
+        z_, w_, base_, white_, scale_ = args
+        p = base_.at[free_pad].set(y * col)[:-1]
+        if white_ is None:
+            return all_residuals(p, pairs, z_, w_, pts)
+        return _weighted_residuals(p, pairs, z_, w_, pts, white_, loss, scale_)
+
+    solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol,
+                                     linear_solver=SparseNormalLM(a, b, colour1, real, ncol1))
+    adjoint = optx.ImplicitAdjoint(linear_solver=SparseHessian(a, b, colour2, real, ncol2))
+    y0 = jax.lax.stop_gradient(base[free_pad] / col)
+    sol = optx.least_squares(fn, solver, y0, args=(z, sqrt_w, base, white, scale), max_steps=max_steps,
+                             throw=False, adjoint=adjoint)
+    ok = sol.result == optx.RESULTS.successful
+    return OptxSolution(base.at[free_pad].set(sol.value * col)[:-1], sol.stats["num_steps"], ok)
+
+
+def sparse_solution(P, pairs, z, sqrt_w, pts, fixed_mask: np.ndarray, m: int, f_cap: int | None = None, *,
+                    max_steps: int, rtol: float, atol: float, white=None, loss: str = "none", scale=1.0,
+                    adjoint: bool = True) -> OptxSolution:
+    """Optimistix LM over the block-sparse structure (module docstring). ``P (N, 4)``, ``pairs (Mcap, 2)`` (numpy:
+    the structure is built on the host; the first ``m`` real, the rest zero-weight padding), ``z (Mcap, 4)``,
+    ``sqrt_w (Mcap,)``, ``fixed_mask (N,)``; ``f_cap``: the padded count of free variables (None: exact).
+    ``adjoint`` False skips the adjoint's colouring (a caller that never differentiates). Differentiable in
+    ``P``, ``z``, ``sqrt_w``, ``white`` and ``scale`` through ``optx.ImplicitAdjoint``."""
+    fi = free_index(fixed_mask)
+    free = np.flatnonzero(~fixed_mask)
+    f_cap = len(free) if f_cap is None else int(f_cap)
+    pairs_np = np.asarray(pairs)
+    a, b, real, c1, k1, c2, k2 = structure(pairs_np, fi, m, f_cap, len(pairs_np), adjoint=adjoint)
+    free_pad = np.full(f_cap, len(fixed_mask), np.int32)
+    free_pad[: len(free)] = free
+    dev = jax.device_put
+    return _sparse_core(P, dev(pairs_np.astype(np.int32)), z, sqrt_w, pts, dev(free_pad), dev(a), dev(b), dev(real),
+                        dev(c1), dev(c2), k1, k2, int(max_steps), float(rtol), float(atol), white=white, loss=loss,
+                        scale=scale)
 
 
 @functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol", "cg_rtol", "cg_atol", "cg_max_steps",
@@ -96,6 +162,18 @@ class OptimistixLM:
         return _optx_solution(init, pairs, z, sqrt_w, pts, free, white=white, loss=loss, scale=scale, **self.kw)
 
 
+class _Sparse:
+    """`sparse_solution` behind `OptimistixLM.solve`'s signature (``free`` unused: from ``fixed_mask``)."""
+
+    def __init__(self, pairs: np.ndarray, fixed_mask: np.ndarray, max_steps: int, rtol: float, atol: float):
+        self.pairs, self.fixed_mask = pairs, fixed_mask
+        self.kw = dict(max_steps=int(max_steps), rtol=float(rtol), atol=float(atol))
+
+    def solve(self, init, pairs, z, sqrt_w, pts, free, white=None, loss: str = "none", scale=1.0) -> OptxSolution:
+        return sparse_solution(init, self.pairs, z, sqrt_w, pts, self.fixed_mask, len(self.pairs), white=white,
+                               loss=loss, scale=scale, **self.kw)
+
+
 def corrected_params(
     init,
     pairs,
@@ -123,18 +201,24 @@ def corrected_params(
     whitening by ``pair_cov (M, 4, 4)`` and the robust loss ``robust_loss`` (static) of scale ``robust_scale``
     (`correct_trajectory`). ``fixed`` is static (a Python sequence). Differentiable with respect to ``z``,
     ``weights``, ``init``, ``pair_cov`` and ``robust_scale`` through ``optx.ImplicitAdjoint`` (the implicit
-    function theorem at the optimum, a dense ``4F x 4F`` solve: meant for problems of up to a few hundred
-    frames), e.g.::
+    function theorem at the optimum), e.g.::
 
         g = jax.grad(lambda z: loss(corrected_params(init, pairs, z, w, h)))(z)
 
-    Unlike `correct_trajectory` it neither validates its inputs nor pads shapes (jit it yourself if you call
-    it repeatedly). The adjoint is exact only at a converged optimum: keep the tolerances tight.
+    With concrete ``pairs`` (numpy or a concrete array) the LM step and the adjoint are sparse solves
+    (`sparse_solution`); traced ``pairs`` have no host structure, so they go to `OptimistixLM` (matrix-free CG,
+    ``cg_*``) with optimistix's default adjoint solve, a dense ``4F x 4F`` matrix (a few hundred frames at most).
+    Unlike `correct_trajectory` it neither validates its inputs nor pads shapes. The adjoint is exact only at a
+    converged optimum: keep the tolerances tight.
     """
     n = np.shape(init)[0]
     fixed_mask = np.zeros(n, bool)
     fixed_mask[np.asarray(list(fixed), np.int64)] = True
     free = jnp.asarray(np.flatnonzero(~fixed_mask))
+    try:
+        pairs_np = np.asarray(pairs, np.int32)
+    except jax.errors.TracerArrayConversionError:
+        pairs_np = None
     pairs = jnp.asarray(pairs, jnp.int32)
     z = jnp.asarray(z, jnp.float64)
     sqrt_w = jnp.ones(pairs.shape[0]) if weights is None else jnp.sqrt(jnp.asarray(weights, jnp.float64))
@@ -142,7 +226,10 @@ def corrected_params(
     white = None
     if cost == "weighted":
         white = whitening(z, jnp.asarray(pair_cov, jnp.float64), pts)
-    solver = OptimistixLM(max_steps, rtol, atol, cg_rtol, cg_atol, cg_max_steps)
+    if pairs_np is None:
+        solver = OptimistixLM(max_steps, rtol, atol, cg_rtol, cg_atol, cg_max_steps)
+    else:
+        solver = _Sparse(pairs_np, fixed_mask, max_steps, rtol, atol)
     loss = robust_loss if cost == "weighted" else "none"
     scale = jnp.asarray(robust_scale, jnp.float64)
     start = jnp.asarray(init, jnp.float64)
