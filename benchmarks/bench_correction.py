@@ -42,14 +42,15 @@ from gapmap.simulate import lawnmower_problem  # noqa: E402
 W, H = 256, 192
 
 
-def lawnmower(n: int, m: int, seed: int = 0):
+def lawnmower(n: int, m: int, seed: int = 0, virtual_every: int = 10):
     """``(truth (N,4), pairs (M,2), z (M,4), init (N,4))`` (`gapmap.simulate.lawnmower_problem`): N = n frames
     on legs of ~sqrt(10 n), every working consecutive pair plus random loop pairs up to m, every 10th
     consecutive link failed (identity in the chained start)."""
     per_leg = max(10, int(round(np.sqrt(n * 10))))
     while n % per_leg:  # legs of equal length that make exactly n frames
         per_leg += 1
-    return lawnmower_problem(n // per_leg, per_leg, virtual_every=10, max_pairs=m, width=W, height=H, seed=seed)
+    return lawnmower_problem(n // per_leg, per_leg, virtual_every=virtual_every, max_pairs=m, width=W, height=H,
+                             seed=seed)
 
 
 def rms_corner_error(est, truth):
@@ -137,33 +138,43 @@ def bench_weighted(n, m, repeats):
               flush=True)
 
 
-def bench_ab(n, m, rounds):
+def bench_ab(n, m, rounds, virtual_every=10):
     """The hand-written LM (``solver="sparse"``) against optimistix LM with the sparse lineax solver
     (``solver="optimistix"``) on one problem, interleaved A/B/A/B in this process: compile+first call each,
-    then ``rounds`` timed calls each (min and median), steps, final cost, gradient max-norm, the largest
-    parameter difference between the two, RMS corner error vs truth."""
-    truth, pairs, z, init = lawnmower(n, m)
+    then ``rounds`` timed calls each, steps, final cost, gradient max-norm, the largest
+    parameter difference between the two, RMS corner error vs truth. ``virtual_every`` 0: the chained start
+    without failed links (drift only), what a filter's estimate looks like rather than a broken chain."""
+    truth, pairs, z, init = lawnmower(n, m, virtual_every=virtual_every)
+    failed = f"every {virtual_every}th consecutive link failed" if virtual_every else "no failed link"
+    print(f"A/B N={n} start: chained, {failed}", flush=True)
     kinds = ("sparse", "optimistix")
     first, times, res = {}, {k: [] for k in kinds}, {}
-    for k in kinds:
+
+    def line(k, label, t):
+        r = res[k]
+        print(f"A/B {k:10s} N={n:5d} M={len(pairs):5d}  {label} {t:8.3f} s  steps {r.steps:3d}  converged "
+              f"{r.converged}  cost {r.initial_cost:.3e} -> {r.cost:.6e}  |grad|max {r.grad_norm:.2e}  "
+              f"RMS corner err vs truth {rms_corner_error(r.params, truth):.4f} px  load {os.getloadavg()[0]:.1f}",
+              flush=True)
+
+    for k in kinds:  # each line printed as it comes: a 10,000-frame call takes minutes on a loaded machine
         t0 = time.perf_counter()
         res[k] = correct_trajectory(init, pairs, z, W, H, solver=k, covariance=False)
         first[k] = time.perf_counter() - t0
+        line(k, "compile+first", first[k])
     for _ in range(rounds):
         for k in kinds:
             t0 = time.perf_counter()
             res[k] = correct_trajectory(init, pairs, z, W, H, solver=k, covariance=False)
             times[k].append(time.perf_counter() - t0)
+            line(k, "run", times[k][-1])
+    if not rounds:
+        times = {k: [first[k]] for k in kinds}
     a, b = res["sparse"], res["optimistix"]
-    for k in kinds:
-        r = res[k]
-        print(f"A/B {k:10s} N={n:5d} M={len(pairs):5d}  run min {min(times[k]):8.3f} s / median "
-              f"{np.median(times[k]):8.3f} s of {rounds}  compile+first {first[k]:8.3f} s  steps {r.steps:3d}  "
-              f"converged {r.converged}  cost {r.initial_cost:.3e} -> {r.cost:.6e}  |grad|max {r.grad_norm:.2e}  "
-              f"RMS corner err vs truth {rms_corner_error(r.params, truth):.4f} px", flush=True)
     d = np.abs(a.params - b.params)
     d[:, 1] = np.abs(np.angle(np.exp(1j * (a.params[:, 1] - b.params[:, 1]))))
-    print(f"A/B N={n} hand-written / optimistix: time (min) {min(times['sparse']) / min(times['optimistix']):.2f}x  "
+    print(f"A/B N={n} optimistix / hand-written time (min of runs, or compile+first without rounds): "
+          f"{min(times['optimistix']) / min(times['sparse']):.2f}x  "
           f"cost rel diff {abs(a.cost - b.cost) / a.cost:.2e}  max |param diff| s {d[:, 0].max():.2e} "
           f"theta {d[:, 1].max():.2e} tx,ty {d[:, 2:].max():.2e} px  load {os.getloadavg()[0]:.1f}", flush=True)
 
@@ -182,6 +193,7 @@ def main():
     ap.add_argument("--ab-sizes", default="", help="hand-written vs optimistix-sparse, interleaved, e.g. "
                     "1000:3300,10000:33000")
     ap.add_argument("--ab-rounds", type=int, default=2)
+    ap.add_argument("--ab-virtual-every", type=int, default=10)
     a = ap.parse_args()
     print(f"load average {os.getloadavg()[0]:.1f}", flush=True)
     for n, m in _sizes(a.compile_sizes):  # first: a fresh process, so counts start from nothing
@@ -193,7 +205,7 @@ def main():
     for n, m in _sizes(a.weighted_sizes):
         bench_weighted(n, m, a.repeats)
     for n, m in _sizes(a.ab_sizes):
-        bench_ab(n, m, a.ab_rounds)
+        bench_ab(n, m, a.ab_rounds, a.ab_virtual_every)
 
 
 if __name__ == "__main__":

@@ -6,7 +6,8 @@ the differentiable correction.
 Both minimise on Jacobi-scaled free variables ``y = p / scale`` (``scale`` from the diagonal of the normal matrix
 at the start; a constant change of variables under ``stop_gradient``, so the implicit adjoint stays exact):
 optimistix damps with ``lam I``, which on these variables is Marquardt's ``lam diag(J^T J)`` at the start, and CG
-sees s/theta (~1) and tx/ty (~1e3 px) alike.
+sees s/theta (~1) and tx/ty (~1e3 px) alike. The sparse path is ``optx.LevenbergMarquardt`` with its trust
+region's constants set (`TRUST`).
 
 The weighted cost goes to optimistix as a plain least-squares problem: per pair the 16 whitened residuals
 ``W r`` times ``sqrt(rho(s) / s)`` (`robust_ratio`), whose squared norm is ``rho(s)`` exactly; same optimum as the
@@ -20,6 +21,7 @@ import functools
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import lineax as lx
@@ -48,6 +50,16 @@ def _weighted_residuals(params, pairs, z, sqrt_w, pts, white, loss: str, scale):
     return rw * jnp.sqrt(robust_ratio(s, loss, scale))[:, None]
 
 
+# optimistix's LM damps by ``lam = 1 / step_size`` (step size 1 at the start) on the scaled variables, whose
+# normal diagonal is ``1 / MU0`` at the start: Marquardt's damping ``lam diag(J^T J)`` with ``mu = MU0``.
+# Trust-region constants (high cutoff, low cutoff, high constant, low constant of ``optx.ClassicalTrustRegion``;
+# optimistix's defaults 0.99, 0.01, 3.5, 0.25 let the damping fall only after a near-perfect model fit). Measured
+# on the 1000-frame lawnmower problem of bench_correction.py (hand-written LM: 39 steps): defaults 70 steps;
+# (0.5, 0.01, 3.5, 0.25) 39; the textbook (0.75, 0.25, 3, 0.5) 36; MU0 1e-2 64 and 1e-3 72 (at 250 frames).
+MU0 = 1.0
+TRUST = (0.75, 0.25, 3.0, 0.5)
+
+
 def _jacobi(P, pairs, z, live, pts, white):
     """``(N, 4)`` the diagonal of the normal matrix at ``P`` (unit weights on the ``live`` pairs)."""
     if white is None:
@@ -59,9 +71,10 @@ def _jacobi(P, pairs, z, live, pts, white):
     return diag.at[pairs[:, 1]].add(jnp.diagonal(blocks[:, 4:, 4:], axis1=1, axis2=2))
 
 
-@functools.partial(jax.jit, static_argnames=("ncol1", "ncol2", "max_steps", "rtol", "atol", "loss"))
+@functools.partial(jax.jit, static_argnames=("ncol1", "ncol2", "max_steps", "rtol", "atol", "loss", "mu0",
+                                             "trust"))
 def _sparse_core(P, pairs, z, sqrt_w, pts, free_pad, a, b, real, colour1, colour2, ncol1, ncol2, max_steps, rtol,
-                 atol, white=None, loss="none", scale=1.0):
+                 atol, white=None, loss="none", scale=1.0, mu0=MU0, trust=TRUST):
     """`OptxSolution` (``params`` over all of ``P (N, 4)``) by optimistix LM with `SparseNormalLM` and
     `SparseHessian` (`sparse_solution` builds the structure). ``free_pad (Fcap,)``: the free frames, the dummy
     variables pointing at a scratch row ``N`` that no pair reads."""
@@ -69,8 +82,8 @@ def _sparse_core(P, pairs, z, sqrt_w, pts, free_pad, a, b, real, colour1, colour
     base = jnp.concatenate([P, P[:1]])  # + the scratch row of the dummy variables
     live = (sqrt_w > 0).astype(P.dtype)
     diag = _jacobi(P, pairs, z, live, pts, white)
-    col = jnp.where(real[:, None], 1.0 / jnp.sqrt(jnp.maximum(jnp.concatenate([diag, diag[:1]])[free_pad], 1e-12)),
-                    1.0)
+    col = jnp.where(real[:, None],
+                    jnp.sqrt(mu0 / jnp.maximum(jnp.concatenate([diag, diag[:1]])[free_pad], 1e-12)), 1.0)
     col = jax.lax.stop_gradient(col)
 
     def fn(y, args):
@@ -82,6 +95,7 @@ def _sparse_core(P, pairs, z, sqrt_w, pts, free_pad, a, b, real, colour1, colour
 
     solver = optx.LevenbergMarquardt(rtol=rtol, atol=atol,
                                      linear_solver=SparseNormalLM(a, b, colour1, real, ncol1))
+    solver = eqx.tree_at(lambda s: s.search, solver, optx.ClassicalTrustRegion(*trust))
     adjoint = optx.ImplicitAdjoint(linear_solver=SparseHessian(a, b, colour2, real, ncol2))
     y0 = jax.lax.stop_gradient(base[free_pad] / col)
     sol = optx.least_squares(fn, solver, y0, args=(z, sqrt_w, base, white, scale), max_steps=max_steps,
@@ -92,7 +106,7 @@ def _sparse_core(P, pairs, z, sqrt_w, pts, free_pad, a, b, real, colour1, colour
 
 def sparse_solution(P, pairs, z, sqrt_w, pts, fixed_mask: np.ndarray, m: int, f_cap: int | None = None, *,
                     max_steps: int, rtol: float, atol: float, white=None, loss: str = "none", scale=1.0,
-                    adjoint: bool = True) -> OptxSolution:
+                    adjoint: bool = True, mu0: float = MU0, trust=TRUST) -> OptxSolution:
     """Optimistix LM over the block-sparse structure (module docstring). ``P (N, 4)``, ``pairs (Mcap, 2)`` (numpy:
     the structure is built on the host; the first ``m`` real, the rest zero-weight padding), ``z (Mcap, 4)``,
     ``sqrt_w (Mcap,)``, ``fixed_mask (N,)``; ``f_cap``: the padded count of free variables (None: exact).
@@ -108,7 +122,7 @@ def sparse_solution(P, pairs, z, sqrt_w, pts, fixed_mask: np.ndarray, m: int, f_
     dev = jax.device_put
     return _sparse_core(P, dev(pairs_np.astype(np.int32)), z, sqrt_w, pts, dev(free_pad), dev(a), dev(b), dev(real),
                         dev(c1), dev(c2), k1, k2, int(max_steps), float(rtol), float(atol), white=white, loss=loss,
-                        scale=scale)
+                        scale=scale, mu0=float(mu0), trust=tuple(trust))
 
 
 @functools.partial(jax.jit, static_argnames=("max_steps", "rtol", "atol", "cg_rtol", "cg_atol", "cg_max_steps",
