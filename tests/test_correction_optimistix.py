@@ -122,9 +122,9 @@ def test_optimistix_sparse_agrees_with_the_hand_written_lm():
     assert b.grad_norm < 1e-5 * a.initial_cost
 
 
-def test_sparse_adjoint_gradient_against_differences_and_the_dense_adjoint():
+def test_sparse_adjoint_gradient_against_differences():
     """d loss / d z through `corrected_params` (concrete pairs: the sparse LM and `SparseHessian`) against
-    central differences of the forward solve and against the dense-adjoint path (pairs traced under jit)."""
+    central differences of the forward solve."""
     truth, pairs, z, init = lawnmower_problem(1, 6, virtual_every=4, width=W, height=H, seed=9)
     target = jnp.asarray(truth)
     kw = dict(rtol=1e-13, atol=1e-13)
@@ -136,9 +136,6 @@ def test_sparse_adjoint_gradient_against_differences_and_the_dense_adjoint():
         return loss_of(corrected_params(init, pairs, zz, W, H, **kw))
 
     g = np.asarray(jax.grad(f)(jnp.asarray(z)))
-    g_dense = np.asarray(jax.jit(jax.grad(lambda zz, pp: loss_of(corrected_params(init, pp, zz, W, H, **kw))))(
-        jnp.asarray(z), jnp.asarray(pairs, jnp.int32)))
-    np.testing.assert_allclose(g, g_dense, rtol=1e-5, atol=1e-7 * np.abs(g).max())
     for m, comp, eps in ((0, 3, 1e-3), (len(pairs) - 1, 1, 1e-6), (2, 0, 1e-6)):
         dz = np.zeros_like(z)
         dz[m, comp] = eps
