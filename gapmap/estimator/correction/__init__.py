@@ -21,7 +21,8 @@ from ._sparse import SparseLM, SparseSolution
 
 __all__ = [
     "COSTS", "SOLVERS", "LOSSES", "CorrectionResult", "correct_trajectory", "correction_options", "corrected_params",
-    "SparseLM", "SparseSolution", "OptimistixLM", "sparse_solution", "SparseNormalLM", "SparseHessian", "OptxSolution", "pair_residuals", "all_residuals", "whitening",
+    "SparseLM", "SparseSolution", "OptimistixLM", "sparse_solution", "SparseNormalLM", "SparseHessian",
+    "OptxSolution", "pair_residuals", "all_residuals", "whitening",
     "robust_rho", "robust_weight", "linearise", "linearise_weighted", "NormalPattern", "dense_normal",
     "sqrt_covariance_jax", "place_sqrt", "capacity", "free_index", "pair_fn",
 ]
