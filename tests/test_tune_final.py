@@ -168,7 +168,9 @@ def test_gradient_of_the_cli_objective_matches_finite_differences(tuned):
 def test_cli_refuses_validation_selection_without_validation_inputs_and_a_negative_prior(tuned):
     images = tuned["surveys"][0] / "images"
     flat = "add --set correction.cost=weighted"
-    for extra in (["--select", "validation"], ["--prior", "-1"], ["--target", "final"], ["--set", "tune.target=final"]):
+    paper = ["--set", "correction.cost=paper"]  # the final target needs the weighted cost (the default)
+    for extra in (["--select", "validation"], ["--prior", "-1"], ["--target", "final", *paper],
+                  ["--set", "tune.target=final", *paper]):
         r = _gapmap("tune", images, "--out", tuned["root"] / "refused", "--quiet", *extra, timeout=120)
         assert r.returncode == 2, (extra, r.stderr)
         lines = r.stderr.strip().splitlines()
