@@ -11,6 +11,7 @@ from gapmap.estimator import correct_trajectory, corrected_params
 from gapmap.estimator import correction as C
 from gapmap.geometry import corners, transform_points
 from gapmap.simulate import lawnmower_problem
+from problems import heterogeneous
 
 W, H = 256, 192
 
@@ -204,21 +205,6 @@ def test_sqrt_covariance_into_the_filter_with_a_held_frame():
 
 
 # ------------------------------------------------------------------------------ the weighted, robust cost (issue 15)
-def heterogeneous(n_legs=2, per_leg=8, seed=11, wrong=()):
-    """A lawnmower problem whose pairs have different noise (``C_m = f_m diag(base^2)``, ``f_m`` log-uniform in
-    [0.05, 20]: few or many inliers), ``z`` drawn from it; ``wrong``: pair indices given a grossly wrong ``z``
-    (a wrong link that claims its usual precision)."""
-    truth, pairs, z, init = lawnmower(n_legs=n_legs, per_leg=per_leg, noise=(0, 0, 0, 0), virtual_every=5, seed=seed)
-    rng = np.random.default_rng(seed)
-    base = np.array([0.002, 0.002, 0.5, 0.5])
-    f = np.exp(rng.uniform(np.log(0.05), np.log(20.0), len(pairs)))
-    cov = f[:, None, None] * np.diag(base**2)[None]
-    z = z + np.sqrt(f)[:, None] * base * rng.standard_normal(z.shape)
-    for m in wrong:
-        z[m] = z[m] + np.array([0.02, 0.1, 40.0, -30.0])
-    return truth, pairs, z, init, cov
-
-
 def test_weighted_cost_solvers_agree_and_paper_ignores_pair_cov():
     truth, pairs, z, init, cov = heterogeneous(n_legs=1, per_leg=8)
     kw = dict(cost="weighted", pair_cov=cov, robust_loss="cauchy", robust_scale=3.0, covariance=False)

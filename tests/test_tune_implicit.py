@@ -13,18 +13,11 @@ import pytest
 
 from gapmap.simulate import lawnmower_problem
 from gapmap.tuning import FinalCorrection, NoiseParams, corner_sq_errors
-
-W, H = 256, 192
+from problems import H, W, heterogeneous, two_wrong_loops
 
 
 def test_implicit_gradient_of_the_final_correction_matches_finite_differences():
-    truth, pairs, z, init = lawnmower_problem(width=W, height=H, n_legs=2, per_leg=5, noise=(0, 0, 0, 0),
-                                              virtual_every=4, seed=3)
-    rng = np.random.default_rng(3)
-    base = np.array([0.002, 0.002, 0.5, 0.5])
-    f = np.exp(rng.uniform(np.log(0.05), np.log(20.0), len(pairs)))
-    cov = f[:, None, None] * np.diag(base**2)[None]
-    z = z + np.sqrt(f)[:, None] * base * rng.standard_normal(z.shape)
+    truth, pairs, z, init, cov = heterogeneous(n_legs=2, per_leg=5, seed=3, virtual_every=4)
     z[np.flatnonzero(pairs[:, 1] - pairs[:, 0] > 1)[0]] += np.array([0.01, 0.05, 12.0, -9.0])  # a wrong link
     p = NoiseParams(jnp.asarray(np.log(0.7)), jnp.asarray([0.1, -0.2, 0.0, 0.3]), jnp.zeros(4), jnp.zeros(4),
                     jnp.array([1.0, 0.0, 0.0, 0.0]), jnp.asarray(np.log(3.0)))
@@ -91,16 +84,8 @@ def test_gradient_at_the_mappers_tolerances_matches_central_differences_to_1e_5(
     the Cauchy loss, where IRLS converges linearly), the host LM stops well short of ``dF/dx = 0``; the Newton
     polish on the exact Hessian takes it to rounding, so the implicit gradient agrees with central differences of
     what `params` returns to <= 1e-5 relative (h = 1e-4 in log space). Without the polish it misses 1e-4."""
-    truth, pairs, z, init = lawnmower_problem(width=W, height=H, n_legs=3, per_leg=10, noise=(0, 0, 0, 0),
-                                              virtual_every=4, seed=3)
-    rng = np.random.default_rng(3)
-    base = np.array([0.002, 0.002, 0.5, 0.5])
-    f = np.exp(rng.uniform(np.log(0.05), np.log(20.0), len(pairs)))
-    cov = f[:, None, None] * np.diag(base**2)[None]
-    z = z + np.sqrt(f)[:, None] * base * rng.standard_normal(z.shape)
-    loops = np.flatnonzero(pairs[:, 1] - pairs[:, 0] > 1)
-    for m in loops[[1, len(loops) // 2]]:
-        z[m] = z[m] + np.array([0.02, 0.1, 40.0, -30.0])  # wrong links claiming their usual precision
+    # two wrong links claiming their usual precision
+    truth, pairs, z, init, cov = heterogeneous(n_legs=3, per_leg=10, seed=3, virtual_every=4, wrong=two_wrong_loops)
     p = NoiseParams(jnp.asarray(np.log(0.1)), jnp.zeros(4), jnp.zeros(4), jnp.zeros(4), jnp.array([1.0, 0.0, 0.0, 0.0]),
                     jnp.asarray(np.log(3.0)))
     t = jnp.asarray(truth)

@@ -13,24 +13,12 @@ import pytest
 
 from gapmap.estimator import correct_trajectory
 from gapmap.geometry import corners, transform_points
-from gapmap.simulate import lawnmower_problem
-
-W, H = 256, 192
+from problems import H, W, heterogeneous, two_wrong_loops
 
 
 def _problem(seed=12):
     """Pairs with different noise (few / many inliers) and two wrong loop links claiming their usual precision."""
-    truth, pairs, z, init = lawnmower_problem(width=W, height=H, n_legs=2, per_leg=8, noise=(0, 0, 0, 0),
-                                              virtual_every=5, seed=seed)
-    rng = np.random.default_rng(seed)
-    base = np.array([0.002, 0.002, 0.5, 0.5])
-    f = np.exp(rng.uniform(np.log(0.05), np.log(20.0), len(pairs)))
-    cov = f[:, None, None] * np.diag(base**2)[None]
-    z = z + np.sqrt(f)[:, None] * base * rng.standard_normal(z.shape)
-    loops = np.flatnonzero(pairs[:, 1] - pairs[:, 0] > 1)
-    for m in loops[[1, len(loops) // 2]]:
-        z[m] = z[m] + np.array([0.02, 0.1, 40.0, -30.0])
-    return truth, pairs, z, init, cov
+    return heterogeneous(seed=seed, wrong=two_wrong_loops)
 
 
 def _rms(est, truth):
