@@ -2,7 +2,9 @@
 
 Why: video frames at 25-30 fps overlap 95-99 %; mapping each one makes a state, a loop search and a similarity-bank
 entry of frames that add nothing, and an hour of video (108,000 frames) would not fit in memory. Here every frame
-is matched with the last keyframe only (one fast-path match, `CachedFrontEnd.match`: "tracked"), and the mapper
+is tracked against the last keyframe only: the optical flow of the keyframe's corners (`features.track_similarity`,
+~3 ms at 256x144; ``keyframes.tracker = "flow"``), and where the flow does not hold, the front-end's descriptor
+match (`CachedFrontEnd.match`, ~20 ms). The mapper
 (`OnlineMapper.add_frame`) sees only the keyframes, as if they were the survey: its consecutive pair is then
 (last keyframe, new keyframe), and everything the paper does with a failed consecutive match (a virtual link, the
 loop search, the correction that later drops the link) works unchanged.
@@ -43,7 +45,7 @@ import numpy as np
 
 from ._errors import InputError
 from ._mapper_steps import checked_frame
-from .features import downscale
+from .features import anchor_points, downscale, preprocess, track_similarity
 
 TRACKED, FAILED, REJECTED = "tracked", "failed", "rejected"
 REASONS = ("first", "coverage", "fallback", "lost")
@@ -56,12 +58,13 @@ class KeyframeParams(NamedTuple):
     min_overlap: float = 0.6
     window: int = 5
     lost_frames: int = 3
+    tracker: str = "flow"
 
     @classmethod
     def from_config(cls, cfg) -> "KeyframeParams":
         k = cfg["keyframes"]
         return cls(str(k["mode"]), float(k["max_overlap"]), float(k["min_overlap"]), int(k["window"]),
-                   int(k["lost_frames"]))
+                   int(k["lost_frames"]), str(k["tracker"]))
 
     def enabled_for(self, kind: str) -> bool:
         """Whether keyframes run for an input of ``kind`` (`FrameSource.kind`: ``images`` and a ``follow`` folder are stills)."""
@@ -132,11 +135,15 @@ class Pending:
     name: str
     time_s: float | None
     image: np.ndarray | None
-    ff: object | None          # `FrameFeatures`
+    ff: object | None          # `FrameFeatures`, when it was matched by descriptors
     sharp: float = 0.0
     state: str = FAILED
     overlap: float = 0.0
     reason: str = ""           # why it was rejected
+    small: tuple | None = None  # `features.downscale` of the image (grey, (fx, fy), (W, H))
+    grey: np.ndarray | None = None  # its processing frame (`features.preprocess`), for the optical flow
+    params: np.ndarray | None = None  # ``iHj`` from the last keyframe, when tracked
+    by: str = ""               # how it was last tracked: flow | descriptors
 
 
 class Settled(NamedTuple):
@@ -153,7 +160,8 @@ class Settled(NamedTuple):
 
 def _counts() -> dict:
     return dict(frames=0, keyframes=0, tracked=0, untracked=0, rejected=0, sharper_than_latest=0,
-                **{f"reason_{r}": 0 for r in REASONS}, tracking_s=0.0, untracked_frames=[])
+                **{f"reason_{r}": 0 for r in REASONS}, tracking_s=0.0, untracked_frames=[], by_flow=0,
+                by_descriptors=0)
 
 
 class PassThrough:
@@ -206,6 +214,8 @@ class KeyframeSelector(PassThrough):
         super().__init__(mapper)
         self.params = KeyframeParams.from_config(mapper.cfg) if params is None else params
         self.pending: list[Pending] = []
+        self._anchor: tuple[object, np.ndarray] | None = None  # (last keyframe's FrameFeatures, its corners)
+        self._settled_params: np.ndarray | None = None  # ``iHj`` of the latest settled tracked frame since the keyframe
 
     @property
     def unmapped(self) -> int:
@@ -246,15 +256,44 @@ class KeyframeSelector(PassThrough):
         return p
 
     def _match_last(self, p: Pending) -> None:
+        """Optical flow from the last keyframe's corners (``tracker = "flow"``, when its processing frame is kept),
+        else, or when the flow does not hold, the front-end's descriptor match (`CachedFrontEnd.match`)."""
         m = self.mapper
-        if p.ff is None:
+        if p.small is None:
             _, img, _ = checked_frame(m, p.image, p.name)
-            small = downscale(img, m.cfg)  # the 1080p frame converted and resized once, for both
-            p.ff = m.frontend.features(p.name, img, store=False, small=small)  # a keyframe's are stored when mapped
-            p.sharp = sharpness(small[0], 1.0)
-        r = m.frontend.match(m.frames[-1], p.ff, store=False)
-        w, h = p.ff.features.image_size
-        p.state, p.overlap = (TRACKED, coverage_overlap(r.params, int(w), int(h))) if r.success else (FAILED, 0.0)
+            p.small = downscale(img, m.cfg)  # the 1080p frame converted and resized once, for all of it
+            p.sharp = sharpness(p.small[0], 1.0)
+        last = m.frames[-1]
+        w, h = m.image_size
+        if self.params.tracker == "flow" and last.grey is not None:
+            if p.grey is None:
+                p.grey = preprocess(None, m.cfg, small=p.small)[0]
+            got = track_similarity(last.grey, self._corners(last), last.proc_scale, p.grey, p.small[1],
+                                   guess=self._guess())
+            if got is not None:
+                p.by = "flow"
+                p.state, p.params, p.overlap = TRACKED, got[0], coverage_overlap(got[0], int(w), int(h))
+                return
+        if p.ff is None:
+            p.ff = m.frontend.features(p.name, p.image, store=False, small=p.small)  # a keyframe's are stored when mapped
+        r = m.frontend.match(last, p.ff, store=False)
+        p.by = "descriptors"
+        p.state, p.params = (TRACKED, np.asarray(r.params, np.float64)) if r.success else (FAILED, None)
+        p.overlap = coverage_overlap(r.params, int(w), int(h)) if r.success else 0.0
+
+    def _corners(self, last) -> np.ndarray:
+        """The last keyframe's corners, found once per keyframe (from its kept processing frame: a resumed run
+        finds the same)."""
+        if self._anchor is None or self._anchor[0] is not last:
+            self._anchor = (last, anchor_points(last.grey))
+        return self._anchor[1]
+
+    def _guess(self) -> np.ndarray | None:
+        """``iHj`` of the latest tracked frame since the last keyframe, pending or settled: where the flow of the
+        next frame starts (kept in the checkpoint, so a resumed run starts each flow where the uninterrupted one
+        did)."""
+        return next((q.params for q in reversed(self.pending) if q.state == TRACKED and q.params is not None),
+                    self._settled_params)
 
     def _feed(self, p: Pending) -> list[Settled]:
         self.pending.append(p)
@@ -288,8 +327,11 @@ class KeyframeSelector(PassThrough):
             self.counts["frames"] += 1
             self.counts["rejected"] += 1
             return [Settled(p.index, p.name, p.time_s, "rejected", str(e))]
+        self._settled_params = None  # the next frames are tracked from this keyframe
         self.counts["frames"] += 1
         self.counts["keyframes"] += 1
+        if p.by:
+            self.counts[f"by_{p.by}"] += 1
         self.counts[f"reason_{reason}"] += 1
         return [Settled(p.index, p.name, p.time_s, "keyframe", reason, r)]
 
@@ -309,6 +351,10 @@ class KeyframeSelector(PassThrough):
             fate = {TRACKED: "tracked", FAILED: "untracked", REJECTED: "rejected"}[q.state]
             c["frames"] += 1
             c[fate] += 1
+            if q.by:
+                c[f"by_{q.by}"] += 1
+            if q.state == TRACKED and q.params is not None:
+                self._settled_params = q.params
             if fate == "untracked" and len(c["untracked_frames"]) < _UNTRACKED_LISTED:
                 c["untracked_frames"].append(q.index)
             out.append(Settled(q.index, q.name, q.time_s, fate, q.reason))
@@ -317,12 +363,18 @@ class KeyframeSelector(PassThrough):
 
     # ---------------------------------------------------------------------------------------- checkpoint
     def state_dict(self) -> dict:
-        """The counts of the settled frames (the pending ones are replayed on resume: module docstring)."""
-        return {k: (list(v) if isinstance(v, list) else v) for k, v in self.counts.items()}
+        """The counts of the settled frames and where the next flow starts (the pending frames are replayed on
+        resume: module docstring)."""
+        d = {k: (list(v) if isinstance(v, list) else v) for k, v in self.counts.items()}
+        d["guess"] = None if self._settled_params is None else [float(v) for v in self._settled_params]
+        return d
 
     def load_state_dict(self, d) -> None:
+        d = dict(d or {})
+        guess = d.pop("guess", None)
         if d:
             self.counts = _counts() | {k: (list(v) if isinstance(v, list) else v) for k, v in d.items()}
+        self._settled_params = None if guess is None else np.asarray(guess, np.float64)
         self.pending = []
 
     def summary(self) -> dict:
@@ -332,6 +384,7 @@ class KeyframeSelector(PassThrough):
                 "untracked": c["untracked"], "rejected": c["rejected"],
                 "reasons": {r: c[f"reason_{r}"] for r in REASONS},
                 "sharper_than_latest": c["sharper_than_latest"], "untracked_frames": list(c["untracked_frames"]),
+                "matched_by": {"flow": c["by_flow"], "descriptors": c["by_descriptors"]},
                 "tracking_s": round(float(c["tracking_s"]), 3), "settings": self.params._asdict()}
 
 

@@ -106,6 +106,59 @@ def test_tracking_converts_a_frame_once_and_a_keyframe_keeps_its_tracked_feature
     cache.close()
 
 
+def test_optical_flow_gives_the_similarity_the_descriptors_give():
+    """`track_similarity` from a keyframe's corners into later frames of real seabed texture (a known shift, a
+    rotation and a zoom): the similarity within a pixel of the truth and of the descriptor match, with and without
+    a guess; a frame of other texture, or none, is refused (None: the selector falls back to descriptors)."""
+    from gapmap._cache import CachedFrontEnd
+    from gapmap._config import load_config
+    from gapmap.features import downscale, preprocess
+    from gapmap.features._track import anchor_points, track_similarity
+    from gapmap.geometry import host
+
+    scene = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_COLOR) if SEABED_PAIR[0].exists() else \
+        cv2.GaussianBlur(np.random.default_rng(2).integers(0, 255, (900, 1400, 3), dtype=np.uint8), (0, 0), 2.0)
+    cfg = load_config()
+    W, H = 960, 540
+    centre = np.array([scene.shape[1] / 2, scene.shape[0] / 2])
+
+    def view(p):  # the frame whose pixel x shows scene point H(p) x + offset: truth 0Hk = p (frame 0: identity)
+        M = host.to_matrix(p)[:2].copy()
+        M[:, 2] += centre - np.array([W / 2, H / 2])
+        return cv2.warpAffine(scene, M, (W, H), flags=cv2.WARP_INVERSE_MAP | cv2.INTER_LINEAR)
+
+    def proc(img):
+        small = downscale(img, cfg)
+        return preprocess(None, cfg, small=small)[0], small[1]
+
+    fe = CachedFrontEnd(cfg)
+    k0 = view(np.array([1.0, 0.0, 0.0, 0.0]))
+    g0, f0 = proc(k0)
+    corners = anchor_points(g0)
+    assert len(corners) >= 100
+    ff0 = fe.features("k0", k0, store=False)
+    for truth in ([1.0, 0.0, 60.0, -25.0], [1.0, 0.05, 150.0, 40.0], [1.08, -0.03, -120.0, 30.0]):
+        truth = np.array(truth)
+        img = view(truth)
+        g, f = proc(img)
+        got = track_similarity(g0, corners, f0, g, f, guess=truth + np.array([0.01, 0.01, 8.0, -6.0]))
+        assert got is not None and got[1] >= 50
+        pts = host.corners(W, H)
+        assert np.abs(host.transform_points(got[0], pts) - host.transform_points(truth, pts)).max() < 1.5
+        r = fe.match(ff0, fe.features("k", img, store=False), store=False)
+        assert r.success
+        assert np.abs(host.transform_points(got[0], pts) - host.transform_points(r.params, pts)).max() < 2.0
+        assert coverage_overlap(got[0], W, H) == pytest.approx(coverage_overlap(truth, W, H), abs=0.01)
+    small_motion = np.array([1.0, 0.0, 12.0, 5.0])
+    got = track_similarity(g0, corners, f0, *proc(view(small_motion)))  # no guess: from the identity
+    assert got is not None and np.abs(got[0][2:] - small_motion[2:]).max() < 1.0
+    other = cv2.flip(k0, -1)  # half a turn: beyond what the flow follows from the identity
+    assert track_similarity(g0, corners, f0, *proc(other)) is None
+    flat = np.full_like(k0, 90)
+    assert track_similarity(g0, corners, f0, *proc(flat)) is None
+    assert track_similarity(proc(flat)[0], anchor_points(proc(flat)[0]), f0, g0, f0) is None  # no corners
+
+
 # ---- gapmap run on a video ----------------------------------------------------------------------------------
 
 @real_data_fixture(SEABED_PAIR[0], scope="module")

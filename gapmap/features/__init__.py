@@ -12,6 +12,7 @@ from ._pair import match_pair, pair_overlap
 from ._photometric import refine_link, refine_loop_link
 from ._prior import match_pair_prior, predict_pair
 from ._surf_ldb import SurfLdbDetector
+from ._track import anchor_points, track_similarity
 from ._types import Features, PairResult
 
 __all__ = [
@@ -19,4 +20,5 @@ __all__ = [
     "fit_similarity_msac", "loop_config", "make_extractor", "match_descriptors", "match_pair", "match_pair_prior",
     "predict_pair", "pair_overlap", "preprocess", "downscale", "refine_link", "refine_loop_link",
     "similarity_covariance", "SimilarityIndex", "index_settings", "make_similarity_index", "SurfLdbDetector",
+    "anchor_points", "track_similarity",
 ]

@@ -1,0 +1,74 @@
+"""Sparse optical flow between a keyframe and a later video frame: the similarity ``iHj`` from pyramidal
+Lucas-Kanade tracks of the keyframe's corners (OpenCV), for the keyframe selector (`gapmap._keyframes`).
+
+Why: a video frame that is not a keyframe only needs its overlap with the last keyframe, to decide when the next
+keyframe is due. Describing it (SURF + LDB) and matching descriptors costs ~20 ms a frame at 256x144; tracking 200
+corners of the keyframe into it costs ~2 ms. The keyframe's corners are found once (`anchor_points`) and every
+frame after it is tracked from the keyframe directly (no drift from chaining frame to frame), starting from the
+previous frame's similarity (``guess``), so the displacement the pyramid must find is one frame's motion.
+
+Both images are the front-end's processing frames (`preprocess`: grey, downscaled, CLAHE); points and the result
+are in ORIGINAL pixels (INTERFACE.md), converted with each image's ``(fx, fy)`` as `Extractor.describe` does.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from ..geometry import host
+
+_CORNERS = 200          # keyframe corners tracked
+_MIN_DISTANCE = 7       # processing px between corners
+_WINDOW = (21, 21)      # LK window, processing px
+_LEVELS = 3             # pyramid levels above the base (motion up to ~8 * 10 px)
+_THRESHOLD_PROC = 1.5   # RANSAC inlier threshold, processing px
+MIN_INLIERS = 30        # tracks agreeing on the similarity for a frame to count as tracked
+
+
+def anchor_points(grey: np.ndarray) -> np.ndarray:
+    """``grey (h, w) uint8`` processing frame -> ``(K, 1, 2) float32`` Shi-Tomasi corners in processing px
+    (``K <= 200``; ``K = 0`` on a textureless frame). Deterministic."""
+    pts = cv2.goodFeaturesToTrack(grey, _CORNERS, 0.01, _MIN_DISTANCE, blockSize=7)
+    return np.zeros((0, 1, 2), np.float32) if pts is None else pts.astype(np.float32)
+
+
+def _to_original(pts: np.ndarray, f: tuple[float, float]) -> np.ndarray:
+    return np.stack([(pts[:, 0] + 0.5) / f[0] - 0.5, (pts[:, 1] + 0.5) / f[1] - 0.5], -1)
+
+
+def _to_processing(pts: np.ndarray, f: tuple[float, float]) -> np.ndarray:
+    return np.stack([(pts[:, 0] + 0.5) * f[0] - 0.5, (pts[:, 1] + 0.5) * f[1] - 0.5], -1)
+
+
+def track_similarity(anchor: np.ndarray, corners: np.ndarray, f_anchor: tuple[float, float], grey: np.ndarray,
+                     f: tuple[float, float], guess: np.ndarray | None = None) -> tuple[np.ndarray, int] | None:
+    """The similarity ``iHj`` (``(4,)`` params, original px) of frame j (``grey``, scale ``f``) into keyframe i
+    (``anchor``, its ``corners`` from `anchor_points`, scale ``f_anchor``), and its number of inlier tracks; None
+    when fewer than `MIN_INLIERS` tracks agree (no texture, a jump, blur): the caller falls back to descriptors.
+
+    ``guess``: ``iHj`` of a frame just before j (the predicted flow starts there); None = identity.
+    """
+    if len(corners) < MIN_INLIERS:
+        return None
+    p_i = corners.reshape(-1, 2).astype(np.float64)
+    p_i_orig = _to_original(p_i, f_anchor)
+    start = p_i_orig if guess is None else host.transform_points(host.inverse(np.asarray(guess, np.float64)), p_i_orig)
+    p_j0 = _to_processing(start, f).astype(np.float32).reshape(-1, 1, 2)
+    p_j, status, _ = cv2.calcOpticalFlowPyrLK(
+        anchor, grey, corners, p_j0, winSize=_WINDOW, maxLevel=_LEVELS, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+        criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
+    h, w = grey.shape[:2]
+    p_j = p_j.reshape(-1, 2).astype(np.float64)
+    ok = (status.ravel() == 1) & (p_j[:, 0] >= 0) & (p_j[:, 1] >= 0) & (p_j[:, 0] <= w - 1) & (p_j[:, 1] <= h - 1)
+    if ok.sum() < MIN_INLIERS:
+        return None
+    src, dst = _to_original(p_j[ok], f), p_i_orig[ok]
+    M, inl = cv2.estimateAffinePartial2D(src, dst, method=cv2.RANSAC, ransacReprojThreshold=_THRESHOLD_PROC / f[0],
+                                         maxIters=500, confidence=0.995, refineIters=10)
+    if M is None or inl is None or int(inl.sum()) < max(MIN_INLIERS, int(0.5 * ok.sum())):
+        return None
+    params = host.from_matrix(np.vstack([M, [0.0, 0.0, 1.0]]))
+    if not (np.all(np.isfinite(params)) and 0.5 < params[0] < 2.0):  # a video frame does not halve its scale
+        return None
+    return params, int(inl.sum())
