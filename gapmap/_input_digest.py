@@ -32,10 +32,14 @@ _FULL = 1 << 20  # decoded frames up to this many bytes are hashed whole
 
 def frame_digest(source, frame) -> str:
     """The digest of ``frame`` as ``source`` just read it (see the module docstring)."""
-    d = getattr(source, "file_digests", {}).get(frame.name)
-    if d is not None:
-        return d
-    img = np.asarray(frame.image)
+    d = getattr(source, "file_digests", {}).get(frame.name) or getattr(frame, "digest", None)
+    return d if d is not None else pixels_digest(getattr(frame, "raw", None) if hasattr(frame, "raw")
+                                                 else frame.image)
+
+
+def pixels_digest(image: np.ndarray) -> str:
+    """The digest of a decoded frame's pixels (as decoded: before any undistortion, `gapmap.io.DeferredFrame`)."""
+    img = np.asarray(image)
     h = hashlib.blake2b(repr((img.shape, img.dtype.str)).encode(), digest_size=16)
     # a video's 1080p frame: every 4th row and column (6 MB would cost ~7 ms a frame; its file is in the manifest)
     h.update(memoryview(np.ascontiguousarray(img if img.nbytes <= _FULL else img[::4, ::4])).cast("B"))

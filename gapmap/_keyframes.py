@@ -134,16 +134,21 @@ class Pending:
     index: int
     name: str
     time_s: float | None
-    image: np.ndarray | None
+    frame: object | None       # the `gapmap.io.Frame` (or `DeferredFrame`: undistorted only if it is mapped)
     ff: object | None          # `FrameFeatures`, when it was matched by descriptors
     sharp: float = 0.0
     state: str = FAILED
     overlap: float = 0.0
     reason: str = ""           # why it was rejected
     small: tuple | None = None  # `features.downscale` of the image (grey, (fx, fy), (W, H))
+    exact: bool = True         # ``small`` is the mapper's own (not the reader's `tracking_image`): its features may be offered
     grey: np.ndarray | None = None  # its processing frame (`features.preprocess`), for the optical flow
     params: np.ndarray | None = None  # ``iHj`` from the last keyframe, when tracked
     by: str = ""               # how it was last tracked: flow | descriptors
+
+    @property
+    def image(self) -> np.ndarray | None:
+        return None if self.frame is None else self.frame.image
 
 
 class Settled(NamedTuple):
@@ -224,9 +229,9 @@ class KeyframeSelector(PassThrough):
 
     def push(self, fr) -> list[Settled]:
         if self.mapper.n == 0 and not self.pending:
-            p = Pending(int(fr.index), fr.name, fr.time_s, fr.image, None)
+            p = Pending(int(fr.index), fr.name, fr.time_s, fr, None)
             return self._map(p, "first")
-        return self._feed(self._track(Pending(int(fr.index), fr.name, fr.time_s, fr.image, None)))
+        return self._feed(self._track(Pending(int(fr.index), fr.name, fr.time_s, fr, None)))
 
     def flush(self) -> list[Settled]:
         """The input has ended: an open window gives its keyframe, the rest is settled."""
@@ -251,7 +256,7 @@ class KeyframeSelector(PassThrough):
             with self.mapper.bridges.cores():  # one numba thread fewer while the mapper's bridge worker holds a core
                 self._match_last(p)
         except InputError as e:
-            p.state, p.reason, p.image, p.ff = REJECTED, str(e), None, None
+            p.state, p.reason, p.frame, p.ff = REJECTED, str(e), None, None
         self.counts["tracking_s"] += time.perf_counter() - t
         return p
 
@@ -260,8 +265,13 @@ class KeyframeSelector(PassThrough):
         else, or when the flow does not hold, the front-end's descriptor match (`CachedFrontEnd.match`)."""
         m = self.mapper
         if p.small is None:
-            _, img, _ = checked_frame(m, p.image, p.name)
-            p.small = downscale(img, m.cfg)  # the 1080p frame converted and resized once, for all of it
+            ready = getattr(p.frame, "small", None)  # made by the reader thread (`tracking_image`)
+            if ready is not None:
+                checked_frame(m, p.frame.raw, p.name)
+                p.small, p.exact = ready, False
+            else:
+                _, img, _ = checked_frame(m, p.image, p.name)
+                p.small = downscale(img, m.cfg)  # the 1080p frame converted and resized once, for all of it
             p.sharp = sharpness(p.small[0], 1.0)
         last = m.frames[-1]
         w, h = m.image_size
@@ -275,7 +285,8 @@ class KeyframeSelector(PassThrough):
                 p.state, p.params, p.overlap = TRACKED, got[0], coverage_overlap(got[0], int(w), int(h))
                 return
         if p.ff is None:
-            p.ff = m.frontend.features(p.name, p.image, store=False, small=p.small)  # a keyframe's are stored when mapped
+            # a keyframe's are stored when mapped; a deferred frame is not undistorted for them (``small`` is used)
+            p.ff = m.frontend.features(p.name, p.image if p.exact else None, store=False, small=p.small)
         r = m.frontend.match(last, p.ff, store=False)
         p.by = "descriptors"
         p.state, p.params = (TRACKED, np.asarray(r.params, np.float64)) if r.success else (FAILED, None)
@@ -319,7 +330,7 @@ class KeyframeSelector(PassThrough):
         return out
 
     def _map(self, p: Pending, reason: str) -> list[Settled]:
-        if p.ff is not None:  # its features, extracted when it was tracked, are the mapper's
+        if p.ff is not None and p.exact:  # its features, extracted when it was tracked, are the mapper's
             self.mapper.frontend.offer(p.image, p.ff)
         try:
             r = self.mapper.add_frame(p.image, p.name)
@@ -386,6 +397,19 @@ class KeyframeSelector(PassThrough):
                 "sharper_than_latest": c["sharper_than_latest"], "untracked_frames": list(c["untracked_frames"]),
                 "matched_by": {"flow": c["by_flow"], "descriptors": c["by_descriptors"]},
                 "tracking_s": round(float(c["tracking_s"]), 3), "settings": self.params._asdict()}
+
+
+def tracking_image(cfg):
+    """``small(raw, undistorter)`` for `FrameSource.prepare_with`: a calibrated video frame as tracking sees it,
+    made in the reader thread from the frame as decoded: downscaled (`features.downscale`), then undistorted at
+    that size (`Undistorter.downscaled`), ~4 ms instead of ~14 ms at 1080p. Only the overlap that spaces the
+    keyframes comes from it; a keyframe's features come from its undistorted full frame, as every frame's did."""
+
+    def small(raw: np.ndarray, undistort) -> tuple:
+        grey, f, size = downscale(raw, cfg)
+        return undistort.downscaled(grey, size), f, size
+
+    return small
 
 
 def frame_feed(cfg, kind: str, mapper) -> PassThrough:

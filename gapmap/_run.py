@@ -55,8 +55,9 @@ from ._cache import MatchCache
 from ._checkpoint import CHECKPOINT, CHUNKS, EVENTS, LEGACY_FILES, legacy_files, write_events
 from ._config import Config
 from ._errors import InputError
-from ._input_digest import MappedFrames, check_resumed, frame_digest, note_missing
+from ._input_digest import MappedFrames, check_resumed, frame_digest, note_missing, pixels_digest
 from ._interrupt import Interrupted, deferred_signals, pause_point, stoppable
+from ._keyframes import tracking_image
 from ._mapper import OnlineMapper
 from ._records import MapResult
 # the progress on disk (checkpoint, partial tables); input_frames and write_outputs are API here
@@ -269,6 +270,8 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         total = None
     mapper = OnlineMapper(cfg, cache=cache, seed=seed, expected_frames=total)
     progress = Progress(out, settings, mapper, source, t_wall)
+    if progress.feed.enabled and getattr(source, "calibration", None) is not None and hasattr(source, "prepare_with"):
+        source.prepare_with(tracking_image(cfg), pixels_digest)  # in the reader: a tracked frame stays distorted
     reader = FrameReader.for_run(source, cfg, signals)  # decodes ahead; a live input's drop policy
     progress.counts = reader.counts
     if ckpt is not None:

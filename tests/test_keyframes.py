@@ -313,6 +313,80 @@ def test_only_a_few_frames_are_held_whatever_the_length(crop):
     assert mapper.n == sum(s.fate == "keyframe" for s in settled) < 30
 
 
+def test_a_calibrated_video_undistorts_only_its_keyframes_at_full_size(crop, tmp_path, monkeypatch):
+    """With a calibration, the reader makes each frame's tracking image (downscaled, then undistorted at that size)
+    and its digest from the frame as decoded; the full-size undistortion (~10 ms at 1080p) runs for the keyframes
+    alone, and their features are the full path's (a tracked frame's descriptors are never offered): the same
+    keyframes within a frame or two of the eager path, and the mapped frames' poses within a pixel."""
+    from gapmap._config import load_config
+    from gapmap._input_digest import frame_digest, pixels_digest
+    from gapmap._keyframes import KeyframeSelector, tracking_image
+    from gapmap._mapper import OnlineMapper
+    from gapmap.geometry import host
+    from gapmap.io import Calibration, DeferredFrame, Undistorter, open_frames
+
+    video, _ = crop
+    K = np.array([[420.0, 0, 239.5], [0, 420.0, 134.5], [0, 0, 1]])
+    cal = Calibration(K, np.array([-0.06, 0.01, 0, 0, 0]), "plumb_bob", (480, 270))
+    calls = []
+    full = Undistorter.__call__
+    monkeypatch.setattr(Undistorter, "__call__", lambda self, img: calls.append(img.shape) or full(self, img))
+    cfg = load_config()
+
+    def keyframes(prepared: bool):
+        calls.clear()
+        src = open_frames(video, calibration=cal, end=80)
+        if prepared:
+            src.prepare_with(tracking_image(cfg), pixels_digest)
+        mapper = OnlineMapper(cfg)
+        sel = KeyframeSelector(mapper, KeyframeParams.from_config(cfg)._replace(mode="on"))
+        digests = {}
+        for fr in src:
+            assert isinstance(fr, DeferredFrame) and (fr.small is not None) == prepared and fr._image is None
+            digests[fr.name] = frame_digest(src, fr)
+            sel.push(fr)
+        sel.flush()
+        mapper.finish()
+        res = mapper.result()
+        return list(res.names), res.params, len(calls), digests
+
+    names, params, undistorted, digests = keyframes(True)
+    eager_names, eager_params, eager_undistorted, eager_digests = keyframes(False)
+    assert undistorted == len(names) < 30  # the keyframes, each once
+    assert eager_undistorted == 80  # every frame read, for its tracking
+    assert digests == eager_digests  # of the frame as decoded, either way
+    assert abs(len(names) - len(eager_names)) <= 2
+    common = [n for n in names if n in eager_names]
+    assert len(common) >= len(names) - 3
+    a = np.array([params[names.index(n)] for n in common])
+    b = np.array([eager_params[eager_names.index(n)] for n in common])
+    pts = host.corners(480, 270)
+    assert np.abs(host.transform_points(a[:, None], pts) - host.transform_points(b[:, None], pts)).max() < 1.0
+
+
+def test_downscaled_undistortion_agrees_with_undistorting_the_full_frame():
+    """`Undistorter.downscaled` (maps resampled to the small size, pixel centres kept) against the full frame
+    undistorted and then downscaled: within a few grey levels on real texture, no shift (the centre convention:
+    a bias of half a full pixel per small pixel would show as a shift of the best alignment)."""
+    from gapmap.io import Calibration, Undistorter
+
+    img = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_GRAYSCALE)[:1080, :1920] if SEABED_PAIR[0].exists() else \
+        cv2.GaussianBlur(np.random.default_rng(3).integers(0, 255, (1080, 1920), dtype=np.uint8), (0, 0), 4.0)
+    img = cv2.GaussianBlur(img, (0, 0), 3.0)  # detail the small size can hold
+    K = np.array([[1400.0, 0, 959.5], [0, 1400.0, 539.5], [0, 0, 1]])
+    und = Undistorter(Calibration(K, np.array([-0.12, 0.02, 0, 0, 0]), "plumb_bob", (1920, 1080)))
+    size = (256, 144)
+    want = cv2.resize(und(img), size, interpolation=cv2.INTER_AREA).astype(np.float32)
+    got = und.downscaled(cv2.resize(img, size, interpolation=cv2.INTER_AREA), (1920, 1080)).astype(np.float32)
+    inner = (slice(8, -8), slice(8, -8))
+    assert np.abs(got - want)[inner].mean() < 2.0
+    shift, _ = cv2.phaseCorrelate(want, got)
+    assert np.hypot(*shift) < 0.1
+    flat = Undistorter(Calibration(K, np.zeros(5), "plumb_bob", (1920, 1080)))
+    small = np.zeros((144, 256), np.uint8)
+    assert flat.downscaled(small, (1920, 1080)) is small
+
+
 def test_the_python_api_selects_the_same_keyframes_as_the_command(crop, runs):
     import gapmap
     from gapmap.io import open_frames

@@ -1,7 +1,7 @@
 """Input frames (folders, globs, videos) and the CSV/JSON tables of INTERFACE.md."""
 
 from ._calibration import Calibration, Undistorter, load_calibration, save_calibration
-from ._loaders import Frame, FrameSource, natural_key, open_frames, read_image, to_uint8
+from ._loaders import DeferredFrame, Frame, FrameSource, natural_key, open_frames, read_image, to_uint8
 from ._tables import (
     read_json,
     read_pairs,
@@ -15,7 +15,7 @@ from ._tables import (
 
 __all__ = [
     "Calibration", "Undistorter", "load_calibration", "save_calibration",
-    "Frame", "FrameSource", "natural_key", "open_frames", "read_image", "to_uint8",
+    "DeferredFrame", "Frame", "FrameSource", "natural_key", "open_frames", "read_image", "to_uint8",
     "read_json", "read_pairs", "read_table", "read_trajectory", "write_json", "write_pairs", "write_table",
     "write_trajectory",
 ]

@@ -139,7 +139,7 @@ class Undistorter:
 
     def __init__(self, calibration: Calibration):
         self.calibration = calibration
-        self._maps: dict[tuple[int, int], tuple[np.ndarray, np.ndarray]] = {}
+        self._maps: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}  # (w, h) or (w, h, W, H) of `downscaled`
 
     def check(self, width: int, height: int) -> Calibration:
         """The calibration scaled to ``width x height`` (`Calibration.scaled_to`: refuses another aspect ratio)."""
@@ -153,6 +153,25 @@ class Undistorter:
         if cal.fisheye:
             return cv2.fisheye.initUndistortRectifyMap(K, D.reshape(4, 1), np.eye(3), K, size, cv2.CV_32FC1)
         return cv2.initUndistortRectifyMap(K, D, None, K, size, cv2.CV_32FC1)
+
+    def downscaled(self, small: np.ndarray, full_size: tuple[int, int]) -> np.ndarray:
+        """``small``: a frame of ``full_size`` ``(W, H)`` downscaled (any size, grey or BGR) -> the same small image
+        undistorted, as if the full frame had been undistorted then downscaled, up to the resampling: with the
+        full size's maps resampled to the small size (pixel centres: ``x_small = (x + 0.5) * f - 0.5``). ~0.1 ms
+        at 256x144 where the 1080p frame costs ~10 ms: for images that only steer (video tracking), never for
+        those that are measured."""
+        if self.calibration.is_identity:
+            return small
+        h, w = small.shape[:2]
+        key = (w, h, *full_size)
+        maps = self._maps.get(key)
+        if maps is None:
+            mx, my = self.maps(*full_size)
+            fx, fy = w / full_size[0], h / full_size[1]
+            sx = (cv2.resize(mx, (w, h), interpolation=cv2.INTER_LINEAR) + 0.5) * fx - 0.5
+            sy = (cv2.resize(my, (w, h), interpolation=cv2.INTER_LINEAR) + 0.5) * fy - 0.5
+            maps = self._maps[key] = cv2.convertMaps(sx.astype(np.float32), sy.astype(np.float32), cv2.CV_16SC2)
+        return cv2.remap(small, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
 
     def __call__(self, image: np.ndarray) -> np.ndarray:
         if self.calibration.is_identity:

@@ -26,9 +26,11 @@ with one line) and returns a re-iterable `FrameSource` of `Frame(index, name, im
   seconds (a float, or text like ``"12.5s"``) or a clock time ``"HH:MM:SS(.fff)"`` / ``"MM:SS(.fff)"``. For a
   video a time becomes the frame nearest it by the container's frame rate (``round(t * fps)``), so ``[1 s, 2 s)``
   at 30 fps is frames 30..59.
-- With a lens calibration (``open_frames(..., calibration=)``, `gapmap.io._calibration`) every frame is
-  undistorted into the calibration's K at its own size as it is read, so every consumer (front-end, mosaic)
-  sees undistorted frames; a calibration for another aspect ratio is refused at opening.
+- With a lens calibration (``open_frames(..., calibration=)``, `gapmap.io._calibration`) every frame's ``image``
+  is undistorted into the calibration's K at its own size, so every consumer (front-end, mosaic) sees
+  undistorted frames; a calibration for another aspect ratio is refused at opening. Such a frame is a
+  `DeferredFrame`: undistorted when its ``image`` is first read, so a video frame that is only tracked
+  (`FrameSource.prepare_with`) never pays the full-size undistortion.
 - Policy for bad frames mid-survey: a corrupt, truncated or unreadable frame, or one whose size differs
   from the first frame's, is SKIPPED and listed in ``FrameSource.skipped`` as ``(name, reason)``; the
   survey goes on. Only when no frame at all can be read is it an error.
@@ -71,6 +73,25 @@ class Frame(NamedTuple):
     time_s: float | None = None
 
 
+class DeferredFrame:
+    """A `Frame` of a calibrated input (same ``index``, ``name``, ``image``, ``time_s``) whose ``image`` is undistorted
+    when first read (then kept). ``raw``: the frame as decoded (what `gapmap._input_digest` hashes);
+    ``small``/``digest``: what the source's ``prepare_with`` hook made of ``raw`` in the reader thread, or None."""
+
+    __slots__ = ("index", "name", "time_s", "raw", "small", "digest", "_undistort", "_image")
+
+    def __init__(self, index: int, name: str, raw: np.ndarray, time_s: float | None, undistort, small=None,
+                 digest: str | None = None):
+        self.index, self.name, self.time_s, self.raw = index, name, time_s, raw
+        self.small, self.digest, self._undistort, self._image = small, digest, undistort, None
+
+    @property
+    def image(self) -> np.ndarray:
+        if self._image is None:
+            self._image = self._undistort(self.raw)
+        return self._image
+
+
 def natural_key(name: str) -> list:
     """Sort key that orders ``frame2`` before ``frame10`` (digit runs compare as numbers)."""
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
@@ -109,6 +130,7 @@ class FrameSource:
         self.file_digests: dict[str, str] = {}
         self._warned_depth = False
         self.calibration, self._undistort = None, None
+        self._prepare = None  # `prepare_with`
         self._wanted: frozenset[str] | None = None  # `only`: the names read (None: every selected frame)
         self.image_size = self._probe()
 
@@ -130,6 +152,11 @@ class FrameSource:
         undistort = Undistorter(calibration)
         undistort.check(*self.image_size)  # the refusal comes before any frame is read
         self.calibration, self._undistort = calibration, undistort
+
+    def prepare_with(self, small, digest) -> None:
+        """For a calibrated input: each frame read gets ``small(raw, undistorter)`` and ``digest(raw)`` as it is
+        decoded (`DeferredFrame`), in the thread that reads it (a `FrameReader`'s, beside the mapping)."""
+        self._prepare = (small, digest)
 
     @property
     def decoding(self) -> dict | None:
@@ -257,7 +284,14 @@ class FrameSource:
             if self._bits is not None and raw.dtype.itemsize > 1 and raw.dtype.kind in "iu":  # 16-bit, 32-bit
                 self._note_depth(name, _bits(raw))
             image = to_uint8(raw, self._bits)
-            yield Frame(index, name, image if self._undistort is None else self._undistort(image), time_s)
+            if self._undistort is None:
+                yield Frame(index, name, image, time_s)
+            elif self._prepare is None or self._wanted is not None:  # the mosaic's re-read draws every frame
+                yield DeferredFrame(index, name, image, time_s, self._undistort)
+            else:
+                small, digest = self._prepare
+                yield DeferredFrame(index, name, image, time_s, self._undistort, small(image, self._undistort),
+                                    digest(image))
 
     def _note_depth(self, name: str, bits: int) -> None:
         """Count (and warn once about) a frame that uses more bits than the survey's depth."""
