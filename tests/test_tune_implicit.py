@@ -70,11 +70,15 @@ def test_sparse_hessian_solve_equals_the_dense_implicit_gradient():
     free, pts = jnp.asarray(fc.free), geometry.corners(W, H)
     args = (x, free, jnp.asarray(fc.pairs), jnp.asarray(fc.z), jnp.asarray(fc.cov0), pts, "cauchy", 1.0)
     cost = lambda xf, pp: _weighted_cost(xf, pp, *args)  # noqa: E731
-    xf = x[free].reshape(-1)
-    dl = jax.grad(lambda y: objective(x.at[free].set(y.reshape(-1, 4))))(xf)
-    Hd = jax.hessian(cost)(xf, p)
-    v = jnp.linalg.solve(0.5 * (Hd + Hd.T), dl)
-    g_dense = jax.grad(lambda pp: -jnp.dot(v, jax.grad(cost)(xf, pp)))(p)
+
+    @jax.jit  # one program (op by op, the dense Hessian's hundreds of small ops each compile: ~4x slower)
+    def dense_gradient(xf, p):
+        dl = jax.grad(lambda y: objective(x.at[free].set(y.reshape(-1, 4))))(xf)
+        Hd = jax.hessian(cost)(xf, p)
+        v = jnp.linalg.solve(0.5 * (Hd + Hd.T), dl)
+        return jax.grad(lambda pp: -jnp.dot(v, jax.grad(cost)(xf, pp)))(p)
+
+    g_dense = dense_gradient(x[free].reshape(-1), p)
     for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(g_dense)):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-7, atol=1e-12)
 
