@@ -78,7 +78,7 @@ def test_lm_step_is_the_damped_least_squares_solution():
     v = jnp.asarray(rng.standard_normal((f + 2, 4))).at[f:].set(0.0)
     solver = LS.SparseNormalLM(jnp.asarray(a), jnp.asarray(b), jnp.asarray(c1), jnp.asarray(real), k1)
     x = lx.linear_solve(op, (u, v), solver).value
-    J = jax.jacfwd(fn)(y0).reshape(16 * m, 4 * f)
+    J = jax.jit(jax.jacfwd(fn))(y0).reshape(16 * m, 4 * f)
     A = np.vstack([J, np.sqrt(lam) * np.eye(4 * f)])
     rhs = np.concatenate([np.asarray(u[:m]).ravel(), np.asarray(v[:f]).ravel()])
     want = np.linalg.lstsq(A, rhs, rcond=None)[0].reshape(f, 4)
@@ -99,14 +99,15 @@ def test_hessian_solve_and_its_transpose_against_dense():
 
     op = lx.JacobianLinearOperator(grad, y0, None, tags=lx.symmetric_tag)
     solver = LS.SparseHessian(jnp.asarray(a), jnp.asarray(b), jnp.asarray(c2), jnp.asarray(real), k2)
-    Hd = np.asarray(jax.hessian(lambda yy: 0.5 * jnp.sum(fn(yy) ** 2))(y0)).reshape(4 * f, 4 * f)
+    # the dense references in jit: op by op, the Hessian's many small ops each compile
+    Hd = np.asarray(jax.jit(jax.hessian(lambda yy: 0.5 * jnp.sum(fn(yy) ** 2)))(y0)).reshape(4 * f, 4 * f)
     rng = np.random.default_rng(1)
     rhs = jnp.asarray(rng.standard_normal((f, 4)))
     x = lx.linear_solve(op, rhs, solver).value
     np.testing.assert_allclose(np.asarray(x).ravel(), np.linalg.solve(Hd, np.asarray(rhs).ravel()), rtol=1e-7,
                                atol=1e-9 * float(np.abs(x).max()))
     w = jnp.asarray(rng.standard_normal((f, 4)))
-    g = jax.grad(lambda r: jnp.sum(w * lx.linear_solve(op, r, solver).value))(rhs)  # H^-T w
+    g = jax.jit(jax.grad(lambda r: jnp.sum(w * lx.linear_solve(op, r, solver).value)))(rhs)  # H^-T w
     np.testing.assert_allclose(np.asarray(g).ravel(), np.linalg.solve(Hd.T, np.asarray(w).ravel()), rtol=1e-7,
                                atol=1e-9 * float(np.abs(g).max()))
 
