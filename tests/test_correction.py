@@ -285,15 +285,18 @@ def test_gradient_through_the_weighted_robust_correction():
         return loss_of(corrected_params(init, pairs, z, W, H, cost="weighted", pair_cov=jnp.exp(2 * log_sigma) * cov,
                                         robust_loss="cauchy", robust_scale=jnp.exp(log_scale), rtol=1e-12, atol=1e-12))
 
+    # One compiled program gives the gradient and, at the shifted points, the values for the differences (as
+    # tests/test_tune.py): op by op, the forward stages and their adjoint compiled separately took ~3x longer.
+    value_and_grad = jax.jit(jax.value_and_grad(f, argnums=(0, 1)))
     x0 = (0.3, np.log(3.0))
-    g = jax.grad(f, argnums=(0, 1))(*x0)
+    _, g = value_and_grad(*x0)
     assert np.all(np.isfinite(g))
 
     # Differences of the forward solve itself (tight tolerances): the sparse solver's IRLS stage stops on a cost
     # criterion (`SparseLM.cost_rtol`) along the flat directions of a down-weighted link, so its endpoint is too
     # coarse for differences at h = 1e-3 (measured: -230 against 0.13).
     def fd_loss(log_sigma, log_scale):
-        return float(f(log_sigma, log_scale))
+        return float(value_and_grad(log_sigma, log_scale)[0])
 
     h = 1e-3
     fd = [(fd_loss(x0[0] + h, x0[1]) - fd_loss(x0[0] - h, x0[1])) / (2 * h),
