@@ -20,8 +20,11 @@ The decision (`decide`, pure) over the frames since the last keyframe (``pending
   keyframe tracked, the window's sharpest (else the last tracked frame) becomes a keyframe (``fallback``) and the
   failed frames are tracked again against it; when none did (a gap in the video), the sharpest of the failed frames
   enters the map (``lost``): its consecutive match fails in the mapper, which adds the virtual link and searches
-  for loops as the paper does, and later loop closures can join it. A single failed frame between frames that
-  track (motion blur) is left out (``untracked``).
+  for loops as the paper does, and later loop closures can join it; unless that frame is blurred (sharpness
+  below ``keyframes.lost_sharpness`` of the last keyframe's): a run of blurred frames is not a gap, the frames
+  after it usually track again, and a blurred frame in the map would be a piece nothing can join, so `decide`
+  waits, up to ``5 x lost_frames`` failed frames. A single failed frame between frames that track (motion blur)
+  is left out (``untracked``).
 
 After a new keyframe the frames after it are tracked again against it (`KeyframeSelector`), so the state at any
 moment is a function of the last keyframe and the frames after it: a resumed run, which replays the frames after
@@ -50,6 +53,7 @@ from .features import anchor_points, downscale, preprocess, track_similarity
 TRACKED, FAILED, REJECTED = "tracked", "failed", "rejected"
 REASONS = ("first", "coverage", "fallback", "lost")
 _UNTRACKED_LISTED = 100  # the report lists the first untracked frames' input indices, not all of them
+_LOST_WAIT = 5  # x lost_frames: the longest run of blurred failed frames waited through before one enters
 
 
 class KeyframeParams(NamedTuple):
@@ -59,12 +63,13 @@ class KeyframeParams(NamedTuple):
     window: int = 5
     lost_frames: int = 3
     tracker: str = "flow"
+    lost_sharpness: float = 0.5
 
     @classmethod
     def from_config(cls, cfg) -> "KeyframeParams":
         k = cfg["keyframes"]
         return cls(str(k["mode"]), float(k["max_overlap"]), float(k["min_overlap"]), int(k["window"]),
-                   int(k["lost_frames"]), str(k["tracker"]))
+                   int(k["lost_frames"]), str(k["tracker"]), float(k["lost_sharpness"]))
 
     def enabled_for(self, kind: str) -> bool:
         """Whether keyframes run for an input of ``kind`` (`FrameSource.kind`: ``images`` and a ``follow`` folder are stills)."""
@@ -101,29 +106,44 @@ def _sharpest(positions: list[int], sharp) -> int:
     return max(positions, key=lambda i: (sharp[i], i))  # a tie goes to the later frame (more coverage)
 
 
-def decide(states, overlaps, sharp, p: KeyframeParams, final: bool = False) -> tuple[int, str] | None:
+def decide(states, overlaps, sharp, p: KeyframeParams, final: bool = False,
+           key_sharp: float | None = None) -> tuple[int, str] | None:
     """Which pending frame becomes the next keyframe now, and why (module docstring), or None (wait).
 
     ``states [n]``: ``tracked`` / ``failed`` / ``rejected`` (ignored: unusable frames) of the frames since the last
     keyframe, in input order; ``overlaps [n]``: each tracked frame's overlap with the last keyframe; ``sharp [n]``:
-    `sharpness`; ``final``: the input has ended (an open window closes). Returns ``(position in pending, reason)``.
+    `sharpness`; ``final``: the input has ended (an open window closes); ``key_sharp``: the last keyframe's
+    `sharpness` (None: unknown). Returns ``(position in pending, reason)``.
     """
-    live = [i for i, s in enumerate(states) if s != REJECTED]
-    tracked = [i for i in live if states[i] == TRACKED]
-    tail: list[int] = []  # the failed frames since the last tracked one
-    for i in reversed(live):
-        if states[i] == TRACKED:
-            break
-        tail.append(i)
-    start = next((i for i in tracked if overlaps[i] < p.max_overlap), None)
+    live, tracked, tail, start = _candidates(states, overlaps, sharp, p, key_sharp)
     window = [] if start is None else [i for i in tracked if i >= start]
     if len(tail) >= p.lost_frames:
         if tracked:
             return (_sharpest(window, sharp) if window else tracked[-1]), "fallback"
-        return _sharpest(tail, sharp), "lost"
+        best = _sharpest(tail, sharp)
+        # a run of blurred frames is not a gap: wait for a sharp frame (it may track again), up to a limit
+        if not _blurred(sharp[best], p, key_sharp) or len(tail) >= _LOST_WAIT * p.lost_frames or final:
+            return best, "lost"
+        return None
     if window and (final or len(window) >= p.window or (not tail and overlaps[live[-1]] < p.min_overlap)):
         return _sharpest(window, sharp), "coverage"
     return None
+
+
+def _blurred(sharp: float, p: KeyframeParams, key_sharp: float | None) -> bool:
+    return key_sharp is not None and sharp < p.lost_sharpness * key_sharp
+
+
+def _candidates(states, overlaps, sharp, p: KeyframeParams, key_sharp):
+    """``(live, tracked, tail, start)`` of `decide`: the usable frames; those tracked and not blurred (the only
+    keyframe candidates besides a lost frame); the frames since the last of them (failed, or tracked but
+    blurred: they count as failures); where the window opens (None: not open)."""
+    live = [i for i, s in enumerate(states) if s != REJECTED]
+    tracked = [i for i in live if states[i] == TRACKED and not _blurred(sharp[i], p, key_sharp)]
+    after = tracked[-1] if tracked else -1
+    tail = [i for i in live if i > after][::-1]
+    start = next((i for i in tracked if overlaps[i] < p.max_overlap), None)
+    return live, tracked, tail, start
 
 
 @dataclasses.dataclass
@@ -221,6 +241,7 @@ class KeyframeSelector(PassThrough):
         self.pending: list[Pending] = []
         self._anchor: tuple[object, np.ndarray] | None = None  # (last keyframe's FrameFeatures, its corners)
         self._settled_params: np.ndarray | None = None  # ``iHj`` of the latest settled tracked frame since the keyframe
+        self._key_sharp: float | None = None  # the last keyframe's `sharpness`
 
     @property
     def unmapped(self) -> int:
@@ -247,7 +268,8 @@ class KeyframeSelector(PassThrough):
     # -------------------------------------------------------------------------------------------- inside
     def _decide(self, final: bool = False):
         ps = self.pending
-        return decide([p.state for p in ps], [p.overlap for p in ps], [p.sharp for p in ps], self.params, final)
+        return decide([p.state for p in ps], [p.overlap for p in ps], [p.sharp for p in ps], self.params, final,
+                      self._key_sharp)
 
     def _track(self, p: Pending) -> Pending:
         """``p`` matched with the last keyframe (its features extracted first, once)."""
@@ -339,6 +361,7 @@ class KeyframeSelector(PassThrough):
             self.counts["rejected"] += 1
             return [Settled(p.index, p.name, p.time_s, "rejected", str(e))]
         self._settled_params = None  # the next frames are tracked from this keyframe
+        self._key_sharp = p.sharp if p.small is not None else self._sharpness_of(p)
         self.counts["frames"] += 1
         self.counts["keyframes"] += 1
         if p.by:
@@ -348,11 +371,17 @@ class KeyframeSelector(PassThrough):
 
     def _prune(self) -> list[Settled]:
         """Settle the frames that can no longer become a keyframe: those before the open window, else before the
-        last tracked frame (the fallback's)."""
+        last tracked (sharp) frame, the fallback's. With none (a gap, or a run of blurred frames `decide` waits
+        through) the failed frames stay: at most ``5 x lost_frames``."""
         ps = self.pending
-        tracked = [i for i, q in enumerate(ps) if q.state == TRACKED]
-        start = next((i for i in tracked if ps[i].overlap < self.params.max_overlap), None)
+        _, tracked, _, start = _candidates([q.state for q in ps], [q.overlap for q in ps], [q.sharp for q in ps],
+                                           self.params, self._key_sharp)
         return self._settle(start if start is not None else (tracked[-1] if tracked else 0))
+
+    def _sharpness_of(self, p: Pending) -> float:
+        """`sharpness` of a frame that was mapped untracked (the first one)."""
+        small = getattr(p.frame, "small", None)
+        return sharpness(small[0] if small is not None else downscale(p.image, self.mapper.cfg)[0], 1.0)
 
     def _settle(self, upto: int) -> list[Settled]:
         """The first ``upto`` pending frames leave: tracked, untracked or rejected (their image and features go)."""
@@ -378,11 +407,13 @@ class KeyframeSelector(PassThrough):
         resume: module docstring)."""
         d = {k: (list(v) if isinstance(v, list) else v) for k, v in self.counts.items()}
         d["guess"] = None if self._settled_params is None else [float(v) for v in self._settled_params]
+        d["key_sharp"] = self._key_sharp
         return d
 
     def load_state_dict(self, d) -> None:
         d = dict(d or {})
-        guess = d.pop("guess", None)
+        guess, key_sharp = d.pop("guess", None), d.pop("key_sharp", None)
+        self._key_sharp = None if key_sharp is None else float(key_sharp)
         if d:
             self.counts = _counts() | {k: (list(v) if isinstance(v, list) else v) for k, v in d.items()}
         self._settled_params = None if guess is None else np.asarray(guess, np.float64)

@@ -63,6 +63,20 @@ def test_lost_tracking_promotes_the_last_tracked_frame_then_enters_with_a_virtua
     assert decide([X, X], [0, 0], [1.0, 1.0], P) is None
 
 
+def test_a_run_of_blurred_frames_is_waited_through_not_mapped():
+    """After lost tracking, a frame far blurrier than the last keyframe (sharpness below lost_sharpness of its) does
+    not enter the map: the frames after a blur run track again; a sharp failed frame (a gap) enters at once, and a
+    blur that lasts 5 x lost_frames frames, or the end of the input, lets the sharpest in."""
+    blurred = [F, F, F]
+    assert decide(blurred, [0, 0, 0], [20.0, 25.0, 22.0], P, key_sharp=250.0) is None
+    assert decide(blurred, [0, 0, 0], [20.0, 130.0, 22.0], P, key_sharp=250.0) == (1, "lost")  # a gap: sharp
+    long_run = [F] * (5 * P.lost_frames)
+    assert decide(long_run[:-1], [0] * 14, [20.0] * 14, P, key_sharp=250.0) is None
+    assert decide(long_run, [0] * 15, [20.0] * 14 + [10.0], P, key_sharp=250.0) == (13, "lost")
+    assert decide(blurred, [0, 0, 0], [20.0, 25.0, 22.0], P, final=True, key_sharp=250.0) == (1, "lost")
+    assert decide([T, F, F, F], [0.9, 0, 0, 0], [240.0, 20, 20, 20], P, key_sharp=250.0) == (0, "fallback")
+
+
 def test_sharpness_and_overlap_measures():
     img = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_COLOR)[:270, :480] if SEABED_PAIR[0].exists() else \
         np.random.default_rng(0).integers(0, 255, (270, 480, 3), dtype=np.uint8)
