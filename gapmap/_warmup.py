@@ -47,6 +47,7 @@ def _r(dtype, ndim: int) -> nt.Array:  # a read-only array: a kernel's global co
 _F1, _F2, _I1, _I2 = _a(_f8, 1), _a(_f8, 2), _a(_i8, 1), _a(_i8, 2)
 _W2, _W3, _J1, _J2 = _a(_u8, 2), _a(_u8, 3), _a(_i4, 1), _a(_i4, 2)
 _S1, _S2, _S3, _B1 = _a(_f4, 1), _a(_f4, 2), _a(_f4, 3), _a(_b1, 1)
+_P3 = _a(nt.uint8, 3)  # pixels
 
 _FEAT = "gapmap.features."
 # (module, kernel, argument types) of the kernels called from Python, in the order a run first calls them; the
@@ -77,6 +78,11 @@ _FIRST: tuple[tuple[str, str, tuple], ...] = (
     (_FEAT + "_ivf", "nearest_centres", (_W2, _W2, _i8)),
     (_FEAT + "_ivf", "append_to_lists", (_W2, _i8, _J1, _W3, _J2, _i8, _J2, _I1)),
 )
+# the mosaic's illumination correction (after the mapping)
+_MOSAIC: tuple[tuple[str, str, tuple], ...] = (
+    ("gapmap.io._mosaic._illumination", "_correct_field", (_P3, _S3, _S3, _S1, _S1, _P3)),
+    ("gapmap.io._mosaic._illumination", "_correct_gain", (_P3, _S1, _S1, _P3)),
+)
 # past ``search.index_exhaustive_below`` frames (a long dive): the inverted file's votes and the shortlist's counts
 _LATER: tuple[tuple[str, str, tuple], ...] = (
     (_FEAT + "_ivf", "_vote_rows", (_W2, _i8, _i8, _J2, _W3, _J2, _J2, _I1, _i8, _I1)),
@@ -84,10 +90,10 @@ _LATER: tuple[tuple[str, str, tuple], ...] = (
     (_FEAT + "_ivf", "vote_parallel", (_W2, _J2, _W3, _J2, _J2, _I1, _i8, _i8, _i8)),
     (_FEAT + "_hamming", "_hamming_ratio_counts_of", (_W2, _W3, _I1, _I1, _f8)),
 )
-KERNELS = _FIRST + _LATER
+KERNELS = _FIRST + _MOSAIC + _LATER
 # The background's order: what a run needs first comes last (the run compiles it itself before a warm-up could),
 # what only a long dive needs after everything else.
-_BACKGROUND = _FIRST[::-1] + _LATER
+_BACKGROUND = _FIRST[::-1] + _MOSAIC + _LATER
 
 
 def kernels(entries=KERNELS) -> list[tuple[object, tuple]]:

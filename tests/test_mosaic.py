@@ -482,3 +482,26 @@ def test_the_seam_picture_in_bands_is_the_picture_in_one_pass():
     whole = label_colours(labels, rows=len(labels))
     assert np.array_equal(label_colours(labels, rows=64), whole) and np.array_equal(label_colours(labels, rows=1), whole)
     assert not whole[labels < 0].any()
+
+
+@pytest.mark.parametrize("field", [True, False])
+def test_illumination_kernels_apply_the_numpy_expression(field):
+    """`Illumination.apply`'s one-pass kernels against the numpy expression they replace, on random frames,
+    fields, gains and veils, grey levels 0 and 255 included (saturation both ways): within one grey level (the same
+    bytes on the CPU the kernel was compiled for; a compiler may round a float32 product differently)."""
+    from gapmap.io._mosaic._illumination import Illumination
+
+    rng = np.random.default_rng(7)
+    img = rng.integers(0, 256, (37, 53, 3), dtype=np.uint8)
+    img[0, :5] = 0
+    img[1, :5] = 255
+    scale = rng.uniform(0.3, 2.5, img.shape).astype(np.float32) if field else None
+    offset = rng.uniform(-60, 60, img.shape).astype(np.float32) if field else None
+    gain = rng.uniform(0.7, 1.4, (4, 3)).astype(np.float32)
+    for veil in (None, np.array([4.0, -3.0, 0.5], np.float32)):
+        il = Illumination("overlaps", scale, offset, gain, None, veil)
+        for k in range(4):
+            got, want = il.apply(img, k), il._corrected_numpy(img, k, scale, offset)
+            assert got.dtype == np.uint8 and got.shape == img.shape
+            assert np.abs(got.astype(int) - want).max() <= 1
+            assert (got == 0).any() and (got == 255).any()

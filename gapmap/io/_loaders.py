@@ -286,7 +286,11 @@ class FrameSource:
             image = to_uint8(raw, self._bits)
             if self._undistort is None:
                 yield Frame(index, name, image, time_s)
-            elif self._prepare is None or self._wanted is not None:  # the mosaic's re-read draws every frame
+            elif self._wanted is not None:  # the mosaic's re-read draws every frame: undistorted here (the reader)
+                fr = DeferredFrame(index, name, image, time_s, self._undistort)
+                fr._image = self._undistort(image)
+                yield fr
+            elif self._prepare is None:
                 yield DeferredFrame(index, name, image, time_s, self._undistort)
             else:
                 small, digest = self._prepare

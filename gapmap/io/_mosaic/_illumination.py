@@ -31,6 +31,7 @@ from __future__ import annotations
 import dataclasses
 
 import cv2
+import numba
 import numpy as np
 from scipy import sparse
 from scipy.sparse.linalg import splu
@@ -86,6 +87,22 @@ class Illumination:
         return out
 
     def _corrected(self, img: np.ndarray, k: int, scale, offset) -> np.ndarray:
+        one = np.ones(3, np.float32)
+        gain = one if self.gain is None else np.asarray(self.gain[k], np.float32)
+        veil = np.zeros(3, np.float32) if self.veil is None else np.asarray(self.veil, np.float32).reshape(3)
+        src = np.ascontiguousarray(img).reshape(img.shape[0], img.shape[1], -1)
+        if src.shape[2] != 3 or (scale is not None and scale.shape != src.shape):
+            return self._corrected_numpy(img, k, scale, offset)
+        out = np.empty(src.shape, np.uint8)
+        if scale is None:
+            _correct_gain(src, gain, veil, out)
+        else:
+            _correct_field(src, np.ascontiguousarray(scale, np.float32), np.ascontiguousarray(offset, np.float32),
+                           gain, veil, out)
+        return out.reshape(img.shape)
+
+    def _corrected_numpy(self, img: np.ndarray, k: int, scale, offset) -> np.ndarray:
+        """`_corrected` in numpy, for shapes the kernels do not take (the same arithmetic, in the same order)."""
         f = img.astype(np.float32)
         if scale is not None:
             f = f * scale + offset
@@ -94,6 +111,30 @@ class Illumination:
         if self.veil is not None:
             f += self.veil
         return np.clip(f + 0.5, 0, 255).astype(np.uint8)
+
+
+# One pass over the frame, rows in parallel (numpy's expression makes five float32 temporaries of the frame: ~80 ms
+# a 1080p frame on a loaded 2-core machine). Float32 in the numpy expression's order: the same bytes here, up to a
+# compiler's rounding elsewhere.
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _correct_field(img, scale, offset, gain, veil, out):  # pragma: no cover - compiled
+    h, w, c = img.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            for ch in range(c):
+                f = (np.float32(img[y, x, ch]) * scale[y, x, ch] + offset[y, x, ch]) * gain[ch] + veil[ch]
+                f += np.float32(0.5)
+                out[y, x, ch] = 0 if f <= 0 else (255 if f >= 255 else np.uint8(f))
+
+
+@numba.njit(parallel=True, cache=True, nogil=True)
+def _correct_gain(img, gain, veil, out):  # pragma: no cover - compiled
+    h, w, c = img.shape
+    for y in numba.prange(h):
+        for x in range(w):
+            for ch in range(c):
+                f = np.float32(img[y, x, ch]) * gain[ch] + veil[ch] + np.float32(0.5)
+                out[y, x, ch] = 0 if f <= 0 else (255 if f >= 255 else np.uint8(f))
 
 
 def field_size(size: tuple[int, int]) -> tuple[int, int]:
