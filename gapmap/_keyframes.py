@@ -302,9 +302,12 @@ class KeyframeSelector(PassThrough):
                 p.grey = preprocess(None, m.cfg, small=p.small)[0]
             got = track_similarity(last.grey, self._corners(last), last.proc_scale, p.grey, p.small[1],
                                    guess=self._guess())
+            p.by = "flow"
             if got is not None:
-                p.by = "flow"
                 p.state, p.params, p.overlap = TRACKED, got[0], coverage_overlap(got[0], int(w), int(h))
+                return
+            if _blurred(p.sharp, self.params, self._key_sharp):  # never a candidate: descriptors would not change that
+                p.state, p.params, p.overlap = FAILED, None, 0.0
                 return
         if p.ff is None:
             # a keyframe's are stored when mapped; a deferred frame is not undistorted for them (``small`` is used)

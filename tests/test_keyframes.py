@@ -151,7 +151,9 @@ def test_optical_flow_gives_the_similarity_the_descriptors_give():
     corners = anchor_points(g0)
     assert len(corners) >= 100
     ff0 = fe.features("k0", k0, store=False)
-    for truth in ([1.0, 0.0, 60.0, -25.0], [1.0, 0.05, 150.0, 40.0], [1.08, -0.03, -120.0, 30.0]):
+    # a turn of 26 degrees from the keyframe (the frame resampled by the guess: translation-only windows lose it)
+    for truth in ([1.0, 0.0, 60.0, -25.0], [1.0, 0.05, 150.0, 40.0], [1.08, -0.03, -120.0, 30.0],
+                  [1.0, 0.45, 40.0, -30.0]):
         truth = np.array(truth)
         img = view(truth)
         g, f = proc(img)

@@ -20,8 +20,8 @@ from ..geometry import host
 
 _CORNERS = 200          # keyframe corners tracked
 _MIN_DISTANCE = 7       # processing px between corners
-_WINDOW = (21, 21)      # LK window, processing px
-_LEVELS = 3             # pyramid levels above the base (motion up to ~8 * 10 px)
+_WINDOW = (15, 15)      # LK window, processing px
+_LEVELS = 2             # pyramid levels above the base (motion up to ~4 * 7 px beyond the guess)
 _THRESHOLD_PROC = 1.5   # RANSAC inlier threshold, processing px
 MIN_INLIERS = 30        # tracks agreeing on the similarity for a frame to count as tracked
 
@@ -41,6 +41,16 @@ def _to_processing(pts: np.ndarray, f: tuple[float, float]) -> np.ndarray:
     return np.stack([(pts[:, 0] + 0.5) * f[0] - 0.5, (pts[:, 1] + 0.5) * f[1] - 0.5], -1)
 
 
+def _processing_map(guess, f_anchor, f) -> np.ndarray | None:
+    """``(2, 3)`` affine of keyframe processing px to frame processing px under ``guess = iHj`` (None: identity)."""
+    if guess is None:
+        return None
+    to_orig = np.array([[1 / f_anchor[0], 0, 0.5 / f_anchor[0] - 0.5], [0, 1 / f_anchor[1], 0.5 / f_anchor[1] - 0.5],
+                        [0, 0, 1]])
+    to_proc = np.array([[f[0], 0, 0.5 * f[0] - 0.5], [0, f[1], 0.5 * f[1] - 0.5], [0, 0, 1]])
+    return (to_proc @ host.to_matrix(host.inverse(np.asarray(guess, np.float64))) @ to_orig)[:2]
+
+
 def track_similarity(anchor: np.ndarray, corners: np.ndarray, f_anchor: tuple[float, float], grey: np.ndarray,
                      f: tuple[float, float], guess: np.ndarray | None = None) -> tuple[np.ndarray, int] | None:
     """The similarity ``iHj`` (``(4,)`` params, original px) of frame j (``grey``, scale ``f``) into keyframe i
@@ -53,13 +63,19 @@ def track_similarity(anchor: np.ndarray, corners: np.ndarray, f_anchor: tuple[fl
         return None
     p_i = corners.reshape(-1, 2).astype(np.float64)
     p_i_orig = _to_original(p_i, f_anchor)
-    start = p_i_orig if guess is None else host.transform_points(host.inverse(np.asarray(guess, np.float64)), p_i_orig)
-    p_j0 = _to_processing(start, f).astype(np.float32).reshape(-1, 1, 2)
-    p_j, status, _ = cv2.calcOpticalFlowPyrLK(
-        anchor, grey, corners, p_j0, winSize=_WINDOW, maxLevel=_LEVELS, flags=cv2.OPTFLOW_USE_INITIAL_FLOW,
+    # frame j resampled into the keyframe's pixels by the guess: the windows LK compares are then the same patch
+    # up to the guess's error, whatever the rotation or zoom between the two (translation-only windows lose a
+    # patch turned by more than ~10 degrees: a vehicle's turn)
+    A = _processing_map(guess, f_anchor, f)  # keyframe processing px -> frame j processing px
+    seen = grey if A is None else cv2.warpAffine(grey, A, (anchor.shape[1], anchor.shape[0]),
+                                                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                                 borderMode=cv2.BORDER_REPLICATE)
+    q, status, _ = cv2.calcOpticalFlowPyrLK(
+        anchor, seen, corners, None, winSize=_WINDOW, maxLevel=_LEVELS,
         criteria=(cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01))
     h, w = grey.shape[:2]
-    p_j = p_j.reshape(-1, 2).astype(np.float64)
+    q = q.reshape(-1, 2).astype(np.float64)
+    p_j = q if A is None else q @ A[:, :2].T + A[:, 2]
     ok = (status.ravel() == 1) & (p_j[:, 0] >= 0) & (p_j[:, 1] >= 0) & (p_j[:, 0] <= w - 1) & (p_j[:, 1] <= h - 1)
     if ok.sum() < MIN_INLIERS:
         return None
