@@ -55,13 +55,25 @@ def _mosaic_pixels(base: str) -> int:
     return int((img > 12).sum())
 
 
-def chromium() -> str:
-    """Debian's chromium, installed with apt-get where missing (root only), else the test is skipped."""
+def find_chromium() -> str | None:
+    """Debian's chromium, installed with apt-get where missing (root only; tried once), or None."""
     exe = shutil.which("chromium")
-    if exe is None and shutil.which("apt-get") and hasattr(__import__("os"), "geteuid") \
+    if exe is None and not _TRIED_INSTALL and shutil.which("apt-get") and hasattr(__import__("os"), "geteuid") \
             and __import__("os").geteuid() == 0:
-        subprocess.run(["apt-get", "install", "-y", "chromium"], capture_output=True, timeout=600)
+        _TRIED_INSTALL.append(True)
+        if subprocess.run(["apt-get", "install", "-y", "chromium"], capture_output=True, timeout=600).returncode:
+            subprocess.run(["apt-get", "update"], capture_output=True, timeout=600)  # stale package lists
+            subprocess.run(["apt-get", "install", "-y", "chromium"], capture_output=True, timeout=600)
         exe = shutil.which("chromium")
+    return exe
+
+
+_TRIED_INSTALL: list = []
+
+
+def chromium() -> str:
+    """`find_chromium`, else the test is skipped."""
+    exe = find_chromium()
     if exe is None:
         pytest.skip("chromium is not installed and cannot be installed here (apt-get install -y chromium as root)")
     return exe
@@ -99,16 +111,16 @@ class LiveRun:
             if "shows the final map" in line:
                 self.done_line.set()
 
-    def watch(self) -> dict:
+    def watch(self, exe: str | None = None) -> dict:
         """Poll the state (frames, tiles, mosaic pixels) until the run is done; meanwhile one event stream is read
-        for a few events and dropped, and a second one (a reload) is read to its end."""
+        for a few events and dropped, and a second one (a reload) is read to its end; with ``exe`` (chromium),
+        a browser loads the page once mid-run."""
         assert self.url_ready.wait(120), "".join(self.stderr)
         seen, first, second = [], [], []
         t_first = threading.Thread(target=lambda: first.extend(_events(self.base, stop_after=3)), daemon=True)
         t_first.start()
         t_second = t_dom = None
         dom: list = []
-        exe = shutil.which("chromium")
         next_mosaic = 0.0
         deadline = time.monotonic() + 400
         while time.monotonic() < deadline:
@@ -148,9 +160,10 @@ class LiveRun:
 @pytest.fixture(scope="module")
 def live(tiny_survey, tmp_path_factory, jit_cache_dir):
     out = tmp_path_factory.mktemp("live") / "run"
+    exe = find_chromium()  # before the run: on a fresh machine the install takes longer than the run
     run = LiveRun(tiny_survey / "images", out, jit_cache_dir)
     try:
-        run.watched = run.watch()
+        run.watched = run.watch(exe)
         run.out = out
         yield run
     finally:
