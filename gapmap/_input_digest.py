@@ -33,8 +33,7 @@ _FULL = 1 << 20  # decoded frames up to this many bytes are hashed whole
 def frame_digest(source, frame) -> str:
     """The digest of ``frame`` as ``source`` just read it (see the module docstring)."""
     d = getattr(source, "file_digests", {}).get(frame.name) or getattr(frame, "digest", None)
-    return d if d is not None else pixels_digest(getattr(frame, "raw", None) if hasattr(frame, "raw")
-                                                 else frame.image)
+    return d if d is not None else pixels_digest(frame.raw if hasattr(frame, "raw") else frame.image)
 
 
 def pixels_digest(image: np.ndarray) -> str:

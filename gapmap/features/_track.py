@@ -4,8 +4,9 @@ Lucas-Kanade tracks of the keyframe's corners (OpenCV), for the keyframe selecto
 Why: a video frame that is not a keyframe only needs its overlap with the last keyframe, to decide when the next
 keyframe is due. Describing it (SURF + LDB) and matching descriptors costs ~20 ms a frame at 256x144; tracking 200
 corners of the keyframe into it costs ~2 ms. The keyframe's corners are found once (`anchor_points`) and every
-frame after it is tracked from the keyframe directly (no drift from chaining frame to frame), starting from the
-previous frame's similarity (``guess``), so the displacement the pyramid must find is one frame's motion.
+frame after it is tracked from the keyframe directly (no drift from chaining frame to frame), resampled first by
+the previous frame's similarity (``guess``), so what the pyramid must find is one frame's motion, whatever the
+rotation or zoom since the keyframe.
 
 Both images are the front-end's processing frames (`preprocess`: grey, downscaled, CLAHE); points and the result
 are in ORIGINAL pixels (INTERFACE.md), converted with each image's ``(fx, fy)`` as `Extractor.describe` does.
@@ -37,10 +38,6 @@ def _to_original(pts: np.ndarray, f: tuple[float, float]) -> np.ndarray:
     return np.stack([(pts[:, 0] + 0.5) / f[0] - 0.5, (pts[:, 1] + 0.5) / f[1] - 0.5], -1)
 
 
-def _to_processing(pts: np.ndarray, f: tuple[float, float]) -> np.ndarray:
-    return np.stack([(pts[:, 0] + 0.5) * f[0] - 0.5, (pts[:, 1] + 0.5) * f[1] - 0.5], -1)
-
-
 def _processing_map(guess, f_anchor, f) -> np.ndarray | None:
     """``(2, 3)`` affine of keyframe processing px to frame processing px under ``guess = iHj`` (None: identity)."""
     if guess is None:
@@ -57,7 +54,8 @@ def track_similarity(anchor: np.ndarray, corners: np.ndarray, f_anchor: tuple[fl
     (``anchor``, its ``corners`` from `anchor_points`, scale ``f_anchor``), and its number of inlier tracks; None
     when fewer than `MIN_INLIERS` tracks agree (no texture, a jump, blur): the caller falls back to descriptors.
 
-    ``guess``: ``iHj`` of a frame just before j (the predicted flow starts there); None = identity.
+    ``guess``: ``iHj`` of a frame just before j (frame j is resampled into the keyframe's pixels by it before the
+    flow); None = identity.
     """
     if len(corners) < MIN_INLIERS:
         return None

@@ -76,14 +76,15 @@ class Frame(NamedTuple):
 class DeferredFrame:
     """A `Frame` of a calibrated input (same ``index``, ``name``, ``image``, ``time_s``) whose ``image`` is undistorted
     when first read (then kept). ``raw``: the frame as decoded (what `gapmap._input_digest` hashes);
-    ``small``/``digest``: what the source's ``prepare_with`` hook made of ``raw`` in the reader thread, or None."""
+    ``small``/``digest``: what the source's ``prepare_with`` hook made of ``raw`` in the reader thread, or None;
+    ``image``: the undistorted frame when already made."""
 
     __slots__ = ("index", "name", "time_s", "raw", "small", "digest", "_undistort", "_image")
 
     def __init__(self, index: int, name: str, raw: np.ndarray, time_s: float | None, undistort, small=None,
-                 digest: str | None = None):
+                 digest: str | None = None, image: np.ndarray | None = None):
         self.index, self.name, self.time_s, self.raw = index, name, time_s, raw
-        self.small, self.digest, self._undistort, self._image = small, digest, undistort, None
+        self.small, self.digest, self._undistort, self._image = small, digest, undistort, image
 
     @property
     def image(self) -> np.ndarray:
@@ -287,9 +288,7 @@ class FrameSource:
             if self._undistort is None:
                 yield Frame(index, name, image, time_s)
             elif self._wanted is not None:  # the mosaic's re-read draws every frame: undistorted here (the reader)
-                fr = DeferredFrame(index, name, image, time_s, self._undistort)
-                fr._image = self._undistort(image)
-                yield fr
+                yield DeferredFrame(index, name, image, time_s, self._undistort, image=self._undistort(image))
             elif self._prepare is None:
                 yield DeferredFrame(index, name, image, time_s, self._undistort)
             else:
