@@ -79,11 +79,13 @@ def check_resumed(digests: list[str] | None, k: int, source, frame) -> None:
 class MappedFrames:
     """The mapped frames as the mosaic re-reads them from ``source``: iterating gives ``(state k, image)`` for
     every frame named in ``names`` (state order) whose digest still matches ``expected`` (name -> digest; None:
-    not checked). `missing` then lists ``(name, reason)`` of the mapped frames not drawn."""
+    not checked). `missing` then lists ``(name, reason)`` of the mapped frames not drawn. ``kept``: names drawn from
+    elsewhere (`gapmap.io._mosaic._spool`: frames kept while mapping), never missing."""
 
-    def __init__(self, source, names: list[str], expected: dict[str, str] | None = None):
+    def __init__(self, source, names: list[str], expected: dict[str, str] | None = None, kept=()):
         self.source, self.names, self.expected = source, list(names), expected
         self._index = {name: k for k, name in enumerate(self.names)}
+        self._kept = {self._index[n] for n in kept if n in self._index}
         self._changed: dict[int, str] = {}
         self._drawn: set[int] = set()
 
@@ -104,7 +106,7 @@ class MappedFrames:
     def missing(self) -> list[tuple[str, str]]:
         skipped = dict(getattr(self.source, "skipped", ()))
         return [(name, self._changed.get(k) or skipped.get(name) or "not found when the mosaic was drawn")
-                for k, name in enumerate(self.names) if k not in self._drawn]
+                for k, name in enumerate(self.names) if k not in self._drawn and k not in self._kept]
 
 
 def note_missing(rep: dict, missing: list[tuple[str, str]], warn) -> None:

@@ -114,13 +114,14 @@ def prepare_out_dir(out_dir: str | Path, resume: bool = False, force: bool = Fal
 
 
 def render_outputs(out: Path, source, result: MapResult, cfg: Config, quiet: bool = False,
-                   title: str | None = None, digests: dict | None = None) -> dict:
+                   title: str | None = None, digests: dict | None = None, kept=None) -> dict:
     """``mosaic.png`` (frames re-read from ``source``; ``digests``: name -> `frame_digest` as mapped, a frame that
-    no longer matches is not drawn) and ``trajectory.png``; returns the mosaic info, ``missing``: the mapped frames
+    no longer matches is not drawn; ``kept``: a `FrameSpool` of frames kept while mapping, `FrameReader.replay`
+    leaves them out of ``source``) and ``trajectory.png``; returns the mosaic info, ``missing``: the mapped frames
     not drawn (`gapmap._input_digest.MappedFrames`)."""
-    frames = MappedFrames(source, result.names, digests)
+    frames = MappedFrames(source, result.names, digests, kept=() if kept is None else kept.names.values())
     m = cfg["mosaic"]
-    info = render_mosaic(out / "mosaic.png", result.params, result.image_size, iter(frames), config=m)
+    info = render_mosaic(out / "mosaic.png", result.params, result.image_size, iter(frames), config=m, kept=kept)
     info["missing"] = frames.missing()
     if info["warning"]:  # a warning, not progress: --quiet does not hide it
         _warn(info["warning"])
@@ -280,6 +281,10 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         mapper.finished = mapper.finished and reader.replays  # a live run's end is where the next one goes on
     folder.claim(*_TABLES)
     reader.record_into(folder)
+    if render and cfg["mosaic"]["keep_frames"]:
+        reader.keep_for_mosaic()  # a video is not decoded again for its mosaic
+        if reader.kept is not None:
+            closing.callback(reader.kept.close)
     if watch is not None:
         watch(mapper, reader)  # the reader counts a live input's drops, and reads a resumed run's frames again
     done, seen, rejected, mapped = progress.consumed, progress.seen, progress.rejected, progress.frames
@@ -317,7 +322,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
                 r = s.report
                 mapped.append((s.index, s.time_s))
                 if fr is not None:
-                    reader.mapped(fr)
+                    reader.mapped(fr, len(mapped) - 1)
                 new += 1
         if r is not None and not quiet:
             bar.set_postfix(flag=r.flag, pairs=mapper.counts["successfully_matched_pairs"],
@@ -399,7 +404,8 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         digests = None if getattr(source, "live", False) else dict(zip(seen, progress.digests))
         try:
             with stoppable():  # a signal stops the rendering at its next tile or frame
-                info = render_outputs(out, reader.replay(result.names), result, cfg, quiet=quiet, digests=digests)
+                info = render_outputs(out, reader.replay(result.names), result, cfg, quiet=quiet, digests=digests,
+                                      kept=reader.kept)
         except Interrupted as e:
             print(f"gapmap: interrupted; the last checkpoint is kept in {out} (continue with --resume)", file=sys.stderr)
             raise Interrupted(e.signum, told=True) from None

@@ -34,6 +34,7 @@ frame centre from its marginal covariance. Image axes: x right, y down.
 
 from __future__ import annotations
 
+import heapq
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 
@@ -151,7 +152,7 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
                   frame_gain: bool = False, bands: int = 4, tile_px: int = 1024, memory_mb: int = 512,
                   seams_path: str | Path | None = None, flat_path: str | Path | None = None,
                   tiled: str = "off", tiled_compression: str = "jpeg", tiled_max_pixels: int = 4_000_000_000,
-                  coverage_path: str | Path | None = None, config: dict | None = None) -> dict:
+                  coverage_path: str | Path | None = None, config: dict | None = None, kept=None) -> dict:
     """Write the mosaic to ``path`` (PNG) and its world file beside it (``path`` with suffix ``.pgw``).
 
     ``images`` yields ``(frame index, image)`` in drawing order, read once. ``method`` (one of `METHODS`; None:
@@ -164,7 +165,8 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
     (`_mosaic._coverage`), its numbers in ``report["coverage"]``. ``config``: a ``[mosaic]`` section
     (gapmap/data/default.toml): its keys replace the keyword arguments, and with ``pictures = true`` the seam map
     and flat field go beside ``path`` as ``seams.png`` and ``flatfield.png``, with ``coverage = true`` the coverage as
-    ``coverage.png``.
+    ``coverage.png``. ``kept``: a `FrameSpool` (`_mosaic._spool`) holding more frames by state index, kept while
+    mapping (``images`` then gives the others): they are drawn as if ``images`` had given them.
 
     Returns ``{"size": (W, H), "scale": mosaic px -> canvas px, "frames": drawn, "warning": str | None,
     "report": the dict for report.json (size, scale, origin, world_file, method, illumination, ...; with a tiled
@@ -195,7 +197,7 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
     if fmt is not None:
         info = _render_tiled(Path(path), params, (w, h), images, int(max_pixels), method, illumination,
                              bool(frame_gain), int(bands), int(tile_px), int(memory_mb), seams_path, flat_path,
-                             fmt, str(tiled_compression), int(tiled_max_pixels))
+                             fmt, str(tiled_compression), int(tiled_max_pixels), kept)
         return _with_coverage(coverage_path, params, (w, h), info)
     scale, origin, (W, H) = mosaic_layout(params, (w, h), max_pixels)
     if method in ("multiband", "nearest"):  # before any frame is read
@@ -211,11 +213,13 @@ def render_mosaic(path: str | Path, params: np.ndarray, image_size: tuple[int, i
     corrected = illumination != "none" or frame_gain
     illum = None
     if method in ("last_on_top", "feather") and not corrected:
+        if kept is not None:  # drawing order: state order, the kept frames among the others
+            images = heapq.merge(images, ((k, kept.get(k)) for k in sorted(kept.names)), key=lambda kv: kv[0])
         canvas, labels, drawn = _composite_classic(_shrunk(images, pre), params, (w, h), pre, S, origin, scale,
                                                    (W, H), method == "feather", want_labels)
     else:
         valid = np.all(np.isfinite(params), axis=1)
-        store = FrameStore.from_images(images, n, (w, h), pre, valid, budget_bytes=int(memory_mb) << 20)
+        store = FrameStore.from_images(images, n, (w, h), pre, valid, budget_bytes=int(memory_mb) << 20, kept=kept)
         try:
             if corrected:
                 illum = estimate_illumination(store, params, illumination, bool(frame_gain))
@@ -279,7 +283,7 @@ def _finish(path: Path, canvas, labels, illum, params, scale, origin, drawn, war
 
 
 def _render_tiled(path: Path, params, image_size, images, max_pixels, method, illumination, frame_gain, bands,
-                  tile_px, memory_mb, seams_path, flat_path, fmt, compression, tiled_max_pixels) -> dict:
+                  tile_px, memory_mb, seams_path, flat_path, fmt, compression, tiled_max_pixels, kept=None) -> dict:
     """The tiled full-resolution output (`_mosaic._tiled`) and ``mosaic.png`` as its overview, one pass over the
     tiles: the overview is every tile box-reduced by the smallest power of two that fits ``max_pixels``."""
     n = len(params)
@@ -301,7 +305,7 @@ def _render_tiled(path: Path, params, image_size, images, max_pixels, method, il
     pre = store_factor(scale, (w, h))
     valid = np.all(np.isfinite(params), axis=1)
     overview = Overview((W, H), factor, seams_path is not None)
-    store = FrameStore.from_images(images, n, (w, h), pre, valid, budget_bytes=memory_mb << 20)
+    store = FrameStore.from_images(images, n, (w, h), pre, valid, budget_bytes=memory_mb << 20, kept=kept)
     illum = None
     try:
         if illumination != "none" or frame_gain:

@@ -338,6 +338,7 @@ class FrameReader:
         self._thread: threading.Thread | None = None
         self._recorder: ThreadPoolExecutor | None = None
         self._recorded: Path | None = None
+        self.kept = None  # `keep_for_mosaic`
 
     def __getattr__(self, name):
         if name.startswith("_") or name == "source":  # not set yet (or private): never the source's
@@ -471,8 +472,18 @@ class FrameReader:
         self._recorded.mkdir(exist_ok=True)
         self._recorder = ThreadPoolExecutor(1, thread_name_prefix="gapmap-record")
 
-    def mapped(self, fr: Frame) -> None:
-        """``fr`` entered the map: record it (`record_into`)."""
+    def keep_for_mosaic(self) -> None:
+        """Keep every frame of a video as it enters the map, for the mosaic (`gapmap.io._mosaic._spool`):
+        `replay` then reads only the frames not kept, and a run mapped in one go does not decode the video again."""
+        if not self.live and getattr(self.source, "kind", None) == "video":
+            from ._mosaic._spool import FrameSpool
+
+            self.kept = FrameSpool(self.source.image_size)
+
+    def mapped(self, fr: Frame, k: int | None = None) -> None:
+        """``fr`` entered the map as state ``k``: record it (`record_into`), keep it (`keep_for_mosaic`)."""
+        if self.kept is not None and k is not None:
+            self.kept.add(k, fr.name, fr.image)
         if self._recorder is not None:
             path = self._recorded / f"{fr.name}.png"
             self._recorder.submit(write_png, path, fr.image, (cv2.IMWRITE_PNG_COMPRESSION, 1), False)
@@ -480,9 +491,12 @@ class FrameReader:
     def replay(self, names: list[str]):
         """The mapped frames again, for the mosaic: a finished input read ahead by a new reader (only the frames
         named, `FrameSource.only`: with keyframes a video's other frames are never made images), a ``--follow``
-        folder's files, a recorded input's ``OUT/frames``."""
+        folder's files, a recorded input's ``OUT/frames``; those in ``kept`` (`keep_for_mosaic`) left out."""
         if self._recorder is not None:
             self._recorder.shutdown(wait=True)
+        if self.kept is not None:
+            got = self.kept.select(names)
+            names = [n for n in names if n not in got]
         return self.earlier(names)
 
     def earlier(self, names: list[str]):

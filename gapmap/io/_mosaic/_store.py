@@ -81,7 +81,8 @@ class FrameStore:
     ``get(k) -> (h, w, 3) uint8``; ``thumbs (n, th, tw, 3) uint8``; ``thumb_to_frame (3, 3)`` thumb px ->
     original frame px; ``sharpness (n,)`` `frame_sharpness` of every frame (for the seams)."""
 
-    def __init__(self, n: int, image_size: tuple[int, int], pre: float, budget_bytes: int = 512 << 20):
+    def __init__(self, n: int, image_size: tuple[int, int], pre: float, budget_bytes: int = 512 << 20,
+                 kept=None):
         w, h = (int(v) for v in image_size)
         self.image_size = (w, h)
         self.pre = float(pre)
@@ -99,11 +100,21 @@ class FrameStore:
         self._shape = (sh, sw, 3)
         self._nbytes = sh * sw * 3
         if n * self._nbytes > budget_bytes:
+            self._frames = None
+            if self._adopts(kept):  # the spool's file is laid out as ours: its frames stay where they are
+                for k in (k for k in kept.names if k < n):
+                    self.thumbs[k], self.sharpness[k], self.present[k] = kept.thumbs[k], kept.sharpness[k], True
+                self._tmp, self._fd = kept.release()
+                return
             self._tmp = tempfile.TemporaryDirectory(prefix="gapmap-mosaic-")
             self._fd = os.open(os.path.join(self._tmp.name, "frames.u8"), os.O_RDWR | os.O_CREAT, 0o600)
-            self._frames = None
         else:
             self._frames = np.zeros((n, sh, sw, 3), np.uint8)
+
+    def _adopts(self, kept) -> bool:
+        """Whether the store takes over the file of ``kept`` (a `FrameSpool`): frames at the original size."""
+        return (kept is not None and self.pre == 1.0 and self.size == self.image_size
+                and tuple(kept.image_size) == self.image_size and (kept.thumb_size == self.thumb_size))
 
     @property
     def on_disk(self) -> bool:
@@ -162,9 +173,18 @@ class FrameStore:
 
     @classmethod
     def from_images(cls, images: Iterable[tuple[int, np.ndarray]], n: int, image_size: tuple[int, int], pre: float,
-                    valid: np.ndarray, budget_bytes: int = 512 << 20) -> FrameStore:
-        """Read ``(index, image)`` pairs once; indices out of range or with ``valid[k]`` false are skipped."""
-        store = cls(n, image_size, pre, budget_bytes)
+                    valid: np.ndarray, budget_bytes: int = 512 << 20, kept=None) -> FrameStore:
+        """Read ``(index, image)`` pairs once; indices out of range or with ``valid[k]`` false are skipped.
+        ``kept``: a `FrameSpool` (`_spool`) holding more of the frames (``images`` then gives the others): on disk
+        at the original size the store adopts its file, else its frames are put like the others."""
+        store = cls(n, image_size, pre, budget_bytes, kept)
+        if kept is not None and kept._fd is not None:  # not adopted: copied
+            for k in sorted(kept.names):
+                poll()
+                if 0 <= k < n and valid[k]:
+                    store.put(k, kept.get(k))
+        drop = store.present & ~np.asarray(valid, bool)[:n]  # an adopted frame whose state has no finite pose
+        store.present[drop], store.thumbs[drop], store.sharpness[drop] = False, 0, 0.0
         for k, image in images:
             poll()  # a signal stops the reading here (`gapmap._interrupt.stoppable`)
             if 0 <= k < n and valid[k]:
