@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ._errors import InputError
@@ -41,8 +42,22 @@ def pixels_digest(image: np.ndarray) -> str:
     img = np.asarray(image)
     h = hashlib.blake2b(repr((img.shape, img.dtype.str)).encode(), digest_size=16)
     # a video's 1080p frame: every 4th row and column (6 MB would cost ~7 ms a frame; its file is in the manifest)
-    h.update(memoryview(np.ascontiguousarray(img if img.nbytes <= _FULL else img[::4, ::4])).cast("B"))
+    h.update(memoryview(_subsampled(img)).cast("B"))
     return h.hexdigest()
+
+
+def _subsampled(img: np.ndarray) -> np.ndarray:
+    """``img[::4, ::4]`` contiguous (whole when at most `_FULL` bytes). OpenCV's nearest-neighbour resize by exactly
+    1/4 picks the same pixels (``x_src = 4 x_dst``) in a quarter of numpy's strided copy of 3-byte pixels (~0.6 vs
+    ~2.5 ms at 1080p), for the uint8 images of 1-4 channels whose sides divide by 4 (tests/test_input_digest.py)."""
+    if img.nbytes <= _FULL:
+        return np.ascontiguousarray(img)
+    h, w = img.shape[:2]
+    if (img.dtype == np.uint8 and img.flags.c_contiguous and h % 4 == 0 and w % 4 == 0
+            and (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 3, 4)))):
+        out = cv2.resize(img, (w // 4, h // 4), interpolation=cv2.INTER_NEAREST)
+        return out.reshape((h // 4, w // 4) + img.shape[2:])
+    return np.ascontiguousarray(img[::4, ::4])
 
 
 def files_digest(root: Path, files: list[Path], chunk: int = 1 << 22) -> str:
