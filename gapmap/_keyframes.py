@@ -290,11 +290,11 @@ class KeyframeSelector(PassThrough):
             ready = getattr(p.frame, "small", None)  # made by the reader thread (`tracking_image`)
             if ready is not None:
                 checked_frame(m, p.frame.raw, p.name)
-                p.small, p.exact = ready, False
+                p.small, p.exact, p.sharp, p.grey = ready.small, False, ready.sharp, ready.grey
             else:
                 _, img, _ = checked_frame(m, p.image, p.name)
                 p.small = downscale(img, m.cfg)  # the 1080p frame converted and resized once, for all of it
-            p.sharp = sharpness(p.small[0], 1.0)
+                p.sharp = sharpness(p.small[0], 1.0)
         last = m.frames[-1]
         w, h = m.image_size
         if self.params.tracker == "flow" and last.grey is not None:
@@ -383,8 +383,8 @@ class KeyframeSelector(PassThrough):
 
     def _sharpness_of(self, p: Pending) -> float:
         """`sharpness` of a frame that was mapped untracked (the first one)."""
-        small = getattr(p.frame, "small", None)
-        return sharpness(small[0] if small is not None else downscale(p.image, self.mapper.cfg)[0], 1.0)
+        ready = getattr(p.frame, "small", None)
+        return ready.sharp if ready is not None else sharpness(downscale(p.image, self.mapper.cfg)[0], 1.0)
 
     def _settle(self, upto: int) -> list[Settled]:
         """The first ``upto`` pending frames leave: tracked, untracked or rejected (their image and features go)."""
@@ -433,15 +433,29 @@ class KeyframeSelector(PassThrough):
                 "tracking_s": round(float(c["tracking_s"]), 3), "settings": self.params._asdict()}
 
 
-def tracking_image(cfg):
-    """``small(raw, undistorter)`` for `FrameSource.prepare_with`: a calibrated video frame as tracking sees it,
-    made in the reader thread from the frame as decoded: downscaled (`features.downscale`), then undistorted at
-    that size (`Undistorter.downscaled`), ~4 ms instead of ~14 ms at 1080p. Only the overlap that spaces the
-    keyframes comes from it; a keyframe's features come from its undistorted full frame, as every frame's did."""
+class Prepared(NamedTuple):
+    """A calibrated video frame as tracking sees it (`tracking_image`): ``small`` the `features.downscale` tuple
+    ``(grey, (fx, fy), (W, H))`` undistorted at that size, ``sharp`` its `sharpness`, ``grey`` its processing
+    frame (`features.preprocess`; None unless ``keyframes.tracker = "flow"``)."""
 
-    def small(raw: np.ndarray, undistort) -> tuple:
+    small: tuple
+    sharp: float
+    grey: np.ndarray | None
+
+
+def tracking_image(cfg):
+    """``small(raw, undistorter) -> Prepared`` for `FrameSource.prepare_with`: a calibrated video frame as tracking
+    sees it, made in the reader thread from the frame as decoded: downscaled (`features.downscale`), then
+    undistorted at that size (`Undistorter.downscaled`), ~4 ms instead of ~14 ms at 1080p; its sharpness and
+    processing frame too (pure functions of it, ~1.5 ms: off the mapping thread, which tracks it against the last
+    keyframe). Only the overlap that spaces the keyframes comes from it; a keyframe's features come from its
+    undistorted full frame, as every frame's did."""
+    flow = KeyframeParams.from_config(cfg).tracker == "flow"
+
+    def small(raw: np.ndarray, undistort) -> Prepared:
         grey, f, size = downscale(raw, cfg)
-        return undistort.downscaled(grey, size), f, size
+        made = (undistort.downscaled(grey, size), f, size)
+        return Prepared(made, sharpness(made[0], 1.0), preprocess(None, cfg, small=made)[0] if flow else None)
 
     return small
 

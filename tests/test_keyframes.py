@@ -453,20 +453,27 @@ def test_checkpoints_count_input_frames_and_a_crash_after_one_resumes_exactly(cr
 
 
 def test_the_mosaic_of_a_video_reads_only_its_keyframes_again(crop, runs, tmp_path, capsys, monkeypatch):
-    """The mosaic stage re-reads the keyframes alone (`FrameSource.only`: the other frames are grabbed, never made
-    images) and draws every one of them, the same trajectory as a run without pictures."""
+    """The mosaic stage draws the keyframes kept while mapping (`gapmap.io._mosaic._spool`: the video is read
+    once); with ``mosaic.keep_frames = false`` it re-reads the keyframes alone (`FrameSource.only`: the other frames
+    are grabbed, never made images). Either way it draws every one of them, the same mosaic, the same trajectory
+    as a run without pictures."""
     from gapmap.io import _loaders
 
     video, _ = crop
     read = []
     real = _loaders._presentation_time
     monkeypatch.setattr(_loaders, "_presentation_time", lambda cap, k, fps: read.append(k) or real(cap, k, fps))
-    out = tmp_path / "pictures"
-    rc, _, err = gapmap_here(capsys, "run", video, "--out", out, "--quiet")
-    assert rc == 0, err
-    rep = json.loads((out / "report.json").read_text())
     frames = list(runs["on"][2][2]["frame"])
-    assert rep["complete"] is True and "missing_frames" not in rep["mosaic"] and (out / "mosaic.png").is_file()
-    n = len(frames)  # (before them, the opening reads the first frame)
-    assert read[-n - FRAMES:] == list(range(FRAMES)) + frames  # every frame to map them, then the keyframes alone
-    assert (out / "trajectory.csv").read_text() == (runs["dir"] / "on" / "trajectory.csv").read_text()
+    for keep, again in ((True, []), (False, frames)):
+        read.clear()
+        out = tmp_path / f"pictures-{keep}"
+        rc, _, err = gapmap_here(capsys, "run", video, "--out", out, "--quiet", "--set",
+                                 f"mosaic.keep_frames={str(keep).lower()}")
+        assert rc == 0, err
+        rep = json.loads((out / "report.json").read_text())
+        assert rep["complete"] is True and "missing_frames" not in rep["mosaic"] and (out / "mosaic.png").is_file()
+        n = len(again)  # (before them, the opening reads the first frame)
+        assert read[-n - FRAMES:] == list(range(FRAMES)) + again  # every frame to map them, then what is re-read
+        assert (out / "trajectory.csv").read_text() == (runs["dir"] / "on" / "trajectory.csv").read_text()
+    assert (tmp_path / "pictures-True" / "mosaic.png").read_bytes() == (
+        tmp_path / "pictures-False" / "mosaic.png").read_bytes()

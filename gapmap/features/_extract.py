@@ -8,6 +8,7 @@ per axis (the two differ only by the rounding of the processing size).
 
 from __future__ import annotations
 
+import threading
 from typing import Any, Callable
 
 import cv2
@@ -121,14 +122,15 @@ def flatten_illumination(grey: np.ndarray, sigma: float) -> np.ndarray:
     return np.clip(ratio * (128.0 / max(med, 1e-3)) + 0.5, 0, 255).astype(np.uint8)
 
 
-_CLAHE_CACHE: dict[tuple[float, int], Any] = {}
+_CLAHE_LOCAL = threading.local()  # an OpenCV CLAHE object keeps scratch buffers in itself: one per thread
 
 
 def _clahe(clip: float, tiles: int):
+    cache: dict[tuple[float, int], Any] = _CLAHE_LOCAL.__dict__.setdefault("cache", {})
     key = (clip, tiles)
-    if key not in _CLAHE_CACHE:
-        _CLAHE_CACHE[key] = cv2.createCLAHE(clipLimit=clip, tileGridSize=(tiles, tiles))
-    return _CLAHE_CACHE[key]
+    if key not in cache:
+        cache[key] = cv2.createCLAHE(clipLimit=clip, tileGridSize=(tiles, tiles))
+    return cache[key]
 
 
 def _strongest(kps, n: int) -> list[int]:
