@@ -18,7 +18,10 @@ still weigh.
 
 from __future__ import annotations
 
+import collections
+import os
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
@@ -68,42 +71,68 @@ def check_tile_work(size: tuple[int, int], tile_px: int, bands: int, method: str
 
 
 def render_tiles(store, illum, affines: dict[int, np.ndarray], boxes: np.ndarray, canvas_size: tuple[int, int],
-                 method: str = "multiband", bands: int = 4, tile_px: int = 1024, penalty: np.ndarray | None = None
-                 ) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
+                 method: str = "multiband", bands: int = 4, tile_px: int = 1024, penalty: np.ndarray | None = None,
+                 workers: int | None = None) -> Iterator[tuple[int, int, np.ndarray, np.ndarray]]:
     """Yield ``(x0, y0, image (h, w, 3) uint8, labels (h, w) int32)`` for every tile of the canvas, row-major.
 
     ``store``: a `FrameStore`; ``illum``: an `Illumination` (or None); ``affines[k] (3, 3)``: store px -> canvas
     px of every drawable frame; ``boxes (N, 4)`` int: their canvas bounding boxes ``x0, y0, x1, y1`` (exclusive
-    ends); ``penalty (N,)``: seam cost per frame (`_seams.blur_penalty`); uncovered pixels are black, label -1."""
+    ends); ``penalty (N,)``: seam cost per frame (`_seams.blur_penalty`); uncovered pixels are black, label -1.
+    ``workers``: tiles rendered at once by threads (None: up to 2 cores). A tile is a pure function of the store
+    and the geometry (OpenCV and numpy release the GIL for most of it), so the tiles and their order are the same
+    whatever the number."""
     W, H = canvas_size
     tile_px = max(int(tile_px), 16)
-    apron = _apron(method, bands)
     sw, sh = store.size
-    dmap = centre_distance_map(sw, sh)
-    order = np.array(sorted(affines), int)
-    for ty0 in range(0, H, tile_px):
-        for tx0 in range(0, W, tile_px):
+    geometry = (store, illum, affines, boxes, (W, H), method, bands, tile_px, penalty,
+                centre_distance_map(sw, sh), np.array(sorted(affines), int))
+    origins = [(tx0, ty0) for ty0 in range(0, H, tile_px) for tx0 in range(0, W, tile_px)]
+    workers = min(2, os.cpu_count() or 1) if workers is None else max(int(workers), 1)
+    workers = 1 if illum is not None else workers  # its numba kernels are parallel: one caller at a time
+    if workers == 1:
+        for origin in origins:
             pause_point("tile")
             poll()  # a signal stops the rendering here (`gapmap._interrupt.stoppable`)
-            tx1, ty1 = min(tx0 + tile_px, W), min(ty0 + tile_px, H)
-            px0, py0 = max(tx0 - apron, 0), max(ty0 - apron, 0)
-            px1, py1 = min(tx1 + apron, W), min(ty1 + apron, H)
-            b = boxes[order] if len(order) else np.zeros((0, 4), int)
-            near = order[(b[:, 0] < px1) & (b[:, 2] > px0) & (b[:, 1] < py1) & (b[:, 3] > py0)]
-            labels = label_box(list(near), affines, boxes, dmap, (px0, py0, px1, py1), penalty)
-            inner = (slice(ty0 - py0, ty1 - py0), slice(tx0 - px0, tx1 - px0))
-            objects = ndimage.find_objects(labels + 1)  # bounding slices of every label, one pass
-            present = {k - 1: sl for k, sl in enumerate(objects, start=1) if sl is not None}
-            if not present:
-                yield tx0, ty0, np.zeros((ty1 - ty0, tx1 - tx0, 3), np.uint8), labels[inner].copy()
-                continue
-            if method == "multiband":
-                img = _multiband(store, illum, affines, labels, present, (px0, py0), bands, _REACH << bands)
-            else:
-                img = _nearest(store, illum, affines, labels, present, (px0, py0))
-            out = img[inner]
-            out[labels[inner] < 0] = 0
-            yield tx0, ty0, np.ascontiguousarray(out), labels[inner].copy()
+            yield _tile(geometry, *origin)
+        return
+    with ThreadPoolExecutor(workers, thread_name_prefix="gapmap-tile") as pool:
+        ahead: collections.deque = collections.deque()  # the next tiles, in order, at most `workers` of them
+        try:
+            for origin in origins:
+                pause_point("tile")
+                poll()
+                ahead.append(pool.submit(_tile, geometry, *origin))
+                if len(ahead) > workers:
+                    yield ahead.popleft().result()
+            while ahead:
+                yield ahead.popleft().result()
+        finally:
+            for f in ahead:  # stopped early (a signal, an error downstream): nothing more is started
+                f.cancel()
+
+
+def _tile(geometry, tx0: int, ty0: int) -> tuple[int, int, np.ndarray, np.ndarray]:
+    """The tile of `render_tiles` at canvas ``(tx0, ty0)``."""
+    store, illum, affines, boxes, (W, H), method, bands, tile_px, penalty, dmap, order = geometry
+    apron = _apron(method, bands)
+    tx1, ty1 = min(tx0 + tile_px, W), min(ty0 + tile_px, H)
+    px0, py0 = max(tx0 - apron, 0), max(ty0 - apron, 0)
+    px1, py1 = min(tx1 + apron, W), min(ty1 + apron, H)
+    b = boxes[order] if len(order) else np.zeros((0, 4), int)
+    near = order[(b[:, 0] < px1) & (b[:, 2] > px0) & (b[:, 1] < py1) & (b[:, 3] > py0)]
+    labels = label_box(list(near), affines, boxes, dmap, (px0, py0, px1, py1), penalty)
+    inner = (slice(ty0 - py0, ty1 - py0), slice(tx0 - px0, tx1 - px0))
+    objects = ndimage.find_objects(labels + 1)  # bounding slices of every label, one pass
+    present = {k - 1: sl for k, sl in enumerate(objects, start=1) if sl is not None}
+    if not present:
+        return tx0, ty0, np.zeros((ty1 - ty0, tx1 - tx0, 3), np.uint8), labels[inner].copy()
+    if method == "multiband":
+        img = _multiband(store, illum, affines, labels, present, (px0, py0), bands, _REACH << bands)
+    else:
+        img = _nearest(store, illum, affines, labels, present, (px0, py0))
+    out = img[inner]
+    out[labels[inner] < 0] = 0
+    return tx0, ty0, np.ascontiguousarray(out), labels[inner].copy()
 
 
 def _corrected(store, illum, k: int) -> np.ndarray:
