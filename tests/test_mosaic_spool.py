@@ -74,3 +74,19 @@ def test_the_mosaic_of_kept_frames_is_the_mosaic_of_the_video_read_again(video, 
         ref = (tmp_path / "again" / name).read_bytes()
         assert (tmp_path / "kept" / name).read_bytes() == ref, name
         assert (tmp_path / "resumed" / name).read_bytes() == ref, name
+
+
+def test_the_classic_rendering_draws_kept_frames_in_state_order(video, tmp_path):
+    """Last on top without a store (no illumination correction): the kept frames are drawn among the others in
+    state order, as the re-read draws them."""
+    from gapmap._config import load_config, merge
+    from gapmap._run import run_mapping
+
+    plain = dict(method="last_on_top", illumination="none", frame_gain=False)
+    cfg = lambda **m: merge(load_config(), {"mosaic": plain | m})  # noqa: E731
+    part = run_mapping(video, tmp_path / "resumed", cfg(), stop_after=4, render=False)
+    assert part["complete"] is False
+    run_mapping(video, tmp_path / "resumed", cfg(), resume=True)
+    run_mapping(video, tmp_path / "again", cfg(keep_frames=False))
+    for name in ("mosaic.png", "seams.png"):
+        assert (tmp_path / "resumed" / name).read_bytes() == (tmp_path / "again" / name).read_bytes(), name

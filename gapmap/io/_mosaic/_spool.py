@@ -24,6 +24,8 @@ import numpy as np
 
 from ._store import THUMB_WIDTH, frame_sharpness, to_bgr
 
+_QUEUED = 8  # frames waiting to be written, at most (~50 MB at 1080p)
+
 
 def thumb_size(image_size: tuple[int, int]) -> tuple[int, int]:
     """``(tw, th)`` of a frame's thumbnail for frames of ``image_size (w, h)`` (`FrameStore.thumbs`)."""
@@ -60,6 +62,8 @@ class FrameSpool:
         if self._fd is None:
             return
         self._pending = [f for f in self._pending if not f.done()]
+        if len(self._pending) >= _QUEUED:  # a slow disk: the mapping waits rather than holding frames in memory
+            self._pending.pop(0).result()
         self._pending.append(self._writer.submit(self._write, int(k), str(name), image))
 
     def _write(self, k: int, name: str, image: np.ndarray) -> None:
