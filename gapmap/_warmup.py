@@ -78,10 +78,12 @@ _FIRST: tuple[tuple[str, str, tuple], ...] = (
     (_FEAT + "_ivf", "nearest_centres", (_W2, _W2, _i8)),
     (_FEAT + "_ivf", "append_to_lists", (_W2, _i8, _J1, _W3, _J2, _i8, _J2, _I1)),
 )
-# the mosaic's illumination correction (after the mapping)
+# the mosaic's illumination correction and seams (after the mapping)
 _MOSAIC: tuple[tuple[str, str, tuple], ...] = (
     ("gapmap.io._mosaic._illumination", "_correct_field", (_P3, _S3, _S3, _S1, _S1, _P3)),
     ("gapmap.io._mosaic._illumination", "_correct_gain", (_P3, _S1, _S1, _P3)),
+    ("gapmap.io._mosaic._seams", "_nearer", (_S3, _f4, _S2, _J2, _i8, _i8, _i8)),
+    ("gapmap.io._mosaic._tiles", "_to_pixels", (_S3, _P3)),
 )
 # past ``search.index_exhaustive_below`` frames (a long dive): the inverted file's votes and the shortlist's counts
 _LATER: tuple[tuple[str, str, tuple], ...] = (

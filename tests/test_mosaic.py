@@ -505,3 +505,60 @@ def test_illumination_kernels_apply_the_numpy_expression(field):
             assert got.dtype == np.uint8 and got.shape == img.shape
             assert np.abs(got.astype(int) - want).max() <= 1
             assert (got == 0).any() and (got == 255).any()
+
+
+def test_the_seam_kernel_gives_the_labels_of_the_numpy_expression():
+    """`_seams._nearer` (one pass) against the numpy form it replaced, on frames at random poses with blur
+    penalties, equal distances (ties: the later frame) and a box larger than some frames."""
+    import cv2
+
+    from gapmap.io._mosaic._seams import _OUTSIDE, centre_distance_map, label_box
+
+    def reference(frames, affines, boxes, dmap, box, penalty):
+        x0, y0, x1, y1 = box
+        labels = np.full((y1 - y0, x1 - x0), -1, np.int32)
+        best = np.full((y1 - y0, x1 - x0), np.inf, np.float32)
+        for k in frames:
+            bx0, by0 = max(int(boxes[k, 0]), x0), max(int(boxes[k, 1]), y0)
+            bx1, by1 = min(int(boxes[k, 2]), x1), min(int(boxes[k, 3]), y1)
+            if bx1 <= bx0 or by1 <= by0:
+                continue
+            T = np.array([[1.0, 0.0, -bx0], [0.0, 1.0, -by0], [0.0, 0.0, 1.0]]) @ affines[k]
+            wd = cv2.warpAffine(dmap, T[:2], (bx1 - bx0, by1 - by0), flags=cv2.INTER_LINEAR,
+                                borderMode=cv2.BORDER_CONSTANT, borderValue=(_OUTSIDE, 0.0, 0.0, 0.0))
+            d = np.where(wd[..., 1] >= 0.9999, wd[..., 0] + (0.0 if penalty is None else penalty[k]), np.inf)
+            sub = best[by0 - y0:by1 - y0, bx0 - x0:bx1 - x0]
+            win = (d <= sub) & np.isfinite(d)
+            sub[win] = d[win]
+            labels[by0 - y0:by1 - y0, bx0 - x0:bx1 - x0][win] = k
+        return labels
+
+    rng = np.random.default_rng(3)
+    dmap = centre_distance_map(64, 48)
+    affines, boxes = {}, np.zeros((7, 4), int)
+    for k in range(7):
+        th, s = rng.uniform(-np.pi, np.pi), rng.uniform(0.8, 1.3)
+        t = rng.uniform(20, 120, 2) if k != 6 else affines[5][:2, 2]  # frame 6 on frame 5: every distance a tie
+        th, s = (th, s) if k != 6 else (np.arctan2(affines[5][1, 0], affines[5][0, 0]), np.hypot(*affines[5][:2, 0]))
+        affines[k] = np.array([[s * np.cos(th), -s * np.sin(th), t[0]], [s * np.sin(th), s * np.cos(th), t[1]],
+                               [0.0, 0.0, 1.0]])
+        c = affines[k][:2, :2] @ np.array([[0, 63, 63, 0], [0, 0, 47, 47]]) + affines[k][:2, 2:]
+        boxes[k] = [np.floor(c[0].min()) - 1, np.floor(c[1].min()) - 1, np.ceil(c[0].max()) + 2, np.ceil(c[1].max()) + 2]
+    penalty = rng.uniform(0, 0.5, 7).astype(np.float32)
+    penalty[6] = penalty[5]
+    for pen in (None, penalty):
+        for box in ((0, 0, 200, 200), (30, 40, 90, 110)):
+            got = label_box(list(range(7)), affines, boxes, dmap, box, pen)
+            assert np.array_equal(got, reference(range(7), affines, boxes, dmap, box, pen))
+    assert (got == 6).any() and not (got == 5).any()  # the tie went to the later frame
+
+
+def test_the_blend_rounds_to_pixels_as_numpy_does():
+    from gapmap.io._mosaic._tiles import _to_pixels
+
+    rng = np.random.default_rng(5)
+    img = rng.uniform(-3.0, 258.0, (40, 50, 3)).astype(np.float32)
+    img[0, :6, 0] = [-0.5, -0.4999, 0.4999, 0.5, 254.5, 254.4999]
+    out = np.empty((33, 47, 3), np.uint8)
+    _to_pixels(img, out)
+    assert np.array_equal(out, np.clip(img[:33, :47] + 0.5, 0, 255).astype(np.uint8))

@@ -24,6 +24,7 @@ from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
+import numba
 import numpy as np
 from scipy import ndimage
 
@@ -202,4 +203,17 @@ def _multiband(store, illum, affines, labels, present, origin, bands: int, reach
     for lv in range(bands, -1, -1):
         band = num[lv] / np.maximum(den[lv], 1e-8)[..., None]
         out = band if out is None else cv2.pyrUp(out, dstsize=(band.shape[1], band.shape[0])) + band
-    return np.clip(out[:h, :w] + 0.5, 0, 255).astype(np.uint8)
+    pixels = np.empty((h, w, 3), np.uint8)
+    _to_pixels(out, pixels)
+    return pixels
+
+
+# ``np.clip(img + 0.5, 0, 255).astype(np.uint8)`` of the blend's top-left ``out``-sized part in one pass (numpy's
+# made two float32 copies of the padded tile): the same float32 sum, the same truncation (tests/test_mosaic.py).
+@numba.njit(cache=True, nogil=True)
+def _to_pixels(img, out):  # pragma: no cover - compiled
+    for y in range(out.shape[0]):
+        for x in range(out.shape[1]):
+            for c in range(out.shape[2]):
+                f = img[y, x, c] + np.float32(0.5)
+                out[y, x, c] = 0 if f <= 0 else (255 if f >= 255 else np.uint8(f))
