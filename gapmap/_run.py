@@ -281,8 +281,8 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         mapper.finished = mapper.finished and reader.replays  # a live run's end is where the next one goes on
     folder.claim(*_TABLES)
     reader.record_into(folder)
-    if render and cfg["mosaic"]["keep_frames"]:
-        reader.keep_for_mosaic()  # a video is not decoded again for its mosaic
+    if render and cfg["mosaic"]["keep_frames"] and progress.feed.enabled:
+        reader.keep_for_mosaic()  # a video's few keyframes: the video is not decoded again for its mosaic
         if reader.kept is not None:
             closing.callback(reader.kept.close)
     if watch is not None:

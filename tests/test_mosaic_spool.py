@@ -90,3 +90,20 @@ def test_the_classic_rendering_draws_kept_frames_in_state_order(video, tmp_path)
     run_mapping(video, tmp_path / "again", cfg(keep_frames=False))
     for name in ("mosaic.png", "seams.png"):
         assert (tmp_path / "resumed" / name).read_bytes() == (tmp_path / "again" / name).read_bytes(), name
+
+
+def test_frames_are_kept_only_for_a_keyframe_run_with_pictures(video, tmp_path, monkeypatch):
+    """Keyframes off, every frame is mapped and the mosaic's re-read decodes only them: nothing is kept (a
+    temporary file of every full-size frame would be the price); likewise without pictures."""
+    from gapmap._config import load_config, merge
+    from gapmap._run import run_mapping
+    from gapmap.io._sources import FrameReader
+
+    asked = []
+    real = FrameReader.keep_for_mosaic
+    monkeypatch.setattr(FrameReader, "keep_for_mosaic", lambda self: asked.append(1) or real(self))
+    for mode, render, want in (("off", True, 0), ("on", False, 0), ("on", True, 1)):
+        asked.clear()
+        cfg = merge(load_config(), {"keyframes": {"mode": mode}})
+        rep = run_mapping(video, tmp_path / f"{mode}-{render}", cfg, end=12, render=render)
+        assert rep["complete"] is True and len(asked) == want, (mode, render)

@@ -474,7 +474,8 @@ class FrameReader:
 
     def keep_for_mosaic(self) -> None:
         """Keep every frame of a video as it enters the map, for the mosaic (`gapmap.io._mosaic._spool`):
-        `replay` then reads only the frames not kept, and a run mapped in one go does not decode the video again."""
+        `replay` then reads only the frames not kept, and a run mapped in one go does not decode the video again
+        (`gapmap._run` asks it when keyframes are on: a few frames of many)."""
         if not self.live and getattr(self.source, "kind", None) == "video":
             from ._mosaic._spool import FrameSpool
 
