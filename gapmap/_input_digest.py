@@ -23,6 +23,7 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from ._errors import InputError
@@ -41,8 +42,22 @@ def pixels_digest(image: np.ndarray) -> str:
     img = np.asarray(image)
     h = hashlib.blake2b(repr((img.shape, img.dtype.str)).encode(), digest_size=16)
     # a video's 1080p frame: every 4th row and column (6 MB would cost ~7 ms a frame; its file is in the manifest)
-    h.update(memoryview(np.ascontiguousarray(img if img.nbytes <= _FULL else img[::4, ::4])).cast("B"))
+    h.update(memoryview(_subsampled(img)).cast("B"))
     return h.hexdigest()
+
+
+def _subsampled(img: np.ndarray) -> np.ndarray:
+    """``img[::4, ::4]`` contiguous (whole when at most `_FULL` bytes). OpenCV's nearest-neighbour resize by exactly
+    1/4 picks the same pixels (``x_src = 4 x_dst``) in a quarter of numpy's strided copy of 3-byte pixels (~0.6 vs
+    ~2.5 ms at 1080p), for the uint8 images of 1-4 channels whose sides divide by 4 (tests/test_input_digest.py)."""
+    if img.nbytes <= _FULL:
+        return np.ascontiguousarray(img)
+    h, w = img.shape[:2]
+    if (img.dtype == np.uint8 and img.flags.c_contiguous and h % 4 == 0 and w % 4 == 0
+            and (img.ndim == 2 or (img.ndim == 3 and img.shape[2] in (1, 3, 4)))):
+        out = cv2.resize(img, (w // 4, h // 4), interpolation=cv2.INTER_NEAREST)
+        return out.reshape((h // 4, w // 4) + img.shape[2:])
+    return np.ascontiguousarray(img[::4, ::4])
 
 
 def files_digest(root: Path, files: list[Path], chunk: int = 1 << 22) -> str:
@@ -79,11 +94,13 @@ def check_resumed(digests: list[str] | None, k: int, source, frame) -> None:
 class MappedFrames:
     """The mapped frames as the mosaic re-reads them from ``source``: iterating gives ``(state k, image)`` for
     every frame named in ``names`` (state order) whose digest still matches ``expected`` (name -> digest; None:
-    not checked). `missing` then lists ``(name, reason)`` of the mapped frames not drawn."""
+    not checked). `missing` then lists ``(name, reason)`` of the mapped frames not drawn. ``kept``: names drawn from
+    elsewhere (`gapmap.io._mosaic._spool`: frames kept while mapping), never missing."""
 
-    def __init__(self, source, names: list[str], expected: dict[str, str] | None = None):
+    def __init__(self, source, names: list[str], expected: dict[str, str] | None = None, kept=()):
         self.source, self.names, self.expected = source, list(names), expected
         self._index = {name: k for k, name in enumerate(self.names)}
+        self._kept = {self._index[n] for n in kept if n in self._index}
         self._changed: dict[int, str] = {}
         self._drawn: set[int] = set()
 
@@ -104,7 +121,7 @@ class MappedFrames:
     def missing(self) -> list[tuple[str, str]]:
         skipped = dict(getattr(self.source, "skipped", ()))
         return [(name, self._changed.get(k) or skipped.get(name) or "not found when the mosaic was drawn")
-                for k, name in enumerate(self.names) if k not in self._drawn]
+                for k, name in enumerate(self.names) if k not in self._drawn and k not in self._kept]
 
 
 def note_missing(rep: dict, missing: list[tuple[str, str]], warn) -> None:
