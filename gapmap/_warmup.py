@@ -83,6 +83,7 @@ _MOSAIC: tuple[tuple[str, str, tuple], ...] = (
     ("gapmap.io._mosaic._illumination", "_correct_field", (_P3, _S3, _S3, _S1, _S1, _P3)),
     ("gapmap.io._mosaic._illumination", "_correct_gain", (_P3, _S1, _S1, _P3)),
     ("gapmap.io._mosaic._seams", "_nearer", (_S3, _f4, _S2, _J2, _i8, _i8, _i8)),
+    ("gapmap.io._mosaic._tiles", "_accumulate", (_S3, _S3, _b1, _S2, _S3, _S2, _i8, _i8)),
     ("gapmap.io._mosaic._tiles", "_to_pixels", (_S3, _P3)),
 )
 # past ``search.index_exhaustive_below`` frames (a long dive): the inverted file's votes and the shortlist's counts

@@ -562,3 +562,19 @@ def test_the_blend_rounds_to_pixels_as_numpy_does():
     out = np.empty((33, 47, 3), np.uint8)
     _to_pixels(img, out)
     assert np.array_equal(out, np.clip(img[:33, :47] + 0.5, 0, 255).astype(np.uint8))
+
+
+def test_the_pyramid_accumulation_kernel_is_the_numpy_expression():
+    from gapmap.io._mosaic._tiles import _accumulate
+
+    rng = np.random.default_rng(7)
+    g, up = (rng.uniform(0, 255, (24, 40, 3)).astype(np.float32) for _ in range(2))
+    m = (rng.uniform(0, 1, (24, 40)) * (rng.uniform(0, 1, (24, 40)) > 0.3)).astype(np.float32)
+    for top in (False, True):
+        num, den = rng.uniform(-5, 5, (40, 64, 3)).astype(np.float32), rng.uniform(0, 2, (40, 64)).astype(np.float32)
+        ref_num, ref_den = num.copy(), den.copy()
+        lap = g.copy() if top else g - up
+        ref_num[8:32, 16:56] += np.multiply(lap, m[..., None], out=None if top else lap)
+        ref_den[8:32, 16:56] += m
+        _accumulate(g, up, np.bool_(top), m, num, den, np.int64(8), np.int64(16))
+        assert np.array_equal(num, ref_num) and np.array_equal(den, ref_den)

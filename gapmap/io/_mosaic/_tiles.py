@@ -189,15 +189,12 @@ def _multiband(store, illum, affines, labels, present, origin, bands: int, reach
         mask[:sub.shape[0], :sub.shape[1]] = sub
         g, m = warped, mask
         for lv in range(bands + 1):
-            if lv < bands:
+            top = lv == bands  # the coarsest level: the Gaussian itself, no Laplacian
+            if not top:
                 g_next = cv2.pyrDown(g, dstsize=(g.shape[1] // 2, g.shape[0] // 2))
-                lap = g - cv2.pyrUp(g_next, dstsize=(g.shape[1], g.shape[0]))
-            else:
-                lap = g
-            ys, xs = slice(y0 >> lv, (y0 >> lv) + g.shape[0]), slice(x0 >> lv, (x0 >> lv) + g.shape[1])
-            num[lv][ys, xs] += np.multiply(lap, m[..., None], out=lap if lv < bands else None)
-            den[lv][ys, xs] += m
-            if lv < bands:
+            up = g if top else cv2.pyrUp(g_next, dstsize=(g.shape[1], g.shape[0]))
+            _accumulate(g, up, np.bool_(top), m, num[lv], den[lv], np.int64(y0 >> lv), np.int64(x0 >> lv))
+            if not top:
                 g, m = g_next, cv2.pyrDown(m, dstsize=(m.shape[1] // 2, m.shape[0] // 2))
     out = None
     for lv in range(bands, -1, -1):
@@ -206,6 +203,20 @@ def _multiband(store, illum, affines, labels, present, origin, bands: int, reach
     pixels = np.empty((h, w, 3), np.uint8)
     _to_pixels(out, pixels)
     return pixels
+
+
+# ``num[ys, xs] += (g - up) * m[..., None]; den[ys, xs] += m`` (``top``: ``g`` alone) in one pass, where numpy made
+# two float32 temporaries of the frame's box and read ``num`` apart: the same float32 operations in the same order
+# (tests/test_mosaic.py). No GIL: tiles render on threads.
+@numba.njit(cache=True, nogil=True)
+def _accumulate(g, up, top, m, num, den, oy, ox):  # pragma: no cover - compiled
+    for y in range(g.shape[0]):
+        for x in range(g.shape[1]):
+            w = m[y, x]
+            for c in range(g.shape[2]):
+                lap = g[y, x, c] if top else g[y, x, c] - up[y, x, c]
+                num[oy + y, ox + x, c] += lap * w
+            den[oy + y, ox + x] += w
 
 
 # ``np.clip(img + 0.5, 0, 255).astype(np.uint8)`` of the blend's top-left ``out``-sized part in one pass (numpy's
