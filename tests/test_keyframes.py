@@ -120,6 +120,7 @@ def test_tracking_converts_a_frame_once_and_a_keyframe_keeps_its_tracked_feature
     cache.close()
 
 
+@pytest.mark.real_data(SEABED_PAIR[0])  # the descriptor side needs real texture (blurred noise fails to match)
 def test_optical_flow_gives_the_similarity_the_descriptors_give():
     """`track_similarity` from a keyframe's corners into later frames of real seabed texture (a known shift, a
     rotation and a zoom): the similarity within a pixel of the truth and of the descriptor match, with and without
@@ -130,8 +131,7 @@ def test_optical_flow_gives_the_similarity_the_descriptors_give():
     from gapmap.features._track import anchor_points, track_similarity
     from gapmap.geometry import host
 
-    scene = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_COLOR) if SEABED_PAIR[0].exists() else \
-        cv2.GaussianBlur(np.random.default_rng(2).integers(0, 255, (900, 1400, 3), dtype=np.uint8), (0, 0), 2.0)
+    scene = cv2.imread(str(SEABED_PAIR[0]), cv2.IMREAD_COLOR)
     cfg = load_config()
     W, H = 960, 540
     centre = np.array([scene.shape[1] / 2, scene.shape[0] / 2])
