@@ -14,24 +14,15 @@ The file lives in the system's temporary folder (~6 MB a 1080p frame): disk, not
 
 from __future__ import annotations
 
-import os
-import tempfile
 import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import cv2
 import numpy as np
 
-from ._store import THUMB_WIDTH, frame_sharpness, to_bgr
+from ._store import FrameFile, frame_sharpness, thumb_size, to_bgr
 
 _QUEUED = 8  # frames waiting to be written, at most (~50 MB at 1080p)
-
-
-def thumb_size(image_size: tuple[int, int]) -> tuple[int, int]:
-    """``(tw, th)`` of a frame's thumbnail for frames of ``image_size (w, h)`` (`FrameStore.thumbs`)."""
-    w, h = image_size
-    tw = min(THUMB_WIDTH, w)
-    return tw, max(int(round(h * tw / w)), 1)
 
 
 class FrameSpool:
@@ -40,26 +31,25 @@ class FrameSpool:
     ``add(k, name, image)`` queues frame ``k`` (any image `to_bgr` takes; a frame of another size is not kept);
     ``wait()`` returns once every queued frame is written; ``select(names)`` drops what the map does not hold at
     that state; ``names[k]``, ``thumbs[k] (th, tw, 3) uint8``,
-    ``sharpness[k]`` of the kept frames; ``get(k) (h, w, 3) uint8``; ``release() -> (tmpdir, fd)`` hands the file
-    to a `FrameStore` (the spool is then empty); ``close()`` deletes it."""
+    ``sharpness[k]`` of the kept frames; ``get(k) (h, w, 3) uint8``; ``release() -> FrameFile`` hands the file
+    to a `FrameStore` (the spool is then empty; ``holding`` false); ``close()`` deletes it."""
 
     def __init__(self, image_size: tuple[int, int]):
         self.image_size = (int(image_size[0]), int(image_size[1]))
         w, h = self.image_size
-        self.shape, self.nbytes = (h, w, 3), h * w * 3
+        self.shape = (h, w, 3)
         self.thumb_size = thumb_size(self.image_size)
         self.names: dict[int, str] = {}
         self.thumbs: dict[int, np.ndarray] = {}
         self.sharpness: dict[int, float] = {}
-        self._tmp = tempfile.TemporaryDirectory(prefix="gapmap-spool-")
-        self._fd = os.open(os.path.join(self._tmp.name, "frames.u8"), os.O_RDWR | os.O_CREAT, 0o600)
+        self._file: FrameFile | None = FrameFile(self.shape, "gapmap-spool-")
         self._writer = ThreadPoolExecutor(1, thread_name_prefix="gapmap-spool")
         self._lock = threading.Lock()
         self._pending: list = []
         self.error: BaseException | None = None
 
     def add(self, k: int, name: str, image: np.ndarray) -> None:
-        if self._fd is None:
+        if self._file is None:
             return
         self._pending = [f for f in self._pending if not f.done()]
         if len(self._pending) >= _QUEUED:  # a slow disk: the mapping waits rather than holding frames in memory
@@ -71,10 +61,7 @@ class FrameSpool:
             img = to_bgr(image)
             if img.shape != self.shape:  # the trajectory is for image_size: such a frame is read again
                 return
-            data = memoryview(np.ascontiguousarray(img, np.uint8)).cast("B")
-            offset, done = k * self.nbytes, 0
-            while done < len(data):
-                done += os.pwrite(self._fd, data[done:], offset + done)
+            self._file.write(k, img)
             thumb = cv2.resize(img, self.thumb_size, interpolation=cv2.INTER_AREA)
             sharp = frame_sharpness(img)
             with self._lock:
@@ -95,30 +82,27 @@ class FrameSpool:
             del self.names[k], self.thumbs[k], self.sharpness[k]
         return set(self.names.values())
 
+    @property
+    def holding(self) -> bool:
+        """Whether the spool still has its file (not yet released or closed)."""
+        return self._file is not None
+
     def get(self, k: int) -> np.ndarray:
-        out = np.empty(self.shape, np.uint8)
-        view, offset, done = memoryview(out).cast("B"), k * self.nbytes, 0
-        while done < self.nbytes:
-            got = os.preadv(self._fd, [view[done:]], offset + done)
-            if got <= 0:
-                raise OSError(f"the mosaic's frame spool ended at frame {k}")
-            done += got
+        out, whole = self._file.read(k)
+        if not whole:
+            raise OSError(f"the mosaic's frame spool ended at frame {k}")
         return out
 
-    def release(self):
-        """``(TemporaryDirectory, fd)`` of the file, now the caller's to close; the spool keeps nothing."""
+    def release(self) -> FrameFile:
+        """The file, now the caller's to close; the spool keeps nothing."""
         self.wait()
         self._writer.shutdown(wait=True)
-        tmp, fd = self._tmp, self._fd
-        self._tmp = self._fd = None
+        file, self._file = self._file, None
         self.names, self.thumbs, self.sharpness = {}, {}, {}
-        return tmp, fd
+        return file
 
     def close(self) -> None:
         self._writer.shutdown(wait=True)
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
-        if self._tmp is not None:
-            self._tmp.cleanup()
-            self._tmp = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None

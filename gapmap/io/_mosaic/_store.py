@@ -75,6 +75,51 @@ def store_to_frame(pre: float) -> np.ndarray:
     return np.array([[1.0 / pre, 0.0, 0.5 / pre - 0.5], [0.0, 1.0 / pre, 0.5 / pre - 0.5], [0.0, 0.0, 1.0]])
 
 
+def thumb_size(image_size: tuple[int, int]) -> tuple[int, int]:
+    """``(tw, th)`` of a frame's thumbnail for frames of ``image_size (w, h)`` (`FrameStore.thumbs`)."""
+    w, h = image_size
+    tw = min(THUMB_WIDTH, w)
+    return tw, max(int(round(h * tw / w)), 1)
+
+
+class FrameFile:
+    """Frames of one ``shape (h, w, 3)`` uint8 in a temporary file, slot ``k`` at ``k * nbytes`` (``pread`` /
+    ``pwrite``: the page cache holds them, not the process). The store's file, and the spool's it adopts."""
+
+    def __init__(self, shape: tuple[int, int, int], prefix: str):
+        self.shape = tuple(int(v) for v in shape)
+        self.nbytes = int(np.prod(self.shape))
+        self._tmp = tempfile.TemporaryDirectory(prefix=prefix)
+        self._fd = os.open(os.path.join(self._tmp.name, "frames.u8"), os.O_RDWR | os.O_CREAT, 0o600)
+
+    def write(self, k: int, img: np.ndarray) -> None:
+        data = memoryview(np.ascontiguousarray(img, np.uint8)).cast("B")
+        offset, done = k * self.nbytes, 0
+        while done < len(data):  # a short write is possible in principle: go on from where it stopped
+            done += os.pwrite(self._fd, data[done:], offset + done)
+
+    def read(self, k: int) -> tuple[np.ndarray, bool]:
+        """Frame ``k`` and whether it was all there (never written: a hole reads as zeros, beyond the end the rest
+        is zeros too)."""
+        out = np.empty(self.shape, np.uint8)
+        view, offset, done = memoryview(out).cast("B"), k * self.nbytes, 0
+        while done < self.nbytes:
+            got = os.preadv(self._fd, [view[done:]], offset + done)
+            if got <= 0:
+                view[done:] = bytes(self.nbytes - done)
+                return out, False
+            done += got
+        return out, True
+
+    def close(self) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None
+        if self._tmp is not None:
+            self._tmp.cleanup()
+            self._tmp = None
+
+
 class FrameStore:
     """Frames ``0..n-1`` (``present[k]`` false for those never given) at the store resolution.
 
@@ -88,26 +133,21 @@ class FrameStore:
         self.pre = float(pre)
         self.size = (max(int(round(w * pre)), 1), max(int(round(h * pre)), 1)) if pre != 1.0 else (w, h)
         sw, sh = self.size
-        tw = min(THUMB_WIDTH, w)
-        th = max(int(round(h * tw / w)), 1)
-        self.thumb_size = (tw, th)
+        self.thumb_size = tw, th = thumb_size((w, h))
         self.thumb_to_frame = np.array([[w / tw, 0.0, 0.5 * w / tw - 0.5], [0.0, h / th, 0.5 * h / th - 0.5],
                                         [0.0, 0.0, 1.0]])
         self.present = np.zeros(n, bool)
         self.sharpness = np.zeros(n, np.float32)
         self.thumbs = np.zeros((n, th, tw, 3), np.uint8)
-        self._tmp = self._fd = None
-        self._shape = (sh, sw, 3)
-        self._nbytes = sh * sw * 3
-        if n * self._nbytes > budget_bytes:
+        self._file: FrameFile | None = None
+        if n * sh * sw * 3 > budget_bytes:
             self._frames = None
             if self._adopts(kept):  # the spool's file is laid out as ours: its frames stay where they are
                 for k in (k for k in kept.names if k < n):
                     self.thumbs[k], self.sharpness[k], self.present[k] = kept.thumbs[k], kept.sharpness[k], True
-                self._tmp, self._fd = kept.release()
+                self._file = kept.release()
                 return
-            self._tmp = tempfile.TemporaryDirectory(prefix="gapmap-mosaic-")
-            self._fd = os.open(os.path.join(self._tmp.name, "frames.u8"), os.O_RDWR | os.O_CREAT, 0o600)
+            self._file = FrameFile((sh, sw, 3), "gapmap-mosaic-")
         else:
             self._frames = np.zeros((n, sh, sw, 3), np.uint8)
 
@@ -119,16 +159,13 @@ class FrameStore:
     @property
     def on_disk(self) -> bool:
         """Whether the frames live in the temporary file (beyond the memory budget)."""
-        return self._fd is not None
+        return self._file is not None
 
     def _write(self, k: int, img: np.ndarray) -> None:
-        if self._fd is None:
+        if self._file is None:
             self._frames[k] = img
-            return
-        data = memoryview(np.ascontiguousarray(img, np.uint8)).cast("B")
-        offset, done = k * self._nbytes, 0
-        while done < len(data):  # a short write is possible in principle: go on from where it stopped
-            done += os.pwrite(self._fd, data[done:], offset + done)
+        else:
+            self._file.write(k, img)
 
     def put(self, k: int, image: np.ndarray) -> None:
         img = to_bgr(image)
@@ -144,17 +181,9 @@ class FrameStore:
 
     def get(self, k: int) -> np.ndarray:
         """Frame ``k`` ``(h, w, 3)`` uint8 (in memory: a view of the store; else a fresh array read from the file)."""
-        if self._fd is None:
+        if self._file is None:
             return np.asarray(self._frames[k])
-        out = np.empty(self._shape, np.uint8)
-        view, offset, done = memoryview(out).cast("B"), k * self._nbytes, 0
-        while done < self._nbytes:
-            got = os.preadv(self._fd, [view[done:]], offset + done)
-            if got <= 0:  # never written: a hole in the file reads as zeros, beyond its end nothing
-                view[done:] = bytes(self._nbytes - done)
-                break
-            done += got
-        return out
+        return self._file.read(k)[0]  # a frame never written reads as zeros
 
     def correct(self, illum) -> None:
         """Replace every frame by ``illum.apply(frame, k)`` (an `Illumination`), once before compositing: tiles
@@ -164,12 +193,9 @@ class FrameStore:
 
     def close(self) -> None:
         self._frames = None
-        if self._fd is not None:
-            os.close(self._fd)
-            self._fd = None
-        if self._tmp is not None:
-            self._tmp.cleanup()
-            self._tmp = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None
 
     @classmethod
     def from_images(cls, images: Iterable[tuple[int, np.ndarray]], n: int, image_size: tuple[int, int], pre: float,
@@ -178,7 +204,7 @@ class FrameStore:
         ``kept``: a `FrameSpool` (`_spool`) holding more of the frames (``images`` then gives the others): on disk
         at the original size the store adopts its file, else its frames are put like the others."""
         store = cls(n, image_size, pre, budget_bytes, kept)
-        if kept is not None and kept._fd is not None:  # not adopted: copied
+        if kept is not None and kept.holding:  # not adopted: copied
             for k in sorted(kept.names):
                 poll()
                 if 0 <= k < n and valid[k]:
