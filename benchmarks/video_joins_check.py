@@ -34,10 +34,9 @@ def check(survey: Path, run: Path) -> dict:
         for p in csv.DictReader(f):
             if p["status"] != "matched":
                 continue
-            i, j = int(p["i"]), int(p["j"])  # indices among the mapped frames
-            fi, fj = int(frames[i]), int(frames[j])
+            fi, fj = int(p["i"]), int(p["j"])  # input frame numbers (INTERFACE.md), keyframes or not
             true = host.relative(truth[fi], truth[fj])
-            got = host.relative(est[i], est[j])
+            got = host.relative(est[row[fi]], est[row[fj]])
             errs.append(float(np.linalg.norm(host.transform_points(true, c) - host.transform_points(got, c),
                                              axis=1).max()))
     ev = subprocess.run([sys.executable, "-m", "gapmap", "eval", str(run), "--truth", str(survey / "groundtruth.csv")],

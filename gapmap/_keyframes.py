@@ -34,7 +34,8 @@ at most a few frames, whatever the length of the input; a settled frame keeps no
 only the keyframes' features and pairs (a tracked frame's would grow it by ~15 KB a frame).
 
 ``keyframes.mode``: ``auto`` (on for video and bags, off for folders of stills), ``on``, ``off``. Off, `PassThrough`
-maps every frame as before.
+maps every frame as before. A video file is read at about ``keyframes.track_rate`` frames a second (`stride_video`:
+every 2nd of 30 fps; the frames between are decoded, never converted or tracked).
 """
 
 from __future__ import annotations
@@ -64,12 +65,20 @@ class KeyframeParams(NamedTuple):
     lost_frames: int = 3
     tracker: str = "flow"
     lost_sharpness: float = 0.5
+    track_rate: float = 15.0
 
     @classmethod
     def from_config(cls, cfg) -> "KeyframeParams":
         k = cfg["keyframes"]
         return cls(str(k["mode"]), float(k["max_overlap"]), float(k["min_overlap"]), int(k["window"]),
-                   int(k["lost_frames"]), str(k["tracker"]), float(k["lost_sharpness"]))
+                   int(k["lost_frames"]), str(k["tracker"]), float(k["lost_sharpness"]), float(k["track_rate"]))
+
+    def track_every(self, fps: float | None, every: int = 1) -> int:
+        """Every how many frames of a video read at ``every`` (``--every``) of its ``fps`` are tracked: about
+        ``track_rate`` a second (1: all; a rate of 0 or an unknown frame rate: all)."""
+        if not self.track_rate or not fps or not (fps > 0):
+            return 1
+        return max(1, round(fps / every / self.track_rate))
 
     def enabled_for(self, kind: str) -> bool:
         """Whether keyframes run for an input of ``kind`` (`FrameSource.kind`: ``images`` and a ``follow`` folder are stills)."""
@@ -230,7 +239,8 @@ class KeyframeSelector(PassThrough):
 
     From Python, frames of a live camera: ``sel = KeyframeSelector(mapper)``; ``for fr in frames: sel.push(fr)``
     (``fr``: a `gapmap.io.Frame`, or anything with ``index, name, image, time_s``); ``sel.flush()`` at the end,
-    then ``mapper.finish()``.
+    then ``mapper.finish()``. It tracks every frame it is given: `gapmap run` gives it every `track_every`-th
+    frame of a video file (`stride_video`); ``open_frames(video, every=k)`` does the same.
     """
 
     enabled = True
@@ -242,6 +252,7 @@ class KeyframeSelector(PassThrough):
         self._anchor: tuple[object, np.ndarray] | None = None  # (last keyframe's FrameFeatures, its corners)
         self._settled_params: np.ndarray | None = None  # ``iHj`` of the latest settled tracked frame since the keyframe
         self._key_sharp: float | None = None  # the last keyframe's `sharpness`
+        self.track_every = 1  # frames of the input per tracked frame (`KeyframeParams.track_every`; set by the run)
 
     @property
     def unmapped(self) -> int:
@@ -430,7 +441,8 @@ class KeyframeSelector(PassThrough):
                 "reasons": {r: c[f"reason_{r}"] for r in REASONS},
                 "sharper_than_latest": c["sharper_than_latest"], "untracked_frames": list(c["untracked_frames"]),
                 "matched_by": {"flow": c["by_flow"], "descriptors": c["by_descriptors"]},
-                "tracking_s": round(float(c["tracking_s"]), 3), "settings": self.params._asdict()}
+                "tracking_s": round(float(c["tracking_s"]), 3), "track_every": int(self.track_every),
+                "settings": self.params._asdict()}
 
 
 class Prepared(NamedTuple):
@@ -445,19 +457,29 @@ class Prepared(NamedTuple):
 
 def tracking_image(cfg):
     """``small(raw, undistorter) -> Prepared`` for `FrameSource.prepare_with`: a calibrated video frame as tracking
-    sees it, made in the reader thread from the frame as decoded: downscaled (`features.downscale`), then
-    undistorted at that size (`Undistorter.downscaled`), ~4 ms instead of ~14 ms at 1080p; its sharpness and
+    sees it, made in the reader thread from the frame as decoded: downscaled (`features.downscale` by halving),
+    then undistorted at that size (`Undistorter.downscaled`), ~0.6 ms instead of ~14 ms at 1080p; its sharpness and
     processing frame too (pure functions of it, ~1.5 ms: off the mapping thread, which tracks it against the last
     keyframe). Only the overlap that spaces the keyframes comes from it; a keyframe's features come from its
     undistorted full frame, as every frame's did."""
     flow = KeyframeParams.from_config(cfg).tracker == "flow"
 
     def small(raw: np.ndarray, undistort) -> Prepared:
-        grey, f, size = downscale(raw, cfg)
+        grey, f, size = downscale(raw, cfg, halving=True)
         made = (undistort.downscaled(grey, size), f, size)
         return Prepared(made, sharpness(made[0], 1.0), preprocess(None, cfg, small=made)[0] if flow else None)
 
     return small
+
+
+def stride_video(source, cfg, every: int) -> None:
+    """A video file with keyframes on is read at every `KeyframeParams.track_every` x ``every`` frames: the frames
+    between are decoded (the codec needs them) but not converted, tracked or counted (``report.json``:
+    ``keyframes.track_every``). At 30 fps the flow then follows 2 frames of motion (~4 px at 256x144, ~3 % of the
+    overlap), well inside what it holds; a keyframe window of 5 tracked frames spans 10 frames."""
+    p = KeyframeParams.from_config(cfg)
+    if source.kind == "video" and p.enabled_for(source.kind) and not getattr(source, "live", False):
+        source.every = int(every) * p.track_every(getattr(source, "fps", None), int(every))
 
 
 def frame_feed(cfg, kind: str, mapper) -> PassThrough:

@@ -57,7 +57,7 @@ from ._config import Config
 from ._errors import InputError
 from ._input_digest import MappedFrames, check_resumed, frame_digest, note_missing, pixels_digest
 from ._interrupt import Interrupted, deferred_signals, pause_point, stoppable
-from ._keyframes import tracking_image
+from ._keyframes import stride_video, tracking_image
 from ._mapper import OnlineMapper
 from ._records import MapResult
 # the progress on disk (checkpoint, partial tables); input_frames and write_outputs are API here
@@ -204,6 +204,7 @@ def run_mapping(input, out_dir, cfg: Config, *, cache_dir=None, seed: int = 0, r
     source = open_source(input, cfg, follow=follow, realtime=realtime, every=every, start=start, end=end,
                          calibration=calibration, topic=topic, camera_info=camera_info)  # before OUT is touched
     check_frame_size(source)
+    stride_video(source, cfg, every)
     try:
         check_survey_memory(len(source), cfg)
     except TypeError:  # a video that does not say how many frames it has
@@ -271,6 +272,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         total = None
     mapper = OnlineMapper(cfg, cache=cache, seed=seed, expected_frames=total)
     progress = Progress(out, settings, mapper, source, t_wall)
+    progress.feed.track_every = source.every // max(int(settings["every"]), 1)
     if progress.feed.enabled and getattr(source, "calibration", None) is not None and hasattr(source, "prepare_with"):
         source.prepare_with(tracking_image(cfg), pixels_digest)  # in the reader: a tracked frame stays distorted
     reader = FrameReader.for_run(source, cfg, signals)  # decodes ahead; a live input's drop policy

@@ -23,6 +23,9 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_keyframes import crop_video  # noqa: E402
 
 FRAMES, BLURRED, FPS = 150, (20, 21), 30.0
+# the tests of the selector's decisions track every frame; `gapmap run` tracks a 30 fps video at every 2nd
+# (`keyframes.track_rate`), tested on its own below
+PER_FRAME = "keyframes.track_rate=0"
 P = KeyframeParams(mode="on", max_overlap=0.8, min_overlap=0.6, window=3, lost_frames=3)
 T, F, X = "tracked", "failed", "rejected"
 
@@ -198,8 +201,9 @@ def runs(crop, tmp_path_factory):
     d = tmp_path_factory.mktemp("kf_runs")
     video, truth = crop
     capsys = _NoCapture()
-    return {"on": _run(capsys, video, d / "on", truth), "off": _run(capsys, video, d / "off", truth,
-                                                                    "keyframes.mode=off"), "dir": d}
+    return {"on": _run(capsys, video, d / "on", truth, PER_FRAME),
+            "off": _run(capsys, video, d / "off", truth, "keyframes.mode=off"),
+            "strided": _run(capsys, video, d / "strided", truth), "dir": d}
 
 
 class _NoCapture:
@@ -220,6 +224,24 @@ def test_a_video_maps_far_fewer_states_than_frames_and_accounts_for_every_frame(
     assert kf["reasons"]["lost"] >= 1 and rep["virtual_links_added"] >= 1
     assert set(extra["component"]) == {0} and rep.get("unattached", []) == []
     assert runs["off"][0]["frames"] == FRAMES and runs["off"][0]["keyframes"] == {"enabled": False}
+
+
+def test_a_30fps_video_is_tracked_at_every_second_frame_and_still_joins_across_its_gap(runs):
+    """The default ``keyframes.track_rate`` (15 a second): every 2nd frame of this 30 fps video is read (the
+    others decoded, not looked at), every one of those is accounted for, the gap is still bridged by a loop into
+    one piece, and the trajectory is as accurate as tracking every frame, at a motion of 2 x 19.5 px a step."""
+    rep, metrics, (names, _, extra) = runs["strided"]
+    kf = rep["keyframes"]
+    assert kf["track_every"] == 2 and kf["frames_read"] == FRAMES // 2 and rep["complete"] is True
+    assert kf["keyframes"] + kf["tracked"] + kf["untracked"] + kf["rejected"] == FRAMES // 2
+    assert all(k % 2 == 0 for k in extra["frame"]) and names == [f"frame_{k:06d}" for k in extra["frame"]]
+    assert np.allclose(extra["time_s"], np.asarray(extra["frame"]) / FPS, atol=1e-3, rtol=0)
+    assert kf["reasons"]["lost"] >= 1 and rep["virtual_links_added"] >= 1
+    assert set(extra["component"]) == {0} and rep.get("unattached", []) == []
+    per_frame = runs["on"][1]
+    assert metrics["centre_error"]["mean"] <= per_frame["centre_error"]["mean"] + 1.0
+    assert metrics["centre_error"]["max"] <= max(3.0, 1.5 * per_frame["centre_error"]["max"])
+    assert runs["on"][0]["keyframes"]["track_every"] == 1
 
 
 def test_keyframes_avoid_the_blurred_frames_and_keep_input_numbers_and_times(runs):
@@ -407,12 +429,18 @@ def test_the_python_api_selects_the_same_keyframes_as_the_command(crop, runs):
     import gapmap
     from gapmap.io import open_frames
 
+    from gapmap._keyframes import stride_video
+
     video, _ = crop
-    mapper = gapmap.OnlineMapper(gapmap.load_config())
-    sel = gapmap.KeyframeSelector(mapper)
-    keyframes = [s.index for fr in open_frames(video) for s in sel.push(fr) if s.fate == "keyframe"]
-    keyframes += [s.index for s in sel.flush() if s.fate == "keyframe"]
-    assert keyframes == list(runs["on"][2][2]["frame"])
+    for run, sets in (("on", [PER_FRAME]), ("strided", [])):
+        cfg = gapmap.load_config(sets=sets)
+        mapper = gapmap.OnlineMapper(cfg)
+        sel = gapmap.KeyframeSelector(mapper)
+        frames = open_frames(video)
+        stride_video(frames, cfg, 1)  # what `gapmap run` does to a video file (`keyframes.track_rate`)
+        keyframes = [s.index for fr in frames for s in sel.push(fr) if s.fate == "keyframe"]
+        keyframes += [s.index for s in sel.flush() if s.fate == "keyframe"]
+        assert keyframes == list(runs[run][2][2]["frame"])
 
 
 def test_checkpoints_count_input_frames_and_a_crash_after_one_resumes_exactly(crop, runs, tmp_path, monkeypatch):
@@ -424,7 +452,7 @@ def test_checkpoints_count_input_frames_and_a_crash_after_one_resumes_exactly(cr
     from gapmap._run import run_mapping
 
     video, _ = crop
-    cfg = load_config(sets=["run.checkpoint_every=10", "run.checkpoint_share=1"])
+    cfg = load_config(sets=["run.checkpoint_every=10", "run.checkpoint_share=1", PER_FRAME])
     whole = run_mapping(video, tmp_path / "whole", cfg, end=60, render=False)
     assert whole["keyframes"]["keyframes"] < 30 and whole["checkpoints"]["count"] == 6
 
@@ -468,7 +496,7 @@ def test_the_mosaic_of_a_video_reads_only_its_keyframes_again(crop, runs, tmp_pa
         read.clear()
         out = tmp_path / f"pictures-{keep}"
         rc, _, err = gapmap_here(capsys, "run", video, "--out", out, "--quiet", "--set",
-                                 f"mosaic.keep_frames={str(keep).lower()}")
+                                 f"mosaic.keep_frames={str(keep).lower()}", "--set", PER_FRAME)
         assert rc == 0, err
         rep = json.loads((out / "report.json").read_text())
         assert rep["complete"] is True and "missing_frames" not in rep["mosaic"] and (out / "mosaic.png").is_file()

@@ -95,8 +95,10 @@ def summary(rep: dict, out) -> str:
     kf = rep.get("keyframes") or {}
     if kf.get("enabled"):
         why = ", ".join(f"{n} {r}" for r, n in kf["reasons"].items() if n)
+        every = int(kf.get("track_every", 1))
         lines.append(f"  keyframes: {kf['keyframes']} of {kf['frames_read']} frames read ({why}); {kf['tracked']} "
-                     f"tracked, {kf['untracked']} failed to track")
+                     f"tracked, {kf['untracked']} failed to track"
+                     + (f"; every {_ordinal(every)} frame read (keyframes.track_rate)" if every > 1 else ""))
     if "drop_policy" in rep:
         lines.append(f"  frames received {rep['frames_received']}, mapped {rep['frames']}, dropped "
                      f"{rep['frames_dropped']} (live.drop_policy = {rep['drop_policy']})"
@@ -164,3 +166,7 @@ def _live_server(args: argparse.Namespace, cfg):
     live = LiveServer(r["live_host"], args.live, r["live_preview_px"], r["live_max_pixels"])
     print(f"gapmap: live view at {live.url}", file=sys.stderr, flush=True)
     return live
+
+
+def _ordinal(k: int) -> str:
+    return f"{k}" + ("th" if 10 <= k % 100 <= 20 else {1: "st", 2: "nd", 3: "rd"}.get(k % 10, "th"))

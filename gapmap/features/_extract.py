@@ -83,17 +83,25 @@ def preprocess(image: np.ndarray, cfg: dict, small=None) -> tuple[np.ndarray, tu
     return grey, f, size
 
 
-def downscale(image: np.ndarray, cfg: dict) -> tuple[np.ndarray, tuple[float, float], tuple[int, int]]:
+def downscale(image: np.ndarray, cfg: dict, halving: bool = False
+              ) -> tuple[np.ndarray, tuple[float, float], tuple[int, int]]:
     """The first step of `preprocess`: ``image`` -> ``(grey (h, w) uint8, (fx, fy), (W, H))``, the frame in grey
     downscaled with INTER_AREA to fit ``process_width x process_height`` (never upscaled), before any
     photometric step. Shared by the features and the keyframes' sharpness (`gapmap._keyframes.sharpness`), so a
-    1080p frame is converted and resized once."""
+    1080p frame is converted and resized once.
+
+    ``halving``: first halve the frame (2 x 2 means, INTER_AREA's integer fast path) while it stays at least twice
+    the target, then INTER_AREA the rest: 0.3 ms instead of 2.2 ms from 1080p to 256x144, within a few grey
+    levels of the direct resize (max 11, mean 0.6 on the video preset). For images that only steer (a video's
+    tracked frames), never for those whose features are measured."""
     fe = _frontend_section(cfg)
     grey = to_grey_u8(image)
     H, W = grey.shape
     f = min(fe["process_width"] / W, fe["process_height"] / H, 1.0)
     w, h = max(int(round(W * f)), 1), max(int(round(H * f)), 1)
-    if (w, h) != (W, H):
+    while halving and grey.shape[1] >= 2 * w and grey.shape[0] >= 2 * h:
+        grey = cv2.resize(grey, (grey.shape[1] // 2, grey.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    if (w, h) != grey.shape[::-1]:
         grey = cv2.resize(grey, (w, h), interpolation=cv2.INTER_AREA)
     return grey, (w / W, h / H), (W, H)
 
