@@ -34,8 +34,9 @@ at most a few frames, whatever the length of the input; a settled frame keeps no
 only the keyframes' features and pairs (a tracked frame's would grow it by ~15 KB a frame).
 
 ``keyframes.mode``: ``auto`` (on for video and bags, off for folders of stills), ``on``, ``off``. Off, `PassThrough`
-maps every frame as before. A video file is read at about ``keyframes.track_rate`` frames a second (`stride_video`:
-every 2nd of 30 fps; the frames between are decoded, never converted or tracked).
+maps every frame as before. ``keyframes.track_rate`` (off by default): a video file is read at about that many
+frames a second (`stride_video`: 15 reads every 2nd of 30 fps; the frames between are decoded, never converted or
+tracked).
 """
 
 from __future__ import annotations
@@ -65,7 +66,7 @@ class KeyframeParams(NamedTuple):
     lost_frames: int = 3
     tracker: str = "flow"
     lost_sharpness: float = 0.5
-    track_rate: float = 15.0
+    track_rate: float = 0.0
 
     @classmethod
     def from_config(cls, cfg) -> "KeyframeParams":
@@ -473,10 +474,10 @@ def tracking_image(cfg):
 
 
 def stride_video(source, cfg, every: int) -> None:
-    """A video file with keyframes on is read at every `KeyframeParams.track_every` x ``every`` frames: the frames
-    between are decoded (the codec needs them) but not converted, tracked or counted (``report.json``:
-    ``keyframes.track_every``). At 30 fps the flow then follows 2 frames of motion (~4 px at 256x144, ~3 % of the
-    overlap), well inside what it holds; a keyframe window of 5 tracked frames spans 10 frames."""
+    """A video file with keyframes on and ``keyframes.track_rate`` set is read at every `KeyframeParams.track_every`
+    x ``every`` frames: the frames between are decoded (the codec needs them) but not converted, tracked or counted
+    (``report.json``: ``keyframes.track_every``). At 15 a second a 30 fps survey's flow follows 2 frames of motion
+    (~4 px at 256x144), well inside what it holds; a keyframe window of 5 tracked frames then spans 10 frames."""
     p = KeyframeParams.from_config(cfg)
     if source.kind == "video" and p.enabled_for(source.kind) and not getattr(source, "live", False):
         source.every = int(every) * p.track_every(getattr(source, "fps", None), int(every))

@@ -23,9 +23,9 @@ sys.path.insert(0, str(REPO / "benchmarks"))
 from bench_keyframes import crop_video  # noqa: E402
 
 FRAMES, BLURRED, FPS = 150, (20, 21), 30.0
-# the tests of the selector's decisions track every frame; `gapmap run` tracks a 30 fps video at every 2nd
-# (`keyframes.track_rate`), tested on its own below
-PER_FRAME = "keyframes.track_rate=0"
+# the tests of the selector's decisions track every frame (the default); at `keyframes.track_rate` 15 `gapmap run`
+# reads this 30 fps video at every 2nd frame, tested on its own below
+PER_FRAME, STRIDED = "keyframes.track_rate=0", "keyframes.track_rate=15"
 P = KeyframeParams(mode="on", max_overlap=0.8, min_overlap=0.6, window=3, lost_frames=3)
 T, F, X = "tracked", "failed", "rejected"
 
@@ -203,7 +203,7 @@ def runs(crop, tmp_path_factory):
     capsys = _NoCapture()
     return {"on": _run(capsys, video, d / "on", truth, PER_FRAME),
             "off": _run(capsys, video, d / "off", truth, "keyframes.mode=off"),
-            "strided": _run(capsys, video, d / "strided", truth), "dir": d}
+            "strided": _run(capsys, video, d / "strided", truth, STRIDED), "dir": d}
 
 
 class _NoCapture:
@@ -227,7 +227,7 @@ def test_a_video_maps_far_fewer_states_than_frames_and_accounts_for_every_frame(
 
 
 def test_a_30fps_video_is_tracked_at_every_second_frame_and_still_joins_across_its_gap(runs):
-    """The default ``keyframes.track_rate`` (15 a second): every 2nd frame of this 30 fps video is read (the
+    """``keyframes.track_rate`` 15 (a second): every 2nd frame of this 30 fps video is read (the
     others decoded, not looked at), every one of those is accounted for, the gap is still bridged by a loop into
     one piece, and the trajectory is as accurate as tracking every frame, at a motion of 2 x 19.5 px a step."""
     rep, metrics, (names, _, extra) = runs["strided"]
@@ -274,10 +274,12 @@ def test_a_resumed_keyframe_run_equals_an_uninterrupted_one(crop, runs, tmp_path
 
     video, _ = crop
     out = tmp_path / "resumed"
-    part = run_mapping(video, out, load_config(), end=60, stop_after=6, render=False)
+    cfg = load_config(sets=[STRIDED])  # read at every 2nd frame: the resume reads the same ones again
+    part = run_mapping(video, out, cfg, end=60, stop_after=6, render=False)
     assert part["complete"] is False and part["keyframes"]["keyframes"] == 6
-    whole = run_mapping(video, tmp_path / "whole", load_config(), end=60, render=False)
-    rest = run_mapping(video, out, load_config(), end=60, resume=True, render=False)
+    whole = run_mapping(video, tmp_path / "whole", cfg, end=60, render=False)
+    rest = run_mapping(video, out, cfg, end=60, resume=True, render=False)
+    assert whole["keyframes"]["track_every"] == 2
     drop = lambda kf: {k: v for k, v in kf.items() if k != "tracking_s"}  # noqa: E731  (a time)
     assert drop(rest["keyframes"]) == drop(whole["keyframes"]) and rest["complete"] is True
     a, b = read_trajectory(out / "trajectory.csv"), read_trajectory(tmp_path / "whole" / "trajectory.csv")
@@ -432,7 +434,7 @@ def test_the_python_api_selects_the_same_keyframes_as_the_command(crop, runs):
     from gapmap._keyframes import stride_video
 
     video, _ = crop
-    for run, sets in (("on", [PER_FRAME]), ("strided", [])):
+    for run, sets in (("on", [PER_FRAME]), ("strided", [STRIDED])):
         cfg = gapmap.load_config(sets=sets)
         mapper = gapmap.OnlineMapper(cfg)
         sel = gapmap.KeyframeSelector(mapper)
