@@ -3,9 +3,9 @@
 XLA compiles a jitted program as a whole, so an LM solve traced inside one program of the whole replay is compiled
 again at each call site: once per correction, three optimistix loops each under the weighted cost, which was most
 of a replay's compilation. Here a correction's problem is padded as the online optimistix correction pads it
-(`correct_trajectory`): pairs to ``Mc = capacity(M)`` (zero-weight ``(0, 0)`` pairs, identity ``z`` and
-covariance), frames to ``Nc = capacity(N)`` (identity frames, held), free frames to ``Fc = capacity(F)`` (dummy
-variables on a scratch row, `sparse_solution`'s). The host structure of the sparse solvers (free-frame indices,
+(`correct_trajectory`), to geometric capacities ``64 * 4^k``: pairs to ``Mc >= M`` (zero-weight ``(0, 0)``
+pairs, identity ``z`` and covariance), frames to ``Nc >= N`` (identity frames, held), free frames to ``Fc >= F``
+(dummy variables on a scratch row, `sparse_solution`'s). The host structure of the sparse solvers (free-frame indices,
 colourings) is built once, in `build_log`, and carried as arrays (`LMProblem`), so `padded_params` is one
 ``jax.jit`` program per (capacities, colour counts, settings), whatever the pairs and held frames: called from the
 replay's Python loop (not under a jit of the whole replay) it compiles once per size.
@@ -26,12 +26,22 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from ..estimator.correction import capacity, free_index, whitening
+from ..estimator.correction import free_index, whitening
 from ..estimator.correction._lineax_sparse import structure
 from ..estimator.correction._optimistix import _sparse_core
 from ..geometry import corners
 
 _IDENT = np.array([1.0, 0.0, 0.0, 0.0])
+# Capacities 64 * 4^k (the online correction's start at 1024): a replay's LM runs on the padded size at every
+# call, and a 24-frame log padded to 1024 frames and pairs took 2.1 s a gradient instead of 0.3 s (measured).
+_MIN_CAPACITY = 64
+
+
+def _capacity(n: int) -> int:
+    cap = _MIN_CAPACITY
+    while cap < int(n):
+        cap *= 4
+    return cap
 
 
 class LMProblem(eqx.Module):
@@ -61,12 +71,12 @@ def lm_problem(pairs, z, cov, fixed, n: int) -> LMProblem:
     ``cov (M, 4, 4)``, the frames ``fixed`` held."""
     pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
     m = len(pairs)
-    nc, mc = capacity(n), capacity(m)
+    nc, mc = _capacity(n), _capacity(m)
     fixed_mask = np.ones(nc, bool)
     fixed_mask[:n] = False
     fixed_mask[np.asarray(list(fixed), np.int64)] = True
     free = np.flatnonzero(~fixed_mask)
-    fc = capacity(len(free))
+    fc = _capacity(len(free))
     pr = np.zeros((mc, 2), np.int32)
     pr[:m] = pairs
     a, b, real, c1, k1, c2, k2 = structure(pr, free_index(fixed_mask), m, fc, mc)
