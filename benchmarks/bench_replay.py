@@ -7,8 +7,7 @@
 event log is read as `gapmap tune` reads it (`read_events`, data only), `build_log` builds the fixed-shape log and
 `replay` (the function `gapmap tune --target online` differentiates) replays it at the recorded noise model. Printed:
 the log's shape (segments, corrections, the shapes that compile), the time to build, to compile and to run the
-replay (the first call compiles: its wall time, and the XLA compilations' count and seconds; two more calls
-only run), and the largest difference relative to the largest entry between the replayed and
+replay (a second call, compiled), and the largest difference relative to the largest entry between the replayed and
 the written final means (``s theta tx ty``) and standard deviations (``std_*``, the square roots of the online
 filter's marginal variances) of every frame in ``trajectory.csv``.
 """
@@ -29,7 +28,6 @@ import jax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gapmap._checkpoint import EVENTS, read_events  # noqa: E402
-from gapmap._compile_log import compilations, compile_log  # noqa: E402
 from gapmap.io import read_trajectory  # noqa: E402
 from gapmap.tuning import NoiseParams, build_log  # noqa: E402
 from gapmap.tuning._replay import replay  # noqa: E402
@@ -73,18 +71,15 @@ def main() -> None:
              f"ops per step {[int(s.ops.shape[1]) for s in active.steps]}"))
     print(f"build_log: {t_build:.1f} s")
     p = NoiseParams.from_config(cfg)
-    runs, compiles = [], []
-    for _ in range(3):  # the first call compiles (the XLA seconds from jax.monitoring), the others only run
-        k = compilations()
+    t = time.perf_counter()
+    compiled = replay.lower(p, log).compile()
+    t_compile = time.perf_counter() - t
+    runs = []
+    for _ in range(2):
         t = time.perf_counter()
-        r = jax.block_until_ready(replay(p, log))
+        r = jax.block_until_ready(compiled(p, log))
         runs.append(time.perf_counter() - t)
-        compiles.append(compile_log(k))
-    xla = sum(s for _, s in compiles[0])
-    slow = sorted(compiles[0], key=lambda c: -c[1])[:4]
-    print(f"replay: first call {runs[0]:.1f} s ({len(compiles[0])} XLA compilations, {xla:.1f} s; slowest "
-          f"{', '.join(f'{n} {s:.1f} s' for n, s in slow)}), again {runs[1]:.1f} s and {runs[2]:.1f} s "
-          f"({len(compiles[1]) + len(compiles[2])} compilations)")
+    print(f"replay: compile {t_compile:.1f} s, run {runs[0]:.1f} s, again {runs[1]:.1f} s")
     mean = np.asarray(r.mean)[:n]
     std = np.sqrt(np.maximum(np.einsum("fii->fi", _marginals(r, n)), 0.0))
     written_std = np.stack([extra[f"std_{c}"] for c in ("s", "theta", "tx", "ty")], 1)

@@ -154,6 +154,8 @@ def main(args: argparse.Namespace) -> int:
 
 def _tune(args, cfg, out: Path) -> int:
     """The tuning itself, in the locked folder ``out``."""
+    import jax
+
     from .._config import load_config, merge
     from .._errors import InputError
     from ..io import write_json
@@ -206,7 +208,8 @@ def _tune(args, cfg, out: Path) -> int:
             return o, o
         log = build_log(run.events, *run.image_size, cfg, final_correction=final)
         f = make_objective(log, objective, truth=truth, target=target)
-        return f, (lambda p: float(f(p)))  # compiled piecewise, once (`_replay.replay`)
+        jf = jax.jit(f)  # one compilation for every value of this run
+        return f, (lambda p: float(jf(p)))
 
     scored = [objective_of(n, r, tp) for n, (r, tp) in enumerate(train + valid)]
     f_train, f_valid = scored[: len(train)], scored[len(train):]

@@ -65,10 +65,10 @@ class TuneResult:
         return self.validation_history[self.best_step] if self.validation_history else None
 
 
+@eqx.filter_jit
 def _value_and_grad(objective, d, static):
-    """Value and gradient of ``objective(combine(d, static))`` in ``d``. Not under one ``jit``: a replay objective
-    is compiled piecewise (`_replay.replay`), so that its corrections of one padded size share one program; one
-    jit of the whole gradient would compile every correction's LM and adjoint anew."""
+    """Value and gradient of ``objective(combine(d, static))`` in ``d``: compiled once per objective (a static
+    argument, by identity) and trainable set, so tuning again from another start reuses the program."""
     return jax.value_and_grad(lambda d_: objective(eqx.combine(d_, static)))(d)
 
 

@@ -9,8 +9,8 @@ optima (the weighted cost) and covariances.
 
 Shape discipline: the log is cut at every correction into segments. Each segment is one ``lax.scan`` over a
 fixed-shape event array (``K`` = most rows of any update, padded rows masked; an optional augmentation and one
-stacked update per step). A correction between segments is `corrected_params`'s optimistix LM with the implicit
-adjoint, in padded shapes (`_replay_lm`: one compiled program per padded size), then its first-order covariance from
+stacked update per step). A correction between segments is `estimator.corrected_params` (optimistix LM with the
+implicit adjoint) with its static frame count and fixed frames, then the correction's first-order covariance from
 the SAME normal blocks and covariance functions as the online correction (`estimator.correction`: `linearise`,
 `dense_normal`, `sqrt_covariance_jax`, `place_sqrt`), each held frame (``fixed[1:]``) given its filter marginal
 before the correction exactly as `DenseEKF.correct` does.
@@ -53,9 +53,8 @@ from ..estimator import _ekf
 from ._replay_active import (ACTIVE_BACKENDS, ActiveState, Schedule, active_correct as _active_correct,
                              active_plan, active_update as _active_update, plan_steps,
                              run_ops as _replay_active_ops)
-from ..estimator.correction import (dense_normal, linearise, linearise_weighted, place_sqrt, sqrt_covariance_jax,
-                                    whitening)
-from ._replay_lm import lm_problem, padded_params
+from ..estimator.correction import (corrected_params, dense_normal, linearise, linearise_weighted, place_sqrt,
+                                    sqrt_covariance_jax, whitening)
 
 TUNABLE = choices("tune.params")  # the NoiseParams fields `field_name` maps these names to
 
@@ -144,8 +143,7 @@ class Segment(eqx.Module):
 
 class Correction(eqx.Module):
     """A correction of the first ``n`` frames over real ``pairs (M, 2)`` with observations ``z (M, 4)`` and their
-    recorded covariances ``cov (M, 4, 4)`` (without the observation scale, like `Segment.cov`); ``problem``: the
-    same in padded shapes, what the replay solves (`_replay_lm`)."""
+    recorded covariances ``cov (M, 4, 4)`` (without the observation scale, like `Segment.cov`)."""
 
     pairs: jax.Array
     z: jax.Array
@@ -153,7 +151,6 @@ class Correction(eqx.Module):
     n: int = eqx.field(static=True)
     fixed: tuple[int, ...] = eqx.field(static=True)
     final: bool = eqx.field(static=True, default=False)
-    problem: Any = None  # its padded `_replay_lm.LMProblem` (None: an active-set run's bounded correction)
 
 
 class ReplayLog(eqx.Module):
@@ -325,8 +322,7 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
         corrections.append(corr)
         if sched is not None:
             act_steps.append(plan_steps(sched, current, K))
-            act_corr.append(None if corr is None else sched.correction(corr.n, np.asarray(corr.pairs), corr.fixed,
-                                                                       np.asarray(corr.z), np.asarray(corr.cov)))
+            act_corr.append(None if corr is None else sched.correction(corr.n, np.asarray(corr.pairs), corr.fixed))
         current = []
 
     pending_recentre = None
@@ -337,10 +333,7 @@ def build_log(events: Sequence, width: float, height: float, cfg: dict, *, max_r
             continue
         if t == "correction":
             pairs, zs, covs, n, fixed, final = payload
-            # an active-set run solves its bounded corrections (`Schedule.correction`) and only the final one whole
-            problem = lm_problem(pairs, zs, covs, fixed, n) if sched is None or final else None
-            flush(Correction(jnp.asarray(pairs, jnp.int32), jnp.asarray(zs), jnp.asarray(covs), n, fixed, final,
-                             problem))
+            flush(Correction(jnp.asarray(pairs, jnp.int32), jnp.asarray(zs), jnp.asarray(covs), n, fixed, final))
             global_index = sum(sg.augment.shape[0] for sg in segments)
             continue
         if t == "augment":
@@ -444,81 +437,38 @@ def _scan_segment(p: NoiseParams, log: ReplayLog, state, seg: Segment):
     return lax.scan(step, state, xs)
 
 
-def _solve(p: NoiseParams, log: ReplayLog, problem, x0) -> jax.Array:
-    """``(n, 4)`` the correction's optimum from ``x0 (n, 4)`` (angles wrapped): the padded LM of `_replay_lm`,
-    one compiled program per padded size (not traced into the caller's segment programs)."""
+def _solver(p: NoiseParams, log: ReplayLog, pairs, z, cov, fixed):
+    """``(solve(x0) -> params, covariance(params) -> (4f, 4f))`` of a correction over ``pairs``, ``fixed`` held:
+    the LM optimum (implicit adjoint) and the first-order covariance of the free frames (`DenseEKF.correct`)."""
     max_steps, rtol, atol = log.lm
-    pair_cov = _real_noise(p, problem.cov, log.pixel_noise0)
-    params = padded_params(problem, x0, pair_cov, jnp.exp(p.log_robust_scale), log.width, log.height,
-                           cost=log.cost, loss=log.robust_loss, max_steps=max_steps, rtol=rtol, atol=atol)
-    return params.at[:, 1].set(geometry.wrap_angle(params[:, 1]))
-
-
-def _sqrt_cov(p: NoiseParams, log: ReplayLog, pairs, z, cov, fixed, params):
-    """``(free, (4f, 4f))``: the free frames (numpy) of a correction over ``pairs`` with ``fixed`` held and the
-    square root of their first-order covariance at ``params (n, 4)`` (`DenseEKF.correct`)."""
-    n = params.shape[0]
     pts = geometry.corners(log.width, log.height)
-    ones = jnp.ones(pairs.shape[0])
-    if log.cost == "weighted":
-        white = whitening(z, _real_noise(p, cov, log.pixel_noise0), pts)
-        _, blocks, _, _ = linearise_weighted(params, pairs, z, ones, pts, white, log.robust_loss,
-                                             jnp.exp(p.log_robust_scale))
-        noise = 1.0
-    else:
-        _, blocks, _ = linearise(params, pairs, z, ones, pts)
-        noise = log.corner_noise
-    free_mask = np.ones(n, bool)
-    free_mask[list(fixed)] = False
-    free = np.flatnonzero(free_mask)
-    idx = (4 * free[:, None] + np.arange(4)).reshape(-1)
-    return free, sqrt_covariance_jax(dense_normal(blocks, pairs, n)[np.ix_(idx, idx)], noise)
+    weighted = log.cost == "weighted"
+    pair_cov = _real_noise(p, cov, log.pixel_noise0) if weighted else None
+    scale = jnp.exp(p.log_robust_scale)
 
+    def solve(x0):
+        params = corrected_params(x0, pairs, z, log.width, log.height, fixed=tuple(fixed), cost=log.cost,
+                                  pair_cov=pair_cov, robust_loss=log.robust_loss, robust_scale=scale,
+                                  max_steps=max_steps, rtol=rtol, atol=atol)
+        return params.at[:, 1].set(geometry.wrap_angle(params[:, 1]))
 
-# The replay is a Python loop over jitted pieces, not one program: XLA compiles a program as a whole, so every LM
-# solve traced into it would be compiled again per correction. Each segment's scan and each correction's
-# covariance is one program; the LM solves (`_solve`) share one per padded size. Under a caller's jit (a jitted
-# gradient, ``vmap``) the pieces are traced into the caller's program as before.
-@eqx.filter_jit
-def _scan_segment_jit(p: NoiseParams, log: ReplayLog, state, seg: Segment):
-    return _scan_segment(p, log, state, seg)
+    def sqrt_cov(params):
+        n = params.shape[0]
+        ones = jnp.ones(pairs.shape[0])
+        if weighted:
+            white = whitening(z, pair_cov, pts)
+            _, blocks, _, _ = linearise_weighted(params, pairs, z, ones, pts, white, log.robust_loss, scale)
+            noise = 1.0
+        else:
+            _, blocks, _ = linearise(params, pairs, z, ones, pts)
+            noise = log.corner_noise
+        free_mask = np.ones(n, bool)
+        free_mask[list(fixed)] = False
+        free = np.flatnonzero(free_mask)
+        idx = (4 * free[:, None] + np.arange(4)).reshape(-1)
+        return free, sqrt_covariance_jax(dense_normal(blocks, pairs, n)[np.ix_(idx, idx)], noise)
 
-
-@eqx.filter_jit
-def _scan_active(p: NoiseParams, log: ReplayLog, carry, seg: Segment, steps):
-    """One segment of an active-set replay: ``carry = (x (C, 4), marg (C, 4, 4), S, n)``."""
-    plan = log.active
-    gen_std = jnp.exp(p.log_generic_std)
-
-    def step(carry, ev):
-        x, marg, S, n = carry
-        (augment, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last, i, j, z, cov, virtual, mask,
-         in_nll, ops, bf, bi, bj) = ev
-        x = x.at[n].set(jnp.where(augment, p.generic_mean, x[n]), mode="drop")
-        n = n + augment.astype(n.dtype)
-        x = _recentred(x, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last)
-        marg, S = _replay_active_ops(marg, S, ops, plan.orders, plan.compact_rows, gen_std)
-        R = _observation_noise(p, cov, virtual, log.pixel_noise0)
-        x, S, inn = _active_update(x, S, bf, bi, bj, z, R, mask, log.iterations)
-        e_nll, e_dims = _innovation_nll(inn, mask, in_nll)
-        return (x, marg, S, n), (x[n - 1], e_nll, e_dims)
-
-    xs = (seg.augment, seg.recentre, seg.recentre_from, seg.recentre_z, seg.recentre_frame, seg.recentre_first,
-          seg.recentre_last, seg.i, seg.j, seg.z, seg.cov, seg.virtual, seg.mask, seg.in_nll, steps.ops,
-          steps.block_frame, steps.bi, steps.bj)
-    return lax.scan(step, carry, xs)
-
-
-@eqx.filter_jit
-def _active_corrected(p: NoiseParams, log: ReplayLog, x, marg, S, corr: Correction, acorr, params):
-    """`_replay_active.active_correct` of a bounded correction whose sub problem's optimum is ``params``."""
-    use = np.asarray(acorr.sel.use, bool)
-
-    def covariance(prm):
-        Sf = _sqrt_cov(p, log, acorr.sub_pairs, corr.z[use], corr.cov[use], acorr.sel.held, prm)[1]
-        return Sf @ Sf.T
-
-    return _active_correct(x, marg, S, acorr.sel, params, covariance)
+    return solve, sqrt_cov
 
 
 def _replay_active(p: NoiseParams, log: ReplayLog) -> ReplayResult:
@@ -528,31 +478,56 @@ def _replay_active(p: NoiseParams, log: ReplayLog) -> ReplayResult:
     A1 = plan.active_frames + 1
     x = jnp.tile(jnp.array([1.0, 0.0, 0.0, 0.0]), (C, 1))
     marg, S = jnp.zeros((C, 4, 4)), jnp.zeros((4 * A1, 4 * (A1 + plan.spare)))
+    gen_std = jnp.exp(p.log_generic_std)
     n = jnp.asarray(1, jnp.int32)
     newest_all, nll, dims = [], jnp.zeros(()), jnp.zeros((), jnp.int32)
     for seg, steps, corr, acorr in zip(log.segments, plan.steps, log.corrections, plan.corrections):
-        (x, marg, S, n), (newest, n_e, d_e) = _scan_active(p, log, (x, marg, S, n), seg, steps)
+        def step(carry, ev):
+            x, marg, S, n = carry
+            (augment, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last, i, j, z, cov, virtual, mask,
+             in_nll, ops, bf, bi, bj) = ev
+            x = x.at[n].set(jnp.where(augment, p.generic_mean, x[n]), mode="drop")
+            n = n + augment.astype(n.dtype)
+            x = _recentred(x, recentre, rec_from, rec_z, rec_frame, rec_first, rec_last)
+            marg, S = _replay_active_ops(marg, S, ops, plan.orders, plan.compact_rows, gen_std)
+            R = _observation_noise(p, cov, virtual, log.pixel_noise0)
+            x, S, inn = _active_update(x, S, bf, bi, bj, z, R, mask, log.iterations)
+            e_nll, e_dims = _innovation_nll(inn, mask, in_nll)
+            return (x, marg, S, n), (x[n - 1], e_nll, e_dims)
+
+        xs = (seg.augment, seg.recentre, seg.recentre_from, seg.recentre_z, seg.recentre_frame, seg.recentre_first,
+              seg.recentre_last, seg.i, seg.j, seg.z, seg.cov, seg.virtual, seg.mask, seg.in_nll, steps.ops,
+              steps.block_frame, steps.bi, steps.bj)
+        (x, marg, S, n), (newest, n_e, d_e) = lax.scan(step, (x, marg, S, n), xs)
         newest_all.append(newest)
         nll, dims = nll + jnp.sum(n_e), dims + jnp.sum(d_e)
         if corr is None:
             continue
-        params = _solve(p, log, acorr.problem, x[np.asarray(acorr.sel.sub)])
-        x, marg, S = _active_corrected(p, log, x, marg, S, corr, acorr, params)
+        use = np.asarray(acorr.sel.use, bool)
+        solve, sqrt_cov = _solver(p, log, acorr.sub_pairs, corr.z[use], corr.cov[use], acorr.sel.held)
+        x, marg, S = _active_correct(x, marg, S, acorr.sel, solve, lambda prm: _gram(sqrt_cov(prm)[1]))
         if corr.final:  # the paper's correction over every pair for the means (the marginals stay)
-            x = x.at[: corr.n].set(_solve(p, log, corr.problem, x[: corr.n])).at[0].set(geometry.identity())
+            solve_all, _ = _solver(p, log, corr.pairs, corr.z, corr.cov, corr.fixed)
+            x = x.at[: corr.n].set(solve_all(x[: corr.n])).at[0].set(geometry.identity())
         else:
             newest_all[-1] = newest_all[-1].at[-1].set(x[corr.n - 1])
     online = jnp.concatenate(newest_all, 0)[log.last_event].at[0].set(geometry.identity())
     return ReplayResult(x, online, nll, dims, ActiveState(x, marg, S, plan.final_blocks), ())
 
 
-@eqx.filter_jit
-def _corrected(p: NoiseParams, log: ReplayLog, state: estimator.FilterState, corr: Correction,
-               params) -> estimator.FilterState:
-    """The online correction (`DenseEKF.correct`) at its LM optimum ``params (n, 4)``: the first-order square-root
+def _gram(Sf):
+    return Sf @ Sf.T
+
+
+def _correct(p: NoiseParams, log: ReplayLog, state: estimator.FilterState, corr: Correction) -> estimator.FilterState:
+    """The online correction (`DenseEKF.correct`): LM on the correction's cost, its first-order square-root
     covariance over the free frames, each held frame's block the Cholesky factor of its filter marginal."""
     n, C = corr.n, log.capacity
-    free, Sf = _sqrt_cov(p, log, corr.pairs, corr.z, corr.cov, corr.fixed, params)
+    solve, sqrt_cov = _solver(p, log, corr.pairs, corr.z, corr.cov, corr.fixed)
+    # The online mapper starts LM from its current means; the optimum (and so the implicit gradient) does not
+    # depend on the start (for a convex loss), only the number of steps does.
+    params = solve(state.mean[:n])
+    free, Sf = sqrt_cov(params)
     held = tuple(corr.fixed[1:])
     Sr = state.sqrt_cov.reshape(C, 4, 4 * C)
     marg = jnp.stack([Sr[f] @ Sr[f].T for f in held]) if held else None  # the filter's marginals before
@@ -561,19 +536,13 @@ def _corrected(p: NoiseParams, log: ReplayLog, state: estimator.FilterState, cor
     return estimator.FilterState(mean, S, jnp.asarray(n, jnp.int32))
 
 
-def _correct(p: NoiseParams, log: ReplayLog, state: estimator.FilterState, corr: Correction) -> estimator.FilterState:
-    # The online mapper starts LM from its current means; the optimum (and so the implicit gradient) does not
-    # depend on the start (for a convex loss), only the number of steps does.
-    return _corrected(p, log, state, corr, _solve(p, log, corr.problem, state.mean[: corr.n]))
-
-
 def _replay(p: NoiseParams, log: ReplayLog) -> ReplayResult:
     if log.active is not None:
         return _replay_active(p, log)
     state = estimator.init_filter(log.capacity)
     newest_all, nll, dims, corrected = [], jnp.zeros(()), jnp.zeros((), jnp.int32), []
     for seg, corr in zip(log.segments, log.corrections):
-        state, (newest, n_e, d_e) = _scan_segment_jit(p, log, state, seg)
+        state, (newest, n_e, d_e) = _scan_segment(p, log, state, seg)
         newest_all.append(newest)
         nll, dims = nll + jnp.sum(n_e), dims + jnp.sum(d_e)
         if corr is not None:
@@ -585,14 +554,13 @@ def _replay(p: NoiseParams, log: ReplayLog) -> ReplayResult:
     return ReplayResult(state.mean, online, nll, dims, state, tuple(corrected))
 
 
+@eqx.filter_jit
 def replay(p: NoiseParams, log: ReplayLog) -> ReplayResult:
-    """`ReplayResult` of the recorded run under noise ``p`` (`NoiseParams`).
+    """`ReplayResult` of the recorded run under noise ``p`` (`NoiseParams`); jit-compiled per log shape.
 
-    Compiled piecewise (each segment's scan, each correction's covariance; one LM program per padded correction
-    size, shared by the corrections of that size and across replays), so call it, or ``jax.value_and_grad`` of a
-    loss of it, without an outer ``jit`` to compile each correction size once. Differentiable in ``p`` (reverse
-    mode through the scans, the square-root updates and the corrections' implicit adjoint).
-    ``jax.vmap(replay_fn, in_axes=(0, None))`` of `replay_fn` replays a batch of parameter sets."""
+    Differentiable in ``p`` (reverse mode through the scans, the square-root updates and the corrections'
+    implicit adjoint). ``jax.vmap(replay_fn, in_axes=(0, None))`` of `replay_fn` replays a batch of
+    parameter sets."""
     return _replay(p, log)
 
 

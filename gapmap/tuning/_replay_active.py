@@ -27,7 +27,6 @@ from ..estimator import _ekf
 from ..estimator._active import _blk
 from ..estimator._active_sqrt import ActiveSetSqrtEKF, clear_block, compact_factor, write_block
 from ..estimator._observations import Observations
-from ._replay_lm import LMProblem, lm_problem
 
 ACTIVE_BACKENDS = ("active_set", "active_sqrt")
 _NONE, _EVICT, _COMPACT, _ADMIT = 0, 1, 2, 3
@@ -92,9 +91,7 @@ class Schedule(ActiveSetSqrtEKF):
         self.update(obs, append=np.array([1.0, 0, 0, 0]) if append else None)
         return self.ops, self.last_update
 
-    def correction(self, n: int, pairs: np.ndarray, fixed, z: np.ndarray, cov: np.ndarray) -> "ActiveCorrection":
-        """The bounded correction of the first ``n`` frames over ``pairs (M, 2)`` (``z (M, 4)``, recorded
-        ``cov (M, 4, 4)``), ``fixed`` held, as `ActiveSetEKF.correct` selects it."""
+    def correction(self, n: int, pairs: np.ndarray, fixed) -> "ActiveCorrection":
         sel = self._bounded(n, np.asarray(pairs, np.int64).reshape(-1, 2), fixed)
         if sel is None:
             raise InputError(f"event log: the correction at frame {n - 1} has nothing to solve in the active set")
@@ -102,9 +99,7 @@ class Schedule(ActiveSetSqrtEKF):
         used = np.flatnonzero(self._slot_frame >= 0)
         self._reset_columns(used)
         pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
-        sub_pairs = loc[pairs[use]].reshape(-1, 2)
-        problem = lm_problem(sub_pairs, np.asarray(z)[use], np.asarray(cov)[use], held, len(sub))
-        return ActiveCorrection(jnp.asarray(sub_pairs, jnp.int32), problem, Selection(
+        return ActiveCorrection(jnp.asarray(loc[pairs[use]], jnp.int32).reshape(-1, 2), Selection(
                                 tuple(int(f) for f in F), tuple(int(f) for f in sub), tuple(held),
                                 tuple(bool(u) for u in use), tuple(int(b) for b in bound),
                                 tuple(int(self._slot[b]) + 1 for b in bound), tuple(int(s) + 1 for s in used),
@@ -127,11 +122,9 @@ class Selection(NamedTuple):
 
 
 class ActiveCorrection(eqx.Module):
-    """A bounded correction: ``sub_pairs (m, 2)`` the used pairs in local indices of ``sel.sub``, the sub problem
-    in padded shapes (`_replay_lm.LMProblem`), `Selection`."""
+    """A bounded correction: ``sub_pairs (m, 2)`` the used pairs in local indices of ``sel.sub``; `Selection`."""
 
     sub_pairs: jax.Array
-    problem: LMProblem
     sel: Selection = eqx.field(static=True)
 
 
@@ -212,12 +205,13 @@ def block_marginals(S, marg, blocks, frames):
     return jnp.where((blocks > 0)[:, None, None], Sr @ jnp.swapaxes(Sr, 1, 2), marg[frames])
 
 
-def active_correct(x, marg, S, corr: Selection, params, covariance):
-    """The bounded correction (`ActiveSetEKF.correct`) of a static selection: ``params (|sub|, 4)`` the sub
-    problem's optimum (held frames fixed), ``covariance(params)`` its free frames' ``(4|F|, 4|F|)``."""
-    F = np.asarray(corr.F)
+def active_correct(x, marg, S, corr: Selection, solve, covariance):
+    """The bounded correction (`ActiveSetEKF.correct`) of a static selection: ``solve(x_sub, use)`` gives the sub
+    problem's params (held frames fixed), ``covariance(params, use)`` its free frames' ``(4|F|, 4|F|)``."""
+    sub, F = np.asarray(corr.sub), np.asarray(corr.F)
     loc = {f: m for m, f in enumerate(corr.sub)}
     lf = np.array([loc[f] for f in corr.F])
+    params = solve(x[sub])
     covF = covariance(params)
     if corr.bound:
         B = jnp.mean(block_marginals(S, marg, np.asarray(corr.bound_blocks), np.asarray(corr.bound)), 0)
