@@ -77,7 +77,7 @@ class KeyframeParams(NamedTuple):
     def track_every(self, fps: float | None, every: int = 1) -> int:
         """Every how many frames of a video read at ``every`` (``--every``) of its ``fps`` are tracked: about
         ``track_rate`` a second (1: all; a rate of 0 or an unknown frame rate: all)."""
-        if not self.track_rate or not fps or not (fps > 0):
+        if not (self.track_rate and fps and fps > 0):
             return 1
         return max(1, round(fps / every / self.track_rate))
 
@@ -479,7 +479,7 @@ def stride_video(source, cfg, every: int) -> None:
     (``report.json``: ``keyframes.track_every``). At 15 a second a 30 fps survey's flow follows 2 frames of motion
     (~4 px at 256x144), well inside what it holds; a keyframe window of 5 tracked frames then spans 10 frames."""
     p = KeyframeParams.from_config(cfg)
-    if source.kind == "video" and p.enabled_for(source.kind) and not getattr(source, "live", False):
+    if source.kind == "video" and p.enabled_for(source.kind):  # a file: live inputs have kinds of their own
         source.every = int(every) * p.track_every(getattr(source, "fps", None), int(every))
 
 

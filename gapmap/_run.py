@@ -272,7 +272,7 @@ def _map(source, folder: OutputFolder, closing: ExitStack, cfg: Config, settings
         total = None
     mapper = OnlineMapper(cfg, cache=cache, seed=seed, expected_frames=total)
     progress = Progress(out, settings, mapper, source, t_wall)
-    progress.feed.track_every = source.every // max(int(settings["every"]), 1)
+    progress.feed.track_every = source.every // int(settings["every"])  # `stride_video`'s factor
     if progress.feed.enabled and getattr(source, "calibration", None) is not None and hasattr(source, "prepare_with"):
         source.prepare_with(tracking_image(cfg), pixels_digest)  # in the reader: a tracked frame stays distorted
     reader = FrameReader.for_run(source, cfg, signals)  # decodes ahead; a live input's drop policy
